@@ -1,0 +1,170 @@
+"""The ``ecplan`` command line. Planning commands live here; the service and viewer commands
+are registered by ``worker.cli.service_cmds`` and ``worker.cli.viewer_cmds``."""
+
+from __future__ import annotations
+
+import importlib
+import json
+import sys
+from pathlib import Path
+from typing import Annotated
+
+import typer
+from rich.console import Console
+from rich.table import Table
+
+app = typer.Typer(add_completion=False, no_args_is_help=True, help="ecplan: contact-rich plans.")
+console = Console(stderr=True)
+
+EXIT_OK, EXIT_INVALID, EXIT_NOT_CONVERGED = 0, 2, 3
+
+
+@app.command()
+def scenarios() -> None:
+    """List the bundled scenarios."""
+    from worker.planning.library import list_scenarios, load_scenario
+
+    for name in list_scenarios():
+        desc = load_scenario(name).description.split(". ")[0]
+        typer.echo(f"{name:28s} {desc}")
+
+
+@app.command()
+def show(name: str) -> None:
+    """Print a bundled scenario as JSON."""
+    from worker.planning.library import scenario_dict
+
+    try:
+        typer.echo(json.dumps(scenario_dict(name), indent=2))
+    except KeyError as exc:
+        console.print(f"[red]{exc.args[0]}[/red]")
+        raise typer.Exit(EXIT_INVALID) from None
+
+
+@app.command()
+def schema() -> None:
+    """Print the scenario JSON Schema."""
+    from worker.planning.scenario import scenario_json_schema
+
+    typer.echo(json.dumps(scenario_json_schema(), indent=2))
+
+
+def _print_report(result) -> None:  # noqa: ANN001 - PlanResult, imported lazily
+    r = result.report
+    t = Table(title=f"solve report: {result.scenario.name}", show_header=False)
+    for k, v in [
+        ("success", r.success),
+        ("status", r.status),
+        ("iterations", r.iterations),
+        ("objective", f"{r.objective:.6g}"),
+        ("wall time [s]", f"{r.wall_time_s:.2f}"),
+        ("function evaluations [s]", f"{r.time_in_function_evaluations_s:.2f}"),
+        ("variables n", r.n_variables),
+        ("constraints m", r.n_constraints),
+        ("max constraint violation", f"{r.max_constraint_violation:.2e}"),
+    ]:
+        t.add_row(k, str(v))
+    for s in r.stages:
+        t.add_row(f"stage {s.index} {s.name}", f"{s.status}, {s.iterations} it, {s.wall_time_s:.1f} s")
+    console.print(t)
+    worst = sorted(r.constraint_groups, key=lambda g: -g.max_violation)[:5]
+    if worst and worst[0].max_violation > 0:
+        g = Table(title="largest violations by constraint group")
+        g.add_column("group")
+        g.add_column("size", justify="right")
+        g.add_column("max violation", justify="right")
+        for grp in worst:
+            g.add_row(grp.name, str(grp.size), f"{grp.max_violation:.2e}")
+        console.print(g)
+    _print_checks(result.checks)
+
+
+def _print_checks(checks) -> None:  # noqa: ANN001
+    t = Table(title="independent checks (numpy)")
+    for col in ("check", "value", "tolerance", "passed"):
+        t.add_column(col)
+    for c in checks.items:
+        mark = "[green]yes[/green]" if c.passed else "[red]NO[/red]"
+        t.add_row(c.name, f"{c.value:.3e}", f"{c.tolerance:.1e}", mark)
+    console.print(t)
+    console.print("checks passed" if checks.passed else "[red]checks FAILED[/red]")
+
+
+@app.command()
+def plan(
+    scenario: Annotated[str, typer.Argument(help="Bundled scenario name or path to a JSON file.")],
+    output: Annotated[Path | None, typer.Option("--output", "-o")] = None,
+    quiet: Annotated[bool, typer.Option("--quiet", "-q")] = False,
+    set_: Annotated[
+        list[str] | None, typer.Option("--set", help="Override, e.g. --set horizon.N=40")
+    ] = None,
+) -> None:
+    """Solve a scenario, print the report and checks, write the result JSON."""
+    from worker.planning.library import load_scenario
+    from worker.planning.scenario import ScenarioError
+
+    overrides = {}
+    for item in set_ or []:
+        key, _, raw = item.partition("=")
+        try:
+            overrides[key] = json.loads(raw)
+        except json.JSONDecodeError:
+            overrides[key] = raw
+    try:
+        sc = load_scenario(scenario, overrides)
+    except ScenarioError as exc:
+        console.print("[red]invalid scenario[/red]")
+        for e in exc.errors:
+            console.print(f"  {e['message']}")
+        raise typer.Exit(EXIT_INVALID) from None
+    except KeyError as exc:
+        console.print(f"[red]{exc.args[0]}[/red]")
+        raise typer.Exit(EXIT_INVALID) from None
+
+    from worker.planning import solve_scenario
+
+    status = console.status("building NLP ...", spinner="dots")
+
+    def progress(info, _snapshot=None) -> None:  # noqa: ANN001
+        status.update(
+            f"stage {info.stage} {info.stage_name}  it {info.iteration:5d}  "
+            f"obj {info.objective: .4e}  inf_pr {info.inf_pr:.2e}  inf_du {info.inf_du:.2e}"
+        )
+
+    if quiet:
+        result = solve_scenario(sc)
+    else:
+        with status:
+            result = solve_scenario(sc, on_iteration=progress)
+    out = output or Path("results") / f"{sc.name}.json"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(result.model_dump_json())
+    if not quiet:
+        _print_report(result)
+    console.print(f"result written to {out}")
+    ok = result.report.success and result.checks.passed
+    raise typer.Exit(EXIT_OK if ok else EXIT_NOT_CONVERGED)
+
+
+@app.command()
+def check(result_file: Path) -> None:
+    """Re-run the independent checks on a saved result."""
+    from worker.planning.checks import check_result
+    from worker.planning.result import PlanResult
+
+    result = PlanResult.model_validate_json(result_file.read_text())
+    checks = check_result(result.scenario, result.trajectory)
+    _print_checks(checks)
+    raise typer.Exit(EXIT_OK if checks.passed else EXIT_NOT_CONVERGED)
+
+
+for _mod in ("worker.cli.service_cmds", "worker.cli.viewer_cmds", "worker.cli.bench_cmds"):
+    try:
+        importlib.import_module(_mod).register(app)
+    except ModuleNotFoundError as exc:  # a part not built yet
+        if exc.name != _mod:
+            raise
+
+
+def main() -> None:
+    sys.exit(app())

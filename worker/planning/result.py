@@ -1,0 +1,140 @@
+"""Result contract: what a solve returns, serialised as JSON. Pydantic only (no casadi).
+
+Knots are t_0 .. t_N (N+1 values); intervals k = 0 .. N-1 carry the controls and contact
+forces (constant over the interval, evaluated at the midpoint t̄_k, paper eq. 6-7).
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+
+from worker.planning.scenario import Scenario
+
+RESULT_SCHEMA_VERSION = 1
+
+
+class Model(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+class IterationInfo(Model):
+    """One IPOPT iteration, as passed to ``on_iteration`` and streamed to clients."""
+
+    iteration: int
+    objective: float
+    inf_pr: float
+    inf_du: float
+    mu: float
+    stage: int = 0
+    stage_name: str = ""
+
+
+class HomotopyStage(Model):
+    index: int
+    name: str
+    params: dict[str, float] = Field(default_factory=dict)
+    iterations: int
+    status: str
+    success: bool
+    objective: float
+    wall_time_s: float
+
+
+class ConstraintGroup(Model):
+    """A named constraint group and its largest violation at the returned point."""
+
+    name: str
+    size: int
+    max_violation: float
+
+
+class SolveReport(Model):
+    success: bool = Field(description="IPOPT converged to tolerance on the final stage.")
+    status: str = Field(description="IPOPT's return status of the final stage.")
+    message: str = ""
+    iterations: int = Field(description="IPOPT iterations summed over all stages.")
+    objective: float
+    wall_time_s: float
+    time_in_function_evaluations_s: float
+    time_in_solver_s: float = Field(0.0, description="Time inside IPOPT minus evaluations.")
+    build_time_s: float = 0.0
+    n_variables: int
+    n_constraints: int
+    nnz_jacobian: int = 0
+    nnz_hessian: int = 0
+    max_constraint_violation: float
+    constraint_groups: list[ConstraintGroup] = Field(default_factory=list)
+    cost_terms: dict[str, float] = Field(default_factory=dict)
+    stages: list[HomotopyStage] = Field(default_factory=list)
+
+
+class BodyTrajectory(Model):
+    name: str
+    kind: Literal["disk", "point_finger"]
+    coordinates: list[str] = Field(description="Names of q's components, e.g. x, y, theta.")
+    q: list[list[float]] = Field(description="Configuration at each knot, (N+1) x nq.")
+    v: list[list[float]] = Field(description="Velocity at each knot, (N+1) x nq.")
+    u: list[list[float]] | None = Field(
+        None, description="Controls per interval (finger accelerations), N x nu."
+    )
+
+
+class ContactTrajectory(Model):
+    name: str
+    a: str
+    b: str
+    kind: Literal["finger", "environment"]
+    mu: float
+    quantity: Literal["force", "impulse"] = "force"
+    normal: list[float] = Field(description="Normal force per interval (N values).")
+    tangential: list[float] = Field(description="Tangential force per interval.")
+    gap: list[float] = Field(description="Normal gap at the interval's midpoint.")
+    sliding_velocity: list[float] = Field(description="Tangential relative velocity, midpoint.")
+    point: list[list[float]] = Field(
+        default_factory=list, description="Contact point on the object at the midpoint, N x 2."
+    )
+    normal_direction: list[list[float]] = Field(
+        default_factory=list, description="Unit normal (force on the object), N x 2."
+    )
+
+
+class SuggestedPath(Model):
+    object: str
+    component: Literal["x", "y", "theta"]
+    values: list[float] = Field(description="Reference value at each knot.")
+
+
+class Trajectory(Model):
+    t: list[float] = Field(description="Knot times, N+1 values.")
+    bodies: list[BodyTrajectory]
+    contacts: list[ContactTrajectory]
+    suggested: list[SuggestedPath] = Field(default_factory=list)
+
+
+class CheckItem(Model):
+    name: str
+    value: float
+    tolerance: float
+    passed: bool
+    detail: str = ""
+
+
+class Checks(Model):
+    passed: bool
+    items: list[CheckItem]
+
+
+class PlanResult(Model):
+    schema_version: Literal[1] = RESULT_SCHEMA_VERSION
+    scenario: Scenario
+    report: SolveReport
+    trajectory: Trajectory
+    checks: Checks
+
+    def body(self, name: str) -> BodyTrajectory:
+        return next(b for b in self.trajectory.bodies if b.name == name)
+
+    def contact(self, name: str) -> ContactTrajectory:
+        return next(c for c in self.trajectory.contacts if c.name == name)

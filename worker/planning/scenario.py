@@ -1,0 +1,563 @@
+"""Scenario contract: the JSON document a user submits, validated with pydantic only.
+
+This module must import nothing but pydantic and the standard library: the API (`service/`)
+and the viewer (`web/`) use it without pulling in casadi.
+
+Units are SI (m, kg, s, N, rad). The plane is vertical: x to the right, y up, theta
+counter-clockwise. Contacts are named ``"<a>-<b>"``, e.g. ``"H0-O"`` (finger H0 on object O)
+or ``"O-e1"`` (object O on environment edge e1).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from typing import Annotated, Any, Literal
+
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    ValidationError,
+    field_validator,
+    model_validator,
+)
+from pydantic_core import PydanticCustomError
+
+SCHEMA_VERSION = 1
+N_MIN, N_MAX = 2, 2000
+
+Vec2 = tuple[float, float]
+Interval = tuple[float, float]
+
+
+class Model(BaseModel):
+    model_config = ConfigDict(extra="forbid", validate_default=True)
+
+
+def _finite(v: float, what: str = "value") -> float:
+    if not math.isfinite(v):
+        raise ValueError(f"{what} must be finite")
+    return v
+
+
+# ----------------------------------------------------------------------------- world
+
+
+class World(Model):
+    gravity: Vec2 = Field((0.0, -9.81), description="Gravity vector in the plane, m/s^2.")
+
+
+# ----------------------------------------------------------------------------- environment
+
+
+class Segment(Model):
+    """A fixed edge of the environment from end point ``a`` to end point ``b``."""
+
+    name: str = Field(min_length=1, max_length=32)
+    a: Vec2
+    b: Vec2
+
+    @model_validator(mode="after")
+    def _non_degenerate(self) -> Segment:
+        if math.dist(self.a, self.b) < 1e-9:
+            raise ValueError(f"segment '{self.name}' has zero length")
+        return self
+
+
+class Polygon(Model):
+    """A polyline P0, P1, ... that expands into edges named ``P0P1``, ``P1P2``, ..."""
+
+    points: list[Vec2] = Field(min_length=2)
+    prefix: str = Field("P", min_length=1, max_length=8)
+    closed: bool = False
+
+    def edges(self) -> list[Segment]:
+        n = len(self.points)
+        pairs = [(i, i + 1) for i in range(n - 1)]
+        if self.closed and n > 2:
+            pairs.append((n - 1, 0))
+        return [
+            Segment(name=f"{self.prefix}{i}{self.prefix}{j}", a=self.points[i], b=self.points[j])
+            for i, j in pairs
+        ]
+
+
+class Environment(Model):
+    segments: list[Segment] = Field(default_factory=list)
+    polygons: list[Polygon] = Field(default_factory=list)
+
+    def edges(self) -> list[Segment]:
+        out = list(self.segments)
+        for p in self.polygons:
+            out.extend(p.edges())
+        return out
+
+
+# ----------------------------------------------------------------------------- bodies
+
+
+class Pose(Model):
+    x: float = 0.0
+    y: float = 0.0
+    theta: float = 0.0
+
+
+class Twist(Model):
+    vx: float = 0.0
+    vy: float = 0.0
+    omega: float = 0.0
+
+
+class Box(Model):
+    """Axis-aligned box ``x in [x0, x1]``, ``y in [y0, y1]``."""
+
+    x: Interval = (-math.inf, math.inf)
+    y: Interval = (-math.inf, math.inf)
+
+    @model_validator(mode="after")
+    def _not_empty(self) -> Box:
+        if self.x[0] > self.x[1] or self.y[0] > self.y[1]:
+            raise PydanticCustomError("empty_box", "is empty (lower bound above upper bound)")
+        return self
+
+    def contains(self, x: float, y: float, tol: float = 1e-9) -> bool:
+        return (
+            self.x[0] - tol <= x <= self.x[1] + tol and self.y[0] - tol <= y <= self.y[1] + tol
+        )
+
+
+class DiskObject(Model):
+    """A rigid disk (the manipulandum). Configuration (x, y, theta)."""
+
+    type: Literal["disk"] = "disk"
+    name: str = Field("O", min_length=1, max_length=32)
+    radius: float = Field(gt=0, le=10)
+    mass: float = Field(gt=0, le=1e4)
+    inertia: float | None = Field(None, gt=0, description="Default: uniform disk, m r^2 / 2.")
+    pose: Pose = Field(default_factory=Pose)
+    velocity: Twist = Field(default_factory=Twist)
+    rest_on: list[str] = Field(
+        default_factory=list,
+        description="Edges the object initially rests on: the engine replaces pose.y by the "
+        "static equilibrium of the contact springs against gravity (x and theta kept).",
+    )
+
+    @property
+    def inertia_value(self) -> float:
+        return self.inertia if self.inertia is not None else 0.5 * self.mass * self.radius**2
+
+    @property
+    def size(self) -> float:
+        return self.radius
+
+
+# One member today; becomes a discriminated union on "type" when the capsule lands.
+ObjectSpec = DiskObject
+
+
+class PointFinger(Model):
+    """An independent point finger: a double integrator in the plane, controlled by its
+    acceleration."""
+
+    type: Literal["point_finger"] = "point_finger"
+    name: str = Field(min_length=1, max_length=32)
+    position: Vec2
+    velocity: Vec2 = (0.0, 0.0)
+    workspace: Box = Field(default_factory=Box)
+    max_velocity: float = Field(1.0, gt=0, description="Bound on each velocity component, m/s.")
+    max_acceleration: float = Field(
+        10.0, gt=0, description="Bound on each acceleration component, m/s^2."
+    )
+
+
+ManipulatorSpec = PointFinger  # union on "type" once the gripper lands
+
+
+# ----------------------------------------------------------------------------- contacts
+
+
+class ContactPair(Model):
+    """A candidate contact between ``a`` and ``b``: finger-object or object-edge."""
+
+    a: str
+    b: str
+    mu: float | None = Field(None, ge=0, le=100, description="Default: contacts.default_mu.")
+
+    @property
+    def name(self) -> str:
+        return f"{self.a}-{self.b}"
+
+
+class Contacts(Model):
+    default_mu: float = Field(1.0, ge=0, le=100)
+    pairs: list[ContactPair] | None = Field(
+        None, description="Candidate contacts; default: every finger-object and object-edge pair."
+    )
+
+
+class PenaltyParams(Model):
+    """Exponential spring, eq. (2), and sliding-velocity funnel, eq. (5)."""
+
+    f_N0: float = Field(gt=0, description="Normal force at zero gap, N.")
+    f_hat: float = Field(gt=0, description="Normal force at the calibration gap g_hat, N.")
+    g_hat: float = Field(lt=0, description="Calibration gap (a penetration, negative), m.")
+    c1: float = Field(gt=0, description="Funnel steepness, 1/m.")
+    c2: float = Field(description="Funnel offset, m.")
+    c3: float = Field(ge=0, description="Funnel floor (sliding allowed in contact), m/s.")
+
+    @model_validator(mode="after")
+    def _stiffening(self) -> PenaltyParams:
+        if self.f_hat <= self.f_N0:
+            raise ValueError("f_hat must exceed f_N0 (the spring stiffens with penetration)")
+        return self
+
+
+class PenaltyModel(PenaltyParams):
+    """Penalty-based contact model (paper sec. 3.1/4.1), integrated by the implicit midpoint
+    rule. ``homotopy`` lists softer parameter sets solved first (sec. 4.3), each stage
+    warm-starting the next; the calibrated parameters above are always solved last."""
+
+    type: Literal["penalty"] = "penalty"
+    homotopy: list[PenaltyParams] = Field(default_factory=list, max_length=10)
+
+
+ContactModel = PenaltyModel  # union on "type" once "time_stepping" lands
+
+
+# ----------------------------------------------------------------------------- task, cost
+
+
+class Horizon(Model):
+    T: float = Field(gt=0, le=3600, description="Final time, s.")
+    N: int = Field(description=f"Number of intervals, in [{N_MIN}, {N_MAX}].")
+
+    @field_validator("N")
+    @classmethod
+    def _n_range(cls, v: int) -> int:
+        if not N_MIN <= v <= N_MAX:
+            raise PydanticCustomError("range", f"must be in [{N_MIN}, {N_MAX}]")
+        return v
+
+    @property
+    def h(self) -> float:
+        return self.T / self.N
+
+
+class Terminal(Model):
+    """Terminal constraints on the object; ``None`` means "any"."""
+
+    x: float | None = None
+    y: float | None = None
+    theta: float | None = None
+    zero_velocity: bool = True
+
+
+class Task(Model):
+    object: str | None = Field(None, description="Default: the first object.")
+    terminal: Terminal = Field(default_factory=Terminal)
+    position_box: Box | None = Field(None, description="Box on the object centre, all knots.")
+
+
+Component = Literal["x", "y", "theta"]
+
+
+class PolynomialReference(Model):
+    """Smooth (quintic, rest-to-rest) path from the initial value to ``goal`` over [0, T]."""
+
+    kind: Literal["polynomial"] = "polynomial"
+    goal: float | None = Field(None, description="Default: the task's terminal value.")
+    start: float | None = Field(None, description="Default: the object's initial value.")
+    degree: Literal[3, 5] = 5
+
+
+class WaypointReference(Model):
+    """Piecewise-linear path through ``(t, value)`` waypoints."""
+
+    kind: Literal["waypoints"] = "waypoints"
+    points: list[tuple[float, float]] = Field(min_length=2)
+
+    @field_validator("points")
+    @classmethod
+    def _increasing(cls, v: list[tuple[float, float]]) -> list[tuple[float, float]]:
+        if any(b[0] <= a[0] for a, b in zip(v, v[1:], strict=False)):
+            raise PydanticCustomError("order", "waypoint times must be strictly increasing")
+        return v
+
+
+Reference = Annotated[PolynomialReference | WaypointReference, Field(discriminator="kind")]
+
+
+class _Cost(Model):
+    name: str = Field(min_length=1, max_length=64)
+    weight: float = Field(ge=0, le=1e8)
+
+
+class ContactForceCost(_Cost):
+    """Squared contact forces (scaled by m g), summed over intervals."""
+
+    kind: Literal["contact_force"] = "contact_force"
+    contacts: list[str] | None = Field(None, description="Default: all contacts.")
+    tangential: bool = True
+
+
+class ContactForceRateCost(_Cost):
+    """Squared variation of contact forces from one interval to the next."""
+
+    kind: Literal["contact_force_rate"] = "contact_force_rate"
+    contacts: list[str] | None = None
+
+
+class AccelerationCost(_Cost):
+    """Squared actuator accelerations."""
+
+    kind: Literal["acceleration"] = "acceleration"
+    manipulators: list[str] | None = None
+
+
+class TrackingCost(_Cost):
+    """Squared deviation of an object component from a suggested trajectory."""
+
+    kind: Literal["tracking"] = "tracking"
+    object: str | None = None
+    component: Component
+    reference: Reference
+
+
+CostTerm = Annotated[
+    ContactForceCost | ContactForceRateCost | AccelerationCost | TrackingCost,
+    Field(discriminator="kind"),
+]
+
+
+class NormalForceSum(Model):
+    """Sum of the chosen normal forces >= ``min`` at every interval (sec. 4.1)."""
+
+    kind: Literal["normal_force_sum"] = "normal_force_sum"
+    name: str = Field(min_length=1, max_length=64)
+    contacts: list[str] = Field(min_length=1)
+    min: float = Field(gt=0, description="epsilon, N.")
+
+
+ExtraConstraint = Annotated[NormalForceSum, Field(discriminator="kind")]
+
+
+class Solver(Model):
+    tol: float = Field(1e-6, gt=0, le=1)
+    acceptable_tol: float = Field(1e-4, gt=0, le=1)
+    max_iter: int = Field(3000, ge=1, le=100000)
+    max_wall_time_s: float | None = Field(None, gt=0)
+    linear_solver: Literal["mumps", "ma27", "ma57", "ma86", "ma97", "pardiso", "spral"] = "mumps"
+    print_level: int = Field(0, ge=0, le=12)
+    iterate_every: int = Field(10, ge=1, description="Decode a snapshot every k iterations.")
+
+
+# ----------------------------------------------------------------------------- scenario
+
+
+class Scenario(Model):
+    schema_version: Literal[1] = SCHEMA_VERSION
+    name: str = Field(pattern=r"^[A-Za-z0-9_.-]{1,64}$")
+    description: str = ""
+    world: World = Field(default_factory=World)
+    environment: Environment = Field(default_factory=Environment)
+    objects: list[ObjectSpec] = Field(min_length=1, max_length=8)
+    manipulators: list[ManipulatorSpec] = Field(default_factory=list, max_length=16)
+    contacts: Contacts = Field(default_factory=Contacts)
+    contact_model: ContactModel
+    horizon: Horizon
+    task: Task = Field(default_factory=Task)
+    cost: list[CostTerm] = Field(default_factory=list)
+    constraints: list[ExtraConstraint] = Field(default_factory=list)
+    solver: Solver = Field(default_factory=Solver)
+
+    # -- derived views -------------------------------------------------------------------
+    def edges(self) -> list[Segment]:
+        return self.environment.edges()
+
+    def task_object(self) -> DiskObject:
+        name = self.task.object or self.objects[0].name
+        return next(o for o in self.objects if o.name == name)
+
+    def contact_pairs(self) -> list[ContactPair]:
+        """Candidate contacts with their friction coefficients resolved."""
+        mu = self.contacts.default_mu
+        if self.contacts.pairs is not None:
+            return [
+                ContactPair(a=p.a, b=p.b, mu=mu if p.mu is None else p.mu)
+                for p in self.contacts.pairs
+            ]
+        out = [
+            ContactPair(a=m.name, b=o.name, mu=mu) for m in self.manipulators for o in self.objects
+        ]
+        out += [ContactPair(a=o.name, b=e.name, mu=mu) for o in self.objects for e in self.edges()]
+        return out
+
+    def contact_names(self) -> list[str]:
+        return [p.name for p in self.contact_pairs()]
+
+    @model_validator(mode="after")
+    def _cross_references(self) -> Scenario:
+        problems = cross_check(self)
+        if problems:
+            raise PydanticCustomError(
+                "cross_reference", "{summary}", {"summary": "; ".join(problems)}
+            )
+        return self
+
+
+def cross_check(s: Scenario) -> list[str]:
+    """Consistency between sections; each problem starts with its JSON path."""
+    problems: list[str] = []
+    objects = [o.name for o in s.objects]
+    fingers = [m.name for m in s.manipulators]
+    try:
+        edges = [e.name for e in s.edges()]
+    except ValidationError:
+        edges = []
+    for kind, names in (("object", objects), ("manipulator", fingers), ("edge", edges)):
+        dup = sorted({n for n in names if names.count(n) > 1})
+        if dup:
+            problems.append(f"duplicate {kind} names {dup}")
+    clash = sorted(set(objects) & set(fingers) | set(objects) & set(edges) | set(fingers) & set(edges))
+    if clash:
+        problems.append(f"names used by more than one body or edge: {clash}")
+
+    for i, o in enumerate(s.objects):
+        for j, e in enumerate(o.rest_on):
+            if e not in edges:
+                problems.append(f"objects[{i}].rest_on[{j}] names unknown edge '{e}'")
+
+    for i, m in enumerate(s.manipulators):
+        if not m.workspace.contains(*m.position):
+            problems.append(f"manipulators[{i}].position {m.position} lies outside its workspace")
+
+    if s.contacts.pairs is not None:
+        seen: set[tuple[str, str]] = set()
+        for i, p in enumerate(s.contacts.pairs):
+            where = f"contacts.pairs[{i}]"
+            if p.a not in objects and p.b not in objects:
+                problems.append(f"{where} must involve an object, got '{p.a}' and '{p.b}'")
+                continue
+            if p.a in fingers:
+                if p.b not in objects:
+                    problems.append(f"{where} names unknown object '{p.b}'")
+            elif p.a in objects:
+                if p.b not in edges:
+                    hint = " (write finger-object pairs as a=finger, b=object)" if p.b in fingers else ""
+                    problems.append(f"{where} names unknown edge '{p.b}'{hint}")
+            else:
+                problems.append(f"{where} names unknown finger or object '{p.a}'")
+            if (p.a, p.b) in seen:
+                problems.append(f"{where} repeats contact '{p.name}'")
+            seen.add((p.a, p.b))
+
+    contact_names = set(s.contact_names()) if not problems else set()
+    if s.task.object is not None and s.task.object not in objects:
+        problems.append(f"task.object names unknown object '{s.task.object}'")
+    for i, c in enumerate(s.cost):
+        where = f"cost[{i}]"
+        if c.kind in ("contact_force", "contact_force_rate") and c.contacts is not None:
+            for j, n in enumerate(c.contacts):
+                if contact_names and n not in contact_names:
+                    problems.append(f"{where}.contacts[{j}] names unknown contact '{n}'")
+        if c.kind == "acceleration" and c.manipulators is not None:
+            for j, n in enumerate(c.manipulators):
+                if n not in fingers:
+                    problems.append(f"{where}.manipulators[{j}] names unknown manipulator '{n}'")
+        if c.kind == "tracking" and c.object is not None and c.object not in objects:
+            problems.append(f"{where}.object names unknown object '{c.object}'")
+        if c.kind == "tracking" and c.reference.kind == "polynomial" and c.reference.goal is None:
+            if getattr(s.task.terminal, c.component) is None:
+                problems.append(
+                    f"{where}.reference.goal is required: task.terminal.{c.component} is 'any'"
+                )
+    names = [c.name for c in s.cost]
+    dup = sorted({n for n in names if names.count(n) > 1})
+    if dup:
+        problems.append(f"cost has duplicate term names {dup}")
+    for i, c in enumerate(s.constraints):
+        for j, n in enumerate(c.contacts):
+            if contact_names and n not in contact_names:
+                problems.append(f"constraints[{i}].contacts[{j}] names unknown contact '{n}'")
+    return problems
+
+
+# ----------------------------------------------------------------------------- parsing
+
+
+def json_path(loc: tuple[Any, ...]) -> str:
+    """('manipulators', 1, 'workspace') -> 'manipulators[1].workspace'."""
+    out = ""
+    for part in loc:
+        if isinstance(part, int):
+            out += f"[{part}]"
+        else:
+            out += ("." if out else "") + str(part)
+    return out
+
+
+class ScenarioError(ValueError):
+    """An invalid scenario: ``errors`` is a list of ``{"path", "message"}``."""
+
+    def __init__(self, errors: list[dict[str, str]]):
+        self.errors = errors
+        super().__init__("invalid scenario:\n" + "\n".join(f"  {e['message']}" for e in errors))
+
+
+_DISCRIMINATED = {"disk", "point_finger", "penalty", "polynomial", "waypoints"}
+
+
+def _clean_loc(loc: tuple[Any, ...]) -> tuple[Any, ...]:
+    # pydantic inserts the discriminator tag (e.g. 'disk', 'tracking') into the location.
+    kinds = {"contact_force", "contact_force_rate", "acceleration", "tracking", "normal_force_sum"}
+    return tuple(p for p in loc if not (isinstance(p, str) and p in _DISCRIMINATED | kinds))
+
+
+def format_errors(exc: ValidationError) -> list[dict[str, str]]:
+    out: list[dict[str, str]] = []
+    for err in exc.errors(include_url=False):
+        path = json_path(_clean_loc(tuple(err["loc"])))
+        msg = err["msg"]
+        if msg.startswith("Value error, "):
+            msg = msg[len("Value error, ") :]
+        if err["type"] == "cross_reference":
+            for part in msg.split("; "):
+                out.append({"path": part.split(" ", 1)[0], "message": part})
+            continue
+        out.append({"path": path or "$", "message": f"{path} {msg}" if path else msg})
+    return out
+
+
+def parse_scenario(data: dict[str, Any] | str | bytes) -> Scenario:
+    """Validate a scenario given as a dict or JSON text; raise ScenarioError with paths."""
+    try:
+        if isinstance(data, str | bytes):
+            return Scenario.model_validate_json(data)
+        return Scenario.model_validate(data)
+    except ValidationError as exc:
+        raise ScenarioError(format_errors(exc)) from None
+
+
+def merge_overrides(base: dict[str, Any], overrides: dict[str, Any]) -> dict[str, Any]:
+    """Deep-merge ``overrides`` into a copy of ``base`` (dicts merge, everything else replaces).
+
+    Keys may be dotted paths (``"horizon.N": 40``)."""
+    out = json.loads(json.dumps(base))
+    for key, value in overrides.items():
+        target = out
+        parts = key.split(".")
+        for p in parts[:-1]:
+            target = target.setdefault(p, {})
+            if not isinstance(target, dict):
+                raise ScenarioError([{"path": key, "message": f"override {key}: not an object"}])
+        last = parts[-1]
+        if isinstance(value, dict) and isinstance(target.get(last), dict):
+            target[last] = merge_overrides(target[last], value)
+        else:
+            target[last] = value
+    return out
+
+
+def scenario_json_schema() -> dict[str, Any]:
+    return Scenario.model_json_schema()
