@@ -1,0 +1,117 @@
+"""Gap functions and contact kinematics in the plane, written for CasADi SX symbols.
+
+Conventions (all pairs): ``n`` is the unit contact normal pointing *into the object* (the
+direction of the normal force acting on the object), ``t = perp(n) = (-n_y, n_x)`` the
+tangent. ``gap_normal`` is positive when apart and negative when penetrating (paper g_N).
+``sliding_velocity`` is the time derivative of the tangential gap, ġ_T: the velocity of the
+other body's contact point relative to the object's material point, projected on ``t``.
+
+The numpy reference used by the independent checks lives in ``worker.planning.reference``;
+it shares no code with this module.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import casadi as ca
+
+# Smoothing length (m) of the clamp that keeps the closest point on a segment.
+SEGMENT_SMOOTHING = 1e-3
+# Regularisation (m) of the Euclidean norm, so that its derivative exists at 0.
+NORM_EPS = 1e-9
+
+
+def perp(v: ca.SX) -> ca.SX:
+    """Rotate a planar vector by +90 degrees."""
+    return ca.vertcat(-v[1], v[0])
+
+
+def cross2(a: ca.SX, b: ca.SX) -> ca.SX:
+    """z-component of a x b for planar vectors."""
+    return a[0] * b[1] - a[1] * b[0]
+
+
+def smooth_norm(v: ca.SX) -> ca.SX:
+    return ca.sqrt(ca.dot(v, v) + NORM_EPS**2)
+
+
+def soft_ramp(s: ca.SX, delta: float) -> ca.SX:
+    """C1 ramp max(0, s): exact for |s| >= delta, the quadratic (s + delta)^2 / (4 delta)
+    in between (value and slope continuous at both joins)."""
+    return ca.if_else(s <= -delta, 0.0, ca.if_else(s >= delta, s, (s + delta) ** 2 / (4 * delta)))
+
+
+def smooth_clamp01(s: ca.SX, delta: float) -> ca.SX:
+    """C1 clamp of s to [0, 1], exact on [delta, 1 - delta] and outside [-delta, 1 + delta]."""
+    return 1.0 - soft_ramp(1.0 - soft_ramp(s, delta), delta)
+
+
+@dataclass
+class ContactFrame:
+    """Gap, normal (into the object), tangent and contact point on the object."""
+
+    gap: ca.SX
+    normal: ca.SX
+    tangent: ca.SX
+    point: ca.SX  # contact point on the object's surface
+
+
+def disk_point_frame(center: ca.SX, radius: float, p: ca.SX) -> ContactFrame:
+    """Disk (centre, radius) and a point p (a fingertip): g_N = |p - c| - r.
+
+    The normal on the object points from the finger to the centre."""
+    d = p - center
+    dist = smooth_norm(d)
+    n = -d / dist
+    return ContactFrame(gap=dist - radius, normal=n, tangent=perp(n), point=center - radius * n)
+
+
+def closest_point_on_segment(a: tuple[float, float], b: tuple[float, float], c: ca.SX) -> ca.SX:
+    """Closest point to c on the segment [a, b], with a smoothed clamp.
+
+    The projection parameter s = (c - a)·(b - a)/|b - a|^2 is clamped to [0, 1] by
+    ``smooth_clamp01``: exact (the foot of the perpendicular) while the projection lies more
+    than SEGMENT_SMOOTHING metres inside the segment, exactly the end point once it lies more
+    than SEGMENT_SMOOTHING beyond an end (the gap is then the distance to the end point: the
+    segment's rounded end), and a quadratic blend within SEGMENT_SMOOTHING of each end. The
+    exact clamp makes the closest point only continuous in c; the blend makes it C1, so
+    the normal and the Hessian of the gap have no jumps where a contact rounds an end.
+    """
+    ax, ay = a
+    bx, by = b
+    ex, ey = bx - ax, by - ay
+    length2 = ex * ex + ey * ey
+    s = ((c[0] - ax) * ex + (c[1] - ay) * ey) / length2
+    s = smooth_clamp01(s, SEGMENT_SMOOTHING / length2**0.5)
+    return ca.vertcat(ax + s * ex, ay + s * ey)
+
+
+def disk_segment_frame(
+    center: ca.SX, radius: float, a: tuple[float, float], b: tuple[float, float]
+) -> ContactFrame:
+    """Disk and a fixed segment: g_N = dist(c, [a, b]) - r; normal from the segment to c."""
+    q = closest_point_on_segment(a, b, center)
+    d = center - q
+    dist = smooth_norm(d)
+    n = d / dist
+    return ContactFrame(gap=dist - radius, normal=n, tangent=perp(n), point=center - radius * n)
+
+
+def material_velocity(center_vel: ca.SX, omega: ca.SX, r: ca.SX) -> ca.SX:
+    """Velocity of the object's material point at offset r from its centre: v + ω × r."""
+    return center_vel + omega * perp(r)
+
+
+def sliding_velocity(frame: ContactFrame, v_other: ca.SX, obj_vel: ca.SX, obj_omega: ca.SX,
+                     obj_center: ca.SX) -> ca.SX:
+    """ġ_T = t · (v_other − (v_o + ω × (p − c))): tangential slip at the contact point."""
+    v_obj = material_velocity(obj_vel, obj_omega, frame.point - obj_center)
+    return ca.dot(frame.tangent, v_other - v_obj)
+
+
+def wrench_on_object(frame: ContactFrame, obj_center: ca.SX, f_n: ca.SX, f_t: ca.SX) -> ca.SX:
+    """(F_x, F_y, τ) on the object from normal force f_N along n and tangential f_T along t."""
+    force = f_n * frame.normal + f_t * frame.tangent
+    torque = cross2(frame.point - obj_center, force)
+    return ca.vertcat(force, torque)

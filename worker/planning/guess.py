@@ -1,0 +1,132 @@
+"""Static equilibrium of resting objects and the initial guess of the NLP (paper sec. 4.3).
+
+Both in numpy, on the exact geometry of ``reference``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from worker.planning import reference as ref
+from worker.planning.scenario import DiskObject, PenaltyParams, Scenario, TrackingCost
+
+
+def _support_force(sc: Scenario, obj: DiskObject, x: float, y: float, p: PenaltyParams,
+                   edges: list[str]) -> np.ndarray:
+    by_name = {e.name: e for e in sc.edges()}
+    total = np.zeros(2)
+    for name in edges:
+        e = by_name[name]
+        gap, n, _ = ref.disk_segment(np.array([x, y]), obj.radius, e.a, e.b)
+        total += ref.spring_force(gap, p.f_N0, p.f_hat, p.g_hat) * n
+    return total
+
+
+def equilibrium_height(sc: Scenario, obj: DiskObject, p: PenaltyParams) -> float:
+    """y such that the springs of the ``rest_on`` edges carry the object's weight (eq. 2).
+
+    Vertical balance is solved by bisection with x fixed; any horizontal remainder (for an
+    asymmetric support) is left to static friction."""
+    weight = -obj.mass * sc.world.gravity[1]
+    if weight <= 0:
+        return obj.pose.y
+    # bracket: from deep penetration (large support) to well above (no support)
+    lo, hi = _lowest_touching_y(sc, obj) - 5 * abs(p.g_hat), _lowest_touching_y(sc, obj) + obj.radius
+    for _ in range(200):
+        mid = 0.5 * (lo + hi)
+        fy = _support_force(sc, obj, obj.pose.x, mid, p, obj.rest_on)[1]
+        if fy > weight:
+            lo = mid
+        else:
+            hi = mid
+    return 0.5 * (lo + hi)
+
+
+def _lowest_touching_y(sc: Scenario, obj: DiskObject, x: float | None = None,
+                       edges: list[str] | None = None, clearance: float = 0.0) -> float:
+    """Lowest centre height at abscissa x at which the disk is at distance ``clearance``
+    from every listed edge (default: rest_on), found by bisection from above."""
+    x = obj.pose.x if x is None else x
+    names = obj.rest_on if edges is None else edges
+    by_name = {e.name: e for e in sc.edges()}
+    best = -np.inf
+    for name in names:
+        e = by_name[name]
+        ys = [e.a[1], e.b[1]]
+        lo, hi = min(ys) - 2 * obj.radius - 1.0, max(ys) + 2 * obj.radius + 1.0
+        gap_hi = ref.disk_segment(np.array([x, hi]), obj.radius, e.a, e.b)[0]
+        if gap_hi < clearance:
+            continue
+        # find the highest y below `hi` where gap == clearance, scanning down
+        ygrid = np.linspace(hi, lo, 400)
+        gaps = np.array([ref.disk_segment(np.array([x, yy]), obj.radius, e.a, e.b)[0]
+                         for yy in ygrid])
+        below = np.nonzero(gaps < clearance)[0]
+        if below.size == 0:
+            continue
+        j = below[0]
+        a, b = ygrid[j], ygrid[j - 1]
+        for _ in range(60):
+            m = 0.5 * (a + b)
+            if ref.disk_segment(np.array([x, m]), obj.radius, e.a, e.b)[0] < clearance:
+                a = m
+            else:
+                b = m
+        best = max(best, 0.5 * (a + b))
+    return best if np.isfinite(best) else obj.pose.y
+
+
+def settle(sc: Scenario) -> Scenario:
+    """Replace pose.y of objects with ``rest_on`` by their static equilibrium height."""
+    cm = sc.contact_model
+    p = PenaltyParams(**{k: getattr(cm, k) for k in ("f_N0", "f_hat", "g_hat", "c1", "c2", "c3")})
+    objects = []
+    for o in sc.objects:
+        if o.rest_on:
+            y = equilibrium_height(sc, o, p)
+            o = o.model_copy(update={"pose": o.pose.model_copy(update={"y": y})})
+        objects.append(o)
+    return sc.model_copy(update={"objects": objects})
+
+
+def object_path_guess(sc: Scenario, obj: DiskObject, t: np.ndarray) -> np.ndarray:
+    """(x, y, theta) at times t: the suggested x (or a smooth blend to the goal), the disk
+    resting on whatever edge lies below it, and theta rolling without slip."""
+    from worker.planning.penalty import reference_path
+
+    T = sc.horizon.T
+    s = np.clip(t / T, 0, 1)
+    blend = 10 * s**3 - 15 * s**4 + 6 * s**5
+    term = sc.task.terminal
+    paths = {}
+    for comp in ("x", "y", "theta"):
+        goal = getattr(term, comp)
+        start = getattr(obj.pose, comp)
+        paths[comp] = start + ((goal - start) * blend if goal is not None else 0.0 * s)
+    for c in sc.cost:
+        if isinstance(c, TrackingCost) and (c.object or sc.task_object().name) == obj.name:
+            paths[c.component] = reference_path(sc, c, t)
+    x = paths["x"]
+    edges = [e.name for e in sc.edges()]
+    penetration = _rest_penetration(sc, obj)
+    if edges and sc.task.terminal.y is None:
+        y = np.array([_lowest_touching_y(sc, obj, xx, edges, -penetration) for xx in x])
+        y = np.where(np.isfinite(y), y, paths["y"])
+    else:
+        y = paths["y"]
+    theta = paths["theta"]
+    if term.theta is None and not any(
+        isinstance(c, TrackingCost) and c.component == "theta" for c in sc.cost
+    ):
+        # rolling without slip: dtheta = -(displacement along the surface) / r
+        dx, dy = np.diff(x), np.diff(y)
+        ds = np.sign(dx) * np.hypot(dx, dy)
+        theta = obj.pose.theta - np.concatenate([[0.0], np.cumsum(ds)]) / obj.radius
+    return np.stack([x, y, theta], axis=1)
+
+
+def _rest_penetration(sc: Scenario, obj: DiskObject) -> float:
+    """Penetration at which one spring carries the object's weight."""
+    cm = sc.contact_model
+    w = obj.mass * float(np.hypot(*sc.world.gravity))
+    return max(0.0, -cm.g_hat * np.log(max(w / cm.f_N0, 1.0)) / np.log(cm.f_hat / cm.f_N0))

@@ -1,0 +1,314 @@
+"""Transcription of the penalty-based contact model (paper secs. 3.1 and 4.1) into NLP (13).
+
+Decision variables, stage-wise ``[x_0, x̄_0, u_0, x_1, x̄_1, u_1, ..., x_N]`` (all scaled):
+states x_k at knots, midpoint states x̄_k, controls u_k = (finger accelerations, f_N, f_T).
+Per interval k the stage function returns the named constraint groups
+
+- ``dynamics``      eq. (6)  x_{k+1} = x_k + h F(x̄_k, u_k)              (= 0)
+- ``midpoint``      x̄_k = (x_k + x_{k+1}) / 2                            (= 0)
+- ``spring``        eq. (7)  f_N,k = f_N0 (f̂_N/f_N0)^(g_N(x̄_k)/ĝ_N)     (= 0)
+- ``friction_cone`` eq. (3)  ±f_T,k − μ f_N,k <= 0
+- ``funnel``        eqs. (4)-(5) at x̄_k, in the scaled form
+                    (±ġ_T − c3) · exp(−c1 (g_N + c2)) <= 1,
+                    which is eq. (4) multiplied by the positive exp(−c1(g_N + c2)): far from
+                    contact the constraint and its derivatives vanish instead of growing
+                    like exp(c1 g_N), which keeps IPOPT's Jacobian well scaled.
+
+The spring and funnel parameters enter as NLP parameters, so every homotopy stage reuses
+one solver instance (paper sec. 4.3: softer spring and wider funnel first).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import casadi as ca
+import numpy as np
+
+from worker.planning.scenario import PenaltyParams, Scenario, TrackingCost
+from worker.planning.system import System
+
+PARAM_NAMES = ("f_N0", "f_hat", "g_hat", "c1", "c2", "c3")
+FORCE_LIMIT = 100.0  # upper bound on |f| in units of m g (safety limit, sec. 4.1)
+
+
+@dataclass
+class Group:
+    """A named block of constraints: rows ``rows`` of g, with bounds."""
+
+    name: str
+    rows: np.ndarray
+    lb: np.ndarray
+    ub: np.ndarray
+
+
+@dataclass
+class Layout:
+    nx: int
+    nu: int
+    N: int
+
+    @property
+    def nw(self) -> int:
+        return 2 * self.nx + self.nu
+
+    @property
+    def n(self) -> int:
+        return self.N * self.nw + self.nx
+
+    def split(self, v):
+        """V -> (X (nx, N+1), Xm (nx, N), U (nu, N)); works for MX and numpy."""
+        N, nx, nw = self.N, self.nx, self.nw
+        if isinstance(v, np.ndarray):
+            W = v[: N * nw].reshape(N, nw).T
+            X = np.hstack([W[:nx, :], v[N * nw :].reshape(nx, 1)])
+        else:
+            W = ca.reshape(v[: N * nw], nw, N)
+            X = ca.horzcat(W[:nx, :], v[N * nw :])
+        return X, W[nx : 2 * nx, :], W[2 * nx :, :]
+
+    def join(self, X: np.ndarray, Xm: np.ndarray, U: np.ndarray) -> np.ndarray:
+        W = np.vstack([X[:, :-1], Xm, U])
+        return np.concatenate([W.T.ravel(), X[:, -1]])
+
+
+def reference_path(sc: Scenario, term: TrackingCost, t: np.ndarray) -> np.ndarray:
+    """The suggested trajectory of a tracking term at times t (physical units)."""
+    obj = next(o for o in sc.objects if o.name == (term.object or sc.task_object().name))
+    ref = term.reference
+    if ref.kind == "waypoints":
+        pts = np.array(ref.points, dtype=float)
+        return np.interp(t, pts[:, 0], pts[:, 1])
+    start = ref.start if ref.start is not None else getattr(obj.pose, term.component)
+    goal = ref.goal if ref.goal is not None else getattr(sc.task.terminal, term.component)
+    s = np.clip(t / sc.horizon.T, 0.0, 1.0)
+    blend = 3 * s**2 - 2 * s**3 if ref.degree == 3 else 10 * s**3 - 15 * s**4 + 6 * s**5
+    return start + (goal - start) * blend
+
+
+@dataclass
+class PenaltyTranscription:
+    system: System
+    layout: Layout = field(init=False)
+    groups: list[Group] = field(default_factory=list)
+    cost_terms: dict[str, ca.MX] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        s = self.system
+        self.sc = s.scenario
+        self.N = self.sc.horizon.N
+        self.h = self.sc.horizon.h
+        self.nc = s.nc
+        self.layout = Layout(nx=s.nx, nu=s.n_accel + 2 * s.nc, N=self.N)
+        sc_ = s.scaling
+        self.x_scale = s.x_scale()
+        self.u_scale = np.concatenate(
+            [np.full(s.n_accel, sc_.accel), np.full(2 * s.nc, sc_.force)]
+        )
+        self.t = np.linspace(0.0, self.sc.horizon.T, self.N + 1)
+
+    # -- parameters and stages ----------------------------------------------------------
+    def stage_params(self) -> list[tuple[str, np.ndarray]]:
+        cm = self.sc.contact_model
+        stages = [*cm.homotopy, PenaltyParams(**{k: getattr(cm, k) for k in PARAM_NAMES})]
+        out = []
+        for i, p in enumerate(stages):
+            name = "calibrated" if i == len(stages) - 1 else f"soft_{i}"
+            out.append((name, np.array([getattr(p, k) for k in PARAM_NAMES], dtype=float)))
+        return out
+
+    # -- symbolic pieces ------------------------------------------------------------------
+    def contact_quantities(self, x_phys: ca.SX, p: ca.SX):
+        """Per contact: gap g_N, slip ġ_T, frame (all at the given state)."""
+        out = []
+        for c in self.system.contacts:
+            fr = c.frame(x_phys)
+            out.append((fr.gap, c.slip(x_phys, fr), fr))
+        return out
+
+    @staticmethod
+    def spring_force(gap: ca.SX, p: ca.SX) -> ca.SX:
+        """Eq. (2): f_N = f_N0 (f̂_N / f_N0)^(g_N / ĝ_N), written as f_N0 exp(ln(f̂/f_N0) g/ĝ)."""
+        f0, fhat, ghat = p[0], p[1], p[2]
+        return f0 * ca.exp(ca.log(fhat / f0) * gap / ghat)
+
+    @staticmethod
+    def funnel_scaled(slip: ca.SX, gap: ca.SX, p: ca.SX) -> ca.SX:
+        """Eqs. (4)-(5) as (±ġ_T − c3) exp(−c1 (g_N + c2)) <= 1 (two rows)."""
+        c1, c2, c3 = p[3], p[4], p[5]
+        damp = ca.exp(-c1 * (gap + c2))
+        return ca.vertcat((slip - c3) * damp, (-slip - c3) * damp)
+
+    def stage_function(self) -> ca.Function:
+        s = self.system
+        nx, nu, nc, na = s.nx, self.layout.nu, self.nc, s.n_accel
+        xk, xk1, xm = ca.SX.sym("x", nx), ca.SX.sym("x_next", nx), ca.SX.sym("x_mid", nx)
+        u, p = ca.SX.sym("u", nu), ca.SX.sym("p", len(PARAM_NAMES))
+        Sx, Su = ca.DM(self.x_scale), ca.DM(self.u_scale)
+        Xm = Sx * xm
+        U = Su * u
+        accel, fN, fT = U[:na], U[na : na + nc], U[na + nc :]
+        F = s.scaling.force
+        quantities = self.contact_quantities(Xm, p)
+        wrenches = []
+        spring, cone, funnel = [], [], []
+        for i, (c, (gap, slip, fr)) in enumerate(zip(s.contacts, quantities, strict=True)):
+            wrenches.append(_wrench(fr, s.body(c.obj.name).q(Xm)[:2], fN[i], fT[i]))
+            spring.append((fN[i] - self.spring_force(gap, p)) / F)  # eq. (7)
+            cone += [(fT[i] - c.mu * fN[i]) / F, (-fT[i] - c.mu * fN[i]) / F]  # eq. (3)
+            funnel.append(self.funnel_scaled(slip, gap, p))  # eqs. (4)-(5)
+        dyn = (Sx * xk1 - Sx * xk - self.h * s.xdot(Xm, accel, wrenches)) / Sx  # eq. (6)
+        mid = xm - 0.5 * (xk + xk1)
+        outs = [dyn, mid, ca.vertcat(*spring), ca.vertcat(*cone), ca.vertcat(*funnel)]
+        return ca.Function(
+            "penalty_stage", [xk, xk1, xm, u, p], [ca.vertcat(*outs)],
+            ["x", "x_next", "x_mid", "u", "p"], ["g"],
+        )
+
+    def stage_group_sizes(self) -> list[tuple[str, int, float, float]]:
+        nx, nc = self.system.nx, self.nc
+        return [
+            ("dynamics", nx, 0.0, 0.0),
+            ("midpoint", nx, 0.0, 0.0),
+            ("spring", nc, 0.0, 0.0),
+            ("friction_cone", 2 * nc, -np.inf, 0.0),
+            ("funnel", 2 * nc, -np.inf, 1.0),
+        ]
+
+    def diagnostics_function(self) -> ca.Function:
+        """Per-interval physical quantities for decoding: gap, slip, point, normal."""
+        s = self.system
+        xm = ca.SX.sym("x_mid", s.nx)
+        p = ca.SX.sym("p", len(PARAM_NAMES))
+        Xm = ca.DM(self.x_scale) * xm
+        outs = []
+        for gap, slip, fr in self.contact_quantities(Xm, p):
+            outs.append(ca.vertcat(gap, slip, fr.point, fr.normal))
+        return ca.Function("contact_diag", [xm, p], [ca.vertcat(*outs)])
+
+    # -- NLP --------------------------------------------------------------------------------
+    def build(self):
+        lay = self.layout
+        V = ca.MX.sym("V", lay.n)
+        P = ca.MX.sym("P", len(PARAM_NAMES))
+        X, Xm, U = lay.split(V)
+        stage = self.stage_function().expand()
+        G = stage.map(self.N)(X[:, :-1], X[:, 1:], Xm, U, ca.repmat(P, 1, self.N))
+        g_parts = [ca.vec(G)]
+        ng_stage = G.shape[0]
+        self.groups = []
+        offset = 0
+        rows_by_group: dict[str, list[np.ndarray]] = {}
+        bounds: list[tuple[str, int, float, float]] = self.stage_group_sizes()
+        for name, size, lb, ub in bounds:
+            idx = (np.arange(self.N)[:, None] * ng_stage + offset + np.arange(size)).ravel()
+            rows_by_group[name] = [idx]
+            self.groups.append(Group(name, idx, np.full(idx.size, lb), np.full(idx.size, ub)))
+            offset += size
+        m = self.N * ng_stage
+        # extra constraints: sums of normal forces >= epsilon (sec. 4.1)
+        s = self.system
+        na, nc = s.n_accel, self.nc
+        names = [c.name for c in s.contacts]
+        for con in self.sc.constraints:
+            sel = [names.index(n) for n in con.contacts]
+            expr = ca.sum1(U[[na + i for i in sel], :])  # scaled by m g
+            g_parts.append(ca.vec(expr))
+            idx = np.arange(m, m + self.N)
+            lb = np.full(self.N, con.min / s.scaling.force)
+            self.groups.append(Group(f"{con.name}", idx, lb, np.full(self.N, np.inf)))
+            m += self.N
+        g = ca.vertcat(*g_parts)
+        f = self.build_cost(X, U)
+        self.V, self.P, self.g, self.f = V, P, g, f
+        self.lbg = np.concatenate([grp.lb for grp in sorted(self.groups, key=lambda q: q.rows[0])])
+        self.ubg = np.concatenate([grp.ub for grp in sorted(self.groups, key=lambda q: q.rows[0])])
+        lbg = np.zeros(m)
+        ubg = np.zeros(m)
+        for grp in self.groups:
+            lbg[grp.rows] = grp.lb
+            ubg[grp.rows] = grp.ub
+        self.lbg, self.ubg = lbg, ubg
+        self.lbx, self.ubx = self.variable_bounds()
+        return {"x": V, "p": P, "f": f, "g": g}
+
+    def build_cost(self, X: ca.MX, U: ca.MX) -> ca.MX:
+        """Eq. (11): sum of named, weighted terms, each a time integral (factor h)."""
+        s, h = self.system, self.h
+        na, nc = s.n_accel, self.nc
+        names = [c.name for c in s.contacts]
+        self.cost_terms = {}
+        for term in self.sc.cost:
+            w = term.weight
+            if term.kind == "contact_force":
+                sel = range(nc) if term.contacts is None else [names.index(n) for n in term.contacts]
+                rows = [na + i for i in sel] + ([na + nc + i for i in sel] if term.tangential else [])
+                expr = w * h * ca.sumsqr(U[rows, :])
+            elif term.kind == "contact_force_rate":
+                sel = range(nc) if term.contacts is None else [names.index(n) for n in term.contacts]
+                rows = [na + i for i in sel] + [na + nc + i for i in sel]
+                dU = U[rows, 1:] - U[rows, :-1]
+                expr = w / h * ca.sumsqr(dU)
+            elif term.kind == "acceleration":
+                fingers = [b.name for b in s.fingers]
+                sel = fingers if term.manipulators is None else term.manipulators
+                rows = [2 * fingers.index(n) + j for n in sel for j in range(2)]
+                expr = w * h * ca.sumsqr(U[rows, :])
+            else:  # tracking
+                obj = s.body(term.object or self.sc.task_object().name)
+                j = obj.coords.index(term.component)
+                ref = reference_path(self.sc, term, self.t) / self.x_scale[obj.q_offset + j]
+                expr = w * h * ca.sumsqr(X[obj.q_offset + j, 1:] - ca.DM(ref[1:]).T)
+            self.cost_terms[term.name] = expr
+        if not self.cost_terms:
+            return ca.MX(0)
+        return sum(self.cost_terms.values(), ca.MX(0))
+
+    def variable_bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        s, lay, sc = self.system, self.layout, self.sc
+        nx, N = s.nx, self.N
+        xlo, xhi = np.full(nx, -np.inf), np.full(nx, np.inf)
+        for b in s.fingers:
+            ws = b.spec.workspace
+            o = b.q_offset
+            xlo[o : o + 2] = [ws.x[0], ws.y[0]]
+            xhi[o : o + 2] = [ws.x[1], ws.y[1]]
+            xlo[o + 2 : o + 4] = -b.spec.max_velocity
+            xhi[o + 2 : o + 4] = b.spec.max_velocity
+        obj = s.body(sc.task_object().name)
+        if sc.task.position_box is not None:
+            bx = sc.task.position_box
+            o = obj.q_offset
+            xlo[o : o + 2] = np.maximum(xlo[o : o + 2], [bx.x[0], bx.y[0]])
+            xhi[o : o + 2] = np.minimum(xhi[o : o + 2], [bx.x[1], bx.y[1]])
+        xlo, xhi = xlo / self.x_scale, xhi / self.x_scale
+        ulo, uhi = np.full(lay.nu, -np.inf), np.full(lay.nu, np.inf)
+        for i, b in enumerate(s.fingers):
+            amax = b.spec.max_acceleration / s.scaling.accel
+            ulo[2 * i : 2 * i + 2], uhi[2 * i : 2 * i + 2] = -amax, amax
+        na, nc = s.n_accel, self.nc
+        uhi[na : na + nc] = FORCE_LIMIT
+        ulo[na + nc :], uhi[na + nc :] = -FORCE_LIMIT, FORCE_LIMIT
+        Xlo = np.tile(xlo[:, None], (1, N + 1))
+        Xhi = np.tile(xhi[:, None], (1, N + 1))
+        x0 = s.x_initial() / self.x_scale
+        Xlo[:, 0] = Xhi[:, 0] = x0
+        term = sc.task.terminal
+        for j, comp in enumerate(obj.coords):
+            val = getattr(term, comp)
+            if val is not None:
+                Xlo[obj.q_offset + j, -1] = Xhi[obj.q_offset + j, -1] = (
+                    val / self.x_scale[obj.q_offset + j]
+                )
+        if term.zero_velocity:
+            vo = slice(obj.q_offset + obj.nq, obj.q_offset + 2 * obj.nq)
+            Xlo[vo, -1] = Xhi[vo, -1] = 0.0
+        Xmlo, Xmhi = np.tile(xlo[:, None], (1, N)), np.tile(xhi[:, None], (1, N))
+        Ulo, Uhi = np.tile(ulo[:, None], (1, N)), np.tile(uhi[:, None], (1, N))
+        return lay.join(Xlo, Xmlo, Ulo), lay.join(Xhi, Xmhi, Uhi)
+
+
+def _wrench(frame, center, f_n, f_t):
+    from worker.planning.geometry import wrench_on_object
+
+    return wrench_on_object(frame, center, f_n, f_t)

@@ -1,0 +1,305 @@
+"""Solve a scenario: build the NLP, run the homotopy with IPOPT, decode, report, check."""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from typing import Any
+
+import casadi as ca
+import numpy as np
+
+from worker.planning.checks import check_result
+from worker.planning.guess import object_path_guess, settle
+from worker.planning.penalty import PARAM_NAMES, PenaltyTranscription, reference_path
+from worker.planning.result import (
+    BodyTrajectory,
+    ConstraintGroup,
+    ContactTrajectory,
+    HomotopyStage,
+    IterationInfo,
+    PlanResult,
+    SolveReport,
+    SuggestedPath,
+    Trajectory,
+)
+from worker.planning.scenario import Scenario, TrackingCost
+from worker.planning.system import System
+
+OnIteration = Callable[[IterationInfo, Trajectory | None], bool | None]
+EVAL_STATS = ("nlp_f", "nlp_g", "nlp_grad", "nlp_grad_f", "nlp_jac_g", "nlp_hess_l")
+
+
+class _IterationCallback(ca.Callback):
+    """IPOPT iteration callback: progress to ``handler``; a True return stops the solve."""
+
+    def __init__(self, nx: int, ng: int, handler: Callable[[np.ndarray, float], bool]):
+        ca.Callback.__init__(self)
+        self.nx, self.ng, self.handler = nx, ng, handler
+        self.construct("ecplan_iteration", {})
+
+    def get_n_in(self) -> int:
+        return ca.nlpsol_n_out()
+
+    def get_n_out(self) -> int:
+        return 1
+
+    def get_name_in(self, i: int) -> str:
+        return ca.nlpsol_out(i)
+
+    def get_name_out(self, i: int) -> str:
+        return "ret"
+
+    def get_sparsity_in(self, i: int) -> ca.Sparsity:
+        n = ca.nlpsol_out(i)
+        if n == "f":
+            return ca.Sparsity.scalar()
+        if n in ("x", "lam_x"):
+            return ca.Sparsity.dense(self.nx)
+        if n in ("g", "lam_g"):
+            return ca.Sparsity.dense(self.ng)
+        return ca.Sparsity(0, 0)
+
+    def eval(self, arg: list[Any]) -> list[Any]:
+        stop = self.handler(np.array(arg[0]).ravel(), float(arg[1]))
+        return [1 if stop else 0]
+
+
+class Planner:
+    """One scenario's NLP, built once and solved over the homotopy stages."""
+
+    def __init__(self, scenario: Scenario):
+        t0 = time.perf_counter()
+        self.scenario = settle(scenario)
+        self.system = System.of(self.scenario)
+        self.tr = PenaltyTranscription(self.system)
+        self.nlp = self.tr.build()
+        self.n = self.tr.layout.n
+        self.m = int(self.tr.lbg.size)
+        self._grad_lag = None
+        self.build_time = time.perf_counter() - t0
+
+    # -- initial guess --------------------------------------------------------------------
+    def initial_guess(self, params: np.ndarray) -> np.ndarray:
+        """The initial state mapped over the horizon (paper sec. 4.3), with the object moved
+        along its suggested path; midpoints averaged; forces from the spring at the guess."""
+        tr, sys_ = self.tr, self.system
+        t = tr.t
+        x0 = sys_.x_initial()
+        X = np.tile(x0[:, None], (1, tr.N + 1))
+        for b in sys_.objects:
+            path = object_path_guess(self.scenario, b.spec, t)
+            X[b.q_offset : b.q_offset + 3, :] = path.T
+            vel = np.gradient(path, t, axis=0)
+            vel[0] = x0[b.q_offset + 3 : b.q_offset + 6]
+            if self.scenario.task.terminal.zero_velocity:
+                vel[-1] = 0.0
+            X[b.q_offset + 3 : b.q_offset + 6, :] = vel.T
+        Xs = X / tr.x_scale[:, None]
+        lo, hi = self._x_bounds()
+        Xs = np.clip(Xs, lo, hi)
+        Xm = 0.5 * (Xs[:, :-1] + Xs[:, 1:])
+        U = np.zeros((tr.layout.nu, tr.N))
+        diag = tr.diagnostics_function()
+        D = np.array(diag.map(tr.N)(Xm, np.tile(params[:, None], (1, tr.N))))
+        na, nc = sys_.n_accel, sys_.nc
+        gaps = D[0::6, :][:nc]
+        f0, fhat, ghat = params[:3]
+        fN = f0 * (fhat / f0) ** (gaps / ghat)
+        U[na : na + nc, :] = np.minimum(fN / sys_.scaling.force, 50.0)
+        v = tr.layout.join(Xs, Xm, U)
+        return np.clip(v, tr.lbx, tr.ubx)
+
+    def _x_bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        X_lo, _, _ = self.tr.layout.split(self.tr.lbx)
+        X_hi, _, _ = self.tr.layout.split(self.tr.ubx)
+        return X_lo, X_hi
+
+    # -- decoding -------------------------------------------------------------------------
+    def decode(self, v: np.ndarray, params: np.ndarray) -> Trajectory:
+        tr, sys_ = self.tr, self.system
+        Xs, Xms, Us = tr.layout.split(np.asarray(v, dtype=float).ravel())
+        X = Xs * tr.x_scale[:, None]
+        U = Us * tr.u_scale[:, None]
+        D = np.array(tr.diagnostics_function().map(tr.N)(Xms, np.tile(params[:, None], (1, tr.N))))
+        na, nc = sys_.n_accel, sys_.nc
+        bodies = []
+        ia = 0
+        for b in sys_.bodies:
+            q = X[b.q_offset : b.q_offset + b.nq, :].T
+            vel = X[b.q_offset + b.nq : b.q_offset + 2 * b.nq, :].T
+            u = None
+            if b.kind == "point_finger":
+                u = U[ia : ia + 2, :].T.tolist()
+                ia += 2
+            bodies.append(
+                BodyTrajectory(name=b.name, kind=b.kind, coordinates=b.coords, q=q.tolist(),
+                               v=vel.tolist(), u=u)
+            )
+        contacts = []
+        for i, c in enumerate(sys_.contacts):
+            d = D[6 * i : 6 * i + 6, :]
+            contacts.append(
+                ContactTrajectory(
+                    name=c.name, a=c.a, b=c.b, kind=c.kind, mu=c.mu, quantity="force",
+                    normal=U[na + i, :].tolist(), tangential=U[na + nc + i, :].tolist(),
+                    gap=d[0].tolist(), sliding_velocity=d[1].tolist(),
+                    point=d[2:4].T.tolist(), normal_direction=d[4:6].T.tolist(),
+                )
+            )
+        suggested = [
+            SuggestedPath(object=c.object or self.scenario.task_object().name,
+                          component=c.component,
+                          values=reference_path(self.scenario, c, tr.t).tolist())
+            for c in self.scenario.cost if isinstance(c, TrackingCost)
+        ]
+        return Trajectory(t=tr.t.tolist(), bodies=bodies, contacts=contacts, suggested=suggested)
+
+    # -- report helpers -------------------------------------------------------------------
+    def constraint_groups(self, g: np.ndarray, v: np.ndarray) -> list[ConstraintGroup]:
+        out = []
+        for grp in self.tr.groups:
+            gv = g[grp.rows]
+            viol = np.maximum(np.maximum(grp.lb - gv, gv - grp.ub), 0.0)
+            out.append(ConstraintGroup(name=grp.name, size=int(grp.rows.size),
+                                       max_violation=float(viol.max(initial=0.0))))
+        bviol = np.maximum(np.maximum(self.tr.lbx - v, v - self.tr.ubx), 0.0)
+        out.append(ConstraintGroup(name="variable_bounds", size=self.n,
+                                   max_violation=float(bviol.max(initial=0.0))))
+        return out
+
+    def grad_lagrangian(self) -> ca.Function:
+        if self._grad_lag is None:
+            V, P = self.nlp["x"], self.nlp["p"]
+            lam = ca.MX.sym("lam_g", self.m)
+            lag = self.nlp["f"] + ca.dot(lam, self.nlp["g"])
+            self._grad_lag = ca.Function("grad_L", [V, P, lam], [ca.gradient(lag, V)])
+        return self._grad_lag
+
+    # -- solve ----------------------------------------------------------------------------
+    def solver(self, callback: ca.Callback | None) -> ca.Function:
+        s = self.scenario.solver
+        ipopt = {
+            "tol": s.tol,
+            "acceptable_tol": s.acceptable_tol,
+            "max_iter": s.max_iter,
+            "linear_solver": s.linear_solver,
+            "print_level": s.print_level,
+            "mu_strategy": "adaptive",
+            "mu_oracle": "quality-function",
+            "nlp_scaling_method": "gradient-based",
+            "sb": "yes",
+        }
+        if s.max_wall_time_s:
+            ipopt["max_wall_time"] = s.max_wall_time_s
+        opts: dict[str, Any] = {"ipopt": ipopt, "print_time": False}
+        if callback is not None:
+            opts["iteration_callback"] = callback
+        return ca.nlpsol("ecplan", "ipopt", self.nlp, opts)
+
+    def solve(self, on_iteration: OnIteration | None = None) -> PlanResult:
+        t_start = time.perf_counter()
+        stages = self.tr.stage_params()
+        state = {"stage": 0, "iter": 0, "stop": False, "name": stages[0][0]}
+        lbg, ubg, lbx, ubx = self.tr.lbg, self.tr.ubg, self.tr.lbx, self.tr.ubx
+        every = self.scenario.solver.iterate_every
+
+        def handler(v: np.ndarray, f: float) -> bool:
+            it = state["iter"]
+            state["iter"] += 1
+            if on_iteration is None:
+                return False
+            params = stages[state["stage"]][1]
+            g = np.array(self._g_fun(v, params)).ravel()
+            inf_pr = float(max(np.max(lbg - g, initial=0.0), np.max(g - ubg, initial=0.0)))
+            stats = self._live_stats()
+            info = IterationInfo(
+                iteration=it, objective=f, inf_pr=inf_pr,
+                inf_du=stats.get("inf_du", math.nan), mu=stats.get("mu", math.nan),
+                stage=state["stage"], stage_name=state["name"],
+            )
+            snapshot = self.decode(v, params) if it % every == 0 else None
+            stop = bool(on_iteration(info, snapshot))
+            state["stop"] = state["stop"] or stop
+            return state["stop"]
+
+        self._g_fun = ca.Function("g_eval", [self.nlp["x"], self.nlp["p"]], [self.nlp["g"]])
+        callback = _IterationCallback(self.n, self.m, handler)
+        solver = self.solver(callback)
+        self._solver = solver
+        v = self.initial_guess(stages[0][1])
+        lam_g = lam_x = None
+        stage_reports: list[HomotopyStage] = []
+        t_eval = t_ipopt = 0.0
+        total_iter = 0
+        sol = None
+        status, success = "Not_Run", False
+        for i, (name, params) in enumerate(stages):
+            state.update(stage=i, name=name, iter=0)
+            t0 = time.perf_counter()
+            args = {"x0": v, "p": params, "lbx": lbx, "ubx": ubx, "lbg": lbg, "ubg": ubg}
+            if lam_g is not None:
+                args.update(lam_g0=lam_g, lam_x0=lam_x)
+            sol = solver(**args)
+            st = solver.stats()
+            status = str(st.get("return_status", "unknown"))
+            success = bool(st.get("success", False)) and status == "Solve_Succeeded"
+            iters = int(st.get("iter_count", state["iter"]))
+            total_iter += iters
+            t_eval += sum(float(st.get(f"t_wall_{k}", 0.0)) for k in EVAL_STATS)
+            t_ipopt += float(st.get("t_wall_total", time.perf_counter() - t0))
+            stage_reports.append(
+                HomotopyStage(index=i, name=name, params=dict(zip(PARAM_NAMES, params.tolist(),
+                              strict=True)), iterations=iters, status=status, success=success,
+                              objective=float(sol["f"]), wall_time_s=time.perf_counter() - t0)
+            )
+            v = np.array(sol["x"]).ravel()
+            lam_g, lam_x = np.array(sol["lam_g"]).ravel(), np.array(sol["lam_x"]).ravel()
+            if state["stop"]:
+                status, success = "User_Requested_Stop", False
+                break
+            if not success and i < len(stages) - 1 and status not in (
+                "Solved_To_Acceptable_Level", "Maximum_Iterations_Exceeded"
+            ):
+                # a failed soft stage still warm-starts the next; keep going
+                pass
+        params = stages[len(stage_reports) - 1][1]
+        g = np.array(sol["g"]).ravel()
+        groups = self.constraint_groups(g, v)
+        traj = self.decode(v, params)
+        cost_fun = ca.Function("cost_terms", [self.nlp["x"]], list(self.tr.cost_terms.values()))
+        costs = [float(c) for c in cost_fun(v)] if self.tr.cost_terms else []
+        jac_nnz = hess_nnz = 0
+        try:
+            jac_nnz = int(ca.jacobian(self.nlp["g"], self.nlp["x"]).nnz())
+        except RuntimeError:
+            pass
+        report = SolveReport(
+            success=success, status=status,
+            message="converged" if success else f"IPOPT stopped with {status}",
+            iterations=total_iter, objective=float(sol["f"]),
+            wall_time_s=time.perf_counter() - t_start + self.build_time,
+            time_in_function_evaluations_s=t_eval, time_in_solver_s=max(t_ipopt - t_eval, 0.0),
+            build_time_s=self.build_time, n_variables=self.n, n_constraints=self.m,
+            nnz_jacobian=jac_nnz, nnz_hessian=hess_nnz,
+            max_constraint_violation=max(grp.max_violation for grp in groups),
+            constraint_groups=groups,
+            cost_terms=dict(zip(self.tr.cost_terms.keys(), costs, strict=True)),
+            stages=stage_reports,
+        )
+        checks = check_result(self.scenario, traj)
+        return PlanResult(scenario=self.scenario, report=report, trajectory=traj, checks=checks)
+
+    def _live_stats(self) -> dict[str, float]:
+        """IPOPT's own inf_du and mu of the latest iteration, where CasADi exposes them."""
+        try:
+            its = self._solver.stats().get("iterations", {})
+            return {"inf_du": float(its["inf_du"][-1]), "mu": float(its["mu"][-1])}
+        except (KeyError, IndexError, RuntimeError, AttributeError, TypeError):
+            return {}
+
+
+def solve_scenario(scenario: Scenario, on_iteration: OnIteration | None = None) -> PlanResult:
+    """Plan ``scenario``. Never raises on non-convergence: ``report.success`` says."""
+    return Planner(scenario).solve(on_iteration)

@@ -1,0 +1,177 @@
+"""The multibody system of a scenario: bodies, their state layout, candidate contacts, scaling.
+
+State x stacks, per body, its configuration q and velocity v (objects first, then
+manipulators). Controls u stack the finger accelerations, then one block per contact as
+the contact model asks (the penalty model: normal forces f_N, then tangential f_T).
+Physical values are recovered from the scaled decision variables by the diagonal scalings
+``x_scale`` and ``u_scale``: lengths by the object size L, forces by m g, accelerations by
+g (see ``Scaling``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import casadi as ca
+import numpy as np
+
+from worker.planning import geometry as geo
+from worker.planning.scenario import DiskObject, PointFinger, Scenario
+
+
+@dataclass(frozen=True)
+class Scaling:
+    length: float  # L: the task object's size (m)
+    force: float  # F: the task object's weight m |g| (N)
+    accel: float  # |g| (m/s^2)
+
+    @classmethod
+    def of(cls, sc: Scenario) -> Scaling:
+        obj = sc.task_object()
+        g = float(np.hypot(*sc.world.gravity)) or 9.81
+        return cls(length=obj.size, force=obj.mass * g, accel=g)
+
+
+@dataclass
+class BodyBlock:
+    name: str
+    kind: str  # "disk" | "point_finger"
+    coords: list[str]
+    q_offset: int  # index of q in x; v follows at q_offset + nq
+    spec: DiskObject | PointFinger
+
+    @property
+    def nq(self) -> int:
+        return len(self.coords)
+
+    def q(self, x: ca.SX) -> ca.SX:
+        return x[self.q_offset : self.q_offset + self.nq]
+
+    def v(self, x: ca.SX) -> ca.SX:
+        return x[self.q_offset + self.nq : self.q_offset + 2 * self.nq]
+
+
+@dataclass
+class ContactBlock:
+    name: str
+    a: str
+    b: str
+    kind: str  # "finger" (finger a on object b) | "environment" (object a on edge b)
+    mu: float
+    obj: BodyBlock
+    finger: BodyBlock | None = None
+    edge: tuple[tuple[float, float], tuple[float, float]] | None = None
+
+    def frame(self, x: ca.SX) -> geo.ContactFrame:
+        center = self.obj.q(x)[:2]
+        r = self.obj.spec.radius
+        if self.kind == "finger":
+            return geo.disk_point_frame(center, r, self.finger.q(x))
+        return geo.disk_segment_frame(center, r, *self.edge)
+
+    def slip(self, x: ca.SX, frame: geo.ContactFrame) -> ca.SX:
+        """ġ_T: the other side's contact-point velocity relative to the object's, along t."""
+        vo = self.obj.v(x)
+        v_other = self.finger.v(x) if self.kind == "finger" else ca.DM.zeros(2)
+        return geo.sliding_velocity(frame, v_other, vo[:2], vo[2], self.obj.q(x)[:2])
+
+
+@dataclass
+class System:
+    scenario: Scenario
+    scaling: Scaling
+    bodies: list[BodyBlock] = field(default_factory=list)
+    contacts: list[ContactBlock] = field(default_factory=list)
+
+    @classmethod
+    def of(cls, sc: Scenario) -> System:
+        system = cls(scenario=sc, scaling=Scaling.of(sc))
+        offset = 0
+        for o in sc.objects:
+            system.bodies.append(BodyBlock(o.name, "disk", ["x", "y", "theta"], offset, o))
+            offset += 6
+        for m in sc.manipulators:
+            system.bodies.append(BodyBlock(m.name, "point_finger", ["x", "y"], offset, m))
+            offset += 4
+        by_name = {b.name: b for b in system.bodies}
+        edges = {e.name: (tuple(e.a), tuple(e.b)) for e in sc.edges()}
+        for p in sc.contact_pairs():
+            if p.a in edges or p.b in edges:
+                system.contacts.append(
+                    ContactBlock(p.name, p.a, p.b, "environment", p.mu, by_name[p.a], edge=edges[p.b])
+                )
+            else:
+                system.contacts.append(
+                    ContactBlock(p.name, p.a, p.b, "finger", p.mu, by_name[p.b], finger=by_name[p.a])
+                )
+        return system
+
+    # -- layout ---------------------------------------------------------------------------
+    @property
+    def objects(self) -> list[BodyBlock]:
+        return [b for b in self.bodies if b.kind == "disk"]
+
+    @property
+    def fingers(self) -> list[BodyBlock]:
+        return [b for b in self.bodies if b.kind == "point_finger"]
+
+    @property
+    def nx(self) -> int:
+        return sum(2 * b.nq for b in self.bodies)
+
+    @property
+    def n_accel(self) -> int:
+        return 2 * len(self.fingers)
+
+    @property
+    def nc(self) -> int:
+        return len(self.contacts)
+
+    def body(self, name: str) -> BodyBlock:
+        return next(b for b in self.bodies if b.name == name)
+
+    def x_scale(self) -> np.ndarray:
+        L = self.scaling.length
+        out = []
+        for b in self.bodies:
+            qs = [L if c in ("x", "y") else 1.0 for c in b.coords]
+            out += qs + qs
+        return np.array(out)
+
+    def x_initial(self) -> np.ndarray:
+        """Initial state x_0 (physical units)."""
+        out: list[float] = []
+        for b in self.bodies:
+            s = b.spec
+            if isinstance(s, DiskObject):
+                out += [s.pose.x, s.pose.y, s.pose.theta, s.velocity.vx, s.velocity.vy,
+                        s.velocity.omega]
+            else:
+                out += [*s.position, *s.velocity]
+        return np.array(out, dtype=float)
+
+    # -- dynamics -------------------------------------------------------------------------
+    def gravity(self) -> np.ndarray:
+        return np.array(self.scenario.world.gravity, dtype=float)
+
+    def xdot(self, x: ca.SX, accel: ca.SX, wrenches: list[ca.SX]) -> ca.SX:
+        """F(x, u) of eq. (1): objects under gravity and contact wrenches, fingers as double
+        integrators driven by their accelerations."""
+        g = ca.DM(self.gravity())
+        parts = []
+        ia = 0
+        for b in self.bodies:
+            q, v = b.q(x), b.v(x)
+            if b.kind == "disk":
+                wrench = ca.DM.zeros(3)
+                for c, w in zip(self.contacts, wrenches, strict=True):
+                    if c.obj is b:
+                        wrench = wrench + w
+                m, inertia = b.spec.mass, b.spec.inertia_value
+                acc = ca.vertcat(wrench[0] / m + g[0], wrench[1] / m + g[1], wrench[2] / inertia)
+                parts += [v, acc]
+            else:
+                parts += [v, accel[ia : ia + 2]]
+                ia += 2
+            del q
+        return ca.vertcat(*parts)
