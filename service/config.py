@@ -1,0 +1,40 @@
+"""API settings (``ECPLAN_*`` environment variables), on top of those shared with workers."""
+
+from __future__ import annotations
+
+from functools import lru_cache
+
+from pydantic import Field
+
+from worker.planning.scenario import N_MAX
+from worker.settings import CommonSettings
+
+
+class ApiSettings(CommonSettings):
+    api_keys: str = Field(
+        "",
+        description="Comma-separated API keys; when set, /v1 requires 'Authorization: Bearer'.",
+    )
+    max_body_bytes: int = Field(2_000_000, ge=1024, description="Larger request bodies: 413.")
+    max_horizon_n: int = Field(1000, ge=2, le=N_MAX, description="Largest horizon.N accepted.")
+    max_variables: int = Field(
+        200_000, ge=100, description="Largest estimated number of NLP variables accepted."
+    )
+    idempotency_ttl_s: int = Field(24 * 3600, gt=0)
+    page_size_max: int = Field(100, ge=1)
+    sse_block_ms: int = Field(5000, ge=100, description="Redis XREAD block per SSE poll.")
+    worker_ping_timeout_s: float = Field(1.0, gt=0)
+    cors_origins: str = Field("*", description="Comma-separated origins allowed by CORS.")
+
+    @property
+    def keys(self) -> list[str]:
+        return [k.strip() for k in self.api_keys.split(",") if k.strip()]
+
+    @property
+    def origins(self) -> list[str]:
+        return [o.strip() for o in self.cors_origins.split(",") if o.strip()]
+
+
+@lru_cache
+def api_settings() -> ApiSettings:
+    return ApiSettings()

@@ -1,0 +1,57 @@
+"""Error responses: 422 with JSON paths, 503 when Redis or the broker is unreachable."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from fastapi import FastAPI, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse
+from kombu.exceptions import OperationalError as BrokerError
+from redis.exceptions import RedisError
+
+from worker.planning.scenario import json_path
+
+
+class ServiceUnavailable(Exception):
+    def __init__(self, detail: str) -> None:
+        super().__init__(detail)
+        self.detail = detail
+
+
+def invalid(detail: str, errors: list[dict[str, str]], status_code: int = 422) -> JSONResponse:
+    return JSONResponse({"detail": detail, "errors": errors}, status_code=status_code)
+
+
+def unavailable(detail: str) -> JSONResponse:
+    return JSONResponse({"detail": detail}, status_code=503, headers={"Retry-After": "5"})
+
+
+def _request_errors(exc: RequestValidationError) -> list[dict[str, str]]:
+    out = []
+    for err in exc.errors():
+        loc: tuple[Any, ...] = tuple(err.get("loc", ()))
+        if loc and loc[0] in ("body", "query", "path", "header"):
+            loc = loc[1:]
+        path = json_path(loc) or "$"
+        out.append({"path": path, "message": f"{path} {err.get('msg', 'is invalid')}"})
+    return out
+
+
+def install(app: FastAPI) -> None:
+    @app.exception_handler(RequestValidationError)
+    async def _validation(_: Request, exc: RequestValidationError) -> JSONResponse:
+        return invalid("invalid request", _request_errors(exc))
+
+    @app.exception_handler(RedisError)
+    async def _redis(_: Request, exc: RedisError) -> JSONResponse:
+        why = f"{type(exc).__name__}: {exc}"
+        return unavailable(f"job store unavailable: cannot reach Redis ({why})")
+
+    @app.exception_handler(BrokerError)
+    async def _broker(_: Request, exc: BrokerError) -> JSONResponse:
+        return unavailable(f"task queue unavailable: cannot reach the broker ({exc})")
+
+    @app.exception_handler(ServiceUnavailable)
+    async def _unavailable(_: Request, exc: ServiceUnavailable) -> JSONResponse:
+        return unavailable(exc.detail)

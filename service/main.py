@@ -1,0 +1,64 @@
+"""The FastAPI application: wiring only (settings, clients, routers, error handlers)."""
+
+from __future__ import annotations
+
+from collections.abc import AsyncIterator
+from contextlib import asynccontextmanager
+
+from fastapi import FastAPI
+from fastapi.middleware.cors import CORSMiddleware
+from redis.asyncio import Redis
+
+from service import errors
+from service.config import ApiSettings, api_settings
+from service.routers import health, plans, scenarios
+from service.store import JobStore
+from worker.celery_app import make_celery
+
+DESCRIPTION = """Plans robot manipulation through contact: submit a scenario, follow the
+solve's progress as Server-Sent Events, fetch the planned trajectory. Solves run on Celery
+workers; this API only validates, queues and reads Redis."""
+
+
+def create_app(settings: ApiSettings | None = None) -> FastAPI:
+    settings = settings or api_settings()
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        r = Redis.from_url(
+            settings.redis_url,
+            decode_responses=True,
+            socket_connect_timeout=2,
+            socket_timeout=settings.sse_block_ms / 1000 + 5,
+            health_check_interval=10,
+        )
+        app.state.settings = settings
+        app.state.store = JobStore(r, settings)
+        app.state.celery = make_celery(settings)
+        try:
+            yield
+        finally:
+            await r.aclose()
+
+    app = FastAPI(
+        title="ecplan",
+        version="1",
+        description=DESCRIPTION,
+        lifespan=lifespan,
+        max_body_size=settings.max_body_bytes,
+    )
+    app.add_middleware(
+        CORSMiddleware,
+        allow_origins=settings.origins,
+        allow_methods=["*"],
+        allow_headers=["*"],
+        expose_headers=["Location", "Idempotent-Replayed"],
+    )
+    errors.install(app)
+    app.include_router(health.router)
+    app.include_router(scenarios.router)
+    app.include_router(plans.router)
+    return app
+
+
+app = create_app()

@@ -1,0 +1,301 @@
+"""Planning jobs: submit, inspect, follow (SSE), fetch the result, cancel, list."""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import json
+import uuid
+from collections.abc import AsyncIterable
+from functools import partial
+from typing import Annotated, Any, Literal
+
+import anyio
+from fastapi import APIRouter, Depends, Header, HTTPException, Query, Request, Response, status
+from fastapi.responses import JSONResponse, PlainTextResponse
+from fastapi.sse import EventSourceResponse, ServerSentEvent
+from redis.exceptions import RedisError
+
+from service.config import ApiSettings
+from service.csvout import result_csv
+from service.deps import CeleryDep, JobDep, OwnerDep, SettingsDep, StoreDep
+from service.errors import ServiceUnavailable, invalid
+from service.limits import estimate_variables
+from service.schemas import ErrorBody, JobPage, JobStatus, PlanRequest, State
+from service.schemas import status as to_status
+from service.schemas import summary as to_summary
+from service.store import STREAM_ID
+from worker import jobs
+from worker.celery_app import send_solve
+from worker.planning.library import list_scenarios, scenario_dict
+from worker.planning.result import PlanResult
+from worker.planning.scenario import Scenario, ScenarioError, merge_overrides, parse_scenario
+
+router = APIRouter(prefix="/v1/plans", tags=["plans"])
+
+_ERR = {"model": ErrorBody}
+
+
+class Rejected(Exception):
+    def __init__(self, status_code: int, detail: str, errors: list[dict[str, str]]) -> None:
+        self.status_code, self.detail, self.errors = status_code, detail, errors
+
+
+def resolve_scenario(body: PlanRequest, settings: ApiSettings) -> tuple[dict[str, Any], Scenario]:
+    """The scenario dict (after overrides) and its validated model, or ``Rejected``."""
+    if isinstance(body.scenario, str):
+        try:
+            data = scenario_dict(body.scenario)
+        except KeyError:
+            names = ", ".join(list_scenarios())
+            msg = f"scenario '{body.scenario}' is not a bundled scenario (bundled: {names})"
+            raise Rejected(
+                422, "unknown scenario", [{"path": "scenario", "message": msg}]
+            ) from None
+    else:
+        data = body.scenario
+    try:
+        if body.overrides:
+            data = merge_overrides(data, body.overrides)
+        sc = parse_scenario(data)
+    except ScenarioError as exc:
+        raise Rejected(422, "invalid scenario", exc.errors) from None
+    if settings.max_horizon_n < sc.horizon.N:
+        msg = f"horizon.N = {sc.horizon.N} exceeds this server's limit of {settings.max_horizon_n}"
+        raise Rejected(413, "problem too large", [{"path": "horizon.N", "message": msg}])
+    n_var = estimate_variables(sc)
+    if n_var > settings.max_variables:
+        msg = (
+            f"about {n_var} NLP variables (N = {sc.horizon.N}, {len(sc.contact_pairs())} "
+            f"contacts) exceed this server's limit of {settings.max_variables}"
+        )
+        raise Rejected(413, "problem too large", [{"path": "horizon.N", "message": msg}])
+    return data, sc
+
+
+def _location(response: Response, job_id: str) -> None:
+    response.headers["Location"] = f"/v1/plans/{job_id}"
+
+
+@router.post(
+    "",
+    status_code=status.HTTP_202_ACCEPTED,
+    summary="Submit a scenario to plan",
+    responses={
+        200: {"model": JobStatus, "description": "Idempotent replay: the job made earlier"},
+        413: {**_ERR, "description": "Body, horizon or problem too large"},
+        422: {**_ERR, "description": "Invalid scenario: JSON paths and messages"},
+        503: {"description": "Redis or the broker unreachable; nothing queued"},
+    },
+)
+async def submit(
+    body: PlanRequest,
+    response: Response,
+    settings: SettingsDep,
+    store: StoreDep,
+    celery: CeleryDep,
+    owner: OwnerDep,
+    idempotency_key: Annotated[
+        str | None,
+        Header(min_length=1, max_length=200, description="Retries with the same key: same job."),
+    ] = None,
+) -> JobStatus:
+    try:
+        data, sc = resolve_scenario(body, settings)
+    except Rejected as exc:
+        return invalid(exc.detail, exc.errors, exc.status_code)  # type: ignore[return-value]
+
+    job_id = uuid.uuid4().hex
+    if idempotency_key is not None:
+        digest = hashlib.sha256(
+            json.dumps(body.model_dump(mode="json"), sort_keys=True).encode()
+        ).hexdigest()
+        held = await store.claim_idempotency(
+            owner, idempotency_key, digest, job_id, settings.idempotency_ttl_s
+        )
+        if held is not None:
+            other, other_digest = held
+            if other_digest != digest:
+                msg = "Idempotency-Key was already used with a different request body"
+                return invalid(  # type: ignore[return-value]
+                    "idempotency key reused", [{"path": "Idempotency-Key", "message": msg}], 422
+                )
+            rec = await store.get(other)
+            if rec is None:
+                raise HTTPException(409, "the job for this Idempotency-Key is being created")
+            response.status_code = status.HTTP_200_OK
+            response.headers["Idempotent-Replayed"] = "true"
+            _location(response, other)
+            return to_status(rec)
+
+    time_limit = min(body.time_limit_s or settings.time_limit_default_s, settings.time_limit_max_s)
+    try:
+        rec = await store.create(
+            owner, json.dumps(data), sc.name, time_limit, estimate_variables(sc), job_id=job_id
+        )
+    except RedisError:
+        if idempotency_key is not None:
+            await _quietly(store.release_idempotency(owner, idempotency_key))
+        raise
+    try:
+        await anyio.to_thread.run_sync(
+            partial(send_solve, celery, job_id, time_limit, settings, task_id=job_id, retry=False)
+        )
+    except Exception as exc:
+        await _quietly(store.fail_queued(job_id, f"could not queue the job: {exc}"))
+        if idempotency_key is not None:
+            await _quietly(store.release_idempotency(owner, idempotency_key))
+        raise ServiceUnavailable(
+            f"task queue unavailable: cannot reach the broker ({type(exc).__name__}: {exc})"
+        ) from exc
+    _location(response, job_id)
+    return to_status(rec)
+
+
+async def _quietly(coro: Any) -> None:
+    with contextlib.suppress(Exception):  # best effort while already failing
+        await coro
+
+
+@router.get("", summary="Recent jobs of the caller, newest first")
+async def list_plans(
+    request: Request,
+    store: StoreDep,
+    owner: OwnerDep,
+    settings: SettingsDep,
+    limit: Annotated[int, Query(ge=1, le=1000)] = 20,
+    offset: Annotated[int, Query(ge=0, le=10_000_000)] = 0,
+) -> JobPage:
+    limit = min(limit, settings.page_size_max)
+    total, recs = await store.page(owner, offset, limit)
+    nxt = None
+    if offset + limit < total:
+        nxt = str(request.url.include_query_params(offset=offset + limit, limit=limit))
+    return JobPage(
+        items=[to_summary(r) for r in recs], total=total, offset=offset, limit=limit, next=nxt
+    )
+
+
+@router.get(
+    "/{job_id}",
+    summary="State, timestamps, latest progress and (when finished) the report",
+    responses={404: {"description": "Unknown job (or another key's)"}},
+)
+async def get_plan(job: JobDep) -> JobStatus:
+    return to_status(job)
+
+
+@router.get(
+    "/{job_id}/result",
+    summary="The plan result (report, trajectory, checks) as JSON, or CSV per knot",
+    responses={
+        200: {
+            "content": {
+                "application/json": {"schema": PlanResult.model_json_schema()},
+                "text/csv": {},
+            },
+            "description": "The result",
+        },
+        404: {"description": "Unknown job"},
+        409: {"description": "The job has not finished, or finished without a result"},
+    },
+    response_class=Response,
+)
+async def get_result(
+    job: JobDep,
+    store: StoreDep,
+    format: Annotated[Literal["json", "csv"], Query(description="json or csv")] = "json",
+) -> Response:
+    state: State = job["state"]
+    if state not in jobs.TERMINAL:
+        return JSONResponse({"detail": f"job is {state}: no result yet", "state": state}, 409)
+    raw = await store.result(job["id"])
+    if raw is None:
+        detail = f"job {state} without a result"
+        if job.get("error"):
+            detail += f": {job['error']}"
+        return JSONResponse({"detail": detail, "state": state}, 409)
+    if format == "csv":
+        text = result_csv(PlanResult.model_validate_json(raw))
+        return PlainTextResponse(
+            text,
+            media_type="text/csv",
+            headers={"Content-Disposition": f'attachment; filename="{job["id"]}.csv"'},
+        )
+    return Response(raw, media_type="application/json")
+
+
+@router.delete(
+    "/{job_id}",
+    summary="Cancel: a queued job never starts, a running solve stops within seconds",
+    responses={
+        200: {"model": JobStatus, "description": "Cancelled (it was queued, or already)"},
+        202: {"model": JobStatus, "description": "Cancellation requested; the solve is stopping"},
+        404: {"description": "Unknown job"},
+        409: {"description": "The job already finished"},
+    },
+)
+async def cancel_plan(job: JobDep, store: StoreDep, response: Response) -> JobStatus:
+    outcome = await store.cancel(job["id"])
+    if outcome == "missing":
+        raise HTTPException(404, f"no job '{job['id']}'")
+    if outcome in (jobs.SUCCEEDED, jobs.FAILED):
+        raise HTTPException(409, f"job already {outcome}")
+    if outcome == "cancelling":
+        response.status_code = status.HTTP_202_ACCEPTED
+    rec = await store.get(job["id"])
+    return to_status(rec or job)
+
+
+def resume_from(
+    last_event_id: Annotated[
+        str | None, Header(description="Resume after this event id (set by EventSource).")
+    ] = None,
+    after: Annotated[
+        str | None, Query(description="Same as Last-Event-ID, for clients without headers.")
+    ] = None,
+) -> str:
+    cursor = last_event_id or after or "0-0"
+    if not STREAM_ID.match(cursor):
+        raise HTTPException(422, f"Last-Event-ID '{cursor}' is not an event id like 1712-0")
+    return cursor
+
+
+@router.get(
+    "/{job_id}/events",
+    response_class=EventSourceResponse,
+    summary="Server-Sent Events: state, iteration, iterate, final (then the stream closes)",
+    description="Every event has an id; reconnecting with Last-Event-ID (or ?after=) resumes "
+    "after it. A client that connects late gets the whole history, then the live events.",
+    responses={404: {"description": "Unknown job"}},
+)
+async def plan_events(
+    job: JobDep,
+    store: StoreDep,
+    settings: SettingsDep,
+    cursor: Annotated[str, Depends(resume_from)],
+) -> AsyncIterable[ServerSentEvent]:
+    job_id = job["id"]
+    finished = job["state"] in jobs.TERMINAL
+    while True:
+        try:
+            batch = await store.read_events(
+                job_id, cursor, block_ms=None if finished else settings.sse_block_ms
+            )
+        except RedisError as exc:
+            yield ServerSentEvent(event="error", data={"detail": f"job store unavailable: {exc}"})
+            return
+        if not batch:
+            if finished:
+                return
+            try:
+                rec = await store.get(job_id)
+            except RedisError:
+                continue
+            finished = rec is None or rec["state"] in jobs.TERMINAL
+            continue
+        for entry_id, event, data in batch:
+            cursor = entry_id
+            yield ServerSentEvent(raw_data=data, event=event, id=entry_id)
+            if event == "final":
+                return

@@ -1,0 +1,128 @@
+"""Request and response models of the REST API (documented in OpenAPI)."""
+
+from __future__ import annotations
+
+from datetime import UTC, datetime
+from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+
+from worker.planning.result import SolveReport
+
+State = Literal["queued", "running", "succeeded", "failed", "cancelled"]
+
+
+class PlanRequest(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    scenario: dict[str, Any] | str = Field(
+        description="A full scenario object (see GET /v1/scenarios/{name}) or the name of a "
+        "bundled scenario.",
+        examples=["disk_two_fingers"],
+    )
+    overrides: dict[str, Any] = Field(
+        default_factory=dict,
+        description='Merged into the scenario; keys may be dotted paths, e.g. {"horizon.N": 40}.',
+    )
+    time_limit_s: float | None = Field(
+        None, gt=0, description="Wall-time limit of the solve; capped by the server's maximum."
+    )
+
+
+class ErrorItem(BaseModel):
+    path: str = Field(description="JSON path in the scenario (or request), e.g. horizon.N.")
+    message: str
+
+
+class ErrorBody(BaseModel):
+    detail: str
+    errors: list[ErrorItem] = Field(default_factory=list)
+
+
+class Progress(BaseModel):
+    iteration: int
+    objective: float
+    inf_pr: float
+    inf_du: float
+    mu: float
+    stage: int = 0
+    stage_name: str = ""
+    elapsed_s: float = 0.0
+
+
+class JobLinks(BaseModel):
+    self: str
+    events: str
+    result: str
+
+
+class JobSummary(BaseModel):
+    id: str
+    state: State
+    scenario_name: str
+    created_at: datetime
+    started_at: datetime | None = None
+    finished_at: datetime | None = None
+    links: JobLinks
+
+
+class JobStatus(JobSummary):
+    time_limit_s: float
+    estimated_variables: int = 0
+    deliveries: int = Field(0, description="How many times a worker started this job.")
+    cancel_requested: bool = False
+    progress: Progress | None = None
+    report: SolveReport | None = None
+    error: str | None = None
+
+
+class JobPage(BaseModel):
+    items: list[JobSummary]
+    total: int
+    offset: int
+    limit: int
+    next: str | None = None
+
+
+class ScenarioInfo(BaseModel):
+    name: str
+    description: str
+
+
+class Readiness(BaseModel):
+    redis: str
+    workers: list[str]
+
+
+def _ts(v: Any) -> datetime | None:
+    return datetime.fromtimestamp(float(v), UTC) if v not in (None, "") else None
+
+
+def links(job_id: str) -> JobLinks:
+    base = f"/v1/plans/{job_id}"
+    return JobLinks(self=base, events=f"{base}/events", result=f"{base}/result")
+
+
+def summary(rec: dict[str, Any]) -> JobSummary:
+    return JobSummary(
+        id=rec["id"],
+        state=rec["state"],
+        scenario_name=rec.get("scenario_name", ""),
+        created_at=_ts(rec["created_at"]),
+        started_at=_ts(rec.get("started_at")),
+        finished_at=_ts(rec.get("finished_at")),
+        links=links(rec["id"]),
+    )
+
+
+def status(rec: dict[str, Any]) -> JobStatus:
+    return JobStatus(
+        **summary(rec).model_dump(),
+        time_limit_s=float(rec.get("time_limit_s") or 0),
+        estimated_variables=int(rec.get("estimated_variables") or 0),
+        deliveries=int(rec.get("deliveries") or 0),
+        cancel_requested=bool(rec.get("cancel_requested_at")),
+        progress=rec.get("progress") or None,
+        report=rec.get("report") or None,
+        error=rec.get("error") or None,
+    )

@@ -1,0 +1,147 @@
+"""Async access to job records, event streams and results in Redis (see ``worker.jobs``)."""
+
+from __future__ import annotations
+
+import hashlib
+import re
+import uuid
+from pathlib import Path
+from typing import Any
+
+from redis.asyncio import Redis
+
+from worker import jobs
+from worker.settings import CommonSettings
+
+STREAM_ID = re.compile(r"^\d{1,20}-\d{1,20}$")
+
+
+def owner_of(api_key: str | None) -> str:
+    """Jobs belong to the hash of the key that created them ('' without keys)."""
+    return hashlib.sha256(api_key.encode()).hexdigest()[:16] if api_key else ""
+
+
+class JobStore:
+    def __init__(self, r: Redis, settings: CommonSettings) -> None:
+        self.r = r
+        self.s = settings
+        self._create = r.register_script(jobs.CREATE)
+        self._cancel = r.register_script(jobs.CANCEL)
+        self._fail_queued = r.register_script(jobs.FAIL_QUEUED)
+
+    async def ping(self) -> bool:
+        return bool(await self.r.ping())
+
+    async def create(
+        self,
+        owner: str,
+        scenario_json: str,
+        scenario_name: str,
+        time_limit_s: float,
+        estimated_variables: int,
+        job_id: str | None = None,
+    ) -> dict[str, Any]:
+        job_id = job_id or uuid.uuid4().hex
+        fields = {
+            "scenario": scenario_json,
+            "scenario_name": scenario_name,
+            "time_limit_s": time_limit_s,
+            "estimated_variables": estimated_variables,
+        }
+        flat: list[Any] = [x for kv in fields.items() for x in kv]
+        await self._create(
+            keys=[jobs.job_key(job_id), jobs.events_key(job_id), jobs.owner_index(owner)],
+            args=[
+                job_id,
+                owner,
+                jobs.now(),
+                self.s.stream_maxlen,
+                self.s.result_ttl_s,
+                jobs.state_event(jobs.QUEUED),
+                *flat,
+            ],
+        )
+        rec = await self.get(job_id)
+        assert rec is not None
+        return rec
+
+    async def get(self, job_id: str) -> dict[str, Any] | None:
+        raw = await self.r.hgetall(jobs.job_key(job_id))
+        return jobs.decode_record(raw) if raw else None
+
+    async def page(self, owner: str, offset: int, limit: int) -> tuple[int, list[dict[str, Any]]]:
+        index = jobs.owner_index(owner)
+        total = await self.r.zcard(index)
+        ids = await self.r.zrevrange(index, offset, offset + limit - 1)
+        out = []
+        stale = []
+        for job_id in ids:
+            rec = await self.get(job_id)
+            if rec is None:  # expired
+                stale.append(job_id)
+            else:
+                out.append(rec)
+        if stale:
+            await self.r.zrem(index, *stale)
+        return total - len(stale), out
+
+    async def cancel(self, job_id: str) -> str:
+        return await self._cancel(
+            keys=[jobs.job_key(job_id), jobs.events_key(job_id), jobs.cancel_key(job_id)],
+            args=[
+                jobs.now(),
+                self.s.result_ttl_s,
+                self.s.stream_maxlen,
+                jobs.state_event(jobs.CANCELLED),
+                jobs.dumps({"state": jobs.CANCELLED, "report": None, "error": None}),
+            ],
+        )
+
+    async def fail_queued(self, job_id: str, error: str) -> None:
+        await self._fail_queued(
+            keys=[jobs.job_key(job_id), jobs.events_key(job_id)],
+            args=[
+                jobs.now(),
+                error,
+                self.s.stream_maxlen,
+                jobs.state_event(jobs.FAILED),
+                jobs.dumps({"state": jobs.FAILED, "report": None, "error": error}),
+            ],
+        )
+
+    async def result(self, job_id: str) -> str | None:
+        if self.s.result_store == "disk":
+            path = Path(self.s.data_dir) / "results" / f"{job_id}.json"
+            return path.read_text() if path.exists() else None
+        return await self.r.get(jobs.result_key(job_id))
+
+    # -- idempotency ------------------------------------------------------------------------
+    async def claim_idempotency(
+        self, owner: str, key: str, body_hash: str, job_id: str, ttl: int
+    ) -> tuple[str, str] | None:
+        """Reserve ``key`` for ``job_id``; if taken, return the (job id, body hash) it holds."""
+        k = jobs.idempotency_key(owner, key)
+        if await self.r.set(k, f"{job_id} {body_hash}", nx=True, ex=ttl):
+            return None
+        held = await self.r.get(k)
+        if held is None:  # expired in between: try once more
+            if await self.r.set(k, f"{job_id} {body_hash}", nx=True, ex=ttl):
+                return None
+            held = await self.r.get(k) or f"{job_id} {body_hash}"
+        other, _, h = held.partition(" ")
+        return other, h
+
+    async def release_idempotency(self, owner: str, key: str) -> None:
+        await self.r.delete(jobs.idempotency_key(owner, key))
+
+    # -- events -----------------------------------------------------------------------------
+    async def read_events(
+        self, job_id: str, after: str, block_ms: int | None, count: int = 500
+    ) -> list[tuple[str, str, str]]:
+        """Events after stream id ``after`` as (id, event, data); waits up to ``block_ms``."""
+        reply = await self.r.xread({jobs.events_key(job_id): after}, count=count, block=block_ms)
+        out = []
+        for _stream, entries in reply or []:
+            for entry_id, fields in entries:
+                out.append((entry_id, fields.get("event", "message"), fields.get("data", "null")))
+        return out

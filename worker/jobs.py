@@ -1,0 +1,197 @@
+"""Job records in Redis, shared by the API (async client) and the workers (sync client).
+
+Per job ``<id>``:
+  ``ecplan:job:<id>``          hash: state, timestamps, owner, scenario, progress, report, ...
+  ``ecplan:job:<id>:events``   stream of ``{event, data}``; the entry id is the SSE ``id``
+  ``ecplan:job:<id>:result``   the PlanResult JSON (when result_store=redis)
+  ``ecplan:job:<id>:cancel``   cancel flag read by the solve's iteration callback
+Indexes: ``ecplan:jobs:<owner>`` (sorted set by creation time), ``ecplan:running`` (set).
+
+Every state change and its event are written by one Lua script, so that a client reading the
+stream never sees a state without its event, and two parties never both win a transition.
+Imports only the standard library.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from typing import Any
+
+QUEUED, RUNNING, SUCCEEDED, FAILED, CANCELLED = (
+    "queued",
+    "running",
+    "succeeded",
+    "failed",
+    "cancelled",
+)
+STATES = (QUEUED, RUNNING, SUCCEEDED, FAILED, CANCELLED)
+TERMINAL = frozenset({SUCCEEDED, FAILED, CANCELLED})
+
+TASK_SOLVE = "ecplan.solve"
+RUNNING_SET = "ecplan:running"
+
+
+def job_key(job_id: str) -> str:
+    return f"ecplan:job:{job_id}"
+
+
+def events_key(job_id: str) -> str:
+    return f"ecplan:job:{job_id}:events"
+
+
+def result_key(job_id: str) -> str:
+    return f"ecplan:job:{job_id}:result"
+
+
+def cancel_key(job_id: str) -> str:
+    return f"ecplan:job:{job_id}:cancel"
+
+
+def owner_index(owner: str) -> str:
+    return f"ecplan:jobs:{owner or '-'}"
+
+
+def idempotency_key(owner: str, key: str) -> str:
+    return f"ecplan:idem:{owner or '-'}:{key}"
+
+
+def now() -> float:
+    return time.time()
+
+
+def dumps(obj: Any) -> str:
+    return json.dumps(obj, separators=(",", ":"), allow_nan=False, default=str)
+
+
+def state_event(state: str, **extra: Any) -> str:
+    return dumps({"state": state, "time": now(), **extra})
+
+
+# --------------------------------------------------------------------------- Lua scripts
+# Common ARGV conventions: times are epoch seconds as strings.
+
+_XADD = "redis.call('XADD', KEYS[2], 'MAXLEN', '~', ARGV[%d], '*', 'event', %s, 'data', %s)"
+
+# KEYS: job, events, index. ARGV: id, owner, created_at, maxlen, ttl, state-event data,
+# then field/value pairs for the record.
+CREATE = f"""
+redis.call('HSET', KEYS[1], 'id', ARGV[1], 'owner', ARGV[2], 'state', 'queued',
+           'created_at', ARGV[3], 'deliveries', '0')
+for i = 7, #ARGV, 2 do redis.call('HSET', KEYS[1], ARGV[i], ARGV[i + 1]) end
+{_XADD % (4, "'state'", "ARGV[6]")}
+redis.call('EXPIRE', KEYS[1], ARGV[5])
+redis.call('EXPIRE', KEYS[2], ARGV[5])
+redis.call('ZADD', KEYS[3], ARGV[3], ARGV[1])
+return 1
+"""
+
+# KEYS: job, events, cancel. ARGV: now, worker, stale_after, max_deliveries, maxlen,
+# running-event data, cancelled-event data, final-cancelled data, failed-final data.
+# Returns {outcome, deliveries}.
+START = f"""
+local st = redis.call('HGET', KEYS[1], 'state')
+if not st then return {{'missing', 0}} end
+if st ~= 'queued' and st ~= 'running' then return {{st, 0}} end
+local id = redis.call('HGET', KEYS[1], 'id')
+if redis.call('EXISTS', KEYS[3]) == 1 then
+  redis.call('HSET', KEYS[1], 'state', 'cancelled', 'finished_at', ARGV[1])
+  redis.call('SREM', '{RUNNING_SET}', id)
+  {_XADD % (5, "'state'", "ARGV[7]")}
+  {_XADD % (5, "'final'", "ARGV[8]")}
+  return {{'cancelled', 0}}
+end
+if st == 'running' then
+  local hb = tonumber(redis.call('HGET', KEYS[1], 'heartbeat') or '0')
+  local w = redis.call('HGET', KEYS[1], 'worker') or ''
+  if w ~= '' and w ~= ARGV[2] and (tonumber(ARGV[1]) - hb) < tonumber(ARGV[3]) then
+    return {{'duplicate', 0}}
+  end
+end
+local n = redis.call('HINCRBY', KEYS[1], 'deliveries', 1)
+if n > tonumber(ARGV[4]) then
+  local msg = 'gave up after ' .. (n - 1) .. ' deliveries: the worker process died each time'
+  redis.call('HSET', KEYS[1], 'state', 'failed', 'finished_at', ARGV[1], 'error', msg)
+  redis.call('SREM', '{RUNNING_SET}', id)
+  {_XADD % (5, "'state'", "ARGV[9]")}
+  {_XADD % (5, "'final'", "ARGV[10]")}
+  return {{'failed', n}}
+end
+redis.call('HSET', KEYS[1], 'state', 'running', 'started_at', ARGV[1], 'worker', ARGV[2],
+           'heartbeat', ARGV[1])
+redis.call('SADD', '{RUNNING_SET}', id)
+{_XADD % (5, "'state'", "ARGV[6]")}
+return {{'running', n}}
+"""
+
+# KEYS: job, events. ARGV: now, state, maxlen, state-event data, final data, then field/value
+# pairs. Only a running job finishes; returns 1 if this call finished it.
+FINISH = f"""
+if redis.call('HGET', KEYS[1], 'state') ~= 'running' then return 0 end
+redis.call('HSET', KEYS[1], 'state', ARGV[2], 'finished_at', ARGV[1])
+for i = 6, #ARGV, 2 do redis.call('HSET', KEYS[1], ARGV[i], ARGV[i + 1]) end
+redis.call('SREM', '{RUNNING_SET}', redis.call('HGET', KEYS[1], 'id'))
+{_XADD % (3, "'state'", "ARGV[4]")}
+{_XADD % (3, "'final'", "ARGV[5]")}
+return 1
+"""
+
+# KEYS: job, events, cancel. ARGV: now, ttl, maxlen, state-event data, final data.
+# Returns the outcome: 'cancelled' (was queued), 'cancelling' (running), or the terminal state.
+CANCEL = f"""
+local st = redis.call('HGET', KEYS[1], 'state')
+if not st then return 'missing' end
+if st == 'queued' then
+  redis.call('SET', KEYS[3], ARGV[1], 'EX', ARGV[2])
+  redis.call('HSET', KEYS[1], 'state', 'cancelled', 'finished_at', ARGV[1],
+             'cancel_requested_at', ARGV[1])
+  {_XADD % (3, "'state'", "ARGV[4]")}
+  {_XADD % (3, "'final'", "ARGV[5]")}
+  return 'cancelled'
+end
+if st == 'running' then
+  redis.call('SET', KEYS[3], ARGV[1], 'EX', ARGV[2])
+  redis.call('HSET', KEYS[1], 'cancel_requested_at', ARGV[1])
+  return 'cancelling'
+end
+return st
+"""
+
+# KEYS: job. ARGV: now, stale_after. A running job whose heartbeat is stale is released
+# (worker cleared) so that a re-sent task may take it over; returns 1 if released.
+RECLAIM = """
+if redis.call('HGET', KEYS[1], 'state') ~= 'running' then return -1 end
+local hb = tonumber(redis.call('HGET', KEYS[1], 'heartbeat') or '0')
+if (tonumber(ARGV[1]) - hb) < tonumber(ARGV[2]) then return 0 end
+redis.call('HSET', KEYS[1], 'worker', '', 'heartbeat', ARGV[1])
+return 1
+"""
+
+
+def decode_record(raw: dict[Any, Any]) -> dict[str, Any]:
+    """Hash fields (bytes or str) -> a dict with JSON fields decoded."""
+    rec: dict[str, Any] = {}
+    for k, v in raw.items():
+        k = k.decode() if isinstance(k, bytes) else k
+        v = v.decode() if isinstance(v, bytes) else v
+        rec[k] = v
+    for k in ("progress", "report", "limits"):
+        if rec.get(k):
+            rec[k] = json.loads(rec[k])
+    for k in ("created_at", "started_at", "finished_at", "heartbeat", "time_limit_s"):
+        if rec.get(k):
+            rec[k] = float(rec[k])
+    if "deliveries" in rec:
+        rec["deliveries"] = int(rec["deliveries"])
+    return rec
+
+
+# KEYS: job, events. ARGV: now, error, maxlen, state-event data, final data.
+# A job that could not be queued (broker down) fails at once.
+FAIL_QUEUED = f"""
+if redis.call('HGET', KEYS[1], 'state') ~= 'queued' then return 0 end
+redis.call('HSET', KEYS[1], 'state', 'failed', 'finished_at', ARGV[1], 'error', ARGV[2])
+{_XADD % (3, "'state'", "ARGV[4]")}
+{_XADD % (3, "'final'", "ARGV[5]")}
+return 1
+"""

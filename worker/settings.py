@@ -1,0 +1,79 @@
+"""Configuration shared by the API and the workers, read from ``ECPLAN_*`` environment variables.
+
+Imports only pydantic-settings: the API process loads it without celery tasks or casadi.
+"""
+
+from __future__ import annotations
+
+from functools import lru_cache
+from pathlib import Path
+from typing import Literal
+
+from pydantic import Field
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+
+class CommonSettings(BaseSettings):
+    """Settings both sides of the queue must agree on."""
+
+    model_config = SettingsConfigDict(env_prefix="ECPLAN_", extra="ignore")
+
+    redis_url: str = Field(
+        "redis://127.0.0.1:6379/0",
+        description="Redis for job records, event streams and results (redis:// or unix://).",
+    )
+    broker_url: str | None = Field(
+        None, description="Celery broker URL; default: derived from redis_url."
+    )
+    data_dir: Path = Field(Path("data"), description="Results (when result_store=disk), redis.")
+    result_store: Literal["redis", "disk"] = "redis"
+    result_ttl_s: int = Field(7 * 24 * 3600, gt=0, description="Job records, events, results.")
+    stream_maxlen: int = Field(5000, ge=100, description="Events kept per job (approximate).")
+    time_limit_default_s: float = Field(900.0, gt=0, description="Per-job limit when not given.")
+    time_limit_max_s: float = Field(3600.0, gt=0, description="Cap on any job's time limit.")
+    time_limit_margin_s: float = Field(
+        30.0, gt=0, description="Hard (kill) limit = soft limit + margin."
+    )
+    visibility_timeout_s: float | None = Field(
+        None, description="Broker redelivery timeout; default: above the largest hard limit."
+    )
+    max_deliveries: int = Field(3, ge=1, description="Give up on a job that killed N workers.")
+    stale_after_s: float = Field(
+        30.0, gt=0, description="A running job without heartbeat this long is re-queued."
+    )
+    reaper_interval_s: float = Field(5.0, gt=0)
+    heartbeat_s: float = Field(2.0, gt=0)
+    event_min_interval_s: float = Field(
+        0.05, ge=0, description="Throttle for iteration events and progress updates."
+    )
+    cancel_poll_s: float = Field(0.2, gt=0, description="How often a solve checks its flag.")
+
+    @property
+    def celery_broker_url(self) -> str:
+        if self.broker_url:
+            return self.broker_url
+        return redis_to_celery_url(self.redis_url)
+
+    @property
+    def visibility_timeout(self) -> float:
+        if self.visibility_timeout_s is not None:
+            return self.visibility_timeout_s
+        return self.time_limit_max_s + 2 * self.time_limit_margin_s + 60.0
+
+
+def redis_to_celery_url(url: str) -> str:
+    """redis-py's ``unix:///path?db=N`` -> kombu's ``redis+socket:///path?virtual_host=N``."""
+    if url.startswith("unix://"):
+        path, _, query = url[len("unix://") :].partition("?")
+        db = "0"
+        for part in query.split("&"):
+            k, _, v = part.partition("=")
+            if k == "db" and v:
+                db = v
+        return f"redis+socket://{path}?virtual_host={db}"
+    return url
+
+
+@lru_cache
+def common_settings() -> CommonSettings:
+    return CommonSettings()

@@ -1,0 +1,284 @@
+"""The Celery task that runs a planning job, and the reaper that re-queues orphaned jobs."""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import logging
+import math
+import os
+import socket
+import threading
+import time
+import traceback
+from pathlib import Path
+from typing import Any
+
+import redis
+from celery import signals
+from celery.exceptions import SoftTimeLimitExceeded
+
+from worker import jobs
+from worker.celery_app import app, send_solve
+from worker.settings import CommonSettings, common_settings
+
+log = logging.getLogger("ecplan.worker")
+
+_clients: dict[int, redis.Redis] = {}
+
+
+def redis_client() -> redis.Redis:
+    """One client per process (the prefork pool forks after the module is imported)."""
+    pid = os.getpid()
+    client = _clients.get(pid)
+    if client is None:
+        client = redis.Redis.from_url(
+            common_settings().redis_url,
+            decode_responses=True,
+            socket_connect_timeout=3,
+            socket_timeout=10,
+            health_check_interval=30,
+            retry_on_timeout=True,
+        )
+        _clients.clear()
+        _clients[pid] = client
+    return client
+
+
+def _script(r: redis.Redis, src: str) -> Any:
+    return r.register_script(src)
+
+
+def store_result(r: redis.Redis, job_id: str, payload: str, settings: CommonSettings) -> str:
+    """Store the PlanResult JSON; returns where (``redis`` or a file path)."""
+    if settings.result_store == "disk":
+        path = Path(settings.data_dir) / "results" / f"{job_id}.json"
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_suffix(".tmp")
+        tmp.write_text(payload)
+        tmp.replace(path)
+        return str(path)
+    r.set(jobs.result_key(job_id), payload, ex=settings.result_ttl_s)
+    return "redis"
+
+
+class Reporter:
+    """The ``on_iteration`` callback: streams progress, checks the cancel flag and deadline."""
+
+    def __init__(
+        self, r: redis.Redis, job_id: str, settings: CommonSettings, deadline: float
+    ) -> None:
+        self.r = r
+        self.job_id = job_id
+        self.s = settings
+        self.deadline = deadline
+        self.t0 = time.monotonic()
+        self.last_emit = -math.inf
+        self.last_check = -math.inf
+        self.last_stage: int | None = None
+        self.cancelled = False
+        self.timed_out = False
+        self.iterations = 0
+        self.errors = 0
+
+    def progress(self, info: Any) -> dict[str, Any]:
+        return {
+            "iteration": info.iteration,
+            "objective": info.objective,
+            "inf_pr": info.inf_pr,
+            "inf_du": info.inf_du,
+            "mu": info.mu,
+            "stage": info.stage,
+            "stage_name": info.stage_name,
+            "elapsed_s": round(time.monotonic() - self.t0, 3),
+        }
+
+    def __call__(self, info: Any, snapshot: Any = None) -> bool:
+        try:
+            return self._step(info, snapshot)
+        except SoftTimeLimitExceeded:
+            self.timed_out = True
+            return True
+        except Exception:  # progress must never break a solve
+            self.errors += 1
+            if self.errors <= 3:
+                log.exception("job %s: progress callback failed", self.job_id)
+            return self.cancelled or self.timed_out
+
+    def _step(self, info: Any, snapshot: Any) -> bool:
+        self.iterations += 1
+        t = time.monotonic()
+        s = self.s
+        pipe = self.r.pipeline(transaction=False)
+        events = jobs.events_key(self.job_id)
+        emit = t - self.last_emit >= s.event_min_interval_s or info.stage != self.last_stage
+        if emit:
+            data = jobs.dumps(self.progress(info))
+            pipe.xadd(events, {"event": "iteration", "data": data}, maxlen=s.stream_maxlen)
+            fields = {"progress": data, "heartbeat": jobs.now()}
+            pipe.hset(jobs.job_key(self.job_id), mapping=fields)
+            self.last_emit, self.last_stage = t, info.stage
+        if snapshot is not None:
+            data = (
+                f'{{"iteration":{info.iteration},"stage":{info.stage},'
+                f'"trajectory":{snapshot.model_dump_json()}}}'
+            )
+            pipe.xadd(events, {"event": "iterate", "data": data}, maxlen=s.stream_maxlen)
+        check = t - self.last_check >= s.cancel_poll_s
+        if check:
+            pipe.exists(jobs.cancel_key(self.job_id))
+            self.last_check = t
+        out = pipe.execute() if len(pipe) else []
+        if check and out and out[-1]:
+            self.cancelled = True
+        if time.time() > self.deadline:
+            self.timed_out = True
+        return self.cancelled or self.timed_out
+
+
+class Heartbeat(threading.Thread):
+    """Keeps the job's heartbeat fresh while the solve builds or runs."""
+
+    def __init__(self, r: redis.Redis, job_id: str, every: float) -> None:
+        super().__init__(daemon=True, name=f"heartbeat-{job_id}")
+        self.r, self.job_id, self.every = r, job_id, every
+        self.stop = threading.Event()
+
+    def run(self) -> None:
+        while not self.stop.wait(self.every):
+            with contextlib.suppress(redis.RedisError):
+                self.r.hset(jobs.job_key(self.job_id), "heartbeat", jobs.now())
+
+
+def _finish(
+    r: redis.Redis,
+    job_id: str,
+    state: str,
+    settings: CommonSettings,
+    report: dict[str, Any] | None = None,
+    error: str | None = None,
+) -> bool:
+    fields: list[Any] = []
+    if report is not None:
+        fields += ["report", jobs.dumps(report)]
+    if error is not None:
+        fields += ["error", error]
+    final = jobs.dumps({"state": state, "report": report, "error": error})
+    done = _script(r, jobs.FINISH)(
+        keys=[jobs.job_key(job_id), jobs.events_key(job_id)],
+        args=[jobs.now(), state, settings.stream_maxlen, jobs.state_event(state), final, *fields],
+    )
+    return bool(done)
+
+
+def run_job(job_id: str, worker_name: str, settings: CommonSettings | None = None) -> str:
+    """Run one job to a terminal state; returns the outcome. Never raises for a solve error."""
+    s = settings or common_settings()
+    r = redis_client()
+    gave_up = f"gave up after {s.max_deliveries} deliveries: the worker process died each time"
+    outcome, deliveries = _script(r, jobs.START)(
+        keys=[jobs.job_key(job_id), jobs.events_key(job_id), jobs.cancel_key(job_id)],
+        args=[
+            jobs.now(),
+            worker_name,
+            s.stale_after_s,
+            s.max_deliveries,
+            s.stream_maxlen,
+            jobs.state_event(jobs.RUNNING, worker=worker_name),
+            jobs.state_event(jobs.CANCELLED),
+            jobs.dumps({"state": jobs.CANCELLED, "report": None, "error": None}),
+            jobs.state_event(jobs.FAILED),
+            jobs.dumps({"state": jobs.FAILED, "report": None, "error": gave_up}),
+        ],
+    )
+    if outcome != jobs.RUNNING:
+        log.info("job %s: not run (%s)", job_id, outcome)
+        return str(outcome)
+    log.info("job %s: running (delivery %s) on %s", job_id, deliveries, worker_name)
+
+    rec = jobs.decode_record(r.hgetall(jobs.job_key(job_id)))
+    time_limit = float(rec.get("time_limit_s") or s.time_limit_default_s)
+    deadline = float(rec["started_at"]) + time_limit
+    beat = Heartbeat(r, job_id, s.heartbeat_s)
+    beat.start()
+    reporter = Reporter(r, job_id, s, deadline)
+    try:
+        from worker.planning import solve_scenario
+        from worker.planning.scenario import parse_scenario
+
+        scenario = parse_scenario(json.loads(rec["scenario"]))
+        wall = scenario.solver.max_wall_time_s
+        scenario.solver.max_wall_time_s = min(wall or time_limit, time_limit)
+        result = solve_scenario(scenario, on_iteration=reporter)
+    except SoftTimeLimitExceeded:
+        reporter.timed_out = True
+        result = None
+    except Exception as exc:
+        beat.stop.set()
+        log.error("job %s failed:\n%s", job_id, traceback.format_exc())
+        _finish(r, job_id, jobs.FAILED, s, error=f"{type(exc).__name__}: {exc}")
+        return jobs.FAILED
+    finally:
+        beat.stop.set()
+
+    report = result.report.model_dump(mode="json") if result is not None else None
+    if result is not None:
+        store_result(r, job_id, result.model_dump_json(), s)
+    if reporter.cancelled:
+        state, error = jobs.CANCELLED, None
+    elif reporter.timed_out:
+        state, error = jobs.FAILED, f"time limit of {time_limit:g} s exceeded"
+    else:
+        state, error = jobs.SUCCEEDED, None
+    _finish(r, job_id, state, s, report=report, error=error)
+    log.info("job %s: %s", job_id, state)
+    return state
+
+
+@app.task(name=jobs.TASK_SOLVE, bind=True, acks_late=True, reject_on_worker_lost=True)
+def solve(self: Any, job_id: str) -> dict[str, str]:
+    worker_name = self.request.hostname or socket.gethostname()
+    return {"job": job_id, "outcome": run_job(job_id, worker_name)}
+
+
+# --------------------------------------------------------------------------- reaper
+
+
+def reap_once(settings: CommonSettings | None = None) -> list[str]:
+    """Re-queue running jobs whose heartbeat went stale (their worker died)."""
+    s = settings or common_settings()
+    r = redis_client()
+    reclaim = _script(r, jobs.RECLAIM)
+    requeued = []
+    for job_id in r.smembers(jobs.RUNNING_SET):
+        released = reclaim(keys=[jobs.job_key(job_id)], args=[jobs.now(), s.stale_after_s])
+        if released == -1:
+            r.srem(jobs.RUNNING_SET, job_id)
+        elif released == 1:
+            tl = r.hget(jobs.job_key(job_id), "time_limit_s")
+            send_solve(app, job_id, float(tl or s.time_limit_default_s), s)
+            log.warning("job %s: heartbeat stale, re-queued", job_id)
+            requeued.append(job_id)
+    return requeued
+
+
+def _reaper_loop(stop: threading.Event) -> None:
+    s = common_settings()
+    while not stop.wait(s.reaper_interval_s):
+        try:
+            reap_once(s)
+        except Exception:
+            log.exception("reaper pass failed")
+
+
+_reaper_stop = threading.Event()
+
+
+@signals.worker_ready.connect
+def _start_reaper(**_: Any) -> None:
+    threading.Thread(target=_reaper_loop, args=(_reaper_stop,), daemon=True, name="reaper").start()
+
+
+@signals.worker_shutdown.connect
+def _stop_reaper(**_: Any) -> None:
+    _reaper_stop.set()
