@@ -1,0 +1,436 @@
+"""The viser application: one :class:`Session` per browser tab (its own scene, GUI, job and
+playback state), fed by a saved result or by the planning API over HTTP/SSE."""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from typing import Any
+
+import numpy as np
+import viser
+import viser.uplot as uplot
+
+from web.client import FINAL_STATES, ApiClient, ApiError, trajectory_of
+from web.draw import SceneDrawer, set_camera
+from web.plots import Panel, paper_panels, with_time_marker
+from web.report import live_markdown, report_markdown
+from web.scene import FINGER_COLORS, SceneModel
+from worker.planning.result import PlanResult, Trajectory
+from worker.planning.scenario import Scenario
+
+log = logging.getLogger(__name__)
+
+SPEEDS = ("0.25", "0.5", "1", "2", "4")
+FPS = 20.0
+PALETTE = ["#d9534f", "#2e86de", "#27ae60", "#8e44ad", "#e67e22", "#16a085", "#7f8c8d"]
+
+
+def _rgb(c: tuple[int, int, int]) -> str:
+    return "#{:02x}{:02x}{:02x}".format(*c)
+
+
+def _series(panel: Panel) -> tuple[uplot.Series, ...]:
+    out = [uplot.Series(label="t [s]")]
+    for i, name in enumerate(panel.series):
+        color = PALETTE[i % len(PALETTE)]
+        if panel.key == "fingers" and i < len(FINGER_COLORS):
+            color = _rgb(FINGER_COLORS[i])
+        s = uplot.Series(label=name, stroke=color, width=2)
+        if name in panel.dashed:
+            s = uplot.Series(label=name, stroke="#888888", width=2, dash=(6, 4))
+        out.append(s)
+    out.append(uplot.Series(label="now", stroke="#f0a000", width=1.5, points={"show": False}))
+    return tuple(out)
+
+
+class Session:
+    """The state of one browser tab."""
+
+    def __init__(self, app: ViewerApp, client: viser.ClientHandle):
+        self.app = app
+        self.client = client
+        self.gui = client.gui
+        self.scene = client.scene
+        self.lock = threading.RLock()
+        self.closed = threading.Event()
+        self.live_stop = threading.Event()
+        self.model: SceneModel | None = None
+        self.result: PlanResult | None = None
+        self.drawer: SceneDrawer | None = None
+        self.panels: list[Panel] = []
+        self.plot_handles: list[Any] = []
+        self.plan_id: str | None = None
+        self.snapshots = 0
+        self.iterations: list[tuple[int, float, float]] = []
+        self.playing = False
+        self._camera_done = False
+        self._last_plot = 0.0
+        self._build_gui()
+        client.camera.on_update(lambda _: self._aim_camera())
+        self._player = threading.Thread(target=self._play_loop, daemon=True)
+        self._player.start()
+
+    # ------------------------------------------------------------------ GUI
+    def _build_gui(self) -> None:
+        g = self.gui
+        g.configure_theme(control_width="large", show_logo=False)
+        self.title = g.add_markdown("### ecplan viewer")
+        if self.app.api is not None:
+            with g.add_folder("Jobs"):
+                self.job_dropdown = g.add_dropdown("Recent", ("(none)",))
+                self.refresh_button = g.add_button("Refresh list")
+                self.job_text = g.add_text("Job id", "")
+                self.show_button = g.add_button("Show job")
+            self.refresh_button.on_click(lambda _: self.refresh_jobs())
+            self.show_button.on_click(lambda _: self._show_selected(self.job_text.value))
+            self.job_dropdown.on_update(lambda _: self._show_selected(self.job_dropdown.value))
+            with g.add_folder("Live"):
+                self.live_md = g.add_markdown("no job selected")
+                self.iter_plot = g.add_uplot(
+                    data=(np.zeros(1), np.ones(1), np.ones(1)),
+                    series=(
+                        uplot.Series(label="iteration"),
+                        uplot.Series(label="inf_pr", stroke="#d9534f", width=2),
+                        uplot.Series(label="inf_du", stroke="#2e86de", width=2),
+                    ),
+                    scales={"x": uplot.Scale(time=False), "y": uplot.Scale(distr=3)},
+                    title="Infeasibility",
+                    aspect=2.0,
+                )
+        with g.add_folder("Playback"):
+            self.play_button = g.add_button("Play", icon=viser.Icon.PLAYER_PLAY)
+            self.slider = g.add_slider("Time [s]", min=0.0, max=1.0, step=0.01, initial_value=0.0)
+            self.speed = g.add_dropdown("Speed", SPEEDS, initial_value="1")
+            self.loop = g.add_checkbox("Loop", True)
+            self.forces_box = g.add_checkbox("Force arrows", True)
+            self.ghost_box = g.add_checkbox("Suggested (ghost)", True)
+        self.play_button.on_click(lambda _: self.toggle_play())
+        self.slider.on_update(lambda _: self.render(float(self.slider.value)))
+        self.forces_box.on_update(lambda _: self._set_forces(self.forces_box.value))
+        self.ghost_box.on_update(lambda _: self._set_ghost(self.ghost_box.value))
+        self.plots_folder = g.add_folder("Plots")
+        with self.plots_folder:
+            self.plots_md = g.add_markdown("no plan loaded")
+        with g.add_folder("Report"):
+            self.report_md = g.add_markdown("no plan loaded")
+        with g.add_folder("Export", expand_by_default=False):
+            self.export_html_button = g.add_button("Download HTML")
+            self.export_viser_button = g.add_button("Download .viser")
+        self.export_html_button.on_click(lambda _: self._export("html"))
+        self.export_viser_button.on_click(lambda _: self._export("viser"))
+
+    # ------------------------------------------------------------------ drawing
+    def _aim_camera(self) -> None:
+        """Look down the +z axis at the plan, once per tab. A client's camera can be set only
+        after the browser reported it (before that the setters have nothing to work from)."""
+        if self.model is None or self._camera_done:
+            return
+        try:
+            set_camera(self.client.camera, self.model)
+            self._camera_done = True
+        except (AssertionError, ValueError):
+            log.debug("camera not synced yet", exc_info=True)
+
+    def _set_model(self, model: SceneModel) -> None:
+        with self.lock:
+            if self.drawer is not None:
+                self.drawer.remove()
+            self.model = model
+            self.drawer = SceneDrawer(self.scene, model)
+            self.drawer.show_forces = bool(self.forces_box.value)
+            with self.app.server.atomic():
+                self.drawer.build()
+                self.drawer.set_ghost_visible(bool(self.ghost_box.value))
+            if not self._camera_done:
+                self._aim_camera()
+            t0, t1 = float(model.t[0]), float(model.t[-1])
+            self.slider.min, self.slider.max = t0, t1
+            self.slider.step = max(round((t1 - t0) / 400, 4), 1e-4)
+            t = float(np.clip(self.slider.value, t0, t1))
+            self.render(t, force_plots=True)
+
+    def render(self, t: float, force_plots: bool = False) -> None:
+        with self.lock:
+            if self.model is None or self.drawer is None:
+                return
+            frame = self.model.frame_at(t)
+            with self.app.server.atomic():
+                self.drawer.apply(frame)
+            now = time.monotonic()
+            if force_plots or not self.playing or now - self._last_plot > 0.1:
+                self._last_plot = now
+                for panel, h in zip(self.panels, self.plot_handles, strict=False):
+                    h.data = with_time_marker(panel, t)
+
+    def _set_forces(self, on: bool) -> None:
+        if self.drawer is not None:
+            self.drawer.show_forces = on
+            self.render(float(self.slider.value))
+
+    def _set_ghost(self, on: bool) -> None:
+        if self.drawer is not None:
+            self.drawer.set_ghost_visible(on)
+
+    def _set_plots(self, traj: Trajectory, t: float) -> None:
+        with self.lock:
+            for h in self.plot_handles:
+                h.remove()
+            self.plot_handles = []
+            self.panels = [p for p in paper_panels(traj) if not p.empty]
+            with self.plots_folder:
+                for panel in self.panels:
+                    self.plot_handles.append(
+                        self.gui.add_uplot(
+                            data=with_time_marker(panel, t),
+                            series=_series(panel),
+                            title=panel.title,
+                            aspect=1.8,
+                            scales={"x": uplot.Scale(time=False)},
+                        )
+                    )
+            self.plots_md.content = " | ".join(p.title for p in self.panels) or "no plots"
+
+    def show_result(self, result: PlanResult) -> None:
+        with self.lock:
+            self.result = result
+            self.title.content = f"### ecplan viewer: {result.scenario.name}"
+            self.report_md.content = report_markdown(result)
+            model = SceneModel.from_result(result)
+            self._set_plots(result.trajectory, float(self.slider.value))
+            self._set_model(model)
+
+    def show_snapshot(self, scenario: Scenario, traj: Trajectory) -> None:
+        try:
+            model = SceneModel(scenario, traj)
+        except (ValueError, KeyError, IndexError):
+            log.warning("cannot draw snapshot", exc_info=True)
+            return
+        with self.lock:
+            self._set_plots(traj, float(self.slider.value))
+            self._set_model(model)
+
+    # ------------------------------------------------------------------ playback
+    def toggle_play(self) -> None:
+        self.playing = not self.playing
+        at_end = self.model is not None and self.slider.value >= self.model.t[-1] - 1e-9
+        if self.playing and at_end and self.model is not None:
+            self.slider.value = float(self.model.t[0])
+        self.play_button.label = "Pause" if self.playing else "Play"
+        self.play_button.icon = viser.Icon.PLAYER_PAUSE if self.playing else viser.Icon.PLAYER_PLAY
+
+    def _play_loop(self) -> None:
+        last = time.monotonic()
+        while not self.closed.wait(1.0 / FPS):
+            now = time.monotonic()
+            dt, last = now - last, now
+            if not self.playing or self.model is None:
+                continue
+            t0, t1 = float(self.model.t[0]), float(self.model.t[-1])
+            t = float(self.slider.value) + dt * float(self.speed.value)
+            if t > t1:
+                if self.loop.value:
+                    t = t0 + (t - t1) % max(t1 - t0, 1e-9)
+                else:
+                    t = t1
+                    self.toggle_play()
+            try:
+                self.slider.value = t  # fires on_update -> render
+            except Exception:  # noqa: BLE001 - the client went away
+                return
+
+    # ------------------------------------------------------------------ export
+    def _export(self, kind: str) -> None:
+        if self.result is None:
+            self.client.add_notification(
+                "Export", "No finished plan to export.", auto_close_seconds=4
+            )
+            return
+        from web.export import record_plan
+
+        result = self.result
+        name = result.scenario.name
+
+        def work() -> None:
+            data = record_plan(result, as_html=kind == "html")
+            payload = data.encode() if isinstance(data, str) else data
+            self.client.send_file_download(f"{name}.{kind}", payload)
+
+        threading.Thread(target=work, daemon=True).start()
+
+    # ------------------------------------------------------------------ API mode
+    def refresh_jobs(self) -> None:
+        api = self.app.api
+        if api is None:
+            return
+        try:
+            plans = api.list_plans()
+        except ApiError as exc:
+            self.live_md.content = f"cannot list jobs: {exc}"
+            return
+        options = []
+        for p in plans:
+            pid = str(p.get("id") or p.get("plan_id") or p.get("job_id") or "")
+            if not pid:
+                continue
+            sc = p.get("scenario_name") or p.get("scenario")
+            sc = (
+                sc
+                if isinstance(sc, str)
+                else (sc or {}).get("name", "")
+                if isinstance(sc, dict)
+                else ""
+            )
+            options.append(f"{pid} | {sc} | {p.get('state', '?')}")
+        self._suppress_dropdown = True
+        self.job_dropdown.options = tuple(options) or ("(none)",)
+        self._suppress_dropdown = False
+
+    _suppress_dropdown = False
+
+    def _show_selected(self, value: str) -> None:
+        if self._suppress_dropdown:
+            return
+        pid = value.split("|")[0].strip()
+        if pid and pid != "(none)" and pid != self.plan_id:
+            self.watch(pid)
+
+    def watch(self, plan_id: str) -> None:
+        """Show a job: follow its events while it runs, then play back its result."""
+        self.live_stop.set()
+        self.live_stop = threading.Event()
+        self.plan_id = plan_id
+        self.snapshots = 0
+        self.iterations = []
+        stop = self.live_stop
+        threading.Thread(target=self._follow, args=(plan_id, stop), daemon=True).start()
+
+    def _follow(self, plan_id: str, stop: threading.Event) -> None:
+        api = self.app.api
+        assert api is not None
+        try:
+            plan = api.get_plan(plan_id)
+        except ApiError as exc:
+            self.live_md.content = f"job `{plan_id}`: {exc}"
+            return
+        state = str(plan.get("state", "?"))
+        progress = plan.get("progress") if isinstance(plan.get("progress"), dict) else None
+        scenario = api.scenario_of(plan)
+        self.live_md.content = live_markdown(plan_id, state, progress, self.snapshots)
+        last_draw = 0.0
+        try:
+            for ev in api.events(plan_id, stop=stop):
+                if stop.is_set() or self.closed.is_set():
+                    return
+                data = ev.data if isinstance(ev.data, dict) else {}
+                if ev.event == "state":
+                    state = str(data.get("state", state))
+                elif ev.event == "iteration":
+                    progress = data
+                    self.iterations.append(
+                        (
+                            int(data.get("iteration", len(self.iterations))),
+                            max(float(data.get("inf_pr", 1.0)), 1e-20),
+                            max(float(data.get("inf_du", 1.0)), 1e-20),
+                        )
+                    )
+                elif ev.event == "iterate":
+                    traj = trajectory_of(ev.data)
+                    if traj is not None:
+                        self.snapshots += 1
+                        if scenario is not None and time.monotonic() - last_draw > 0.2:
+                            last_draw = time.monotonic()
+                            self.show_snapshot(scenario, traj)
+                elif ev.event == "final":
+                    state = str(data.get("state", "finished"))
+                self._update_live(plan_id, state, progress)
+        except ApiError as exc:
+            self.live_md.content = f"job `{plan_id}`: {exc}"
+            return
+        try:
+            plan = api.get_plan(plan_id)
+            state = str(plan.get("state", state))
+        except ApiError:
+            pass
+        self._update_live(plan_id, state, progress, force=True)
+        if state in FINAL_STATES and state != "failed" and state != "cancelled":
+            try:
+                self.show_result(api.get_result(plan_id))
+            except (ApiError, ValueError) as exc:
+                self.live_md.content += f"\n\nresult unavailable: {exc}"
+
+    def _update_live(
+        self, plan_id: str, state: str, progress: dict[str, Any] | None, force: bool = False
+    ) -> None:
+        now = time.monotonic()
+        if not force and now - getattr(self, "_last_live", 0.0) < 0.2:
+            return
+        self._last_live = now
+        self.live_md.content = live_markdown(plan_id, state, progress, self.snapshots)
+        if self.iterations:
+            arr = np.asarray(self.iterations, dtype=np.float64)
+            self.iter_plot.data = (arr[:, 0], arr[:, 1], arr[:, 2])
+
+    def close(self) -> None:
+        self.closed.set()
+        self.live_stop.set()
+
+
+class ViewerApp:
+    """``ViewerApp(result=...)`` shows one saved plan; ``ViewerApp(api=...)`` lists and streams
+    the API's jobs. Each browser tab gets its own :class:`Session`."""
+
+    def __init__(
+        self,
+        host: str = "127.0.0.1",
+        port: int = 8080,
+        api: ApiClient | None = None,
+        result: PlanResult | None = None,
+        plan_id: str | None = None,
+        verbose: bool = False,
+    ):
+        self.api = api
+        self.result = result
+        self.plan_id = plan_id
+        self.sessions: dict[int, Session] = {}
+        self.server = viser.ViserServer(host=host, port=port, label="ecplan", verbose=verbose)
+        if result is not None:
+            set_camera(self.server.initial_camera, SceneModel.from_result(result))
+        self.server.on_client_connect(self._connect)
+        self.server.on_client_disconnect(self._disconnect)
+
+    @property
+    def url(self) -> str:
+        host = self.server.get_host()
+        host = "127.0.0.1" if host in ("0.0.0.0", "") else host
+        return f"http://{host}:{self.server.get_port()}/"
+
+    def _connect(self, client: viser.ClientHandle) -> None:
+        s = Session(self, client)
+        self.sessions[client.client_id] = s
+        if self.result is not None:
+            s.show_result(self.result)
+        elif self.api is not None:
+            s.refresh_jobs()
+            if self.plan_id:
+                s.watch(self.plan_id)
+
+    def _disconnect(self, client: viser.ClientHandle) -> None:
+        s = self.sessions.pop(client.client_id, None)
+        if s is not None:
+            s.close()
+
+    def stop(self) -> None:
+        for s in list(self.sessions.values()):
+            s.close()
+        self.server.stop()
+
+    def serve_forever(self) -> None:
+        try:
+            while True:
+                time.sleep(3600)
+        except KeyboardInterrupt:
+            pass
+        finally:
+            self.stop()

@@ -1,0 +1,166 @@
+"""HTTP/SSE client of the planning API (issue 5), with httpx.
+
+Only the pydantic contracts are used to decode results; nothing here imports casadi.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass
+from typing import Any
+
+import httpx
+
+from worker.planning.result import PlanResult, Trajectory
+from worker.planning.scenario import Scenario
+
+FINAL_STATES = {"succeeded", "failed", "cancelled"}
+
+
+@dataclass
+class SseEvent:
+    event: str
+    data: Any
+    id: str | None = None
+
+
+def parse_sse(lines: Iterator[str]) -> Iterator[SseEvent]:
+    """Server-Sent Events from an iterator of text lines (WHATWG event-stream format)."""
+    event, data, eid = "message", [], None
+    for raw in lines:
+        line = raw.rstrip("\r\n")
+        if not line:
+            if data:
+                text = "\n".join(data)
+                try:
+                    payload: Any = json.loads(text)
+                except json.JSONDecodeError:
+                    payload = text
+                yield SseEvent(event, payload, eid)
+            event, data = "message", []
+            continue
+        if line.startswith(":"):
+            continue  # comment / keep-alive ping
+        field, _, value = line.partition(":")
+        value = value[1:] if value.startswith(" ") else value
+        if field == "event":
+            event = value
+        elif field == "data":
+            data.append(value)
+        elif field == "id":
+            eid = value
+
+
+def trajectory_of(data: Any) -> Trajectory | None:
+    """The Trajectory in an ``iterate`` event (bare, or under a ``trajectory`` key)."""
+    if isinstance(data, dict):
+        if "trajectory" in data and isinstance(data["trajectory"], dict):
+            data = data["trajectory"]
+        try:
+            return Trajectory.model_validate(data)
+        except ValueError:
+            return None
+    return None
+
+
+class ApiError(RuntimeError):
+    pass
+
+
+class ApiClient:
+    """A thin client: every call opens its own request, so sessions may share one client."""
+
+    def __init__(self, base_url: str, api_key: str | None = None, timeout: float = 10.0):
+        self.base_url = base_url.rstrip("/")
+        headers = {"Authorization": f"Bearer {api_key}"} if api_key else {}
+        self._http = httpx.Client(base_url=self.base_url, headers=headers, timeout=timeout)
+
+    def close(self) -> None:
+        self._http.close()
+
+    def _get(self, path: str, **kw: Any) -> Any:
+        try:
+            r = self._http.get(path, **kw)
+        except httpx.HTTPError as exc:
+            raise ApiError(f"GET {path}: {exc}") from exc
+        if r.status_code >= 400:
+            raise ApiError(f"GET {path}: HTTP {r.status_code} {r.text[:200]}")
+        return r.json()
+
+    def list_plans(self, limit: int = 20) -> list[dict[str, Any]]:
+        data = self._get("/v1/plans", params={"limit": limit})
+        if isinstance(data, dict):
+            for key in ("items", "plans", "jobs", "results", "data"):
+                if isinstance(data.get(key), list):
+                    return data[key]
+            return []
+        return list(data)
+
+    def get_plan(self, plan_id: str) -> dict[str, Any]:
+        return self._get(f"/v1/plans/{plan_id}")
+
+    def get_result(self, plan_id: str) -> PlanResult:
+        return PlanResult.model_validate(self._get(f"/v1/plans/{plan_id}/result"))
+
+    def get_scenario(self, name: str) -> Scenario:
+        return Scenario.model_validate(self._get(f"/v1/scenarios/{name}"))
+
+    def scenario_of(self, plan: dict[str, Any]) -> Scenario | None:
+        """The scenario of a job record: embedded, or bundled by name."""
+        sc = plan.get("scenario")
+        if isinstance(sc, dict):
+            try:
+                return Scenario.model_validate(sc)
+            except ValueError:
+                pass
+        name = sc if isinstance(sc, str) else plan.get("scenario_name")
+        if isinstance(name, str):
+            try:
+                return self.get_scenario(name)
+            except (ApiError, ValueError):
+                return None
+        return None
+
+    def events(
+        self, plan_id: str, stop: Any = None, retry_s: float = 1.0, max_retries: int = 30
+    ) -> Iterator[SseEvent]:
+        """Follow ``/v1/plans/{id}/events`` until the ``final`` event; reconnects with
+        ``Last-Event-ID`` after a dropped connection. ``stop``: an object with ``is_set()``."""
+        last_id: str | None = None
+        failures = 0
+        while failures <= max_retries and not (stop is not None and stop.is_set()):
+            headers = {"Accept": "text/event-stream"}
+            if last_id is not None:
+                headers["Last-Event-ID"] = last_id
+            try:
+                with self._http.stream(
+                    "GET",
+                    f"/v1/plans/{plan_id}/events",
+                    headers=headers,
+                    timeout=httpx.Timeout(10.0, read=60.0),
+                ) as r:
+                    if r.status_code == 404:
+                        raise ApiError(f"plan {plan_id} not found")
+                    r.raise_for_status()
+                    for ev in parse_sse(r.iter_lines()):
+                        failures = 0
+                        if ev.id is not None:
+                            last_id = ev.id
+                        yield ev
+                        if ev.event == "final" or (stop is not None and stop.is_set()):
+                            return
+            except ApiError:
+                raise
+            except httpx.HTTPError:
+                failures += 1
+            # The stream ended without a final event: the job may have finished meanwhile.
+            try:
+                state = self.get_plan(plan_id).get("state")
+            except ApiError:
+                state = None
+            if state in FINAL_STATES and last_id is None:
+                return
+            time.sleep(retry_s)
+            failures += 1

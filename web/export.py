@@ -1,0 +1,63 @@
+"""Self-contained recordings of a plan: a ``.viser`` file or a standalone HTML page (viser's
+scene serializer) that plays offline with play/pause and a scrub bar."""
+
+from __future__ import annotations
+
+import socket
+from pathlib import Path
+
+import numpy as np
+import viser
+
+from web.draw import SceneDrawer
+from web.scene import SceneModel
+from worker.planning.result import PlanResult
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def record_plan(
+    result: PlanResult, as_html: bool = True, fps: float = 20.0, speed: float = 1.0
+) -> str | bytes:
+    """Record the plan's playback, ``fps`` frames per second of plan time / ``speed``.
+
+    Uses a private, loopback-only viser server (nobody connects to it): the serializer
+    records the messages sent to its scene."""
+    model = SceneModel.from_result(result)
+    server = viser.ViserServer(host="127.0.0.1", port=_free_port(), verbose=False)
+    try:
+        cam = model.camera()
+        server.initial_camera.position = cam["position"]
+        server.initial_camera.look_at = cam["look_at"]
+        server.initial_camera.up = cam["up"]
+        drawer = SceneDrawer(server.scene, model)
+        drawer.build()
+        drawer.apply(model.frame_at(float(model.t[0])))
+        rec = server.get_scene_serializer()
+        n = max(int(np.ceil(model.duration * fps / speed)), 1)
+        times = np.linspace(float(model.t[0]), float(model.t[-1]), n + 1)
+        dt = model.duration / n / speed
+        for t in times:
+            drawer.apply(model.frame_at(float(t)))
+            rec.insert_sleep(dt)
+        return rec.as_html() if as_html else rec.serialize()
+    finally:
+        server.stop()
+
+
+def export_plan(result: PlanResult, path: Path, fps: float = 20.0, speed: float = 1.0) -> Path:
+    """Write ``path`` (``.html`` or ``.viser``)."""
+    path = Path(path)
+    if path.suffix not in (".html", ".viser"):
+        raise ValueError(f"export to .html or .viser, not {path.suffix!r}")
+    data = record_plan(result, as_html=path.suffix == ".html", fps=fps, speed=speed)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    if isinstance(data, str):
+        path.write_text(data, encoding="utf-8")
+    else:
+        path.write_bytes(data)
+    return path

@@ -1,0 +1,91 @@
+"""Viewer commands of the ``ecplan`` CLI: ``viewer``, ``view`` and ``figure``.
+
+Registered by ``worker.cli`` through :func:`register`. Nothing here imports casadi."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+
+def _load_result(path: Path):  # noqa: ANN202 - PlanResult, imported lazily
+    from worker.planning.result import PlanResult
+
+    if not path.exists():
+        typer.echo(f"no such file: {path}", err=True)
+        raise typer.Exit(2)
+    try:
+        return PlanResult.model_validate_json(path.read_text())
+    except ValueError as exc:
+        typer.echo(f"{path}: not a plan result ({exc})", err=True)
+        raise typer.Exit(2) from None
+
+
+def viewer(
+    api: Annotated[str, typer.Option("--api", help="Base URL of the planning API.")] = (
+        "http://127.0.0.1:8000"
+    ),
+    host: Annotated[str, typer.Option("--host")] = "127.0.0.1",
+    port: Annotated[int, typer.Option("--port", "-p")] = 8080,
+    job: Annotated[str | None, typer.Option("--job", help="Open this job id in new tabs.")] = None,
+    api_key: Annotated[
+        str | None, typer.Option("--api-key", envvar="ECPLAN_API_KEY", help="Bearer key.")
+    ] = None,
+) -> None:
+    """Serve the viewer page for the API's jobs (live streaming and playback)."""
+    from web.app import ViewerApp
+    from web.client import ApiClient
+
+    app = ViewerApp(host=host, port=port, api=ApiClient(api, api_key=api_key), plan_id=job)
+    typer.echo(f"viewer: {app.url}  (API {api})", err=False)
+    app.serve_forever()
+
+
+def view(
+    result_file: Annotated[Path, typer.Argument(help="A result JSON written by `ecplan plan`.")],
+    host: Annotated[str, typer.Option("--host")] = "127.0.0.1",
+    port: Annotated[int, typer.Option("--port", "-p")] = 8080,
+    export: Annotated[
+        Path | None,
+        typer.Option("--export", help="Write a self-contained .html or .viser and exit."),
+    ] = None,
+) -> None:
+    """Show a saved result in the browser (or export it with --export)."""
+    result = _load_result(result_file)
+    if export is not None:
+        from web.export import export_plan
+
+        try:
+            out = export_plan(result, export)
+        except ValueError as exc:
+            typer.echo(str(exc), err=True)
+            raise typer.Exit(2) from None
+        typer.echo(f"exported {out}")
+        return
+    from web.app import ViewerApp
+
+    app = ViewerApp(host=host, port=port, result=result)
+    typer.echo(f"viewer: {app.url}")
+    app.serve_forever()
+
+
+def figure(
+    result_file: Annotated[Path, typer.Argument(help="A result JSON written by `ecplan plan`.")],
+    output: Annotated[Path, typer.Option("--output", "-o")] = Path("figure.png"),
+    frames: Annotated[int, typer.Option("--frames", help="Filmstrip snapshots.")] = 5,
+    dpi: Annotated[int, typer.Option("--dpi")] = 120,
+) -> None:
+    """Paper-style static figure: force and coordinate panels plus a filmstrip."""
+    result = _load_result(result_file)
+    from web.figure import render_figure
+
+    out = render_figure(result, output, frames=frames, dpi=dpi)
+    typer.echo(f"figure written to {out}")
+
+
+def register(app: typer.Typer) -> None:
+    app.command("viewer")(viewer)
+    app.command("view")(view)
+    app.command("figure")(figure)
