@@ -180,7 +180,8 @@ def read_sse(client: httpx.Client, path: str, headers: dict | None = None, timeo
         for line in r.iter_lines():
             if line == "":
                 if "data" in cur:
-                    events.append((cur.get("id"), cur.get("event", "message"), json.loads(cur["data"])))
+                    data = json.loads(cur["data"])
+                    events.append((cur.get("id"), cur.get("event", "message"), data))
                 cur = {}
             elif line.startswith(":"):
                 continue
@@ -199,9 +200,6 @@ def wait_state(client: httpx.Client, job_id: str, states, timeout: float) -> dic
             return body
         time.sleep(0.1)
     raise AssertionError(f"job {job_id} not in {states} after {timeout} s: {body}")
-
-
-
 
 
 @pytest.fixture(scope="session")

@@ -97,21 +97,22 @@ def test_plan_end_to_end(api, sse, stack):
     print(f"end-to-end small plan: {time.monotonic() - t0:.1f} s")
 
 
+PUSH = "disk_push_small"
 INVALID = [
     ({"scenario": "no_such_scenario"}, "scenario"),
-    ({"scenario": "disk_push_small", "overrides": {"horizon.N": 1}}, "horizon.N"),
-    ({"scenario": "disk_push_small", "overrides": {"horizon.T": -1}}, "horizon.T"),
-    ({"scenario": "disk_push_small", "overrides": {"horizon.N": "many"}}, "horizon.N"),
-    ({"scenario": "disk_push_small", "overrides": {"objects": []}}, "objects"),
-    ({"scenario": "disk_push_small", "overrides": {"objects.0": 1}}, "objects.0"),
-    ({"scenario": "disk_push_small", "overrides": {"contact_model.f_hat": 0.01}}, "contact_model"),
-    ({"scenario": "disk_push_small", "overrides": {"solver.tol": 0}}, "solver.tol"),
-    ({"scenario": "disk_push_small", "overrides": {"solver.linear_solver": "x"}}, "solver.linear_solver"),
-    ({"scenario": "disk_push_small", "overrides": {"colour": "red"}}, "colour"),
-    ({"scenario": "disk_push_small", "overrides": {"task.object": "Q"}}, "task.object"),
-    ({"scenario": "disk_push_small", "overrides": {"name": "bad name!"}}, "name"),
+    ({"scenario": PUSH, "overrides": {"horizon.N": 1}}, "horizon.N"),
+    ({"scenario": PUSH, "overrides": {"horizon.T": -1}}, "horizon.T"),
+    ({"scenario": PUSH, "overrides": {"horizon.N": "many"}}, "horizon.N"),
+    ({"scenario": PUSH, "overrides": {"objects": []}}, "objects"),
+    ({"scenario": PUSH, "overrides": {"objects.0": 1}}, "objects.0"),
+    ({"scenario": PUSH, "overrides": {"contact_model.f_hat": 0.01}}, "contact_model"),
+    ({"scenario": PUSH, "overrides": {"solver.tol": 0}}, "solver.tol"),
+    ({"scenario": PUSH, "overrides": {"solver.linear_solver": "x"}}, "solver.linear_solver"),
+    ({"scenario": PUSH, "overrides": {"colour": "red"}}, "colour"),
+    ({"scenario": PUSH, "overrides": {"task.object": "Q"}}, "task.object"),
+    ({"scenario": PUSH, "overrides": {"name": "bad name!"}}, "name"),
     ({"scenario": {"name": "empty"}}, "objects"),
-    ({"scenario": "disk_push_small", "overrides": {"schema_version": 2}}, "schema_version"),
+    ({"scenario": PUSH, "overrides": {"schema_version": 2}}, "schema_version"),
 ]
 
 
