@@ -16,7 +16,10 @@ is the unit normal pointing into the object (the direction of the normal force a
 object); the tangent is ``perp(n) = (-n_y, n_x)``. Knot quantities (q) are interpolated
 linearly in t; interval quantities (forces, contact points) are piecewise constant on
 [t_k, t_{k+1}). Force arrows end at the contact point, their tail outside the object, with a
-length proportional to the force (one scale per scene, see :attr:`SceneModel.force_scale`).
+length proportional to the force. Finger and environment contacts have a scale each (the
+largest force of the kind over the plan is drawn a quarter of the scene's extent long; see
+:attr:`SceneModel.force_scale`), so that light finger touches remain visible next to weight-
+bearing edge contacts; arrows below 0.1 % of their kind's peak are hidden.
 """
 
 from __future__ import annotations
@@ -85,6 +88,12 @@ class ForceArrow:
     point: np.ndarray  # contact point (arrow head), (2,)
     vector: np.ndarray  # force on the object, (2,), N
     magnitude: float
+    scale: float  # drawn length per newton, m/N
+    visible: bool
+
+    @property
+    def tail(self) -> np.ndarray:
+        return self.point - self.vector * self.scale
 
 
 @dataclass(frozen=True)
@@ -95,8 +104,6 @@ class Frame:
     ghost_poses: dict[str, tuple[float, float, float]]
     fingers: dict[str, tuple[float, float]]
     arrows: list[ForceArrow]
-    force_scale: float  # m per N
-    min_force: float  # arrows below this magnitude are hidden
 
     def nodes(self) -> dict[str, NodeState]:
         out: dict[str, NodeState] = {}
@@ -107,12 +114,8 @@ class Frame:
         for name, (x, y) in self.fingers.items():
             out[f"/fingers/{name}"] = NodeState(position=(x, y, Z_FINGER))
         for a in self.arrows:
-            head = a.point
-            tail = a.point - a.vector * self.force_scale
-            pts = np.array([[[*tail, Z_ARROW], [*head, Z_ARROW]]], dtype=np.float32)
-            out[f"/forces/{a.contact}/{a.component}"] = NodeState(
-                visible=a.magnitude >= self.min_force, points=pts
-            )
+            pts = np.array([[[*a.tail, Z_ARROW], [*a.point, Z_ARROW]]], dtype=np.float32)
+            out[f"/forces/{a.contact}/{a.component}"] = NodeState(visible=a.visible, points=pts)
         return out
 
 
@@ -135,15 +138,19 @@ class SceneModel:
         self.object_names = [o.name for o in scenario.objects if o.name in self._bodies]
         self.finger_names = [b.name for b in trajectory.bodies if b.kind == "point_finger"]
         self._contacts = [self._resolve_contact(c) for c in trajectory.contacts]
-        peak = max(
-            [float(np.max(np.abs(c.normal), initial=0.0)) for c in trajectory.contacts]
-            + [float(np.max(np.abs(c.tangential), initial=0.0)) for c in trajectory.contacts]
-            + [0.0]
-        )
-        self.peak_force = peak
-        # The largest force is drawn as long as a quarter of the scene's extent.
-        self.force_scale = 0.25 * self.extent / peak if peak > 0 else 0.0
-        self.min_force = 1e-3 * peak if peak > 0 else math.inf
+        self.peak_force: dict[str, float] = {"finger": 0.0, "environment": 0.0}
+        for c in trajectory.contacts:
+            peak = float(
+                max(
+                    np.max(np.abs(c.normal), initial=0.0), np.max(np.abs(c.tangential), initial=0.0)
+                )
+            )
+            self.peak_force[c.kind] = max(self.peak_force.get(c.kind, 0.0), peak)
+        extent = self.extent
+        self.force_scale = {
+            k: 0.25 * extent / p if p > 0 else 0.0 for k, p in self.peak_force.items()
+        }
+        self.min_force = {k: 1e-3 * p if p > 0 else math.inf for k, p in self.peak_force.items()}
 
     @classmethod
     def from_result(cls, result: PlanResult) -> SceneModel:
@@ -197,9 +204,11 @@ class SceneModel:
         return 0.5 * (x0 + x1), 0.5 * (y0 + y1)
 
     def camera(self, fov: float = math.radians(50)) -> dict[str, tuple[float, float, float]]:
-        """A camera on +z that looks down on the whole plane, y up on screen."""
+        """A camera on +z that looks down on the whole plane, y up on screen. It aims a little
+        right of the scene's centre so that the scene is not hidden by viser's GUI panel."""
         cx, cy = self.center
-        dist = 0.62 * self.extent / math.tan(fov / 2) + 0.1
+        cx += 0.15 * self.extent
+        dist = 0.5 * self.extent / math.tan(fov / 2) + 0.1
         return {"position": (cx, cy, dist), "look_at": (cx, cy, 0.0), "up": (0.0, 1.0, 0.0)}
 
     def _edge_normal_towards_object(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -330,8 +339,11 @@ class SceneModel:
                 continue
             p, nrm = points[k], normals[k]
             fn, ft = float(c.normal[k]), float(c.tangential[k])
-            arrows.append(ForceArrow(c.name, "normal", p, fn * nrm, abs(fn)))
-            arrows.append(ForceArrow(c.name, "tangential", p, ft * perp(nrm), abs(ft)))
+            sc, lo = self.force_scale[c.kind], self.min_force[c.kind]
+            arrows.append(ForceArrow(c.name, "normal", p, fn * nrm, abs(fn), sc, abs(fn) >= lo))
+            arrows.append(
+                ForceArrow(c.name, "tangential", p, ft * perp(nrm), abs(ft), sc, abs(ft) >= lo)
+            )
         return Frame(
             t=float(t),
             interval=k,
@@ -339,8 +351,6 @@ class SceneModel:
             ghost_poses=ghosts,
             fingers=fingers,
             arrows=arrows,
-            force_scale=self.force_scale,
-            min_force=self.min_force,
         )
 
     def _resolve_contact(

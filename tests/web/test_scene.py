@@ -1,0 +1,214 @@
+"""Unit tests of the pure scene builder, the plot data, the report text and the SSE parser."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from viewer_fixtures import R, make_result
+
+from web.client import parse_sse, trajectory_of
+from web.plots import paper_panels, with_time_marker
+from web.report import live_markdown, report_markdown
+from web.scene import SceneModel, rot_z
+
+
+@pytest.fixture(scope="module")
+def result():
+    return make_result()
+
+
+@pytest.fixture(scope="module")
+def model(result):
+    return SceneModel.from_result(result)
+
+
+def test_static_nodes_cover_edges_object_fingers_paths(model):
+    nodes = {n.name: n for n in model.static_nodes()}
+    assert set(nodes) == {
+        "/edges/e0",
+        "/edges/e1",
+        "/labels/e0",
+        "/labels/e1",
+        "/objects/O",
+        "/objects/O/body",
+        "/objects/O/mark",
+        "/paths/O",
+        "/ghost_paths/O",
+        "/ghost/O",
+        "/fingers/H0",
+        "/fingers/H1",
+    }
+    assert nodes["/labels/e1"].geometry["text"] == "e1"
+    np.testing.assert_allclose(
+        nodes["/edges/e1"].geometry["points"][0, :, :2], [[0, 0], [0.6, 0.35]]
+    )
+    assert nodes["/objects/O/body"].geometry["radius"] == pytest.approx(R)
+    # The rotation mark is a spoke along the body's x axis, inside the disk.
+    spoke = nodes["/objects/O/mark"].geometry["points"][0]
+    assert spoke[0, 0] == 0 and 0.5 * R < spoke[1, 0] <= R
+    # Path: one segment per interval, starting at the initial centre.
+    path = nodes["/paths/O"].geometry["points"]
+    q = np.asarray(model.trajectory.bodies[0].q)
+    assert path.shape == (len(q) - 1, 2, 3)
+    np.testing.assert_allclose(path[0, 0, :2], q[0, :2], atol=1e-6)
+    np.testing.assert_allclose(path[-1, 1, :2], q[-1, :2], atol=1e-6)
+
+
+def test_labels_sit_outside_the_groove(model):
+    # The disk sits above both edges; labels are placed on the far side (below them).
+    labels = {n.name: n.geometry["position"] for n in model.static_nodes() if n.kind == "label"}
+    assert labels["/labels/e0"][1] < 0.35 / 2 and labels["/labels/e1"][1] < 0.35 / 2
+
+
+@pytest.mark.parametrize("k", [0, 7, 20])
+def test_object_and_fingers_at_knots(model, result, k):
+    t = result.trajectory.t[k]
+    nodes = model.frame_at(t).nodes()
+    x, y, th = result.body("O").q[k]
+    obj = nodes["/objects/O"]
+    np.testing.assert_allclose(obj.position[:2], (x, y), atol=1e-12)
+    np.testing.assert_allclose(obj.wxyz, rot_z(th), atol=1e-12)
+    np.testing.assert_allclose(
+        nodes["/fingers/H0"].position[:2], result.body("H0").q[k], atol=1e-12
+    )
+    np.testing.assert_allclose(
+        nodes["/fingers/H1"].position[:2], result.body("H1").q[k], atol=1e-12
+    )
+
+
+def test_pose_interpolates_between_knots(model, result):
+    t = result.trajectory.t
+    tm = 0.25 * t[3] + 0.75 * t[4]
+    q3, q4 = np.asarray(result.body("O").q[3]), np.asarray(result.body("O").q[4])
+    expect = 0.25 * q3 + 0.75 * q4
+    obj = model.frame_at(tm).nodes()["/objects/O"]
+    np.testing.assert_allclose(obj.position[:2], expect[:2], atol=1e-12)
+    # wxyz of a z-rotation by the interpolated theta (the disk rolls clockwise: theta < 0).
+    assert expect[2] < 0
+    assert math.atan2(obj.wxyz[3], obj.wxyz[0]) * 2 == pytest.approx(expect[2])
+
+
+def test_times_outside_the_horizon_are_clamped(model, result):
+    end = model.frame_at(1e9).nodes()["/objects/O"].position[:2]
+    np.testing.assert_allclose(end, result.body("O").q[-1][:2])
+    assert model.interval_at(result.trajectory.t[-1]) == len(result.trajectory.t) - 2
+    assert model.interval_at(-5.0) == 0
+
+
+def test_force_arrows_end_at_contact_point_along_normal(model, result):
+    k = 10
+    t = 0.5 * (result.trajectory.t[k] + result.trajectory.t[k + 1])
+    nodes = model.frame_at(t).nodes()
+    c = result.contact("H0-O")
+    arrow = nodes["/forces/H0-O/normal"]
+    assert arrow.visible
+    tail, head = arrow.points[0, 0, :2], arrow.points[0, 1, :2]
+    np.testing.assert_allclose(head, c.point[k], atol=1e-6)
+    d = head - tail
+    assert np.linalg.norm(d) == pytest.approx(c.normal[k] * model.force_scale["finger"], rel=1e-5)
+    np.testing.assert_allclose(d / np.linalg.norm(d), c.normal_direction[k], atol=1e-5)
+    # Tangential arrow along perp(n) scaled by f_T (positive here).
+    tang = nodes["/forces/H0-O/tangential"].points[0]
+    dt = tang[1, :2] - tang[0, :2]
+    n = np.asarray(c.normal_direction[k])
+    assert np.dot(dt, [-n[1], n[0]]) > 0 and abs(np.dot(dt, n)) < 1e-6
+
+
+def test_zero_force_arrows_are_hidden_and_scales_per_kind(model):
+    # H1 only pushes after 0.6 T.
+    assert not model.frame_at(1.0).nodes()["/forces/H1-O/normal"].visible
+    assert model.frame_at(7.5).nodes()["/forces/H1-O/normal"].visible
+    # The largest force of each kind is drawn a quarter of the scene's extent long.
+    assert model.peak_force["finger"] == pytest.approx(6.0, rel=0.01)
+    assert model.force_scale["finger"] * model.peak_force["finger"] == pytest.approx(
+        0.25 * model.extent
+    )
+    assert model.force_scale["environment"] < model.force_scale["finger"]
+
+
+def test_contact_geometry_is_reconstructed_when_missing(result):
+    r = result.model_copy(deep=True)
+    for c in r.trajectory.contacts:
+        c.point, c.normal_direction = [], []
+    m = SceneModel.from_result(r)
+    k = 5
+    t = 0.5 * (r.trajectory.t[k] + r.trajectory.t[k + 1])
+    arrows = {(a.contact, a.component): a for a in m.frame_at(t).arrows}
+    orig = result.contact("H0-O")
+    # Finger: normal from the fingertip towards the centre, point on the rim.
+    np.testing.assert_allclose(
+        arrows["H0-O", "normal"].vector / orig.normal[k], orig.normal_direction[k], atol=0.02
+    )
+    # Edge: the edge's normal towards the object.
+    e1 = arrows["O-e1", "normal"].vector / result.contact("O-e1").normal[k]
+    np.testing.assert_allclose(e1, result.contact("O-e1").normal_direction[k], atol=1e-9)
+
+
+def test_ghost_follows_the_suggested_x(model, result):
+    nodes = model.frame_at(result.trajectory.t[12]).nodes()
+    sug = result.trajectory.suggested[0].values[12]
+    assert nodes["/ghost/O"].position[0] == pytest.approx(sug)
+    assert nodes["/ghost/O"].position[1] == pytest.approx(result.body("O").q[12][1])
+
+
+def test_camera_looks_down_z_at_the_scene(model):
+    cam = model.camera()
+    x0, x1, y0, y1 = model.bounds
+    assert cam["position"][2] > model.extent
+    assert cam["position"][:2] == cam["look_at"][:2]
+    assert x0 < cam["look_at"][0] < x1 and y0 < cam["look_at"][1] < y1
+    assert cam["up"] == (0.0, 1.0, 0.0)
+
+
+def test_paper_panels(result):
+    fingers, env, coord = paper_panels(result.trajectory)
+    assert list(fingers.series) == ["H0-O", "H1-O"]
+    assert list(env.series) == ["O-e0", "O-e1"]
+    assert list(coord.series) == ["O.x", "O.x suggested"]
+    assert fingers.x.size == len(result.trajectory.t) - 1
+    assert coord.x.size == len(result.trajectory.t)
+    np.testing.assert_allclose(fingers.series["H0-O"], result.contact("H0-O").normal)
+
+
+def test_time_marker_is_a_vertical_line_at_t(result):
+    panel = paper_panels(result.trajectory)[0]
+    data = with_time_marker(panel, 3.3)
+    x, h0, h1, marker = data
+    assert x.size == panel.x.size + 3 and np.all(np.diff(x) >= 0)
+    i = int(np.argmax(marker))
+    assert x[i] == pytest.approx(3.3) and marker[i] == pytest.approx(max(6 * 1.0, 2.0), rel=0.02)
+    assert np.count_nonzero(marker != marker.min()) == 1
+    assert h0[i] == pytest.approx(np.interp(3.3, panel.x, panel.series["H0-O"]))
+
+
+def test_report_markdown_lists_checks(result):
+    md = report_markdown(result)
+    assert "disk_two_fingers" in md and "converged" in md and "123" in md
+    assert "| dynamics_residual |" in md and "PASS" in md and "FAIL" in md
+    assert "Checks: FAILED" in md
+    live = live_markdown("abc", "running", {"iteration": 7, "inf_pr": 1e-3}, snapshots=2)
+    assert "iteration 7" in live and "snapshots received: 2" in live and "1.000e-03" in live
+
+
+def test_parse_sse_events_ids_comments_multiline():
+    text = (
+        ": ping\n\n"
+        'event: state\nid: 1\ndata: {"state": "running"}\n\n'
+        'event: iteration\nid: 2\ndata: {"iteration": 3,\n'
+        'data: "objective": 1.5}\n\n'
+        "data: plain text\n\n"
+    )
+    evs = list(parse_sse(iter(text.splitlines(keepends=True))))
+    assert [e.event for e in evs] == ["state", "iteration", "message"]
+    assert evs[0].data == {"state": "running"} and evs[0].id == "1"
+    assert evs[1].data == {"iteration": 3, "objective": 1.5} and evs[1].id == "2"
+    assert evs[2].data == "plain text"
+
+
+def test_trajectory_of_bare_or_wrapped(result):
+    raw = result.trajectory.model_dump(mode="json")
+    assert trajectory_of(raw).t == result.trajectory.t
+    assert trajectory_of({"iteration": 10, "trajectory": raw}).t == result.trajectory.t
+    assert trajectory_of({"nonsense": 1}) is None

@@ -1,0 +1,143 @@
+"""The paper-style static figure (matplotlib, Agg): a filmstrip of the scene at a few instants
+above the three panels of Figs. 4/6/8 (finger normal forces, environment normal forces,
+actual versus suggested object coordinate)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from web.plots import paper_panels
+from web.scene import (
+    EDGE_COLOR,
+    FINGER_COLORS,
+    GHOST_COLOR,
+    NORMAL_COLOR,
+    OBJECT_COLOR,
+    PATH_COLOR,
+    TANGENTIAL_COLOR,
+    SceneModel,
+)
+from worker.planning.result import PlanResult
+
+
+def _c(rgb: tuple[int, int, int]) -> tuple[float, float, float]:
+    return (rgb[0] / 255, rgb[1] / 255, rgb[2] / 255)
+
+
+def scene_limits(model: SceneModel, times: np.ndarray) -> tuple[float, float, float, float]:
+    """Bounds of the scene and of the force arrows drawn at ``times``, with the height at
+    least a third of the width (a long floor would make flat, unreadable panels)."""
+    x0, x1, y0, y1 = model.bounds
+    for t in times:
+        for a in model.frame_at(float(t)).arrows:
+            if a.visible:
+                x0, x1 = min(x0, a.tail[0]), max(x1, a.tail[0])
+                y0, y1 = min(y0, a.tail[1]), max(y1, a.tail[1])
+    h = max(y1 - y0, (x1 - x0) / 3)
+    cy = 0.5 * (y0 + y1)
+    return x0, x1, cy - h / 2, cy + h / 2
+
+
+def draw_scene(  # noqa: ANN001 - matplotlib Axes
+    ax, model: SceneModel, t: float, limits: tuple[float, float, float, float] | None = None
+) -> None:
+    """The planar scene at time t on a matplotlib axes."""
+    from matplotlib.patches import Circle, FancyArrowPatch
+
+    frame = model.frame_at(t)
+    for e in model.scenario.edges():
+        ax.plot([e.a[0], e.b[0]], [e.a[1], e.b[1]], color=_c(EDGE_COLOR), lw=2)
+        ax.annotate(
+            e.name,
+            (0.5 * (e.a[0] + e.b[0]), 0.5 * (e.a[1] + e.b[1])),
+            fontsize=7,
+            xytext=(0, -9),
+            textcoords="offset points",
+            ha="center",
+        )
+    for name in model.object_names:
+        r = model._objects[name].size
+        ghost = model.ghost_path(name)
+        if ghost is not None:
+            ax.plot(ghost[:, 0], ghost[:, 1], color=_c(GHOST_COLOR), lw=1, ls="--")
+            gx, gy, _ = frame.ghost_poses[name]
+            ax.add_patch(Circle((gx, gy), r, color=_c(GHOST_COLOR), alpha=0.3, lw=0))
+        ax.plot(
+            model.coordinate(name, "x"), model.coordinate(name, "y"), color=_c(PATH_COLOR), lw=0.8
+        )
+        x, y, th = frame.object_poses[name]
+        ax.add_patch(Circle((x, y), r, color=_c(OBJECT_COLOR), alpha=0.85, lw=0))
+        ax.plot(
+            [x, x + 0.95 * r * np.cos(th)], [y, y + 0.95 * r * np.sin(th)], color="white", lw=1.5
+        )
+    for i, (name, (x, y)) in enumerate(frame.fingers.items()):
+        ax.plot(x, y, "o", ms=5, color=_c(FINGER_COLORS[i % len(FINGER_COLORS)]))
+        ax.annotate(name, (x, y), fontsize=7, xytext=(3, 3), textcoords="offset points")
+    for a in frame.arrows:
+        if not a.visible:
+            continue
+        tail = a.tail
+        color = NORMAL_COLOR if a.component == "normal" else TANGENTIAL_COLOR
+        ax.add_patch(
+            FancyArrowPatch(
+                tuple(tail),
+                tuple(a.point),
+                arrowstyle="->",
+                mutation_scale=8,
+                color=_c(color),
+                lw=1.2,
+            )
+        )
+    x0, x1, y0, y1 = limits or model.bounds
+    pad = 0.05 * model.extent
+    ax.set_xlim(x0 - pad, x1 + pad)
+    ax.set_ylim(y0 - pad, y1 + pad)
+    ax.set_aspect("equal")
+    ax.set_xticks([])
+    ax.set_yticks([])
+    ax.set_title(f"t = {t:.2f} s", fontsize=8)
+
+
+def render_figure(result: PlanResult, output: Path, frames: int = 5, dpi: int = 120) -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    model = SceneModel.from_result(result)
+    panels = paper_panels(result.trajectory)
+    frames = max(frames, 1)
+    fig = plt.figure(figsize=(max(3.0 * frames, 12.0), 8.0), constrained_layout=True)
+    grid = fig.add_gridspec(2, 1, height_ratios=[1.0, 1.1])
+    strip = grid[0].subgridspec(1, frames)
+    times = np.linspace(float(model.t[0]), float(model.t[-1]), frames)
+    limits = scene_limits(model, times)
+    for i, t in enumerate(times):
+        draw_scene(fig.add_subplot(strip[0, i]), model, float(t), limits)
+    row = grid[1].subgridspec(1, len(panels))
+    for j, panel in enumerate(panels):
+        ax = fig.add_subplot(row[0, j])
+        for name, y in panel.series.items():
+            style = "--" if name in panel.dashed else "-"
+            drawstyle = "steps-mid" if panel.key != "coordinate" else "default"
+            ax.plot(panel.x, y, style, label=name, drawstyle=drawstyle)
+        ax.set_title(panel.title, fontsize=9)
+        ax.set_xlabel("t [s]")
+        ax.set_ylabel(panel.y_label)
+        ax.grid(alpha=0.3)
+        if panel.series:
+            ax.legend(fontsize=7)
+    r = result.report
+    fig.suptitle(
+        f"{result.scenario.name}: {'converged' if r.success else 'not converged'}, "
+        f"{r.iterations} iterations, {r.wall_time_s:.1f} s, checks "
+        f"{'passed' if result.checks.passed else 'FAILED'}",
+        fontsize=10,
+    )
+    output = Path(output)
+    output.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(output, dpi=dpi)
+    plt.close(fig)
+    return output
