@@ -1,0 +1,172 @@
+"""API behaviour with a real Redis and no workers (jobs stay queued)."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+from worker import jobs
+from worker.cli.service_cmds import free_port
+from worker.planning.library import scenario_dict
+
+SMALL = {"scenario": "disk_push_small", "overrides": {"horizon.N": 10}}
+
+
+def test_api_process_never_imports_casadi():
+    code = (
+        "import sys, service.app, service.main\n"
+        "from fastapi.testclient import TestClient\n"
+        "TestClient(service.main.app).get('/openapi.json').raise_for_status()\n"
+        "heavy = ('casadi', 'worker.tasks', 'worker.planning.solve')\n"
+        "bad = [m for m in heavy if m in sys.modules]\n"
+        "print(bad); sys.exit(1 if bad else 0)\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0, out.stdout + out.stderr
+
+
+def test_submit_queues_one_task_by_name(client, r):
+    resp = client.post("/v1/plans", json=SMALL)
+    assert resp.status_code == 202, resp.text
+    body = resp.json()
+    assert resp.headers["location"] == f"/v1/plans/{body['id']}"
+    assert body["state"] == "queued" and body["scenario_name"] == "disk_push_small"
+    assert r.llen("ecplan") == 1
+    message = json.loads(r.lindex("ecplan", 0))
+    assert message["headers"]["task"] == jobs.TASK_SOLVE
+    assert message["headers"]["id"] == body["id"]
+    assert client.get(f"/v1/plans/{body['id']}").json()["state"] == "queued"
+    assert client.get(f"/v1/plans/{body['id']}/result").status_code == 409
+
+
+def test_full_scenario_object_accepted(client):
+    data = scenario_dict("disk_push_small")
+    resp = client.post("/v1/plans", json={"scenario": data, "overrides": {"horizon.N": 12}})
+    assert resp.status_code == 202, resp.text
+    assert json.loads(resp.text)["scenario_name"] == data["name"]
+
+
+def test_time_limit_capped_by_server_maximum(make_client):
+    c = make_client(time_limit_max_s=60)
+    resp = c.post("/v1/plans", json={**SMALL, "time_limit_s": 1e6})
+    assert resp.json()["time_limit_s"] == 60
+
+
+def test_limits_body_horizon_variables(make_client, r):
+    c = make_client(max_body_bytes=4096, max_horizon_n=50, max_variables=300)
+    big = {"scenario": "disk_push_small", "overrides": {"description": "x" * 10_000}}
+    assert c.post("/v1/plans", json=big).status_code == 413
+    resp = c.post("/v1/plans", json={"scenario": "disk_push_small", "overrides": {"horizon.N": 51}})
+    assert resp.status_code == 413 and resp.json()["errors"][0]["path"] == "horizon.N"
+    resp = c.post("/v1/plans", json={"scenario": "disk_push_small", "overrides": {"horizon.N": 50}})
+    assert resp.status_code == 413 and "NLP variables" in resp.json()["errors"][0]["message"]
+    assert r.llen("ecplan") == 0 and not r.keys("ecplan:job:*")
+
+
+def test_malformed_requests_422_with_paths(client, r):
+    resp = client.post("/v1/plans", json={"overrides": {}})
+    assert resp.status_code == 422 and resp.json()["errors"][0]["path"] == "scenario"
+    resp = client.post(
+        "/v1/plans", content=b"{not json", headers={"content-type": "application/json"}
+    )
+    assert resp.status_code == 422
+    resp = client.post("/v1/plans", json={"scenario": "disk_push_small", "extra": 1})
+    assert resp.status_code == 422 and resp.json()["errors"][0]["path"] == "extra"
+    resp = client.post("/v1/plans", json={**SMALL, "overrides": {"horizon.N.x": 3}})
+    assert resp.status_code == 422
+    assert r.llen("ecplan") == 0
+
+
+def test_idempotency_key_returns_same_job(client, r):
+    h = {"Idempotency-Key": "abc-1"}
+    first = client.post("/v1/plans", json=SMALL, headers=h)
+    again = client.post("/v1/plans", json=SMALL, headers=h)
+    assert first.status_code == 202 and again.status_code == 200
+    assert again.headers["idempotent-replayed"] == "true"
+    assert first.json()["id"] == again.json()["id"]
+    assert r.llen("ecplan") == 1
+    other = client.post("/v1/plans", json={**SMALL, "overrides": {"horizon.N": 11}}, headers=h)
+    assert other.status_code == 422 and other.json()["errors"][0]["path"] == "Idempotency-Key"
+    assert client.post("/v1/plans", json=SMALL).json()["id"] != first.json()["id"]
+
+
+def test_cancel_queued_job_and_event_history(client, r):
+    job_id = client.post("/v1/plans", json=SMALL).json()["id"]
+    resp = client.delete(f"/v1/plans/{job_id}")
+    assert resp.status_code == 200 and resp.json()["state"] == "cancelled"
+    assert client.delete(f"/v1/plans/{job_id}").status_code == 200
+    assert r.exists(jobs.cancel_key(job_id))
+    with client.stream("GET", f"/v1/plans/{job_id}/events") as s:
+        text = "".join(s.iter_text())
+    assert text.count("event: state") == 2 and text.count("event: final") == 1
+    assert '"state":"cancelled"' in text and text.count("id: ") == 3
+    result = client.get(f"/v1/plans/{job_id}/result")
+    assert result.status_code == 409 and result.json()["state"] == "cancelled"
+
+
+def test_unknown_job_404_and_bad_event_id_422(client):
+    assert client.get("/v1/plans/nope").status_code == 404
+    assert client.delete("/v1/plans/nope").status_code == 404
+    assert client.get("/v1/plans/nope/result").status_code == 404
+    job_id = client.post("/v1/plans", json=SMALL).json()["id"]
+    resp = client.get(f"/v1/plans/{job_id}/events", headers={"Last-Event-ID": "zzz"})
+    assert resp.status_code == 422
+
+
+def test_list_paginated(client):
+    ids = [client.post("/v1/plans", json=SMALL).json()["id"] for _ in range(5)]
+    page = client.get("/v1/plans", params={"limit": 2}).json()
+    assert page["total"] == 5 and [i["id"] for i in page["items"]] == ids[::-1][:2]
+    assert page["next"] is not None and "offset=2" in page["next"]
+    last = client.get("/v1/plans", params={"limit": 2, "offset": 4}).json()
+    assert [i["id"] for i in last["items"]] == [ids[0]] and last["next"] is None
+
+
+def test_scenarios_endpoints(client):
+    names = [s["name"] for s in client.get("/v1/scenarios").json()]
+    assert {"disk_push_small", "disk_two_fingers"} <= set(names)
+    assert client.get("/v1/scenarios/disk_push_small").json()["name"] == "disk_push_small"
+    assert client.get("/v1/scenarios/nope").status_code == 404
+
+
+def test_api_keys(make_client):
+    c = make_client(api_keys="alpha, beta")
+    assert c.get("/v1/plans").status_code == 401
+    assert c.get("/v1/plans", headers={"Authorization": "Bearer gamma"}).status_code == 401
+    assert c.get("/healthz").status_code == 200
+    a = {"Authorization": "Bearer alpha"}
+    b = {"Authorization": "Bearer beta"}
+    job_id = c.post("/v1/plans", json=SMALL, headers=a).json()["id"]
+    assert c.get(f"/v1/plans/{job_id}", headers=a).status_code == 200
+    assert c.get(f"/v1/plans/{job_id}", headers=b).status_code == 404
+    assert c.delete(f"/v1/plans/{job_id}", headers=b).status_code == 404
+    assert c.get(f"/v1/plans/{job_id}/events", headers=b).status_code == 404
+    assert c.get("/v1/plans", headers=b).json()["total"] == 0
+    assert c.get("/v1/plans", headers=a).json()["total"] == 1
+    # the same Idempotency-Key under two keys: two jobs
+    h = {"Idempotency-Key": "k"}
+    ja = c.post("/v1/plans", json=SMALL, headers={**a, **h}).json()["id"]
+    jb = c.post("/v1/plans", json=SMALL, headers={**b, **h}).json()["id"]
+    assert ja != jb
+
+
+def test_redis_down_is_503_never_500(make_client):
+    c = make_client(redis_url=f"redis://127.0.0.1:{free_port()}/0")
+    for method, path, kw in [
+        ("POST", "/v1/plans", {"json": SMALL}),
+        ("GET", "/v1/plans", {}),
+        ("GET", "/v1/plans/abc", {}),
+        ("GET", "/v1/plans/abc/events", {}),
+        ("DELETE", "/v1/plans/abc", {}),
+        ("GET", "/readyz", {}),
+    ]:
+        resp = c.request(method, path, **kw)
+        assert resp.status_code == 503, (path, resp.text)
+        assert "Redis" in resp.json()["detail"]
+    assert c.get("/healthz").status_code == 200
+
+
+def test_readyz_without_workers_503(client):
+    resp = client.get("/readyz")
+    assert resp.status_code == 503 and "no worker" in resp.json()["detail"]
