@@ -1,0 +1,130 @@
+"""The worker's job-state scripts, progress callback and reaper, against a real Redis."""
+
+from __future__ import annotations
+
+import json
+import time
+from types import SimpleNamespace
+
+import pytest
+
+from worker import jobs, tasks
+from worker.settings import CommonSettings
+
+SMALL = {"scenario": "disk_push_small", "overrides": {"horizon.N": 10}}
+
+
+@pytest.fixture()
+def settings(redis_url, monkeypatch):
+    s = CommonSettings(
+        redis_url=redis_url, max_deliveries=2, stale_after_s=1.0, event_min_interval_s=0.0
+    )
+    monkeypatch.setattr(tasks, "common_settings", lambda: s)
+    tasks._clients.clear()
+    return s
+
+
+def info(i, stage=0):
+    return SimpleNamespace(
+        iteration=i,
+        objective=1.0 / (i + 1),
+        inf_pr=1e-3,
+        inf_du=1e-2,
+        mu=0.1,
+        stage=stage,
+        stage_name="s",
+    )
+
+
+def start(r, job_id, s, worker="w@x"):
+    script = r.register_script(jobs.START)
+    return script(
+        keys=[jobs.job_key(job_id), jobs.events_key(job_id), jobs.cancel_key(job_id)],
+        args=[
+            jobs.now(),
+            worker,
+            s.stale_after_s,
+            s.max_deliveries,
+            s.stream_maxlen,
+            "{}",
+            "{}",
+            "{}",
+            "{}",
+            "{}",
+        ],
+    )
+
+
+def test_reporter_streams_progress_and_stops_on_cancel(client, r, settings):
+    job_id = client.post("/v1/plans", json=SMALL).json()["id"]
+    assert start(r, job_id, settings) == ["running", 1]
+    rep = tasks.Reporter(tasks.redis_client(), job_id, settings, deadline=time.time() + 60)
+    rep.s = settings.model_copy(update={"cancel_poll_s": 0.0})
+    assert rep(info(0)) is False and rep(info(1)) is False
+    r.set(jobs.cancel_key(job_id), "1")
+    assert rep(info(2)) is True and rep.cancelled
+    progress = json.loads(r.hget(jobs.job_key(job_id), "progress"))
+    assert progress["iteration"] == 2
+    kinds = [f["event"] for _, f in r.xrange(jobs.events_key(job_id))]
+    assert kinds == ["state", "state", "iteration", "iteration", "iteration"]
+
+
+def test_reporter_stops_at_deadline(client, r, settings):
+    job_id = client.post("/v1/plans", json=SMALL).json()["id"]
+    rep = tasks.Reporter(tasks.redis_client(), job_id, settings, deadline=time.time() - 1)
+    assert rep(info(0)) is True and rep.timed_out
+
+
+def test_sse_resume_from_worker_written_events(client, r, settings):
+    job_id = client.post("/v1/plans", json=SMALL).json()["id"]
+    start(r, job_id, settings)
+    rep = tasks.Reporter(tasks.redis_client(), job_id, settings, deadline=time.time() + 60)
+    for i in range(5):
+        rep(info(i))
+    tasks._finish(tasks.redis_client(), job_id, jobs.SUCCEEDED, settings, report=None)
+    with client.stream("GET", f"/v1/plans/{job_id}/events") as s:
+        lines = [ln for ln in s.iter_lines() if ln.startswith("id: ")]
+    ids = [ln[4:] for ln in lines]
+    assert len(ids) == 2 + 5 + 2
+    with client.stream("GET", f"/v1/plans/{job_id}/events", headers={"Last-Event-ID": ids[3]}) as s:
+        rest = [ln[4:] for ln in s.iter_lines() if ln.startswith("id: ")]
+    assert rest == ids[4:]
+    with client.stream("GET", f"/v1/plans/{job_id}/events", params={"after": ids[-1]}) as s:
+        assert [ln for ln in s.iter_lines() if ln.startswith("id: ")] == []
+
+
+def test_terminal_job_is_not_run_again(client, r, settings):
+    job_id = client.post("/v1/plans", json=SMALL).json()["id"]
+    client.delete(f"/v1/plans/{job_id}")
+    assert tasks.run_job(job_id, "w@x", settings) == "cancelled"
+    assert r.hget(jobs.job_key(job_id), "deliveries") == "0"
+
+
+def test_duplicate_delivery_skipped_while_owner_alive(client, r, settings):
+    job_id = client.post("/v1/plans", json=SMALL).json()["id"]
+    assert start(r, job_id, settings, "a@x")[0] == "running"
+    assert start(r, job_id, settings, "b@x")[0] == "duplicate"
+    assert start(r, job_id, settings, "a@x") == ["running", 2]  # same node: its process died
+
+
+def test_delivery_counting_gives_up(client, r, settings):
+    job_id = client.post("/v1/plans", json=SMALL).json()["id"]
+    for n in (1, 2):
+        assert start(r, job_id, settings) == ["running", n]
+    assert start(r, job_id, settings)[0] == "failed"
+    rec = jobs.decode_record(r.hgetall(jobs.job_key(job_id)))
+    assert rec["state"] == "failed" and "deliveries" in rec["error"]
+    assert not r.sismember(jobs.RUNNING_SET, job_id)
+
+
+def test_reaper_requeues_stale_running_job(client, r, settings, monkeypatch):
+    sent = []
+    monkeypatch.setattr(tasks, "send_solve", lambda app, job_id, tl, s: sent.append(job_id))
+    job_id = client.post("/v1/plans", json=SMALL).json()["id"]
+    start(r, job_id, settings, "dead@x")
+    assert tasks.reap_once(settings) == []  # heartbeat fresh
+    r.hset(jobs.job_key(job_id), "heartbeat", jobs.now() - 10)
+    assert tasks.reap_once(settings) == [job_id] and sent == [job_id]
+    assert r.hget(jobs.job_key(job_id), "worker") == ""
+    assert tasks.reap_once(settings) == []  # released once, not re-sent every pass
+    assert start(r, job_id, settings, "new@x") == ["running", 2]
