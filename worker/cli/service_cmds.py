@@ -99,6 +99,10 @@ def redis_argv(binary: str, port: int, data_dir: Path, persist: bool = True) -> 
     ]
 
 
+def _viewer_available() -> bool:
+    return any(importlib.util.find_spec(m) is not None for m in ("web.viewer", "web.app"))
+
+
 def _ecplan_argv(*args: str) -> list[str]:
     code = "import sys; from worker.cli import app; sys.exit(app())"
     return [sys.executable, "-c", code, *args]
@@ -217,11 +221,9 @@ def register(app: typer.Typer) -> None:
             shown = "localhost" if host in ("0.0.0.0", "127.0.0.1") else host
             api_url = f"http://{shown}:{port}"
             viewer_url = None
-            if viewer and importlib.util.find_spec("web.viewer") is not None:
-                spawn(
-                    "viewer",
-                    _ecplan_argv("viewer", "--api", api_url, "--port", str(viewer_port)),
-                )
+            if viewer and _viewer_available():
+                argv = ["viewer", "--api", f"http://127.0.0.1:{port}", "--port", str(viewer_port)]
+                spawn("viewer", _ecplan_argv(*argv, "--host", host))
                 viewer_url = f"http://{shown}:{viewer_port}"
             if not _wait_ready(f"http://127.0.0.1:{port}", procs):
                 typer.echo(f"the stack did not become ready; logs in {logs}", err=True)

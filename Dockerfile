@@ -1,0 +1,21 @@
+# One image for the Python services (api, worker, viewer); the command picks the role.
+FROM python:3.11-slim
+
+ENV PYTHONDONTWRITEBYTECODE=1 \
+    PYTHONUNBUFFERED=1 \
+    PIP_NO_CACHE_DIR=1 \
+    OMP_NUM_THREADS=1 \
+    OPENBLAS_NUM_THREADS=1 \
+    MKL_NUM_THREADS=1 \
+    ECPLAN_DATA_DIR=/data
+
+WORKDIR /app
+COPY pyproject.toml README.md ./
+COPY service ./service
+COPY worker ./worker
+COPY web ./web
+RUN pip install . && useradd --create-home --uid 1000 ecplan && mkdir -p /data \
+    && chown ecplan /data
+USER ecplan
+EXPOSE 8000 8080
+CMD ["ecplan", "api", "--host", "0.0.0.0", "--port", "8000"]

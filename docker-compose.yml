@@ -1,0 +1,77 @@
+# The ecplan stack: `docker compose up --build`, more solvers with `--scale worker=N`.
+x-ecplan-env: &ecplan-env
+  ECPLAN_REDIS_URL: redis://redis:6379/0
+  ECPLAN_DATA_DIR: /data
+  ECPLAN_API_KEYS: ${ECPLAN_API_KEYS:-}
+  ECPLAN_API_KEY: ${ECPLAN_API_KEY:-}
+  ECPLAN_TIME_LIMIT_MAX_S: ${ECPLAN_TIME_LIMIT_MAX_S:-3600}
+
+services:
+  redis:
+    image: redis:7-alpine
+    command: ["redis-server", "--appendonly", "yes", "--appendfsync", "everysec"]
+    volumes:
+      - redis-data:/data
+    healthcheck:
+      test: ["CMD", "redis-cli", "ping"]
+      interval: 5s
+      timeout: 3s
+      retries: 10
+    restart: unless-stopped
+
+  api:
+    build: .
+    image: ecplan:latest
+    command: ["ecplan", "api", "--host", "0.0.0.0", "--port", "8000"]
+    environment: *ecplan-env
+    ports:
+      - "${ECPLAN_API_PORT:-8000}:8000"
+    volumes:
+      - results:/data
+    depends_on:
+      redis:
+        condition: service_healthy
+    healthcheck:
+      test: ["CMD", "python", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8000/healthz', timeout=3)"]
+      interval: 10s
+      timeout: 5s
+      retries: 5
+    restart: unless-stopped
+
+  worker:
+    image: ecplan:latest
+    command: ["ecplan", "worker", "--concurrency", "1", "--name", "ecplan@%h"]
+    environment:
+      <<: *ecplan-env
+      OMP_NUM_THREADS: "1"
+      OPENBLAS_NUM_THREADS: "1"
+      MKL_NUM_THREADS: "1"
+    volumes:
+      - results:/data
+    depends_on:
+      redis:
+        condition: service_healthy
+      api:
+        condition: service_started
+    healthcheck:
+      test: ["CMD-SHELL", "celery -A worker.celery_app inspect ping -d ecplan@$$HOSTNAME --timeout 5"]
+      interval: 30s
+      timeout: 15s
+      retries: 3
+    stop_grace_period: 60s
+    restart: unless-stopped
+
+  viewer:
+    image: ecplan:latest
+    command: ["ecplan", "viewer", "--api", "http://api:8000", "--host", "0.0.0.0", "--port", "8080"]
+    environment: *ecplan-env
+    ports:
+      - "${ECPLAN_VIEWER_PORT:-8080}:8080"
+    depends_on:
+      api:
+        condition: service_healthy
+    restart: unless-stopped
+
+volumes:
+  redis-data:
+  results:
