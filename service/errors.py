@@ -8,7 +8,9 @@ from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from kombu.exceptions import OperationalError as BrokerError
+from redis.exceptions import ConnectionError as RedisConnectionError
 from redis.exceptions import RedisError
+from redis.exceptions import TimeoutError as RedisTimeoutError
 
 from worker.planning.scenario import json_path
 
@@ -46,7 +48,9 @@ def install(app: FastAPI) -> None:
     @app.exception_handler(RedisError)
     async def _redis(_: Request, exc: RedisError) -> JSONResponse:
         why = f"{type(exc).__name__}: {exc}"
-        return unavailable(f"job store unavailable: cannot reach Redis ({why})")
+        if isinstance(exc, RedisConnectionError | RedisTimeoutError):
+            return unavailable(f"job store unavailable: cannot reach Redis ({why})")
+        return unavailable(f"job store unavailable: Redis refused the operation ({why})")
 
     @app.exception_handler(BrokerError)
     async def _broker(_: Request, exc: BrokerError) -> JSONResponse:

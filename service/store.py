@@ -13,7 +13,7 @@ from redis.asyncio import Redis
 from worker import jobs
 from worker.settings import CommonSettings
 
-STREAM_ID = re.compile(r"^\d{1,20}-\d{1,20}$")
+STREAM_ID = re.compile(r"^\d{1,19}-\d{1,19}$")
 
 
 def owner_of(api_key: str | None) -> str:
