@@ -1,0 +1,88 @@
+"""API keys on a real uvicorn process, and `ecplan serve` as a whole local stack."""
+
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+
+import httpx
+
+from worker.cli.service_cmds import free_port
+
+SMALL = {"scenario": "disk_push_small", "overrides": {"horizon.N": 6, "solver.max_iter": 50}}
+
+
+def test_api_keys_on_real_server(stack, until):
+    port = free_port()
+    stack.start_api(port, ECPLAN_API_KEYS="alpha,beta")
+    with httpx.Client(base_url=f"http://127.0.0.1:{port}", timeout=30) as c:
+        assert c.post("/v1/plans", json=SMALL).status_code == 401
+        assert c.get("/v1/plans", headers={"Authorization": "Bearer nope"}).status_code == 401
+        a = {"Authorization": "Bearer alpha"}
+        b = {"Authorization": "Bearer beta"}
+        job_id = c.post("/v1/plans", json=SMALL, headers=a).json()["id"]
+        assert c.get(f"/v1/plans/{job_id}", headers=b).status_code == 404
+        assert c.get(f"/v1/plans/{job_id}/result", headers=b).status_code == 404
+        deadline = time.monotonic() + 60
+        while c.get(f"/v1/plans/{job_id}", headers=a).json()["state"] != "succeeded":
+            assert time.monotonic() < deadline
+            time.sleep(0.2)
+        assert c.get(f"/v1/plans/{job_id}/result", headers=a).status_code == 200
+
+
+def test_ecplan_serve_runs_the_stack_and_stops_on_ctrl_c(tmp_path):
+    api_port, viewer_port = free_port(), free_port()
+    env = {k: v for k, v in os.environ.items() if not k.startswith("ECPLAN_")}
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-c",
+            "import sys; from worker.cli import app; sys.exit(app())",
+            "serve",
+            "--port",
+            str(api_port),
+            "--viewer-port",
+            str(viewer_port),
+            "--data-dir",
+            str(tmp_path),
+        ],
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        start_new_session=True,
+    )
+    try:
+        lines = []
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline:
+            line = proc.stdout.readline()
+            if not line:
+                break
+            lines.append(line)
+            if line.startswith("viewer"):
+                break
+        assert any(f"http://localhost:{api_port}" in ln for ln in lines), lines
+        assert any(f"http://localhost:{viewer_port}" in ln for ln in lines), lines
+        ready = httpx.get(f"http://127.0.0.1:{api_port}/readyz", timeout=10)
+        assert ready.status_code == 200 and ready.json()["workers"], ready.text
+        assert httpx.get(f"http://127.0.0.1:{viewer_port}/", timeout=10).status_code == 200
+        job = httpx.post(f"http://127.0.0.1:{api_port}/v1/plans", json=SMALL).json()
+        deadline = time.monotonic() + 60
+        while httpx.get(f"http://127.0.0.1:{api_port}/v1/plans/{job['id']}").json()[
+            "state"
+        ] not in ("succeeded", "failed"):
+            assert time.monotonic() < deadline
+            time.sleep(0.2)
+        assert (tmp_path / "redis" / "appendonlydir").exists()  # private redis, persistent
+    finally:
+        os.killpg(proc.pid, signal.SIGINT)
+        rc = proc.wait(30)
+    assert rc in (0, 130, -2), proc.stderr.read()
+    for port in (api_port, viewer_port):
+        with socket.socket() as s:
+            assert s.connect_ex(("127.0.0.1", port)) != 0, f"port {port} still served"
