@@ -130,3 +130,23 @@ def _rest_penetration(sc: Scenario, obj: DiskObject) -> float:
     cm = sc.contact_model
     w = obj.mass * float(np.hypot(*sc.world.gravity))
     return max(0.0, -cm.g_hat * np.log(max(w / cm.f_N0, 1.0)) / np.log(cm.f_hat / cm.f_N0))
+
+
+def finger_path_guess(
+    sc: Scenario, finger, obj_path: np.ndarray, obj: DiskObject, t: np.ndarray,
+    approach: float = 0.15,
+) -> np.ndarray:
+    """(x, y) of a point finger at times t: it moves (over the first ``approach`` fraction
+    of the horizon) from its start to the object's surface on the side it starts from, then
+    follows that surface point as the object moves, clipped to its workspace."""
+    p0 = np.asarray(finger.position, float)
+    c0 = obj_path[0, :2]
+    d = p0 - c0
+    d = d / max(np.linalg.norm(d), 1e-9)
+    target = obj_path[:, :2] + obj.radius * d[None, :]
+    ws = finger.workspace
+    target[:, 0] = np.clip(target[:, 0], ws.x[0], ws.x[1])
+    target[:, 1] = np.clip(target[:, 1], ws.y[0], ws.y[1])
+    s = np.clip(t / (approach * sc.horizon.T), 0.0, 1.0)
+    blend = (3 * s**2 - 2 * s**3)[:, None]
+    return (1 - blend) * p0[None, :] + blend * target

@@ -30,6 +30,12 @@ from worker.planning.system import System
 
 PARAM_NAMES = ("f_N0", "f_hat", "g_hat", "c1", "c2", "c3")
 FORCE_LIMIT = 100.0  # upper bound on |f| in units of m g (safety limit, sec. 4.1)
+FUNNEL_CAP = 20.0  # exponent beyond which the funnel factor continues linearly
+
+
+def capped_exp(z: ca.SX, z_cap) -> ca.SX:
+    """exp(z) for z <= z_cap, then its tangent line exp(z_cap) (1 + z - z_cap): C1."""
+    return ca.if_else(z <= z_cap, ca.exp(ca.fmin(z, z_cap)), ca.exp(z_cap) * (1 + z - z_cap))
 
 
 @dataclass
@@ -126,17 +132,26 @@ class PenaltyTranscription:
             out.append((fr.gap, c.slip(x_phys, fr), fr))
         return out
 
-    @staticmethod
-    def spring_force(gap: ca.SX, p: ca.SX) -> ca.SX:
-        """Eq. (2): f_N = f_N0 (f̂_N / f_N0)^(g_N / ĝ_N), written as f_N0 exp(ln(f̂/f_N0) g/ĝ)."""
+    def spring_force(self, gap: ca.SX, p: ca.SX) -> ca.SX:
+        """Eq. (2): f_N = f_N0 (f̂_N / f_N0)^(g_N / ĝ_N) = f_N0 exp(ln(f̂_N/f_N0) g_N/ĝ_N).
+
+        Above FORCE_LIMIT m g (the bound on f_N, so never at a feasible point) the
+        exponential continues linearly (C1): iterates that pass deep into an object then see
+        bounded derivatives instead of exp(10^2)."""
         f0, fhat, ghat = p[0], p[1], p[2]
-        return f0 * ca.exp(ca.log(fhat / f0) * gap / ghat)
+        z = ca.log(fhat / f0) * gap / ghat
+        z_cap = ca.log(2 * FORCE_LIMIT * self.system.scaling.force / f0)
+        return f0 * capped_exp(z, z_cap)
 
     @staticmethod
     def funnel_scaled(slip: ca.SX, gap: ca.SX, p: ca.SX) -> ca.SX:
-        """Eqs. (4)-(5) as (±ġ_T − c3) exp(−c1 (g_N + c2)) <= 1 (two rows)."""
+        """Eqs. (4)-(5) as (±ġ_T − c3) exp(−c1 (g_N + c2)) <= 1 (two rows).
+
+        The factor exp(−c1 (g_N + c2)) continues linearly beyond e^FUNNEL_CAP, which is only
+        reached at penetrations far beyond any feasible one; there the continuation is
+        below the exponential, so the constraint is stricter, never looser, than eq. (4)."""
         c1, c2, c3 = p[3], p[4], p[5]
-        damp = ca.exp(-c1 * (gap + c2))
+        damp = capped_exp(-c1 * (gap + c2), FUNNEL_CAP)
         return ca.vertcat((slip - c3) * damp, (-slip - c3) * damp)
 
     def stage_function(self) -> ca.Function:

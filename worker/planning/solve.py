@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import json
 import math
+import os
 import time
 from collections.abc import Callable
 from typing import Any
@@ -11,7 +13,7 @@ import casadi as ca
 import numpy as np
 
 from worker.planning.checks import check_result
-from worker.planning.guess import object_path_guess, settle
+from worker.planning.guess import finger_path_guess, object_path_guess, settle
 from worker.planning.penalty import PARAM_NAMES, PenaltyTranscription, reference_path
 from worker.planning.result import (
     BodyTrajectory,
@@ -96,6 +98,15 @@ class Planner:
             if self.scenario.task.terminal.zero_velocity:
                 vel[-1] = 0.0
             X[b.q_offset + 3 : b.q_offset + 6, :] = vel.T
+        obj = sys_.body(self.scenario.task_object().name)
+        obj_path = X[obj.q_offset : obj.q_offset + 3, :].T
+        if os.environ.get("ECPLAN_GUESS", "approach") == "approach":
+            for b in sys_.fingers:
+                path = finger_path_guess(self.scenario, b.spec, obj_path, obj.spec, t)
+                X[b.q_offset : b.q_offset + 2, :] = path.T
+                vel = np.gradient(path, t, axis=0)
+                vel[0] = x0[b.q_offset + 2 : b.q_offset + 4]
+                X[b.q_offset + 2 : b.q_offset + 4, :] = vel.T
         Xs = X / tr.x_scale[:, None]
         lo, hi = self._x_bounds()
         Xs = np.clip(Xs, lo, hi)
@@ -178,7 +189,9 @@ class Planner:
         return self._grad_lag
 
     # -- solve ----------------------------------------------------------------------------
-    def solver(self, callback: ca.Callback | None) -> ca.Function:
+    def solver(self, callback: ca.Callback | None, warm: bool = False) -> ca.Function:
+        """IPOPT on the NLP. ``warm``: for homotopy stages after the first, start from the
+        previous stage's primal-dual point with a small barrier parameter."""
         s = self.scenario.solver
         ipopt = {
             "tol": s.tol,
@@ -191,6 +204,12 @@ class Planner:
             "nlp_scaling_method": "gradient-based",
             "sb": "yes",
         }
+        if warm:
+            ipopt.update({"warm_start_init_point": "yes", "mu_init": 1e-4,
+                          "warm_start_bound_push": 1e-6, "warm_start_mult_bound_push": 1e-6})
+        extra = os.environ.get("ECPLAN_IPOPT_EXTRA")  # experiments only
+        if extra:
+            ipopt.update(json.loads(extra))
         if s.max_wall_time_s:
             ipopt["max_wall_time"] = s.max_wall_time_s
         opts: dict[str, Any] = {"ipopt": ipopt, "print_time": False}
@@ -226,8 +245,9 @@ class Planner:
 
         self._g_fun = ca.Function("g_eval", [self.nlp["x"], self.nlp["p"]], [self.nlp["g"]])
         callback = _IterationCallback(self.n, self.m, handler)
-        solver = self.solver(callback)
-        self._solver = solver
+        solvers = [self.solver(callback)]
+        if len(stages) > 1:
+            solvers.append(self.solver(callback, warm=True))
         v = self.initial_guess(stages[0][1])
         lam_g = lam_x = None
         stage_reports: list[HomotopyStage] = []
@@ -241,6 +261,8 @@ class Planner:
             args = {"x0": v, "p": params, "lbx": lbx, "ubx": ubx, "lbg": lbg, "ubg": ubg}
             if lam_g is not None:
                 args.update(lam_g0=lam_g, lam_x0=lam_x)
+            solver = solvers[min(i, len(solvers) - 1)] if os.environ.get("ECPLAN_WARM", "1") == "1" else solvers[0]
+            self._solver = solver
             sol = solver(**args)
             st = solver.stats()
             status = str(st.get("return_status", "unknown"))
@@ -270,11 +292,7 @@ class Planner:
         traj = self.decode(v, params)
         cost_fun = ca.Function("cost_terms", [self.nlp["x"]], list(self.tr.cost_terms.values()))
         costs = [float(c) for c in cost_fun(v)] if self.tr.cost_terms else []
-        jac_nnz = hess_nnz = 0
-        try:
-            jac_nnz = int(ca.jacobian(self.nlp["g"], self.nlp["x"]).nnz())
-        except RuntimeError:
-            pass
+        jac_nnz, hess_nnz = self.derivative_nnz(solver)
         report = SolveReport(
             success=success, status=status,
             message="converged" if success else f"IPOPT stopped with {status}",
@@ -290,6 +308,16 @@ class Planner:
         )
         checks = check_result(self.scenario, traj)
         return PlanResult(scenario=self.scenario, report=report, trajectory=traj, checks=checks)
+
+    @staticmethod
+    def derivative_nnz(solver: ca.Function) -> tuple[int, int]:
+        """Non-zeros of the constraint Jacobian and of the Lagrangian Hessian (lower part)."""
+        try:
+            jac = solver.get_function("nlp_jac_g").sparsity_out(1).nnz()
+            hess = solver.get_function("nlp_hess_l").sparsity_out(0).nnz()
+            return int(jac), int(hess)
+        except RuntimeError:
+            return 0, 0
 
     def _live_stats(self) -> dict[str, float]:
         """IPOPT's own inf_du and mu of the latest iteration, where CasADi exposes them."""

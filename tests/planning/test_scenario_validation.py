@@ -1,0 +1,108 @@
+"""Bad scenarios are rejected with the JSON path and the rule broken."""
+
+import copy
+
+import pytest
+
+from worker.planning.library import list_scenarios, load_scenario, scenario_dict
+from worker.planning.scenario import ScenarioError, merge_overrides, parse_scenario
+
+BASE = scenario_dict("disk_two_fingers")
+
+
+def _errors(mutate) -> list[str]:
+    data = copy.deepcopy(BASE)
+    mutate(data)
+    with pytest.raises(ScenarioError) as exc:
+        parse_scenario(data)
+    return [e["message"] for e in exc.value.errors]
+
+
+def _set(path, value):
+    def mutate(d):
+        keys = path.split(".")
+        t = d
+        for k in keys[:-1]:
+            t = t[int(k)] if k.isdigit() else t[k]
+        last = keys[-1]
+        if last.isdigit():
+            t[int(last)] = value
+        else:
+            t[last] = value
+    return mutate
+
+
+@pytest.mark.parametrize(
+    ("mutate", "expected"),
+    [
+        (_set("horizon.N", 1), "horizon.N must be in [2, 2000]"),
+        (_set("horizon.N", 5000), "horizon.N must be in [2, 2000]"),
+        (_set("manipulators.1.workspace", {"x": [0.7, 0.2]}), "manipulators[1].workspace is empty"),
+        (_set("contacts", {"pairs": [{"a": "O", "b": "e0"}, {"a": "H0", "b": "O"},
+                                      {"a": "H1", "b": "O"}, {"a": "O", "b": "e7"}]}),
+         "contacts.pairs[3] names unknown edge 'e7'"),
+        (_set("objects.0.radius", -0.1), "objects[0].radius"),
+        (_set("objects.0.mass", 0), "objects[0].mass"),
+        (_set("contact_model.g_hat", 0.01), "contact_model.g_hat"),
+        (_set("contact_model.f_hat", 0.05), "f_hat must exceed f_N0"),
+        (_set("contact_model.type", "magic"), "contact_model.type"),
+        (_set("cost.0.contacts", ["H9-O"]), "cost[0].contacts[0] names unknown contact 'H9-O'"),
+        (_set("task.object", "Q"), "task.object names unknown object 'Q'"),
+        (_set("manipulators.0.position", [0.5, 0.5]), "manipulators[0].position"),
+        (_set("objects.0.rest_on", ["floor"]), "objects[0].rest_on[0] names unknown edge 'floor'"),
+        (_set("name", "has spaces!"), "name"),
+        (_set("solver.linear_solver", "magic"), "solver.linear_solver"),
+        (_set("horizon.T", -1), "horizon.T"),
+        (_set("unknown_section", {}), "unknown_section"),
+        (_set("cost.3.reference", {"kind": "waypoints", "points": [[0, 0], [0, 1]]}),
+         "cost[3].reference.points"),
+    ],
+)
+def test_invalid_scenarios_name_their_json_path(mutate, expected):
+    messages = _errors(mutate)
+    assert any(expected in m for m in messages), messages
+
+
+def test_every_error_is_reported_at_once():
+    def mutate(d):
+        d["horizon"]["N"] = 1
+        d["manipulators"][1]["workspace"] = {"x": [1, 0]}
+    assert len(_errors(mutate)) == 2
+
+
+def test_bundled_scenarios_are_valid():
+    names = list_scenarios()
+    assert {"disk_two_fingers", "disk_push_small"} <= set(names)
+    for n in names:
+        assert load_scenario(n).name == n
+
+
+def test_overrides_merge_dotted_and_nested():
+    merged = merge_overrides(BASE, {"horizon.N": 40, "solver": {"tol": 1e-4}})
+    sc = parse_scenario(merged)
+    assert sc.horizon.N == 40 and sc.solver.tol == 1e-4 and sc.solver.max_iter == 3000
+    assert BASE["horizon"]["N"] == 180  # the base is not modified
+
+
+def test_default_contacts_are_every_finger_object_and_object_edge_pair():
+    sc = load_scenario("disk_two_fingers")
+    assert sc.contact_names() == ["H0-O", "H1-O", "O-e0", "O-e1"]
+    assert all(p.mu == 2.0 for p in sc.contact_pairs())
+
+
+def test_polygon_expands_into_named_edges():
+    data = copy.deepcopy(BASE)
+    data["environment"] = {"polygons": [{"points": [[0, 0], [1, 0], [1, 1]]}]}
+    data["objects"][0]["rest_on"] = ["P0P1"]
+    sc = parse_scenario(data)
+    assert [e.name for e in sc.edges()] == ["P0P1", "P1P2"]
+
+
+def test_scenario_models_import_only_pydantic():
+    import subprocess
+    import sys
+
+    code = ("import sys, worker.planning.scenario, worker.planning.result, worker.planning.library;"
+            "bad=[m for m in ('casadi','numpy','fastapi','celery') if m in sys.modules];"
+            "print(bad); sys.exit(1 if bad else 0)")
+    assert subprocess.run([sys.executable, "-c", code]).returncode == 0
