@@ -63,6 +63,7 @@ class Session:
         self.plot_handles: list[Any] = []
         self.plan_id: str | None = None
         self.snapshots = 0
+        self.first_snapshot_at: float | None = None  # wall time of the first live snapshot
         self.iterations: list[tuple[int, float, float]] = []
         self.playing = False
         self._camera_done = False
@@ -217,6 +218,8 @@ class Session:
         at_end = self.model is not None and self.slider.value >= self.model.t[-1] - 1e-9
         if self.playing and at_end and self.model is not None:
             self.slider.value = float(self.model.t[0])
+        if not self.playing:  # plots are throttled while playing: bring them up to date
+            self.render(float(self.slider.value), force_plots=True)
         self.play_button.label = "Pause" if self.playing else "Play"
         self.play_button.icon = viser.Icon.PLAYER_PAUSE if self.playing else viser.Icon.PLAYER_PLAY
 
@@ -302,6 +305,7 @@ class Session:
         self.live_stop = threading.Event()
         self.plan_id = plan_id
         self.snapshots = 0
+        self.first_snapshot_at = None
         self.iterations = []
         stop = self.live_stop
         threading.Thread(target=self._follow, args=(plan_id, stop), daemon=True).start()
@@ -339,6 +343,8 @@ class Session:
                     traj = trajectory_of(ev.data)
                     if traj is not None:
                         self.snapshots += 1
+                        if self.first_snapshot_at is None:
+                            self.first_snapshot_at = time.time()
                         if scenario is not None and time.monotonic() - last_draw > 0.2:
                             last_draw = time.monotonic()
                             self.show_snapshot(scenario, traj)

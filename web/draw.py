@@ -101,6 +101,7 @@ class SceneDrawer:
                 )
             elif node.kind == "finger":
                 h = s.add_icosphere(name, radius=float(g["radius"]), color=node.color)
+                self.handles[node.name] = h  # before its child label (removal order)
                 self.handles[node.name + "/label"] = s.add_label(
                     name + "/label", g["text"], position=(0.02, 0.02, 0.0), anchor="bottom-left"
                 )
@@ -143,7 +144,7 @@ class SceneDrawer:
                 h.visible = visible
 
     def remove(self) -> None:
-        for h in self.handles.values():
+        for h in reversed(list(self.handles.values())):  # children before their parents
             with contextlib.suppress(Exception):  # already gone with its parent
                 h.remove()
         self.handles.clear()

@@ -1,0 +1,104 @@
+"""Export (self-contained HTML / .viser), the static figure and the CLI commands."""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from browser import ARGS, CHROMIUM, SCENE_CLIP, VIEWPORT, color_share, drawn_share, scene_pixels
+from PIL import Image
+from playwright.sync_api import sync_playwright
+from typer.testing import CliRunner
+from viewer_fixtures import make_result
+
+from web.scene import OBJECT_COLOR
+from worker.cli import app as cli
+
+pytestmark = pytest.mark.timeout(120)
+
+
+@pytest.fixture(scope="module")
+def result_file(tmp_path_factory) -> Path:
+    p = tmp_path_factory.mktemp("res") / "plan.json"
+    p.write_text(make_result().model_dump_json())
+    return p
+
+
+def test_view_export_html_opens_offline_and_plays(result_file, tmp_path):
+    out = tmp_path / "plan.html"
+    r = CliRunner().invoke(cli, ["view", str(result_file), "--export", str(out)])
+    assert r.exit_code == 0, r.output
+    html = out.read_text()
+    assert "__VISER_EMBED_DATA__" in html and len(html) > 100_000
+    with sync_playwright() as p:
+        b = p.chromium.launch(executable_path=CHROMIUM, args=ARGS)
+        try:
+            page = b.new_page(viewport=VIEWPORT)
+            requests: list[str] = []
+            page.on("request", lambda req: requests.append(req.url))
+            page.goto(out.as_uri())
+            page.wait_for_selector("canvas", timeout=30000)
+            # The recording plays: the disk rolls to the right, so the frames differ.
+            frames = []
+            deadline = time.monotonic() + 25
+            while time.monotonic() < deadline and len(frames) < 2:
+                page.wait_for_timeout(1500)
+                img = scene_pixels(page.screenshot(clip=SCENE_CLIP))
+                if color_share(img, OBJECT_COLOR) > 0.002:
+                    frames.append(img)
+                    page.wait_for_timeout(2500)
+            assert frames, "the exported page never showed the disk"
+            assert drawn_share(frames[0]) > 0.004  # blank: 0
+            assert len(frames) == 2
+            moved = np.mean(np.any(np.abs(frames[0] - frames[1]) > 30, axis=2))
+            assert moved > 0.002, "the exported recording does not animate"
+            # Self-contained: nothing but the file itself (and inline data) is fetched.
+            remote = [u for u in requests if u.startswith(("http:", "https:", "ws:"))]
+            assert remote == []
+        finally:
+            b.close()
+
+
+def test_view_export_viser_recording(result_file, tmp_path):
+    out = tmp_path / "plan.viser"
+    r = CliRunner().invoke(cli, ["view", str(result_file), "--export", str(out)])
+    assert r.exit_code == 0, r.output
+    data = out.read_bytes()
+    assert len(data) > 1000
+    # viser's format: an 8-byte little-endian size of the zstd-compressed payload, then zstd.
+    import zstandard
+
+    inner = zstandard.ZstdDecompressor().decompress(data[8:])
+    assert int.from_bytes(data[:8], "little") == len(inner)
+    r = CliRunner().invoke(cli, ["view", str(result_file), "--export", str(tmp_path / "x.gif")])
+    assert r.exit_code == 2
+
+
+def test_figure_command_writes_paper_style_png(result_file, tmp_path):
+    out = tmp_path / "fig.png"
+    r = CliRunner().invoke(cli, ["figure", str(result_file), "-o", str(out), "--frames", "4"])
+    assert r.exit_code == 0, r.output
+    assert "figure written" in r.output
+    img = np.asarray(Image.open(out).convert("RGB"), dtype=np.int16)
+    assert img.shape[0] > 500 and img.shape[1] > 1000
+    # The filmstrip shows the blue disk; the panels have coloured curves.
+    assert color_share(img, OBJECT_COLOR, tol=50) > 0.002
+    assert drawn_share(img) > 0.01
+
+
+def test_cli_rejects_a_file_that_is_not_a_result(tmp_path):
+    bad = tmp_path / "bad.json"
+    bad.write_text('{"hello": 1}')
+    for cmd in (["figure", str(bad)], ["view", str(bad)], ["view", str(tmp_path / "none.json")]):
+        r = CliRunner().invoke(cli, cmd)
+        assert r.exit_code == 2, (cmd, r.output)
+
+
+def test_cli_commands_are_registered():
+    r = CliRunner().invoke(cli, ["--help"])
+    for name in ("viewer", "view", "figure"):
+        assert name in r.output
+    r = CliRunner().invoke(cli, ["viewer", "--help"])
+    assert "--api" in r.output and "--port" in r.output
