@@ -212,3 +212,15 @@ def test_trajectory_of_bare_or_wrapped(result):
     assert trajectory_of(raw).t == result.trajectory.t
     assert trajectory_of({"iteration": 10, "trajectory": raw}).t == result.trajectory.t
     assert trajectory_of({"nonsense": 1}) is None
+
+
+def test_viewer_does_not_import_casadi():
+    import subprocess
+    import sys
+
+    code = (
+        "import sys, web.app, web.client, web.export, web.figure, worker.cli.viewer_cmds; "
+        "print('casadi' in sys.modules)"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "False"
