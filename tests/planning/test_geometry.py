@@ -84,10 +84,13 @@ def test_gap_gradient_matches_finite_differences(which):
     for _ in range(20):
         z0 = RNG.uniform(-0.5, 0.5, 4)
         _, gr = fn(z0)
-        fd = np.array([
-            (float(fn(z0 + eps * np.eye(4)[i])[0]) - float(fn(z0 - eps * np.eye(4)[i])[0]))
-            / (2 * eps) for i in range(4)
-        ])
+        fd = np.array(
+            [
+                (float(fn(z0 + eps * np.eye(4)[i])[0]) - float(fn(z0 - eps * np.eye(4)[i])[0]))
+                / (2 * eps)
+                for i in range(4)
+            ]
+        )
         np.testing.assert_allclose(np.array(gr).ravel(), fd, atol=1e-6)
 
 
@@ -119,8 +122,9 @@ def test_finger_slip_matches_reference():
         cc, vv, pp, vp = (RNG.uniform(-1, 1, 2) for _ in range(4))
         ww = RNG.uniform(-3, 3)
         g, n, p = ref.disk_point(cc, 0.1, pp)
-        assert float(fn(cc, vv, ww, pp, vp)) == pytest.approx(ref.slip(n, p, vp, cc, vv, ww),
-                                                              abs=1e-12)
+        assert float(fn(cc, vv, ww, pp, vp)) == pytest.approx(
+            ref.slip(n, p, vp, cc, vv, ww), abs=1e-12
+        )
 
 
 def test_wrench_torque_is_minus_radius_times_tangential_force():

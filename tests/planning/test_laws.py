@@ -28,7 +28,9 @@ def test_spring_force_eq2(tr):
 
 def test_spring_continues_linearly_beyond_the_force_limit(tr):
     g = ca.SX.sym("g")
-    f = ca.Function("f", [g], [tr.spring_force(g, ca.DM(P)), ca.jacobian(tr.spring_force(g, ca.DM(P)), g)])
+    f = ca.Function(
+        "f", [g], [tr.spring_force(g, ca.DM(P)), ca.jacobian(tr.spring_force(g, ca.DM(P)), g)]
+    )
     v1, d1 = (float(x) for x in f(-0.05))
     v2, d2 = (float(x) for x in f(-0.10))
     assert d1 == pytest.approx(d2)  # linear: constant slope

@@ -29,6 +29,7 @@ def _set(path, value):
             t[int(last)] = value
         else:
             t[last] = value
+
     return mutate
 
 
@@ -38,9 +39,20 @@ def _set(path, value):
         (_set("horizon.N", 1), "horizon.N must be in [2, 2000]"),
         (_set("horizon.N", 5000), "horizon.N must be in [2, 2000]"),
         (_set("manipulators.1.workspace", {"x": [0.7, 0.2]}), "manipulators[1].workspace is empty"),
-        (_set("contacts", {"pairs": [{"a": "O", "b": "e0"}, {"a": "H0", "b": "O"},
-                                      {"a": "H1", "b": "O"}, {"a": "O", "b": "e7"}]}),
-         "contacts.pairs[3] names unknown edge 'e7'"),
+        (
+            _set(
+                "contacts",
+                {
+                    "pairs": [
+                        {"a": "O", "b": "e0"},
+                        {"a": "H0", "b": "O"},
+                        {"a": "H1", "b": "O"},
+                        {"a": "O", "b": "e7"},
+                    ]
+                },
+            ),
+            "contacts.pairs[3] names unknown edge 'e7'",
+        ),
         (_set("objects.0.radius", -0.1), "objects[0].radius"),
         (_set("objects.0.mass", 0), "objects[0].mass"),
         (_set("contact_model.g_hat", 0.01), "contact_model.g_hat"),
@@ -54,8 +66,10 @@ def _set(path, value):
         (_set("solver.linear_solver", "magic"), "solver.linear_solver"),
         (_set("horizon.T", -1), "horizon.T"),
         (_set("unknown_section", {}), "unknown_section"),
-        (_set("cost.3.reference", {"kind": "waypoints", "points": [[0, 0], [0, 1]]}),
-         "cost[3].reference.points"),
+        (
+            _set("cost.3.reference", {"kind": "waypoints", "points": [[0, 0], [0, 1]]}),
+            "cost[3].reference.points",
+        ),
     ],
 )
 def test_invalid_scenarios_name_their_json_path(mutate, expected):
@@ -67,6 +81,7 @@ def test_every_error_is_reported_at_once():
     def mutate(d):
         d["horizon"]["N"] = 1
         d["manipulators"][1]["workspace"] = {"x": [1, 0]}
+
     assert len(_errors(mutate)) == 2
 
 
@@ -102,7 +117,9 @@ def test_scenario_models_import_only_pydantic():
     import subprocess
     import sys
 
-    code = ("import sys, worker.planning.scenario, worker.planning.result, worker.planning.library;"
-            "bad=[m for m in ('casadi','numpy','fastapi','celery') if m in sys.modules];"
-            "print(bad); sys.exit(1 if bad else 0)")
+    code = (
+        "import sys, worker.planning.scenario, worker.planning.result, worker.planning.library;"
+        "bad=[m for m in ('casadi','numpy','fastapi','celery') if m in sys.modules];"
+        "print(bad); sys.exit(1 if bad else 0)"
+    )
     assert subprocess.run([sys.executable, "-c", code]).returncode == 0

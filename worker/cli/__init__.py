@@ -65,7 +65,9 @@ def _print_report(result) -> None:  # noqa: ANN001 - PlanResult, imported lazily
     ]:
         t.add_row(k, str(v))
     for s in r.stages:
-        t.add_row(f"stage {s.index} {s.name}", f"{s.status}, {s.iterations} it, {s.wall_time_s:.1f} s")
+        t.add_row(
+            f"stage {s.index} {s.name}", f"{s.status}, {s.iterations} it, {s.wall_time_s:.1f} s"
+        )
     console.print(t)
     worst = sorted(r.constraint_groups, key=lambda g: -g.max_violation)[:5]
     if worst and worst[0].max_violation > 0:

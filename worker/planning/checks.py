@@ -23,8 +23,9 @@ TOL_TERMINAL = 1e-3  # m, rad, m/s
 
 def _item(name: str, value: float, tol: float, detail: str = "") -> CheckItem:
     value = float(value)
-    return CheckItem(name=name, value=value, tolerance=tol, passed=bool(value <= tol),
-                     detail=detail)
+    return CheckItem(
+        name=name, value=value, tolerance=tol, passed=bool(value <= tol), detail=detail
+    )
 
 
 def check_result(sc: Scenario, traj: Trajectory) -> Checks:
@@ -80,8 +81,13 @@ def check_result(sc: Scenario, traj: Trajectory) -> Checks:
     dyn = 0.0
     for name, spec in obj_specs.items():
         m, inertia = spec.mass, spec.inertia_value
-        acc = np.column_stack([wrench[name][:, 0] / m + g[0], wrench[name][:, 1] / m + g[1],
-                               wrench[name][:, 2] / inertia])
+        acc = np.column_stack(
+            [
+                wrench[name][:, 0] / m + g[0],
+                wrench[name][:, 1] / m + g[1],
+                wrench[name][:, 2] / inertia,
+            ]
+        )
         rq = q[name][1:] - q[name][:-1] - h[:, None] * vm[name]
         rv = v[name][1:] - v[name][:-1] - h[:, None] * acc
         rq[:, :2] /= L
@@ -92,34 +98,54 @@ def check_result(sc: Scenario, traj: Trajectory) -> Checks:
         rq = (q[name][1:] - q[name][:-1] - h[:, None] * vm[name]) / L
         rv = (v[name][1:] - v[name][:-1] - h[:, None] * a) / L
         dyn = max(dyn, float(np.abs(rq).max()), float(np.abs(rv).max()))
-    items.append(_item("dynamics_residual_eq6", dyn, TOL_DYNAMICS,
-                       "implicit midpoint rule, lengths relative to L"))
+    items.append(
+        _item(
+            "dynamics_residual_eq6",
+            dyn,
+            TOL_DYNAMICS,
+            "implicit midpoint rule, lengths relative to L",
+        )
+    )
     items.append(_item("spring_law_eq2", spring_err, TOL_FORCE, "|f_N - f_N(g_N(x̄))| / (m g)"))
     items.append(_item("friction_cone_eq3", max(cone_err, 0.0), TOL_FORCE, "(|f_T| - μ f_N)/(m g)"))
-    items.append(_item("sliding_funnel_eq4", max(slip_err, 0.0), TOL_SLIP,
-                       "|ġ_T| above the funnel bound, m/s"))
+    items.append(
+        _item(
+            "sliding_funnel_eq4", max(slip_err, 0.0), TOL_SLIP, "|ġ_T| above the funnel bound, m/s"
+        )
+    )
     pen = max(0.0, -min_gap) if np.isfinite(min_gap) else 0.0
-    items.append(_item("penetration", pen, 2 * abs(cm.g_hat),
-                       "largest penetration, m (tolerance: twice the calibration gap)"))
+    items.append(
+        _item(
+            "penetration",
+            pen,
+            2 * abs(cm.g_hat),
+            "largest penetration, m (tolerance: twice the calibration gap)",
+        )
+    )
 
     # workspace, velocity and acceleration bounds of the fingers
     bviol = 0.0
     for name, spec in finger_specs.items():
         ws = spec.workspace
         qq = q[name]
-        bviol = max(bviol, float(np.max(ws.x[0] - qq[:, 0], initial=0)),
-                    float(np.max(qq[:, 0] - ws.x[1], initial=0)),
-                    float(np.max(ws.y[0] - qq[:, 1], initial=0)),
-                    float(np.max(qq[:, 1] - ws.y[1], initial=0)),
-                    float(np.max(np.abs(v[name]) - spec.max_velocity, initial=0)),
-                    float(np.max(np.abs(np.asarray(bodies[name].u)) - spec.max_acceleration,
-                                 initial=0)))
+        bviol = max(
+            bviol,
+            float(np.max(ws.x[0] - qq[:, 0], initial=0)),
+            float(np.max(qq[:, 0] - ws.x[1], initial=0)),
+            float(np.max(ws.y[0] - qq[:, 1], initial=0)),
+            float(np.max(qq[:, 1] - ws.y[1], initial=0)),
+            float(np.max(np.abs(v[name]) - spec.max_velocity, initial=0)),
+            float(np.max(np.abs(np.asarray(bodies[name].u)) - spec.max_acceleration, initial=0)),
+        )
     if sc.task.position_box is not None:
         bx, qq = sc.task.position_box, q[task_obj.name]
-        bviol = max(bviol, float(np.max(bx.x[0] - qq[:, 0], initial=0)),
-                    float(np.max(qq[:, 0] - bx.x[1], initial=0)),
-                    float(np.max(bx.y[0] - qq[:, 1], initial=0)),
-                    float(np.max(qq[:, 1] - bx.y[1], initial=0)))
+        bviol = max(
+            bviol,
+            float(np.max(bx.x[0] - qq[:, 0], initial=0)),
+            float(np.max(qq[:, 0] - bx.x[1], initial=0)),
+            float(np.max(bx.y[0] - qq[:, 1], initial=0)),
+            float(np.max(qq[:, 1] - bx.y[1], initial=0)),
+        )
     items.append(_item("workspace_and_actuator_bounds", bviol, TOL_BOUNDS))
 
     # initial state and task
@@ -139,6 +165,12 @@ def check_result(sc: Scenario, traj: Trajectory) -> Checks:
             err = max(err, abs(qN[j] - want))
     items.append(_item("terminal_error", err, TOL_TERMINAL, "object components, m / rad"))
     if term.zero_velocity:
-        items.append(_item("terminal_velocity", float(np.abs(v[task_obj.name][-1]).max()),
-                           TOL_TERMINAL, "object velocity at T"))
+        items.append(
+            _item(
+                "terminal_velocity",
+                float(np.abs(v[task_obj.name][-1]).max()),
+                TOL_TERMINAL,
+                "object velocity at T",
+            )
+        )
     return Checks(passed=all(i.passed for i in items), items=items)

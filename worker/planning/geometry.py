@@ -103,8 +103,9 @@ def material_velocity(center_vel: ca.SX, omega: ca.SX, r: ca.SX) -> ca.SX:
     return center_vel + omega * perp(r)
 
 
-def sliding_velocity(frame: ContactFrame, v_other: ca.SX, obj_vel: ca.SX, obj_omega: ca.SX,
-                     obj_center: ca.SX) -> ca.SX:
+def sliding_velocity(
+    frame: ContactFrame, v_other: ca.SX, obj_vel: ca.SX, obj_omega: ca.SX, obj_center: ca.SX
+) -> ca.SX:
     """ġ_T = t · (v_other − (v_o + ω × (p − c))): tangential slip at the contact point."""
     v_obj = material_velocity(obj_vel, obj_omega, frame.point - obj_center)
     return ca.dot(frame.tangent, v_other - v_obj)

@@ -11,8 +11,9 @@ from worker.planning import reference as ref
 from worker.planning.scenario import DiskObject, PenaltyParams, Scenario, TrackingCost
 
 
-def _support_force(sc: Scenario, obj: DiskObject, x: float, y: float, p: PenaltyParams,
-                   edges: list[str]) -> np.ndarray:
+def _support_force(
+    sc: Scenario, obj: DiskObject, x: float, y: float, p: PenaltyParams, edges: list[str]
+) -> np.ndarray:
     by_name = {e.name: e for e in sc.edges()}
     total = np.zeros(2)
     for name in edges:
@@ -31,7 +32,10 @@ def equilibrium_height(sc: Scenario, obj: DiskObject, p: PenaltyParams) -> float
     if weight <= 0:
         return obj.pose.y
     # bracket: from deep penetration (large support) to well above (no support)
-    lo, hi = _lowest_touching_y(sc, obj) - 5 * abs(p.g_hat), _lowest_touching_y(sc, obj) + obj.radius
+    lo, hi = (
+        _lowest_touching_y(sc, obj) - 5 * abs(p.g_hat),
+        _lowest_touching_y(sc, obj) + obj.radius,
+    )
     for _ in range(200):
         mid = 0.5 * (lo + hi)
         fy = _support_force(sc, obj, obj.pose.x, mid, p, obj.rest_on)[1]
@@ -42,8 +46,13 @@ def equilibrium_height(sc: Scenario, obj: DiskObject, p: PenaltyParams) -> float
     return 0.5 * (lo + hi)
 
 
-def _lowest_touching_y(sc: Scenario, obj: DiskObject, x: float | None = None,
-                       edges: list[str] | None = None, clearance: float = 0.0) -> float:
+def _lowest_touching_y(
+    sc: Scenario,
+    obj: DiskObject,
+    x: float | None = None,
+    edges: list[str] | None = None,
+    clearance: float = 0.0,
+) -> float:
     """Lowest centre height at abscissa x at which the disk is at distance ``clearance``
     from every listed edge (default: rest_on), found by bisection from above."""
     x = obj.pose.x if x is None else x
@@ -59,8 +68,9 @@ def _lowest_touching_y(sc: Scenario, obj: DiskObject, x: float | None = None,
             continue
         # find the highest y below `hi` where gap == clearance, scanning down
         ygrid = np.linspace(hi, lo, 400)
-        gaps = np.array([ref.disk_segment(np.array([x, yy]), obj.radius, e.a, e.b)[0]
-                         for yy in ygrid])
+        gaps = np.array(
+            [ref.disk_segment(np.array([x, yy]), obj.radius, e.a, e.b)[0] for yy in ygrid]
+        )
         below = np.nonzero(gaps < clearance)[0]
         if below.size == 0:
             continue
@@ -133,7 +143,11 @@ def _rest_penetration(sc: Scenario, obj: DiskObject) -> float:
 
 
 def finger_path_guess(
-    sc: Scenario, finger, obj_path: np.ndarray, obj: DiskObject, t: np.ndarray,
+    sc: Scenario,
+    finger,
+    obj_path: np.ndarray,
+    obj: DiskObject,
+    t: np.ndarray,
     approach: float = 0.15,
 ) -> np.ndarray:
     """(x, y) of a point finger at times t: it moves (over the first ``approach`` fraction

@@ -36,7 +36,9 @@ def load_scenario(name_or_path: str, overrides: dict[str, Any] | None = None) ->
         try:
             data = json.loads(p.read_text())
         except json.JSONDecodeError as exc:
-            raise ScenarioError([{"path": "$", "message": f"{p}: not valid JSON ({exc})"}]) from None
+            raise ScenarioError(
+                [{"path": "$", "message": f"{p}: not valid JSON ({exc})"}]
+            ) from None
     else:
         raise KeyError(
             f"'{name_or_path}' is neither a bundled scenario ({', '.join(list_scenarios())}) "

@@ -20,17 +20,24 @@ one solver instance (paper sec. 4.3: softer spring and wider funnel first).
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass, field
 
 import casadi as ca
 import numpy as np
 
+from worker.planning.guess import finger_path_guess, object_path_guess
+from worker.planning.result import BodyTrajectory, ContactTrajectory, SuggestedPath, Trajectory
 from worker.planning.scenario import PenaltyParams, Scenario, TrackingCost
 from worker.planning.system import System
 
 PARAM_NAMES = ("f_N0", "f_hat", "g_hat", "c1", "c2", "c3")
 FORCE_LIMIT = 100.0  # upper bound on |f| in units of m g (safety limit, sec. 4.1)
 FUNNEL_CAP = 20.0  # exponent beyond which the funnel factor continues linearly
+GAP_FLOOR = 3.0  # lifted gaps stay above GAP_FLOOR times the softest calibration gap
+TRANSFER_RANGE = 0.01  # m: contacts nearer than this are remapped between homotopy stages
+SLIP_LIMIT = 10.0  # m/s, bound on the lifted sliding velocity
+OBJECT_SPEED_LIMIT = 5.0  # m/s and OBJECT_SPEED_LIMIT / r rad/s: sanity bounds on objects
 
 
 def capped_exp(z: ca.SX, z_cap) -> ca.SX:
@@ -105,13 +112,25 @@ class PenaltyTranscription:
         self.N = self.sc.horizon.N
         self.h = self.sc.horizon.h
         self.nc = s.nc
-        self.layout = Layout(nx=s.nx, nu=s.n_accel + 2 * s.nc, N=self.N)
+        self.layout = Layout(nx=s.nx, nu=s.n_accel + 4 * s.nc, N=self.N)
         sc_ = s.scaling
         self.x_scale = s.x_scale()
         self.u_scale = np.concatenate(
-            [np.full(s.n_accel, sc_.accel), np.full(2 * s.nc, sc_.force)]
+            [
+                np.full(s.n_accel, sc_.accel),  # finger accelerations, by g
+                np.full(2 * s.nc, sc_.force),  # f_N, f_T, by m g
+                np.full(2 * s.nc, sc_.length),  # lifted g_N (m) and ġ_T (m/s), by L
+            ]
         )
         self.t = np.linspace(0.0, self.sc.horizon.T, self.N + 1)
+
+    @property
+    def n(self) -> int:
+        return self.layout.n
+
+    @staticmethod
+    def param_names() -> tuple[str, ...]:
+        return PARAM_NAMES
 
     # -- parameters and stages ----------------------------------------------------------
     def stage_params(self) -> list[tuple[str, np.ndarray]]:
@@ -162,22 +181,36 @@ class PenaltyTranscription:
         Sx, Su = ca.DM(self.x_scale), ca.DM(self.u_scale)
         Xm = Sx * xm
         U = Su * u
-        accel, fN, fT = U[:na], U[na : na + nc], U[na + nc :]
-        F = s.scaling.force
+        accel, fN, fT = U[:na], U[na : na + nc], U[na + nc : na + 2 * nc]
+        gN, gT = U[na + 2 * nc : na + 3 * nc], U[na + 3 * nc :]  # lifted g_N, ġ_T at x̄_k
+        F, L = s.scaling.force, s.scaling.length
         quantities = self.contact_quantities(Xm, p)
         wrenches = []
-        spring, cone, funnel = [], [], []
+        lift_gap, lift_slip, spring, cone, funnel = [], [], [], [], []
         for i, (c, (gap, slip, fr)) in enumerate(zip(s.contacts, quantities, strict=True)):
             wrenches.append(_wrench(fr, s.body(c.obj.name).q(Xm)[:2], fN[i], fT[i]))
-            spring.append((fN[i] - self.spring_force(gap, p)) / F)  # eq. (7)
+            lift_gap.append((gN[i] - gap) / L)  # g_N(x̄_k), the midpoint gap of eq. (7)
+            lift_slip.append((gT[i] - slip) / L)  # ġ_T(x̄_k)
+            spring.append((fN[i] - self.spring_force(gN[i], p)) / F)  # eq. (7)
             cone += [(fT[i] - c.mu * fN[i]) / F, (-fT[i] - c.mu * fN[i]) / F]  # eq. (3)
-            funnel.append(self.funnel_scaled(slip, gap, p))  # eqs. (4)-(5)
+            funnel.append(self.funnel_scaled(gT[i], gN[i], p))  # eqs. (4)-(5)
         dyn = (Sx * xk1 - Sx * xk - self.h * s.xdot(Xm, accel, wrenches)) / Sx  # eq. (6)
         mid = xm - 0.5 * (xk + xk1)
-        outs = [dyn, mid, ca.vertcat(*spring), ca.vertcat(*cone), ca.vertcat(*funnel)]
+        outs = [
+            dyn,
+            mid,
+            ca.vertcat(*lift_gap),
+            ca.vertcat(*lift_slip),
+            ca.vertcat(*spring),
+            ca.vertcat(*cone),
+            ca.vertcat(*funnel),
+        ]
         return ca.Function(
-            "penalty_stage", [xk, xk1, xm, u, p], [ca.vertcat(*outs)],
-            ["x", "x_next", "x_mid", "u", "p"], ["g"],
+            "penalty_stage",
+            [xk, xk1, xm, u, p],
+            [ca.vertcat(*outs)],
+            ["x", "x_next", "x_mid", "u", "p"],
+            ["g"],
         )
 
     def stage_group_sizes(self) -> list[tuple[str, int, float, float]]:
@@ -185,6 +218,8 @@ class PenaltyTranscription:
         return [
             ("dynamics", nx, 0.0, 0.0),
             ("midpoint", nx, 0.0, 0.0),
+            ("gap", nc, 0.0, 0.0),
+            ("slip", nc, 0.0, 0.0),
             ("spring", nc, 0.0, 0.0),
             ("friction_cone", 2 * nc, -np.inf, 0.0),
             ("funnel", 2 * nc, -np.inf, 1.0),
@@ -223,7 +258,7 @@ class PenaltyTranscription:
         m = self.N * ng_stage
         # extra constraints: sums of normal forces >= epsilon (sec. 4.1)
         s = self.system
-        na, nc = s.n_accel, self.nc
+        na = s.n_accel
         names = [c.name for c in s.contacts]
         for con in self.sc.constraints:
             sel = [names.index(n) for n in con.contacts]
@@ -256,11 +291,17 @@ class PenaltyTranscription:
         for term in self.sc.cost:
             w = term.weight
             if term.kind == "contact_force":
-                sel = range(nc) if term.contacts is None else [names.index(n) for n in term.contacts]
-                rows = [na + i for i in sel] + ([na + nc + i for i in sel] if term.tangential else [])
+                sel = (
+                    range(nc) if term.contacts is None else [names.index(n) for n in term.contacts]
+                )
+                rows = [na + i for i in sel] + (
+                    [na + nc + i for i in sel] if term.tangential else []
+                )
                 expr = w * h * ca.sumsqr(U[rows, :])
             elif term.kind == "contact_force_rate":
-                sel = range(nc) if term.contacts is None else [names.index(n) for n in term.contacts]
+                sel = (
+                    range(nc) if term.contacts is None else [names.index(n) for n in term.contacts]
+                )
                 rows = [na + i for i in sel] + [na + nc + i for i in sel]
                 dU = U[rows, 1:] - U[rows, :-1]
                 expr = w / h * ca.sumsqr(dU)
@@ -290,6 +331,13 @@ class PenaltyTranscription:
             xhi[o : o + 2] = [ws.x[1], ws.y[1]]
             xlo[o + 2 : o + 4] = -b.spec.max_velocity
             xhi[o + 2 : o + 4] = b.spec.max_velocity
+        for b in s.objects:
+            lo, hi = self.object_region(b.spec.radius)
+            o = b.q_offset
+            xlo[o : o + 2], xhi[o : o + 2] = lo, hi
+            vmax = OBJECT_SPEED_LIMIT
+            xlo[o + 3 : o + 6] = [-vmax, -vmax, -vmax / b.spec.radius]
+            xhi[o + 3 : o + 6] = [vmax, vmax, vmax / b.spec.radius]
         obj = s.body(sc.task_object().name)
         if sc.task.position_box is not None:
             bx = sc.task.position_box
@@ -302,8 +350,14 @@ class PenaltyTranscription:
             amax = b.spec.max_acceleration / s.scaling.accel
             ulo[2 * i : 2 * i + 2], uhi[2 * i : 2 * i + 2] = -amax, amax
         na, nc = s.n_accel, self.nc
+        L = s.scaling.length
         uhi[na : na + nc] = FORCE_LIMIT
-        ulo[na + nc :], uhi[na + nc :] = -FORCE_LIMIT, FORCE_LIMIT
+        ulo[na + nc : na + 2 * nc], uhi[na + nc : na + 2 * nc] = -FORCE_LIMIT, FORCE_LIMIT
+        # lifted gap: never deeper than GAP_FLOOR times the softest calibration gap, so that
+        # no iterate sees the exponentials of eqs. (2) and (5) far outside their range
+        g_floor = GAP_FLOOR * min(p[2] for _, p in self.stage_params())
+        ulo[na + 2 * nc : na + 3 * nc] = g_floor / L
+        ulo[na + 3 * nc :], uhi[na + 3 * nc :] = -SLIP_LIMIT / L, SLIP_LIMIT / L
         Xlo = np.tile(xlo[:, None], (1, N + 1))
         Xhi = np.tile(xhi[:, None], (1, N + 1))
         x0 = s.x_initial() / self.x_scale
@@ -321,6 +375,148 @@ class PenaltyTranscription:
         Xmlo, Xmhi = np.tile(xlo[:, None], (1, N)), np.tile(xhi[:, None], (1, N))
         Ulo, Uhi = np.tile(ulo[:, None], (1, N)), np.tile(uhi[:, None], (1, N))
         return lay.join(Xlo, Xmlo, Ulo), lay.join(Xhi, Xmhi, Uhi)
+
+    def object_region(self, radius: float) -> tuple[np.ndarray, np.ndarray]:
+        """A sanity box for object centres: everything the scenario mentions (edges, initial
+        poses, finite finger workspaces), enlarged by 5 radii. Never active at a plan."""
+        pts = [p for e in self.sc.edges() for p in (e.a, e.b)]
+        pts += [(o.pose.x, o.pose.y) for o in self.sc.objects]
+        for m in self.sc.manipulators:
+            pts.append(m.position)
+            ws = m.workspace
+            pts += [(x, y) for x in ws.x for y in ws.y if np.isfinite(x) and np.isfinite(y)]
+        arr = np.array(pts, dtype=float)
+        return arr.min(axis=0) - 5 * radius, arr.max(axis=0) + 5 * radius
+
+    # -- initial guess --------------------------------------------------------------------
+    def initial_guess(self, params: np.ndarray) -> np.ndarray:
+        """The initial state mapped over the horizon (paper sec. 4.3), with the object moved
+        along its suggested path; midpoints averaged; forces from the spring at the guess."""
+        tr, sys_ = self, self.system
+        t = tr.t
+        x0 = sys_.x_initial()
+        X = np.tile(x0[:, None], (1, tr.N + 1))
+        for b in sys_.objects:
+            path = object_path_guess(self.sc, b.spec, t)
+            X[b.q_offset : b.q_offset + 3, :] = path.T
+            vel = np.gradient(path, t, axis=0)
+            vel[0] = x0[b.q_offset + 3 : b.q_offset + 6]
+            if self.sc.task.terminal.zero_velocity:
+                vel[-1] = 0.0
+            X[b.q_offset + 3 : b.q_offset + 6, :] = vel.T
+        obj = sys_.body(self.sc.task_object().name)
+        obj_path = X[obj.q_offset : obj.q_offset + 3, :].T
+        if os.environ.get("ECPLAN_GUESS", "approach") == "approach":  # experiments: "none"
+            for b in sys_.fingers:
+                path = finger_path_guess(self.sc, b.spec, obj_path, obj.spec, t)
+                X[b.q_offset : b.q_offset + 2, :] = path.T
+                vel = np.gradient(path, t, axis=0)
+                vel[0] = x0[b.q_offset + 2 : b.q_offset + 4]
+                X[b.q_offset + 2 : b.q_offset + 4, :] = vel.T
+        Xs = X / tr.x_scale[:, None]
+        lo, hi = self._x_bounds()
+        Xs = np.clip(Xs, lo, hi)
+        Xm = 0.5 * (Xs[:, :-1] + Xs[:, 1:])
+        U = np.zeros((tr.layout.nu, tr.N))
+        diag = tr.diagnostics_function()
+        D = np.array(diag.map(tr.N)(Xm, np.tile(params[:, None], (1, tr.N))))
+        na, nc = sys_.n_accel, sys_.nc
+        gaps = D[0::6, :][:nc]
+        f0, fhat, ghat = params[:3]
+        fN = f0 * (fhat / f0) ** (gaps / ghat)
+        U[na : na + nc, :] = np.minimum(fN / sys_.scaling.force, 50.0)
+        U[na + 2 * nc : na + 3 * nc, :] = gaps / sys_.scaling.length
+        U[na + 3 * nc :, :] = D[1::6, :][:nc] / sys_.scaling.length
+        v = tr.layout.join(Xs, Xm, U)
+        return np.clip(v, tr.lbx, tr.ubx)
+
+    def transfer(self, v: np.ndarray, old: np.ndarray, new: np.ndarray) -> np.ndarray:
+        """Warm start for the next homotopy stage (sec. 4.3) from the previous solution.
+
+        Positions, velocities and forces are kept. Where a contact is near (lifted gap below
+        TRANSFER_RANGE), its lifted gap moves to the gap at which the new spring, eq. (2),
+        gives the same force, and its lifted slip is clipped into the new funnel, eq. (5).
+        The stage then starts with a millimetre-sized violation of the ``gap``/``slip``
+        groups instead of the new spring's very different forces at the old gaps."""
+        X, Xm, U = self.layout.split(np.array(v, dtype=float))
+        na, nc = self.system.n_accel, self.nc
+        F, L = self.system.scaling.force, self.system.scaling.length
+        fN = U[na : na + nc] * F
+        gN = U[na + 2 * nc : na + 3 * nc] * L
+        gT = U[na + 3 * nc :] * L
+        f0, fhat, ghat, c1, c2, c3 = new
+        near = gN < TRANSFER_RANGE
+        g_same_force = ghat * np.log(np.maximum(fN, 1e-300) / f0) / np.log(fhat / f0)
+        gN_new = np.where(near, g_same_force, gN)
+        bound = np.exp(np.minimum(c1 * (gN_new + c2), 50.0)) + c3
+        gT_new = np.where(near, np.clip(gT, -bound, bound), gT)
+        fN_new = np.where(near, fN, f0 * (fhat / f0) ** (gN_new / ghat))
+        U[na : na + nc] = fN_new / F
+        U[na + 2 * nc : na + 3 * nc] = gN_new / L
+        U[na + 3 * nc :] = gT_new / L
+        return np.clip(self.layout.join(X, Xm, U), self.lbx, self.ubx)
+
+    def _x_bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        X_lo, _, _ = self.layout.split(self.lbx)
+        X_hi, _, _ = self.layout.split(self.ubx)
+        return X_lo, X_hi
+
+    # -- decoding -------------------------------------------------------------------------
+    def decode(self, v: np.ndarray, params: np.ndarray) -> Trajectory:
+        tr, sys_ = self, self.system
+        Xs, Xms, Us = tr.layout.split(np.asarray(v, dtype=float).ravel())
+        X = Xs * tr.x_scale[:, None]
+        U = Us * tr.u_scale[:, None]
+        D = np.array(tr.diagnostics_function().map(tr.N)(Xms, np.tile(params[:, None], (1, tr.N))))
+        na, nc = sys_.n_accel, sys_.nc
+        bodies = []
+        ia = 0
+        for b in sys_.bodies:
+            q = X[b.q_offset : b.q_offset + b.nq, :].T
+            vel = X[b.q_offset + b.nq : b.q_offset + 2 * b.nq, :].T
+            u = None
+            if b.kind == "point_finger":
+                u = U[ia : ia + 2, :].T.tolist()
+                ia += 2
+            bodies.append(
+                BodyTrajectory(
+                    name=b.name,
+                    kind=b.kind,
+                    coordinates=b.coords,
+                    q=q.tolist(),
+                    v=vel.tolist(),
+                    u=u,
+                )
+            )
+        contacts = []
+        for i, c in enumerate(sys_.contacts):
+            d = D[6 * i : 6 * i + 6, :]
+            contacts.append(
+                ContactTrajectory(
+                    name=c.name,
+                    a=c.a,
+                    b=c.b,
+                    kind=c.kind,
+                    mu=c.mu,
+                    quantity="force",
+                    normal=U[na + i, :].tolist(),
+                    tangential=U[na + nc + i, :].tolist(),
+                    gap=d[0].tolist(),
+                    sliding_velocity=d[1].tolist(),
+                    point=d[2:4].T.tolist(),
+                    normal_direction=d[4:6].T.tolist(),
+                )
+            )
+        suggested = [
+            SuggestedPath(
+                object=c.object or self.sc.task_object().name,
+                component=c.component,
+                values=reference_path(self.sc, c, tr.t).tolist(),
+            )
+            for c in self.sc.cost
+            if isinstance(c, TrackingCost)
+        ]
+        return Trajectory(t=tr.t.tolist(), bodies=bodies, contacts=contacts, suggested=suggested)
 
 
 def _wrench(frame, center, f_n, f_t):

@@ -122,9 +122,7 @@ class Box(Model):
         return self
 
     def contains(self, x: float, y: float, tol: float = 1e-9) -> bool:
-        return (
-            self.x[0] - tol <= x <= self.x[1] + tol and self.y[0] - tol <= y <= self.y[1] + tol
-        )
+        return self.x[0] - tol <= x <= self.x[1] + tol and self.y[0] - tol <= y <= self.y[1] + tol
 
 
 class DiskObject(Model):
@@ -419,7 +417,9 @@ def cross_check(s: Scenario) -> list[str]:
         dup = sorted({n for n in names if names.count(n) > 1})
         if dup:
             problems.append(f"duplicate {kind} names {dup}")
-    clash = sorted(set(objects) & set(fingers) | set(objects) & set(edges) | set(fingers) & set(edges))
+    clash = sorted(
+        set(objects) & set(fingers) | set(objects) & set(edges) | set(fingers) & set(edges)
+    )
     if clash:
         problems.append(f"names used by more than one body or edge: {clash}")
 
@@ -444,7 +444,11 @@ def cross_check(s: Scenario) -> list[str]:
                     problems.append(f"{where} names unknown object '{p.b}'")
             elif p.a in objects:
                 if p.b not in edges:
-                    hint = " (write finger-object pairs as a=finger, b=object)" if p.b in fingers else ""
+                    hint = (
+                        " (write finger-object pairs as a=finger, b=object)"
+                        if p.b in fingers
+                        else ""
+                    )
                     problems.append(f"{where} names unknown edge '{p.b}'{hint}")
             else:
                 problems.append(f"{where} names unknown finger or object '{p.a}'")
@@ -467,11 +471,15 @@ def cross_check(s: Scenario) -> list[str]:
                     problems.append(f"{where}.manipulators[{j}] names unknown manipulator '{n}'")
         if c.kind == "tracking" and c.object is not None and c.object not in objects:
             problems.append(f"{where}.object names unknown object '{c.object}'")
-        if c.kind == "tracking" and c.reference.kind == "polynomial" and c.reference.goal is None:
-            if getattr(s.task.terminal, c.component) is None:
-                problems.append(
-                    f"{where}.reference.goal is required: task.terminal.{c.component} is 'any'"
-                )
+        if (
+            c.kind == "tracking"
+            and c.reference.kind == "polynomial"
+            and c.reference.goal is None
+            and getattr(s.task.terminal, c.component) is None
+        ):
+            problems.append(
+                f"{where}.reference.goal is required: task.terminal.{c.component} is 'any'"
+            )
     names = [c.name for c in s.cost]
     dup = sorted({n for n in names if names.count(n) > 1})
     if dup:

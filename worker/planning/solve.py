@@ -13,21 +13,18 @@ import casadi as ca
 import numpy as np
 
 from worker.planning.checks import check_result
-from worker.planning.guess import finger_path_guess, object_path_guess, settle
-from worker.planning.penalty import PARAM_NAMES, PenaltyTranscription, reference_path
+from worker.planning.guess import settle
 from worker.planning.result import (
-    BodyTrajectory,
     ConstraintGroup,
-    ContactTrajectory,
     HomotopyStage,
     IterationInfo,
     PlanResult,
     SolveReport,
-    SuggestedPath,
     Trajectory,
 )
-from worker.planning.scenario import Scenario, TrackingCost
+from worker.planning.scenario import Scenario
 from worker.planning.system import System
+from worker.planning.transcription import make_transcription
 
 OnIteration = Callable[[IterationInfo, Trajectory | None], bool | None]
 EVAL_STATS = ("nlp_f", "nlp_g", "nlp_grad", "nlp_grad_f", "nlp_jac_g", "nlp_hess_l")
@@ -75,97 +72,11 @@ class Planner:
         t0 = time.perf_counter()
         self.scenario = settle(scenario)
         self.system = System.of(self.scenario)
-        self.tr = PenaltyTranscription(self.system)
+        self.tr = make_transcription(self.system)
         self.nlp = self.tr.build()
-        self.n = self.tr.layout.n
+        self.n = self.tr.n
         self.m = int(self.tr.lbg.size)
-        self._grad_lag = None
         self.build_time = time.perf_counter() - t0
-
-    # -- initial guess --------------------------------------------------------------------
-    def initial_guess(self, params: np.ndarray) -> np.ndarray:
-        """The initial state mapped over the horizon (paper sec. 4.3), with the object moved
-        along its suggested path; midpoints averaged; forces from the spring at the guess."""
-        tr, sys_ = self.tr, self.system
-        t = tr.t
-        x0 = sys_.x_initial()
-        X = np.tile(x0[:, None], (1, tr.N + 1))
-        for b in sys_.objects:
-            path = object_path_guess(self.scenario, b.spec, t)
-            X[b.q_offset : b.q_offset + 3, :] = path.T
-            vel = np.gradient(path, t, axis=0)
-            vel[0] = x0[b.q_offset + 3 : b.q_offset + 6]
-            if self.scenario.task.terminal.zero_velocity:
-                vel[-1] = 0.0
-            X[b.q_offset + 3 : b.q_offset + 6, :] = vel.T
-        obj = sys_.body(self.scenario.task_object().name)
-        obj_path = X[obj.q_offset : obj.q_offset + 3, :].T
-        if os.environ.get("ECPLAN_GUESS", "approach") == "approach":
-            for b in sys_.fingers:
-                path = finger_path_guess(self.scenario, b.spec, obj_path, obj.spec, t)
-                X[b.q_offset : b.q_offset + 2, :] = path.T
-                vel = np.gradient(path, t, axis=0)
-                vel[0] = x0[b.q_offset + 2 : b.q_offset + 4]
-                X[b.q_offset + 2 : b.q_offset + 4, :] = vel.T
-        Xs = X / tr.x_scale[:, None]
-        lo, hi = self._x_bounds()
-        Xs = np.clip(Xs, lo, hi)
-        Xm = 0.5 * (Xs[:, :-1] + Xs[:, 1:])
-        U = np.zeros((tr.layout.nu, tr.N))
-        diag = tr.diagnostics_function()
-        D = np.array(diag.map(tr.N)(Xm, np.tile(params[:, None], (1, tr.N))))
-        na, nc = sys_.n_accel, sys_.nc
-        gaps = D[0::6, :][:nc]
-        f0, fhat, ghat = params[:3]
-        fN = f0 * (fhat / f0) ** (gaps / ghat)
-        U[na : na + nc, :] = np.minimum(fN / sys_.scaling.force, 50.0)
-        v = tr.layout.join(Xs, Xm, U)
-        return np.clip(v, tr.lbx, tr.ubx)
-
-    def _x_bounds(self) -> tuple[np.ndarray, np.ndarray]:
-        X_lo, _, _ = self.tr.layout.split(self.tr.lbx)
-        X_hi, _, _ = self.tr.layout.split(self.tr.ubx)
-        return X_lo, X_hi
-
-    # -- decoding -------------------------------------------------------------------------
-    def decode(self, v: np.ndarray, params: np.ndarray) -> Trajectory:
-        tr, sys_ = self.tr, self.system
-        Xs, Xms, Us = tr.layout.split(np.asarray(v, dtype=float).ravel())
-        X = Xs * tr.x_scale[:, None]
-        U = Us * tr.u_scale[:, None]
-        D = np.array(tr.diagnostics_function().map(tr.N)(Xms, np.tile(params[:, None], (1, tr.N))))
-        na, nc = sys_.n_accel, sys_.nc
-        bodies = []
-        ia = 0
-        for b in sys_.bodies:
-            q = X[b.q_offset : b.q_offset + b.nq, :].T
-            vel = X[b.q_offset + b.nq : b.q_offset + 2 * b.nq, :].T
-            u = None
-            if b.kind == "point_finger":
-                u = U[ia : ia + 2, :].T.tolist()
-                ia += 2
-            bodies.append(
-                BodyTrajectory(name=b.name, kind=b.kind, coordinates=b.coords, q=q.tolist(),
-                               v=vel.tolist(), u=u)
-            )
-        contacts = []
-        for i, c in enumerate(sys_.contacts):
-            d = D[6 * i : 6 * i + 6, :]
-            contacts.append(
-                ContactTrajectory(
-                    name=c.name, a=c.a, b=c.b, kind=c.kind, mu=c.mu, quantity="force",
-                    normal=U[na + i, :].tolist(), tangential=U[na + nc + i, :].tolist(),
-                    gap=d[0].tolist(), sliding_velocity=d[1].tolist(),
-                    point=d[2:4].T.tolist(), normal_direction=d[4:6].T.tolist(),
-                )
-            )
-        suggested = [
-            SuggestedPath(object=c.object or self.scenario.task_object().name,
-                          component=c.component,
-                          values=reference_path(self.scenario, c, tr.t).tolist())
-            for c in self.scenario.cost if isinstance(c, TrackingCost)
-        ]
-        return Trajectory(t=tr.t.tolist(), bodies=bodies, contacts=contacts, suggested=suggested)
 
     # -- report helpers -------------------------------------------------------------------
     def constraint_groups(self, g: np.ndarray, v: np.ndarray) -> list[ConstraintGroup]:
@@ -173,20 +84,20 @@ class Planner:
         for grp in self.tr.groups:
             gv = g[grp.rows]
             viol = np.maximum(np.maximum(grp.lb - gv, gv - grp.ub), 0.0)
-            out.append(ConstraintGroup(name=grp.name, size=int(grp.rows.size),
-                                       max_violation=float(viol.max(initial=0.0))))
+            out.append(
+                ConstraintGroup(
+                    name=grp.name,
+                    size=int(grp.rows.size),
+                    max_violation=float(viol.max(initial=0.0)),
+                )
+            )
         bviol = np.maximum(np.maximum(self.tr.lbx - v, v - self.tr.ubx), 0.0)
-        out.append(ConstraintGroup(name="variable_bounds", size=self.n,
-                                   max_violation=float(bviol.max(initial=0.0))))
+        out.append(
+            ConstraintGroup(
+                name="variable_bounds", size=self.n, max_violation=float(bviol.max(initial=0.0))
+            )
+        )
         return out
-
-    def grad_lagrangian(self) -> ca.Function:
-        if self._grad_lag is None:
-            V, P = self.nlp["x"], self.nlp["p"]
-            lam = ca.MX.sym("lam_g", self.m)
-            lag = self.nlp["f"] + ca.dot(lam, self.nlp["g"])
-            self._grad_lag = ca.Function("grad_L", [V, P, lam], [ca.gradient(lag, V)])
-        return self._grad_lag
 
     # -- solve ----------------------------------------------------------------------------
     def solver(self, callback: ca.Callback | None, warm: bool = False) -> ca.Function:
@@ -205,8 +116,14 @@ class Planner:
             "sb": "yes",
         }
         if warm:
-            ipopt.update({"warm_start_init_point": "yes", "mu_init": 1e-4,
-                          "warm_start_bound_push": 1e-6, "warm_start_mult_bound_push": 1e-6})
+            ipopt.update(
+                {
+                    "warm_start_init_point": "yes",
+                    "mu_init": 1e-4,
+                    "warm_start_bound_push": 1e-6,
+                    "warm_start_mult_bound_push": 1e-6,
+                }
+            )
         extra = os.environ.get("ECPLAN_IPOPT_EXTRA")  # experiments only
         if extra:
             ipopt.update(json.loads(extra))
@@ -234,11 +151,15 @@ class Planner:
             inf_pr = float(max(np.max(lbg - g, initial=0.0), np.max(g - ubg, initial=0.0)))
             stats = self._live_stats()
             info = IterationInfo(
-                iteration=it, objective=f, inf_pr=inf_pr,
-                inf_du=stats.get("inf_du", math.nan), mu=stats.get("mu", math.nan),
-                stage=state["stage"], stage_name=state["name"],
+                iteration=it,
+                objective=f,
+                inf_pr=inf_pr,
+                inf_du=stats.get("inf_du", math.nan),
+                mu=stats.get("mu", math.nan),
+                stage=state["stage"],
+                stage_name=state["name"],
             )
-            snapshot = self.decode(v, params) if it % every == 0 else None
+            snapshot = self.tr.decode(v, params) if it % every == 0 else None
             stop = bool(on_iteration(info, snapshot))
             state["stop"] = state["stop"] or stop
             return state["stop"]
@@ -248,7 +169,7 @@ class Planner:
         solvers = [self.solver(callback)]
         if len(stages) > 1:
             solvers.append(self.solver(callback, warm=True))
-        v = self.initial_guess(stages[0][1])
+        v = self.tr.initial_guess(stages[0][1])
         lam_g = lam_x = None
         stage_reports: list[HomotopyStage] = []
         t_eval = t_ipopt = 0.0
@@ -258,10 +179,16 @@ class Planner:
         for i, (name, params) in enumerate(stages):
             state.update(stage=i, name=name, iter=0)
             t0 = time.perf_counter()
+            if i > 0 and os.environ.get("ECPLAN_TRANSFER", "1") == "1":
+                v = self.tr.transfer(v, stages[i - 1][1], params)
             args = {"x0": v, "p": params, "lbx": lbx, "ubx": ubx, "lbg": lbg, "ubg": ubg}
             if lam_g is not None:
                 args.update(lam_g0=lam_g, lam_x0=lam_x)
-            solver = solvers[min(i, len(solvers) - 1)] if os.environ.get("ECPLAN_WARM", "1") == "1" else solvers[0]
+            solver = (
+                solvers[min(i, len(solvers) - 1)]
+                if os.environ.get("ECPLAN_WARM", "1") == "1"
+                else solvers[0]
+            )
             self._solver = solver
             sol = solver(**args)
             st = solver.stats()
@@ -272,35 +199,50 @@ class Planner:
             t_eval += sum(float(st.get(f"t_wall_{k}", 0.0)) for k in EVAL_STATS)
             t_ipopt += float(st.get("t_wall_total", time.perf_counter() - t0))
             stage_reports.append(
-                HomotopyStage(index=i, name=name, params=dict(zip(PARAM_NAMES, params.tolist(),
-                              strict=True)), iterations=iters, status=status, success=success,
-                              objective=float(sol["f"]), wall_time_s=time.perf_counter() - t0)
+                HomotopyStage(
+                    index=i,
+                    name=name,
+                    params=dict(zip(self.tr.param_names(), params.tolist(), strict=True)),
+                    iterations=iters,
+                    status=status,
+                    success=success,
+                    objective=float(sol["f"]),
+                    wall_time_s=time.perf_counter() - t0,
+                )
             )
             v = np.array(sol["x"]).ravel()
             lam_g, lam_x = np.array(sol["lam_g"]).ravel(), np.array(sol["lam_x"]).ravel()
             if state["stop"]:
                 status, success = "User_Requested_Stop", False
                 break
-            if not success and i < len(stages) - 1 and status not in (
-                "Solved_To_Acceptable_Level", "Maximum_Iterations_Exceeded"
+            if (
+                not success
+                and i < len(stages) - 1
+                and status not in ("Solved_To_Acceptable_Level", "Maximum_Iterations_Exceeded")
             ):
                 # a failed soft stage still warm-starts the next; keep going
                 pass
         params = stages[len(stage_reports) - 1][1]
         g = np.array(sol["g"]).ravel()
         groups = self.constraint_groups(g, v)
-        traj = self.decode(v, params)
+        traj = self.tr.decode(v, params)
         cost_fun = ca.Function("cost_terms", [self.nlp["x"]], list(self.tr.cost_terms.values()))
         costs = [float(c) for c in cost_fun(v)] if self.tr.cost_terms else []
         jac_nnz, hess_nnz = self.derivative_nnz(solver)
         report = SolveReport(
-            success=success, status=status,
+            success=success,
+            status=status,
             message="converged" if success else f"IPOPT stopped with {status}",
-            iterations=total_iter, objective=float(sol["f"]),
+            iterations=total_iter,
+            objective=float(sol["f"]),
             wall_time_s=time.perf_counter() - t_start + self.build_time,
-            time_in_function_evaluations_s=t_eval, time_in_solver_s=max(t_ipopt - t_eval, 0.0),
-            build_time_s=self.build_time, n_variables=self.n, n_constraints=self.m,
-            nnz_jacobian=jac_nnz, nnz_hessian=hess_nnz,
+            time_in_function_evaluations_s=t_eval,
+            time_in_solver_s=max(t_ipopt - t_eval, 0.0),
+            build_time_s=self.build_time,
+            n_variables=self.n,
+            n_constraints=self.m,
+            nnz_jacobian=jac_nnz,
+            nnz_hessian=hess_nnz,
             max_constraint_violation=max(grp.max_violation for grp in groups),
             constraint_groups=groups,
             cost_terms=dict(zip(self.tr.cost_terms.keys(), costs, strict=True)),

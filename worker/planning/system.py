@@ -98,11 +98,15 @@ class System:
         for p in sc.contact_pairs():
             if p.a in edges or p.b in edges:
                 system.contacts.append(
-                    ContactBlock(p.name, p.a, p.b, "environment", p.mu, by_name[p.a], edge=edges[p.b])
+                    ContactBlock(
+                        p.name, p.a, p.b, "environment", p.mu, by_name[p.a], edge=edges[p.b]
+                    )
                 )
             else:
                 system.contacts.append(
-                    ContactBlock(p.name, p.a, p.b, "finger", p.mu, by_name[p.b], finger=by_name[p.a])
+                    ContactBlock(
+                        p.name, p.a, p.b, "finger", p.mu, by_name[p.b], finger=by_name[p.a]
+                    )
                 )
         return system
 
@@ -144,8 +148,14 @@ class System:
         for b in self.bodies:
             s = b.spec
             if isinstance(s, DiskObject):
-                out += [s.pose.x, s.pose.y, s.pose.theta, s.velocity.vx, s.velocity.vy,
-                        s.velocity.omega]
+                out += [
+                    s.pose.x,
+                    s.pose.y,
+                    s.pose.theta,
+                    s.velocity.vx,
+                    s.velocity.vy,
+                    s.velocity.omega,
+                ]
             else:
                 out += [*s.position, *s.velocity]
         return np.array(out, dtype=float)

@@ -1,0 +1,52 @@
+"""What the solve loop needs from a contact model's transcription, and the dispatch.
+
+A transcription turns a ``System`` into NLP (13): decision vector V, parameters P (the
+homotopy parameters of the model), objective f (a sum of named terms), constraints g in
+named groups with bounds, variable bounds, an initial guess, and a decoder from V to a
+``Trajectory``. ``solve.Planner`` drives IPOPT over ``stage_params()`` using only this.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Protocol
+
+import casadi as ca
+import numpy as np
+
+from worker.planning.result import Trajectory
+from worker.planning.system import System
+
+
+class Transcription(Protocol):
+    system: System
+    t: np.ndarray  # knot times
+    groups: list[Any]  # named constraint groups: .name, .rows, .lb, .ub
+    cost_terms: dict[str, ca.MX]  # named cost terms (each a function of V)
+    lbg: np.ndarray
+    ubg: np.ndarray
+    lbx: np.ndarray
+    ubx: np.ndarray
+
+    @property
+    def n(self) -> int: ...
+
+    def build(self) -> dict[str, ca.MX]: ...
+
+    def stage_params(self) -> list[tuple[str, np.ndarray]]: ...
+
+    def initial_guess(self, params: np.ndarray) -> np.ndarray: ...
+
+    def transfer(self, v: np.ndarray, old: np.ndarray, new: np.ndarray) -> np.ndarray: ...
+
+    def decode(self, v: np.ndarray, params: np.ndarray) -> Trajectory: ...
+
+    def param_names(self) -> tuple[str, ...]: ...
+
+
+def make_transcription(system: System) -> Transcription:
+    kind = system.scenario.contact_model.type
+    if kind == "penalty":
+        from worker.planning.penalty import PenaltyTranscription
+
+        return PenaltyTranscription(system)
+    raise ValueError(f"contact_model.type '{kind}' has no transcription")
