@@ -116,3 +116,70 @@ def wrench_on_object(frame: ContactFrame, obj_center: ca.SX, f_n: ca.SX, f_t: ca
     force = f_n * frame.normal + f_t * frame.tangent
     torque = cross2(frame.point - obj_center, force)
     return ca.vertcat(force, torque)
+
+
+# ----------------------------------------------------------------------------- capsule
+
+
+def capsule_axis(theta: ca.SX) -> ca.SX:
+    """Unit axis of a capsule at orientation theta: the body's y axis (-sin θ, cos θ)."""
+    return ca.vertcat(-ca.sin(theta), ca.cos(theta))
+
+
+def capsule_cap_center(center: ca.SX, theta: ca.SX, half_length: float, j: int) -> ca.SX:
+    """Centre of end cap j (0: c − l a, 1: c + l a)."""
+    return center + (2 * j - 1) * half_length * capsule_axis(theta)
+
+
+def closest_point_on_axis(p0: ca.SX, p1: ca.SX, c: ca.SX) -> ca.SX:
+    """Closest point to c on the moving segment [p0, p1] (symbolic end points), with the
+    smoothed clamp of ``closest_point_on_segment`` (exact more than SEGMENT_SMOOTHING inside
+    the segment or beyond its ends)."""
+    e = p1 - p0
+    length2 = ca.dot(e, e)
+    s = ca.dot(c - p0, e) / length2
+    s = smooth_clamp01(s, SEGMENT_SMOOTHING / ca.sqrt(length2))
+    return p0 + s * e
+
+
+def capsule_point_frame(
+    center: ca.SX, theta: ca.SX, half_length: float, radius: float, p: ca.SX
+) -> ContactFrame:
+    """Capsule and a point p (a fingertip): g_N = dist(p, axis) − r, the normal from the
+    point to its closest axis point (into the object)."""
+    q0 = capsule_cap_center(center, theta, half_length, 0)
+    q1 = capsule_cap_center(center, theta, half_length, 1)
+    q = closest_point_on_axis(q0, q1, p)
+    d = p - q
+    dist = smooth_norm(d)
+    n = -d / dist
+    return ContactFrame(gap=dist - radius, normal=n, tangent=perp(n), point=q - radius * n)
+
+
+def capsule_cap_segment_frame(
+    center: ca.SX,
+    theta: ca.SX,
+    half_length: float,
+    radius: float,
+    j: int,
+    a: tuple[float, float],
+    b: tuple[float, float],
+) -> ContactFrame:
+    """End cap j of a capsule and a fixed segment: the cap is a disk of radius r at the end of
+    the axis. Torques and slip use the contact point relative to the capsule's *centre*."""
+    return disk_segment_frame(capsule_cap_center(center, theta, half_length, j), radius, a, b)
+
+
+# ----------------------------------------------------------------------------- gripper
+
+
+def gripper_fingertip(q: ca.SX, j: int) -> ca.SX:
+    """Fingertip j of a parallel gripper q = (x, y, ψ, w): (x, y) ∓ w (cos ψ, sin ψ)."""
+    e = ca.vertcat(ca.cos(q[2]), ca.sin(q[2]))
+    return q[:2] + (2 * j - 1) * q[3] * e
+
+
+def gripper_fingertip_velocity(q: ca.SX, v: ca.SX, j: int) -> ca.SX:
+    """Time derivative of ``gripper_fingertip``: (ẋ, ẏ) ∓ (ẇ e + w ψ̇ perp(e))."""
+    e = ca.vertcat(ca.cos(q[2]), ca.sin(q[2]))
+    return v[:2] + (2 * j - 1) * (v[3] * e + q[3] * v[2] * perp(e))

@@ -430,6 +430,53 @@ class PenaltyTranscription:
         v = tr.layout.join(Xs, Xm, U)
         return np.clip(v, tr.lbx, tr.ubx)
 
+    def resample(self, coarse: Trajectory, params: np.ndarray) -> np.ndarray:
+        """Initial point on this grid from a plan on a coarser one (grid refinement).
+
+        Within each coarse interval the acceleration is constant, so velocities are linear
+        and positions quadratic in time; sampled that way, the fine knots satisfy the
+        midpoint rule (6) exactly wherever the coarse plan did. Accelerations and contact
+        forces are held per coarse interval; lifted gaps and slips are re-evaluated at the
+        fine midpoints and then made consistent with the forces as in ``transfer``."""
+        sys_ = self.system
+        tc = np.asarray(coarse.t)
+        hc = np.diff(tc)
+        tf = self.t
+        k = np.clip(np.searchsorted(tc, tf, side="right") - 1, 0, len(hc) - 1)
+        tau = tf - tc[k]
+        tmid = 0.5 * (tf[:-1] + tf[1:])
+        km = np.clip(np.searchsorted(tc, tmid, side="right") - 1, 0, len(hc) - 1)
+        X = np.zeros((sys_.nx, self.N + 1))
+        U = np.zeros((self.layout.nu, self.N))
+        by_name = {b.name: b for b in coarse.bodies}
+        ia = 0
+        for b in sys_.bodies:
+            cb = by_name[b.name]
+            q, vel = np.asarray(cb.q), np.asarray(cb.v)
+            acc = (vel[1:] - vel[:-1]) / hc[:, None]
+            X[b.q_offset : b.q_offset + b.nq] = (
+                q[k] + vel[k] * tau[:, None] + 0.5 * acc[k] * tau[:, None] ** 2
+            ).T
+            X[b.q_offset + b.nq : b.q_offset + 2 * b.nq] = (vel[k] + acc[k] * tau[:, None]).T
+            if b.kind == "point_finger":
+                U[ia : ia + 2] = np.asarray(cb.u)[km].T / sys_.scaling.accel
+                ia += 2
+        na, nc = sys_.n_accel, self.nc
+        by_contact = {c.name: c for c in coarse.contacts}
+        for i, c in enumerate(sys_.contacts):
+            cc = by_contact[c.name]
+            U[na + i] = np.asarray(cc.normal)[km] / sys_.scaling.force
+            U[na + nc + i] = np.asarray(cc.tangential)[km] / sys_.scaling.force
+        Xs = X / self.x_scale[:, None]
+        Xm = 0.5 * (Xs[:, :-1] + Xs[:, 1:])
+        D = np.array(
+            self.diagnostics_function().map(self.N)(Xm, np.tile(params[:, None], (1, self.N)))
+        )
+        U[na + 2 * nc : na + 3 * nc] = D[0::6][:nc] / sys_.scaling.length
+        U[na + 3 * nc :] = D[1::6][:nc] / sys_.scaling.length
+        v = np.clip(self.layout.join(Xs, Xm, U), self.lbx, self.ubx)
+        return self.transfer(v, params, params)
+
     def transfer(self, v: np.ndarray, old: np.ndarray, new: np.ndarray) -> np.ndarray:
         """Warm start for the next homotopy stage (sec. 4.3) from the previous solution.
 

@@ -55,3 +55,70 @@ def spring_force(gap, f_N0: float, f_hat: float, g_hat: float):
 def funnel_bound(gap, c1: float, c2: float, c3: float):
     """Eq. (5): upper sliding-velocity bound exp(c1 (g_N + c2)) + c3."""
     return np.exp(np.minimum(c1 * (np.asarray(gap) + c2), 700.0)) + c3
+
+
+# ----------------------------------------------------------------------------- capsule
+# Axis along the body's y axis: a(θ) = (−sin θ, cos θ); caps at c ∓ l a.
+
+
+def capsule_ends(center, theta, half_length: float) -> tuple[np.ndarray, np.ndarray]:
+    center = np.asarray(center, float)
+    th = np.asarray(theta, float)
+    axis = np.stack([-np.sin(th), np.cos(th)], axis=-1)
+    return center - half_length * axis, center + half_length * axis
+
+
+def _closest_on_moving_segment(p0: np.ndarray, p1: np.ndarray, c: np.ndarray) -> np.ndarray:
+    e = p1 - p0
+    s = np.clip(np.sum((c - p0) * e, axis=-1) / np.sum(e * e, axis=-1), 0.0, 1.0)
+    return p0 + s[..., None] * e
+
+
+def capsule_point(center, theta, half_length: float, radius: float, p):
+    """Gap, normal (into the capsule), contact point for a capsule and a point."""
+    p0, p1 = capsule_ends(center, theta, half_length)
+    p = np.asarray(p, float)
+    q = _closest_on_moving_segment(p0, p1, p)
+    d = p - q
+    dist = np.linalg.norm(d, axis=-1)
+    n = -d / dist[..., None]
+    return dist - radius, n, q - radius * n
+
+
+def capsule_cap_segment(center, theta, half_length: float, radius: float, j: int, a, b):
+    """Gap, normal, contact point of end cap j (0: c − l a, 1: c + l a) and a segment."""
+    ends = capsule_ends(center, theta, half_length)
+    return disk_segment(ends[j], radius, a, b)
+
+
+def capsule_segment_gap(center, theta, half_length: float, radius: float, a, b) -> np.ndarray:
+    """Exact distance between a capsule and a segment (>= 0 apart, < 0 overlapping): the
+    distance between the axis and the segment minus r. Two planar segments that do not cross
+    are closest at an end point of one of them; crossing segments return −r."""
+    p0, p1 = capsule_ends(center, theta, half_length)
+    a = np.broadcast_to(np.asarray(a, float), p0.shape)
+    b = np.broadcast_to(np.asarray(b, float), p0.shape)
+
+    def dist(c, s0, s1):
+        return np.linalg.norm(c - _closest_on_moving_segment(s0, s1, c), axis=-1)
+
+    d = np.minimum.reduce([dist(p0, a, b), dist(p1, a, b), dist(a, p0, p1), dist(b, p0, p1)])
+
+    def orient(u, v, w):
+        return np.sign(
+            (v[..., 0] - u[..., 0]) * (w[..., 1] - u[..., 1])
+            - (v[..., 1] - u[..., 1]) * (w[..., 0] - u[..., 0])
+        )
+
+    cross = (orient(p0, p1, a) * orient(p0, p1, b) < 0) & (orient(a, b, p0) * orient(a, b, p1) < 0)
+    return np.where(cross, 0.0, d) - radius
+
+
+# ----------------------------------------------------------------------------- gripper
+
+
+def gripper_fingertip(q, j: int) -> np.ndarray:
+    """Fingertip j of q = (x, y, ψ, w) (arrays (..., 4)): (x, y) ∓ w (cos ψ, sin ψ)."""
+    q = np.asarray(q, float)
+    e = np.stack([np.cos(q[..., 2]), np.sin(q[..., 2])], axis=-1)
+    return q[..., :2] + (2 * j - 1) * q[..., 3:4] * e

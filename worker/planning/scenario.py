@@ -17,7 +17,9 @@ from typing import Annotated, Any, Literal
 from pydantic import (
     BaseModel,
     ConfigDict,
+    Discriminator,
     Field,
+    Tag,
     ValidationError,
     field_validator,
     model_validator,
@@ -150,8 +152,69 @@ class DiskObject(Model):
         return self.radius
 
 
-# One member today; becomes a discriminated union on "type" when the capsule lands.
-ObjectSpec = DiskObject
+class CapsuleObject(Model):
+    """A rigid capsule: the points within ``radius`` of its axis, a segment of half-length
+    ``half_length`` through the centre. Configuration (x, y, theta).
+
+    Body frame: the axis is the body's y axis, a(theta) = (-sin theta, cos theta), so that
+    theta = +-pi/2 is a capsule lying horizontally (paper Fig. 5: q_o(0) = pi/2 lying on the
+    floor). Its two end caps are the circles of radius ``radius`` at c -+ half_length a."""
+
+    type: Literal["capsule"] = "capsule"
+    name: str = Field("O", min_length=1, max_length=32)
+    half_length: float = Field(gt=0, le=10)
+    radius: float = Field(gt=0, le=10)
+    mass: float = Field(gt=0, le=1e4)
+    inertia: float | None = Field(None, gt=0, description="Default: uniform planar capsule.")
+    pose: Pose = Field(default_factory=Pose)
+    velocity: Twist = Field(default_factory=Twist)
+    rest_on: list[str] = Field(
+        default_factory=list, description="As for disks (penalty model only)."
+    )
+
+    @property
+    def inertia_value(self) -> float:
+        """Uniform planar density: a 2l x 2r rectangle plus two half disks (parallel axes)."""
+        if self.inertia is not None:
+            return self.inertia
+        l, r = self.half_length, self.radius
+        a_rect, a_caps = 4 * l * r, math.pi * r**2
+        m_rect = self.mass * a_rect / (a_rect + a_caps)
+        m_caps = self.mass - m_rect
+        d = 4 * r / (3 * math.pi)  # centroid of a half disk from its flat side
+        return m_rect * (4 * l**2 + 4 * r**2) / 12 + m_caps * (r**2 / 2 + l**2 + 2 * l * d)
+
+    @property
+    def size(self) -> float:
+        """Half of the capsule's length, l + r (the length scale L)."""
+        return self.half_length + self.radius
+
+
+def _type_of(default: str):
+    """Callable discriminator: the ``type`` of a dict or model, ``default`` if missing (JSON
+    written before the union existed stays valid)."""
+
+    def tag(v: Any) -> str:
+        if isinstance(v, dict):
+            return v.get("type", default)
+        return getattr(v, "type", default)
+
+    return tag
+
+
+def _union(*members: tuple[type, str], default: str) -> Any:
+    tags = ", ".join(f"'{t}'" for _, t in members)
+    return Annotated[
+        Annotated[members[0][0], Tag(members[0][1])] | Annotated[members[1][0], Tag(members[1][1])],
+        Discriminator(
+            _type_of(default),
+            custom_error_type="invalid_type",
+            custom_error_message=f"type must be one of {tags}",
+        ),
+    ]
+
+
+ObjectSpec = _union((DiskObject, "disk"), (CapsuleObject, "capsule"), default="disk")
 
 
 class PointFinger(Model):
@@ -169,7 +232,44 @@ class PointFinger(Model):
     )
 
 
-ManipulatorSpec = PointFinger  # union on "type" once the gripper lands
+class ParallelGripper(Model):
+    """An underactuated parallel gripper with symmetric jaws, velocity controlled (sec. 4.2).
+
+    Configuration q = (x, y, psi, w): the midpoint between the fingertips, the orientation and
+    the half-opening. Fingertip j (named ``<name>.0``, ``<name>.1``) is at
+    (x, y) -+ w (cos psi, sin psi); the jaws (drawn ``jaw_length`` long) rise from the
+    fingertips along (-sin psi, cos psi). Four degrees of freedom (paper: q in R^{4+3})."""
+
+    type: Literal["parallel_gripper"] = "parallel_gripper"
+    name: str = Field(min_length=1, max_length=30)
+    position: Vec2
+    orientation: float = 0.0
+    opening: float = Field(gt=0, description="Initial half-opening w, m.")
+    velocity: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)
+    workspace: Box = Field(default_factory=Box)
+    opening_range: Interval = Field((0.0, 0.1), description="Bounds on w, m.")
+    jaw_length: float = Field(0.08, gt=0, description="Drawn length of the jaws, m.")
+    max_velocity: float = Field(1.0, gt=0, description="|vx|, |vy| bound, m/s.")
+    max_angular_velocity: float = Field(3.0, gt=0, description="|psi dot| bound, rad/s.")
+    max_opening_velocity: float = Field(0.5, gt=0, description="|w dot| bound, m/s.")
+    max_acceleration: float = Field(10.0, gt=0, description="|dv/dt| of x, y, m/s^2.")
+    max_angular_acceleration: float = Field(30.0, gt=0, description="rad/s^2.")
+    max_opening_acceleration: float = Field(5.0, gt=0, description="m/s^2.")
+
+    @model_validator(mode="after")
+    def _opening_in_range(self) -> ParallelGripper:
+        lo, hi = self.opening_range
+        if not 0 <= lo <= self.opening <= hi:
+            raise ValueError("opening must lie in opening_range, which must start at >= 0")
+        return self
+
+    def fingertips(self) -> list[str]:
+        return [f"{self.name}.0", f"{self.name}.1"]
+
+
+ManipulatorSpec = _union(
+    (PointFinger, "point_finger"), (ParallelGripper, "parallel_gripper"), default="point_finger"
+)
 
 
 # ----------------------------------------------------------------------------- contacts
@@ -220,7 +320,28 @@ class PenaltyModel(PenaltyParams):
     homotopy: list[PenaltyParams] = Field(default_factory=list, max_length=10)
 
 
-ContactModel = PenaltyModel  # union on "type" once "time_stepping" lands
+class TimeSteppingModel(Model):
+    """Velocity-based time-stepping scheme (paper secs. 3.2 and 4.2): backward-Euler
+    kinematics (8a) and impulse dynamics (8b), unilateral contact with Coulomb friction as the
+    complementarity conditions (9a)-(9c), relaxed by the homotopy of ``solver.relaxation``.
+    Hands are velocity controlled. ``d = 2`` friction directions (+t, -t) per contact."""
+
+    type: Literal["time_stepping"] = "time_stepping"
+    cone_epsilon: float = Field(
+        1e-4,
+        gt=0,
+        le=0.1,
+        description="Regularisation of the square root of (9c): sqrt(l^T H l + eps^2) - eps, "
+        "in impulse units of m g h.",
+    )
+    impulse_limit: float = Field(
+        100.0, gt=0, description="Bound on each impulse, in units of m g h (safety limit)."
+    )
+
+
+ContactModel = _union(
+    (PenaltyModel, "penalty"), (TimeSteppingModel, "time_stepping"), default="penalty"
+)
 
 
 # ----------------------------------------------------------------------------- task, cost
@@ -340,6 +461,40 @@ class NormalForceSum(Model):
 ExtraConstraint = Annotated[NormalForceSum, Field(discriminator="kind")]
 
 
+class Relaxation(Model):
+    """Scholtes relaxation homotopy of the complementarity conditions (time-stepping model):
+    each product lambda g <= sigma, solved for sigma_start, sigma_start * factor, ... down to
+    sigma_end (always included), each solve warm-started from the last. ``schedule``, when
+    given, replaces the geometric sequence. Products are in scaled units (impulses by m g h,
+    gaps by L, velocities by L / h)."""
+
+    sigma_start: float = Field(1.0, gt=0, le=100)
+    sigma_end: float = Field(1e-8, gt=0, le=100)
+    factor: float = Field(0.1, gt=0, lt=1)
+    schedule: list[float] | None = Field(None, min_length=1, max_length=30)
+
+    @model_validator(mode="after")
+    def _decreasing(self) -> Relaxation:
+        if self.sigma_end > self.sigma_start:
+            raise ValueError("sigma_end must not exceed sigma_start")
+        if self.schedule is not None and any(
+            b >= a for a, b in zip(self.schedule, self.schedule[1:], strict=False)
+        ):
+            raise ValueError("schedule must be strictly decreasing")
+        if self.schedule is not None and min(self.schedule) <= 0:
+            raise ValueError("schedule values must be positive")
+        return self
+
+    def sigmas(self) -> list[float]:
+        if self.schedule is not None:
+            return list(self.schedule)
+        out, s = [], self.sigma_start
+        while s > self.sigma_end * (1 + 1e-9):
+            out.append(s)
+            s *= self.factor
+        return [*out, self.sigma_end]
+
+
 class Solver(Model):
     tol: float = Field(1e-6, gt=0, le=1)
     acceptable_tol: float = Field(1e-4, gt=0, le=1)
@@ -348,6 +503,15 @@ class Solver(Model):
     linear_solver: Literal["mumps", "ma27", "ma57", "ma86", "ma97", "pardiso", "spral"] = "mumps"
     print_level: int = Field(0, ge=0, le=12)
     iterate_every: int = Field(10, ge=1, description="Decode a snapshot every k iterations.")
+    refine_from_N: int | None = Field(
+        None,
+        ge=2,
+        description="Grid refinement: solve every homotopy stage on this coarser grid first, "
+        "then resample the plan onto horizon.N and solve the final stage there.",
+    )
+    relaxation: Relaxation = Field(
+        default_factory=Relaxation, description="Complementarity homotopy (time-stepping)."
+    )
 
 
 # ----------------------------------------------------------------------------- scenario
@@ -373,26 +537,56 @@ class Scenario(Model):
     def edges(self) -> list[Segment]:
         return self.environment.edges()
 
-    def task_object(self) -> DiskObject:
+    def task_object(self) -> DiskObject | CapsuleObject:
         name = self.task.object or self.objects[0].name
         return next(o for o in self.objects if o.name == name)
 
     def contact_pairs(self) -> list[ContactPair]:
         """Candidate contacts with their friction coefficients resolved."""
         mu = self.contacts.default_mu
+        grippers = {m.name: _tips(m) for m in self.manipulators}
         if self.contacts.pairs is not None:
+            # a pair naming a gripper stands for both of its fingertips
             return [
-                ContactPair(a=p.a, b=p.b, mu=mu if p.mu is None else p.mu)
+                ContactPair(a=a, b=p.b, mu=mu if p.mu is None else p.mu)
                 for p in self.contacts.pairs
+                for a in grippers.get(p.a, [p.a])
             ]
         out = [
-            ContactPair(a=m.name, b=o.name, mu=mu) for m in self.manipulators for o in self.objects
+            ContactPair(a=tip, b=o.name, mu=mu)
+            for m in self.manipulators
+            for tip in _tips(m)
+            for o in self.objects
         ]
         out += [ContactPair(a=o.name, b=e.name, mu=mu) for o in self.objects for e in self.edges()]
         return out
 
     def contact_names(self) -> list[str]:
-        return [p.name for p in self.contact_pairs()]
+        """Names of the contact points. A capsule on an edge is two contacts, one per end
+        cap: ``O.0-P2P3`` and ``O.1-P2P3``; every other pair is one, named as the pair."""
+        caps = {o.name for o in self.objects if o.type == "capsule"}
+        edges = {e.name for e in self.edges()}
+        out = []
+        for p in self.contact_pairs():
+            if p.a in caps and p.b in edges:
+                out += [f"{p.a}.0-{p.b}", f"{p.a}.1-{p.b}"]
+            else:
+                out.append(p.name)
+        return out
+
+    def resolve_contacts(self, names: list[str] | None) -> list[str]:
+        """Contact-point names from a list of contact or pair names (None: all)."""
+        points = self.contact_names()
+        if names is None:
+            return points
+        out: list[str] = []
+        for n in names:
+            if n in points:
+                out.append(n)
+            else:
+                a, _, b = n.partition("-")
+                out += [c for c in points if c in (f"{a}.0-{b}", f"{a}.1-{b}")]
+        return out
 
     @model_validator(mode="after")
     def _cross_references(self) -> Scenario:
@@ -404,11 +598,17 @@ class Scenario(Model):
         return self
 
 
+def _tips(m: PointFinger | ParallelGripper) -> list[str]:
+    """The contact points of a manipulator: the finger itself, or a gripper's fingertips."""
+    return m.fingertips() if m.type == "parallel_gripper" else [m.name]
+
+
 def cross_check(s: Scenario) -> list[str]:
     """Consistency between sections; each problem starts with its JSON path."""
     problems: list[str] = []
     objects = [o.name for o in s.objects]
     fingers = [m.name for m in s.manipulators]
+    tips = [t for m in s.manipulators if m.type == "parallel_gripper" for t in _tips(m)]
     try:
         edges = [e.name for e in s.edges()]
     except ValidationError:
@@ -418,7 +618,9 @@ def cross_check(s: Scenario) -> list[str]:
         if dup:
             problems.append(f"duplicate {kind} names {dup}")
     clash = sorted(
-        set(objects) & set(fingers) | set(objects) & set(edges) | set(fingers) & set(edges)
+        set(objects) & set(fingers + tips)
+        | set(objects) & set(edges)
+        | set(fingers + tips) & set(edges)
     )
     if clash:
         problems.append(f"names used by more than one body or edge: {clash}")
@@ -439,7 +641,7 @@ def cross_check(s: Scenario) -> list[str]:
             if p.a not in objects and p.b not in objects:
                 problems.append(f"{where} must involve an object, got '{p.a}' and '{p.b}'")
                 continue
-            if p.a in fingers:
+            if p.a in fingers or p.a in tips:
                 if p.b not in objects:
                     problems.append(f"{where} names unknown object '{p.b}'")
             elif p.a in objects:
@@ -457,6 +659,15 @@ def cross_check(s: Scenario) -> list[str]:
             seen.add((p.a, p.b))
 
     contact_names = set(s.contact_names()) if not problems else set()
+    if contact_names:
+        contact_names |= {p.name for p in s.contact_pairs()}  # a capsule pair: both caps
+    if s.contact_model.type == "penalty":
+        for i, o in enumerate(s.objects):
+            if o.type != "disk":
+                problems.append(f"objects[{i}] the penalty model supports disk objects only")
+        for i, m in enumerate(s.manipulators):
+            if m.type != "point_finger":
+                problems.append(f"manipulators[{i}] the penalty model supports point fingers only")
     if s.task.object is not None and s.task.object not in objects:
         problems.append(f"task.object names unknown object '{s.task.object}'")
     for i, c in enumerate(s.cost):
@@ -513,7 +724,16 @@ class ScenarioError(ValueError):
         super().__init__("invalid scenario:\n" + "\n".join(f"  {e['message']}" for e in errors))
 
 
-_DISCRIMINATED = {"disk", "point_finger", "penalty", "polynomial", "waypoints"}
+_DISCRIMINATED = {
+    "disk",
+    "capsule",
+    "point_finger",
+    "parallel_gripper",
+    "penalty",
+    "time_stepping",
+    "polynomial",
+    "waypoints",
+}
 
 
 def _clean_loc(loc: tuple[Any, ...]) -> tuple[Any, ...]:
@@ -527,6 +747,8 @@ def format_errors(exc: ValidationError) -> list[dict[str, str]]:
     for err in exc.errors(include_url=False):
         path = json_path(_clean_loc(tuple(err["loc"])))
         msg = err["msg"]
+        if err["type"] == "invalid_type":  # a union on "type" with an unknown tag
+            path = f"{path}.type" if path else "type"
         if msg.startswith("Value error, "):
             msg = msg[len("Value error, ") :]
         if err["type"] == "cross_reference":

@@ -100,11 +100,15 @@ class Planner:
         return out
 
     # -- solve ----------------------------------------------------------------------------
-    def solver(self, callback: ca.Callback | None, warm: bool = False) -> ca.Function:
-        """IPOPT on the NLP. ``warm``: for homotopy stages after the first, start from the
-        previous stage's primal-dual point with a small barrier parameter."""
+    def solver(self, callback: ca.Callback | None, mode: str = "cold") -> ca.Function:
+        """IPOPT on the NLP.
+
+        ``cold``: the first homotopy stage, adaptive barrier. ``warm``: later stages, started
+        from the previous stage's primal-dual point with a small, monotone barrier parameter.
+        ``refined``: the fine grid after a coarse solve (a good primal point without
+        multipliers): small monotone barrier, no multiplier warm start."""
         s = self.scenario.solver
-        ipopt = {
+        ipopt: dict[str, Any] = {
             "tol": s.tol,
             "acceptable_tol": s.acceptable_tol,
             "max_iter": s.max_iter,
@@ -115,14 +119,19 @@ class Planner:
             "nlp_scaling_method": "gradient-based",
             "sb": "yes",
         }
-        if warm:
+        if mode == "warm":
             ipopt.update(
                 {
                     "warm_start_init_point": "yes",
+                    "mu_strategy": "monotone",
                     "mu_init": 1e-4,
                     "warm_start_bound_push": 1e-6,
                     "warm_start_mult_bound_push": 1e-6,
                 }
+            )
+        elif mode == "refined":
+            ipopt.update(
+                {"mu_strategy": "monotone", "mu_init": 1e-3, "bound_push": 1e-6, "bound_frac": 1e-6}
             )
         extra = os.environ.get("ECPLAN_IPOPT_EXTRA")  # experiments only
         if extra:
@@ -134,73 +143,96 @@ class Planner:
             opts["iteration_callback"] = callback
         return ca.nlpsol("ecplan", "ipopt", self.nlp, opts)
 
-    def solve(self, on_iteration: OnIteration | None = None) -> PlanResult:
+    def solve(self, on_iteration: OnIteration | None = None, stage_offset: int = 0) -> PlanResult:
+        """Run the homotopy stages; with ``solver.refine_from_N``, first on the coarse grid."""
         t_start = time.perf_counter()
         stages = self.tr.stage_params()
+        prior: list[HomotopyStage] = []
+        totals = {"iterations": 0, "t_eval": 0.0, "t_ipopt": 0.0}
+        v = lam_g = lam_x = None
+        refine = self.scenario.solver.refine_from_N
+        modes = ["cold"] + ["warm"] * (len(stages) - 1)
+        if refine is not None and refine < self.tr.N:
+            coarse_sc = self.scenario.model_copy(
+                update={
+                    "horizon": self.scenario.horizon.model_copy(update={"N": refine}),
+                    "solver": self.scenario.solver.model_copy(update={"refine_from_N": None}),
+                }
+            )
+            coarse = Planner(coarse_sc).solve(on_iteration, stage_offset)
+            r = coarse.report
+            prior = [
+                st.model_copy(update={"name": f"coarse_N{refine}/{st.name}"}) for st in r.stages
+            ]
+            totals = {
+                "iterations": r.iterations,
+                "t_eval": r.time_in_function_evaluations_s,
+                "t_ipopt": r.time_in_function_evaluations_s + r.time_in_solver_s,
+            }
+            if r.status == "User_Requested_Stop":
+                return coarse
+            v = self.tr.resample(coarse.trajectory, stages[-1][1])  # grid refinement
+            stages, modes = stages[-1:], ["refined"]
+            stage_offset += len(prior)
         state = {"stage": 0, "iter": 0, "stop": False, "name": stages[0][0]}
         lbg, ubg, lbx, ubx = self.tr.lbg, self.tr.ubg, self.tr.lbx, self.tr.ubx
         every = self.scenario.solver.iterate_every
 
-        def handler(v: np.ndarray, f: float) -> bool:
+        def handler(x: np.ndarray, f: float) -> bool:
             it = state["iter"]
             state["iter"] += 1
             if on_iteration is None:
                 return False
             params = stages[state["stage"]][1]
-            g = np.array(self._g_fun(v, params)).ravel()
-            inf_pr = float(max(np.max(lbg - g, initial=0.0), np.max(g - ubg, initial=0.0)))
-            stats = self._live_stats()
+            live = self._live_stats()
+            if "inf_pr" in live:
+                inf_pr = live["inf_pr"]
+            else:
+                g = np.array(self._g_fun(x, params)).ravel()
+                inf_pr = float(max(np.max(lbg - g, initial=0.0), np.max(g - ubg, initial=0.0)))
             info = IterationInfo(
                 iteration=it,
                 objective=f,
                 inf_pr=inf_pr,
-                inf_du=stats.get("inf_du", math.nan),
-                mu=stats.get("mu", math.nan),
-                stage=state["stage"],
+                inf_du=live.get("inf_du", math.nan),
+                mu=live.get("mu", math.nan),
+                stage=stage_offset + state["stage"],
                 stage_name=state["name"],
             )
-            snapshot = self.tr.decode(v, params) if it % every == 0 else None
+            snapshot = self.tr.decode(x, params) if it % every == 0 else None
             stop = bool(on_iteration(info, snapshot))
             state["stop"] = state["stop"] or stop
             return state["stop"]
 
         self._g_fun = ca.Function("g_eval", [self.nlp["x"], self.nlp["p"]], [self.nlp["g"]])
         callback = _IterationCallback(self.n, self.m, handler)
-        solvers = [self.solver(callback)]
-        if len(stages) > 1:
-            solvers.append(self.solver(callback, warm=True))
-        v = self.tr.initial_guess(stages[0][1])
-        lam_g = lam_x = None
+        solvers = {m: self.solver(callback, m) for m in dict.fromkeys(modes)}
+        if v is None:
+            v = self.tr.initial_guess(stages[0][1])
         stage_reports: list[HomotopyStage] = []
-        t_eval = t_ipopt = 0.0
-        total_iter = 0
         sol = None
         status, success = "Not_Run", False
         for i, (name, params) in enumerate(stages):
             state.update(stage=i, name=name, iter=0)
             t0 = time.perf_counter()
-            if i > 0 and os.environ.get("ECPLAN_TRANSFER", "1") == "1":
+            if i > 0:
                 v = self.tr.transfer(v, stages[i - 1][1], params)
             args = {"x0": v, "p": params, "lbx": lbx, "ubx": ubx, "lbg": lbg, "ubg": ubg}
             if lam_g is not None:
                 args.update(lam_g0=lam_g, lam_x0=lam_x)
-            solver = (
-                solvers[min(i, len(solvers) - 1)]
-                if os.environ.get("ECPLAN_WARM", "1") == "1"
-                else solvers[0]
-            )
+            solver = solvers[modes[i]]
             self._solver = solver
             sol = solver(**args)
             st = solver.stats()
             status = str(st.get("return_status", "unknown"))
             success = bool(st.get("success", False)) and status == "Solve_Succeeded"
             iters = int(st.get("iter_count", state["iter"]))
-            total_iter += iters
-            t_eval += sum(float(st.get(f"t_wall_{k}", 0.0)) for k in EVAL_STATS)
-            t_ipopt += float(st.get("t_wall_total", time.perf_counter() - t0))
+            totals["iterations"] += iters
+            totals["t_eval"] += sum(float(st.get(f"t_wall_{k}", 0.0)) for k in EVAL_STATS)
+            totals["t_ipopt"] += float(st.get("t_wall_total", time.perf_counter() - t0))
             stage_reports.append(
                 HomotopyStage(
-                    index=i,
+                    index=stage_offset + i,
                     name=name,
                     params=dict(zip(self.tr.param_names(), params.tolist(), strict=True)),
                     iterations=iters,
@@ -215,13 +247,7 @@ class Planner:
             if state["stop"]:
                 status, success = "User_Requested_Stop", False
                 break
-            if (
-                not success
-                and i < len(stages) - 1
-                and status not in ("Solved_To_Acceptable_Level", "Maximum_Iterations_Exceeded")
-            ):
-                # a failed soft stage still warm-starts the next; keep going
-                pass
+            # a soft stage that failed still warm-starts the next one: keep going
         params = stages[len(stage_reports) - 1][1]
         g = np.array(sol["g"]).ravel()
         groups = self.constraint_groups(g, v)
@@ -233,11 +259,11 @@ class Planner:
             success=success,
             status=status,
             message="converged" if success else f"IPOPT stopped with {status}",
-            iterations=total_iter,
+            iterations=totals["iterations"],
             objective=float(sol["f"]),
             wall_time_s=time.perf_counter() - t_start + self.build_time,
-            time_in_function_evaluations_s=t_eval,
-            time_in_solver_s=max(t_ipopt - t_eval, 0.0),
+            time_in_function_evaluations_s=totals["t_eval"],
+            time_in_solver_s=max(totals["t_ipopt"] - totals["t_eval"], 0.0),
             build_time_s=self.build_time,
             n_variables=self.n,
             n_constraints=self.m,
@@ -246,7 +272,7 @@ class Planner:
             max_constraint_violation=max(grp.max_violation for grp in groups),
             constraint_groups=groups,
             cost_terms=dict(zip(self.tr.cost_terms.keys(), costs, strict=True)),
-            stages=stage_reports,
+            stages=prior + stage_reports,
         )
         checks = check_result(self.scenario, traj)
         return PlanResult(scenario=self.scenario, report=report, trajectory=traj, checks=checks)
@@ -265,7 +291,7 @@ class Planner:
         """IPOPT's own inf_du and mu of the latest iteration, where CasADi exposes them."""
         try:
             its = self._solver.stats().get("iterations", {})
-            return {"inf_du": float(its["inf_du"][-1]), "mu": float(its["mu"][-1])}
+            return {k: float(its[k][-1]) for k in ("inf_pr", "inf_du", "mu")}
         except (KeyError, IndexError, RuntimeError, AttributeError, TypeError):
             return {}
 

@@ -6,6 +6,10 @@ the contact model asks (the penalty model: normal forces f_N, then tangential f_
 Physical values are recovered from the scaled decision variables by the diagonal scalings
 ``x_scale`` and ``u_scale``: lengths by the object size L, forces by m g, accelerations by
 g (see ``Scaling``).
+
+Bodies: disks and capsules (x, y, θ), point fingers (x, y), parallel grippers (x, y, ψ, w).
+A contact point is a finger (or a gripper's fingertip ``G.j``) on an object, or an object on
+an edge; a capsule on an edge is two contact points, one per end cap (``O.0-e``, ``O.1-e``).
 """
 
 from __future__ import annotations
@@ -16,7 +20,22 @@ import casadi as ca
 import numpy as np
 
 from worker.planning import geometry as geo
-from worker.planning.scenario import DiskObject, PointFinger, Scenario
+from worker.planning.scenario import (
+    CapsuleObject,
+    DiskObject,
+    ParallelGripper,
+    PointFinger,
+    Scenario,
+)
+
+OBJECT_KINDS = ("disk", "capsule")
+HAND_KINDS = ("point_finger", "parallel_gripper")
+COORDS = {
+    "disk": ["x", "y", "theta"],
+    "capsule": ["x", "y", "theta"],
+    "point_finger": ["x", "y"],
+    "parallel_gripper": ["x", "y", "psi", "w"],
+}
 
 
 @dataclass(frozen=True)
@@ -35,10 +54,10 @@ class Scaling:
 @dataclass
 class BodyBlock:
     name: str
-    kind: str  # "disk" | "point_finger"
+    kind: str  # "disk" | "capsule" | "point_finger" | "parallel_gripper"
     coords: list[str]
     q_offset: int  # index of q in x; v follows at q_offset + nq
-    spec: DiskObject | PointFinger
+    spec: DiskObject | CapsuleObject | PointFinger | ParallelGripper
 
     @property
     def nq(self) -> int:
@@ -61,18 +80,38 @@ class ContactBlock:
     obj: BodyBlock
     finger: BodyBlock | None = None
     edge: tuple[tuple[float, float], tuple[float, float]] | None = None
+    tip: int | None = None  # fingertip j of a parallel gripper
+    cap: int | None = None  # end cap j of a capsule on an edge
+
+    def hand_point(self, x: ca.SX) -> ca.SX:
+        """The finger's contact point: a point finger's position or a gripper fingertip."""
+        if self.finger.kind == "parallel_gripper":
+            return geo.gripper_fingertip(self.finger.q(x), self.tip)
+        return self.finger.q(x)
+
+    def hand_point_velocity(self, x: ca.SX) -> ca.SX:
+        if self.finger.kind == "parallel_gripper":
+            return geo.gripper_fingertip_velocity(self.finger.q(x), self.finger.v(x), self.tip)
+        return self.finger.v(x)
 
     def frame(self, x: ca.SX) -> geo.ContactFrame:
-        center = self.obj.q(x)[:2]
-        r = self.obj.spec.radius
+        q = self.obj.q(x)
+        center = q[:2]
+        spec = self.obj.spec
+        r = spec.radius
+        if self.obj.kind == "capsule":
+            l_half = spec.half_length
+            if self.kind == "finger":
+                return geo.capsule_point_frame(center, q[2], l_half, r, self.hand_point(x))
+            return geo.capsule_cap_segment_frame(center, q[2], l_half, r, self.cap, *self.edge)
         if self.kind == "finger":
-            return geo.disk_point_frame(center, r, self.finger.q(x))
+            return geo.disk_point_frame(center, r, self.hand_point(x))
         return geo.disk_segment_frame(center, r, *self.edge)
 
     def slip(self, x: ca.SX, frame: geo.ContactFrame) -> ca.SX:
         """ġ_T: the other side's contact-point velocity relative to the object's, along t."""
         vo = self.obj.v(x)
-        v_other = self.finger.v(x) if self.kind == "finger" else ca.DM.zeros(2)
+        v_other = self.hand_point_velocity(x) if self.kind == "finger" else ca.DM.zeros(2)
         return geo.sliding_velocity(frame, v_other, vo[:2], vo[2], self.obj.q(x)[:2])
 
 
@@ -87,37 +126,48 @@ class System:
     def of(cls, sc: Scenario) -> System:
         system = cls(scenario=sc, scaling=Scaling.of(sc))
         offset = 0
-        for o in sc.objects:
-            system.bodies.append(BodyBlock(o.name, "disk", ["x", "y", "theta"], offset, o))
-            offset += 6
-        for m in sc.manipulators:
-            system.bodies.append(BodyBlock(m.name, "point_finger", ["x", "y"], offset, m))
-            offset += 4
+        for spec in [*sc.objects, *sc.manipulators]:
+            coords = COORDS[spec.type]
+            system.bodies.append(BodyBlock(spec.name, spec.type, list(coords), offset, spec))
+            offset += 2 * len(coords)
         by_name = {b.name: b for b in system.bodies}
+        tips: dict[str, tuple[BodyBlock, int | None]] = {b.name: (b, None) for b in system.bodies}
+        for b in system.bodies:
+            if b.kind == "parallel_gripper":
+                tips.update({t: (b, j) for j, t in enumerate(b.spec.fingertips())})
         edges = {e.name: (tuple(e.a), tuple(e.b)) for e in sc.edges()}
         for p in sc.contact_pairs():
             if p.a in edges or p.b in edges:
-                system.contacts.append(
-                    ContactBlock(
-                        p.name, p.a, p.b, "environment", p.mu, by_name[p.a], edge=edges[p.b]
+                obj = by_name[p.a]
+                caps = [0, 1] if obj.kind == "capsule" else [None]
+                for j in caps:
+                    name = p.name if j is None else f"{p.a}.{j}-{p.b}"
+                    system.contacts.append(
+                        ContactBlock(
+                            name, p.a, p.b, "environment", p.mu, obj, edge=edges[p.b], cap=j
+                        )
                     )
-                )
             else:
+                hand, j = tips[p.a]
                 system.contacts.append(
-                    ContactBlock(
-                        p.name, p.a, p.b, "finger", p.mu, by_name[p.b], finger=by_name[p.a]
-                    )
+                    ContactBlock(p.name, p.a, p.b, "finger", p.mu, by_name[p.b], finger=hand, tip=j)
                 )
         return system
 
     # -- layout ---------------------------------------------------------------------------
     @property
     def objects(self) -> list[BodyBlock]:
-        return [b for b in self.bodies if b.kind == "disk"]
+        return [b for b in self.bodies if b.kind in OBJECT_KINDS]
 
     @property
     def fingers(self) -> list[BodyBlock]:
+        """Point fingers (the penalty model's actuators)."""
         return [b for b in self.bodies if b.kind == "point_finger"]
+
+    @property
+    def hands(self) -> list[BodyBlock]:
+        """Every manipulator: point fingers and grippers."""
+        return [b for b in self.bodies if b.kind in HAND_KINDS]
 
     @property
     def nx(self) -> int:
@@ -138,7 +188,7 @@ class System:
         L = self.scaling.length
         out = []
         for b in self.bodies:
-            qs = [L if c in ("x", "y") else 1.0 for c in b.coords]
+            qs = [L if c in ("x", "y", "w") else 1.0 for c in b.coords]
             out += qs + qs
         return np.array(out)
 
@@ -147,7 +197,9 @@ class System:
         out: list[float] = []
         for b in self.bodies:
             s = b.spec
-            if isinstance(s, DiskObject):
+            if isinstance(s, ParallelGripper):
+                out += [*s.position, s.orientation, s.opening, *s.velocity]
+            elif isinstance(s, DiskObject | CapsuleObject):
                 out += [
                     s.pose.x,
                     s.pose.y,
@@ -172,7 +224,7 @@ class System:
         ia = 0
         for b in self.bodies:
             q, v = b.q(x), b.v(x)
-            if b.kind == "disk":
+            if b.kind in OBJECT_KINDS:
                 wrench = ca.DM.zeros(3)
                 for c, w in zip(self.contacts, wrenches, strict=True):
                     if c.obj is b:
