@@ -1,0 +1,173 @@
+"""The baseline: the engine's NLP written the way a newcomer would write it.
+
+``casadi.Opti``, one MX decision variable per knot, midpoint and control, constraints added
+one time step at a time from MX expressions (``opti.subject_to``), no ``expand``, no
+``map``. The equations are the engine's own: the transcription's symbolic helpers (contact
+frames and slips, the spring law, the scaled funnel, the system's xdot and wrenches, the
+cost terms) are called on MX here, so the baseline follows the engine as it evolves.
+``equivalence`` evaluates both NLPs at the same points and is asserted by the smoke test; a
+constraint group the baseline does not know makes it raise.
+
+Everything else is the engine's: ``BaselinePlanner`` is a ``Planner`` whose NLP is the Opti
+problem (``opti.x``, ``opti.p``, ``opti.f``, ``opti.g``), solved by the engine's own solve
+loop, so initial guess, variable bounds (as IPOPT bounds, like Opti's
+``detect_simple_bounds``), homotopy stages, stage transfer, warm starts, grid refinement and
+IPOPT options are identical by construction and only the formulation differs. (Opti's own
+``solve`` wrapper, which re-bakes the problem on each call, is not timed: that would make the
+baseline slower still, so the measured ratio is conservative.)
+"""
+
+from __future__ import annotations
+
+import contextlib
+import time
+from collections.abc import Iterator
+from typing import Any
+
+import casadi as ca
+import numpy as np
+
+import worker.planning.solve as engine_solve
+from worker.planning.penalty import PARAM_NAMES, _wrench
+from worker.planning.solve import Planner
+
+
+def opti_problem(tr: Any) -> ca.Opti:
+    """The transcription's NLP in Opti, time step by time step (bounds not included)."""
+    s = tr.system
+    lay = tr.layout
+    nx, nu, N, na, nc = s.nx, lay.nu, tr.N, s.n_accel, tr.nc
+    opti = ca.Opti()
+    P = opti.parameter(len(PARAM_NAMES))
+    xs, xms, us = [], [], []
+    for _ in range(N):  # declaration order = the engine's layout [x_k, x̄_k, u_k, ...]
+        xs.append(opti.variable(nx))
+        xms.append(opti.variable(nx))
+        us.append(opti.variable(nu))
+    xs.append(opti.variable(nx))
+    Sx, Su = ca.DM(tr.x_scale), ca.DM(tr.u_scale)
+    F, L, h = s.scaling.force, s.scaling.length, tr.h
+    groups = tr.stage_group_sizes()
+
+    def add(expr: ca.MX, lb: float, ub: float) -> None:
+        if lb == ub:
+            opti.subject_to(expr == lb)
+        elif np.isinf(lb):
+            opti.subject_to(expr <= ub)
+        elif np.isinf(ub):
+            opti.subject_to(expr >= lb)
+        else:
+            opti.subject_to(opti.bounded(lb, expr, ub))
+
+    for k in range(N):
+        Xm = Sx * xms[k]
+        U = Su * us[k]
+        accel, fN, fT = U[:na], U[na : na + nc], U[na + nc : na + 2 * nc]
+        gN, gT = U[na + 2 * nc : na + 3 * nc], U[na + 3 * nc :]
+        wrenches, lift_gap, lift_slip, spring, cone, funnel = [], [], [], [], [], []
+        for i, (c, (gap, slip, fr)) in enumerate(
+            zip(s.contacts, tr.contact_quantities(Xm, P), strict=True)
+        ):
+            wrenches.append(_wrench(fr, s.body(c.obj.name).q(Xm)[:2], fN[i], fT[i]))
+            lift_gap.append((gN[i] - gap) / L)
+            lift_slip.append((gT[i] - slip) / L)
+            spring.append((fN[i] - tr.spring_force(gN[i], P)) / F)
+            cone += [(fT[i] - c.mu * fN[i]) / F, (-fT[i] - c.mu * fN[i]) / F]
+            funnel.append(tr.funnel_scaled(gT[i], gN[i], P))
+        xdot = s.xdot(Xm, accel, wrenches)
+        rows = {
+            "dynamics": (Sx * xs[k + 1] - Sx * xs[k] - h * xdot) / Sx,
+            "midpoint": xms[k] - 0.5 * (xs[k] + xs[k + 1]),
+            "gap": ca.vertcat(*lift_gap),
+            "slip": ca.vertcat(*lift_slip),
+            "spring": ca.vertcat(*spring),
+            "friction_cone": ca.vertcat(*cone),
+            "funnel": ca.vertcat(*funnel),
+        }
+        for name, size, lb, ub in groups:  # the engine's order and bounds
+            if name not in rows:
+                raise RuntimeError(f"baseline out of date: engine group '{name}' unknown")
+            if rows[name].shape[0] != size:
+                raise RuntimeError(f"baseline out of date: size of group '{name}'")
+            add(rows[name], lb, ub)
+    names = [c.name for c in s.contacts]
+    for con in tr.sc.constraints:  # sums of normal forces, time step by time step
+        sel = [names.index(n) for n in con.contacts]
+        for k in range(N):
+            add(sum((us[k][na + i] for i in sel), ca.MX(0)), con.min / F, np.inf)
+    # the engine's cost terms, on the Opti variables (they are stored on ``tr``, so the
+    # engine's report of cost terms then refers to these variables)
+    opti.minimize(tr.build_cost(ca.horzcat(*xs), ca.horzcat(*us)))
+    return opti
+
+
+@contextlib.contextmanager
+def _coarse_planner(cls: type) -> Iterator[None]:
+    """The engine's grid refinement builds its coarse problem as ``Planner(...)``: make that
+    a baseline problem too while a baseline solves."""
+    real = engine_solve.Planner
+    engine_solve.Planner = cls
+    try:
+        yield
+    finally:
+        engine_solve.Planner = real
+
+
+class BaselinePlanner(Planner):
+    """A ``Planner`` whose NLP is the Opti formulation (see the module docstring)."""
+
+    def __init__(self, scenario: Any):
+        super().__init__(scenario)  # the engine's problem: bounds, guess, stages, groups
+        self.engine_nlp = self.nlp
+        self.engine_build_time = self.build_time
+        t0 = time.perf_counter()
+        self.opti = opti_problem(self.tr)
+        o = self.opti
+        self.nlp = {"x": o.x, "p": o.p, "f": o.f, "g": o.g}
+        self.baseline_lbg = np.array(o.value(o.lbg)).ravel()
+        self.baseline_ubg = np.array(o.value(o.ubg)).ravel()
+        self.build_time = time.perf_counter() - t0
+        if self.baseline_lbg.size != self.m:
+            raise RuntimeError(f"baseline has {self.baseline_lbg.size} rows, engine {self.m}")
+
+    def solve(self, *args: Any, **kwargs: Any):
+        with _coarse_planner(type(self)):
+            return super().solve(*args, **kwargs)
+
+
+def equivalence(bp: BaselinePlanner, seed: int = 0) -> dict[str, float]:
+    """Engine and baseline NLPs at the engine's initial guess and at a perturbed point:
+    objective, largest violation (constraints with each side's bounds, and variable
+    bounds), largest |g| difference."""
+    tr = bp.tr
+    p0 = tr.stage_params()[0][1]
+    v0 = tr.initial_guess(p0)
+    v1 = v0 + 0.01 * np.random.default_rng(seed).standard_normal(v0.size)
+    e, b = bp.engine_nlp, bp.nlp
+    eng = ca.Function("engine_fg", [e["x"], e["p"]], [e["f"], e["g"]])
+    base = ca.Function("baseline_fg", [b["x"], b["p"]], [b["f"], b["g"]])
+    out: dict[str, float] = {
+        "bounds_max_abs_diff": float(
+            max(
+                np.max(np.abs(np.nan_to_num(bp.baseline_lbg - tr.lbg)), initial=0.0),
+                np.max(np.abs(np.nan_to_num(bp.baseline_ubg - tr.ubg)), initial=0.0),
+            )
+        )
+    }
+
+    def viol(g: np.ndarray, lb: np.ndarray, ub: np.ndarray, v: np.ndarray) -> float:
+        return max(
+            float(np.max(np.maximum(lb - g, g - ub), initial=0.0)),
+            float(np.max(np.maximum(tr.lbx - v, v - tr.ubx), initial=0.0)),
+            0.0,
+        )
+
+    for tag, v in (("guess", v0), ("perturbed", v1)):
+        fe, ge = (np.array(a).ravel() for a in eng(v, p0))
+        fb, gb = (np.array(a).ravel() for a in base(v, p0))
+        out[f"{tag}_f_engine"] = float(fe[0])
+        out[f"{tag}_f_baseline"] = float(fb[0])
+        out[f"{tag}_violation_engine"] = viol(ge, tr.lbg, tr.ubg, v)
+        out[f"{tag}_violation_baseline"] = viol(gb, bp.baseline_lbg, bp.baseline_ubg, v)
+        out[f"{tag}_g_max_abs_diff"] = float(np.max(np.abs(gb - ge), initial=0.0))
+    return out

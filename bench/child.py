@@ -1,0 +1,103 @@
+"""One benchmark solve in this (fresh) process; the parent reads ``--out`` and our stdout.
+
+    python -m bench.child engine|baseline|equivalence TASK --out FILE [--overrides JSON]
+
+IPOPT prints its timing statistics to stdout (``IPOPT_EXTRA`` through the engine's
+``ECPLAN_IPOPT_EXTRA`` hook, so the engine and the baseline get the same options).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import resource
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+from bench.common import IPOPT_EXTRA
+
+
+def _scenario(task: str, overrides: dict[str, Any]):
+    from worker.planning.library import load_scenario
+
+    return load_scenario(task, overrides or None)
+
+
+def run_planner(sc, baseline: bool = False) -> dict[str, Any]:
+    """One solve by the engine's ``Planner`` (or the baseline's ``BaselinePlanner``)."""
+    if baseline:
+        from bench.baseline import BaselinePlanner as cls
+    else:
+        from worker.planning.solve import Planner as cls
+
+    t0 = time.perf_counter()
+    planner = cls(sc)
+    t1 = time.perf_counter()
+    result = planner.solve()
+    t2 = time.perf_counter()
+    r = result.report
+    return {
+        "success": r.success,
+        "status": r.status,
+        "checks_passed": result.checks.passed,
+        "stages": [
+            {
+                "name": s.name,
+                "iterations": s.iterations,
+                "status": s.status,
+                "success": s.success,
+                "wall_s": s.wall_time_s,
+            }
+            for s in r.stages
+        ],
+        "wall_s": r.wall_time_s,
+        "build_s": r.build_time_s,
+        "planner_init_s": t1 - t0,
+        "solve_call_s": t2 - t1,
+        "t_eval_s": r.time_in_function_evaluations_s,
+        "n": r.n_variables,
+        "m": r.n_constraints,
+        "nnz_jacobian": r.nnz_jacobian,
+        "nnz_hessian": r.nnz_hessian,
+        "max_violation": r.max_constraint_violation,
+        "objective": r.objective,
+    }
+
+
+def run_equivalence(sc) -> dict[str, Any]:
+    from bench.baseline import BaselinePlanner, equivalence
+
+    return {"success": True, "status": "evaluated", **equivalence(BaselinePlanner(sc))}
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m bench.child")
+    ap.add_argument("impl", choices=["engine", "baseline", "equivalence"])
+    ap.add_argument("task")
+    ap.add_argument("--out", type=Path, required=True)
+    ap.add_argument("--overrides", default="{}")
+    a = ap.parse_args(argv)
+    extra = json.loads(os.environ.get("ECPLAN_IPOPT_EXTRA") or "{}")
+    os.environ["ECPLAN_IPOPT_EXTRA"] = json.dumps({**IPOPT_EXTRA, **extra})
+    sc = _scenario(a.task, json.loads(a.overrides))
+    if a.impl == "equivalence":
+        out = run_equivalence(sc)
+    else:
+        out = run_planner(sc, baseline=a.impl == "baseline")
+    out.update(
+        impl=a.impl,
+        task=a.task,
+        N=sc.horizon.N,
+        linear_solver=sc.solver.linear_solver,
+        maxrss_mb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
+    )
+    sys.stdout.flush()
+    a.out.write_text(json.dumps(out))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,153 @@
+"""Shared pieces: the machine, child processes, IPOPT's timing statistics."""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import re
+import subprocess
+import sys
+import tempfile
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+ROOT = Path(__file__).resolve().parents[1]
+THREAD_ENV = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+# IPOPT's own timers: printed at print_level >= 3 (J_SUMMARY) after each solve.
+IPOPT_EXTRA = {"print_timing_statistics": "yes", "print_level": 3}
+
+
+def cpu_model() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or "unknown"
+
+
+def machine() -> dict[str, Any]:
+    import casadi
+
+    return {
+        "date": time.strftime("%Y-%m-%d %H:%M %Z"),
+        "nproc": os.cpu_count(),
+        "cpu": cpu_model(),
+        "python": platform.python_version(),
+        "casadi": casadi.__version__,
+        "load": tuple(round(x, 2) for x in os.getloadavg()),
+    }
+
+
+def header(title: str, m: dict[str, Any], load_after: tuple[float, ...] | None = None) -> str:
+    load = "/".join(f"{x:.2f}" for x in m["load"])
+    out = (
+        f"### {title}\n\n{m['date']}; {m['nproc']} cores, {m['cpu']}; Python {m['python']}, "
+        f"CasADi {m['casadi']}; load average (1/5/15 min) before: {load}"
+    )
+    if load_after is not None:
+        out += ", after: " + "/".join(f"{x:.2f}" for x in load_after)
+    return out + "\n"
+
+
+def child_env(extra: dict[str, str] | None = None) -> dict[str, str]:
+    env = dict(os.environ, **THREAD_ENV)
+    env["PYTHONPATH"] = str(ROOT) + os.pathsep + env.get("PYTHONPATH", "")
+    env.update(extra or {})
+    return env
+
+
+# ------------------------------------------------------------------ IPOPT timing statistics
+_LINE = re.compile(r"^\s*([A-Za-z0-9 ]+?)\.*:\s+([\d.]+) \(sys:\s+([\d.]+) wall:\s+([\d.]+)\)")
+TIMERS = {
+    "OverallAlgorithm": "ipopt_total",
+    "Function Evaluations": "ipopt_fevals",
+    "PDSystemSolverTotal": "linear_system",
+    "LinearSystemFactorization": "factorization",
+    "LinearSystemSymbolicFactorization": "symbolic_factorization",
+    "LinearSystemBackSolve": "back_solve",
+}
+
+
+def parse_ipopt_timing(text: str) -> list[dict[str, float]]:
+    """One dict per 'Timing Statistics:' block (one per IPOPT solve), wall seconds."""
+    blocks: list[dict[str, float]] = []
+    cur: dict[str, float] | None = None
+    for line in text.splitlines():
+        if line.startswith("Timing Statistics"):
+            cur = {}
+            blocks.append(cur)
+            continue
+        if cur is None:
+            continue
+        m = _LINE.match(line)
+        if m and m.group(1).strip() in TIMERS:
+            cur.setdefault(TIMERS[m.group(1).strip()], float(m.group(4)))
+        elif line.startswith("EXIT:"):
+            cur = None
+    return blocks
+
+
+def sum_timing(blocks: list[dict[str, float]]) -> dict[str, float]:
+    out = dict.fromkeys(TIMERS.values(), 0.0)
+    for b in blocks:
+        for k, v in b.items():
+            out[k] += v
+    return out
+
+
+# ------------------------------------------------------------------------ child processes
+@dataclass
+class ChildRun:
+    ok: bool  # the child exited normally and wrote its result
+    result: dict[str, Any] = field(default_factory=dict)
+    timing: list[dict[str, float]] = field(default_factory=list)  # per IPOPT solve
+    returncode: int | None = None
+    error: str = ""
+    elapsed_s: float = 0.0  # of the whole child process, imports included
+
+
+def run_child(
+    impl: str,
+    task: str,
+    overrides: dict[str, Any] | None = None,
+    timeout_s: float = 1800.0,
+    env: dict[str, str] | None = None,
+    extra_args: list[str] | None = None,
+) -> ChildRun:
+    """One solve in a fresh ``python -m bench.child`` process."""
+    with tempfile.TemporaryDirectory(prefix="ecplan-bench-") as tmp:
+        out, log = Path(tmp) / "result.json", Path(tmp) / "ipopt.log"
+        argv = [sys.executable, "-m", "bench.child", impl, task, "--out", str(out)]
+        if overrides:
+            argv += ["--overrides", json.dumps(overrides)]
+        argv += extra_args or []
+        t0 = time.perf_counter()
+        with open(log, "wb") as fh:
+            proc = subprocess.Popen(
+                argv, cwd=ROOT, env=child_env(env), stdout=fh, stderr=subprocess.STDOUT
+            )
+            try:
+                rc = proc.wait(timeout_s)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
+                rc = None
+        elapsed = time.perf_counter() - t0
+        text = log.read_text(errors="replace")
+        run = ChildRun(ok=False, returncode=rc, elapsed_s=elapsed, timing=parse_ipopt_timing(text))
+        if rc is None:
+            run.error = f"timed out after {timeout_s:.0f} s"
+        elif out.exists():
+            run.result = json.loads(out.read_text())
+            run.ok = rc == 0
+            if rc != 0:
+                run.error = f"exit code {rc}"
+        else:
+            tail = [ln for ln in text.splitlines() if ln.strip()][-3:]
+            run.error = f"exit code {rc}: " + " | ".join(tail)[-300:]
+        return run

@@ -1,0 +1,423 @@
+"""The paper-task benchmark: engine vs baseline, per task, R fresh processes each.
+
+    python -m bench.paper                       # every bundled paper task, R = 3
+    python -m bench.paper --tasks disk_push_small --runs 1 --set horizon.N=10
+    python -m bench.paper --linear-solvers auto # also every linear solver that loads
+
+Prints markdown tables (and writes them with ``--markdown FILE``; raw numbers with
+``--json FILE``). Targets (issue 7) are evaluated at the end; a missed target is reported,
+never hidden, and the exit code stays 0 unless a run crashed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import re
+import statistics
+import subprocess
+import sys
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+from bench.common import ChildRun, child_env, header, machine, run_child, sum_timing
+
+PAPER_RE = re.compile(r"[Pp]aper task ([A-Z]\.\d+)")
+LINEAR_SOLVERS = ("mumps", "ma27", "ma57", "ma86", "ma97", "pardiso", "spral")
+TARGET_WALL_S, TARGET_SPEEDUP, TARGET_EVAL_SHARE = 30.0, 5.0, 0.15
+# SPRAL asks for these OpenMP settings (its IPOPT documentation)
+SPRAL_ENV = {"OMP_CANCELLATION": "TRUE", "OMP_PROC_BIND": "TRUE"}
+
+
+# --------------------------------------------------------------------------------- tasks
+def paper_tasks() -> dict[str, str]:
+    """Bundled scenarios that say 'Paper task X.Y' in their description: {name: label}."""
+    from worker.planning.library import list_scenarios, scenario_dict
+
+    found: dict[str, str] = {}
+    for name in list_scenarios():
+        m = PAPER_RE.search(scenario_dict(name).get("description", ""))
+        if m:
+            label = m.group(1) + ("-lift" if "lift" in name else "")
+            found[name] = label
+    labels = list(found.values())
+    for name, label in found.items():  # two scenarios of one paper task: keep them apart
+        if labels.count(label) > 1:
+            found[name] = f"{label} ({name})"
+    return dict(sorted(found.items(), key=lambda kv: kv[1]))
+
+
+def probe_linear_solver(name: str, timeout_s: float = 60.0) -> bool:
+    """Does IPOPT in this CasADi wheel load ``name``? In a child: a missing HSL library can
+    crash the process rather than raise."""
+    code = (
+        "import casadi as ca, sys\n"
+        "x = ca.SX.sym('x', 2)\n"
+        "nlp = {'x': x, 'f': (x[0] - 1)**2 + (x[1] - 2)**2, 'g': x[0] + x[1]}\n"
+        f"o = {{'ipopt': {{'linear_solver': '{name}', 'print_level': 0, 'sb': 'yes'}},"
+        " 'print_time': False}\n"
+        "S = ca.nlpsol('s', 'ipopt', nlp, o)\n"
+        "S(x0=[0, 0], lbg=-10, ubg=1)\n"
+        "sys.exit(0 if S.stats()['success'] else 1)\n"
+    )
+    env = child_env(SPRAL_ENV if name == "spral" else None)
+    try:
+        r = subprocess.run(
+            [sys.executable, "-c", code], env=env, capture_output=True, timeout=timeout_s
+        )
+    except subprocess.TimeoutExpired:
+        return False
+    return r.returncode == 0
+
+
+# ---------------------------------------------------------------------------- summaries
+@dataclass
+class Summary:
+    """The R runs of one (task, implementation, linear solver)."""
+
+    task: str
+    label: str
+    impl: str
+    linear_solver: str
+    runs: list[dict[str, Any]] = field(default_factory=list)  # child results + timing
+    errors: list[str] = field(default_factory=list)
+
+    @property
+    def ok_runs(self) -> list[dict[str, Any]]:
+        return [r for r in self.runs if r.get("wall_s") is not None]
+
+    @property
+    def converged(self) -> int:
+        return sum(bool(r.get("success")) for r in self.ok_runs)
+
+    @property
+    def wall(self) -> float | None:
+        walls = [r["wall_s"] for r in self.ok_runs]
+        return statistics.median(walls) if walls else None
+
+    def median_run(self) -> dict[str, Any] | None:
+        ok = sorted(self.ok_runs, key=lambda r: r["wall_s"])
+        return ok[(len(ok) - 1) // 2] if ok else None
+
+
+def _absorb(s: Summary, run: ChildRun) -> None:
+    if run.ok:
+        rec = dict(run.result)
+        rec["ipopt"] = sum_timing(run.timing)
+        rec["ipopt_blocks"] = run.timing
+        rec["process_s"] = run.elapsed_s
+        s.runs.append(rec)
+    else:
+        s.errors.append(run.error)
+
+
+def _fmt(x: float | None, nd: int = 1) -> str:
+    return "–" if x is None else f"{x:.{nd}f}"
+
+
+def _iters(r: dict[str, Any]) -> str:
+    return " / ".join(str(st["iterations"]) for st in r["stages"])
+
+
+def _conv(s: Summary) -> str:
+    n = len(s.runs) + len(s.errors)
+    word = "yes" if s.converged == n and n else ("no" if s.converged == 0 else "partly")
+    extra = f", {len(s.errors)} crashed/timed out" if s.errors else ""
+    return f"{word} ({s.converged}/{n}{extra})"
+
+
+def engine_table(sums: list[Summary]) -> str:
+    cols = [
+        "task",
+        "scenario (N)",
+        "converged",
+        "IPOPT iterations per stage",
+        "wall median [s] (min–max)",
+        "build [s]",
+        "setup+decode [s]",
+        "IPOPT total [s]",
+        "f-evals [s] (% of IPOPT)",
+        "linear systems [s] (factor ≈)",
+        "IPOPT rest [s]",
+        "n",
+        "m",
+        "nnz J",
+        "nnz H",
+        "peak RSS [MB]",
+    ]
+    lines = ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
+    for s in sums:
+        r = s.median_run()
+        if r is None:
+            lines.append(f"| {s.label} | {s.task} | {_conv(s)} |" + " – |" * (len(cols) - 3))
+            continue
+        walls = [x["wall_s"] for x in s.ok_runs]
+        ip = r["ipopt"]
+        tot = ip["ipopt_total"]
+        ev = r["t_eval_s"]
+        lin = ip["linear_system"]
+        fac = max(lin - ip["back_solve"], 0.0)
+        rest = max(tot - ip["ipopt_fevals"] - lin, 0.0)
+        setup = r["wall_s"] - r["build_s"] - tot
+        share = f"{100 * ev / tot:.0f} %" if tot > 0 else "–"
+        lines.append(
+            f"| {s.label} | {s.task} ({r['N']}) | {_conv(s)} | {_iters(r)} | "
+            f"{statistics.median(walls):.2f} ({min(walls):.2f}–{max(walls):.2f}) | "
+            f"{r['build_s']:.2f} | {setup:.2f} | {tot:.2f} | {ev:.2f} ({share}) | "
+            f"{lin:.2f} ({fac:.2f}) | {rest:.2f} | {r['n']} | {r['m']} | "
+            f"{r['nnz_jacobian']} | {r['nnz_hessian']} | {r['maxrss_mb']:.0f} |"
+        )
+    return "\n".join(lines)
+
+
+def baseline_table(pairs: list[tuple[Summary, Summary, dict[str, Any] | None]]) -> str:
+    cols = [
+        "task",
+        "baseline converged",
+        "iterations per stage (ours)",
+        "baseline wall median [s]",
+        "baseline build [s]",
+        "baseline f-evals [s] (% of IPOPT)",
+        "ours [s]",
+        "ours / baseline",
+        "speed-up",
+        "same NLP at the guess (f, violation)",
+        "peak RSS [MB]",
+    ]
+    lines = ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
+    for eng, base, eq in pairs:
+        rb, re_ = base.median_run(), eng.median_run()
+        if rb is None:
+            err = base.errors[0] if base.errors else "not run"
+            lines.append(f"| {eng.label} | {err} |" + " – |" * (len(cols) - 2))
+            continue
+        tot = rb["ipopt"]["ipopt_total"]
+        share = f"{100 * rb['t_eval_s'] / tot:.0f} %" if tot > 0 else "–"
+        ratio = eng.wall / base.wall if (eng.wall and base.wall) else None
+        ours_it = _iters(re_) if re_ else "–"
+        lines.append(
+            f"| {eng.label} | {_conv(base)} | {_iters(rb)} ({ours_it}) | {base.wall:.2f} | "
+            f"{rb['build_s']:.2f} | {rb['t_eval_s']:.2f} ({share}) | {_fmt(eng.wall, 2)} | "
+            f"{_fmt(ratio, 3)} | {_fmt(1 / ratio if ratio else None, 2)}× | {_eq_text(eq)} | "
+            f"{rb['maxrss_mb']:.0f} |"
+        )
+    return "\n".join(lines)
+
+
+def _eq_text(eq: dict[str, Any] | None) -> str:
+    if not eq:
+        return "not checked"
+    df = abs(eq["guess_f_engine"] - eq["guess_f_baseline"]) / max(abs(eq["guess_f_engine"]), 1e-12)
+    dv = abs(eq["guess_violation_engine"] - eq["guess_violation_baseline"])
+    return f"rel. Δf {df:.0e}, Δviol {dv:.0e}, max Δg {eq['guess_g_max_abs_diff']:.0e}"
+
+
+def solver_table(sums: list[Summary]) -> str:
+    cols = [
+        "task",
+        "linear solver",
+        "converged",
+        "IPOPT iterations per stage",
+        "wall median [s]",
+        "IPOPT total [s]",
+        "linear systems [s]",
+        "f-evals [s]",
+    ]
+    lines = ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
+    for s in sums:
+        r = s.median_run()
+        if r is None:
+            err = s.errors[0] if s.errors else "not run"
+            lines.append(f"| {s.label} | {s.linear_solver} | {err} |" + " – |" * 5)
+            continue
+        ip = r["ipopt"]
+        lines.append(
+            f"| {s.label} | {s.linear_solver} | {_conv(s)} | {_iters(r)} | {s.wall:.2f} | "
+            f"{ip['ipopt_total']:.2f} | {ip['linear_system']:.2f} | {r['t_eval_s']:.2f} |"
+        )
+    return "\n".join(lines)
+
+
+def targets(pairs: list[tuple[Summary, Summary | None]]) -> str:
+    out = []
+    for eng, base in pairs:
+        r = eng.median_run()
+        n = len(eng.runs) + len(eng.errors)
+        checks = [("converges", eng.converged == n and n > 0)]
+        if r is not None:
+            tot = r["ipopt"]["ipopt_total"]
+            checks.append((f"wall {eng.wall:.1f} s <= {TARGET_WALL_S:.0f} s", eng.wall <= 30))
+            share = r["t_eval_s"] / tot if tot else 0.0
+            checks.append((f"f-evals {100 * share:.0f} % <= 15 %", share <= TARGET_EVAL_SHARE))
+        if base is not None and base.wall and eng.wall:
+            sp = base.wall / eng.wall
+            checks.append((f"{sp:.2f}× the baseline >= {TARGET_SPEEDUP:.0f}×", sp >= 5))
+        marks = "; ".join(f"{'met' if ok else 'MISSED'}: {what}" for what, ok in checks)
+        out.append(f"- {eng.label} ({eng.task}): {marks}")
+    return "\n".join(out)
+
+
+# ------------------------------------------------------------------------------- running
+def run_benchmark(
+    tasks: dict[str, str],
+    runs: int,
+    baseline_runs: int,
+    linear_solvers: list[str],
+    solver_runs: int,
+    overrides: dict[str, Any],
+    timeout_s: float,
+    log: Callable[[str], None] = print,
+) -> dict[str, Any]:
+    m = machine()
+    engines: list[Summary] = []
+    bases: list[Summary] = []
+    eqs: list[dict[str, Any] | None] = []
+    solvers: list[Summary] = []
+    for task, label in tasks.items():
+        eng = Summary(task, label, "engine", "mumps")
+        base = Summary(task, label, "baseline", "mumps")
+        eq = None
+        if baseline_runs > 0:
+            er = run_child("equivalence", task, overrides, timeout_s)
+            eq = er.result if er.ok else None
+            log(f"{label}: equivalence {'ok' if er.ok else er.error}")
+        for i in range(max(runs, baseline_runs)):  # interleaved: drifting load hits both
+            if i < runs:
+                _absorb(eng, run_child("engine", task, overrides, timeout_s))
+                log(f"{label}: engine run {i + 1}/{runs}: {_last(eng)}")
+            if i < baseline_runs:
+                _absorb(base, run_child("baseline", task, overrides, timeout_s))
+                log(f"{label}: baseline run {i + 1}/{baseline_runs}: {_last(base)}")
+        engines.append(eng)
+        bases.append(base)
+        eqs.append(eq)
+        for ls in linear_solvers:
+            s = Summary(task, label, "engine", ls)
+            if ls == "mumps" and solver_runs <= runs:  # already measured above
+                s.runs, s.errors = eng.runs[:solver_runs] or eng.runs, eng.errors
+            else:
+                env = SPRAL_ENV if ls == "spral" else None
+                ov = {**overrides, "solver.linear_solver": ls}
+                for i in range(solver_runs):
+                    _absorb(s, run_child("engine", task, ov, timeout_s, env=env))
+                    log(f"{label}: {ls} run {i + 1}/{solver_runs}: {_last(s)}")
+            solvers.append(s)
+    return {
+        "machine": m,
+        "load_after": tuple(round(x, 2) for x in os.getloadavg()),
+        "runs": runs,
+        "baseline_runs": baseline_runs,
+        "overrides": overrides,
+        "engine": engines,
+        "baseline": bases,
+        "equivalence": eqs,
+        "solvers": solvers,
+    }
+
+
+def _last(s: Summary) -> str:
+    if len(s.runs) + len(s.errors) == 0:
+        return "–"
+    if s.errors and (not s.runs or len(s.errors) + len(s.runs) == len(s.errors)):
+        return s.errors[-1]
+    r = s.runs[-1] if s.runs else None
+    if r is None:
+        return s.errors[-1]
+    return f"{r['status']}, {_iters(r)} it, {r['wall_s']:.2f} s"
+
+
+def markdown(res: dict[str, Any]) -> str:
+    m = res["machine"]
+    ov = f"; overrides {json.dumps(res['overrides'])}" if res["overrides"] else ""
+    parts = [
+        header("Paper tasks", m, res["load_after"]),
+        f"R = {res['runs']} engine runs and {res['baseline_runs']} baseline runs per task, "
+        f"each in a fresh process (OMP_NUM_THREADS=1){ov}.\n",
+        engine_table(res["engine"]),
+    ]
+    if res["baseline_runs"]:
+        parts += [
+            "\nBaseline (casadi.Opti, MX per time step, no expand/map; same NLP, guess, "
+            "options and stages):\n",
+            baseline_table(list(zip(res["engine"], res["baseline"], res["equivalence"]))),
+        ]
+    if res["solvers"]:
+        parts += ["\nLinear solvers (engine):\n", solver_table(res["solvers"])]
+    pairs = list(zip(res["engine"], res["baseline"] if res["baseline_runs"] else [None] * 99))
+    parts += ["\nTargets:\n", targets(pairs)]
+    return "\n".join(parts) + "\n"
+
+
+def to_json(res: dict[str, Any]) -> dict[str, Any]:
+    out = dict(res)
+    for k in ("engine", "baseline", "solvers"):
+        out[k] = [asdict(s) for s in res[k]]
+    return out
+
+
+def parse_sets(items: list[str]) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for item in items:
+        key, _, raw = item.partition("=")
+        try:
+            out[key] = json.loads(raw)
+        except json.JSONDecodeError:
+            out[key] = raw
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m bench.paper", description=__doc__.split("\n")[0])
+    ap.add_argument("--tasks", help="comma-separated scenario names (default: paper tasks)")
+    ap.add_argument("--runs", "-R", type=int, default=3)
+    ap.add_argument("--baseline-runs", type=int, help="default: --runs; 0 skips the baseline")
+    ap.add_argument(
+        "--linear-solvers",
+        default="",
+        help="'auto' (every one that loads), a comma list, or empty (MUMPS only, default)",
+    )
+    ap.add_argument("--solver-runs", type=int, default=1)
+    ap.add_argument("--set", dest="sets", action="append", default=[], help="key=value")
+    ap.add_argument("--timeout", type=float, default=1800.0, help="per run, seconds")
+    ap.add_argument("--markdown", type=Path)
+    ap.add_argument("--json", type=Path)
+    a = ap.parse_args(argv)
+    if a.tasks:
+        names = [t.strip() for t in a.tasks.split(",") if t.strip()]
+        known = paper_tasks()
+        tasks = {n: known.get(n, n) for n in names}
+    else:
+        tasks = paper_tasks()
+    if not tasks:
+        print("no paper tasks bundled", file=sys.stderr)
+        return 2
+    if a.linear_solvers == "auto":
+        lss = [ls for ls in LINEAR_SOLVERS if probe_linear_solver(ls)]
+        print(f"linear solvers that load: {', '.join(lss)}", file=sys.stderr)
+    else:
+        lss = [x.strip() for x in a.linear_solvers.split(",") if x.strip()]
+    res = run_benchmark(
+        tasks,
+        a.runs,
+        a.runs if a.baseline_runs is None else a.baseline_runs,
+        lss,
+        a.solver_runs,
+        parse_sets(a.sets),
+        a.timeout,
+        log=lambda s: print(s, file=sys.stderr, flush=True),
+    )
+    md = markdown(res)
+    print(md)
+    if a.markdown:
+        a.markdown.write_text(md)
+    if a.json:
+        a.json.write_text(json.dumps(to_json(res), indent=1, default=str))
+    crashed = any(s.errors for s in res["engine"])
+    return 1 if crashed else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
