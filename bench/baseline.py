@@ -147,12 +147,7 @@ def equivalence(bp: BaselinePlanner, seed: int = 0) -> dict[str, float]:
     eng = ca.Function("engine_fg", [e["x"], e["p"]], [e["f"], e["g"]])
     base = ca.Function("baseline_fg", [b["x"], b["p"]], [b["f"], b["g"]])
     out: dict[str, float] = {
-        "bounds_max_abs_diff": float(
-            max(
-                np.max(np.abs(np.nan_to_num(bp.baseline_lbg - tr.lbg)), initial=0.0),
-                np.max(np.abs(np.nan_to_num(bp.baseline_ubg - tr.ubg)), initial=0.0),
-            )
-        )
+        "bounds_max_abs_diff": max(_diff(bp.baseline_lbg, tr.lbg), _diff(bp.baseline_ubg, tr.ubg))
     }
 
     def viol(g: np.ndarray, lb: np.ndarray, ub: np.ndarray, v: np.ndarray) -> float:
@@ -171,3 +166,10 @@ def equivalence(bp: BaselinePlanner, seed: int = 0) -> dict[str, float]:
         out[f"{tag}_violation_baseline"] = viol(gb, bp.baseline_lbg, bp.baseline_ubg, v)
         out[f"{tag}_g_max_abs_diff"] = float(np.max(np.abs(gb - ge), initial=0.0))
     return out
+
+
+def _diff(a: np.ndarray, b: np.ndarray) -> float:
+    """Largest |a - b|, with equal infinities counting as equal."""
+    with np.errstate(invalid="ignore"):
+        d = np.where(a == b, 0.0, np.abs(a - b))
+    return float(np.max(d, initial=0.0))

@@ -342,11 +342,14 @@ def markdown(res: dict[str, Any]) -> str:
         parts += [
             "\nBaseline (casadi.Opti, MX per time step, no expand/map; same NLP, guess, "
             "options and stages):\n",
-            baseline_table(list(zip(res["engine"], res["baseline"], res["equivalence"]))),
+            baseline_table(
+                list(zip(res["engine"], res["baseline"], res["equivalence"], strict=True))
+            ),
         ]
     if res["solvers"]:
         parts += ["\nLinear solvers (engine):\n", solver_table(res["solvers"])]
-    pairs = list(zip(res["engine"], res["baseline"] if res["baseline_runs"] else [None] * 99))
+    bases = res["baseline"] if res["baseline_runs"] else [None] * len(res["engine"])
+    pairs = list(zip(res["engine"], bases, strict=True))
     parts += ["\nTargets:\n", targets(pairs)]
     return "\n".join(parts) + "\n"
 
