@@ -1,8 +1,10 @@
 """Independent verification of a returned trajectory, numpy only.
 
-Re-evaluates the physics of the penalty model from the trajectory (knot states, finger
-accelerations, contact forces) with the exact geometry of ``reference`` — not the CasADi
-graph that was optimised. Each check has a value, a tolerance and a verdict.
+Re-evaluates the physics of the contact model from the trajectory (knot states, finger
+accelerations, contact forces or impulses) with the exact geometry of ``reference`` — not
+the CasADi graph that was optimised. Each check has a value, a tolerance and a verdict.
+Penalty model: eqs. (2)-(6). Time-stepping model: eqs. (8a), (8b), non-penetration, each
+complementarity product of (9a)-(9c) and the friction cone of (9c) (``check_time_stepping``).
 """
 
 from __future__ import annotations
@@ -29,6 +31,12 @@ def _item(name: str, value: float, tol: float, detail: str = "") -> CheckItem:
 
 
 def check_result(sc: Scenario, traj: Trajectory) -> Checks:
+    if sc.contact_model.type == "time_stepping":
+        return check_time_stepping(sc, traj)
+    return check_penalty(sc, traj)
+
+
+def check_penalty(sc: Scenario, traj: Trajectory) -> Checks:
     t = np.asarray(traj.t)
     h = np.diff(t)
     bodies = {b.name: b for b in traj.bodies}
@@ -169,6 +177,216 @@ def check_result(sc: Scenario, traj: Trajectory) -> Checks:
             _item(
                 "terminal_velocity",
                 float(np.abs(v[task_obj.name][-1]).max()),
+                TOL_TERMINAL,
+                "object velocity at T",
+            )
+        )
+    return Checks(passed=all(i.passed for i in items), items=items)
+
+
+# ----------------------------------------------------------------------------- time stepping
+TOL_TS_RESIDUAL = 1e-6  # (8a) relative to L, (8b) relative to m g h (and m g h L)
+TOL_TS_COMPLEMENTARITY = 1e-6  # each product, impulses / (m g h) times gap / L or v / (L/h)
+TOL_TS_PENETRATION = 1e-5  # m, exact distances (also capsule sides against edge ends)
+TOL_TS_CONE = 1e-5  # (|λ_T+ − λ_T−| − μ λ_N) / (m g h), above the cone
+
+
+def _tip_velocity(q: np.ndarray, v: np.ndarray, j: int) -> np.ndarray:
+    """Velocity of fingertip j of a gripper (x, y, ψ, w): (ẋ, ẏ) ∓ (ẇ e + w ψ̇ perp(e))."""
+    e = np.stack([np.cos(q[:, 2]), np.sin(q[:, 2])], axis=1)
+    return v[:, :2] + (2 * j - 1) * (v[:, 3:4] * e + q[:, 3:4] * v[:, 2:3] * ref.perp(e))
+
+
+def check_time_stepping(sc: Scenario, traj: Trajectory) -> Checks:
+    """Eqs. (8)-(9) re-evaluated at the knots t_{k+1} from states and impulses."""
+    t = np.asarray(traj.t)
+    h = np.diff(t)
+    bodies = {b.name: b for b in traj.bodies}
+    edges = {e.name: e for e in sc.edges()}
+    objs = {o.name: o for o in sc.objects}
+    hands = {m.name: m for m in sc.manipulators}
+    tips = {}
+    for m in sc.manipulators:
+        if m.type == "parallel_gripper":
+            tips.update({tip: (m.name, j) for j, tip in enumerate(m.fingertips())})
+        else:
+            tips[m.name] = (m.name, None)
+    g = np.asarray(sc.world.gravity, float)
+    task = sc.task_object()
+    L = task.size
+    lam0 = task.mass * float(np.hypot(*g)) * float(h.mean())  # Λ = m g h
+    vel0 = L / float(h.mean())
+    q = {n: np.asarray(b.q, float) for n, b in bodies.items()}
+    v = {n: np.asarray(b.v, float) for n, b in bodies.items()}
+    items: list[CheckItem] = []
+
+    impulse = {n: np.zeros((len(h), 3)) for n in objs}
+    c_n = c_t = c_f = 0.0  # complementarity products (9a), (9b), (9c)
+    neg_side = cone = 0.0
+    min_gap = np.inf
+    for c in traj.contacts:
+        lN = np.asarray(c.normal)
+        lpm = np.asarray(c.tangential_pm) if c.tangential_pm else None
+        gam = np.asarray(c.gamma) if c.gamma else None
+        if c.kind == "finger":
+            oname, (hand, j) = c.b, tips[c.a]
+            qh, vh = q[hand][1:], v[hand][1:]
+            tip = qh[:, :2] if j is None else ref.gripper_fingertip(qh, j)
+            v_other = vh[:, :2] if j is None else _tip_velocity(qh, vh, j)
+        else:
+            oname, tip, v_other = c.a, None, np.zeros((len(h), 2))
+        o = objs[oname]
+        qo, vo = q[oname][1:], v[oname][1:]
+        if o.type == "capsule":
+            if tip is not None:
+                gap, n, p = ref.capsule_point(qo[:, :2], qo[:, 2], o.half_length, o.radius, tip)
+            else:
+                e = edges[c.b]
+                gap, n, p = ref.capsule_cap_segment(
+                    qo[:, :2], qo[:, 2], o.half_length, o.radius, c.feature or 0, e.a, e.b
+                )
+        elif tip is not None:
+            gap, n, p = ref.disk_point(qo[:, :2], o.radius, tip)
+        else:
+            e = edges[c.b]
+            gap, n, p = ref.disk_segment(qo[:, :2], o.radius, e.a, e.b)
+        tan = ref.perp(n)
+        D = -ref.slip(n, p, v_other, qo[:, :2], vo[:, :2], vo[:, 2])  # object rel. other
+        f_net = lpm[:, 0] - lpm[:, 1] if lpm is not None else np.asarray(c.tangential)
+        force = lN[:, None] * n + f_net[:, None] * tan
+        r = p - qo[:, :2]
+        impulse[oname][:, :2] += force
+        impulse[oname][:, 2] += r[:, 0] * force[:, 1] - r[:, 1] * force[:, 0]
+        min_gap = min(min_gap, float(gap.min()))
+        c_n = max(c_n, float(np.max(np.abs(lN / lam0 * gap / L))))  # (9a)
+        neg_side = max(neg_side, float(np.max(-lN / lam0)))
+        phi = (c.mu * lN - np.abs(f_net)) / lam0  # (9c) bracket, exact H metric
+        cone = max(cone, float(np.max(-phi)))
+        if lpm is not None and gam is not None:
+            for sgn, col in ((1.0, 0), (-1.0, 1)):
+                psi = (sgn * D + gam) / vel0  # (9b)
+                c_t = max(c_t, float(np.max(np.abs(lpm[:, col] / lam0 * psi))))
+                neg_side = max(neg_side, float(np.max(-psi)), float(np.max(-lpm[:, col] / lam0)))
+            c_f = max(c_f, float(np.max(np.abs(gam / vel0 * phi))))
+            neg_side = max(neg_side, float(np.max(-gam / vel0)))
+    # every object against every edge, exactly (also what no contact point models)
+    for name, o in objs.items():
+        for e in edges.values():
+            qo = q[name][1:]
+            if o.type == "capsule":
+                gaps = ref.capsule_segment_gap(
+                    qo[:, :2], qo[:, 2], o.half_length, o.radius, e.a, e.b
+                )
+            else:
+                gaps = ref.disk_segment(qo[:, :2], o.radius, e.a, e.b)[0]
+            min_gap = min(min_gap, float(np.min(gaps)))
+
+    kin = dyn = 0.0
+    for name, b in bodies.items():
+        scale = np.array([L if c in ("x", "y", "w") else 1.0 for c in b.coordinates])
+        r8a = (q[name][1:] - q[name][:-1] - h[:, None] * v[name][1:]) / scale  # (8a)
+        kin = max(kin, float(np.abs(r8a).max()))
+    for name, o in objs.items():
+        dv = v[name][1:] - v[name][:-1]
+        P = impulse[name]
+        rt = o.mass * dv[:, :2] - h[:, None] * o.mass * g - P[:, :2]  # (8b)
+        rr = o.inertia_value * dv[:, 2] - P[:, 2]
+        dyn = max(dyn, float(np.abs(rt).max()) / lam0, float(np.abs(rr).max()) / (lam0 * L))
+    items.append(_item("kinematics_residual_eq8a", kin, TOL_TS_RESIDUAL, "lengths relative to L"))
+    items.append(_item("dynamics_residual_eq8b", dyn, TOL_TS_RESIDUAL, "relative to m g h"))
+    items.append(
+        _item(
+            "penetration",
+            max(0.0, -min_gap),
+            TOL_TS_PENETRATION,
+            "largest penetration at the knots, m, exact distances to every edge",
+        )
+    )
+    items.append(_item("complementarity_normal_eq9a", c_n, TOL_TS_COMPLEMENTARITY, "λ_N g_N"))
+    items.append(
+        _item("complementarity_tangential_eq9b", c_t, TOL_TS_COMPLEMENTARITY, "λ_T (ġ_T + E γ)")
+    )
+    items.append(
+        _item(
+            "complementarity_cone_eq9c",
+            c_f,
+            TOL_TS_COMPLEMENTARITY,
+            "γ (μ λ_N − (λ_T^T H λ_T)^(1/2)), exact square root",
+        )
+    )
+    items.append(
+        _item(
+            "complementarity_signs",
+            max(neg_side, 0.0),
+            TOL_TS_COMPLEMENTARITY,
+            "λ, γ, ġ_T + E γ >= 0 (largest negative part)",
+        )
+    )
+    items.append(_item("friction_cone_eq9c", max(cone, 0.0), TOL_TS_CONE, "|λ_T,net| − μ λ_N"))
+
+    bviol = 0.0
+    for name, spec in hands.items():
+        ws, qq, vv = spec.workspace, q[name], v[name]
+        acc = np.diff(vv, axis=0) / h[:, None]
+        if spec.type == "parallel_gripper":
+            vmax = [spec.max_velocity] * 2 + [spec.max_angular_velocity, spec.max_opening_velocity]
+            amax = [spec.max_acceleration] * 2 + [
+                spec.max_angular_acceleration,
+                spec.max_opening_acceleration,
+            ]
+            lo, hi = spec.opening_range
+            bviol = max(bviol, float(np.max(lo - qq[:, 3])), float(np.max(qq[:, 3] - hi)))
+        else:
+            vmax, amax = [spec.max_velocity] * 2, [spec.max_acceleration] * 2
+        bviol = max(
+            bviol,
+            float(np.max(ws.x[0] - qq[:, 0])),
+            float(np.max(qq[:, 0] - ws.x[1])),
+            float(np.max(ws.y[0] - qq[:, 1])),
+            float(np.max(qq[:, 1] - ws.y[1])),
+            float(np.max(np.abs(vv) - np.array(vmax))),
+            float(np.max(np.abs(acc) - np.array(amax)) * h.mean()),
+        )
+    if sc.task.position_box is not None:
+        bx, qq = sc.task.position_box, q[task.name]
+        bviol = max(
+            bviol,
+            float(np.max(bx.x[0] - qq[:, 0])),
+            float(np.max(qq[:, 0] - bx.x[1])),
+            float(np.max(bx.y[0] - qq[:, 1])),
+            float(np.max(qq[:, 1] - bx.y[1])),
+        )
+    items.append(
+        _item(
+            "workspace_and_actuator_bounds",
+            max(bviol, 0.0),
+            TOL_BOUNDS,
+            "positions, velocities (m/s), accelerations times h",
+        )
+    )
+    init = 0.0
+    for name, o in objs.items():
+        want = [o.pose.x, o.pose.y, o.pose.theta]
+        init = max(init, float(np.abs(q[name][0] - want).max()))
+    for name, m in hands.items():
+        want = list(m.position) + (
+            [m.orientation, m.opening] if m.type == "parallel_gripper" else []
+        )
+        init = max(init, float(np.abs(q[name][0] - want).max()))
+    items.append(_item("initial_state", init, TOL_BOUNDS))
+    term = sc.task.terminal
+    err = 0.0
+    qN = q[task.name][-1]
+    for j, comp in enumerate(("x", "y", "theta")):
+        want = getattr(term, comp)
+        if want is not None:
+            err = max(err, abs(qN[j] - want))
+    items.append(_item("terminal_error", err, TOL_TERMINAL, "object components, m / rad"))
+    if term.zero_velocity:
+        items.append(
+            _item(
+                "terminal_velocity",
+                float(np.abs(v[task.name][-1]).max()),
                 TOL_TERMINAL,
                 "object velocity at T",
             )

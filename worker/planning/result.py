@@ -2,6 +2,10 @@
 
 Knots are t_0 .. t_N (N+1 values); intervals k = 0 .. N-1 carry the controls and contact
 forces (constant over the interval, evaluated at the midpoint t̄_k, paper eq. 6-7).
+
+Time-stepping results (``quantity = "impulse"``, paper eqs. 8-9): interval k carries the
+impulse λ_{k+1} over [t_k, t_{k+1}] (N·s), and the contact geometry (gap, slip, point,
+normal) at the end knot t_{k+1}, where the backward-Euler scheme evaluates it.
 """
 
 from __future__ import annotations
@@ -68,16 +72,23 @@ class SolveReport(Model):
     constraint_groups: list[ConstraintGroup] = Field(default_factory=list)
     cost_terms: dict[str, float] = Field(default_factory=dict)
     stages: list[HomotopyStage] = Field(default_factory=list)
+    complementarity_residual: float | None = Field(
+        None,
+        description="Time-stepping: largest complementarity product at the returned point, "
+        "scaled units (impulses by m g h, gaps by L, velocities by L/h).",
+    )
 
 
 class BodyTrajectory(Model):
     name: str
-    kind: Literal["disk", "point_finger"]
+    kind: Literal["disk", "capsule", "point_finger", "parallel_gripper"]
     coordinates: list[str] = Field(description="Names of q's components, e.g. x, y, theta.")
     q: list[list[float]] = Field(description="Configuration at each knot, (N+1) x nq.")
     v: list[list[float]] = Field(description="Velocity at each knot, (N+1) x nq.")
     u: list[list[float]] | None = Field(
-        None, description="Controls per interval (finger accelerations), N x nu."
+        None,
+        description="Hand accelerations per interval, N x nq (penalty: the controls; "
+        "time-stepping: Δv/h of the velocity-controlled hands).",
     )
 
 
@@ -97,6 +108,17 @@ class ContactTrajectory(Model):
     )
     normal_direction: list[list[float]] = Field(
         default_factory=list, description="Unit normal (force on the object), N x 2."
+    )
+    tangential_pm: list[list[float]] = Field(
+        default_factory=list,
+        description="Time-stepping: impulses along +t and -t (λ_T, d = 2), N x 2; "
+        "``tangential`` is their difference.",
+    )
+    gamma: list[float] = Field(
+        default_factory=list, description="Time-stepping: γ of eqs. (9b)-(9c), m/s."
+    )
+    feature: int | None = Field(
+        None, description="Fingertip of a gripper, or end cap of a capsule on an edge."
     )
 
 

@@ -70,7 +70,7 @@ class Planner:
 
     def __init__(self, scenario: Scenario):
         t0 = time.perf_counter()
-        self.scenario = settle(scenario)
+        self.scenario = settle(scenario) if scenario.contact_model.type == "penalty" else scenario
         self.system = System.of(self.scenario)
         self.tr = make_transcription(self.system)
         self.nlp = self.tr.build()
@@ -133,6 +133,7 @@ class Planner:
             ipopt.update(
                 {"mu_strategy": "monotone", "mu_init": 1e-3, "bound_push": 1e-6, "bound_frac": 1e-6}
             )
+        ipopt.update(getattr(self.tr, "ipopt_options", dict)())  # model-specific (hook)
         extra = os.environ.get("ECPLAN_IPOPT_EXTRA")  # experiments only
         if extra:
             ipopt.update(json.loads(extra))
@@ -273,6 +274,7 @@ class Planner:
             constraint_groups=groups,
             cost_terms=dict(zip(self.tr.cost_terms.keys(), costs, strict=True)),
             stages=prior + stage_reports,
+            complementarity_residual=getattr(self.tr, "complementarity_residual", _none)(v),
         )
         checks = check_result(self.scenario, traj)
         return PlanResult(scenario=self.scenario, report=report, trajectory=traj, checks=checks)
@@ -294,6 +296,10 @@ class Planner:
             return {k: float(its[k][-1]) for k in ("inf_pr", "inf_du", "mu")}
         except (KeyError, IndexError, RuntimeError, AttributeError, TypeError):
             return {}
+
+
+def _none(_v: np.ndarray) -> None:
+    return None
 
 
 def solve_scenario(scenario: Scenario, on_iteration: OnIteration | None = None) -> PlanResult:

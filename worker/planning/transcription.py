@@ -51,4 +51,8 @@ def make_transcription(system: System) -> Transcription:
         from worker.planning.penalty import PenaltyTranscription
 
         return PenaltyTranscription(system)
+    if kind == "time_stepping":
+        from worker.planning.timestepping import TimeSteppingTranscription
+
+        return TimeSteppingTranscription(system)
     raise ValueError(f"contact_model.type '{kind}' has no transcription")

@@ -1,0 +1,54 @@
+"""The ecplan CLI: exit codes 0 / 2 / 3, result file, schema."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+ECPLAN = [sys.executable, "-m", "worker.cli"]
+
+
+def run(*args, cwd=None):
+    return subprocess.run([*ECPLAN, *args], capture_output=True, text=True, cwd=cwd, timeout=600)
+
+
+def test_plan_small_exits_0_and_writes_result(tmp_path):
+    out = tmp_path / "r.json"
+    p = run("plan", "disk_push_small", "--output", str(out), "--quiet")
+    assert p.returncode == 0, p.stderr
+    data = json.loads(out.read_text())
+    assert data["report"]["success"] and data["checks"]["passed"]
+    c = run("check", str(out))
+    assert c.returncode == 0 and "checks passed" in c.stderr
+
+
+def test_plan_not_converged_exits_3_and_still_writes(tmp_path):
+    out = tmp_path / "r.json"
+    p = run("plan", "disk_push_small", "-o", str(out), "-q", "--set", "solver.max_iter=2")
+    assert p.returncode == 3
+    assert json.loads(out.read_text())["report"]["success"] is False
+
+
+def test_plan_invalid_scenario_exits_2_and_names_the_path(tmp_path):
+    bad = json.loads(run("show", "disk_push_small").stdout)
+    bad["horizon"]["N"] = 1
+    f = tmp_path / "bad.json"
+    f.write_text(json.dumps(bad))
+    p = run("plan", str(f), "-o", str(tmp_path / "r.json"))
+    assert p.returncode == 2
+    assert "horizon.N must be in [2, 2000]" in p.stderr
+    assert not (tmp_path / "r.json").exists()
+
+
+def test_scenarios_show_schema():
+    names = run("scenarios").stdout
+    assert "disk_two_fingers" in names and "disk_push_small" in names
+    schema = json.loads(run("schema").stdout)
+    assert "horizon" in schema["properties"] and "$defs" in schema
+    assert run("show", "nope").returncode == 2
+
+
+def test_default_output_is_results_dir(tmp_path):
+    p = run("plan", "disk_push_small", "-q", cwd=tmp_path)
+    assert p.returncode == 0
+    assert Path(tmp_path / "results" / "disk_push_small.json").exists()

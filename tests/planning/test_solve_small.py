@@ -1,0 +1,90 @@
+"""A small scenario solved in the test suite: convergence, checks, progress, cancel."""
+
+import json
+
+import numpy as np
+import pytest
+
+from worker.planning import solve_scenario
+from worker.planning.checks import check_result
+from worker.planning.library import load_scenario
+from worker.planning.result import PlanResult
+
+
+@pytest.fixture(scope="module")
+def small():
+    seen = []
+
+    def on_iteration(info, snapshot):
+        seen.append((info, snapshot))
+
+    result = solve_scenario(load_scenario("disk_push_small"), on_iteration)
+    return result, seen
+
+
+def test_converges_and_passes_checks(small):
+    r, _ = small
+    assert r.report.success and r.report.status == "Solve_Succeeded"
+    assert r.checks.passed
+    assert r.report.max_constraint_violation < 1e-5
+    assert [s.name for s in r.report.stages] == ["soft_0", "calibrated"]
+    assert all(s.success for s in r.report.stages)
+    assert r.report.n_variables > 0 and r.report.nnz_jacobian > r.report.n_constraints
+
+
+def test_pushes_the_disk_to_the_goal(small):
+    r, _ = small
+    o = np.array(r.body("O").q)
+    assert o[-1, 0] == pytest.approx(0.05, abs=1e-6)
+    assert np.abs(np.array(r.body("O").v)[-1]).max() < 1e-6
+    assert max(r.contact("H0-O").normal) > 0.01  # the finger pushed (rolling needs ~0.03 N)
+
+
+def test_result_round_trips_and_checks_are_recomputable(small, tmp_path):
+    r, _ = small
+    path = tmp_path / "r.json"
+    path.write_text(r.model_dump_json())
+    back = PlanResult.model_validate_json(path.read_text())
+    again = check_result(back.scenario, back.trajectory)
+    assert again.passed and [c.value for c in again.items] == [c.value for c in r.checks.items]
+
+
+def test_checks_fail_on_a_tampered_trajectory(small):
+    r, _ = small
+    bad = json.loads(r.trajectory.model_dump_json())
+    contact = next(c for c in bad["contacts"] if c["name"] == "O-floor")
+    contact["normal"] = [f * 1.5 for f in contact["normal"]]  # break the spring law / dynamics
+    from worker.planning.result import Trajectory
+
+    checks = check_result(r.scenario, Trajectory.model_validate(bad))
+    failed = {c.name for c in checks.items if not c.passed}
+    assert {"spring_law_eq2", "dynamics_residual_eq6"} <= failed and not checks.passed
+
+
+def test_progress_callback_gets_iterations_and_snapshots(small):
+    r, seen = small
+    assert len(seen) >= r.report.iterations
+    infos = [i for i, _ in seen]
+    assert {i.stage for i in infos} == {0, 1}
+    assert all(np.isfinite(i.inf_pr) and np.isfinite(i.mu) for i in infos)
+    snaps = [s for _, s in seen if s is not None]
+    assert snaps and len(snaps[0].t) == 21 and snaps[0].bodies[0].name == "O"
+
+
+def test_callback_returning_true_stops_the_solve():
+    calls = []
+
+    def stop_at_5(info, _snapshot):
+        calls.append(info.iteration)
+        return info.iteration >= 5
+
+    r = solve_scenario(load_scenario("disk_push_small"), stop_at_5)
+    assert r.report.status == "User_Requested_Stop" and not r.report.success
+    assert len(calls) <= 8
+
+
+def test_non_convergence_is_reported_not_raised():
+    sc = load_scenario("disk_push_small", {"solver.max_iter": 3})
+    r = solve_scenario(sc)
+    assert not r.report.success
+    assert r.report.status == "Maximum_Iterations_Exceeded"

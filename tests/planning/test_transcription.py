@@ -1,0 +1,81 @@
+"""Structure of the penalty transcription, without solving."""
+
+import casadi as ca
+import numpy as np
+import pytest
+
+from worker.planning.library import load_scenario
+from worker.planning.penalty import PenaltyTranscription
+from worker.planning.system import System
+
+
+@pytest.fixture(scope="module", params=["disk_push_small", "disk_two_fingers"])
+def built(request):
+    sc = load_scenario(request.param)
+    tr = PenaltyTranscription(System.of(sc))
+    nlp = tr.build()
+    return sc, tr, nlp
+
+
+def test_variable_and_constraint_counts(built):
+    sc, tr, nlp = built
+    nb = len(sc.objects)
+    nf = len(sc.manipulators)
+    nc = len(sc.contact_pairs())
+    nx = 6 * nb + 4 * nf
+    nu = 2 * nf + 4 * nc  # accelerations, f_N, f_T, lifted g_N and slip
+    N = sc.horizon.N
+    assert tr.n == (N + 1) * nx + N * (nx + nu) == nlp["x"].numel()
+    per_stage = 2 * nx + nc + nc + nc + 2 * nc + 2 * nc
+    assert nlp["g"].numel() == N * per_stage + N * len(sc.constraints)
+    assert tr.lbg.size == tr.ubg.size == nlp["g"].numel()
+
+
+def test_groups_partition_the_constraints(built):
+    _, tr, nlp = built
+    rows = np.concatenate([g.rows for g in tr.groups])
+    assert np.array_equal(np.sort(rows), np.arange(nlp["g"].numel()))
+    names = [g.name for g in tr.groups]
+    assert names[:7] == ["dynamics", "midpoint", "gap", "slip", "spring", "friction_cone", "funnel"]
+
+
+def test_jacobian_is_sparse_and_banded(built):
+    sc, tr, nlp = built
+    jac = ca.jacobian(nlp["g"], nlp["x"]).sparsity()
+    density = jac.nnz() / (jac.size1() * jac.size2())
+    assert density < 0.05
+    # stage k's constraints only touch stage k's block and x_{k+1}: bandwidth ~ 2 blocks
+    rows, cols = np.array(jac.get_triplet())
+    nw = tr.layout.nw
+    ng = (tr.lbg.size - sc.horizon.N * len(sc.constraints)) // sc.horizon.N
+    stage_of_row = rows // ng
+    stage_of_col = cols // nw
+    mask = rows < sc.horizon.N * ng
+    assert np.all(stage_of_col[mask] - stage_of_row[mask] <= 1)
+    assert np.all(stage_of_col[mask] >= stage_of_row[mask])
+
+
+def test_initial_state_and_terminal_task_are_bounds(built):
+    sc, tr, _ = built
+    X_lo, _, _ = tr.layout.split(tr.lbx)
+    X_hi, _, _ = tr.layout.split(tr.ubx)
+    np.testing.assert_array_equal(X_lo[:, 0], X_hi[:, 0])
+    obj_x = 0  # the object's x is the first state
+    assert X_lo[obj_x, -1] == X_hi[obj_x, -1] == pytest.approx(sc.task.terminal.x / tr.x_scale[0])
+
+
+def test_equilibrium_initial_state_balances_gravity():
+    """rest_on: the computed height makes the springs carry the weight (eq. 2)."""
+    from worker.planning.guess import settle
+    from worker.planning.reference import disk_segment, spring_force
+
+    sc = settle(load_scenario("disk_two_fingers"))
+    o = sc.objects[0]
+    cm = sc.contact_model
+    total = np.zeros(2)
+    for e in sc.edges():
+        gap, n, _ = disk_segment(np.array([o.pose.x, o.pose.y]), o.radius, e.a, e.b)
+        total += spring_force(gap, cm.f_N0, cm.f_hat, cm.g_hat) * n
+    assert total[1] == pytest.approx(o.mass * 9.81, rel=1e-9)
+    assert abs(total[0]) < 1e-9  # symmetric groove
+    assert 0.0 < (o.radius / np.cos(np.arctan(0.35 / 0.6))) - o.pose.y < 0.01

@@ -1,0 +1,569 @@
+"""Transcription of the velocity-based time-stepping scheme (paper secs. 3.2 and 4.2).
+
+Decision variables, stage-wise ``[x_0, (x_1, c_1), ..., (x_N, c_N)]`` (all scaled), with
+x_k = (q_k, v_k) of every body (x_0 fixed by bounds) and, per contact i at t_{k+1},
+c_{k+1} = (λ_N, λ_T+, λ_T−, γ, s_N, s_T+, s_T−, s_F): the paper's (λ_{k+1}, γ_{k+1}) and
+the lifted left-hand sides of the complementarity conditions (bounded below by 0):
+
+- ``kinematics``  (8a)  q_{k+1} − q_k − h v_{k+1} = 0                       (all bodies)
+- ``dynamics``    (8b)  M Δv − h κ − G_{k+1} λ_{k+1} = 0                    (objects)
+                        κ = M g (planar rigid bodies have no Coriolis terms in (x, y, θ));
+                        hands are velocity controlled: no dynamics, v^(l) are the controls.
+- ``gap``         s_N = g_N(q_{k+1})                                         (9a)
+- ``slip``        s_T± = ±ġ_T(q_{k+1}, v_{k+1}) + γ                         (9b)
+                  with ġ_T the object's contact-point velocity relative to the other body
+                  along t (d = 2 directions t_1 = t, t_2 = −t; E = [1 1]^T per contact).
+- ``cone``        s_F = μ λ_N − ‖λ_T‖_H                                      (9c)
+- ``complementarity_*``  Scholtes relaxation λ_N s_N <= σ, λ_T± s_T± <= σ, γ s_F <= σ,
+                  σ the NLP parameter; the homotopy solves σ = σ_0 > ... > σ_end.
+- ``hand_acceleration``  a_min h <= Δv^(l) <= a_max h (sec. 4.2).
+
+The metric form of the tangent basis (footnote 4) is H = [[t1·t1, t1·t2], [t2·t1, t2·t2]]
+= [[1, −1], [−1, 1]] = c c^T with c = (1, −1), so (λ_T^T H λ_T)^(1/2) = |λ_T+ − λ_T−|, the
+magnitude of the net friction impulse (not E^T λ_T = λ_T+ + λ_T−). It is made
+differentiable at λ_T = 0 by ``smooth_magnitude``: exact for |f| >= ε, the C2 quartic
+ε (3u² − 3u³ + u⁴), u = |f|/ε, below (value 0 and slope 0 at f = 0); it never exceeds |f|
+and falls short by at most 0.11 ε, only where the net friction impulse is below ε
+(``contact_model.cone_epsilon``, in units of m g h).
+
+Scaling: lengths by L (the task object's size), impulses by Λ = m g h, velocities by L / h
+(angles by 1, angular velocities by 1 / h), so that (8a) reads q̃_{k+1} = q̃_k + ṽ_{k+1} and
+each complementarity product is in units of m g h times L (or L / h).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import casadi as ca
+import numpy as np
+
+from worker.planning import reference as ref
+from worker.planning.geometry import wrench_on_object
+from worker.planning.penalty import reference_path
+from worker.planning.result import BodyTrajectory, ContactTrajectory, SuggestedPath, Trajectory
+from worker.planning.scenario import Scenario, TrackingCost
+from worker.planning.system import HAND_KINDS, System
+
+PARAM_NAMES = ("sigma",)
+OBJECT_SPEED_LIMIT = 5.0  # m/s (and / size in rad/s): sanity bounds, never active at a plan
+GAMMA_LIMIT = 10.0  # m/s, bound on γ and on the lifted s_T
+NEAR_CONTACT = 1e-3  # m: contacts this close carry the weight in the initial guess
+CV = 8  # contact variables per contact: λ_N, λ_T+, λ_T−, γ, s_N, s_T+, s_T−, s_F
+
+
+def smooth_magnitude(f: ca.SX, eps: float) -> ca.SX:
+    """|f| for |f| >= eps; ε (3u² − 3u³ + u⁴), u = |f|/ε, below: C2, 0 at 0, <= |f|."""
+    u = ca.fabs(f) / eps
+    return ca.if_else(u >= 1, ca.fabs(f), eps * u**2 * (3 - 3 * u + u**2))
+
+
+def smooth_magnitude_np(f: np.ndarray, eps: float) -> np.ndarray:
+    u = np.abs(f) / eps
+    return np.where(u >= 1, np.abs(f), eps * u**2 * (3 - 3 * u + u**2))
+
+
+@dataclass
+class Group:
+    name: str
+    rows: np.ndarray
+    lb: np.ndarray
+    ub: np.ndarray
+
+
+@dataclass
+class Layout:
+    nx: int
+    nc: int
+    N: int
+
+    @property
+    def ncv(self) -> int:
+        return CV * self.nc
+
+    @property
+    def nw(self) -> int:
+        return self.nx + self.ncv
+
+    @property
+    def n(self) -> int:
+        return self.nx + self.N * self.nw
+
+    def split(self, v):
+        """V -> (X (nx, N+1), C (8 nc, N)); works for MX and numpy."""
+        nx, N, nw = self.nx, self.N, self.nw
+        if isinstance(v, np.ndarray):
+            W = v[nx:].reshape(N, nw).T
+            return np.hstack([v[:nx].reshape(nx, 1), W[:nx]]), W[nx:]
+        W = ca.reshape(v[nx:], nw, N)
+        return ca.horzcat(v[:nx], W[:nx, :]), W[nx:, :]
+
+    def join(self, X: np.ndarray, C: np.ndarray) -> np.ndarray:
+        return np.concatenate([X[:, 0], np.vstack([X[:, 1:], C]).T.ravel()])
+
+
+def contact_slices(nc: int) -> dict[str, slice]:
+    names = ("lam_N", "lam_Tp", "lam_Tm", "gamma", "s_N", "s_Tp", "s_Tm", "s_F")
+    return {k: slice(i * nc, (i + 1) * nc) for i, k in enumerate(names)}
+
+
+@dataclass
+class TimeSteppingTranscription:
+    system: System
+    layout: Layout = field(init=False)
+    groups: list[Group] = field(default_factory=list)
+    cost_terms: dict[str, ca.MX] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        s = self.system
+        self.sc: Scenario = s.scenario
+        self.cm = self.sc.contact_model
+        self.N = self.sc.horizon.N
+        self.h = self.sc.horizon.h
+        self.nc = s.nc
+        self.layout = Layout(nx=s.nx, nc=self.nc, N=self.N)
+        L, h = s.scaling.length, self.h
+        self.impulse = s.scaling.force * h  # Λ = m g h
+        q_scale = []
+        for b in s.bodies:
+            q_scale += [L if c in ("x", "y", "w") else 1.0 for c in b.coords]
+        self.q_scale = np.array(q_scale)
+        x_scale = []
+        for b in s.bodies:
+            qs = self.q_scale[self._q_index(b)]
+            x_scale += [*qs, *(qs / h)]
+        self.x_scale = np.array(x_scale)
+        nc, lam, vel = self.nc, self.impulse, L / h
+        self.c_scale = np.concatenate(
+            [np.full(3 * nc, lam), np.full(nc, vel), np.full(nc, L), np.full(2 * nc, vel)]
+            + [np.full(nc, lam)]
+        )
+        self.sl = contact_slices(nc)
+        self.t = np.linspace(0.0, self.sc.horizon.T, self.N + 1)
+
+    def _q_index(self, b) -> np.ndarray:
+        """Indices of body b's coordinates in the stacked q of all bodies."""
+        start = sum(len(o.coords) for o in self.system.bodies[: self.system.bodies.index(b)])
+        return np.arange(start, start + b.nq)
+
+    @property
+    def n(self) -> int:
+        return self.layout.n
+
+    @staticmethod
+    def param_names() -> tuple[str, ...]:
+        return PARAM_NAMES
+
+    # -- hooks for the solve loop ----------------------------------------------------------
+    @staticmethod
+    def ipopt_options() -> dict[str, object]:
+        """IPOPT options this model needs: exact bounds (λ >= 0 and s >= 0 must hold; the
+        default bound_relax_factor 1e-8 loosens them)."""
+        return {"bound_relax_factor": 0.0}
+
+    def stage_params(self) -> list[tuple[str, np.ndarray]]:
+        """One stage per σ of the relaxation schedule (``solver.relaxation``)."""
+        sig = self.sc.solver.relaxation.sigmas()
+        return [(f"sigma={s:.0e}", np.array([s], dtype=float)) for s in sig]
+
+    def transfer(self, v: np.ndarray, old: np.ndarray, new: np.ndarray) -> np.ndarray:
+        """Warm start for the next σ: the previous solution as it is (every product of the
+        previous stage is <= the old σ; IPOPT restores <= the new σ in a few steps)."""
+        return np.clip(np.asarray(v, dtype=float), self.lbx, self.ubx)
+
+    # -- symbolic pieces ------------------------------------------------------------------
+    def stage_function(self) -> ca.Function:
+        s = self.system
+        nx, nc = s.nx, self.nc
+        ncv = CV * nc
+        xk, xk1 = ca.SX.sym("x", nx), ca.SX.sym("x_next", nx)
+        c, p = ca.SX.sym("c", ncv), ca.SX.sym("p", len(PARAM_NAMES))
+        sigma = p[0]
+        Sx, Sc = ca.DM(self.x_scale), ca.DM(self.c_scale)
+        X0, X1, C = Sx * xk, Sx * xk1, Sc * c
+        sl = self.sl
+        lamN, lamP, lamM, gam = C[sl["lam_N"]], C[sl["lam_Tp"]], C[sl["lam_Tm"]], C[sl["gamma"]]
+        sN, sP, sM, sF = C[sl["s_N"]], C[sl["s_Tp"]], C[sl["s_Tm"]], C[sl["s_F"]]
+        L, h, lam = s.scaling.length, self.h, self.impulse
+        vel = L / h
+        eps = self.cm.cone_epsilon
+        impulses = {b.name: ca.DM.zeros(3) for b in s.objects}
+        gap_rows, slip_rows_p, slip_rows_m, cone_rows = [], [], [], []
+        for i, cb in enumerate(s.contacts):
+            fr = cb.frame(X1)  # geometry at q_{k+1}
+            center = cb.obj.q(X1)[:2]
+            f_net = lamP[i] - lamM[i]  # impulse along +t
+            impulses[cb.obj.name] += wrench_on_object(fr, center, lamN[i], f_net)  # G λ
+            D = -cb.slip(X1, fr)  # ġ_T(q_{k+1}, v_{k+1}): object relative to the other body
+            gap_rows.append((sN[i] - fr.gap) / L)  # (9a)
+            slip_rows_p.append((sP[i] - (D + gam[i])) / vel)  # (9b), t_1 = +t
+            slip_rows_m.append((sM[i] - (-D + gam[i])) / vel)  # (9b), t_2 = −t
+            mag = smooth_magnitude(f_net / lam, eps)  # (λ_T^T H λ_T)^(1/2), scaled
+            cone_rows.append(sF[i] / lam - (cb.mu * lamN[i] / lam - mag))  # (9c)
+        kin, dyn, hand = [], [], []
+        g = ca.DM(s.gravity())
+        for b in s.bodies:
+            q0, q1, v0, v1 = b.q(X0), b.q(X1), b.v(X0), b.v(X1)
+            qs = ca.DM(self.q_scale[self._q_index(b)])
+            kin.append((q1 - q0 - h * v1) / qs)  # (8a)
+            if b.kind in HAND_KINDS:
+                hand.append((v1 - v0) * h / qs)  # Δv, scaled as ṽ: bounds a h² / q_scale
+                continue
+            m, inertia = b.spec.mass, b.spec.inertia_value
+            P = impulses[b.name]
+            dyn.append((m * (v1[:2] - v0[:2]) - h * m * g - P[:2]) / lam)  # (8b) translation
+            dyn.append((inertia * (v1[2] - v0[2]) - P[2]) / (lam * L))  # (8b) rotation
+        c_scaled = c  # products in scaled units
+        compl_N = c_scaled[sl["lam_N"]] * c_scaled[sl["s_N"]] - sigma
+        compl_T = ca.vertcat(
+            c_scaled[sl["lam_Tp"]] * c_scaled[sl["s_Tp"]] - sigma,
+            c_scaled[sl["lam_Tm"]] * c_scaled[sl["s_Tm"]] - sigma,
+        )
+        compl_F = c_scaled[sl["gamma"]] * c_scaled[sl["s_F"]] - sigma
+        outs = [
+            ca.vertcat(*kin),
+            ca.vertcat(*dyn),
+            ca.vertcat(*gap_rows),
+            ca.vertcat(*slip_rows_p, *slip_rows_m),
+            ca.vertcat(*cone_rows),
+            compl_N,
+            compl_T,
+            compl_F,
+            ca.vertcat(*hand) if hand else ca.SX(0, 1),
+        ]
+        self._stage_sizes = [int(o.shape[0]) for o in outs]
+        return ca.Function(
+            "timestepping_stage",
+            [xk, xk1, c, p],
+            [ca.vertcat(*outs)],
+            ["x", "x_next", "c", "p"],
+            ["g"],
+        )
+
+    def stage_groups(self) -> list[tuple[str, np.ndarray, np.ndarray]]:
+        """(name, lb, ub) per stage group, in the order of ``stage_function``."""
+        s, nc = self.system, self.nc
+        sizes = self._stage_sizes
+        inf = np.inf
+        hand_lo, hand_hi = [], []
+        for b in s.hands:
+            qs = self.q_scale[self._q_index(b)]
+            amax = np.array(_hand_limits(b.spec)[1], dtype=float)
+            hand_lo += list(-amax * self.h**2 / qs)
+            hand_hi += list(amax * self.h**2 / qs)
+        eq = [("kinematics", sizes[0]), ("dynamics", sizes[1]), ("gap", nc), ("slip", 2 * nc)]
+        out = [(n, np.zeros(k), np.zeros(k)) for n, k in eq]
+        out.append(("cone", np.zeros(nc), np.zeros(nc)))
+        out.append(("complementarity_normal", np.full(nc, -inf), np.zeros(nc)))
+        out.append(("complementarity_tangential", np.full(2 * nc, -inf), np.zeros(2 * nc)))
+        out.append(("complementarity_cone", np.full(nc, -inf), np.zeros(nc)))
+        out.append(("hand_acceleration", np.array(hand_lo), np.array(hand_hi)))
+        return out
+
+    def diagnostics_function(self) -> ca.Function:
+        """Per contact at a knot: gap, ġ_T (other body relative to the object, the result
+        convention), contact point, normal."""
+        s = self.system
+        x = ca.SX.sym("x", s.nx)
+        X = ca.DM(self.x_scale) * x
+        outs = []
+        for cb in s.contacts:
+            fr = cb.frame(X)
+            outs.append(ca.vertcat(fr.gap, cb.slip(X, fr), fr.point, fr.normal))
+        return ca.Function("ts_contact_diag", [x], [ca.vertcat(*outs)])
+
+    # -- NLP --------------------------------------------------------------------------------
+    def build(self) -> dict[str, ca.MX]:
+        lay = self.layout
+        V = ca.MX.sym("V", lay.n)
+        P = ca.MX.sym("P", len(PARAM_NAMES))
+        X, C = lay.split(V)
+        stage = self.stage_function().expand()
+        G = stage.map(self.N)(X[:, :-1], X[:, 1:], C, ca.repmat(P, 1, self.N))
+        ng = G.shape[0]
+        g_parts = [ca.vec(G)]
+        self.groups = []
+        offset = 0
+        for name, lb, ub in self.stage_groups():
+            k = lb.size
+            idx = (np.arange(self.N)[:, None] * ng + offset + np.arange(k)).ravel()
+            self.groups.append(Group(name, idx, np.tile(lb, self.N), np.tile(ub, self.N)))
+            offset += k
+        m = self.N * ng
+        names = [cb.name for cb in self.system.contacts]
+        F = self.system.scaling.force
+        for con in self.sc.constraints:  # sums of normal impulses / h >= ε (sec. 4.1)
+            sel = [names.index(n) for n in self.sc.resolve_contacts(con.contacts)]
+            expr = ca.sum1(C[[self.sl["lam_N"].start + i for i in sel], :])
+            g_parts.append(ca.vec(expr))
+            idx = np.arange(m, m + self.N)
+            lb = np.full(self.N, con.min / F)  # Λ-scaled impulse = mean force / (m g)
+            self.groups.append(Group(con.name, idx, lb, np.full(self.N, np.inf)))
+            m += self.N
+        g = ca.vertcat(*g_parts)
+        self.lbg, self.ubg = np.zeros(m), np.zeros(m)
+        for grp in self.groups:
+            self.lbg[grp.rows], self.ubg[grp.rows] = grp.lb, grp.ub
+        f = self.build_cost(X, C)
+        self.lbx, self.ubx = self.variable_bounds()
+        self.V, self.P, self.g, self.f = V, P, g, f
+        return {"x": V, "p": P, "f": f, "g": g}
+
+    def build_cost(self, X: ca.MX, C: ca.MX) -> ca.MX:
+        """Eq. (12): named weighted terms. Impulses enter scaled by m g h (the mean force over
+        the interval in units of m g), hand accelerations Δv/h by g (angles: g / L)."""
+        s, h, sl = self.system, self.h, self.sl
+        names = [cb.name for cb in s.contacts]
+        g0 = s.scaling.accel
+        self.cost_terms = {}
+        for term in self.sc.cost:
+            w = term.weight
+            if term.kind in ("contact_force", "contact_force_rate"):
+                sel = [names.index(n) for n in self.sc.resolve_contacts(term.contacts)]
+                rows = [sl["lam_N"].start + i for i in sel]
+                if term.kind == "contact_force_rate" or term.tangential:
+                    rows += [sl["lam_Tp"].start + i for i in sel]
+                    rows += [sl["lam_Tm"].start + i for i in sel]
+                if term.kind == "contact_force":
+                    expr = w * h * ca.sumsqr(C[rows, :])
+                else:
+                    expr = w / h * ca.sumsqr(C[rows, 1:] - C[rows, :-1])
+            elif term.kind == "acceleration":
+                hands = (
+                    s.hands if term.manipulators is None else [s.body(n) for n in term.manipulators]
+                )
+                parts = []
+                for b in hands:
+                    o = b.q_offset + b.nq
+                    acc = (X[o : o + b.nq, 1:] - X[o : o + b.nq, :-1]) / h  # ṽ per time
+                    lin = [g0 if c in ("x", "y", "w") else g0 / s.scaling.length for c in b.coords]
+                    a_scale = ca.DM(self.x_scale[o : o + b.nq] / np.array(lin))
+                    parts.append(ca.sumsqr(a_scale * acc))
+                expr = w * h * sum(parts, ca.MX(0))
+            else:  # tracking
+                obj = s.body(term.object or self.sc.task_object().name)
+                j = obj.coords.index(term.component)
+                sc_j = self.x_scale[obj.q_offset + j]
+                r = reference_path(self.sc, term, self.t) / sc_j
+                expr = w * h * ca.sumsqr(X[obj.q_offset + j, 1:] - ca.DM(r[1:]).T)
+            self.cost_terms[term.name] = expr
+        return sum(self.cost_terms.values(), ca.MX(0))
+
+    def variable_bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        s, sc, N = self.system, self.sc, self.N
+        xlo, xhi = np.full(s.nx, -np.inf), np.full(s.nx, np.inf)
+        for b in s.hands:
+            o, spec = b.q_offset, b.spec
+            ws = spec.workspace
+            xlo[o : o + 2], xhi[o : o + 2] = [ws.x[0], ws.y[0]], [ws.x[1], ws.y[1]]
+            if b.kind == "parallel_gripper":
+                xlo[o + 3], xhi[o + 3] = spec.opening_range
+            vmax = np.array(_hand_limits(spec)[0], dtype=float)
+            xlo[o + b.nq : o + 2 * b.nq], xhi[o + b.nq : o + 2 * b.nq] = -vmax, vmax
+        for b in s.objects:
+            o = b.q_offset
+            lo, hi = self.object_region(b.spec.size)
+            xlo[o : o + 2], xhi[o : o + 2] = lo, hi
+            vmax = OBJECT_SPEED_LIMIT
+            w_max = vmax / b.spec.size
+            xlo[o + 3 : o + 6], xhi[o + 3 : o + 6] = [-vmax, -vmax, -w_max], [vmax, vmax, w_max]
+        obj = s.body(sc.task_object().name)
+        if sc.task.position_box is not None:
+            bx, o = sc.task.position_box, obj.q_offset
+            xlo[o : o + 2] = np.maximum(xlo[o : o + 2], [bx.x[0], bx.y[0]])
+            xhi[o : o + 2] = np.minimum(xhi[o : o + 2], [bx.x[1], bx.y[1]])
+        xlo, xhi = xlo / self.x_scale, xhi / self.x_scale
+        Xlo, Xhi = np.tile(xlo[:, None], (1, N + 1)), np.tile(xhi[:, None], (1, N + 1))
+        x0 = s.x_initial() / self.x_scale
+        Xlo[:, 0] = Xhi[:, 0] = x0
+        term = sc.task.terminal
+        for j, comp in enumerate(obj.coords):
+            val = getattr(term, comp)
+            if val is not None:
+                Xlo[obj.q_offset + j, -1] = Xhi[obj.q_offset + j, -1] = (
+                    val / self.x_scale[obj.q_offset + j]
+                )
+        if term.zero_velocity:
+            vo = slice(obj.q_offset + obj.nq, obj.q_offset + 2 * obj.nq)
+            Xlo[vo, -1] = Xhi[vo, -1] = 0.0
+        nc, sl = self.nc, self.sl
+        clo, chi = np.zeros(CV * nc), np.full(CV * nc, np.inf)
+        lim = self.cm.impulse_limit
+        for k in ("lam_N", "lam_Tp", "lam_Tm", "s_F"):
+            chi[sl[k]] = lim if k != "s_F" else lim * (1 + max(c.mu for c in s.contacts))
+        gam = GAMMA_LIMIT / (s.scaling.length / self.h)
+        for k in ("gamma", "s_Tp", "s_Tm"):
+            chi[sl[k]] = gam if k == "gamma" else 2 * gam + 2 * OBJECT_SPEED_LIMIT
+        Clo, Chi = np.tile(clo[:, None], (1, N)), np.tile(chi[:, None], (1, N))
+        return self.layout.join(Xlo, Clo), self.layout.join(Xhi, Chi)
+
+    def object_region(self, size: float) -> tuple[np.ndarray, np.ndarray]:
+        """A sanity box for object centres (edges, initial poses, finite hand workspaces,
+        enlarged by 5 object sizes). Never active at a plan."""
+        pts = [p for e in self.sc.edges() for p in (e.a, e.b)]
+        pts += [(o.pose.x, o.pose.y) for o in self.sc.objects]
+        for m in self.sc.manipulators:
+            pts.append(m.position)
+            ws = m.workspace
+            pts += [(x, y) for x in ws.x for y in ws.y if np.isfinite(x) and np.isfinite(y)]
+        arr = np.array(pts, dtype=float)
+        return arr.min(axis=0) - 5 * size, arr.max(axis=0) + 5 * size
+
+    # -- initial guess --------------------------------------------------------------------
+    def object_guess(self) -> np.ndarray:
+        """Physical X: objects along a smooth blend to the terminal values (tracking
+        references where given), lifted clear of the environment; hands at rest."""
+        s, sc, t = self.system, self.sc, self.t
+        X = np.tile(s.x_initial()[:, None], (1, self.N + 1))
+        blend = _quintic(t / sc.horizon.T)
+        term = sc.task.terminal
+        for b in s.objects:
+            spec = b.spec
+            q = np.empty((self.N + 1, 3))
+            for j, comp in enumerate(("x", "y", "theta")):
+                start = getattr(spec.pose, comp)
+                goal = getattr(term, comp) if b.name == sc.task_object().name else None
+                q[:, j] = start + (0.0 if goal is None else (goal - start) * blend)
+            for c in sc.cost:
+                if isinstance(c, TrackingCost) and (c.object or sc.task_object().name) == b.name:
+                    q[:, ("x", "y", "theta").index(c.component)] = reference_path(sc, c, t)
+            for k in range(1, self.N + 1):
+                q[k, 1] += _lift_clear(sc, spec, q[k])
+            X[b.q_offset : b.q_offset + 3] = q.T
+        for b in s.bodies:  # backward Euler velocities, consistent with (8a)
+            o = b.q_offset
+            X[o + b.nq : o + 2 * b.nq, 1:] = np.diff(X[o : o + b.nq], axis=1) / self.h
+        return X
+
+    def initial_guess(self, params: np.ndarray) -> np.ndarray:
+        s, sl, nc = self.system, self.sl, self.nc
+        X = self.object_guess()
+        Xs = X / self.x_scale[:, None]
+        D = np.array(self.diagnostics_function().map(self.N)(Xs[:, 1:]))
+        gap, slip, normal = D[0::6][:nc], D[1::6][:nc], np.stack([D[4::6][:nc], D[5::6][:nc]])
+        vel = s.scaling.length / self.h
+        C = np.zeros((CV * nc, self.N))
+        gdir = s.gravity() / max(np.linalg.norm(s.gravity()), 1e-12)
+        near = gap < NEAR_CONTACT
+        for i, cb in enumerate(s.contacts):  # weight shared by the near contacts
+            count = np.maximum(
+                sum(near[j] for j, c2 in enumerate(s.contacts) if c2.obj is cb.obj), 1
+            )
+            support = np.maximum(-(gdir[0] * normal[0, i] + gdir[1] * normal[1, i]), 0.0)
+            C[sl["lam_N"].start + i] = np.where(near[i], support / count, 0.0)
+        Dt = -slip / vel  # object relative to other body, scaled
+        C[sl["gamma"]] = np.abs(Dt)
+        C[sl["s_N"]] = np.maximum(gap, 0.0) / s.scaling.length
+        C[sl["s_Tp"]] = np.abs(Dt) + Dt
+        C[sl["s_Tm"]] = np.abs(Dt) - Dt
+        mu = np.array([cb.mu for cb in s.contacts])[:, None]
+        C[sl["s_F"]] = mu * C[sl["lam_N"]]
+        return np.clip(self.layout.join(Xs, C), self.lbx, self.ubx)
+
+    # -- results ----------------------------------------------------------------------------
+    def complementarity_residual(self, v: np.ndarray) -> float:
+        """Largest complementarity product at v, scaled units (impulse / m g h times gap / L
+        or velocity / (L / h)); the relaxation guarantees <= σ."""
+        _, C = self.layout.split(np.asarray(v, dtype=float).ravel())
+        sl = self.sl
+        pairs = [("lam_N", "s_N"), ("lam_Tp", "s_Tp"), ("lam_Tm", "s_Tm"), ("gamma", "s_F")]
+        return float(max(np.max(np.abs(C[sl[a]] * C[sl[b]]), initial=0.0) for a, b in pairs))
+
+    def decode(self, v: np.ndarray, params: np.ndarray) -> Trajectory:
+        s, sl = self.system, self.sl
+        Xs, Cs = self.layout.split(np.asarray(v, dtype=float).ravel())
+        X = Xs * self.x_scale[:, None]
+        C = Cs * self.c_scale[:, None]
+        D = np.array(self.diagnostics_function().map(self.N)(Xs[:, 1:]))
+        bodies = []
+        for b in s.bodies:
+            q = X[b.q_offset : b.q_offset + b.nq].T
+            vel = X[b.q_offset + b.nq : b.q_offset + 2 * b.nq].T
+            u = (np.diff(vel, axis=0) / self.h).tolist() if b.kind in HAND_KINDS else None
+            bodies.append(
+                BodyTrajectory(
+                    name=b.name,
+                    kind=b.kind,
+                    coordinates=b.coords,
+                    q=q.tolist(),
+                    v=vel.tolist(),
+                    u=u,
+                )
+            )
+        contacts = []
+        for i, cb in enumerate(s.contacts):
+            d = D[6 * i : 6 * i + 6]
+            lp, lm = C[sl["lam_Tp"].start + i], C[sl["lam_Tm"].start + i]
+            contacts.append(
+                ContactTrajectory(
+                    name=cb.name,
+                    a=cb.a,
+                    b=cb.b,
+                    kind=cb.kind,
+                    mu=cb.mu,
+                    quantity="impulse",
+                    normal=C[sl["lam_N"].start + i].tolist(),
+                    tangential=(lp - lm).tolist(),
+                    gap=d[0].tolist(),
+                    sliding_velocity=d[1].tolist(),
+                    point=d[2:4].T.tolist(),
+                    normal_direction=d[4:6].T.tolist(),
+                    tangential_pm=np.column_stack([lp, lm]).tolist(),
+                    gamma=C[sl["gamma"].start + i].tolist(),
+                    feature=cb.tip if cb.kind == "finger" else cb.cap,
+                )
+            )
+        suggested = [
+            SuggestedPath(
+                object=c.object or self.sc.task_object().name,
+                component=c.component,
+                values=reference_path(self.sc, c, self.t).tolist(),
+            )
+            for c in self.sc.cost
+            if isinstance(c, TrackingCost)
+        ]
+        return Trajectory(t=self.t.tolist(), bodies=bodies, contacts=contacts, suggested=suggested)
+
+
+def _hand_limits(spec) -> tuple[list[float], list[float]]:
+    """(velocity bounds, acceleration bounds) per coordinate of a hand."""
+    if spec.type == "parallel_gripper":
+        v = [spec.max_velocity] * 2 + [spec.max_angular_velocity, spec.max_opening_velocity]
+        a = [spec.max_acceleration] * 2 + [
+            spec.max_angular_acceleration,
+            spec.max_opening_acceleration,
+        ]
+        return v, a
+    return [spec.max_velocity] * 2, [spec.max_acceleration] * 2
+
+
+def _quintic(s: np.ndarray) -> np.ndarray:
+    s = np.clip(s, 0.0, 1.0)
+    return 10 * s**3 - 15 * s**4 + 6 * s**5
+
+
+def _exact_gaps(sc: Scenario, spec, q: np.ndarray) -> list[float]:
+    out = []
+    for e in sc.edges():
+        if spec.type == "capsule":
+            out.append(
+                float(ref.capsule_segment_gap(q[:2], q[2], spec.half_length, spec.radius, e.a, e.b))
+            )
+        else:
+            out.append(float(ref.disk_segment(q[:2], spec.radius, e.a, e.b)[0]))
+    return out
+
+
+def _lift_clear(sc: Scenario, spec, q: np.ndarray) -> float:
+    """Smallest upward shift that clears the object of every edge (0 if already clear)."""
+    gaps = _exact_gaps(sc, spec, q)
+    if not gaps or min(gaps) >= 0:
+        return 0.0
+    lo, hi = 0.0, 2 * spec.size
+    for _ in range(50):
+        mid = 0.5 * (lo + hi)
+        if min(_exact_gaps(sc, spec, q + np.array([0.0, mid, 0.0]))) >= 0:
+            hi = mid
+        else:
+            lo = mid
+    return hi
