@@ -103,15 +103,25 @@ class Summary:
         return ok[(len(ok) - 1) // 2] if ok else None
 
 
-def _absorb(s: Summary, run: ChildRun) -> None:
-    if run.ok:
-        rec = dict(run.result)
-        rec["ipopt"] = sum_timing(run.timing)
-        rec["ipopt_blocks"] = run.timing
-        rec["process_s"] = run.elapsed_s
-        s.runs.append(rec)
-    else:
+def _absorb(s: Summary, run: ChildRun) -> str:
+    """Add a child's run to ``s``; a one-line description of it."""
+    if not run.ok:
         s.errors.append(run.error)
+        return run.error
+    rec = dict(run.result)
+    rec["ipopt"] = sum_timing(run.timing)
+    rec["ipopt_blocks"] = run.timing
+    rec["process_s"] = run.elapsed_s
+    s.runs.append(rec)
+    return f"{rec['status']}, {_iters(rec)} it, {rec['wall_s']:.2f} s"
+
+
+def _timed_out(s: Summary) -> float | None:
+    """The timeout of a run that hit it, if every run of ``s`` did."""
+    hits = [re.search(r"timed out after (\d+)", e) for e in s.errors]
+    if s.runs or not hits or not all(hits):
+        return None
+    return min(float(h.group(1)) for h in hits if h)
 
 
 def _fmt(x: float | None, nd: int = 1) -> str:
@@ -191,6 +201,14 @@ def baseline_table(pairs: list[tuple[Summary, Summary, dict[str, Any] | None]]) 
     for eng, base, eq in pairs:
         rb, re_ = base.median_run(), eng.median_run()
         if rb is None:
+            limit = _timed_out(base)
+            if limit is not None and eng.wall:
+                lines.append(
+                    f"| {eng.label} | not within {limit:.0f} s | – | > {limit:.0f} | – | – | "
+                    f"{eng.wall:.2f} | < {eng.wall / limit:.3f} | > {limit / eng.wall:.2f}× | "
+                    f"{_eq_text(eq)} | – |"
+                )
+                continue
             err = base.errors[0] if base.errors else "not run"
             lines.append(f"| {eng.label} | {err} |" + " – |" * (len(cols) - 2))
             continue
@@ -246,16 +264,22 @@ def targets(pairs: list[tuple[Summary, Summary | None]]) -> str:
     for eng, base in pairs:
         r = eng.median_run()
         n = len(eng.runs) + len(eng.errors)
-        checks = [("converges", eng.converged == n and n > 0)]
+        checks: list[tuple[str, bool | None]] = [("converges", eng.converged == n and n > 0)]
         if r is not None:
             tot = r["ipopt"]["ipopt_total"]
             checks.append((f"wall {eng.wall:.1f} s <= {TARGET_WALL_S:.0f} s", eng.wall <= 30))
             share = r["t_eval_s"] / tot if tot else 0.0
             checks.append((f"f-evals {100 * share:.0f} % <= 15 %", share <= TARGET_EVAL_SHARE))
+        limit = _timed_out(base) if base is not None else None
         if base is not None and base.wall and eng.wall:
             sp = base.wall / eng.wall
             checks.append((f"{sp:.2f}× the baseline >= {TARGET_SPEEDUP:.0f}×", sp >= 5))
-        marks = "; ".join(f"{'met' if ok else 'MISSED'}: {what}" for what, ok in checks)
+        elif limit is not None and eng.wall:
+            sp = limit / eng.wall
+            ok = True if sp >= TARGET_SPEEDUP else None  # a lower bound below 5: undecided
+            checks.append((f"> {sp:.2f}× the baseline (it timed out) >= 5×", ok))
+        word = {True: "met", False: "MISSED", None: "undecided"}
+        marks = "; ".join(f"{word[ok]}: {what}" for what, ok in checks)
         out.append(f"- {eng.label} ({eng.task}): {marks}")
     return "\n".join(out)
 
@@ -270,12 +294,29 @@ def run_benchmark(
     overrides: dict[str, Any],
     timeout_s: float,
     log: Callable[[str], None] = print,
+    on_task: Callable[[dict[str, Any]], None] | None = None,
 ) -> dict[str, Any]:
+    """Engine (R runs), baseline and linear solvers per task; ``on_task`` gets the results
+    so far after each task (for partial output of long runs)."""
     m = machine()
     engines: list[Summary] = []
     bases: list[Summary] = []
     eqs: list[dict[str, Any] | None] = []
     solvers: list[Summary] = []
+
+    def result() -> dict[str, Any]:
+        return {
+            "machine": m,
+            "load_after": tuple(round(x, 2) for x in os.getloadavg()),
+            "runs": runs,
+            "baseline_runs": baseline_runs,
+            "overrides": overrides,
+            "engine": engines,
+            "baseline": bases,
+            "equivalence": eqs,
+            "solvers": solvers,
+        }
+
     for task, label in tasks.items():
         eng = Summary(task, label, "engine", "mumps")
         base = Summary(task, label, "baseline", "mumps")
@@ -286,11 +327,11 @@ def run_benchmark(
             log(f"{label}: equivalence {'ok' if er.ok else er.error}")
         for i in range(max(runs, baseline_runs)):  # interleaved: drifting load hits both
             if i < runs:
-                _absorb(eng, run_child("engine", task, overrides, timeout_s))
-                log(f"{label}: engine run {i + 1}/{runs}: {_last(eng)}")
+                what = _absorb(eng, run_child("engine", task, overrides, timeout_s))
+                log(f"{label}: engine run {i + 1}/{runs}: {what}")
             if i < baseline_runs:
-                _absorb(base, run_child("baseline", task, overrides, timeout_s))
-                log(f"{label}: baseline run {i + 1}/{baseline_runs}: {_last(base)}")
+                what = _absorb(base, run_child("baseline", task, overrides, timeout_s))
+                log(f"{label}: baseline run {i + 1}/{baseline_runs}: {what}")
         engines.append(eng)
         bases.append(base)
         eqs.append(eq)
@@ -302,31 +343,12 @@ def run_benchmark(
                 env = SPRAL_ENV if ls == "spral" else None
                 ov = {**overrides, "solver.linear_solver": ls}
                 for i in range(solver_runs):
-                    _absorb(s, run_child("engine", task, ov, timeout_s, env=env))
-                    log(f"{label}: {ls} run {i + 1}/{solver_runs}: {_last(s)}")
+                    what = _absorb(s, run_child("engine", task, ov, timeout_s, env=env))
+                    log(f"{label}: {ls} run {i + 1}/{solver_runs}: {what}")
             solvers.append(s)
-    return {
-        "machine": m,
-        "load_after": tuple(round(x, 2) for x in os.getloadavg()),
-        "runs": runs,
-        "baseline_runs": baseline_runs,
-        "overrides": overrides,
-        "engine": engines,
-        "baseline": bases,
-        "equivalence": eqs,
-        "solvers": solvers,
-    }
-
-
-def _last(s: Summary) -> str:
-    if len(s.runs) + len(s.errors) == 0:
-        return "–"
-    if s.errors and (not s.runs or len(s.errors) + len(s.runs) == len(s.errors)):
-        return s.errors[-1]
-    r = s.runs[-1] if s.runs else None
-    if r is None:
-        return s.errors[-1]
-    return f"{r['status']}, {_iters(r)} it, {r['wall_s']:.2f} s"
+        if on_task is not None:
+            on_task(result())
+    return result()
 
 
 def markdown(res: dict[str, Any]) -> str:
@@ -372,6 +394,13 @@ def parse_sets(items: list[str]) -> dict[str, Any]:
     return out
 
 
+def write(res: dict[str, Any], md: Path | None, js: Path | None) -> None:
+    if md:
+        md.write_text(markdown(res))
+    if js:
+        js.write_text(json.dumps(to_json(res), indent=1, default=str))
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m bench.paper", description=__doc__.split("\n")[0])
     ap.add_argument("--tasks", help="comma-separated scenario names (default: paper tasks)")
@@ -411,13 +440,10 @@ def main(argv: list[str] | None = None) -> int:
         parse_sets(a.sets),
         a.timeout,
         log=lambda s: print(s, file=sys.stderr, flush=True),
+        on_task=lambda r: write(r, a.markdown, a.json),
     )
-    md = markdown(res)
-    print(md)
-    if a.markdown:
-        a.markdown.write_text(md)
-    if a.json:
-        a.json.write_text(json.dumps(to_json(res), indent=1, default=str))
+    print(markdown(res))
+    write(res, a.markdown, a.json)
     crashed = any(s.errors for s in res["engine"])
     return 1 if crashed else 0
 
