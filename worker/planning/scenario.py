@@ -468,7 +468,13 @@ class Relaxation(Model):
     given, replaces the geometric sequence. Products are in scaled units (impulses by m g h,
     gaps by L, velocities by L / h)."""
 
-    sigma_start: float = Field(1.0, gt=0, le=100)
+    sigma_start: float = Field(
+        1e-2,
+        gt=0,
+        le=100,
+        description="First sigma. In these units a full weight impulse at a gap of sigma L is "
+        "allowed: sigma = 1 lets objects hover and leave the physical branch.",
+    )
     sigma_end: float = Field(1e-8, gt=0, le=100)
     factor: float = Field(0.1, gt=0, lt=1)
     schedule: list[float] | None = Field(None, min_length=1, max_length=30)
