@@ -49,6 +49,7 @@ PARAM_NAMES = ("sigma",)
 OBJECT_SPEED_LIMIT = 5.0  # m/s (and / size in rad/s): sanity bounds, never active at a plan
 GAMMA_LIMIT = 10.0  # m/s, bound on γ and on the lifted s_T
 NEAR_CONTACT = 1e-3  # m: contacts this close carry the weight in the initial guess
+APPROACH = 0.15  # fraction of the horizon over which a gripper's guess closes on the object
 CV = 8  # contact variables per contact: λ_N, λ_T+, λ_T−, γ, s_N, s_T+, s_T−, s_F
 
 
@@ -430,6 +431,21 @@ class TimeSteppingTranscription:
             for k in range(1, self.N + 1):
                 q[k, 1] += _lift_clear(sc, spec, q[k])
             X[b.q_offset : b.q_offset + 3] = q.T
+        obj = s.body(sc.task_object().name)
+        qo = X[obj.q_offset : obj.q_offset + 3]
+        approach = np.clip(t / (APPROACH * sc.horizon.T), 0.0, 1.0)
+        approach = (3 * approach**2 - 2 * approach**3)[None, :]
+        for b in s.hands:
+            if b.kind != "parallel_gripper":
+                continue  # point fingers wait where they start
+            spec, o = b.spec, b.q_offset
+            # pinch the object across its length (capsule: the end caps), turning with it
+            w = min(obj.spec.size, spec.opening_range[1])
+            target = np.vstack([qo[:2], spec.orientation + qo[2] - qo[2, 0], np.full_like(t, w)])
+            target[0] = np.clip(target[0], *spec.workspace.x)
+            target[1] = np.clip(target[1], *spec.workspace.y)
+            start = X[o : o + 4, :1]
+            X[o : o + 4] = (1 - approach) * start + approach * target
         for b in s.bodies:  # backward Euler velocities, consistent with (8a)
             o = b.q_offset
             X[o + b.nq : o + 2 * b.nq, 1:] = np.diff(X[o : o + b.nq], axis=1) / self.h

@@ -1,0 +1,134 @@
+"""Capsule and gripper geometry: CasADi graphs against the numpy reference and against central
+finite differences; the exact capsule-segment distance against brute force."""
+
+import casadi as ca
+import numpy as np
+import pytest
+
+from worker.planning import geometry as geo
+from worker.planning import reference as ref
+
+RNG = np.random.default_rng(11)
+L_HALF, R = 0.06, 0.03
+FLOOR = ((-0.5, 0.0), (0.5, 0.0))
+
+
+def _capsule_point_fn():
+    c, th, p = ca.SX.sym("c", 2), ca.SX.sym("th"), ca.SX.sym("p", 2)
+    fr = geo.capsule_point_frame(c, th, L_HALF, R, p)
+    return ca.Function("cp", [c, th, p], [fr.gap, fr.normal, fr.point])
+
+
+def _cap_segment_fn(j):
+    c, th = ca.SX.sym("c", 2), ca.SX.sym("th")
+    fr = geo.capsule_cap_segment_frame(c, th, L_HALF, R, j, *FLOOR)
+    return ca.Function("cs", [c, th], [fr.gap, fr.normal, fr.point])
+
+
+def test_capsule_axis_convention():
+    # theta = pi/2 lies horizontally: cap 0 at +x (c - l a, a = (-1, 0)), cap 1 at -x
+    p0, p1 = ref.capsule_ends(np.zeros(2), np.pi / 2, L_HALF)
+    np.testing.assert_allclose(p0, [L_HALF, 0.0], atol=1e-15)
+    np.testing.assert_allclose(p1, [-L_HALF, 0.0], atol=1e-15)
+
+
+def test_capsule_point_matches_reference_away_from_the_cap_joins():
+    f = _capsule_point_fn()
+    checked = 0
+    for _ in range(200):
+        c, th, p = RNG.uniform(-0.2, 0.2, 2), RNG.uniform(-np.pi, np.pi), RNG.uniform(-0.3, 0.3, 2)
+        p0, p1 = ref.capsule_ends(c, th, L_HALF)
+        e = p1 - p0
+        s = float(np.dot(p - p0, e) / np.dot(e, e))
+        if min(abs(s), abs(s - 1)) < 0.05:  # the smoothed clamp differs within 1 mm of a join
+            continue
+        gap, n, pt = (np.array(v).ravel() for v in f(c, th, p))
+        rg, rn, rp = ref.capsule_point(c, th, L_HALF, R, p)
+        assert gap[0] == pytest.approx(rg, abs=1e-12)
+        np.testing.assert_allclose(n, rn, atol=1e-12)
+        np.testing.assert_allclose(pt, rp, atol=1e-12)
+        checked += 1
+    assert checked > 100
+
+
+def test_capsule_point_side_and_cap_values():
+    f = _capsule_point_fn()
+    # capsule lying at the origin: a point 0.05 above the middle is 0.02 from its side,
+    # a point 0.05 beyond its +x end is 0.05 - r from cap 0
+    assert float(f([0, 0], np.pi / 2, [0.0, 0.05])[0]) == pytest.approx(0.02, abs=1e-12)
+    gap = float(f([0, 0], np.pi / 2, [L_HALF + 0.05, 0.0])[0])
+    assert gap == pytest.approx(0.05 - R, abs=1e-12)
+
+
+@pytest.mark.parametrize("j", [0, 1])
+def test_cap_segment_matches_reference(j):
+    f = _cap_segment_fn(j)
+    for _ in range(50):
+        c = np.array([RNG.uniform(-0.3, 0.3), RNG.uniform(0.0, 0.2)])
+        th = RNG.uniform(-np.pi, np.pi)
+        gap, n, pt = (np.array(v).ravel() for v in f(c, th))
+        rg, rn, rp = ref.capsule_cap_segment(c, th, L_HALF, R, j, *FLOOR)
+        assert gap[0] == pytest.approx(rg, abs=1e-12)
+        np.testing.assert_allclose(n, rn, atol=1e-12)
+        np.testing.assert_allclose(pt, rp, atol=1e-12)
+
+
+def test_lying_capsule_touches_with_both_caps():
+    c, th = np.array([0.0, R]), np.pi / 2
+    for j in (0, 1):
+        gap, n, p = ref.capsule_cap_segment(c, th, L_HALF, R, j, *FLOOR)
+        assert gap == pytest.approx(0.0, abs=1e-12)
+        np.testing.assert_allclose(n, [0, 1], atol=1e-12)
+    assert ref.capsule_segment_gap(c, th, L_HALF, R, *FLOOR) == pytest.approx(0.0, abs=1e-12)
+
+
+@pytest.mark.parametrize("which", ["point", "cap0", "cap1"])
+def test_capsule_gap_gradients_match_finite_differences(which):
+    z = ca.SX.sym("z", 5)  # (cx, cy, theta, px, py)
+    if which == "point":
+        gap = geo.capsule_point_frame(z[:2], z[2], L_HALF, R, z[3:]).gap
+    else:
+        j = int(which[-1])
+        gap = geo.capsule_cap_segment_frame(z[:2], z[2], L_HALF, R, j, *FLOOR).gap + 0 * z[3]
+    fg = ca.Function("g", [z], [gap, ca.gradient(gap, z)])
+    for _ in range(20):
+        z0 = np.concatenate([RNG.uniform(-0.1, 0.1, 2) + [0, 0.15], [RNG.uniform(-3, 3)]])
+        z0 = np.concatenate([z0, RNG.uniform(-0.2, 0.2, 2)])
+        grad = np.array(fg(z0)[1]).ravel()
+        d = 1e-6
+        fd = np.array(
+            [(float(fg(z0 + d * e)[0]) - float(fg(z0 - d * e)[0])) / (2 * d) for e in np.eye(5)]
+        )
+        np.testing.assert_allclose(grad, fd, atol=1e-6)
+
+
+def test_capsule_segment_gap_against_brute_force():
+    """The exact distance (end points of either segment) against dense sampling."""
+    a, b = np.array([0.2, 0.0]), np.array([0.2, 0.15])  # the wall P3P4 of task A.2
+    s = np.linspace(0, 1, 801)
+    for _ in range(40):
+        c, th = RNG.uniform(-0.1, 0.4, 2), RNG.uniform(-np.pi, np.pi)
+        p0, p1 = ref.capsule_ends(c, th, L_HALF)
+        axis = p0[None] + s[:, None] * (p1 - p0)[None]
+        wall = a[None] + s[:, None] * (b - a)[None]
+        brute = np.min(np.linalg.norm(axis[:, None] - wall[None], axis=-1)) - R
+        exact = float(ref.capsule_segment_gap(c, th, L_HALF, R, a, b))
+        assert exact == pytest.approx(brute, abs=2e-4)
+        assert exact <= brute + 1e-12
+
+
+def test_gripper_fingertips_and_velocity():
+    q, v = ca.SX.sym("q", 4), ca.SX.sym("v", 4)
+    for j in (0, 1):
+        tip = geo.gripper_fingertip(q, j)
+        vel = geo.gripper_fingertip_velocity(q, v, j)
+        f = ca.Function("t", [q, v], [tip, vel, ca.jtimes(tip, q, v)])
+        q0, v0 = RNG.uniform(-1, 1, 4), RNG.uniform(-1, 1, 4)
+        tip0, vel0, chain = (np.array(x).ravel() for x in f(q0, v0))
+        np.testing.assert_allclose(tip0, ref.gripper_fingertip(q0, j), atol=1e-14)
+        np.testing.assert_allclose(vel0, chain, atol=1e-14)  # d tip/dt = J(q) v
+    # symmetric jaws: the tips are 2 w apart, mirrored about (x, y)
+    q0 = np.array([0.1, 0.2, 0.3, 0.05])
+    t0, t1 = ref.gripper_fingertip(q0, 0), ref.gripper_fingertip(q0, 1)
+    assert np.linalg.norm(t1 - t0) == pytest.approx(0.1)
+    np.testing.assert_allclose(0.5 * (t0 + t1), q0[:2])

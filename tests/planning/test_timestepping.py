@@ -1,0 +1,173 @@
+"""Time-stepping model (paper eqs. 8-9): the (9c) square root with the H metric, the σ
+schedule, the NLP structure, a solved sliding capsule against its closed-form stopping
+distance, and the independent checks catching broken physics."""
+
+import copy
+
+import casadi as ca
+import numpy as np
+import pytest
+
+from worker.planning import solve_scenario
+from worker.planning.checks import check_result
+from worker.planning.library import load_scenario, scenario_dict
+from worker.planning.scenario import Relaxation, ScenarioError, parse_scenario
+from worker.planning.system import System
+from worker.planning.timestepping import (
+    CV,
+    TimeSteppingTranscription,
+    smooth_magnitude,
+    smooth_magnitude_np,
+)
+
+EPS = 1e-4
+
+
+def _metric(t: np.ndarray) -> np.ndarray:
+    """H of footnote 4 for the planar basis t_1 = t, t_2 = -t: H_lm = t_l . t_m."""
+    basis = np.array([t, -t])
+    return basis @ basis.T
+
+
+def test_eq9c_uses_the_h_metric_not_e_transpose():
+    t = np.array([0.6, 0.8])
+    H = _metric(t)
+    np.testing.assert_allclose(H, [[1, -1], [-1, 1]])
+    rng = np.random.default_rng(3)
+    for _ in range(50):
+        lam = rng.uniform(0, 2, 2)
+        assert np.sqrt(lam @ H @ lam) == pytest.approx(abs(lam[0] - lam[1]), abs=1e-12)
+    # a sticking contact with both directions loaded: the H form sees the net impulse only
+    lam = np.array([1.0, 0.8])
+    assert np.sqrt(lam @ H @ lam) == pytest.approx(0.2)
+    assert lam.sum() == pytest.approx(1.8)  # E^T λ_T, what footnote 4 rules out
+
+
+def test_smooth_magnitude_is_exact_beyond_eps_and_differentiable_at_zero():
+    f = ca.SX.sym("f")
+    m = smooth_magnitude(f, EPS)
+    fun = ca.Function("m", [f], [m, ca.gradient(m, f), ca.hessian(m, f)[0]])
+    for x in (EPS, 2 * EPS, 0.3, -0.3, -EPS):
+        assert float(fun(x)[0]) == pytest.approx(abs(x), rel=1e-14)
+    val, grad, hess = (float(v) for v in fun(0.0))
+    assert val == 0.0 and grad == 0.0 and np.isfinite(hess)
+    xs = np.linspace(-2 * EPS, 2 * EPS, 4001)
+    vals = np.array([float(fun(x)[0]) for x in xs])
+    assert np.all(vals <= np.abs(xs) + 1e-18)  # never looser than the exact cone
+    assert np.max(np.abs(xs) - vals) <= 0.106 * EPS  # falls short by at most 27/256 ε
+    np.testing.assert_allclose(vals, smooth_magnitude_np(xs, EPS), atol=1e-18)
+    # C2 at the joins ±ε: the second derivative is continuous
+    for x in (EPS, -EPS):
+        h_in, h_out = float(fun(x * (1 - 1e-9))[2]), float(fun(x * (1 + 1e-9))[2])
+        assert abs(h_in - h_out) < 1e-3 / EPS
+
+
+def test_relaxation_schedule():
+    assert Relaxation().sigmas() == pytest.approx([1e-2, 1e-3, 1e-4, 1e-5, 1e-6, 1e-7, 1e-8])
+    assert Relaxation(sigma_start=1, sigma_end=1e-3, factor=0.5).sigmas()[-1] == 1e-3
+    assert Relaxation(schedule=[1e-1, 1e-4, 1e-9]).sigmas() == [1e-1, 1e-4, 1e-9]
+    with pytest.raises(ValueError):
+        Relaxation(schedule=[1e-4, 1e-2])
+
+
+def test_capsule_gripper_stage_sizes():
+    """Per stage: q, v in R^{4+3}; λ_N, γ one per contact point (two per capsule-edge pair:
+    the end caps), λ_T two per contact point (d = 2)."""
+    sc = load_scenario("capsule_gripper", {"horizon.N": 4})
+    tr = TimeSteppingTranscription(System.of(sc))
+    tr.build()
+    assert tr.system.nx == 2 * (4 + 3)
+    names = [c.name for c in tr.system.contacts]
+    assert names[:2] == ["G.0-O", "G.1-O"]
+    assert "O.0-P2P3" in names and "O.1-P3P4" in names
+    assert tr.nc == 2 + 2 * 6
+    assert tr.layout.nw == 14 + CV * tr.nc
+    assert tr.n == 14 + 4 * tr.layout.nw
+    groups = {g.name: g.rows.size for g in tr.groups}
+    assert groups["kinematics"] == 4 * 7 and groups["dynamics"] == 4 * 3
+    assert groups["complementarity_tangential"] == 4 * 2 * tr.nc
+    assert groups["hand_acceleration"] == 4 * 4
+
+
+def test_untyped_json_still_parses_and_unknown_types_name_their_path():
+    d = scenario_dict("capsule_slide_small")
+    d["contact_model"]["type"] = "magic"
+    with pytest.raises(ScenarioError) as exc:
+        parse_scenario(d)
+    assert any(e["path"] == "contact_model.type" for e in exc.value.errors)
+    d = scenario_dict("disk_two_fingers")
+    for part in (*d["objects"], *d["manipulators"], d["contact_model"]):
+        part.pop("type")
+    sc = parse_scenario(d)
+    assert sc.objects[0].type == "disk" and sc.contact_model.type == "penalty"
+    d = scenario_dict("capsule_slide_small")
+    d["contact_model"] = {"type": "penalty", "f_N0": 0.1, "f_hat": 2, "g_hat": -0.01}
+    d["contact_model"].update(c1=1, c2=0, c3=0)
+    with pytest.raises(ScenarioError, match="penalty model supports disk objects only"):
+        parse_scenario(d)
+
+
+@pytest.fixture(scope="module")
+def slide():
+    return solve_scenario(load_scenario("capsule_slide_small"))
+
+
+def test_sliding_capsule_stops_at_the_friction_limited_distance(slide):
+    """v0 = 0.5 m/s, μ = 0.3: continuous stopping distance v0² / (2 μ g); backward Euler
+    (8a)-(8b) removes μ g h per step and so stops v0 h / 2 + O(h²) short of it."""
+    assert slide.report.success and slide.checks.passed
+    sc = slide.scenario
+    v0, mu, g, h = 0.5, 0.3, 9.81, sc.horizon.h
+    q = np.asarray(slide.body("O").q)
+    v = [v0]
+    while v[-1] > 0:
+        v.append(max(v[-1] - mu * g * h, 0.0))
+    discrete = h * sum(v[1:])
+    continuous = v0**2 / (2 * mu * g)
+    assert q[-1, 0] - q[0, 0] == pytest.approx(discrete, abs=1e-6)
+    assert q[-1, 0] - q[0, 0] == pytest.approx(continuous, abs=v0 * h)
+    np.testing.assert_allclose(q[:, 1], 0.03, atol=1e-7)  # stays on the floor, flat
+    np.testing.assert_allclose(q[:, 2], np.pi / 2, atol=1e-6)
+    # while sliding the friction impulse is on the cone, opposing the motion (along -x)
+    total_n = sum(np.asarray(c.normal) for c in slide.trajectory.contacts)
+    total_t = sum(np.asarray(c.tangential) for c in slide.trajectory.contacts)
+    sliding = np.asarray(slide.body("O").v)[1:, 0] > 1e-3
+    # (at σ = 1e-8 the slowest step, γ ~ 0.003 L/h, can sit σ / γ below the cone)
+    np.testing.assert_allclose(total_t[sliding], mu * total_n[sliding], rtol=1e-4)
+    np.testing.assert_allclose(total_n, 0.3 * g * h, rtol=1e-6)
+
+
+def test_sliding_report_lists_sigma_stages_and_residual(slide):
+    r = slide.report
+    sig = [s.params["sigma"] for s in r.stages]
+    assert sig == sorted(sig, reverse=True) and sig[-1] <= 1e-8
+    assert all(s.status == "Solve_Succeeded" for s in r.stages)
+    assert r.complementarity_residual is not None and r.complementarity_residual <= 1e-6
+    assert all(c.quantity == "impulse" for c in slide.trajectory.contacts)
+
+
+def _failed(result, traj) -> set[str]:
+    return {i.name for i in check_result(result.scenario, traj).items if not i.passed}
+
+
+def test_checks_catch_broken_time_stepping_physics(slide):
+    traj = slide.trajectory
+    # a normal impulse at a gap: (9a) and (8b) fail
+    bad = copy.deepcopy(traj)
+    bad.bodies[0].q[-1][1] += 0.005
+    bad.bodies[0].v[-1][1] += 0.005 / slide.scenario.horizon.h
+    assert {"complementarity_normal_eq9a"} <= _failed(slide, bad)
+    # friction beyond the cone
+    bad = copy.deepcopy(traj)
+    bad.contacts[0].tangential_pm[3][0] *= 1.5
+    assert {"friction_cone_eq9c", "dynamics_residual_eq8b"} <= _failed(slide, bad)
+    # friction impulse along the motion while sliding: (9b) fails
+    bad = copy.deepcopy(traj)
+    lp, lm = bad.contacts[0].tangential_pm[2]
+    bad.contacts[0].tangential_pm[2] = [lm, lp]
+    assert "complementarity_tangential_eq9b" in _failed(slide, bad)
+    # sinking into the floor
+    bad = copy.deepcopy(traj)
+    for k in range(1, len(bad.bodies[0].q)):
+        bad.bodies[0].q[k][1] -= 0.001
+    assert "penetration" in _failed(slide, bad)
