@@ -20,6 +20,12 @@ length proportional to the force. Finger and environment contacts have a scale e
 largest force of the kind over the plan is drawn a quarter of the scene's extent long; see
 :attr:`SceneModel.force_scale`), so that light finger touches remain visible next to weight-
 bearing edge contacts; arrows below 0.1 % of their kind's peak are hidden.
+
+Capsules are drawn as their outline (a closed polyline in the body frame, a child of the
+object's frame; the axis is the body's y axis, as in ``worker.planning.scenario``), their
+ghost likewise. A parallel gripper is drawn as its two fingertips (finger nodes ``G.0``,
+``G.1``, turned by ψ) each carrying its jaw, a segment of ``jaw_length`` along the gripper's
++y axis.
 """
 
 from __future__ import annotations
@@ -104,6 +110,7 @@ class Frame:
     ghost_poses: dict[str, tuple[float, float, float]]
     fingers: dict[str, tuple[float, float]]
     arrows: list[ForceArrow]
+    finger_angles: dict[str, float] = field(default_factory=dict)  # gripper tips: ψ
 
     def nodes(self) -> dict[str, NodeState]:
         out: dict[str, NodeState] = {}
@@ -112,7 +119,8 @@ class Frame:
         for name, (x, y, th) in self.ghost_poses.items():
             out[f"/ghost/{name}"] = NodeState(position=(x, y, Z_OBJECT - 0.002), wxyz=rot_z(th))
         for name, (x, y) in self.fingers.items():
-            out[f"/fingers/{name}"] = NodeState(position=(x, y, Z_FINGER))
+            wxyz = rot_z(self.finger_angles.get(name, 0.0))
+            out[f"/fingers/{name}"] = NodeState(position=(x, y, Z_FINGER), wxyz=wxyz)
         for a in self.arrows:
             pts = np.array([[[*a.tail, Z_ARROW], [*a.point, Z_ARROW]]], dtype=np.float32)
             out[f"/forces/{a.contact}/{a.component}"] = NodeState(visible=a.visible, points=pts)
@@ -137,6 +145,14 @@ class SceneModel:
         }
         self.object_names = [o.name for o in scenario.objects if o.name in self._bodies]
         self.finger_names = [b.name for b in trajectory.bodies if b.kind == "point_finger"]
+        # gripper fingertips: name -> (gripper, j)
+        self._tips: dict[str, tuple[str, int]] = {}
+        self._grippers = {m.name: m for m in scenario.manipulators if m.type == "parallel_gripper"}
+        for b in trajectory.bodies:
+            if b.kind == "parallel_gripper" and b.name in self._grippers:
+                for j, tip in enumerate(self._grippers[b.name].fingertips()):
+                    self._tips[tip] = (b.name, j)
+                    self.finger_names.append(tip)
         self._contacts = [self._resolve_contact(c) for c in trajectory.contacts]
         self.peak_force: dict[str, float] = {"finger": 0.0, "environment": 0.0}
         for c in trajectory.contacts:
@@ -165,6 +181,16 @@ class SceneModel:
         """Knot values of one coordinate of a body."""
         return self._q[body][:, self._coord[body][component]]
 
+    def finger_xy(self, name: str) -> np.ndarray:
+        """(N+1, 2) knot positions of a point finger or a gripper fingertip."""
+        if name in self._tips:
+            g, j = self._tips[name]
+            q = self._q[g]
+            c = self._coord[g]
+            e = np.column_stack([np.cos(q[:, c["psi"]]), np.sin(q[:, c["psi"]])])
+            return q[:, [c["x"], c["y"]]] + (2 * j - 1) * q[:, c["w"]][:, None] * e
+        return np.column_stack([self.coordinate(name, "x"), self.coordinate(name, "y")])
+
     def _xyth(self, body: str, row: np.ndarray) -> tuple[float, float, float]:
         c = self._coord[body]
         th = float(row[c["theta"]]) if "theta" in c else 0.0
@@ -189,8 +215,9 @@ class SceneModel:
                 float(self.coordinate(name, "y").max() + r),
             ]
         for name in self.finger_names:
-            xs += list(self.coordinate(name, "x"))
-            ys += list(self.coordinate(name, "y"))
+            xy = self.finger_xy(name)
+            xs += list(xy[:, 0])
+            ys += list(xy[:, 1])
         return min(xs), max(xs), min(ys), max(ys)
 
     @property
@@ -242,14 +269,25 @@ class SceneModel:
             obj = self._objects[name]
             r = obj.size
             out.append(StaticNode(f"/objects/{name}", "frame", OBJECT_COLOR, {"text": name}))
-            out.append(
-                StaticNode(
-                    f"/objects/{name}/body",
-                    "object",
-                    OBJECT_COLOR,
-                    {"shape": obj.type, "radius": r, "height": OBJECT_THICKNESS},
+            if obj.type == "capsule":
+                r = obj.radius
+                out.append(
+                    StaticNode(
+                        f"/objects/{name}/body",
+                        "mark",
+                        OBJECT_COLOR,
+                        {"shape": "capsule", "points": capsule_outline(obj, Z_OBJECT)},
+                    )
                 )
-            )
+            else:
+                out.append(
+                    StaticNode(
+                        f"/objects/{name}/body",
+                        "object",
+                        OBJECT_COLOR,
+                        {"shape": obj.type, "radius": r, "height": OBJECT_THICKNESS},
+                    )
+                )
             # Rotation mark: a spoke from the centre to the rim along the body's x axis.
             spoke = np.array([[[0.0, 0.0, Z_MARK], [0.95 * r, 0.0, Z_MARK]]], dtype=np.float32)
             out.append(StaticNode(f"/objects/{name}/mark", "mark", MARK_COLOR, {"points": spoke}))
@@ -269,14 +307,21 @@ class SceneModel:
                         {"points": _polyline(ghost[:, :2], Z_PATH - 0.001)},
                     )
                 )
-                out.append(
-                    StaticNode(
+                if obj.type == "capsule":
+                    ghost_node = StaticNode(
+                        f"/ghost/{name}",
+                        "ghost_path",
+                        GHOST_COLOR,
+                        {"shape": "capsule", "points": capsule_outline(obj, Z_OBJECT - 0.002)},
+                    )
+                else:
+                    ghost_node = StaticNode(
                         f"/ghost/{name}",
                         "ghost",
                         GHOST_COLOR,
                         {"shape": obj.type, "radius": r, "height": OBJECT_THICKNESS * 0.5},
                     )
-                )
+                out.append(ghost_node)
         for i, name in enumerate(self.finger_names):
             out.append(
                 StaticNode(
@@ -286,6 +331,17 @@ class SceneModel:
                     {"radius": 0.012 * self.extent, "text": name},
                 )
             )
+            if name in self._tips:  # the jaw rising from the fingertip along +y (turned by ψ)
+                jaw = self._grippers[self._tips[name][0]].jaw_length
+                pts = np.array([[[0.0, 0.0, 0.0], [0.0, jaw, 0.0]]], dtype=np.float32)
+                out.append(
+                    StaticNode(
+                        f"/fingers/{name}/jaw",
+                        "mark",
+                        FINGER_COLORS[i % len(FINGER_COLORS)],
+                        {"points": pts},
+                    )
+                )
         return out
 
     def ghost_path(self, name: str) -> np.ndarray | None:
@@ -330,9 +386,13 @@ class SceneModel:
                 x, y, th = self._interp(g, t)
                 ghosts[n] = (float(x), float(y), float(th))
         fingers = {}
+        angles = {}
         for n in self.finger_names:
-            x, y, _ = self._xyth(n, self._interp(self._q[n], t))
+            x, y = (float(c) for c in self._interp(self.finger_xy(n), t))
             fingers[n] = (x, y)
+            if n in self._tips:
+                g = self._tips[n][0]
+                angles[n] = float(self._interp(self._q[g], t)[self._coord[g]["psi"]])
         arrows: list[ForceArrow] = []
         for c, points, normals in self._contacts:
             if k >= len(c.normal):
@@ -351,6 +411,7 @@ class SceneModel:
             ghost_poses=ghosts,
             fingers=fingers,
             arrows=arrows,
+            finger_angles=angles,
         )
 
     def _resolve_contact(
@@ -387,3 +448,19 @@ def _polyline(xy: np.ndarray, z: float) -> np.ndarray:
     """(M, 2) points -> (M-1, 2, 3) line segments at height z."""
     p = np.column_stack([xy, np.full(len(xy), z)]).astype(np.float32)
     return np.stack([p[:-1], p[1:]], axis=1)
+
+
+def capsule_outline(obj: Any, z: float, n_arc: int = 17) -> np.ndarray:
+    """Closed outline of a capsule in its body frame (axis along +y) as (M, 2, 3) segments:
+    the two straight sides and the two semicircular end caps."""
+    l_half, r = obj.half_length, obj.radius
+    top = np.linspace(0.0, math.pi, n_arc)  # cap at +l: from +x over the top to -x
+    bottom = np.linspace(math.pi, 2 * math.pi, n_arc)
+    pts = np.vstack(
+        [
+            np.column_stack([r * np.cos(top), l_half + r * np.sin(top)]),
+            np.column_stack([r * np.cos(bottom), -l_half + r * np.sin(bottom)]),
+        ]
+    )
+    pts = np.vstack([pts, pts[:1]])
+    return _polyline(pts, z)

@@ -224,3 +224,71 @@ def test_viewer_does_not_import_casadi():
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "False"
+
+
+# ----------------------------------------------------------------------------- capsule, gripper
+
+
+def _capsule_gripper_model(n: int = 4):
+    from worker.planning.library import load_scenario
+    from worker.planning.result import BodyTrajectory, Trajectory
+
+    sc = load_scenario("capsule_gripper", {"horizon.N": n})
+    t = np.linspace(0.0, sc.horizon.T, n + 1)
+    theta = np.linspace(math.pi / 2, -math.pi / 2, n + 1)
+    q_obj = np.column_stack([np.zeros(n + 1), np.full(n + 1, 0.03), theta])
+    psi = np.linspace(0.0, 0.5, n + 1)
+    q_g = np.column_stack(
+        [np.zeros(n + 1), np.linspace(0.2, 0.1, n + 1), psi, np.full(n + 1, 0.05)]
+    )
+    bodies = [
+        BodyTrajectory(
+            name="O",
+            kind="capsule",
+            coordinates=["x", "y", "theta"],
+            q=q_obj.tolist(),
+            v=np.zeros_like(q_obj).tolist(),
+        ),
+        BodyTrajectory(
+            name="G",
+            kind="parallel_gripper",
+            coordinates=["x", "y", "psi", "w"],
+            q=q_g.tolist(),
+            v=np.zeros_like(q_g).tolist(),
+        ),
+    ]
+    traj = Trajectory(t=t.tolist(), bodies=bodies, contacts=[], suggested=[])
+    return SceneModel(sc, traj), q_g
+
+
+def test_capsule_is_drawn_as_its_outline_in_the_body_frame():
+    model, _ = _capsule_gripper_model()
+    nodes = {n.name: n for n in model.static_nodes()}
+    body = nodes["/objects/O/body"]
+    assert body.kind == "mark" and body.geometry["shape"] == "capsule"
+    pts = body.geometry["points"][:, 0, :2]
+    # the outline lies at distance r from the axis segment x = 0, |y| <= l (body frame)
+    y_clamped = np.clip(pts[:, 1], -0.06, 0.06)
+    dist = np.hypot(pts[:, 0], pts[:, 1] - y_clamped)
+    np.testing.assert_allclose(dist, 0.03, atol=1e-6)
+    assert pts[:, 1].max() == pytest.approx(0.09, abs=1e-6)
+    # closed: the last segment ends where the first starts
+    seg = body.geometry["points"]
+    np.testing.assert_allclose(seg[-1, 1], seg[0, 0], atol=1e-7)
+
+
+def test_gripper_fingertips_and_jaws_follow_x_y_psi_w():
+    model, q_g = _capsule_gripper_model()
+    assert model.finger_names == ["G.0", "G.1"]
+    nodes = {n.name: n for n in model.static_nodes()}
+    assert {"/fingers/G.0", "/fingers/G.1", "/fingers/G.0/jaw", "/fingers/G.1/jaw"} <= set(nodes)
+    jaw = nodes["/fingers/G.0/jaw"].geometry["points"][0]
+    np.testing.assert_allclose(jaw[1] - jaw[0], [0, 0.08, 0], atol=1e-7)
+    k = 2
+    frame = model.frame_at(model.t[k]).nodes()
+    x, y, psi, w = q_g[k]
+    e = np.array([math.cos(psi), math.sin(psi)])
+    for j, tip in enumerate(("G.0", "G.1")):
+        st = frame[f"/fingers/{tip}"]
+        np.testing.assert_allclose(st.position[:2], np.array([x, y]) + (2 * j - 1) * w * e)
+        np.testing.assert_allclose(st.wxyz, rot_z(psi), atol=1e-12)
