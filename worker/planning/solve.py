@@ -139,7 +139,9 @@ class Planner:
             ipopt.update(json.loads(extra))
         if s.max_wall_time_s:
             ipopt["max_wall_time"] = s.max_wall_time_s
-        opts: dict[str, Any] = {"ipopt": ipopt, "print_time": False}
+        # The stage functions are SX, expanded and mapped; expanding the whole NLP to SX as
+        # well makes its evaluation ~4x faster than the MX map (measured on A.1, N = 60).
+        opts: dict[str, Any] = {"ipopt": ipopt, "print_time": False, "expand": True}
         if callback is not None:
             opts["iteration_callback"] = callback
         return ca.nlpsol("ecplan", "ipopt", self.nlp, opts)
@@ -206,7 +208,7 @@ class Planner:
             return state["stop"]
 
         self._g_fun = ca.Function("g_eval", [self.nlp["x"], self.nlp["p"]], [self.nlp["g"]])
-        callback = _IterationCallback(self.n, self.m, handler)
+        callback = _IterationCallback(self.n, self.m, handler) if on_iteration else None
         solvers = {m: self.solver(callback, m) for m in dict.fromkeys(modes)}
         if v is None:
             v = self.tr.initial_guess(stages[0][1])
