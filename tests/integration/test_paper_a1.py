@@ -72,7 +72,11 @@ def test_a1_rolls_on_e1_inside_the_funnel(a1):
     q = np.array(r.body("O").q)
     moving = np.abs(np.diff(q[:, 0])) > 1e-5
     fn = np.array(e1.normal)
-    assert (fn[moving] > 0.05 * mg).mean() > 0.9  # e1 supports the disk while it moves
+    gap = np.array(e1.gap)
+    # e1 supports the disk while it moves: never more than 2 mm (0.02 r) above it, and
+    # loaded on most intervals (during the hand-over H1 briefly takes most of the weight)
+    assert gap[moving].max() < 0.02 * r.scenario.objects[0].radius
+    assert (fn[moving] > 0.05 * mg).mean() > 0.8
     slip = np.abs(np.array(e1.sliding_velocity))
     assert np.all(slip <= funnel_bound(np.array(e1.gap), cm.c1, cm.c2, cm.c3) + 1e-6)
     assert q[-1, 2] < -2.0  # it rolled (clockwise, up the slope), not slid
@@ -87,6 +91,7 @@ def test_a1_lift_variant_converges(tmp_path):
     e1 = np.array(r.contact("O-e1").normal)
     h0, h1 = np.array(r.contact("H0-O").normal), np.array(r.contact("H1-O").normal)
     mid = slice(len(e1) // 4, 3 * len(e1) // 4)
-    assert e1[mid].max() < 0.05 * mg  # lifted: e1 carries (almost) nothing mid-motion
-    assert np.all(h0[mid] + h1[mid] > 0.5 * mg)  # the fingers hold the weight: a grasp
+    e0 = np.array(r.contact("O-e0").normal)
+    assert max(e0[mid].max(), e1[mid].max()) < 0.05 * mg  # lifted: no edge carries the disk
+    assert min(h0[mid].min(), h1[mid].min()) > 0.05 * mg  # both fingers press on it: a grasp
     json.dumps(r.report.model_dump())
