@@ -25,8 +25,9 @@ def scenarios() -> None:
     from worker.planning.library import list_scenarios, load_scenario
 
     for name in list_scenarios():
-        desc = load_scenario(name).description.split(". ")[0]
-        typer.echo(f"{name:28s} {desc}")
+        desc = load_scenario(name).description
+        short = desc if len(desc) <= 90 else desc[:87].rsplit(" ", 1)[0] + " ..."
+        typer.echo(f"{name:28s} {short}")
 
 
 @app.command()

@@ -20,7 +20,6 @@ one solver instance (paper sec. 4.3: softer spring and wider funnel first).
 
 from __future__ import annotations
 
-import os
 from dataclasses import dataclass, field
 
 import casadi as ca
@@ -390,8 +389,10 @@ class PenaltyTranscription:
 
     # -- initial guess --------------------------------------------------------------------
     def initial_guess(self, params: np.ndarray) -> np.ndarray:
-        """The initial state mapped over the horizon (paper sec. 4.3), with the object moved
-        along its suggested path; midpoints averaged; forces from the spring at the guess."""
+        """The initial state mapped over the horizon (paper sec. 4.3), improved where cheap:
+        the object moves along its suggested path (resting on the edges below it, rolling),
+        the fingers approach it from their side; midpoints averaged; forces from the spring
+        at the guessed gaps, lifted gaps and slips from the geometry."""
         tr, sys_ = self, self.system
         t = tr.t
         x0 = sys_.x_initial()
@@ -406,13 +407,12 @@ class PenaltyTranscription:
             X[b.q_offset + 3 : b.q_offset + 6, :] = vel.T
         obj = sys_.body(self.sc.task_object().name)
         obj_path = X[obj.q_offset : obj.q_offset + 3, :].T
-        if os.environ.get("ECPLAN_GUESS", "approach") == "approach":  # experiments: "none"
-            for b in sys_.fingers:
-                path = finger_path_guess(self.sc, b.spec, obj_path, obj.spec, t)
-                X[b.q_offset : b.q_offset + 2, :] = path.T
-                vel = np.gradient(path, t, axis=0)
-                vel[0] = x0[b.q_offset + 2 : b.q_offset + 4]
-                X[b.q_offset + 2 : b.q_offset + 4, :] = vel.T
+        for b in sys_.fingers:  # fingers approach the object (guess.finger_path_guess)
+            path = finger_path_guess(self.sc, b.spec, obj_path, obj.spec, t)
+            X[b.q_offset : b.q_offset + 2, :] = path.T
+            vel = np.gradient(path, t, axis=0)
+            vel[0] = x0[b.q_offset + 2 : b.q_offset + 4]
+            X[b.q_offset + 2 : b.q_offset + 4, :] = vel.T
         Xs = X / tr.x_scale[:, None]
         lo, hi = self._x_bounds()
         Xs = np.clip(Xs, lo, hi)

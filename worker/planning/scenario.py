@@ -509,12 +509,18 @@ class Solver(Model):
     linear_solver: Literal["mumps", "ma27", "ma57", "ma86", "ma97", "pardiso", "spral"] = "mumps"
     print_level: int = Field(0, ge=0, le=12)
     iterate_every: int = Field(10, ge=1, description="Decode a snapshot every k iterations.")
+    ipopt: dict[str, float | int | str] = Field(
+        default_factory=dict,
+        description="Extra IPOPT options, applied to every stage after ecplan's own "
+        '(e.g. {"mu_oracle": "probing"}); names as in IPOPT\'s documentation.',
+    )
     refine_from_N: int | None = Field(
         None,
         ge=2,
         description="Grid refinement: solve every homotopy stage on this coarser grid first, "
-        "then resample the plan onto horizon.N and solve the final stage there.",
+        "then resample the plan onto horizon.N and solve the last refine_stages stages there.",
     )
+    refine_stages: int = Field(1, ge=1, le=10, description="Stages re-solved on the fine grid.")
     relaxation: Relaxation = Field(
         default_factory=Relaxation, description="Complementarity homotopy (time-stepping)."
     )

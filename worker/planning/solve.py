@@ -2,9 +2,7 @@
 
 from __future__ import annotations
 
-import json
 import math
-import os
 import time
 from collections.abc import Callable
 from typing import Any
@@ -134,9 +132,7 @@ class Planner:
                 {"mu_strategy": "monotone", "mu_init": 1e-3, "bound_push": 1e-6, "bound_frac": 1e-6}
             )
         ipopt.update(getattr(self.tr, "ipopt_options", dict)())  # model-specific (hook)
-        extra = os.environ.get("ECPLAN_IPOPT_EXTRA")  # experiments only
-        if extra:
-            ipopt.update(json.loads(extra))
+        ipopt.update(s.ipopt)
         if s.max_wall_time_s:
             ipopt["max_wall_time"] = s.max_wall_time_s
         # The stage functions are SX, expanded and mapped; expanding the whole NLP to SX as
@@ -174,8 +170,10 @@ class Planner:
             }
             if r.status == "User_Requested_Stop":
                 return coarse
-            v = self.tr.resample(coarse.trajectory, stages[-1][1])  # grid refinement
-            stages, modes = stages[-1:], ["refined"]
+            k = min(self.scenario.solver.refine_stages, len(stages))
+            stages = stages[-k:]
+            v = self.tr.resample(coarse.trajectory, stages[0][1])  # grid refinement
+            modes = ["refined"] + ["warm"] * (k - 1)
             stage_offset += len(prior)
         state = {"stage": 0, "iter": 0, "stop": False, "name": stages[0][0]}
         lbg, ubg, lbx, ubx = self.tr.lbg, self.tr.ubg, self.tr.lbx, self.tr.ubx
