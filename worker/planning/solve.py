@@ -171,8 +171,10 @@ class Planner:
             if r.status == "User_Requested_Stop":
                 return coarse
             k = min(self.scenario.solver.refine_stages, len(stages))
+            final = stages[-1][1]  # the coarse plan's parameters
             stages = stages[-k:]
-            v = self.tr.resample(coarse.trajectory, stages[0][1])  # grid refinement
+            v = self.tr.resample(coarse.trajectory, final)  # grid refinement
+            v = self.tr.transfer(v, final, stages[0][1])
             modes = ["refined"] + ["warm"] * (k - 1)
             stage_offset += len(prior)
         state = {"stage": 0, "iter": 0, "stop": False, "name": stages[0][0]}
