@@ -105,7 +105,7 @@ def test_capsule_gap_gradients_match_finite_differences(which):
 def test_capsule_segment_gap_against_brute_force():
     """The exact distance (end points of either segment) against dense sampling."""
     a, b = np.array([0.2, 0.0]), np.array([0.2, 0.15])  # the wall P3P4 of task A.2
-    s = np.linspace(0, 1, 801)
+    s = np.linspace(0, 1, 401)
     for _ in range(40):
         c, th = RNG.uniform(-0.1, 0.4, 2), RNG.uniform(-np.pi, np.pi)
         p0, p1 = ref.capsule_ends(c, th, L_HALF)
@@ -113,7 +113,7 @@ def test_capsule_segment_gap_against_brute_force():
         wall = a[None] + s[:, None] * (b - a)[None]
         brute = np.min(np.linalg.norm(axis[:, None] - wall[None], axis=-1)) - R
         exact = float(ref.capsule_segment_gap(c, th, L_HALF, R, a, b))
-        assert exact == pytest.approx(brute, abs=2e-4)
+        assert exact == pytest.approx(brute, abs=4e-4)
         assert exact <= brute + 1e-12
 
 

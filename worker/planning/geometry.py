@@ -6,6 +6,12 @@ tangent. ``gap_normal`` is positive when apart and negative when penetrating (pa
 ``sliding_velocity`` is the time derivative of the tangential gap, ġ_T: the velocity of the
 other body's contact point relative to the object's material point, projected on ``t``.
 
+Capsules (half-length l, radius r) have their axis along the body's y axis,
+a(θ) = (−sin θ, cos θ), end caps at c ∓ l a: a capsule against a point (a fingertip) is the
+point's distance to the axis segment minus r; against a fixed edge it is two contact points,
+one per end cap (each a disk of radius r). A parallel gripper q = (x, y, ψ, w) has its
+fingertips at (x, y) ∓ w (cos ψ, sin ψ).
+
 The numpy reference used by the independent checks lives in ``worker.planning.reference``;
 it shares no code with this module.
 """

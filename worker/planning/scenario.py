@@ -337,6 +337,13 @@ class TimeSteppingModel(Model):
     impulse_limit: float = Field(
         100.0, gt=0, description="Bound on each impulse, in units of m g h (safety limit)."
     )
+    gamma_weight: float = Field(
+        1e-3,
+        ge=0,
+        le=1,
+        description="Weight of sum h (gamma / (L/h))^2 in the cost: selects gamma = |slip| "
+        "where (9b)-(9c) leave it free (a contact carrying nothing, footnote 3).",
+    )
 
 
 ContactModel = _union(
@@ -503,6 +510,9 @@ class Relaxation(Model):
 
 class Solver(Model):
     tol: float = Field(1e-6, gt=0, le=1)
+    stage_tol: float = Field(
+        1e-6, gt=0, le=1, description="IPOPT tol of homotopy stages before the final one."
+    )
     acceptable_tol: float = Field(1e-4, gt=0, le=1)
     max_iter: int = Field(3000, ge=1, le=100000)
     max_wall_time_s: float | None = Field(None, gt=0)

@@ -348,6 +348,10 @@ class TimeSteppingTranscription:
                 r = reference_path(self.sc, term, self.t) / sc_j
                 expr = w * h * ca.sumsqr(X[obj.q_offset + j, 1:] - ca.DM(r[1:]).T)
             self.cost_terms[term.name] = expr
+        if self.cm.gamma_weight > 0:  # γ is arbitrary where no impulse acts (footnote 3)
+            self.cost_terms["gamma_regularisation"] = (
+                self.cm.gamma_weight * h * ca.sumsqr(C[sl["gamma"], :])
+            )
         return sum(self.cost_terms.values(), ca.MX(0))
 
     def variable_bounds(self) -> tuple[np.ndarray, np.ndarray]:

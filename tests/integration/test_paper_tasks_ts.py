@@ -1,0 +1,80 @@
+"""Paper tasks A.2 (sec. 6.1.2), B.1 and B.2 (sec. 6.2) end to end through the CLI.
+
+Each must exit 0 (converged, every independent check passed), with the behaviour issue 4 asks
+for visible in the trajectory: A.2 pushes on at least two different environment edges; B.1 and
+B.2 turn the disk by 2 pi with a finger gait (every finger breaks and remakes contact); B.1
+keeps every pairwise normal-force sum >= epsilon.
+"""
+
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from worker.planning.result import PlanResult
+
+pytestmark = pytest.mark.paper
+
+
+def _plan(name: str, tmp_path) -> tuple[int, PlanResult]:
+    out = tmp_path / f"{name}.json"
+    p = subprocess.run(
+        [sys.executable, "-m", "worker.cli", "plan", name, "--output", str(out), "--quiet"],
+        capture_output=True,
+        text=True,
+        timeout=3000,
+    )
+    return p.returncode, PlanResult.model_validate_json(out.read_text())
+
+
+def _gait(on: np.ndarray) -> bool:
+    """An interval without contact between two intervals with contact."""
+    idx = np.nonzero(on)[0]
+    return idx.size > 0 and bool(np.any(~on[idx[0] : idx[-1] + 1]))
+
+
+def _assert_converged(code: int, r: PlanResult) -> None:
+    failed = [c.name for c in r.checks.items if not c.passed]
+    assert r.report.success, r.report.status
+    assert not failed, failed
+    assert code == 0
+    items = {c.name: c for c in r.checks.items}
+    assert items["terminal_error"].value <= 1e-3
+    assert items["terminal_velocity"].value <= 1e-3
+
+
+def test_a2_capsule_gripper_exploits_the_environment(tmp_path):
+    code, r = _plan("capsule_gripper", tmp_path)
+    _assert_converged(code, r)
+    assert r.report.complementarity_residual <= 1e-6
+    assert r.report.stages[-1].params["sigma"] <= 1e-8
+    impulse0 = r.scenario.objects[0].mass * 9.81 * r.scenario.horizon.h  # m g h
+    pushed = {
+        c.b
+        for c in r.trajectory.contacts
+        if c.kind == "environment" and max(c.normal) > 1e-3 * impulse0
+    }
+    assert len(pushed) >= 2, pushed
+    assert "P2P3" in pushed  # the floor
+
+
+@pytest.mark.parametrize("name", ["disk_three_fingers", "disk_three_fingers_sliding"])
+def test_b_disk_three_fingers_finger_gait(tmp_path, name):
+    code, r = _plan(name, tmp_path)
+    _assert_converged(code, r)
+    theta = np.asarray(r.body("O").q)[:, 2]
+    assert theta[-1] == pytest.approx(2 * np.pi, abs=1e-3)
+    for c in r.trajectory.contacts:
+        # no contact: the finger is off the disk (penalty model: a positive gap, where the
+        # spring force is below f_N0; time-stepping: a positive gap and no impulse)
+        on = np.asarray(c.gap) <= 0.0
+        if c.quantity == "impulse":
+            on = on | (np.asarray(c.normal) > 0)
+        assert _gait(on), f"{c.name} never breaks and remakes contact"
+    if r.scenario.contact_model.type == "penalty":
+        for con in r.scenario.constraints:
+            total = sum(np.asarray(r.contact(n).normal) for n in con.contacts)
+            assert total.min() >= con.min * (1 - 1e-6)
+    else:
+        assert r.report.complementarity_residual <= 1e-6
