@@ -511,7 +511,11 @@ class Relaxation(Model):
 class Solver(Model):
     tol: float = Field(1e-6, gt=0, le=1)
     stage_tol: float = Field(
-        1e-6, gt=0, le=1, description="IPOPT tol of homotopy stages before the final one."
+        1e-3,
+        gt=0,
+        le=1,
+        description="IPOPT tol of the stages before the final one (and of the coarse grid "
+        "with refine_from_N): they only warm-start the next stage.",
     )
     acceptable_tol: float = Field(1e-4, gt=0, le=1)
     max_iter: int = Field(3000, ge=1, le=100000)

@@ -98,16 +98,19 @@ class Planner:
         return out
 
     # -- solve ----------------------------------------------------------------------------
-    def solver(self, callback: ca.Callback | None, mode: str = "cold") -> ca.Function:
+    def solver(
+        self, callback: ca.Callback | None, mode: str = "cold", final: bool = True
+    ) -> ca.Function:
         """IPOPT on the NLP.
 
         ``cold``: the first homotopy stage, adaptive barrier. ``warm``: later stages, started
         from the previous stage's primal-dual point with a small, monotone barrier parameter.
         ``refined``: the fine grid after a coarse solve (a good primal point without
-        multipliers): small monotone barrier, no multiplier warm start."""
+        multipliers): small monotone barrier, no multiplier warm start. Stages before the
+        final one (``final=False``) stop at ``solver.stage_tol``: they only warm-start."""
         s = self.scenario.solver
         ipopt: dict[str, Any] = {
-            "tol": s.tol,
+            "tol": s.tol if final else max(s.tol, s.stage_tol),
             "acceptable_tol": s.acceptable_tol,
             "max_iter": s.max_iter,
             "linear_solver": s.linear_solver,
@@ -152,10 +155,15 @@ class Planner:
         refine = self.scenario.solver.refine_from_N
         modes = ["cold"] + ["warm"] * (len(stages) - 1)
         if refine is not None and refine < self.tr.N:
+            # the coarse plan only warm-starts the fine grid: stage tolerance throughout
+            sv = self.scenario.solver
+            coarse_tol = max(sv.tol, sv.stage_tol)
             coarse_sc = self.scenario.model_copy(
                 update={
                     "horizon": self.scenario.horizon.model_copy(update={"N": refine}),
-                    "solver": self.scenario.solver.model_copy(update={"refine_from_N": None}),
+                    "solver": self.scenario.solver.model_copy(
+                        update={"refine_from_N": None, "tol": coarse_tol}
+                    ),
                 }
             )
             coarse = Planner(coarse_sc).solve(on_iteration, stage_offset)
@@ -209,7 +217,8 @@ class Planner:
 
         self._g_fun = ca.Function("g_eval", [self.nlp["x"], self.nlp["p"]], [self.nlp["g"]])
         callback = _IterationCallback(self.n, self.m, handler) if on_iteration else None
-        solvers = {m: self.solver(callback, m) for m in dict.fromkeys(modes)}
+        keys = [(m, i == len(modes) - 1) for i, m in enumerate(modes)]
+        solvers = {key: self.solver(callback, *key) for key in dict.fromkeys(keys)}
         if v is None:
             v = self.tr.initial_guess(stages[0][1])
         stage_reports: list[HomotopyStage] = []
@@ -223,7 +232,7 @@ class Planner:
             args = {"x0": v, "p": params, "lbx": lbx, "ubx": ubx, "lbg": lbg, "ubg": ubg}
             if lam_g is not None:
                 args.update(lam_g0=lam_g, lam_x0=lam_x)
-            solver = solvers[modes[i]]
+            solver = solvers[keys[i]]
             self._solver = solver
             sol = solver(**args)
             st = solver.stats()
@@ -256,7 +265,7 @@ class Planner:
         groups = self.constraint_groups(g, v)
         traj = self.tr.decode(v, params)
         cost_fun = ca.Function("cost_terms", [self.nlp["x"]], list(self.tr.cost_terms.values()))
-        costs = [float(c) for c in cost_fun(v)] if self.tr.cost_terms else []
+        costs = [float(c) for c in cost_fun.call([v])] if self.tr.cost_terms else []
         jac_nnz, hess_nnz = self.derivative_nnz(solver)
         report = SolveReport(
             success=success,
