@@ -194,6 +194,7 @@ def baseline_table(pairs: list[tuple[Summary, Summary, dict[str, Any] | None]]) 
         "ours [s]",
         "ours / baseline",
         "speed-up",
+        "per iteration, ours vs baseline: IPOPT / f-evals [ms]",
         "same NLP at the guess (f, violation)",
         "peak RSS [MB]",
     ]
@@ -206,7 +207,7 @@ def baseline_table(pairs: list[tuple[Summary, Summary, dict[str, Any] | None]]) 
                 lines.append(
                     f"| {eng.label} | not within {limit:.0f} s | – | > {limit:.0f} | – | – | "
                     f"{eng.wall:.2f} | < {eng.wall / limit:.3f} | > {limit / eng.wall:.2f}× | "
-                    f"{_eq_text(eq)} | – |"
+                    f"{_per_iter(eng.median_run())} vs – | {_eq_text(eq)} | – |"
                 )
                 continue
             err = base.errors[0] if base.errors else "not run"
@@ -219,10 +220,20 @@ def baseline_table(pairs: list[tuple[Summary, Summary, dict[str, Any] | None]]) 
         lines.append(
             f"| {eng.label} | {_conv(base)} | {_iters(rb)} ({ours_it}) | {base.wall:.2f} | "
             f"{rb['build_s']:.2f} | {rb['t_eval_s']:.2f} ({share}) | {_fmt(eng.wall, 2)} | "
-            f"{_fmt(ratio, 3)} | {_fmt(1 / ratio if ratio else None, 2)}× | {_eq_text(eq)} | "
+            f"{_fmt(ratio, 3)} | {_fmt(1 / ratio if ratio else None, 2)}× | "
+            f"{_per_iter(re_)} vs {_per_iter(rb)} | {_eq_text(eq)} | "
             f"{rb['maxrss_mb']:.0f} |"
         )
     return "\n".join(lines)
+
+
+def _per_iter(r: dict[str, Any] | None) -> str:
+    if r is None:
+        return "–"
+    its = sum(st["iterations"] for st in r["stages"])
+    if its == 0:
+        return "–"
+    return f"{1e3 * r['ipopt']['ipopt_total'] / its:.0f} / {1e3 * r['t_eval_s'] / its:.0f}"
 
 
 def _eq_text(eq: dict[str, Any] | None) -> str:
@@ -383,6 +394,15 @@ def to_json(res: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
+def from_json(data: dict[str, Any]) -> dict[str, Any]:
+    out = dict(data)
+    out["machine"] = dict(data["machine"], load=tuple(data["machine"]["load"]))
+    out["load_after"] = tuple(data["load_after"])
+    for k in ("engine", "baseline", "solvers"):
+        out[k] = [Summary(**s) for s in data[k]]
+    return out
+
+
 def parse_sets(items: list[str]) -> dict[str, Any]:
     out: dict[str, Any] = {}
     for item in items:
@@ -416,7 +436,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--timeout", type=float, default=1800.0, help="per run, seconds")
     ap.add_argument("--markdown", type=Path)
     ap.add_argument("--json", type=Path)
+    ap.add_argument("--render", type=Path, help="print the tables of an earlier --json file")
     a = ap.parse_args(argv)
+    if a.render:
+        print(markdown(from_json(json.loads(a.render.read_text()))))
+        return 0
     if a.tasks:
         names = [t.strip() for t in a.tasks.split(",") if t.strip()]
         known = paper_tasks()
