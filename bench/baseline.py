@@ -113,11 +113,36 @@ def _coarse_planner(cls: type) -> Iterator[None]:
         engine_solve.Planner = real
 
 
+@contextlib.contextmanager
+def _no_expand() -> Iterator[None]:
+    """The engine asks ``nlpsol`` to expand its whole NLP to SX; the newcomer's MX problem
+    stays MX (``expand`` False), everything else as the engine passes it."""
+    real = ca.nlpsol
+
+    def nlpsol(name: str, plugin: str, nlp: Any, opts: dict[str, Any] | None = None):
+        return real(name, plugin, nlp, {**(opts or {}), "expand": False})
+
+    ca.nlpsol = nlpsol
+    try:
+        yield
+    finally:
+        ca.nlpsol = real
+
+
+class BaselineUnavailable(RuntimeError):
+    """The baseline is written for one contact model's transcription only."""
+
+
 class BaselinePlanner(Planner):
     """A ``Planner`` whose NLP is the Opti formulation (see the module docstring)."""
 
     def __init__(self, scenario: Any):
         super().__init__(scenario)  # the engine's problem: bounds, guess, stages, groups
+        if type(self.tr).__name__ != "PenaltyTranscription":
+            raise BaselineUnavailable(
+                f"no baseline for contact_model.type '{scenario.contact_model.type}' "
+                "(written for the penalty model)"
+            )
         self.engine_nlp = self.nlp
         self.engine_build_time = self.build_time
         t0 = time.perf_counter()
@@ -129,6 +154,10 @@ class BaselinePlanner(Planner):
         self.build_time = time.perf_counter() - t0
         if self.baseline_lbg.size != self.m:
             raise RuntimeError(f"baseline has {self.baseline_lbg.size} rows, engine {self.m}")
+
+    def solver(self, *args: Any, **kwargs: Any) -> ca.Function:
+        with _no_expand():
+            return super().solver(*args, **kwargs)
 
     def solve(self, *args: Any, **kwargs: Any):
         with _coarse_planner(type(self)):

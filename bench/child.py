@@ -2,15 +2,14 @@
 
     python -m bench.child engine|baseline|equivalence TASK --out FILE [--overrides JSON]
 
-IPOPT prints its timing statistics to stdout (``IPOPT_EXTRA`` through the engine's
-``ECPLAN_IPOPT_EXTRA`` hook, so the engine and the baseline get the same options).
+IPOPT prints its timing statistics to stdout (``IPOPT_EXTRA`` through the scenario's
+``solver.ipopt`` options, so the engine and the baseline get the same options).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import os
 import resource
 import sys
 import time
@@ -21,9 +20,13 @@ from bench.common import IPOPT_EXTRA
 
 
 def _scenario(task: str, overrides: dict[str, Any]):
+    """The task with IPOPT's timing statistics switched on (``solver.ipopt``, the engine's
+    extra IPOPT options: the engine and the baseline both pass them on)."""
     from worker.planning.library import load_scenario
 
-    return load_scenario(task, overrides or None)
+    sc = load_scenario(task, overrides or None)
+    ipopt = {**getattr(sc.solver, "ipopt", {}), **IPOPT_EXTRA}
+    return sc.model_copy(update={"solver": sc.solver.model_copy(update={"ipopt": ipopt})})
 
 
 def run_planner(sc, baseline: bool = False) -> dict[str, Any]:
@@ -80,13 +83,16 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", type=Path, required=True)
     ap.add_argument("--overrides", default="{}")
     a = ap.parse_args(argv)
-    extra = json.loads(os.environ.get("ECPLAN_IPOPT_EXTRA") or "{}")
-    os.environ["ECPLAN_IPOPT_EXTRA"] = json.dumps({**IPOPT_EXTRA, **extra})
     sc = _scenario(a.task, json.loads(a.overrides))
-    if a.impl == "equivalence":
-        out = run_equivalence(sc)
-    else:
-        out = run_planner(sc, baseline=a.impl == "baseline")
+    from bench.baseline import BaselineUnavailable
+
+    try:
+        if a.impl == "equivalence":
+            out = run_equivalence(sc)
+        else:
+            out = run_planner(sc, baseline=a.impl == "baseline")
+    except BaselineUnavailable as exc:
+        out = {"success": False, "status": "unavailable", "unavailable": str(exc)}
     out.update(
         impl=a.impl,
         task=a.task,

@@ -105,6 +105,8 @@ class Summary:
 
 def _absorb(s: Summary, run: ChildRun) -> str:
     """Add a child's run to ``s``; a one-line description of it."""
+    if run.ok and "unavailable" in run.result:
+        run.ok, run.error = False, "n/a: " + run.result["unavailable"]
     if not run.ok:
         s.errors.append(run.error)
         return run.error
@@ -332,15 +334,19 @@ def run_benchmark(
         eng = Summary(task, label, "engine", "mumps")
         base = Summary(task, label, "baseline", "mumps")
         eq = None
+        n_base = baseline_runs
         if baseline_runs > 0:
             er = run_child("equivalence", task, overrides, timeout_s)
-            eq = er.result if er.ok else None
-            log(f"{label}: equivalence {'ok' if er.ok else er.error}")
-        for i in range(max(runs, baseline_runs)):  # interleaved: drifting load hits both
+            if er.ok and "unavailable" in er.result:
+                base.errors.append("n/a: " + er.result["unavailable"])
+                n_base = 0
+            eq = er.result if er.ok and n_base else None
+            log(f"{label}: equivalence {'ok' if eq else (base.errors or [er.error])[-1]}")
+        for i in range(max(runs, n_base)):  # interleaved: drifting load hits both
             if i < runs:
                 what = _absorb(eng, run_child("engine", task, overrides, timeout_s))
                 log(f"{label}: engine run {i + 1}/{runs}: {what}")
-            if i < baseline_runs:
+            if i < n_base:
                 what = _absorb(base, run_child("baseline", task, overrides, timeout_s))
                 log(f"{label}: baseline run {i + 1}/{baseline_runs}: {what}")
         engines.append(eng)
