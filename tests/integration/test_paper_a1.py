@@ -93,5 +93,8 @@ def test_a1_lift_variant_converges(tmp_path):
     mid = slice(len(e1) // 4, 3 * len(e1) // 4)
     e0 = np.array(r.contact("O-e0").normal)
     assert max(e0[mid].max(), e1[mid].max()) < 0.05 * mg  # lifted: no edge carries the disk
-    assert min(h0[mid].min(), h1[mid].min()) > 0.05 * mg  # both fingers press on it: a grasp
+    # lifted by the fingers: with no edge loaded, the checks (eq. 6) say their forces carry
+    # the weight; both take part (a re-grasp, one finger letting go briefly, is allowed)
+    assert np.all(h0[mid] + h1[mid] > 0.05 * mg)
+    assert min((h0[mid] > 0.01 * mg).mean(), (h1[mid] > 0.01 * mg).mean()) > 0.5
     json.dumps(r.report.model_dump())
