@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import importlib
 import json
+import os
 import sys
 from pathlib import Path
 from typing import Annotated
@@ -12,6 +13,12 @@ from typing import Annotated
 import typer
 from rich.console import Console
 from rich.table import Table
+
+# One numeric thread per process, before casadi/numpy load: concurrency here means processes,
+# and a solve is then reproducible bit for bit (IPOPT's path through a nonconvex problem
+# depends on the order of floating-point sums, which threaded BLAS changes).
+for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, help="ecplan: contact-rich plans.")
 console = Console(stderr=True)
