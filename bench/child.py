@@ -93,12 +93,14 @@ def main(argv: list[str] | None = None) -> int:
             out = run_planner(sc, baseline=a.impl == "baseline")
     except BaselineUnavailable as exc:
         out = {"success": False, "status": "unavailable", "unavailable": str(exc)}
+    ru = resource.getrusage(resource.RUSAGE_SELF)
     out.update(
         impl=a.impl,
         task=a.task,
         N=sc.horizon.N,
         linear_solver=sc.solver.linear_solver,
-        maxrss_mb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
+        maxrss_mb=ru.ru_maxrss / 1024.0,
+        cpu_s=ru.ru_utime + ru.ru_stime,  # of the whole process: less load-sensitive
     )
     sys.stdout.flush()
     a.out.write_text(json.dumps(out))

@@ -148,6 +148,7 @@ def engine_table(sums: list[Summary]) -> str:
         "converged",
         "IPOPT iterations per stage",
         "wall median [s] (min–max)",
+        "process CPU [s]",
         "build [s]",
         "setup+decode [s]",
         "IPOPT total [s]",
@@ -178,7 +179,8 @@ def engine_table(sums: list[Summary]) -> str:
         lines.append(
             f"| {s.label} | {s.task} ({r['N']}) | {_conv(s)} | {_iters(r)} | "
             f"{statistics.median(walls):.2f} ({min(walls):.2f}–{max(walls):.2f}) | "
-            f"{r['build_s']:.2f} | {setup:.2f} | {tot:.2f} | {ev:.2f} ({share}) | "
+            f"{_fmt(r.get('cpu_s'), 2)} | {r['build_s']:.2f} | {setup:.2f} | {tot:.2f} | "
+            f"{ev:.2f} ({share}) | "
             f"{lin:.2f} ({fac:.2f}) | {rest:.2f} | {r['n']} | {r['m']} | "
             f"{r['nnz_jacobian']} | {r['nnz_hessian']} | {r['maxrss_mb']:.0f} |"
         )
@@ -191,6 +193,7 @@ def baseline_table(pairs: list[tuple[Summary, Summary, dict[str, Any] | None]]) 
         "baseline converged",
         "iterations per stage (ours)",
         "baseline wall median [s]",
+        "baseline process CPU [s]",
         "baseline build [s]",
         "baseline f-evals [s] (% of IPOPT)",
         "ours [s]",
@@ -207,7 +210,7 @@ def baseline_table(pairs: list[tuple[Summary, Summary, dict[str, Any] | None]]) 
             limit = _timed_out(base)
             if limit is not None and eng.wall:
                 lines.append(
-                    f"| {eng.label} | not within {limit:.0f} s | – | > {limit:.0f} | – | – | "
+                    f"| {eng.label} | not within {limit:.0f} s | – | > {limit:.0f} | – | – | – | "
                     f"{eng.wall:.2f} | < {eng.wall / limit:.3f} | > {limit / eng.wall:.2f}× | "
                     f"{_per_iter(eng.median_run())} vs – | {_eq_text(eq)} | – |"
                 )
@@ -221,7 +224,8 @@ def baseline_table(pairs: list[tuple[Summary, Summary, dict[str, Any] | None]]) 
         ours_it = _iters(re_) if re_ else "–"
         lines.append(
             f"| {eng.label} | {_conv(base)} | {_iters(rb)} ({ours_it}) | {base.wall:.2f} | "
-            f"{rb['build_s']:.2f} | {rb['t_eval_s']:.2f} ({share}) | {_fmt(eng.wall, 2)} | "
+            f"{_fmt(rb.get('cpu_s'), 2)} | {rb['build_s']:.2f} | {rb['t_eval_s']:.2f} ({share}) | "
+            f"{_fmt(eng.wall, 2)} | "
             f"{_fmt(ratio, 3)} | {_fmt(1 / ratio if ratio else None, 2)}× | "
             f"{_per_iter(re_)} vs {_per_iter(rb)} | {_eq_text(eq)} | "
             f"{rb['maxrss_mb']:.0f} |"

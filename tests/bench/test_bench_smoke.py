@@ -60,13 +60,14 @@ def test_paper_table_on_small_task():
     assert r["n"] == rb["n"] > 0 and r["m"] == rb["m"] > 0
     assert r["nnz_jacobian"] == rb["nnz_jacobian"] > r["m"]
     assert r["nnz_hessian"] == rb["nnz_hessian"] > 0
-    assert 20 < r["maxrss_mb"] < 4000
+    assert 20 < r["maxrss_mb"] < 4000 and r["cpu_s"] > 0
     md = markdown(res)
     header = next(ln for ln in md.splitlines() if ln.startswith("| task | scenario"))
     for col in (
         "converged",
         "IPOPT iterations per stage",
         "wall median [s]",
+        "process CPU [s]",
         "f-evals [s] (% of IPOPT)",
         "linear systems [s]",
         "IPOPT rest [s]",
