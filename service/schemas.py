@@ -54,6 +54,7 @@ class JobLinks(BaseModel):
     self: str
     events: str
     result: str
+    scenario: str = Field(description="The job's validated scenario (after overrides).")
 
 
 class JobSummary(BaseModel):
@@ -100,7 +101,9 @@ def _ts(v: Any) -> datetime | None:
 
 def links(job_id: str) -> JobLinks:
     base = f"/v1/plans/{job_id}"
-    return JobLinks(self=base, events=f"{base}/events", result=f"{base}/result")
+    return JobLinks(
+        self=base, events=f"{base}/events", result=f"{base}/result", scenario=f"{base}/scenario"
+    )
 
 
 def summary(rec: dict[str, Any]) -> JobSummary:

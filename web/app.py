@@ -64,6 +64,7 @@ class Session:
         self.plan_id: str | None = None
         self.snapshots = 0
         self.first_snapshot_at: float | None = None  # wall time of the first live snapshot
+        self.live_scenario: Scenario | None = None  # what live snapshots are drawn with
         self.iterations: list[tuple[int, float, float]] = []
         self.playing = False
         self._camera_done = False
@@ -306,6 +307,7 @@ class Session:
         self.plan_id = plan_id
         self.snapshots = 0
         self.first_snapshot_at = None
+        self.live_scenario = None
         self.iterations = []
         stop = self.live_stop
         threading.Thread(target=self._follow, args=(plan_id, stop), daemon=True).start()
@@ -321,6 +323,7 @@ class Session:
         state = str(plan.get("state", "?"))
         progress = plan.get("progress") if isinstance(plan.get("progress"), dict) else None
         scenario = api.scenario_of(plan)
+        self.live_scenario = scenario
         self.live_md.content = live_markdown(plan_id, state, progress, self.snapshots)
         last_draw = 0.0
         try:

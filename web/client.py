@@ -6,6 +6,7 @@ Only the pydantic contracts are used to decode results; nothing here imports cas
 from __future__ import annotations
 
 import json
+import logging
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -15,6 +16,8 @@ import httpx
 
 from worker.planning.result import PlanResult, Trajectory
 from worker.planning.scenario import Scenario
+
+log = logging.getLogger(__name__)
 
 FINAL_STATES = {"succeeded", "failed", "cancelled"}
 
@@ -107,14 +110,28 @@ class ApiClient:
     def get_scenario(self, name: str) -> Scenario:
         return Scenario.model_validate(self._get(f"/v1/scenarios/{name}"))
 
+    def get_plan_scenario(self, plan_id: str) -> Scenario:
+        """The job's own scenario as the API validated it (``GET /v1/plans/{id}/scenario``)."""
+        return Scenario.model_validate(self._get(f"/v1/plans/{plan_id}/scenario"))
+
     def scenario_of(self, plan: dict[str, Any]) -> Scenario | None:
-        """The scenario of a job record: embedded, or bundled by name."""
+        """The scenario of a job record: embedded in it, else the job's own scenario from the
+        API (inline scenarios and overrides included), else -- for an API without that
+        endpoint -- the bundled scenario of the same name."""
         sc = plan.get("scenario")
         if isinstance(sc, dict):
             try:
                 return Scenario.model_validate(sc)
             except ValueError:
                 pass
+        links = plan.get("links") if isinstance(plan.get("links"), dict) else {}
+        plan_id = plan.get("id")
+        link = links.get("scenario") or (f"/v1/plans/{plan_id}/scenario" if plan_id else None)
+        if isinstance(link, str):
+            try:
+                return Scenario.model_validate(self._get(link))
+            except (ApiError, ValueError):
+                log.warning("job %s: no scenario from %s; trying the bundled one", plan_id, link)
         name = sc if isinstance(sc, str) else plan.get("scenario_name")
         if isinstance(name, str):
             try:

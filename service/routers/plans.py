@@ -186,6 +186,28 @@ async def get_plan(job: JobDep) -> JobStatus:
 
 
 @router.get(
+    "/{job_id}/scenario",
+    summary="The job's scenario as validated at submission (bundled or inline, after overrides)",
+    description="What the worker solves: the full scenario object with defaults filled in, so "
+    "that a client can draw the job's geometry before the result exists.",
+    responses={
+        404: {"description": "Unknown job"},
+        409: {"model": ErrorBody, "description": "The stored scenario no longer validates"},
+    },
+)
+async def get_plan_scenario(job: JobDep) -> Scenario:
+    raw = job.get("scenario")
+    if not raw:
+        raise HTTPException(404, f"job '{job['id']}' has no stored scenario")
+    try:
+        return parse_scenario(raw)
+    except ScenarioError as exc:
+        return invalid(  # type: ignore[return-value]
+            "the stored scenario does not validate with this server's contract", exc.errors, 409
+        )
+
+
+@router.get(
     "/{job_id}/result",
     summary="The plan result (report, trajectory, checks) as JSON, or CSV per knot",
     responses={

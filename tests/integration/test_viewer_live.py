@@ -30,6 +30,8 @@ from web.scene import OBJECT_COLOR  # noqa: E402
 
 pytestmark = pytest.mark.timeout(240)
 
+FLOOR = {"name": "floor", "a": [-0.45, 0.0], "b": [0.5, 0.0]}  # bundled: -0.4 .. 0.4
+
 
 def _snapshots(text: str) -> int:
     m = re.search(r"snapshots received: (\d+)", text)
@@ -44,12 +46,18 @@ def test_live_job_streams_snapshots_then_plays_back(stack, api):
             page = b.new_page(viewport=VIEWPORT)
             page.goto(viewer.url)
             page.get_by_text("Show job").wait_for(timeout=30000)
-            # A finer horizon than the bundled one keeps the solve running for a while.
+            # A finer horizon than the bundled one keeps the solve running for a while; a
+            # longer floor than the bundled one: live snapshots must be drawn with the job's
+            # own geometry (from the API), not the bundled scenario's.
             r = api.post(
                 "/v1/plans",
                 json={
                     "scenario": "disk_push_small",
-                    "overrides": {"horizon.N": 40, "solver.iterate_every": 5},
+                    "overrides": {
+                        "horizon.N": 40,
+                        "solver.iterate_every": 5,
+                        "environment.segments": [FLOOR],
+                    },
                 },
             )
             assert r.status_code == 202, r.text
@@ -74,6 +82,12 @@ def test_live_job_streams_snapshots_then_plays_back(stack, api):
             assert f"job {job}" in text.replace("`", "") and "iteration" in text
             session = next(iter(viewer.sessions.values()))
             assert session.iterations, "no iteration events reached the live panel"
+            live = session.live_scenario
+            assert live is not None and [e.name for e in live.edges()] == ["floor"]
+            assert (tuple(live.edges()[0].a), tuple(live.edges()[0].b)) == (
+                tuple(FLOOR["a"]),
+                tuple(FLOOR["b"]),
+            )
 
             # Then the final plan: report, checks and playback.
             page.get_by_text("Checks: all passed").wait_for(timeout=150000)
