@@ -24,6 +24,9 @@ log = logging.getLogger(__name__)
 
 SPEEDS = ("0.25", "0.5", "1", "2", "4")
 FPS = 20.0
+# The dropdown's first entry: a job can be chosen only by changing the value, so the value
+# rests here (not on a job) unless that job is the one shown.
+CHOOSE_JOB, NO_JOBS = "(choose a job)", "(no jobs)"
 PALETTE = ["#d9534f", "#2e86de", "#27ae60", "#8e44ad", "#e67e22", "#16a085", "#7f8c8d"]
 
 
@@ -66,6 +69,7 @@ class Session:
         self.first_snapshot_at: float | None = None  # wall time of the first live snapshot
         self.live_scenario: Scenario | None = None  # what live snapshots are drawn with
         self.iterations: list[tuple[int, float, float]] = []
+        self._job_options: list[str] = []  # the dropdown's jobs, "id | scenario | state"
         self.playing = False
         self._camera_done = False
         self._last_plot = 0.0
@@ -81,7 +85,7 @@ class Session:
         self.title = g.add_markdown("### ecplan viewer")
         if self.app.api is not None:
             with g.add_folder("Jobs"):
-                self.job_dropdown = g.add_dropdown("Recent", ("(none)",))
+                self.job_dropdown = g.add_dropdown("Recent", (NO_JOBS,))
                 self.refresh_button = g.add_button("Refresh list")
                 self.job_text = g.add_text("Job id", "")
                 self.show_button = g.add_button("Show job")
@@ -287,17 +291,30 @@ class Session:
                 else ""
             )
             options.append(f"{pid} | {sc} | {p.get('state', '?')}")
-        self._suppress_dropdown = True
-        self.job_dropdown.options = tuple(options) or ("(none)",)
-        self._suppress_dropdown = False
+        with self.lock:
+            self._job_options = options
+            self._set_dropdown(tuple([CHOOSE_JOB, *options]) if options else (NO_JOBS,))
 
     _suppress_dropdown = False
+
+    def _set_dropdown(self, options: tuple[str, ...] | None = None) -> None:
+        """Set the job dropdown's options (if given) and point its value at the job shown, or
+        at the placeholder, without triggering :meth:`_show_selected`."""
+        shown = [o for o in self._job_options if o.split("|")[0].strip() == self.plan_id]
+        self._suppress_dropdown = True
+        try:
+            if options is not None:
+                self.job_dropdown.options = options
+            opts = self.job_dropdown.options
+            self.job_dropdown.value = shown[0] if shown and shown[0] in opts else opts[0]
+        finally:
+            self._suppress_dropdown = False
 
     def _show_selected(self, value: str) -> None:
         if self._suppress_dropdown:
             return
         pid = value.split("|")[0].strip()
-        if pid and pid != "(none)" and pid != self.plan_id:
+        if pid and not pid.startswith("(") and pid != self.plan_id:
             self.watch(pid)
 
     def watch(self, plan_id: str) -> None:
@@ -310,6 +327,8 @@ class Session:
         self.live_scenario = None
         self.iterations = []
         stop = self.live_stop
+        with self.lock:
+            self._set_dropdown()  # the dropdown names the job shown (or none of them)
         threading.Thread(target=self._follow, args=(plan_id, stop), daemon=True).start()
 
     def _follow(self, plan_id: str, stop: threading.Event) -> None:

@@ -2,11 +2,16 @@
 
 from __future__ import annotations
 
+import base64
+import re
 import time
 from collections.abc import Iterator
+from pathlib import Path
 
+import msgspec
 import numpy as np
 import pytest
+import zstandard
 from browser import (
     ARGS,
     CHROMIUM,
@@ -182,3 +187,48 @@ def test_tabs_have_their_own_playback(browser, app, page):
         assert slider_input(page, "Time [s]").input_value() == "2"
     finally:
         other.close()
+
+
+def _downloaded(page: Page, button: str, filename: str) -> bytes:
+    """Click an Export button, then the link of the file viser offers in its notification."""
+    if not page.get_by_role("button", name=button).is_visible():
+        page.get_by_text("Export", exact=True).click()  # the folder starts collapsed
+    page.get_by_role("button", name=button).click()
+    link = page.locator(f'a[download="{filename}"]')
+    link.wait_for(timeout=60000)  # recording the plan takes a few seconds
+    with page.expect_download(timeout=30000) as info:
+        link.click()
+    download = info.value
+    assert download.suggested_filename == filename
+    data = Path(download.path()).read_bytes()
+    link.evaluate("a => a.closest('.mantine-Notification-root')?.remove()")
+    return data
+
+
+def _recording(blob: bytes) -> dict:
+    """Decode a ``.viser`` recording: [u64 size][zstd([u64 n][msgpack n bytes][buffers])]."""
+    size = int.from_bytes(blob[:8], "little")
+    inner = zstandard.ZstdDecompressor().decompress(blob[8:], max_output_size=size)
+    n = int.from_bytes(inner[:8], "little")
+    return msgspec.msgpack.decode(inner[8 : 8 + n])
+
+
+def _node_names(rec: dict) -> set[str]:
+    return {m[1]["name"] for m in rec["messages"] if isinstance(m[1].get("name"), str)}
+
+
+def test_download_html_and_viser_buttons(page, result):
+    html = _downloaded(page, "Download HTML", "disk_two_fingers.html").decode()
+    assert html.lstrip().lower().startswith("<!doctype html")
+    m = re.search(r'window\.__VISER_EMBED_DATA__="([A-Za-z0-9+/=]+)"', html)
+    assert m, "the HTML carries no embedded recording"
+    from_html = _recording(base64.b64decode(m.group(1)))
+
+    blob = _downloaded(page, "Download .viser", "disk_two_fingers.viser")
+    from_viser = _recording(blob)
+    for rec in (from_html, from_viser):
+        # The whole plan is recorded (T = 8 s at speed 1) with its scene nodes.
+        assert rec["durationSeconds"] == pytest.approx(result.trajectory.t[-1], rel=0.05)
+        names = _node_names(rec)
+        assert {"/plan/edges/e0", "/plan/edges/e1", "/plan/objects/O"} <= names, names
+        assert len(rec["messages"]) > 100  # frames of the playback, not just the first one

@@ -1,0 +1,130 @@
+"""The viewer's job picker against the real stack (redis-server, Celery worker, uvicorn; see
+conftest.py), in headless Chromium: the "Recent" dropdown lists the API's jobs, "Refresh list"
+brings in a job submitted after the page opened, and choosing a job in the dropdown shows it."""
+
+from __future__ import annotations
+
+import sys
+import time
+from pathlib import Path
+
+import pytest
+from playwright.sync_api import Page, sync_playwright
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "web"))
+from browser import ARGS, CHROMIUM, VIEWPORT, close_notifications  # noqa: E402
+
+from web.app import ViewerApp  # noqa: E402
+from web.client import ApiClient  # noqa: E402
+from worker.cli.service_cmds import free_port  # noqa: E402
+
+pytestmark = pytest.mark.timeout(180)
+
+TINY = {"scenario": "disk_push_small", "overrides": {"horizon.N": 10}}
+
+
+def _submit(api, body: dict) -> str:
+    r = api.post("/v1/plans", json=body)
+    assert r.status_code == 202, r.text
+    return r.json()["id"]
+
+
+def _wait(pred, timeout: float, what: str) -> None:  # noqa: ANN001
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if pred():
+            return
+        time.sleep(0.1)
+    raise AssertionError(f"timed out waiting for {what}")
+
+
+def _dropdown(page: Page):  # noqa: ANN202
+    """The input of viser's "Recent" dropdown (a Mantine Select)."""
+    return (
+        page.locator("label", has_text="Recent")
+        .first.locator("xpath=ancestor::div[.//input][1]")
+        .locator("input")
+        .first
+    )
+
+
+def _options(page: Page) -> list[str]:
+    """Open the dropdown and read its options as the browser shows them."""
+    _dropdown(page).click()
+    opts = page.get_by_role("option")
+    opts.first.wait_for(timeout=10000)
+    texts = [t.strip() for t in opts.all_inner_texts()]
+    page.keyboard.press("Escape")
+    return texts
+
+
+def test_refresh_list_and_pick_a_job_from_the_dropdown(stack, api, until):
+    first = _submit(api, TINY)
+    until(api, first, {"succeeded"}, 90)
+    viewer = ViewerApp(port=free_port(), api=ApiClient(stack.url))
+    try:
+        with sync_playwright() as p:
+            b = p.chromium.launch(executable_path=CHROMIUM, args=ARGS)
+            page = b.new_page(viewport=VIEWPORT)
+            page.goto(viewer.url)
+            page.get_by_text("Refresh list").wait_for(timeout=30000)
+            close_notifications(page)
+            _wait(lambda: len(viewer.sessions) == 1, 10, "the tab's session")
+            session = next(iter(viewer.sessions.values()))
+
+            # Listed on connect, newest first, with the scenario and the state, after a
+            # placeholder: the dropdown's value rests on it, so that even the only job listed
+            # can be chosen (choosing fires only when the value changes).
+            options = _options(page)
+            assert options[:2] == ["(choose a job)", f"{first} | disk_push_small | succeeded"]
+            assert session.job_dropdown.value == "(choose a job)"
+
+            # Nothing to export yet: the viewer says so instead of failing.
+            page.get_by_text("Export", exact=True).click()
+            page.get_by_role("button", name="Download HTML").click()
+            page.get_by_text("No finished plan to export.").wait_for(timeout=10000)
+
+            # A job submitted after the page opened appears on "Refresh list" only.
+            second = _submit(api, TINY)
+            assert not any(o.startswith(second) for o in _options(page))
+            page.get_by_role("button", name="Refresh list").click()
+            _wait(lambda: session.job_dropdown.options[1].startswith(second), 10, "new list")
+            options = _options(page)
+            assert options[0] == "(choose a job)"
+            assert options[1].startswith(f"{second} | disk_push_small | ")
+            assert options[2] == f"{first} | disk_push_small | succeeded"
+            assert session.plan_id is None, "refreshing the list must not open a job"
+
+            # Choosing the first job in the dropdown shows it: live panel, then its plan.
+            _dropdown(page).click()
+            page.get_by_role("option", name=f"{first} | disk_push_small | succeeded").click()
+            _wait(lambda: session.plan_id == first, 10, "the chosen job")
+            page.get_by_text("Checks: all passed").wait_for(timeout=60000)
+            text = page.inner_text("body").replace("`", "")
+            assert f"job {first}" in text and "disk_push_small" in text
+            assert session.result is not None and session.result.report.success
+            # The dropdown names the job shown, also after another refresh.
+            page.get_by_role("button", name="Refresh list").click()
+            time.sleep(0.5)
+            assert session.job_dropdown.value == f"{first} | disk_push_small | succeeded"
+            assert _dropdown(page).input_value() == session.job_dropdown.value
+
+            # A job opened by id: the dropdown follows, so the first job can be chosen again.
+            until(api, second, {"succeeded"}, 90)
+            box = (
+                page.locator("label", has_text="Job id")
+                .first.locator("xpath=ancestor::div[.//input][1]")
+                .locator("input")
+                .first
+            )
+            box.fill(second)
+            box.press("Enter")
+            page.get_by_role("button", name="Show job").click()
+            _wait(lambda: session.plan_id == second, 10, "job 2 opened by id")
+            _wait(lambda: session.job_dropdown.value.startswith(second), 10, "dropdown at job 2")
+            _dropdown(page).click()
+            page.get_by_role("option", name=f"{first} | disk_push_small | succeeded").click()
+            _wait(lambda: session.plan_id == first, 10, "the first job again")
+            b.close()
+    finally:
+        viewer.stop()
