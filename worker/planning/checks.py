@@ -188,7 +188,15 @@ def check_penalty(sc: Scenario, traj: Trajectory) -> Checks:
 TOL_TS_RESIDUAL = 1e-6  # (8a) relative to L, (8b) relative to m g h (and m g h L)
 TOL_TS_COMPLEMENTARITY = 1e-6  # each product, impulses / (m g h) times gap / L or v / (L/h)
 TOL_TS_PENETRATION = 1e-5  # m, exact distances (also capsule sides against edge ends)
-TOL_TS_CONE = 1e-5  # (|λ_T+ − λ_T−| − μ λ_N) / (m g h), above the cone
+TOL_TS_CONE = 1e-6  # (|λ_T+ − λ_T−| − μ λ_N) / (m g h) above the cone, plus 27/256 ε
+CONE_DEFICIT = 27 / 256  # the smoothed magnitude of (9c) falls short of |f| by <= this * ε
+
+
+def _smooth_magnitude(f: np.ndarray, eps: float) -> np.ndarray:
+    """The model's differentiable (λ_T^T H λ_T)^(1/2) (see ``timestepping``), re-derived:
+    |f| for |f| >= ε, ε (3u² − 3u³ + u⁴) with u = |f|/ε below."""
+    u = np.abs(f) / eps
+    return np.where(u >= 1, np.abs(f), eps * u**2 * (3 - 3 * u + u**2))
 
 
 def _tip_velocity(q: np.ndarray, v: np.ndarray, j: int) -> np.ndarray:
@@ -216,6 +224,7 @@ def check_time_stepping(sc: Scenario, traj: Trajectory) -> Checks:
     L = task.size
     lam0 = task.mass * float(np.hypot(*g)) * float(h.mean())  # Λ = m g h
     vel0 = L / float(h.mean())
+    eps = sc.contact_model.cone_epsilon
     q = {n: np.asarray(b.q, float) for n, b in bodies.items()}
     v = {n: np.asarray(b.v, float) for n, b in bodies.items()}
     items: list[CheckItem] = []
@@ -260,8 +269,9 @@ def check_time_stepping(sc: Scenario, traj: Trajectory) -> Checks:
         min_gap = min(min_gap, float(gap.min()))
         c_n = max(c_n, float(np.max(np.abs(lN / lam0 * gap / L))))  # (9a)
         neg_side = max(neg_side, float(np.max(-lN / lam0)))
-        phi = (c.mu * lN - np.abs(f_net)) / lam0  # (9c) bracket, exact H metric
-        cone = max(cone, float(np.max(-phi)))
+        phi_exact = (c.mu * lN - np.abs(f_net)) / lam0  # (9c) bracket, exact H metric
+        cone = max(cone, float(np.max(-phi_exact)))
+        phi = c.mu * lN / lam0 - _smooth_magnitude(f_net / lam0, eps)  # (9c) as modelled
         if lpm is not None and gam is not None:
             for sgn, col in ((1.0, 0), (-1.0, 1)):
                 psi = (sgn * D + gam) / vel0  # (9b)
@@ -311,7 +321,7 @@ def check_time_stepping(sc: Scenario, traj: Trajectory) -> Checks:
             "complementarity_cone_eq9c",
             c_f,
             TOL_TS_COMPLEMENTARITY,
-            "γ (μ λ_N − (λ_T^T H λ_T)^(1/2)), exact square root",
+            "γ (μ λ_N − (λ_T^T H λ_T)^(1/2)), the square root smoothed below ε",
         )
     )
     items.append(
@@ -322,7 +332,14 @@ def check_time_stepping(sc: Scenario, traj: Trajectory) -> Checks:
             "λ, γ, ġ_T + E γ >= 0 (largest negative part)",
         )
     )
-    items.append(_item("friction_cone_eq9c", max(cone, 0.0), TOL_TS_CONE, "|λ_T,net| − μ λ_N"))
+    items.append(
+        _item(
+            "friction_cone_eq9c",
+            max(cone, 0.0),
+            TOL_TS_CONE + CONE_DEFICIT * eps,
+            "exact (|λ_T+ − λ_T−| − μ λ_N)/(m g h); tolerance includes the smoothing's bound",
+        )
+    )
 
     bviol = 0.0
     for name, spec in hands.items():
