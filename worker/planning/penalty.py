@@ -1,21 +1,28 @@
 """Transcription of the penalty-based contact model (paper secs. 3.1 and 4.1) into NLP (13).
 
 Decision variables, stage-wise ``[x_0, x̄_0, u_0, x_1, x̄_1, u_1, ..., x_N]`` (all scaled):
-states x_k at knots, midpoint states x̄_k, controls u_k = (finger accelerations, f_N, f_T).
-Per interval k the stage function returns the named constraint groups
+states x_k at knots, midpoint states x̄_k, and per interval
+u_k = (finger accelerations, f_N, f_T, g_N, ġ_T): the contact forces of the paper's u_k plus
+the normal gap and sliding velocity at x̄_k *lifted* into variables of their own. Lifting
+lets bounds keep every iterate where the exponentials of eqs. (2) and (5) are moderate
+(g_N >= GAP_FLOOR ĝ_N, |ġ_T| <= SLIP_LIMIT), and it cut IPOPT's iterations several-fold on
+task A.1. Per interval k the stage function returns the named constraint groups
 
 - ``dynamics``      eq. (6)  x_{k+1} = x_k + h F(x̄_k, u_k)              (= 0)
 - ``midpoint``      x̄_k = (x_k + x_{k+1}) / 2                            (= 0)
-- ``spring``        eq. (7)  f_N,k = f_N0 (f̂_N/f_N0)^(g_N(x̄_k)/ĝ_N)     (= 0)
+- ``gap``           g_N,k = g_N(x̄_k), the midpoint gap of eq. (7)        (= 0)
+- ``slip``          ġ_T,k = ġ_T(x̄_k)                                      (= 0)
+- ``spring``        eq. (7)  f_N,k = f_N0 (f̂_N/f_N0)^(g_N,k/ĝ_N)        (= 0)
 - ``friction_cone`` eq. (3)  ±f_T,k − μ f_N,k <= 0
-- ``funnel``        eqs. (4)-(5) at x̄_k, in the scaled form
-                    (±ġ_T − c3) · exp(−c1 (g_N + c2)) <= 1,
+- ``funnel``        eqs. (4)-(5) in the scaled form
+                    (±ġ_T,k − c3) · exp(−c1 (g_N,k + c2)) <= 1,
                     which is eq. (4) multiplied by the positive exp(−c1(g_N + c2)): far from
                     contact the constraint and its derivatives vanish instead of growing
                     like exp(c1 g_N), which keeps IPOPT's Jacobian well scaled.
 
 The spring and funnel parameters enter as NLP parameters, so every homotopy stage reuses
-one solver instance (paper sec. 4.3: softer spring and wider funnel first).
+one NLP (paper sec. 4.3: softer spring and wider funnel first); ``transfer`` carries a
+solution from one stage to the next and ``resample`` from a coarse grid to this one.
 """
 
 from __future__ import annotations
