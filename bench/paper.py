@@ -290,7 +290,11 @@ def targets(pairs: list[tuple[Summary, Summary | None]]) -> str:
         limit = _timed_out(base) if base is not None else None
         if base is not None and base.wall and eng.wall:
             sp = base.wall / eng.wall
-            checks.append((f"{sp:.2f}× the baseline >= {TARGET_SPEEDUP:.0f}×", sp >= 5))
+            if base.converged < len(base.ok_runs):  # not like for like
+                what = f"{sp:.2f}× the baseline, which did not converge, >= 5×"
+                checks.append((what, None))
+            else:
+                checks.append((f"{sp:.2f}× the baseline >= {TARGET_SPEEDUP:.0f}×", sp >= 5))
         elif limit is not None and eng.wall:
             sp = limit / eng.wall
             ok = True if sp >= TARGET_SPEEDUP else None  # a lower bound below 5: undecided
