@@ -32,23 +32,22 @@ def test_capsule_axis_convention():
     np.testing.assert_allclose(p1, [-L_HALF, 0.0], atol=1e-15)
 
 
-def test_capsule_point_matches_reference_away_from_the_cap_joins():
+def test_capsule_point_matches_reference_everywhere_also_at_the_cap_joins():
     f = _capsule_point_fn()
     checked = 0
-    for _ in range(200):
+    for i in range(200):
         c, th, p = RNG.uniform(-0.2, 0.2, 2), RNG.uniform(-np.pi, np.pi), RNG.uniform(-0.3, 0.3, 2)
-        p0, p1 = ref.capsule_ends(c, th, L_HALF)
-        e = p1 - p0
-        s = float(np.dot(p - p0, e) / np.dot(e, e))
-        if min(abs(s), abs(s - 1)) < 0.05:  # the smoothed clamp differs within 1 mm of a join
-            continue
+        if i % 4 == 0:  # a point right at a side/cap junction (s within 1e-4 of an end)
+            p0, p1 = ref.capsule_ends(c, th, L_HALF)
+            nrm = np.array([-(p1 - p0)[1], (p1 - p0)[0]]) / (2 * L_HALF)
+            p = p1 + RNG.uniform(-1e-4, 1e-4) * (p1 - p0) + 0.035 * nrm
         gap, n, pt = (np.array(v).ravel() for v in f(c, th, p))
         rg, rn, rp = ref.capsule_point(c, th, L_HALF, R, p)
         assert gap[0] == pytest.approx(rg, abs=1e-12)
         np.testing.assert_allclose(n, rn, atol=1e-12)
         np.testing.assert_allclose(pt, rp, atol=1e-12)
         checked += 1
-    assert checked > 100
+    assert checked == 200
 
 
 def test_capsule_point_side_and_cap_values():

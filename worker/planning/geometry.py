@@ -138,14 +138,16 @@ def capsule_cap_center(center: ca.SX, theta: ca.SX, half_length: float, j: int) 
 
 
 def closest_point_on_axis(p0: ca.SX, p1: ca.SX, c: ca.SX) -> ca.SX:
-    """Closest point to c on the moving segment [p0, p1] (symbolic end points), with the
-    smoothed clamp of ``closest_point_on_segment`` (exact more than SEGMENT_SMOOTHING inside
-    the segment or beyond its ends)."""
+    """Closest point to c on the moving segment [p0, p1] (symbolic end points), exact clamp.
+
+    Unlike ``closest_point_on_segment`` no smoothing: a capsule is convex with a tangent-
+    continuous boundary, so its gap to a point is already C1 with the exact clamp (only the
+    Hessian jumps where the closest point passes from the side to a cap), and a smoothed
+    clamp moves the normal there: a fingertip resting at the side/cap junction (which the
+    optimiser likes) then sees a normal ~1e-2 off the true one."""
     e = p1 - p0
-    length2 = ca.dot(e, e)
-    s = ca.dot(c - p0, e) / length2
-    s = smooth_clamp01(s, SEGMENT_SMOOTHING / ca.sqrt(length2))
-    return p0 + s * e
+    s = ca.dot(c - p0, e) / ca.dot(e, e)
+    return p0 + ca.fmin(ca.fmax(s, 0.0), 1.0) * e
 
 
 def capsule_point_frame(
