@@ -68,9 +68,8 @@ def _lowest_touching_y(
             continue
         # find the highest y below `hi` where gap == clearance, scanning down
         ygrid = np.linspace(hi, lo, 400)
-        gaps = np.array(
-            [ref.disk_segment(np.array([x, yy]), obj.radius, e.a, e.b)[0] for yy in ygrid]
-        )
+        centres = np.column_stack([np.full_like(ygrid, x), ygrid])
+        gaps = ref.disk_segment(centres, obj.radius, e.a, e.b)[0]  # vectorised over the grid
         below = np.nonzero(gaps < clearance)[0]
         if below.size == 0:
             continue
