@@ -50,7 +50,9 @@ def test_view_export_html_opens_offline_and_plays(result_file, tmp_path):
                     frames.append(img)
                     page.wait_for_timeout(2500)
             assert frames, "the exported page never showed the disk"
-            assert drawn_share(frames[0]) > 0.004  # blank: 0
+            # not blank (a blank page gives 0); the first frame may precede the edges' labels,
+            # so judge the fuller of the two
+            assert max(drawn_share(f) for f in frames) > 0.004
             assert len(frames) == 2
             moved = np.mean(np.any(np.abs(frames[0] - frames[1]) > 30, axis=2))
             assert moved > 0.002, "the exported recording does not animate"
