@@ -36,6 +36,7 @@ from worker.planning.guess import finger_path_guess, object_path_guess
 from worker.planning.result import BodyTrajectory, ContactTrajectory, SuggestedPath, Trajectory
 from worker.planning.scenario import PenaltyParams, Scenario, TrackingCost
 from worker.planning.system import System
+from worker.planning.transcription import Group
 
 PARAM_NAMES = ("f_N0", "f_hat", "g_hat", "c1", "c2", "c3")
 FORCE_LIMIT = 100.0  # upper bound on |f| in units of m g (safety limit, sec. 4.1)
@@ -49,16 +50,6 @@ OBJECT_SPEED_LIMIT = 5.0  # m/s and OBJECT_SPEED_LIMIT / r rad/s: sanity bounds 
 def capped_exp(z: ca.SX, z_cap) -> ca.SX:
     """exp(z) for z <= z_cap, then its tangent line exp(z_cap) (1 + z - z_cap): C1."""
     return ca.if_else(z <= z_cap, ca.exp(ca.fmin(z, z_cap)), ca.exp(z_cap) * (1 + z - z_cap))
-
-
-@dataclass
-class Group:
-    """A named block of constraints: rows ``rows`` of g, with bounds."""
-
-    name: str
-    rows: np.ndarray
-    lb: np.ndarray
-    ub: np.ndarray
 
 
 @dataclass

@@ -44,6 +44,7 @@ from worker.planning.penalty import reference_path
 from worker.planning.result import BodyTrajectory, ContactTrajectory, SuggestedPath, Trajectory
 from worker.planning.scenario import Scenario, TrackingCost
 from worker.planning.system import HAND_KINDS, System
+from worker.planning.transcription import Group
 
 PARAM_NAMES = ("sigma",)
 OBJECT_SPEED_LIMIT = 5.0  # m/s (and / size in rad/s): sanity bounds, never active at a plan
@@ -62,14 +63,6 @@ def smooth_magnitude(f: ca.SX, eps: float) -> ca.SX:
 def smooth_magnitude_np(f: np.ndarray, eps: float) -> np.ndarray:
     u = np.abs(f) / eps
     return np.where(u >= 1, np.abs(f), eps * u**2 * (3 - 3 * u + u**2))
-
-
-@dataclass
-class Group:
-    name: str
-    rows: np.ndarray
-    lb: np.ndarray
-    ub: np.ndarray
 
 
 @dataclass

@@ -8,7 +8,8 @@ named groups with bounds, variable bounds, an initial guess, and a decoder from 
 
 from __future__ import annotations
 
-from typing import Any, Protocol
+from dataclasses import dataclass
+from typing import Protocol
 
 import casadi as ca
 import numpy as np
@@ -17,10 +18,20 @@ from worker.planning.result import Trajectory
 from worker.planning.system import System
 
 
+@dataclass
+class Group:
+    """A named block of constraints: rows ``rows`` of g, with bounds."""
+
+    name: str
+    rows: np.ndarray
+    lb: np.ndarray
+    ub: np.ndarray
+
+
 class Transcription(Protocol):
     system: System
     t: np.ndarray  # knot times
-    groups: list[Any]  # named constraint groups: .name, .rows, .lb, .ub
+    groups: list[Group]  # named constraint groups
     cost_terms: dict[str, ca.MX]  # named cost terms (each a function of V)
     lbg: np.ndarray
     ubg: np.ndarray
