@@ -30,6 +30,21 @@ def _item(name: str, value: float, tol: float, detail: str = "") -> CheckItem:
     )
 
 
+def _terminal_items(sc: Scenario, q: np.ndarray, v: np.ndarray) -> list[CheckItem]:
+    """The task's terminal error of the object (and its velocity at T when required)."""
+    term = sc.task.terminal
+    err = 0.0
+    for j, comp in enumerate(("x", "y", "theta")):
+        want = getattr(term, comp)
+        if want is not None:
+            err = max(err, abs(q[-1][j] - want))
+    out = [_item("terminal_error", err, TOL_TERMINAL, "object components, m / rad")]
+    if term.zero_velocity:
+        vmax = float(np.abs(v[-1]).max())
+        out.append(_item("terminal_velocity", vmax, TOL_TERMINAL, "object velocity at T"))
+    return out
+
+
 def check_result(sc: Scenario, traj: Trajectory) -> Checks:
     if sc.contact_model.type == "time_stepping":
         return check_time_stepping(sc, traj)
@@ -164,23 +179,7 @@ def check_penalty(sc: Scenario, traj: Trajectory) -> Checks:
     for name, spec in finger_specs.items():
         init = max(init, float(np.abs(q[name][0] - spec.position).max()))
     items.append(_item("initial_state", init, TOL_BOUNDS))
-    term = sc.task.terminal
-    err = 0.0
-    qN = q[task_obj.name][-1]
-    for j, comp in enumerate(("x", "y", "theta")):
-        want = getattr(term, comp)
-        if want is not None:
-            err = max(err, abs(qN[j] - want))
-    items.append(_item("terminal_error", err, TOL_TERMINAL, "object components, m / rad"))
-    if term.zero_velocity:
-        items.append(
-            _item(
-                "terminal_velocity",
-                float(np.abs(v[task_obj.name][-1]).max()),
-                TOL_TERMINAL,
-                "object velocity at T",
-            )
-        )
+    items += _terminal_items(sc, q[task_obj.name], v[task_obj.name])
     return Checks(passed=all(i.passed for i in items), items=items)
 
 
@@ -391,21 +390,5 @@ def check_time_stepping(sc: Scenario, traj: Trajectory) -> Checks:
         )
         init = max(init, float(np.abs(q[name][0] - want).max()))
     items.append(_item("initial_state", init, TOL_BOUNDS))
-    term = sc.task.terminal
-    err = 0.0
-    qN = q[task.name][-1]
-    for j, comp in enumerate(("x", "y", "theta")):
-        want = getattr(term, comp)
-        if want is not None:
-            err = max(err, abs(qN[j] - want))
-    items.append(_item("terminal_error", err, TOL_TERMINAL, "object components, m / rad"))
-    if term.zero_velocity:
-        items.append(
-            _item(
-                "terminal_velocity",
-                float(np.abs(v[task.name][-1]).max()),
-                TOL_TERMINAL,
-                "object velocity at T",
-            )
-        )
+    items += _terminal_items(sc, q[task.name], v[task.name])
     return Checks(passed=all(i.passed for i in items), items=items)

@@ -36,7 +36,7 @@ from worker.planning.guess import finger_path_guess, object_path_guess
 from worker.planning.result import BodyTrajectory, ContactTrajectory, SuggestedPath, Trajectory
 from worker.planning.scenario import PenaltyParams, Scenario, TrackingCost
 from worker.planning.system import System
-from worker.planning.transcription import Group
+from worker.planning.transcription import Group, fix_boundary_states
 
 PARAM_NAMES = ("f_N0", "f_hat", "g_hat", "c1", "c2", "c3")
 FORCE_LIMIT = 100.0  # upper bound on |f| in units of m g (safety limit, sec. 4.1)
@@ -357,18 +357,7 @@ class PenaltyTranscription:
         ulo[na + 3 * nc :], uhi[na + 3 * nc :] = -SLIP_LIMIT / L, SLIP_LIMIT / L
         Xlo = np.tile(xlo[:, None], (1, N + 1))
         Xhi = np.tile(xhi[:, None], (1, N + 1))
-        x0 = s.x_initial() / self.x_scale
-        Xlo[:, 0] = Xhi[:, 0] = x0
-        term = sc.task.terminal
-        for j, comp in enumerate(obj.coords):
-            val = getattr(term, comp)
-            if val is not None:
-                Xlo[obj.q_offset + j, -1] = Xhi[obj.q_offset + j, -1] = (
-                    val / self.x_scale[obj.q_offset + j]
-                )
-        if term.zero_velocity:
-            vo = slice(obj.q_offset + obj.nq, obj.q_offset + 2 * obj.nq)
-            Xlo[vo, -1] = Xhi[vo, -1] = 0.0
+        fix_boundary_states(Xlo, Xhi, s, obj, self.x_scale)
         Xmlo, Xmhi = np.tile(xlo[:, None], (1, N)), np.tile(xhi[:, None], (1, N))
         Ulo, Uhi = np.tile(ulo[:, None], (1, N)), np.tile(uhi[:, None], (1, N))
         return lay.join(Xlo, Xmlo, Ulo), lay.join(Xhi, Xmhi, Uhi)

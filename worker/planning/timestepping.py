@@ -44,7 +44,7 @@ from worker.planning.penalty import reference_path
 from worker.planning.result import BodyTrajectory, ContactTrajectory, SuggestedPath, Trajectory
 from worker.planning.scenario import Scenario, TrackingCost
 from worker.planning.system import HAND_KINDS, System
-from worker.planning.transcription import Group
+from worker.planning.transcription import Group, fix_boundary_states
 
 PARAM_NAMES = ("sigma",)
 OBJECT_SPEED_LIMIT = 5.0  # m/s (and / size in rad/s): sanity bounds, never active at a plan
@@ -372,18 +372,7 @@ class TimeSteppingTranscription:
             xhi[o : o + 2] = np.minimum(xhi[o : o + 2], [bx.x[1], bx.y[1]])
         xlo, xhi = xlo / self.x_scale, xhi / self.x_scale
         Xlo, Xhi = np.tile(xlo[:, None], (1, N + 1)), np.tile(xhi[:, None], (1, N + 1))
-        x0 = s.x_initial() / self.x_scale
-        Xlo[:, 0] = Xhi[:, 0] = x0
-        term = sc.task.terminal
-        for j, comp in enumerate(obj.coords):
-            val = getattr(term, comp)
-            if val is not None:
-                Xlo[obj.q_offset + j, -1] = Xhi[obj.q_offset + j, -1] = (
-                    val / self.x_scale[obj.q_offset + j]
-                )
-        if term.zero_velocity:
-            vo = slice(obj.q_offset + obj.nq, obj.q_offset + 2 * obj.nq)
-            Xlo[vo, -1] = Xhi[vo, -1] = 0.0
+        fix_boundary_states(Xlo, Xhi, s, obj, self.x_scale)
         nc, sl = self.nc, self.sl
         clo, chi = np.zeros(CV * nc), np.full(CV * nc, np.inf)
         lim = self.cm.impulse_limit

@@ -15,7 +15,7 @@ import casadi as ca
 import numpy as np
 
 from worker.planning.result import Trajectory
-from worker.planning.system import System
+from worker.planning.system import BodyBlock, System
 
 
 @dataclass
@@ -26,6 +26,23 @@ class Group:
     rows: np.ndarray
     lb: np.ndarray
     ub: np.ndarray
+
+
+def fix_boundary_states(
+    Xlo: np.ndarray, Xhi: np.ndarray, system: System, obj: BodyBlock, x_scale: np.ndarray
+) -> None:
+    """Bounds (scaled, in place) that fix the initial state x_0 and the task's terminal
+    components of the object at x_N (sec. 4.1: initial and terminal equality constraints)."""
+    Xlo[:, 0] = Xhi[:, 0] = system.x_initial() / x_scale
+    term = system.scenario.task.terminal
+    for j, comp in enumerate(obj.coords):
+        val = getattr(term, comp)
+        if val is not None:
+            i = obj.q_offset + j
+            Xlo[i, -1] = Xhi[i, -1] = val / x_scale[i]
+    if term.zero_velocity:
+        vo = slice(obj.q_offset + obj.nq, obj.q_offset + 2 * obj.nq)
+        Xlo[vo, -1] = Xhi[vo, -1] = 0.0
 
 
 class Transcription(Protocol):
