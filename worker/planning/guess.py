@@ -32,10 +32,8 @@ def equilibrium_height(sc: Scenario, obj: DiskObject, p: PenaltyParams) -> float
     if weight <= 0:
         return obj.pose.y
     # bracket: from deep penetration (large support) to well above (no support)
-    lo, hi = (
-        _lowest_touching_y(sc, obj) - 5 * abs(p.g_hat),
-        _lowest_touching_y(sc, obj) + obj.radius,
-    )
+    y_touch = _lowest_touching_y(sc, obj)
+    lo, hi = y_touch - 5 * abs(p.g_hat), y_touch + obj.radius
     for _ in range(200):
         mid = 0.5 * (lo + hi)
         fy = _support_force(sc, obj, obj.pose.x, mid, p, obj.rest_on)[1]

@@ -245,11 +245,9 @@ class PenaltyTranscription:
         ng_stage = G.shape[0]
         self.groups = []
         offset = 0
-        rows_by_group: dict[str, list[np.ndarray]] = {}
         bounds: list[tuple[str, int, float, float]] = self.stage_group_sizes()
         for name, size, lb, ub in bounds:
             idx = (np.arange(self.N)[:, None] * ng_stage + offset + np.arange(size)).ravel()
-            rows_by_group[name] = [idx]
             self.groups.append(Group(name, idx, np.full(idx.size, lb), np.full(idx.size, ub)))
             offset += size
         m = self.N * ng_stage
@@ -268,8 +266,6 @@ class PenaltyTranscription:
         g = ca.vertcat(*g_parts)
         f = self.build_cost(X, U)
         self.V, self.P, self.g, self.f = V, P, g, f
-        self.lbg = np.concatenate([grp.lb for grp in sorted(self.groups, key=lambda q: q.rows[0])])
-        self.ubg = np.concatenate([grp.ub for grp in sorted(self.groups, key=lambda q: q.rows[0])])
         lbg = np.zeros(m)
         ubg = np.zeros(m)
         for grp in self.groups:
