@@ -171,3 +171,94 @@ def test_checks_catch_broken_time_stepping_physics(slide):
     for k in range(1, len(bad.bodies[0].q)):
         bad.bodies[0].q[k][1] -= 0.001
     assert "penetration" in _failed(slide, bad)
+
+
+def test_penalty_schedule_and_validation():
+    assert Relaxation(kind="penalty").rhos() == pytest.approx([1.0, 10.0, 100.0, 1000.0])
+    assert Relaxation(kind="penalty", rho_start=5, rho_end=5).rhos() == [5]
+    with pytest.raises(ValueError, match="rho_end"):
+        Relaxation(rho_start=10, rho_end=1)
+
+
+def test_polish_fixes_the_smaller_factor_of_every_pair(slide):
+    """The polishing stage's bounds: per complementary pair the smaller factor's upper
+    bound is 0, except where the equalities already imply the product is 0."""
+    sc = slide.scenario
+    tr = TimeSteppingTranscription(System.of(sc))
+    tr.build()
+    rng = np.random.default_rng(1)
+    v = np.clip(rng.uniform(0, 2, tr.n), tr.lbx, tr.ubx)
+    lb, ub = tr.stage_bounds("polish", v)
+    assert np.array_equal(lb, tr.lbx)
+    _, C = tr.layout.split(v)
+    _, U = tr.layout.split(ub)
+    sl = tr.sl
+    fixed_a = U[sl["lam_N"]] == 0
+    np.testing.assert_array_equal(fixed_a, C[sl["lam_N"]] <= C[sl["s_N"]])
+    np.testing.assert_array_equal(U[sl["s_N"]] == 0, ~fixed_a)
+    # apart: friction impulses fixed, the cone pair left to (9c)
+    assert np.all(U[sl["lam_Tp"]][fixed_a] == 0) and np.all(U[sl["gamma"]][fixed_a] > 0)
+    # sticking (γ fixed): the slip slacks are left to (9b) and their bounds
+    stick = U[sl["gamma"]] == 0
+    assert np.all(U[sl["s_Tp"]][stick] > 0) and np.all(U[sl["s_Tm"]][stick] > 0)
+    assert tr.stage_bounds("sigma=1e-02", v)[1] is tr.ubx
+    assert tr.reported_params("polish", np.array([1.0])) == {"sigma": 0.0}
+
+
+def test_report_ends_with_an_exact_complementarity_polish(slide):
+    last = slide.report.stages[-1]
+    assert last.name == "polish" and last.success and last.params == {"sigma": 0.0}
+    assert slide.report.complementarity_residual <= 1e-12
+
+
+def test_friction_common_part_stays_bounded(slide):
+    """With the H metric only λ_T+ − λ_T− enters (8b) and (9c): where a contact sticks both
+    could grow together up to the impulse limit (100 m g h). The regularisation gives that
+    direction curvature; the common part stays a small fraction of m g h."""
+    assert "friction_split_regularisation" in slide.report.cost_terms
+    impulse = 0.3 * 9.81 * slide.scenario.horizon.h
+    for c in slide.trajectory.contacts:
+        pm = np.asarray(c.tangential_pm)
+        assert np.min(pm, axis=1).max() <= 0.05 * impulse
+
+
+def test_resample_onto_a_finer_grid_keeps_kinematics_and_mean_forces(slide):
+    """Grid refinement for the time-stepping model: (8a) holds exactly at the resampled
+    point, each fine step carries its coarse step's impulse times h_f / h_c."""
+    fine_sc = load_scenario("capsule_slide_small", {"horizon.N": 80})
+    tr = TimeSteppingTranscription(System.of(fine_sc))
+    tr.build()
+    v = tr.resample(slide.trajectory, np.array([1e-8]))
+    g = np.array(ca.Function("g", [tr.V, tr.P], [tr.g])(v, [1e-8])).ravel()
+    rows = next(grp.rows for grp in tr.groups if grp.name == "kinematics")
+    assert np.abs(g[rows]).max() <= 1e-9  # scaled by L: rounding only
+    _, C = tr.layout.split(v)
+    coarse_total = sum(np.sum(c.normal) for c in slide.trajectory.contacts)
+    fine_total = np.sum(C[tr.sl["lam_N"]]) * tr.impulse
+    assert fine_total == pytest.approx(coarse_total, rel=1e-9)
+    res = solve_scenario(
+        load_scenario("capsule_slide_small", {"horizon.N": 80, "solver.refine_from_N": 40})
+    )
+    assert res.report.success and res.checks.passed
+    assert res.report.stages[0].name.startswith("coarse_N40/")
+
+
+def test_penalty_relaxation_solves_the_slide_exactly():
+    """The penalty homotopy (rho * sum of products in the cost, no product constraints)
+    reaches the same friction-limited stop as the Scholtes relaxation."""
+    sc = load_scenario(
+        "capsule_slide_small",
+        {"solver.relaxation": {"kind": "penalty", "rho_start": 1.0, "rho_end": 100.0}},
+    )
+    res = solve_scenario(sc)
+    assert res.report.success and res.checks.passed, res.report.status
+    assert [s.params for s in res.report.stages] == [{"rho": 1.0}, {"rho": 10.0}, {"rho": 100.0}]
+    assert not any(g.name.startswith("complementarity") for g in res.report.constraint_groups)
+    assert res.report.complementarity_residual <= 1e-6
+    assert "complementarity_penalty" in res.report.cost_terms
+    q = np.asarray(res.body("O").q)
+    v0, mu, g, h = 0.5, 0.3, 9.81, sc.horizon.h
+    v = [v0]
+    while v[-1] > 0:
+        v.append(max(v[-1] - mu * g * h, 0.0))
+    assert q[-1, 0] - q[0, 0] == pytest.approx(h * sum(v[1:]), abs=1e-5)

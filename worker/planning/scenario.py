@@ -469,11 +469,18 @@ ExtraConstraint = Annotated[NormalForceSum, Field(discriminator="kind")]
 
 
 class Relaxation(Model):
-    """Scholtes relaxation homotopy of the complementarity conditions (time-stepping model):
-    each product lambda g <= sigma, solved for sigma_start, sigma_start * factor, ... down to
-    sigma_end (always included), each solve warm-started from the last. ``schedule``, when
-    given, replaces the geometric sequence. Products are in scaled units (impulses by m g h,
-    gaps by L, velocities by L / h)."""
+    """Homotopy on the complementarity conditions of the time-stepping model, each solve
+    warm-started from the last. Products are in scaled units (impulses by m g h, gaps by L,
+    velocities by L / h).
+
+    ``scholtes``: each product lambda g <= sigma, solved for sigma_start, sigma_start * factor,
+    ... down to sigma_end (always included); ``schedule``, when given, replaces the geometric
+    sequence. ``penalty``: no product constraints; rho * (sum of all products) joins the cost
+    (lambda, g >= 0 are bounds, so every product is >= 0 and the penalty is exact once rho
+    exceeds the multipliers), solved for rho_start, rho_start * rho_factor, ... up to rho_end;
+    the interior point keeps each product near its barrier parameter."""
+
+    kind: Literal["scholtes", "penalty"] = "scholtes"
 
     sigma_start: float = Field(
         1e-2,
@@ -490,6 +497,8 @@ class Relaxation(Model):
     def _decreasing(self) -> Relaxation:
         if self.sigma_end > self.sigma_start:
             raise ValueError("sigma_end must not exceed sigma_start")
+        if self.rho_end < self.rho_start:
+            raise ValueError("rho_end must not be below rho_start")
         if self.schedule is not None and any(
             b >= a for a, b in zip(self.schedule, self.schedule[1:], strict=False)
         ):
@@ -497,6 +506,23 @@ class Relaxation(Model):
         if self.schedule is not None and min(self.schedule) <= 0:
             raise ValueError("schedule values must be positive")
         return self
+
+    polish: bool = Field(
+        True,
+        description="Scholtes: after the last sigma (or the first sigma stage that fails), fix "
+        "the smaller factor of every complementary pair to 0 and solve once more without the "
+        "product constraints: a point of exact complementarity (the MPCC's tightened NLP).",
+    )
+    rho_start: float = Field(1.0, gt=0, le=1e8, description="First penalty weight (penalty).")
+    rho_end: float = Field(1e3, gt=0, le=1e8, description="Last penalty weight (penalty).")
+    rho_factor: float = Field(10.0, gt=1, le=1e4)
+
+    def rhos(self) -> list[float]:
+        out, r = [], self.rho_start
+        while r < self.rho_end * (1 - 1e-9):
+            out.append(r)
+            r *= self.rho_factor
+        return [*out, self.rho_end]
 
     def sigmas(self) -> list[float]:
         if self.schedule is not None:

@@ -178,7 +178,9 @@ class Planner:
             }
             if r.status == "User_Requested_Stop":
                 return coarse
-            k = min(self.scenario.solver.refine_stages, len(stages))
+            # (hook) e.g. the polishing stage needs a solved σ stage on the fine grid first
+            k_min = getattr(self.tr, "min_refine_stages", 1)
+            k = min(max(self.scenario.solver.refine_stages, k_min), len(stages))
             final = stages[-1][1]  # the coarse plan's parameters
             stages = stages[-k:]
             v = self.tr.resample(coarse.trajectory, final)  # grid refinement
@@ -224,12 +226,18 @@ class Planner:
         stage_reports: list[HomotopyStage] = []
         sol = None
         status, success = "Not_Run", False
-        for i, (name, params) in enumerate(stages):
+        stage_bounds = getattr(self.tr, "stage_bounds", None)  # hook: per-stage lbx/ubx
+        last_good = None  # (v, lam_g, lam_x) of the latest stage that succeeded
+        i, prev = 0, None
+        while i < len(stages):
+            name, params = stages[i]
             state.update(stage=i, name=name, iter=0)
             t0 = time.perf_counter()
-            if i > 0:
-                v = self.tr.transfer(v, stages[i - 1][1], params)
-            args = {"x0": v, "p": params, "lbx": lbx, "ubx": ubx, "lbg": lbg, "ubg": ubg}
+            if prev is not None:
+                v = self.tr.transfer(v, stages[prev][1], params)
+            lbx_i, ubx_i = stage_bounds(name, v) if stage_bounds else (lbx, ubx)
+            v = np.clip(v, lbx_i, ubx_i)
+            args = {"x0": v, "p": params, "lbx": lbx_i, "ubx": ubx_i, "lbg": lbg, "ubg": ubg}
             if lam_g is not None:
                 args.update(lam_g0=lam_g, lam_x0=lam_x)
             solver = solvers[keys[i]]
@@ -246,7 +254,7 @@ class Planner:
                 HomotopyStage(
                     index=stage_offset + i,
                     name=name,
-                    params=dict(zip(self.tr.param_names(), params.tolist(), strict=True)),
+                    params=self._reported_params(name, params),
                     iterations=iters,
                     status=status,
                     success=success,
@@ -259,13 +267,24 @@ class Planner:
             if state["stop"]:
                 status, success = "User_Requested_Stop", False
                 break
-            # a soft stage that failed still warm-starts the next one: keep going
-        params = stages[len(stage_reports) - 1][1]
+            prev, i = i, i + 1
+            if success:
+                last_good = (v, lam_g, lam_x)
+            elif i < len(stages) and getattr(self.tr, "skip_to_last_on_failure", False):
+                # e.g. a relaxation stage that failed: go on from the latest good point
+                # with the last stage (the polishing one) instead of tightening further
+                if last_good is not None:
+                    v, lam_g, lam_x = last_good
+                i = len(stages) - 1
+            # otherwise a soft stage that failed still warm-starts the next one: keep going
+        params = stages[prev][1]
         g = np.array(sol["g"]).ravel()
         groups = self.constraint_groups(g, v)
         traj = self.tr.decode(v, params)
-        cost_fun = ca.Function("cost_terms", [self.nlp["x"]], list(self.tr.cost_terms.values()))
-        costs = [float(c) for c in cost_fun.call([v])] if self.tr.cost_terms else []
+        cost_fun = ca.Function(
+            "cost_terms", [self.nlp["x"], self.nlp["p"]], list(self.tr.cost_terms.values())
+        )
+        costs = [float(c) for c in cost_fun.call([v, params])] if self.tr.cost_terms else []
         jac_nnz, hess_nnz = self.derivative_nnz(solver)
         report = SolveReport(
             success=success,
@@ -289,6 +308,12 @@ class Planner:
         )
         checks = check_result(self.scenario, traj)
         return PlanResult(scenario=self.scenario, report=report, trajectory=traj, checks=checks)
+
+    def _reported_params(self, name: str, params: np.ndarray) -> dict[str, float]:
+        report = getattr(self.tr, "reported_params", None)  # hook
+        if report is not None:
+            return report(name, params)
+        return dict(zip(self.tr.param_names(), params.tolist(), strict=True))
 
     @staticmethod
     def derivative_nnz(solver: ca.Function) -> tuple[int, int]:

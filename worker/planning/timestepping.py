@@ -46,12 +46,15 @@ from worker.planning.scenario import Scenario, TrackingCost
 from worker.planning.system import HAND_KINDS, System
 from worker.planning.transcription import Group, fix_boundary_states
 
-PARAM_NAMES = ("sigma",)
+POLISH = "polish"  # the exact-complementarity stage (``polish_bounds``)
+POLISH_SIGMA = 1.0  # σ there: products are 0 by the bounds, their constraints inactive
+PARAM_NAMES = ("sigma",)  # Scholtes relaxation; the penalty homotopy's parameter is "rho"
 OBJECT_SPEED_LIMIT = 5.0  # m/s (and / size in rad/s): sanity bounds, never active at a plan
 GAMMA_LIMIT = 10.0  # m/s, bound on γ and on the lifted s_T
 NEAR_CONTACT = 1e-3  # m: contacts this close carry the weight in the initial guess
 APPROACH = 0.15  # fraction of the horizon over which a gripper's guess closes on the object
 CV = 8  # contact variables per contact: λ_N, λ_T+, λ_T−, γ, s_N, s_T+, s_T−, s_F
+COMPLEMENTARY = (("lam_N", "s_N"), ("lam_Tp", "s_Tp"), ("lam_Tm", "s_Tm"), ("gamma", "s_F"))
 
 
 def smooth_magnitude(f: ca.SX, eps: float) -> ca.SX:
@@ -134,6 +137,8 @@ class TimeSteppingTranscription:
         )
         self.sl = contact_slices(nc)
         self.t = np.linspace(0.0, self.sc.horizon.T, self.N + 1)
+        self.relax = self.sc.solver.relaxation
+        self.penalty = self.relax.kind == "penalty"
 
     def _q_index(self, b) -> np.ndarray:
         """Indices of body b's coordinates in the stacked q of all bodies."""
@@ -144,9 +149,8 @@ class TimeSteppingTranscription:
     def n(self) -> int:
         return self.layout.n
 
-    @staticmethod
-    def param_names() -> tuple[str, ...]:
-        return PARAM_NAMES
+    def param_names(self) -> tuple[str, ...]:
+        return ("rho",) if self.penalty else PARAM_NAMES
 
     # -- hooks for the solve loop ----------------------------------------------------------
     @staticmethod
@@ -156,9 +160,69 @@ class TimeSteppingTranscription:
         return {"bound_relax_factor": 0.0}
 
     def stage_params(self) -> list[tuple[str, np.ndarray]]:
-        """One stage per σ of the relaxation schedule (``solver.relaxation``)."""
-        sig = self.sc.solver.relaxation.sigmas()
-        return [(f"sigma={s:.0e}", np.array([s], dtype=float)) for s in sig]
+        """One stage per σ of the relaxation schedule, or per ρ of the penalty schedule
+        (``solver.relaxation``)."""
+        if self.penalty:
+            return [(f"rho={r:.0e}", np.array([r], dtype=float)) for r in self.relax.rhos()]
+        sig = self.relax.sigmas()
+        out = [(f"sigma={s:.0e}", np.array([s], dtype=float)) for s in sig]
+        if self.relax.polish:
+            out.append((POLISH, np.array([POLISH_SIGMA])))
+        return out
+
+    @property
+    def min_refine_stages(self) -> int:
+        """Grid refinement re-solves the last σ before polishing: the fixed factors must be
+        identified at a solution on the fine grid, not at the resampled point."""
+        return 2 if self.skip_to_last_on_failure else 1
+
+    @property
+    def skip_to_last_on_failure(self) -> bool:
+        """A σ stage that fails hands over to the polishing stage (when there is one)."""
+        return not self.penalty and self.relax.polish
+
+    def stage_bounds(self, name: str, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        return self.polish_bounds(v) if name == POLISH else (self.lbx, self.ubx)
+
+    def reported_params(self, name: str, params: np.ndarray) -> dict[str, float]:
+        """The polishing stage is at exact complementarity: reported as σ = 0."""
+        if name == POLISH:
+            return {"sigma": 0.0}
+        return dict(zip(self.param_names(), params.tolist(), strict=True))
+
+    def polish_bounds(self, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Variable bounds of the polishing stage (the tightened NLP of the MPCC): in each
+        complementary pair of (9a)-(9c) the smaller factor at v (scaled) gets the upper
+        bound 0, so that every product is 0 and the relaxed product constraints are inactive
+        (the stage runs at σ = POLISH_SIGMA). Fixings that the equalities already imply are
+        left out, as they would make the constraints rank deficient:
+
+        - λ_N = 0 (apart): (9c) forces λ_T+ = λ_T− and s_F = 0; γ stays free (the body may
+          slide past), λ_T± are fixed to 0;
+        - γ = 0 (sticking): (9b) with s_T± >= 0 forces ġ_T = 0 and s_T± = 0; λ_T± stay free.
+        """
+        _, C = self.layout.split(np.asarray(v, dtype=float).ravel())
+        sl = self.sl
+        fix = np.zeros_like(C, dtype=bool)
+
+        def smaller(a: str, b: str) -> tuple[np.ndarray, np.ndarray]:
+            fa = C[sl[a]] <= C[sl[b]]
+            return fa, ~fa
+
+        fix[sl["lam_N"]], fix[sl["s_N"]] = smaller("lam_N", "s_N")
+        apart = fix[sl["lam_N"]]
+        fg, fs = smaller("gamma", "s_F")
+        fix[sl["gamma"]], fix[sl["s_F"]] = fg & ~apart, fs & ~apart
+        sticking = fix[sl["gamma"]]
+        for lam, slack in (("lam_Tp", "s_Tp"), ("lam_Tm", "s_Tm")):
+            fl, fsl = smaller(lam, slack)
+            fix[sl[lam]] = apart | (fl & ~sticking)
+            fix[sl[slack]] = fsl & ~apart & ~sticking
+        nx, nw = self.layout.nx, self.layout.nw
+        k, r = np.nonzero(fix.T)  # step, contact variable
+        ub = self.ubx.copy()
+        ub[nx + k * nw + nx + r] = 0.0
+        return self.lbx, np.maximum(ub, self.lbx)
 
     def transfer(self, v: np.ndarray, old: np.ndarray, new: np.ndarray) -> np.ndarray:
         """Warm start for the next σ: the previous solution as it is (every product of the
@@ -171,7 +235,7 @@ class TimeSteppingTranscription:
         nx, nc = s.nx, self.nc
         ncv = CV * nc
         xk, xk1 = ca.SX.sym("x", nx), ca.SX.sym("x_next", nx)
-        c, p = ca.SX.sym("c", ncv), ca.SX.sym("p", len(PARAM_NAMES))
+        c, p = ca.SX.sym("c", ncv), ca.SX.sym("p", 1)
         sigma = p[0]
         Sx, Sc = ca.DM(self.x_scale), ca.DM(self.c_scale)
         X0, X1, C = Sx * xk, Sx * xk1, Sc * c
@@ -220,9 +284,7 @@ class TimeSteppingTranscription:
             ca.vertcat(*gap_rows),
             ca.vertcat(*slip_rows_p, *slip_rows_m),
             ca.vertcat(*cone_rows),
-            compl_N,
-            compl_T,
-            compl_F,
+            *([] if self.penalty else [compl_N, compl_T, compl_F]),  # penalty: in the cost
             ca.vertcat(*hand) if hand else ca.SX(0, 1),
         ]
         self._stage_sizes = [int(o.shape[0]) for o in outs]
@@ -248,9 +310,10 @@ class TimeSteppingTranscription:
         eq = [("kinematics", sizes[0]), ("dynamics", sizes[1]), ("gap", nc), ("slip", 2 * nc)]
         out = [(n, np.zeros(k), np.zeros(k)) for n, k in eq]
         out.append(("cone", np.zeros(nc), np.zeros(nc)))
-        out.append(("complementarity_normal", np.full(nc, -inf), np.zeros(nc)))
-        out.append(("complementarity_tangential", np.full(2 * nc, -inf), np.zeros(2 * nc)))
-        out.append(("complementarity_cone", np.full(nc, -inf), np.zeros(nc)))
+        if not self.penalty:
+            out.append(("complementarity_normal", np.full(nc, -inf), np.zeros(nc)))
+            out.append(("complementarity_tangential", np.full(2 * nc, -inf), np.zeros(2 * nc)))
+            out.append(("complementarity_cone", np.full(nc, -inf), np.zeros(nc)))
         out.append(("hand_acceleration", np.array(hand_lo), np.array(hand_hi)))
         return out
 
@@ -270,7 +333,7 @@ class TimeSteppingTranscription:
     def build(self) -> dict[str, ca.MX]:
         lay = self.layout
         V = ca.MX.sym("V", lay.n)
-        P = ca.MX.sym("P", len(PARAM_NAMES))
+        P = ca.MX.sym("P", 1)
         X, C = lay.split(V)
         stage = self.stage_function().expand()
         G = stage.map(self.N)(X[:, :-1], X[:, 1:], C, ca.repmat(P, 1, self.N))
@@ -298,12 +361,12 @@ class TimeSteppingTranscription:
         self.lbg, self.ubg = np.zeros(m), np.zeros(m)
         for grp in self.groups:
             self.lbg[grp.rows], self.ubg[grp.rows] = grp.lb, grp.ub
-        f = self.build_cost(X, C)
+        f = self.build_cost(X, C, P)
         self.lbx, self.ubx = self.variable_bounds()
         self.V, self.P, self.g, self.f = V, P, g, f
         return {"x": V, "p": P, "f": f, "g": g}
 
-    def build_cost(self, X: ca.MX, C: ca.MX) -> ca.MX:
+    def build_cost(self, X: ca.MX, C: ca.MX, P: ca.MX) -> ca.MX:
         """Eq. (12): named weighted terms. Impulses enter scaled by m g h (the mean force over
         the interval in units of m g), hand accelerations Δv/h by g (angles: g / L)."""
         s, h, sl = self.system, self.h, self.sl
@@ -345,6 +408,20 @@ class TimeSteppingTranscription:
             self.cost_terms["gamma_regularisation"] = (
                 self.cm.gamma_weight * h * ca.sumsqr(C[sl["gamma"], :])
             )
+        if self.cm.gamma_weight > 0:
+            # with the H metric only λ_T+ − λ_T− enters (8b) and (9c): where a contact sticks
+            # (s_T± = 0) both could grow together up to the impulse limit; this gives that
+            # direction curvature (the NLP's Hessian is otherwise singular along it)
+            lam_T = C[sl["lam_Tp"].start : sl["lam_Tm"].stop, :]
+            self.cost_terms["friction_split_regularisation"] = (
+                self.cm.gamma_weight * h * ca.sumsqr(lam_T)
+            )
+        if self.penalty:  # ρ Σ λ s over (9a)-(9c), every factor bounded below by 0
+            products = sum(
+                (ca.sum1(ca.sum2(C[sl[a], :] * C[sl[b], :])) for a, b in COMPLEMENTARY),
+                ca.MX(0),
+            )
+            self.cost_terms["complementarity_penalty"] = P[0] * products
         return sum(self.cost_terms.values(), ca.MX(0))
 
     def variable_bounds(self) -> tuple[np.ndarray, np.ndarray]:
@@ -462,14 +539,85 @@ class TimeSteppingTranscription:
         C[sl["s_F"]] = mu * C[sl["lam_N"]]
         return np.clip(self.layout.join(Xs, C), self.lbx, self.ubx)
 
+    def resample(self, coarse: Trajectory, params: np.ndarray) -> np.ndarray:
+        """Initial point on this grid from a plan on a coarser one (grid refinement).
+
+        Under (8a) v_{k+1} is the constant velocity over (t_k, t_{k+1}]: coarse step
+        velocities are interpolated linearly between the coarse interval midpoints and
+        integrated with (8a) from q_0, so the fine kinematics hold exactly and the velocity
+        changes are spread over the fine steps (as the acceleration bounds need). Each fine
+        step carries the impulse of its coarse interval times h_f / h_c (the same mean
+        force); the lifted s_N, s_T±, s_F are re-evaluated from their defining equalities."""
+        s, sl, nc = self.system, self.sl, self.nc
+        tc = np.asarray(coarse.t)
+        hc = np.diff(tc)
+        tmid_c = 0.5 * (tc[:-1] + tc[1:])
+        tf = self.t
+        tmid = 0.5 * (tf[:-1] + tf[1:])
+        km = np.clip(np.searchsorted(tc, tmid, side="right") - 1, 0, len(hc) - 1)
+        X = np.zeros((s.nx, self.N + 1))
+        by_name = {b.name: b for b in coarse.bodies}
+        for b in s.bodies:
+            q, vel = np.asarray(by_name[b.name].q), np.asarray(by_name[b.name].v)
+            vs = np.column_stack(
+                [
+                    np.interp(tmid, np.r_[tc[0], tmid_c, tc[-1]], np.r_[v[0], v[1:], v[-1]])
+                    for v in vel.T
+                ]
+            )
+            qs = q[0] + np.vstack([np.zeros(b.nq), np.cumsum(vs * np.diff(tf)[:, None], axis=0)])
+            X[b.q_offset : b.q_offset + b.nq] = qs.T
+            X[b.q_offset + b.nq : b.q_offset + 2 * b.nq] = np.vstack([vel[0], vs]).T
+        Xs = np.clip(X / self.x_scale[:, None], *self._x_bounds())
+        ratio = (np.diff(tf) / hc[km])[None, :]
+        by_contact = {c.name: c for c in coarse.contacts}
+        C = np.zeros((CV * nc, self.N))
+        for i, cb in enumerate(s.contacts):
+            cc = by_contact[cb.name]
+            pm = np.asarray(cc.tangential_pm, dtype=float).reshape(-1, 2)
+            C[sl["lam_N"].start + i] = np.asarray(cc.normal)[km]
+            C[sl["lam_Tp"].start + i] = pm[km, 0]
+            C[sl["lam_Tm"].start + i] = pm[km, 1]
+            C[sl["gamma"].start + i] = np.asarray(cc.gamma)[km]
+        C[: 3 * nc] *= ratio / self.impulse
+        C[sl["gamma"]] /= s.scaling.length / self.h
+        self._fill_lifted(Xs, C)
+        return np.clip(self.layout.join(Xs, C), self.lbx, self.ubx)
+
+    def _x_bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        X0, X1 = self.layout.split(self.lbx)[0], self.layout.split(self.ubx)[0]
+        return X0, X1
+
+    def _fill_lifted(self, Xs: np.ndarray, C: np.ndarray) -> None:
+        """s_N = g_N, s_T± = ±ġ_T + γ with γ >= |ġ_T|, s_F = μ λ_N − |λ_T+ − λ_T−| >= 0 (by
+        shrinking the friction impulse into the cone): the equalities of (9a)-(9c) at Xs."""
+        s, sl, nc = self.system, self.sl, self.nc
+        D = np.array(self.diagnostics_function().map(self.N)(Xs[:, 1:]))
+        vel = s.scaling.length / self.h
+        gap, Dt = D[0::6][:nc], -D[1::6][:nc] / vel
+        gam = np.maximum(C[sl["gamma"]], np.abs(Dt))
+        C[sl["gamma"]] = gam
+        C[sl["s_N"]] = np.maximum(gap, 0.0) / s.scaling.length
+        C[sl["s_Tp"]] = Dt + gam
+        C[sl["s_Tm"]] = gam - Dt
+        mu = np.array([cb.mu for cb in s.contacts])[:, None]
+        lam_N = C[sl["lam_N"]]
+        f = C[sl["lam_Tp"]] - C[sl["lam_Tm"]]
+        scale = np.minimum(1.0, mu * lam_N / np.maximum(np.abs(f), 1e-300))
+        C[sl["lam_Tp"]] *= scale
+        C[sl["lam_Tm"]] *= scale
+        f = C[sl["lam_Tp"]] - C[sl["lam_Tm"]]
+        C[sl["s_F"]] = np.maximum(mu * lam_N - smooth_magnitude_np(f, self.cm.cone_epsilon), 0.0)
+
     # -- results ----------------------------------------------------------------------------
     def complementarity_residual(self, v: np.ndarray) -> float:
         """Largest complementarity product at v, scaled units (impulse / m g h times gap / L
         or velocity / (L / h)); the relaxation guarantees <= σ."""
         _, C = self.layout.split(np.asarray(v, dtype=float).ravel())
         sl = self.sl
-        pairs = [("lam_N", "s_N"), ("lam_Tp", "s_Tp"), ("lam_Tm", "s_Tm"), ("gamma", "s_F")]
-        return float(max(np.max(np.abs(C[sl[a]] * C[sl[b]]), initial=0.0) for a, b in pairs))
+        return float(
+            max(np.max(np.abs(C[sl[a]] * C[sl[b]]), initial=0.0) for a, b in COMPLEMENTARY)
+        )
 
     def decode(self, v: np.ndarray, params: np.ndarray) -> Trajectory:
         s, sl = self.system, self.sl
