@@ -188,27 +188,60 @@ def test_polish_fixes_the_smaller_factor_of_every_pair(slide):
     tr.build()
     rng = np.random.default_rng(1)
     v = np.clip(rng.uniform(0, 2, tr.n), tr.lbx, tr.ubx)
-    lb, ub = tr.stage_bounds("polish", v)
+    lb, ub = tr.stage_bounds("polish", np.array([1.0]), v)
     assert np.array_equal(lb, tr.lbx)
     _, C = tr.layout.split(v)
     _, U = tr.layout.split(ub)
     sl = tr.sl
-    fixed_a = U[sl["lam_N"]] == 0
-    np.testing.assert_array_equal(fixed_a, C[sl["lam_N"]] <= C[sl["s_N"]])
-    np.testing.assert_array_equal(U[sl["s_N"]] == 0, ~fixed_a)
-    # apart: friction impulses fixed, the cone pair left to (9c)
-    assert np.all(U[sl["lam_Tp"]][fixed_a] == 0) and np.all(U[sl["gamma"]][fixed_a] > 0)
-    # sticking (γ fixed): the slip slacks are left to (9b) and their bounds
-    stick = U[sl["gamma"]] == 0
-    assert np.all(U[sl["s_Tp"]][stick] > 0) and np.all(U[sl["s_Tm"]][stick] > 0)
-    assert tr.stage_bounds("sigma=1e-02", v)[1] is tr.ubx
+    fixed = {k: U[sl[k]] == 0 for k in sl}
+    apart = C[sl["lam_N"]] <= C[sl["s_N"]]
+    np.testing.assert_array_equal(fixed["lam_N"], apart)
+    np.testing.assert_array_equal(fixed["s_N"], ~apart)
+    # apart: friction impulses fixed, γ and s_F left to (9b)-(9c)
+    assert np.all(fixed["lam_Tp"][apart] & fixed["lam_Tm"][apart])
+    assert not np.any(fixed["gamma"][apart] | fixed["s_F"][apart])
+    # in contact, exactly one of γ (sticking) and s_F (sliding) is fixed
+    np.testing.assert_array_equal(fixed["gamma"] ^ fixed["s_F"], ~apart)
+    # sticking: the slip slacks are left to (9b) and their bounds; never both fixed
+    stick = fixed["gamma"]
+    assert not np.any((fixed["s_Tp"] | fixed["s_Tm"])[stick])
+    assert not np.any(fixed["s_Tp"] & fixed["s_Tm"])
+    # sliding: each direction fixes exactly one factor
+    slide_ = fixed["s_F"]
+    np.testing.assert_array_equal((fixed["lam_Tp"] ^ fixed["s_Tp"])[slide_], True)
+    assert tr.stage_bounds("sigma=1e-02", np.array([1e-2]), v)[1] is tr.ubx
     assert tr.reported_params("polish", np.array([1.0])) == {"sigma": 0.0}
 
 
-def test_report_ends_with_an_exact_complementarity_polish(slide):
-    last = slide.report.stages[-1]
+def test_polish_always_ends_with_exact_complementarity():
+    res = solve_scenario(
+        load_scenario("capsule_slide_small", {"solver.relaxation.polish": "always"})
+    )
+    last = res.report.stages[-1]
     assert last.name == "polish" and last.success and last.params == {"sigma": 0.0}
-    assert slide.report.complementarity_residual <= 1e-12
+    assert res.report.success and res.checks.passed
+    assert res.report.complementarity_residual <= 1e-12
+
+
+def test_a_failed_sigma_stage_hands_over_to_the_polish(slide):
+    """polish = on_failure: not run while every σ converges; when one fails, the polish
+    replaces the rest of the homotopy, from the latest stage that succeeded."""
+    assert [s.name for s in slide.report.stages][-1] == "sigma=1e-08"
+    sched = [1e-2, 1e-3, 1e-4, 1e-5, 1e-6, 1e-7, 1e-8, 1e-20]  # 1e-20 fails in 60 iterations
+    sc = load_scenario(
+        "capsule_slide_small",
+        {
+            "solver.relaxation": {"schedule": sched},
+            "solver.max_iter": 60,
+        },
+    )
+    res = solve_scenario(sc)
+    names = [(s.name, s.success) for s in res.report.stages]
+    assert all(ok for _, ok in names[:7]), names
+    assert names[7] == ("sigma=1e-20", False), names
+    assert names[8] == ("polish", True), names
+    assert res.report.success and res.checks.passed
+    assert res.report.complementarity_residual <= 1e-12
 
 
 def test_friction_common_part_stays_bounded(slide):

@@ -507,12 +507,21 @@ class Relaxation(Model):
             raise ValueError("schedule values must be positive")
         return self
 
-    polish: bool = Field(
-        True,
-        description="Scholtes: after the last sigma (or the first sigma stage that fails), fix "
-        "the smaller factor of every complementary pair to 0 and solve once more without the "
-        "product constraints: a point of exact complementarity (the MPCC's tightened NLP).",
+    polish: Literal["never", "on_failure", "always"] = Field(
+        "on_failure",
+        description="Scholtes: polishing stage (the MPCC's tightened NLP): fix the smaller "
+        "factor of every complementary pair to 0 and solve without the product constraints, "
+        "a point of exact complementarity. on_failure: instead of the rest of the homotopy "
+        "when a sigma stage fails, from the latest stage that succeeded; always: after the "
+        "last sigma.",
     )
+    fix_from: float | None = Field(
+        None,
+        gt=0,
+        description="Scholtes: from this sigma on, before each stage fix the pairs whose mode "
+        "is already clear (one factor fix_ratio times the other) and relax only the rest.",
+    )
+    fix_ratio: float = Field(100.0, gt=1)
     rho_start: float = Field(1.0, gt=0, le=1e8, description="First penalty weight (penalty).")
     rho_end: float = Field(1e3, gt=0, le=1e8, description="Last penalty weight (penalty).")
     rho_factor: float = Field(10.0, gt=1, le=1e4)

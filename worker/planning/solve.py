@@ -227,6 +227,7 @@ class Planner:
         sol = None
         status, success = "Not_Run", False
         stage_bounds = getattr(self.tr, "stage_bounds", None)  # hook: per-stage lbx/ubx
+        rescue = getattr(self.tr, "rescue_stage", _none_stage)()  # hook: run if a stage fails
         last_good = None  # (v, lam_g, lam_x) of the latest stage that succeeded
         i, prev = 0, None
         while i < len(stages):
@@ -235,7 +236,7 @@ class Planner:
             t0 = time.perf_counter()
             if prev is not None:
                 v = self.tr.transfer(v, stages[prev][1], params)
-            lbx_i, ubx_i = stage_bounds(name, v) if stage_bounds else (lbx, ubx)
+            lbx_i, ubx_i = stage_bounds(name, params, v) if stage_bounds else (lbx, ubx)
             v = np.clip(v, lbx_i, ubx_i)
             args = {"x0": v, "p": params, "lbx": lbx_i, "ubx": ubx_i, "lbg": lbg, "ubg": ubg}
             if lam_g is not None:
@@ -270,12 +271,14 @@ class Planner:
             prev, i = i, i + 1
             if success:
                 last_good = (v, lam_g, lam_x)
-            elif i < len(stages) and getattr(self.tr, "skip_to_last_on_failure", False):
-                # e.g. a relaxation stage that failed: go on from the latest good point
-                # with the last stage (the polishing one) instead of tightening further
+            elif rescue is not None and stages[-1] is not rescue:
+                # e.g. a relaxation stage that failed: the rescue stage (polishing) from the
+                # latest good point replaces the rest of the homotopy
                 if last_good is not None:
                     v, lam_g, lam_x = last_good
-                i = len(stages) - 1
+                stages, keys = [*stages[:i], rescue], [*keys[:i], ("warm", True)]
+                if keys[i] not in solvers:
+                    solvers[keys[i]] = self.solver(callback, *keys[i])
             # otherwise a soft stage that failed still warm-starts the next one: keep going
         params = stages[prev][1]
         g = np.array(sol["g"]).ravel()
@@ -335,6 +338,10 @@ class Planner:
 
 
 def _none(_v: np.ndarray) -> None:
+    return None
+
+
+def _none_stage() -> None:
     return None
 
 

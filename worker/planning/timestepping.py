@@ -47,6 +47,7 @@ from worker.planning.system import HAND_KINDS, System
 from worker.planning.transcription import Group, fix_boundary_states
 
 POLISH = "polish"  # the exact-complementarity stage (``polish_bounds``)
+CLEAR_FACTOR = 1e-3  # scaled: a pair's larger factor must reach this for its mode to be clear
 POLISH_SIGMA = 1.0  # σ there: products are 0 by the bounds, their constraints inactive
 PARAM_NAMES = ("sigma",)  # Scholtes relaxation; the penalty homotopy's parameter is "rho"
 OBJECT_SPEED_LIMIT = 5.0  # m/s (and / size in rad/s): sanity bounds, never active at a plan
@@ -166,23 +167,35 @@ class TimeSteppingTranscription:
             return [(f"rho={r:.0e}", np.array([r], dtype=float)) for r in self.relax.rhos()]
         sig = self.relax.sigmas()
         out = [(f"sigma={s:.0e}", np.array([s], dtype=float)) for s in sig]
-        if self.relax.polish:
+        if self.relax.polish == "always":
             out.append((POLISH, np.array([POLISH_SIGMA])))
         return out
+
+    def rescue_stage(self) -> tuple[str, np.ndarray] | None:
+        """The stage that replaces the rest of the homotopy when a σ stage fails (solved from
+        the latest stage that succeeded): polishing, with ``polish = "on_failure"``."""
+        if self.penalty or self.relax.polish != "on_failure":
+            return None
+        return POLISH, np.array([POLISH_SIGMA])
 
     @property
     def min_refine_stages(self) -> int:
         """Grid refinement re-solves the last σ before polishing: the fixed factors must be
         identified at a solution on the fine grid, not at the resampled point."""
-        return 2 if self.skip_to_last_on_failure else 1
+        return 2 if not self.penalty and self.relax.polish == "always" else 1
 
-    @property
-    def skip_to_last_on_failure(self) -> bool:
-        """A σ stage that fails hands over to the polishing stage (when there is one)."""
-        return not self.penalty and self.relax.polish
-
-    def stage_bounds(self, name: str, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        return self.polish_bounds(v) if name == POLISH else (self.lbx, self.ubx)
+    def stage_bounds(
+        self, name: str, params: np.ndarray, v: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Polish: every pair fixed. σ stages at or below ``relaxation.fix_from``: the pairs
+        whose mode is already clear at v (one factor ``fix_ratio`` times the other) fixed,
+        the rest relaxed by σ (an active-set homotopy: fewer degenerate products each σ)."""
+        if name == POLISH:
+            return self.polish_bounds(v)
+        fix_from = self.relax.fix_from
+        if not self.penalty and fix_from is not None and params[0] <= fix_from * (1 + 1e-9):
+            return self.polish_bounds(v, self.relax.fix_ratio)
+        return self.lbx, self.ubx
 
     def reported_params(self, name: str, params: np.ndarray) -> dict[str, float]:
         """The polishing stage is at exact complementarity: reported as σ = 0."""
@@ -190,38 +203,49 @@ class TimeSteppingTranscription:
             return {"sigma": 0.0}
         return dict(zip(self.param_names(), params.tolist(), strict=True))
 
-    def polish_bounds(self, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Variable bounds of the polishing stage (the tightened NLP of the MPCC): in each
-        complementary pair of (9a)-(9c) the smaller factor at v (scaled) gets the upper
-        bound 0, so that every product is 0 and the relaxed product constraints are inactive
-        (the stage runs at σ = POLISH_SIGMA). Fixings that the equalities already imply are
-        left out, as they would make the constraints rank deficient:
+    def polish_bounds(self, v: np.ndarray, ratio: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+        """Variable bounds of the polishing stage (the tightened NLP of the MPCC): per
+        contact and step one factor of each complementary pair of (9a)-(9c) gets the upper
+        bound 0, chosen from the contact's mode at v (scaled), so that every product is 0 and
+        the relaxed product constraints are inactive (the stage runs at σ = POLISH_SIGMA).
+        Fixings the equalities already imply are left out (they would make the constraints
+        rank deficient):
 
-        - λ_N = 0 (apart): (9c) forces λ_T+ = λ_T− and s_F = 0; γ stays free (the body may
-          slide past), λ_T± are fixed to 0;
-        - γ = 0 (sticking): (9b) with s_T± >= 0 forces ġ_T = 0 and s_T± = 0; λ_T± stay free.
+        - apart (λ_N <= s_N): λ_N = 0 and λ_T± = 0; (9c) then forces s_F = 0, and γ and
+          s_T± stay free (the bodies may slide past each other);
+        - sticking (γ <= s_F, or both λ_T± above their s_T±): s_N = 0 and γ = 0; (9b) with
+          s_T± >= 0 then forces ġ_T = 0 and s_T± = 0, and λ_T± stay free inside the cone;
+        - sliding: s_N = 0, s_F = 0 (on the cone) and, per direction, the smaller of λ_T± and
+          s_T± (never both s_T±: that would be sticking).
         """
         _, C = self.layout.split(np.asarray(v, dtype=float).ravel())
         sl = self.sl
-        fix = np.zeros_like(C, dtype=bool)
+        c = {k: C[sl[k]] for k in sl}
+        fix = {k: np.zeros_like(c[k], dtype=bool) for k in sl}
 
-        def smaller(a: str, b: str) -> tuple[np.ndarray, np.ndarray]:
-            fa = C[sl[a]] <= C[sl[b]]
-            return fa, ~fa
+        def clear(a: str, b: str) -> np.ndarray:
+            """The pair's mode is clear: one factor ``ratio`` times the other (and >= 1e-3)."""
+            hi, lo = np.maximum(c[a], c[b]), np.minimum(c[a], c[b])
+            return (
+                (hi >= ratio * lo) & (hi >= CLEAR_FACTOR) if ratio > 1 else np.ones_like(hi, bool)
+            )
 
-        fix[sl["lam_N"]], fix[sl["s_N"]] = smaller("lam_N", "s_N")
-        apart = fix[sl["lam_N"]]
-        fg, fs = smaller("gamma", "s_F")
-        fix[sl["gamma"]], fix[sl["s_F"]] = fg & ~apart, fs & ~apart
-        sticking = fix[sl["gamma"]]
+        apart = (c["lam_N"] <= c["s_N"]) & clear("lam_N", "s_N")
+        touching = (c["lam_N"] > c["s_N"]) & clear("lam_N", "s_N")
+        both = (c["lam_Tp"] > c["s_Tp"]) & (c["lam_Tm"] > c["s_Tm"])
+        sticking = touching & (((c["gamma"] <= c["s_F"]) & clear("gamma", "s_F")) | both)
+        sliding = touching & ~sticking & clear("gamma", "s_F")
+        fix["lam_N"], fix["s_N"] = apart, touching
         for lam, slack in (("lam_Tp", "s_Tp"), ("lam_Tm", "s_Tm")):
-            fl, fsl = smaller(lam, slack)
-            fix[sl[lam]] = apart | (fl & ~sticking)
-            fix[sl[slack]] = fsl & ~apart & ~sticking
+            ok = sliding & clear(lam, slack)
+            fix[lam] = apart | (ok & (c[lam] <= c[slack]))
+            fix[slack] = ok & (c[lam] > c[slack])
+        fix["gamma"], fix["s_F"] = sticking, sliding
         nx, nw = self.layout.nx, self.layout.nw
-        k, r = np.nonzero(fix.T)  # step, contact variable
         ub = self.ubx.copy()
-        ub[nx + k * nw + nx + r] = 0.0
+        for key, f in fix.items():
+            i, k = np.nonzero(f)  # contact, step
+            ub[nx + k * nw + nx + sl[key].start + i] = 0.0
         return self.lbx, np.maximum(ub, self.lbx)
 
     def transfer(self, v: np.ndarray, old: np.ndarray, new: np.ndarray) -> np.ndarray:
