@@ -227,7 +227,7 @@ def test_a_failed_sigma_stage_hands_over_to_the_polish(slide):
     """polish = on_failure: not run while every σ converges; when one fails, the polish
     replaces the rest of the homotopy, from the latest stage that succeeded."""
     assert [s.name for s in slide.report.stages][-1] == "sigma=1e-08"
-    sched = [1e-2, 1e-3, 1e-4, 1e-5, 1e-6, 1e-7, 1e-8, 1e-20]  # 1e-20 fails in 60 iterations
+    sched = [1e-2, 1e-3, 1e-4, 1e-5, 1e-6, 1e-7, 1e-8, 1e-20]  # 1e-20: no solve in 60
     sc = load_scenario(
         "capsule_slide_small",
         {

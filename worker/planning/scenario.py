@@ -331,8 +331,9 @@ class TimeSteppingModel(Model):
         1e-4,
         gt=0,
         le=0.1,
-        description="Regularisation of the square root of (9c): sqrt(l^T H l + eps^2) - eps, "
-        "in impulse units of m g h.",
+        description="Smoothing of the square root of (9c) at lambda_T = 0: exact for a net "
+        "friction impulse |f| >= eps, the C2 quartic eps (3u^2 - 3u^3 + u^4), u = |f| / eps, "
+        "below; in impulse units of m g h.",
     )
     impulse_limit: float = Field(
         100.0, gt=0, description="Bound on each impulse, in units of m g h (safety limit)."

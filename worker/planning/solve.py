@@ -236,7 +236,8 @@ class Planner:
             t0 = time.perf_counter()
             if prev is not None:
                 v = self.tr.transfer(v, stages[prev][1], params)
-            lbx_i, ubx_i = stage_bounds(name, params, v) if stage_bounds else (lbx, ubx)
+            solved = prev is not None and success  # v solves the previous stage
+            lbx_i, ubx_i = stage_bounds(name, params, v, solved) if stage_bounds else (lbx, ubx)
             v = np.clip(v, lbx_i, ubx_i)
             args = {"x0": v, "p": params, "lbx": lbx_i, "ubx": ubx_i, "lbg": lbg, "ubg": ubg}
             if lam_g is not None:

@@ -185,15 +185,18 @@ class TimeSteppingTranscription:
         return 2 if not self.penalty and self.relax.polish == "always" else 1
 
     def stage_bounds(
-        self, name: str, params: np.ndarray, v: np.ndarray
+        self, name: str, params: np.ndarray, v: np.ndarray, solved: bool = True
     ) -> tuple[np.ndarray, np.ndarray]:
-        """Polish: every pair fixed. σ stages at or below ``relaxation.fix_from``: the pairs
-        whose mode is already clear at v (one factor ``fix_ratio`` times the other) fixed,
-        the rest relaxed by σ (an active-set homotopy: fewer degenerate products each σ)."""
+        """Polish: every pair fixed. σ stages at or below ``relaxation.fix_from``, started
+        from a solved stage (``solved``; not a guess or a resampled plan): the pairs whose
+        mode is already clear at v (one factor ``fix_ratio`` times the other) fixed, the rest
+        relaxed by σ (an active-set homotopy: fewer degenerate products each σ)."""
         if name == POLISH:
             return self.polish_bounds(v)
         fix_from = self.relax.fix_from
-        if not self.penalty and fix_from is not None and params[0] <= fix_from * (1 + 1e-9):
+        if not solved or self.penalty or fix_from is None:
+            return self.lbx, self.ubx
+        if params[0] <= fix_from * (1 + 1e-9):
             return self.polish_bounds(v, self.relax.fix_ratio)
         return self.lbx, self.ubx
 
