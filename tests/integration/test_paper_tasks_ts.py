@@ -17,11 +17,13 @@ from worker.planning.result import PlanResult
 pytestmark = pytest.mark.paper
 
 # Acceptance tests of issue 4 that do not pass yet. They are deselected from the default run
-# (pyproject: -m "not open_issue") because they are known to fail and take far longer than CI
-# allows: A.2 did not converge within an hour at N = 160; B.2 converges (~22 min) but its
-# fingers slide round the disk without a gait. Run them with `pytest -m open_issue`.
-OPEN_A2 = pytest.mark.open_issue(reason="issue 4: capsule_gripper (A.2) does not converge yet")
-OPEN_B2 = pytest.mark.open_issue(reason="issue 4: B.2 converges but shows no finger gait yet")
+# (pyproject: -m "not open_issue") because they are known to fail. A.2 (~8 min) ends with a
+# physically valid plan (every independent check passes, complementarity ~1e-10) but IPOPT
+# stops at its acceptable level on the N = 160 grid, and only the floor carries impulses.
+# B.2 (~2.5 min) converges; fingers H0 and H2 break and remake contact, H1 slides throughout.
+# Run them with `pytest -m open_issue`.
+OPEN_A2 = pytest.mark.open_issue(reason="issue 4: capsule_gripper (A.2) stops at acceptable level")
+OPEN_B2 = pytest.mark.open_issue(reason="issue 4: B.2 converges, but finger H1 never lifts off")
 
 
 def _plan(name: str, tmp_path) -> tuple[int, PlanResult]:
