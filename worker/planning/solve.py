@@ -266,10 +266,10 @@ class Planner:
             )
             v = np.array(sol["x"]).ravel()
             lam_g, lam_x = np.array(sol["lam_g"]).ravel(), np.array(sol["lam_x"]).ravel()
+            prev, i = i, i + 1
             if state["stop"]:
                 status, success = "User_Requested_Stop", False
                 break
-            prev, i = i, i + 1
             if success:
                 last_good = (v, lam_g, lam_x)
             elif rescue is not None and stages[-1] is not rescue:
