@@ -227,7 +227,8 @@ class Planner:
         sol = None
         status, success = "Not_Run", False
         stage_bounds = getattr(self.tr, "stage_bounds", None)  # hook: per-stage lbx/ubx
-        rescue = getattr(self.tr, "rescue_stage", _none_stage)()  # hook: run if a stage fails
+        # hook: the stage to run instead of the rest of the homotopy when one fails
+        rescue = self.tr.rescue_stage() if hasattr(self.tr, "rescue_stage") else None
         last_good = None  # (v, lam_g, lam_x) of the latest stage that succeeded
         i, prev = 0, None
         while i < len(stages):
@@ -339,10 +340,6 @@ class Planner:
 
 
 def _none(_v: np.ndarray) -> None:
-    return None
-
-
-def _none_stage() -> None:
     return None
 
 

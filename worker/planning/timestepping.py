@@ -194,9 +194,8 @@ class TimeSteppingTranscription:
         if name == POLISH:
             return self.polish_bounds(v)
         fix_from = self.relax.fix_from
-        if not solved or self.penalty or fix_from is None:
-            return self.lbx, self.ubx
-        if params[0] <= fix_from * (1 + 1e-9):
+        active = solved and not self.penalty and fix_from is not None
+        if active and params[0] <= fix_from * (1 + 1e-9):
             return self.polish_bounds(v, self.relax.fix_ratio)
         return self.lbx, self.ubx
 
@@ -435,7 +434,6 @@ class TimeSteppingTranscription:
             self.cost_terms["gamma_regularisation"] = (
                 self.cm.gamma_weight * h * ca.sumsqr(C[sl["gamma"], :])
             )
-        if self.cm.gamma_weight > 0:
             # with the H metric only λ_T+ − λ_T− enters (8b) and (9c): where a contact sticks
             # (s_T± = 0) both could grow together up to the impulse limit; this gives that
             # direction curvature (the NLP's Hessian is otherwise singular along it)
@@ -546,8 +544,7 @@ class TimeSteppingTranscription:
         X = self.object_guess()
         Xs = X / self.x_scale[:, None]
         D = np.array(self.diagnostics_function().map(self.N)(Xs[:, 1:]))
-        gap, slip, normal = D[0::6][:nc], D[1::6][:nc], np.stack([D[4::6][:nc], D[5::6][:nc]])
-        vel = s.scaling.length / self.h
+        gap, normal = D[0::6][:nc], np.stack([D[4::6][:nc], D[5::6][:nc]])
         C = np.zeros((CV * nc, self.N))
         gdir = s.gravity() / max(np.linalg.norm(s.gravity()), 1e-12)
         near = gap < NEAR_CONTACT
@@ -557,13 +554,7 @@ class TimeSteppingTranscription:
             )
             support = np.maximum(-(gdir[0] * normal[0, i] + gdir[1] * normal[1, i]), 0.0)
             C[sl["lam_N"].start + i] = np.where(near[i], support / count, 0.0)
-        Dt = -slip / vel  # object relative to other body, scaled
-        C[sl["gamma"]] = np.abs(Dt)
-        C[sl["s_N"]] = np.maximum(gap, 0.0) / s.scaling.length
-        C[sl["s_Tp"]] = np.abs(Dt) + Dt
-        C[sl["s_Tm"]] = np.abs(Dt) - Dt
-        mu = np.array([cb.mu for cb in s.contacts])[:, None]
-        C[sl["s_F"]] = mu * C[sl["lam_N"]]
+        self._fill_lifted(Xs, C, D)  # γ = |ġ_T|, the slacks from their equalities
         return np.clip(self.layout.join(Xs, C), self.lbx, self.ubx)
 
     def resample(self, coarse: Trajectory, params: np.ndarray) -> np.ndarray:
@@ -595,7 +586,8 @@ class TimeSteppingTranscription:
             qs = q[0] + np.vstack([np.zeros(b.nq), np.cumsum(vs * np.diff(tf)[:, None], axis=0)])
             X[b.q_offset : b.q_offset + b.nq] = qs.T
             X[b.q_offset + b.nq : b.q_offset + 2 * b.nq] = np.vstack([vel[0], vs]).T
-        Xs = np.clip(X / self.x_scale[:, None], *self._x_bounds())
+        x_lo, x_hi = self.layout.split(self.lbx)[0], self.layout.split(self.ubx)[0]
+        Xs = np.clip(X / self.x_scale[:, None], x_lo, x_hi)
         ratio = (np.diff(tf) / hc[km])[None, :]
         by_contact = {c.name: c for c in coarse.contacts}
         C = np.zeros((CV * nc, self.N))
@@ -611,15 +603,13 @@ class TimeSteppingTranscription:
         self._fill_lifted(Xs, C)
         return np.clip(self.layout.join(Xs, C), self.lbx, self.ubx)
 
-    def _x_bounds(self) -> tuple[np.ndarray, np.ndarray]:
-        X0, X1 = self.layout.split(self.lbx)[0], self.layout.split(self.ubx)[0]
-        return X0, X1
-
-    def _fill_lifted(self, Xs: np.ndarray, C: np.ndarray) -> None:
+    def _fill_lifted(self, Xs: np.ndarray, C: np.ndarray, D: np.ndarray | None = None) -> None:
         """s_N = g_N, s_T± = ±ġ_T + γ with γ >= |ġ_T|, s_F = μ λ_N − |λ_T+ − λ_T−| >= 0 (by
-        shrinking the friction impulse into the cone): the equalities of (9a)-(9c) at Xs."""
+        shrinking the friction impulse into the cone): the equalities of (9a)-(9c) at Xs
+        (``D``: the contact diagnostics at Xs[:, 1:], when already evaluated)."""
         s, sl, nc = self.system, self.sl, self.nc
-        D = np.array(self.diagnostics_function().map(self.N)(Xs[:, 1:]))
+        if D is None:
+            D = np.array(self.diagnostics_function().map(self.N)(Xs[:, 1:]))
         vel = s.scaling.length / self.h
         gap, Dt = D[0::6][:nc], -D[1::6][:nc] / vel
         gam = np.maximum(C[sl["gamma"]], np.abs(Dt))
