@@ -6,11 +6,10 @@ rolls it up e1, H1 takes over and carries it at the end.
 """
 
 import json
-import subprocess
-import sys
 
 import numpy as np
 import pytest
+from cli_plan import plan_via_cli
 
 from worker.planning.reference import funnel_bound
 from worker.planning.result import PlanResult
@@ -19,14 +18,7 @@ pytestmark = pytest.mark.paper
 
 
 def _plan(name: str, tmp_path) -> tuple[int, PlanResult]:
-    out = tmp_path / f"{name}.json"
-    p = subprocess.run(
-        [sys.executable, "-m", "worker.cli", "plan", name, "--output", str(out), "--quiet"],
-        capture_output=True,
-        text=True,
-        timeout=1500,
-    )
-    return p.returncode, PlanResult.model_validate_json(out.read_text())
+    return plan_via_cli(name, tmp_path, timeout=1500)
 
 
 @pytest.fixture(scope="module")

@@ -6,11 +6,9 @@ B.2 turn the disk by 2 pi with a finger gait (every finger breaks and remakes co
 keeps every pairwise normal-force sum >= epsilon.
 """
 
-import subprocess
-import sys
-
 import numpy as np
 import pytest
+from cli_plan import plan_via_cli
 
 from worker.planning.result import PlanResult
 
@@ -27,14 +25,7 @@ OPEN_B2 = pytest.mark.open_issue(reason="issue 4: B.2 converges, but finger H1 n
 
 
 def _plan(name: str, tmp_path) -> tuple[int, PlanResult]:
-    out = tmp_path / f"{name}.json"
-    p = subprocess.run(
-        [sys.executable, "-m", "worker.cli", "plan", name, "--output", str(out), "--quiet"],
-        capture_output=True,
-        text=True,
-        timeout=3000,
-    )
-    return p.returncode, PlanResult.model_validate_json(out.read_text())
+    return plan_via_cli(name, tmp_path, timeout=3000)
 
 
 def _gait(on: np.ndarray) -> bool:

@@ -12,7 +12,7 @@ import pytest
 from playwright.sync_api import Page, sync_playwright
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "web"))
-from browser import ARGS, CHROMIUM, VIEWPORT, close_notifications  # noqa: E402
+from browser import ARGS, CHROMIUM, VIEWPORT, close_notifications, open_job, wait_for  # noqa: E402
 
 from web.app import ViewerApp  # noqa: E402
 from web.client import ApiClient  # noqa: E402
@@ -27,15 +27,6 @@ def _submit(api, body: dict) -> str:
     r = api.post("/v1/plans", json=body)
     assert r.status_code == 202, r.text
     return r.json()["id"]
-
-
-def _wait(pred, timeout: float, what: str) -> None:  # noqa: ANN001
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if pred():
-            return
-        time.sleep(0.1)
-    raise AssertionError(f"timed out waiting for {what}")
 
 
 def _dropdown(page: Page):  # noqa: ANN202
@@ -69,7 +60,7 @@ def test_refresh_list_and_pick_a_job_from_the_dropdown(stack, api, until):
             page.goto(viewer.url)
             page.get_by_text("Refresh list").wait_for(timeout=30000)
             close_notifications(page)
-            _wait(lambda: len(viewer.sessions) == 1, 10, "the tab's session")
+            wait_for(lambda: len(viewer.sessions) == 1, 10, "the tab's session")
             session = next(iter(viewer.sessions.values()))
 
             # Listed on connect, newest first, with the scenario and the state, after a
@@ -88,7 +79,7 @@ def test_refresh_list_and_pick_a_job_from_the_dropdown(stack, api, until):
             second = _submit(api, TINY)
             assert not any(o.startswith(second) for o in _options(page))
             page.get_by_role("button", name="Refresh list").click()
-            _wait(lambda: session.job_dropdown.options[1].startswith(second), 10, "new list")
+            wait_for(lambda: session.job_dropdown.options[1].startswith(second), 10, "new list")
             options = _options(page)
             assert options[0] == "(choose a job)"
             assert options[1].startswith(f"{second} | disk_push_small | ")
@@ -98,7 +89,7 @@ def test_refresh_list_and_pick_a_job_from_the_dropdown(stack, api, until):
             # Choosing the first job in the dropdown shows it: live panel, then its plan.
             _dropdown(page).click()
             page.get_by_role("option", name=f"{first} | disk_push_small | succeeded").click()
-            _wait(lambda: session.plan_id == first, 10, "the chosen job")
+            wait_for(lambda: session.plan_id == first, 10, "the chosen job")
             page.get_by_text("Checks: all passed").wait_for(timeout=60000)
             text = page.inner_text("body").replace("`", "")
             assert f"job {first}" in text and "disk_push_small" in text
@@ -111,20 +102,12 @@ def test_refresh_list_and_pick_a_job_from_the_dropdown(stack, api, until):
 
             # A job opened by id: the dropdown follows, so the first job can be chosen again.
             until(api, second, {"succeeded"}, 90)
-            box = (
-                page.locator("label", has_text="Job id")
-                .first.locator("xpath=ancestor::div[.//input][1]")
-                .locator("input")
-                .first
-            )
-            box.fill(second)
-            box.press("Enter")
-            page.get_by_role("button", name="Show job").click()
-            _wait(lambda: session.plan_id == second, 10, "job 2 opened by id")
-            _wait(lambda: session.job_dropdown.value.startswith(second), 10, "dropdown at job 2")
+            open_job(page, second)
+            wait_for(lambda: session.plan_id == second, 10, "job 2 opened by id")
+            wait_for(lambda: session.job_dropdown.value.startswith(second), 10, "dropdown at job 2")
             _dropdown(page).click()
             page.get_by_role("option", name=f"{first} | disk_push_small | succeeded").click()
-            _wait(lambda: session.plan_id == first, 10, "the first job again")
+            wait_for(lambda: session.plan_id == first, 10, "the first job again")
             b.close()
     finally:
         viewer.stop()

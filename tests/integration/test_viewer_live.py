@@ -21,6 +21,7 @@ from browser import (
     VIEWPORT,
     color_share,
     drawn_share,
+    open_job,
     scene_pixels,
 )  # noqa: E402
 
@@ -62,15 +63,7 @@ def test_live_job_streams_snapshots_then_plays_back(stack, api):
             )
             assert r.status_code == 202, r.text
             job = r.json()["id"]
-            box = (
-                page.locator("label", has_text="Job id")
-                .first.locator("xpath=ancestor::div[.//input][1]")
-                .locator("input")
-                .first
-            )
-            box.fill(job)
-            box.press("Enter")
-            page.get_by_role("button", name="Show job").click()
+            open_job(page, job)
 
             # Snapshots arrive in the page while the job is still running.
             session = None

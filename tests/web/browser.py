@@ -5,6 +5,7 @@ from __future__ import annotations
 import contextlib
 import io
 import shutil
+import time
 
 import numpy as np
 from PIL import Image
@@ -68,3 +69,26 @@ def set_slider(page, label: str, value: float) -> None:  # noqa: ANN001
     box.press("Control+a")
     box.fill(f"{value:g}")
     box.press("Enter")
+
+
+def wait_for(pred, timeout: float = 15.0, what: str = "condition") -> None:  # noqa: ANN001
+    """Poll ``pred`` every 0.1 s until it holds; fail naming ``what`` after ``timeout`` s."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if pred():
+            return
+        time.sleep(0.1)
+    raise AssertionError(f"timed out waiting for {what}")
+
+
+def open_job(page, job_id: str) -> None:  # noqa: ANN001
+    """Type a job id into the viewer's "Job id" box and press "Show job"."""
+    box = (
+        page.locator("label", has_text="Job id")
+        .first.locator("xpath=ancestor::div[.//input][1]")
+        .locator("input")
+        .first
+    )
+    box.fill(job_id)
+    box.press("Enter")
+    page.get_by_role("button", name="Show job").click()

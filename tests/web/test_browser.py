@@ -23,6 +23,7 @@ from browser import (
     scene_pixels,
     set_slider,
     slider_input,
+    wait_for,
 )
 from playwright.sync_api import Browser, Page, sync_playwright
 from viewer_fixtures import make_result
@@ -31,15 +32,6 @@ from web.app import ViewerApp
 from web.scene import OBJECT_COLOR, SceneModel
 
 pytestmark = pytest.mark.timeout(120)
-
-
-def wait_for(pred, timeout: float = 15.0, what: str = "condition") -> None:  # noqa: ANN001
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if pred():
-            return
-        time.sleep(0.1)
-    raise AssertionError(f"timed out waiting for {what}")
 
 
 @pytest.fixture(scope="module")
