@@ -36,7 +36,7 @@ from worker.planning.guess import finger_path_guess, object_path_guess
 from worker.planning.result import BodyTrajectory, ContactTrajectory, SuggestedPath, Trajectory
 from worker.planning.scenario import PenaltyParams, Scenario, TrackingCost
 from worker.planning.system import System
-from worker.planning.transcription import Group, fix_boundary_states
+from worker.planning.transcription import Group, TranscriptionBase, fix_boundary_states
 
 PARAM_NAMES = ("f_N0", "f_hat", "g_hat", "c1", "c2", "c3")
 FORCE_LIMIT = 100.0  # upper bound on |f| in units of m g (safety limit, sec. 4.1)
@@ -97,7 +97,7 @@ def reference_path(sc: Scenario, term: TrackingCost, t: np.ndarray) -> np.ndarra
 
 
 @dataclass
-class PenaltyTranscription:
+class PenaltyTranscription(TranscriptionBase):
     system: System
     layout: Layout = field(init=False)
     groups: list[Group] = field(default_factory=list)

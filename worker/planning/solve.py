@@ -134,7 +134,7 @@ class Planner:
             ipopt.update(
                 {"mu_strategy": "monotone", "mu_init": 1e-3, "bound_push": 1e-6, "bound_frac": 1e-6}
             )
-        ipopt.update(getattr(self.tr, "ipopt_options", dict)())  # model-specific (hook)
+        ipopt.update(self.tr.ipopt_options())  # model-specific
         ipopt.update(s.ipopt)
         if s.max_wall_time_s:
             ipopt["max_wall_time"] = s.max_wall_time_s
@@ -179,7 +179,7 @@ class Planner:
             if r.status == "User_Requested_Stop":
                 return coarse
             # (hook) e.g. the polishing stage needs a solved σ stage on the fine grid first
-            k_min = getattr(self.tr, "min_refine_stages", 1)
+            k_min = self.tr.min_refine_stages
             k = min(max(self.scenario.solver.refine_stages, k_min), len(stages))
             final = stages[-1][1]  # the coarse plan's parameters
             stages = stages[-k:]
@@ -188,7 +188,7 @@ class Planner:
             modes = ["refined"] + ["warm"] * (k - 1)
             stage_offset += len(prior)
         state = {"stage": 0, "iter": 0, "stop": False, "name": stages[0][0]}
-        lbg, ubg, lbx, ubx = self.tr.lbg, self.tr.ubg, self.tr.lbx, self.tr.ubx
+        lbg, ubg = self.tr.lbg, self.tr.ubg
         every = self.scenario.solver.iterate_every
 
         def handler(x: np.ndarray, f: float) -> bool:
@@ -226,9 +226,8 @@ class Planner:
         stage_reports: list[HomotopyStage] = []
         sol = None
         status, success = "Not_Run", False
-        stage_bounds = getattr(self.tr, "stage_bounds", None)  # hook: per-stage lbx/ubx
-        # hook: the stage to run instead of the rest of the homotopy when one fails
-        rescue = self.tr.rescue_stage() if hasattr(self.tr, "rescue_stage") else None
+        # the stage to run instead of the rest of the homotopy when one fails
+        rescue = self.tr.rescue_stage()
         last_good = None  # (v, lam_g, lam_x) of the latest stage that succeeded
         i, prev = 0, None
         while i < len(stages):
@@ -238,7 +237,7 @@ class Planner:
             if prev is not None:
                 v = self.tr.transfer(v, stages[prev][1], params)
             solved = prev is not None and success  # v solves the previous stage
-            lbx_i, ubx_i = stage_bounds(name, params, v, solved) if stage_bounds else (lbx, ubx)
+            lbx_i, ubx_i = self.tr.stage_bounds(name, params, v, solved)
             v = np.clip(v, lbx_i, ubx_i)
             args = {"x0": v, "p": params, "lbx": lbx_i, "ubx": ubx_i, "lbg": lbg, "ubg": ubg}
             if lam_g is not None:
@@ -257,7 +256,7 @@ class Planner:
                 HomotopyStage(
                     index=stage_offset + i,
                     name=name,
-                    params=self._reported_params(name, params),
+                    params=self.tr.reported_params(name, params),
                     iterations=iters,
                     status=status,
                     success=success,
@@ -309,16 +308,10 @@ class Planner:
             constraint_groups=groups,
             cost_terms=dict(zip(self.tr.cost_terms.keys(), costs, strict=True)),
             stages=prior + stage_reports,
-            complementarity_residual=getattr(self.tr, "complementarity_residual", _none)(v),
+            complementarity_residual=self.tr.complementarity_residual(v),
         )
         checks = check_result(self.scenario, traj)
         return PlanResult(scenario=self.scenario, report=report, trajectory=traj, checks=checks)
-
-    def _reported_params(self, name: str, params: np.ndarray) -> dict[str, float]:
-        report = getattr(self.tr, "reported_params", None)  # hook
-        if report is not None:
-            return report(name, params)
-        return dict(zip(self.tr.param_names(), params.tolist(), strict=True))
 
     @staticmethod
     def derivative_nnz(solver: ca.Function) -> tuple[int, int]:
@@ -337,10 +330,6 @@ class Planner:
             return {k: float(its[k][-1]) for k in ("inf_pr", "inf_du", "mu")}
         except (KeyError, IndexError, RuntimeError, AttributeError, TypeError):
             return {}
-
-
-def _none(_v: np.ndarray) -> None:
-    return None
 
 
 def solve_scenario(scenario: Scenario, on_iteration: OnIteration | None = None) -> PlanResult:

@@ -44,7 +44,7 @@ from worker.planning.penalty import reference_path
 from worker.planning.result import BodyTrajectory, ContactTrajectory, SuggestedPath, Trajectory
 from worker.planning.scenario import Scenario, TrackingCost
 from worker.planning.system import HAND_KINDS, System
-from worker.planning.transcription import Group, fix_boundary_states
+from worker.planning.transcription import Group, TranscriptionBase, fix_boundary_states
 
 POLISH = "polish"  # the exact-complementarity stage (``polish_bounds``)
 CLEAR_FACTOR = 1e-3  # scaled: a pair's larger factor must reach this for its mode to be clear
@@ -106,7 +106,7 @@ def contact_slices(nc: int) -> dict[str, slice]:
 
 
 @dataclass
-class TimeSteppingTranscription:
+class TimeSteppingTranscription(TranscriptionBase):
     system: System
     layout: Layout = field(init=False)
     groups: list[Group] = field(default_factory=list)
@@ -154,8 +154,7 @@ class TimeSteppingTranscription:
         return ("rho",) if self.penalty else PARAM_NAMES
 
     # -- hooks for the solve loop ----------------------------------------------------------
-    @staticmethod
-    def ipopt_options() -> dict[str, object]:
+    def ipopt_options(self) -> dict[str, object]:
         """IPOPT options this model needs: exact bounds (λ >= 0 and s >= 0 must hold; the
         default bound_relax_factor 1e-8 loosens them)."""
         return {"bound_relax_factor": 0.0}
@@ -203,7 +202,7 @@ class TimeSteppingTranscription:
         """The polishing stage is at exact complementarity: reported as σ = 0."""
         if name == POLISH:
             return {"sigma": 0.0}
-        return dict(zip(self.param_names(), params.tolist(), strict=True))
+        return super().reported_params(name, params)
 
     def polish_bounds(self, v: np.ndarray, ratio: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
         """Variable bounds of the polishing stage (the tightened NLP of the MPCC): per

@@ -4,6 +4,8 @@ A transcription turns a ``System`` into NLP (13): decision vector V, parameters 
 homotopy parameters of the model), objective f (a sum of named terms), constraints g in
 named groups with bounds, variable bounds, an initial guess, and a decoder from V to a
 ``Trajectory``. ``solve.Planner`` drives IPOPT over ``stage_params()`` using only this.
+``TranscriptionBase`` gives the optional hooks of the solve loop their neutral defaults; a
+model overrides the ones it needs (the time-stepping homotopy uses all of them).
 """
 
 from __future__ import annotations
@@ -71,6 +73,60 @@ class Transcription(Protocol):
     def decode(self, v: np.ndarray, params: np.ndarray) -> Trajectory: ...
 
     def param_names(self) -> tuple[str, ...]: ...
+
+    # optional hooks of the solve loop (defaults in TranscriptionBase)
+    def ipopt_options(self) -> dict[str, object]: ...
+
+    @property
+    def min_refine_stages(self) -> int: ...
+
+    def stage_bounds(
+        self, name: str, params: np.ndarray, v: np.ndarray, solved: bool
+    ) -> tuple[np.ndarray, np.ndarray]: ...
+
+    def rescue_stage(self) -> tuple[str, np.ndarray] | None: ...
+
+    def reported_params(self, name: str, params: np.ndarray) -> dict[str, float]: ...
+
+    def complementarity_residual(self, v: np.ndarray) -> float | None: ...
+
+
+class TranscriptionBase:
+    """Neutral defaults of the solve loop's optional hooks."""
+
+    lbx: np.ndarray
+    ubx: np.ndarray
+
+    def param_names(self) -> tuple[str, ...]:
+        raise NotImplementedError
+
+    def ipopt_options(self) -> dict[str, object]:
+        """IPOPT options the model needs on top of the scenario's."""
+        return {}
+
+    @property
+    def min_refine_stages(self) -> int:
+        """Stages the fine grid must re-solve at least after a coarse solve."""
+        return 1
+
+    def stage_bounds(
+        self, name: str, params: np.ndarray, v: np.ndarray, solved: bool
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Variable bounds of one stage, from its start point ``v`` (``solved``: ``v``
+        solves the previous stage)."""
+        return self.lbx, self.ubx
+
+    def rescue_stage(self) -> tuple[str, np.ndarray] | None:
+        """The stage to run instead of the rest of the homotopy when a stage fails."""
+        return None
+
+    def reported_params(self, name: str, params: np.ndarray) -> dict[str, float]:
+        """A stage's parameters as the report shows them."""
+        return dict(zip(self.param_names(), np.asarray(params).tolist(), strict=True))
+
+    def complementarity_residual(self, v: np.ndarray) -> float | None:
+        """Largest complementarity product at ``v`` (models without complementarity: None)."""
+        return None
 
 
 def make_transcription(system: System) -> Transcription:
