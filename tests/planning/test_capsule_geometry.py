@@ -50,6 +50,59 @@ def test_capsule_point_matches_reference_everywhere_also_at_the_cap_joins():
     assert checked == 200
 
 
+def _exact_capsule_point_gap(c, th, p):
+    """Distance to the axis segment with the exact clamp, minus r (no blend)."""
+    p0, p1 = ref.capsule_ends(c, th, L_HALF)
+    e = p1 - p0
+    s = np.clip((p - p0) @ e / (e @ e), 0.0, 1.0)
+    return np.linalg.norm(p - (p0 + s * e)) - R
+
+
+def test_capsule_blend_is_the_same_in_both_modules():
+    assert geo.CAPSULE_BLEND == ref.CAPSULE_BLEND
+
+
+def test_capsule_point_blend_is_local_and_small():
+    """Exact beyond CAPSULE_BLEND of a side/cap junction; within, near the surface, the gap is
+    off the exact capsule by < 3 delta^2 / (16 r) and the normal by < 3 delta / (16 r)."""
+    delta = ref.CAPSULE_BLEND
+    c, th = np.array([0.01, 0.02]), 0.7
+    p0, p1 = ref.capsule_ends(c, th, L_HALF)
+    axis = (p1 - p0) / (2 * L_HALF)
+    nrm = np.array([-axis[1], axis[0]])
+    worst_gap = worst_angle = 0.0
+    for along in np.linspace(-L_HALF - 0.02, L_HALF + 0.02, 801):
+        for side in (R, R + 0.004, -R):
+            p = c + along * axis + side * nrm
+            gap, n, _ = ref.capsule_point(c, th, L_HALF, R, p)
+            exact = _exact_capsule_point_gap(c, th, p)
+            if abs(abs(along) - L_HALF) > delta:
+                assert gap == pytest.approx(exact, abs=1e-15)
+            worst_gap = max(worst_gap, abs(gap - exact))
+            foot = p0 + np.clip((p - p0) @ (p1 - p0) / (4 * L_HALF**2), 0, 1) * (p1 - p0)
+            n_exact = (foot - p) / np.linalg.norm(foot - p)
+            worst_angle = max(worst_angle, float(np.arccos(np.clip(n @ n_exact, -1, 1))))
+    assert 0 < worst_gap < 3 * delta**2 / (16 * R)
+    assert 0 < worst_angle < 3 * delta / (16 * R)
+
+
+def test_capsule_point_gap_is_twice_differentiable_across_the_cap_junction():
+    """The Hessian of the point-capsule gap changes continuously along a path through the
+    side/cap junction (the exact clamp makes it jump by 1/r there)."""
+    c, th, p = ca.SX.sym("c", 2), ca.SX.sym("th"), ca.SX.sym("p", 2)
+    z = ca.vertcat(c, th, p)
+    gap = geo.capsule_point_frame(c, th, L_HALF, R, p).gap
+    hess = ca.Function("H", [z], [ca.hessian(gap, z)[0]])
+    # capsule lying at the origin (theta = pi/2: cap 0 at +x); a point at height r moving
+    # along x through the junction at x = l
+    xs = np.linspace(L_HALF - 3e-3, L_HALF + 3e-3, 3001)
+    H = np.array([np.array(hess([0, 0, np.pi / 2, x, R])).ravel() for x in xs])
+    step = np.abs(np.diff(H, axis=0)).max()
+    assert step < 0.05 * (1 / R)  # steps of 2e-6 m: no jump
+    assert H[0, -1] == pytest.approx(0.0, abs=1e-9)  # on the flat side: no curvature in p_y
+    assert np.abs(H[-1]).max() > 0.5 / R  # on the cap: curvature ~ 1/r
+
+
 def test_capsule_point_side_and_cap_values():
     f = _capsule_point_fn()
     # capsule lying at the origin: a point 0.05 above the middle is 0.02 from its side,

@@ -24,6 +24,9 @@ import casadi as ca
 
 # Smoothing length (m) of the clamp that keeps the closest point on a segment.
 SEGMENT_SMOOTHING = 1e-3
+# Length (m, along the axis) over which a capsule's flat side blends into its end caps for
+# the point-capsule gap (``closest_point_on_axis``); the numpy reference uses the same value.
+CAPSULE_BLEND = 1e-3
 # Regularisation (m) of the Euclidean norm, so that its derivative exists at 0.
 NORM_EPS = 1e-9
 
@@ -46,6 +49,19 @@ def soft_ramp(s: ca.SX, delta: float) -> ca.SX:
     """C1 ramp max(0, s): exact for |s| >= delta, the quadratic (s + delta)^2 / (4 delta)
     in between (value and slope continuous at both joins)."""
     return ca.if_else(s <= -delta, 0.0, ca.if_else(s >= delta, s, (s + delta) ** 2 / (4 * delta)))
+
+
+def soft_ramp_c2(s: ca.SX, delta: float) -> ca.SX:
+    """C2 ramp max(0, s): exact for |s| >= delta, 2 delta (u^3 - u^4 / 2) with
+    u = (s + delta) / (2 delta) in between (its slope is the smoothstep 3u^2 - 2u^3: value,
+    slope and curvature continuous at both joins)."""
+    u = (s + delta) / (2 * delta)
+    return ca.if_else(s <= -delta, 0.0, ca.if_else(s >= delta, s, 2 * delta * (u**3 - u**4 / 2)))
+
+
+def smooth_clamp01_c2(s: ca.SX, delta: float) -> ca.SX:
+    """C2 clamp of s to [0, 1], exact on [delta, 1 - delta] and outside [-delta, 1 + delta]."""
+    return 1.0 - soft_ramp_c2(1.0 - soft_ramp_c2(s, delta), delta)
 
 
 def smooth_clamp01(s: ca.SX, delta: float) -> ca.SX:
@@ -137,17 +153,23 @@ def capsule_cap_center(center: ca.SX, theta: ca.SX, half_length: float, j: int) 
     return center + (2 * j - 1) * half_length * capsule_axis(theta)
 
 
-def closest_point_on_axis(p0: ca.SX, p1: ca.SX, c: ca.SX) -> ca.SX:
-    """Closest point to c on the moving segment [p0, p1] (symbolic end points), exact clamp.
+def closest_point_on_axis(p0: ca.SX, p1: ca.SX, c: ca.SX, length: float) -> ca.SX:
+    """Closest point to c on the moving axis segment [p0, p1] of length ``length``, with the
+    projection parameter clamped by ``smooth_clamp01_c2`` over CAPSULE_BLEND metres.
 
-    Unlike ``closest_point_on_segment`` no smoothing: a capsule is convex with a tangent-
-    continuous boundary, so its gap to a point is already C1 with the exact clamp (only the
-    Hessian jumps where the closest point passes from the side to a cap), and a smoothed
-    clamp moves the normal there: a fingertip resting at the side/cap junction (which the
-    optimiser likes) then sees a normal ~1e-2 off the true one."""
+    With the exact clamp the point-capsule gap is C1 only: its Hessian jumps by 1/r where
+    the closest point passes from the flat side to a cap (boundary curvature 0 to 1/r), and a
+    fingertip pinching the capsule likes to rest right there. On task A.2 IPOPT then stalls
+    at its acceptable level, the Hessian regularised every iteration. With the C2 clamp the
+    gap is C2 (the curvature ramps from 0 to 1/r over the blend). The blend moves the
+    closest point by at most 3 CAPSULE_BLEND / 16 along the axis, only within CAPSULE_BLEND
+    of a junction: near the surface the normal turns by less than 3 CAPSULE_BLEND / (16 r)
+    and the gap changes by less than 3 CAPSULE_BLEND^2 / (16 r) (6e-6 m bound, 9e-7 m
+    measured for the A.2 capsule); it is exact elsewhere. The numpy
+    reference blends the same way, so the independent checks see this model."""
     e = p1 - p0
     s = ca.dot(c - p0, e) / ca.dot(e, e)
-    return p0 + ca.fmin(ca.fmax(s, 0.0), 1.0) * e
+    return p0 + smooth_clamp01_c2(s, CAPSULE_BLEND / length) * e
 
 
 def capsule_point_frame(
@@ -157,7 +179,7 @@ def capsule_point_frame(
     point to its closest axis point (into the object)."""
     q0 = capsule_cap_center(center, theta, half_length, 0)
     q1 = capsule_cap_center(center, theta, half_length, 1)
-    q = closest_point_on_axis(q0, q1, p)
+    q = closest_point_on_axis(q0, q1, p, 2 * half_length)
     d = p - q
     dist = smooth_norm(d)
     n = -d / dist

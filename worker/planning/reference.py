@@ -2,12 +2,18 @@
 
 Independent of ``geometry.py`` (which builds CasADi graphs with a smoothed clamp): exact
 Euclidean formulas, used by the independent checks and by the unit tests as ground truth.
+One exception is part of the model, not of its numerics: a capsule's flat side blends into
+its caps over CAPSULE_BLEND metres for the point-capsule gap (see
+``geometry.closest_point_on_axis``), written here again in numpy.
 Same conventions: normal into the object, tangent = perp(normal), gap < 0 penetrating.
 """
 
 from __future__ import annotations
 
 import numpy as np
+
+# Side-to-cap blend length (m) of the point-capsule gap; equal to geometry.CAPSULE_BLEND.
+CAPSULE_BLEND = 1e-3
 
 
 def perp(v: np.ndarray) -> np.ndarray:
@@ -68,17 +74,37 @@ def capsule_ends(center, theta, half_length: float) -> tuple[np.ndarray, np.ndar
     return center - half_length * axis, center + half_length * axis
 
 
+def _ramp(s: np.ndarray, delta: float) -> np.ndarray:
+    """max(0, s), on |s| < delta the C2 blend 2 delta (u^3 - u^4 / 2), u = (s + delta)/(2 delta)."""
+    u = (s + delta) / (2 * delta)
+    return np.where(s <= -delta, 0.0, np.where(s >= delta, s, 2 * delta * (u**3 - u**4 / 2)))
+
+
+def blended_clamp01(s: np.ndarray, delta: float) -> np.ndarray:
+    """Clamp to [0, 1], exact outside delta of either end, C2 within."""
+    return 1.0 - _ramp(1.0 - _ramp(np.asarray(s, float), delta), delta)
+
+
 def _closest_on_moving_segment(p0: np.ndarray, p1: np.ndarray, c: np.ndarray) -> np.ndarray:
+    """Exact closest point to c on the segment [p0, p1] (arrays (..., 2))."""
     e = p1 - p0
     s = np.clip(np.sum((c - p0) * e, axis=-1) / np.sum(e * e, axis=-1), 0.0, 1.0)
     return p0 + s[..., None] * e
+
+
+def _closest_on_axis(p0: np.ndarray, p1: np.ndarray, c: np.ndarray) -> np.ndarray:
+    """Closest point on the capsule axis [p0, p1], side and caps blended (CAPSULE_BLEND)."""
+    e = p1 - p0
+    length = np.sqrt(np.sum(e * e, axis=-1))
+    s = np.sum((c - p0) * e, axis=-1) / np.sum(e * e, axis=-1)
+    return p0 + blended_clamp01(s, CAPSULE_BLEND / length)[..., None] * e
 
 
 def capsule_point(center, theta, half_length: float, radius: float, p):
     """Gap, normal (into the capsule), contact point for a capsule and a point."""
     p0, p1 = capsule_ends(center, theta, half_length)
     p = np.asarray(p, float)
-    q = _closest_on_moving_segment(p0, p1, p)
+    q = _closest_on_axis(p0, p1, p)
     d = p - q
     dist = np.linalg.norm(d, axis=-1)
     n = -d / dist[..., None]
