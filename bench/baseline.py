@@ -4,7 +4,9 @@
 one time step at a time from MX expressions (``opti.subject_to``), no ``expand``, no
 ``map``. The equations are the engine's own: the transcription's symbolic helpers (contact
 frames and slips, the spring law, the scaled funnel, the system's xdot and wrenches, the
-cost terms) are called on MX here, so the baseline follows the engine as it evolves.
+cost terms) are called on MX here, so the baseline follows the engine as it evolves. For
+the time-stepping model (``opti_problem_ts``) the engine's ``stage_rows`` (eqs. 8-9 of one
+time step) are called on MX step by step.
 ``equivalence`` evaluates both NLPs at the same points and is asserted by the smoke test; a
 constraint group the baseline does not know makes it raise.
 
@@ -101,6 +103,46 @@ def opti_problem(tr: Any) -> ca.Opti:
     return opti
 
 
+def opti_problem_ts(tr: Any) -> ca.Opti:
+    """The time-stepping transcription's NLP in Opti, time step by time step: variables
+    x_0, then (x_{k+1}, c_{k+1}) per step (the engine's layout), the rows of
+    ``tr.stage_rows`` on MX with the bounds of ``tr.stage_groups``, the normal-impulse sums
+    and the engine's cost terms (bounds of the variables not included)."""
+    s = tr.system
+    nx, ncv, N = s.nx, tr.layout.ncv, tr.N
+    opti = ca.Opti()
+    xs, cs = [opti.variable(nx)], []
+    for _ in range(N):  # declaration order = the engine's layout
+        xs.append(opti.variable(nx))
+        cs.append(opti.variable(ncv))
+    P = opti.parameter(1)
+    groups = tr.stage_groups()
+    for k in range(N):
+        rows = tr.stage_rows(xs[k], xs[k + 1], cs[k], P)
+        if len(rows) != len(groups):
+            raise RuntimeError("baseline out of date: the engine's stage groups changed")
+        for expr, (name, lb, ub) in zip(rows, groups, strict=True):
+            if expr.shape[0] != lb.size:
+                raise RuntimeError(f"baseline out of date: size of group '{name}'")
+            if expr.shape[0] == 0:
+                continue
+            if np.array_equal(lb, ub):
+                opti.subject_to(expr == ca.DM(lb))
+            elif np.all(np.isinf(lb)):
+                opti.subject_to(expr <= ca.DM(ub))
+            else:
+                opti.subject_to(opti.bounded(ca.DM(lb), expr, ca.DM(ub)))
+    names = [c.name for c in s.contacts]
+    lam_N = tr.sl["lam_N"].start
+    for con in tr.sc.constraints:  # sums of normal impulses, time step by time step
+        sel = [names.index(n) for n in tr.sc.resolve_contacts(con.contacts)]
+        for k in range(N):
+            total = sum((cs[k][lam_N + i] for i in sel), ca.MX(0))
+            opti.subject_to(total >= con.min / s.scaling.force)
+    opti.minimize(tr.build_cost(ca.horzcat(*xs), ca.horzcat(*cs), P))
+    return opti
+
+
 @contextlib.contextmanager
 def _coarse_planner(cls: type) -> Iterator[None]:
     """The engine's grid refinement builds its coarse problem as ``Planner(...)``: make that
@@ -138,15 +180,13 @@ class BaselinePlanner(Planner):
 
     def __init__(self, scenario: Any):
         super().__init__(scenario)  # the engine's problem: bounds, guess, stages, groups
-        if type(self.tr).__name__ != "PenaltyTranscription":
-            raise BaselineUnavailable(
-                f"no baseline for contact_model.type '{scenario.contact_model.type}' "
-                "(written for the penalty model)"
-            )
+        kind = type(self.tr).__name__
+        if kind not in ("PenaltyTranscription", "TimeSteppingTranscription"):
+            raise BaselineUnavailable(f"no baseline for the transcription {kind}")
         self.engine_nlp = self.nlp
         self.engine_build_time = self.build_time
         t0 = time.perf_counter()
-        self.opti = opti_problem(self.tr)
+        self.opti = (opti_problem if kind == "PenaltyTranscription" else opti_problem_ts)(self.tr)
         o = self.opti
         self.nlp = {"x": o.x, "p": o.p, "f": o.f, "g": o.g}
         self.baseline_lbg = np.array(o.value(o.lbg)).ravel()

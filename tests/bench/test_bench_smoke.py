@@ -14,8 +14,17 @@ from worker.planning.library import load_scenario
 TASK = "disk_push_small"
 
 
-def test_baseline_is_the_same_nlp():
-    bp = BaselinePlanner(load_scenario(TASK))
+@pytest.mark.parametrize(
+    ("name", "overrides"),
+    [
+        (TASK, None),  # penalty model
+        ("capsule_slide_small", None),  # time-stepping, no hands
+        ("capsule_gripper", {"horizon": {"N": 8}}),  # gripper, capsule, 14 contacts
+        ("disk_three_fingers_sliding", {"horizon": {"N": 8}}),  # normal-impulse sums
+    ],
+)
+def test_baseline_is_the_same_nlp(name, overrides):
+    bp = BaselinePlanner(load_scenario(name, overrides))
     eq = equivalence(bp)
     assert bp.nlp["x"].numel() == bp.engine_nlp["x"].numel() == bp.n
     assert eq["bounds_max_abs_diff"] == 0.0

@@ -34,6 +34,7 @@ each complementarity product is in units of m g h times L (or L / h).
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Any
 
 import casadi as ca
 import numpy as np
@@ -256,11 +257,25 @@ class TimeSteppingTranscription(TranscriptionBase):
 
     # -- symbolic pieces ------------------------------------------------------------------
     def stage_function(self) -> ca.Function:
+        """Rows of one time step k, (x_k, x_{k+1}, c_{k+1}, σ) -> g, in SX (``stage_rows``)."""
         s = self.system
-        nx, nc = s.nx, self.nc
-        ncv = CV * nc
-        xk, xk1 = ca.SX.sym("x", nx), ca.SX.sym("x_next", nx)
-        c, p = ca.SX.sym("c", ncv), ca.SX.sym("p", 1)
+        xk, xk1 = ca.SX.sym("x", s.nx), ca.SX.sym("x_next", s.nx)
+        c, p = ca.SX.sym("c", CV * self.nc), ca.SX.sym("p", 1)
+        outs = self.stage_rows(xk, xk1, c, p)
+        self._stage_sizes = [int(o.shape[0]) for o in outs]
+        return ca.Function(
+            "timestepping_stage",
+            [xk, xk1, c, p],
+            [ca.vertcat(*outs)],
+            ["x", "x_next", "c", "p"],
+            ["g"],
+        )
+
+    def stage_rows(self, xk: Any, xk1: Any, c: Any, p: Any) -> list[Any]:
+        """The constraint rows of one time step, one expression per group of
+        ``stage_groups``: (8a), (8b), the lifted (9a)-(9c) slacks, the relaxed products and the
+        hand's Δv. Works on SX (the engine) and on MX (the benchmark's baseline)."""
+        s = self.system
         sigma = p[0]
         Sx, Sc = ca.DM(self.x_scale), ca.DM(self.c_scale)
         X0, X1, C = Sx * xk, Sx * xk1, Sc * c
@@ -303,23 +318,15 @@ class TimeSteppingTranscription(TranscriptionBase):
             c_scaled[sl["lam_Tm"]] * c_scaled[sl["s_Tm"]] - sigma,
         )
         compl_F = c_scaled[sl["gamma"]] * c_scaled[sl["s_F"]] - sigma
-        outs = [
+        return [
             ca.vertcat(*kin),
             ca.vertcat(*dyn),
             ca.vertcat(*gap_rows),
             ca.vertcat(*slip_rows_p, *slip_rows_m),
             ca.vertcat(*cone_rows),
             *([] if self.penalty else [compl_N, compl_T, compl_F]),  # penalty: in the cost
-            ca.vertcat(*hand) if hand else ca.SX(0, 1),
+            ca.vertcat(*hand) if hand else type(xk)(0, 1),
         ]
-        self._stage_sizes = [int(o.shape[0]) for o in outs]
-        return ca.Function(
-            "timestepping_stage",
-            [xk, xk1, c, p],
-            [ca.vertcat(*outs)],
-            ["x", "x_next", "c", "p"],
-            ["g"],
-        )
 
     def stage_groups(self) -> list[tuple[str, np.ndarray, np.ndarray]]:
         """(name, lb, ub) per stage group, in the order of ``stage_function``."""
