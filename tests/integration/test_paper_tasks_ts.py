@@ -14,18 +14,23 @@ from worker.planning.result import PlanResult
 
 pytestmark = pytest.mark.paper
 
-# Acceptance tests of issue 4 that do not pass yet. They are deselected from the default run
-# (pyproject: -m "not open_issue") because they are known to fail. A.2 (~8 min) ends with a
-# physically valid plan (every independent check passes, complementarity ~1e-10) but IPOPT
-# stops at its acceptable level on the N = 160 grid, and only the floor carries impulses.
-# B.2 (~2.5 min) converges; fingers H0 and H2 break and remake contact, H1 slides throughout.
-# Run them with `pytest -m open_issue`.
-OPEN_A2 = pytest.mark.open_issue(reason="issue 4: capsule_gripper (A.2) stops at acceptable level")
+# Behaviour criteria of issue 4 that do not hold yet; deselected from the default run
+# (pyproject: -m "not open_issue") because they are known to fail. A.2 converges with every
+# check passing, but the gripper turns the capsule over in its pinch, pivoting it on the floor
+# alone (no second edge). B.2 converges; fingers H0 and H2 break and remake contact, H1 stays
+# in contact throughout (it alternates sticking and sliding under the disk). Convergence of
+# both is tested in the default run; run the criteria with `pytest -m open_issue`.
+OPEN_A2 = pytest.mark.open_issue(reason="issue 4: A.2 pushes on the floor only")
 OPEN_B2 = pytest.mark.open_issue(reason="issue 4: B.2 converges, but finger H1 never lifts off")
 
+_PLANS: dict[str, tuple[int, PlanResult]] = {}
 
-def _plan(name: str, tmp_path) -> tuple[int, PlanResult]:
-    return plan_via_cli(name, tmp_path, timeout=3000)
+
+def _plan(name: str, tmp_path_factory) -> tuple[int, PlanResult]:
+    """One CLI solve per scenario and test session, shared by the tests of that task."""
+    if name not in _PLANS:
+        _PLANS[name] = plan_via_cli(name, tmp_path_factory.mktemp(name), timeout=3000)
+    return _PLANS[name]
 
 
 def _gait(on: np.ndarray) -> bool:
@@ -44,12 +49,22 @@ def _assert_converged(code: int, r: PlanResult) -> None:
     assert items["terminal_velocity"].value <= 1e-3
 
 
-@OPEN_A2
-def test_a2_capsule_gripper_exploits_the_environment(tmp_path):
-    code, r = _plan("capsule_gripper", tmp_path)
+def test_a2_capsule_gripper_converges(tmp_path_factory):
+    code, r = _plan("capsule_gripper", tmp_path_factory)
     _assert_converged(code, r)
     assert r.report.complementarity_residual <= 1e-6
     assert r.report.stages[-1].params["sigma"] <= 1e-8
+    impulse0 = r.scenario.objects[0].mass * 9.81 * r.scenario.horizon.h  # m g h
+    floor = [c for c in r.trajectory.contacts if c.b == "P2P3"]
+    assert max(max(c.normal) for c in floor) > 0.1 * impulse0  # the floor carries it
+    fingers = [c for c in r.trajectory.contacts if c.kind == "finger"]
+    assert all(max(c.normal) > 0.1 * impulse0 for c in fingers)  # both fingertips push
+
+
+@OPEN_A2
+def test_a2_capsule_gripper_exploits_the_environment(tmp_path_factory):
+    code, r = _plan("capsule_gripper", tmp_path_factory)
+    _assert_converged(code, r)
     impulse0 = r.scenario.objects[0].mass * 9.81 * r.scenario.horizon.h  # m g h
     pushed = {
         c.b
@@ -60,14 +75,23 @@ def test_a2_capsule_gripper_exploits_the_environment(tmp_path):
     assert "P2P3" in pushed  # the floor
 
 
-@pytest.mark.parametrize(
-    "name", ["disk_three_fingers", pytest.param("disk_three_fingers_sliding", marks=OPEN_B2)]
-)
-def test_b_disk_three_fingers_finger_gait(tmp_path, name):
-    code, r = _plan(name, tmp_path)
+def _assert_disk_turned(code: int, r: PlanResult) -> None:
     _assert_converged(code, r)
     theta = np.asarray(r.body("O").q)[:, 2]
     assert theta[-1] == pytest.approx(2 * np.pi, abs=1e-3)
+    if r.scenario.contact_model.type == "penalty":
+        for con in r.scenario.constraints:
+            total = sum(np.asarray(r.contact(n).normal) for n in con.contacts)
+            assert total.min() >= con.min * (1 - 1e-6)
+    else:
+        assert r.report.complementarity_residual <= 1e-6
+        h = r.scenario.horizon.h
+        for con in r.scenario.constraints:  # impulses: the mean force over a step >= ε
+            total = sum(np.asarray(r.contact(n).normal) for n in con.contacts)
+            assert total.min() >= con.min * h * (1 - 1e-6)
+
+
+def _assert_finger_gait(r: PlanResult) -> None:
     for c in r.trajectory.contacts:
         # no contact: the finger is off the disk (penalty model: a positive gap, where the
         # spring force is below f_N0; time-stepping: a positive gap and no impulse)
@@ -75,9 +99,27 @@ def test_b_disk_three_fingers_finger_gait(tmp_path, name):
         if c.quantity == "impulse":
             on = on | (np.asarray(c.normal) > 0)
         assert _gait(on), f"{c.name} never breaks and remakes contact"
-    if r.scenario.contact_model.type == "penalty":
-        for con in r.scenario.constraints:
-            total = sum(np.asarray(r.contact(n).normal) for n in con.contacts)
-            assert total.min() >= con.min * (1 - 1e-6)
-    else:
-        assert r.report.complementarity_residual <= 1e-6
+
+
+def test_b1_disk_three_fingers_finger_gait(tmp_path_factory):
+    code, r = _plan("disk_three_fingers", tmp_path_factory)
+    _assert_disk_turned(code, r)
+    _assert_finger_gait(r)
+
+
+def test_b2_disk_three_fingers_sliding_converges(tmp_path_factory):
+    code, r = _plan("disk_three_fingers_sliding", tmp_path_factory)
+    _assert_disk_turned(code, r)
+    slid = [  # sliding is allowed and used: a finger moving on the disk while it pushes
+        c.name
+        for c in r.trajectory.contacts
+        if np.any((np.asarray(c.normal) > 0) & (np.abs(c.sliding_velocity) > 1e-3))
+    ]
+    assert slid, "no finger slides on the disk"
+
+
+@OPEN_B2
+def test_b2_disk_three_fingers_sliding_finger_gait(tmp_path_factory):
+    code, r = _plan("disk_three_fingers_sliding", tmp_path_factory)
+    _assert_disk_turned(code, r)
+    _assert_finger_gait(r)

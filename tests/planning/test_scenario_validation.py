@@ -123,3 +123,33 @@ def test_scenario_models_import_only_pydantic():
         "print(bad); sys.exit(1 if bad else 0)"
     )
     assert subprocess.run([sys.executable, "-c", code]).returncode == 0
+
+
+def test_gripper_orientation_range_is_validated_bounded_and_checked():
+    from worker.planning.checks import check_result
+    from worker.planning.solve import Planner
+
+    data = copy.deepcopy(scenario_dict("capsule_gripper"))
+    data["horizon"]["N"] = 6
+    data["solver"]["refine_from_N"] = None
+    data["manipulators"][0]["orientation_range"] = [0.5, 1.0]  # excludes psi(0) = 0
+    with pytest.raises(ScenarioError) as exc:
+        parse_scenario(data)
+    (err,) = exc.value.errors
+    assert err["path"] == "manipulators[0]" and "orientation_range" in err["message"]
+
+    data["manipulators"][0]["orientation_range"] = [-0.3, 0.4]
+    p = Planner(parse_scenario(data))
+    g = p.system.body("G")
+    x_lo, x_hi = (p.tr.layout.split(b)[0] * p.tr.x_scale[:, None] for b in (p.tr.lbx, p.tr.ubx))
+    assert x_lo[g.q_offset + 2, 1:] == pytest.approx(-0.3)
+    assert x_hi[g.q_offset + 2, 1:] == pytest.approx(0.4)
+    v = p.tr.initial_guess(p.tr.stage_params()[0][1])
+    assert p.tr.layout.split(v)[0][g.q_offset + 2].max() * p.tr.x_scale[g.q_offset + 2] <= 0.4
+    traj = p.tr.decode(v, p.tr.stage_params()[0][1])
+    turned = traj.model_copy(deep=True)
+    gb = next(b for b in turned.bodies if b.name == "G")
+    gb.q[-1][2] = 0.6  # beyond the range: the independent check must see it
+    items = {c.name: c for c in check_result(p.scenario, turned).items}
+    assert not items["workspace_and_actuator_bounds"].passed
+    assert items["workspace_and_actuator_bounds"].value == pytest.approx(0.2, abs=1e-9)

@@ -352,6 +352,9 @@ def check_time_stepping(sc: Scenario, traj: Trajectory) -> Checks:
             ]
             lo, hi = spec.opening_range
             bviol = max(bviol, float(np.max(lo - qq[:, 3])), float(np.max(qq[:, 3] - hi)))
+            if spec.orientation_range is not None:
+                lo, hi = spec.orientation_range
+                bviol = max(bviol, float(np.max(lo - qq[:, 2])), float(np.max(qq[:, 2] - hi)))
         else:
             vmax, amax = [spec.max_velocity] * 2, [spec.max_acceleration] * 2
         bviol = max(

@@ -248,6 +248,11 @@ class ParallelGripper(Model):
     velocity: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)
     workspace: Box = Field(default_factory=Box)
     opening_range: Interval = Field((0.0, 0.1), description="Bounds on w, m.")
+    orientation_range: Interval | None = Field(
+        None,
+        description="Bounds on psi, rad (a wrist's range; e.g. [-pi/2, pi/2] keeps the jaws "
+        "from pointing downwards). Default: unbounded.",
+    )
     jaw_length: float = Field(0.08, gt=0, description="Drawn length of the jaws, m.")
     max_velocity: float = Field(1.0, gt=0, description="|vx|, |vy| bound, m/s.")
     max_angular_velocity: float = Field(3.0, gt=0, description="|psi dot| bound, rad/s.")
@@ -261,6 +266,12 @@ class ParallelGripper(Model):
         lo, hi = self.opening_range
         if not 0 <= lo <= self.opening <= hi:
             raise ValueError("opening must lie in opening_range, which must start at >= 0")
+        if self.orientation_range is not None:
+            olo, ohi = self.orientation_range
+            if not olo <= self.orientation <= ohi:
+                raise ValueError(
+                    f"orientation {self.orientation} must lie in orientation_range [{olo}, {ohi}]"
+                )
         return self
 
     def fingertips(self) -> list[str]:

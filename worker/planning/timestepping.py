@@ -464,6 +464,8 @@ class TimeSteppingTranscription(TranscriptionBase):
             xlo[o : o + 2], xhi[o : o + 2] = [ws.x[0], ws.y[0]], [ws.x[1], ws.y[1]]
             if b.kind == "parallel_gripper":
                 xlo[o + 3], xhi[o + 3] = spec.opening_range
+                if spec.orientation_range is not None:
+                    xlo[o + 2], xhi[o + 2] = spec.orientation_range
             vmax = np.array(_hand_limits(spec)[0], dtype=float)
             xlo[o + b.nq : o + 2 * b.nq], xhi[o + b.nq : o + 2 * b.nq] = -vmax, vmax
         for b in s.objects:
@@ -538,6 +540,8 @@ class TimeSteppingTranscription(TranscriptionBase):
             target = np.vstack([qo[:2], spec.orientation + qo[2] - qo[2, 0], np.full_like(t, w)])
             target[0] = np.clip(target[0], *spec.workspace.x)
             target[1] = np.clip(target[1], *spec.workspace.y)
+            if spec.orientation_range is not None:
+                target[2] = np.clip(target[2], *spec.orientation_range)
             start = X[o : o + 4, :1]
             X[o : o + 4] = (1 - approach) * start + approach * target
         for b in s.bodies:  # backward Euler velocities, consistent with (8a)
