@@ -61,6 +61,24 @@ def test_checks_fail_on_a_tampered_trajectory(small):
     assert {"spring_law_eq2", "dynamics_residual_eq6"} <= failed and not checks.passed
 
 
+@pytest.mark.parametrize(
+    ("body", "k", "j", "delta", "check"),
+    [
+        ("H0", -1, 1, 5.0, "workspace_and_actuator_bounds"),  # a finger out of its box
+        ("H0", 0, 0, 1e-3, "initial_state"),  # a finger not where it starts
+        ("O", 0, 2, 1e-3, "initial_state"),  # the object turned at t = 0
+    ],
+)
+def test_checks_see_bounds_and_initial_state(small, body, k, j, delta, check):
+    r, _ = small
+    bad = r.trajectory.model_copy(deep=True)
+    b = next(b for b in bad.bodies if b.name == body)
+    b.q[k][j] += delta
+    items = {c.name: c for c in check_result(r.scenario, bad).items}
+    assert r.checks.passed and not items[check].passed
+    assert items[check].value >= delta * 0.99 or check == "workspace_and_actuator_bounds"
+
+
 def test_progress_callback_gets_iterations_and_snapshots(small):
     r, seen = small
     assert len(seen) >= r.report.iterations

@@ -45,6 +45,35 @@ def _terminal_items(sc: Scenario, q: np.ndarray, v: np.ndarray) -> list[CheckIte
     return out
 
 
+def _excess(x: np.ndarray, lo: float, hi: float) -> float:
+    """How far the values x leave [lo, hi] (0 inside)."""
+    x = np.asarray(x, dtype=float)
+    return max(float(np.max(lo - x, initial=0.0)), float(np.max(x - hi, initial=0.0)), 0.0)
+
+
+def _box_excess(qq: np.ndarray, box) -> float:
+    """How far positions qq[:, :2] leave an axis-aligned box (``.x``, ``.y`` intervals)."""
+    return max(_excess(qq[:, 0], *box.x), _excess(qq[:, 1], *box.y))
+
+
+def _position_box_excess(sc: Scenario, q: dict[str, np.ndarray]) -> float:
+    bx = sc.task.position_box
+    return 0.0 if bx is None else _box_excess(q[sc.task_object().name], bx)
+
+
+def _initial_state_item(sc: Scenario, q: dict[str, np.ndarray]) -> CheckItem:
+    """Every body starts where the scenario puts it (objects' poses, hands' configurations)."""
+    err = 0.0
+    for o in sc.objects:
+        err = max(err, float(np.abs(q[o.name][0] - [o.pose.x, o.pose.y, o.pose.theta]).max()))
+    for m in sc.manipulators:
+        want = list(m.position)
+        if m.type == "parallel_gripper":
+            want += [m.orientation, m.opening]
+        err = max(err, float(np.abs(q[m.name][0] - want).max()))
+    return _item("initial_state", err, TOL_BOUNDS)
+
+
 def check_result(sc: Scenario, traj: Trajectory) -> Checks:
     if sc.contact_model.type == "time_stepping":
         return check_time_stepping(sc, traj)
@@ -147,38 +176,17 @@ def check_penalty(sc: Scenario, traj: Trajectory) -> Checks:
     )
 
     # workspace, velocity and acceleration bounds of the fingers
-    bviol = 0.0
+    bviol = _position_box_excess(sc, q)
     for name, spec in finger_specs.items():
-        ws = spec.workspace
-        qq = q[name]
+        vmax, amax = spec.max_velocity, spec.max_acceleration
         bviol = max(
             bviol,
-            float(np.max(ws.x[0] - qq[:, 0], initial=0)),
-            float(np.max(qq[:, 0] - ws.x[1], initial=0)),
-            float(np.max(ws.y[0] - qq[:, 1], initial=0)),
-            float(np.max(qq[:, 1] - ws.y[1], initial=0)),
-            float(np.max(np.abs(v[name]) - spec.max_velocity, initial=0)),
-            float(np.max(np.abs(np.asarray(bodies[name].u)) - spec.max_acceleration, initial=0)),
-        )
-    if sc.task.position_box is not None:
-        bx, qq = sc.task.position_box, q[task_obj.name]
-        bviol = max(
-            bviol,
-            float(np.max(bx.x[0] - qq[:, 0], initial=0)),
-            float(np.max(qq[:, 0] - bx.x[1], initial=0)),
-            float(np.max(bx.y[0] - qq[:, 1], initial=0)),
-            float(np.max(qq[:, 1] - bx.y[1], initial=0)),
+            _box_excess(q[name], spec.workspace),
+            _excess(v[name], -vmax, vmax),
+            _excess(np.asarray(bodies[name].u), -amax, amax),
         )
     items.append(_item("workspace_and_actuator_bounds", bviol, TOL_BOUNDS))
-
-    # initial state and task
-    init = 0.0
-    for name, spec in obj_specs.items():
-        want = [spec.pose.x, spec.pose.y, spec.pose.theta]
-        init = max(init, float(np.abs(q[name][0] - want).max()))
-    for name, spec in finger_specs.items():
-        init = max(init, float(np.abs(q[name][0] - spec.position).max()))
-    items.append(_item("initial_state", init, TOL_BOUNDS))
+    items.append(_initial_state_item(sc, q))
     items += _terminal_items(sc, q[task_obj.name], v[task_obj.name])
     return Checks(passed=all(i.passed for i in items), items=items)
 
@@ -340,9 +348,9 @@ def check_time_stepping(sc: Scenario, traj: Trajectory) -> Checks:
         )
     )
 
-    bviol = 0.0
+    bviol = _position_box_excess(sc, q)
     for name, spec in hands.items():
-        ws, qq, vv = spec.workspace, q[name], v[name]
+        qq, vv = q[name], v[name]
         acc = np.diff(vv, axis=0) / h[:, None]
         if spec.type == "parallel_gripper":
             vmax = [spec.max_velocity] * 2 + [spec.max_angular_velocity, spec.max_opening_velocity]
@@ -350,48 +358,25 @@ def check_time_stepping(sc: Scenario, traj: Trajectory) -> Checks:
                 spec.max_angular_acceleration,
                 spec.max_opening_acceleration,
             ]
-            lo, hi = spec.opening_range
-            bviol = max(bviol, float(np.max(lo - qq[:, 3])), float(np.max(qq[:, 3] - hi)))
+            bviol = max(bviol, _excess(qq[:, 3], *spec.opening_range))
             if spec.orientation_range is not None:
-                lo, hi = spec.orientation_range
-                bviol = max(bviol, float(np.max(lo - qq[:, 2])), float(np.max(qq[:, 2] - hi)))
+                bviol = max(bviol, _excess(qq[:, 2], *spec.orientation_range))
         else:
             vmax, amax = [spec.max_velocity] * 2, [spec.max_acceleration] * 2
         bviol = max(
             bviol,
-            float(np.max(ws.x[0] - qq[:, 0])),
-            float(np.max(qq[:, 0] - ws.x[1])),
-            float(np.max(ws.y[0] - qq[:, 1])),
-            float(np.max(qq[:, 1] - ws.y[1])),
-            float(np.max(np.abs(vv) - np.array(vmax))),
-            float(np.max(np.abs(acc) - np.array(amax)) * h.mean()),
-        )
-    if sc.task.position_box is not None:
-        bx, qq = sc.task.position_box, q[task.name]
-        bviol = max(
-            bviol,
-            float(np.max(bx.x[0] - qq[:, 0])),
-            float(np.max(qq[:, 0] - bx.x[1])),
-            float(np.max(bx.y[0] - qq[:, 1])),
-            float(np.max(qq[:, 1] - bx.y[1])),
+            _box_excess(qq, spec.workspace),
+            _excess(np.abs(vv) - np.array(vmax), -np.inf, 0.0),
+            _excess(np.abs(acc) - np.array(amax), -np.inf, 0.0) * h.mean(),
         )
     items.append(
         _item(
             "workspace_and_actuator_bounds",
-            max(bviol, 0.0),
+            bviol,
             TOL_BOUNDS,
             "positions, velocities (m/s), accelerations times h",
         )
     )
-    init = 0.0
-    for name, o in objs.items():
-        want = [o.pose.x, o.pose.y, o.pose.theta]
-        init = max(init, float(np.abs(q[name][0] - want).max()))
-    for name, m in hands.items():
-        want = list(m.position) + (
-            [m.orientation, m.opening] if m.type == "parallel_gripper" else []
-        )
-        init = max(init, float(np.abs(q[name][0] - want).max()))
-    items.append(_item("initial_state", init, TOL_BOUNDS))
+    items.append(_initial_state_item(sc, q))
     items += _terminal_items(sc, q[task.name], v[task.name])
     return Checks(passed=all(i.passed for i in items), items=items)
