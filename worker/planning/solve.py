@@ -74,6 +74,7 @@ class Planner:
         self.nlp = self.tr.build()
         self.n = self.tr.n
         self.m = int(self.tr.lbg.size)
+        self._derivatives: dict[str, ca.Function] = {}  # shared by every IPOPT instance
         self.build_time = time.perf_counter() - t0
 
     # -- report helpers -------------------------------------------------------------------
@@ -143,7 +144,21 @@ class Planner:
         opts: dict[str, Any] = {"ipopt": ipopt, "print_time": False, "expand": True}
         if callback is not None:
             opts["iteration_callback"] = callback
-        return ca.nlpsol("ecplan", "ipopt", self.nlp, opts)
+        # The stages need IPOPT instances with different options, all on the same NLP: the
+        # first one generates the gradient, Jacobian and Lagrangian Hessian and the others
+        # reuse them (generating them is most of an instance's cost: 7-10 s of 8-11 s on A.2).
+        opts.update(self._derivatives)
+        solver = ca.nlpsol("ecplan", "ipopt", self.nlp, opts)
+        if not self._derivatives:
+            self._derivatives = {
+                key: solver.get_function(name)
+                for key, name in (
+                    ("grad_f", "nlp_grad_f"),
+                    ("jac_g", "nlp_jac_g"),
+                    ("hess_lag", "nlp_hess_l"),
+                )
+            }
+        return solver
 
     def solve(self, on_iteration: OnIteration | None = None, stage_offset: int = 0) -> PlanResult:
         """Run the homotopy stages; with ``solver.refine_from_N``, first on the coarse grid."""
