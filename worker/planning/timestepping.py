@@ -524,8 +524,7 @@ class TimeSteppingTranscription(TranscriptionBase):
             for c in sc.cost:
                 if isinstance(c, TrackingCost) and (c.object or sc.task_object().name) == b.name:
                     q[:, ("x", "y", "theta").index(c.component)] = reference_path(sc, c, t)
-            for k in range(1, self.N + 1):
-                q[k, 1] += _lift_clear(sc, spec, q[k])
+            q[1:, 1] += _lift_clear(sc, spec, q[1:])
             X[b.q_offset : b.q_offset + 3] = q.T
         obj = s.body(sc.task_object().name)
         qo = X[obj.q_offset : obj.q_offset + 3]
@@ -719,28 +718,27 @@ def _quintic(s: np.ndarray) -> np.ndarray:
     return 10 * s**3 - 15 * s**4 + 6 * s**5
 
 
-def _exact_gaps(sc: Scenario, spec, q: np.ndarray) -> list[float]:
-    out = []
+def _exact_gap(sc: Scenario, spec, q: np.ndarray) -> np.ndarray:
+    """Smallest exact gap to any edge of poses q (K, 3), numpy (inf without edges)."""
+    gaps = [np.full(len(q), np.inf)]
     for e in sc.edges():
         if spec.type == "capsule":
-            out.append(
-                float(ref.capsule_segment_gap(q[:2], q[2], spec.half_length, spec.radius, e.a, e.b))
+            gaps.append(
+                ref.capsule_segment_gap(q[:, :2], q[:, 2], spec.half_length, spec.radius, e.a, e.b)
             )
         else:
-            out.append(float(ref.disk_segment(q[:2], spec.radius, e.a, e.b)[0]))
-    return out
+            gaps.append(ref.disk_segment(q[:, :2], spec.radius, e.a, e.b)[0])
+    return np.min(gaps, axis=0)
 
 
-def _lift_clear(sc: Scenario, spec, q: np.ndarray) -> float:
-    """Smallest upward shift that clears the object of every edge (0 if already clear)."""
-    gaps = _exact_gaps(sc, spec, q)
-    if not gaps or min(gaps) >= 0:
-        return 0.0
-    lo, hi = 0.0, 2 * spec.size
+def _lift_clear(sc: Scenario, spec, q: np.ndarray) -> np.ndarray:
+    """Per pose of q (K, 3): the smallest upward shift that clears the object of every edge
+    (0 where already clear), by bisection on all poses at once."""
+    q = np.asarray(q, dtype=float)
+    touching = _exact_gap(sc, spec, q) < 0
+    lo, hi = np.zeros(len(q)), np.full(len(q), 2 * spec.size)
     for _ in range(50):
         mid = 0.5 * (lo + hi)
-        if min(_exact_gaps(sc, spec, q + np.array([0.0, mid, 0.0]))) >= 0:
-            hi = mid
-        else:
-            lo = mid
-    return hi
+        clear = _exact_gap(sc, spec, q + mid[:, None] * np.array([0.0, 1.0, 0.0])) >= 0
+        hi, lo = np.where(clear, mid, hi), np.where(clear, lo, mid)
+    return np.where(touching, hi, 0.0)
