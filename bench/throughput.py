@@ -15,7 +15,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import signal
 import subprocess
 import sys
 import tempfile
@@ -29,17 +28,9 @@ from bench.common import ROOT, THREAD_ENV, header, machine
 
 
 def _wait(pred: Callable[[], bool], timeout: float, what: str, proc=None) -> None:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if proc is not None and proc.poll() is not None:
-            raise RuntimeError(f"{what}: process exited with {proc.returncode}")
-        try:
-            if pred():
-                return
-        except Exception:  # noqa: BLE001 - not up yet
-            pass
-        time.sleep(0.2)
-    raise TimeoutError(f"timed out waiting for {what}")
+    from worker.cli.procs import wait_until
+
+    wait_until(pred, timeout, what, [proc] if proc is not None else [], poll_s=0.2)
 
 
 class LocalStack:
@@ -64,15 +55,9 @@ class LocalStack:
         (tmp / "logs").mkdir(parents=True, exist_ok=True)
 
     def _spawn(self, name: str, argv: list[str]) -> subprocess.Popen:
-        log = open(self.tmp / "logs" / f"{name}.log", "ab")  # noqa: SIM115 - lives with proc
-        p = subprocess.Popen(
-            argv,
-            env=self.env,
-            cwd=ROOT,
-            stdout=log,
-            stderr=subprocess.STDOUT,
-            start_new_session=True,
-        )
+        from worker.cli.procs import spawn_logged
+
+        p = spawn_logged(name, argv, self.env, self.tmp / "logs", cwd=ROOT)
         self.procs.append(p)
         return p
 
@@ -110,15 +95,9 @@ class LocalStack:
         return f"http://127.0.0.1:{self.api_port}"
 
     def close(self) -> None:
-        for p in reversed(self.procs):
-            if p.poll() is None:
-                os.killpg(p.pid, signal.SIGTERM)
-        for p in reversed(self.procs):
-            try:
-                p.wait(15)
-            except subprocess.TimeoutExpired:
-                os.killpg(p.pid, signal.SIGKILL)
-                p.wait(5)
+        from worker.cli.procs import stop_processes
+
+        stop_processes(self.procs, grace=15)
 
 
 def _ts(s: str) -> float:

@@ -15,23 +15,14 @@ import httpx
 import pytest
 import redis
 
+from worker.cli.procs import spawn_logged, stop_processes, wait_until
 from worker.cli.service_cmds import api_argv, free_port, redis_argv, worker_argv
 
 ROOT = Path(__file__).resolve().parents[2]
 
 
 def _wait(predicate, timeout: float, what: str, proc: subprocess.Popen | None = None) -> None:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if proc is not None and proc.poll() is not None:
-            raise RuntimeError(f"{what}: process exited with {proc.returncode}")
-        try:
-            if predicate():
-                return
-        except Exception:
-            pass
-        time.sleep(0.1)
-    raise TimeoutError(f"timed out waiting for {what}")
+    wait_until(predicate, timeout, what, [proc] if proc is not None else [])
 
 
 class Stack:
@@ -62,15 +53,7 @@ class Stack:
 
     # -- processes --------------------------------------------------------------------------
     def _spawn(self, name: str, argv: list[str], env: dict[str, str] | None = None):
-        out = open(self.logs / f"{name}.log", "ab")  # noqa: SIM115
-        return subprocess.Popen(
-            argv,
-            env=env or self.env,
-            stdout=out,
-            stderr=subprocess.STDOUT,
-            cwd=ROOT,
-            start_new_session=True,
-        )
+        return spawn_logged(name, argv, env or self.env, self.logs, cwd=ROOT)
 
     def start_redis(self) -> None:
         argv = redis_argv("redis-server", self.redis_port, self.tmp, persist=False)
@@ -111,14 +94,7 @@ class Stack:
         proc.wait(10)
 
     def stop_worker(self, name: str) -> None:
-        proc = self.workers.pop(name)
-        if proc.poll() is None:
-            os.killpg(proc.pid, signal.SIGTERM)
-            try:
-                proc.wait(15)
-            except subprocess.TimeoutExpired:
-                os.killpg(proc.pid, signal.SIGKILL)
-                proc.wait(5)
+        stop_processes([self.workers.pop(name)], grace=15)
 
     def start_api(self, port: int, **extra_env: str) -> subprocess.Popen:
         env = dict(self.env, **extra_env)
@@ -135,12 +111,9 @@ class Stack:
     def close(self) -> None:
         for name in list(self.workers):
             self.stop_worker(name)
-        for proc in self.apis:
-            proc.terminate()
-            proc.wait(10)
+        stop_processes(self.apis)
         if self.redis_proc is not None:
-            self.redis_proc.terminate()
-            self.redis_proc.wait(10)
+            stop_processes([self.redis_proc])
 
     # -- client helpers ---------------------------------------------------------------------
     @property

@@ -5,7 +5,6 @@ from __future__ import annotations
 import importlib.util
 import os
 import shutil
-import signal
 import socket
 import subprocess
 import sys
@@ -14,6 +13,8 @@ from pathlib import Path
 from typing import Annotated
 
 import typer
+
+from worker.cli.procs import spawn_logged, stop_processes, wait_until
 
 THREAD_ENV = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
 
@@ -108,47 +109,26 @@ def _ecplan_argv(*args: str) -> list[str]:
     return [sys.executable, "-c", code, *args]
 
 
-def _wait_redis(port: int, timeout: float = 15.0) -> None:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        try:
-            with socket.create_connection(("127.0.0.1", port), timeout=0.5) as s:
-                s.sendall(b"PING\r\n")
-                if s.recv(64).startswith(b"+PONG"):
-                    return
-        except OSError:
-            pass
-        time.sleep(0.1)
-    raise RuntimeError(f"redis did not answer on port {port}")
+def _redis_pongs(port: int) -> bool:
+    with socket.create_connection(("127.0.0.1", port), timeout=0.5) as s:
+        s.sendall(b"PING\r\n")
+        return s.recv(64).startswith(b"+PONG")
 
 
 def _wait_ready(url: str, procs: list[subprocess.Popen], timeout: float = 90.0) -> bool:
     import httpx
 
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if any(p.poll() is not None for p in procs):
-            return False
-        try:
-            if httpx.get(f"{url}/readyz", timeout=3).status_code == 200:
-                return True
-        except httpx.HTTPError:
-            pass
-        time.sleep(0.5)
-    return False
-
-
-def _stop_all(procs: list[subprocess.Popen], grace: float = 10.0) -> None:
-    for p in reversed(procs):
-        if p.poll() is None:
-            p.send_signal(signal.SIGTERM)
-    deadline = time.monotonic() + grace
-    for p in reversed(procs):
-        try:
-            p.wait(max(0.1, deadline - time.monotonic()))
-        except subprocess.TimeoutExpired:
-            p.kill()
-            p.wait()
+    try:
+        wait_until(
+            lambda: httpx.get(f"{url}/readyz", timeout=3).status_code == 200,
+            timeout,
+            "the stack",
+            procs,
+            poll_s=0.5,
+        )
+    except (TimeoutError, RuntimeError):
+        return False
+    return True
 
 
 def register(app: typer.Typer) -> None:
@@ -193,8 +173,8 @@ def register(app: typer.Typer) -> None:
         logs.mkdir(exist_ok=True)
 
         def spawn(name: str, argv: list[str]) -> subprocess.Popen:
-            out = open(logs / f"{name}.log", "ab")  # noqa: SIM115 - lives as long as the process
-            p = subprocess.Popen(argv, env=env, stdout=out, stderr=subprocess.STDOUT)
+            # in serve's own process group: a Ctrl-C in the terminal reaches them all
+            p = spawn_logged(name, argv, env, logs, own_group=False)
             procs.append(p)
             return p
 
@@ -211,8 +191,8 @@ def register(app: typer.Typer) -> None:
                 rdir = data_dir / "redis"
                 rdir.mkdir(exist_ok=True)
                 rport = free_port()
-                spawn("redis", redis_argv(binary, rport, rdir))
-                _wait_redis(rport)
+                rp = spawn("redis", redis_argv(binary, rport, rdir))
+                wait_until(lambda: _redis_pongs(rport), 15, f"redis on port {rport}", [rp])
                 env["ECPLAN_REDIS_URL"] = f"redis://127.0.0.1:{rport}/0"
                 typer.echo(f"private redis on 127.0.0.1:{rport} (data in {rdir})", err=True)
             spawn("api", api_argv(host, port, "warning"))
@@ -240,4 +220,4 @@ def register(app: typer.Typer) -> None:
         except KeyboardInterrupt:
             typer.echo("stopping ...", err=True)
         finally:
-            _stop_all(procs)
+            stop_processes(procs)
