@@ -5,8 +5,8 @@ one time step at a time from MX expressions (``opti.subject_to``), no ``expand``
 ``map``. The equations are the engine's own: the transcription's symbolic helpers (contact
 frames and slips, the spring law, the scaled funnel, the system's xdot and wrenches, the
 cost terms) are called on MX here, so the baseline follows the engine as it evolves. For
-the time-stepping model (``opti_problem_ts``) the engine's ``stage_rows`` (eqs. 8-9 of one
-time step) are called on MX step by step.
+both models the engine's ``stage_rows`` (the rows of one time step: eqs. 3-7 of the penalty
+model, 8-9 of the time-stepping model) are called on MX, one time step at a time.
 ``equivalence`` evaluates both NLPs at the same points and is asserted by the smoke test; a
 constraint group the baseline does not know makes it raise.
 
@@ -30,7 +30,7 @@ import casadi as ca
 import numpy as np
 
 import worker.planning.solve as engine_solve
-from worker.planning.penalty import PARAM_NAMES, _wrench
+from worker.planning.penalty import PARAM_NAMES
 from worker.planning.solve import Planner
 
 
@@ -38,7 +38,7 @@ def opti_problem(tr: Any) -> ca.Opti:
     """The transcription's NLP in Opti, time step by time step (bounds not included)."""
     s = tr.system
     lay = tr.layout
-    nx, nu, N, na, nc = s.nx, lay.nu, tr.N, s.n_accel, tr.nc
+    nx, nu, N, na = s.nx, lay.nu, tr.N, s.n_accel
     opti = ca.Opti()
     P = opti.parameter(len(PARAM_NAMES))
     xs, xms, us = [], [], []
@@ -47,8 +47,7 @@ def opti_problem(tr: Any) -> ca.Opti:
         xms.append(opti.variable(nx))
         us.append(opti.variable(nu))
     xs.append(opti.variable(nx))
-    Sx, Su = ca.DM(tr.x_scale), ca.DM(tr.u_scale)
-    F, L, h = s.scaling.force, s.scaling.length, tr.h
+    F = s.scaling.force
     groups = tr.stage_group_sizes()
 
     def add(expr: ca.MX, lb: float, ub: float) -> None:
@@ -62,36 +61,13 @@ def opti_problem(tr: Any) -> ca.Opti:
             opti.subject_to(opti.bounded(lb, expr, ub))
 
     for k in range(N):
-        Xm = Sx * xms[k]
-        U = Su * us[k]
-        accel, fN, fT = U[:na], U[na : na + nc], U[na + nc : na + 2 * nc]
-        gN, gT = U[na + 2 * nc : na + 3 * nc], U[na + 3 * nc :]
-        wrenches, lift_gap, lift_slip, spring, cone, funnel = [], [], [], [], [], []
-        for i, (c, (gap, slip, fr)) in enumerate(
-            zip(s.contacts, tr.contact_quantities(Xm, P), strict=True)
-        ):
-            wrenches.append(_wrench(fr, s.body(c.obj.name).q(Xm)[:2], fN[i], fT[i]))
-            lift_gap.append((gN[i] - gap) / L)
-            lift_slip.append((gT[i] - slip) / L)
-            spring.append((fN[i] - tr.spring_force(gN[i], P)) / F)
-            cone += [(fT[i] - c.mu * fN[i]) / F, (-fT[i] - c.mu * fN[i]) / F]
-            funnel.append(tr.funnel_scaled(gT[i], gN[i], P))
-        xdot = s.xdot(Xm, accel, wrenches)
-        rows = {
-            "dynamics": (Sx * xs[k + 1] - Sx * xs[k] - h * xdot) / Sx,
-            "midpoint": xms[k] - 0.5 * (xs[k] + xs[k + 1]),
-            "gap": ca.vertcat(*lift_gap),
-            "slip": ca.vertcat(*lift_slip),
-            "spring": ca.vertcat(*spring),
-            "friction_cone": ca.vertcat(*cone),
-            "funnel": ca.vertcat(*funnel),
-        }
-        for name, size, lb, ub in groups:  # the engine's order and bounds
-            if name not in rows:
-                raise RuntimeError(f"baseline out of date: engine group '{name}' unknown")
-            if rows[name].shape[0] != size:
+        rows = tr.stage_rows(xs[k], xs[k + 1], xms[k], us[k], P)  # the engine's, on MX
+        if len(rows) != len(groups):
+            raise RuntimeError("baseline out of date: the engine's stage groups changed")
+        for expr, (name, size, lb, ub) in zip(rows, groups, strict=True):
+            if expr.shape[0] != size:
                 raise RuntimeError(f"baseline out of date: size of group '{name}'")
-            add(rows[name], lb, ub)
+            add(expr, lb, ub)
     names = [c.name for c in s.contacts]
     for con in tr.sc.constraints:  # sums of normal forces, time step by time step
         sel = [names.index(n) for n in con.contacts]

@@ -28,6 +28,7 @@ solution from one stage to the next and ``resample`` from a coarse grid to this 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Any
 
 import casadi as ca
 import numpy as np
@@ -171,10 +172,26 @@ class PenaltyTranscription(TranscriptionBase):
         return ca.vertcat((slip - c3) * damp, (-slip - c3) * damp)
 
     def stage_function(self) -> ca.Function:
+        """Rows of one interval, (x_k, x_{k+1}, x̄_k, u_k, p) -> g, in SX (``stage_rows``)."""
         s = self.system
-        nx, nu, nc, na = s.nx, self.layout.nu, self.nc, s.n_accel
+        nx, nu = s.nx, self.layout.nu
         xk, xk1, xm = ca.SX.sym("x", nx), ca.SX.sym("x_next", nx), ca.SX.sym("x_mid", nx)
         u, p = ca.SX.sym("u", nu), ca.SX.sym("p", len(PARAM_NAMES))
+        return ca.Function(
+            "penalty_stage",
+            [xk, xk1, xm, u, p],
+            [ca.vertcat(*self.stage_rows(xk, xk1, xm, u, p))],
+            ["x", "x_next", "x_mid", "u", "p"],
+            ["g"],
+        )
+
+    def stage_rows(self, xk: Any, xk1: Any, xm: Any, u: Any, p: Any) -> list[Any]:
+        """The constraint rows of one interval, one expression per group of
+        ``stage_group_sizes``: dynamics (6) at the midpoint, the midpoint itself, the lifted
+        gap and slip, spring (7), friction cone (3), funnel (4)-(5). Works on SX (the engine)
+        and on MX (the benchmark's baseline)."""
+        s = self.system
+        nc, na = self.nc, s.n_accel
         Sx, Su = ca.DM(self.x_scale), ca.DM(self.u_scale)
         Xm = Sx * xm
         U = Su * u
@@ -193,7 +210,7 @@ class PenaltyTranscription(TranscriptionBase):
             funnel.append(self.funnel_scaled(gT[i], gN[i], p))  # eqs. (4)-(5)
         dyn = (Sx * xk1 - Sx * xk - self.h * s.xdot(Xm, accel, wrenches)) / Sx  # eq. (6)
         mid = xm - 0.5 * (xk + xk1)
-        outs = [
+        return [
             dyn,
             mid,
             ca.vertcat(*lift_gap),
@@ -202,13 +219,6 @@ class PenaltyTranscription(TranscriptionBase):
             ca.vertcat(*cone),
             ca.vertcat(*funnel),
         ]
-        return ca.Function(
-            "penalty_stage",
-            [xk, xk1, xm, u, p],
-            [ca.vertcat(*outs)],
-            ["x", "x_next", "x_mid", "u", "p"],
-            ["g"],
-        )
 
     def stage_group_sizes(self) -> list[tuple[str, int, float, float]]:
         nx, nc = self.system.nx, self.nc
