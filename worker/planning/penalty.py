@@ -411,8 +411,7 @@ class PenaltyTranscription(TranscriptionBase):
         Xs = np.clip(Xs, lo, hi)
         Xm = 0.5 * (Xs[:, :-1] + Xs[:, 1:])
         U = np.zeros((tr.layout.nu, tr.N))
-        diag = tr.diagnostics_function()
-        D = np.array(diag.map(tr.N)(Xm, np.tile(params[:, None], (1, tr.N))))
+        D = np.array(tr.diagnostics_map(Xm, np.tile(params[:, None], (1, tr.N))))
         na, nc = sys_.n_accel, sys_.nc
         gaps = D[0::6, :][:nc]
         f0, fhat, ghat = params[:3]
@@ -462,9 +461,7 @@ class PenaltyTranscription(TranscriptionBase):
             U[na + nc + i] = np.asarray(cc.tangential)[km] / sys_.scaling.force
         Xs = X / self.x_scale[:, None]
         Xm = 0.5 * (Xs[:, :-1] + Xs[:, 1:])
-        D = np.array(
-            self.diagnostics_function().map(self.N)(Xm, np.tile(params[:, None], (1, self.N)))
-        )
+        D = np.array(self.diagnostics_map(Xm, np.tile(params[:, None], (1, self.N))))
         U[na + 2 * nc : na + 3 * nc] = D[0::6][:nc] / sys_.scaling.length
         U[na + 3 * nc :] = D[1::6][:nc] / sys_.scaling.length
         v = np.clip(self.layout.join(Xs, Xm, U), self.lbx, self.ubx)
@@ -507,7 +504,7 @@ class PenaltyTranscription(TranscriptionBase):
         Xs, Xms, Us = tr.layout.split(np.asarray(v, dtype=float).ravel())
         X = Xs * tr.x_scale[:, None]
         U = Us * tr.u_scale[:, None]
-        D = np.array(tr.diagnostics_function().map(tr.N)(Xms, np.tile(params[:, None], (1, tr.N))))
+        D = np.array(tr.diagnostics_map(Xms, np.tile(params[:, None], (1, tr.N))))
         na, nc = sys_.n_accel, sys_.nc
         bodies = []
         ia = 0

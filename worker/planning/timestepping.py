@@ -552,7 +552,7 @@ class TimeSteppingTranscription(TranscriptionBase):
         s, sl, nc = self.system, self.sl, self.nc
         X = self.object_guess()
         Xs = X / self.x_scale[:, None]
-        D = np.array(self.diagnostics_function().map(self.N)(Xs[:, 1:]))
+        D = np.array(self.diagnostics_map(Xs[:, 1:]))
         gap, normal = D[0::6][:nc], np.stack([D[4::6][:nc], D[5::6][:nc]])
         C = np.zeros((CV * nc, self.N))
         gdir = s.gravity() / max(np.linalg.norm(s.gravity()), 1e-12)
@@ -618,7 +618,7 @@ class TimeSteppingTranscription(TranscriptionBase):
         (``D``: the contact diagnostics at Xs[:, 1:], when already evaluated)."""
         s, sl, nc = self.system, self.sl, self.nc
         if D is None:
-            D = np.array(self.diagnostics_function().map(self.N)(Xs[:, 1:]))
+            D = np.array(self.diagnostics_map(Xs[:, 1:]))
         vel = s.scaling.length / self.h
         gap, Dt = D[0::6][:nc], -D[1::6][:nc] / vel
         gam = np.maximum(C[sl["gamma"]], np.abs(Dt))
@@ -650,7 +650,7 @@ class TimeSteppingTranscription(TranscriptionBase):
         Xs, Cs = self.layout.split(np.asarray(v, dtype=float).ravel())
         X = Xs * self.x_scale[:, None]
         C = Cs * self.c_scale[:, None]
-        D = np.array(self.diagnostics_function().map(self.N)(Xs[:, 1:]))
+        D = np.array(self.diagnostics_map(Xs[:, 1:]))
         bodies = []
         for b in s.bodies:
             q = X[b.q_offset : b.q_offset + b.nq].T

@@ -11,6 +11,7 @@ model overrides the ones it needs (the time-stepping homotopy uses all of them).
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 from typing import Protocol
 
 import casadi as ca
@@ -96,9 +97,19 @@ class TranscriptionBase:
 
     lbx: np.ndarray
     ubx: np.ndarray
+    N: int
 
     def param_names(self) -> tuple[str, ...]:
         raise NotImplementedError
+
+    def diagnostics_function(self) -> ca.Function:
+        raise NotImplementedError
+
+    @cached_property
+    def diagnostics_map(self) -> ca.Function:
+        """``diagnostics_function`` mapped over the N intervals, built once: the guess, the
+        grid refinement and every decode (also the progress snapshots) evaluate it."""
+        return self.diagnostics_function().map(self.N)
 
     def ipopt_options(self) -> dict[str, object]:
         """IPOPT options the model needs on top of the scenario's."""
