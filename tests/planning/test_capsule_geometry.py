@@ -53,9 +53,7 @@ def test_capsule_point_matches_reference_everywhere_also_at_the_cap_joins():
 def _exact_capsule_point_gap(c, th, p):
     """Distance to the axis segment with the exact clamp, minus r (no blend)."""
     p0, p1 = ref.capsule_ends(c, th, L_HALF)
-    e = p1 - p0
-    s = np.clip((p - p0) @ e / (e @ e), 0.0, 1.0)
-    return np.linalg.norm(p - (p0 + s * e)) - R
+    return np.linalg.norm(p - ref.closest_on_moving_segment(p0, p1, p)) - R
 
 
 def test_capsule_blend_is_the_same_in_both_modules():
@@ -79,7 +77,7 @@ def test_capsule_point_blend_is_local_and_small():
             if abs(abs(along) - L_HALF) > delta:
                 assert gap == pytest.approx(exact, abs=1e-15)
             worst_gap = max(worst_gap, abs(gap - exact))
-            foot = p0 + np.clip((p - p0) @ (p1 - p0) / (4 * L_HALF**2), 0, 1) * (p1 - p0)
+            foot = ref.closest_on_moving_segment(p0, p1, p)
             n_exact = (foot - p) / np.linalg.norm(foot - p)
             worst_angle = max(worst_angle, float(np.arccos(np.clip(n @ n_exact, -1, 1))))
     assert 0 < worst_gap < 3 * delta**2 / (16 * R)

@@ -59,14 +59,10 @@ def soft_ramp_c2(s: ca.SX, delta: float) -> ca.SX:
     return ca.if_else(s <= -delta, 0.0, ca.if_else(s >= delta, s, 2 * delta * (u**3 - u**4 / 2)))
 
 
-def smooth_clamp01_c2(s: ca.SX, delta: float) -> ca.SX:
-    """C2 clamp of s to [0, 1], exact on [delta, 1 - delta] and outside [-delta, 1 + delta]."""
-    return 1.0 - soft_ramp_c2(1.0 - soft_ramp_c2(s, delta), delta)
-
-
-def smooth_clamp01(s: ca.SX, delta: float) -> ca.SX:
-    """C1 clamp of s to [0, 1], exact on [delta, 1 - delta] and outside [-delta, 1 + delta]."""
-    return 1.0 - soft_ramp(1.0 - soft_ramp(s, delta), delta)
+def smooth_clamp01(s: ca.SX, delta: float, ramp=soft_ramp) -> ca.SX:
+    """Clamp of s to [0, 1], exact on [delta, 1 - delta] and outside [-delta, 1 + delta],
+    as smooth as ``ramp`` (``soft_ramp``: C1, ``soft_ramp_c2``: C2) in between."""
+    return 1.0 - ramp(1.0 - ramp(s, delta), delta)
 
 
 @dataclass
@@ -155,7 +151,7 @@ def capsule_cap_center(center: ca.SX, theta: ca.SX, half_length: float, j: int) 
 
 def closest_point_on_axis(p0: ca.SX, p1: ca.SX, c: ca.SX, length: float) -> ca.SX:
     """Closest point to c on the moving axis segment [p0, p1] of length ``length``, with the
-    projection parameter clamped by ``smooth_clamp01_c2`` over CAPSULE_BLEND metres.
+    projection parameter clamped by a C2 ``smooth_clamp01`` over CAPSULE_BLEND metres.
 
     With the exact clamp the point-capsule gap is C1 only: its Hessian jumps by 1/r where
     the closest point passes from the flat side to a cap (boundary curvature 0 to 1/r), and a
@@ -169,7 +165,7 @@ def closest_point_on_axis(p0: ca.SX, p1: ca.SX, c: ca.SX, length: float) -> ca.S
     reference blends the same way, so the independent checks see this model."""
     e = p1 - p0
     s = ca.dot(c - p0, e) / ca.dot(e, e)
-    return p0 + smooth_clamp01_c2(s, CAPSULE_BLEND / length) * e
+    return p0 + smooth_clamp01(s, CAPSULE_BLEND / length, soft_ramp_c2) * e
 
 
 def capsule_point_frame(

@@ -85,26 +85,23 @@ def blended_clamp01(s: np.ndarray, delta: float) -> np.ndarray:
     return 1.0 - _ramp(1.0 - _ramp(np.asarray(s, float), delta), delta)
 
 
-def _closest_on_moving_segment(p0: np.ndarray, p1: np.ndarray, c: np.ndarray) -> np.ndarray:
-    """Exact closest point to c on the segment [p0, p1] (arrays (..., 2))."""
+def closest_on_moving_segment(
+    p0: np.ndarray, p1: np.ndarray, c: np.ndarray, blend: float = 0.0
+) -> np.ndarray:
+    """Closest point to c on the segment [p0, p1] (arrays (..., 2)): exact, or with the
+    projection clamped by ``blended_clamp01`` over ``blend`` metres (the capsule axis)."""
     e = p1 - p0
-    s = np.clip(np.sum((c - p0) * e, axis=-1) / np.sum(e * e, axis=-1), 0.0, 1.0)
+    e2 = np.sum(e * e, axis=-1)
+    s = np.sum((c - p0) * e, axis=-1) / e2
+    s = np.clip(s, 0.0, 1.0) if blend == 0 else blended_clamp01(s, blend / np.sqrt(e2))
     return p0 + s[..., None] * e
-
-
-def _closest_on_axis(p0: np.ndarray, p1: np.ndarray, c: np.ndarray) -> np.ndarray:
-    """Closest point on the capsule axis [p0, p1], side and caps blended (CAPSULE_BLEND)."""
-    e = p1 - p0
-    length = np.sqrt(np.sum(e * e, axis=-1))
-    s = np.sum((c - p0) * e, axis=-1) / np.sum(e * e, axis=-1)
-    return p0 + blended_clamp01(s, CAPSULE_BLEND / length)[..., None] * e
 
 
 def capsule_point(center, theta, half_length: float, radius: float, p):
     """Gap, normal (into the capsule), contact point for a capsule and a point."""
     p0, p1 = capsule_ends(center, theta, half_length)
     p = np.asarray(p, float)
-    q = _closest_on_axis(p0, p1, p)
+    q = closest_on_moving_segment(p0, p1, p, CAPSULE_BLEND)
     d = p - q
     dist = np.linalg.norm(d, axis=-1)
     n = -d / dist[..., None]
@@ -126,7 +123,7 @@ def capsule_segment_gap(center, theta, half_length: float, radius: float, a, b) 
     b = np.broadcast_to(np.asarray(b, float), p0.shape)
 
     def dist(c, s0, s1):
-        return np.linalg.norm(c - _closest_on_moving_segment(s0, s1, c), axis=-1)
+        return np.linalg.norm(c - closest_on_moving_segment(s0, s1, c), axis=-1)
 
     d = np.minimum.reduce([dist(p0, a, b), dist(p1, a, b), dist(a, p0, p1), dist(b, p0, p1)])
 
