@@ -34,11 +34,46 @@ from worker.planning.penalty import PARAM_NAMES
 from worker.planning.solve import Planner
 
 
+def _subject_to(opti: ca.Opti, expr: ca.MX, lb: np.ndarray, ub: np.ndarray) -> None:
+    """lb <= expr <= ub, written as the newcomer would: ==, <=, >= or bounded."""
+    if expr.shape[0] == 0:
+        return
+    if np.array_equal(lb, ub):
+        opti.subject_to(expr == ca.DM(lb))
+    elif np.all(np.isinf(lb)):
+        opti.subject_to(expr <= ca.DM(ub))
+    elif np.all(np.isinf(ub)):
+        opti.subject_to(expr >= ca.DM(lb))
+    else:
+        opti.subject_to(opti.bounded(ca.DM(lb), expr, ca.DM(ub)))
+
+
+def _add_step(opti: ca.Opti, rows: list[ca.MX], groups: list[tuple[str, Any, Any]]) -> None:
+    """One time step's rows (the engine's ``stage_rows`` on MX) with its groups' bounds."""
+    if len(rows) != len(groups):
+        raise RuntimeError("baseline out of date: the engine's stage groups changed")
+    for expr, (name, lb, ub) in zip(rows, groups, strict=True):
+        if expr.shape[0] != np.size(lb):
+            raise RuntimeError(f"baseline out of date: size of group '{name}'")
+        _subject_to(opti, expr, np.asarray(lb, float), np.asarray(ub, float))
+
+
+def _add_normal_sums(opti: ca.Opti, tr: Any, normal: list[ca.MX]) -> None:
+    """The scenario's sums of normal forces or impulses (sec. 4.1), step by step; ``normal``
+    holds each step's normal components (scaled by m g), one per contact."""
+    names = [c.name for c in tr.system.contacts]
+    for con in tr.sc.constraints:
+        sel = [names.index(n) for n in tr.sc.resolve_contacts(con.contacts)]
+        lb, ub = np.array([con.min / tr.system.scaling.force]), np.array([np.inf])
+        for fn in normal:
+            _subject_to(opti, sum((fn[i] for i in sel), ca.MX(0)), lb, ub)
+
+
 def opti_problem(tr: Any) -> ca.Opti:
-    """The transcription's NLP in Opti, time step by time step (bounds not included)."""
+    """The penalty transcription's NLP in Opti, time step by time step (bounds of the
+    variables not included)."""
     s = tr.system
-    lay = tr.layout
-    nx, nu, N, na = s.nx, lay.nu, tr.N, s.n_accel
+    nx, nu, N, na, nc = s.nx, tr.layout.nu, tr.N, s.n_accel, tr.nc
     opti = ca.Opti()
     P = opti.parameter(len(PARAM_NAMES))
     xs, xms, us = [], [], []
@@ -47,32 +82,10 @@ def opti_problem(tr: Any) -> ca.Opti:
         xms.append(opti.variable(nx))
         us.append(opti.variable(nu))
     xs.append(opti.variable(nx))
-    F = s.scaling.force
-    groups = tr.stage_group_sizes()
-
-    def add(expr: ca.MX, lb: float, ub: float) -> None:
-        if lb == ub:
-            opti.subject_to(expr == lb)
-        elif np.isinf(lb):
-            opti.subject_to(expr <= ub)
-        elif np.isinf(ub):
-            opti.subject_to(expr >= lb)
-        else:
-            opti.subject_to(opti.bounded(lb, expr, ub))
-
+    groups = [(n, np.full(k, lb), np.full(k, ub)) for n, k, lb, ub in tr.stage_group_sizes()]
     for k in range(N):
-        rows = tr.stage_rows(xs[k], xs[k + 1], xms[k], us[k], P)  # the engine's, on MX
-        if len(rows) != len(groups):
-            raise RuntimeError("baseline out of date: the engine's stage groups changed")
-        for expr, (name, size, lb, ub) in zip(rows, groups, strict=True):
-            if expr.shape[0] != size:
-                raise RuntimeError(f"baseline out of date: size of group '{name}'")
-            add(expr, lb, ub)
-    names = [c.name for c in s.contacts]
-    for con in tr.sc.constraints:  # sums of normal forces, time step by time step
-        sel = [names.index(n) for n in con.contacts]
-        for k in range(N):
-            add(sum((us[k][na + i] for i in sel), ca.MX(0)), con.min / F, np.inf)
+        _add_step(opti, tr.stage_rows(xs[k], xs[k + 1], xms[k], us[k], P), groups)
+    _add_normal_sums(opti, tr, [u[na : na + nc] for u in us])
     # the engine's cost terms, on the Opti variables (they are stored on ``tr``, so the
     # engine's report of cost terms then refers to these variables)
     opti.minimize(tr.build_cost(ca.horzcat(*xs), ca.horzcat(*us)))
@@ -94,27 +107,8 @@ def opti_problem_ts(tr: Any) -> ca.Opti:
     P = opti.parameter(1)
     groups = tr.stage_groups()
     for k in range(N):
-        rows = tr.stage_rows(xs[k], xs[k + 1], cs[k], P)
-        if len(rows) != len(groups):
-            raise RuntimeError("baseline out of date: the engine's stage groups changed")
-        for expr, (name, lb, ub) in zip(rows, groups, strict=True):
-            if expr.shape[0] != lb.size:
-                raise RuntimeError(f"baseline out of date: size of group '{name}'")
-            if expr.shape[0] == 0:
-                continue
-            if np.array_equal(lb, ub):
-                opti.subject_to(expr == ca.DM(lb))
-            elif np.all(np.isinf(lb)):
-                opti.subject_to(expr <= ca.DM(ub))
-            else:
-                opti.subject_to(opti.bounded(ca.DM(lb), expr, ca.DM(ub)))
-    names = [c.name for c in s.contacts]
-    lam_N = tr.sl["lam_N"].start
-    for con in tr.sc.constraints:  # sums of normal impulses, time step by time step
-        sel = [names.index(n) for n in tr.sc.resolve_contacts(con.contacts)]
-        for k in range(N):
-            total = sum((cs[k][lam_N + i] for i in sel), ca.MX(0))
-            opti.subject_to(total >= con.min / s.scaling.force)
+        _add_step(opti, tr.stage_rows(xs[k], xs[k + 1], cs[k], P), groups)
+    _add_normal_sums(opti, tr, [c[tr.sl["lam_N"]] for c in cs])
     opti.minimize(tr.build_cost(ca.horzcat(*xs), ca.horzcat(*cs), P))
     return opti
 
