@@ -193,7 +193,7 @@ class Planner:
             }
             if r.status == "User_Requested_Stop":
                 return coarse
-            # (hook) e.g. the polishing stage needs a solved σ stage on the fine grid first
+            # e.g. the polishing stage needs a solved σ stage on the fine grid first
             k_min = self.tr.min_refine_stages
             k = min(max(self.scenario.solver.refine_stages, k_min), len(stages))
             final = stages[-1][1]  # the coarse plan's parameters
