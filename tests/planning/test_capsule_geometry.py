@@ -182,3 +182,34 @@ def test_gripper_fingertips_and_velocity():
     t0, t1 = ref.gripper_fingertip(q0, 0), ref.gripper_fingertip(q0, 1)
     assert np.linalg.norm(t1 - t0) == pytest.approx(0.1)
     np.testing.assert_allclose(0.5 * (t0 + t1), q0[:2])
+
+
+def test_a_corner_under_the_flat_side_is_seen_by_the_vertex_contact_only():
+    """A capsule lying across the step corner P4 of task A.2: neither end cap is near the
+    step's edges, so the cap contacts report a clear gap while the corner pokes into the
+    flat side; the contact O-P4 (point P4 against the capsule) gives the exact distance."""
+    from worker.planning.library import load_scenario
+    from worker.planning.system import System
+
+    sc = load_scenario("capsule_gripper", {"horizon.N": 4})
+    system = System.of(sc)
+    obj = system.body("O")
+    corner = np.array(sc.environment.vertices()["P4"])
+    x = ca.SX.sym("x", system.nx)
+    frames = {c.name: c.frame(x) for c in system.contacts}
+    gaps = ca.Function("g", [x], [ca.vertcat(*[f.gap for f in frames.values()])])
+    names = list(frames)
+    e34, e45 = (e for e in sc.edges() if e.name in ("P3P4", "P4P5"))
+    for depth in (0.01, -0.005, -0.02):  # gap of the flat side to the corner
+        # axis at 45 degrees through a point at distance R + depth from P4, above-left of it
+        normal = np.array([-1.0, 1.0]) / np.sqrt(2)
+        centre = corner + (R + depth) * normal
+        theta = -np.pi / 4  # axis (-sin, cos) = (0.71, 0.71), perpendicular to the normal
+        xv = np.zeros(system.nx)
+        xv[obj.q_offset : obj.q_offset + 3] = [*centre, theta]
+        g = dict(zip(names, np.array(gaps(xv)).ravel(), strict=True))
+        exact = min(ref.capsule_segment_gap(centre, theta, L_HALF, R, e.a, e.b) for e in (e34, e45))
+        assert g["O-P4"] == pytest.approx(depth, abs=1e-9)
+        assert float(exact) == pytest.approx(depth, abs=1e-9)
+        for e in ("P3P4", "P4P5"):  # both caps stay clear of both edges
+            assert min(g[f"O.0-{e}"], g[f"O.1-{e}"]) > 0.01

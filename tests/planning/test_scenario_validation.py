@@ -51,7 +51,11 @@ def _set(path, value):
                     ]
                 },
             ),
-            "contacts.pairs[3] names unknown edge 'e7'",
+            "contacts.pairs[3] names unknown edge or end point 'e7'",
+        ),
+        (
+            _set("contacts", {"pairs": [{"a": "O", "b": "e0"}, {"a": "O", "b": "e0.b"}]}),
+            "contacts.pairs[1] pairs disk 'O' with the end point 'e0.b'",
         ),
         (_set("objects.0.radius", -0.1), "objects[0].radius"),
         (_set("objects.0.mass", 0), "objects[0].mass"),
@@ -130,6 +134,7 @@ def test_gripper_orientation_range_is_validated_bounded_and_checked():
     from worker.planning.solve import Planner
 
     data = copy.deepcopy(scenario_dict("capsule_gripper"))
+    data.pop("guess", None)  # its waypoints turn the wrist beyond the ranges tried here
     data["horizon"]["N"] = 6
     data["solver"]["refine_from_N"] = None
     data["manipulators"][0]["orientation_range"] = [0.5, 1.0]  # excludes psi(0) = 0

@@ -72,7 +72,8 @@ def test_relaxation_schedule():
 
 def test_capsule_gripper_stage_sizes():
     """Per stage: q, v in R^{4+3}; λ_N, γ one per contact point (two per capsule-edge pair:
-    the end caps), λ_T two per contact point (d = 2)."""
+    the end caps; one for the step's corner P4 against the capsule's side), λ_T two per
+    contact point (d = 2)."""
     sc = load_scenario("capsule_gripper", {"horizon.N": 4})
     tr = TimeSteppingTranscription(System.of(sc))
     tr.build()
@@ -80,7 +81,8 @@ def test_capsule_gripper_stage_sizes():
     names = [c.name for c in tr.system.contacts]
     assert names[:2] == ["G.0-O", "G.1-O"]
     assert "O.0-P2P3" in names and "O.1-P3P4" in names
-    assert tr.nc == 2 + 2 * 6
+    assert "O-P4" in names
+    assert tr.nc == 2 + 2 * 6 + 1
     assert tr.layout.nw == 14 + CV * tr.nc
     assert tr.n == 14 + 4 * tr.layout.nw
     groups = {g.name: g.rows.size for g in tr.groups}

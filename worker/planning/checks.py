@@ -218,6 +218,7 @@ def check_time_stepping(sc: Scenario, traj: Trajectory) -> Checks:
     h = np.diff(t)
     bodies = {b.name: b for b in traj.bodies}
     edges = {e.name: e for e in sc.edges()}
+    vertices = sc.environment.vertices()
     objs = {o.name: o for o in sc.objects}
     hands = {m.name: m for m in sc.manipulators}
     tips = {}
@@ -254,6 +255,8 @@ def check_time_stepping(sc: Scenario, traj: Trajectory) -> Checks:
         o = objs[oname]
         qo, vo = q[oname][1:], v[oname][1:]
         if o.type == "capsule":
+            if tip is None and c.b in vertices:  # the capsule's side on an edge's end point
+                tip = np.broadcast_to(np.asarray(vertices[c.b], float), qo[:, :2].shape)
             if tip is not None:
                 gap, n, p = ref.capsule_point(qo[:, :2], qo[:, 2], o.half_length, o.radius, tip)
             else:

@@ -11,6 +11,22 @@ from worker.planning import reference as ref
 from worker.planning.scenario import DiskObject, PenaltyParams, Scenario, TrackingCost
 
 
+def waypoint_path(sc: Scenario, name: str, t: np.ndarray) -> np.ndarray | None:
+    """Configuration (len(t), nq) of body ``name`` through its ``guess.waypoints``: rest to
+    rest between each two (a quintic 10s^3 - 15s^4 + 6s^5 in time), held before the first
+    and after the last. None when the body has no waypoints."""
+    pts = sc.guess.waypoints.get(name)
+    if not pts:
+        return None
+    tw = np.array([p.t for p in pts])
+    qw = np.array([p.q for p in pts], dtype=float)
+    if len(pts) == 1:
+        return np.tile(qw[0], (len(t), 1))
+    k = np.clip(np.searchsorted(tw, t, side="right") - 1, 0, len(tw) - 2)
+    s = np.clip((t - tw[k]) / (tw[k + 1] - tw[k]), 0.0, 1.0)[:, None]
+    return qw[k] + (qw[k + 1] - qw[k]) * (10 * s**3 - 15 * s**4 + 6 * s**5)
+
+
 def _support_force(
     sc: Scenario, obj: DiskObject, x: float, y: float, p: PenaltyParams, edges: list[str]
 ) -> np.ndarray:

@@ -33,7 +33,7 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from worker.planning.guess import finger_path_guess, object_path_guess
+from worker.planning.guess import finger_path_guess, object_path_guess, waypoint_path
 from worker.planning.result import BodyTrajectory, ContactTrajectory, SuggestedPath, Trajectory
 from worker.planning.scenario import PenaltyParams, Scenario, TrackingCost
 from worker.planning.system import System
@@ -391,7 +391,9 @@ class PenaltyTranscription(TranscriptionBase):
         x0 = sys_.x_initial()
         X = np.tile(x0[:, None], (1, tr.N + 1))
         for b in sys_.objects:
-            path = object_path_guess(self.sc, b.spec, t)
+            path = waypoint_path(self.sc, b.name, t)
+            if path is None:
+                path = object_path_guess(self.sc, b.spec, t)
             X[b.q_offset : b.q_offset + 3, :] = path.T
             vel = np.gradient(path, t, axis=0)
             vel[0] = x0[b.q_offset + 3 : b.q_offset + 6]
@@ -401,7 +403,9 @@ class PenaltyTranscription(TranscriptionBase):
         obj = sys_.body(self.sc.task_object().name)
         obj_path = X[obj.q_offset : obj.q_offset + 3, :].T
         for b in sys_.fingers:  # fingers approach the object (guess.finger_path_guess)
-            path = finger_path_guess(self.sc, b.spec, obj_path, obj.spec, t)
+            path = waypoint_path(self.sc, b.name, t)
+            if path is None:
+                path = finger_path_guess(self.sc, b.spec, obj_path, obj.spec, t)
             X[b.q_offset : b.q_offset + 2, :] = path.T
             vel = np.gradient(path, t, axis=0)
             vel[0] = x0[b.q_offset + 2 : b.q_offset + 4]

@@ -95,6 +95,17 @@ class Environment(Model):
             out.extend(p.edges())
         return out
 
+    def vertices(self) -> dict[str, tuple[float, float]]:
+        """End points of the edges by name: ``<prefix><i>`` for a polygon's points,
+        ``<segment>.a`` and ``<segment>.b`` for a lone segment's ends. A capsule's flat side
+        can touch an edge only at such a point; its caps are the edges' own contacts."""
+        out: dict[str, tuple[float, float]] = {}
+        for s in self.segments:
+            out[f"{s.name}.a"], out[f"{s.name}.b"] = tuple(s.a), tuple(s.b)
+        for p in self.polygons:
+            out.update({f"{p.prefix}{i}": tuple(pt) for i, pt in enumerate(p.points)})
+        return out
+
 
 # ----------------------------------------------------------------------------- bodies
 
@@ -301,7 +312,12 @@ class ContactPair(Model):
 class Contacts(Model):
     default_mu: float = Field(1.0, ge=0, le=100)
     pairs: list[ContactPair] | None = Field(
-        None, description="Candidate contacts; default: every finger-object and object-edge pair."
+        None,
+        description="Candidate contacts; default: every finger-object and object-edge pair. "
+        "b may also name an edge's end point (a polygon's P4, a segment's floor.a) for a "
+        "capsule, whose flat side can touch a convex corner without either end cap touching "
+        "its edges; the independent checks measure exact distances and report a corner left "
+        "out as penetration.",
     )
 
 
@@ -480,6 +496,39 @@ class NormalForceSum(Model):
 ExtraConstraint = Annotated[NormalForceSum, Field(discriminator="kind")]
 
 
+class GuessPoint(Model):
+    t: float = Field(ge=0, description="Time, s (within the horizon).")
+    q: list[float] = Field(
+        min_length=2,
+        max_length=4,
+        description="The body's configuration: an object (x, y, theta), a point finger "
+        "(x, y), a gripper (x, y, psi, w).",
+    )
+
+
+class Guess(Model):
+    """Hints for the initial point (paper sec. 4.3): a path to start from, not a
+    constraint. Bodies listed move through their waypoints (rest to rest, a quintic
+    between each two; held before the first and after the last); the others keep ecplan's
+    default guess (objects along the task's blend or tracking references, grippers
+    closing on the task object, fingers approaching it). Objects are lifted clear of the
+    edges. The optimiser is free to leave the path: it only picks the local optimum."""
+
+    waypoints: dict[str, list[GuessPoint]] = Field(default_factory=dict)
+
+    @field_validator("waypoints")
+    @classmethod
+    def _increasing(cls, v: dict[str, list[GuessPoint]]) -> dict[str, list[GuessPoint]]:
+        for name, pts in v.items():
+            if not pts:
+                raise PydanticCustomError("empty", f"'{name}' has no waypoints")
+            if any(b.t <= a.t for a, b in zip(pts, pts[1:], strict=False)):
+                raise PydanticCustomError(
+                    "order", f"'{name}': waypoint times must be strictly increasing"
+                )
+        return v
+
+
 class Relaxation(Model):
     """Homotopy on the complementarity conditions of the time-stepping model, each solve
     warm-started from the last. Products are in scaled units (impulses by m g h, gaps by L,
@@ -604,6 +653,7 @@ class Scenario(Model):
     task: Task = Field(default_factory=Task)
     cost: list[CostTerm] = Field(default_factory=list)
     constraints: list[ExtraConstraint] = Field(default_factory=list)
+    guess: Guess = Field(default_factory=Guess)
     solver: Solver = Field(default_factory=Solver)
 
     # -- derived views -------------------------------------------------------------------
@@ -636,7 +686,8 @@ class Scenario(Model):
 
     def contact_names(self) -> list[str]:
         """Names of the contact points. A capsule on an edge is two contacts, one per end
-        cap: ``O.0-P2P3`` and ``O.1-P2P3``; every other pair is one, named as the pair."""
+        cap: ``O.0-P2P3`` and ``O.1-P2P3``; every other pair is one, named as the pair (a
+        capsule's side on an edge's end point: ``O-P4``)."""
         caps = {o.name for o in self.objects if o.type == "capsule"}
         edges = {e.name for e in self.edges()}
         out = []
@@ -684,8 +735,10 @@ def cross_check(s: Scenario) -> list[str]:
     tips = [t for m in s.manipulators if m.type == "parallel_gripper" for t in _tips(m)]
     try:
         edges = [e.name for e in s.edges()]
+        vertices = s.environment.vertices()
     except ValidationError:
-        edges = []
+        edges, vertices = [], {}
+    capsules = {o.name for o in s.objects if o.type == "capsule"}
     for kind, names in (("object", objects), ("manipulator", fingers), ("edge", edges)):
         dup = sorted({n for n in names if names.count(n) > 1})
         if dup:
@@ -718,13 +771,20 @@ def cross_check(s: Scenario) -> list[str]:
                 if p.b not in objects:
                     problems.append(f"{where} names unknown object '{p.b}'")
             elif p.a in objects:
-                if p.b not in edges:
+                if p.b in vertices:
+                    if p.a not in capsules:
+                        problems.append(
+                            f"{where} pairs disk '{p.a}' with the end point '{p.b}': a disk "
+                            "meets an edge's end through the edge itself (vertex pairs are "
+                            "for capsules)"
+                        )
+                elif p.b not in edges:
                     hint = (
                         " (write finger-object pairs as a=finger, b=object)"
                         if p.b in fingers
                         else ""
                     )
-                    problems.append(f"{where} names unknown edge '{p.b}'{hint}")
+                    problems.append(f"{where} names unknown edge or end point '{p.b}'{hint}")
             else:
                 problems.append(f"{where} names unknown finger or object '{p.a}'")
             if (p.a, p.b) in seen:
@@ -772,6 +832,49 @@ def cross_check(s: Scenario) -> list[str]:
         for j, n in enumerate(c.contacts):
             if contact_names and n not in contact_names:
                 problems.append(f"constraints[{i}].contacts[{j}] names unknown contact '{n}'")
+    problems += _guess_problems(s)
+    return problems
+
+
+_GUESS_COORDS = {"disk": 3, "capsule": 3, "point_finger": 2, "parallel_gripper": 4}
+
+
+def _guess_problems(s: Scenario) -> list[str]:
+    """Waypoints name bodies, have one value per coordinate, lie within the horizon and
+    (hands) within their workspace and ranges."""
+    problems: list[str] = []
+    bodies = {b.name: b for b in [*s.objects, *s.manipulators]}
+    for name, pts in s.guess.waypoints.items():
+        where = f"guess.waypoints.{name}"
+        b = bodies.get(name)
+        if b is None:
+            problems.append(f"{where} names unknown body '{name}'")
+            continue
+        nq = _GUESS_COORDS[b.type]
+        for k, p in enumerate(pts):
+            at = f"{where}[{k}]"
+            if len(p.q) != nq:
+                problems.append(f"{at}.q has {len(p.q)} values, a {b.type} has {nq}")
+                continue
+            if p.t > s.horizon.T:
+                problems.append(f"{at}.t = {p.t} lies beyond horizon.T = {s.horizon.T}")
+            if not all(math.isfinite(v) for v in p.q):
+                problems.append(f"{at}.q must be finite")
+                continue
+            if b.type in ("point_finger", "parallel_gripper") and not b.workspace.contains(
+                *p.q[:2]
+            ):
+                problems.append(f"{at}.q {p.q[:2]} lies outside the workspace of '{name}'")
+            if b.type == "parallel_gripper":
+                lo, hi = b.opening_range
+                if not lo <= p.q[3] <= hi:
+                    problems.append(f"{at}.q[3] = {p.q[3]} lies outside opening_range [{lo}, {hi}]")
+                if b.orientation_range is not None:
+                    lo, hi = b.orientation_range
+                    if not lo <= p.q[2] <= hi:
+                        problems.append(
+                            f"{at}.q[2] = {p.q[2]} lies outside orientation_range [{lo}, {hi}]"
+                        )
     return problems
 
 

@@ -9,7 +9,8 @@ g (see ``Scaling``).
 
 Bodies: disks and capsules (x, y, θ), point fingers (x, y), parallel grippers (x, y, ψ, w).
 A contact point is a finger (or a gripper's fingertip ``G.j``) on an object, or an object on
-an edge; a capsule on an edge is two contact points, one per end cap (``O.0-e``, ``O.1-e``).
+an edge; a capsule on an edge is two contact points, one per end cap (``O.0-e``, ``O.1-e``),
+and a capsule's flat side meets an edge's end point as a point contact (``O-P4``).
 """
 
 from __future__ import annotations
@@ -82,6 +83,7 @@ class ContactBlock:
     edge: tuple[tuple[float, float], tuple[float, float]] | None = None
     tip: int | None = None  # fingertip j of a parallel gripper
     cap: int | None = None  # end cap j of a capsule on an edge
+    vertex: tuple[float, float] | None = None  # an edge's end point against a capsule's side
 
     def hand_point(self, x: ca.SX) -> ca.SX:
         """The finger's contact point: a point finger's position or a gripper fingertip."""
@@ -103,6 +105,8 @@ class ContactBlock:
             l_half = spec.half_length
             if self.kind == "finger":
                 return geo.capsule_point_frame(center, q[2], l_half, r, self.hand_point(x))
+            if self.vertex is not None:
+                return geo.capsule_point_frame(center, q[2], l_half, r, ca.DM(self.vertex))
             return geo.capsule_cap_segment_frame(center, q[2], l_half, r, self.cap, *self.edge)
         if self.kind == "finger":
             return geo.disk_point_frame(center, r, self.hand_point(x))
@@ -136,8 +140,15 @@ class System:
             if b.kind == "parallel_gripper":
                 tips.update({t: (b, j) for j, t in enumerate(b.spec.fingertips())})
         edges = {e.name: (tuple(e.a), tuple(e.b)) for e in sc.edges()}
+        vertices = sc.environment.vertices()
         for p in sc.contact_pairs():
-            if p.a in edges or p.b in edges:
+            if p.b in vertices:  # a capsule's side on an edge's end point
+                system.contacts.append(
+                    ContactBlock(
+                        p.name, p.a, p.b, "environment", p.mu, by_name[p.a], vertex=vertices[p.b]
+                    )
+                )
+            elif p.a in edges or p.b in edges:
                 obj = by_name[p.a]
                 caps = [0, 1] if obj.kind == "capsule" else [None]
                 for j in caps:

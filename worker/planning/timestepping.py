@@ -41,6 +41,7 @@ import numpy as np
 
 from worker.planning import reference as ref
 from worker.planning.geometry import wrench_on_object
+from worker.planning.guess import waypoint_path
 from worker.planning.penalty import reference_path
 from worker.planning.result import BodyTrajectory, ContactTrajectory, SuggestedPath, Trajectory
 from worker.planning.scenario import Scenario, TrackingCost
@@ -509,7 +510,9 @@ class TimeSteppingTranscription(TranscriptionBase):
     # -- initial guess --------------------------------------------------------------------
     def object_guess(self) -> np.ndarray:
         """Physical X: objects along a smooth blend to the terminal values (tracking
-        references where given), lifted clear of the environment; hands at rest."""
+        references where given) or through their ``guess.waypoints``, lifted clear of the
+        environment; grippers close on the task object and turn with it, point fingers
+        wait (bodies with waypoints follow them instead)."""
         s, sc, t = self.system, self.sc, self.t
         X = np.tile(s.x_initial()[:, None], (1, self.N + 1))
         blend = _quintic(t / sc.horizon.T)
@@ -524,6 +527,9 @@ class TimeSteppingTranscription(TranscriptionBase):
             for c in sc.cost:
                 if isinstance(c, TrackingCost) and (c.object or sc.task_object().name) == b.name:
                     q[:, ("x", "y", "theta").index(c.component)] = reference_path(sc, c, t)
+            hinted = waypoint_path(sc, b.name, t)
+            if hinted is not None:
+                q = hinted
             q[1:, 1] += _lift_clear(sc, spec, q[1:])
             X[b.q_offset : b.q_offset + 3] = q.T
         obj = s.body(sc.task_object().name)
@@ -531,6 +537,10 @@ class TimeSteppingTranscription(TranscriptionBase):
         approach = np.clip(t / (APPROACH * sc.horizon.T), 0.0, 1.0)
         approach = (3 * approach**2 - 2 * approach**3)[None, :]
         for b in s.hands:
+            hinted = waypoint_path(sc, b.name, t)
+            if hinted is not None:
+                X[b.q_offset : b.q_offset + b.nq] = hinted.T
+                continue
             if b.kind != "parallel_gripper":
                 continue  # point fingers wait where they start
             spec, o = b.spec, b.q_offset

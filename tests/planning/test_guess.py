@@ -1,0 +1,87 @@
+"""Initial-guess hints (scenario ``guess.waypoints``): interpolation, validation, and that
+both transcriptions start from them."""
+
+import copy
+
+import numpy as np
+import pytest
+
+from worker.planning.guess import waypoint_path
+from worker.planning.library import load_scenario, scenario_dict
+from worker.planning.scenario import ScenarioError, parse_scenario
+from worker.planning.system import System
+from worker.planning.timestepping import TimeSteppingTranscription
+
+
+def _with_guess(name: str, waypoints: dict, **over) -> dict:
+    d = copy.deepcopy(scenario_dict(name))
+    d["guess"] = {"waypoints": waypoints}
+    d.update(over)
+    return d
+
+
+def test_waypoint_path_passes_the_points_at_rest_and_holds_outside():
+    d = _with_guess(
+        "disk_two_fingers",
+        {"O": [{"t": 1.0, "q": [0.0, 0.1, 0.0]}, {"t": 2.0, "q": [0.2, 0.1, -1.0]}]},
+    )
+    sc = parse_scenario(d)
+    t = np.linspace(0.0, 3.0, 301)
+    q = waypoint_path(sc, "O", t)
+    assert q.shape == (301, 3)
+    np.testing.assert_allclose(q[t <= 1.0], np.tile([0.0, 0.1, 0.0], ((t <= 1.0).sum(), 1)))
+    np.testing.assert_allclose(q[t >= 2.0], np.tile([0.2, 0.1, -1.0], ((t >= 2.0).sum(), 1)))
+    mid = np.argmin(np.abs(t - 1.5))
+    np.testing.assert_allclose(q[mid], [0.1, 0.1, -0.5], atol=1e-12)  # symmetric quintic
+    v = np.gradient(q[:, 0], t)
+    assert abs(v[np.argmin(np.abs(t - 1.0))]) < 1e-3 and abs(v[np.argmin(np.abs(t - 2.0))]) < 1e-3
+    assert np.all(np.diff(q[:, 0]) >= -1e-15)  # monotone between the points
+    assert waypoint_path(sc, "H0", t) is None
+
+
+@pytest.mark.parametrize(
+    ("waypoints", "expected"),
+    [
+        ({"X": [{"t": 0, "q": [0, 0, 0]}]}, "guess.waypoints.X names unknown body 'X'"),
+        ({"O": [{"t": 0, "q": [0, 0]}]}, "guess.waypoints.O[0].q has 2 values, a disk has 3"),
+        ({"H0": [{"t": 99, "q": [0.0, 0.3]}]}, "guess.waypoints.H0[0].t = 99.0 lies beyond"),
+        ({"H0": [{"t": 1, "q": [5.0, 0.3]}]}, "guess.waypoints.H0[0].q [5.0, 0.3] lies outside"),
+        (
+            {"O": [{"t": 2, "q": [0, 0, 0]}, {"t": 1, "q": [0, 0, 0]}]},
+            "waypoint times must be strictly increasing",
+        ),
+    ],
+)
+def test_bad_waypoints_name_their_json_path(waypoints, expected):
+    with pytest.raises(ScenarioError) as exc:
+        parse_scenario(_with_guess("disk_two_fingers", waypoints))
+    messages = [e["message"] for e in exc.value.errors]
+    assert any(expected in m for m in messages), messages
+
+
+def test_gripper_waypoints_are_checked_against_its_ranges():
+    d = _with_guess("capsule_gripper", {"G": [{"t": 0, "q": [0.0, 0.2, 0.0, 0.5]}]})
+    with pytest.raises(ScenarioError) as exc:
+        parse_scenario(d)
+    assert any(
+        "guess.waypoints.G[0].q[3] = 0.5 lies outside opening_range" in e["message"]
+        for e in exc.value.errors
+    )
+
+
+def test_time_stepping_guess_follows_the_waypoints_and_lifts_objects_clear():
+    sc = load_scenario("capsule_gripper", {"horizon.N": 50})
+    tr = TimeSteppingTranscription(System.of(sc))
+    X = tr.object_guess()
+    s = tr.system
+    for name in ("G", "O"):
+        b = s.body(name)
+        want = waypoint_path(sc, name, tr.t)
+        got = X[b.q_offset : b.q_offset + b.nq].T
+        if name == "G":
+            np.testing.assert_allclose(got, want, atol=1e-12)
+        else:  # x and theta as hinted; y only ever raised (clear of the edges)
+            np.testing.assert_allclose(got[:, [0, 2]], want[:, [0, 2]], atol=1e-12)
+            assert np.all(got[:, 1] >= want[:, 1] - 1e-12)
+        v = X[b.q_offset + b.nq : b.q_offset + 2 * b.nq, 1:]
+        np.testing.assert_allclose(v, np.diff(got.T, axis=1) / tr.h, atol=1e-9)  # (8a)
