@@ -14,13 +14,11 @@ from worker.planning.result import PlanResult
 
 pytestmark = pytest.mark.paper
 
-# Behaviour criteria of issue 4 that do not hold yet; deselected from the default run
-# (pyproject: -m "not open_issue") because they are known to fail. A.2 converges with every
-# check passing, but the gripper turns the capsule over in its pinch, pivoting it on the floor
-# alone (no second edge). B.2 converges; fingers H0 and H2 break and remake contact, H1 stays
-# in contact throughout (it alternates sticking and sliding under the disk). Convergence of
-# both is tested in the default run; run the criteria with `pytest -m open_issue`.
-OPEN_A2 = pytest.mark.open_issue(reason="issue 4: A.2 pushes on the floor only")
+# Behaviour criterion of issue 4 that does not hold yet; deselected from the default run
+# (pyproject: -m "not open_issue") because it is known to fail. B.2 converges; fingers H0 and
+# H2 break and remake contact, H1 stays in contact throughout (it alternates sticking and
+# sliding under the disk). Its convergence is tested in the default run; run the criterion
+# with `pytest -m open_issue`.
 OPEN_B2 = pytest.mark.open_issue(reason="issue 4: B.2 converges, but finger H1 never lifts off")
 
 _PLANS: dict[str, tuple[int, PlanResult]] = {}
@@ -61,15 +59,17 @@ def test_a2_capsule_gripper_converges(tmp_path_factory):
     assert all(max(c.normal) > 0.1 * impulse0 for c in fingers)  # both fingertips push
 
 
-@OPEN_A2
 def test_a2_capsule_gripper_exploits_the_environment(tmp_path_factory):
+    """Impulses from at least two different edges (the step corner's own contact O-P4 is
+    not counted as an edge), each above 1 % of m g h."""
     code, r = _plan("capsule_gripper", tmp_path_factory)
     _assert_converged(code, r)
     impulse0 = r.scenario.objects[0].mass * 9.81 * r.scenario.horizon.h  # m g h
+    edges = {e.name for e in r.scenario.edges()}
     pushed = {
         c.b
         for c in r.trajectory.contacts
-        if c.kind == "environment" and max(c.normal) > 1e-3 * impulse0
+        if c.kind == "environment" and c.b in edges and max(c.normal) > 1e-2 * impulse0
     }
     assert len(pushed) >= 2, pushed
     assert "P2P3" in pushed  # the floor

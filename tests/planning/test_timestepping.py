@@ -297,3 +297,17 @@ def test_penalty_relaxation_solves_the_slide_exactly():
     while v[-1] > 0:
         v.append(max(v[-1] - mu * g * h, 0.0))
     assert q[-1, 0] - q[0, 0] == pytest.approx(h * sum(v[1:]), abs=1e-5)
+
+
+def test_stage_max_iter_caps_the_warm_up_stages_only():
+    """A σ stage that runs into solver.stage_max_iter has failed and hands over to the
+    polish from the latest stage that succeeded (on this scenario σ = 1e-2 and 1e-3 take
+    about 10 iterations each, σ = 1e-4 about 17)."""
+    res = solve_scenario(load_scenario("capsule_slide_small", {"solver.stage_max_iter": 12}))
+    names = [(s.name, s.iterations, s.status) for s in res.report.stages]
+    assert [n[2] for n in names[:2]] == ["Solve_Succeeded"] * 2, names
+    assert names[2] == ("sigma=1e-04", 12, "Maximum_Iterations_Exceeded"), names
+    assert names[3][0] == "polish" and len(names) == 4, names
+    assert names[3][1] > 12  # the final stage is not capped
+    # polishing from σ = 1e-3 does not converge here: reported as such, not as success
+    assert res.report.success == (names[3][2] == "Solve_Succeeded")

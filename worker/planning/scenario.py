@@ -615,6 +615,14 @@ class Solver(Model):
     )
     acceptable_tol: float = Field(1e-4, gt=0, le=1)
     max_iter: int = Field(3000, ge=1, le=100000)
+    stage_max_iter: int | None = Field(
+        None,
+        ge=1,
+        le=100000,
+        description="IPOPT max_iter of the stages before the final one (default: max_iter). "
+        "A stage that runs into it has failed: the time-stepping homotopy then polishes "
+        "from the latest stage that succeeded instead of spending max_iter on it.",
+    )
     max_wall_time_s: float | None = Field(None, gt=0)
     linear_solver: Literal["mumps", "ma27", "ma57", "ma86", "ma97", "pardiso", "spral"] = "mumps"
     print_level: int = Field(0, ge=0, le=12)

@@ -108,12 +108,13 @@ class Planner:
         from the previous stage's primal-dual point with a small, monotone barrier parameter.
         ``refined``: the fine grid after a coarse solve (a good primal point without
         multipliers): small monotone barrier, no multiplier warm start. Stages before the
-        final one (``final=False``) stop at ``solver.stage_tol``: they only warm-start."""
+        final one (``final=False``) stop at ``solver.stage_tol`` (and ``solver.stage_max_iter``):
+        they only warm-start."""
         s = self.scenario.solver
         ipopt: dict[str, Any] = {
             "tol": s.tol if final else max(s.tol, s.stage_tol),
             "acceptable_tol": s.acceptable_tol,
-            "max_iter": s.max_iter,
+            "max_iter": s.max_iter if final or s.stage_max_iter is None else s.stage_max_iter,
             "linear_solver": s.linear_solver,
             "print_level": s.print_level,
             "mu_strategy": "adaptive",
