@@ -22,9 +22,14 @@ def waypoint_path(sc: Scenario, name: str, t: np.ndarray) -> np.ndarray | None:
     qw = np.array([p.q for p in pts], dtype=float)
     if len(pts) == 1:
         return np.tile(qw[0], (len(t), 1))
-    k = np.clip(np.searchsorted(tw, t, side="right") - 1, 0, len(tw) - 2)
-    s = np.clip((t - tw[k]) / (tw[k + 1] - tw[k]), 0.0, 1.0)[:, None]
-    return qw[k] + (qw[k + 1] - qw[k]) * (10 * s**3 - 15 * s**4 + 6 * s**5)
+    out = np.empty((len(t), qw.shape[1]))
+    # knot by knot in scalar arithmetic: A.2's homotopy path is sensitive to the last bit of
+    # its initial point, and the bundled scenario was verified with exactly these values
+    for i, ti in enumerate(t):
+        k = int(np.clip(np.searchsorted(tw, ti, side="right") - 1, 0, len(tw) - 2))
+        s = np.clip((ti - tw[k]) / (tw[k + 1] - tw[k]), 0, 1)
+        out[i] = qw[k] + (qw[k + 1] - qw[k]) * (10 * s**3 - 15 * s**4 + 6 * s**5)
+    return out
 
 
 def _support_force(
