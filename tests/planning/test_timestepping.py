@@ -278,6 +278,21 @@ def test_resample_onto_a_finer_grid_keeps_kinematics_and_mean_forces(slide):
     assert res.report.stages[0].name.startswith("coarse_N40/")
 
 
+def test_refinement_through_a_list_of_grids():
+    """refine_from_N = [20, 40] on N = 80: every stage on 20, the last refine_stages on 40,
+    then on 80; grids must increase."""
+    sc = load_scenario("capsule_slide_small", {"horizon.N": 80, "solver.refine_from_N": [20, 40]})
+    res = solve_scenario(sc)
+    assert res.report.success and res.checks.passed
+    names = [s.name for s in res.report.stages]
+    assert names[0].startswith("coarse_N40/coarse_N20/"), names
+    assert any(n.startswith("coarse_N40/") and "N20" not in n for n in names), names
+    assert not names[-1].startswith("coarse"), names
+    with pytest.raises(ScenarioError) as exc:
+        load_scenario("capsule_slide_small", {"solver.refine_from_N": [40, 20]})
+    assert any("strictly increasing" in e["message"] for e in exc.value.errors)
+
+
 def test_penalty_relaxation_solves_the_slide_exactly():
     """The penalty homotopy (rho * sum of products in the cost, no product constraints)
     reaches the same friction-limited stop as the Scholtes relaxation."""

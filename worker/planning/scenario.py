@@ -632,12 +632,25 @@ class Solver(Model):
         description="Extra IPOPT options, applied to every stage after ecplan's own "
         '(e.g. {"mu_oracle": "probing"}); names as in IPOPT\'s documentation.',
     )
-    refine_from_N: int | None = Field(
+    refine_from_N: int | list[int] | None = Field(
         None,
-        ge=2,
         description="Grid refinement: solve every homotopy stage on this coarser grid first, "
-        "then resample the plan onto horizon.N and solve the last refine_stages stages there.",
+        "then resample the plan onto horizon.N and solve the last refine_stages stages there. "
+        "A list of increasing grids (e.g. [40, 80]) refines through each in turn.",
     )
+
+    @field_validator("refine_from_N")
+    @classmethod
+    def _grids(cls, v: int | list[int] | None) -> int | list[int] | None:
+        grids = [v] if isinstance(v, int) else (v or [])
+        if isinstance(v, list) and not v:
+            raise PydanticCustomError("empty", "must name at least one grid")
+        if any(n < 2 for n in grids):
+            raise PydanticCustomError("range", "grids must have N >= 2")
+        if any(b <= a for a, b in zip(grids, grids[1:], strict=False)):
+            raise PydanticCustomError("order", "grids must be strictly increasing")
+        return v
+
     refine_stages: int = Field(1, ge=1, le=10, description="Stages re-solved on the fine grid.")
     relaxation: Relaxation = Field(
         default_factory=Relaxation, description="Complementarity homotopy (time-stepping)."

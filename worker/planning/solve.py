@@ -168,9 +168,12 @@ class Planner:
         prior: list[HomotopyStage] = []
         totals = {"iterations": 0, "t_eval": 0.0, "t_ipopt": 0.0}
         v = lam_g = lam_x = None
-        refine = self.scenario.solver.refine_from_N
+        grids = self.scenario.solver.refine_from_N
+        grids = [grids] if isinstance(grids, int) else list(grids or [])
+        grids = [n for n in grids if n < self.tr.N]
+        refine = grids[-1] if grids else None  # the next coarser grid; the rest before it
         modes = ["cold"] + ["warm"] * (len(stages) - 1)
-        if refine is not None and refine < self.tr.N:
+        if refine is not None:
             # the coarse plan only warm-starts the fine grid: stage tolerance throughout
             sv = self.scenario.solver
             coarse_tol = max(sv.tol, sv.stage_tol)
@@ -178,7 +181,7 @@ class Planner:
                 update={
                     "horizon": self.scenario.horizon.model_copy(update={"N": refine}),
                     "solver": self.scenario.solver.model_copy(
-                        update={"refine_from_N": None, "tol": coarse_tol}
+                        update={"refine_from_N": grids[:-1] or None, "tol": coarse_tol}
                     ),
                 }
             )
