@@ -19,7 +19,7 @@ TASK = "disk_push_small"
     [
         (TASK, None),  # penalty model
         ("capsule_slide_small", None),  # time-stepping, no hands
-        ("capsule_gripper", {"horizon": {"N": 8}}),  # gripper, capsule, 14 contacts
+        ("capsule_gripper", {"horizon": {"N": 8}}),  # gripper, capsule, 15 contacts
         ("disk_three_fingers_sliding", {"horizon": {"N": 8}}),  # normal-impulse sums
     ],
 )
