@@ -85,3 +85,24 @@ def test_time_stepping_guess_follows_the_waypoints_and_lifts_objects_clear():
             assert np.all(got[:, 1] >= want[:, 1] - 1e-12)
         v = X[b.q_offset + b.nq : b.q_offset + 2 * b.nq, 1:]
         np.testing.assert_allclose(v, np.diff(got.T, axis=1) / tr.h, atol=1e-9)  # (8a)
+
+
+def test_penalty_guess_follows_finger_waypoints():
+    from worker.planning.solve import Planner
+
+    d = scenario_dict("disk_two_fingers")
+    h0 = next(m for m in d["manipulators"] if m["name"] == "H0")
+    start = list(h0["position"])
+    away = [start[0], start[1] + 0.05]
+    d = _with_guess(
+        "disk_two_fingers",
+        {"H0": [{"t": 0.0, "q": start}, {"t": 1.0, "q": away}, {"t": 2.0, "q": start}]},
+        horizon={**d["horizon"], "N": 20},
+        solver={**d["solver"], "refine_from_N": None},
+    )
+    p = Planner(parse_scenario(d))
+    v = p.tr.initial_guess(p.tr.stage_params()[0][1])
+    X = p.tr.layout.split(v)[0] * p.tr.x_scale[:, None]
+    b = p.system.body("H0")
+    want = waypoint_path(p.scenario, "H0", p.tr.t)
+    np.testing.assert_allclose(X[b.q_offset : b.q_offset + 2].T, want, atol=1e-12)
