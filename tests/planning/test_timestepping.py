@@ -259,7 +259,8 @@ def test_friction_common_part_stays_bounded(slide):
 
 def test_resample_onto_a_finer_grid_keeps_kinematics_and_mean_forces(slide):
     """Grid refinement for the time-stepping model: (8a) holds exactly at the resampled
-    point, each fine step carries its coarse step's impulse times h_f / h_c."""
+    point; the fine steps' impulses are fitted to the fine velocity changes (8b) from the
+    coarse steps' impulses, so their total stays close to the coarse total."""
     fine_sc = load_scenario("capsule_slide_small", {"horizon.N": 80})
     tr = TimeSteppingTranscription(System.of(fine_sc))
     tr.build()
@@ -270,7 +271,9 @@ def test_resample_onto_a_finer_grid_keeps_kinematics_and_mean_forces(slide):
     _, C = tr.layout.split(v)
     coarse_total = sum(np.sum(c.normal) for c in slide.trajectory.contacts)
     fine_total = np.sum(C[tr.sl["lam_N"]]) * tr.impulse
-    assert fine_total == pytest.approx(coarse_total, rel=1e-9)
+    assert fine_total == pytest.approx(coarse_total, rel=2e-2)
+    C_lam = C[: 3 * tr.nc]
+    assert C_lam.min() >= 0.0  # impulses stay non-negative
     res = solve_scenario(
         load_scenario("capsule_slide_small", {"horizon.N": 80, "solver.refine_from_N": 40})
     )

@@ -619,8 +619,70 @@ class TimeSteppingTranscription(TranscriptionBase):
             C[sl["gamma"].start + i] = np.asarray(cc.gamma)[km]
         C[: 3 * nc] *= ratio / self.impulse
         C[sl["gamma"]] /= s.scaling.length / self.h
+        self._rebalance_impulses(coarse, X, C, km)
         self._fill_lifted(Xs, C)
         return np.clip(self.layout.join(Xs, C), self.lbx, self.ubx)
+
+    def _rebalance_impulses(
+        self, coarse: Trajectory, X: np.ndarray, C: np.ndarray, km: np.ndarray
+    ) -> None:
+        """Fit the fine steps' impulses to the fine velocities: the interpolated velocities
+        spread a coarse step's velocity change over its neighbours, the mean-force impulses
+        do not (on A.2 the resampled point violated (8b) by 1.4 m g h). Per object and fine
+        step k, the contact wrenches of the coarse intervals km-1, km, km+1 (coarse
+        geometry) are weighted by w >= 0 to match M Δv − h M g of (8b) in least squares,
+        with a pull towards the mean-force weights, where that fits better than the mean
+        force; each contact's impulse (normal and friction alike, so the cone holds) is its
+        weighted sum."""
+        s, nc = self.system, self.nc
+        hc = np.diff(np.asarray(coarse.t))
+        hf = np.diff(self.t)
+        nk = len(hc)
+        g = s.gravity()
+        by_name = {c.name: c for c in coarse.contacts}
+        wrench, lam = {}, {}
+        for i, cb in enumerate(s.contacts):
+            cc = by_name[cb.name]
+            n = np.asarray(cc.normal_direction, float)
+            pt = np.asarray(cc.point, float)
+            lN = np.asarray(cc.normal, float)
+            pm = np.asarray(cc.tangential_pm, float).reshape(-1, 2)
+            f = lN[:, None] * n + (pm[:, 0] - pm[:, 1])[:, None] * np.stack([-n[:, 1], n[:, 0]], 1)
+            qc = np.asarray(next(b for b in coarse.bodies if b.name == cb.obj.name).q)[1:, :2]
+            r = pt - qc
+            wrench[i] = np.column_stack([f, r[:, 0] * f[:, 1] - r[:, 1] * f[:, 0]])
+            lam[i] = np.column_stack([lN, pm])  # physical coarse impulses (nk, 3)
+        fine = C[: 3 * nc].reshape(3, nc, -1) * self.impulse  # (λ_N, λ_T+, λ_T−) physical
+        for b in s.objects:
+            mass = np.array([b.spec.mass, b.spec.mass, b.spec.inertia_value])
+            vel = X[b.q_offset + 3 : b.q_offset + 6]
+            P = mass[:, None] * np.diff(vel, axis=1)
+            P[:2] -= hf[None, :] * b.spec.mass * g[:, None]
+            unit = b.spec.mass * max(float(np.linalg.norm(g)), 1e-12) * hf
+            rows = np.array([1.0, 1.0, 1.0 / s.scaling.length])
+            mine = [i for i, cb in enumerate(s.contacts) if cb.obj is b]
+            for k in range(self.N):
+                cols, keys, w0 = [], [], []
+                for kc in (km[k] - 1, km[k], km[k] + 1):
+                    if not 0 <= kc < nk:
+                        continue
+                    for i in mine:
+                        if np.any(lam[i][kc] > 0):
+                            cols.append(wrench[i][kc] * rows / unit[k])
+                            keys.append((i, kc))
+                            w0.append(hf[k] / hc[kc] if kc == km[k] else 0.0)
+                if not cols:
+                    continue
+                A, w0 = np.array(cols).T, np.array(w0)
+                rhs = P[:, k] * rows / unit[k]
+                reg = 1e-2 * np.eye(len(w0))
+                w = np.maximum(np.linalg.solve(A.T @ A + reg, A.T @ rhs + reg @ w0), 0.0)
+                if np.linalg.norm(A @ w - rhs) >= np.linalg.norm(A @ w0 - rhs):
+                    continue  # no better than the mean force: keep it
+                fine[:, mine, k] = 0.0
+                for (i, kc), wi in zip(keys, w, strict=True):
+                    fine[:, i, k] += wi * lam[i][kc]
+        C[: 3 * nc] = fine.reshape(3 * nc, -1) / self.impulse
 
     def _fill_lifted(self, Xs: np.ndarray, C: np.ndarray, D: np.ndarray | None = None) -> None:
         """s_N = g_N, s_T± = ±ġ_T + γ with γ >= |ġ_T|, s_F = μ λ_N − |λ_T+ − λ_T−| >= 0 (by
