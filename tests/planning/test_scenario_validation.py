@@ -57,6 +57,10 @@ def _set(path, value):
             _set("contacts", {"pairs": [{"a": "O", "b": "e0"}, {"a": "O", "b": "e0.b"}]}),
             "contacts.pairs[1] pairs disk 'O' with the end point 'e0.b'",
         ),
+        (
+            _set("environment.polygons", [{"points": [[1.0, 0.0], [2.0, 0.0]], "prefix": "e"}]),
+            "names used by more than one body, edge or end point: ['e0', 'e1']",
+        ),
         (_set("objects.0.radius", -0.1), "objects[0].radius"),
         (_set("objects.0.mass", 0), "objects[0].mass"),
         (_set("contact_model.g_hat", 0.01), "contact_model.g_hat"),

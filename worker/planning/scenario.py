@@ -768,9 +768,10 @@ def cross_check(s: Scenario) -> list[str]:
         set(objects) & set(fingers + tips)
         | set(objects) & set(edges)
         | set(fingers + tips) & set(edges)
+        | set(objects + fingers + tips + edges) & set(vertices)
     )
     if clash:
-        problems.append(f"names used by more than one body or edge: {clash}")
+        problems.append(f"names used by more than one body, edge or end point: {clash}")
 
     for i, o in enumerate(s.objects):
         for j, e in enumerate(o.rest_on):
