@@ -639,6 +639,11 @@ class Solver(Model):
         "A list of increasing grids (e.g. [40, 80]) refines through each in turn.",
     )
 
+    def refine_grids(self) -> list[int]:
+        """refine_from_N as a list of increasing grids (empty: no refinement)."""
+        v = self.refine_from_N
+        return [v] if isinstance(v, int) else list(v or [])
+
     @field_validator("refine_from_N")
     @classmethod
     def _grids(cls, v: int | list[int] | None) -> int | list[int] | None:
@@ -858,7 +863,13 @@ def cross_check(s: Scenario) -> list[str]:
     return problems
 
 
-_GUESS_COORDS = {"disk": 3, "capsule": 3, "point_finger": 2, "parallel_gripper": 4}
+# configuration coordinates of each body type (the engine's state layout uses the same)
+COORDS = {
+    "disk": ["x", "y", "theta"],
+    "capsule": ["x", "y", "theta"],
+    "point_finger": ["x", "y"],
+    "parallel_gripper": ["x", "y", "psi", "w"],
+}
 
 
 def _guess_problems(s: Scenario) -> list[str]:
@@ -872,7 +883,7 @@ def _guess_problems(s: Scenario) -> list[str]:
         if b is None:
             problems.append(f"{where} names unknown body '{name}'")
             continue
-        nq = _GUESS_COORDS[b.type]
+        nq = len(COORDS[b.type])
         for k, p in enumerate(pts):
             at = f"{where}[{k}]"
             if len(p.q) != nq:

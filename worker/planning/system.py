@@ -22,6 +22,7 @@ import numpy as np
 
 from worker.planning import geometry as geo
 from worker.planning.scenario import (
+    COORDS,
     CapsuleObject,
     DiskObject,
     ParallelGripper,
@@ -31,12 +32,6 @@ from worker.planning.scenario import (
 
 OBJECT_KINDS = ("disk", "capsule")
 HAND_KINDS = ("point_finger", "parallel_gripper")
-COORDS = {
-    "disk": ["x", "y", "theta"],
-    "capsule": ["x", "y", "theta"],
-    "point_finger": ["x", "y"],
-    "parallel_gripper": ["x", "y", "psi", "w"],
-}
 
 
 @dataclass(frozen=True)

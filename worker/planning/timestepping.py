@@ -515,21 +515,11 @@ class TimeSteppingTranscription(TranscriptionBase):
         wait (bodies with waypoints follow them instead)."""
         s, sc, t = self.system, self.sc, self.t
         X = np.tile(s.x_initial()[:, None], (1, self.N + 1))
-        blend = _quintic(t / sc.horizon.T)
-        term = sc.task.terminal
         for b in s.objects:
             spec = b.spec
-            q = np.empty((self.N + 1, 3))
-            for j, comp in enumerate(("x", "y", "theta")):
-                start = getattr(spec.pose, comp)
-                goal = getattr(term, comp) if b.name == sc.task_object().name else None
-                q[:, j] = start + (0.0 if goal is None else (goal - start) * blend)
-            for c in sc.cost:
-                if isinstance(c, TrackingCost) and (c.object or sc.task_object().name) == b.name:
-                    q[:, ("x", "y", "theta").index(c.component)] = reference_path(sc, c, t)
-            hinted = waypoint_path(sc, b.name, t)
-            if hinted is not None:
-                q = hinted
+            q = waypoint_path(sc, b.name, t)
+            if q is None:
+                q = self._default_object_path(b)
             q[1:, 1] += _lift_clear(sc, spec, q[1:])
             X[b.q_offset : b.q_offset + 3] = q.T
         obj = s.body(sc.task_object().name)
@@ -557,6 +547,20 @@ class TimeSteppingTranscription(TranscriptionBase):
             o = b.q_offset
             X[o + b.nq : o + 2 * b.nq, 1:] = np.diff(X[o : o + b.nq], axis=1) / self.h
         return X
+
+    def _default_object_path(self, b) -> np.ndarray:  # noqa: ANN001 - a BodyBlock
+        """(N+1, 3): a smooth blend to the terminal values, tracking references where given."""
+        sc, t = self.sc, self.t
+        blend = _quintic(t / sc.horizon.T)
+        q = np.empty((self.N + 1, 3))
+        for j, comp in enumerate(("x", "y", "theta")):
+            start = getattr(b.spec.pose, comp)
+            goal = getattr(sc.task.terminal, comp) if b.name == sc.task_object().name else None
+            q[:, j] = start + (0.0 if goal is None else (goal - start) * blend)
+        for c in sc.cost:
+            if isinstance(c, TrackingCost) and (c.object or sc.task_object().name) == b.name:
+                q[:, ("x", "y", "theta").index(c.component)] = reference_path(sc, c, t)
+        return q
 
     def initial_guess(self, params: np.ndarray) -> np.ndarray:
         s, sl, nc = self.system, self.sl, self.nc
@@ -640,6 +644,7 @@ class TimeSteppingTranscription(TranscriptionBase):
         nk = len(hc)
         g = s.gravity()
         by_name = {c.name: c for c in coarse.contacts}
+        centres = {b.name: np.asarray(b.q)[1:, :2] for b in coarse.bodies}
         wrench, lam = {}, {}
         for i, cb in enumerate(s.contacts):
             cc = by_name[cb.name]
@@ -647,9 +652,8 @@ class TimeSteppingTranscription(TranscriptionBase):
             pt = np.asarray(cc.point, float)
             lN = np.asarray(cc.normal, float)
             pm = np.asarray(cc.tangential_pm, float).reshape(-1, 2)
-            f = lN[:, None] * n + (pm[:, 0] - pm[:, 1])[:, None] * np.stack([-n[:, 1], n[:, 0]], 1)
-            qc = np.asarray(next(b for b in coarse.bodies if b.name == cb.obj.name).q)[1:, :2]
-            r = pt - qc
+            f = lN[:, None] * n + (pm[:, 0] - pm[:, 1])[:, None] * ref.perp(n)
+            r = pt - centres[cb.obj.name]
             wrench[i] = np.column_stack([f, r[:, 0] * f[:, 1] - r[:, 1] * f[:, 0]])
             lam[i] = np.column_stack([lN, pm])  # physical coarse impulses (nk, 3)
         fine = C[: 3 * nc].reshape(3, nc, -1) * self.impulse  # (λ_N, λ_T+, λ_T−) physical
