@@ -14,12 +14,6 @@ from worker.planning.result import PlanResult
 
 pytestmark = pytest.mark.paper
 
-# Behaviour criterion of issue 4 that does not hold yet; deselected from the default run
-# (pyproject: -m "not open_issue") because it is known to fail. B.2 converges; fingers H0 and
-# H2 break and remake contact, H1 stays in contact throughout (it alternates sticking and
-# sliding under the disk). Its convergence is tested in the default run; run the criterion
-# with `pytest -m open_issue`.
-OPEN_B2 = pytest.mark.open_issue(reason="issue 4: B.2 converges, but finger H1 never lifts off")
 
 _PLANS: dict[str, tuple[int, PlanResult]] = {}
 
@@ -118,8 +112,10 @@ def test_b2_disk_three_fingers_sliding_converges(tmp_path_factory):
     assert slid, "no finger slides on the disk"
 
 
-@OPEN_B2
 def test_b2_disk_three_fingers_sliding_finger_gait(tmp_path_factory):
+    """Every finger steps (the friction-work term of the scenario makes sliding under load
+    cost what it dissipates; without it H1 slides back along the disk instead)."""
     code, r = _plan("disk_three_fingers_sliding", tmp_path_factory)
     _assert_disk_turned(code, r)
     _assert_finger_gait(r)
+    assert r.report.cost_terms["friction_work"] > 0

@@ -329,3 +329,36 @@ def test_stage_max_iter_caps_the_warm_up_stages_only():
     assert names[3][1] > 12  # the final stage is not capped
     # polishing from σ = 1e-3 does not converge here: reported as such, not as success
     assert res.report.success == (names[3][2] == "Solve_Succeeded")
+
+
+def test_friction_work_is_the_energy_that_sliding_friction_takes():
+    """The friction_work term, Σ μ λ_N γ, on the free slide (no hands: the motion is fixed by
+    the physics): in physical units it is the work of the friction impulses, μ m g times the
+    discrete stopping distance, which equals the kinetic energy lost up to O(h)."""
+    sc = load_scenario(
+        "capsule_slide_small",
+        {"cost": [{"kind": "friction_work", "name": "friction_work", "weight": 2.0}]},
+    )
+    res = solve_scenario(sc)
+    assert res.report.success and res.checks.passed
+    work = sum(c.mu * np.dot(c.normal, c.gamma) for c in res.trajectory.contacts)  # N s m/s
+    q = np.asarray(res.body("O").q)
+    m, mu, g, v0 = sc.objects[0].mass, 0.3, 9.81, 0.5
+    assert work == pytest.approx(mu * m * g * (q[-1, 0] - q[0, 0]), rel=1e-4)
+    assert work == pytest.approx(0.5 * m * v0**2, rel=0.15)  # backward Euler: O(h) short
+    # the reported term is the same sum in scaled units (impulses m g h, γ L / h), times w h
+    scaling = System.of(sc).scaling
+    h = sc.horizon.h
+    scaled = work / (scaling.force * h * scaling.length / h)
+    assert res.report.cost_terms["friction_work"] == pytest.approx(2.0 * h * scaled, rel=1e-6)
+
+
+def test_friction_work_needs_the_time_stepping_model():
+    d = scenario_dict("disk_push_small")
+    d["cost"] = [*d["cost"], {"kind": "friction_work", "name": "slip", "weight": 1.0}]
+    with pytest.raises(ScenarioError) as exc:
+        parse_scenario(d)
+    assert any(
+        e["path"].startswith(f"cost[{len(d['cost']) - 1}]") and "time_stepping" in e["message"]
+        for e in exc.value.errors
+    ), exc.value.errors

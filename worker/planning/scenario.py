@@ -462,6 +462,15 @@ class ContactForceRateCost(_Cost):
     contacts: list[str] | None = None
 
 
+class FrictionWorkCost(_Cost):
+    """Time-stepping model: work done by sliding friction, sum over steps of mu lambda_N gamma
+    (by (9b)-(9c) the friction impulse times the sliding speed where a contact slides, zero
+    where it sticks or is open); impulses in units of m g h, gamma in L / h."""
+
+    kind: Literal["friction_work"] = "friction_work"
+    contacts: list[str] | None = Field(None, description="Default: all contacts.")
+
+
 class AccelerationCost(_Cost):
     """Squared actuator accelerations."""
 
@@ -479,7 +488,7 @@ class TrackingCost(_Cost):
 
 
 CostTerm = Annotated[
-    ContactForceCost | ContactForceRateCost | AccelerationCost | TrackingCost,
+    ContactForceCost | ContactForceRateCost | FrictionWorkCost | AccelerationCost | TrackingCost,
     Field(discriminator="kind"),
 ]
 
@@ -832,7 +841,15 @@ def cross_check(s: Scenario) -> list[str]:
         problems.append(f"task.object names unknown object '{s.task.object}'")
     for i, c in enumerate(s.cost):
         where = f"cost[{i}]"
-        if c.kind in ("contact_force", "contact_force_rate") and c.contacts is not None:
+        if c.kind == "friction_work" and s.contact_model.type != "time_stepping":
+            problems.append(
+                f"{where} friction_work needs contact_model.type 'time_stepping' (the penalty "
+                "model's contacts stick: their sliding is bounded by the funnel, eq. 4)"
+            )
+        if (
+            c.kind in ("contact_force", "contact_force_rate", "friction_work")
+            and c.contacts is not None
+        ):
             for j, n in enumerate(c.contacts):
                 if contact_names and n not in contact_names:
                     problems.append(f"{where}.contacts[{j}] names unknown contact '{n}'")

@@ -418,6 +418,12 @@ class TimeSteppingTranscription(TranscriptionBase):
                     expr = w * h * ca.sumsqr(C[rows, :])
                 else:
                     expr = w / h * ca.sumsqr(C[rows, 1:] - C[rows, :-1])
+            elif term.kind == "friction_work":  # μ λ_N γ = |λ_T| |ġ_T| when sliding (9b)-(9c)
+                sel = [names.index(n) for n in self.sc.resolve_contacts(term.contacts)]
+                mu = ca.DM([s.contacts[i].mu for i in sel])
+                lam_N = C[[sl["lam_N"].start + i for i in sel], :]
+                gamma = C[[sl["gamma"].start + i for i in sel], :]
+                expr = w * h * ca.sum1(ca.sum2(ca.mtimes(ca.diag(mu), lam_N * gamma)))
             elif term.kind == "acceleration":
                 hands = (
                     s.hands if term.manipulators is None else [s.body(n) for n in term.manipulators]
