@@ -67,6 +67,10 @@ TIMERS = {
     "OverallAlgorithm": "ipopt_total",
     "Function Evaluations": "ipopt_fevals",
     "PDSystemSolverTotal": "linear_system",
+    # every solve with the augmented system: the search directions above plus the restoration
+    # phase's and the least-squares multiplier estimates (outside PDSystemSolverTotal)
+    "StdAugSystemSolverMultiSolve": "aug_system",
+    "ComputeAcceptableTrialPoint": "trial_point",
     "LinearSystemFactorization": "factorization",
     "LinearSystemSymbolicFactorization": "symbolic_factorization",
     "LinearSystemBackSolve": "back_solve",

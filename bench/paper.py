@@ -141,6 +141,14 @@ def _conv(s: Summary) -> str:
     return f"{word} ({s.converged}/{n}{extra})"
 
 
+def linear_systems(ip: dict[str, float]) -> float:
+    """All of IPOPT's time in solves with the KKT (augmented) system: the search directions
+    (PDSystemSolverTotal, inertia corrections included) and the solves outside them (the
+    restoration phase, least-squares multipliers). Older logs without the augmented-system
+    timer fall back to the search directions."""
+    return max(ip.get("aug_system", 0.0), ip["linear_system"])
+
+
 def engine_table(sums: list[Summary]) -> str:
     cols = [
         "task",
@@ -153,7 +161,7 @@ def engine_table(sums: list[Summary]) -> str:
         "setup+decode [s]",
         "IPOPT total [s]",
         "f-evals [s] (% of IPOPT)",
-        "linear systems [s] (factor ≈)",
+        "linear systems [s] (outside search dir.)",
         "IPOPT rest [s]",
         "n",
         "m",
@@ -171,8 +179,8 @@ def engine_table(sums: list[Summary]) -> str:
         ip = r["ipopt"]
         tot = ip["ipopt_total"]
         ev = r["t_eval_s"]
-        lin = ip["linear_system"]
-        fac = max(lin - ip["back_solve"], 0.0)
+        lin = linear_systems(ip)
+        outside = max(lin - ip["linear_system"], 0.0)  # restoration phase, multiplier estimates
         rest = max(tot - ip["ipopt_fevals"] - lin, 0.0)
         setup = r["wall_s"] - r["build_s"] - tot
         share = f"{100 * ev / tot:.0f} %" if tot > 0 else "–"
@@ -181,7 +189,7 @@ def engine_table(sums: list[Summary]) -> str:
             f"{statistics.median(walls):.2f} ({min(walls):.2f}–{max(walls):.2f}) | "
             f"{_fmt(r.get('cpu_s'), 2)} | {r['build_s']:.2f} | {setup:.2f} | {tot:.2f} | "
             f"{ev:.2f} ({share}) | "
-            f"{lin:.2f} ({fac:.2f}) | {rest:.2f} | {r['n']} | {r['m']} | "
+            f"{lin:.2f} ({outside:.2f}) | {rest:.2f} | {r['n']} | {r['m']} | "
             f"{r['nnz_jacobian']} | {r['nnz_hessian']} | {r['maxrss_mb']:.0f} |"
         )
     return "\n".join(lines)
@@ -271,7 +279,7 @@ def solver_table(sums: list[Summary]) -> str:
         ip = r["ipopt"]
         lines.append(
             f"| {s.label} | {s.linear_solver} | {_conv(s)} | {_iters(r)} | {s.wall:.2f} | "
-            f"{ip['ipopt_total']:.2f} | {ip['linear_system']:.2f} | {r['t_eval_s']:.2f} |"
+            f"{ip['ipopt_total']:.2f} | {linear_systems(ip):.2f} | {r['t_eval_s']:.2f} |"
         )
     return "\n".join(lines)
 

@@ -8,7 +8,7 @@ import pytest
 
 from bench.baseline import BaselinePlanner, equivalence
 from bench.common import parse_ipopt_timing
-from bench.paper import markdown, run_benchmark
+from bench.paper import linear_systems, markdown, run_benchmark
 from worker.planning.library import load_scenario
 
 TASK = "disk_push_small"
@@ -43,6 +43,7 @@ def test_ipopt_timing_parser():
         "OverallAlgorithm....................:      0.161 (sys:      0.004 wall:      0.168)\n"
         "PDSystemSolverTotal.................:      0.086 (sys:      0.002 wall:      0.091)\n"
         " LinearSystemBackSolve..............:      0.016 (sys:      0.000 wall:      0.016)\n"
+        " StdAugSystemSolverMultiSolve.......:      0.120 (sys:      0.002 wall:      0.125)\n"
         "Function Evaluations................:      0.056 (sys:      0.002 wall:      0.058)\n"
         "EXIT: Optimal Solution Found.\n"
     )
@@ -51,8 +52,12 @@ def test_ipopt_timing_parser():
         "ipopt_total": 0.168,
         "linear_system": 0.091,
         "back_solve": 0.016,
+        "aug_system": 0.125,
         "ipopt_fevals": 0.058,
     }
+    # the restoration phase solves outside PDSystemSolverTotal: all of them count
+    assert linear_systems(b) == 0.125
+    assert linear_systems({"linear_system": 0.091}) == 0.091  # logs without the timer
 
 
 def test_paper_table_on_small_task():
