@@ -70,7 +70,6 @@ TIMERS = {
     # every solve with the augmented system: the search directions above plus the restoration
     # phase's and the least-squares multiplier estimates (outside PDSystemSolverTotal)
     "StdAugSystemSolverMultiSolve": "aug_system",
-    "ComputeAcceptableTrialPoint": "trial_point",
     "LinearSystemFactorization": "factorization",
     "LinearSystemSymbolicFactorization": "symbolic_factorization",
     "LinearSystemBackSolve": "back_solve",

@@ -613,6 +613,11 @@ class Relaxation(Model):
         return [*out, self.sigma_end]
 
 
+def _as_grids(v: int | list[int] | None) -> list[int]:
+    """``solver.refine_from_N`` (one grid, a list, or none) as a list."""
+    return [v] if isinstance(v, int) else list(v or [])
+
+
 class Solver(Model):
     tol: float = Field(1e-6, gt=0, le=1)
     stage_tol: float = Field(
@@ -650,13 +655,12 @@ class Solver(Model):
 
     def refine_grids(self) -> list[int]:
         """refine_from_N as a list of increasing grids (empty: no refinement)."""
-        v = self.refine_from_N
-        return [v] if isinstance(v, int) else list(v or [])
+        return _as_grids(self.refine_from_N)
 
     @field_validator("refine_from_N")
     @classmethod
     def _grids(cls, v: int | list[int] | None) -> int | list[int] | None:
-        grids = [v] if isinstance(v, int) else (v or [])
+        grids = _as_grids(v)
         if isinstance(v, list) and not v:
             raise PydanticCustomError("empty", "must name at least one grid")
         if any(n < 2 for n in grids):
@@ -846,10 +850,7 @@ def cross_check(s: Scenario) -> list[str]:
                 f"{where} friction_work needs contact_model.type 'time_stepping' (the penalty "
                 "model's contacts stick: their sliding is bounded by the funnel, eq. 4)"
             )
-        if (
-            c.kind in ("contact_force", "contact_force_rate", "friction_work")
-            and c.contacts is not None
-        ):
+        if getattr(c, "contacts", None) is not None:  # terms that select contacts
             for j, n in enumerate(c.contacts):
                 if contact_names and n not in contact_names:
                     problems.append(f"{where}.contacts[{j}] names unknown contact '{n}'")

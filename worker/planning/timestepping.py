@@ -423,7 +423,7 @@ class TimeSteppingTranscription(TranscriptionBase):
                 mu = ca.DM([s.contacts[i].mu for i in sel])
                 lam_N = C[[sl["lam_N"].start + i for i in sel], :]
                 gamma = C[[sl["gamma"].start + i for i in sel], :]
-                expr = w * h * ca.sum1(ca.sum2(ca.mtimes(ca.diag(mu), lam_N * gamma)))
+                expr = w * h * ca.dot(mu, ca.sum2(lam_N * gamma))
             elif term.kind == "acceleration":
                 hands = (
                     s.hands if term.manipulators is None else [s.body(n) for n in term.manipulators]
