@@ -12,7 +12,7 @@ from cli_plan import plan_via_cli
 
 from worker.planning.result import PlanResult
 
-pytestmark = pytest.mark.paper
+pytestmark = [pytest.mark.paper, pytest.mark.timeout(3000)]  # A.2 takes ~6 min alone
 
 
 _PLANS: dict[str, tuple[int, PlanResult]] = {}

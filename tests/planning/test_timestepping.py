@@ -175,6 +175,62 @@ def test_checks_catch_broken_time_stepping_physics(slide):
     assert "penetration" in _failed(slide, bad)
 
 
+def test_checks_catch_a_body_passing_through_between_knots(slide):
+    """Half a turn per step: the capsule lies flat at both knots (it is symmetric) and stands
+    upright half-way, its axis through the floor (under (8a) q moves linearly in a step)."""
+    bad = copy.deepcopy(slide.trajectory)
+    for k in range(20, len(bad.bodies[0].q)):
+        bad.bodies[0].q[k][2] += np.pi
+    items = {i.name: i for i in check_result(slide.scenario, bad).items}
+    assert items["penetration"].passed  # the knots are fine
+    swept = items["penetration_between_knots"]
+    assert not swept.passed
+    # the signed distance of crossing bodies saturates at −r (axis through the segment)
+    assert swept.value == pytest.approx(slide.scenario.objects[0].radius, abs=1e-12)
+    assert "O-floor at" in swept.detail and "(step 19," in swept.detail
+    assert {i.name: i for i in slide.checks.items}["penetration_between_knots"].passed
+
+
+def test_midstep_gap_rows_are_the_gaps_at_the_interpolated_poses():
+    """contact_model.midstep_penetration adds g_N((q_k + q_{k+1}) / 2) / L per contact and
+    step (group gap_midstep, bounded below by −tolerance / L), checked against the numpy
+    reference geometry at a random point."""
+    from worker.planning import reference as ref
+
+    sc = load_scenario(
+        "capsule_gripper", {"horizon.N": 3, "contact_model.midstep_penetration": 0.002}
+    )
+    tr = TimeSteppingTranscription(System.of(sc))
+    nlp = tr.build()
+    grp = next(g for g in tr.groups if g.name == "gap_midstep")
+    assert grp.rows.size == 3 * tr.nc
+    np.testing.assert_allclose(grp.lb, -0.002 / tr.system.scaling.length)
+    rng = np.random.default_rng(3)
+    v = tr.initial_guess(tr.stage_params()[0][1]) + 0.05 * rng.standard_normal(tr.n)
+    g = np.asarray(ca.Function("g", [nlp["x"], nlp["p"]], [nlp["g"]])(v, 1e-2)).ravel()
+    X, _ = tr.layout.split(v)
+    X = np.asarray(X) * tr.x_scale[:, None]
+    obj, grip = tr.system.body("O"), tr.system.body("G")
+    qo = X[obj.q_offset : obj.q_offset + 3].T
+    qg = X[grip.q_offset : grip.q_offset + 4].T
+    mo, mg = 0.5 * (qo[:-1] + qo[1:]), 0.5 * (qg[:-1] + qg[1:])
+    o = sc.objects[0]
+    L = tr.system.scaling.length
+    rows = g[grp.rows].reshape(3, tr.nc)
+    for i, cb in enumerate(tr.system.contacts):
+        if cb.kind == "finger":
+            tip = ref.gripper_fingertip(mg, cb.tip)
+            want = ref.capsule_point(mo[:, :2], mo[:, 2], o.half_length, o.radius, tip)[0]
+        elif cb.vertex is not None:
+            p = np.broadcast_to(np.asarray(cb.vertex), mo[:, :2].shape)
+            want = ref.capsule_point(mo[:, :2], mo[:, 2], o.half_length, o.radius, p)[0]
+        else:
+            want = ref.capsule_cap_segment(
+                mo[:, :2], mo[:, 2], o.half_length, o.radius, cb.cap, *cb.edge
+            )[0]
+        np.testing.assert_allclose(rows[:, i], want / L, atol=1e-6, err_msg=cb.name)
+
+
 def test_penalty_schedule_and_validation():
     assert Relaxation(kind="penalty").rhos() == pytest.approx([1.0, 10.0, 100.0, 1000.0])
     assert Relaxation(kind="penalty", rho_start=5, rho_end=5).rhos() == [5]

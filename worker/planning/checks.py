@@ -195,6 +195,8 @@ def check_penalty(sc: Scenario, traj: Trajectory) -> Checks:
 TOL_TS_RESIDUAL = 1e-6  # (8a) relative to L, (8b) relative to m g h (and m g h L)
 TOL_TS_COMPLEMENTARITY = 1e-6  # each product, impulses / (m g h) times gap / L or v / (L/h)
 TOL_TS_PENETRATION = 1e-5  # m, exact distances (also capsule sides against edge ends)
+TOL_TS_SWEPT = 2e-3  # m, penetration between the knots (the plan's motion within a step)
+SUBSTEPS = (0.25, 0.5, 0.75)  # fractions of a step sampled by ``gaps_between_knots``
 TOL_TS_CONE = 1e-6  # (|λ_T+ − λ_T−| − μ λ_N) / (m g h) above the cone, plus 27/256 ε
 CONE_DEFICIT = 27 / 256  # the smoothed magnitude of (9c) falls short of |f| by <= this * ε
 
@@ -210,6 +212,56 @@ def _tip_velocity(q: np.ndarray, v: np.ndarray, j: int) -> np.ndarray:
     """Velocity of fingertip j of a gripper (x, y, ψ, w): (ẋ, ẏ) ∓ (ẇ e + w ψ̇ perp(e))."""
     e = np.stack([np.cos(q[:, 2]), np.sin(q[:, 2])], axis=1)
     return v[:, :2] + (2 * j - 1) * (v[:, 3:4] * e + q[:, 3:4] * v[:, 2:3] * ref.perp(e))
+
+
+def _exact_gaps(sc: Scenario, q: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """Exact signed distances at poses q (name -> (K, nq)): every finger (point finger or
+    gripper fingertip) against every object, every object against every edge."""
+    out: dict[str, np.ndarray] = {}
+    tips: dict[str, np.ndarray] = {}
+    for m in sc.manipulators:
+        if m.type == "parallel_gripper":
+            for j, tip in enumerate(m.fingertips()):
+                tips[tip] = ref.gripper_fingertip(q[m.name], j)
+        else:
+            tips[m.name] = q[m.name][:, :2]
+    for o in sc.objects:
+        qo = q[o.name]
+        for tip, p in tips.items():
+            if o.type == "capsule":
+                p0, p1 = ref.capsule_ends(qo[:, :2], qo[:, 2], o.half_length)
+                d = np.linalg.norm(p - ref.closest_on_moving_segment(p0, p1, p), axis=-1)
+                out[f"{tip}-{o.name}"] = d - o.radius
+            else:
+                out[f"{tip}-{o.name}"] = ref.disk_point(qo[:, :2], o.radius, p)[0]
+        for e in sc.edges():
+            if o.type == "capsule":
+                gap = ref.capsule_segment_gap(
+                    qo[:, :2], qo[:, 2], o.half_length, o.radius, e.a, e.b
+                )
+            else:
+                gap = ref.disk_segment(qo[:, :2], o.radius, e.a, e.b)[0]
+            out[f"{o.name}-{e.name}"] = gap
+    return out
+
+
+def gaps_between_knots(
+    sc: Scenario, traj: Trajectory, taus: tuple[float, ...] = SUBSTEPS
+) -> tuple[float, str]:
+    """The smallest exact gap inside the steps, and where: under (8a) every body moves
+    linearly in q within a step (q_k + τ h v_{k+1} = (1 − τ) q_k + τ q_{k+1}), so the poses
+    at the fractions ``taus`` of each step are the plan's own. The knots constrain gaps only
+    at t_k (eq. 9a); a body can pass through another between them."""
+    q = {b.name: np.asarray(b.q, float) for b in traj.bodies}
+    worst, where = np.inf, ""
+    for tau in taus:
+        qt = {n: (1 - tau) * qq[:-1] + tau * qq[1:] for n, qq in q.items()}
+        for pair, gap in _exact_gaps(sc, qt).items():
+            k = int(np.argmin(gap))
+            if gap[k] < worst:
+                t = (1 - tau) * traj.t[k] + tau * traj.t[k + 1]
+                worst, where = float(gap[k]), f"{pair} at t = {t:.3f} s (step {k}, tau {tau})"
+    return worst, where
 
 
 def check_time_stepping(sc: Scenario, traj: Trajectory) -> Checks:
@@ -320,6 +372,16 @@ def check_time_stepping(sc: Scenario, traj: Trajectory) -> Checks:
             max(0.0, -min_gap),
             TOL_TS_PENETRATION,
             "largest penetration at the knots, m, exact distances to every edge",
+        )
+    )
+    swept, where = gaps_between_knots(sc, traj)
+    items.append(
+        _item(
+            "penetration_between_knots",
+            max(0.0, -swept),
+            TOL_TS_SWEPT,
+            f"largest penetration at {len(SUBSTEPS)} samples inside each step, m, exact "
+            f"distances of fingers, objects and edges" + (f"; worst {where}" if swept < 0 else ""),
         )
     )
     items.append(_item("complementarity_normal_eq9a", c_n, TOL_TS_COMPLEMENTARITY, "λ_N g_N"))

@@ -372,6 +372,16 @@ class TimeSteppingModel(Model):
         description="Weight of sum h (gamma / (L/h))^2 in the cost: selects gamma = |slip| "
         "where (9b)-(9c) leave it free (a contact carrying nothing, footnote 3).",
     )
+    midstep_penetration: float | None = Field(
+        None,
+        gt=0,
+        le=0.05,
+        description="If set, every contact's gap is also constrained half-way through each "
+        "step, g_N((q_k + q_{k+1}) / 2) >= -midstep_penetration (m; ecplan's addition): "
+        "(9a) holds at the knots only, so without it a fingertip can pass through the object "
+        "within one step. Bodies move linearly in q within a step (8a); a contact sliding "
+        "on a curved surface cuts the chord, by up to d^2 / (8 r) for a slide d per step.",
+    )
 
 
 ContactModel = _union(

@@ -319,6 +319,10 @@ class TimeSteppingTranscription(TranscriptionBase):
             c_scaled[sl["lam_Tm"]] * c_scaled[sl["s_Tm"]] - sigma,
         )
         compl_F = c_scaled[sl["gamma"]] * c_scaled[sl["s_F"]] - sigma
+        midstep = []
+        if self.cm.midstep_penetration is not None:  # g_N at t_k + h/2: (8a) moves q linearly
+            X_mid = 0.5 * (X0 + X1)
+            midstep = [cb.frame(X_mid).gap / L for cb in s.contacts]
         return [
             ca.vertcat(*kin),
             ca.vertcat(*dyn),
@@ -327,6 +331,7 @@ class TimeSteppingTranscription(TranscriptionBase):
             ca.vertcat(*cone_rows),
             *([] if self.penalty else [compl_N, compl_T, compl_F]),  # penalty: in the cost
             ca.vertcat(*hand) if hand else type(xk)(0, 1),
+            *([ca.vertcat(*midstep)] if midstep else []),
         ]
 
     def stage_groups(self) -> list[tuple[str, np.ndarray, np.ndarray]]:
@@ -348,6 +353,9 @@ class TimeSteppingTranscription(TranscriptionBase):
             out.append(("complementarity_tangential", np.full(2 * nc, -inf), np.zeros(2 * nc)))
             out.append(("complementarity_cone", np.full(nc, -inf), np.zeros(nc)))
         out.append(("hand_acceleration", np.array(hand_lo), np.array(hand_hi)))
+        if self.cm.midstep_penetration is not None:
+            lo = -self.cm.midstep_penetration / s.scaling.length
+            out.append(("gap_midstep", np.full(nc, lo), np.full(nc, inf)))
         return out
 
     def diagnostics_function(self) -> ca.Function:
