@@ -100,6 +100,21 @@ def _ts(s: str) -> float:
     return datetime.fromisoformat(s.replace("Z", "+00:00")).timestamp()
 
 
+TERMINAL = ("succeeded", "failed", "cancelled")
+POLL_S = 0.5
+
+
+def _states(c: Any, k: int) -> dict[str, str]:
+    """State of each of the caller's latest k jobs, from the list endpoint (its pages)."""
+    out: dict[str, str] = {}
+    url: str | None = f"/v1/plans?limit={min(k, 100)}"
+    while url and len(out) < k:
+        page = c.get(url).json()
+        out.update({item["id"]: item["state"] for item in page["items"]})
+        url = page["next"]
+    return out
+
+
 def measure(workers: int, k: int, body: dict[str, Any], timeout_s: float) -> dict[str, Any]:
     import httpx
 
@@ -114,16 +129,15 @@ def measure(workers: int, k: int, body: dict[str, Any], timeout_s: float) -> dic
                     r = c.post("/v1/plans", json=body)
                     r.raise_for_status()
                     ids.append(r.json()["id"])
-                done: dict[str, dict[str, Any]] = {}
+                # one list request per poll (a status request per job, 5 times a second, took
+                # CPU from the workers once both cores solve); full statuses at the end
                 deadline = time.monotonic() + timeout_s
-                while len(done) < k and time.monotonic() < deadline:
-                    for j in ids:
-                        if j not in done:
-                            st = c.get(f"/v1/plans/{j}").json()
-                            if st["state"] in ("succeeded", "failed", "cancelled"):
-                                done[j] = st
-                    time.sleep(0.2)
+                finished: set[str] = set()
+                while len(finished) < k and time.monotonic() < deadline:
+                    time.sleep(POLL_S)
+                    finished = {j for j, st in _states(c, k).items() if st in TERMINAL} & set(ids)
                 wall = time.perf_counter() - t0
+                done = {j: c.get(f"/v1/plans/{j}").json() for j in finished}
         finally:
             stack.close()
     if len(done) < k:
