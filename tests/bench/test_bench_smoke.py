@@ -99,3 +99,23 @@ def test_paper_table_on_small_task():
     assert re.search(r"\| \d+\.\d+× \|", brow)  # the speed-up
     assert "rel. Δf 0e+00" in brow or "rel. Δf" in brow
     assert "Targets:" in md
+
+
+def test_throughput_through_the_real_stack(tmp_path, capsys):
+    """bench.throughput on its own private stack (redis-server, uvicorn, one Celery worker):
+    every job finishes, and jobs/min is K over the server-side span."""
+    import json
+
+    from bench.throughput import main as throughput_main
+
+    out = tmp_path / "t.json"
+    assert (
+        throughput_main(["-K", "3", "--workers", "1", "--timeout", "300", "--json", str(out)]) == 0
+    )
+    (row,) = json.loads(out.read_text())["rows"]
+    assert row["workers"] == 1 and row["jobs"] == 3
+    assert row["succeeded"] == 3 and row["converged"] == 3
+    assert 0 < row["span_s"] <= row["client_wall_s"]
+    assert row["jobs_per_min"] == pytest.approx(60 * 3 / row["span_s"])
+    assert 0 < row["mean_solve_s"] < row["span_s"]
+    assert "| 1 | 3/3 (3) |" in capsys.readouterr().out
