@@ -214,9 +214,26 @@ def _tip_velocity(q: np.ndarray, v: np.ndarray, j: int) -> np.ndarray:
     return v[:, :2] + (2 * j - 1) * (v[:, 3:4] * e + q[:, 3:4] * v[:, 2:3] * ref.perp(e))
 
 
+def _edge_gaps(sc: Scenario, q: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """Exact signed distances of every object against every edge at poses q
+    (name -> (K, nq)), also where no contact point models the pair."""
+    out: dict[str, np.ndarray] = {}
+    for o in sc.objects:
+        qo = q[o.name]
+        for e in sc.edges():
+            if o.type == "capsule":
+                gap = ref.capsule_segment_gap(
+                    qo[:, :2], qo[:, 2], o.half_length, o.radius, e.a, e.b
+                )
+            else:
+                gap = ref.disk_segment(qo[:, :2], o.radius, e.a, e.b)[0]
+            out[f"{o.name}-{e.name}"] = gap
+    return out
+
+
 def _exact_gaps(sc: Scenario, q: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
     """Exact signed distances at poses q (name -> (K, nq)): every finger (point finger or
-    gripper fingertip) against every object, every object against every edge."""
+    gripper fingertip) against every object, and ``_edge_gaps``."""
     out: dict[str, np.ndarray] = {}
     tips: dict[str, np.ndarray] = {}
     for m in sc.manipulators:
@@ -229,20 +246,11 @@ def _exact_gaps(sc: Scenario, q: dict[str, np.ndarray]) -> dict[str, np.ndarray]
         qo = q[o.name]
         for tip, p in tips.items():
             if o.type == "capsule":
-                p0, p1 = ref.capsule_ends(qo[:, :2], qo[:, 2], o.half_length)
-                d = np.linalg.norm(p - ref.closest_on_moving_segment(p0, p1, p), axis=-1)
-                out[f"{tip}-{o.name}"] = d - o.radius
+                gap = ref.capsule_point_distance(qo[:, :2], qo[:, 2], o.half_length, p)
+                out[f"{tip}-{o.name}"] = gap - o.radius
             else:
                 out[f"{tip}-{o.name}"] = ref.disk_point(qo[:, :2], o.radius, p)[0]
-        for e in sc.edges():
-            if o.type == "capsule":
-                gap = ref.capsule_segment_gap(
-                    qo[:, :2], qo[:, 2], o.half_length, o.radius, e.a, e.b
-                )
-            else:
-                gap = ref.disk_segment(qo[:, :2], o.radius, e.a, e.b)[0]
-            out[f"{o.name}-{e.name}"] = gap
-    return out
+    return {**out, **_edge_gaps(sc, q)}
 
 
 def gaps_between_knots(
@@ -342,16 +350,8 @@ def check_time_stepping(sc: Scenario, traj: Trajectory) -> Checks:
             c_f = max(c_f, float(np.max(np.abs(gam / vel0 * phi))))
             neg_side = max(neg_side, float(np.max(-gam / vel0)))
     # every object against every edge, exactly (also what no contact point models)
-    for name, o in objs.items():
-        for e in edges.values():
-            qo = q[name][1:]
-            if o.type == "capsule":
-                gaps = ref.capsule_segment_gap(
-                    qo[:, :2], qo[:, 2], o.half_length, o.radius, e.a, e.b
-                )
-            else:
-                gaps = ref.disk_segment(qo[:, :2], o.radius, e.a, e.b)[0]
-            min_gap = min(min_gap, float(np.min(gaps)))
+    for gaps in _edge_gaps(sc, {n: qq[1:] for n, qq in q.items()}).values():
+        min_gap = min(min_gap, float(np.min(gaps)))
 
     kin = dyn = 0.0
     for name, b in bodies.items():

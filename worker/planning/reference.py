@@ -108,6 +108,13 @@ def capsule_point(center, theta, half_length: float, radius: float, p):
     return dist - radius, n, q - radius * n
 
 
+def capsule_point_distance(center, theta, half_length: float, p) -> np.ndarray:
+    """Exact distance of point(s) p to the capsule's axis segment (the gap plus r)."""
+    p0, p1 = capsule_ends(center, theta, half_length)
+    p = np.asarray(p, float)
+    return np.linalg.norm(p - closest_on_moving_segment(p0, p1, p), axis=-1)
+
+
 def capsule_cap_segment(center, theta, half_length: float, radius: float, j: int, a, b):
     """Gap, normal, contact point of end cap j (0: c − l a, 1: c + l a) and a segment."""
     ends = capsule_ends(center, theta, half_length)
