@@ -106,3 +106,34 @@ def test_non_convergence_is_reported_not_raised():
     r = solve_scenario(sc)
     assert not r.report.success
     assert r.report.status == "Maximum_Iterations_Exceeded"
+
+
+@pytest.mark.parametrize(
+    ("scenario", "overrides", "expected"),
+    [
+        ("disk_push_small", {}, 1e-5),  # the penalty model's default
+        ("disk_push_small", {"solver.refine_mu_init": 1e-3}, 1e-3),
+        ("capsule_slide_small", {}, 1e-3),  # the time-stepping model's default
+    ],
+)
+def test_fine_grid_starts_from_the_refinement_barrier(monkeypatch, scenario, overrides, expected):
+    """After a grid refinement the fine grid's first stage gets IPOPT's mu_init from
+    ``solver.refine_mu_init`` or, unset, from the contact model; the other stages keep theirs."""
+    import casadi as ca
+
+    from worker.planning import solve
+
+    seen: list[dict] = []
+    real = ca.nlpsol
+
+    def recording(name, plugin, nlp, opts):
+        seen.append(dict(opts["ipopt"]))
+        return real(name, plugin, nlp, opts)
+
+    monkeypatch.setattr(solve.ca, "nlpsol", recording)
+    sc = load_scenario(scenario, {"solver.refine_from_N": 10, "horizon.N": 20, **overrides})
+    planner = solve.Planner(sc)
+    planner.solver(None, "refined")
+    planner.solver(None, "warm")
+    assert seen[0]["mu_init"] == expected and seen[0]["mu_strategy"] == "monotone"
+    assert seen[1]["mu_init"] == 1e-4

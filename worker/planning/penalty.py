@@ -28,7 +28,7 @@ solution from one stage to the next and ``resample`` from a coarse grid to this 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, ClassVar
 
 import casadi as ca
 import numpy as np
@@ -103,6 +103,9 @@ class PenaltyTranscription(TranscriptionBase):
     layout: Layout = field(init=False)
     groups: list[Group] = field(default_factory=list)
     cost_terms: dict[str, ca.MX] = field(default_factory=dict)
+    # The resampled plan is near the fine optimum: with the barrier at 1e-3 IPOPT first
+    # drifts away from it (A.1-lift: 545 fine iterations against 191 at 1e-5, A.1: 284/234).
+    refine_mu_init: ClassVar[float] = 1e-5
 
     def __post_init__(self) -> None:
         s = self.system

@@ -680,6 +680,14 @@ class Solver(Model):
         return v
 
     refine_stages: int = Field(1, ge=1, le=10, description="Stages re-solved on the fine grid.")
+    refine_mu_init: float | None = Field(
+        None,
+        gt=0,
+        le=1,
+        description="IPOPT mu_init of the fine grid's first stage after a grid refinement "
+        "(monotone barrier from the resampled plan). Default: the contact model's (penalty "
+        "1e-5, time-stepping 1e-3).",
+    )
     relaxation: Relaxation = Field(
         default_factory=Relaxation, description="Complementarity homotopy (time-stepping)."
     )

@@ -133,8 +133,14 @@ class Planner:
                 }
             )
         elif mode == "refined":
+            mu_init = s.refine_mu_init or self.tr.refine_mu_init
             ipopt.update(
-                {"mu_strategy": "monotone", "mu_init": 1e-3, "bound_push": 1e-6, "bound_frac": 1e-6}
+                {
+                    "mu_strategy": "monotone",
+                    "mu_init": mu_init,
+                    "bound_push": 1e-6,
+                    "bound_frac": 1e-6,
+                }
             )
         ipopt.update(self.tr.ipopt_options())  # model-specific
         ipopt.update(s.ipopt)

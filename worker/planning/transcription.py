@@ -78,6 +78,8 @@ class Transcription(Protocol):
     # optional hooks of the solve loop (defaults in TranscriptionBase)
     def ipopt_options(self) -> dict[str, object]: ...
 
+    refine_mu_init: float  # IPOPT mu_init of the fine grid's first stage
+
     @property
     def min_refine_stages(self) -> int: ...
 
@@ -114,6 +116,9 @@ class TranscriptionBase:
     def ipopt_options(self) -> dict[str, object]:
         """IPOPT options the model needs on top of the scenario's."""
         return {}
+
+    #: IPOPT mu_init of the fine grid's first stage (``solver.refine_mu_init`` overrides)
+    refine_mu_init: float = 1e-3
 
     @property
     def min_refine_stages(self) -> int:
