@@ -119,3 +119,66 @@ def test_throughput_through_the_real_stack(tmp_path, capsys):
     assert row["jobs_per_min"] == pytest.approx(60 * 3 / row["span_s"])
     assert 0 < row["mean_solve_s"] < row["span_s"]
     assert "| 1 | 3/3 (3) |" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("name", ["capsule_slide_small", "disk_three_fingers_sliding"])
+def test_stagewise_nlp_for_fatrop_is_the_same_nlp(name):
+    """bench.fatrop_ts's stage-wise form (u_k = (v_{k+1}, c_{k+1}), x_{k+1} = F(x_k, u_k)):
+    at a point that satisfies (8a) its objective and rows equal the engine's, and fatrop's
+    structure detection accepts it (N stages of nx states)."""
+    import casadi as ca
+    import numpy as np
+
+    from bench.fatrop_ts import stagewise_nlp
+    from worker.planning.solve import Planner
+
+    planner = Planner(load_scenario(name, {"horizon": {"N": 12}}))
+    tr = planner.tr
+    sw = stagewise_nlp(planner)
+    p = tr.stage_params()[0][1]
+    X, C = tr.layout.split(tr.initial_guess(p))
+    rng = np.random.default_rng(0)
+    C = C + 0.01 * rng.standard_normal(C.shape)
+    for b in tr.system.bodies:  # integrate (8a) so that the kinematics rows vanish
+        q, v = slice(b.q_offset, b.q_offset + b.nq), slice(b.q_offset + b.nq, b.q_offset + 2 * b.nq)
+        sq, sv = tr.x_scale[q], tr.x_scale[v]
+        for k in range(tr.N):
+            X[q, k + 1] = (sq * X[q, k] + tr.h * sv * X[v, k + 1]) / sq
+    v_engine = tr.layout.join(X, C)
+    z = sw["to_stagewise"](v_engine)
+    np.testing.assert_array_equal(sw["to_engine"](z), v_engine)
+    f = ca.Function("f", [sw["nlp"]["x"], sw["nlp"]["p"]], [sw["nlp"]["f"], sw["nlp"]["g"]])
+    f_en = ca.Function(
+        "f", [planner.nlp["x"], planner.nlp["p"]], [planner.nlp["f"], planner.nlp["g"]]
+    )
+    fs, gs = (np.array(a).ravel() for a in f(z, p))
+    fe, ge = (np.array(a).ravel() for a in f_en(v_engine, p))
+    assert fs[0] == pytest.approx(fe[0], rel=1e-12)
+    kin = next(g for g in tr.groups if g.name == "kinematics").rows
+    assert np.abs(ge[kin]).max() < 1e-12
+    # every engine row but (8a) appears among the stage-wise rows with the same value
+    others = np.sort(np.delete(ge, kin))
+    ours = np.sort(gs[~np.isin(np.arange(gs.size), _gap_closing_rows(sw, tr))])
+    np.testing.assert_allclose(ours, others, atol=1e-12)
+    solver = ca.nlpsol(
+        "fatrop_probe",
+        "fatrop",
+        sw["nlp"],
+        {
+            "structure_detection": "auto",
+            "equality": sw["equality"],
+            "fatrop": {"max_iter": 1, "print_level": 0},
+            "print_time": False,
+        },
+    )
+    solver(x0=z, p=p, lbx=sw["lbx"], ubx=sw["ubx"], lbg=sw["lbg"], ubg=sw["ubg"])
+    st = solver.stats()
+    assert st["N"] == tr.N and list(st["nx"])[1:] == [tr.system.nx] * tr.N
+
+
+def _gap_closing_rows(sw, tr):
+    """Row indices of the stage-wise NLP's x_{k+1} - F(x_k, u_k) blocks."""
+    import numpy as np
+
+    per_step = sw["lbg"].size // tr.N
+    return (np.arange(tr.N)[:, None] * per_step + np.arange(tr.system.nx)).ravel()

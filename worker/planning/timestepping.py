@@ -407,10 +407,15 @@ class TimeSteppingTranscription(TranscriptionBase):
         self.V, self.P, self.g, self.f = V, P, g, f
         return {"x": V, "p": P, "f": f, "g": g}
 
-    def build_cost(self, X: ca.MX, C: ca.MX, P: ca.MX) -> ca.MX:
+    def build_cost(self, X: ca.MX, C: ca.MX, P: ca.MX, X_next: ca.MX | None = None) -> ca.MX:
         """Eq. (12): named weighted terms. Impulses enter scaled by m g h (the mean force over
-        the interval in units of m g), hand accelerations Δv/h by g (angles: g / L)."""
+        the interval in units of m g), hand accelerations Δv/h by g (angles: g / L).
+
+        ``X_next`` (default ``X[:, 1:]``): x_{k+1} as step k sees it. A stage-wise
+        formulation (bench/fatrop_ts.py) passes x_{k+1} as a function of step k's variables,
+        so that no term couples two steps."""
         s, h, sl = self.system, self.h, self.sl
+        Xn = X[:, 1:] if X_next is None else X_next
         names = [cb.name for cb in s.contacts]
         g0 = s.scaling.accel
         self.cost_terms = {}
@@ -439,7 +444,7 @@ class TimeSteppingTranscription(TranscriptionBase):
                 parts = []
                 for b in hands:
                     o = b.q_offset + b.nq
-                    acc = (X[o : o + b.nq, 1:] - X[o : o + b.nq, :-1]) / h  # ṽ per time
+                    acc = (Xn[o : o + b.nq, :] - X[o : o + b.nq, :-1]) / h  # ṽ per time
                     lin = [g0 if c in ("x", "y", "w") else g0 / s.scaling.length for c in b.coords]
                     a_scale = ca.DM(self.x_scale[o : o + b.nq] / np.array(lin))
                     parts.append(ca.sumsqr(a_scale * acc))
@@ -449,7 +454,7 @@ class TimeSteppingTranscription(TranscriptionBase):
                 j = obj.coords.index(term.component)
                 sc_j = self.x_scale[obj.q_offset + j]
                 r = reference_path(self.sc, term, self.t) / sc_j
-                expr = w * h * ca.sumsqr(X[obj.q_offset + j, 1:] - ca.DM(r[1:]).T)
+                expr = w * h * ca.sumsqr(Xn[obj.q_offset + j, :] - ca.DM(r[1:]).T)
             self.cost_terms[term.name] = expr
         if self.cm.gamma_weight > 0:  # γ is arbitrary where no impulse acts (footnote 3)
             self.cost_terms["gamma_regularisation"] = (
