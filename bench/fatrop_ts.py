@@ -159,6 +159,7 @@ def solve_stages(
     setup = time.perf_counter() - t0
     z = sw["to_stagewise"](tr.initial_guess(params[0][1])) if start is None else start
     rows = []
+    sd_before = 0.0
     for name, p in params:
         z = np.clip(z, sw["lbx"], sw["ubx"])
         t1 = time.perf_counter()
@@ -167,10 +168,11 @@ def solve_stages(
         z = np.array(sol["x"]).ravel()
         gv = np.array(sol["g"]).ravel()
         viol = max(np.max(sw["lbg"] - gv, initial=0.0), np.max(gv - sw["ubg"], initial=0.0))
-        fst = st.get("fatrop", {})
+        sd_total = float(st.get("fatrop", {}).get("compute_sd_time", float("nan")))
         rows.append(
             {
-                "search_dir_s": float(fst.get("compute_sd_time", float("nan"))),
+                # fatrop's timers add up over the calls of one solver instance
+                "search_dir_s": sd_total - sd_before,
                 "stage": name,
                 "iterations": int(st.get("iter_count", -1)),
                 "status": str(st.get("return_status", "?")),
@@ -179,6 +181,7 @@ def solve_stages(
                 "violation": float(viol),
             }
         )
+        sd_before = sd_total
         print(f"{plugin} {name}: {rows[-1]}", flush=True)
     return setup, rows, z
 
@@ -214,7 +217,8 @@ def main(argv: list[str] | None = None) -> int:
         first = 1
     else:
         z = None
-    warm = {"mu_init": 1e-4} if first else {}
+    # the engine's warm stages: a small barrier, the start point kept near its bounds
+    warm = {"mu_init": 1e-4, "bound_push": 1e-6, "bound_frac": 1e-6} if first else {}
     for plugin in ("fatrop", "ipopt"):
         extra = dict(warm, **({"mu_strategy": "monotone"} if plugin == "ipopt" and first else {}))
         setup, rows, _ = solve_stages(
