@@ -1,6 +1,6 @@
 """fatrop on a time-stepping task, as an experiment (issue 7): the same NLP, stage-wise.
 
-    python -m bench.fatrop_ts [TASK] [--stages K] [--max-iter M] [--ipopt]
+    python -m bench.fatrop_ts [TASK] [--stages K] [--max-iter M] [--first-by-ipopt]
 
 fatrop's Riccati solver needs the form x_{k+1} = F(x_k, u_k) with path constraints and cost
 terms of one stage each. The engine's layout (x_0, then (x_{k+1}, c_{k+1}) per step) has it
@@ -10,9 +10,10 @@ replace the ``kinematics`` group. Every other row of ``stage_rows`` (8b, 9a-9c, 
 products, the hand's Δv, the mid-step gaps) and the cost terms are functions of
 (x_k, u_k); the cost's x_{k+1} comes in as F(x_k, u_k) (``build_cost(..., X_next)``).
 The σ stages of the engine's homotopy are solved in turn, each warm-started from the last,
-by fatrop and (``--ipopt``) by IPOPT on this same stage-wise NLP, and the table shows
-iterations, status and time per stage. A contact_force_rate term couples two steps' impulses
-and is not supported here.
+by fatrop and by IPOPT on this same stage-wise NLP (``--first-by-ipopt``: the first σ stage
+by IPOPT, the later ones by both from its solution), and the table shows iterations,
+status, wall time and fatrop's search-direction time per stage. A contact_force_rate term
+couples two steps' impulses and is not supported here.
 """
 
 from __future__ import annotations
