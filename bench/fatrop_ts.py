@@ -44,7 +44,10 @@ def stagewise_nlp(planner: Planner) -> dict[str, Any]:
     sx = tr.x_scale
     nv = vi.size
     stage = tr.stage_function().expand()
-    n_kin = tr._stage_sizes[0]
+    groups = tr.stage_groups()  # the first is (8a), which the gap-closing rows replace
+    if groups[0][0] != "kinematics":
+        raise RuntimeError("fatrop_ts out of date: the engine's stage groups changed")
+    n_kin = groups[0][1].size
     xs = [ca.MX.sym(f"x{k}", nx) for k in range(N + 1)]
     us = [ca.MX.sym(f"u{k}", nv + ncv) for k in range(N)]
     P = ca.MX.sym("p", 1)
@@ -58,7 +61,6 @@ def stagewise_nlp(planner: Planner) -> dict[str, Any]:
 
     names = [c.name for c in s.contacts]
     sums = [[names.index(n) for n in tr.sc.resolve_contacts(c.contacts)] for c in tr.sc.constraints]
-    groups = tr.stage_groups()
     lb_stage = np.concatenate([lb for _, lb, _ in groups])[n_kin:]
     ub_stage = np.concatenate([ub for _, _, ub in groups])[n_kin:]
     F = s.scaling.force
@@ -203,12 +205,6 @@ def main(argv: list[str] | None = None) -> int:
         raise SystemExit("a time-stepping task is needed")
     sw = stagewise_nlp(planner)
     n_stages = a.stages or len(planner.tr.stage_params())
-    v = planner.tr.initial_guess(planner.tr.stage_params()[0][1])
-    z = sw["to_stagewise"](v)
-    p0 = planner.tr.stage_params()[0][1]
-    f_sw = float(ca.Function("f", [sw["nlp"]["x"], sw["nlp"]["p"]], [sw["nlp"]["f"]])(z, p0))
-    f_en = float(ca.Function("f", [planner.nlp["x"], planner.nlp["p"]], [planner.nlp["f"]])(v, p0))
-    print(f"objective at the guess: stage-wise {f_sw:.12g}, engine {f_en:.12g}")
     print(f"n = {sw['nlp']['x'].numel()}, m = {sw['nlp']['g'].numel()}")
     runs: list[tuple[str, float, list[dict[str, Any]]]] = []
     first = 0

@@ -246,8 +246,8 @@ def _exact_gaps(sc: Scenario, q: dict[str, np.ndarray]) -> dict[str, np.ndarray]
         qo = q[o.name]
         for tip, p in tips.items():
             if o.type == "capsule":
-                gap = ref.capsule_point_distance(qo[:, :2], qo[:, 2], o.half_length, p)
-                out[f"{tip}-{o.name}"] = gap - o.radius
+                dist = ref.capsule_point_distance(qo[:, :2], qo[:, 2], o.half_length, p)
+                out[f"{tip}-{o.name}"] = dist - o.radius
             else:
                 out[f"{tip}-{o.name}"] = ref.disk_point(qo[:, :2], o.radius, p)[0]
     return {**out, **_edge_gaps(sc, q)}
