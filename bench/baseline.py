@@ -61,10 +61,8 @@ def _add_step(opti: ca.Opti, rows: list[ca.MX], groups: list[tuple[str, Any, Any
 def _add_normal_sums(opti: ca.Opti, tr: Any, normal: list[ca.MX]) -> None:
     """The scenario's sums of normal forces or impulses (sec. 4.1), step by step; ``normal``
     holds each step's normal components (scaled by m g), one per contact."""
-    names = [c.name for c in tr.system.contacts]
-    for con in tr.sc.constraints:
-        sel = [names.index(n) for n in tr.sc.resolve_contacts(con.contacts)]
-        lb, ub = np.array([con.min / tr.system.scaling.force]), np.array([np.inf])
+    for _, sel, eps in tr.normal_sums():
+        lb, ub = np.array([eps]), np.array([np.inf])
         for fn in normal:
             _subject_to(opti, sum((fn[i] for i in sel), ca.MX(0)), lb, ub)
 

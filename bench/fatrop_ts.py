@@ -59,11 +59,9 @@ def stagewise_nlp(planner: Planner) -> dict[str, Any]:
             x1[iv] = uk[j]
         return ca.vertcat(*x1)
 
-    names = [c.name for c in s.contacts]
-    sums = [[names.index(n) for n in tr.sc.resolve_contacts(c.contacts)] for c in tr.sc.constraints]
+    sums = tr.normal_sums()
     lb_stage = np.concatenate([lb for _, lb, _ in groups])[n_kin:]
     ub_stage = np.concatenate([ub for _, _, ub in groups])[n_kin:]
-    F = s.scaling.force
     g, lbg, ubg, equality, x_next = [], [], [], [], []
     for k in range(N):
         x1 = step(xs[k], us[k])
@@ -77,9 +75,9 @@ def stagewise_nlp(planner: Planner) -> dict[str, Any]:
         lbg.append(lb_stage)
         ubg.append(ub_stage)
         equality += list(lb_stage == ub_stage)
-        for con, sel in zip(tr.sc.constraints, sums, strict=True):
+        for _, sel, eps in sums:
             g.append(sum((c[tr.sl["lam_N"].start + i] for i in sel), ca.MX(0)))
-            lbg.append(np.array([con.min / F]))
+            lbg.append(np.array([eps]))
             ubg.append(np.array([np.inf]))
             equality.append(False)
     X = ca.horzcat(*xs)
@@ -150,8 +148,8 @@ def solve_stages(
             "max_iter": max_iter,
             "tol": planner.scenario.solver.stage_tol,
             "mu_strategy": "adaptive",
-            "bound_relax_factor": 0.0,
             "print_level": 0,
+            **tr.ipopt_options(),  # the model's own (exact bounds)
             "sb": "yes",
             **planner.scenario.solver.ipopt,
             **(extra or {}),

@@ -265,16 +265,12 @@ class PenaltyTranscription(TranscriptionBase):
             offset += size
         m = self.N * ng_stage
         # extra constraints: sums of normal forces >= epsilon (sec. 4.1)
-        s = self.system
-        na = s.n_accel
-        names = [c.name for c in s.contacts]
-        for con in self.sc.constraints:
-            sel = [names.index(n) for n in con.contacts]
+        na = self.system.n_accel
+        for name, sel, eps in self.normal_sums():
             expr = ca.sum1(U[[na + i for i in sel], :])  # scaled by m g
             g_parts.append(ca.vec(expr))
             idx = np.arange(m, m + self.N)
-            lb = np.full(self.N, con.min / s.scaling.force)
-            self.groups.append(Group(f"{con.name}", idx, lb, np.full(self.N, np.inf)))
+            self.groups.append(Group(name, idx, np.full(self.N, eps), np.full(self.N, np.inf)))
             m += self.N
         g = ca.vertcat(*g_parts)
         f = self.build_cost(X, U)

@@ -388,15 +388,12 @@ class TimeSteppingTranscription(TranscriptionBase):
             self.groups.append(Group(name, idx, np.tile(lb, self.N), np.tile(ub, self.N)))
             offset += k
         m = self.N * ng
-        names = [cb.name for cb in self.system.contacts]
-        F = self.system.scaling.force
-        for con in self.sc.constraints:  # sums of normal impulses / h >= ε (sec. 4.1)
-            sel = [names.index(n) for n in self.sc.resolve_contacts(con.contacts)]
+        # sums of normal impulses / h >= ε (sec. 4.1); Λ-scaled impulse = mean force / (m g)
+        for name, sel, eps in self.normal_sums():
             expr = ca.sum1(C[[self.sl["lam_N"].start + i for i in sel], :])
             g_parts.append(ca.vec(expr))
             idx = np.arange(m, m + self.N)
-            lb = np.full(self.N, con.min / F)  # Λ-scaled impulse = mean force / (m g)
-            self.groups.append(Group(con.name, idx, lb, np.full(self.N, np.inf)))
+            self.groups.append(Group(name, idx, np.full(self.N, eps), np.full(self.N, np.inf)))
             m += self.N
         g = ca.vertcat(*g_parts)
         self.lbg, self.ubg = np.zeros(m), np.zeros(m)

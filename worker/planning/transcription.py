@@ -18,6 +18,7 @@ import casadi as ca
 import numpy as np
 
 from worker.planning.result import Trajectory
+from worker.planning.scenario import Scenario
 from worker.planning.system import BodyBlock, System
 
 
@@ -100,9 +101,25 @@ class TranscriptionBase:
     lbx: np.ndarray
     ubx: np.ndarray
     N: int
+    sc: Scenario
+    system: System
 
     def param_names(self) -> tuple[str, ...]:
         raise NotImplementedError
+
+    def normal_sums(self) -> list[tuple[str, list[int], float]]:
+        """Sec. 4.1's sums of normal forces (penalty) or impulses / h (time-stepping) >= ε,
+        one per scenario constraint: its name, the contacts it adds (indices into
+        ``system.contacts``) and ε in units of m g."""
+        names = [c.name for c in self.system.contacts]
+        return [
+            (
+                con.name,
+                [names.index(n) for n in self.sc.resolve_contacts(con.contacts)],
+                con.min / self.system.scaling.force,
+            )
+            for con in self.sc.constraints
+        ]
 
     def diagnostics_function(self) -> ca.Function:
         raise NotImplementedError
