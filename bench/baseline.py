@@ -1,6 +1,6 @@
 """The baseline: the engine's NLP written the way a newcomer would write it.
 
-``casadi.Opti``, one MX decision variable per knot, midpoint and control, constraints added
+``casadi.Opti``, one MX decision variable per knot, (lifted) midpoint and control, constraints added
 one time step at a time from MX expressions (``opti.subject_to``), no ``expand``, no
 ``map``. The equations are the engine's own: the transcription's symbolic helpers (contact
 frames and slips, the spring law, the scaled funnel, the system's xdot and wrenches, the
@@ -74,10 +74,11 @@ def opti_problem(tr: Any) -> ca.Opti:
     nx, nu, N, na, nc = s.nx, tr.layout.nu, tr.N, s.n_accel, tr.nc
     opti = ca.Opti()
     P = opti.parameter(len(PARAM_NAMES))
+    lift = tr.layout.lift_mid
     xs, xms, us = [], [], []
-    for _ in range(N):  # declaration order = the engine's layout [x_k, x̄_k, u_k, ...]
+    for _ in range(N):  # declaration order = the engine's layout [x_k, (x̄_k), u_k, ...]
         xs.append(opti.variable(nx))
-        xms.append(opti.variable(nx))
+        xms.append(opti.variable(nx) if lift else None)
         us.append(opti.variable(nu))
     xs.append(opti.variable(nx))
     groups = [(n, np.full(k, lb), np.full(k, ub)) for n, k, lb, ub in tr.stage_group_sizes()]

@@ -18,6 +18,8 @@ TASK = "disk_push_small"
     ("name", "overrides"),
     [
         (TASK, None),  # penalty model
+        # a refined grid: midpoints as expressions, not variables
+        ("disk_two_fingers", {"horizon": {"N": 12}, "solver": {"refine_from_N": 6}}),
         ("capsule_slide_small", None),  # time-stepping, no hands
         ("capsule_gripper", {"horizon": {"N": 8}}),  # gripper, capsule, 15 contacts
         ("disk_three_fingers_sliding", {"horizon": {"N": 8}}),  # normal-impulse sums

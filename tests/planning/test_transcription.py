@@ -25,8 +25,12 @@ def test_variable_and_constraint_counts(built):
     nx = 6 * nb + 4 * nf
     nu = 2 * nf + 4 * nc  # accelerations, f_N, f_T, lifted g_N and slip
     N = sc.horizon.N
-    assert tr.n == (N + 1) * nx + N * (nx + nu) == nlp["x"].numel()
-    per_stage = 2 * nx + nc + nc + nc + 2 * nc + 2 * nc
+    # midpoint states are variables (with their rows) unless the grid is refined
+    lifted = sc.solver.refine_from_N is None
+    assert tr.layout.lift_mid is lifted
+    nm = nx if lifted else 0
+    assert tr.n == (N + 1) * nx + N * (nm + nu) == nlp["x"].numel()
+    per_stage = nx + nm + nc + nc + nc + 2 * nc + 2 * nc
     assert nlp["g"].numel() == N * per_stage + N * len(sc.constraints)
     assert tr.lbg.size == tr.ubg.size == nlp["g"].numel()
 
@@ -36,7 +40,9 @@ def test_groups_partition_the_constraints(built):
     rows = np.concatenate([g.rows for g in tr.groups])
     assert np.array_equal(np.sort(rows), np.arange(nlp["g"].numel()))
     names = [g.name for g in tr.groups]
-    assert names[:7] == ["dynamics", "midpoint", "gap", "slip", "spring", "friction_cone", "funnel"]
+    mid = ["midpoint"] if tr.layout.lift_mid else []
+    expected = ["dynamics", *mid, "gap", "slip", "spring", "friction_cone", "funnel"]
+    assert names[: len(expected)] == expected
 
 
 def test_jacobian_is_sparse_and_banded(built):

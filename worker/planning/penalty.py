@@ -6,10 +6,18 @@ u_k = (finger accelerations, f_N, f_T, g_N, ġ_T): the contact forces of the pap
 the normal gap and sliding velocity at x̄_k *lifted* into variables of their own. Lifting
 lets bounds keep every iterate where the exponentials of eqs. (2) and (5) are moderate
 (g_N >= GAP_FLOOR ĝ_N, |ġ_T| <= SLIP_LIMIT), and it cut IPOPT's iterations several-fold on
-task A.1. Per interval k the stage function returns the named constraint groups
+task A.1.
+
+The midpoint states are variables only on a grid solved from the initial guess (``Layout.
+lift_mid``). A grid that starts from a coarser plan (``solver.refine_from_N``) starts near
+its optimum, and there x̄_k = (x_k + x_{k+1}) / 2 is an expression: the KKT system is a
+quarter smaller and an iteration ~30 % cheaper. From the initial guess the lifted midpoints
+take fewer iterations (B.1's coarse grid: median ~500 against ~1000 over coarse grids
+of 55-70; bench/README, ninth session). Per interval k the stage function returns the named
+constraint groups
 
 - ``dynamics``      eq. (6)  x_{k+1} = x_k + h F(x̄_k, u_k)              (= 0)
-- ``midpoint``      x̄_k = (x_k + x_{k+1}) / 2                            (= 0)
+- ``midpoint``      x̄_k = (x_k + x_{k+1}) / 2, on lifted grids only      (= 0)
 - ``gap``           g_N,k = g_N(x̄_k), the midpoint gap of eq. (7)        (= 0)
 - ``slip``          ġ_T,k = ġ_T(x̄_k)                                      (= 0)
 - ``spring``        eq. (7)  f_N,k = f_N0 (f̂_N/f_N0)^(g_N,k/ĝ_N)        (= 0)
@@ -58,17 +66,20 @@ class Layout:
     nx: int
     nu: int
     N: int
+    lift_mid: bool = True  # midpoint states x̄_k as variables
 
     @property
     def nw(self) -> int:
-        return 2 * self.nx + self.nu
+        return (2 if self.lift_mid else 1) * self.nx + self.nu
 
     @property
     def n(self) -> int:
         return self.N * self.nw + self.nx
 
     def split(self, v):
-        """V -> (X (nx, N+1), Xm (nx, N), U (nu, N)); works for MX and numpy."""
+        """V -> (X (nx, N+1), X̄ (nx, N), U (nu, N)); works for MX and numpy. X̄ are the
+        midpoint variables, or the expressions (x_k + x_{k+1}) / 2 of eq. (6) when they are
+        not lifted."""
         N, nx, nw = self.N, self.nx, self.nw
         if isinstance(v, np.ndarray):
             W = v[: N * nw].reshape(N, nw).T
@@ -76,10 +87,16 @@ class Layout:
         else:
             W = ca.reshape(v[: N * nw], nw, N)
             X = ca.horzcat(W[:nx, :], v[N * nw :])
+        if not self.lift_mid:
+            return X, 0.5 * (X[:, :-1] + X[:, 1:]), W[nx:, :]
         return X, W[nx : 2 * nx, :], W[2 * nx :, :]
 
-    def join(self, X: np.ndarray, Xm: np.ndarray, U: np.ndarray) -> np.ndarray:
-        W = np.vstack([X[:, :-1], Xm, U])
+    def join(self, X: np.ndarray, U: np.ndarray, Xm: np.ndarray | None = None) -> np.ndarray:
+        """(X, U) -> V; lifted midpoints are Xm, by default (x_k + x_{k+1}) / 2."""
+        if not self.lift_mid:
+            W = np.vstack([X[:, :-1], U])
+        else:
+            W = np.vstack([X[:, :-1], 0.5 * (X[:, :-1] + X[:, 1:]) if Xm is None else Xm, U])
         return np.concatenate([W.T.ravel(), X[:, -1]])
 
 
@@ -113,7 +130,8 @@ class PenaltyTranscription(TranscriptionBase):
         self.N = self.sc.horizon.N
         self.h = self.sc.horizon.h
         self.nc = s.nc
-        self.layout = Layout(nx=s.nx, nu=s.n_accel + 4 * s.nc, N=self.N)
+        refined = any(n < self.N for n in self.sc.solver.refine_grids())  # from a coarse plan
+        self.layout = Layout(nx=s.nx, nu=s.n_accel + 4 * s.nc, N=self.N, lift_mid=not refined)
         sc_ = s.scaling
         self.x_scale = s.x_scale()
         self.u_scale = np.concatenate(
@@ -175,28 +193,30 @@ class PenaltyTranscription(TranscriptionBase):
         return ca.vertcat((slip - c3) * damp, (-slip - c3) * damp)
 
     def stage_function(self) -> ca.Function:
-        """Rows of one interval, (x_k, x_{k+1}, x̄_k, u_k, p) -> g, in SX (``stage_rows``)."""
+        """Rows of one interval, (x_k, x_{k+1}, x̄_k, u_k, p) -> g, in SX (``stage_rows``);
+        x̄_k is ignored where the midpoints are not lifted."""
         s = self.system
         nx, nu = s.nx, self.layout.nu
         xk, xk1, xm = ca.SX.sym("x", nx), ca.SX.sym("x_next", nx), ca.SX.sym("x_mid", nx)
         u, p = ca.SX.sym("u", nu), ca.SX.sym("p", len(PARAM_NAMES))
+        rows = self.stage_rows(xk, xk1, xm if self.layout.lift_mid else None, u, p)
         return ca.Function(
             "penalty_stage",
             [xk, xk1, xm, u, p],
-            [ca.vertcat(*self.stage_rows(xk, xk1, xm, u, p))],
+            [ca.vertcat(*rows)],
             ["x", "x_next", "x_mid", "u", "p"],
             ["g"],
         )
 
-    def stage_rows(self, xk: Any, xk1: Any, xm: Any, u: Any, p: Any) -> list[Any]:
+    def stage_rows(self, xk: Any, xk1: Any, xm: Any | None, u: Any, p: Any) -> list[Any]:
         """The constraint rows of one interval, one expression per group of
-        ``stage_group_sizes``: dynamics (6) at the midpoint, the midpoint itself, the lifted
-        gap and slip, spring (7), friction cone (3), funnel (4)-(5). Works on SX (the engine)
-        and on MX (the benchmark's baseline)."""
+        ``stage_group_sizes``: dynamics (6) at the midpoint, the midpoint itself (if lifted:
+        ``xm`` given), the lifted gap and slip, spring (7), friction cone (3), funnel
+        (4)-(5). Works on SX (the engine) and on MX (the benchmark's baseline)."""
         s = self.system
         nc, na = self.nc, s.n_accel
         Sx, Su = ca.DM(self.x_scale), ca.DM(self.u_scale)
-        Xm = Sx * xm
+        Xm = Sx * (0.5 * (xk + xk1) if xm is None else xm)  # x̄_k of eq. (6)
         U = Su * u
         accel, fN, fT = U[:na], U[na : na + nc], U[na + nc : na + 2 * nc]
         gN, gT = U[na + 2 * nc : na + 3 * nc], U[na + 3 * nc :]  # lifted g_N, ġ_T at x̄_k
@@ -212,10 +232,10 @@ class PenaltyTranscription(TranscriptionBase):
             cone += [(fT[i] - c.mu * fN[i]) / F, (-fT[i] - c.mu * fN[i]) / F]  # eq. (3)
             funnel.append(self.funnel_scaled(gT[i], gN[i], p))  # eqs. (4)-(5)
         dyn = (Sx * xk1 - Sx * xk - self.h * s.xdot(Xm, accel, wrenches)) / Sx  # eq. (6)
-        mid = xm - 0.5 * (xk + xk1)
+        mid = [] if xm is None else [xm - 0.5 * (xk + xk1)]
         return [
             dyn,
-            mid,
+            *mid,
             ca.vertcat(*lift_gap),
             ca.vertcat(*lift_slip),
             ca.vertcat(*spring),
@@ -227,7 +247,7 @@ class PenaltyTranscription(TranscriptionBase):
         nx, nc = self.system.nx, self.nc
         return [
             ("dynamics", nx, 0.0, 0.0),
-            ("midpoint", nx, 0.0, 0.0),
+            *([("midpoint", nx, 0.0, 0.0)] if self.layout.lift_mid else []),
             ("gap", nc, 0.0, 0.0),
             ("slip", nc, 0.0, 0.0),
             ("spring", nc, 0.0, 0.0),
@@ -365,7 +385,7 @@ class PenaltyTranscription(TranscriptionBase):
         fix_boundary_states(Xlo, Xhi, s, obj, self.x_scale)
         Xmlo, Xmhi = np.tile(xlo[:, None], (1, N)), np.tile(xhi[:, None], (1, N))
         Ulo, Uhi = np.tile(ulo[:, None], (1, N)), np.tile(uhi[:, None], (1, N))
-        return lay.join(Xlo, Xmlo, Ulo), lay.join(Xhi, Xmhi, Uhi)
+        return lay.join(Xlo, Ulo, Xmlo), lay.join(Xhi, Uhi, Xmhi)
 
     def object_region(self, radius: float) -> tuple[np.ndarray, np.ndarray]:
         """A sanity box for object centres: everything the scenario mentions (edges, initial
@@ -383,8 +403,8 @@ class PenaltyTranscription(TranscriptionBase):
     def initial_guess(self, params: np.ndarray) -> np.ndarray:
         """The initial state mapped over the horizon (paper sec. 4.3), improved where cheap:
         the object moves along its suggested path (resting on the edges below it, rolling),
-        the fingers approach it from their side; midpoints averaged; forces from the spring
-        at the guessed gaps, lifted gaps and slips from the geometry."""
+        the fingers approach it from their side; forces from the spring at the guessed
+        midpoint gaps, lifted gaps and slips from the geometry at the midpoints."""
         tr, sys_ = self, self.system
         t = tr.t
         x0 = sys_.x_initial()
@@ -422,7 +442,7 @@ class PenaltyTranscription(TranscriptionBase):
         U[na : na + nc, :] = np.minimum(fN / sys_.scaling.force, 50.0)
         U[na + 2 * nc : na + 3 * nc, :] = gaps / sys_.scaling.length
         U[na + 3 * nc :, :] = D[1::6, :][:nc] / sys_.scaling.length
-        v = tr.layout.join(Xs, Xm, U)
+        v = tr.layout.join(Xs, U)
         return np.clip(v, tr.lbx, tr.ubx)
 
     def resample(self, coarse: Trajectory, params: np.ndarray) -> np.ndarray:
@@ -467,7 +487,7 @@ class PenaltyTranscription(TranscriptionBase):
         D = np.array(self.diagnostics_map(Xm, np.tile(params[:, None], (1, self.N))))
         U[na + 2 * nc : na + 3 * nc] = D[0::6][:nc] / sys_.scaling.length
         U[na + 3 * nc :] = D[1::6][:nc] / sys_.scaling.length
-        v = np.clip(self.layout.join(Xs, Xm, U), self.lbx, self.ubx)
+        v = np.clip(self.layout.join(Xs, U), self.lbx, self.ubx)
         return self.transfer(v, params, params)
 
     def transfer(self, v: np.ndarray, old: np.ndarray, new: np.ndarray) -> np.ndarray:
@@ -494,7 +514,7 @@ class PenaltyTranscription(TranscriptionBase):
         U[na : na + nc] = fN_new / F
         U[na + 2 * nc : na + 3 * nc] = gN_new / L
         U[na + 3 * nc :] = gT_new / L
-        return np.clip(self.layout.join(X, Xm, U), self.lbx, self.ubx)
+        return np.clip(self.layout.join(X, U, Xm), self.lbx, self.ubx)
 
     def _x_bounds(self) -> tuple[np.ndarray, np.ndarray]:
         X_lo, _, _ = self.layout.split(self.lbx)
