@@ -43,7 +43,9 @@ def test_a1_converges_and_checks_pass(a1):
     items = {c.name: c for c in r.checks.items}
     assert items["terminal_error"].value <= 1e-3
     assert items["terminal_velocity"].value <= 1e-3
-    assert r.report.n_variables > 7000
+    # the fine grid's NLP (N = 180): 14 states per knot, 20 controls per interval (finger
+    # accelerations, f_N, f_T, lifted g_N and slip of four contacts; midpoints not lifted)
+    assert r.report.n_variables == 181 * 14 + 180 * 20
 
 
 def test_a1_h0_first_then_h1_carries(a1):

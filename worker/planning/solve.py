@@ -148,7 +148,15 @@ class Planner:
             ipopt["max_wall_time"] = s.max_wall_time_s
         # The stage functions are SX, expanded and mapped; expanding the whole NLP to SX as
         # well makes its evaluation ~4x faster than the MX map (measured on A.1, N = 60).
-        opts: dict[str, Any] = {"ipopt": ipopt, "print_time": False, "expand": True}
+        # no_nlp_grad: CasADi would build the Lagrangian's gradient for every instance (a
+        # third of a second on B.1) only to report multipliers of the parameters, unused here
+        opts: dict[str, Any] = {
+            "ipopt": ipopt,
+            "print_time": False,
+            "expand": True,
+            "no_nlp_grad": True,
+            "calc_lam_p": False,
+        }
         if callback is not None:
             opts["iteration_callback"] = callback
         # The stages need IPOPT instances with different options, all on the same NLP: the
