@@ -164,6 +164,11 @@ class BaselinePlanner(Planner):
         if self.baseline_lbg.size != self.m:
             raise RuntimeError(f"baseline has {self.baseline_lbg.size} rows, engine {self.m}")
 
+    def derivative_functions(self) -> dict[str, ca.Function]:
+        """CasADi generates the derivatives of the Opti problem in the first IPOPT instance
+        (the later ones reuse them, as the engine's do), whatever ``solver.derivatives``."""
+        return {}
+
     def solver(self, *args: Any, **kwargs: Any) -> ca.Function:
         with _no_expand():
             return super().solver(*args, **kwargs)

@@ -41,6 +41,7 @@ from typing import Any, ClassVar
 import casadi as ca
 import numpy as np
 
+from worker.planning.derivatives import StageMap
 from worker.planning.guess import finger_path_guess, object_path_guess, waypoint_path
 from worker.planning.result import BodyTrajectory, ContactTrajectory, SuggestedPath, Trajectory
 from worker.planning.scenario import PenaltyParams, Scenario, TrackingCost
@@ -273,7 +274,11 @@ class PenaltyTranscription(TranscriptionBase):
         P = ca.MX.sym("P", len(PARAM_NAMES))
         X, Xm, U = lay.split(V)
         stage = self.stage_function().expand()
-        G = stage.map(self.N)(X[:, :-1], X[:, 1:], Xm, U, ca.repmat(P, 1, self.N))
+        args = [X[:, :-1], X[:, 1:], Xm, U]
+        G = stage.map(self.N)(*args, ca.repmat(P, 1, self.N))
+        iX, iXm, iU = lay.split(np.arange(lay.n, dtype=float))  # variable indices
+        index = [iX[:, :-1], iX[:, 1:], iXm if lay.lift_mid else None, iU]
+        self.stage_map = StageMap(stage, args, index)
         g_parts = [ca.vec(G)]
         ng_stage = G.shape[0]
         self.groups = []

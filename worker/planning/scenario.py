@@ -680,6 +680,15 @@ class Solver(Model):
         return v
 
     refine_stages: int = Field(1, ge=1, le=10, description="Stages re-solved on the fine grid.")
+    derivatives: Literal["nlp", "stages"] = Field(
+        "nlp",
+        description="How the constraint Jacobian and Lagrangian Hessian are generated. 'nlp': "
+        "CasADi differentiates the whole expanded NLP. 'stages': the stage function is "
+        "differentiated once and its derivatives are mapped over the horizon (0.3 s instead "
+        "of 9 s on A.2's fine grid). Both are exact and agree to round-off, but the homotopy "
+        "paths are sensitive to round-off: the bundled scenarios were tuned with 'nlp' "
+        "(with 'stages' A.1-lift reaches a far worse optimum, B.2 takes twice the iterations).",
+    )
     refine_mu_init: float | None = Field(
         None,
         gt=0,

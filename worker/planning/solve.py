@@ -11,6 +11,7 @@ import casadi as ca
 import numpy as np
 
 from worker.planning.checks import check_result
+from worker.planning.derivatives import stage_derivatives
 from worker.planning.guess import settle
 from worker.planning.result import (
     ConstraintGroup,
@@ -74,7 +75,7 @@ class Planner:
         self.nlp = self.tr.build()
         self.n = self.tr.n
         self.m = int(self.tr.lbg.size)
-        self._derivatives: dict[str, ca.Function] = {}  # shared by every IPOPT instance
+        self._derivatives: dict[str, ca.Function] | None = None  # shared by every instance
         self.build_time = time.perf_counter() - t0
 
     # -- report helpers -------------------------------------------------------------------
@@ -160,20 +161,28 @@ class Planner:
         if callback is not None:
             opts["iteration_callback"] = callback
         # The stages need IPOPT instances with different options, all on the same NLP: the
-        # first one generates the gradient, Jacobian and Lagrangian Hessian and the others
-        # reuse them (generating them is most of an instance's cost: 7-10 s of 8-11 s on A.2).
+        # first one generates the gradient, Jacobian and Lagrangian Hessian (unless they are
+        # built stage by stage, ``derivative_functions``) and the others reuse them
+        # (generating them is most of an instance's cost: 7-10 s of 8-11 s on A.2).
+        if self._derivatives is None:
+            self._derivatives = self.derivative_functions()
         opts.update(self._derivatives)
         solver = ca.nlpsol("ecplan", "ipopt", self.nlp, opts)
-        if not self._derivatives:
-            self._derivatives = {
-                key: solver.get_function(name)
-                for key, name in (
-                    ("grad_f", "nlp_grad_f"),
-                    ("jac_g", "nlp_jac_g"),
-                    ("hess_lag", "nlp_hess_l"),
-                )
-            }
+        for key, name in (
+            ("grad_f", "nlp_grad_f"),
+            ("jac_g", "nlp_jac_g"),
+            ("hess_lag", "nlp_hess_l"),
+        ):
+            self._derivatives.setdefault(key, solver.get_function(name))
         return solver
+
+    def derivative_functions(self) -> dict[str, ca.Function]:
+        """nlpsol's ``jac_g`` and ``hess_lag``, built stage by stage with
+        ``solver.derivatives`` = "stages"; whatever is missing here the first IPOPT instance
+        generates and the later ones reuse."""
+        if self.scenario.solver.derivatives == "stages":
+            return stage_derivatives(self.tr.stage_map, self.nlp)
+        return {}
 
     def solve(self, on_iteration: OnIteration | None = None, stage_offset: int = 0) -> PlanResult:
         """Run the homotopy stages; with ``solver.refine_from_N``, first on the coarse grid."""

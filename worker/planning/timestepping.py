@@ -40,6 +40,7 @@ import casadi as ca
 import numpy as np
 
 from worker.planning import reference as ref
+from worker.planning.derivatives import StageMap
 from worker.planning.geometry import wrench_on_object
 from worker.planning.guess import waypoint_path
 from worker.planning.penalty import reference_path
@@ -377,7 +378,10 @@ class TimeSteppingTranscription(TranscriptionBase):
         P = ca.MX.sym("P", 1)
         X, C = lay.split(V)
         stage = self.stage_function().expand()
-        G = stage.map(self.N)(X[:, :-1], X[:, 1:], C, ca.repmat(P, 1, self.N))
+        args = [X[:, :-1], X[:, 1:], C]
+        G = stage.map(self.N)(*args, ca.repmat(P, 1, self.N))
+        iX, iC = lay.split(np.arange(lay.n, dtype=float))  # variable indices
+        self.stage_map = StageMap(stage, args, [iX[:, :-1], iX[:, 1:], iC])
         ng = G.shape[0]
         g_parts = [ca.vec(G)]
         self.groups = []

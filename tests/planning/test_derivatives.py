@@ -1,0 +1,50 @@
+"""Stage-wise derivatives (derivatives.py) against CasADi's whole-NLP derivatives."""
+
+import casadi as ca
+import numpy as np
+import pytest
+
+from worker.planning.derivatives import stage_derivatives
+from worker.planning.library import load_scenario
+from worker.planning.solve import Planner
+
+CASES = [
+    ("disk_push_small", None),  # penalty model, lifted midpoints
+    ("disk_two_fingers", {"horizon": {"N": 12}, "solver": {"refine_from_N": 6}}),  # unlifted
+    ("capsule_gripper", {"horizon": {"N": 8}, "solver": {"refine_from_N": None}}),  # 15 contacts
+    ("disk_three_fingers_sliding", {"horizon": {"N": 8}}),  # normal-impulse sums
+]
+
+
+@pytest.mark.parametrize(("name", "overrides"), CASES)
+def test_stage_derivatives_match_casadi(name, overrides):
+    pl = Planner(load_scenario(name, overrides))
+    ours = stage_derivatives(pl.tr.stage_map, pl.nlp)
+    pl._derivatives = {}  # CasADi generates its own in the first instance
+    pl.solver(None, "cold", False)
+    ref = pl._derivatives
+    rng = np.random.default_rng(3)
+    p = pl.tr.stage_params()[0][1]
+    x = pl.tr.initial_guess(p) + 0.3 * rng.standard_normal(pl.n)
+    lam_g, lam_f = rng.standard_normal(pl.m), 0.7
+    g1, J1 = ref["jac_g"](x, p)
+    g2, J2 = ours["jac_g"](x, p)
+    H1 = ref["hess_lag"](x, p, lam_f, lam_g)
+    H2 = ours["hess_lag"](x, p, lam_f, lam_g)
+    assert J1.sparsity() == J2.sparsity() and H1.sparsity() == H2.sparsity()
+    assert float(ca.mmax(ca.fabs(g1 - g2))) == 0.0
+    assert float(ca.mmax(ca.fabs(J1 - J2))) <= 1e-12 * float(ca.mmax(ca.fabs(J1)))
+    assert float(ca.mmax(ca.fabs(H1 - H2))) <= 1e-12 * float(ca.mmax(ca.fabs(H1)))
+    assert float(ca.mmax(ca.fabs(H1))) > 0  # the point sees curvature: a real comparison
+
+
+def test_stage_derivatives_solve_a_small_task():
+    sc = load_scenario("disk_push_small", {"solver": {"derivatives": "stages"}})
+    pl = Planner(sc)
+    r = pl.solve()
+    assert r.report.success and r.checks.passed
+    # ours are MX functions over the mapped stage derivatives; CasADi's (the default) are SX
+    assert pl._derivatives["hess_lag"].class_name() == "MXFunction"
+    default = Planner(load_scenario("disk_push_small"))
+    default.solver(None, "cold", False)
+    assert default._derivatives["hess_lag"].class_name() == "SXFunction"

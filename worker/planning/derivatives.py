@@ -1,0 +1,113 @@
+"""Exact sparse derivatives of the NLP, built stage by stage.
+
+Both transcriptions evaluate their constraint rows as one SX stage function mapped over the
+horizon (``StageMap``). CasADi's own derivative generation expands the whole NLP and
+differentiates it as one SX graph: on A.2 (N = 160) that takes ~9 s per plan and grid, on B.1
+~1 s. Here the stage function is differentiated once (its Jacobian and the Hessian of
+λ_k · g_k, both small), the derivatives are mapped over the horizon like the rows themselves,
+and a constant sparse matrix scatters their nonzeros into the NLP's Jacobian and the upper
+triangle of its Lagrangian Hessian (adding the entries of x_{k+1}, which stages k and k + 1
+share). The objective and the rows outside the map (e.g. the normal-force sums) are small and
+keep CasADi's SX derivatives. The functions have the signatures of nlpsol's ``jac_g`` and
+``hess_lag`` options; tests compare them with CasADi's on every model.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import casadi as ca
+import numpy as np
+
+
+@dataclass
+class StageMap:
+    """G = stage.map(N)(*args, P) as built by a transcription: the stage function (SX, last
+    input the NLP parameters), its MX arguments (one column per stage) and, per argument, the
+    indices of the decision variables in each entry (None: an argument the rows ignore, e.g.
+    the penalty model's unlifted midpoints)."""
+
+    stage: ca.Function
+    args: list[ca.MX]
+    index: list[np.ndarray | None]
+
+
+def _scatter(shape: tuple[int, int], rows: np.ndarray, cols: np.ndarray):
+    """The sparsity of the triplets (rows, cols) (duplicates merged) and the constant matrix
+    that sums a vector of triplet values into its nonzeros."""
+    sp = ca.Sparsity.triplet(shape[0], shape[1], rows.tolist(), cols.tolist())
+    # nonzeros are stored column by column, rows ascending: sorted linear indices
+    keys = np.array(sp.get_col(), dtype=np.int64) * shape[0] + np.array(sp.row(), dtype=np.int64)
+    nz = np.searchsorted(keys, cols * shape[0] + rows)
+    scatter = ca.DM(
+        ca.Sparsity.triplet(sp.nnz(), rows.size, nz.tolist(), list(range(rows.size))),
+        1.0,
+    )
+    return sp, scatter
+
+
+def stage_derivatives(sm: StageMap, nlp: dict[str, ca.MX]) -> dict[str, ca.Function]:
+    """``jac_g`` (x, p) -> (g, ∂g/∂x) and ``hess_lag`` (x, p, λ_f, λ_g) -> triu(∇²_xx L) of the
+    NLP ``nlp`` whose first rows are ``vec(G)`` of ``sm``."""
+    V, P, f, g = nlp["x"], nlp["p"], nlp["f"], nlp["g"]
+    n, m = V.shape[0], g.shape[0]
+    st = sm.stage
+    N = sm.args[0].shape[1]
+    ins = [ca.SX.sym(st.name_in(i), st.sparsity_in(i)) for i in range(st.n_in())]
+    used = [i for i, ix in enumerate(sm.index) if ix is not None]
+    w = ca.vertcat(*[ins[i] for i in used])  # the stage's decision variables
+    W = np.vstack([np.asarray(sm.index[i], dtype=np.int64) for i in used])  # (nw, N) in V
+    gk = st(*ins)
+    ng = gk.shape[0]
+    lam = ca.SX.sym("lam", ng)
+    Jk = ca.jacobian(gk, w)
+    Hk = ca.hessian(ca.dot(lam, gk), w)[0]  # full (symmetric): local and global orders differ
+    # separate functions: a Jacobian evaluation must not compute the Hessian too
+    jfun = ca.Function("stage_jac", ins, [ca.vertcat(*Jk.nonzeros())])
+    hfun = ca.Function("stage_hess", [*ins, lam], [ca.vertcat(*Hk.nonzeros())])
+    m_stage = N * ng
+    lam_g = ca.MX.sym("lam_g", m)
+    lam_f = ca.MX.sym("lam_f")
+    Lam = ca.reshape(lam_g[:m_stage], ng, N)
+    Pk = ca.repmat(P, 1, N)
+    Jnz = jfun.map(N)(*sm.args, Pk)  # (nnz, N): column k holds stage k's nonzeros
+    Hnz = hfun.map(N)(*sm.args, Pk, Lam)
+
+    # Jacobian of the mapped rows: row k ng + r, column W[c, k]
+    jr, jc = np.array(Jk.sparsity().get_triplet())
+    k = np.repeat(np.arange(N), jr.size)
+    rows = (k * ng + np.tile(jr, N)).astype(np.int64)
+    cols = W[np.tile(jc, N), k]
+    sp_j, scat_j = _scatter((m_stage, n), rows, cols)
+    J_stage = ca.MX(sp_j, ca.mtimes(scat_j, ca.vec(Jnz)))
+
+    # Hessian of the mapped rows: entries (W[r, k], W[c, k]) in the upper triangle, summed
+    hr, hc = np.array(Hk.sparsity().get_triplet())
+    k = np.repeat(np.arange(N), hr.size)
+    gr, gc = W[np.tile(hr, N), k], W[np.tile(hc, N), k]
+    upper = gr <= gc
+    sp_h, scat_h = _scatter((n, n), gr[upper], gc[upper])
+    H_stage = ca.MX(sp_h, ca.mtimes(scat_h, ca.vec(Hnz)[np.flatnonzero(upper).tolist()]))
+
+    # the objective and the rows outside the map: CasADi's SX derivatives (small)
+    rest = ca.Function("rest", [V, P], [f, g[m_stage:]]).expand()
+    vs, ps = ca.SX.sym("x", n), ca.SX.sym("p", P.shape[0])
+    fs, gs = rest(vs, ps)
+    lf, lr = ca.SX.sym("lam_f"), ca.SX.sym("lam_rest", m - m_stage)
+    rest_j = ca.Function("rest_jac", [vs, ps], [ca.jacobian(gs, vs)])
+    rest_h = ca.Function(
+        "rest_hess", [vs, ps, lf, lr], [ca.triu(ca.hessian(lf * fs + ca.dot(lr, gs), vs)[0])]
+    )
+    J_rest = rest_j(V, P)
+    H_rest = rest_h(V, P, lam_f, lam_g[m_stage:])
+    jac_g = ca.Function(
+        "nlp_jac_g", [V, P], [g, ca.vertcat(J_stage, J_rest)], ["x", "p"], ["g", "jac_g_x"]
+    )
+    hess_lag = ca.Function(
+        "nlp_hess_l",
+        [V, P, lam_f, lam_g],
+        [H_stage + H_rest],
+        ["x", "p", "lam_f", "lam_g"],
+        ["triu_hess_gamma_x_x"],
+    )
+    return {"jac_g": jac_g, "hess_lag": hess_lag}
