@@ -1,6 +1,7 @@
 """One benchmark solve in this (fresh) process; the parent reads ``--out`` and our stdout.
 
     python -m bench.child engine|baseline|equivalence TASK --out FILE [--overrides JSON]
+                          [--perturb EPS --seed S]
 
 IPOPT prints its timing statistics to stdout (``IPOPT_EXTRA`` through the scenario's
 ``solver.ipopt`` options, so the engine and the baseline get the same options).
@@ -27,6 +28,27 @@ def _scenario(task: str, overrides: dict[str, Any]):
     sc = load_scenario(task, overrides or None)
     ipopt = {**getattr(sc.solver, "ipopt", {}), **IPOPT_EXTRA}
     return sc.model_copy(update={"solver": sc.solver.model_copy(update={"ipopt": ipopt})})
+
+
+def perturb_guesses(eps: float, seed: int) -> None:
+    """Multiply every initial guess of this process (each grid's, both contact models) by
+    1 + eps N(0, 1), elementwise, from a generator seeded with ``seed``. The homotopy paths
+    are sensitive to round-off-sized changes, so runs from a few seeds show how typical one
+    path's iterations and time are (``python -m bench.paper --perturb``)."""
+    import numpy as np
+
+    from worker.planning.penalty import PenaltyTranscription
+    from worker.planning.timestepping import TimeSteppingTranscription
+
+    rng = np.random.default_rng(seed)
+    for cls in (PenaltyTranscription, TimeSteppingTranscription):
+        original = cls.initial_guess
+
+        def initial_guess(self, params, _original=original):
+            v = _original(self, params)
+            return v * (1.0 + eps * rng.standard_normal(v.size))
+
+        cls.initial_guess = initial_guess
 
 
 def run_planner(sc, baseline: bool = False) -> dict[str, Any]:
@@ -82,8 +104,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("task")
     ap.add_argument("--out", type=Path, required=True)
     ap.add_argument("--overrides", default="{}")
+    ap.add_argument("--perturb", type=float, default=0.0, help="relative, on initial guesses")
+    ap.add_argument("--seed", type=int, default=0)
     a = ap.parse_args(argv)
     sc = _scenario(a.task, json.loads(a.overrides))
+    if a.perturb:
+        perturb_guesses(a.perturb, a.seed)
     from bench.baseline import BaselineUnavailable
 
     try:
@@ -99,6 +125,8 @@ def main(argv: list[str] | None = None) -> int:
         task=a.task,
         N=sc.horizon.N,
         linear_solver=sc.solver.linear_solver,
+        perturb=a.perturb,
+        seed=a.seed,
         maxrss_mb=ru.ru_maxrss / 1024.0,
         cpu_s=ru.ru_utime + ru.ru_stime,  # of the whole process: less load-sensitive
     )

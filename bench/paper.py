@@ -134,6 +134,12 @@ def _iters(r: dict[str, Any]) -> str:
     return " / ".join(str(st["iterations"]) for st in r["stages"])
 
 
+def _total_range(s: Summary) -> str:
+    """' (total a–b)' when the runs took different numbers of iterations."""
+    tot = [sum(st["iterations"] for st in r["stages"]) for r in s.ok_runs]
+    return f" (total {min(tot)}–{max(tot)})" if tot and min(tot) != max(tot) else ""
+
+
 def _conv(s: Summary) -> str:
     n = len(s.runs) + len(s.errors)
     word = "yes" if s.converged == n and n else ("no" if s.converged == 0 else "partly")
@@ -185,7 +191,7 @@ def engine_table(sums: list[Summary]) -> str:
         setup = r["wall_s"] - r["build_s"] - tot
         share = f"{100 * ev / tot:.0f} %" if tot > 0 else "–"
         lines.append(
-            f"| {s.label} | {s.task} ({r['N']}) | {_conv(s)} | {_iters(r)} | "
+            f"| {s.label} | {s.task} ({r['N']}) | {_conv(s)} | {_iters(r)}{_total_range(s)} | "
             f"{statistics.median(walls):.2f} ({min(walls):.2f}–{max(walls):.2f}) | "
             f"{_fmt(r.get('cpu_s'), 2)} | {r['build_s']:.2f} | {setup:.2f} | {tot:.2f} | "
             f"{ev:.2f} ({share}) | "
@@ -324,9 +330,16 @@ def run_benchmark(
     timeout_s: float,
     log: Callable[[str], None] = print,
     on_task: Callable[[dict[str, Any]], None] | None = None,
+    perturb: float = 0.0,
 ) -> dict[str, Any]:
     """Engine (R runs), baseline and linear solvers per task; ``on_task`` gets the results
-    so far after each task (for partial output of long runs)."""
+    so far after each task (for partial output of long runs). With ``perturb`` > 0, run i
+    (engine and baseline alike) starts from initial guesses multiplied by
+    1 + perturb N(0, 1) with seed i + 1 (``bench.child.perturb_guesses``)."""
+
+    def seeded(i: int) -> list[str] | None:
+        return ["--perturb", repr(perturb), "--seed", str(i + 1)] if perturb > 0 else None
+
     m = machine()
     engines: list[Summary] = []
     bases: list[Summary] = []
@@ -340,6 +353,7 @@ def run_benchmark(
             "runs": runs,
             "baseline_runs": baseline_runs,
             "overrides": overrides,
+            "perturb": perturb,
             "engine": engines,
             "baseline": bases,
             "equivalence": eqs,
@@ -360,10 +374,12 @@ def run_benchmark(
             log(f"{label}: equivalence {'ok' if eq else (base.errors or [er.error])[-1]}")
         for i in range(max(runs, n_base)):  # interleaved: drifting load hits both
             if i < runs:
-                what = _absorb(eng, run_child("engine", task, overrides, timeout_s))
+                run = run_child("engine", task, overrides, timeout_s, extra_args=seeded(i))
+                what = _absorb(eng, run)
                 log(f"{label}: engine run {i + 1}/{runs}: {what}")
             if i < n_base:
-                what = _absorb(base, run_child("baseline", task, overrides, timeout_s))
+                run = run_child("baseline", task, overrides, timeout_s, extra_args=seeded(i))
+                what = _absorb(base, run)
                 log(f"{label}: baseline run {i + 1}/{baseline_runs}: {what}")
         engines.append(eng)
         bases.append(base)
@@ -376,7 +392,8 @@ def run_benchmark(
                 env = SPRAL_ENV if ls == "spral" else None
                 ov = {**overrides, "solver.linear_solver": ls}
                 for i in range(solver_runs):
-                    what = _absorb(s, run_child("engine", task, ov, timeout_s, env=env))
+                    run = run_child("engine", task, ov, timeout_s, env=env, extra_args=seeded(i))
+                    what = _absorb(s, run)
                     log(f"{label}: {ls} run {i + 1}/{solver_runs}: {what}")
             solvers.append(s)
         if on_task is not None:
@@ -387,6 +404,11 @@ def run_benchmark(
 def markdown(res: dict[str, Any]) -> str:
     m = res["machine"]
     ov = f"; overrides {json.dumps(res['overrides'])}" if res["overrides"] else ""
+    if res.get("perturb"):
+        ov += (
+            f"; initial guesses multiplied by 1 + {res['perturb']:g} N(0, 1), seed = run number"
+            " (iterations: the median run's per stage, then the total's range over the runs)"
+        )
     parts = [
         header("Paper tasks", m, res["load_after"]),
         f"R = {res['runs']} engine runs and {res['baseline_runs']} baseline runs per task, "
@@ -456,6 +478,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--solver-runs", type=int, default=1)
     ap.add_argument("--set", dest="sets", action="append", default=[], help="key=value")
     ap.add_argument("--timeout", type=float, default=1800.0, help="per run, seconds")
+    ap.add_argument(
+        "--perturb",
+        type=float,
+        default=0.0,
+        help="relative perturbation of the initial guesses, run i with seed i + 1 (e.g. 1e-12)",
+    )
     ap.add_argument("--markdown", type=Path)
     ap.add_argument("--json", type=Path)
     ap.add_argument("--render", type=Path, help="print the tables of an earlier --json file")
@@ -487,6 +515,7 @@ def main(argv: list[str] | None = None) -> int:
         a.timeout,
         log=lambda s: print(s, file=sys.stderr, flush=True),
         on_task=lambda r: write(r, a.markdown, a.json),
+        perturb=a.perturb,
     )
     print(markdown(res))
     write(res, a.markdown, a.json)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import re
 
+import numpy as np
 import pytest
 
 from bench.baseline import BaselinePlanner, equivalence
@@ -184,3 +185,30 @@ def _gap_closing_rows(sw, tr):
 
     per_step = sw["lbg"].size // tr.N
     return (np.arange(tr.N)[:, None] * per_step + np.arange(tr.system.nx)).ravel()
+
+
+def test_perturbed_runs_use_their_own_seeds():
+    res = run_benchmark(
+        {TASK: TASK}, 2, 0, [], 1, {}, timeout_s=120, log=lambda _: None, perturb=1e-12
+    )
+    eng = res["engine"][0]
+    assert not eng.errors, eng.errors
+    assert [(r["perturb"], r["seed"]) for r in eng.runs] == [(1e-12, 1), (1e-12, 2)]
+    assert all(r["success"] for r in eng.runs)
+    assert "initial guesses multiplied by 1 + 1e-12 N(0, 1)" in markdown(res)
+
+
+def test_perturb_guesses_changes_the_guess_by_eps(monkeypatch):
+    from bench import child
+    from worker.planning.penalty import PenaltyTranscription
+    from worker.planning.timestepping import TimeSteppingTranscription
+
+    for cls in (PenaltyTranscription, TimeSteppingTranscription):  # undone after the test
+        monkeypatch.setattr(cls, "initial_guess", cls.initial_guess)
+    tr = BaselinePlanner(load_scenario(TASK)).tr
+    p = tr.stage_params()[0][1]
+    v0 = tr.initial_guess(p)
+    child.perturb_guesses(1e-6, seed=5)
+    v1 = tr.initial_guess(p)
+    rel = np.abs(v1 - v0)[v0 != 0] / np.abs(v0[v0 != 0])
+    assert 0 < rel.max() < 1e-4 and np.all(v1[v0 == 0] == 0)
