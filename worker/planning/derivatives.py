@@ -2,14 +2,16 @@
 
 Both transcriptions evaluate their constraint rows as one SX stage function mapped over the
 horizon (``StageMap``). CasADi's own derivative generation expands the whole NLP and
-differentiates it as one SX graph: on A.2 (N = 160) that takes ~9 s per plan and grid, on B.1
-~1 s. Here the stage function is differentiated once (its Jacobian and the Hessian of
-λ_k · g_k, both small), the derivatives are mapped over the horizon like the rows themselves,
-and a constant sparse matrix scatters their nonzeros into the NLP's Jacobian and the upper
+differentiates it as one SX graph: 9.3 s on A.2's fine grid (N = 160), 1.6 s on B.1's.
+Here the stage function is differentiated once (its Jacobian and the Hessian of λ_k · g_k,
+both small), the derivatives are mapped over the horizon like the rows themselves, and a
+constant sparse matrix scatters their nonzeros into the NLP's Jacobian and the upper
 triangle of its Lagrangian Hessian (adding the entries of x_{k+1}, which stages k and k + 1
 share). The objective and the rows outside the map (e.g. the normal-force sums) are small and
 keep CasADi's SX derivatives. The functions have the signatures of nlpsol's ``jac_g`` and
-``hess_lag`` options; tests compare them with CasADi's on every model.
+``hess_lag`` options; tests compare them with CasADi's on every model. Opt-in
+(``solver.derivatives`` = "stages"): equal to round-off, they still move the homotopy paths,
+which the bundled scenarios were tuned on (bench/README, ninth session).
 """
 
 from __future__ import annotations
