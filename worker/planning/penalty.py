@@ -132,7 +132,7 @@ class PenaltyTranscription(TranscriptionBase):
         self.N = self.sc.horizon.N
         self.h = self.sc.horizon.h
         self.nc = s.nc
-        refined = any(n < self.N for n in self.sc.solver.refine_grids())  # from a coarse plan
+        refined = bool(self.sc.solver.coarser_grids(self.N))  # starts from a coarse plan
         self.layout = Layout(nx=s.nx, nu=s.n_accel + 4 * s.nc, N=self.N, lift_mid=not refined)
         sc_ = s.scaling
         self.x_scale = s.x_scale()

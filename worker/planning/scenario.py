@@ -667,6 +667,11 @@ class Solver(Model):
         """refine_from_N as a list of increasing grids (empty: no refinement)."""
         return _as_grids(self.refine_from_N)
 
+    def coarser_grids(self, N: int) -> list[int]:
+        """The grids of refine_from_N below N, increasing: solved before a grid of N, which
+        then starts from the last one's plan (empty: N is solved from the initial guess)."""
+        return [n for n in self.refine_grids() if n < N]
+
     @field_validator("refine_from_N")
     @classmethod
     def _grids(cls, v: int | list[int] | None) -> int | list[int] | None:

@@ -191,7 +191,7 @@ class Planner:
         prior: list[HomotopyStage] = []
         totals = {"iterations": 0, "t_eval": 0.0, "t_ipopt": 0.0}
         v = lam_g = lam_x = None
-        grids = [n for n in self.scenario.solver.refine_grids() if n < self.tr.N]
+        grids = self.scenario.solver.coarser_grids(self.tr.N)
         refine = grids[-1] if grids else None  # the next coarser grid; the rest before it
         modes = ["cold"] + ["warm"] * (len(stages) - 1)
         if refine is not None:
