@@ -69,6 +69,14 @@ def _set(path, value):
         (_set("cost.0.contacts", ["H9-O"]), "cost[0].contacts[0] names unknown contact 'H9-O'"),
         (_set("task.object", "Q"), "task.object names unknown object 'Q'"),
         (_set("manipulators.0.position", [0.5, 0.5]), "manipulators[0].position"),
+        (
+            _set("manipulators.0.environment_clearance", -0.01),
+            "manipulators[0].environment_clearance",
+        ),
+        (
+            _set("manipulators.0.environment_clearance", 0.5),
+            "manipulators[0].environment_clearance 0.5 m: H0 starts 0.2051 m from edge 'e0'",
+        ),
         (_set("objects.0.rest_on", ["floor"]), "objects[0].rest_on[0] names unknown edge 'floor'"),
         (_set("name", "has spaces!"), "name"),
         (_set("solver.linear_solver", "magic"), "solver.linear_solver"),

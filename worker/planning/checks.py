@@ -21,6 +21,7 @@ TOL_FORCE = 1e-3  # fraction of m g
 TOL_SLIP = 1e-4  # m/s above the funnel bound
 TOL_BOUNDS = 1e-6
 TOL_TERMINAL = 1e-3  # m, rad, m/s
+TOL_CLEARANCE = 1e-5  # m below a hand's environment_clearance
 
 
 def _item(name: str, value: float, tol: float, detail: str = "") -> CheckItem:
@@ -72,6 +73,56 @@ def _initial_state_item(sc: Scenario, q: dict[str, np.ndarray]) -> CheckItem:
             want += [m.orientation, m.opening]
         err = max(err, float(np.abs(q[m.name][0] - want).max()))
     return _item("initial_state", err, TOL_BOUNDS)
+
+
+def _hand_tip_paths(sc: Scenario, q: dict[str, np.ndarray]) -> list[tuple[str, float, np.ndarray]]:
+    """(tip name, environment_clearance, knot positions (N+1, 2)) of every hand that asks
+    for a clearance."""
+    out = []
+    for m in sc.manipulators:
+        c = m.environment_clearance
+        if c is None:
+            continue
+        if m.type == "parallel_gripper":
+            for j, tip in enumerate(m.fingertips()):
+                out.append((tip, c, ref.gripper_fingertip(q[m.name], j)))
+        else:
+            out.append((m.name, c, q[m.name][:, :2]))
+    return out
+
+
+def _clearance_items(sc: Scenario, q: dict[str, np.ndarray]) -> list[CheckItem]:
+    """Hands with ``environment_clearance``: their distance to every edge at the knots, and
+    the straight path of each fingertip between consecutive knots against every edge (a
+    crossing is a hand passing through the environment)."""
+    paths = _hand_tip_paths(sc, q)
+    edges = sc.edges()
+    if not paths or not edges:
+        return []
+    short, where, crossings = 0.0, "", []
+    for tip, c, p in paths:
+        for e in edges:
+            d = np.linalg.norm(p - ref.closest_on_segment(e.a, e.b, p), axis=-1)
+            k = int(np.argmin(d))
+            if c - d[k] > short:
+                short, where = c - float(d[k]), f"{tip} {d[k]:.4f} m from {e.name} at knot {k}"
+            swept = ref.segment_distance(p[:-1], p[1:], e.a, e.b)
+            crossings += [f"{tip} through {e.name} in step {k}" for k in np.flatnonzero(swept == 0)]
+    return [
+        _item(
+            "hand_clearance",
+            short,
+            TOL_CLEARANCE,
+            f"m closer to an edge than environment_clearance{': ' + where if where else ''}",
+        ),
+        _item(
+            "hand_path_crosses_environment",
+            len(crossings),
+            0,
+            "steps whose straight fingertip path meets an edge"
+            + (f": {crossings[0]}" if crossings else ""),
+        ),
+    ]
 
 
 def check_result(sc: Scenario, traj: Trajectory) -> Checks:
@@ -186,6 +237,7 @@ def check_penalty(sc: Scenario, traj: Trajectory) -> Checks:
             _excess(np.asarray(bodies[name].u), -amax, amax),
         )
     items.append(_item("workspace_and_actuator_bounds", bviol, TOL_BOUNDS))
+    items += _clearance_items(sc, q)
     items.append(_initial_state_item(sc, q))
     items += _terminal_items(sc, q[task_obj.name], v[task_obj.name])
     return Checks(passed=all(i.passed for i in items), items=items)
@@ -442,6 +494,7 @@ def check_time_stepping(sc: Scenario, traj: Trajectory) -> Checks:
             "positions, velocities (m/s), accelerations times h",
         )
     )
+    items += _clearance_items(sc, q)
     items.append(_initial_state_item(sc, q))
     items += _terminal_items(sc, q[task.name], v[task.name])
     return Checks(passed=all(i.passed for i in items), items=items)

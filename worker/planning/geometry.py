@@ -105,6 +105,11 @@ def closest_point_on_segment(a: tuple[float, float], b: tuple[float, float], c: 
     return ca.vertcat(ax + s * ex, ay + s * ey)
 
 
+def point_segment_distance(a: tuple[float, float], b: tuple[float, float], p: ca.SX) -> ca.SX:
+    """Distance from point p to the segment [a, b] (a hand's clearance from an edge)."""
+    return smooth_norm(p - closest_point_on_segment(a, b, p))
+
+
 def disk_segment_frame(
     center: ca.SX, radius: float, a: tuple[float, float], b: tuple[float, float]
 ) -> ContactFrame:

@@ -214,7 +214,8 @@ class PenaltyTranscription(TranscriptionBase):
         """The constraint rows of one interval, one expression per group of
         ``stage_group_sizes``: dynamics (6) at the midpoint, the midpoint itself (if lifted:
         ``xm`` given), the lifted gap and slip, spring (7), friction cone (3), funnel
-        (4)-(5). Works on SX (the engine) and on MX (the benchmark's baseline)."""
+        (4)-(5), and the fingers' clearance from the environment if a finger asks for it.
+        Works on SX (the engine) and on MX (the benchmark's baseline)."""
         s = self.system
         nc, na = self.nc, s.n_accel
         Sx, Su = ca.DM(self.x_scale), ca.DM(self.u_scale)
@@ -235,6 +236,7 @@ class PenaltyTranscription(TranscriptionBase):
             funnel.append(self.funnel_scaled(gT[i], gN[i], p))  # eqs. (4)-(5)
         dyn = (Sx * xk1 - Sx * xk - self.h * s.xdot(Xm, accel, wrenches)) / Sx  # eq. (6)
         mid = [] if xm is None else [xm - 0.5 * (xk + xk1)]
+        clear = self.clearance_rows(Sx * xk1)  # fingers off the environment, at x_{k+1}
         return [
             dyn,
             *mid,
@@ -243,6 +245,7 @@ class PenaltyTranscription(TranscriptionBase):
             ca.vertcat(*spring),
             ca.vertcat(*cone),
             ca.vertcat(*funnel),
+            *([ca.vertcat(*clear)] if clear else []),
         ]
 
     def stage_group_sizes(self) -> list[tuple[str, int, float, float]]:
@@ -255,6 +258,11 @@ class PenaltyTranscription(TranscriptionBase):
             ("spring", nc, 0.0, 0.0),
             ("friction_cone", 2 * nc, -np.inf, 0.0),
             ("funnel", 2 * nc, -np.inf, 1.0),
+            *(
+                [("hand_clearance", self.n_clearance_rows, 0.0, np.inf)]
+                if self.n_clearance_rows
+                else []
+            ),
         ]
 
     def diagnostics_function(self) -> ca.Function:

@@ -92,7 +92,7 @@ def closest_on_moving_segment(
     projection clamped by ``blended_clamp01`` over ``blend`` metres (the capsule axis)."""
     e = p1 - p0
     e2 = np.sum(e * e, axis=-1)
-    s = np.sum((c - p0) * e, axis=-1) / e2
+    s = np.sum((c - p0) * e, axis=-1) / np.maximum(e2, 1e-300)  # p0 = p1: s = 0
     s = np.clip(s, 0.0, 1.0) if blend == 0 else blended_clamp01(s, blend / np.sqrt(e2))
     return p0 + s[..., None] * e
 
@@ -123,9 +123,16 @@ def capsule_cap_segment(center, theta, half_length: float, radius: float, j: int
 
 def capsule_segment_gap(center, theta, half_length: float, radius: float, a, b) -> np.ndarray:
     """Exact distance between a capsule and a segment (>= 0 apart, < 0 overlapping): the
-    distance between the axis and the segment minus r. Two planar segments that do not cross
-    are closest at an end point of one of them; crossing segments return −r."""
+    distance between the axis and the segment minus r (crossing segments: −r)."""
     p0, p1 = capsule_ends(center, theta, half_length)
+    return segment_distance(p0, p1, a, b) - radius
+
+
+def segment_distance(p0, p1, a, b) -> np.ndarray:
+    """Exact distance between the segments [p0, p1] (arrays (..., 2)) and [a, b]: 0 where
+    they cross. Two planar segments that do not cross are closest at an end point of one of
+    them."""
+    p0, p1 = np.asarray(p0, float), np.asarray(p1, float)
     a = np.broadcast_to(np.asarray(a, float), p0.shape)
     b = np.broadcast_to(np.asarray(b, float), p0.shape)
 
@@ -141,7 +148,7 @@ def capsule_segment_gap(center, theta, half_length: float, radius: float, a, b) 
         )
 
     cross = (orient(p0, p1, a) * orient(p0, p1, b) < 0) & (orient(a, b, p0) * orient(a, b, p1) < 0)
-    return np.where(cross, 0.0, d) - radius
+    return np.where(cross, 0.0, d)
 
 
 # ----------------------------------------------------------------------------- gripper

@@ -228,6 +228,18 @@ def _union(*members: tuple[type, str], default: str) -> Any:
 ObjectSpec = _union((DiskObject, "disk"), (CapsuleObject, "capsule"), default="disk")
 
 
+def _clearance_field() -> Any:
+    return Field(
+        None,
+        ge=0,
+        le=1,
+        description="Keep the fingertip(s) at least this far (m) from every edge of the "
+        "environment, at every knot (constraint group hand_clearance; checked between the "
+        "knots too). Default: no constraint, as in the paper, whose hands do not interact "
+        "with the environment and may pass through it.",
+    )
+
+
 class PointFinger(Model):
     """An independent point finger: a double integrator in the plane, controlled by its
     acceleration."""
@@ -241,6 +253,11 @@ class PointFinger(Model):
     max_acceleration: float = Field(
         10.0, gt=0, description="Bound on each acceleration component, m/s^2."
     )
+    environment_clearance: float | None = _clearance_field()
+
+    def tip_positions(self) -> list[tuple[str, Vec2]]:
+        """The contact points at the initial configuration: (name, position)."""
+        return [(self.name, self.position)]
 
 
 class ParallelGripper(Model):
@@ -271,6 +288,7 @@ class ParallelGripper(Model):
     max_acceleration: float = Field(10.0, gt=0, description="|dv/dt| of x, y, m/s^2.")
     max_angular_acceleration: float = Field(30.0, gt=0, description="rad/s^2.")
     max_opening_acceleration: float = Field(5.0, gt=0, description="m/s^2.")
+    environment_clearance: float | None = _clearance_field()
 
     @model_validator(mode="after")
     def _opening_in_range(self) -> ParallelGripper:
@@ -287,6 +305,15 @@ class ParallelGripper(Model):
 
     def fingertips(self) -> list[str]:
         return [f"{self.name}.0", f"{self.name}.1"]
+
+    def tip_positions(self) -> list[tuple[str, Vec2]]:
+        """The fingertips at the initial configuration: (name, position)."""
+        c, s_ = math.cos(self.orientation), math.sin(self.orientation)
+        x, y, w = self.position[0], self.position[1], self.opening
+        return [
+            (n, (x + (2 * j - 1) * w * c, y + (2 * j - 1) * w * s_))
+            for j, n in enumerate(self.fingertips())
+        ]
 
 
 ManipulatorSpec = _union(
@@ -798,6 +825,37 @@ def _tips(m: PointFinger | ParallelGripper) -> list[str]:
     return m.fingertips() if m.type == "parallel_gripper" else [m.name]
 
 
+def point_segment_distance(p: Vec2, a: Vec2, b: Vec2) -> float:
+    """Euclidean distance from point p to the segment [a, b]."""
+    ex, ey = b[0] - a[0], b[1] - a[1]
+    ee = ex * ex + ey * ey
+    t = 0.0 if ee == 0 else ((p[0] - a[0]) * ex + (p[1] - a[1]) * ey) / ee
+    t = min(max(t, 0.0), 1.0)
+    return math.hypot(p[0] - a[0] - t * ex, p[1] - a[1] - t * ey)
+
+
+def _initial_clearance_problems(s: Scenario, i: int, m: PointFinger | ParallelGripper) -> list[str]:
+    """A hand with ``environment_clearance`` must start at least that far from every edge
+    (otherwise its first knots cannot satisfy the constraint)."""
+    c = m.environment_clearance
+    if c is None:
+        return []
+    try:
+        edges = s.edges()
+    except ValidationError:
+        return []
+    out = []
+    for tip, p in m.tip_positions():
+        for e in edges:
+            d = point_segment_distance(p, e.a, e.b)
+            if d < c:
+                out.append(
+                    f"manipulators[{i}].environment_clearance {c} m: {tip} starts {d:.4f} m "
+                    f"from edge '{e.name}'"
+                )
+    return out
+
+
 def cross_check(s: Scenario) -> list[str]:
     """Consistency between sections; each problem starts with its JSON path."""
     problems: list[str] = []
@@ -831,6 +889,7 @@ def cross_check(s: Scenario) -> list[str]:
     for i, m in enumerate(s.manipulators):
         if not m.workspace.contains(*m.position):
             problems.append(f"manipulators[{i}].position {m.position} lies outside its workspace")
+        problems += _initial_clearance_problems(s, i, m)
 
     if s.contacts.pairs is not None:
         seen: set[tuple[str, str]] = set()

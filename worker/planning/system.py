@@ -187,6 +187,17 @@ class System:
     def nc(self) -> int:
         return len(self.contacts)
 
+    def hand_tips(self, x: ca.SX) -> list[tuple[BodyBlock, ca.SX]]:
+        """Every hand's contact points at state x (physical units): a point finger's
+        position, a gripper's two fingertips."""
+        out = []
+        for b in self.hands:
+            if b.kind == "parallel_gripper":
+                out += [(b, geo.gripper_fingertip(b.q(x), j)) for j in (0, 1)]
+            else:
+                out.append((b, b.q(x)[:2]))
+        return out
+
     def body(self, name: str) -> BodyBlock:
         return next(b for b in self.bodies if b.name == name)
 

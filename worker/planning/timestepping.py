@@ -275,8 +275,9 @@ class TimeSteppingTranscription(TranscriptionBase):
 
     def stage_rows(self, xk: Any, xk1: Any, c: Any, p: Any) -> list[Any]:
         """The constraint rows of one time step, one expression per group of
-        ``stage_groups``: (8a), (8b), the lifted (9a)-(9c) slacks, the relaxed products and the
-        hand's Δv. Works on SX (the engine) and on MX (the benchmark's baseline)."""
+        ``stage_groups``: (8a), (8b), the lifted (9a)-(9c) slacks, the relaxed products, the
+        hand's Δv, and the hands' clearance from the environment if a hand asks for it.
+        Works on SX (the engine) and on MX (the benchmark's baseline)."""
         s = self.system
         sigma = p[0]
         Sx, Sc = ca.DM(self.x_scale), ca.DM(self.c_scale)
@@ -324,6 +325,7 @@ class TimeSteppingTranscription(TranscriptionBase):
         if self.cm.midstep_penetration is not None:  # g_N at t_k + h/2: (8a) moves q linearly
             X_mid = 0.5 * (X0 + X1)
             midstep = [cb.frame(X_mid).gap / L for cb in s.contacts]
+        clear = self.clearance_rows(X1)  # hands off the environment, at q_{k+1}
         return [
             ca.vertcat(*kin),
             ca.vertcat(*dyn),
@@ -333,6 +335,7 @@ class TimeSteppingTranscription(TranscriptionBase):
             *([] if self.penalty else [compl_N, compl_T, compl_F]),  # penalty: in the cost
             ca.vertcat(*hand) if hand else type(xk)(0, 1),
             *([ca.vertcat(*midstep)] if midstep else []),
+            *([ca.vertcat(*clear)] if clear else []),
         ]
 
     def stage_groups(self) -> list[tuple[str, np.ndarray, np.ndarray]]:
@@ -357,6 +360,9 @@ class TimeSteppingTranscription(TranscriptionBase):
         if self.cm.midstep_penetration is not None:
             lo = -self.cm.midstep_penetration / s.scaling.length
             out.append(("gap_midstep", np.full(nc, lo), np.full(nc, inf)))
+        if self.n_clearance_rows:
+            k = self.n_clearance_rows
+            out.append(("hand_clearance", np.zeros(k), np.full(k, inf)))
         return out
 
     def diagnostics_function(self) -> ca.Function:

@@ -17,6 +17,7 @@ from typing import Protocol
 import casadi as ca
 import numpy as np
 
+from worker.planning.geometry import point_segment_distance
 from worker.planning.result import Trajectory
 from worker.planning.scenario import Scenario
 from worker.planning.system import BodyBlock, System
@@ -120,6 +121,32 @@ class TranscriptionBase:
             )
             for con in self.sc.constraints
         ]
+
+    def clearance_rows(self, x_next: ca.SX) -> list[ca.SX]:
+        """Rows of the ``hand_clearance`` group at x_{k+1} (physical units): for every
+        fingertip of a hand with ``environment_clearance`` c and every environment edge,
+        (distance to the edge − c) / L >= 0. Empty unless some hand asks for it."""
+        L = self.system.scaling.length
+        edges = self.sc.edges()
+        rows = []
+        for b, tip in self.system.hand_tips(x_next):
+            c = b.spec.environment_clearance
+            if c is None:
+                continue
+            for e in edges:
+                rows.append((point_segment_distance(tuple(e.a), tuple(e.b), tip) - c) / L)
+        return rows
+
+    @cached_property
+    def n_clearance_rows(self) -> int:
+        """Size of the ``hand_clearance`` group per step (0: no group)."""
+        n_edges = len(self.sc.edges())
+        tips = sum(
+            2 if b.kind == "parallel_gripper" else 1
+            for b in self.system.hands
+            if b.spec.environment_clearance is not None
+        )
+        return tips * n_edges
 
     def diagnostics_function(self) -> ca.Function:
         raise NotImplementedError

@@ -1,0 +1,99 @@
+"""Hands kept off the environment (``environment_clearance``): rows, solve, checks."""
+
+import json
+
+import casadi as ca
+import numpy as np
+import pytest
+
+from worker.planning import reference as ref
+from worker.planning import solve_scenario
+from worker.planning.checks import check_result
+from worker.planning.library import load_scenario, scenario_dict
+from worker.planning.result import Trajectory
+from worker.planning.scenario import parse_scenario
+from worker.planning.solve import Planner
+from worker.planning.system import System
+from worker.planning.timestepping import TimeSteppingTranscription
+
+
+def _with_clearance(name: str, clearance: float, N: int | None = None):
+    """A bundled scenario whose hands all keep ``clearance`` from the environment."""
+    d = scenario_dict(name)
+    for m in d["manipulators"]:
+        m["environment_clearance"] = clearance
+    if N is not None:
+        d["horizon"]["N"] = N
+        d["solver"].pop("refine_from_N", None)
+    return parse_scenario(d)
+
+
+def test_off_by_default_adds_no_rows_and_no_check_items():
+    sc = load_scenario("disk_two_fingers", {"horizon.N": 6, "solver.refine_from_N": None})
+    p = Planner(sc)
+    assert "hand_clearance" not in [g.name for g in p.tr.groups]
+    assert p.tr.n_clearance_rows == 0
+
+
+@pytest.fixture(scope="module")
+def pushes():
+    """disk_push_small without a clearance (its finger dips to ~6.6 cm above the floor) and
+    with 7 cm."""
+    return solve_scenario(load_scenario("disk_push_small")), solve_scenario(
+        _with_clearance("disk_push_small", 0.07)
+    )
+
+
+def test_the_constraint_keeps_the_finger_off_the_floor(pushes):
+    free, kept = pushes
+    assert free.report.success and kept.report.success and kept.checks.passed
+    assert np.asarray(free.body("H0").q)[:, 1].min() < 0.069  # it binds
+    assert np.asarray(kept.body("H0").q)[:, 1].min() >= 0.07 - 1e-6  # floor: y = 0
+    items = {c.name: c for c in kept.checks.items}
+    assert items["hand_clearance"].passed and items["hand_path_crosses_environment"].passed
+    assert "hand_clearance" not in {c.name for c in free.checks.items}
+    assert o_reaches_goal(kept)
+
+
+def o_reaches_goal(r) -> bool:
+    return abs(np.asarray(r.body("O").q)[-1, 0] - 0.05) < 1e-6
+
+
+@pytest.mark.parametrize(
+    ("y", "failed"),
+    [
+        (0.05, {"hand_clearance"}),  # above the floor, too close
+        (-0.02, {"hand_clearance", "hand_path_crosses_environment"}),  # through the floor
+    ],
+)
+def test_checks_catch_a_finger_too_close_or_through_the_floor(pushes, y, failed):
+    _, kept = pushes
+    bad = json.loads(kept.trajectory.model_dump_json())
+    h0 = next(b for b in bad["bodies"] if b["name"] == "H0")
+    h0["q"][10][1] = y
+    checks = check_result(kept.scenario, Trajectory.model_validate(bad))
+    clearance_failed = {c.name for c in checks.items if not c.passed and c.name.startswith("hand_")}
+    assert clearance_failed == failed and not checks.passed
+
+
+def test_gripper_rows_are_the_fingertips_distances_to_every_edge():
+    """Time-stepping model: one row per fingertip and edge at q_{k+1}, (distance − c) / L,
+    against the numpy reference at the initial guess."""
+    sc = _with_clearance("capsule_gripper", 0.01, N=4)
+    tr = TimeSteppingTranscription(System.of(sc))
+    nlp = tr.build()
+    edges = sc.edges()
+    grp = next(g for g in tr.groups if g.name == "hand_clearance")
+    assert grp.rows.size == 4 * 2 * len(edges) and np.all(grp.lb == 0) and np.all(grp.ub > 1e9)
+    v = tr.initial_guess(tr.stage_params()[0][1])
+    g = np.array(ca.Function("g", [nlp["x"], nlp["p"]], [nlp["g"]])(v, 1e-2)).ravel()
+    q = np.asarray(tr.decode(v, np.array([1e-2])).bodies[1].q)  # the gripper's knots
+    L = tr.system.scaling.length
+    want = [
+        (np.linalg.norm(tip - ref.closest_on_segment(e.a, e.b, tip)) - 0.01) / L
+        for k in range(1, 5)
+        for tip in (ref.gripper_fingertip(q[k], 0), ref.gripper_fingertip(q[k], 1))
+        for e in edges
+    ]
+    # the engine's closest point is smoothed within 1 mm of a segment's ends
+    assert g[grp.rows] == pytest.approx(want, abs=1e-4)
