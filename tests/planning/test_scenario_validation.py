@@ -115,6 +115,16 @@ def test_overrides_merge_dotted_and_nested():
     assert BASE["horizon"]["N"] == 180  # the base is not modified
 
 
+def test_overrides_index_lists_and_name_a_missing_element():
+    merged = merge_overrides(BASE, {"manipulators.1.environment_clearance": 0.01})
+    assert merged["manipulators"][1]["environment_clearance"] == 0.01
+    assert "environment_clearance" not in merged["manipulators"][0]
+    with pytest.raises(ScenarioError, match="no element 2 in a list of 2"):
+        merge_overrides(BASE, {"manipulators.2.max_velocity": 1.0})
+    with pytest.raises(ScenarioError, match="not an object"):
+        merge_overrides(BASE, {"horizon.N.x": 1})
+
+
 def test_default_contacts_are_every_finger_object_and_object_edge_pair():
     sc = load_scenario("disk_two_fingers")
     assert sc.contact_names() == ["H0-O", "H1-O", "O-e0", "O-e1"]

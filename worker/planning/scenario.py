@@ -1090,20 +1090,31 @@ def parse_scenario(data: dict[str, Any] | str | bytes) -> Scenario:
 def merge_overrides(base: dict[str, Any], overrides: dict[str, Any]) -> dict[str, Any]:
     """Deep-merge ``overrides`` into a copy of ``base`` (dicts merge, everything else replaces).
 
-    Keys may be dotted paths (``"horizon.N": 40``)."""
+    Keys may be dotted paths (``"horizon.N": 40``); a number indexes a list
+    (``"manipulators.0.environment_clearance": 0.01``)."""
     out = json.loads(json.dumps(base))
     for key, value in overrides.items():
-        target = out
+        target: Any = out
         parts = key.split(".")
-        for p in parts[:-1]:
-            target = target.setdefault(p, {})
-            if not isinstance(target, dict):
+        for i, p in enumerate(parts):
+            last = i == len(parts) - 1
+            if isinstance(target, list):
+                if not p.isdigit() or int(p) >= len(target):
+                    msg = f"override {key}: no element {p} in a list of {len(target)}"
+                    raise ScenarioError([{"path": key, "message": msg}])
+                p = int(p)
+            elif not isinstance(target, dict):
                 raise ScenarioError([{"path": key, "message": f"override {key}: not an object"}])
-        last = parts[-1]
-        if isinstance(value, dict) and isinstance(target.get(last), dict):
-            target[last] = merge_overrides(target[last], value)
-        else:
-            target[last] = value
+            if last:
+                old = target[p] if isinstance(target, list) else target.get(p)
+                if isinstance(value, dict) and isinstance(old, dict):
+                    target[p] = merge_overrides(old, value)
+                else:
+                    target[p] = value
+            elif isinstance(target, dict):
+                target = target.setdefault(p, {})
+            else:
+                target = target[p]
     return out
 
 
