@@ -7,7 +7,7 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
-from worker.planning.result import SolveReport
+from worker.planning.result import IterationInfo, SolveReport
 
 State = Literal["queued", "running", "succeeded", "failed", "cancelled"]
 
@@ -39,14 +39,9 @@ class ErrorBody(BaseModel):
     errors: list[ErrorItem] = Field(default_factory=list)
 
 
-class Progress(BaseModel):
-    iteration: int
-    objective: float
-    inf_pr: float
-    inf_du: float
-    mu: float
-    stage: int = 0
-    stage_name: str = ""
+class Progress(IterationInfo):
+    """The latest IPOPT iteration of a running job, and the seconds since it started."""
+
     elapsed_s: float = 0.0
 
 

@@ -82,16 +82,7 @@ class Reporter:
         self.errors = 0
 
     def progress(self, info: Any) -> dict[str, Any]:
-        return {
-            "iteration": info.iteration,
-            "objective": info.objective,
-            "inf_pr": info.inf_pr,
-            "inf_du": info.inf_du,
-            "mu": info.mu,
-            "stage": info.stage,
-            "stage_name": info.stage_name,
-            "elapsed_s": round(time.monotonic() - self.t0, 3),
-        }
+        return {**info.model_dump(), "elapsed_s": round(time.monotonic() - self.t0, 3)}
 
     def __call__(self, info: Any, snapshot: Any = None) -> bool:
         try:

@@ -4,11 +4,11 @@ from __future__ import annotations
 
 import json
 import time
-from types import SimpleNamespace
 
 import pytest
 
 from worker import jobs, tasks
+from worker.planning.result import IterationInfo
 from worker.settings import CommonSettings
 
 SMALL = {"scenario": "disk_push_small", "overrides": {"horizon.N": 10}}
@@ -25,7 +25,7 @@ def settings(redis_url, monkeypatch):
 
 
 def info(i, stage=0):
-    return SimpleNamespace(
+    return IterationInfo(
         iteration=i,
         objective=1.0 / (i + 1),
         inf_pr=1e-3,
