@@ -70,10 +70,11 @@ TIMERS = {
     # every solve with the augmented system: the search directions above plus the restoration
     # phase's and the least-squares multiplier estimates (outside PDSystemSolverTotal)
     "StdAugSystemSolverMultiSolve": "aug_system",
-    "LinearSystemFactorization": "factorization",
-    "LinearSystemSymbolicFactorization": "symbolic_factorization",
-    "LinearSystemBackSolve": "back_solve",
 }
+# Not parsed: IPOPT's LinearSystemFactorization / SymbolicFactorization / BackSolve timers.
+# Through IPOPT's MUMPS interface the numeric factorisation is in none of them (on
+# disk_push_small: 0.000 s factorisation, 0.003 s symbolic, 0.028 s back-solves of a 0.156 s
+# MultiSolve), so they would misreport where the linear-system time goes.
 
 
 def parse_ipopt_timing(text: str) -> list[dict[str, float]]:

@@ -50,11 +50,10 @@ def test_ipopt_timing_parser():
         "Function Evaluations................:      0.056 (sys:      0.002 wall:      0.058)\n"
         "EXIT: Optimal Solution Found.\n"
     )
-    (b,) = parse_ipopt_timing(text)
+    (b,) = parse_ipopt_timing(text)  # the back-solve timer is not read (MUMPS: see common.py)
     assert b == {
         "ipopt_total": 0.168,
         "linear_system": 0.091,
-        "back_solve": 0.016,
         "aug_system": 0.125,
         "ipopt_fevals": 0.058,
     }
