@@ -77,23 +77,33 @@ def test_checks_catch_a_finger_too_close_or_through_the_floor(pushes, y, failed)
 
 
 def test_gripper_rows_are_the_fingertips_distances_to_every_edge():
-    """Time-stepping model: one row per fingertip and edge at q_{k+1}, (distance − c) / L,
-    against the numpy reference at the initial guess."""
-    sc = _with_clearance("capsule_gripper", 0.01, N=4)
+    """Time-stepping model: per step, per fingertip, at s points of its straight path from
+    q_k and at q_{k+1}, per edge, (distance − c) / L, against the numpy reference at the
+    initial guess; s makes the sub-steps shorter than 2 c under the hand's speed bound."""
+    sc = _with_clearance("capsule_gripper", 0.05, N=4)
     tr = TimeSteppingTranscription(System.of(sc))
     nlp = tr.build()
     edges = sc.edges()
+    g_spec = sc.manipulators[0]
+    s = tr.clearance_samples(g_spec)
+    v_tip = np.sqrt(2) * g_spec.max_velocity + g_spec.max_opening_velocity
+    v_tip += g_spec.opening_range[1] * g_spec.max_angular_velocity
+    assert s >= 1 and tr.h * v_tip / (s + 1) < 2 * 0.05 <= tr.h * v_tip / s
     grp = next(g for g in tr.groups if g.name == "hand_clearance")
-    assert grp.rows.size == 4 * 2 * len(edges) and np.all(grp.lb == 0) and np.all(grp.ub > 1e9)
+    assert grp.rows.size == 4 * 2 * (s + 1) * len(edges)
+    assert np.all(grp.lb == 0) and np.all(grp.ub > 1e9)
     v = tr.initial_guess(tr.stage_params()[0][1])
     g = np.array(ca.Function("g", [nlp["x"], nlp["p"]], [nlp["g"]])(v, 1e-2)).ravel()
     q = np.asarray(tr.decode(v, np.array([1e-2])).bodies[1].q)  # the gripper's knots
     L = tr.system.scaling.length
-    want = [
-        (np.linalg.norm(tip - ref.closest_on_segment(e.a, e.b, tip)) - 0.01) / L
-        for k in range(1, 5)
-        for tip in (ref.gripper_fingertip(q[k], 0), ref.gripper_fingertip(q[k], 1))
-        for e in edges
-    ]
+    want = []
+    for k in range(4):
+        for j in (0, 1):
+            a, b = ref.gripper_fingertip(q[k], j), ref.gripper_fingertip(q[k + 1], j)
+            for i in range(1, s + 2):
+                p = a + (b - a) * i / (s + 1)
+                for e in edges:
+                    d = np.linalg.norm(p - ref.closest_on_segment(e.a, e.b, p))
+                    want.append((d - 0.05) / L)
     # the engine's closest point is smoothed within 1 mm of a segment's ends
     assert g[grp.rows] == pytest.approx(want, abs=1e-4)

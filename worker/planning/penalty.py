@@ -236,7 +236,7 @@ class PenaltyTranscription(TranscriptionBase):
             funnel.append(self.funnel_scaled(gT[i], gN[i], p))  # eqs. (4)-(5)
         dyn = (Sx * xk1 - Sx * xk - self.h * s.xdot(Xm, accel, wrenches)) / Sx  # eq. (6)
         mid = [] if xm is None else [xm - 0.5 * (xk + xk1)]
-        clear = self.clearance_rows(Sx * xk1)  # fingers off the environment, at x_{k+1}
+        clear = self.clearance_rows(Sx * xk, Sx * xk1)  # fingers off the environment
         return [
             dyn,
             *mid,

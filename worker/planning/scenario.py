@@ -231,12 +231,13 @@ ObjectSpec = _union((DiskObject, "disk"), (CapsuleObject, "capsule"), default="d
 def _clearance_field() -> Any:
     return Field(
         None,
-        ge=0,
+        gt=0,
         le=1,
         description="Keep the fingertip(s) at least this far (m) from every edge of the "
-        "environment, at every knot (constraint group hand_clearance; checked between the "
-        "knots too). Default: no constraint, as in the paper, whose hands do not interact "
-        "with the environment and may pass through it.",
+        "environment, at every knot and at enough points between them that no straight "
+        "path from knot to knot crosses an edge (constraint group hand_clearance). "
+        "Default: no constraint, as in the paper, whose hands do not interact with the "
+        "environment and may pass through it.",
     )
 
 

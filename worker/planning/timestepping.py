@@ -325,7 +325,7 @@ class TimeSteppingTranscription(TranscriptionBase):
         if self.cm.midstep_penetration is not None:  # g_N at t_k + h/2: (8a) moves q linearly
             X_mid = 0.5 * (X0 + X1)
             midstep = [cb.frame(X_mid).gap / L for cb in s.contacts]
-        clear = self.clearance_rows(X1)  # hands off the environment, at q_{k+1}
+        clear = self.clearance_rows(X0, X1)  # hands off the environment
         return [
             ca.vertcat(*kin),
             ca.vertcat(*dyn),

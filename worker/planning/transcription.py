@@ -10,6 +10,7 @@ model overrides the ones it needs (the time-stepping homotopy uses all of them).
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from functools import cached_property
 from typing import Protocol
@@ -20,7 +21,7 @@ import numpy as np
 from worker.planning.geometry import point_segment_distance
 from worker.planning.result import Trajectory
 from worker.planning.scenario import Scenario
-from worker.planning.system import BodyBlock, System
+from worker.planning.system import BodyBlock, System, tip_speed_bound
 
 
 @dataclass
@@ -102,6 +103,7 @@ class TranscriptionBase:
     lbx: np.ndarray
     ubx: np.ndarray
     N: int
+    h: float
     sc: Scenario
     system: System
 
@@ -122,19 +124,33 @@ class TranscriptionBase:
             for con in self.sc.constraints
         ]
 
-    def clearance_rows(self, x_next: ca.SX) -> list[ca.SX]:
-        """Rows of the ``hand_clearance`` group at x_{k+1} (physical units): for every
-        fingertip of a hand with ``environment_clearance`` c and every environment edge,
-        (distance to the edge − c) / L >= 0. Empty unless some hand asks for it."""
+    def clearance_samples(self, spec) -> int:
+        """Points checked inside each step of a hand with ``environment_clearance`` c: a
+        fingertip moves at most D = h v_tip per step (``tip_speed_bound``), and a straight
+        path whose sub-steps are shorter than 2 c cannot cross an edge if every sub-step's
+        end keeps c from it (a crossing point lies within half a sub-step of one end). So
+        s = floor(D / (2 c)) points, evenly spaced, besides the knot."""
+        return int(math.floor(self.h * tip_speed_bound(spec) / (2 * spec.environment_clearance)))
+
+    def clearance_rows(self, x_k: ca.SX, x_next: ca.SX) -> list[ca.SX]:
+        """Rows of the ``hand_clearance`` group of step k (states in physical units): for
+        every fingertip of a hand with ``environment_clearance`` c, at x_{k+1} and at the
+        ``clearance_samples`` points of its straight path from x_k, and every environment
+        edge, (distance to the edge − c) / L >= 0. Empty unless some hand asks for it."""
         L = self.system.scaling.length
         edges = self.sc.edges()
         rows = []
-        for b, tip in self.system.hand_tips(x_next):
+        for (b, tip0), (_, tip1) in zip(
+            self.system.hand_tips(x_k), self.system.hand_tips(x_next), strict=True
+        ):
             c = b.spec.environment_clearance
             if c is None:
                 continue
-            for e in edges:
-                rows.append((point_segment_distance(tuple(e.a), tuple(e.b), tip) - c) / L)
+            s = self.clearance_samples(b.spec)
+            for j in range(1, s + 2):
+                p = tip1 if j == s + 1 else tip0 + (tip1 - tip0) * (j / (s + 1))
+                for e in edges:
+                    rows.append((point_segment_distance(tuple(e.a), tuple(e.b), p) - c) / L)
         return rows
 
     @cached_property
@@ -142,7 +158,7 @@ class TranscriptionBase:
         """Size of the ``hand_clearance`` group per step (0: no group)."""
         n_edges = len(self.sc.edges())
         tips = sum(
-            2 if b.kind == "parallel_gripper" else 1
+            (2 if b.kind == "parallel_gripper" else 1) * (self.clearance_samples(b.spec) + 1)
             for b in self.system.hands
             if b.spec.environment_clearance is not None
         )
