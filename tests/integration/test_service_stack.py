@@ -104,7 +104,8 @@ INVALID = [
     ({"scenario": PUSH, "overrides": {"horizon.T": -1}}, "horizon.T"),
     ({"scenario": PUSH, "overrides": {"horizon.N": "many"}}, "horizon.N"),
     ({"scenario": PUSH, "overrides": {"objects": []}}, "objects"),
-    ({"scenario": PUSH, "overrides": {"objects.0": 1}}, "objects.0"),
+    ({"scenario": PUSH, "overrides": {"objects.0": 1}}, "objects[0]"),
+    ({"scenario": PUSH, "overrides": {"objects.3.mass": 1}}, "objects.3.mass"),  # no element 3
     ({"scenario": PUSH, "overrides": {"contact_model.f_hat": 0.01}}, "contact_model"),
     ({"scenario": PUSH, "overrides": {"solver.tol": 0}}, "solver.tol"),
     ({"scenario": PUSH, "overrides": {"solver.linear_solver": "x"}}, "solver.linear_solver"),
