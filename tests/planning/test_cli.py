@@ -52,3 +52,17 @@ def test_default_output_is_results_dir(tmp_path):
     p = run("plan", "disk_push_small", "-q", cwd=tmp_path)
     assert p.returncode == 0
     assert Path(tmp_path / "results" / "disk_push_small.json").exists()
+
+
+def test_plan_with_a_clearance_set_on_one_finger(tmp_path):
+    """--set indexes lists: the finger keeps 7 cm from the floor (it dips to ~6.6 cm
+    without); 9 cm is more than it starts with, so the scenario is rejected."""
+    out = tmp_path / "r.json"
+    key = "manipulators.0.environment_clearance"
+    p = run("plan", "disk_push_small", "-o", str(out), "-q", "--set", f"{key}=0.07")
+    assert p.returncode == 0, p.stderr
+    items = {c["name"]: c for c in json.loads(out.read_text())["checks"]["items"]}
+    assert items["hand_clearance"]["passed"] and items["hand_path_crosses_environment"]["passed"]
+    p = run("plan", "disk_push_small", "-o", str(tmp_path / "bad.json"), "--set", f"{key}=0.09")
+    assert p.returncode == 2
+    assert "manipulators[0].environment_clearance 0.09 m: H0 starts 0.0800 m" in p.stderr
