@@ -11,7 +11,7 @@ from worker.planning import solve_scenario
 from worker.planning.checks import check_result
 from worker.planning.library import load_scenario, scenario_dict
 from worker.planning.result import Trajectory
-from worker.planning.scenario import parse_scenario
+from worker.planning.scenario import ScenarioError, parse_scenario
 from worker.planning.solve import Planner
 from worker.planning.system import System
 from worker.planning.timestepping import TimeSteppingTranscription
@@ -80,7 +80,7 @@ def test_gripper_rows_are_the_fingertips_distances_to_every_edge():
     """Time-stepping model: per step, per fingertip, at s points of its straight path from
     q_k and at q_{k+1}, per edge, (distance − c) / L, against the numpy reference at the
     initial guess; s makes the sub-steps shorter than 2 c under the hand's speed bound."""
-    sc = _with_clearance("capsule_gripper", 0.05, N=4)
+    sc = _with_clearance("capsule_gripper", 0.05, N=12)
     tr = TimeSteppingTranscription(System.of(sc))
     nlp = tr.build()
     edges = sc.edges()
@@ -88,16 +88,17 @@ def test_gripper_rows_are_the_fingertips_distances_to_every_edge():
     s = tr.clearance_samples(g_spec)
     v_tip = np.sqrt(2) * g_spec.max_velocity + g_spec.max_opening_velocity
     v_tip += g_spec.opening_range[1] * g_spec.max_angular_velocity
+    assert g_spec.max_tip_speed() == pytest.approx(v_tip)
     assert s >= 1 and tr.h * v_tip / (s + 1) < 2 * 0.05 <= tr.h * v_tip / s
     grp = next(g for g in tr.groups if g.name == "hand_clearance")
-    assert grp.rows.size == 4 * 2 * (s + 1) * len(edges)
+    assert grp.rows.size == 12 * 2 * (s + 1) * len(edges)
     assert np.all(grp.lb == 0) and np.all(grp.ub > 1e9)
     v = tr.initial_guess(tr.stage_params()[0][1])
     g = np.array(ca.Function("g", [nlp["x"], nlp["p"]], [nlp["g"]])(v, 1e-2)).ravel()
     q = np.asarray(tr.decode(v, np.array([1e-2])).bodies[1].q)  # the gripper's knots
     L = tr.system.scaling.length
     want = []
-    for k in range(4):
+    for k in range(12):
         for j in (0, 1):
             a, b = ref.gripper_fingertip(q[k], j), ref.gripper_fingertip(q[k + 1], j)
             for i in range(1, s + 2):
@@ -107,3 +108,15 @@ def test_gripper_rows_are_the_fingertips_distances_to_every_edge():
                     want.append((d - 0.05) / L)
     # the engine's closest point is smoothed within 1 mm of a segment's ends
     assert g[grp.rows] == pytest.approx(want, abs=1e-4)
+
+
+def test_a_clearance_needing_too_many_points_per_step_is_rejected_with_the_minimum():
+    """capsule_gripper at N = 4: h = 1.25 s, fingertip speed bound 1.37 m/s, so 5 cm would
+    need 17 points per step; the message gives the smallest clearance that fits."""
+    with pytest.raises(ScenarioError) as exc:
+        _with_clearance("capsule_gripper", 0.05, N=4)
+    (msg,) = [e["message"] for e in exc.value.errors]
+    assert "manipulators[0].environment_clearance 0.05 m needs 17 points per step" in msg
+    c_min = float(msg.split("use at least ")[1].split(" m")[0])
+    assert _with_clearance("capsule_gripper", c_min * 1.01, N=4).manipulators[0]
+    assert c_min == pytest.approx(1.25 * 1.367 / (2 * 9), rel=1e-3)

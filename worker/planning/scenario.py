@@ -21,12 +21,14 @@ from pydantic import (
     Field,
     Tag,
     ValidationError,
+    ValidationInfo,
     field_validator,
     model_validator,
 )
 from pydantic_core import PydanticCustomError
 
 SCHEMA_VERSION = 1
+USER_INPUT = "user_input"  # validation context key set by parse_scenario
 N_MIN, N_MAX = 2, 2000
 
 Vec2 = tuple[float, float]
@@ -228,6 +230,21 @@ def _union(*members: tuple[type, str], default: str) -> Any:
 ObjectSpec = _union((DiskObject, "disk"), (CapsuleObject, "capsule"), default="disk")
 
 
+#: Points between two knots at which a hand's environment_clearance is imposed, at most.
+CLEARANCE_MAX_SAMPLES = 8
+
+
+def clearance_samples(hand: PointFinger | ParallelGripper, h: float) -> int:
+    """Points of each step's straight fingertip path, besides the knot, at which a hand with
+    ``environment_clearance`` c is kept off the edges: its fingertip moves at most
+    D = h v_tip per step (``max_tip_speed``), and sub-steps shorter than 2 c whose ends all
+    keep c from an edge cannot cross it (a crossing point lies within half a sub-step of one
+    end): floor(D / (2 c)) points, at most ``CLEARANCE_MAX_SAMPLES`` (scenarios needing
+    more are rejected; coarser grids, which only warm-start, are capped)."""
+    need = int(math.floor(h * hand.max_tip_speed() / (2 * hand.environment_clearance)))
+    return min(need, CLEARANCE_MAX_SAMPLES)
+
+
 def _clearance_field() -> Any:
     return Field(
         None,
@@ -259,6 +276,10 @@ class PointFinger(Model):
     def tip_positions(self) -> list[tuple[str, Vec2]]:
         """The contact points at the initial configuration: (name, position)."""
         return [(self.name, self.position)]
+
+    def max_tip_speed(self) -> float:
+        """Largest speed of the finger under its bounds: |(v_x, v_y)| <= sqrt(2) v_max."""
+        return math.sqrt(2.0) * self.max_velocity
 
 
 class ParallelGripper(Model):
@@ -306,6 +327,14 @@ class ParallelGripper(Model):
 
     def fingertips(self) -> list[str]:
         return [f"{self.name}.0", f"{self.name}.1"]
+
+    def max_tip_speed(self) -> float:
+        """Largest fingertip speed under the bounds: the centre's sqrt(2) v_max, plus the
+        opening rate, plus the largest opening times the turning rate (tips at
+        (x, y) ∓ w e(ψ))."""
+        w_max = self.opening_range[1]
+        v = math.sqrt(2.0) * self.max_velocity + self.max_opening_velocity
+        return v + w_max * self.max_angular_velocity
 
     def tip_positions(self) -> list[tuple[str, Vec2]]:
         """The fingertips at the initial configuration: (name, position)."""
@@ -812,8 +841,11 @@ class Scenario(Model):
         return out
 
     @model_validator(mode="after")
-    def _cross_references(self) -> Scenario:
-        problems = cross_check(self)
+    def _cross_references(self, info: ValidationInfo) -> Scenario:
+        # grid-dependent rules only for what a user submits (parse_scenario): the engine's
+        # coarse copies of a scenario (grid refinement) are validated again without them
+        user = bool(info.context and info.context.get(USER_INPUT))
+        problems = cross_check(self, grid_rules=user)
         if problems:
             raise PydanticCustomError(
                 "cross_reference", "{summary}", {"summary": "; ".join(problems)}
@@ -835,9 +867,12 @@ def point_segment_distance(p: Vec2, a: Vec2, b: Vec2) -> float:
     return math.hypot(p[0] - a[0] - t * ex, p[1] - a[1] - t * ey)
 
 
-def _initial_clearance_problems(s: Scenario, i: int, m: PointFinger | ParallelGripper) -> list[str]:
+def _initial_clearance_problems(
+    s: Scenario, i: int, m: PointFinger | ParallelGripper, grid_rules: bool
+) -> list[str]:
     """A hand with ``environment_clearance`` must start at least that far from every edge
-    (otherwise its first knots cannot satisfy the constraint)."""
+    (otherwise its first knots cannot satisfy the constraint), and (``grid_rules``) need at
+    most CLEARANCE_MAX_SAMPLES points per step on horizon.N (``clearance_samples``)."""
     c = m.environment_clearance
     if c is None:
         return []
@@ -846,6 +881,15 @@ def _initial_clearance_problems(s: Scenario, i: int, m: PointFinger | ParallelGr
     except ValidationError:
         return []
     out = []
+    h = s.horizon.T / s.horizon.N
+    need = math.floor(h * m.max_tip_speed() / (2 * c))
+    if grid_rules and need > CLEARANCE_MAX_SAMPLES:
+        c_min = h * m.max_tip_speed() / (2 * (CLEARANCE_MAX_SAMPLES + 1))
+        out.append(
+            f"manipulators[{i}].environment_clearance {c} m needs {need} points per step "
+            f"between the knots at h = {h:.4g} s (at most {CLEARANCE_MAX_SAMPLES}): use at "
+            f"least {c_min:.4f} m, or a larger horizon.N"
+        )
     for tip, p in m.tip_positions():
         for e in edges:
             d = point_segment_distance(p, e.a, e.b)
@@ -857,8 +901,9 @@ def _initial_clearance_problems(s: Scenario, i: int, m: PointFinger | ParallelGr
     return out
 
 
-def cross_check(s: Scenario) -> list[str]:
-    """Consistency between sections; each problem starts with its JSON path."""
+def cross_check(s: Scenario, grid_rules: bool = True) -> list[str]:
+    """Consistency between sections; each problem starts with its JSON path. ``grid_rules``:
+    also the rules that depend on horizon.N (the engine's coarse grids skip them)."""
     problems: list[str] = []
     objects = [o.name for o in s.objects]
     fingers = [m.name for m in s.manipulators]
@@ -890,7 +935,7 @@ def cross_check(s: Scenario) -> list[str]:
     for i, m in enumerate(s.manipulators):
         if not m.workspace.contains(*m.position):
             problems.append(f"manipulators[{i}].position {m.position} lies outside its workspace")
-        problems += _initial_clearance_problems(s, i, m)
+        problems += _initial_clearance_problems(s, i, m, grid_rules)
 
     if s.contacts.pairs is not None:
         seen: set[tuple[str, str]] = set()
@@ -1081,9 +1126,10 @@ def format_errors(exc: ValidationError) -> list[dict[str, str]]:
 def parse_scenario(data: dict[str, Any] | str | bytes) -> Scenario:
     """Validate a scenario given as a dict or JSON text; raise ScenarioError with paths."""
     try:
+        ctx = {USER_INPUT: True}
         if isinstance(data, str | bytes):
-            return Scenario.model_validate_json(data)
-        return Scenario.model_validate(data)
+            return Scenario.model_validate_json(data, context=ctx)
+        return Scenario.model_validate(data, context=ctx)
     except ValidationError as exc:
         raise ScenarioError(format_errors(exc)) from None
 

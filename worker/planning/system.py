@@ -15,7 +15,6 @@ and a capsule's flat side meets an edge's end point as a point contact (``O-P4``
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
 
 import casadi as ca
@@ -113,16 +112,6 @@ class ContactBlock:
         vo = self.obj.v(x)
         v_other = self.hand_point_velocity(x) if self.kind == "finger" else ca.DM.zeros(2)
         return geo.sliding_velocity(frame, v_other, vo[:2], vo[2], self.obj.q(x)[:2])
-
-
-def tip_speed_bound(spec) -> float:
-    """Largest speed of a hand's contact point under its velocity bounds (m/s): a point
-    finger's |(v_x, v_y)| <= sqrt(2) v_max; a gripper's fingertips (x, y) ∓ w e(ψ) add the
-    opening rate and w_max times the turning rate."""
-    v = math.sqrt(2.0) * spec.max_velocity
-    if spec.type == "parallel_gripper":
-        v += spec.max_opening_velocity + spec.opening_range[1] * spec.max_angular_velocity
-    return v
 
 
 @dataclass

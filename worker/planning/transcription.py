@@ -10,7 +10,6 @@ model overrides the ones it needs (the time-stepping homotopy uses all of them).
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 from functools import cached_property
 from typing import Protocol
@@ -20,8 +19,8 @@ import numpy as np
 
 from worker.planning.geometry import point_segment_distance
 from worker.planning.result import Trajectory
-from worker.planning.scenario import Scenario
-from worker.planning.system import BodyBlock, System, tip_speed_bound
+from worker.planning.scenario import Scenario, clearance_samples
+from worker.planning.system import BodyBlock, System
 
 
 @dataclass
@@ -125,12 +124,8 @@ class TranscriptionBase:
         ]
 
     def clearance_samples(self, spec) -> int:
-        """Points checked inside each step of a hand with ``environment_clearance`` c: a
-        fingertip moves at most D = h v_tip per step (``tip_speed_bound``), and a straight
-        path whose sub-steps are shorter than 2 c cannot cross an edge if every sub-step's
-        end keeps c from it (a crossing point lies within half a sub-step of one end). So
-        s = floor(D / (2 c)) points, evenly spaced, besides the knot."""
-        return int(math.floor(self.h * tip_speed_bound(spec) / (2 * spec.environment_clearance)))
+        """``scenario.clearance_samples`` on this grid's step."""
+        return clearance_samples(spec, self.h)
 
     def clearance_rows(self, x_k: ca.SX, x_next: ca.SX) -> list[ca.SX]:
         """Rows of the ``hand_clearance`` group of step k (states in physical units): for
