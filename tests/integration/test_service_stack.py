@@ -107,6 +107,15 @@ INVALID = [
     ({"scenario": PUSH, "overrides": {"objects.0": 1}}, "objects[0]"),
     ({"scenario": PUSH, "overrides": {"objects.3.mass": 1}}, "objects.3.mass"),  # no element 3
     ({"scenario": PUSH, "overrides": {"contact_model.f_hat": 0.01}}, "contact_model"),
+    # the finger starts 8 cm above the floor; 1 mm would need 70 points per step
+    (
+        {"scenario": PUSH, "overrides": {"manipulators.0.environment_clearance": 0.09}},
+        "manipulators[0].environment_clearance",
+    ),
+    (
+        {"scenario": PUSH, "overrides": {"manipulators.0.environment_clearance": 0.001}},
+        "manipulators[0].environment_clearance",
+    ),
     ({"scenario": PUSH, "overrides": {"solver.tol": 0}}, "solver.tol"),
     ({"scenario": PUSH, "overrides": {"solver.linear_solver": "x"}}, "solver.linear_solver"),
     ({"scenario": PUSH, "overrides": {"colour": "red"}}, "colour"),
