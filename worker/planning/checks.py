@@ -107,7 +107,7 @@ def _clearance_items(sc: Scenario, q: dict[str, np.ndarray]) -> list[CheckItem]:
             if c - d[k] > short:
                 short, where = c - float(d[k]), f"{tip} {d[k]:.4f} m from {e.name} at knot {k}"
             swept = ref.segment_distance(p[:-1], p[1:], e.a, e.b)
-            crossings += [f"{tip} through {e.name} in step {k}" for k in np.flatnonzero(swept == 0)]
+            crossings += [f"{tip} through {e.name} in step {j}" for j in np.flatnonzero(swept == 0)]
     return [
         _item(
             "hand_clearance",

@@ -234,15 +234,19 @@ ObjectSpec = _union((DiskObject, "disk"), (CapsuleObject, "capsule"), default="d
 CLEARANCE_MAX_SAMPLES = 8
 
 
-def clearance_samples(hand: PointFinger | ParallelGripper, h: float) -> int:
+def clearance_points_needed(hand: PointFinger | ParallelGripper, h: float) -> int:
     """Points of each step's straight fingertip path, besides the knot, at which a hand with
-    ``environment_clearance`` c is kept off the edges: its fingertip moves at most
+    ``environment_clearance`` c must be kept off the edges: its fingertip moves at most
     D = h v_tip per step (``max_tip_speed``), and sub-steps shorter than 2 c whose ends all
     keep c from an edge cannot cross it (a crossing point lies within half a sub-step of one
-    end): floor(D / (2 c)) points, at most ``CLEARANCE_MAX_SAMPLES`` (scenarios needing
-    more are rejected; coarser grids, which only warm-start, are capped)."""
-    need = int(math.floor(h * hand.max_tip_speed() / (2 * hand.environment_clearance)))
-    return min(need, CLEARANCE_MAX_SAMPLES)
+    end): floor(D / (2 c))."""
+    return int(math.floor(h * hand.max_tip_speed() / (2 * hand.environment_clearance)))
+
+
+def clearance_samples(hand: PointFinger | ParallelGripper, h: float) -> int:
+    """``clearance_points_needed``, at most ``CLEARANCE_MAX_SAMPLES`` (scenarios needing
+    more on horizon.N are rejected; coarser grids, which only warm-start, are capped)."""
+    return min(clearance_points_needed(hand, h), CLEARANCE_MAX_SAMPLES)
 
 
 def _clearance_field() -> Any:
@@ -868,7 +872,7 @@ def point_segment_distance(p: Vec2, a: Vec2, b: Vec2) -> float:
 
 
 def _initial_clearance_problems(
-    s: Scenario, i: int, m: PointFinger | ParallelGripper, grid_rules: bool
+    s: Scenario, i: int, m: PointFinger | ParallelGripper, edges: list[Segment], grid_rules: bool
 ) -> list[str]:
     """A hand with ``environment_clearance`` must start at least that far from every edge
     (otherwise its first knots cannot satisfy the constraint), and (``grid_rules``) need at
@@ -876,13 +880,9 @@ def _initial_clearance_problems(
     c = m.environment_clearance
     if c is None:
         return []
-    try:
-        edges = s.edges()
-    except ValidationError:
-        return []
     out = []
     h = s.horizon.T / s.horizon.N
-    need = math.floor(h * m.max_tip_speed() / (2 * c))
+    need = clearance_points_needed(m, h)
     if grid_rules and need > CLEARANCE_MAX_SAMPLES:
         c_min = h * m.max_tip_speed() / (2 * (CLEARANCE_MAX_SAMPLES + 1))
         out.append(
@@ -909,10 +909,11 @@ def cross_check(s: Scenario, grid_rules: bool = True) -> list[str]:
     fingers = [m.name for m in s.manipulators]
     tips = [t for m in s.manipulators if m.type == "parallel_gripper" for t in _tips(m)]
     try:
-        edges = [e.name for e in s.edges()]
+        segments = s.edges()
         vertices = s.environment.vertices()
     except ValidationError:
-        edges, vertices = [], {}
+        segments, vertices = [], {}
+    edges = [e.name for e in segments]
     capsules = {o.name for o in s.objects if o.type == "capsule"}
     for kind, names in (("object", objects), ("manipulator", fingers), ("edge", edges)):
         dup = sorted({n for n in names if names.count(n) > 1})
@@ -935,7 +936,7 @@ def cross_check(s: Scenario, grid_rules: bool = True) -> list[str]:
     for i, m in enumerate(s.manipulators):
         if not m.workspace.contains(*m.position):
             problems.append(f"manipulators[{i}].position {m.position} lies outside its workspace")
-        problems += _initial_clearance_problems(s, i, m, grid_rules)
+        problems += _initial_clearance_problems(s, i, m, segments, grid_rules)
 
     if s.contacts.pairs is not None:
         seen: set[tuple[str, str]] = set()
@@ -1134,6 +1135,18 @@ def parse_scenario(data: dict[str, Any] | str | bytes) -> Scenario:
         raise ScenarioError(format_errors(exc)) from None
 
 
+def _child_key(target: Any, part: str, key: str) -> str | int:
+    """The key ``part`` of an override path names in ``target``: a dict key or a list index."""
+    if isinstance(target, list):
+        if not part.isdigit() or int(part) >= len(target):
+            msg = f"override {key}: no element {part} in a list of {len(target)}"
+            raise ScenarioError([{"path": key, "message": msg}])
+        return int(part)
+    if not isinstance(target, dict):
+        raise ScenarioError([{"path": key, "message": f"override {key}: not an object"}])
+    return part
+
+
 def merge_overrides(base: dict[str, Any], overrides: dict[str, Any]) -> dict[str, Any]:
     """Deep-merge ``overrides`` into a copy of ``base`` (dicts merge, everything else replaces).
 
@@ -1141,27 +1154,18 @@ def merge_overrides(base: dict[str, Any], overrides: dict[str, Any]) -> dict[str
     (``"manipulators.0.environment_clearance": 0.01``)."""
     out = json.loads(json.dumps(base))
     for key, value in overrides.items():
+        *path, last = key.split(".")
         target: Any = out
-        parts = key.split(".")
-        for i, p in enumerate(parts):
-            last = i == len(parts) - 1
-            if isinstance(target, list):
-                if not p.isdigit() or int(p) >= len(target):
-                    msg = f"override {key}: no element {p} in a list of {len(target)}"
-                    raise ScenarioError([{"path": key, "message": msg}])
-                p = int(p)
-            elif not isinstance(target, dict):
-                raise ScenarioError([{"path": key, "message": f"override {key}: not an object"}])
-            if last:
-                old = target[p] if isinstance(target, list) else target.get(p)
-                if isinstance(value, dict) and isinstance(old, dict):
-                    target[p] = merge_overrides(old, value)
-                else:
-                    target[p] = value
-            elif isinstance(target, dict):
-                target = target.setdefault(p, {})
-            else:
-                target = target[p]
+        for part in path:
+            k = _child_key(target, part, key)
+            target = target.setdefault(k, {}) if isinstance(target, dict) else target[k]
+        k = _child_key(target, last, key)
+        old = target.get(k) if isinstance(target, dict) else target[k]
+        target[k] = (
+            merge_overrides(old, value)
+            if isinstance(value, dict) and isinstance(old, dict)
+            else value
+        )
     return out
 
 

@@ -150,14 +150,10 @@ class TranscriptionBase:
 
     @cached_property
     def n_clearance_rows(self) -> int:
-        """Size of the ``hand_clearance`` group per step (0: no group)."""
-        n_edges = len(self.sc.edges())
-        tips = sum(
-            (2 if b.kind == "parallel_gripper" else 1) * (self.clearance_samples(b.spec) + 1)
-            for b in self.system.hands
-            if b.spec.environment_clearance is not None
-        )
-        return tips * n_edges
+        """Size of the ``hand_clearance`` group per step (0: no group), counted on the rows
+        themselves at symbolic states."""
+        nx = self.system.nx
+        return len(self.clearance_rows(ca.SX.sym("x", nx), ca.SX.sym("x_next", nx)))
 
     def diagnostics_function(self) -> ca.Function:
         raise NotImplementedError
