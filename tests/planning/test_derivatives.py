@@ -48,3 +48,48 @@ def test_stage_derivatives_solve_a_small_task():
     default = Planner(load_scenario("disk_push_small"))
     default.solver(None, "cold", False)
     assert default._derivatives["hess_lag"].class_name() == "SXFunction"
+
+
+def _full(triu: ca.DM) -> np.ndarray:
+    H = np.array(ca.densify(triu))
+    return H + np.triu(H, 1).T
+
+
+def test_absolute_cone_curvature_is_the_exact_hessian_plus_a_psd_cone_term():
+    """solver.cone_curvature 'absolute': the stage Hessian differs from the exact one only in
+    the (λ_T+, λ_T−) blocks of the cone rows, by a positive semidefinite matrix; it is the
+    exact one where every cone row's curvature term is already >= 0 (here: λ_g = 0)."""
+    sc = load_scenario("disk_three_fingers_sliding", {"horizon": {"N": 8}})
+    pl = Planner(sc)
+    exact = stage_derivatives(pl.tr.stage_map, pl.nlp)["hess_lag"]
+    absolute = stage_derivatives(pl.tr.stage_map, pl.nlp, absolute_curvature=True)["hess_lag"]
+    rng = np.random.default_rng(5)
+    p = pl.tr.stage_params()[0][1]
+    v = pl.tr.initial_guess(p)
+    nx, nw, sl = pl.tr.layout.nx, pl.tr.layout.nw, pl.tr.sl
+    cols = v.copy()
+    for key in ("lam_Tp", "lam_Tm"):  # net friction impulses inside the smoothing (|f| < ε)
+        for k in range(pl.tr.N):
+            i = nx + k * nw + nx + np.arange(sl[key].start, sl[key].stop)
+            cols[i] = 1e-5 * rng.random(i.size)
+    lam_g = rng.standard_normal(pl.m)
+    D = _full(absolute(cols, p, 0.7, lam_g)) - _full(exact(cols, p, 0.7, lam_g))
+    assert np.abs(D).max() > 1.0  # the 6/ε curvature of some rows had the wrong sign
+    assert np.linalg.eigvalsh(D).min() >= -1e-9 * np.abs(D).max()
+    friction = np.zeros(pl.n, dtype=bool)
+    for key in ("lam_Tp", "lam_Tm"):
+        for k in range(pl.tr.N):
+            friction[nx + k * nw + nx + np.arange(sl[key].start, sl[key].stop)] = True
+    assert np.all(D[~friction, :] == 0) and np.all(D[:, ~friction] == 0)
+    zero = np.zeros(pl.m)
+    same = _full(absolute(cols, p, 0.7, zero)) - _full(exact(cols, p, 0.7, zero))
+    assert np.all(same == 0)
+
+
+def test_absolute_cone_curvature_solves_a_sliding_capsule():
+    sc = load_scenario(
+        "capsule_slide_small",
+        {"solver": {"derivatives": "stages", "cone_curvature": "absolute"}},
+    )
+    r = Planner(sc).solve()
+    assert r.report.success and r.checks.passed

@@ -81,6 +81,15 @@ def _set(path, value):
         (_set("name", "has spaces!"), "name"),
         (_set("solver.linear_solver", "magic"), "solver.linear_solver"),
         (_set("horizon.T", -1), "horizon.T"),
+        (
+            _set("solver.cone_curvature", "absolute"),  # A.1: penalty model, CasADi's Hessian
+            "solver.cone_curvature 'absolute' needs contact_model.type 'time_stepping'",
+        ),
+        (
+            _set("solver.cone_curvature", "absolute"),
+            "solver.cone_curvature 'absolute' needs solver.derivatives 'stages'",
+        ),
+        (_set("solver.cone_curvature", "signed"), "solver.cone_curvature"),
         (_set("unknown_section", {}), "unknown_section"),
         (
             _set("cost.3.reference", {"kind": "waypoints", "points": [[0, 0], [0, 1]]}),

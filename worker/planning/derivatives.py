@@ -16,7 +16,7 @@ which the bundled scenarios were tuned on (bench/README, ninth session).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import casadi as ca
 import numpy as np
@@ -32,6 +32,9 @@ class StageMap:
     stage: ca.Function
     args: list[ca.MX]
     index: list[np.ndarray | None]
+    # stage rows whose Hessian is h (e_a - e_b)(e_a - e_b)^T for two stage variables a, b (the
+    # time-stepping cone rows (9c): h the smoothed magnitude's curvature in f = λ_T+ − λ_T−)
+    pair_curvature_rows: list[int] = field(default_factory=list)
 
 
 def _scatter(shape: tuple[int, int], rows: np.ndarray, cols: np.ndarray):
@@ -48,9 +51,35 @@ def _scatter(shape: tuple[int, int], rows: np.ndarray, cols: np.ndarray):
     return sp, scatter
 
 
-def stage_derivatives(sm: StageMap, nlp: dict[str, ca.MX]) -> dict[str, ca.Function]:
+def absolute_pair_curvature(g: ca.SX, w: ca.SX, lam: ca.SX, rows: list[int]) -> ca.SX:
+    """The change that turns each listed row's Hessian term y h (e_a − e_b)(e_a − e_b)^T in
+    ∇²(λ · g) into |y h| (e_a − e_b)(e_a − e_b)^T, positive semidefinite: (|y h| − y h) times
+    the same rank-one matrix (0 where y h >= 0)."""
+    nw = w.shape[0]
+    add = ca.SX(nw, nw)
+    for r in rows:
+        Hr = ca.hessian(g[r], w)[0]
+        rr, cc = Hr.sparsity().get_triplet()
+        diag = sorted({a for a, b in zip(rr, cc, strict=True) if a == b})
+        if len(diag) != 2 or len(rr) != 4:
+            raise ValueError(f"stage row {r}: its Hessian is not a rank-one term in two variables")
+        a, b = diag
+        h = Hr[a, a]
+        change = ca.fabs(lam[r] * h) - lam[r] * h
+        add[a, a] += change
+        add[b, b] += change
+        add[a, b] -= change
+        add[b, a] -= change
+    return add
+
+
+def stage_derivatives(
+    sm: StageMap, nlp: dict[str, ca.MX], absolute_curvature: bool = False
+) -> dict[str, ca.Function]:
     """``jac_g`` (x, p) -> (g, ∂g/∂x) and ``hess_lag`` (x, p, λ_f, λ_g) -> triu(∇²_xx L) of the
-    NLP ``nlp`` whose first rows are ``vec(G)`` of ``sm``."""
+    NLP ``nlp`` whose first rows are ``vec(G)`` of ``sm``. ``absolute_curvature``: the
+    Hessian terms of ``sm.pair_curvature_rows`` made positive semidefinite
+    (``absolute_pair_curvature``; ``solver.cone_curvature`` "absolute")."""
     V, P, f, g = nlp["x"], nlp["p"], nlp["f"], nlp["g"]
     n, m = V.shape[0], g.shape[0]
     st = sm.stage
@@ -64,6 +93,8 @@ def stage_derivatives(sm: StageMap, nlp: dict[str, ca.MX]) -> dict[str, ca.Funct
     lam = ca.SX.sym("lam", ng)
     Jk = ca.jacobian(gk, w)
     Hk = ca.hessian(ca.dot(lam, gk), w)[0]  # full (symmetric): local and global orders differ
+    if absolute_curvature:
+        Hk = Hk + absolute_pair_curvature(gk, w, lam, sm.pair_curvature_rows)
     # separate functions: a Jacobian evaluation must not compute the Hessian too
     jfun = ca.Function("stage_jac", ins, [ca.vertcat(*Jk.nonzeros())])
     hfun = ca.Function("stage_hess", [*ins, lam], [ca.vertcat(*Hk.nonzeros())])

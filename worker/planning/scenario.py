@@ -755,6 +755,17 @@ class Solver(Model):
         "paths are sensitive to round-off: the bundled scenarios were tuned with 'nlp' "
         "(with 'stages' A.1-lift reaches a far worse optimum, B.2 takes twice the iterations).",
     )
+    cone_curvature: Literal["exact", "absolute"] = Field(
+        "exact",
+        description="Time-stepping model with derivatives 'stages': 'absolute' puts "
+        "|y m''(f)| instead of y m''(f) into the Lagrangian Hessian for each cone row (9c) "
+        "(m the smoothed magnitude of the net friction impulse f, curvature up to 6/eps at "
+        "f = 0; y the row's multiplier), a positive semidefinite term, so those rows no longer "
+        "make IPOPT correct the Hessian's inertia. Only the steps change: IPOPT's convergence "
+        "test uses exact gradients, the result is a KKT point of the same NLP. On B.2 "
+        "(bench/README, eleventh session): better plans from four of five guesses, cheaper "
+        "iterations, but more of them (about twice the time).",
+    )
     refine_mu_init: float | None = Field(
         None,
         gt=0,
@@ -981,6 +992,17 @@ def cross_check(s: Scenario, grid_rules: bool = True) -> list[str]:
                 problems.append(f"manipulators[{i}] the penalty model supports point fingers only")
     if s.task.object is not None and s.task.object not in objects:
         problems.append(f"task.object names unknown object '{s.task.object}'")
+    if s.solver.cone_curvature != "exact":
+        if s.contact_model.type != "time_stepping":
+            problems.append(
+                "solver.cone_curvature 'absolute' needs contact_model.type 'time_stepping' "
+                "(the penalty model's friction cone, eq. 3, is linear)"
+            )
+        if s.solver.derivatives != "stages":
+            problems.append(
+                "solver.cone_curvature 'absolute' needs solver.derivatives 'stages' "
+                "(the stage-wise Hessian carries the change)"
+            )
     for i, c in enumerate(s.cost):
         where = f"cost[{i}]"
         if c.kind == "friction_work" and s.contact_model.type != "time_stepping":

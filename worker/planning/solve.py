@@ -180,8 +180,10 @@ class Planner:
         """nlpsol's ``jac_g`` and ``hess_lag``, built stage by stage with
         ``solver.derivatives`` = "stages"; whatever is missing here the first IPOPT instance
         generates and the later ones reuse."""
-        if self.scenario.solver.derivatives == "stages":
-            return stage_derivatives(self.tr.stage_map, self.nlp)
+        sv = self.scenario.solver
+        if sv.derivatives == "stages":
+            absolute = sv.cone_curvature == "absolute"
+            return stage_derivatives(self.tr.stage_map, self.nlp, absolute_curvature=absolute)
         return {}
 
     def solve(self, on_iteration: OnIteration | None = None, stage_offset: int = 0) -> PlanResult:

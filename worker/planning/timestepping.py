@@ -387,16 +387,19 @@ class TimeSteppingTranscription(TranscriptionBase):
         args = [X[:, :-1], X[:, 1:], C]
         G = stage.map(self.N)(*args, ca.repmat(P, 1, self.N))
         iX, iC = lay.split(np.arange(lay.n, dtype=float))  # variable indices
-        self.stage_map = StageMap(stage, args, [iX[:, :-1], iX[:, 1:], iC])
         ng = G.shape[0]
         g_parts = [ca.vec(G)]
         self.groups = []
         offset = 0
+        cone_rows: list[int] = []  # rows of (9c) in the stage function
         for name, lb, ub in self.stage_groups():
             k = lb.size
+            if name == "cone":
+                cone_rows = list(range(offset, offset + k))
             idx = (np.arange(self.N)[:, None] * ng + offset + np.arange(k)).ravel()
             self.groups.append(Group(name, idx, np.tile(lb, self.N), np.tile(ub, self.N)))
             offset += k
+        self.stage_map = StageMap(stage, args, [iX[:, :-1], iX[:, 1:], iC], cone_rows)
         m = self.N * ng
         # sums of normal impulses / h >= ε (sec. 4.1); Λ-scaled impulse = mean force / (m g)
         for name, sel, eps in self.normal_sums():
