@@ -141,7 +141,8 @@ def _no_expand() -> Iterator[None]:
 
 
 class BaselineUnavailable(RuntimeError):
-    """The baseline is written for one contact model's transcription only."""
+    """No baseline for this problem: an unknown transcription, or solver options that change
+    the algorithm rather than the formulation."""
 
 
 class BaselinePlanner(Planner):
@@ -152,6 +153,11 @@ class BaselinePlanner(Planner):
         kind = type(self.tr).__name__
         if kind not in ("PenaltyTranscription", "TimeSteppingTranscription"):
             raise BaselineUnavailable(f"no baseline for the transcription {kind}")
+        if scenario.solver.cone_curvature != "exact":  # another algorithm, not the formulation
+            raise BaselineUnavailable(
+                "the baseline uses the exact Hessian; solver.cone_curvature "
+                f"'{scenario.solver.cone_curvature}' changes the steps"
+            )
         self.engine_nlp = self.nlp
         self.engine_build_time = self.build_time
         t0 = time.perf_counter()

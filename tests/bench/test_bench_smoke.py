@@ -7,7 +7,7 @@ import re
 import numpy as np
 import pytest
 
-from bench.baseline import BaselinePlanner, equivalence
+from bench.baseline import BaselinePlanner, BaselineUnavailable, equivalence
 from bench.common import parse_ipopt_timing
 from bench.paper import linear_systems, markdown, run_benchmark
 from worker.planning.library import load_scenario
@@ -38,6 +38,16 @@ def test_baseline_is_the_same_nlp(name, overrides):
             eq[f"{tag}_violation_baseline"], rel=1e-10, abs=1e-12
         )
         assert eq[f"{tag}_g_max_abs_diff"] < 1e-10
+
+
+def test_no_baseline_for_an_inexact_hessian():
+    """The baseline solves the same NLP the same way; a changed Hessian is another algorithm."""
+    sc = load_scenario(
+        "disk_three_fingers_sliding",
+        {"horizon": {"N": 8}, "solver": {"derivatives": "stages", "cone_curvature": "absolute"}},
+    )
+    with pytest.raises(BaselineUnavailable, match="cone_curvature 'absolute'"):
+        BaselinePlanner(sc)
 
 
 def test_ipopt_timing_parser():
