@@ -68,6 +68,11 @@ def run_planner(sc, baseline: bool = False) -> dict[str, Any]:
         "success": r.success,
         "status": r.status,
         "checks_passed": result.checks.passed,
+        "checks_failed": [
+            f"{c.name} {c.value:.3g} > {c.tolerance:.3g}"
+            for c in result.checks.items
+            if not c.passed
+        ],
         "stages": [
             {
                 "name": s.name,

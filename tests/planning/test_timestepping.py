@@ -418,3 +418,91 @@ def test_friction_work_needs_the_time_stepping_model():
         e["path"].startswith(f"cost[{len(d['cost']) - 1}]") and "time_stepping" in e["message"]
         for e in exc.value.errors
     ), exc.value.errors
+
+
+RESTING = {
+    "objects.0.velocity": {"vx": 0.0, "vy": 0.0, "omega": 0.0},
+    "task.terminal": {"x": 0.0, "y": 0.03, "theta": 1.570796326795, "zero_velocity": True},
+}
+
+
+def test_gaps_the_terminal_conditions_fix_at_zero_keep_no_bound():
+    """A terminal pose on the floor with zero velocity fixes g_N at x_N and, by (8a), at
+    x_{N-1}: s_N = 0 there is a constant, and its bound s_N >= 0 (which would leave the
+    interior point method no interior) is left out; nowhere else."""
+    sc = load_scenario("capsule_slide_small", {**RESTING, "horizon.N": 6})
+    tr = TimeSteppingTranscription(System.of(sc))
+    tr.build()
+    assert sorted(tr.pinned_gaps(*(tr.layout.split(b)[0] for b in (tr.lbx, tr.ubx)))) == [
+        (0, 5),
+        (0, 6),
+        (1, 5),
+        (1, 6),
+    ]
+    _, Clo = tr.layout.split(tr.lbx)
+    sN = Clo[tr.sl["s_N"]]
+    assert np.all(np.isneginf(sN[:, 4:])) and np.all(sN[:, :4] == 0.0)
+    assert np.all(np.delete(Clo, np.arange(tr.sl["s_N"].start, tr.sl["s_N"].stop), 0) == 0)
+    # lifted 1 cm: the gap is fixed but not at the bound; without zero velocity only x_N
+    for over, pinned in (
+        ({"task.terminal.y": 0.04}, []),
+        ({"task.terminal.zero_velocity": False}, [(0, 6), (1, 6)]),
+    ):
+        sc = load_scenario("capsule_slide_small", {**RESTING, "horizon.N": 6, **over})
+        tr = TimeSteppingTranscription(System.of(sc))
+        tr.build()
+        lo, hi = (tr.layout.split(b)[0] for b in (tr.lbx, tr.ubx))
+        assert sorted(tr.pinned_gaps(lo, hi)) == pinned
+
+
+def test_a_capsule_resting_at_its_terminal_pose_solves_every_sigma_stage():
+    """With the bound at the fixed gaps IPOPT failed the second σ stage (Error in step
+    computation: the barrier drove the bound's multiplier without limit)."""
+    result = solve_scenario(load_scenario("capsule_slide_small", RESTING))
+    stages = result.report.stages
+    assert [s.name for s in stages] == [f"sigma=1e-0{k}" for k in range(2, 9)]
+    assert all(s.status == "Solve_Succeeded" for s in stages)
+    assert result.checks.passed
+
+
+def test_linear_cone_rows_are_linear_and_admit_the_same_net_impulses():
+    """contact_model.friction_cone 'linear': s_F = μ λ_N − (λ_T+ + λ_T−) (footnote 4's
+    common form), no curvature in the Lagrangian's Hessian; for the net impulse the cone is
+    the same: one direction each reaches |λ_T+ − λ_T−| = μ λ_N."""
+
+    def cone_rows(form: str):
+        sc = load_scenario(
+            "capsule_slide_small", {"horizon.N": 3, "contact_model.friction_cone": form}
+        )
+        tr = TimeSteppingTranscription(System.of(sc))
+        tr.build()
+        xk, xk1 = ca.SX.sym("x", tr.system.nx), ca.SX.sym("y", tr.system.nx)
+        c, p = ca.SX.sym("c", CV * tr.nc), ca.SX.sym("p")
+        off = sum(tr._stage_sizes[:4])  # kinematics, dynamics, gap, slip
+        cone = tr.stage_function()(xk, xk1, c, p)[off : off + tr.nc]
+        hess = ca.hessian(ca.sum1(cone), c)[0]
+        return tr, c, ca.Function("cone", [c], [cone]), ca.Function("cone_hessian", [c], [hess])
+
+    tr, c, row, hess = cone_rows("linear")
+    _, _, _, hess_metric = cone_rows("metric")
+    sl, at = tr.sl, np.full(CV * tr.nc, 0.3)
+    at[sl["lam_Tm"]] = 0.3 + 0.5 * tr.cm.cone_epsilon  # a net impulse below ε
+    assert not np.any(np.array(hess(at)))
+    assert np.any(np.array(hess_metric(at)))  # the smoothed square root curves
+    mu = tr.system.contacts[0].mu
+    vals = np.zeros(CV * tr.nc)
+    vals[sl["lam_N"]], vals[sl["lam_Tp"]], vals[sl["lam_Tm"]] = 1.0, mu, 0.0
+    assert float(row(vals)[0]) == pytest.approx(0.0, abs=1e-12)  # on the cone, s_F = 0
+    vals[sl["lam_Tm"]] = 0.1  # both directions loaded: the linear form charges both
+    assert float(row(vals)[0]) == pytest.approx(0.1, rel=1e-9)
+
+
+def test_sliding_capsule_with_the_linear_cone_stops_where_the_metric_one_does(slide):
+    result = solve_scenario(
+        load_scenario("capsule_slide_small", {"contact_model.friction_cone": "linear"})
+    )
+    assert result.report.success and result.checks.passed
+    q, q_metric = np.asarray(result.body("O").q), np.asarray(slide.body("O").q)
+    np.testing.assert_allclose(q, q_metric, atol=1e-6)
+    cone = {i.name: i for i in result.checks.items}["complementarity_cone_eq9c"]
+    assert "linear" in cone.detail

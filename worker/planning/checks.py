@@ -345,6 +345,7 @@ def check_time_stepping(sc: Scenario, traj: Trajectory) -> Checks:
     lam0 = task.mass * float(np.hypot(*g)) * float(h.mean())  # Λ = m g h
     vel0 = L / float(h.mean())
     eps = sc.contact_model.cone_epsilon
+    linear_cone = sc.contact_model.friction_cone == "linear"
     q = {n: np.asarray(b.q, float) for n, b in bodies.items()}
     v = {n: np.asarray(b.v, float) for n, b in bodies.items()}
     items: list[CheckItem] = []
@@ -393,7 +394,10 @@ def check_time_stepping(sc: Scenario, traj: Trajectory) -> Checks:
         neg_side = max(neg_side, float(np.max(-lN / lam0)))
         phi_exact = (c.mu * lN - np.abs(f_net)) / lam0  # (9c) bracket, exact H metric
         cone = max(cone, float(np.max(-phi_exact)))
-        phi = c.mu * lN / lam0 - _smooth_magnitude(f_net / lam0, eps)  # (9c) as modelled
+        if linear_cone and lpm is not None:  # (9c) as modelled: E^T λ_T
+            phi = (c.mu * lN - lpm[:, 0] - lpm[:, 1]) / lam0
+        else:  # (9c) as modelled: the smoothed H metric
+            phi = c.mu * lN / lam0 - _smooth_magnitude(f_net / lam0, eps)
         if lpm is not None and gam is not None:
             for sgn, col in ((1.0, 0), (-1.0, 1)):
                 psi = (sgn * D + gam) / vel0  # (9b)
@@ -445,7 +449,9 @@ def check_time_stepping(sc: Scenario, traj: Trajectory) -> Checks:
             "complementarity_cone_eq9c",
             c_f,
             TOL_TS_COMPLEMENTARITY,
-            "γ (μ λ_N − (λ_T^T H λ_T)^(1/2)), the square root smoothed below ε",
+            "γ (μ λ_N − E^T λ_T), the linear bracket"
+            if linear_cone
+            else "γ (μ λ_N − (λ_T^T H λ_T)^(1/2)), the square root smoothed below ε",
         )
     )
     items.append(

@@ -415,6 +415,16 @@ class TimeSteppingModel(Model):
     Hands are velocity controlled. ``d = 2`` friction directions (+t, -t) per contact."""
 
     type: Literal["time_stepping"] = "time_stepping"
+    friction_cone: Literal["metric", "linear"] = Field(
+        "metric",
+        description="The friction bracket of (9c): 'metric' is the paper's mu lambda_N - "
+        "(lambda_T^T H lambda_T)^(1/2), the magnitude of the net friction impulse; 'linear' "
+        "is mu lambda_N - E^T lambda_T = mu lambda_N - (lambda_T+ + lambda_T-), the common "
+        "form the paper's footnote 4 sets aside. Both admit the same net friction impulses "
+        "(|lambda_T+ - lambda_T-| <= mu lambda_N) and select the same sliding impulse, but "
+        "'linear' charges cone capacity for lambda_T+ and lambda_T- both positive; its row "
+        "is linear, so it adds no curvature to the Lagrangian's Hessian.",
+    )
     cone_epsilon: float = Field(
         1e-4,
         gt=0,

@@ -57,6 +57,7 @@ OBJECT_SPEED_LIMIT = 5.0  # m/s (and / size in rad/s): sanity bounds, never acti
 GAMMA_LIMIT = 10.0  # m/s, bound on γ and on the lifted s_T
 NEAR_CONTACT = 1e-3  # m: contacts this close carry the weight in the initial guess
 APPROACH = 0.15  # fraction of the horizon over which a gripper's guess closes on the object
+PINNED_GAP_TOL = 1e-9  # relative to L: a gap fixed by the boundary conditions this small is 0
 CV = 8  # contact variables per contact: λ_N, λ_T+, λ_T−, γ, s_N, s_T+, s_T−, s_F
 COMPLEMENTARY = (("lam_N", "s_N"), ("lam_Tp", "s_Tp"), ("lam_Tm", "s_Tm"), ("gamma", "s_F"))
 
@@ -299,7 +300,10 @@ class TimeSteppingTranscription(TranscriptionBase):
             gap_rows.append((sN[i] - fr.gap) / L)  # (9a)
             slip_rows_p.append((sP[i] - (D + gam[i])) / vel)  # (9b), t_1 = +t
             slip_rows_m.append((sM[i] - (-D + gam[i])) / vel)  # (9b), t_2 = −t
-            mag = smooth_magnitude(f_net / lam, eps)  # (λ_T^T H λ_T)^(1/2), scaled
+            if self.cm.friction_cone == "linear":  # E^T λ_T (footnote 4's common form)
+                mag = (lamP[i] + lamM[i]) / lam
+            else:
+                mag = smooth_magnitude(f_net / lam, eps)  # (λ_T^T H λ_T)^(1/2), scaled
             cone_rows.append(sF[i] / lam - (cb.mu * lamN[i] / lam - mag))  # (9c)
         kin, dyn, hand = [], [], []
         g = ca.DM(s.gravity())
@@ -522,7 +526,40 @@ class TimeSteppingTranscription(TranscriptionBase):
         for k in ("gamma", "s_Tp", "s_Tm"):
             chi[sl[k]] = gam if k == "gamma" else 2 * gam + 2 * OBJECT_SPEED_LIMIT
         Clo, Chi = np.tile(clo[:, None], (1, N)), np.tile(chi[:, None], (1, N))
+        for i, k in self.pinned_gaps(Xlo, Xhi):
+            Clo[sl["s_N"].start + i, k - 1] = -np.inf
         return self.layout.join(Xlo, Clo), self.layout.join(Xhi, Chi)
+
+    def pinned_gaps(self, Xlo: np.ndarray, Xhi: np.ndarray) -> list[tuple[int, int]]:
+        """(contact, knot) of the environment contacts whose gap the boundary conditions
+        fix: the object's pose at the knot is fixed by bounds (x_N with every terminal
+        coordinate given) or by (8a) from fixed ones (x_{N-1} = q_N - h v_N with a zero
+        terminal velocity too). There s_N = g_N is a constant >= 0, and its bound s_N >= 0
+        is left out where that constant is 0: an interior point method needs the bounds'
+        interior, and an equality holding s_N at its bound has none (the barrier drives the
+        bound's multiplier, and with it IPOPT's Hessian regularisation, without limit)."""
+        out = []
+        for cb in self.system.contacts:
+            if cb.kind != "environment":
+                continue
+            o, nq = cb.obj.q_offset, cb.obj.nq
+            q, v = slice(o, o + nq), slice(o + nq, o + 2 * nq)
+            knots = []
+            if np.array_equal(Xlo[q, -1], Xhi[q, -1]):
+                knots.append(self.N)
+                if np.array_equal(Xlo[v, -1], Xhi[v, -1]) and not np.any(Xlo[v, -1]):
+                    knots.append(self.N - 1)
+            if not knots:
+                continue
+            x = np.where(np.isfinite(Xlo[:, -1]), Xlo[:, -1], 0.0)
+            gap = float(self._gap_at(cb, x * self.x_scale))
+            if abs(gap) <= PINNED_GAP_TOL * self.system.scaling.length:
+                out += [(self.system.contacts.index(cb), k) for k in knots]
+        return out
+
+    @staticmethod
+    def _gap_at(cb: Any, x: np.ndarray) -> float:
+        return float(ca.Function("gap", [xs := ca.SX.sym("x", x.size)], [cb.frame(xs).gap])(x))
 
     def object_region(self, size: float) -> tuple[np.ndarray, np.ndarray]:
         """A sanity box for object centres (edges, initial poses, finite hand workspaces,
@@ -734,11 +771,17 @@ class TimeSteppingTranscription(TranscriptionBase):
         mu = np.array([cb.mu for cb in s.contacts])[:, None]
         lam_N = C[sl["lam_N"]]
         f = C[sl["lam_Tp"]] - C[sl["lam_Tm"]]
+        if self.cm.friction_cone == "linear":  # the same net impulse, one direction each
+            C[sl["lam_Tp"]], C[sl["lam_Tm"]] = np.maximum(f, 0.0), np.maximum(-f, 0.0)
         scale = np.minimum(1.0, mu * lam_N / np.maximum(np.abs(f), 1e-300))
         C[sl["lam_Tp"]] *= scale
         C[sl["lam_Tm"]] *= scale
         f = C[sl["lam_Tp"]] - C[sl["lam_Tm"]]
-        C[sl["s_F"]] = np.maximum(mu * lam_N - smooth_magnitude_np(f, self.cm.cone_epsilon), 0.0)
+        if self.cm.friction_cone == "linear":
+            mag = C[sl["lam_Tp"]] + C[sl["lam_Tm"]]
+        else:
+            mag = smooth_magnitude_np(f, self.cm.cone_epsilon)
+        C[sl["s_F"]] = np.maximum(mu * lam_N - mag, 0.0)
 
     # -- results ----------------------------------------------------------------------------
     def complementarity_residual(self, v: np.ndarray) -> float:
