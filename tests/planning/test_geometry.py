@@ -48,6 +48,29 @@ def test_disk_segment_matches_reference_away_from_the_ends():
             assert gap == pytest.approx(off - 0.1, abs=1e-12)
 
 
+def test_disk_segment_reference_rounds_the_ends_as_the_model_does():
+    """Within SEGMENT_SMOOTHING of an end the model's closest point is blended: the
+    reference with ``blend`` reproduces gap, normal and point there (the checks of (8b) need
+    the model's impulse directions); the exact reference differs."""
+    assert ref.SEGMENT_SMOOTHING == geo.SEGMENT_SMOOTHING
+    f = _disk_segment_fn()
+    a, b = np.array(SEG[0]), np.array(SEG[1])
+    e = b - a
+    unit = e / np.linalg.norm(e)
+    normal = np.array([-unit[1], unit[0]])
+    worst_exact = 0.0
+    for end, sgn in ((a, -1.0), (b, 1.0)):
+        for along in np.linspace(-2e-3, 2e-3, 21):  # through the blend at either end
+            c = end + sgn * along * unit + 0.1005 * normal
+            gap, n, pt = (np.array(v).ravel() for v in f(c))
+            rg, rn, rp = ref.disk_segment(c, 0.1, *SEG, ref.SEGMENT_SMOOTHING)
+            assert gap[0] == pytest.approx(rg, abs=1e-12)
+            np.testing.assert_allclose(n, rn, atol=1e-9)
+            np.testing.assert_allclose(pt, rp, atol=1e-9)
+            worst_exact = max(worst_exact, np.abs(n - ref.disk_segment(c, 0.1, *SEG)[1]).max())
+    assert worst_exact > 1e-4
+
+
 def test_disk_segment_rounded_end_is_distance_to_end_point():
     f = _disk_segment_fn()
     b = np.array(SEG[1])

@@ -164,7 +164,7 @@ def check_penalty(sc: Scenario, traj: Trajectory) -> Checks:
         else:
             o = obj_specs[c.a]
             e = edges[c.b]
-            gap, n, p = ref.disk_segment(qm[c.a][:, :2], o.radius, e.a, e.b)
+            gap, n, p = ref.disk_segment(qm[c.a][:, :2], o.radius, e.a, e.b, ref.SEGMENT_SMOOTHING)
             v_other = np.zeros((len(h), 2))
             oname = c.a
         center = qm[oname][:, :2]
@@ -346,6 +346,7 @@ def check_time_stepping(sc: Scenario, traj: Trajectory) -> Checks:
     vel0 = L / float(h.mean())
     eps = sc.contact_model.cone_epsilon
     linear_cone = sc.contact_model.friction_cone == "linear"
+    blend = ref.SEGMENT_SMOOTHING  # the model's rounded edge ends: its impulse directions
     q = {n: np.asarray(b.q, float) for n, b in bodies.items()}
     v = {n: np.asarray(b.v, float) for n, b in bodies.items()}
     items: list[CheckItem] = []
@@ -375,13 +376,13 @@ def check_time_stepping(sc: Scenario, traj: Trajectory) -> Checks:
             else:
                 e = edges[c.b]
                 gap, n, p = ref.capsule_cap_segment(
-                    qo[:, :2], qo[:, 2], o.half_length, o.radius, c.feature or 0, e.a, e.b
+                    qo[:, :2], qo[:, 2], o.half_length, o.radius, c.feature or 0, e.a, e.b, blend
                 )
         elif tip is not None:
             gap, n, p = ref.disk_point(qo[:, :2], o.radius, tip)
         else:
             e = edges[c.b]
-            gap, n, p = ref.disk_segment(qo[:, :2], o.radius, e.a, e.b)
+            gap, n, p = ref.disk_segment(qo[:, :2], o.radius, e.a, e.b, blend)
         tan = ref.perp(n)
         D = -ref.slip(n, p, v_other, qo[:, :2], vo[:, :2], vo[:, 2])  # object rel. other
         f_net = lpm[:, 0] - lpm[:, 1] if lpm is not None else np.asarray(c.tangential)

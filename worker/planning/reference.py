@@ -2,9 +2,13 @@
 
 Independent of ``geometry.py`` (which builds CasADi graphs with a smoothed clamp): exact
 Euclidean formulas, used by the independent checks and by the unit tests as ground truth.
-One exception is part of the model, not of its numerics: a capsule's flat side blends into
-its caps over CAPSULE_BLEND metres for the point-capsule gap (see
-``geometry.closest_point_on_axis``), written here again in numpy.
+Two exceptions are part of the model, not of its numerics, and are written here again in
+numpy: a capsule's flat side blends into its caps over CAPSULE_BLEND metres for the
+point-capsule gap (see ``geometry.closest_point_on_axis``), and a contact's closest point
+on an edge rounds the edge's ends over SEGMENT_SMOOTHING metres (``blend`` of
+``closest_on_segment``, see ``geometry.closest_point_on_segment``): the direction the model
+gives a contact's impulse there, which the checks of (8b) need; exact distances (the
+penetration checks) use the exact clamp.
 Same conventions: normal into the object, tangent = perp(normal), gap < 0 penetrating.
 """
 
@@ -14,6 +18,8 @@ import numpy as np
 
 # Side-to-cap blend length (m) of the point-capsule gap; equal to geometry.CAPSULE_BLEND.
 CAPSULE_BLEND = 1e-3
+# Rounding (m) of an edge's ends for a contact's closest point; geometry.SEGMENT_SMOOTHING.
+SEGMENT_SMOOTHING = 1e-3
 
 
 def perp(v: np.ndarray) -> np.ndarray:
@@ -29,16 +35,30 @@ def disk_point(center: np.ndarray, radius: float, p: np.ndarray):
     return dist - radius, n, np.asarray(center) - radius * n
 
 
-def closest_on_segment(a, b, c: np.ndarray) -> np.ndarray:
+def closest_on_segment(a, b, c: np.ndarray, blend: float = 0.0) -> np.ndarray:
+    """Closest point to c on the fixed segment [a, b]: exact, or (``blend`` metres) with
+    the model's C1 rounding of the ends (``geometry.smooth_clamp01`` with its quadratic
+    ramp)."""
     a = np.asarray(a, float)
     b = np.asarray(b, float)
     e = b - a
-    s = np.clip(((np.asarray(c, float) - a) @ e) / (e @ e), 0.0, 1.0)
+    s = ((np.asarray(c, float) - a) @ e) / (e @ e)
+    if blend == 0:
+        s = np.clip(s, 0.0, 1.0)
+    else:
+        delta = blend / np.sqrt(e @ e)
+        s = 1.0 - _ramp_c1(1.0 - _ramp_c1(s, delta), delta)
     return a + s[..., None] * e
 
 
-def disk_segment(center: np.ndarray, radius: float, a, b):
-    q = closest_on_segment(a, b, center)
+def _ramp_c1(s: np.ndarray, delta: float) -> np.ndarray:
+    """max(0, s), on |s| < delta the quadratic (s + delta)^2 / (4 delta)."""
+    return np.where(s <= -delta, 0.0, np.where(s >= delta, s, (s + delta) ** 2 / (4 * delta)))
+
+
+def disk_segment(center: np.ndarray, radius: float, a, b, blend: float = 0.0):
+    """Gap, normal (into the disk), contact point for a disk and a fixed segment."""
+    q = closest_on_segment(a, b, center, blend)
     d = np.asarray(center, float) - q
     dist = np.linalg.norm(d, axis=-1)
     n = d / dist[..., None]
@@ -115,10 +135,12 @@ def capsule_point_distance(center, theta, half_length: float, p) -> np.ndarray:
     return np.linalg.norm(p - closest_on_moving_segment(p0, p1, p), axis=-1)
 
 
-def capsule_cap_segment(center, theta, half_length: float, radius: float, j: int, a, b):
+def capsule_cap_segment(
+    center, theta, half_length: float, radius: float, j: int, a, b, blend: float = 0.0
+):
     """Gap, normal, contact point of end cap j (0: c − l a, 1: c + l a) and a segment."""
     ends = capsule_ends(center, theta, half_length)
-    return disk_segment(ends[j], radius, a, b)
+    return disk_segment(ends[j], radius, a, b, blend)
 
 
 def capsule_segment_gap(center, theta, half_length: float, radius: float, a, b) -> np.ndarray:
