@@ -189,3 +189,17 @@ def test_gripper_orientation_range_is_validated_bounded_and_checked():
     items = {c.name: c for c in check_result(p.scenario, turned).items}
     assert not items["workspace_and_actuator_bounds"].passed
     assert items["workspace_and_actuator_bounds"].value == pytest.approx(0.2, abs=1e-9)
+
+
+def test_absolute_cone_curvature_needs_the_metric_cone():
+    d = scenario_dict("capsule_slide_small")
+    d["solver"].update(derivatives="stages", cone_curvature="absolute")
+    parse_scenario(d)  # the metric cone (default): accepted
+    for form in ("linear", "polyhedral"):
+        d["contact_model"]["friction_cone"] = form
+        with pytest.raises(ScenarioError, match="needs contact_model.friction_cone 'metric'"):
+            parse_scenario(d)
+    d["contact_model"]["friction_cone"] = "square"
+    with pytest.raises(ScenarioError) as exc:
+        parse_scenario(d)
+    assert any(e["path"] == "contact_model.friction_cone" for e in exc.value.errors)

@@ -506,3 +506,46 @@ def test_sliding_capsule_with_the_linear_cone_stops_where_the_metric_one_does(sl
     np.testing.assert_allclose(q, q_metric, atol=1e-6)
     cone = {i.name: i for i in result.checks.items}["complementarity_cone_eq9c"]
     assert "linear" in cone.detail
+
+
+def test_polyhedral_cone_rows_keep_the_metric_solutions_with_linear_rows():
+    """friction_cone 'polyhedral': |λ_T+ − λ_T−| <= μ λ_N − s_F <= λ_T+ + λ_T− (three rows
+    >= 0 per contact, no curvature). Sliding (one direction unloaded) makes it the metric
+    equality; sticking with both loaded charges only the net impulse, as (9c) does."""
+    sc = load_scenario(
+        "capsule_slide_small", {"horizon.N": 3, "contact_model.friction_cone": "polyhedral"}
+    )
+    tr = TimeSteppingTranscription(System.of(sc))
+    tr.build()
+    groups = {g.name: g for g in tr.groups}
+    assert groups["cone"].rows.size == 3 * 3 * tr.nc
+    assert np.all(groups["cone"].lb == 0) and np.all(np.isposinf(groups["cone"].ub))
+    xk, xk1 = ca.SX.sym("x", tr.system.nx), ca.SX.sym("y", tr.system.nx)
+    c, p = ca.SX.sym("c", CV * tr.nc), ca.SX.sym("p")
+    off = sum(tr._stage_sizes[:4])
+    cone = tr.stage_function()(xk, xk1, c, p)[off : off + 3 * tr.nc]
+    rows = ca.Function("cone", [c], [cone[:3]])
+    assert ca.hessian(ca.sum1(cone), c)[0].nnz() == 0
+    sl, mu = tr.sl, tr.system.contacts[0].mu
+
+    def at(lam_n, lam_p, lam_m, s_f):
+        v = np.zeros(CV * tr.nc)
+        v[sl["lam_N"]], v[sl["lam_Tp"]], v[sl["lam_Tm"]], v[sl["s_F"]] = lam_n, lam_p, lam_m, s_f
+        return np.array(rows(v)).ravel()
+
+    # sliding on the cone: feasible only with s_F = 0 and |f| = μ λ_N
+    np.testing.assert_allclose(at(1.0, mu, 0.0, 0.0), [0.0, 2 * mu, 0.0], atol=1e-12)
+    assert at(1.0, mu, 0.0, 0.01).min() < 0  # s_F > 0 with |f| = μ λ_N: infeasible
+    assert at(1.0, 1.1 * mu, 0.0, 0.0).min() < 0  # beyond the cone
+    # sticking with both directions loaded: net 0.1 inside the cone, slack up to μ − 0.1
+    assert at(1.0, 0.2, 0.1, mu - 0.1).min() >= -1e-12
+    assert at(1.0, 0.2, 0.1, mu - 0.1 + 1e-3).min() < 0
+
+
+def test_sliding_capsule_with_the_polyhedral_cone_stops_where_the_metric_one_does(slide):
+    result = solve_scenario(
+        load_scenario("capsule_slide_small", {"contact_model.friction_cone": "polyhedral"})
+    )
+    assert result.report.success and result.checks.passed
+    q, q_metric = np.asarray(result.body("O").q), np.asarray(slide.body("O").q)
+    np.testing.assert_allclose(q, q_metric, atol=1e-6)

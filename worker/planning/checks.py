@@ -346,6 +346,7 @@ def check_time_stepping(sc: Scenario, traj: Trajectory) -> Checks:
     vel0 = L / float(h.mean())
     eps = sc.contact_model.cone_epsilon
     linear_cone = sc.contact_model.friction_cone == "linear"
+    polyhedral_cone = sc.contact_model.friction_cone == "polyhedral"
     blend = ref.SEGMENT_SMOOTHING  # the model's rounded edge ends: its impulse directions
     q = {n: np.asarray(b.q, float) for n, b in bodies.items()}
     v = {n: np.asarray(b.v, float) for n, b in bodies.items()}
@@ -397,6 +398,8 @@ def check_time_stepping(sc: Scenario, traj: Trajectory) -> Checks:
         cone = max(cone, float(np.max(-phi_exact)))
         if linear_cone and lpm is not None:  # (9c) as modelled: E^T λ_T
             phi = (c.mu * lN - lpm[:, 0] - lpm[:, 1]) / lam0
+        elif polyhedral_cone:  # s_F <= μ λ_N − |f|, the bracket's upper end
+            phi = phi_exact
         else:  # (9c) as modelled: the smoothed H metric
             phi = c.mu * lN / lam0 - _smooth_magnitude(f_net / lam0, eps)
         if lpm is not None and gam is not None:
@@ -452,6 +455,8 @@ def check_time_stepping(sc: Scenario, traj: Trajectory) -> Checks:
             TOL_TS_COMPLEMENTARITY,
             "γ (μ λ_N − E^T λ_T), the linear bracket"
             if linear_cone
+            else "γ (μ λ_N − |λ_T+ − λ_T−|), exact"
+            if polyhedral_cone
             else "γ (μ λ_N − (λ_T^T H λ_T)^(1/2)), the square root smoothed below ε",
         )
     )

@@ -415,7 +415,7 @@ class TimeSteppingModel(Model):
     Hands are velocity controlled. ``d = 2`` friction directions (+t, -t) per contact."""
 
     type: Literal["time_stepping"] = "time_stepping"
-    friction_cone: Literal["metric", "linear"] = Field(
+    friction_cone: Literal["metric", "linear", "polyhedral"] = Field(
         "metric",
         description="The friction bracket of (9c): 'metric' is the paper's mu lambda_N - "
         "(lambda_T^T H lambda_T)^(1/2), the magnitude of the net friction impulse; 'linear' "
@@ -423,7 +423,11 @@ class TimeSteppingModel(Model):
         "form the paper's footnote 4 sets aside. Both admit the same net friction impulses "
         "(|lambda_T+ - lambda_T-| <= mu lambda_N) and select the same sliding impulse, but "
         "'linear' charges cone capacity for lambda_T+ and lambda_T- both positive; its row "
-        "is linear, so it adds no curvature to the Lagrangian's Hessian.",
+        "is linear, so it adds no curvature to the Lagrangian's Hessian. 'polyhedral' keeps the "
+        "metric form's solutions with linear rows: |lambda_T+ - lambda_T-| <= mu lambda_N - "
+        "s_F <= lambda_T+ + lambda_T- (three inequalities per contact instead of the "
+        "equality), which at gamma > 0 (sliding, one direction unloaded by (9b)) is the "
+        "equality.",
     )
     cone_epsilon: float = Field(
         1e-4,
@@ -1012,6 +1016,11 @@ def cross_check(s: Scenario, grid_rules: bool = True) -> list[str]:
             problems.append(
                 "solver.cone_curvature 'absolute' needs solver.derivatives 'stages' "
                 "(the stage-wise Hessian carries the change)"
+            )
+        elif getattr(s.contact_model, "friction_cone", "metric") != "metric":
+            problems.append(
+                "solver.cone_curvature 'absolute' needs contact_model.friction_cone 'metric' "
+                "(the other cone forms have linear rows, no curvature to change)"
             )
     for i, c in enumerate(s.cost):
         where = f"cost[{i}]"

@@ -300,7 +300,12 @@ class TimeSteppingTranscription(TranscriptionBase):
             gap_rows.append((sN[i] - fr.gap) / L)  # (9a)
             slip_rows_p.append((sP[i] - (D + gam[i])) / vel)  # (9b), t_1 = +t
             slip_rows_m.append((sM[i] - (-D + gam[i])) / vel)  # (9b), t_2 = −t
-            if self.cm.friction_cone == "linear":  # E^T λ_T (footnote 4's common form)
+            form = self.cm.friction_cone
+            if form == "polyhedral":  # (9c) as |f| <= μ λ_N − s_F <= λ_T+ + λ_T−, all >= 0
+                a = (cb.mu * lamN[i] - sF[i]) / lam  # the lifted magnitude
+                cone_rows += [a - f_net / lam, a + f_net / lam, (lamP[i] + lamM[i]) / lam - a]
+                continue
+            if form == "linear":  # E^T λ_T (footnote 4's common form)
                 mag = (lamP[i] + lamM[i]) / lam
             else:
                 mag = smooth_magnitude(f_net / lam, eps)  # (λ_T^T H λ_T)^(1/2), scaled
@@ -355,7 +360,10 @@ class TimeSteppingTranscription(TranscriptionBase):
             hand_hi += list(amax * self.h**2 / qs)
         eq = [("kinematics", sizes[0]), ("dynamics", sizes[1]), ("gap", nc), ("slip", 2 * nc)]
         out = [(n, np.zeros(k), np.zeros(k)) for n, k in eq]
-        out.append(("cone", np.zeros(nc), np.zeros(nc)))
+        if self.cm.friction_cone == "polyhedral":
+            out.append(("cone", np.zeros(3 * nc), np.full(3 * nc, inf)))
+        else:
+            out.append(("cone", np.zeros(nc), np.zeros(nc)))
         if not self.penalty:
             out.append(("complementarity_normal", np.full(nc, -inf), np.zeros(nc)))
             out.append(("complementarity_tangential", np.full(2 * nc, -inf), np.zeros(2 * nc)))
@@ -398,7 +406,7 @@ class TimeSteppingTranscription(TranscriptionBase):
         cone_rows: list[int] = []  # rows of (9c) in the stage function
         for name, lb, ub in self.stage_groups():
             k = lb.size
-            if name == "cone":
+            if name == "cone" and self.cm.friction_cone == "metric":  # the curved rows
                 cone_rows = list(range(offset, offset + k))
             idx = (np.arange(self.N)[:, None] * ng + offset + np.arange(k)).ravel()
             self.groups.append(Group(name, idx, np.tile(lb, self.N), np.tile(ub, self.N)))
@@ -779,6 +787,8 @@ class TimeSteppingTranscription(TranscriptionBase):
         f = C[sl["lam_Tp"]] - C[sl["lam_Tm"]]
         if self.cm.friction_cone == "linear":
             mag = C[sl["lam_Tp"]] + C[sl["lam_Tm"]]
+        elif self.cm.friction_cone == "polyhedral":
+            mag = np.abs(f)
         else:
             mag = smooth_magnitude_np(f, self.cm.cone_epsilon)
         C[sl["s_F"]] = np.maximum(mu * lam_N - mag, 0.0)
