@@ -497,17 +497,6 @@ def test_linear_cone_rows_are_linear_and_admit_the_same_net_impulses():
     assert float(row(vals)[0]) == pytest.approx(0.1, rel=1e-9)
 
 
-def test_sliding_capsule_with_the_linear_cone_stops_where_the_metric_one_does(slide):
-    result = solve_scenario(
-        load_scenario("capsule_slide_small", {"contact_model.friction_cone": "linear"})
-    )
-    assert result.report.success and result.checks.passed
-    q, q_metric = np.asarray(result.body("O").q), np.asarray(slide.body("O").q)
-    np.testing.assert_allclose(q, q_metric, atol=1e-6)
-    cone = {i.name: i for i in result.checks.items}["complementarity_cone_eq9c"]
-    assert "linear" in cone.detail
-
-
 def test_polyhedral_cone_rows_keep_the_metric_solutions_with_linear_rows():
     """friction_cone 'polyhedral': |λ_T+ − λ_T−| <= μ λ_N − s_F <= λ_T+ + λ_T− (three rows
     >= 0 per contact, no curvature). Sliding (one direction unloaded) makes it the metric
@@ -542,10 +531,15 @@ def test_polyhedral_cone_rows_keep_the_metric_solutions_with_linear_rows():
     assert at(1.0, 0.2, 0.1, mu - 0.1 + 1e-3).min() < 0
 
 
-def test_sliding_capsule_with_the_polyhedral_cone_stops_where_the_metric_one_does(slide):
+@pytest.mark.parametrize("form, detail", [("linear", "linear"), ("polyhedral", "exact")])
+def test_sliding_capsule_with_a_linear_cone_form_stops_where_the_metric_one_does(
+    slide, form, detail
+):
     result = solve_scenario(
-        load_scenario("capsule_slide_small", {"contact_model.friction_cone": "polyhedral"})
+        load_scenario("capsule_slide_small", {"contact_model.friction_cone": form})
     )
     assert result.report.success and result.checks.passed
     q, q_metric = np.asarray(result.body("O").q), np.asarray(slide.body("O").q)
     np.testing.assert_allclose(q, q_metric, atol=1e-6)
+    cone = {i.name: i for i in result.checks.items}["complementarity_cone_eq9c"]
+    assert detail in cone.detail
