@@ -324,6 +324,13 @@ def gaps_between_knots(
     return worst, where
 
 
+CONE_BRACKET = {  # the (9c) bracket of each contact_model.friction_cone, as modelled
+    "metric": "γ (μ λ_N − (λ_T^T H λ_T)^(1/2)), the square root smoothed below ε",
+    "linear": "γ (μ λ_N − E^T λ_T), the linear bracket",
+    "polyhedral": "γ (μ λ_N − |λ_T+ − λ_T−|), exact",
+}
+
+
 def check_time_stepping(sc: Scenario, traj: Trajectory) -> Checks:
     """Eqs. (8)-(9) re-evaluated at the knots t_{k+1} from states and impulses."""
     t = np.asarray(traj.t)
@@ -453,11 +460,7 @@ def check_time_stepping(sc: Scenario, traj: Trajectory) -> Checks:
             "complementarity_cone_eq9c",
             c_f,
             TOL_TS_COMPLEMENTARITY,
-            "γ (μ λ_N − E^T λ_T), the linear bracket"
-            if linear_cone
-            else "γ (μ λ_N − |λ_T+ − λ_T−|), exact"
-            if polyhedral_cone
-            else "γ (μ λ_N − (λ_T^T H λ_T)^(1/2)), the square root smoothed below ε",
+            CONE_BRACKET[sc.contact_model.friction_cone],
         )
     )
     items.append(

@@ -546,28 +546,24 @@ class TimeSteppingTranscription(TranscriptionBase):
         is left out where that constant is 0: an interior point method needs the bounds'
         interior, and an equality holding s_N at its bound has none (the barrier drives the
         bound's multiplier, and with it IPOPT's Hessian regularisation, without limit)."""
-        out = []
-        for cb in self.system.contacts:
+        out: list[tuple[int, int]] = []
+        gaps = None  # g_N of every contact at the fixed terminal pose, when first needed
+        for i, cb in enumerate(self.system.contacts):
             if cb.kind != "environment":
                 continue
             o, nq = cb.obj.q_offset, cb.obj.nq
             q, v = slice(o, o + nq), slice(o + nq, o + 2 * nq)
-            knots = []
-            if np.array_equal(Xlo[q, -1], Xhi[q, -1]):
-                knots.append(self.N)
-                if np.array_equal(Xlo[v, -1], Xhi[v, -1]) and not np.any(Xlo[v, -1]):
-                    knots.append(self.N - 1)
-            if not knots:
+            if not np.array_equal(Xlo[q, -1], Xhi[q, -1]):
                 continue
-            x = np.where(np.isfinite(Xlo[:, -1]), Xlo[:, -1], 0.0)
-            gap = float(self._gap_at(cb, x * self.x_scale))
-            if abs(gap) <= PINNED_GAP_TOL * self.system.scaling.length:
-                out += [(self.system.contacts.index(cb), k) for k in knots]
+            knots = [self.N]
+            if np.array_equal(Xlo[v, -1], Xhi[v, -1]) and not np.any(Xlo[v, -1]):
+                knots.append(self.N - 1)
+            if gaps is None:
+                x = np.where(np.isfinite(Xlo[:, -1]), Xlo[:, -1], 0.0)  # scaled
+                gaps = np.array(self.diagnostics_function()(x)).ravel()[0::6]
+            if abs(gaps[i]) <= PINNED_GAP_TOL * self.system.scaling.length:
+                out += [(i, k) for k in knots]
         return out
-
-    @staticmethod
-    def _gap_at(cb: Any, x: np.ndarray) -> float:
-        return float(ca.Function("gap", [xs := ca.SX.sym("x", x.size)], [cb.frame(xs).gap])(x))
 
     def object_region(self, size: float) -> tuple[np.ndarray, np.ndarray]:
         """A sanity box for object centres (edges, initial poses, finite hand workspaces,
