@@ -44,7 +44,11 @@ def test_no_baseline_for_an_inexact_hessian():
     """The baseline solves the same NLP the same way; a changed Hessian is another algorithm."""
     sc = load_scenario(
         "disk_three_fingers_sliding",
-        {"horizon": {"N": 8}, "solver": {"derivatives": "stages", "cone_curvature": "absolute"}},
+        {
+            "horizon": {"N": 8},
+            "contact_model": {"friction_cone": "metric"},
+            "solver": {"derivatives": "stages", "cone_curvature": "absolute"},
+        },
     )
     with pytest.raises(BaselineUnavailable, match="cone_curvature 'absolute'"):
         BaselinePlanner(sc)

@@ -59,7 +59,10 @@ def test_absolute_cone_curvature_is_the_exact_hessian_plus_a_psd_cone_term():
     """solver.cone_curvature 'absolute': the stage Hessian differs from the exact one only in
     the (λ_T+, λ_T−) blocks of the cone rows, by a positive semidefinite matrix; it is the
     exact one where every cone row's curvature term is already >= 0 (here: λ_g = 0)."""
-    sc = load_scenario("disk_three_fingers_sliding", {"horizon": {"N": 8}})
+    sc = load_scenario(
+        "disk_three_fingers_sliding",
+        {"horizon": {"N": 8}, "contact_model": {"friction_cone": "metric"}},
+    )
     pl = Planner(sc)
     exact = stage_derivatives(pl.tr.stage_map, pl.nlp)["hess_lag"]
     absolute = stage_derivatives(pl.tr.stage_map, pl.nlp, absolute_curvature=True)["hess_lag"]
