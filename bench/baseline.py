@@ -103,7 +103,7 @@ def opti_problem_ts(tr: Any) -> ca.Opti:
     for _ in range(N):  # declaration order = the engine's layout
         xs.append(opti.variable(nx))
         cs.append(opti.variable(ncv))
-    P = opti.parameter(1)
+    P = opti.parameter(len(tr.param_names()))  # (σ, ε)
     groups = tr.stage_groups()
     for k in range(N):
         _add_step(opti, tr.stage_rows(xs[k], xs[k + 1], cs[k], P), groups)

@@ -50,7 +50,7 @@ def stagewise_nlp(planner: Planner) -> dict[str, Any]:
     n_kin = groups[0][1].size
     xs = [ca.MX.sym(f"x{k}", nx) for k in range(N + 1)]
     us = [ca.MX.sym(f"u{k}", nv + ncv) for k in range(N)]
-    P = ca.MX.sym("p", 1)
+    P = ca.MX.sym("p", len(tr.param_names()))  # (σ, ε)
 
     def step(xk: ca.MX, uk: ca.MX) -> ca.MX:  # (8a): x_{k+1} = F(x_k, u_k), scaled
         x1 = [None] * nx

@@ -10,7 +10,7 @@ from worker.planning.guess import waypoint_path
 from worker.planning.library import load_scenario, scenario_dict
 from worker.planning.scenario import ScenarioError, parse_scenario
 from worker.planning.system import System
-from worker.planning.timestepping import TimeSteppingTranscription
+from worker.planning.timestepping import TimeSteppingTranscription, _exact_gap, _tip_gaps
 
 
 def _with_guess(name: str, waypoints: dict, **over) -> dict:
@@ -69,22 +69,35 @@ def test_gripper_waypoints_are_checked_against_its_ranges():
     )
 
 
-def test_time_stepping_guess_follows_the_waypoints_and_lifts_objects_clear():
+def test_time_stepping_guess_follows_the_waypoints_and_clears_objects_by_small_moves():
+    """The object keeps its hinted orientation and is translated clear of every edge by
+    about the depth it penetrates (A.2's hinted capsule cuts the corner P3: lifting it
+    straight up cleared it only above the step, 12 cm up); the gripper keeps its hinted
+    angle and opening and is carried along where it holds the object, so no fingertip sinks
+    deeper into it than hinted (before, up to 9 mm where the hinted tips touched)."""
     sc = load_scenario("capsule_gripper", {"horizon.N": 50})
     tr = TimeSteppingTranscription(System.of(sc))
     X = tr.object_guess()
     s = tr.system
-    for name in ("G", "O"):
-        b = s.body(name)
-        want = waypoint_path(sc, name, tr.t)
-        got = X[b.q_offset : b.q_offset + b.nq].T
-        if name == "G":
-            np.testing.assert_allclose(got, want, atol=1e-12)
-        else:  # x and theta as hinted; y only ever raised (clear of the edges)
-            np.testing.assert_allclose(got[:, [0, 2]], want[:, [0, 2]], atol=1e-12)
-            assert np.all(got[:, 1] >= want[:, 1] - 1e-12)
+    o, g = s.body("O"), s.body("G")
+    hint_o, hint_g = waypoint_path(sc, "O", tr.t), waypoint_path(sc, "G", tr.t)
+    qo, qg = X[o.q_offset : o.q_offset + 3].T, X[g.q_offset : g.q_offset + 4].T
+    np.testing.assert_allclose(qo[:, 2], hint_o[:, 2], atol=1e-12)
+    np.testing.assert_allclose(qg[:, 2:], hint_g[:, 2:], atol=1e-12)
+    assert _exact_gap(sc, o.spec, qo[1:]).min() >= 0.0  # (q_0 is the scenario's own)
+    depth = np.maximum(-_exact_gap(sc, o.spec, hint_o), 0.0)
+    assert depth.max() > 5e-3  # the hint does cut into the environment
+    moved = np.linalg.norm(qo[:, :2] - hint_o[:, :2], axis=1)
+    assert np.all(moved <= 1.5 * depth + 1e-9)
+    hinted_tips, tips = _tip_gaps(g, o.spec, hint_o, hint_g), _tip_gaps(g, o.spec, qo, qg)
+    touching = np.abs(hinted_tips) < 1e-9
+    assert touching.sum() >= 10 and np.all(depth[touching][1:] >= 0)
+    np.testing.assert_allclose(tips[touching], 0.0, atol=1e-9)  # carried rigidly
+    assert np.all(tips >= np.minimum(hinted_tips, 0.0) - 1e-12)
+    for b in (o, g):  # backward Euler velocities, consistent with (8a)
+        q = X[b.q_offset : b.q_offset + b.nq]
         v = X[b.q_offset + b.nq : b.q_offset + 2 * b.nq, 1:]
-        np.testing.assert_allclose(v, np.diff(got.T, axis=1) / tr.h, atol=1e-9)  # (8a)
+        np.testing.assert_allclose(v, np.diff(q, axis=1) / tr.h, atol=1e-9)
 
 
 def test_penalty_guess_follows_finger_waypoints():

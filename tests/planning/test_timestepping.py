@@ -11,7 +11,7 @@ import pytest
 from worker.planning import solve_scenario
 from worker.planning.checks import check_result
 from worker.planning.library import load_scenario, scenario_dict
-from worker.planning.scenario import Relaxation, ScenarioError, parse_scenario
+from worker.planning.scenario import Relaxation, ScenarioError, merge_overrides, parse_scenario
 from worker.planning.system import System
 from worker.planning.timestepping import (
     CV,
@@ -207,7 +207,8 @@ def test_midstep_gap_rows_are_the_gaps_at_the_interpolated_poses():
     np.testing.assert_allclose(grp.lb, -0.002 / tr.system.scaling.length)
     rng = np.random.default_rng(3)
     v = tr.initial_guess(tr.stage_params()[0][1]) + 0.05 * rng.standard_normal(tr.n)
-    g = np.asarray(ca.Function("g", [nlp["x"], nlp["p"]], [nlp["g"]])(v, 1e-2)).ravel()
+    p = tr.stage_params()[0][1]
+    g = np.asarray(ca.Function("g", [nlp["x"], nlp["p"]], [nlp["g"]])(v, p)).ravel()
     X, _ = tr.layout.split(v)
     X = np.asarray(X) * tr.x_scale[:, None]
     obj, grip = tr.system.body("O"), tr.system.body("G")
@@ -225,8 +226,14 @@ def test_midstep_gap_rows_are_the_gaps_at_the_interpolated_poses():
             p = np.broadcast_to(np.asarray(cb.vertex), mo[:, :2].shape)
             want = ref.capsule_point(mo[:, :2], mo[:, 2], o.half_length, o.radius, p)[0]
         else:
-            want = ref.capsule_cap_segment(
-                mo[:, :2], mo[:, 2], o.half_length, o.radius, cb.cap, *cb.edge
+            want = ref.capsule_cap_segment(  # the model's edge ends are rounded
+                mo[:, :2],
+                mo[:, 2],
+                o.half_length,
+                o.radius,
+                cb.cap,
+                *cb.edge,
+                ref.SEGMENT_SMOOTHING,
             )[0]
         np.testing.assert_allclose(rows[:, i], want / L, atol=1e-6, err_msg=cb.name)
 
@@ -477,7 +484,7 @@ def test_linear_cone_rows_are_linear_and_admit_the_same_net_impulses():
         tr = TimeSteppingTranscription(System.of(sc))
         tr.build()
         xk, xk1 = ca.SX.sym("x", tr.system.nx), ca.SX.sym("y", tr.system.nx)
-        c, p = ca.SX.sym("c", CV * tr.nc), ca.SX.sym("p")
+        c, p = ca.SX.sym("c", CV * tr.nc), ca.SX.sym("p", 2)
         off = sum(tr._stage_sizes[:4])  # kinematics, dynamics, gap, slip
         cone = tr.stage_function()(xk, xk1, c, p)[off : off + tr.nc]
         hess = ca.hessian(ca.sum1(cone), c)[0]
@@ -510,7 +517,7 @@ def test_polyhedral_cone_rows_keep_the_metric_solutions_with_linear_rows():
     assert groups["cone"].rows.size == 3 * 3 * tr.nc
     assert np.all(groups["cone"].lb == 0) and np.all(np.isposinf(groups["cone"].ub))
     xk, xk1 = ca.SX.sym("x", tr.system.nx), ca.SX.sym("y", tr.system.nx)
-    c, p = ca.SX.sym("c", CV * tr.nc), ca.SX.sym("p")
+    c, p = ca.SX.sym("c", CV * tr.nc), ca.SX.sym("p", 2)
     off = sum(tr._stage_sizes[:4])
     cone = tr.stage_function()(xk, xk1, c, p)[off : off + 3 * tr.nc]
     rows = ca.Function("cone", [c], [cone[:3]])
@@ -543,3 +550,56 @@ def test_sliding_capsule_with_a_linear_cone_form_stops_where_the_metric_one_does
     np.testing.assert_allclose(q, q_metric, atol=1e-6)
     cone = {i.name: i for i in result.checks.items}["complementarity_cone_eq9c"]
     assert detail in cone.detail
+
+
+def test_cone_smoothing_homotopy_follows_sigma_down_to_cone_epsilon():
+    """contact_model.cone_epsilon_start: (9c)'s ε is a stage parameter, the start at the
+    first σ, proportional to σ after it, cone_epsilon from where that is reached (and in
+    the polish); the cone rows of the NLP use it; the report lists it per stage."""
+    sc = load_scenario(
+        "capsule_slide_small",
+        {"contact_model.cone_epsilon_start": 0.1, "solver.relaxation.polish": "always"},
+    )
+    tr = TimeSteppingTranscription(System.of(sc))
+    nlp = tr.build()
+    stages = tr.stage_params()
+    sig = [p[0] for name, p in stages if name != "polish"]
+    eps = [p[1] for _, p in stages]
+    want = [min(0.1, max(1e-4, 0.1 * s / sig[0])) for s in sig] + [1e-4]
+    np.testing.assert_allclose(eps, want, rtol=1e-12)
+    assert eps[0] == 0.1 and eps[-2] == eps[-1] == sc.contact_model.cone_epsilon
+    # the cone rows at a net friction impulse below both smoothings differ by (9c)'s ψ_ε
+    v = tr.initial_guess(stages[0][1])
+    _, C = tr.layout.split(v)
+    sl = tr.sl
+    C[sl["lam_Tp"]], C[sl["lam_Tm"]] = 0.30005, 0.3  # |f| = 5e-5 scaled
+    v = tr.layout.join(tr.layout.split(v)[0], C)
+    g = ca.Function("g", [nlp["x"], nlp["p"]], [nlp["g"]])
+    cone = next(grp for grp in tr.groups if grp.name == "cone").rows
+    g_start = np.asarray(g(v, stages[0][1])).ravel()[cone]
+    g_end = np.asarray(g(v, stages[-1][1])).ravel()[cone]
+    f = 5e-5 * tr.c_scale[sl["lam_Tp"].start] / tr.impulse  # back in the rows' units
+    dpsi = smooth_magnitude_np(f, 1e-4) - smooth_magnitude_np(f, 0.1)
+    np.testing.assert_allclose(g_end - g_start, dpsi, rtol=1e-6, atol=1e-15)
+    res = solve_scenario(sc)
+    assert res.report.success and res.checks.passed
+    assert [s.params.get("cone_epsilon") for s in res.report.stages][0] == 0.1
+
+
+def test_cone_smoothing_homotopy_validation():
+    base = scenario_dict("capsule_slide_small")
+    for over, msg in (
+        ({"contact_model.cone_epsilon_start": 1e-5}, "is below cone_epsilon"),
+        (
+            {"contact_model.cone_epsilon_start": 0.1, "contact_model.friction_cone": "linear"},
+            "cone_epsilon_start needs contact_model.friction_cone 'metric'",
+        ),
+        (
+            {"contact_model.cone_epsilon_start": 0.1, "solver.relaxation.kind": "penalty"},
+            "cone_epsilon_start needs solver.relaxation.kind 'scholtes'",
+        ),
+        ({"contact_model.cone_epsilon_start": 0.5}, "contact_model.cone_epsilon_start"),
+    ):
+        with pytest.raises(ScenarioError) as exc:
+            parse_scenario(merge_overrides(base, over))
+        assert msg in str(exc.value), (over, str(exc.value))

@@ -437,6 +437,15 @@ class TimeSteppingModel(Model):
         "friction impulse |f| >= eps, the C2 quartic eps (3u^2 - 3u^3 + u^4), u = |f| / eps, "
         "below; in impulse units of m g h.",
     )
+    cone_epsilon_start: float | None = Field(
+        None,
+        gt=0,
+        le=0.1,
+        description="A smoothing homotopy beside the relaxation's: the first sigma stage "
+        "smooths (9c)'s square root over this eps, each later one over eps proportional to "
+        "sigma, down to cone_epsilon (which the last stages and the polish use). Off (None) by "
+        "default; metric cone, Scholtes relaxation.",
+    )
     impulse_limit: float = Field(
         100.0, gt=0, description="Bound on each impulse, in units of m g h (safety limit)."
     )
@@ -1021,6 +1030,23 @@ def cross_check(s: Scenario, grid_rules: bool = True) -> list[str]:
             problems.append(
                 "solver.cone_curvature 'absolute' needs contact_model.friction_cone 'metric' "
                 "(the other cone forms have linear rows, no curvature to change)"
+            )
+    eps_start = getattr(s.contact_model, "cone_epsilon_start", None)
+    if eps_start is not None:
+        if s.contact_model.friction_cone != "metric":
+            problems.append(
+                "contact_model.cone_epsilon_start needs contact_model.friction_cone 'metric' "
+                "(only its square root is smoothed)"
+            )
+        if eps_start < s.contact_model.cone_epsilon:
+            problems.append(
+                f"contact_model.cone_epsilon_start {eps_start:g} is below cone_epsilon "
+                f"{s.contact_model.cone_epsilon:g}"
+            )
+        if s.solver.relaxation.kind != "scholtes":
+            problems.append(
+                "contact_model.cone_epsilon_start needs solver.relaxation.kind 'scholtes' "
+                "(it follows sigma)"
             )
     for i, c in enumerate(s.cost):
         where = f"cost[{i}]"

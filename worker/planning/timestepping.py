@@ -52,11 +52,14 @@ from worker.planning.transcription import Group, TranscriptionBase, fix_boundary
 POLISH = "polish"  # the exact-complementarity stage (``polish_bounds``)
 CLEAR_FACTOR = 1e-3  # scaled: a pair's larger factor must reach this for its mode to be clear
 POLISH_SIGMA = 1.0  # σ there: products are 0 by the bounds, their constraints inactive
-PARAM_NAMES = ("sigma",)  # Scholtes relaxation; the penalty homotopy's parameter is "rho"
+# Scholtes relaxation's σ (the penalty homotopy's is "rho") and (9c)'s smoothing ε
+PARAM_NAMES = ("sigma", "cone_epsilon")
 OBJECT_SPEED_LIMIT = 5.0  # m/s (and / size in rad/s): sanity bounds, never active at a plan
 GAMMA_LIMIT = 10.0  # m/s, bound on γ and on the lifted s_T
 NEAR_CONTACT = 1e-3  # m: contacts this close carry the weight in the initial guess
 APPROACH = 0.15  # fraction of the horizon over which a gripper's guess closes on the object
+PUSH_TOL = 1e-6  # m: guess poses deeper in an edge are pushed clear, shallower ones lifted
+CARRY_BAND = 0.02  # m: a hand with waypoints this close to the object moves with it
 PINNED_GAP_TOL = 1e-9  # relative to L: a gap fixed by the boundary conditions this small is 0
 CV = 8  # contact variables per contact: λ_N, λ_T+, λ_T−, γ, s_N, s_T+, s_T−, s_F
 COMPLEMENTARY = (("lam_N", "s_N"), ("lam_Tp", "s_Tp"), ("lam_Tm", "s_Tm"), ("gamma", "s_F"))
@@ -155,7 +158,7 @@ class TimeSteppingTranscription(TranscriptionBase):
         return self.layout.n
 
     def param_names(self) -> tuple[str, ...]:
-        return ("rho",) if self.penalty else PARAM_NAMES
+        return ("rho", PARAM_NAMES[1]) if self.penalty else PARAM_NAMES
 
     # -- hooks for the solve loop ----------------------------------------------------------
     def ipopt_options(self) -> dict[str, object]:
@@ -166,20 +169,29 @@ class TimeSteppingTranscription(TranscriptionBase):
     def stage_params(self) -> list[tuple[str, np.ndarray]]:
         """One stage per σ of the relaxation schedule, or per ρ of the penalty schedule
         (``solver.relaxation``)."""
+        eps = self.cm.cone_epsilon
         if self.penalty:
-            return [(f"rho={r:.0e}", np.array([r], dtype=float)) for r in self.relax.rhos()]
+            return [(f"rho={r:.0e}", np.array([r, eps])) for r in self.relax.rhos()]
         sig = self.relax.sigmas()
-        out = [(f"sigma={s:.0e}", np.array([s], dtype=float)) for s in sig]
+        out = [(f"sigma={s:.0e}", np.array([s, self.smoothing(s)])) for s in sig]
         if self.relax.polish == "always":
-            out.append((POLISH, np.array([POLISH_SIGMA])))
+            out.append((POLISH, np.array([POLISH_SIGMA, eps])))
         return out
+
+    def smoothing(self, sigma: float) -> float:
+        """(9c)'s ε at a σ stage: ``cone_epsilon_start`` at the first σ, proportional to σ
+        after it, never below ``cone_epsilon`` (without a start: cone_epsilon throughout)."""
+        eps, start = self.cm.cone_epsilon, self.cm.cone_epsilon_start
+        if start is None:
+            return eps
+        return float(min(start, max(eps, start * sigma / self.relax.sigmas()[0])))
 
     def rescue_stage(self) -> tuple[str, np.ndarray] | None:
         """The stage that replaces the rest of the homotopy when a σ stage fails (solved from
         the latest stage that succeeded): polishing, with ``polish = "on_failure"``."""
         if self.penalty or self.relax.polish != "on_failure":
             return None
-        return POLISH, np.array([POLISH_SIGMA])
+        return POLISH, np.array([POLISH_SIGMA, self.cm.cone_epsilon])
 
     @property
     def min_refine_stages(self) -> int:
@@ -206,7 +218,10 @@ class TimeSteppingTranscription(TranscriptionBase):
         """The polishing stage is at exact complementarity: reported as σ = 0."""
         if name == POLISH:
             return {"sigma": 0.0}
-        return super().reported_params(name, params)
+        out = super().reported_params(name, params)
+        if self.cm.cone_epsilon_start is None:  # ε is the constant cone_epsilon
+            out.pop(PARAM_NAMES[1])
+        return out
 
     def polish_bounds(self, v: np.ndarray, ratio: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
         """Variable bounds of the polishing stage (the tightened NLP of the MPCC): per
@@ -260,10 +275,11 @@ class TimeSteppingTranscription(TranscriptionBase):
 
     # -- symbolic pieces ------------------------------------------------------------------
     def stage_function(self) -> ca.Function:
-        """Rows of one time step k, (x_k, x_{k+1}, c_{k+1}, σ) -> g, in SX (``stage_rows``)."""
+        """Rows of one time step k, (x_k, x_{k+1}, c_{k+1}, (σ, ε)) -> g, in SX
+        (``stage_rows``)."""
         s = self.system
         xk, xk1 = ca.SX.sym("x", s.nx), ca.SX.sym("x_next", s.nx)
-        c, p = ca.SX.sym("c", CV * self.nc), ca.SX.sym("p", 1)
+        c, p = ca.SX.sym("c", CV * self.nc), ca.SX.sym("p", len(PARAM_NAMES))
         outs = self.stage_rows(xk, xk1, c, p)
         self._stage_sizes = [int(o.shape[0]) for o in outs]
         return ca.Function(
@@ -288,7 +304,9 @@ class TimeSteppingTranscription(TranscriptionBase):
         sN, sP, sM, sF = C[sl["s_N"]], C[sl["s_Tp"]], C[sl["s_Tm"]], C[sl["s_F"]]
         L, h, lam = s.scaling.length, self.h, self.impulse
         vel = L / h
-        eps = self.cm.cone_epsilon
+        # (9c)'s smoothing: the stage's ε in a smoothing homotopy, else the constant (the
+        # same expression graph, so the same round-off, as without the parameter)
+        eps = p[1] if self.cm.cone_epsilon_start is not None else self.cm.cone_epsilon
         impulses = {b.name: ca.DM.zeros(3) for b in s.objects}
         gap_rows, slip_rows_p, slip_rows_m, cone_rows = [], [], [], []
         for i, cb in enumerate(s.contacts):
@@ -393,7 +411,7 @@ class TimeSteppingTranscription(TranscriptionBase):
     def build(self) -> dict[str, ca.MX]:
         lay = self.layout
         V = ca.MX.sym("V", lay.n)
-        P = ca.MX.sym("P", 1)
+        P = ca.MX.sym("P", len(PARAM_NAMES))
         X, C = lay.split(V)
         stage = self.stage_function().expand()
         args = [X[:, :-1], X[:, 1:], C]
@@ -580,17 +598,23 @@ class TimeSteppingTranscription(TranscriptionBase):
     # -- initial guess --------------------------------------------------------------------
     def object_guess(self) -> np.ndarray:
         """Physical X: objects along a smooth blend to the terminal values (tracking
-        references where given) or through their ``guess.waypoints``, lifted clear of the
-        environment; grippers close on the task object and turn with it, point fingers
-        wait (bodies with waypoints follow them instead)."""
+        references where given) or through their ``guess.waypoints``, moved clear of the
+        environment (``_push_clear``); grippers close on the task object and turn with it,
+        point fingers wait (bodies with waypoints follow them instead, moved with the task
+        object where they hold it)."""
         s, sc, t = self.system, self.sc, self.t
         X = np.tile(s.x_initial()[:, None], (1, self.N + 1))
+        moved = np.zeros((self.N + 1, 2))  # the task object's shift clear of the edges
+        unmoved = None
         for b in s.objects:
             spec = b.spec
             q = waypoint_path(sc, b.name, t)
             if q is None:
                 q = self._default_object_path(b)
-            q[1:, 1] += _lift_clear(sc, spec, q[1:])
+            dq = np.vstack([[0.0, 0.0], _push_clear(sc, spec, q[1:])])
+            if b.name == sc.task_object().name:
+                unmoved, moved = q.copy(), dq
+            q[:, :2] += dq
             X[b.q_offset : b.q_offset + 3] = q.T
         obj = s.body(sc.task_object().name)
         qo = X[obj.q_offset : obj.q_offset + 3]
@@ -598,6 +622,11 @@ class TimeSteppingTranscription(TranscriptionBase):
         approach = (3 * approach**2 - 2 * approach**3)[None, :]
         for b in s.hands:
             hinted = waypoint_path(sc, b.name, t)
+            if hinted is not None and unmoved is not None:
+                # a hand holding the object where it was moved clear moves with it
+                # (continuously: fully where a fingertip touches, not from CARRY_BAND on)
+                gap = _tip_gaps(b, obj.spec, unmoved, hinted)
+                hinted[:, :2] += moved * np.clip(1.0 - gap / CARRY_BAND, 0.0, 1.0)[:, None]
             if hinted is not None:
                 X[b.q_offset : b.q_offset + b.nq] = hinted.T
                 continue
@@ -647,7 +676,7 @@ class TimeSteppingTranscription(TranscriptionBase):
             )
             support = np.maximum(-(gdir[0] * normal[0, i] + gdir[1] * normal[1, i]), 0.0)
             C[sl["lam_N"].start + i] = np.where(near[i], support / count, 0.0)
-        self._fill_lifted(Xs, C, D)  # γ = |ġ_T|, the slacks from their equalities
+        self._fill_lifted(Xs, C, self._eps(params), D)  # γ = |ġ_T|, the slacks from (9a)-(9c)
         return np.clip(self.layout.join(Xs, C), self.lbx, self.ubx)
 
     def resample(self, coarse: Trajectory, params: np.ndarray) -> np.ndarray:
@@ -694,7 +723,7 @@ class TimeSteppingTranscription(TranscriptionBase):
         C[: 3 * nc] *= ratio / self.impulse
         C[sl["gamma"]] /= s.scaling.length / self.h
         self._rebalance_impulses(coarse, X, C, km)
-        self._fill_lifted(Xs, C)
+        self._fill_lifted(Xs, C, self._eps(params))
         return np.clip(self.layout.join(Xs, C), self.lbx, self.ubx)
 
     def _rebalance_impulses(
@@ -758,7 +787,14 @@ class TimeSteppingTranscription(TranscriptionBase):
                     fine[:, i, k] += wi * lam[i][kc]
         C[: 3 * nc] = fine.reshape(3 * nc, -1) / self.impulse
 
-    def _fill_lifted(self, Xs: np.ndarray, C: np.ndarray, D: np.ndarray | None = None) -> None:
+    def _eps(self, params: np.ndarray) -> float:
+        """(9c)'s smoothing in a stage's parameters (σ, ε)."""
+        p = np.asarray(params, dtype=float).ravel()
+        return float(p[1]) if p.size > 1 else self.cm.cone_epsilon
+
+    def _fill_lifted(
+        self, Xs: np.ndarray, C: np.ndarray, eps: float, D: np.ndarray | None = None
+    ) -> None:
         """s_N = g_N, s_T± = ±ġ_T + γ with γ >= |ġ_T|, s_F = μ λ_N − |λ_T+ − λ_T−| >= 0 (by
         shrinking the friction impulse into the cone): the equalities of (9a)-(9c) at Xs
         (``D``: the contact diagnostics at Xs[:, 1:], when already evaluated)."""
@@ -786,7 +822,7 @@ class TimeSteppingTranscription(TranscriptionBase):
         elif self.cm.friction_cone == "polyhedral":
             mag = np.abs(f)
         else:
-            mag = smooth_magnitude_np(f, self.cm.cone_epsilon)
+            mag = smooth_magnitude_np(f, eps)
         C[sl["s_F"]] = np.maximum(mu * lam_N - mag, 0.0)
 
     # -- results ----------------------------------------------------------------------------
@@ -883,6 +919,55 @@ def _exact_gap(sc: Scenario, spec, q: np.ndarray) -> np.ndarray:
         else:
             gaps.append(ref.disk_segment(q[:, :2], spec.radius, e.a, e.b)[0])
     return np.min(gaps, axis=0)
+
+
+def _tip_gaps(hand, spec, qo: np.ndarray, qh: np.ndarray) -> np.ndarray:  # noqa: ANN001
+    """Per knot: the smallest exact gap between the hand's fingertips at qh (K, nq) and the
+    object at qo (K, 3)."""
+    if hand.kind == "parallel_gripper":
+        tips = [ref.gripper_fingertip(qh, j) for j in (0, 1)]
+    else:
+        tips = [qh[:, :2]]
+    if spec.type == "capsule":
+        return np.min(
+            [
+                ref.capsule_point_distance(qo[:, :2], qo[:, 2], spec.half_length, p) - spec.radius
+                for p in tips
+            ],
+            axis=0,
+        )
+    return np.min([np.linalg.norm(p - qo[:, :2], axis=-1) - spec.radius for p in tips], axis=0)
+
+
+def _push_clear(sc: Scenario, spec, q: np.ndarray) -> np.ndarray:
+    """Per pose of q (K, 3): a small translation (K, 2) that clears the object of every
+    edge (0 where already clear): Newton steps on the smallest exact gap along its gradient
+    in (x, y) (finite differences), all poses at once, for poses deeper than PUSH_TOL;
+    shallower ones are lifted straight up (``_lift_clear``)."""
+    q = np.asarray(q, dtype=float)
+    shift = np.zeros((len(q), 2))
+    eps = 1e-7
+    pushed = np.zeros(len(q), dtype=bool)
+    for _ in range(30):
+        p = q.copy()
+        p[:, :2] += shift
+        g = _exact_gap(sc, spec, p)
+        inside = (g < -PUSH_TOL) | (pushed & (g < 0))  # pushed poses: until clear
+        if not inside.any():
+            break
+        pushed |= inside
+        grad = np.empty((len(q), 2))
+        for j in range(2):
+            d = p.copy()
+            d[:, j] += eps
+            grad[:, j] = (_exact_gap(sc, spec, d) - g) / eps
+        step = -g / np.maximum(np.sum(grad**2, axis=1), 1e-12)
+        step = step * (1 + 1e-3) + 1e-12  # a hair beyond the surface, not on it
+        shift += np.where(inside, step, 0.0)[:, None] * grad
+    p = q.copy()
+    p[:, :2] += shift
+    shift[:, 1] += np.where(pushed, 0.0, _lift_clear(sc, spec, p))
+    return shift
 
 
 def _lift_clear(sc: Scenario, spec, q: np.ndarray) -> np.ndarray:
