@@ -327,7 +327,7 @@ def test_resample_onto_a_finer_grid_keeps_kinematics_and_mean_forces(slide):
     fine_sc = load_scenario("capsule_slide_small", {"horizon.N": 80})
     tr = TimeSteppingTranscription(System.of(fine_sc))
     tr.build()
-    v = tr.resample(slide.trajectory, np.array([1e-8]))
+    v = tr.resample(slide.trajectory, tr.stage_params()[-1][1])
     g = np.array(ca.Function("g", [tr.V, tr.P], [tr.g])(v, [1e-8])).ravel()
     rows = next(grp.rows for grp in tr.groups if grp.name == "kinematics")
     assert np.abs(g[rows]).max() <= 1e-9  # scaled by L: rounding only

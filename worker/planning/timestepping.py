@@ -604,8 +604,7 @@ class TimeSteppingTranscription(TranscriptionBase):
         object where they hold it)."""
         s, sc, t = self.system, self.sc, self.t
         X = np.tile(s.x_initial()[:, None], (1, self.N + 1))
-        moved = np.zeros((self.N + 1, 2))  # the task object's shift clear of the edges
-        unmoved = None
+        unmoved = moved = None  # the task object's hinted path and its shift clear of edges
         for b in s.objects:
             spec = b.spec
             q = waypoint_path(sc, b.name, t)
@@ -787,10 +786,10 @@ class TimeSteppingTranscription(TranscriptionBase):
                     fine[:, i, k] += wi * lam[i][kc]
         C[: 3 * nc] = fine.reshape(3 * nc, -1) / self.impulse
 
-    def _eps(self, params: np.ndarray) -> float:
+    @staticmethod
+    def _eps(params: np.ndarray) -> float:
         """(9c)'s smoothing in a stage's parameters (σ, ε)."""
-        p = np.asarray(params, dtype=float).ravel()
-        return float(p[1]) if p.size > 1 else self.cm.cone_epsilon
+        return float(np.asarray(params, dtype=float).ravel()[1])
 
     def _fill_lifted(
         self, Xs: np.ndarray, C: np.ndarray, eps: float, D: np.ndarray | None = None
@@ -928,15 +927,14 @@ def _tip_gaps(hand, spec, qo: np.ndarray, qh: np.ndarray) -> np.ndarray:  # noqa
         tips = [ref.gripper_fingertip(qh, j) for j in (0, 1)]
     else:
         tips = [qh[:, :2]]
-    if spec.type == "capsule":
-        return np.min(
-            [
-                ref.capsule_point_distance(qo[:, :2], qo[:, 2], spec.half_length, p) - spec.radius
-                for p in tips
-            ],
-            axis=0,
-        )
-    return np.min([np.linalg.norm(p - qo[:, :2], axis=-1) - spec.radius for p in tips], axis=0)
+
+    def gap(p: np.ndarray) -> np.ndarray:
+        if spec.type == "capsule":
+            d = ref.capsule_point_distance(qo[:, :2], qo[:, 2], spec.half_length, p)
+            return d - spec.radius
+        return ref.disk_point(qo[:, :2], spec.radius, p)[0]
+
+    return np.min([gap(p) for p in tips], axis=0)
 
 
 def _push_clear(sc: Scenario, spec, q: np.ndarray) -> np.ndarray:
