@@ -61,8 +61,9 @@ def test_capsule_blend_is_the_same_in_both_modules():
 
 
 def test_capsule_point_blend_is_local_and_small():
-    """Exact beyond CAPSULE_BLEND of a side/cap junction; within, near the surface, the gap is
-    off the exact capsule by < 3 delta^2 / (16 r) and the normal by < 3 delta / (16 r)."""
+    """Exact on the caps and on the flat side beyond 2 CAPSULE_BLEND of a junction; within,
+    near the surface, the gap is off the exact capsule by < (0.4 delta)^2 / (2 r) and the
+    normal by < 0.4 delta / r."""
     delta = ref.CAPSULE_BLEND
     c, th = np.array([0.01, 0.02]), 0.7
     p0, p1 = ref.capsule_ends(c, th, L_HALF)
@@ -74,14 +75,32 @@ def test_capsule_point_blend_is_local_and_small():
             p = c + along * axis + side * nrm
             gap, n, _ = ref.capsule_point(c, th, L_HALF, R, p)
             exact = _exact_capsule_point_gap(c, th, p)
-            if abs(abs(along) - L_HALF) > delta:
+            if abs(along) >= L_HALF or abs(along) < L_HALF - 2 * delta:
                 assert gap == pytest.approx(exact, abs=1e-15)
             worst_gap = max(worst_gap, abs(gap - exact))
             foot = ref.closest_on_moving_segment(p0, p1, p)
             n_exact = (foot - p) / np.linalg.norm(foot - p)
             worst_angle = max(worst_angle, float(np.arccos(np.clip(n @ n_exact, -1, 1))))
-    assert 0 < worst_gap < 3 * delta**2 / (16 * R)
-    assert 0 < worst_angle < 3 * delta / (16 * R)
+    assert 0 < worst_gap < (0.4 * delta) ** 2 / (2 * R)
+    assert 0 < worst_angle < 0.4 * delta / R
+
+
+def test_point_on_a_cap_has_the_caps_disk_gap():
+    """A point whose foot lies at or beyond a cap's centre (the cap's half-plane, e.g. a
+    corner of the environment touching the cap) has the gap of the cap's disk against it,
+    to round-off: the vertex contact and the cap's edge contacts are one function there."""
+    c, th = np.array([0.17, 0.09]), np.pi / 2  # axis along -x; cap 1 centred at x = 0.11
+    for j in (0, 1):
+        cap = ref.capsule_ends(c, th, L_HALF)[j]
+        out = cap - c
+        out /= np.linalg.norm(out)
+        side = np.array([-out[1], out[0]])
+        for ang in np.linspace(-np.pi / 2, np.pi / 2, 13):  # the foot exactly at the cap: ±pi/2
+            p = cap + (R + 1e-4) * (np.cos(ang) * out + np.sin(ang) * side)
+            gap, _, _ = ref.capsule_point(c, th, L_HALF, R, p)
+            assert gap == pytest.approx(np.linalg.norm(p - cap) - R, abs=1e-15)
+            f = _capsule_point_fn()
+            assert float(f(c, th, p)[0]) == pytest.approx(np.linalg.norm(p - cap) - R, abs=1e-15)
 
 
 def test_capsule_point_gap_is_twice_differentiable_across_the_cap_junction():

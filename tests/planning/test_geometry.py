@@ -49,7 +49,7 @@ def test_disk_segment_matches_reference_away_from_the_ends():
 
 
 def test_disk_segment_reference_rounds_the_ends_as_the_model_does():
-    """Within SEGMENT_SMOOTHING of an end the model's closest point is blended: the
+    """Within 2 SEGMENT_SMOOTHING of an end the model's closest point is blended: the
     reference with ``blend`` reproduces gap, normal and point there (the checks of (8b) need
     the model's impulse directions); the exact reference differs."""
     assert ref.SEGMENT_SMOOTHING == geo.SEGMENT_SMOOTHING
@@ -60,7 +60,7 @@ def test_disk_segment_reference_rounds_the_ends_as_the_model_does():
     normal = np.array([-unit[1], unit[0]])
     worst_exact = 0.0
     for end, sgn in ((a, -1.0), (b, 1.0)):
-        for along in np.linspace(-2e-3, 2e-3, 21):  # through the blend at either end
+        for along in np.linspace(-3e-3, 1e-3, 21):  # through the blend at either end
             c = end + sgn * along * unit + 0.1005 * normal
             gap, n, pt = (np.array(v).ravel() for v in f(c))
             rg, rn, rp = ref.disk_segment(c, 0.1, *SEG, ref.SEGMENT_SMOOTHING)
@@ -79,7 +79,41 @@ def test_disk_segment_rounded_end_is_distance_to_end_point():
         assert float(f(c)[0]) == pytest.approx(np.linalg.norm(c - b) - 0.1, abs=1e-9)
 
 
-def test_disk_segment_gap_is_c1_across_the_end_blend():
+def test_disk_segment_gap_is_exact_at_and_beyond_the_ends():
+    """The rounding lies inside the segment: a centre whose projection falls on an end or
+    beyond it has exactly the distance to that end point (the blend about the end that
+    this replaced was 1e-6 m off there, 1e-5 L on task A.2)."""
+    f = _disk_segment_fn()
+    a, b = np.array(SEG[0]), np.array(SEG[1])
+    unit = (b - a) / np.linalg.norm(b - a)
+    normal = np.array([-unit[1], unit[0]])
+    for end, sgn in ((a, -1.0), (b, 1.0)):
+        for along in (0.0, 1e-5, 5e-4, 1e-3, 2e-3):
+            for off in (0.1, 0.1005, 0.13, -0.12):
+                c = end + sgn * along * unit + off * normal
+                exact = np.linalg.norm(c - end) - 0.1
+                assert float(f(c)[0]) == pytest.approx(exact, abs=1e-14)
+                assert ref.disk_segment(c, 0.1, *SEG, ref.SEGMENT_SMOOTHING)[0] == pytest.approx(
+                    exact, abs=1e-14
+                )
+
+
+def test_edges_meeting_at_a_corner_give_a_disk_one_gap():
+    """A.2's step: the wall P3P4 and the step top P4P5 meet at the convex corner P4. A disk
+    (a capsule's cap) in the corner's region, including level with P4 against the wall, is
+    touched at P4 by both edges: the two contacts have one gap, as the corner has."""
+    wall, top = ((0.2, 0.0), (0.2, 0.15)), ((0.2, 0.15), (0.4, 0.15))
+    corner = np.array([0.2, 0.15])
+    c = ca.SX.sym("c", 2)
+    gaps = ca.Function(
+        "g", [c], [ca.vertcat(*(geo.disk_segment_frame(c, 0.03, *e).gap for e in (wall, top)))]
+    )
+    for ang in np.linspace(np.pi / 2, np.pi, 9):  # from above P4 to level with it, left of it
+        for dist in (0.03 - 1e-5, 0.03, 0.0301):
+            centre = corner + dist * np.array([np.cos(ang), np.sin(ang)])
+            exact = np.linalg.norm(centre - corner) - 0.03
+            np.testing.assert_allclose(np.array(gaps(centre)).ravel(), exact, atol=1e-14, rtol=0)
+
     """Finite differences of the gradient stay bounded across the smoothing zone."""
     c = ca.SX.sym("c", 2)
     gap = geo.disk_segment_frame(c, 0.1, *SEG).gap

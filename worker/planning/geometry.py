@@ -59,9 +59,26 @@ def soft_ramp_c2(s: ca.SX, delta: float) -> ca.SX:
     return ca.if_else(s <= -delta, 0.0, ca.if_else(s >= delta, s, 2 * delta * (u**3 - u**4 / 2)))
 
 
-def smooth_clamp01(s: ca.SX, delta: float, ramp=soft_ramp) -> ca.SX:
-    """Clamp of s to [0, 1], exact on [delta, 1 - delta] and outside [-delta, 1 + delta],
-    as smooth as ``ramp`` (``soft_ramp``: C1, ``soft_ramp_c2``: C2) in between."""
+def inner_ramp(s: ca.SX, delta: float) -> ca.SX:
+    """C1 ramp max(0, s) blended on the inside only: exactly 0 for s <= 0, exactly s for
+    s >= 2 delta, soft_ramp(s - delta) + delta smoothstep(s / (2 delta)) in between."""
+    u = s / (2 * delta)
+    blend = soft_ramp(s - delta, delta) + delta * u * u * (3 - 2 * u)
+    return ca.if_else(s <= 0, 0.0, ca.if_else(s >= 2 * delta, s, blend))
+
+
+def inner_ramp_c2(s: ca.SX, delta: float) -> ca.SX:
+    """C2 ``inner_ramp``: soft_ramp_c2(s - delta) + delta smootherstep(s / (2 delta))."""
+    u = s / (2 * delta)
+    blend = soft_ramp_c2(s - delta, delta) + delta * u**3 * (10 - 15 * u + 6 * u * u)
+    return ca.if_else(s <= 0, 0.0, ca.if_else(s >= 2 * delta, s, blend))
+
+
+def inner_clamp01(s: ca.SX, delta: float, ramp=inner_ramp) -> ca.SX:
+    """Clamp of s to [0, 1], exact on [2 delta, 1 - 2 delta] and outside [0, 1], blended
+    (``inner_ramp``: C1, ``inner_ramp_c2``: C2) only inside the interval. A point beyond
+    an end gets exactly the end: where a body touches an edge's end point (a convex corner,
+    or a capsule's cap), every description of that contact has the same gap."""
     return 1.0 - ramp(1.0 - ramp(s, delta), delta)
 
 
@@ -89,19 +106,22 @@ def closest_point_on_segment(a: tuple[float, float], b: tuple[float, float], c: 
     """Closest point to c on the segment [a, b], with a smoothed clamp.
 
     The projection parameter s = (c - a)·(b - a)/|b - a|^2 is clamped to [0, 1] by
-    ``smooth_clamp01``: exact (the foot of the perpendicular) while the projection lies more
-    than SEGMENT_SMOOTHING metres inside the segment, exactly the end point once it lies more
-    than SEGMENT_SMOOTHING beyond an end (the gap is then the distance to the end point: the
-    segment's rounded end), and a quadratic blend within SEGMENT_SMOOTHING of each end. The
-    exact clamp makes the closest point only continuous in c; the blend makes it C1, so
-    the normal and the Hessian of the gap have no jumps where a contact rounds an end.
+    ``inner_clamp01``: exact (the foot of the perpendicular) while the projection lies more
+    than 2 SEGMENT_SMOOTHING metres inside the segment, exactly the end point wherever it
+    lies beyond an end (the gap is then the distance to the end point: the segment's rounded
+    end), and a blend within 2 SEGMENT_SMOOTHING inside each end. The exact clamp makes the
+    closest point only continuous in c; the blend makes it C1, so the normal and the Hessian
+    of the gap have no jumps where a contact rounds an end. The blend lies inside the segment
+    so that at a corner the two edges' gaps and the vertex's are one function: a cap resting
+    on the corner P4 of task A.2 is three contacts, and with a blend about the end their gaps
+    differed by 1e-5 L, which no complementarity with all three loaded can satisfy.
     """
     ax, ay = a
     bx, by = b
     ex, ey = bx - ax, by - ay
     length2 = ex * ex + ey * ey
     s = ((c[0] - ax) * ex + (c[1] - ay) * ey) / length2
-    s = smooth_clamp01(s, SEGMENT_SMOOTHING / length2**0.5)
+    s = inner_clamp01(s, SEGMENT_SMOOTHING / length2**0.5)
     return ca.vertcat(ax + s * ex, ay + s * ey)
 
 
@@ -156,21 +176,22 @@ def capsule_cap_center(center: ca.SX, theta: ca.SX, half_length: float, j: int) 
 
 def closest_point_on_axis(p0: ca.SX, p1: ca.SX, c: ca.SX, length: float) -> ca.SX:
     """Closest point to c on the moving axis segment [p0, p1] of length ``length``, with the
-    projection parameter clamped by a C2 ``smooth_clamp01`` over CAPSULE_BLEND metres.
+    projection parameter clamped by a C2 ``inner_clamp01`` over CAPSULE_BLEND metres.
 
     With the exact clamp the point-capsule gap is C1 only: its Hessian jumps by 1/r where
     the closest point passes from the flat side to a cap (boundary curvature 0 to 1/r), and a
     fingertip pinching the capsule likes to rest right there. On task A.2 IPOPT then stalls
     at its acceptable level, the Hessian regularised every iteration. With the C2 clamp the
-    gap is C2 (the curvature ramps from 0 to 1/r over the blend). The blend moves the
-    closest point by at most 3 CAPSULE_BLEND / 16 along the axis, only within CAPSULE_BLEND
-    of a junction: near the surface the normal turns by less than 3 CAPSULE_BLEND / (16 r)
-    and the gap changes by less than 3 CAPSULE_BLEND^2 / (16 r) (6e-6 m bound, 9e-7 m
-    measured for the A.2 capsule); it is exact elsewhere. The numpy
+    gap is C2 (the curvature ramps from 0 to 1/r over the blend). The blend lies on the flat
+    side, within 2 CAPSULE_BLEND of a junction, and moves the closest point by at most
+    0.4 CAPSULE_BLEND along the axis: near the surface the normal turns by less than
+    0.4 CAPSULE_BLEND / r and the gap grows by about (0.4 CAPSULE_BLEND)^2 / (2 r) (2.7e-6 m
+    for the A.2 capsule); it is exact elsewhere, and exact on the caps, so a point touching a
+    cap has the gap the cap's disk has against that point (one contact, one gap). The numpy
     reference blends the same way, so the independent checks see this model."""
     e = p1 - p0
     s = ca.dot(c - p0, e) / ca.dot(e, e)
-    return p0 + smooth_clamp01(s, CAPSULE_BLEND / length, soft_ramp_c2) * e
+    return p0 + inner_clamp01(s, CAPSULE_BLEND / length, inner_ramp_c2) * e
 
 
 def capsule_point_frame(

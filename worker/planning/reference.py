@@ -5,7 +5,7 @@ Euclidean formulas, used by the independent checks and by the unit tests as grou
 Two exceptions are part of the model, not of its numerics, and are written here again in
 numpy: a capsule's flat side blends into its caps over CAPSULE_BLEND metres for the
 point-capsule gap (see ``geometry.closest_point_on_axis``), and a contact's closest point
-on an edge rounds the edge's ends over SEGMENT_SMOOTHING metres (``blend`` of
+on an edge rounds the edge's ends over 2 SEGMENT_SMOOTHING metres inside the edge (``blend`` of
 ``closest_on_segment``, see ``geometry.closest_point_on_segment``): the direction the model
 gives a contact's impulse there, which the checks of (8b) need; exact distances (the
 penetration checks) use the exact clamp.
@@ -37,7 +37,7 @@ def disk_point(center: np.ndarray, radius: float, p: np.ndarray):
 
 def closest_on_segment(a, b, c: np.ndarray, blend: float = 0.0) -> np.ndarray:
     """Closest point to c on the fixed segment [a, b]: exact, or (``blend`` metres) with
-    the model's C1 rounding of the ends (``geometry.smooth_clamp01`` with its quadratic
+    the model's C1 rounding of the ends (``geometry.inner_clamp01`` with its C1
     ramp)."""
     a = np.asarray(a, float)
     b = np.asarray(b, float)
@@ -47,13 +47,22 @@ def closest_on_segment(a, b, c: np.ndarray, blend: float = 0.0) -> np.ndarray:
         s = np.clip(s, 0.0, 1.0)
     else:
         delta = blend / np.sqrt(e @ e)
-        s = 1.0 - _ramp_c1(1.0 - _ramp_c1(s, delta), delta)
+        s = 1.0 - _inner_ramp_c1(1.0 - _inner_ramp_c1(s, delta), delta)
     return a + s[..., None] * e
 
 
 def _ramp_c1(s: np.ndarray, delta: float) -> np.ndarray:
     """max(0, s), on |s| < delta the quadratic (s + delta)^2 / (4 delta)."""
     return np.where(s <= -delta, 0.0, np.where(s >= delta, s, (s + delta) ** 2 / (4 * delta)))
+
+
+def _inner_ramp_c1(s: np.ndarray, delta: float) -> np.ndarray:
+    """max(0, s), on 0 < s < 2 delta the C1 blend _ramp_c1(s - delta) + delta (3u^2 - 2u^3),
+    u = s / (2 delta): exact for s <= 0, so a point beyond an edge's end gets the end."""
+    s = np.asarray(s, float)
+    u = s / (2 * delta)
+    blend = _ramp_c1(s - delta, delta) + delta * u * u * (3 - 2 * u)
+    return np.where(s <= 0, 0.0, np.where(s >= 2 * delta, s, blend))
 
 
 def disk_segment(center: np.ndarray, radius: float, a, b, blend: float = 0.0):
@@ -100,9 +109,18 @@ def _ramp(s: np.ndarray, delta: float) -> np.ndarray:
     return np.where(s <= -delta, 0.0, np.where(s >= delta, s, 2 * delta * (u**3 - u**4 / 2)))
 
 
+def _inner_ramp(s: np.ndarray, delta: float) -> np.ndarray:
+    """max(0, s), on 0 < s < 2 delta the C2 blend _ramp(s - delta) + delta smootherstep(u),
+    u = s / (2 delta): exact for s <= 0."""
+    s = np.asarray(s, float)
+    u = s / (2 * delta)
+    blend = _ramp(s - delta, delta) + delta * u**3 * (10 - 15 * u + 6 * u * u)
+    return np.where(s <= 0, 0.0, np.where(s >= 2 * delta, s, blend))
+
+
 def blended_clamp01(s: np.ndarray, delta: float) -> np.ndarray:
-    """Clamp to [0, 1], exact outside delta of either end, C2 within."""
-    return 1.0 - _ramp(1.0 - _ramp(np.asarray(s, float), delta), delta)
+    """Clamp to [0, 1], exact outside [0, 1] and on [2 delta, 1 - 2 delta], C2 within."""
+    return 1.0 - _inner_ramp(1.0 - _inner_ramp(np.asarray(s, float), delta), delta)
 
 
 def closest_on_moving_segment(
