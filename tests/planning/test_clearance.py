@@ -93,9 +93,10 @@ def test_gripper_rows_are_the_fingertips_distances_to_every_edge():
     grp = next(g for g in tr.groups if g.name == "hand_clearance")
     assert grp.rows.size == 12 * 2 * (s + 1) * len(edges)
     assert np.all(grp.lb == 0) and np.all(grp.ub > 1e9)
-    v = tr.initial_guess(tr.stage_params()[0][1])
-    g = np.array(ca.Function("g", [nlp["x"], nlp["p"]], [nlp["g"]])(v, 1e-2)).ravel()
-    q = np.asarray(tr.decode(v, np.array([1e-2])).bodies[1].q)  # the gripper's knots
+    params = tr.stage_params()[0][1]  # (σ, ε) of the first stage
+    v = tr.initial_guess(params)
+    g = np.array(ca.Function("g", [nlp["x"], nlp["p"]], [nlp["g"]])(v, params)).ravel()
+    q = np.asarray(tr.decode(v, params).bodies[1].q)  # the gripper's knots
     L = tr.system.scaling.length
     want = []
     for k in range(12):
@@ -106,7 +107,7 @@ def test_gripper_rows_are_the_fingertips_distances_to_every_edge():
                 for e in edges:
                     d = np.linalg.norm(p - ref.closest_on_segment(e.a, e.b, p))
                     want.append((d - 0.05) / L)
-    # the engine's closest point is smoothed within 1 mm of a segment's ends
+    # the engine's closest point is smoothed within 2 mm inside a segment's ends
     assert g[grp.rows] == pytest.approx(want, abs=1e-4)
 
 
