@@ -114,6 +114,8 @@ def test_edges_meeting_at_a_corner_give_a_disk_one_gap():
             exact = np.linalg.norm(centre - corner) - 0.03
             np.testing.assert_allclose(np.array(gaps(centre)).ravel(), exact, atol=1e-14, rtol=0)
 
+
+def test_disk_segment_gap_is_c1_across_the_end_blend():
     """Finite differences of the gradient stay bounded across the smoothing zone."""
     c = ca.SX.sym("c", 2)
     gap = geo.disk_segment_frame(c, 0.1, *SEG).gap

@@ -59,19 +59,23 @@ def soft_ramp_c2(s: ca.SX, delta: float) -> ca.SX:
     return ca.if_else(s <= -delta, 0.0, ca.if_else(s >= delta, s, 2 * delta * (u**3 - u**4 / 2)))
 
 
-def inner_ramp(s: ca.SX, delta: float) -> ca.SX:
-    """C1 ramp max(0, s) blended on the inside only: exactly 0 for s <= 0, exactly s for
-    s >= 2 delta, soft_ramp(s - delta) + delta smoothstep(s / (2 delta)) in between."""
+def _shifted_ramp(s: ca.SX, delta: float, ramp, step) -> ca.SX:
+    """max(0, s) blended on 0 < s < 2 delta only: ramp(s - delta) + step(s / (2 delta), delta),
+    exactly 0 for s <= 0 and exactly s for s >= 2 delta (``step(u, delta)`` rises from 0 to
+    delta with flat ends, as smooth as ``ramp``)."""
     u = s / (2 * delta)
-    blend = soft_ramp(s - delta, delta) + delta * u * u * (3 - 2 * u)
+    blend = ramp(s - delta, delta) + step(u, delta)
     return ca.if_else(s <= 0, 0.0, ca.if_else(s >= 2 * delta, s, blend))
+
+
+def inner_ramp(s: ca.SX, delta: float) -> ca.SX:
+    """C1 ramp max(0, s) blended on the inside only: soft_ramp and the smoothstep."""
+    return _shifted_ramp(s, delta, soft_ramp, lambda u, d: d * u * u * (3 - 2 * u))
 
 
 def inner_ramp_c2(s: ca.SX, delta: float) -> ca.SX:
-    """C2 ``inner_ramp``: soft_ramp_c2(s - delta) + delta smootherstep(s / (2 delta))."""
-    u = s / (2 * delta)
-    blend = soft_ramp_c2(s - delta, delta) + delta * u**3 * (10 - 15 * u + 6 * u * u)
-    return ca.if_else(s <= 0, 0.0, ca.if_else(s >= 2 * delta, s, blend))
+    """C2 ``inner_ramp``: soft_ramp_c2 and the smootherstep."""
+    return _shifted_ramp(s, delta, soft_ramp_c2, lambda u, d: d * u**3 * (10 - 15 * u + 6 * u * u))
 
 
 def inner_clamp01(s: ca.SX, delta: float, ramp=inner_ramp) -> ca.SX:

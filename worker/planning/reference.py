@@ -47,7 +47,7 @@ def closest_on_segment(a, b, c: np.ndarray, blend: float = 0.0) -> np.ndarray:
         s = np.clip(s, 0.0, 1.0)
     else:
         delta = blend / np.sqrt(e @ e)
-        s = 1.0 - _inner_ramp_c1(1.0 - _inner_ramp_c1(s, delta), delta)
+        s = _clamp01(s, delta, _inner_ramp_c1)
     return a + s[..., None] * e
 
 
@@ -56,13 +56,23 @@ def _ramp_c1(s: np.ndarray, delta: float) -> np.ndarray:
     return np.where(s <= -delta, 0.0, np.where(s >= delta, s, (s + delta) ** 2 / (4 * delta)))
 
 
-def _inner_ramp_c1(s: np.ndarray, delta: float) -> np.ndarray:
-    """max(0, s), on 0 < s < 2 delta the C1 blend _ramp_c1(s - delta) + delta (3u^2 - 2u^3),
-    u = s / (2 delta): exact for s <= 0, so a point beyond an edge's end gets the end."""
+def _shifted(s: np.ndarray, delta: float, ramp, step) -> np.ndarray:
+    """max(0, s), on 0 < s < 2 delta the blend ramp(s - delta) + step(s / (2 delta), delta):
+    exact for s <= 0, so a point beyond an end gets the end (``geometry._shifted_ramp``)."""
     s = np.asarray(s, float)
     u = s / (2 * delta)
-    blend = _ramp_c1(s - delta, delta) + delta * u * u * (3 - 2 * u)
+    blend = ramp(s - delta, delta) + step(u, delta)
     return np.where(s <= 0, 0.0, np.where(s >= 2 * delta, s, blend))
+
+
+def _inner_ramp_c1(s: np.ndarray, delta: float) -> np.ndarray:
+    """C1: _ramp_c1 and the smoothstep 3u^2 - 2u^3."""
+    return _shifted(s, delta, _ramp_c1, lambda u, d: d * u * u * (3 - 2 * u))
+
+
+def _clamp01(s: np.ndarray, delta: float, ramp) -> np.ndarray:
+    """Clamp of s to [0, 1] from a ramp max(0, s): 1 - ramp(1 - ramp(s))."""
+    return 1.0 - ramp(1.0 - ramp(np.asarray(s, float), delta), delta)
 
 
 def disk_segment(center: np.ndarray, radius: float, a, b, blend: float = 0.0):
@@ -110,17 +120,13 @@ def _ramp(s: np.ndarray, delta: float) -> np.ndarray:
 
 
 def _inner_ramp(s: np.ndarray, delta: float) -> np.ndarray:
-    """max(0, s), on 0 < s < 2 delta the C2 blend _ramp(s - delta) + delta smootherstep(u),
-    u = s / (2 delta): exact for s <= 0."""
-    s = np.asarray(s, float)
-    u = s / (2 * delta)
-    blend = _ramp(s - delta, delta) + delta * u**3 * (10 - 15 * u + 6 * u * u)
-    return np.where(s <= 0, 0.0, np.where(s >= 2 * delta, s, blend))
+    """C2: _ramp and the smootherstep 6u^5 - 15u^4 + 10u^3."""
+    return _shifted(s, delta, _ramp, lambda u, d: d * u**3 * (10 - 15 * u + 6 * u * u))
 
 
 def blended_clamp01(s: np.ndarray, delta: float) -> np.ndarray:
     """Clamp to [0, 1], exact outside [0, 1] and on [2 delta, 1 - 2 delta], C2 within."""
-    return 1.0 - _inner_ramp(1.0 - _inner_ramp(np.asarray(s, float), delta), delta)
+    return _clamp01(s, delta, _inner_ramp)
 
 
 def closest_on_moving_segment(
