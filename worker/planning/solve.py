@@ -10,6 +10,7 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
+from worker.planning.allocator import retained_heap
 from worker.planning.checks import check_result
 from worker.planning.derivatives import stage_derivatives
 from worker.planning.guess import settle
@@ -187,7 +188,14 @@ class Planner:
         return {}
 
     def solve(self, on_iteration: OnIteration | None = None, stage_offset: int = 0) -> PlanResult:
-        """Run the homotopy stages; with ``solver.refine_from_N``, first on the coarse grid."""
+        """Run the homotopy stages; with ``solver.refine_from_N``, first on the coarse grid.
+
+        Freed memory stays in the process meanwhile (``allocator``: MUMPS's workspace is
+        not faulted in afresh for every factorisation)."""
+        with retained_heap():
+            return self._solve(on_iteration, stage_offset)
+
+    def _solve(self, on_iteration: OnIteration | None, stage_offset: int) -> PlanResult:
         t_start = time.perf_counter()
         stages = self.tr.stage_params()
         prior: list[HomotopyStage] = []

@@ -1,0 +1,82 @@
+"""Keep freed memory in the process while IPOPT runs (glibc's malloc and MUMPS).
+
+MUMPS allocates its factorisation workspace for every numerical factorisation (IPOPT's
+``mumps_mem_percent`` 1000 % of its estimate: ~80 MB on A.1's fine grid) and frees it
+afterwards. glibc's defaults hand such memory back to the kernel at once: blocks above
+``M_MMAP_THRESHOLD`` are unmapped, and a free top of the heap larger than
+``M_TRIM_THRESHOLD`` is trimmed. The next factorisation then faults every page in again,
+zeroed by the kernel: on A.1 that is a quarter of the solve's wall time (bench/README,
+fifteenth session). With ``M_MMAP_MAX`` 0 and a huge ``M_TRIM_THRESHOLD`` the freed memory
+stays in the heap and is reused; the peak memory is the same (the workspace is needed at
+its peak either way) and the numbers are bit-identical.
+
+``retained_heap()`` sets both for the process (once; glibc only: elsewhere it does
+nothing) and, when the outermost solve ends, ``malloc_trim(0)`` gives the free memory back,
+so a long-lived worker does not keep a finished plan's peak. ``ECPLAN_RETAIN_HEAP=0`` in the
+environment switches it off. If the heap cannot grow, glibc still falls back to ``mmap``
+(and threads' arenas do so above their heap size), so no allocation fails for it.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import ctypes
+import os
+from collections.abc import Iterator
+
+M_TRIM_THRESHOLD = -1  # glibc's <malloc.h>
+M_MMAP_MAX = -4
+TRIM_THRESHOLD = 2**31 - 1  # bytes (mallopt takes an int): no trim while a solve runs
+
+_state: dict[str, object] = {"libc": None, "applied": False, "depth": 0}
+
+
+def _glibc() -> ctypes.CDLL | None:
+    if _state["libc"] is None:
+        try:
+            libc = ctypes.CDLL("libc.so.6")
+            libc.mallopt.argtypes = [ctypes.c_int, ctypes.c_int]
+            libc.mallopt.restype = ctypes.c_int
+            libc.malloc_trim.argtypes = [ctypes.c_size_t]
+            libc.malloc_trim.restype = ctypes.c_int
+            _state["libc"] = libc
+        except (OSError, AttributeError):  # not glibc (musl, macOS): leave malloc alone
+            _state["libc"] = False
+    return _state["libc"] or None
+
+
+def enabled() -> bool:
+    return os.environ.get("ECPLAN_RETAIN_HEAP", "1").strip().lower() not in ("0", "no", "false")
+
+
+def retain_freed_memory() -> bool:
+    """Keep freed memory in this process from now on; True if glibc took both settings."""
+    libc = _glibc()
+    if libc is None or not enabled():
+        return False
+    if not _state["applied"]:
+        ok_mmap = libc.mallopt(M_MMAP_MAX, 0) == 1
+        ok_trim = libc.mallopt(M_TRIM_THRESHOLD, TRIM_THRESHOLD) == 1
+        _state["applied"] = ok_mmap and ok_trim
+    return bool(_state["applied"])
+
+
+def release_freed_memory() -> bool:
+    """``malloc_trim(0)``: return the heap's free memory to the kernel."""
+    libc = _glibc()
+    if libc is None or not _state["applied"]:
+        return False
+    return libc.malloc_trim(0) == 1
+
+
+@contextlib.contextmanager
+def retained_heap() -> Iterator[bool]:
+    """Freed memory stays in the process inside; the outermost exit trims the heap."""
+    applied = retain_freed_memory()
+    _state["depth"] = int(_state["depth"]) + 1
+    try:
+        yield applied
+    finally:
+        _state["depth"] = int(_state["depth"]) - 1
+        if _state["depth"] == 0:
+            release_freed_memory()
