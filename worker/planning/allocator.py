@@ -22,6 +22,7 @@ from __future__ import annotations
 import contextlib
 import ctypes
 import os
+import threading
 from collections.abc import Iterator
 
 M_TRIM_THRESHOLD = -1  # glibc's <malloc.h>
@@ -29,6 +30,7 @@ M_MMAP_MAX = -4
 TRIM_THRESHOLD = 2**31 - 1  # bytes (mallopt takes an int): no trim while a solve runs
 
 _state: dict[str, object] = {"libc": None, "applied": False, "depth": 0}
+_lock = threading.Lock()  # solves in threads (a thread pool) share the depth count
 
 
 def _glibc() -> ctypes.CDLL | None:
@@ -71,12 +73,15 @@ def release_freed_memory() -> bool:
 
 @contextlib.contextmanager
 def retained_heap() -> Iterator[bool]:
-    """Freed memory stays in the process inside; the outermost exit trims the heap."""
-    applied = retain_freed_memory()
-    _state["depth"] = int(_state["depth"]) + 1
+    """Freed memory stays in the process inside; the outermost exit trims the heap (with
+    solves in several threads: when the last one ends)."""
+    with _lock:
+        applied = retain_freed_memory()
+        _state["depth"] = int(_state["depth"]) + 1
     try:
         yield applied
     finally:
-        _state["depth"] = int(_state["depth"]) - 1
-        if _state["depth"] == 0:
-            release_freed_memory()
+        with _lock:
+            _state["depth"] = int(_state["depth"]) - 1
+            if _state["depth"] == 0:
+                release_freed_memory()
