@@ -21,15 +21,12 @@ baseline slower still, so the measured ratio is conservative.)
 
 from __future__ import annotations
 
-import contextlib
 import time
-from collections.abc import Iterator
 from typing import Any
 
 import casadi as ca
 import numpy as np
 
-import worker.planning.solve as engine_solve
 from worker.planning.penalty import PARAM_NAMES
 from worker.planning.solve import Planner
 
@@ -112,34 +109,6 @@ def opti_problem_ts(tr: Any) -> ca.Opti:
     return opti
 
 
-@contextlib.contextmanager
-def _coarse_planner(cls: type) -> Iterator[None]:
-    """The engine's grid refinement builds its coarse problem as ``Planner(...)``: make that
-    a baseline problem too while a baseline solves."""
-    real = engine_solve.Planner
-    engine_solve.Planner = cls
-    try:
-        yield
-    finally:
-        engine_solve.Planner = real
-
-
-@contextlib.contextmanager
-def _no_expand() -> Iterator[None]:
-    """The engine asks ``nlpsol`` to expand its whole NLP to SX; the newcomer's MX problem
-    stays MX (``expand`` False), everything else as the engine passes it."""
-    real = ca.nlpsol
-
-    def nlpsol(name: str, plugin: str, nlp: Any, opts: dict[str, Any] | None = None):
-        return real(name, plugin, nlp, {**(opts or {}), "expand": False})
-
-    ca.nlpsol = nlpsol
-    try:
-        yield
-    finally:
-        ca.nlpsol = real
-
-
 class BaselineUnavailable(RuntimeError):
     """No baseline for this problem: an unknown transcription, or solver options that change
     the algorithm rather than the formulation."""
@@ -147,6 +116,10 @@ class BaselineUnavailable(RuntimeError):
 
 class BaselinePlanner(Planner):
     """A ``Planner`` whose NLP is the Opti formulation (see the module docstring)."""
+
+    # The engine asks ``nlpsol`` to expand its whole NLP to SX; the newcomer's MX problem
+    # stays MX, everything else as the engine passes it.
+    expand_nlp = False
 
     def __init__(self, scenario: Any):
         super().__init__(scenario)  # the engine's problem: bounds, guess, stages, groups
@@ -174,14 +147,6 @@ class BaselinePlanner(Planner):
         """CasADi generates the derivatives of the Opti problem in the first IPOPT instance
         (the later ones reuse them, as the engine's do), whatever ``solver.derivatives``."""
         return {}
-
-    def solver(self, *args: Any, **kwargs: Any) -> ca.Function:
-        with _no_expand():
-            return super().solver(*args, **kwargs)
-
-    def solve(self, *args: Any, **kwargs: Any):
-        with _coarse_planner(type(self)):
-            return super().solve(*args, **kwargs)
 
 
 def equivalence(bp: BaselinePlanner, seed: int = 0) -> dict[str, float]:
