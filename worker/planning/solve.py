@@ -2,13 +2,9 @@
 
 from __future__ import annotations
 
-import contextlib
-import logging
 import math
-import os
-import threading
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from typing import Any
 
 import casadi as ca
@@ -31,44 +27,9 @@ from worker.planning.system import System
 from worker.planning.transcription import make_transcription
 
 OnIteration = Callable[[IterationInfo, Trajectory | None], bool | None]
-log = logging.getLogger(__name__)
 EVAL_STATS = ("nlp_f", "nlp_g", "nlp_grad", "nlp_grad_f", "nlp_jac_g", "nlp_hess_l")
 # nlpsol's options for the derivative functions, and the functions' names in an instance
 DERIVATIVES = {"grad_f": "nlp_grad_f", "jac_g": "nlp_jac_g", "hess_lag": "nlp_hess_l"}
-
-
-def build_ahead_enabled() -> bool:
-    """Whether ``ahead`` may use a thread: this CasADi's symbolics are thread-safe (its
-    ``CASADI_WITH_THREADSAFE_SYMBOLICS``; the PyPI wheel's are) and ``ECPLAN_BUILD_AHEAD`` is
-    not 0."""
-    if os.environ.get("ECPLAN_BUILD_AHEAD", "1").strip().lower() in ("0", "no", "false"):
-        return False
-    return "CASADI_WITH_THREADSAFE_SYMBOLICS" in ca.CasadiMeta.compiler_flags()
-
-
-@contextlib.contextmanager
-def ahead(work: Callable[[], None]) -> Iterator[None]:
-    """Run ``work`` in a thread while the body runs, and wait for it when the body ends.
-
-    CasADi releases the GIL inside its calls, so a solve in the body and ``work`` run on two
-    cores. ``work`` only prepares what the code after the body would otherwise do itself
-    (if it fails, that code does it again, in this thread, and meets the error there).
-    Without a thread-safe CasADi or with ``ECPLAN_BUILD_AHEAD=0`` ``work`` is not run here
-    at all. If the body raises, the thread is left to finish on its own."""
-    if not build_ahead_enabled():
-        yield
-        return
-
-    def run() -> None:
-        try:
-            work()
-        except Exception:  # redone, and reported, by the code after the body
-            log.debug("work ahead failed; it is redone after the body", exc_info=True)
-
-    thread = threading.Thread(target=run, name="ecplan-ahead", daemon=True)
-    thread.start()
-    yield
-    thread.join()
 
 
 class _IterationCallback(ca.Callback):
@@ -227,14 +188,6 @@ class Planner:
             return stage_derivatives(self.tr.stage_map, self.nlp, absolute_curvature=absolute)
         return {}
 
-    def prepare_derivatives(self) -> None:
-        """Generate the gradient, constraint Jacobian and Lagrangian Hessian now (the first
-        IPOPT instance's cost: 2-3 s on A.1's fine grid, 25 s on A.2's), by an instance that
-        is thrown away; every instance of ``solve`` then reuses them. The functions do not
-        depend on the instance's options, so the numbers are the same either way."""
-        if self._derivatives is None or not set(DERIVATIVES) <= self._derivatives.keys():
-            self.solver(None)
-
     def solve(self, on_iteration: OnIteration | None = None, stage_offset: int = 0) -> PlanResult:
         """Run the homotopy stages; with ``solver.refine_from_N``, first on the coarse grid.
 
@@ -264,9 +217,7 @@ class Planner:
                     ),
                 }
             )
-            # this grid's derivatives are generated meanwhile, on the other core (``ahead``)
-            with ahead(self.prepare_derivatives):
-                coarse = type(self)(coarse_sc).solve(on_iteration, stage_offset)
+            coarse = type(self)(coarse_sc).solve(on_iteration, stage_offset)
             r = coarse.report
             prior = [
                 st.model_copy(update={"name": f"coarse_N{refine}/{st.name}"}) for st in r.stages
