@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import json
 import os
+import platform
 import subprocess
 import sys
 import textwrap
@@ -16,8 +17,7 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[2]
 glibc_only = pytest.mark.skipif(
-    not sys.platform.startswith("linux") or os.confstr("CS_GNU_LIBC_VERSION") is None,
-    reason="the allocator settings are glibc's",
+    platform.libc_ver()[0] != "glibc", reason="the allocator settings are glibc's"
 )
 
 RSS_AFTER_FREE = textwrap.dedent(
