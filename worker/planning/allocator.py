@@ -29,22 +29,27 @@ M_TRIM_THRESHOLD = -1  # glibc's <malloc.h>
 M_MMAP_MAX = -4
 TRIM_THRESHOLD = 2**31 - 1  # bytes (mallopt takes an int): no trim while a solve runs
 
-_state: dict[str, object] = {"libc": None, "applied": False, "depth": 0}
-_lock = threading.Lock()  # solves in threads (a thread pool) share the depth count
+_libc: ctypes.CDLL | None = None
+_looked_up = False
+_applied = False  # both settings taken (once per process)
+_depth = 0  # solves running (nested: a coarse grid inside; or in several threads)
+_lock = threading.Lock()
 
 
 def _glibc() -> ctypes.CDLL | None:
-    if _state["libc"] is None:
+    global _libc, _looked_up
+    if not _looked_up:
+        _looked_up = True
         try:
             libc = ctypes.CDLL("libc.so.6")
             libc.mallopt.argtypes = [ctypes.c_int, ctypes.c_int]
             libc.mallopt.restype = ctypes.c_int
             libc.malloc_trim.argtypes = [ctypes.c_size_t]
             libc.malloc_trim.restype = ctypes.c_int
-            _state["libc"] = libc
+            _libc = libc
         except (OSError, AttributeError):  # not glibc (musl, macOS): leave malloc alone
-            _state["libc"] = False
-    return _state["libc"] or None
+            _libc = None
+    return _libc
 
 
 def enabled() -> bool:
@@ -53,20 +58,21 @@ def enabled() -> bool:
 
 def retain_freed_memory() -> bool:
     """Keep freed memory in this process from now on; True if glibc took both settings."""
+    global _applied
     libc = _glibc()
     if libc is None or not enabled():
         return False
-    if not _state["applied"]:
+    if not _applied:
         ok_mmap = libc.mallopt(M_MMAP_MAX, 0) == 1
         ok_trim = libc.mallopt(M_TRIM_THRESHOLD, TRIM_THRESHOLD) == 1
-        _state["applied"] = ok_mmap and ok_trim
-    return bool(_state["applied"])
+        _applied = ok_mmap and ok_trim
+    return _applied
 
 
 def release_freed_memory() -> bool:
     """``malloc_trim(0)``: return the heap's free memory to the kernel."""
     libc = _glibc()
-    if libc is None or not _state["applied"]:
+    if libc is None or not _applied:
         return False
     return libc.malloc_trim(0) == 1
 
@@ -75,13 +81,14 @@ def release_freed_memory() -> bool:
 def retained_heap() -> Iterator[bool]:
     """Freed memory stays in the process inside; the outermost exit trims the heap (with
     solves in several threads: when the last one ends)."""
+    global _depth
     with _lock:
         applied = retain_freed_memory()
-        _state["depth"] = int(_state["depth"]) + 1
+        _depth += 1
     try:
         yield applied
     finally:
         with _lock:
-            _state["depth"] = int(_state["depth"]) - 1
-            if _state["depth"] == 0:
+            _depth -= 1
+            if _depth == 0:
                 release_freed_memory()

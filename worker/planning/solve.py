@@ -28,8 +28,6 @@ from worker.planning.transcription import make_transcription
 
 OnIteration = Callable[[IterationInfo, Trajectory | None], bool | None]
 EVAL_STATS = ("nlp_f", "nlp_g", "nlp_grad", "nlp_grad_f", "nlp_jac_g", "nlp_hess_l")
-# nlpsol's options for the derivative functions, and the functions' names in an instance
-DERIVATIVES = {"grad_f": "nlp_grad_f", "jac_g": "nlp_jac_g", "hess_lag": "nlp_hess_l"}
 
 
 class _IterationCallback(ca.Callback):
@@ -174,7 +172,11 @@ class Planner:
             self._derivatives = self.derivative_functions()
         opts.update(self._derivatives)
         solver = ca.nlpsol("ecplan", "ipopt", self.nlp, opts)
-        for key, name in DERIVATIVES.items():
+        for key, name in (
+            ("grad_f", "nlp_grad_f"),
+            ("jac_g", "nlp_jac_g"),
+            ("hess_lag", "nlp_hess_l"),
+        ):
             self._derivatives.setdefault(key, solver.get_function(name))
         return solver
 
