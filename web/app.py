@@ -6,6 +6,7 @@ from __future__ import annotations
 import logging
 import threading
 import time
+import warnings
 from typing import Any
 
 import numpy as np
@@ -27,6 +28,12 @@ FPS = 20.0
 # The dropdown's first entry: a job can be chosen only by changing the value, so the value
 # rests here (not on a job) unless that job is the one shown.
 CHOOSE_JOB, NO_JOBS = "(choose a job)", "(no jobs)"
+# viser warns once per connection when a message is queued after the connection closed. A
+# tab can close at any instant while a session's threads (playback, live snapshots, the
+# connect handler drawing a plan) write to its scene: viser closes the connection before it
+# calls ``on_client_disconnect``, so no check of ours can close that window. The session
+# stops writing once ``Session.close`` has run; the frames dropped before are expected.
+CLOSED_TAB_WARNING = r"Queued a \w+ on a closed connection"
 PALETTE = ["#d9534f", "#2e86de", "#27ae60", "#8e44ad", "#e67e22", "#16a085", "#7f8c8d"]
 
 
@@ -422,6 +429,7 @@ class ViewerApp:
         self.result = result
         self.plan_id = plan_id
         self.sessions: dict[int, Session] = {}
+        warnings.filterwarnings("ignore", message=CLOSED_TAB_WARNING, category=UserWarning)
         self.server = viser.ViserServer(host=host, port=port, label="ecplan", verbose=verbose)
         if result is not None:
             set_camera(self.server.initial_camera, SceneModel.from_result(result))

@@ -181,6 +181,22 @@ def test_tabs_have_their_own_playback(browser, app, page):
         other.close()
 
 
+def test_a_tab_closed_while_playing_stops_its_session(browser, app, page):
+    other = open_page(browser, app.url)
+    try:
+        second = session_of(app, 2)
+        start = float(second.slider.value)
+        second.toggle_play()  # its playback thread now writes to the scene every frame
+        wait_for(lambda: second.slider.value != start, what="second tab playing")
+    finally:
+        other.close()
+    wait_for(second.closed.is_set, what="closed tab's session closed")
+    second._player.join(timeout=5.0)
+    assert not second._player.is_alive()  # no more writes to the departed tab's scene
+    assert second not in app.sessions.values()
+    assert session_of(app).closed.is_set() is False  # the first tab is untouched
+
+
 def _downloaded(page: Page, button: str, filename: str) -> bytes:
     """Click an Export button, then the link of the file viser offers in its notification."""
     if not page.get_by_role("button", name=button).is_visible():

@@ -2,9 +2,13 @@
 
 from __future__ import annotations
 
+import contextlib
+import logging
 import math
+import os
+import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from typing import Any
 
 import casadi as ca
@@ -28,6 +32,67 @@ from worker.planning.transcription import make_transcription
 
 OnIteration = Callable[[IterationInfo, Trajectory | None], bool | None]
 EVAL_STATS = ("nlp_f", "nlp_g", "nlp_grad", "nlp_grad_f", "nlp_jac_g", "nlp_hess_l")
+log = logging.getLogger(__name__)
+
+
+def work_ahead_enabled() -> bool:
+    """Whether ``beside_first_solve`` may use a thread: ``ECPLAN_WORK_AHEAD`` is not 0, this
+    CasADi's symbolics are thread-safe (``CASADI_WITH_THREADSAFE_SYMBOLICS``; the PyPI
+    wheel's are) and the process may run on two cores or more (on one core the thread would
+    only take turns with IPOPT)."""
+    if os.environ.get("ECPLAN_WORK_AHEAD", "1").strip().lower() in ("0", "no", "false"):
+        return False
+    if "CASADI_WITH_THREADSAFE_SYMBOLICS" not in ca.CasadiMeta.compiler_flags():
+        return False
+    try:
+        cores = len(os.sched_getaffinity(0))
+    except AttributeError:  # not Linux
+        cores = os.cpu_count() or 1
+    return cores >= 2
+
+
+@contextlib.contextmanager
+def beside_first_solve(
+    jobs: list[Callable[[], None]], skip: threading.Event | None = None
+) -> Iterator[None]:
+    """Run ``jobs`` in a thread while the body (the solve's first IPOPT call) runs; wait for
+    them when it ends.
+
+    CasADi releases the GIL inside its calls, so IPOPT and the jobs run on two cores. The
+    window is deliberately narrow: beside the jobs only IPOPT runs, on an instance built
+    before, and the iteration callback's numerical evaluations of functions built before
+    (the caller builds everything they use first). Never two constructions of CasADi
+    functions at once: two ``nlpsol`` calls in two threads corrupted the heap (bench/README,
+    fifteenth session). A job only prepares what later code would do anyway, so one that
+    fails is logged and left to that code, which redoes it and meets the error itself.
+
+    Jobs not started yet are dropped once ``skip`` is set (the solve was stopped) or the body
+    raised; the one running is waited for all the same (a CasADi construction cannot be
+    interrupted, and nothing else may construct meanwhile), which bounds how long a stop or a
+    time limit waits: one grid's derivatives."""
+    if not jobs or not work_ahead_enabled():
+        yield
+        return
+    skip = skip if skip is not None else threading.Event()
+
+    def run() -> None:
+        for job in jobs:
+            if skip.is_set():
+                return
+            try:
+                job()
+            except Exception:
+                log.warning("work ahead failed; it is redone when needed", exc_info=True)
+
+    thread = threading.Thread(target=run, name="ecplan-work-ahead", daemon=True)
+    thread.start()
+    try:
+        yield
+    except BaseException:
+        skip.set()
+        raise
+    finally:
+        thread.join()
 
 
 class _IterationCallback(ca.Callback):
@@ -80,6 +145,8 @@ class Planner:
         self.n = self.tr.n
         self.m = int(self.tr.lbg.size)
         self._derivatives: dict[str, ca.Function] | None = None  # shared by every instance
+        # finer grids' preparation, run beside this planner's first IPOPT call
+        self._work_ahead: list[Callable[[], None]] = []
         self.build_time = time.perf_counter() - t0
 
     # -- report helpers -------------------------------------------------------------------
@@ -190,6 +257,16 @@ class Planner:
             return stage_derivatives(self.tr.stage_map, self.nlp, absolute_curvature=absolute)
         return {}
 
+    def prepare_derivatives(self) -> None:
+        """Generate the gradient, constraint Jacobian and Lagrangian Hessian now, by an IPOPT
+        instance that is thrown away (generating them is most of the first instance's cost:
+        2-3 s on A.1's fine grid, ~25 s on A.2's); every instance of ``solve`` reuses them.
+        They do not depend on the instance's options: the numbers are the same either way."""
+        if self._derivatives is None or not {"grad_f", "jac_g", "hess_lag"} <= set(
+            self._derivatives
+        ):
+            self.solver(None)
+
     def solve(self, on_iteration: OnIteration | None = None, stage_offset: int = 0) -> PlanResult:
         """Run the homotopy stages; with ``solver.refine_from_N``, first on the coarse grid.
 
@@ -219,7 +296,12 @@ class Planner:
                     ),
                 }
             )
-            coarse = type(self)(coarse_sc).solve(on_iteration, stage_offset)
+            coarse_planner = type(self)(coarse_sc)
+            # this grid's derivatives (and those of the finer grids above) are generated on
+            # the other core while the coarsest grid's first stage solves
+            coarse_planner._work_ahead = [self.prepare_derivatives, *self._work_ahead]
+            self._work_ahead = []
+            coarse = coarse_planner.solve(on_iteration, stage_offset)
             r = coarse.report
             prior = [
                 st.model_copy(update={"name": f"coarse_N{refine}/{st.name}"}) for st in r.stages
@@ -241,6 +323,7 @@ class Planner:
             modes = ["refined"] + ["warm"] * (k - 1)
             stage_offset += len(prior)
         state = {"stage": 0, "iter": 0, "stop": False, "name": stages[0][0]}
+        stopping = threading.Event()
         lbg, ubg = self.tr.lbg, self.tr.ubg
         every = self.scenario.solver.iterate_every
 
@@ -268,6 +351,8 @@ class Planner:
             snapshot = self.tr.decode(x, params) if it % every == 0 else None
             stop = bool(on_iteration(info, snapshot))
             state["stop"] = state["stop"] or stop
+            if state["stop"]:
+                stopping.set()  # no further work ahead for grids that will not be solved
             return state["stop"]
 
         self._g_fun = ca.Function("g_eval", [self.nlp["x"], self.nlp["p"]], [self.nlp["g"]])
@@ -276,6 +361,9 @@ class Planner:
         solvers = {key: self.solver(callback, *key) for key in dict.fromkeys(keys)}
         if v is None:
             v = self.tr.initial_guess(stages[0][1])
+        # everything the iteration callback evaluates exists before any work ahead starts
+        _ = self.tr.diagnostics_map
+        work_ahead, self._work_ahead = self._work_ahead, []
         stage_reports: list[HomotopyStage] = []
         sol = None
         status, success = "Not_Run", False
@@ -297,7 +385,9 @@ class Planner:
                 args.update(lam_g0=lam_g, lam_x0=lam_x)
             solver = solvers[keys[i]]
             self._solver = solver
-            sol = solver(**args)
+            with beside_first_solve(work_ahead, stopping):
+                sol = solver(**args)
+            work_ahead = []
             st = solver.stats()
             status = str(st.get("return_status", "unknown"))
             success = bool(st.get("success", False)) and status == "Solve_Succeeded"

@@ -1,0 +1,157 @@
+"""Work ahead (worker.planning.solve.beside_first_solve): the finer grids' derivatives are
+generated in a thread while the coarsest grid's first IPOPT call runs; the plan is the same
+to the last bit."""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import subprocess
+import sys
+import textwrap
+import threading
+import time
+from pathlib import Path
+
+import pytest
+
+from worker.planning import solve
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def test_the_wheel_allows_it(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("ECPLAN_WORK_AHEAD", "1")
+    # the PyPI wheel is built with thread-safe symbolics, and this machine has two cores
+    assert solve.work_ahead_enabled()
+
+
+def test_jobs_run_beside_the_body_and_are_waited_for(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("ECPLAN_WORK_AHEAD", "1")
+    started, done = threading.Event(), []
+
+    def job(tag: str) -> None:
+        started.set()
+        time.sleep(0.2)
+        done.append((tag, threading.current_thread().name))
+
+    with solve.beside_first_solve([lambda: job("a"), lambda: job("b")]):
+        assert started.wait(5.0)  # running while the body runs
+        assert done == []
+    # both finished, in order, on the one thread, when the body ended
+    assert done == [("a", "ecplan-work-ahead"), ("b", "ecplan-work-ahead")]
+
+
+def test_a_failing_job_is_logged_and_the_rest_still_run(
+    monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture
+) -> None:
+    monkeypatch.setenv("ECPLAN_WORK_AHEAD", "1")
+    ran = []
+
+    def boom() -> None:
+        raise RuntimeError("boom")
+
+    with (
+        caplog.at_level(logging.WARNING, logger="worker.planning.solve"),
+        solve.beside_first_solve([boom, lambda: ran.append(1)]),
+    ):
+        pass  # no exception here: the code after the body redoes the work itself
+    assert ran == [1]
+    assert any("work ahead failed" in r.getMessage() for r in caplog.records)
+
+
+def test_a_stop_drops_the_jobs_not_started_and_waits_for_the_running_one(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    monkeypatch.setenv("ECPLAN_WORK_AHEAD", "1")
+    skip, started, ran = threading.Event(), threading.Event(), []
+
+    def first() -> None:
+        started.set()
+        time.sleep(0.3)
+        ran.append("first")
+
+    with solve.beside_first_solve([first, lambda: ran.append("second")], skip):
+        assert started.wait(5.0)
+        skip.set()  # the solve was stopped while the first job ran
+    assert ran == ["first"]  # waited for, and the second one dropped
+
+
+def test_an_error_in_the_body_drops_the_rest_and_propagates(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    monkeypatch.setenv("ECPLAN_WORK_AHEAD", "1")
+    started, ran = threading.Event(), []
+
+    def first() -> None:
+        started.set()
+        time.sleep(0.3)
+        ran.append("first")
+
+    with (
+        pytest.raises(KeyError),
+        solve.beside_first_solve([first, lambda: ran.append("second")]),
+    ):
+        assert started.wait(5.0)
+        raise KeyError("time limit")
+    assert ran == ["first"]
+
+
+def test_switched_off_the_jobs_do_not_run(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("ECPLAN_WORK_AHEAD", "0")
+    assert not solve.work_ahead_enabled()
+    ran = []
+    with solve.beside_first_solve([lambda: ran.append(1)]):
+        pass
+    assert ran == []
+
+
+SOLVE = textwrap.dedent(
+    """
+    import json, threading
+    from worker.planning.library import load_scenario
+    from worker.planning import solve
+
+    prepared = []
+    original = solve.Planner.prepare_derivatives
+
+    def prepare(self):
+        prepared.append([self.tr.N, threading.current_thread().name])
+        original(self)
+
+    solve.Planner.prepare_derivatives = prepare
+    sc = load_scenario("disk_push_small", {"horizon": {"N": 40},
+                                            "solver": {"refine_from_N": [10, 20]}})
+    r = solve.solve_scenario(sc)
+    print(json.dumps({"stages": [s.name for s in r.report.stages], "prepared": prepared,
+                      "success": r.report.success, "iterations": r.report.iterations,
+                      "objective": r.report.objective,
+                      "nnz": [r.report.nnz_jacobian, r.report.nnz_hessian],
+                      "trajectory": r.trajectory.model_dump(mode="json")}))
+    """
+)
+
+
+def _run(env: dict[str, str]) -> dict:
+    full = {**os.environ, "PYTHONPATH": str(ROOT), **env}
+    out = subprocess.run(
+        [sys.executable, "-c", SOLVE], capture_output=True, text=True, env=full, timeout=600
+    )
+    assert out.returncode == 0, out.stderr
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def test_a_refined_plan_is_bit_identical_with_and_without_it() -> None:
+    on = _run({"ECPLAN_WORK_AHEAD": "1"})
+    off = _run({"ECPLAN_WORK_AHEAD": "0"})
+    # two coarser grids: both finer grids' derivatives were made on the thread, the finest
+    # last, while the N = 10 grid solved its first stage
+    assert any("coarse_N10/" in name for name in on["stages"])
+    assert on["prepared"] == [[20, "ecplan-work-ahead"], [40, "ecplan-work-ahead"]]
+    assert off["prepared"] == []
+    assert on["success"] and off["success"]
+    assert on["iterations"] == off["iterations"]
+    assert on["objective"] == off["objective"]
+    assert on["nnz"] == off["nnz"]
+    assert on["trajectory"] == off["trajectory"]
