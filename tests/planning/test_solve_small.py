@@ -108,6 +108,20 @@ def test_non_convergence_is_reported_not_raised():
     assert r.report.status == "Maximum_Iterations_Exceeded"
 
 
+def test_a_final_stage_at_the_acceptable_level_is_run_once_more_and_still_reported():
+    # IPOPT stops at its first acceptable iterate: never the tolerance it was asked for
+    sc = load_scenario(
+        "disk_push_small",
+        {"solver.tol": 1e-12, "solver.ipopt": {"acceptable_iter": 1, "acceptable_tol": 1e-1}},
+    )
+    r = solve_scenario(sc)
+    names = [s.name for s in r.report.stages]
+    assert names[-2:] == ["calibrated", "calibrated/again"]  # once more, not more
+    assert [s.status for s in r.report.stages[-2:]] == ["Solved_To_Acceptable_Level"] * 2
+    assert r.report.stages[-1].iterations >= 1  # it ran, from the first run's point
+    assert not r.report.success and r.report.status == "Solved_To_Acceptable_Level"
+
+
 @pytest.mark.parametrize(
     ("scenario", "overrides", "expected"),
     [

@@ -370,6 +370,7 @@ class Planner:
         # the stage to run instead of the rest of the homotopy when one fails
         rescue = self.tr.rescue_stage()
         last_good = None  # (v, lam_g, lam_x) of the latest stage that succeeded
+        retried = -1  # the index of the final stage's second run, if it had one
         i, prev = 0, None
         while i < len(stages):
             name, params = stages[i]
@@ -398,7 +399,7 @@ class Planner:
             stage_reports.append(
                 HomotopyStage(
                     index=stage_offset + i,
-                    name=name,
+                    name=f"{name}/again" if i == retried else name,
                     params=self.tr.reported_params(name, params),
                     iterations=iters,
                     status=status,
@@ -415,6 +416,20 @@ class Planner:
                 break
             if success:
                 last_good = (v, lam_g, lam_x)
+            elif (
+                status == "Solved_To_Acceptable_Level"
+                and i == len(stages)
+                and retried < 0
+                and (rescue is None or stages[-1] is rescue)
+            ):
+                # the final stage (the rescue stage, if there is one) stopped at IPOPT's
+                # acceptable level: near a solution, its line search or restoration gave up.
+                # Once more from its own primal-dual point, with a fresh (small, monotone)
+                # barrier.
+                retried = i
+                stages, keys = [*stages, stages[-1]], [*keys, ("warm", True)]
+                if keys[i] not in solvers:
+                    solvers[keys[i]] = self.solver(callback, *keys[i])
             elif rescue is not None and stages[-1] is not rescue:
                 # e.g. a relaxation stage that failed: the rescue stage (polishing) from the
                 # latest good point replaces the rest of the homotopy
