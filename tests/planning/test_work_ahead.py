@@ -17,6 +17,7 @@ from pathlib import Path
 import pytest
 
 from worker.planning import solve
+from worker.planning.library import load_scenario
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -61,24 +62,27 @@ def test_a_failing_job_is_logged_and_the_rest_still_run(
     assert any("work ahead failed" in r.getMessage() for r in caplog.records)
 
 
-def test_a_stop_drops_the_jobs_not_started_and_waits_for_the_running_one(
-    monkeypatch: pytest.MonkeyPatch,
-) -> None:
+def test_a_stop_does_not_wait_and_the_next_planner_does(monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setenv("ECPLAN_WORK_AHEAD", "1")
     skip, started, ran = threading.Event(), threading.Event(), []
 
     def first() -> None:
         started.set()
-        time.sleep(0.3)
+        time.sleep(1.0)
         ran.append("first")
 
+    t0 = time.monotonic()
     with solve.beside_first_solve([first, lambda: ran.append("second")], skip):
         assert started.wait(5.0)
         skip.set()  # the solve was stopped while the first job ran
-    assert ran == ["first"]  # waited for, and the second one dropped
+    assert time.monotonic() - t0 < 0.9 and ran == []  # the stopped solve did not wait
+    # the next planner waits for the running job before it constructs anything
+    solve.Planner(load_scenario("disk_push_small", {"horizon.N": 6}))
+    assert ran == ["first"]  # finished, and the second job dropped
+    solve.wait_for_work_ahead()  # nothing left: returns at once
 
 
-def test_an_error_in_the_body_drops_the_rest_and_propagates(
+def test_an_error_in_the_body_propagates_and_drops_the_rest(
     monkeypatch: pytest.MonkeyPatch,
 ) -> None:
     monkeypatch.setenv("ECPLAN_WORK_AHEAD", "1")
@@ -95,6 +99,7 @@ def test_an_error_in_the_body_drops_the_rest_and_propagates(
     ):
         assert started.wait(5.0)
         raise KeyError("time limit")
+    solve.wait_for_work_ahead()
     assert ran == ["first"]
 
 
@@ -155,3 +160,19 @@ def test_a_refined_plan_is_bit_identical_with_and_without_it() -> None:
     assert on["objective"] == off["objective"]
     assert on["nnz"] == off["nnz"]
     assert on["trajectory"] == off["trajectory"]
+
+
+def test_a_refined_solve_stopped_at_once_reports_without_waiting(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    monkeypatch.setenv("ECPLAN_WORK_AHEAD", "1")
+    # A.1: its fine grid's derivatives take seconds, its coarse grid's first iteration not
+    r = solve.solve_scenario(load_scenario("disk_two_fingers"), lambda info, snap: True)
+    assert r.report.status == "User_Requested_Stop" and not r.report.success
+    assert r.scenario.horizon.N == 60  # stopped on the coarse grid: its plan is the result
+    # reported while the fine grid's derivatives were still being generated
+    assert any(t.is_alive() for t in solve._running)
+    solve.wait_for_work_ahead()
+    assert not solve._running
+    after = solve.solve_scenario(load_scenario("disk_push_small"))  # the process goes on
+    assert after.report.success

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import atexit
 import contextlib
 import logging
 import math
@@ -66,10 +67,11 @@ def beside_first_solve(
     fifteenth session). A job only prepares what later code would do anyway, so one that
     fails is logged and left to that code, which redoes it and meets the error itself.
 
-    Jobs not started yet are dropped once ``skip`` is set (the solve was stopped) or the body
-    raised; the one running is waited for all the same (a CasADi construction cannot be
-    interrupted, and nothing else may construct meanwhile), which bounds how long a stop or a
-    time limit waits: one grid's derivatives."""
+    A stopped solve (``skip`` set) or a body that raised does not wait: jobs not started are
+    dropped, and the one running (a CasADi construction cannot be interrupted) is left to
+    finish while the stopped solve reports without constructing anything; the next
+    ``Planner`` waits for it before it builds (``wait_for_work_ahead``), and so does the
+    interpreter's exit."""
     if not jobs or not work_ahead_enabled():
         yield
         return
@@ -90,8 +92,31 @@ def beside_first_solve(
         yield
     except BaseException:
         skip.set()
+        _leave_running(thread)
         raise
-    finally:
+    if skip.is_set():
+        _leave_running(thread)
+    else:
+        thread.join()
+
+
+_running: list[threading.Thread] = []  # work ahead of stopped solves, still constructing
+_running_lock = threading.Lock()
+
+
+def _leave_running(thread: threading.Thread) -> None:
+    with _running_lock:
+        _running.append(thread)
+
+
+@atexit.register
+def wait_for_work_ahead() -> None:
+    """Wait for the work ahead that stopped solves left running: before anything else
+    constructs CasADi functions (``Planner`` calls it first) and at the interpreter's exit."""
+    with _running_lock:
+        threads = list(_running)
+        _running.clear()
+    for thread in threads:
         thread.join()
 
 
@@ -137,6 +162,7 @@ class Planner:
     expand_nlp = True
 
     def __init__(self, scenario: Scenario):
+        wait_for_work_ahead()  # no construction beside a stopped solve's work ahead
         t0 = time.perf_counter()
         self.scenario = settle(scenario) if scenario.contact_model.type == "penalty" else scenario
         self.system = System.of(self.scenario)
@@ -361,8 +387,12 @@ class Planner:
         solvers = {key: self.solver(callback, *key) for key in dict.fromkeys(keys)}
         if v is None:
             v = self.tr.initial_guess(stages[0][1])
-        # everything the iteration callback evaluates exists before any work ahead starts
+        # everything the iteration callback and the report evaluate exists before any work
+        # ahead starts (after a stop the report is made while that work may still run)
         _ = self.tr.diagnostics_map
+        cost_fun = ca.Function(
+            "cost_terms", [self.nlp["x"], self.nlp["p"]], list(self.tr.cost_terms.values())
+        )
         work_ahead, self._work_ahead = self._work_ahead, []
         stage_reports: list[HomotopyStage] = []
         sol = None
@@ -443,9 +473,6 @@ class Planner:
         g = np.array(sol["g"]).ravel()
         groups = self.constraint_groups(g, v)
         traj = self.tr.decode(v, params)
-        cost_fun = ca.Function(
-            "cost_terms", [self.nlp["x"], self.nlp["p"]], list(self.tr.cost_terms.values())
-        )
         costs = [float(c) for c in cost_fun.call([v, params])] if self.tr.cost_terms else []
         jac_nnz, hess_nnz = self.derivative_nnz(solver)
         report = SolveReport(
