@@ -33,6 +33,8 @@ from worker.planning.transcription import make_transcription
 
 OnIteration = Callable[[IterationInfo, Trajectory | None], bool | None]
 EVAL_STATS = ("nlp_f", "nlp_g", "nlp_grad", "nlp_grad_f", "nlp_jac_g", "nlp_hess_l")
+# nlpsol's options for the derivative functions, and their names inside an instance
+DERIVATIVES = {"grad_f": "nlp_grad_f", "jac_g": "nlp_jac_g", "hess_lag": "nlp_hess_l"}
 log = logging.getLogger(__name__)
 
 
@@ -265,11 +267,7 @@ class Planner:
             self._derivatives = self.derivative_functions()
         opts.update(self._derivatives)
         solver = ca.nlpsol("ecplan", "ipopt", self.nlp, opts)
-        for key, name in (
-            ("grad_f", "nlp_grad_f"),
-            ("jac_g", "nlp_jac_g"),
-            ("hess_lag", "nlp_hess_l"),
-        ):
+        for key, name in DERIVATIVES.items():
             self._derivatives.setdefault(key, solver.get_function(name))
         return solver
 
@@ -288,9 +286,7 @@ class Planner:
         instance that is thrown away (generating them is most of the first instance's cost:
         2-3 s on A.1's fine grid, ~25 s on A.2's); every instance of ``solve`` reuses them.
         They do not depend on the instance's options: the numbers are the same either way."""
-        if self._derivatives is None or not {"grad_f", "jac_g", "hess_lag"} <= set(
-            self._derivatives
-        ):
+        if self._derivatives is None or not DERIVATIVES.keys() <= self._derivatives.keys():
             self.solver(None)
 
     def solve(self, on_iteration: OnIteration | None = None, stage_offset: int = 0) -> PlanResult:
@@ -458,17 +454,15 @@ class Planner:
                 # barrier.
                 retried = i
                 stages, keys = [*stages, stages[-1]], [*keys, ("warm", True)]
-                if keys[i] not in solvers:
-                    solvers[keys[i]] = self.solver(callback, *keys[i])
             elif rescue is not None and stages[-1] is not rescue:
                 # e.g. a relaxation stage that failed: the rescue stage (polishing) from the
                 # latest good point replaces the rest of the homotopy
                 if last_good is not None:
                     v, lam_g, lam_x = last_good
                 stages, keys = [*stages[:i], rescue], [*keys[:i], ("warm", True)]
-                if keys[i] not in solvers:
-                    solvers[keys[i]] = self.solver(callback, *keys[i])
             # otherwise a soft stage that failed still warm-starts the next one: keep going
+            if i < len(keys) and keys[i] not in solvers:  # a stage added above
+                solvers[keys[i]] = self.solver(callback, *keys[i])
         params = stages[prev][1]
         g = np.array(sol["g"]).ravel()
         groups = self.constraint_groups(g, v)
