@@ -167,9 +167,11 @@ def test_a_refined_solve_stopped_at_once_reports_without_waiting(
 ) -> None:
     monkeypatch.setenv("ECPLAN_WORK_AHEAD", "1")
     # A.1: its fine grid's derivatives take seconds, its coarse grid's first iteration not
-    r = solve.solve_scenario(load_scenario("disk_two_fingers"), lambda info, snap: True)
+    sc = load_scenario("disk_two_fingers")
+    r = solve.solve_scenario(sc, lambda info, snap: True)
     assert r.report.status == "User_Requested_Stop" and not r.report.success
-    assert r.scenario.horizon.N == 60  # stopped on the coarse grid: its plan is the result
+    # stopped on the coarsest grid: its plan is the result
+    assert sc.solver.refine_grids()[0] == r.scenario.horizon.N
     # reported while the fine grid's derivatives were still being generated
     assert any(t.is_alive() for t in solve._running)
     solve.wait_for_work_ahead()

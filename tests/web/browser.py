@@ -64,9 +64,11 @@ def slider_input(page, label: str):  # noqa: ANN001, ANN201
 
 
 def set_slider(page, label: str, value: float) -> None:  # noqa: ANN001
+    """Type ``value`` into the slider's text box and commit it with Enter. ``fill`` focuses
+    the box and replaces its text without a click: a click waits for the element to be
+    "stable" over two animation frames, which a software-rendered page under load (a solve
+    beside the browser tests) did not give within Playwright's 30 s once."""
     box = slider_input(page, label)
-    box.click()
-    box.press("Control+a")
     box.fill(f"{value:g}")
     box.press("Enter")
 
