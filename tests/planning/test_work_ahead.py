@@ -1,5 +1,5 @@
-"""Work ahead (worker.planning.solve.beside_first_solve): the finer grids' derivatives are
-generated in a thread while the coarsest grid's first IPOPT call runs; the plan is the same
+"""Work ahead (worker.planning.solve.beside_stages): the finer grids' derivatives are
+generated in a thread while the coarsest grid's homotopy stages run; the plan is the same
 to the last bit."""
 
 from __future__ import annotations
@@ -37,11 +37,28 @@ def test_jobs_run_beside_the_body_and_are_waited_for(monkeypatch: pytest.MonkeyP
         time.sleep(0.2)
         done.append((tag, threading.current_thread().name))
 
-    with solve.beside_first_solve([lambda: job("a"), lambda: job("b")]):
+    with solve.beside_stages([lambda: job("a"), lambda: job("b")]):
         assert started.wait(5.0)  # running while the body runs
         assert done == []
     # both finished, in order, on the one thread, when the body ended
     assert done == [("a", "ecplan-work-ahead"), ("b", "ecplan-work-ahead")]
+
+
+def test_the_body_can_wait_for_the_jobs_before_it_constructs(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    monkeypatch.setenv("ECPLAN_WORK_AHEAD", "1")
+    done = []
+
+    def job() -> None:
+        time.sleep(0.3)
+        done.append(1)
+
+    with solve.beside_stages([job, job]) as wait:
+        assert done == []  # still running beside the body
+        wait()  # e.g. before the solver of a stage the loop adds is built
+        assert done == [1, 1]
+    assert done == [1, 1]
 
 
 def test_a_failing_job_is_logged_and_the_rest_still_run(
@@ -55,7 +72,7 @@ def test_a_failing_job_is_logged_and_the_rest_still_run(
 
     with (
         caplog.at_level(logging.WARNING, logger="worker.planning.solve"),
-        solve.beside_first_solve([boom, lambda: ran.append(1)]),
+        solve.beside_stages([boom, lambda: ran.append(1)]),
     ):
         pass  # no exception here: the code after the body redoes the work itself
     assert ran == [1]
@@ -72,7 +89,7 @@ def test_a_stop_does_not_wait_and_the_next_planner_does(monkeypatch: pytest.Monk
         ran.append("first")
 
     t0 = time.monotonic()
-    with solve.beside_first_solve([first, lambda: ran.append("second")], skip):
+    with solve.beside_stages([first, lambda: ran.append("second")], skip):
         assert started.wait(5.0)
         skip.set()  # the solve was stopped while the first job ran
     assert time.monotonic() - t0 < 0.9 and ran == []  # the stopped solve did not wait
@@ -95,7 +112,7 @@ def test_an_error_in_the_body_propagates_and_drops_the_rest(
 
     with (
         pytest.raises(KeyError),
-        solve.beside_first_solve([first, lambda: ran.append("second")]),
+        solve.beside_stages([first, lambda: ran.append("second")]),
     ):
         assert started.wait(5.0)
         raise KeyError("time limit")
@@ -107,7 +124,7 @@ def test_switched_off_the_jobs_do_not_run(monkeypatch: pytest.MonkeyPatch) -> No
     monkeypatch.setenv("ECPLAN_WORK_AHEAD", "0")
     assert not solve.work_ahead_enabled()
     ran = []
-    with solve.beside_first_solve([lambda: ran.append(1)]):
+    with solve.beside_stages([lambda: ran.append(1)]):
         pass
     assert ran == []
 

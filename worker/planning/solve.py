@@ -39,7 +39,7 @@ log = logging.getLogger(__name__)
 
 
 def work_ahead_enabled() -> bool:
-    """Whether ``beside_first_solve`` may use a thread: ``ECPLAN_WORK_AHEAD`` is not 0, this
+    """Whether ``beside_stages`` may use a thread: ``ECPLAN_WORK_AHEAD`` is not 0, this
     CasADi's symbolics are thread-safe (``CASADI_WITH_THREADSAFE_SYMBOLICS``; the PyPI
     wheel's are) and the process may run on two cores or more (on one core the thread would
     only take turns with IPOPT)."""
@@ -55,19 +55,22 @@ def work_ahead_enabled() -> bool:
 
 
 @contextlib.contextmanager
-def beside_first_solve(
+def beside_stages(
     jobs: list[Callable[[], None]], skip: threading.Event | None = None
-) -> Iterator[None]:
-    """Run ``jobs`` in a thread while the body (the solve's first IPOPT call) runs; wait for
-    them when it ends.
+) -> Iterator[Callable[[], None]]:
+    """Run ``jobs`` in a thread while the body (the coarsest grid's homotopy stages) runs;
+    wait for them when it ends, or earlier when the body calls the ``wait`` it is given
+    (before it constructs anything).
 
     CasADi releases the GIL inside its calls, so IPOPT and the jobs run on two cores. The
-    window is deliberately narrow: beside the jobs only IPOPT runs, on an instance built
-    before, and the iteration callback's numerical evaluations of functions built before
-    (the caller builds everything they use first). Never two constructions of CasADi
-    functions at once: two ``nlpsol`` calls in two threads corrupted the heap (bench/README,
-    fifteenth session). A job only prepares what later code would do anyway, so one that
-    fails is logged and left to that code, which redoes it and meets the error itself.
+    window is deliberately narrow: beside the jobs only IPOPT runs, on instances built
+    before, the iteration callback's numerical evaluations of functions built before, and
+    numpy between the stages (the caller builds everything they use first and calls
+    ``wait`` before it builds a solver for a stage it adds). Never two constructions of
+    CasADi functions at once: two ``nlpsol`` calls in two threads corrupted the heap
+    (bench/README, fifteenth session). A job only prepares what later code would do anyway,
+    so one that fails is logged and left to that code, which redoes it and meets the error
+    itself.
 
     A stopped solve (``skip`` set) or a body that raised does not wait: jobs not started are
     dropped, and the one running (a CasADi construction cannot be interrupted) is left to
@@ -75,7 +78,7 @@ def beside_first_solve(
     ``Planner`` waits for it before it builds (``wait_for_work_ahead``), and so does the
     interpreter's exit."""
     if not jobs or not work_ahead_enabled():
-        yield
+        yield lambda: None
         return
     skip = skip if skip is not None else threading.Event()
 
@@ -91,7 +94,7 @@ def beside_first_solve(
     thread = threading.Thread(target=run, name="ecplan-work-ahead", daemon=True)
     thread.start()
     try:
-        yield
+        yield thread.join
     except BaseException:
         skip.set()
         _leave_running(thread)
@@ -173,7 +176,7 @@ class Planner:
         self.n = self.tr.n
         self.m = int(self.tr.lbg.size)
         self._derivatives: dict[str, ca.Function] | None = None  # shared by every instance
-        # finer grids' preparation, run beside this planner's first IPOPT call
+        # finer grids' preparation, run beside this planner's homotopy stages
         self._work_ahead: list[Callable[[], None]] = []
         self.build_time = time.perf_counter() - t0
 
@@ -320,7 +323,7 @@ class Planner:
             )
             coarse_planner = type(self)(coarse_sc)
             # this grid's derivatives (and those of the finer grids above) are generated on
-            # the other core while the coarsest grid's first stage solves
+            # the other core while the coarsest grid's homotopy stages solve
             coarse_planner._work_ahead = [self.prepare_derivatives, *self._work_ahead]
             self._work_ahead = []
             coarse = coarse_planner.solve(on_iteration, stage_offset)
@@ -398,71 +401,74 @@ class Planner:
         last_good = None  # (v, lam_g, lam_x) of the latest stage that succeeded
         retried = -1  # the index of the final stage's second run, if it had one
         i, prev = 0, None
-        while i < len(stages):
-            name, params = stages[i]
-            state.update(stage=i, name=name, iter=0)
-            t0 = time.perf_counter()
-            if prev is not None:
-                v = self.tr.transfer(v, stages[prev][1], params)
-            solved = prev is not None and success  # v solves the previous stage
-            lbx_i, ubx_i = self.tr.stage_bounds(name, params, v, solved)
-            v = np.clip(v, lbx_i, ubx_i)
-            args = {"x0": v, "p": params, "lbx": lbx_i, "ubx": ubx_i, "lbg": lbg, "ubg": ubg}
-            if lam_g is not None:
-                args.update(lam_g0=lam_g, lam_x0=lam_x)
-            solver = solvers[keys[i]]
-            self._solver = solver
-            with beside_first_solve(work_ahead, stopping):
+        # the finer grids' derivatives are generated beside these stages (their IPOPT calls
+        # on the instances above and numpy between them); joined when the loop ends, or
+        # before a solver is built for a stage the loop adds
+        with beside_stages(work_ahead, stopping) as wait_for_work:
+            while i < len(stages):
+                name, params = stages[i]
+                state.update(stage=i, name=name, iter=0)
+                t0 = time.perf_counter()
+                if prev is not None:
+                    v = self.tr.transfer(v, stages[prev][1], params)
+                solved = prev is not None and success  # v solves the previous stage
+                lbx_i, ubx_i = self.tr.stage_bounds(name, params, v, solved)
+                v = np.clip(v, lbx_i, ubx_i)
+                args = {"x0": v, "p": params, "lbx": lbx_i, "ubx": ubx_i, "lbg": lbg, "ubg": ubg}
+                if lam_g is not None:
+                    args.update(lam_g0=lam_g, lam_x0=lam_x)
+                solver = solvers[keys[i]]
+                self._solver = solver
                 sol = solver(**args)
-            work_ahead = []
-            st = solver.stats()
-            status = str(st.get("return_status", "unknown"))
-            success = bool(st.get("success", False)) and status == "Solve_Succeeded"
-            iters = int(st.get("iter_count", state["iter"]))
-            totals["iterations"] += iters
-            totals["t_eval"] += sum(float(st.get(f"t_wall_{k}", 0.0)) for k in EVAL_STATS)
-            totals["t_ipopt"] += float(st.get("t_wall_total", time.perf_counter() - t0))
-            stage_reports.append(
-                HomotopyStage(
-                    index=stage_offset + i,
-                    name=f"{name}/again" if i == retried else name,
-                    params=self.tr.reported_params(name, params),
-                    iterations=iters,
-                    status=status,
-                    success=success,
-                    objective=float(sol["f"]),
-                    wall_time_s=time.perf_counter() - t0,
+                st = solver.stats()
+                status = str(st.get("return_status", "unknown"))
+                success = bool(st.get("success", False)) and status == "Solve_Succeeded"
+                iters = int(st.get("iter_count", state["iter"]))
+                totals["iterations"] += iters
+                totals["t_eval"] += sum(float(st.get(f"t_wall_{k}", 0.0)) for k in EVAL_STATS)
+                totals["t_ipopt"] += float(st.get("t_wall_total", time.perf_counter() - t0))
+                stage_reports.append(
+                    HomotopyStage(
+                        index=stage_offset + i,
+                        name=f"{name}/again" if i == retried else name,
+                        params=self.tr.reported_params(name, params),
+                        iterations=iters,
+                        status=status,
+                        success=success,
+                        objective=float(sol["f"]),
+                        wall_time_s=time.perf_counter() - t0,
+                    )
                 )
-            )
-            v = np.array(sol["x"]).ravel()
-            lam_g, lam_x = np.array(sol["lam_g"]).ravel(), np.array(sol["lam_x"]).ravel()
-            prev, i = i, i + 1
-            if state["stop"]:
-                status, success = "User_Requested_Stop", False
-                break
-            if success:
-                last_good = (v, lam_g, lam_x)
-            elif (
-                status == "Solved_To_Acceptable_Level"
-                and i == len(stages)
-                and retried < 0
-                and (rescue is None or stages[-1] is rescue)
-            ):
-                # the final stage (the rescue stage, if there is one) stopped at IPOPT's
-                # acceptable level: near a solution, its line search or restoration gave up.
-                # Once more from its own primal-dual point, with a fresh (small, monotone)
-                # barrier.
-                retried = i
-                stages, keys = [*stages, stages[-1]], [*keys, ("warm", True)]
-            elif rescue is not None and stages[-1] is not rescue:
-                # e.g. a relaxation stage that failed: the rescue stage (polishing) from the
-                # latest good point replaces the rest of the homotopy
-                if last_good is not None:
-                    v, lam_g, lam_x = last_good
-                stages, keys = [*stages[:i], rescue], [*keys[:i], ("warm", True)]
-            # otherwise a soft stage that failed still warm-starts the next one: keep going
-            if i < len(keys) and keys[i] not in solvers:  # a stage added above
-                solvers[keys[i]] = self.solver(callback, *keys[i])
+                v = np.array(sol["x"]).ravel()
+                lam_g, lam_x = np.array(sol["lam_g"]).ravel(), np.array(sol["lam_x"]).ravel()
+                prev, i = i, i + 1
+                if state["stop"]:
+                    status, success = "User_Requested_Stop", False
+                    break
+                if success:
+                    last_good = (v, lam_g, lam_x)
+                elif (
+                    status == "Solved_To_Acceptable_Level"
+                    and i == len(stages)
+                    and retried < 0
+                    and (rescue is None or stages[-1] is rescue)
+                ):
+                    # the final stage (the rescue stage, if there is one) stopped at IPOPT's
+                    # acceptable level: near a solution, its line search or restoration gave up.
+                    # Once more from its own primal-dual point, with a fresh (small, monotone)
+                    # barrier.
+                    retried = i
+                    stages, keys = [*stages, stages[-1]], [*keys, ("warm", True)]
+                elif rescue is not None and stages[-1] is not rescue:
+                    # e.g. a relaxation stage that failed: the rescue stage (polishing) from the
+                    # latest good point replaces the rest of the homotopy
+                    if last_good is not None:
+                        v, lam_g, lam_x = last_good
+                    stages, keys = [*stages[:i], rescue], [*keys[:i], ("warm", True)]
+                # otherwise a soft stage that failed still warm-starts the next one: keep going
+                if i < len(keys) and keys[i] not in solvers:  # a stage added above
+                    wait_for_work()  # no construction beside the work ahead
+                    solvers[keys[i]] = self.solver(callback, *keys[i])
         params = stages[prev][1]
         g = np.array(sol["g"]).ravel()
         groups = self.constraint_groups(g, v)
