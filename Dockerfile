@@ -14,6 +14,10 @@ COPY pyproject.toml README.md ./
 COPY service ./service
 COPY worker ./worker
 COPY web ./web
+# gcc compiles the stage derivatives (solver.derivatives "compiled"; without it the engine
+# evaluates the same functions in CasADi's virtual machine, bit-identical but slower)
+RUN apt-get update && apt-get install -y --no-install-recommends gcc libc6-dev \
+    && rm -rf /var/lib/apt/lists/*
 RUN pip install . && useradd --create-home --uid 1000 ecplan && mkdir -p /data \
     && chown ecplan /data
 USER ecplan

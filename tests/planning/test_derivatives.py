@@ -4,7 +4,8 @@ import casadi as ca
 import numpy as np
 import pytest
 
-from worker.planning.derivatives import stage_derivatives
+from worker.planning import derivatives
+from worker.planning.derivatives import c_compiler, stage_derivatives
 from worker.planning.library import load_scenario
 from worker.planning.solve import Planner
 
@@ -43,11 +44,63 @@ def test_stage_derivatives_solve_a_small_task():
     pl = Planner(sc)
     r = pl.solve()
     assert r.report.success and r.checks.passed
-    # ours are MX functions over the mapped stage derivatives; CasADi's (the default) are SX
+    # ours are MX functions over the mapped stage derivatives; CasADi's ("nlp") are SX
     assert pl._derivatives["hess_lag"].class_name() == "MXFunction"
-    default = Planner(load_scenario("disk_push_small"))
-    default.solver(None, "cold", False)
-    assert default._derivatives["hess_lag"].class_name() == "SXFunction"
+    whole = Planner(load_scenario("disk_push_small", {"solver": {"derivatives": "nlp"}}))
+    whole.solver(None, "cold", False)
+    assert whole._derivatives["hess_lag"].class_name() == "SXFunction"
+
+
+@pytest.mark.parametrize(("name", "overrides"), CASES)
+def test_compiled_stage_derivatives_are_bit_identical(name, overrides):
+    pl = Planner(load_scenario(name, overrides))
+    vm = stage_derivatives(pl.tr.stage_map, pl.nlp)
+    cc = stage_derivatives(pl.tr.stage_map, pl.nlp, compile_stages=True)
+    # the stage functions inside really are compiled code (the external's class)
+    inner = {
+        cc["hess_lag"].instruction_MX(k).which_function().class_name()
+        for k in range(cc["hess_lag"].n_instructions())
+        if cc["hess_lag"].instruction_MX(k).is_call()
+    }
+    assert c_compiler() is not None  # the test machine has one (CI installs gcc)
+    assert any("Map" in c for c in inner)
+    rng = np.random.default_rng(5)
+    p = pl.tr.stage_params()[-1][1]
+    x = pl.tr.initial_guess(p) + 0.3 * rng.standard_normal(pl.n)
+    lam_g, lam_f = rng.standard_normal(pl.m), 1.3
+    g1, J1 = vm["jac_g"](x, p)
+    g2, J2 = cc["jac_g"](x, p)
+    H1, H2 = vm["hess_lag"](x, p, lam_f, lam_g), cc["hess_lag"](x, p, lam_f, lam_g)
+    g_nlp = ca.Function("g", [pl.nlp["x"], pl.nlp["p"]], [pl.nlp["g"]]).expand()(x, p)
+    for a, b in ((g1, g2), (J1, J2), (H1, H2), (g_nlp, g2)):
+        assert a.sparsity() == b.sparsity()
+        assert np.array_equal(np.array(a.nonzeros()), np.array(b.nonzeros()))  # to the bit
+    assert float(ca.mmax(ca.fabs(H1))) > 0
+
+
+def test_compiled_falls_back_to_casadi_without_a_compiler(monkeypatch, caplog):
+    monkeypatch.setenv("CC", "no-such-compiler-ecplan")
+    f = ca.Function("twice_sin", [x := ca.SX.sym("x")], [2 * ca.sin(x)])
+    assert derivatives.compiled(f)[0] is f
+    assert "no C compiler" in caplog.text
+
+
+def test_compiled_keeps_a_function_whose_compilation_fails(monkeypatch, caplog):
+    monkeypatch.setattr(derivatives, "COMPILE_FLAGS", ("-fPIC", "-shared", "-no-such-flag"))
+    f = ca.Function("thrice_cos", [x := ca.SX.sym("x")], [3 * ca.cos(x)])
+    assert derivatives.compiled(f)[0] is f
+    assert "compiling thrice_cos failed" in caplog.text
+
+
+def test_compiled_derivatives_solve_a_small_task():
+    pl = Planner(load_scenario("disk_push_small", {"solver": {"derivatives": "compiled"}}))
+    r = pl.solve()
+    ref = Planner(load_scenario("disk_push_small", {"solver": {"derivatives": "stages"}})).solve()
+    assert r.report.success and r.checks.passed
+    # the same path as "stages": every iterate is the same, so the plan is bit-identical
+    assert [s.iterations for s in r.report.stages] == [s.iterations for s in ref.report.stages]
+    assert r.report.objective == ref.report.objective
+    assert r.trajectory.model_dump() == ref.trajectory.model_dump()
 
 
 def _full(triu: ca.DM) -> np.ndarray:

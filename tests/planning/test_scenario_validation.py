@@ -86,8 +86,8 @@ def _set(path, value):
             "solver.cone_curvature 'absolute' needs contact_model.type 'time_stepping'",
         ),
         (
-            _set("solver.cone_curvature", "absolute"),
-            "solver.cone_curvature 'absolute' needs solver.derivatives 'stages'",
+            _set("solver", {"cone_curvature": "absolute", "derivatives": "nlp"}),
+            "solver.cone_curvature 'absolute' needs solver.derivatives 'stages' or 'compiled'",
         ),
         (_set("solver.cone_curvature", "signed"), "solver.cone_curvature"),
         (_set("unknown_section", {}), "unknown_section"),

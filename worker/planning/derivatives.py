@@ -12,14 +12,31 @@ keep CasADi's SX derivatives. The functions have the signatures of nlpsol's ``ja
 ``hess_lag`` options; tests compare them with CasADi's on every model. Opt-in
 (``solver.derivatives`` = "stages"): equal to round-off, they still move the homotopy paths,
 which the bundled scenarios were tuned on (bench/README, ninth session).
+
+With ``solver.derivatives`` = "compiled" the stage functions (a few thousand operations
+each) are generated as C, compiled by the system's C compiler and loaded back
+(``compiled``): the same operations in the same order, so the values are bit-identical to
+"stages", evaluated ~4x faster than by CasADi's virtual machine. The whole NLP's flat SX
+derivatives could not be compiled this way (A.1's Jacobian alone is 13 MB of C, on which
+gcc ran out of patience and memory).
 """
 
 from __future__ import annotations
 
+import atexit
+import hashlib
+import logging
+import os
+import shutil
+import subprocess
+import tempfile
+import threading
 from dataclasses import dataclass, field
 
 import casadi as ca
 import numpy as np
+
+log = logging.getLogger(__name__)
 
 
 @dataclass
@@ -35,6 +52,75 @@ class StageMap:
     # stage rows whose Hessian is h (e_a - e_b)(e_a - e_b)^T for two stage variables a, b (the
     # time-stepping cone rows (9c): h the smoothed magnitude's curvature in f = λ_T+ − λ_T−)
     pair_curvature_rows: list[int] = field(default_factory=list)
+
+
+# compiled stage functions of this process, by their C source (the grids of one scenario
+# share their stage functions, and a worker solves the same scenarios again)
+_compiled: dict[str, ca.Function] = {}
+_compile_lock = threading.Lock()
+_compile_dir: list[str] = []
+# -ffp-contract=off: no fused multiply-adds, so every operation rounds as the VM's does
+COMPILE_FLAGS = ("-O1", "-ffp-contract=off", "-fno-fast-math", "-fPIC", "-shared")
+
+
+def c_compiler() -> str | None:
+    """The C compiler ``compiled`` uses: ``$CC`` if set, else ``cc`` or ``gcc`` on the path."""
+    if os.environ.get("CC"):
+        return shutil.which(os.environ["CC"])
+    return shutil.which("cc") or shutil.which("gcc")
+
+
+def _directory() -> str:
+    if not _compile_dir:
+        d = tempfile.mkdtemp(prefix="ecplan-cc-")
+        atexit.register(shutil.rmtree, d, True)
+        _compile_dir.append(d)
+    return _compile_dir[0]
+
+
+def compiled(*funs: ca.Function, timeout_s: float = 600.0) -> list[ca.Function]:
+    """Each of ``funs`` generated as C, compiled and loaded back (``casadi.external``), the
+    compilers running side by side; a function itself, with a warning in the log, where there
+    is no C compiler or compiling it fails (the values are the same either way, only
+    slower)."""
+    cc = c_compiler()
+    if cc is None:
+        log.warning("no C compiler (cc, gcc or $CC): the stage functions run in CasADi's VM")
+        return list(funs)
+    out: list[ca.Function] = list(funs)
+    with _compile_lock:
+        d = _directory()
+        jobs = []
+        for i, fun in enumerate(funs):
+            gen = ca.CodeGenerator(f"{fun.name()}.c", {"with_header": False})
+            gen.add(fun)
+            source = gen.dump()
+            key = hashlib.sha256(source.encode()).hexdigest()[:20]
+            if key in _compiled:
+                out[i] = _compiled[key]
+                continue
+            src, lib = os.path.join(d, f"{key}.c"), os.path.join(d, f"{key}.so")
+            with open(src, "w") as fh:
+                fh.write(source)
+            cmd = [cc, *COMPILE_FLAGS, src, "-o", lib, "-lm"]
+            try:
+                proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+            except OSError as exc:
+                log.warning("cannot run %s (%s): %s stays in CasADi's VM", cc, exc, fun.name())
+                continue
+            jobs.append((i, key, lib, proc))
+        for i, key, lib, proc in jobs:
+            try:
+                msg = proc.communicate(timeout=timeout_s)[0].decode(errors="replace")
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                msg = f"no result after {timeout_s:.0f} s"
+            if proc.returncode != 0:
+                name = funs[i].name()
+                log.warning("compiling %s failed, it stays in CasADi's VM: %s", name, msg[-500:])
+                continue
+            out[i] = _compiled[key] = ca.external(funs[i].name(), lib)
+    return out
 
 
 def _scatter(shape: tuple[int, int], rows: np.ndarray, cols: np.ndarray):
@@ -74,12 +160,16 @@ def absolute_pair_curvature(g: ca.SX, w: ca.SX, lam: ca.SX, rows: list[int]) -> 
 
 
 def stage_derivatives(
-    sm: StageMap, nlp: dict[str, ca.MX], absolute_curvature: bool = False
+    sm: StageMap,
+    nlp: dict[str, ca.MX],
+    absolute_curvature: bool = False,
+    compile_stages: bool = False,
 ) -> dict[str, ca.Function]:
     """``jac_g`` (x, p) -> (g, ∂g/∂x) and ``hess_lag`` (x, p, λ_f, λ_g) -> triu(∇²_xx L) of the
     NLP ``nlp`` whose first rows are ``vec(G)`` of ``sm``. ``absolute_curvature``: the
     Hessian terms of ``sm.pair_curvature_rows`` made positive semidefinite
-    (``absolute_pair_curvature``; ``solver.cone_curvature`` "absolute")."""
+    (``absolute_pair_curvature``; ``solver.cone_curvature`` "absolute"). ``compile_stages``:
+    the stage functions compiled to C (``compiled``)."""
     V, P, f, g = nlp["x"], nlp["p"], nlp["f"], nlp["g"]
     n, m = V.shape[0], g.shape[0]
     st = sm.stage
@@ -95,15 +185,18 @@ def stage_derivatives(
     Hk = ca.hessian(ca.dot(lam, gk), w)[0]  # full (symmetric): local and global orders differ
     if absolute_curvature:
         Hk = Hk + absolute_pair_curvature(gk, w, lam, sm.pair_curvature_rows)
-    # separate functions: a Jacobian evaluation must not compute the Hessian too
-    jfun = ca.Function("stage_jac", ins, [ca.vertcat(*Jk.nonzeros())])
+    # separate functions: a Jacobian evaluation must not compute the Hessian too; the rows
+    # come with the Jacobian (the same operations: nlp_jac_g's g output costs nothing more)
+    jfun = ca.Function("stage_jac", ins, [gk, ca.vertcat(*Jk.nonzeros())])
     hfun = ca.Function("stage_hess", [*ins, lam], [ca.vertcat(*Hk.nonzeros())])
+    if compile_stages:
+        jfun, hfun = compiled(jfun, hfun)
     m_stage = N * ng
     lam_g = ca.MX.sym("lam_g", m)
     lam_f = ca.MX.sym("lam_f")
     Lam = ca.reshape(lam_g[:m_stage], ng, N)
     Pk = ca.repmat(P, 1, N)
-    Jnz = jfun.map(N)(*sm.args, Pk)  # (nnz, N): column k holds stage k's nonzeros
+    Gk, Jnz = jfun.map(N)(*sm.args, Pk)  # (nnz, N): column k holds stage k's nonzeros
     Hnz = hfun.map(N)(*sm.args, Pk, Lam)
 
     # Jacobian of the mapped rows: row k ng + r, column W[c, k]
@@ -127,14 +220,15 @@ def stage_derivatives(
     vs, ps = ca.SX.sym("x", n), ca.SX.sym("p", P.shape[0])
     fs, gs = rest(vs, ps)
     lf, lr = ca.SX.sym("lam_f"), ca.SX.sym("lam_rest", m - m_stage)
-    rest_j = ca.Function("rest_jac", [vs, ps], [ca.jacobian(gs, vs)])
+    rest_j = ca.Function("rest_jac", [vs, ps], [gs, ca.jacobian(gs, vs)])
     rest_h = ca.Function(
         "rest_hess", [vs, ps, lf, lr], [ca.triu(ca.hessian(lf * fs + ca.dot(lr, gs), vs)[0])]
     )
-    J_rest = rest_j(V, P)
+    g_rest, J_rest = rest_j(V, P)
     H_rest = rest_h(V, P, lam_f, lam_g[m_stage:])
+    g_rows = ca.vertcat(ca.vec(Gk), g_rest)
     jac_g = ca.Function(
-        "nlp_jac_g", [V, P], [g, ca.vertcat(J_stage, J_rest)], ["x", "p"], ["g", "jac_g_x"]
+        "nlp_jac_g", [V, P], [g_rows, ca.vertcat(J_stage, J_rest)], ["x", "p"], ["g", "jac_g_x"]
     )
     hess_lag = ca.Function(
         "nlp_hess_l",

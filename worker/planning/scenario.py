@@ -769,18 +769,21 @@ class Solver(Model):
         return v
 
     refine_stages: int = Field(1, ge=1, le=10, description="Stages re-solved on the fine grid.")
-    derivatives: Literal["nlp", "stages"] = Field(
-        "nlp",
-        description="How the constraint Jacobian and Lagrangian Hessian are generated. 'nlp': "
-        "CasADi differentiates the whole expanded NLP. 'stages': the stage function is "
-        "differentiated once and its derivatives are mapped over the horizon (0.3 s instead "
-        "of 9 s on A.2's fine grid). Both are exact and agree to round-off, but the homotopy "
-        "paths are sensitive to round-off: the bundled scenarios were tuned with 'nlp' "
-        "(with 'stages' A.1-lift reaches a far worse optimum, B.2 takes twice the iterations).",
+    derivatives: Literal["nlp", "stages", "compiled"] = Field(
+        "compiled",
+        description="How the constraint Jacobian and Lagrangian Hessian are generated. "
+        "'compiled' (default): the stage function is differentiated once, its Jacobian and "
+        "Hessian are compiled to C by the system's C compiler (cc, gcc or $CC; 1-10 s per "
+        "grid) and mapped over the horizon; 3-4x faster to evaluate than 'nlp'. 'stages': the "
+        "same in CasADi's virtual machine, bit-identical to 'compiled' (what 'compiled' falls "
+        "back to, with a warning in the log, where there is no compiler). 'nlp': CasADi "
+        "differentiates the whole expanded NLP (the default until the eighteenth session). "
+        "All are exact and agree to round-off, but the homotopy paths are sensitive to "
+        "round-off, so 'nlp' takes other paths than the other two (bench/README).",
     )
     cone_curvature: Literal["exact", "absolute"] = Field(
         "exact",
-        description="Time-stepping model with derivatives 'stages': 'absolute' puts "
+        description="Time-stepping model with derivatives 'stages' or 'compiled': 'absolute' puts "
         "|y m''(f)| instead of y m''(f) into the Lagrangian Hessian for each cone row (9c) "
         "(m the smoothed magnitude of the net friction impulse f, curvature up to 6/eps at "
         "f = 0; y the row's multiplier), a positive semidefinite term, so those rows no longer "
@@ -1021,9 +1024,9 @@ def cross_check(s: Scenario, grid_rules: bool = True) -> list[str]:
                 "solver.cone_curvature 'absolute' needs contact_model.type 'time_stepping' "
                 "(the penalty model's friction cone, eq. 3, is linear)"
             )
-        if s.solver.derivatives != "stages":
+        if s.solver.derivatives == "nlp":
             problems.append(
-                "solver.cone_curvature 'absolute' needs solver.derivatives 'stages' "
+                "solver.cone_curvature 'absolute' needs solver.derivatives 'stages' or 'compiled' "
                 "(the stage-wise Hessian carries the change)"
             )
         elif getattr(s.contact_model, "friction_cone", "metric") != "metric":

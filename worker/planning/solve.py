@@ -279,9 +279,13 @@ class Planner:
         ``solver.derivatives`` = "stages"; whatever is missing here the first IPOPT instance
         generates and the later ones reuse."""
         sv = self.scenario.solver
-        if sv.derivatives == "stages":
-            absolute = sv.cone_curvature == "absolute"
-            return stage_derivatives(self.tr.stage_map, self.nlp, absolute_curvature=absolute)
+        if sv.derivatives in ("stages", "compiled"):
+            return stage_derivatives(
+                self.tr.stage_map,
+                self.nlp,
+                absolute_curvature=sv.cone_curvature == "absolute",
+                compile_stages=sv.derivatives == "compiled",
+            )
         return {}
 
     def prepare_derivatives(self) -> None:
