@@ -1,5 +1,8 @@
 """Stage-wise derivatives (derivatives.py) against CasADi's whole-NLP derivatives."""
 
+import tempfile
+import threading
+
 import casadi as ca
 import numpy as np
 import pytest
@@ -76,6 +79,32 @@ def test_compiled_stage_derivatives_are_bit_identical(name, overrides):
         assert a.sparsity() == b.sparsity()
         assert np.array_equal(np.array(a.nonzeros()), np.array(b.nonzeros()))  # to the bit
     assert float(ca.mmax(ca.fabs(H1))) > 0
+
+
+def test_compiled_functions_outlive_their_files_and_agree_with_the_vm(tmp_path, monkeypatch):
+    monkeypatch.setenv("TMPDIR", str(tmp_path))
+    tempfile.tempdir = None  # re-read TMPDIR
+    try:
+        x = ca.SX.sym("x", 3)
+        fs = [
+            ca.Function("f_exp", [x], [ca.exp(x[0]) * x[1] - ca.sqrt(x[2])]),
+            ca.Function("f_pow", [x], [x[0] ** 3 + ca.atan2(x[1], x[2])]),
+        ]
+        out = derivatives.compiled(*fs)
+        done: list[ca.Function] = []
+        f_sin = ca.Function("f_sin", [x], [ca.sin(x[0] * x[1]) / (1 + x[2] ** 2)])
+        worker = threading.Thread(target=lambda: done.extend(derivatives.compiled(fs[0], f_sin)))
+        worker.start()
+        worker.join()
+    finally:
+        tempfile.tempdir = None
+    assert list(tmp_path.iterdir()) == []  # nothing left behind
+    assert all(c.class_name() != "SXFunction" for c in out)
+    assert done[0] is out[0]  # the same source, compiled once per process
+    assert done[1].class_name() != "SXFunction"  # compiled in the thread, one at a time
+    v = [0.3, -1.7, 2.5]
+    for f, c in zip([*fs, f_sin], [*out, done[1]], strict=True):
+        assert float(f(v)) == float(c(v))
 
 
 def test_compiled_falls_back_to_casadi_without_a_compiler(monkeypatch, caplog):

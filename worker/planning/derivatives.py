@@ -9,21 +9,20 @@ constant sparse matrix scatters their nonzeros into the NLP's Jacobian and the u
 triangle of its Lagrangian Hessian (adding the entries of x_{k+1}, which stages k and k + 1
 share). The objective and the rows outside the map (e.g. the normal-force sums) are small and
 keep CasADi's SX derivatives. The functions have the signatures of nlpsol's ``jac_g`` and
-``hess_lag`` options; tests compare them with CasADi's on every model. Opt-in
-(``solver.derivatives`` = "stages"): equal to round-off, they still move the homotopy paths,
-which the bundled scenarios were tuned on (bench/README, ninth session).
+``hess_lag`` options; tests compare them with CasADi's on every model. Equal to round-off,
+they still take other homotopy paths than CasADi's (bench/README, ninth and eighteenth
+sessions).
 
-With ``solver.derivatives`` = "compiled" the stage functions (a few thousand operations
-each) are generated as C, compiled by the system's C compiler and loaded back
-(``compiled``): the same operations in the same order, so the values are bit-identical to
-"stages", evaluated ~4x faster than by CasADi's virtual machine. The whole NLP's flat SX
-derivatives could not be compiled this way (A.1's Jacobian alone is 13 MB of C, on which
-gcc ran out of patience and memory).
+With ``solver.derivatives`` = "compiled" (the default) the stage functions (hundreds to tens
+of thousands of operations) are generated as C, compiled by the system's C compiler and
+loaded back (``compiled``): the same operations in the same order, so the values are
+bit-identical to "stages" (CasADi's virtual machine), and 3-4x faster to evaluate than the
+whole NLP's derivatives. Those could not be compiled this way: A.1's Jacobian alone is 13 MB
+of straight-line C, on which gcc -O1 ran for 9 minutes in 13 GB before it was stopped.
 """
 
 from __future__ import annotations
 
-import atexit
 import hashlib
 import logging
 import os
@@ -54,11 +53,10 @@ class StageMap:
     pair_curvature_rows: list[int] = field(default_factory=list)
 
 
-# compiled stage functions of this process, by their C source (the grids of one scenario
-# share their stage functions, and a worker solves the same scenarios again)
+# compiled stage functions of this process, by their C source (a worker solves the same
+# scenarios again; each grid has its own, its time step is a constant in the stage function)
 _compiled: dict[str, ca.Function] = {}
 _compile_lock = threading.Lock()
-_compile_dir: list[str] = []
 # -ffp-contract=off: no fused multiply-adds, so every operation rounds as the VM's does
 COMPILE_FLAGS = ("-O1", "-ffp-contract=off", "-fno-fast-math", "-fPIC", "-shared")
 
@@ -70,26 +68,19 @@ def c_compiler() -> str | None:
     return shutil.which("cc") or shutil.which("gcc")
 
 
-def _directory() -> str:
-    if not _compile_dir:
-        d = tempfile.mkdtemp(prefix="ecplan-cc-")
-        atexit.register(shutil.rmtree, d, True)
-        _compile_dir.append(d)
-    return _compile_dir[0]
-
-
 def compiled(*funs: ca.Function, timeout_s: float = 600.0) -> list[ca.Function]:
-    """Each of ``funs`` generated as C, compiled and loaded back (``casadi.external``), the
-    compilers running side by side; a function itself, with a warning in the log, where there
-    is no C compiler or compiling it fails (the values are the same either way, only
-    slower)."""
+    """Each of ``funs`` generated as C, compiled and loaded back (``casadi.external``); a
+    function itself, with a warning in the log, where there is no C compiler or compiling it
+    fails (the values are the same either way, only slower). In the main thread the
+    compilers run side by side; in another thread (work ahead, beside a solve that has the
+    other core) one after the other. The files are removed once loaded."""
     cc = c_compiler()
     if cc is None:
         log.warning("no C compiler (cc, gcc or $CC): the stage functions run in CasADi's VM")
         return list(funs)
+    side_by_side = threading.current_thread() is threading.main_thread()
     out: list[ca.Function] = list(funs)
-    with _compile_lock:
-        d = _directory()
+    with _compile_lock, tempfile.TemporaryDirectory(prefix="ecplan-cc-") as d:
         jobs = []
         for i, fun in enumerate(funs):
             gen = ca.CodeGenerator(f"{fun.name()}.c", {"with_header": False})
@@ -109,16 +100,20 @@ def compiled(*funs: ca.Function, timeout_s: float = 600.0) -> list[ca.Function]:
                 log.warning("cannot run %s (%s): %s stays in CasADi's VM", cc, exc, fun.name())
                 continue
             jobs.append((i, key, lib, proc))
+            if not side_by_side:
+                proc.wait()
         for i, key, lib, proc in jobs:
             try:
                 msg = proc.communicate(timeout=timeout_s)[0].decode(errors="replace")
             except subprocess.TimeoutExpired:
                 proc.kill()
+                proc.communicate()
                 msg = f"no result after {timeout_s:.0f} s"
             if proc.returncode != 0:
                 name = funs[i].name()
                 log.warning("compiling %s failed, it stays in CasADi's VM: %s", name, msg[-500:])
                 continue
+            # loaded now (dlopen): the library outlives its file
             out[i] = _compiled[key] = ca.external(funs[i].name(), lib)
     return out
 
