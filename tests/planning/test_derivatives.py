@@ -55,18 +55,17 @@ def test_stage_derivatives_solve_a_small_task():
 
 
 @pytest.mark.parametrize(("name", "overrides"), CASES)
-def test_compiled_stage_derivatives_are_bit_identical(name, overrides):
+def test_compiled_stage_derivatives_are_bit_identical(name, overrides, monkeypatch):
+    monkeypatch.setattr(derivatives, "COMPILE_MIN_WORK", 0)  # these small maps too
     pl = Planner(load_scenario(name, overrides))
     vm = stage_derivatives(pl.tr.stage_map, pl.nlp)
-    cc = stage_derivatives(pl.tr.stage_map, pl.nlp, compile_stages=True)
-    # the stage functions inside really are compiled code (the external's class)
-    inner = {
-        cc["hess_lag"].instruction_MX(k).which_function().class_name()
-        for k in range(cc["hess_lag"].n_instructions())
-        if cc["hess_lag"].instruction_MX(k).is_call()
-    }
     assert c_compiler() is not None  # the test machine has one (CI installs gcc)
-    assert any("Map" in c for c in inner)
+    made: list[ca.Function] = []
+    real = derivatives.compiled
+    monkeypatch.setattr(derivatives, "compiled", lambda *f: made.extend(real(*f)) or made[-2:])
+    cc = stage_derivatives(pl.tr.stage_map, pl.nlp, compile_stages=True)
+    # the stage functions inside really are compiled code
+    assert [f.class_name() for f in made] == ["External", "External"]
     rng = np.random.default_rng(5)
     p = pl.tr.stage_params()[-1][1]
     x = pl.tr.initial_guess(p) + 0.3 * rng.standard_normal(pl.n)
@@ -107,6 +106,18 @@ def test_compiled_functions_outlive_their_files_and_agree_with_the_vm(tmp_path, 
         assert float(f(v)) == float(c(v))
 
 
+def test_only_maps_worth_a_compiler_are_compiled(monkeypatch):
+    calls: list[int] = []
+    real = derivatives.compiled
+    monkeypatch.setattr(derivatives, "compiled", lambda *f: calls.append(len(f)) or real(*f))
+    small = Planner(load_scenario("disk_push_small"))  # N = 20: ~46 000 operations
+    stage_derivatives(small.tr.stage_map, small.nlp, compile_stages=True)
+    assert calls == []
+    big = Planner(load_scenario("disk_two_fingers", {"solver": {"refine_from_N": None}}))
+    stage_derivatives(big.tr.stage_map, big.nlp, compile_stages=True)  # N = 180: ~860 000
+    assert calls == [2]
+
+
 def test_compiled_falls_back_to_casadi_without_a_compiler(monkeypatch, caplog):
     monkeypatch.setenv("CC", "no-such-compiler-ecplan")
     f = ca.Function("twice_sin", [x := ca.SX.sym("x")], [2 * ca.sin(x)])
@@ -121,7 +132,8 @@ def test_compiled_keeps_a_function_whose_compilation_fails(monkeypatch, caplog):
     assert "compiling thrice_cos failed" in caplog.text
 
 
-def test_compiled_derivatives_solve_a_small_task():
+def test_compiled_derivatives_solve_a_small_task(monkeypatch):
+    monkeypatch.setattr(derivatives, "COMPILE_MIN_WORK", 0)
     pl = Planner(load_scenario("disk_push_small", {"solver": {"derivatives": "compiled"}}))
     r = pl.solve()
     ref = Planner(load_scenario("disk_push_small", {"solver": {"derivatives": "stages"}})).solve()

@@ -57,6 +57,10 @@ class StageMap:
 # scenarios again; each grid has its own, its time step is a constant in the stage function)
 _compiled: dict[str, ca.Function] = {}
 _compile_lock = threading.Lock()
+# compile a stage map only if N times its functions' operations reach this: below it the
+# compiler costs more than the VM's evaluations over a solve (disk_push_small: 46 000, a
+# 0.3 s compile for a 0.6 s solve; A.1's fine grid: 860 000); bit-identical either way
+COMPILE_MIN_WORK = 300_000
 # -ffp-contract=off: no fused multiply-adds, so every operation rounds as the VM's does
 COMPILE_FLAGS = ("-O1", "-ffp-contract=off", "-fno-fast-math", "-fPIC", "-shared")
 
@@ -164,7 +168,8 @@ def stage_derivatives(
     NLP ``nlp`` whose first rows are ``vec(G)`` of ``sm``. ``absolute_curvature``: the
     Hessian terms of ``sm.pair_curvature_rows`` made positive semidefinite
     (``absolute_pair_curvature``; ``solver.cone_curvature`` "absolute"). ``compile_stages``:
-    the stage functions compiled to C (``compiled``)."""
+    the stage functions compiled to C (``compiled``) if the map is large enough to repay the
+    compiler (``COMPILE_MIN_WORK``)."""
     V, P, f, g = nlp["x"], nlp["p"], nlp["f"], nlp["g"]
     n, m = V.shape[0], g.shape[0]
     st = sm.stage
@@ -184,7 +189,7 @@ def stage_derivatives(
     # come with the Jacobian (the same operations: nlp_jac_g's g output costs nothing more)
     jfun = ca.Function("stage_jac", ins, [gk, ca.vertcat(*Jk.nonzeros())])
     hfun = ca.Function("stage_hess", [*ins, lam], [ca.vertcat(*Hk.nonzeros())])
-    if compile_stages:
+    if compile_stages and N * (jfun.n_instructions() + hfun.n_instructions()) >= COMPILE_MIN_WORK:
         jfun, hfun = compiled(jfun, hfun)
     m_stage = N * ng
     lam_g = ca.MX.sym("lam_g", m)
