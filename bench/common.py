@@ -39,15 +39,34 @@ def machine() -> dict[str, Any]:
         "cpu": cpu_model(),
         "python": platform.python_version(),
         "casadi": casadi.__version__,
+        "blas": child_blas(),
         "load": tuple(round(x, 2) for x in os.getloadavg()),
     }
+
+
+def child_blas() -> str:
+    """The BLAS a solve in a child process runs MUMPS on (worker.planning.blas)."""
+    code = "from worker.planning.blas import use_native_blas; print(use_native_blas())"
+    try:
+        out = subprocess.run(
+            [sys.executable, "-c", code],
+            env=child_env(),
+            capture_output=True,
+            text=True,
+            timeout=120,
+            check=True,
+        )
+        return out.stdout.strip().splitlines()[-1]
+    except (OSError, subprocess.SubprocessError, IndexError):
+        return "unknown"
 
 
 def header(title: str, m: dict[str, Any], load_after: tuple[float, ...] | None = None) -> str:
     load = "/".join(f"{x:.2f}" for x in m["load"])
     out = (
         f"### {title}\n\n{m['date']}; {m['nproc']} cores, {m['cpu']}; Python {m['python']}, "
-        f"CasADi {m['casadi']}; load average (1/5/15 min) before: {load}"
+        f"CasADi {m['casadi']}, MUMPS on {m.get('blas', '?')}; load average (1/5/15 min) "
+        f"before: {load}"
     )
     if load_after is not None:
         out += ", after: " + "/".join(f"{x:.2f}" for x in load_after)

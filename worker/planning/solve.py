@@ -16,6 +16,7 @@ import casadi as ca
 import numpy as np
 
 from worker.planning.allocator import retained_heap
+from worker.planning.blas import use_native_blas
 from worker.planning.checks import check_result
 from worker.planning.derivatives import stage_derivatives
 from worker.planning.guess import settle
@@ -168,6 +169,8 @@ class Planner:
 
     def __init__(self, scenario: Scenario):
         wait_for_work_ahead()  # no construction beside a stopped solve's work ahead
+        #: the BLAS under MUMPS in this process (chosen before the first IPOPT instance)
+        self.blas = use_native_blas()
         t0 = time.perf_counter()
         self.scenario = settle(scenario) if scenario.contact_model.type == "penalty" else scenario
         self.system = System.of(self.scenario)
