@@ -72,6 +72,19 @@ def c_compiler() -> str | None:
     return shutil.which("cc") or shutil.which("gcc")
 
 
+def _finish(proc: subprocess.Popen, timeout_s: float) -> str:
+    """Wait for a compiler (reading its output, so that a full pipe cannot stall it)."""
+    if getattr(proc, "ecplan_output", None) is None:
+        try:
+            out = proc.communicate(timeout=timeout_s)[0].decode(errors="replace")
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.communicate()
+            out = f"no result after {timeout_s:.0f} s"
+        proc.ecplan_output = out  # type: ignore[attr-defined]
+    return proc.ecplan_output  # type: ignore[attr-defined]
+
+
 def compiled(*funs: ca.Function, timeout_s: float = 600.0) -> list[ca.Function]:
     """Each of ``funs`` generated as C, compiled and loaded back (``casadi.external``); a
     function itself, with a warning in the log, where there is no C compiler or compiling it
@@ -105,14 +118,9 @@ def compiled(*funs: ca.Function, timeout_s: float = 600.0) -> list[ca.Function]:
                 continue
             jobs.append((i, key, lib, proc))
             if not side_by_side:
-                proc.wait()
+                _finish(proc, timeout_s)  # output kept in the process object
         for i, key, lib, proc in jobs:
-            try:
-                msg = proc.communicate(timeout=timeout_s)[0].decode(errors="replace")
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.communicate()
-                msg = f"no result after {timeout_s:.0f} s"
+            msg = _finish(proc, timeout_s)
             if proc.returncode != 0:
                 name = funs[i].name()
                 log.warning("compiling %s failed, it stays in CasADi's VM: %s", name, msg[-500:])
