@@ -79,7 +79,7 @@ SYMBOLS = (
 )
 
 _lock = threading.Lock()
-_state: dict[str, str] = {}
+_choice: str | None = None  # what use_native_blas chose in this process
 
 
 def _openblas_library() -> Path | None:
@@ -105,11 +105,11 @@ def use_native_blas() -> str:
     process, before the first IPOPT instance. Returns what MUMPS uses ("scipy-openblas32
     <version> <core>", or "casadi", with the reason where it was asked for and could not be
     done). Idempotent; does nothing once CasADi's IPOPT plugin is loaded."""
+    global _choice
     with _lock:
-        if "blas" in _state:
-            return _state["blas"]
-        _state["blas"] = _load()
-        return _state["blas"]
+        if _choice is None:
+            _choice = _load()
+        return _choice
 
 
 def _loaded(soname: str) -> bool:

@@ -73,16 +73,13 @@ def c_compiler() -> str | None:
 
 
 def _finish(proc: subprocess.Popen, timeout_s: float) -> str:
-    """Wait for a compiler (reading its output, so that a full pipe cannot stall it)."""
-    if getattr(proc, "ecplan_output", None) is None:
-        try:
-            out = proc.communicate(timeout=timeout_s)[0].decode(errors="replace")
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.communicate()
-            out = f"no result after {timeout_s:.0f} s"
-        proc.ecplan_output = out  # type: ignore[attr-defined]
-    return proc.ecplan_output  # type: ignore[attr-defined]
+    """Wait for a compiler, reading its output (a full pipe cannot stall it)."""
+    try:
+        return proc.communicate(timeout=timeout_s)[0].decode(errors="replace")
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.communicate()
+        return f"no result after {timeout_s:.0f} s"
 
 
 def compiled(*funs: ca.Function, timeout_s: float = 600.0) -> list[ca.Function]:
@@ -116,11 +113,11 @@ def compiled(*funs: ca.Function, timeout_s: float = 600.0) -> list[ca.Function]:
             except OSError as exc:
                 log.warning("cannot run %s (%s): %s stays in CasADi's VM", cc, exc, fun.name())
                 continue
-            jobs.append((i, key, lib, proc))
-            if not side_by_side:
-                _finish(proc, timeout_s)  # output kept in the process object
-        for i, key, lib, proc in jobs:
-            msg = _finish(proc, timeout_s)
+            # beside a solve, wait for each compiler before the next starts
+            msg = None if side_by_side else _finish(proc, timeout_s)
+            jobs.append((i, key, lib, proc, msg))
+        for i, key, lib, proc, msg in jobs:
+            msg = _finish(proc, timeout_s) if msg is None else msg
             if proc.returncode != 0:
                 name = funs[i].name()
                 log.warning("compiling %s failed, it stays in CasADi's VM: %s", name, msg[-500:])

@@ -279,8 +279,8 @@ class Planner:
 
     def derivative_functions(self) -> dict[str, ca.Function]:
         """nlpsol's ``jac_g`` and ``hess_lag``, built stage by stage with
-        ``solver.derivatives`` = "stages"; whatever is missing here the first IPOPT instance
-        generates and the later ones reuse."""
+        ``solver.derivatives`` = "stages" or "compiled"; whatever is missing here (all of it
+        with "nlp") the first IPOPT instance generates and the later ones reuse."""
         sv = self.scenario.solver
         if sv.derivatives in ("stages", "compiled"):
             return stage_derivatives(
