@@ -62,10 +62,15 @@ def test_compiled_stage_derivatives_are_bit_identical(name, overrides, monkeypat
     assert c_compiler() is not None  # the test machine has one (CI installs gcc)
     made: list[ca.Function] = []
     real = derivatives.compiled
-    monkeypatch.setattr(derivatives, "compiled", lambda *f: made.extend(real(*f)) or made[-2:])
+
+    def spy(*funs: ca.Function) -> list[ca.Function]:
+        made.extend(real(*funs))
+        return made[-len(funs) :]
+
+    monkeypatch.setattr(derivatives, "compiled", spy)
     cc = stage_derivatives(pl.tr.stage_map, pl.nlp, compile_stages=True)
-    # the stage functions inside really are compiled code
-    assert [f.class_name() for f in made] == ["External", "External"]
+    # the stage functions inside really are compiled code: Jacobian, Hessian, rows
+    assert [f.class_name() for f in made] == ["External"] * 3
     rng = np.random.default_rng(5)
     p = pl.tr.stage_params()[-1][1]
     x = pl.tr.initial_guess(p) + 0.3 * rng.standard_normal(pl.n)
@@ -73,10 +78,20 @@ def test_compiled_stage_derivatives_are_bit_identical(name, overrides, monkeypat
     g1, J1 = vm["jac_g"](x, p)
     g2, J2 = cc["jac_g"](x, p)
     H1, H2 = vm["hess_lag"](x, p, lam_f, lam_g), cc["hess_lag"](x, p, lam_f, lam_g)
-    g_nlp = ca.Function("g", [pl.nlp["x"], pl.nlp["p"]], [pl.nlp["g"]]).expand()(x, p)
-    for a, b in ((g1, g2), (J1, J2), (H1, H2), (g_nlp, g2)):
+    fg = ca.Function("fg", [pl.nlp["x"], pl.nlp["p"]], [pl.nlp["f"], pl.nlp["g"]]).expand()
+    f_nlp, g_nlp = fg(x, p)
+    # the NLP nlpsol gets with compiled stages: its rows from the compiled map
+    nlp = cc["nlp"]
+    f_cc, g_cc = ca.Function("fg_cc", [nlp["x"], nlp["p"]], [nlp["f"], nlp["g"]])(x, p)
+    v, pp = ca.MX.sym("v", pl.n), ca.MX.sym("p", pl.nlp["p"].shape[0])
+    grad_ref = ca.Function("gr", [v, pp], [ca.gradient(fg(v, pp)[0], v)]).expand()(x, p)
+    f_gr, grad_cc = cc["grad_f"](x, p)
+    for a, b in ((g1, g2), (J1, J2), (H1, H2), (g_nlp, g2), (g_nlp, g_cc), (f_nlp, f_cc)):
         assert a.sparsity() == b.sparsity()
         assert np.array_equal(np.array(a.nonzeros()), np.array(b.nonzeros()))  # to the bit
+    assert float(f_gr) == float(f_nlp)
+    assert np.allclose(np.array(grad_cc), np.array(grad_ref), rtol=1e-14, atol=0)
+    assert float(ca.mmax(ca.fabs(grad_cc))) > 0
     assert float(ca.mmax(ca.fabs(H1))) > 0
 
 
@@ -115,7 +130,7 @@ def test_only_maps_worth_a_compiler_are_compiled(monkeypatch):
     assert calls == []
     big = Planner(load_scenario("disk_two_fingers", {"solver": {"refine_from_N": None}}))
     stage_derivatives(big.tr.stage_map, big.nlp, compile_stages=True)  # N = 180: ~860 000
-    assert calls == [2]
+    assert calls == [3]
 
 
 def test_compiled_falls_back_to_casadi_without_a_compiler(monkeypatch, caplog):
@@ -142,6 +157,11 @@ def test_compiled_derivatives_solve_a_small_task(monkeypatch):
     assert [s.iterations for s in r.report.stages] == [s.iterations for s in ref.report.stages]
     assert r.report.objective == ref.report.objective
     assert r.trajectory.model_dump() == ref.trajectory.model_dump()
+    # IPOPT's rows came from the compiled map, its NLP unexpanded (an MX graph of few nodes)
+    assert "nlp" in pl._derivatives and "grad_f" in pl._derivatives
+    assert pl._solver.get_function("nlp_g").class_name() == "MXFunction"
+    monkeypatch.undo()  # the real threshold: this small map stays in the VM, NLP expanded
+    assert "nlp" not in Planner(load_scenario("disk_push_small")).derivative_functions()
 
 
 def _full(triu: ca.DM) -> np.ndarray:

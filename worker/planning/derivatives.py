@@ -174,7 +174,8 @@ def stage_derivatives(
     Hessian terms of ``sm.pair_curvature_rows`` made positive semidefinite
     (``absolute_pair_curvature``; ``solver.cone_curvature`` "absolute"). ``compile_stages``:
     the stage functions compiled to C (``compiled``) if the map is large enough to repay the
-    compiler (``COMPILE_MIN_WORK``)."""
+    compiler (``COMPILE_MIN_WORK``); then the result also holds ``grad_f`` (x, p) -> (f, ∇f)
+    and ``nlp``: the NLP to give nlpsol unexpanded, its rows from the compiled stage map."""
     V, P, f, g = nlp["x"], nlp["p"], nlp["f"], nlp["g"]
     n, m = V.shape[0], g.shape[0]
     st = sm.stage
@@ -194,8 +195,11 @@ def stage_derivatives(
     # come with the Jacobian (the same operations: nlp_jac_g's g output costs nothing more)
     jfun = ca.Function("stage_jac", ins, [gk, ca.vertcat(*Jk.nonzeros())])
     hfun = ca.Function("stage_hess", [*ins, lam], [ca.vertcat(*Hk.nonzeros())])
+    gfun = ca.Function("stage_g", ins, [gk])  # the rows alone: IPOPT's nlp_g (line searches)
+    is_compiled = False
     if compile_stages and N * (jfun.n_instructions() + hfun.n_instructions()) >= COMPILE_MIN_WORK:
-        jfun, hfun = compiled(jfun, hfun)
+        jfun, hfun, gfun = compiled(jfun, hfun, gfun)
+        is_compiled = gfun.class_name() == "External"
     m_stage = N * ng
     lam_g = ca.MX.sym("lam_g", m)
     lam_f = ca.MX.sym("lam_f")
@@ -224,6 +228,25 @@ def stage_derivatives(
     rest = ca.Function("rest", [V, P], [f, g[m_stage:]]).expand()
     vs, ps = ca.SX.sym("x", n), ca.SX.sym("p", P.shape[0])
     fs, gs = rest(vs, ps)
+    out: dict[str, ca.Function] = {}
+    if is_compiled:
+        # IPOPT evaluates the rows at every trial point, more often than their Jacobian. The
+        # expanded NLP would run them in the VM (A.1's fine grid: 0.33 ms a call, the compiled
+        # map ~0.1 ms). So nlpsol gets the NLP unexpanded, its rows from the compiled stage
+        # function (the same operations: bit-identical) and its objective and the other rows
+        # as SX functions; the objective's gradient, which CasADi would then take through the
+        # MX graph, is given too.
+        f_fun = ca.Function("f", [vs, ps], [fs])
+        g_rest_fun = ca.Function("g_rest", [vs, ps], [gs])
+        G = gfun.map(N)(*sm.args, Pk)
+        out["nlp"] = {
+            "x": V,
+            "p": P,
+            "f": f_fun(V, P),
+            "g": ca.vertcat(ca.vec(G), g_rest_fun(V, P)),
+        }
+        grad = ca.Function("grad_f_sx", [vs, ps], [fs, ca.gradient(fs, vs)])
+        out["grad_f"] = ca.Function("nlp_grad_f", [V, P], grad(V, P), ["x", "p"], ["f", "grad_f_x"])
     lf, lr = ca.SX.sym("lam_f"), ca.SX.sym("lam_rest", m - m_stage)
     rest_j = ca.Function("rest_jac", [vs, ps], [gs, ca.jacobian(gs, vs)])
     rest_h = ca.Function(
@@ -242,4 +265,4 @@ def stage_derivatives(
         ["x", "p", "lam_f", "lam_g"],
         ["triu_hess_gamma_x_x"],
     )
-    return {"jac_g": jac_g, "hess_lag": hess_lag}
+    return {"jac_g": jac_g, "hess_lag": hess_lag, **out}

@@ -178,7 +178,8 @@ class Planner:
         self.nlp = self.tr.build()
         self.n = self.tr.n
         self.m = int(self.tr.lbg.size)
-        self._derivatives: dict[str, ca.Function] | None = None  # shared by every instance
+        # nlpsol options shared by every instance (and "nlp": the NLP they solve, if not self.nlp)
+        self._derivatives: dict[str, Any] | None = None
         # finer grids' preparation, run beside this planner's homotopy stages
         self._work_ahead: list[Callable[[], None]] = []
         self.build_time = time.perf_counter() - t0
@@ -271,8 +272,13 @@ class Planner:
         # (generating them is most of an instance's cost: 7-10 s of 8-11 s on A.2).
         if self._derivatives is None:
             self._derivatives = self.derivative_functions()
-        opts.update(self._derivatives)
-        solver = ca.nlpsol("ecplan", "ipopt", self.nlp, opts)
+        functions = dict(self._derivatives)
+        # compiled stage functions: the NLP with its rows from them, unexpanded
+        nlp = functions.pop("nlp", None)
+        if nlp is not None:
+            opts["expand"] = False
+        opts.update(functions)
+        solver = ca.nlpsol("ecplan", "ipopt", self.nlp if nlp is None else nlp, opts)
         for key, name in DERIVATIVES.items():
             self._derivatives.setdefault(key, solver.get_function(name))
         return solver
