@@ -28,7 +28,7 @@ import casadi as ca
 import numpy as np
 
 from worker.planning.penalty import PARAM_NAMES
-from worker.planning.solve import Planner
+from worker.planning.solve import Planner, with_free_variable
 
 
 def _subject_to(opti: ca.Opti, expr: ca.MX, lb: np.ndarray, ub: np.ndarray) -> None:
@@ -143,9 +143,13 @@ class BaselinePlanner(Planner):
         if self.baseline_lbg.size != self.m:
             raise RuntimeError(f"baseline has {self.baseline_lbg.size} rows, engine {self.m}")
 
-    def derivative_functions(self) -> dict[str, ca.Function]:
+    def derivative_functions(self) -> dict[str, Any]:
         """CasADi generates the derivatives of the Opti problem in the first IPOPT instance
-        (the later ones reuse them, as the engine's do), whatever ``solver.derivatives``."""
+        (the later ones reuse them, as the engine's do), whatever ``solver.derivatives``.
+        ``solver.hessian_regularization`` "carry" is IPOPT's regularisation policy, so the
+        baseline's problem gets the same free variable (``with_free_variable``)."""
+        if self.n_aux:
+            return {"nlp": with_free_variable(self.nlp, {})[0]}
         return {}
 
 

@@ -792,6 +792,21 @@ class Solver(Model):
         "(bench/README, eleventh session): better plans from four of five guesses, cheaper "
         "iterations, but more of them (about twice the time).",
     )
+    hessian_regularization: Literal["zero_first", "carry"] = Field(
+        "zero_first",
+        description="How IPOPT regularises an indefinite Lagrangian Hessian (W + δ_w I, until "
+        "the KKT matrix has the right inertia). 'zero_first' (IPOPT's own): every iteration "
+        "first factorises with δ_w = 0, then from δ_w,last / 3 up by 8x; on the penalty "
+        "tasks δ_w = 0 fails in most iterations (lg(rg) 1-3 on A.1's cold stage), so an "
+        "iteration costs 2-3 factorisations. 'carry': once regularised, every iteration "
+        "starts from δ_w,last / 3, never 0 (δ_w decays by 1/3 an iteration where the Hessian "
+        "needs less; 1.2-1.7 factorisations an iteration). The engine gets it by giving IPOPT "
+        "one more variable that nothing depends on: without regularisation the KKT matrix is "
+        "singular, so IPOPT concludes within three iterations that the Hessian is "
+        "structurally degenerate. The NLP's solution is unchanged; the paths change "
+        "(bench/README, nineteenth session: A.1-lift 17 % and A.2 15 % faster, B.1 as fast "
+        "with 30 % more iterations, B.2's plans worse from every guess).",
+    )
     refine_mu_init: float | None = Field(
         None,
         gt=0,

@@ -129,9 +129,12 @@ def wait_for_work_ahead() -> None:
 class _IterationCallback(ca.Callback):
     """IPOPT iteration callback: progress to ``handler``; a True return stops the solve."""
 
-    def __init__(self, nx: int, ng: int, handler: Callable[[np.ndarray, float], bool]):
+    def __init__(
+        self, nx: int, ng: int, handler: Callable[[np.ndarray, float], bool], n_aux: int = 0
+    ):
         ca.Callback.__init__(self)
-        self.nx, self.ng, self.handler = nx, ng, handler
+        # IPOPT's x ends with n_aux auxiliary variables (``with_free_variable``), not passed on
+        self.nx, self.ng, self.handler, self.n_aux = nx + n_aux, ng, handler, n_aux
         self.construct("ecplan_iteration", {})
 
     def get_n_in(self) -> int:
@@ -157,8 +160,49 @@ class _IterationCallback(ca.Callback):
         return ca.Sparsity(0, 0)
 
     def eval(self, arg: list[Any]) -> list[Any]:
-        stop = self.handler(np.array(arg[0]).ravel(), float(arg[1]))
+        stop = self.handler(np.array(arg[0]).ravel()[: self.nx - self.n_aux], float(arg[1]))
         return [1 if stop else 0]
+
+
+def with_free_variable(
+    nlp: dict[str, ca.MX], functions: dict[str, ca.Function]
+) -> tuple[dict[str, ca.MX], dict[str, ca.Function]]:
+    """The NLP with one more decision variable z, last, that neither its objective nor its
+    rows depend on (``solver.hessian_regularization`` "carry"), and nlpsol's derivative
+    functions among ``functions`` extended by z's empty column (and row). Unbounded, z keeps
+    the value 0 it starts from: its step solves (W + δ_w) dz = 0.
+
+    With δ_w = 0 the KKT matrix then has a zero row and is singular, with δ_c > 0 too; with
+    δ_w > 0 it is not. After three such iterations IPOPT's PDPerturbationHandler marks the
+    Hessian "structurally degenerate" and from then on starts every iteration's inertia
+    correction from δ_w,last / 3 instead of a factorisation with δ_w = 0, which on these
+    problems fails in most iterations."""
+    x, p = nlp["x"], nlp["p"]
+    m = nlp["g"].shape[0]
+    z = ca.MX.sym("z_free")
+    xz = ca.vertcat(x, z)
+    out = dict(functions)
+    if "grad_f" in functions:
+        f, gf = functions["grad_f"](x, p)
+        out["grad_f"] = ca.Function(
+            "nlp_grad_f", [xz, p], [f, ca.vertcat(gf, 0)], ["x", "p"], ["f", "grad_f_x"]
+        )
+    if "jac_g" in functions:
+        g, J = functions["jac_g"](x, p)
+        out["jac_g"] = ca.Function(
+            "nlp_jac_g", [xz, p], [g, ca.horzcat(J, ca.MX(m, 1))], ["x", "p"], ["g", "jac_g_x"]
+        )
+    if "hess_lag" in functions:
+        lam_f, lam_g = ca.MX.sym("lam_f"), ca.MX.sym("lam_g", m)
+        H = functions["hess_lag"](x, p, lam_f, lam_g)
+        out["hess_lag"] = ca.Function(
+            "nlp_hess_l",
+            [xz, p, lam_f, lam_g],
+            [ca.diagcat(H, ca.MX(1, 1))],
+            ["x", "p", "lam_f", "lam_g"],
+            ["triu_hess_gamma_x_x"],
+        )
+    return {"x": xz, "p": p, "f": nlp["f"], "g": nlp["g"]}, out
 
 
 class Planner:
@@ -178,6 +222,8 @@ class Planner:
         self.nlp = self.tr.build()
         self.n = self.tr.n
         self.m = int(self.tr.lbg.size)
+        #: variables IPOPT's NLP has beyond the transcription's (``with_free_variable``)
+        self.n_aux = int(self.scenario.solver.hessian_regularization == "carry")
         # nlpsol options shared by every instance (and "nlp": the NLP they solve, if not self.nlp)
         self._derivatives: dict[str, Any] | None = None
         # finer grids' preparation, run beside this planner's homotopy stages
@@ -273,12 +319,10 @@ class Planner:
         if self._derivatives is None:
             self._derivatives = self.derivative_functions()
         functions = dict(self._derivatives)
-        # compiled stage functions: the NLP with its rows from them, unexpanded
-        nlp = functions.pop("nlp", None)
-        if nlp is not None:
-            opts["expand"] = False
+        # the NLP IPOPT solves, if not self.nlp (compiled stage functions, an auxiliary variable)
+        nlp = functions.pop("nlp", self.nlp)
         opts.update(functions)
-        solver = ca.nlpsol("ecplan", "ipopt", self.nlp if nlp is None else nlp, opts)
+        solver = ca.nlpsol("ecplan", "ipopt", nlp, opts)
         for key, name in DERIVATIVES.items():
             self._derivatives.setdefault(key, solver.get_function(name))
         return solver
@@ -288,14 +332,21 @@ class Planner:
         ``solver.derivatives`` = "stages" or "compiled"; whatever is missing here (all of it
         with "nlp") the first IPOPT instance generates and the later ones reuse."""
         sv = self.scenario.solver
+        out: dict[str, Any] = {}
         if sv.derivatives in ("stages", "compiled"):
-            return stage_derivatives(
+            out = stage_derivatives(
                 self.tr.stage_map,
                 self.nlp,
                 absolute_curvature=sv.cone_curvature == "absolute",
                 compile_stages=sv.derivatives == "compiled",
             )
-        return {}
+        if "nlp" in out:
+            out["expand"] = False  # its rows call compiled code
+        if self.n_aux:
+            nlp = out.pop("nlp", self.nlp)
+            nlp, functions = with_free_variable(nlp, out)
+            out = {**functions, "nlp": nlp}
+        return out
 
     def prepare_derivatives(self) -> None:
         """Generate the gradient, constraint Jacobian and Lagrangian Hessian now, by an IPOPT
@@ -394,7 +445,7 @@ class Planner:
             return state["stop"]
 
         self._g_fun = ca.Function("g_eval", [self.nlp["x"], self.nlp["p"]], [self.nlp["g"]])
-        callback = _IterationCallback(self.n, self.m, handler) if on_iteration else None
+        callback = _IterationCallback(self.n, self.m, handler, self.n_aux) if on_iteration else None
         keys = [(m, i == len(modes) - 1) for i, m in enumerate(modes)]
         solvers = {key: self.solver(callback, *key) for key in dict.fromkeys(keys)}
         if v is None:
@@ -430,6 +481,11 @@ class Planner:
                 args = {"x0": v, "p": params, "lbx": lbx_i, "ubx": ubx_i, "lbg": lbg, "ubg": ubg}
                 if lam_g is not None:
                     args.update(lam_g0=lam_g, lam_x0=lam_x)
+                if self.n_aux:  # the free auxiliary variable: 0, unbounded
+                    aux = {"x0": 0.0, "lbx": -np.inf, "ubx": np.inf, "lam_x0": 0.0}
+                    for key, val in aux.items():
+                        if key in args:
+                            args[key] = np.append(args[key], np.full(self.n_aux, val))
                 solver = solvers[keys[i]]
                 self._solver = solver
                 sol = solver(**args)
@@ -452,8 +508,9 @@ class Planner:
                         wall_time_s=time.perf_counter() - t0,
                     )
                 )
-                v = np.array(sol["x"]).ravel()
-                lam_g, lam_x = np.array(sol["lam_g"]).ravel(), np.array(sol["lam_x"]).ravel()
+                v = np.array(sol["x"]).ravel()[: self.n]
+                lam_g = np.array(sol["lam_g"]).ravel()
+                lam_x = np.array(sol["lam_x"]).ravel()[: self.n]
                 prev, i = i, i + 1
                 if state["stop"]:
                     status, success = "User_Requested_Stop", False

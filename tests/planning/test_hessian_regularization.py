@@ -1,0 +1,74 @@
+"""solver.hessian_regularization "carry": IPOPT's NLP gets a free auxiliary variable."""
+
+import casadi as ca
+import numpy as np
+import pytest
+
+from worker.planning.library import load_scenario
+from worker.planning.solve import Planner, with_free_variable
+
+
+def test_the_free_variable_extends_the_derivatives_by_an_empty_row_and_column():
+    pl = Planner(load_scenario("disk_push_small", {"solver": {"derivatives": "stages"}}))
+    fns = pl.derivative_functions()
+    fns["grad_f"] = ca.Function(
+        "grad_f", [pl.nlp["x"], pl.nlp["p"]], [pl.nlp["f"], ca.gradient(pl.nlp["f"], pl.nlp["x"])]
+    )
+    nlp, ext = with_free_variable(pl.nlp, fns)
+    assert nlp["x"].shape[0] == pl.n + 1 and nlp["g"] is pl.nlp["g"]
+    rng = np.random.default_rng(2)
+    p = pl.tr.stage_params()[0][1]
+    x = pl.tr.initial_guess(p) + 0.1 * rng.standard_normal(pl.n)
+    xz = np.append(x, 3.7)  # the variable's value is irrelevant to everything
+    lam_g = rng.standard_normal(pl.m)
+    g0, J0 = fns["jac_g"](x, p)
+    g1, J1 = ext["jac_g"](xz, p)
+    assert np.array_equal(np.array(g0), np.array(g1))
+    assert J1.shape == (pl.m, pl.n + 1) and J1.nnz() == J0.nnz()
+    assert np.array_equal(np.array(ca.densify(J1))[:, : pl.n], np.array(ca.densify(J0)))
+    H0, H1 = fns["hess_lag"](x, p, 0.5, lam_g), ext["hess_lag"](xz, p, 0.5, lam_g)
+    assert H1.shape == (pl.n + 1, pl.n + 1) and H1.nnz() == H0.nnz()
+    assert np.array_equal(np.array(ca.densify(H1))[: pl.n, : pl.n], np.array(ca.densify(H0)))
+    f0, d0 = fns["grad_f"](x, p)
+    f1, d1 = ext["grad_f"](xz, p)
+    assert float(f0) == float(f1) and float(d1[-1]) == 0.0
+    assert np.array_equal(np.array(d1)[: pl.n], np.array(d0))
+
+
+@pytest.mark.parametrize("derivatives", ["nlp", "stages"])
+def test_carry_never_factorises_unregularised_again(derivatives):
+    """IPOPT's per-iteration δ_w of the final stage: with "zero_first" some iterations after
+    a regularised one take δ_w = 0 (the Hessian was fine there); with "carry" none does
+    (IPOPT marked the Hessian degenerate), and the plan is a solution of the same NLP."""
+    runs = {}
+    for reg in ("zero_first", "carry"):
+        sc = load_scenario(
+            "disk_push_small",
+            {"solver": {"hessian_regularization": reg, "derivatives": derivatives}},
+        )
+        pl = Planner(sc)
+        result = pl.solve()
+        assert result.report.success and result.checks.passed
+        assert len(result.trajectory.t) == sc.horizon.N + 1
+        delta_w = np.array(pl._solver.stats()["iterations"]["regularization_size"])
+        runs[reg] = (result, delta_w)
+    zero = runs["zero_first"][1]
+    first = int(np.flatnonzero(zero > 0)[0])
+    assert np.any(zero[first:] == 0)
+    carry = runs["carry"][1]
+    assert carry[0] == 0 and np.all(carry[1:] > 0)
+    a, b = runs["zero_first"][0].report, runs["carry"][0].report
+    assert abs(a.objective - b.objective) <= 1e-6 * abs(a.objective)
+
+
+def test_the_baseline_gets_the_free_variable_too():
+    from bench.baseline import BaselinePlanner
+
+    sc = load_scenario("disk_push_small", {"solver": {"hessian_regularization": "carry"}})
+    bp = BaselinePlanner(sc)
+    fns = bp.derivative_functions()
+    assert fns["nlp"]["x"].shape[0] == bp.n + 1
+    r = bp.solve()
+    assert r.report.success and r.checks.passed
+    delta_w = np.array(bp._solver.stats()["iterations"]["regularization_size"])
+    assert np.all(delta_w[1:] > 0)
