@@ -18,8 +18,8 @@ COPY web ./web
 # evaluates the same functions in CasADi's virtual machine, bit-identical but slower)
 RUN apt-get update && apt-get install -y --no-install-recommends gcc libc6-dev \
     && rm -rf /var/lib/apt/lists/*
-RUN pip install . && useradd --create-home --uid 1000 ecplan && mkdir -p /data \
-    && chown ecplan /data
+RUN pip install . && useradd --create-home --uid 1000 ecplan && mkdir -p /data /cache \
+    && chown ecplan /data /cache
 USER ecplan
 EXPOSE 8000 8080
 CMD ["ecplan", "api", "--host", "0.0.0.0", "--port", "8000"]

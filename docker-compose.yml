@@ -46,8 +46,11 @@ services:
       OMP_NUM_THREADS: "1"
       OPENBLAS_NUM_THREADS: "1"
       MKL_NUM_THREADS: "1"
+      # compiled stage functions, shared by every worker and kept across restarts
+      ECPLAN_COMPILE_CACHE: /cache
     volumes:
       - results:/data
+      - compile-cache:/cache
     depends_on:
       redis:
         condition: service_healthy
@@ -75,3 +78,4 @@ services:
 volumes:
   redis-data:
   results:
+  compile-cache:

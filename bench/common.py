@@ -74,7 +74,9 @@ def header(title: str, m: dict[str, Any], load_after: tuple[float, ...] | None =
 
 
 def child_env(extra: dict[str, str] | None = None) -> dict[str, str]:
-    env = dict(os.environ, **THREAD_ENV)
+    # no compile cache: every solve compiles its stage functions afresh, as a fresh worker's
+    # first job does, so that runs are alike (and comparable with earlier sessions')
+    env = dict(os.environ, **THREAD_ENV, ECPLAN_COMPILE_CACHE="off")
     env["PYTHONPATH"] = str(ROOT) + os.pathsep + env.get("PYTHONPATH", "")
     env.update(extra or {})
     return env

@@ -41,6 +41,8 @@ class LocalStack:
             ECPLAN_REDIS_URL=self.redis_url,
             ECPLAN_DATA_DIR=str(tmp / "data"),
             ECPLAN_EVENT_MIN_INTERVAL_S="0.5",
+            # the workers share a compile cache that starts empty with every stack
+            ECPLAN_COMPILE_CACHE=str(tmp / "compile-cache"),
             PYTHONPATH=str(ROOT),
             **THREAD_ENV,
         )

@@ -1,5 +1,6 @@
 """Stage-wise derivatives (derivatives.py) against CasADi's whole-NLP derivatives."""
 
+import os
 import tempfile
 import threading
 
@@ -210,3 +211,67 @@ def test_absolute_cone_curvature_solves_a_sliding_capsule():
     )
     r = Planner(sc).solve()
     assert r.report.success and r.checks.passed
+
+
+def test_compiled_code_is_kept_for_later_processes(tmp_path, monkeypatch, caplog):
+    cache = tmp_path / "cache"
+    monkeypatch.setenv("ECPLAN_COMPILE_CACHE", str(cache))
+    monkeypatch.setattr(derivatives, "_compiled", {})  # as in a fresh process
+    x = ca.SX.sym("x", 2)
+    f = ca.Function("f_cached", [x], [ca.exp(x[0]) / (1 + x[1] ** 2)])
+    first = derivatives.compiled(f)[0]
+    assert first.class_name() == "External"
+    libs = list(cache.glob("*.so"))
+    assert len(libs) == 1 and not list(cache.glob(".*.tmp"))
+    # a later process, even one without a compiler, loads the library
+    monkeypatch.setattr(derivatives, "_compiled", {})
+    monkeypatch.setenv("CC", "no-such-compiler-ecplan")
+    again = derivatives.compiled(f)[0]
+    assert again.class_name() == "External" and again is not first
+    assert float(again([0.4, -2.0])) == float(f([0.4, -2.0]))
+    # a damaged library is compiled again and replaced (damaged by a rename onto it: written
+    # in place, a library this process has mapped would crash it, which is why the cache
+    # itself only ever renames; this one was loaded from the compiler's file, now gone)
+    monkeypatch.delenv("CC")
+    g = ca.Function("g_cached", [x], [ca.log(1 + x[0] ** 2) * x[1]])
+    derivatives.compiled(g)
+    (lib,) = set(cache.glob("*.so")) - set(libs)
+    junk = tmp_path / "junk"
+    junk.write_bytes(b"not a library")
+    os.replace(junk, lib)
+    monkeypatch.setattr(derivatives, "_compiled", {})
+    fixed = derivatives.compiled(g)[0]
+    assert "unusable" in caplog.text and fixed.class_name() == "External"
+    assert float(fixed([0.4, -2.0])) == float(g([0.4, -2.0]))
+    assert lib.stat().st_size > 100
+
+
+def test_the_compile_cache_keeps_the_most_recently_used(tmp_path, monkeypatch):
+    cache = tmp_path / "cache"
+    monkeypatch.setenv("ECPLAN_COMPILE_CACHE", str(cache))
+    monkeypatch.setattr(derivatives, "_compiled", {})
+    monkeypatch.setattr(derivatives, "CACHE_MAX_FILES", 2)
+    x = ca.SX.sym("x")
+    funs = [ca.Function(f"f_{i}", [x], [ca.sin(x) * (i + 2)]) for i in range(3)]
+    for fun in funs:  # one after the other: the first is the least recently used
+        derivatives.compiled(fun)
+    assert len(list(cache.glob("*.so"))) == 2
+    monkeypatch.setattr(derivatives, "_compiled", {})
+    monkeypatch.setenv("CC", "no-such-compiler-ecplan")
+    got = [derivatives.compiled(fun)[0].class_name() for fun in funs]
+    assert got == ["SXFunction", "External", "External"]
+
+
+def test_no_compile_cache_when_it_is_off(tmp_path, monkeypatch):
+    monkeypatch.setenv("ECPLAN_COMPILE_CACHE", "off")
+    assert derivatives.compile_cache() is None
+    monkeypatch.delenv("ECPLAN_COMPILE_CACHE")
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
+    assert derivatives.compile_cache() == tmp_path / "ecplan" / "compiled"
+    monkeypatch.setenv("ECPLAN_COMPILE_CACHE", "off")
+    monkeypatch.setattr(derivatives, "_compiled", {})
+    x = ca.SX.sym("x")
+    assert derivatives.compiled(ca.Function("f_nocache", [x], [ca.cos(x)]))[0].class_name() == (
+        "External"
+    )
+    assert not (tmp_path / "ecplan").exists()

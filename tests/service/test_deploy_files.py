@@ -36,6 +36,9 @@ def test_compose_stack():
     # scalable with --scale worker=N: no fixed name, no host ports
     assert "container_name" not in worker and "ports" not in worker
     assert worker["environment"]["OPENBLAS_NUM_THREADS"] == "1"
+    # the workers share their compiled stage functions through a volume
+    cache = worker["environment"]["ECPLAN_COMPILE_CACHE"]
+    assert f"compile-cache:{cache}" in worker["volumes"] and "compile-cache" in doc["volumes"]
     assert worker["command"][:2] == ["ecplan", "worker"]
     assert services["api"]["build"] == "."
 

@@ -23,6 +23,7 @@ of straight-line C, on which gcc -O1 ran for 9 minutes in 13 GB before it was st
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import logging
 import os
@@ -31,6 +32,7 @@ import subprocess
 import tempfile
 import threading
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import casadi as ca
 import numpy as np
@@ -63,6 +65,58 @@ _compile_lock = threading.Lock()
 COMPILE_MIN_WORK = 300_000
 # -ffp-contract=off: no fused multiply-adds, so every operation rounds as the VM's does
 COMPILE_FLAGS = ("-O1", "-ffp-contract=off", "-fno-fast-math", "-fPIC", "-shared")
+# compiled libraries kept on disk (``compile_cache``), the least recently used removed beyond
+CACHE_MAX_FILES = 120
+
+
+def compile_cache() -> Path | None:
+    """Where compiled stage functions are kept between processes: ``$ECPLAN_COMPILE_CACHE``
+    ("off", "0" or "": nowhere), else ``$XDG_CACHE_HOME/ecplan/compiled`` (by default
+    ``~/.cache/ecplan/compiled``). Every worker process and every later run of a scenario
+    with the same stage function loads the library instead of compiling it (A.2: ~10 s)."""
+    value = os.environ.get("ECPLAN_COMPILE_CACHE")
+    if value is not None:
+        if value.strip().lower() in ("", "0", "off", "no", "false"):
+            return None
+        return Path(value)
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return Path(base) / "ecplan" / "compiled"
+
+
+def _from_cache(cache: Path | None, key: str, name: str) -> ca.Function | None:
+    """The cached library of ``key``, loaded, or None (not there, or unusable: removed)."""
+    if cache is None:
+        return None
+    path = cache / f"{key}.so"
+    if not path.is_file():
+        return None
+    try:
+        fun = ca.external(name, str(path))
+    except Exception as exc:  # truncated or foreign: compiled again and replaced
+        log.warning("cached %s unusable (%s): compiling it again", path, exc)
+        path.unlink(missing_ok=True)
+        return None
+    with contextlib.suppress(OSError):
+        os.utime(path)  # recently used: pruned last
+    return fun
+
+
+def _to_cache(cache: Path | None, key: str, lib: str) -> None:
+    """Keep a freshly compiled library: copied beside its final name and renamed onto it, so a
+    process that has the old file mapped keeps it (a library overwritten in place crashes the
+    processes that use it); the least recently used beyond ``CACHE_MAX_FILES`` are removed."""
+    if cache is None:
+        return
+    try:
+        cache.mkdir(parents=True, exist_ok=True)
+        tmp = cache / f".{key}.{os.getpid()}.{threading.get_ident()}.tmp"
+        shutil.copyfile(lib, tmp)
+        os.replace(tmp, cache / f"{key}.so")
+        libs = sorted(cache.glob("*.so"), key=lambda f: f.stat().st_mtime)
+        for old in libs[: max(0, len(libs) - CACHE_MAX_FILES)]:
+            old.unlink(missing_ok=True)  # a process that has it mapped keeps its copy
+    except OSError as exc:
+        log.warning("cannot keep compiled code in %s: %s", cache, exc)
 
 
 def c_compiler() -> str | None:
@@ -87,11 +141,10 @@ def compiled(*funs: ca.Function, timeout_s: float = 600.0) -> list[ca.Function]:
     function itself, with a warning in the log, where there is no C compiler or compiling it
     fails (the values are the same either way, only slower). In the main thread the
     compilers run side by side; in another thread (work ahead, beside a solve that has the
-    other core) one after the other. The files are removed once loaded."""
+    other core) one after the other. The compiler's files are removed once loaded; the
+    library is kept in ``compile_cache()``, where later processes find it by its source."""
     cc = c_compiler()
-    if cc is None:
-        log.warning("no C compiler (cc, gcc or $CC): the stage functions run in CasADi's VM")
-        return list(funs)
+    cache = compile_cache()
     side_by_side = threading.current_thread() is threading.main_thread()
     out: list[ca.Function] = list(funs)
     with _compile_lock, tempfile.TemporaryDirectory(prefix="ecplan-cc-") as d:
@@ -100,9 +153,18 @@ def compiled(*funs: ca.Function, timeout_s: float = 600.0) -> list[ca.Function]:
             gen = ca.CodeGenerator(f"{fun.name()}.c", {"with_header": False})
             gen.add(fun)
             source = gen.dump()
-            key = hashlib.sha256(source.encode()).hexdigest()[:20]
+            # the source and the flags (any compiler gives the same IEEE operations with them)
+            recipe = "\0".join([source, *COMPILE_FLAGS])
+            key = hashlib.sha256(recipe.encode()).hexdigest()[:24]
             if key in _compiled:
                 out[i] = _compiled[key]
+                continue
+            cached = _from_cache(cache, key, fun.name())
+            if cached is not None:
+                out[i] = _compiled[key] = cached
+                continue
+            if cc is None:
+                log.warning("no C compiler (cc, gcc or $CC): %s runs in CasADi's VM", fun.name())
                 continue
             src, lib = os.path.join(d, f"{key}.c"), os.path.join(d, f"{key}.so")
             with open(src, "w") as fh:
@@ -124,6 +186,7 @@ def compiled(*funs: ca.Function, timeout_s: float = 600.0) -> list[ca.Function]:
                 continue
             # loaded now (dlopen): the library outlives its file
             out[i] = _compiled[key] = ca.external(funs[i].name(), lib)
+            _to_cache(cache, key, lib)
     return out
 
 
