@@ -1,6 +1,8 @@
 """Stage-wise derivatives (derivatives.py) against CasADi's whole-NLP derivatives."""
 
+import fcntl
 import os
+import subprocess
 import tempfile
 import threading
 
@@ -275,3 +277,43 @@ def test_no_compile_cache_when_it_is_off(tmp_path, monkeypatch):
         "External"
     )
     assert not (tmp_path / "ecplan").exists()
+
+
+def test_a_function_being_compiled_elsewhere_is_waited_for_and_loaded(tmp_path, monkeypatch):
+    """While another process holds a cache entry's lock (here: this test, through a lock file
+    of its own, which conflicts like another process's), ``compiled`` waits, and then loads
+    what the other one put into the cache instead of compiling it (no compiler here)."""
+    cache = tmp_path / "cache"
+    monkeypatch.setenv("ECPLAN_COMPILE_CACHE", str(cache))
+    monkeypatch.setattr(derivatives, "_compiled", {})
+    x = ca.SX.sym("x", 2)
+    f = ca.Function("f_locked", [x], [ca.tanh(x[0]) + x[1] ** 3])
+    _, key = derivatives.cache_key(f)
+    cache.mkdir()
+    fd = os.open(cache / f".{key}.lock", os.O_CREAT | os.O_RDWR)
+    fcntl.flock(fd, fcntl.LOCK_EX)  # "another process" is compiling f
+    monkeypatch.setenv("CC", "no-such-compiler-ecplan")
+    got: list[ca.Function] = []
+    waiting = threading.Thread(target=lambda: got.extend(derivatives.compiled(f)))
+    waiting.start()
+    waiting.join(timeout=1.0)
+    assert waiting.is_alive() and not got  # it waits for the lock
+    # the other process finishes: its library lands in the cache, then the lock is released
+    monkeypatch.delenv("CC")
+    other = tmp_path / "other"
+    other.mkdir()
+    src = other / "f.c"
+    gen = ca.CodeGenerator("f.c", {"with_header": False})
+    gen.add(f)
+    src.write_text(gen.dump())
+    lib = other / "f.so"
+    compiler = c_compiler()
+    assert compiler is not None
+    cmd = [compiler, *derivatives.COMPILE_FLAGS, str(src), "-o", str(lib), "-lm"]
+    subprocess.run(cmd, check=True)
+    os.replace(lib, cache / f"{key}.so")
+    os.close(fd)
+    waiting.join(timeout=30)
+    assert not waiting.is_alive()
+    assert got[0].class_name() == "External"  # loaded: without a compiler it would be SX
+    assert float(got[0]([0.3, 0.5])) == float(f([0.3, 0.5]))

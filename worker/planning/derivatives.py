@@ -24,6 +24,7 @@ of straight-line C, on which gcc -O1 ran for 9 minutes in 13 GB before it was st
 from __future__ import annotations
 
 import contextlib
+import fcntl
 import hashlib
 import logging
 import os
@@ -31,6 +32,7 @@ import shutil
 import subprocess
 import tempfile
 import threading
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -115,6 +117,7 @@ def _to_cache(cache: Path | None, key: str, lib: str) -> None:
         libs = sorted(cache.glob("*.so"), key=lambda f: f.stat().st_mtime)
         for old in libs[: max(0, len(libs) - CACHE_MAX_FILES)]:
             old.unlink(missing_ok=True)  # a process that has it mapped keeps its copy
+            (cache / f".{old.stem}.lock").unlink(missing_ok=True)
     except OSError as exc:
         log.warning("cannot keep compiled code in %s: %s", cache, exc)
 
@@ -136,57 +139,99 @@ def _finish(proc: subprocess.Popen, timeout_s: float) -> str:
         return f"no result after {timeout_s:.0f} s"
 
 
+def cache_key(fun: ca.Function) -> tuple[str, str]:
+    """The C source of ``fun`` and its key: the hash of the source and the flags (any
+    compiler does the same IEEE operations with them)."""
+    gen = ca.CodeGenerator(f"{fun.name()}.c", {"with_header": False})
+    gen.add(fun)
+    source = gen.dump()
+    recipe = "\0".join([source, *COMPILE_FLAGS])
+    return source, hashlib.sha256(recipe.encode()).hexdigest()[:24]
+
+
+@contextlib.contextmanager
+def cache_locks(cache: Path | None, keys: list[str]) -> Iterator[None]:
+    """Exclusive locks on the cache entries ``keys`` (``flock`` on a lock file each, taken in
+    sorted order, so that two processes cannot wait for each other): workers that start the
+    same scenario together compile each function once, the others wait and load it."""
+    if cache is None or not keys:
+        yield
+        return
+    fds = []
+    try:
+        cache.mkdir(parents=True, exist_ok=True)
+        for key in sorted(set(keys)):
+            fd = os.open(cache / f".{key}.lock", os.O_CREAT | os.O_RDWR, 0o644)
+            fds.append(fd)
+            fcntl.flock(fd, fcntl.LOCK_EX)
+    except OSError as exc:  # e.g. a read-only cache: compile without it
+        log.warning("cannot lock entries of %s: %s", cache, exc)
+    try:
+        yield
+    finally:
+        for fd in fds:
+            os.close(fd)  # releases the lock
+
+
 def compiled(*funs: ca.Function, timeout_s: float = 600.0) -> list[ca.Function]:
     """Each of ``funs`` generated as C, compiled and loaded back (``casadi.external``); a
     function itself, with a warning in the log, where there is no C compiler or compiling it
     fails (the values are the same either way, only slower). In the main thread the
     compilers run side by side; in another thread (work ahead, beside a solve that has the
     other core) one after the other. The compiler's files are removed once loaded; the
-    library is kept in ``compile_cache()``, where later processes find it by its source."""
+    library is kept in ``compile_cache()``, where later processes find it by its source
+    (and wait for a process that is compiling it: ``cache_locks``)."""
     cc = c_compiler()
     cache = compile_cache()
     side_by_side = threading.current_thread() is threading.main_thread()
     out: list[ca.Function] = list(funs)
-    with _compile_lock, tempfile.TemporaryDirectory(prefix="ecplan-cc-") as d:
-        jobs = []
+    with _compile_lock:
+        todo = []  # (index, source, key) of what neither this process nor the cache has
         for i, fun in enumerate(funs):
-            gen = ca.CodeGenerator(f"{fun.name()}.c", {"with_header": False})
-            gen.add(fun)
-            source = gen.dump()
-            # the source and the flags (any compiler gives the same IEEE operations with them)
-            recipe = "\0".join([source, *COMPILE_FLAGS])
-            key = hashlib.sha256(recipe.encode()).hexdigest()[:24]
+            source, key = cache_key(fun)
             if key in _compiled:
                 out[i] = _compiled[key]
-                continue
-            cached = _from_cache(cache, key, fun.name())
-            if cached is not None:
+            elif (cached := _from_cache(cache, key, fun.name())) is not None:
                 out[i] = _compiled[key] = cached
-                continue
-            if cc is None:
-                log.warning("no C compiler (cc, gcc or $CC): %s runs in CasADi's VM", fun.name())
-                continue
-            src, lib = os.path.join(d, f"{key}.c"), os.path.join(d, f"{key}.so")
-            with open(src, "w") as fh:
-                fh.write(source)
-            cmd = [cc, *COMPILE_FLAGS, src, "-o", lib, "-lm"]
-            try:
-                proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
-            except OSError as exc:
-                log.warning("cannot run %s (%s): %s stays in CasADi's VM", cc, exc, fun.name())
-                continue
-            # beside a solve, wait for each compiler before the next starts
-            msg = None if side_by_side else _finish(proc, timeout_s)
-            jobs.append((i, key, lib, proc, msg))
-        for i, key, lib, proc, msg in jobs:
-            msg = _finish(proc, timeout_s) if msg is None else msg
-            if proc.returncode != 0:
+            else:
+                todo.append((i, source, key))
+        if not todo:
+            return out
+        with (
+            cache_locks(cache, [key for _, _, key in todo]),
+            tempfile.TemporaryDirectory(prefix="ecplan-cc-") as d,
+        ):
+            jobs = []
+            for i, source, key in todo:
                 name = funs[i].name()
-                log.warning("compiling %s failed, it stays in CasADi's VM: %s", name, msg[-500:])
-                continue
-            # loaded now (dlopen): the library outlives its file
-            out[i] = _compiled[key] = ca.external(funs[i].name(), lib)
-            _to_cache(cache, key, lib)
+                # another process may have compiled it while this one waited for the lock
+                if (cached := _from_cache(cache, key, name)) is not None:
+                    out[i] = _compiled[key] = cached
+                    continue
+                if cc is None:
+                    log.warning("no C compiler (cc, gcc or $CC): %s runs in CasADi's VM", name)
+                    continue
+                src, lib = os.path.join(d, f"{key}.c"), os.path.join(d, f"{key}.so")
+                with open(src, "w") as fh:
+                    fh.write(source)
+                cmd = [cc, *COMPILE_FLAGS, src, "-o", lib, "-lm"]
+                try:
+                    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+                except OSError as exc:
+                    log.warning("cannot run %s (%s): %s stays in CasADi's VM", cc, exc, name)
+                    continue
+                # beside a solve, wait for each compiler before the next starts
+                msg = None if side_by_side else _finish(proc, timeout_s)
+                jobs.append((i, key, lib, proc, msg))
+            for i, key, lib, proc, msg in jobs:
+                msg = _finish(proc, timeout_s) if msg is None else msg
+                if proc.returncode != 0:
+                    name, tail = funs[i].name(), msg[-500:]
+                    log.warning("compiling %s failed, it stays in CasADi's VM: %s", name, tail)
+                    continue
+                # loaded now (dlopen): the library outlives its file
+                out[i] = _compiled[key] = ca.external(funs[i].name(), lib)
+                _to_cache(cache, key, lib)
     return out
 
 
