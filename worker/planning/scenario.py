@@ -804,8 +804,9 @@ class Solver(Model):
         "one more variable that nothing depends on: without regularisation the KKT matrix is "
         "singular, so IPOPT concludes within three iterations that the Hessian is "
         "structurally degenerate. The NLP's solution is unchanged; the paths change "
-        "(bench/README, nineteenth session: A.1-lift 17 % and A.2 15 % faster, B.1 as fast "
-        "with 30 % more iterations, B.2's plans worse from every guess).",
+        "(bench/README, nineteenth session, medians over five guesses: A.1 7 % and A.1-lift "
+        "17 % faster, B.1 as fast with 33 % more iterations, B.2's plans worse from every "
+        "guess; A.2 ~38 % faster from two of three guesses, 2.3x longer from the third).",
     )
     refine_mu_init: float | None = Field(
         None,
