@@ -85,11 +85,19 @@ def compile_cache() -> Path | None:
     return Path(base) / "ecplan" / "compiled"
 
 
+def _lib(cache: Path, key: str) -> Path:
+    return cache / f"{key}.so"
+
+
+def _lock(cache: Path, key: str) -> Path:
+    return cache / f".{key}.lock"
+
+
 def _from_cache(cache: Path | None, key: str, name: str) -> ca.Function | None:
     """The cached library of ``key``, loaded, or None (not there, or unusable: removed)."""
     if cache is None:
         return None
-    path = cache / f"{key}.so"
+    path = _lib(cache, key)
     if not path.is_file():
         return None
     try:
@@ -113,11 +121,11 @@ def _to_cache(cache: Path | None, key: str, lib: str) -> None:
         cache.mkdir(parents=True, exist_ok=True)
         tmp = cache / f".{key}.{os.getpid()}.{threading.get_ident()}.tmp"
         shutil.copyfile(lib, tmp)
-        os.replace(tmp, cache / f"{key}.so")
+        os.replace(tmp, _lib(cache, key))
         libs = sorted(cache.glob("*.so"), key=lambda f: f.stat().st_mtime)
         for old in libs[: max(0, len(libs) - CACHE_MAX_FILES)]:
             old.unlink(missing_ok=True)  # a process that has it mapped keeps its copy
-            (cache / f".{old.stem}.lock").unlink(missing_ok=True)
+            _lock(cache, old.stem).unlink(missing_ok=True)
     except OSError as exc:
         log.warning("cannot keep compiled code in %s: %s", cache, exc)
 
@@ -161,7 +169,7 @@ def cache_locks(cache: Path | None, keys: list[str]) -> Iterator[None]:
     try:
         cache.mkdir(parents=True, exist_ok=True)
         for key in sorted(set(keys)):
-            fd = os.open(cache / f".{key}.lock", os.O_CREAT | os.O_RDWR, 0o644)
+            fd = os.open(_lock(cache, key), os.O_CREAT | os.O_RDWR, 0o644)
             fds.append(fd)
             fcntl.flock(fd, fcntl.LOCK_EX)
     except OSError as exc:  # e.g. a read-only cache: compile without it

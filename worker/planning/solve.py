@@ -134,7 +134,7 @@ class _IterationCallback(ca.Callback):
     ):
         ca.Callback.__init__(self)
         # IPOPT's x ends with n_aux auxiliary variables (``with_free_variable``), not passed on
-        self.nx, self.ng, self.handler, self.n_aux = nx + n_aux, ng, handler, n_aux
+        self.n, self.nx, self.ng, self.handler = nx, nx + n_aux, ng, handler
         self.construct("ecplan_iteration", {})
 
     def get_n_in(self) -> int:
@@ -160,7 +160,7 @@ class _IterationCallback(ca.Callback):
         return ca.Sparsity(0, 0)
 
     def eval(self, arg: list[Any]) -> list[Any]:
-        stop = self.handler(np.array(arg[0]).ravel()[: self.nx - self.n_aux], float(arg[1]))
+        stop = self.handler(np.array(arg[0]).ravel()[: self.n], float(arg[1]))
         return [1 if stop else 0]
 
 
@@ -327,10 +327,12 @@ class Planner:
             self._derivatives.setdefault(key, solver.get_function(name))
         return solver
 
-    def derivative_functions(self) -> dict[str, ca.Function]:
+    def derivative_functions(self) -> dict[str, Any]:
         """nlpsol's ``jac_g`` and ``hess_lag``, built stage by stage with
         ``solver.derivatives`` = "stages" or "compiled"; whatever is missing here (all of it
-        with "nlp") the first IPOPT instance generates and the later ones reuse."""
+        with "nlp") the first IPOPT instance generates and the later ones reuse. Besides
+        nlpsol options (``grad_f``, ``expand``) it may hold "nlp", the NLP IPOPT solves
+        instead of ``self.nlp`` (rows from compiled code, a free auxiliary variable)."""
         sv = self.scenario.solver
         out: dict[str, Any] = {}
         if sv.derivatives in ("stages", "compiled"):
