@@ -72,3 +72,21 @@ def test_the_baseline_gets_the_free_variable_too():
     assert r.report.success and r.checks.passed
     delta_w = np.array(bp._solver.stats()["iterations"]["regularization_size"])
     assert np.all(delta_w[1:] > 0)
+
+
+def test_carry_warm_is_zero_first_in_the_cold_stage_and_carry_after_it():
+    """With "carry_warm" the cold first stage runs as with "zero_first" (its free variable fixed,
+    so IPOPT leaves it out: the same iterations and objective, bit for bit), the warm stages
+    after it as with "carry" (no unregularised factorisation after the first iteration)."""
+    results, delta_w = {}, {}
+    for reg in ("zero_first", "carry_warm"):
+        pl = Planner(load_scenario("disk_push_small", {"solver": {"hessian_regularization": reg}}))
+        assert pl.n_aux == (reg != "zero_first")
+        results[reg] = pl.solve()
+        assert results[reg].report.success and results[reg].checks.passed
+        delta_w[reg] = np.array(pl._solver.stats()["iterations"]["regularization_size"])
+    zero, warm = results["zero_first"].report.stages, results["carry_warm"].report.stages
+    assert len(zero) == len(warm) >= 2
+    assert (warm[0].iterations, warm[0].objective) == (zero[0].iterations, zero[0].objective)
+    assert np.any(delta_w["zero_first"][1:] == 0)
+    assert np.all(delta_w["carry_warm"][1:] > 0)

@@ -792,7 +792,7 @@ class Solver(Model):
         "(bench/README, eleventh session): better plans from four of five guesses, cheaper "
         "iterations, but more of them (about twice the time).",
     )
-    hessian_regularization: Literal["zero_first", "carry"] = Field(
+    hessian_regularization: Literal["zero_first", "carry", "carry_warm"] = Field(
         "zero_first",
         description="How IPOPT regularises an indefinite Lagrangian Hessian (W + δ_w I, until "
         "the KKT matrix has the right inertia). 'zero_first' (IPOPT's own): every iteration "
@@ -806,7 +806,10 @@ class Solver(Model):
         "structurally degenerate. The NLP's solution is unchanged; the paths change "
         "(bench/README, nineteenth session, medians over five guesses: A.1 7 % and A.1-lift "
         "17 % faster, B.1 as fast with 33 % more iterations, B.2's plans worse from every "
-        "guess; A.2 ~38 % faster from two of three guesses, 2.3x longer from the third).",
+        "guess; A.2 ~38 % faster from two of three guesses, 2.3x longer from the third). "
+        "'carry_warm': 'zero_first' in the cold first stage (where 'carry' led B.2 to worse "
+        "plans), 'carry' in every warm-started stage after it (warm, refined; bench/README, "
+        "twentieth session).",
     )
     refine_mu_init: float | None = Field(
         None,

@@ -223,7 +223,7 @@ class Planner:
         self.n = self.tr.n
         self.m = int(self.tr.lbg.size)
         #: variables IPOPT's NLP has beyond the transcription's (``with_free_variable``)
-        self.n_aux = int(self.scenario.solver.hessian_regularization == "carry")
+        self.n_aux = int(self.scenario.solver.hessian_regularization != "zero_first")
         # nlpsol options shared by every instance (and "nlp": the NLP they solve, if not self.nlp)
         self._derivatives: dict[str, Any] | None = None
         # finer grids' preparation, run beside this planner's homotopy stages
@@ -459,6 +459,7 @@ class Planner:
             "cost_terms", [self.nlp["x"], self.nlp["p"]], list(self.tr.cost_terms.values())
         )
         work_ahead, self._work_ahead = self._work_ahead, []
+        reg = self.scenario.solver.hessian_regularization
         stage_reports: list[HomotopyStage] = []
         sol = None
         status, success = "Not_Run", False
@@ -484,7 +485,12 @@ class Planner:
                 if lam_g is not None:
                     args.update(lam_g0=lam_g, lam_x0=lam_x)
                 if self.n_aux:  # the free auxiliary variable: 0, unbounded
-                    aux = {"x0": 0.0, "lbx": -np.inf, "ubx": np.inf, "lam_x0": 0.0}
+                    # "carry_warm": in the cold stage it is fixed at 0; IPOPT then leaves it
+                    # out (a fixed variable is a parameter to it), so that stage keeps IPOPT's
+                    # own policy
+                    fixed = reg == "carry_warm" and keys[i][0] == "cold"
+                    bound = 0.0 if fixed else np.inf
+                    aux = {"x0": 0.0, "lbx": -bound, "ubx": bound, "lam_x0": 0.0}
                     for key, val in aux.items():
                         if key in args:
                             args[key] = np.append(args[key], np.full(self.n_aux, val))
