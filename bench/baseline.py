@@ -146,8 +146,8 @@ class BaselinePlanner(Planner):
     def derivative_functions(self) -> dict[str, Any]:
         """CasADi generates the derivatives of the Opti problem in the first IPOPT instance
         (the later ones reuse them, as the engine's do), whatever ``solver.derivatives``.
-        ``solver.hessian_regularization`` "carry" is IPOPT's regularisation policy, so the
-        baseline's problem gets the same free variable (``with_free_variable``)."""
+        ``solver.hessian_regularization`` "carry" (or "carry_warm") is IPOPT's regularisation
+        policy, so the baseline's problem gets the same free variable (``with_free_variable``)."""
         if self.n_aux:
             return {"nlp": with_free_variable(self.nlp, {})[0]}
         return {}

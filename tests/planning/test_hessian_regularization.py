@@ -61,10 +61,11 @@ def test_carry_never_factorises_unregularised_again(derivatives):
     assert abs(a.objective - b.objective) <= 1e-6 * abs(a.objective)
 
 
-def test_the_baseline_gets_the_free_variable_too():
+@pytest.mark.parametrize("reg", ["carry", "carry_warm"])
+def test_the_baseline_gets_the_free_variable_too(reg):
     from bench.baseline import BaselinePlanner
 
-    sc = load_scenario("disk_push_small", {"solver": {"hessian_regularization": "carry"}})
+    sc = load_scenario("disk_push_small", {"solver": {"hessian_regularization": reg}})
     bp = BaselinePlanner(sc)
     fns = bp.derivative_functions()
     assert fns["nlp"]["x"].shape[0] == bp.n + 1

@@ -168,9 +168,9 @@ def with_free_variable(
     nlp: dict[str, ca.MX], functions: dict[str, ca.Function]
 ) -> tuple[dict[str, ca.MX], dict[str, ca.Function]]:
     """The NLP with one more decision variable z, last, that neither its objective nor its
-    rows depend on (``solver.hessian_regularization`` "carry"), and nlpsol's derivative
-    functions among ``functions`` extended by z's empty column (and row). Unbounded, z keeps
-    the value 0 it starts from: its step solves (W + δ_w) dz = 0.
+    rows depend on (``solver.hessian_regularization`` "carry", "carry_warm"), and nlpsol's
+    derivative functions among ``functions`` extended by z's empty column (and row).
+    Unbounded, z keeps the value 0 it starts from: its step solves (W + δ_w) dz = 0.
 
     With δ_w = 0 the KKT matrix then has a zero row and is singular, with δ_c > 0 too; with
     δ_w > 0 it is not. After three such iterations IPOPT's PDPerturbationHandler marks the
@@ -485,7 +485,7 @@ class Planner:
                 if lam_g is not None:
                     args.update(lam_g0=lam_g, lam_x0=lam_x)
                 if self.n_aux:  # the free auxiliary variable: 0, unbounded
-                    # "carry_warm": in the cold stage it is fixed at 0; IPOPT then leaves it
+                    # except with "carry_warm" in the cold stage: fixed at 0, IPOPT leaves it
                     # out (a fixed variable is a parameter to it), so that stage keeps IPOPT's
                     # own policy
                     fixed = reg == "carry_warm" and keys[i][0] == "cold"
