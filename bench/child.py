@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import resource
 import sys
 import time
@@ -134,6 +135,7 @@ def main(argv: list[str] | None = None) -> int:
         seed=a.seed,
         maxrss_mb=ru.ru_maxrss / 1024.0,
         cpu_s=ru.ru_utime + ru.ru_stime,  # of the whole process: less load-sensitive
+        compile_cache=os.environ.get("ECPLAN_COMPILE_CACHE", ""),
     )
     sys.stdout.flush()
     a.out.write_text(json.dumps(out))

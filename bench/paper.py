@@ -12,12 +12,14 @@ never hidden, and the exit code stays 0 unless a run crashed.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import re
 import statistics
 import subprocess
 import sys
+import tempfile
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -331,16 +333,23 @@ def run_benchmark(
     log: Callable[[str], None] = print,
     on_task: Callable[[dict[str, Any]], None] | None = None,
     perturb: float = 0.0,
+    cache_dir: Path | None = None,
 ) -> dict[str, Any]:
     """Engine (R runs), baseline and linear solvers per task; ``on_task`` gets the results
     so far after each task (for partial output of long runs). With ``perturb`` > 0, run i
     (engine and baseline alike) starts from initial guesses multiplied by
-    1 + perturb N(0, 1) with seed i + 1 (``bench.child.perturb_guesses``)."""
+    1 + perturb N(0, 1) with seed i + 1 (``bench.child.perturb_guesses``).
+
+    ``cache_dir``: the engine's runs share this compile cache (``ECPLAN_COMPILE_CACHE``), and
+    each task first gets one untimed engine run that fills it, so the timed runs load their
+    compiled stage functions as a long-running worker does. Without it every run compiles
+    (cold, the default). The baseline compiles nothing either way."""
 
     def seeded(i: int) -> list[str] | None:
         return ["--perturb", repr(perturb), "--seed", str(i + 1)] if perturb > 0 else None
 
     m = machine()
+    cache_env = {"ECPLAN_COMPILE_CACHE": str(cache_dir)} if cache_dir is not None else None
     engines: list[Summary] = []
     bases: list[Summary] = []
     eqs: list[dict[str, Any] | None] = []
@@ -354,6 +363,7 @@ def run_benchmark(
             "baseline_runs": baseline_runs,
             "overrides": overrides,
             "perturb": perturb,
+            "warm_cache": cache_dir is not None,
             "engine": engines,
             "baseline": bases,
             "equivalence": eqs,
@@ -372,9 +382,14 @@ def run_benchmark(
                 n_base = 0
             eq = er.result if er.ok and n_base else None
             log(f"{label}: equivalence {'ok' if eq else (base.errors or [er.error])[-1]}")
+        if cache_dir is not None and runs > 0:
+            warm = run_child("engine", task, overrides, timeout_s, env=cache_env)
+            log(f"{label}: untimed run to fill the compile cache: {warm.error or 'done'}")
         for i in range(max(runs, n_base)):  # interleaved: drifting load hits both
             if i < runs:
-                run = run_child("engine", task, overrides, timeout_s, extra_args=seeded(i))
+                run = run_child(
+                    "engine", task, overrides, timeout_s, env=cache_env, extra_args=seeded(i)
+                )
                 what = _absorb(eng, run)
                 log(f"{label}: engine run {i + 1}/{runs}: {what}")
             if i < n_base:
@@ -389,7 +404,7 @@ def run_benchmark(
             if ls == "mumps" and solver_runs <= runs:  # already measured above
                 s.runs, s.errors = eng.runs[:solver_runs] or eng.runs, eng.errors
             else:
-                env = SPRAL_ENV if ls == "spral" else None
+                env = {**(SPRAL_ENV if ls == "spral" else {}), **(cache_env or {})} or None
                 ov = {**overrides, "solver.linear_solver": ls}
                 for i in range(solver_runs):
                     run = run_child("engine", task, ov, timeout_s, env=env, extra_args=seeded(i))
@@ -408,6 +423,11 @@ def markdown(res: dict[str, Any]) -> str:
         ov += (
             f"; initial guesses multiplied by 1 + {res['perturb']:g} N(0, 1), seed = run number"
             " (iterations: the median run's per stage, then the total's range over the runs)"
+        )
+    if res.get("warm_cache"):
+        ov += (
+            "; compile cache warm (one untimed engine run per task first, the timed runs load "
+            "its compiled stage functions)"
         )
     parts = [
         header("Paper tasks", m, res["load_after"]),
@@ -484,6 +504,12 @@ def main(argv: list[str] | None = None) -> int:
         default=0.0,
         help="relative perturbation of the initial guesses, run i with seed i + 1 (e.g. 1e-12)",
     )
+    ap.add_argument(
+        "--warm-cache",
+        action="store_true",
+        help="engine runs share a compile cache that one untimed run per task fills first "
+        "(what a long-running worker sees); default: every run compiles",
+    )
     ap.add_argument("--markdown", type=Path)
     ap.add_argument("--json", type=Path)
     ap.add_argument("--render", type=Path, help="print the tables of an earlier --json file")
@@ -505,18 +531,23 @@ def main(argv: list[str] | None = None) -> int:
         print(f"linear solvers that load: {', '.join(lss)}", file=sys.stderr)
     else:
         lss = [x.strip() for x in a.linear_solvers.split(",") if x.strip()]
-    res = run_benchmark(
-        tasks,
-        a.runs,
-        a.runs if a.baseline_runs is None else a.baseline_runs,
-        lss,
-        a.solver_runs,
-        parse_sets(a.sets),
-        a.timeout,
-        log=lambda s: print(s, file=sys.stderr, flush=True),
-        on_task=lambda r: write(r, a.markdown, a.json),
-        perturb=a.perturb,
-    )
+    with contextlib.ExitStack() as stack:
+        cache = None
+        if a.warm_cache:
+            cache = Path(stack.enter_context(tempfile.TemporaryDirectory(prefix="ecplan-cache-")))
+        res = run_benchmark(
+            tasks,
+            a.runs,
+            a.runs if a.baseline_runs is None else a.baseline_runs,
+            lss,
+            a.solver_runs,
+            parse_sets(a.sets),
+            a.timeout,
+            log=lambda s: print(s, file=sys.stderr, flush=True),
+            on_task=lambda r: write(r, a.markdown, a.json),
+            perturb=a.perturb,
+            cache_dir=cache,
+        )
     print(markdown(res))
     write(res, a.markdown, a.json)
     crashed = any(s.errors for s in res["engine"])

@@ -91,6 +91,7 @@ def test_paper_table_on_small_task():
     assert r["nnz_jacobian"] == rb["nnz_jacobian"] > r["m"]
     assert r["nnz_hessian"] == rb["nnz_hessian"] > 0
     assert 20 < r["maxrss_mb"] < 4000 and r["cpu_s"] > 0
+    assert r["compile_cache"] == rb["compile_cache"] == "off"  # cold: every run compiles
     md = markdown(res)
     header = next(ln for ln in md.splitlines() if ln.startswith("| task | scenario"))
     for col in (
@@ -225,3 +226,16 @@ def test_perturb_guesses_changes_the_guess_by_eps(monkeypatch):
     v1 = tr.initial_guess(p)
     rel = np.abs(v1 - v0)[v0 != 0] / np.abs(v0[v0 != 0])
     assert 0 < rel.max() < 1e-4 and np.all(v1[v0 == 0] == 0)
+
+
+def test_warm_cache_runs_share_one_cache_filled_by_an_untimed_run(tmp_path):
+    logs: list[str] = []
+    res = run_benchmark(
+        {TASK: TASK}, 2, 0, [], 1, {}, timeout_s=120, log=logs.append, cache_dir=tmp_path
+    )
+    eng = res["engine"][0]
+    assert not eng.errors, eng.errors
+    assert len(eng.runs) == 2 and all(r["success"] for r in eng.runs)  # the warm-up is not timed
+    assert [r["compile_cache"] for r in eng.runs] == [str(tmp_path)] * 2
+    assert f"{TASK}: untimed run to fill the compile cache: done" in logs
+    assert res["warm_cache"] and "compile cache warm" in markdown(res)
