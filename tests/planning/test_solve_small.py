@@ -151,3 +151,18 @@ def test_fine_grid_starts_from_the_refinement_barrier(monkeypatch, scenario, ove
     planner.solver(None, "warm")
     assert seen[0]["mu_init"] == expected and seen[0]["mu_strategy"] == "monotone"
     assert seen[1]["mu_init"] == 1e-4
+
+
+@pytest.mark.parametrize("reg", ["zero_first", "carry"])
+def test_the_callbacks_last_iterate_is_the_solution(reg):
+    """The iteration callback reads IPOPT's iterate from CasADi's buffers (without the free
+    variable of "carry"): its last snapshot is the plan the result decodes, bit for bit."""
+    snaps = []
+    sc = load_scenario(
+        "disk_push_small", {"solver": {"iterate_every": 1, "hessian_regularization": reg}}
+    )
+    r = solve_scenario(sc, lambda _info, snapshot: snaps.append(snapshot))
+    assert r.report.success and len(snaps) == r.report.iterations + len(r.report.stages)
+    last, final = snaps[-1], r.trajectory
+    assert np.array_equal(np.array(last.bodies[0].q), np.array(final.bodies[0].q))
+    assert np.array_equal(np.array(last.contacts[0].normal), np.array(final.contacts[0].normal))

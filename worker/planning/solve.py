@@ -159,9 +159,17 @@ class _IterationCallback(ca.Callback):
             return ca.Sparsity.dense(self.ng)
         return ca.Sparsity(0, 0)
 
-    def eval(self, arg: list[Any]) -> list[Any]:
-        stop = self.handler(np.array(arg[0]).ravel()[: self.n], float(arg[1]))
-        return [1 if stop else 0]
+    # CasADi's buffers directly (memoryviews): converting the DM x of a fine grid to numpy
+    # element by element took ~0.5 ms a call, 0.2 s over an A.1 solve
+    def has_eval_buffer(self) -> bool:
+        return True
+
+    def eval_buffer(self, arg: list[Any], res: list[Any]) -> int:
+        x = np.frombuffer(arg[0], dtype=np.float64, count=self.n).copy()  # valid only now
+        f = float(np.frombuffer(arg[1], dtype=np.float64, count=1)[0])
+        stop = self.handler(x, f)
+        np.frombuffer(res[0], dtype=np.float64, count=1)[0] = 1.0 if stop else 0.0
+        return 0
 
 
 def with_free_variable(
