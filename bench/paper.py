@@ -3,6 +3,7 @@
     python -m bench.paper                       # every bundled paper task, R = 3
     python -m bench.paper --tasks disk_push_small --runs 1 --set horizon.N=10
     python -m bench.paper --linear-solvers auto # also every linear solver that loads
+    python -m bench.paper --warm-cache          # timed runs load cached compiled functions
 
 Prints markdown tables (and writes them with ``--markdown FILE``; raw numbers with
 ``--json FILE``). Targets (issue 7) are evaluated at the end; a missed target is reported,
