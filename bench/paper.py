@@ -532,10 +532,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"linear solvers that load: {', '.join(lss)}", file=sys.stderr)
     else:
         lss = [x.strip() for x in a.linear_solvers.split(",") if x.strip()]
-    with contextlib.ExitStack() as stack:
-        cache = None
-        if a.warm_cache:
-            cache = Path(stack.enter_context(tempfile.TemporaryDirectory(prefix="ecplan-cache-")))
+    warm = tempfile.TemporaryDirectory(prefix="ecplan-cache-") if a.warm_cache else None
+    with warm or contextlib.nullcontext():
         res = run_benchmark(
             tasks,
             a.runs,
@@ -547,7 +545,7 @@ def main(argv: list[str] | None = None) -> int:
             log=lambda s: print(s, file=sys.stderr, flush=True),
             on_task=lambda r: write(r, a.markdown, a.json),
             perturb=a.perturb,
-            cache_dir=cache,
+            cache_dir=Path(warm.name) if warm else None,
         )
     print(markdown(res))
     write(res, a.markdown, a.json)
