@@ -47,7 +47,8 @@ def test_live_job_streams_snapshots_then_plays_back(stack, api):
             page = b.new_page(viewport=VIEWPORT)
             page.goto(viewer.url)
             page.get_by_text("Show job").wait_for(timeout=30000)
-            # A finer horizon than the bundled one keeps the solve running for a while; a
+            # A finer horizon than the bundled one keeps the solve running for a while (N = 40
+            # took 0.9 s on an Intel Xeon: the job ended as the page began to follow it); a
             # longer floor than the bundled one: live snapshots must be drawn with the job's
             # own geometry (from the API), not the bundled scenario's.
             r = api.post(
@@ -55,7 +56,7 @@ def test_live_job_streams_snapshots_then_plays_back(stack, api):
                 json={
                     "scenario": "disk_push_small",
                     "overrides": {
-                        "horizon.N": 40,
+                        "horizon.N": 100,
                         "solver.iterate_every": 5,
                         "environment.segments": [FLOOR],
                     },
