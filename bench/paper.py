@@ -209,6 +209,7 @@ def baseline_table(pairs: list[tuple[Summary, Summary, dict[str, Any] | None]]) 
         "task",
         "baseline converged",
         "iterations per stage (ours)",
+        "objective (ours)",
         "baseline wall median [s]",
         "baseline process CPU [s]",
         "baseline build [s]",
@@ -227,7 +228,8 @@ def baseline_table(pairs: list[tuple[Summary, Summary, dict[str, Any] | None]]) 
             limit = _timed_out(base)
             if limit is not None and eng.wall:
                 lines.append(
-                    f"| {eng.label} | not within {limit:.0f} s | – | > {limit:.0f} | – | – | – | "
+                    f"| {eng.label} | not within {limit:.0f} s | – | – | > {limit:.0f} "
+                    "| – | – | – | "
                     f"{eng.wall:.2f} | < {eng.wall / limit:.3f} | > {limit / eng.wall:.2f}× | "
                     f"{_per_iter(eng.median_run())} vs – | {_eq_text(eq)} | – |"
                 )
@@ -240,7 +242,8 @@ def baseline_table(pairs: list[tuple[Summary, Summary, dict[str, Any] | None]]) 
         ratio = eng.wall / base.wall if (eng.wall and base.wall) else None
         ours_it = _iters(re_) if re_ else "–"
         lines.append(
-            f"| {eng.label} | {_conv(base)} | {_iters(rb)} ({ours_it}) | {base.wall:.2f} | "
+            f"| {eng.label} | {_conv(base)} | {_iters(rb)} ({ours_it}) | {_objective(rb, re_)} | "
+            f"{base.wall:.2f} | "
             f"{_fmt(rb.get('cpu_s'), 2)} | {rb['build_s']:.2f} | {rb['t_eval_s']:.2f} ({share}) | "
             f"{_fmt(eng.wall, 2)} | "
             f"{_fmt(ratio, 3)} | {_fmt(1 / ratio if ratio else None, 2)}× | "
@@ -248,6 +251,14 @@ def baseline_table(pairs: list[tuple[Summary, Summary, dict[str, Any] | None]]) 
             f"{rb['maxrss_mb']:.0f} |"
         )
     return "\n".join(lines)
+
+
+def _objective(rb: dict[str, Any], re_: dict[str, Any] | None) -> str:
+    """Both plans' objectives: the two paths may end at different local solutions of the one
+    NLP (one machine's round-off differs from another's), and a ratio of walls then compares
+    unequal plans."""
+    ours = f"{re_['objective']:.4g}" if re_ and "objective" in re_ else "–"
+    return f"{rb['objective']:.4g} ({ours})" if "objective" in rb else f"– ({ours})"
 
 
 def _per_iter(r: dict[str, Any] | None) -> str:

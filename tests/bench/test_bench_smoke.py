@@ -114,6 +114,8 @@ def test_paper_table_on_small_task():
     assert re.search(r"\| \d+ / \d+ \|", row)  # iterations of both homotopy stages
     brow = next(ln for ln in md.splitlines() if ln.startswith(f"| {TASK} | yes"))
     assert re.search(r"\| \d+\.\d+× \|", brow)  # the speed-up
+    objectives = f"| {rb['objective']:.4g} ({r['objective']:.4g}) |"
+    assert objectives in brow  # both plans' objectives, the baseline's first
     assert "rel. Δf 0e+00" in brow or "rel. Δf" in brow
     assert "Targets:" in md
 
