@@ -322,7 +322,12 @@ def targets(pairs: list[tuple[Summary, Summary | None]]) -> str:
                 what = f"{sp:.2f}× the baseline, which did not converge, >= 5×"
                 checks.append((what, None))
             else:
-                checks.append((f"{sp:.2f}× the baseline >= {TARGET_SPEEDUP:.0f}×", sp >= 5))
+                what = f"{sp:.2f}× the baseline >= {TARGET_SPEEDUP:.0f}×"
+                rb = base.median_run()
+                fo, fb = (r or {}).get("objective"), (rb or {}).get("objective")
+                if fo is not None and fb is not None and abs(fo - fb) > 0.01 * abs(fb):
+                    what += f" (unequal plans: objective {fo:.4g}, the baseline's {fb:.4g})"
+                checks.append((what, sp >= 5))
         elif limit is not None and eng.wall:
             sp = limit / eng.wall
             ok = True if sp >= TARGET_SPEEDUP else None  # a lower bound below 5: undecided

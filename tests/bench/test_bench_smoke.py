@@ -241,3 +241,25 @@ def test_warm_cache_runs_share_one_cache_filled_by_an_untimed_run(tmp_path):
     assert [r["compile_cache"] for r in eng.runs] == [str(tmp_path)] * 2
     assert f"{TASK}: untimed run to fill the compile cache: done" in logs
     assert res["warm_cache"] and "compile cache warm" in markdown(res)
+
+
+def test_targets_name_unequal_plans():
+    """A wall ratio between plans of different objectives is marked as such; equal plans
+    (within 1 %) are not."""
+    from bench.paper import Summary, targets
+
+    def run(wall: float, objective: float) -> dict:
+        return {
+            "wall_s": wall,
+            "success": True,
+            "objective": objective,
+            "t_eval_s": 0.1,
+            "ipopt": {"ipopt_total": wall},
+        }
+
+    eng = Summary("t", "T", "engine", "mumps", [run(2.0, 0.42)])
+    unequal = Summary("t", "T", "baseline", "mumps", [run(9.0, 0.18)])
+    equal = Summary("t", "T", "baseline", "mumps", [run(9.0, 0.4201)])
+    text = targets([(eng, unequal)])
+    assert "4.50× the baseline >= 5× (unequal plans: objective 0.42, the baseline's 0.18)" in text
+    assert "unequal plans" not in targets([(eng, equal)])
