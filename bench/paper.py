@@ -31,6 +31,7 @@ from bench.common import ChildRun, child_env, header, machine, run_child, sum_ti
 PAPER_RE = re.compile(r"[Pp]aper task ([A-Z]\.\d+)")
 LINEAR_SOLVERS = ("mumps", "ma27", "ma57", "ma86", "ma97", "pardiso", "spral")
 TARGET_WALL_S, TARGET_SPEEDUP, TARGET_EVAL_SHARE = 30.0, 5.0, 0.15
+UNEQUAL_PLANS_REL = 0.01  # objectives further apart than this: the ratio compares unequal plans
 # SPRAL asks for these OpenMP settings (its IPOPT documentation)
 SPRAL_ENV = {"OMP_CANCELLATION": "TRUE", "OMP_PROC_BIND": "TRUE"}
 
@@ -312,7 +313,9 @@ def targets(pairs: list[tuple[Summary, Summary | None]]) -> str:
         checks: list[tuple[str, bool | None]] = [("converges", eng.converged == n and n > 0)]
         if r is not None:
             tot = r["ipopt"]["ipopt_total"]
-            checks.append((f"wall {eng.wall:.1f} s <= {TARGET_WALL_S:.0f} s", eng.wall <= 30))
+            checks.append(
+                (f"wall {eng.wall:.1f} s <= {TARGET_WALL_S:.0f} s", eng.wall <= TARGET_WALL_S)
+            )
             share = r["t_eval_s"] / tot if tot else 0.0
             checks.append((f"f-evals {100 * share:.0f} % <= 15 %", share <= TARGET_EVAL_SHARE))
         limit = _timed_out(base) if base is not None else None
@@ -325,9 +328,9 @@ def targets(pairs: list[tuple[Summary, Summary | None]]) -> str:
                 what = f"{sp:.2f}× the baseline >= {TARGET_SPEEDUP:.0f}×"
                 rb = base.median_run()
                 fo, fb = (r or {}).get("objective"), (rb or {}).get("objective")
-                if fo is not None and fb is not None and abs(fo - fb) > 0.01 * abs(fb):
+                if fo is not None and fb is not None and abs(fo - fb) > UNEQUAL_PLANS_REL * abs(fb):
                     what += f" (unequal plans: objective {fo:.4g}, the baseline's {fb:.4g})"
-                checks.append((what, sp >= 5))
+                checks.append((what, sp >= TARGET_SPEEDUP))
         elif limit is not None and eng.wall:
             sp = limit / eng.wall
             ok = True if sp >= TARGET_SPEEDUP else None  # a lower bound below 5: undecided
