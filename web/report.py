@@ -28,6 +28,13 @@ def report_markdown(result: PlanResult) -> str:
         lines.append(
             f"| stage {s.index} {s.name} | {s.status}, {s.iterations} it, {s.wall_time_s:.1f} s |"
         )
+    for g in r.guesses:
+        mark = " (chosen)" if g.index == r.chosen_guess else ""
+        checks = "checks pass" if g.checks_passed else "checks fail"
+        lines.append(
+            f"| guess {g.index}{mark} | {g.status}, {checks}, objective {g.objective:.6g}, "
+            f"{g.iterations} it, {g.wall_time_s:.1f} s |"
+        )
     c = result.checks
     lines += [
         "",
@@ -52,9 +59,10 @@ def live_markdown(
     lines = [f"job `{plan_id}`: **{state}**"]
     if progress:
         stage = progress.get("stage_name") or progress.get("stage", 0)
+        guess = f"guess {progress['guess']}, " if progress.get("guess") else ""
         lines += [
             "",
-            f"iteration {progress.get('iteration', '?')}, stage {stage}",
+            f"{guess}iteration {progress.get('iteration', '?')}, stage {stage}",
             "",
             f"objective {_num(progress.get('objective'))}",
             "",

@@ -90,6 +90,10 @@ def _set(path, value):
             "solver.cone_curvature 'absolute' needs solver.derivatives 'stages' or 'compiled'",
         ),
         (_set("solver.cone_curvature", "signed"), "solver.cone_curvature"),
+        (_set("solver.guesses", 0), "solver.guesses Input should be greater than or equal to 1"),
+        (_set("solver.guesses", 17), "solver.guesses Input should be less than or equal to 16"),
+        (_set("solver.guess_perturbation", 0.0), "solver.guess_perturbation"),
+        (_set("solver.guess_perturbation", 0.5), "solver.guess_perturbation"),
         (_set("unknown_section", {}), "unknown_section"),
         (
             _set("cost.3.reference", {"kind": "waypoints", "points": [[0, 0], [0, 1]]}),

@@ -166,3 +166,106 @@ def test_the_callbacks_last_iterate_is_the_solution(reg):
     last, final = snaps[-1], r.trajectory
     assert np.array_equal(np.array(last.bodies[0].q), np.array(final.bodies[0].q))
     assert np.array_equal(np.array(last.contacts[0].normal), np.array(final.contacts[0].normal))
+
+
+@pytest.fixture(scope="module")
+def three_guesses():
+    seen = []
+    sc = load_scenario("disk_push_small", {"solver.guesses": 3})
+    result = solve_scenario(sc, lambda info, _snapshot: seen.append(info.guess))
+    return result, seen
+
+
+def test_best_of_guesses_returns_the_lowest_converged_objective(three_guesses, small):
+    r, seen = three_guesses
+    rep = r.report
+    assert [o.index for o in rep.guesses] == [0, 1, 2] and set(seen) == {0, 1, 2}
+    ok = [o for o in rep.guesses if o.success and o.checks_passed]
+    assert ok, rep.guesses
+    best = min(ok, key=lambda o: o.objective)
+    assert rep.chosen_guess == best.index and rep.objective == best.objective
+    assert rep.success and r.checks.passed and rep.iterations == best.iterations
+    assert f"guess {best.index} of 3" in rep.message
+    assert rep.wall_time_s >= sum(o.wall_time_s for o in rep.guesses)
+    # guess 0 is the scenario's own: the plain solve's path
+    plain = small[0].report
+    assert rep.guesses[0].iterations == plain.iterations
+    assert rep.guesses[0].objective == pytest.approx(plain.objective, rel=1e-9)
+    # the others start elsewhere (round-off-sized perturbations change the path)
+    assert len({(o.iterations, o.objective) for o in rep.guesses}) > 1
+    assert not plain.guesses and plain.chosen_guess == 0  # one guess: no list
+
+
+def test_perturbed_guesses_are_seeded_and_small():
+    from worker.planning.solve import Planner
+
+    sc = load_scenario("disk_push_small", {"solver.guess_perturbation": 1e-3})
+    planner = Planner(sc)
+    p = planner.tr.stage_params()[0][1]
+    v0 = planner.tr.initial_guess(p)
+    assert np.array_equal(planner.initial_guess(p, 0), v0)
+    v1, v1b, v2 = (planner.initial_guess(p, k) for k in (1, 1, 2))
+    assert np.array_equal(v1, v1b) and not np.array_equal(v1, v2)
+    rel = np.abs(v1 - v0) / np.maximum(np.abs(v0), 1e-300)
+    assert 0 < rel.max() < 1e-2 and np.median(rel[v0 != 0]) > 1e-5
+
+
+def test_best_guess_ranks_checked_then_converged_then_violation():
+    from worker.planning.result import GuessOutcome
+    from worker.planning.solve import best_guess
+
+    def o(i, success, checks, obj, viol):
+        return GuessOutcome(
+            index=i,
+            success=success,
+            status="Solve_Succeeded" if success else "Maximum_Iterations_Exceeded",
+            checks_passed=checks,
+            objective=obj,
+            max_constraint_violation=viol,
+            iterations=10,
+            wall_time_s=1.0,
+        )
+
+    # a lower objective with a failed check, or unconverged, never wins over a checked plan
+    assert (
+        best_guess(
+            [o(0, True, False, 0.1, 0), o(1, False, False, 0.0, 1), o(2, True, True, 0.5, 0)]
+        )
+        == 2
+    )
+    assert (
+        best_guess([o(0, True, True, 0.3, 0), o(1, True, True, 0.2, 0), o(2, True, True, 0.2, 0)])
+        == 1
+    )
+    assert best_guess([o(0, False, False, 0.1, 1e-2), o(1, False, True, 0.5, 1e-4)]) == 1
+    assert best_guess([o(0, False, False, 0.1, 1e-2), o(1, True, False, 0.9, 1e-6)]) == 1
+
+
+def test_a_stop_during_a_later_guess_ends_the_loop():
+    def stop_in_guess_1(info, _snapshot):
+        return info.guess == 1 and info.iteration >= 3
+
+    sc = load_scenario("disk_push_small", {"solver.guesses": 3})
+    r = solve_scenario(sc, stop_in_guess_1)
+    rep = r.report
+    assert [o.index for o in rep.guesses] == [0, 1]
+    assert rep.guesses[0].success and rep.guesses[1].status == "User_Requested_Stop"
+    assert rep.chosen_guess == 1 and rep.status == "User_Requested_Stop" and not rep.success
+
+
+def test_guesses_on_a_refined_grid_reuse_the_coarse_planner(monkeypatch):
+    from worker.planning import solve
+
+    built = []
+    real_init = solve.Planner.__init__
+
+    def counting(self, scenario):
+        built.append(scenario.horizon.N)
+        real_init(self, scenario)
+
+    monkeypatch.setattr(solve.Planner, "__init__", counting)
+    sc = load_scenario("disk_push_small", {"solver.refine_from_N": 10, "solver.guesses": 2})
+    r = solve_scenario(sc)
+    assert built == [20, 10]  # the coarse grid's planner once, for both guesses
+    assert len(r.report.guesses) == 2 and all(o.success for o in r.report.guesses)
+    assert r.report.stages[0].name.startswith("coarse_N10/")

@@ -192,6 +192,31 @@ def test_report_markdown_lists_checks(result):
     assert "iteration 7" in live and "snapshots received: 2" in live and "1.000e-03" in live
 
 
+def test_report_markdown_lists_the_guesses_and_marks_the_chosen_one(result):
+    from worker.planning.result import GuessOutcome
+
+    outcomes = [
+        GuessOutcome(
+            index=k,
+            success=True,
+            status="Solve_Succeeded",
+            checks_passed=k != 2,
+            objective=obj,
+            max_constraint_violation=1e-8,
+            iterations=100 + k,
+            wall_time_s=1.0,
+        )
+        for k, obj in enumerate([0.42, 0.18, 0.1])
+    ]
+    report = result.report.model_copy(update={"guesses": outcomes, "chosen_guess": 1})
+    md = report_markdown(result.model_copy(update={"report": report}))
+    assert "| guess 1 (chosen) | Solve_Succeeded, checks pass, objective 0.18, 101 it" in md
+    assert "| guess 2 | Solve_Succeeded, checks fail, objective 0.1" in md
+    assert "guess 0 (chosen)" not in md and "| guess" not in report_markdown(result)
+    live = live_markdown("abc", "running", {"iteration": 7, "guess": 2}, snapshots=0)
+    assert "guess 2, iteration 7" in live
+
+
 def test_parse_sse_events_ids_comments_multiline():
     text = (
         ": ping\n\n"

@@ -136,8 +136,9 @@ def plan(
     status = console.status("building NLP ...", spinner="dots")
 
     def progress(info, _snapshot=None) -> None:  # noqa: ANN001
+        guess = f"guess {info.guess}  " if sc.solver.guesses > 1 else ""
         status.update(
-            f"stage {info.stage} {info.stage_name}  it {info.iteration:5d}  "
+            f"{guess}stage {info.stage} {info.stage_name}  it {info.iteration:5d}  "
             f"obj {info.objective: .4e}  inf_pr {info.inf_pr:.2e}  inf_du {info.inf_du:.2e}"
         )
 

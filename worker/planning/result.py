@@ -33,6 +33,7 @@ class IterationInfo(Model):
     mu: float
     stage: int = 0
     stage_name: str = ""
+    guess: int = Field(0, description="The initial guess being solved (solver.guesses).")
 
 
 class HomotopyStage(Model):
@@ -52,6 +53,19 @@ class ConstraintGroup(Model):
     name: str
     size: int
     max_violation: float
+
+
+class GuessOutcome(Model):
+    """How the homotopy ended from one initial guess (``solver.guesses``)."""
+
+    index: int = Field(description="0: the scenario's own guess; k: perturbed, seed k.")
+    success: bool
+    status: str
+    checks_passed: bool
+    objective: float
+    max_constraint_violation: float
+    iterations: int
+    wall_time_s: float
 
 
 class SolveReport(Model):
@@ -77,6 +91,13 @@ class SolveReport(Model):
         description="Time-stepping: largest complementarity product at the returned point, "
         "scaled units (impulses by m g h, gaps by L, velocities by L/h).",
     )
+    guesses: list[GuessOutcome] = Field(
+        default_factory=list,
+        description="With solver.guesses > 1: every guess's outcome, in order. The rest of "
+        "the report describes the chosen guess's solve (chosen_guess), except wall_time_s, "
+        "which covers all of them.",
+    )
+    chosen_guess: int = Field(0, description="The guess whose plan this is.")
 
 
 class BodyTrajectory(Model):

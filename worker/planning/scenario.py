@@ -822,6 +822,26 @@ class Solver(Model):
     relaxation: Relaxation = Field(
         default_factory=Relaxation, description="Complementarity homotopy (time-stepping)."
     )
+    guesses: int = Field(
+        1,
+        ge=1,
+        le=16,
+        description="Best of several initial guesses: solve the whole homotopy from this many "
+        "guesses, one after the other, and return the plan of lowest objective among those "
+        "that converged with every check passing (if none did, the least bad one, reported "
+        "as not converged). Guess 0 is the scenario's own; guess k multiplies it elementwise "
+        "by 1 + guess_perturbation N(0, 1) from a generator seeded with k, so every guess is "
+        "reproducible. The homotopy's paths are sensitive to round-off-sized changes, and "
+        "nearby guesses can end at plans of half the objective (bench/README, twenty-second "
+        "session: A.1 0.42 from its own guess and 0.18 from each of four nearby ones on one "
+        "machine). Costs about this many solves; the report lists every guess's outcome.",
+    )
+    guess_perturbation: float = Field(
+        1e-6,
+        gt=0,
+        le=0.1,
+        description="Relative size of the perturbation of guesses 1, 2, ... (solver.guesses).",
+    )
 
 
 # ----------------------------------------------------------------------------- scenario

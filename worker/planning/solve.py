@@ -22,6 +22,7 @@ from worker.planning.derivatives import stage_derivatives
 from worker.planning.guess import settle
 from worker.planning.result import (
     ConstraintGroup,
+    GuessOutcome,
     HomotopyStage,
     IterationInfo,
     PlanResult,
@@ -236,6 +237,8 @@ class Planner:
         self._derivatives: dict[str, Any] | None = None
         # finer grids' preparation, run beside this planner's homotopy stages
         self._work_ahead: list[Callable[[], None]] = []
+        # the next coarser grid's planner (solver.refine_from_N), kept for further guesses
+        self._coarse: Planner | None = None
         self.build_time = time.perf_counter() - t0
 
     # -- report helpers -------------------------------------------------------------------
@@ -366,15 +369,77 @@ class Planner:
         if self._derivatives is None or not DERIVATIVES.keys() <= self._derivatives.keys():
             self.solver(None)
 
-    def solve(self, on_iteration: OnIteration | None = None, stage_offset: int = 0) -> PlanResult:
+    def initial_guess(self, params: np.ndarray, guess: int = 0) -> np.ndarray:
+        """The transcription's initial guess (guess 0), or guess k of ``solver.guesses``: it
+        multiplied elementwise by 1 + guess_perturbation N(0, 1), seeded with k."""
+        v = self.tr.initial_guess(params)
+        if guess == 0:
+            return v
+        eps = self.scenario.solver.guess_perturbation
+        return v * (1.0 + eps * np.random.default_rng(guess).standard_normal(v.size))
+
+    def solve(
+        self,
+        on_iteration: OnIteration | None = None,
+        stage_offset: int = 0,
+        guess: int | None = None,
+    ) -> PlanResult:
         """Run the homotopy stages; with ``solver.refine_from_N``, first on the coarse grid.
+        From every guess of ``solver.guesses`` in turn (``best_guess`` picks the plan), or
+        from ``guess`` alone.
 
         Freed memory stays in the process meanwhile (``allocator``: MUMPS's workspace is
         not faulted in afresh for every factorisation)."""
         with retained_heap():
-            return self._solve(on_iteration, stage_offset)
+            if guess is not None or self.scenario.solver.guesses == 1:
+                return self._solve(on_iteration, stage_offset, guess or 0)
+            return self._solve_guesses(on_iteration, stage_offset)
 
-    def _solve(self, on_iteration: OnIteration | None, stage_offset: int) -> PlanResult:
+    def _solve_guesses(self, on_iteration: OnIteration | None, stage_offset: int) -> PlanResult:
+        """The homotopy from each of ``solver.guesses`` guesses; the best plan, with every
+        guess's outcome in its report. A stop request ends the loop: the stopped solve is
+        returned (its status says so)."""
+        t_start = time.perf_counter()
+        results: list[PlanResult] = []
+        outcomes: list[GuessOutcome] = []
+        for k in range(self.scenario.solver.guesses):
+            t0 = time.perf_counter()
+            res = self._solve(on_iteration, stage_offset, k)
+            r = res.report
+            results.append(res)
+            outcomes.append(
+                GuessOutcome(
+                    index=k,
+                    success=r.success,
+                    status=r.status,
+                    checks_passed=res.checks.passed,
+                    objective=r.objective,
+                    max_constraint_violation=r.max_constraint_violation,
+                    iterations=r.iterations,
+                    wall_time_s=time.perf_counter() - t0,
+                )
+            )
+            if r.status == "User_Requested_Stop":
+                break
+        stopped = outcomes[-1].status == "User_Requested_Stop"
+        best = len(outcomes) - 1 if stopped else best_guess(outcomes)
+        res = results[best]
+        n_ok = sum(o.success and o.checks_passed for o in outcomes)
+        message = (
+            f"{res.report.message}; guess {best} of {len(outcomes)} "
+            f"({n_ok} converged with every check passing)"
+        )
+        report = res.report.model_copy(
+            update={
+                "guesses": outcomes,
+                "chosen_guess": best,
+                "message": message,
+                "wall_time_s": time.perf_counter() - t_start + self.build_time,
+            }
+        )
+        return res.model_copy(update={"report": report})
+
+    def _solve(self, on_iteration: OnIteration | None, stage_offset: int, guess: int) -> PlanResult:
         t_start = time.perf_counter()
         stages = self.tr.stage_params()
         prior: list[HomotopyStage] = []
@@ -387,20 +452,22 @@ class Planner:
             # the coarse plan only warm-starts the fine grid: stage tolerance throughout
             sv = self.scenario.solver
             coarse_tol = max(sv.tol, sv.stage_tol)
-            coarse_sc = self.scenario.model_copy(
-                update={
-                    "horizon": self.scenario.horizon.model_copy(update={"N": refine}),
-                    "solver": self.scenario.solver.model_copy(
-                        update={"refine_from_N": grids[:-1] or None, "tol": coarse_tol}
-                    ),
-                }
-            )
-            coarse_planner = type(self)(coarse_sc)
+            if self._coarse is None:
+                coarse_sc = self.scenario.model_copy(
+                    update={
+                        "horizon": self.scenario.horizon.model_copy(update={"N": refine}),
+                        "solver": self.scenario.solver.model_copy(
+                            update={"refine_from_N": grids[:-1] or None, "tol": coarse_tol}
+                        ),
+                    }
+                )
+                self._coarse = type(self)(coarse_sc)
+            coarse_planner = self._coarse
             # this grid's derivatives (and those of the finer grids above) are generated on
             # the other core while the coarsest grid's homotopy stages solve
             coarse_planner._work_ahead = [self.prepare_derivatives, *self._work_ahead]
             self._work_ahead = []
-            coarse = coarse_planner.solve(on_iteration, stage_offset)
+            coarse = coarse_planner.solve(on_iteration, stage_offset, guess)
             r = coarse.report
             prior = [
                 st.model_copy(update={"name": f"coarse_N{refine}/{st.name}"}) for st in r.stages
@@ -446,6 +513,7 @@ class Planner:
                 mu=live.get("mu", math.nan),
                 stage=stage_offset + state["stage"],
                 stage_name=state["name"],
+                guess=guess,
             )
             snapshot = self.tr.decode(x, params) if it % every == 0 else None
             stop = bool(on_iteration(info, snapshot))
@@ -459,7 +527,7 @@ class Planner:
         keys = [(m, i == len(modes) - 1) for i, m in enumerate(modes)]
         solvers = {key: self.solver(callback, *key) for key in dict.fromkeys(keys)}
         if v is None:
-            v = self.tr.initial_guess(stages[0][1])
+            v = self.initial_guess(stages[0][1], guess)
         # everything the iteration callback and the report evaluate exists before any work
         # ahead starts (after a stop the report is made while that work may still run)
         _ = self.tr.diagnostics_map
@@ -601,6 +669,18 @@ class Planner:
             return {k: float(its[k][-1]) for k in ("inf_pr", "inf_du", "mu")}
         except (KeyError, IndexError, RuntimeError, AttributeError, TypeError):
             return {}
+
+
+def best_guess(outcomes: list[GuessOutcome]) -> int:
+    """The index of the best outcome: converged with every check passing before converged
+    before the rest; among the first two the lowest objective, among the rest the lowest
+    constraint violation; ties to the earlier guess."""
+
+    def rank(o: GuessOutcome) -> tuple[bool, bool, float]:
+        ok = o.success and o.checks_passed
+        return (not ok, not o.success, o.objective if o.success else o.max_constraint_violation)
+
+    return min(range(len(outcomes)), key=lambda i: rank(outcomes[i]))
 
 
 def solve_scenario(scenario: Scenario, on_iteration: OnIteration | None = None) -> PlanResult:
