@@ -75,7 +75,7 @@ class Reporter:
         self.t0 = time.monotonic()
         self.last_emit = -math.inf
         self.last_check = -math.inf
-        self.last_stage: int | None = None
+        self.last_stage: tuple[int, int] | None = None  # (guess, stage) of the last event
         self.cancelled = False
         self.timed_out = False
         self.iterations = 0
@@ -102,13 +102,14 @@ class Reporter:
         s = self.s
         pipe = self.r.pipeline(transaction=False)
         events = jobs.events_key(self.job_id)
-        emit = t - self.last_emit >= s.event_min_interval_s or info.stage != self.last_stage
+        stage = (getattr(info, "guess", 0), info.stage)  # every stage of every guess is seen
+        emit = t - self.last_emit >= s.event_min_interval_s or stage != self.last_stage
         if emit:
             data = jobs.dumps(self.progress(info))
             pipe.xadd(events, {"event": "iteration", "data": data}, maxlen=s.stream_maxlen)
             fields = {"progress": data, "heartbeat": jobs.now()}
             pipe.hset(jobs.job_key(self.job_id), mapping=fields)
-            self.last_emit, self.last_stage = t, info.stage
+            self.last_emit, self.last_stage = t, stage
         if snapshot is not None:
             data = (
                 f'{{"iteration":{info.iteration},"stage":{info.stage},'

@@ -97,6 +97,23 @@ def test_plan_end_to_end(api, sse, stack):
     print(f"end-to-end small plan: {time.monotonic() - t0:.1f} s")
 
 
+def test_best_of_two_guesses_through_the_stack(api, sse, stack):
+    body = {"scenario": "disk_push_small", "overrides": {"horizon.N": 10, "solver.guesses": 2}}
+    job_id = submit(api, body)
+    events = sse(api, f"/v1/plans/{job_id}/events")
+    assert events[-1][1] == "final" and events[-1][2]["state"] == "succeeded"
+    seen = [(e[2]["guess"], e[2]["stage"]) for e in events if e[1] == "iteration"]
+    assert seen[0] == (0, 0) and seen == sorted(seen)
+    assert {g for g, _ in seen} == {0, 1} and {(0, 1), (1, 0), (1, 1)} <= set(seen)
+    rep = api.get(f"/v1/plans/{job_id}").json()["report"]
+    assert [g["index"] for g in rep["guesses"]] == [0, 1]
+    ok = [g for g in rep["guesses"] if g["success"] and g["checks_passed"]]
+    chosen = rep["guesses"][rep["chosen_guess"]]
+    assert chosen in ok and rep["objective"] == min(g["objective"] for g in ok)
+    result = api.get(f"/v1/plans/{job_id}/result").json()
+    assert result["report"]["chosen_guess"] == rep["chosen_guess"] and result["checks"]["passed"]
+
+
 PUSH = "disk_push_small"
 INVALID = [
     ({"scenario": "no_such_scenario"}, "scenario"),
