@@ -95,6 +95,9 @@ def run_planner(sc, baseline: bool = False) -> dict[str, Any]:
         "nnz_hessian": r.nnz_hessian,
         "max_violation": r.max_constraint_violation,
         "objective": r.objective,
+        # solver.guesses > 1: every guess's outcome; the fields above are the chosen one's
+        "guesses": [g.model_dump() for g in r.guesses],
+        "chosen_guess": r.chosen_guess,
     }
 
 

@@ -205,6 +205,30 @@ def engine_table(sums: list[Summary]) -> str:
     return "\n".join(lines)
 
 
+def guesses_table(sums: list[Summary]) -> str:
+    """With ``solver.guesses`` > 1: each guess's outcome in the median run of each task (the
+    engine table's wall covers every guess; its iterations are the chosen guess's)."""
+    lines = [
+        "| task | guess: objective (iterations, wall [s]) | chosen |",
+        "|---|---|---|",
+    ]
+    for s in sums:
+        r = s.median_run()
+        if r is None or not r.get("guesses"):
+            continue
+        cells = []
+        for g in r["guesses"]:
+            flag = "" if g["success"] and g["checks_passed"] else f", {g['status']}"
+            if g["success"] and not g["checks_passed"]:
+                flag = ", checks fail"
+            cells.append(
+                f"{g['index']}: {g['objective']:.4g} ({g['iterations']}, "
+                f"{g['wall_time_s']:.1f}{flag})"
+            )
+        lines.append(f"| {s.label} | {'; '.join(cells)} | {r['chosen_guess']} |")
+    return "\n".join(lines) if len(lines) > 2 else ""
+
+
 def baseline_table(pairs: list[tuple[Summary, Summary, dict[str, Any] | None]]) -> str:
     cols = [
         "task",
@@ -455,6 +479,9 @@ def markdown(res: dict[str, Any]) -> str:
         f"each in a fresh process (OMP_NUM_THREADS=1){ov}.\n",
         engine_table(res["engine"]),
     ]
+    guesses = guesses_table(res["engine"])
+    if guesses:
+        parts += ["\nGuesses (solver.guesses; the median run's):\n", guesses]
     if res["baseline_runs"]:
         parts += [
             "\nBaseline (casadi.Opti, MX per time step, no expand/map; same NLP, guess, "

@@ -263,3 +263,21 @@ def test_targets_name_unequal_plans():
     text = targets([(eng, unequal)])
     assert "4.50× the baseline >= 5× (unequal plans: objective 0.42, the baseline's 0.18)" in text
     assert "unequal plans" not in targets([(eng, equal)])
+
+
+def test_guesses_table_lists_each_guess_of_the_median_run():
+    res = run_benchmark(
+        {TASK: TASK}, 1, 0, [], 1, {"solver.guesses": 2}, timeout_s=120, log=lambda _: None
+    )
+    r = res["engine"][0].median_run()
+    assert [g["index"] for g in r["guesses"]] == [0, 1]
+    assert r["objective"] == r["guesses"][r["chosen_guess"]]["objective"]
+    md = markdown(res)
+    assert "Guesses (solver.guesses" in md
+    row = next(ln for ln in md.splitlines() if ln.startswith(f"| {TASK} | 0: "))
+    g0, g1 = r["guesses"]
+    assert f"0: {g0['objective']:.4g} ({g0['iterations']}, " in row
+    assert f"; 1: {g1['objective']:.4g} ({g1['iterations']}, " in row
+    assert row.endswith(f"| {r['chosen_guess']} |")
+    plain = run_benchmark({TASK: TASK}, 1, 0, [], 1, {}, timeout_s=120, log=lambda _: None)
+    assert "Guesses (" not in markdown(plain)
