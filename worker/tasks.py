@@ -113,6 +113,7 @@ class Reporter:
         if snapshot is not None:
             data = (
                 f'{{"iteration":{info.iteration},"stage":{info.stage},'
+                f'"guess":{getattr(info, "guess", 0)},'
                 f'"trajectory":{snapshot.model_dump_json()}}}'
             )
             pipe.xadd(events, {"event": "iterate", "data": data}, maxlen=s.stream_maxlen)
@@ -218,7 +219,8 @@ def run_job(job_id: str, worker_name: str, settings: CommonSettings | None = Non
         store_result(r, job_id, result.model_dump_json(), s)
     if reporter.cancelled:
         state, error = jobs.CANCELLED, None
-    elif reporter.timed_out:
+    # stopped by the time limit, unless an earlier guess (solver.guesses) converged before it
+    elif reporter.timed_out and not (result is not None and result.report.success):
         state, error = jobs.FAILED, f"time limit of {time_limit:g} s exceeded"
     else:
         state, error = jobs.SUCCEEDED, None

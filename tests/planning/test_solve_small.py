@@ -241,16 +241,26 @@ def test_best_guess_ranks_checked_then_converged_then_violation():
     assert best_guess([o(0, False, False, 0.1, 1e-2), o(1, True, False, 0.9, 1e-6)]) == 1
 
 
-def test_a_stop_during_a_later_guess_ends_the_loop():
+def test_a_stop_during_a_later_guess_returns_the_best_plan_before_it():
     def stop_in_guess_1(info, _snapshot):
         return info.guess == 1 and info.iteration >= 3
 
     sc = load_scenario("disk_push_small", {"solver.guesses": 3})
     r = solve_scenario(sc, stop_in_guess_1)
     rep = r.report
-    assert [o.index for o in rep.guesses] == [0, 1]
+    assert [o.index for o in rep.guesses] == [0, 1]  # the loop ended
     assert rep.guesses[0].success and rep.guesses[1].status == "User_Requested_Stop"
-    assert rep.chosen_guess == 1 and rep.status == "User_Requested_Stop" and not rep.success
+    assert rep.chosen_guess == 0 and rep.success and rep.status == "Solve_Succeeded"
+    assert rep.objective == rep.guesses[0].objective and r.checks.passed
+    assert "stopped during guess 1" in rep.message
+
+
+def test_a_stop_during_the_first_guess_returns_the_stopped_solve():
+    sc = load_scenario("disk_push_small", {"solver.guesses": 3})
+    r = solve_scenario(sc, lambda info, _snapshot: info.iteration >= 3)
+    rep = r.report
+    assert [o.index for o in rep.guesses] == [0] and rep.chosen_guess == 0
+    assert rep.status == "User_Requested_Stop" and not rep.success
 
 
 def test_guesses_on_a_refined_grid_reuse_the_coarse_planner(monkeypatch):

@@ -128,3 +128,33 @@ def test_reaper_requeues_stale_running_job(client, r, settings, monkeypatch):
     assert r.hget(jobs.job_key(job_id), "worker") == ""
     assert tasks.reap_once(settings) == []  # released once, not re-sent every pass
     assert start(r, job_id, settings, "new@x") == ["running", 2]
+
+
+@pytest.mark.parametrize(("stop_in", "state"), [(1, "succeeded"), (0, "failed")])
+def test_time_limit_during_a_later_guess_keeps_the_plan_before_it(
+    client, r, settings, monkeypatch, stop_in, state
+):
+    """The deadline is reached in guess ``stop_in`` of three (the reporter is told so at that
+    guess's third iteration): a plan that converged before it makes a succeeded job; without
+    one the job fails on the time limit. The result is stored either way."""
+
+    class DeadlineInGuess(tasks.Reporter):
+        def _step(self, info, snapshot):
+            stop = super()._step(info, snapshot)
+            if info.guess == stop_in and info.iteration >= 3:
+                self.timed_out = True
+            return stop or self.timed_out
+
+    monkeypatch.setattr(tasks, "Reporter", DeadlineInGuess)
+    body = {"scenario": "disk_push_small", "overrides": {"horizon.N": 10, "solver.guesses": 3}}
+    job_id = client.post("/v1/plans", json=body).json()["id"]
+    assert tasks.run_job(job_id, "w@x", settings) == state
+    rec = jobs.decode_record(r.hgetall(jobs.job_key(job_id)))
+    report = json.loads(rec["report"]) if isinstance(rec["report"], str) else rec["report"]
+    assert [g["index"] for g in report["guesses"]] == list(range(stop_in + 1))
+    assert report["guesses"][-1]["status"] == "User_Requested_Stop"
+    if state == "succeeded":
+        assert report["success"] and report["chosen_guess"] == 0 and not rec.get("error")
+    else:
+        assert not report["success"] and "time limit" in rec["error"]
+    assert client.get(f"/v1/plans/{job_id}/result").status_code == 200

@@ -397,8 +397,9 @@ class Planner:
 
     def _solve_guesses(self, on_iteration: OnIteration | None, stage_offset: int) -> PlanResult:
         """The homotopy from each of ``solver.guesses`` guesses; the best plan, with every
-        guess's outcome in its report. A stop request ends the loop: the stopped solve is
-        returned (its status says so)."""
+        guess's outcome in its report. A stop request (cancel, time limit) ends the loop: the
+        best plan among the guesses before it that converged with every check passing, or,
+        if there is none, the stopped solve (its status says so)."""
         t_start = time.perf_counter()
         results: list[PlanResult] = []
         outcomes: list[GuessOutcome] = []
@@ -422,12 +423,13 @@ class Planner:
             if r.status == "User_Requested_Stop":
                 break
         stopped = outcomes[-1].status == "User_Requested_Stop"
-        best = len(outcomes) - 1 if stopped else best_guess(outcomes)
-        res = results[best]
         n_ok = sum(o.success and o.checks_passed for o in outcomes)
+        best = len(outcomes) - 1 if stopped and not n_ok else best_guess(outcomes)
+        res = results[best]
         message = (
             f"{res.report.message}; guess {best} of {len(outcomes)} "
-            f"({n_ok} converged with every check passing)"
+            f"({n_ok} converged with every check passing"
+            + (f"; stopped during guess {len(outcomes) - 1})" if stopped else ")")
         )
         report = res.report.model_copy(
             update={
