@@ -1,6 +1,7 @@
 """The ecplan CLI: exit codes 0 / 2 / 3, result file, schema."""
 
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -66,3 +67,17 @@ def test_plan_with_a_clearance_set_on_one_finger(tmp_path):
     p = run("plan", "disk_push_small", "-o", str(tmp_path / "bad.json"), "--set", f"{key}=0.09")
     assert p.returncode == 2
     assert "manipulators[0].environment_clearance 0.09 m: H0 starts 0.0800 m" in p.stderr
+
+
+def test_plan_with_two_guesses_prints_both(tmp_path):
+    out = tmp_path / "r.json"
+    args = ["plan", "disk_push_small", "-o", str(out), "--set", "solver.guesses=2"]
+    env = {**os.environ, "COLUMNS": "200"}  # the report table unwrapped
+    p = subprocess.run([*ECPLAN, *args], capture_output=True, text=True, env=env, timeout=600)
+    assert p.returncode == 0, p.stderr
+    report = json.loads(out.read_text())["report"]
+    chosen = report["chosen_guess"]
+    text = p.stdout + p.stderr
+    assert f"guess {chosen} (chosen)" in text and f"guess {1 - chosen}" in text
+    objective = report["guesses"][chosen]["objective"]
+    assert f"objective {objective:.6g}" in text
