@@ -88,7 +88,9 @@ def run_planner(sc, baseline: bool = False) -> dict[str, Any]:
         "build_s": r.build_time_s,
         "planner_init_s": t1 - t0,
         "solve_call_s": t2 - t1,
-        "t_eval_s": r.time_in_function_evaluations_s,
+        # of every guess (solver.guesses), as IPOPT's timers parsed from stdout are
+        "t_eval_s": sum(g.time_in_function_evaluations_s for g in r.guesses)
+        or r.time_in_function_evaluations_s,
         "n": r.n_variables,
         "m": r.n_constraints,
         "nnz_jacobian": r.nnz_jacobian,

@@ -272,6 +272,12 @@ def test_guesses_table_lists_each_guess_of_the_median_run():
     r = res["engine"][0].median_run()
     assert [g["index"] for g in r["guesses"]] == [0, 1]
     assert r["objective"] == r["guesses"][r["chosen_guess"]]["objective"]
+    # f-evals and IPOPT's timers both cover every guess: the share compares like with like
+    assert r["t_eval_s"] == pytest.approx(
+        sum(g["time_in_function_evaluations_s"] for g in r["guesses"])
+    )
+    assert len(r["ipopt_blocks"]) == 2 * len(r["stages"])  # every stage of both guesses
+    assert 0 < r["t_eval_s"] < r["ipopt"]["ipopt_total"]
     md = markdown(res)
     assert "Guesses (solver.guesses" in md
     row = next(ln for ln in md.splitlines() if ln.startswith(f"| {TASK} | 0: "))

@@ -66,6 +66,7 @@ class GuessOutcome(Model):
     max_constraint_violation: float
     iterations: int
     wall_time_s: float
+    time_in_function_evaluations_s: float = 0.0
 
 
 class SolveReport(Model):

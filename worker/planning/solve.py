@@ -418,6 +418,7 @@ class Planner:
                     max_constraint_violation=r.max_constraint_violation,
                     iterations=r.iterations,
                     wall_time_s=time.perf_counter() - t0,
+                    time_in_function_evaluations_s=r.time_in_function_evaluations_s,
                 )
             )
             if r.status == "User_Requested_Stop":
