@@ -288,6 +288,24 @@ def test_polish_always_ends_with_exact_complementarity():
     assert res.report.complementarity_residual <= 1e-12
 
 
+def test_the_polish_starts_with_the_products_multipliers_at_zero():
+    """Only the polish, and only the relaxed products' rows: those rows are inactive there
+    (every product is 0 by the bounds), the other rows keep their multipliers."""
+    from worker.planning.timestepping import POLISH
+
+    tr = TimeSteppingTranscription(System.of(load_scenario("capsule_slide_small")))
+    tr.build()
+    m = tr.lbg.size
+    lam = np.random.default_rng(0).uniform(1.0, 2.0, m)
+    products = np.concatenate([g.rows for g in tr.groups if g.name.startswith("complementarity")])
+    assert products.size == 4 * tr.nc * tr.N  # normal, two tangential, cone per contact
+    out = tr.stage_multipliers(POLISH, lam)
+    assert np.all(out[products] == 0.0)
+    others = np.setdiff1d(np.arange(m), products)
+    assert np.array_equal(out[others], lam[others]) and np.all(lam > 0)  # lam untouched
+    assert tr.stage_multipliers("sigma=1e-08", lam) is lam
+
+
 def test_a_failed_sigma_stage_hands_over_to_the_polish(slide):
     """polish = on_failure: not run while every σ converges; when one fails, the polish
     replaces the rest of the homotopy, from the latest stage that succeeded."""

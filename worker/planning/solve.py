@@ -562,7 +562,7 @@ class Planner:
                 v = np.clip(v, lbx_i, ubx_i)
                 args = {"x0": v, "p": params, "lbx": lbx_i, "ubx": ubx_i, "lbg": lbg, "ubg": ubg}
                 if lam_g is not None:
-                    args.update(lam_g0=lam_g, lam_x0=lam_x)
+                    args.update(lam_g0=self.tr.stage_multipliers(name, lam_g), lam_x0=lam_x)
                 if self.n_aux:  # the free auxiliary variable: 0, unbounded
                     # except with "carry_warm" in the cold stage: fixed at 0, IPOPT leaves it
                     # out (a fixed variable is a parameter to it), so that stage keeps IPOPT's

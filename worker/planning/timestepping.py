@@ -214,6 +214,21 @@ class TimeSteppingTranscription(TranscriptionBase):
             return self.polish_bounds(v, self.relax.fix_ratio)
         return self.lbx, self.ubx
 
+    def stage_multipliers(self, name: str, lam_g: np.ndarray) -> np.ndarray:
+        """The polish starts with the relaxed products' multipliers at 0: every product is 0
+        by the bounds there and its row inactive (σ = POLISH_SIGMA), and the fixed factors
+        take over what those multipliers did at the relaxed point. Carried over, they were
+        large (~ 1/σ) on inactive rows, and IPOPT began A.2's rescue polish at dual
+        infeasibility ~7e3 and took 2-7x the iterations (bench/README, twenty-second
+        session)."""
+        if name != POLISH:
+            return lam_g
+        out = np.array(lam_g, dtype=float, copy=True)
+        for grp in self.groups:
+            if grp.name.startswith("complementarity"):
+                out[grp.rows] = 0.0
+        return out
+
     def reported_params(self, name: str, params: np.ndarray) -> dict[str, float]:
         """The polishing stage is at exact complementarity: reported as σ = 0."""
         if name == POLISH:

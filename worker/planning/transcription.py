@@ -91,6 +91,8 @@ class Transcription(Protocol):
 
     def rescue_stage(self) -> tuple[str, np.ndarray] | None: ...
 
+    def stage_multipliers(self, name: str, lam_g: np.ndarray) -> np.ndarray: ...
+
     def reported_params(self, name: str, params: np.ndarray) -> dict[str, float]: ...
 
     def complementarity_residual(self, v: np.ndarray) -> float | None: ...
@@ -186,6 +188,11 @@ class TranscriptionBase:
     def rescue_stage(self) -> tuple[str, np.ndarray] | None:
         """The stage to run instead of the rest of the homotopy when a stage fails."""
         return None
+
+    def stage_multipliers(self, name: str, lam_g: np.ndarray) -> np.ndarray:
+        """The constraint multipliers a warm-started stage starts from, given the previous
+        stage's ``lam_g``."""
+        return lam_g
 
     def reported_params(self, name: str, params: np.ndarray) -> dict[str, float]:
         """A stage's parameters as the report shows them."""
