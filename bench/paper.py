@@ -218,9 +218,10 @@ def guesses_table(sums: list[Summary]) -> str:
             continue
         cells = []
         for g in r["guesses"]:
-            flag = "" if g["success"] and g["checks_passed"] else f", {g['status']}"
-            if g["success"] and not g["checks_passed"]:
-                flag = ", checks fail"
+            if not g["success"]:
+                flag = f", {g['status']}"
+            else:
+                flag = "" if g["checks_passed"] else ", checks fail"
             cells.append(
                 f"{g['index']}: {g['objective']:.4g} ({g['iterations']}, "
                 f"{g['wall_time_s']:.1f}{flag})"

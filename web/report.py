@@ -30,11 +30,7 @@ def report_markdown(result: PlanResult) -> str:
         )
     for g in r.guesses:
         mark = " (chosen)" if g.index == r.chosen_guess else ""
-        checks = "checks pass" if g.checks_passed else "checks fail"
-        lines.append(
-            f"| guess {g.index}{mark} | {g.status}, {checks}, objective {g.objective:.6g}, "
-            f"{g.iterations} it, {g.wall_time_s:.1f} s |"
-        )
+        lines.append(f"| guess {g.index}{mark} | {g.describe()} |")
     c = result.checks
     lines += [
         "",

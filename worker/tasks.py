@@ -102,7 +102,7 @@ class Reporter:
         s = self.s
         pipe = self.r.pipeline(transaction=False)
         events = jobs.events_key(self.job_id)
-        stage = (getattr(info, "guess", 0), info.stage)  # every stage of every guess is seen
+        stage = (info.guess, info.stage)  # every stage of every guess is seen
         emit = t - self.last_emit >= s.event_min_interval_s or stage != self.last_stage
         if emit:
             data = jobs.dumps(self.progress(info))
@@ -113,7 +113,7 @@ class Reporter:
         if snapshot is not None:
             data = (
                 f'{{"iteration":{info.iteration},"stage":{info.stage},'
-                f'"guess":{getattr(info, "guess", 0)},'
+                f'"guess":{info.guess},'
                 f'"trajectory":{snapshot.model_dump_json()}}}'
             )
             pipe.xadd(events, {"event": "iterate", "data": data}, maxlen=s.stream_maxlen)

@@ -78,12 +78,7 @@ def _print_report(result) -> None:  # noqa: ANN001 - PlanResult, imported lazily
         )
     for g in r.guesses:  # solver.guesses > 1
         chosen = " (chosen)" if g.index == r.chosen_guess else ""
-        checks = "checks pass" if g.checks_passed else "checks FAIL"
-        t.add_row(
-            f"guess {g.index}{chosen}",
-            f"{g.status}, {checks}, objective {g.objective:.6g}, {g.iterations} it, "
-            f"{g.wall_time_s:.1f} s",
-        )
+        t.add_row(f"guess {g.index}{chosen}", g.describe())
     console.print(t)
     worst = sorted(r.constraint_groups, key=lambda g: -g.max_violation)[:5]
     if worst and worst[0].max_violation > 0:

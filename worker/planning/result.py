@@ -68,6 +68,19 @@ class GuessOutcome(Model):
     wall_time_s: float
     time_in_function_evaluations_s: float = 0.0
 
+    @property
+    def accepted(self) -> bool:
+        """Converged with every check passing: a plan ``solver.guesses`` may return."""
+        return self.success and self.checks_passed
+
+    def describe(self) -> str:
+        """One line for reports: status, checks, objective, iterations, wall."""
+        checks = "checks pass" if self.checks_passed else "checks fail"
+        return (
+            f"{self.status}, {checks}, objective {self.objective:.6g}, "
+            f"{self.iterations} it, {self.wall_time_s:.1f} s"
+        )
+
 
 class SolveReport(Model):
     success: bool = Field(description="IPOPT converged to tolerance on the final stage.")

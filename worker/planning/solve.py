@@ -424,7 +424,7 @@ class Planner:
             if r.status == "User_Requested_Stop":
                 break
         stopped = outcomes[-1].status == "User_Requested_Stop"
-        n_ok = sum(o.success and o.checks_passed for o in outcomes)
+        n_ok = sum(o.accepted for o in outcomes)
         best = len(outcomes) - 1 if stopped and not n_ok else best_guess(outcomes)
         res = results[best]
         message = (
@@ -680,8 +680,11 @@ def best_guess(outcomes: list[GuessOutcome]) -> int:
     constraint violation; ties to the earlier guess."""
 
     def rank(o: GuessOutcome) -> tuple[bool, bool, float]:
-        ok = o.success and o.checks_passed
-        return (not ok, not o.success, o.objective if o.success else o.max_constraint_violation)
+        return (
+            not o.accepted,
+            not o.success,
+            o.objective if o.success else o.max_constraint_violation,
+        )
 
     return min(range(len(outcomes)), key=lambda i: rank(outcomes[i]))
 
