@@ -121,8 +121,9 @@ class BaselinePlanner(Planner):
     # stays MX, everything else as the engine passes it.
     expand_nlp = False
 
-    def __init__(self, scenario: Any):
-        super().__init__(scenario)  # the engine's problem: bounds, guess, stages, groups
+    def __init__(self, scenario: Any, screened: Any = ()):
+        # the engine's problem: bounds, guess, stages, groups (and screened contacts)
+        super().__init__(scenario, screened)
         kind = type(self.tr).__name__
         if kind not in ("PenaltyTranscription", "TimeSteppingTranscription"):
             raise BaselineUnavailable(f"no baseline for the transcription {kind}")

@@ -31,6 +31,8 @@ def report_markdown(result: PlanResult) -> str:
     for g in r.guesses:
         mark = " (chosen)" if g.index == r.chosen_guess else ""
         lines.append(f"| guess {g.index}{mark} | {g.describe()} |")
+    if r.screened_contacts:
+        lines.append(f"| screened contacts | {', '.join(r.screened_contacts)} |")
     c = result.checks
     lines += [
         "",

@@ -40,6 +40,19 @@ def test_baseline_is_the_same_nlp(name, overrides):
         assert eq[f"{tag}_g_max_abs_diff"] < 1e-10
 
 
+def test_baseline_with_screened_contacts_is_the_same_nlp():
+    """solver.screen_distance's finer-grid NLP (no variables for the screened contacts, only
+    their gaps): the baseline builds it from the same rows."""
+    screened = {"O.0-P0P1", "O.1-P0P1", "O-P4"}
+    bp = BaselinePlanner(load_scenario("capsule_gripper", {"horizon": {"N": 8}}), screened)
+    assert bp.screened == screened and bp.n < BaselinePlanner(bp.scenario).n
+    eq = equivalence(bp)
+    assert eq["bounds_max_abs_diff"] == 0.0
+    for tag in ("guess", "perturbed"):
+        assert eq[f"{tag}_f_engine"] == pytest.approx(eq[f"{tag}_f_baseline"], rel=1e-10)
+        assert eq[f"{tag}_g_max_abs_diff"] < 1e-10
+
+
 def test_no_baseline_for_an_inexact_hessian():
     """The baseline solves the same NLP the same way; a changed Hessian is another algorithm."""
     sc = load_scenario(

@@ -317,3 +317,10 @@ def test_gripper_fingertips_and_jaws_follow_x_y_psi_w():
         st = frame[f"/fingers/{tip}"]
         np.testing.assert_allclose(st.position[:2], np.array([x, y]) + (2 * j - 1) * w * e)
         np.testing.assert_allclose(st.wxyz, rot_z(psi), atol=1e-12)
+
+
+def test_report_markdown_names_the_screened_contacts(result):
+    report = result.report.model_copy(update={"screened_contacts": ["O.0-P0P1", "O.1-P0P1"]})
+    md = report_markdown(result.model_copy(update={"report": report}))
+    assert "| screened contacts | O.0-P0P1, O.1-P0P1 |" in md
+    assert "screened contacts" not in report_markdown(result)

@@ -79,6 +79,8 @@ def _print_report(result) -> None:  # noqa: ANN001 - PlanResult, imported lazily
     for g in r.guesses:  # solver.guesses > 1
         chosen = " (chosen)" if g.index == r.chosen_guess else ""
         t.add_row(f"guess {g.index}{chosen}", g.describe())
+    if r.screened_contacts:  # solver.screen_distance
+        t.add_row("screened contacts", ", ".join(r.screened_contacts))
     console.print(t)
     worst = sorted(r.constraint_groups, key=lambda g: -g.max_violation)[:5]
     if worst and worst[0].max_violation > 0:

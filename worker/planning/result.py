@@ -112,6 +112,12 @@ class SolveReport(Model):
         "which covers all of them.",
     )
     chosen_guess: int = Field(0, description="The guess whose plan this is.")
+    screened_contacts: list[str] = Field(
+        default_factory=list,
+        description="With solver.screen_distance: the environment contacts screened out of "
+        "the final grid's NLP (apart throughout the coarser grid's plan; only their gaps "
+        "constrained). n_variables and the other sizes are that NLP's.",
+    )
 
 
 class BodyTrajectory(Model):

@@ -842,6 +842,20 @@ class Solver(Model):
         le=0.1,
         description="Relative size of the perturbation of guesses 1, 2, ... (solver.guesses).",
     )
+    screen_distance: float | None = Field(
+        None,
+        gt=0,
+        le=10,
+        description="Time-stepping model with refine_from_N: contact screening on the finer "
+        "grids. An environment contact whose gap stays above this distance (m) at every knot "
+        "of the coarser grid's plan is screened out of the finer grid's NLP: its impulse, "
+        "slip and slack variables and their rows (9a)-(9c) are left out, and only its gap "
+        "remains, as g_N >= 0 at every knot (and the mid-step gap bound). The plan is then "
+        "one of the full model with that contact apart (zero impulse), and the checks run on "
+        "the full model; the report names the screened contacts. Contacts of a scenario "
+        "constraint are never screened. Fewer variables per step make IPOPT's factorisations "
+        "cheaper (bench/README, twenty-third session).",
+    )
 
 
 # ----------------------------------------------------------------------------- scenario
@@ -1072,6 +1086,17 @@ def cross_check(s: Scenario, grid_rules: bool = True) -> list[str]:
             problems.append(
                 "solver.cone_curvature 'absolute' needs contact_model.friction_cone 'metric' "
                 "(the other cone forms have linear rows, no curvature to change)"
+            )
+    if s.solver.screen_distance is not None:
+        if s.contact_model.type != "time_stepping":
+            problems.append(
+                "solver.screen_distance needs contact_model.type 'time_stepping' (the penalty "
+                "model's forces are functions of the gaps, eq. 2: no variables to leave out)"
+            )
+        if not s.solver.coarser_grids(s.horizon.N):
+            problems.append(
+                "solver.screen_distance needs solver.refine_from_N below horizon.N (it screens "
+                "on a coarser grid's plan)"
             )
     eps_start = getattr(s.contact_model, "cone_epsilon_start", None)
     if eps_start is not None:

@@ -9,7 +9,7 @@ import math
 import os
 import threading
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Collection, Iterator
 from typing import Any
 
 import casadi as ca
@@ -220,13 +220,15 @@ class Planner:
     #: ``nlpsol``'s ``expand``: the whole NLP as one SX graph (the benchmark's baseline: MX)
     expand_nlp = True
 
-    def __init__(self, scenario: Scenario):
+    def __init__(self, scenario: Scenario, screened: Collection[str] = ()):
         wait_for_work_ahead()  # no construction beside a stopped solve's work ahead
         #: the BLAS under MUMPS in this process (chosen before the first IPOPT instance)
         self.blas = use_native_blas()
         t0 = time.perf_counter()
         self.scenario = settle(scenario) if scenario.contact_model.type == "penalty" else scenario
-        self.system = System.of(self.scenario)
+        #: environment contacts left out of this NLP (``solver.screen_distance``)
+        self.screened = frozenset(screened)
+        self.system = System.of(self.scenario, self.screened)
         self.tr = make_transcription(self.system)
         self.nlp = self.tr.build()
         self.n = self.tr.n
@@ -239,6 +241,8 @@ class Planner:
         self._work_ahead: list[Callable[[], None]] = []
         # the next coarser grid's planner (solver.refine_from_N), kept for further guesses
         self._coarse: Planner | None = None
+        # this grid's planners without the contacts screened on a coarse plan, by that set
+        self._screening: dict[frozenset[str], Planner] = {}
         self.build_time = time.perf_counter() - t0
 
     # -- report helpers -------------------------------------------------------------------
@@ -447,7 +451,7 @@ class Planner:
         stages = self.tr.stage_params()
         prior: list[HomotopyStage] = []
         totals = {"iterations": 0, "t_eval": 0.0, "t_ipopt": 0.0}
-        v = lam_g = lam_x = None
+        v = None
         grids = self.scenario.solver.coarser_grids(self.tr.N)
         refine = grids[-1] if grids else None  # the next coarser grid; the rest before it
         modes = ["cold"] + ["warm"] * (len(stages) - 1)
@@ -460,7 +464,12 @@ class Planner:
                     update={
                         "horizon": self.scenario.horizon.model_copy(update={"N": refine}),
                         "solver": self.scenario.solver.model_copy(
-                            update={"refine_from_N": grids[:-1] or None, "tol": coarse_tol}
+                            update={
+                                "refine_from_N": grids[:-1] or None,
+                                "tol": coarse_tol,
+                                # screening needs a grid coarser still
+                                "screen_distance": sv.screen_distance if grids[:-1] else None,
+                            }
                         ),
                     }
                 )
@@ -487,10 +496,91 @@ class Planner:
             k = min(max(self.scenario.solver.refine_stages, k_min), len(stages))
             final = stages[-1][1]  # the coarse plan's parameters
             stages = stages[-k:]
-            v = self.tr.resample(coarse.trajectory, final)  # grid refinement
-            v = self.tr.transfer(v, final, stages[0][1])
             modes = ["refined"] + ["warm"] * (k - 1)
             stage_offset += len(prior)
+            fine = self.screening_planner(coarse.trajectory)
+            v = fine.tr.resample(coarse.trajectory, final)  # grid refinement
+            v = fine.tr.transfer(v, final, stages[0][1])
+            if fine is not self:  # its build is the fine grid's too
+                built = self.build_time + fine.build_time
+                return fine._run_stages(
+                    on_iteration,
+                    stage_offset,
+                    guess,
+                    stages,
+                    modes,
+                    v,
+                    prior,
+                    totals,
+                    t_start - self.build_time,
+                    built,
+                )
+        return self._run_stages(
+            on_iteration,
+            stage_offset,
+            guess,
+            stages,
+            modes,
+            v,
+            prior,
+            totals,
+            t_start - self.build_time,
+            self.build_time,
+        )
+
+    def screen(self, coarse: Trajectory) -> frozenset[str]:
+        """The environment contacts to screen out of this grid's NLP given a coarser grid's
+        plan (``solver.screen_distance``): those whose gap exceeds the distance at every
+        knot, except the contacts of a scenario constraint (sec. 4.1's impulse sums)."""
+        d = self.scenario.solver.screen_distance
+        if d is None:
+            return frozenset()
+        kept: set[str] = set()
+        for con in self.scenario.constraints:
+            kept.update(self.scenario.resolve_contacts(con.contacts))
+        environment = {c.name for c in self.system.all_contacts if c.kind == "environment"}
+        return frozenset(
+            c.name
+            for c in coarse.contacts
+            if c.name in environment and c.name not in kept and min(c.gap) > d
+        )
+
+    def screening_planner(self, coarse: Trajectory) -> Planner:
+        """This planner, or one on the same grid without the contacts ``screen`` picks
+        (built on first use and kept for further guesses)."""
+        screened = self.screen(coarse)
+        if screened == self.screened:
+            return self
+        if screened not in self._screening:
+            planner = type(self)(self.scenario, screened)
+            log.info(
+                "grid N = %d: %d contacts screened out (%s): %d variables instead of %d",
+                self.tr.N,
+                len(screened),
+                ", ".join(sorted(screened)),
+                planner.n,
+                self.n,
+            )
+            self._screening[screened] = planner
+        return self._screening[screened]
+
+    def _run_stages(
+        self,
+        on_iteration: OnIteration | None,
+        stage_offset: int,
+        guess: int,
+        stages: list[tuple[str, np.ndarray]],
+        modes: list[str],
+        v: np.ndarray | None,
+        prior: list[HomotopyStage],
+        totals: dict[str, float],
+        t_start: float,
+        build_time: float,
+    ) -> PlanResult:
+        """The homotopy ``stages`` on this planner's NLP from v (None: the initial guess),
+        after the coarse grids' ``prior`` stages (their ``totals``); ``t_start``: when the
+        solve began, this grid's NLP builds (``build_time``) included."""
+        lam_g = lam_x = None
         state = {"stage": 0, "iter": 0, "stop": False, "name": stages[0][0]}
         stopping = threading.Event()
         lbg, ubg = self.tr.lbg, self.tr.ubg
@@ -638,10 +728,10 @@ class Planner:
             message="converged" if success else f"IPOPT stopped with {status}",
             iterations=totals["iterations"],
             objective=float(sol["f"]),
-            wall_time_s=time.perf_counter() - t_start + self.build_time,
+            wall_time_s=time.perf_counter() - t_start,
             time_in_function_evaluations_s=totals["t_eval"],
             time_in_solver_s=max(totals["t_ipopt"] - totals["t_eval"], 0.0),
-            build_time_s=self.build_time,
+            build_time_s=build_time,
             n_variables=self.n,
             n_constraints=self.m,
             nnz_jacobian=jac_nnz,
@@ -651,6 +741,7 @@ class Planner:
             cost_terms=dict(zip(self.tr.cost_terms.keys(), costs, strict=True)),
             stages=prior + stage_reports,
             complementarity_residual=self.tr.complementarity_residual(v),
+            screened_contacts=[c.name for c in self.system.screened],
         )
         checks = check_result(self.scenario, traj)
         return PlanResult(scenario=self.scenario, report=report, trajectory=traj, checks=checks)

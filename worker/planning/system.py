@@ -15,6 +15,7 @@ and a capsule's flat side meets an edge's end point as a point contact (``O-P4``
 
 from __future__ import annotations
 
+from collections.abc import Collection
 from dataclasses import dataclass, field
 
 import casadi as ca
@@ -120,9 +121,15 @@ class System:
     scaling: Scaling
     bodies: list[BodyBlock] = field(default_factory=list)
     contacts: list[ContactBlock] = field(default_factory=list)
+    #: environment contacts screened out of this NLP (``solver.screen_distance``): they have
+    #: no impulse or slack variables, only their gaps as non-penetration rows
+    screened: list[ContactBlock] = field(default_factory=list)
+    contact_order: list[str] = field(default_factory=list)  # every contact's name, in order
 
     @classmethod
-    def of(cls, sc: Scenario) -> System:
+    def of(cls, sc: Scenario, screened: Collection[str] = ()) -> System:
+        """The scenario's system; the contacts named in ``screened`` (environment contacts)
+        go to ``System.screened`` instead of ``System.contacts``."""
         system = cls(scenario=sc, scaling=Scaling.of(sc))
         offset = 0
         for spec in [*sc.objects, *sc.manipulators]:
@@ -158,7 +165,22 @@ class System:
                 system.contacts.append(
                     ContactBlock(p.name, p.a, p.b, "finger", p.mu, by_name[p.b], finger=hand, tip=j)
                 )
+        system.contact_order = [c.name for c in system.contacts]
+        if screened:
+            unknown = set(screened) - {c.name for c in system.contacts if c.kind == "environment"}
+            if unknown:
+                raise ValueError(f"only environment contacts can be screened: {sorted(unknown)}")
+            system.screened = [c for c in system.contacts if c.name in screened]
+            system.contacts = [c for c in system.contacts if c.name not in screened]
         return system
+
+    @property
+    def all_contacts(self) -> list[ContactBlock]:
+        """The scenario's contacts in its order, screened ones included."""
+        if not self.screened:
+            return self.contacts
+        every = {c.name: c for c in [*self.contacts, *self.screened]}
+        return [every[name] for name in self.contact_order]
 
     # -- layout ---------------------------------------------------------------------------
     @property

@@ -368,6 +368,11 @@ class TimeSteppingTranscription(TranscriptionBase):
             X_mid = 0.5 * (X0 + X1)
             midstep = [cb.frame(X_mid).gap / L for cb in s.contacts]
         clear = self.clearance_rows(X0, X1)  # hands off the environment
+        # screened contacts (solver.screen_distance): no impulse, only (9a)'s g_N >= 0 at
+        # q_{k+1}, and the mid-step gap's bound
+        screened = [cb.frame(X1).gap / L for cb in s.screened]
+        if s.screened and self.cm.midstep_penetration is not None:
+            screened += [cb.frame(0.5 * (X0 + X1)).gap / L for cb in s.screened]
         return [
             ca.vertcat(*kin),
             ca.vertcat(*dyn),
@@ -378,6 +383,7 @@ class TimeSteppingTranscription(TranscriptionBase):
             ca.vertcat(*hand) if hand else type(xk)(0, 1),
             *([ca.vertcat(*midstep)] if midstep else []),
             *([ca.vertcat(*clear)] if clear else []),
+            *([ca.vertcat(*screened)] if screened else []),
         ]
 
     def stage_groups(self) -> list[tuple[str, np.ndarray, np.ndarray]]:
@@ -408,6 +414,11 @@ class TimeSteppingTranscription(TranscriptionBase):
         if self.n_clearance_rows:
             k = self.n_clearance_rows
             out.append(("hand_clearance", np.zeros(k), np.full(k, inf)))
+        if s.screened:
+            lo = [0.0] * len(s.screened)
+            if self.cm.midstep_penetration is not None:
+                lo += [-self.cm.midstep_penetration / s.scaling.length] * len(s.screened)
+            out.append(("gap_screened", np.array(lo), np.full(len(lo), inf)))
         return out
 
     def diagnostics_function(self) -> ca.Function:
@@ -417,7 +428,7 @@ class TimeSteppingTranscription(TranscriptionBase):
         x = ca.SX.sym("x", s.nx)
         X = ca.DM(self.x_scale) * x
         outs = []
-        for cb in s.contacts:
+        for cb in [*s.contacts, *s.screened]:  # the screened ones last
             fr = cb.frame(X)
             outs.append(ca.vertcat(fr.gap, cb.slip(X, fr), fr.point, fr.normal))
         return ca.Function("ts_contact_diag", [x], [ca.vertcat(*outs)])
@@ -473,11 +484,16 @@ class TimeSteppingTranscription(TranscriptionBase):
         Xn = X[:, 1:] if X_next is None else X_next
         names = [cb.name for cb in s.contacts]
         g0 = s.scaling.accel
+
+        def selected(term) -> list[int]:  # noqa: ANN001 - a cost term
+            """The term's contacts in this NLP (a screened contact's impulse is 0)."""
+            return [names.index(n) for n in self.sc.resolve_contacts(term.contacts) if n in names]
+
         self.cost_terms = {}
         for term in self.sc.cost:
             w = term.weight
             if term.kind in ("contact_force", "contact_force_rate"):
-                sel = [names.index(n) for n in self.sc.resolve_contacts(term.contacts)]
+                sel = selected(term)
                 rows = [sl["lam_N"].start + i for i in sel]
                 if term.kind == "contact_force_rate" or term.tangential:
                     rows += [sl["lam_Tp"].start + i for i in sel]
@@ -487,11 +503,11 @@ class TimeSteppingTranscription(TranscriptionBase):
                 else:
                     expr = w / h * ca.sumsqr(C[rows, 1:] - C[rows, :-1])
             elif term.kind == "friction_work":  # μ λ_N γ = |λ_T| |ġ_T| when sliding (9b)-(9c)
-                sel = [names.index(n) for n in self.sc.resolve_contacts(term.contacts)]
+                sel = selected(term)
                 mu = ca.DM([s.contacts[i].mu for i in sel])
                 lam_N = C[[sl["lam_N"].start + i for i in sel], :]
                 gamma = C[[sl["gamma"].start + i for i in sel], :]
-                expr = w * h * ca.dot(mu, ca.sum2(lam_N * gamma))
+                expr = w * h * ca.dot(mu, ca.sum2(lam_N * gamma)) if sel else ca.MX(0)
             elif term.kind == "acceleration":
                 hands = (
                     s.hands if term.manipulators is None else [s.body(n) for n in term.manipulators]
@@ -562,7 +578,9 @@ class TimeSteppingTranscription(TranscriptionBase):
         clo, chi = np.zeros(CV * nc), np.full(CV * nc, np.inf)
         lim = self.cm.impulse_limit
         for k in ("lam_N", "lam_Tp", "lam_Tm", "s_F"):
-            chi[sl[k]] = lim if k != "s_F" else lim * (1 + max(c.mu for c in s.contacts))
+            chi[sl[k]] = (
+                lim if k != "s_F" else lim * (1 + max((c.mu for c in s.contacts), default=0))
+            )
         gam = GAMMA_LIMIT / (s.scaling.length / self.h)
         for k in ("gamma", "s_Tp", "s_Tm"):
             chi[sl[k]] = gam if k == "gamma" else 2 * gam + 2 * OBJECT_SPEED_LIMIT
@@ -870,28 +888,31 @@ class TimeSteppingTranscription(TranscriptionBase):
                     u=u,
                 )
             )
-        contacts = []
-        for i, cb in enumerate(s.contacts):
+        contacts = {}
+        zero = np.zeros(self.N)
+        for i, cb in enumerate([*s.contacts, *s.screened]):
             d = D[6 * i : 6 * i + 6]
-            lp, lm = C[sl["lam_Tp"].start + i], C[sl["lam_Tm"].start + i]
-            contacts.append(
-                ContactTrajectory(
-                    name=cb.name,
-                    a=cb.a,
-                    b=cb.b,
-                    kind=cb.kind,
-                    mu=cb.mu,
-                    quantity="impulse",
-                    normal=C[sl["lam_N"].start + i].tolist(),
-                    tangential=(lp - lm).tolist(),
-                    gap=d[0].tolist(),
-                    sliding_velocity=d[1].tolist(),
-                    point=d[2:4].T.tolist(),
-                    normal_direction=d[4:6].T.tolist(),
-                    tangential_pm=np.column_stack([lp, lm]).tolist(),
-                    gamma=C[sl["gamma"].start + i].tolist(),
-                    feature=cb.tip if cb.kind == "finger" else cb.cap,
-                )
+            if i < self.nc:
+                lp, lm = C[sl["lam_Tp"].start + i], C[sl["lam_Tm"].start + i]
+                lam_N, gamma = C[sl["lam_N"].start + i], C[sl["gamma"].start + i]
+            else:  # screened: no impulse, and γ = |ġ_T|, the least (9b) admits
+                lp, lm, lam_N, gamma = zero, zero, zero, np.abs(d[1])
+            contacts[cb.name] = ContactTrajectory(
+                name=cb.name,
+                a=cb.a,
+                b=cb.b,
+                kind=cb.kind,
+                mu=cb.mu,
+                quantity="impulse",
+                normal=lam_N.tolist(),
+                tangential=(lp - lm).tolist(),
+                gap=d[0].tolist(),
+                sliding_velocity=d[1].tolist(),
+                point=d[2:4].T.tolist(),
+                normal_direction=d[4:6].T.tolist(),
+                tangential_pm=np.column_stack([lp, lm]).tolist(),
+                gamma=gamma.tolist(),
+                feature=cb.tip if cb.kind == "finger" else cb.cap,
             )
         suggested = [
             SuggestedPath(
@@ -902,7 +923,12 @@ class TimeSteppingTranscription(TranscriptionBase):
             for c in self.sc.cost
             if isinstance(c, TrackingCost)
         ]
-        return Trajectory(t=self.t.tolist(), bodies=bodies, contacts=contacts, suggested=suggested)
+        return Trajectory(
+            t=self.t.tolist(),
+            bodies=bodies,
+            contacts=[contacts[cb.name] for cb in s.all_contacts],
+            suggested=suggested,
+        )
 
 
 def _hand_limits(spec) -> tuple[list[float], list[float]]:

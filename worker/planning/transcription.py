@@ -118,7 +118,7 @@ class TranscriptionBase:
         names = [c.name for c in self.system.contacts]
         return [
             (
-                con.name,
+                con.name,  # (solver.screen_distance screens none of these contacts)
                 [names.index(n) for n in self.sc.resolve_contacts(con.contacts)],
                 con.min / self.system.scaling.force,
             )
