@@ -144,11 +144,12 @@ class BaselinePlanner(Planner):
         if self.baseline_lbg.size != self.m:
             raise RuntimeError(f"baseline has {self.baseline_lbg.size} rows, engine {self.m}")
 
-    def derivative_functions(self) -> dict[str, Any]:
+    def derivative_functions(self, defer_compile: bool = False) -> dict[str, Any]:
         """CasADi generates the derivatives of the Opti problem in the first IPOPT instance
         (the later ones reuse them, as the engine's do), whatever ``solver.derivatives``.
         ``solver.hessian_regularization`` "carry" (or "carry_warm") is IPOPT's regularisation
-        policy, so the baseline's problem gets the same free variable (``with_free_variable``)."""
+        policy, so the baseline's problem gets the same free variable (``with_free_variable``).
+        Nothing is compiled, so nothing is deferred (``defer_compile``)."""
         if self.n_aux:
             return {"nlp": with_free_variable(self.nlp, {})[0]}
         return {}

@@ -167,6 +167,44 @@ def test_compiled_derivatives_solve_a_small_task(monkeypatch):
     assert "nlp" not in Planner(load_scenario("disk_push_small")).derivative_functions()
 
 
+def test_a_cold_start_runs_its_first_stage_in_the_vm_while_the_compiler_works(
+    monkeypatch, tmp_path
+):
+    """The first grid's stage functions compile beside its first stage, which runs them in
+    CasADi's VM; the later stages' instances get the compiled ones. Bit-identical values:
+    the same path and plan as compiling first (no work ahead) and as the VM throughout."""
+    monkeypatch.setattr(derivatives, "COMPILE_MIN_WORK", 0)
+    monkeypatch.setenv("ECPLAN_COMPILE_CACHE", str(tmp_path))
+    monkeypatch.setattr(derivatives, "_compiled", {})  # nothing compiled in this process yet
+    sc = load_scenario("disk_push_small", {"solver": {"derivatives": "compiled"}})
+    assert len(sc.contact_model.homotopy) >= 1  # several stages: a first one and later ones
+    seen: list[int] = []  # stage functions compiled in this process, after each instance
+    real = Planner.solver
+
+    def spy(self, *args, **kwargs):
+        out = real(self, *args, **kwargs)
+        seen.append(len(derivatives._compiled))
+        return out
+
+    monkeypatch.setattr(Planner, "solver", spy)
+    pl = Planner(sc)
+    r = pl.solve()
+    assert r.report.success and r.checks.passed
+    assert seen[0] == 0 and seen[1:] and all(k == 3 for k in seen[1:]), seen
+    assert pl._solver.get_function("nlp_g").class_name() == "MXFunction"  # the compiled layout
+    monkeypatch.setattr(derivatives, "_compiled", {})
+    monkeypatch.setenv("ECPLAN_COMPILE_CACHE", "off")
+    monkeypatch.setenv("ECPLAN_WORK_AHEAD", "0")  # compiled before the first stage
+    seen.clear()
+    first = Planner(sc).solve()
+    assert seen[0] == 3
+    vm = Planner(load_scenario("disk_push_small", {"solver": {"derivatives": "stages"}})).solve()
+    for ref in (first, vm):
+        assert [s.iterations for s in r.report.stages] == [s.iterations for s in ref.report.stages]
+        assert r.report.objective == ref.report.objective
+        assert r.trajectory.model_dump() == ref.trajectory.model_dump()
+
+
 def _full(triu: ca.DM) -> np.ndarray:
     H = np.array(ca.densify(triu))
     return H + np.triu(H, 1).T

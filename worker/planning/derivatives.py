@@ -279,11 +279,23 @@ def absolute_pair_curvature(g: ca.SX, w: ca.SX, lam: ca.SX, rows: list[int]) -> 
     return add
 
 
+def available(*funs: ca.Function) -> bool:
+    """Whether each of ``funs`` is compiled already, in this process or in the compile cache
+    (``compiled`` would then only load it)."""
+    cache = compile_cache()
+    for fun in funs:
+        _, key = cache_key(fun)
+        if key not in _compiled and (cache is None or not _lib(cache, key).is_file()):
+            return False
+    return True
+
+
 def stage_derivatives(
     sm: StageMap,
     nlp: dict[str, ca.MX],
     absolute_curvature: bool = False,
     compile_stages: bool = False,
+    defer_compile: bool = False,
 ) -> dict[str, ca.Function]:
     """``jac_g`` (x, p) -> (g, ∂g/∂x) and ``hess_lag`` (x, p, λ_f, λ_g) -> triu(∇²_xx L) of the
     NLP ``nlp`` whose first rows are ``vec(G)`` of ``sm``. ``absolute_curvature``: the
@@ -291,7 +303,11 @@ def stage_derivatives(
     (``absolute_pair_curvature``; ``solver.cone_curvature`` "absolute"). ``compile_stages``:
     the stage functions compiled to C (``compiled``) if the map is large enough to repay the
     compiler (``COMPILE_MIN_WORK``); then the result also holds ``grad_f`` (x, p) -> (f, ∇f)
-    and ``nlp``: the NLP to give nlpsol unexpanded, its rows from the compiled stage map."""
+    and ``nlp``: the NLP to give nlpsol unexpanded, its rows from the compiled stage map.
+    ``defer_compile``: where that compilation is still to be done (``available``), the same
+    functions and NLP with the stage functions in CasADi's VM instead (bit-identical, see the
+    module docstring), and "deferred": True in the result; the caller compiles later (the
+    same call without ``defer_compile``) and swaps the functions."""
     V, P, f, g = nlp["x"], nlp["p"], nlp["f"], nlp["g"]
     n, m = V.shape[0], g.shape[0]
     st = sm.stage
@@ -312,10 +328,13 @@ def stage_derivatives(
     jfun = ca.Function("stage_jac", ins, [gk, ca.vertcat(*Jk.nonzeros())])
     hfun = ca.Function("stage_hess", [*ins, lam], [ca.vertcat(*Hk.nonzeros())])
     gfun = ca.Function("stage_g", ins, [gk])  # the rows alone: IPOPT's nlp_g (line searches)
-    is_compiled = False
+    is_compiled = deferred = False
     if compile_stages and N * (jfun.n_instructions() + hfun.n_instructions()) >= COMPILE_MIN_WORK:
-        jfun, hfun, gfun = compiled(jfun, hfun, gfun)
-        is_compiled = gfun.class_name() == "External"
+        if defer_compile and not available(jfun, hfun, gfun) and c_compiler() is not None:
+            deferred = is_compiled = True  # the compiled layout, the VM's functions
+        else:
+            jfun, hfun, gfun = compiled(jfun, hfun, gfun)
+            is_compiled = gfun.class_name() == "External"
     m_stage = N * ng
     lam_g = ca.MX.sym("lam_g", m)
     lam_f = ca.MX.sym("lam_f")
@@ -381,4 +400,6 @@ def stage_derivatives(
         ["x", "p", "lam_f", "lam_g"],
         ["triu_hess_gamma_x_x"],
     )
+    if deferred:
+        out["deferred"] = True
     return {"jac_g": jac_g, "hess_lag": hess_lag, **out}

@@ -342,12 +342,14 @@ class Planner:
             self._derivatives.setdefault(key, solver.get_function(name))
         return solver
 
-    def derivative_functions(self) -> dict[str, Any]:
+    def derivative_functions(self, defer_compile: bool = False) -> dict[str, Any]:
         """nlpsol's ``jac_g`` and ``hess_lag``, built stage by stage with
         ``solver.derivatives`` = "stages" or "compiled"; whatever is missing here (all of it
         with "nlp") the first IPOPT instance generates and the later ones reuse. Besides
         nlpsol options (``grad_f``, ``expand``) it may hold "nlp", the NLP IPOPT solves
-        instead of ``self.nlp`` (rows from compiled code, a free auxiliary variable)."""
+        instead of ``self.nlp`` (rows from compiled code, a free auxiliary variable).
+        ``defer_compile``: stage functions still to compile stay in CasADi's VM, and
+        "deferred" in the result says so (``stage_derivatives``)."""
         sv = self.scenario.solver
         out: dict[str, Any] = {}
         if sv.derivatives in ("stages", "compiled"):
@@ -356,14 +358,33 @@ class Planner:
                 self.nlp,
                 absolute_curvature=sv.cone_curvature == "absolute",
                 compile_stages=sv.derivatives == "compiled",
+                defer_compile=defer_compile,
             )
+        deferred = out.pop("deferred", False)
         if "nlp" in out:
             out["expand"] = False  # its rows call compiled code
         if self.n_aux:
             nlp = out.pop("nlp", self.nlp)
             nlp, functions = with_free_variable(nlp, out)
             out = {**functions, "nlp": nlp}
+        if deferred:
+            out["deferred"] = True
         return out
+
+    def defer_compile(self) -> bool:
+        """Before the first stage of a cold start: this grid's derivatives with the stage
+        functions in CasADi's VM where their compilation is still to be done (A.2's coarse
+        grid: ~10 s of gcc, which would come before its first iteration). True if so: the
+        compilation then runs beside the first stage (``_run_stages``), and the later stages'
+        instances get the compiled functions. The values are bit-identical, so is the path."""
+        if (
+            self._derivatives is not None
+            or self.scenario.solver.derivatives != "compiled"
+            or not work_ahead_enabled()
+        ):
+            return False
+        self._derivatives = self.derivative_functions(defer_compile=True)
+        return bool(self._derivatives.pop("deferred", False))
 
     def prepare_derivatives(self) -> None:
         """Generate the gradient, constraint Jacobian and Lagrangian Hessian now, by an IPOPT
@@ -618,7 +639,10 @@ class Planner:
         self._g_fun = ca.Function("g_eval", [self.nlp["x"], self.nlp["p"]], [self.nlp["g"]])
         callback = _IterationCallback(self.n, self.m, handler, self.n_aux) if on_iteration else None
         keys = [(m, i == len(modes) - 1) for i, m in enumerate(modes)]
-        solvers = {key: self.solver(callback, *key) for key in dict.fromkeys(keys)}
+        # a cold start: the first stage may run on VM functions while the compiler works
+        deferred = modes[0] == "cold" and self.defer_compile()
+        first = keys[:1] if deferred else keys  # the others once compiled (``swap``)
+        solvers = {key: self.solver(callback, *key) for key in dict.fromkeys(first)}
         if v is None:
             v = self.initial_guess(stages[0][1], guess)
         # everything the iteration callback and the report evaluate exists before any work
@@ -628,6 +652,33 @@ class Planner:
             "cost_terms", [self.nlp["x"], self.nlp["p"]], list(self.tr.cost_terms.values())
         )
         work_ahead, self._work_ahead = self._work_ahead, []
+        compiled_ready, swapped = threading.Event(), threading.Event()
+        if deferred:
+            ready: dict[str, Any] = {}
+
+            def compile_stage_functions() -> None:
+                try:
+                    ready["derivatives"] = self.derivative_functions()
+                finally:
+                    compiled_ready.set()
+
+            # then nothing more is constructed beside the stages until swap() has built the
+            # other instances (never two constructions at once)
+            work_ahead = [compile_stage_functions, swapped.wait, *work_ahead]
+
+        def swap() -> None:
+            """After the first stage: the compiled functions (once the work ahead has them;
+            if it failed, the VM's stay) for the other stages' instances."""
+            if not deferred or swapped.is_set():
+                return
+            compiled_ready.wait()
+            if "derivatives" in ready:
+                self._derivatives = ready["derivatives"]
+            for key in dict.fromkeys(keys):
+                if key not in solvers:
+                    solvers[key] = self.solver(callback, *key)
+            swapped.set()
+
         reg = self.scenario.solver.hessian_regularization
         stage_reports: list[HomotopyStage] = []
         sol = None
@@ -641,81 +692,92 @@ class Planner:
         # on the instances above and numpy between them); joined when the loop ends, or
         # before a solver is built for a stage the loop adds
         with beside_stages(work_ahead, stopping) as wait_for_work:
-            while i < len(stages):
-                name, params = stages[i]
-                state.update(stage=i, name=name, iter=0)
-                t0 = time.perf_counter()
-                if prev is not None:
-                    v = self.tr.transfer(v, stages[prev][1], params)
-                solved = prev is not None and success  # v solves the previous stage
-                lbx_i, ubx_i = self.tr.stage_bounds(name, params, v, solved)
-                v = np.clip(v, lbx_i, ubx_i)
-                args = {"x0": v, "p": params, "lbx": lbx_i, "ubx": ubx_i, "lbg": lbg, "ubg": ubg}
-                if lam_g is not None:
-                    args.update(lam_g0=self.tr.stage_multipliers(name, lam_g), lam_x0=lam_x)
-                if self.n_aux:  # the free auxiliary variable: 0, unbounded
-                    # except with "carry_warm" in the cold stage: fixed at 0, IPOPT leaves it
-                    # out (a fixed variable is a parameter to it), so that stage keeps IPOPT's
-                    # own policy
-                    fixed = reg == "carry_warm" and keys[i][0] == "cold"
-                    bound = 0.0 if fixed else np.inf
-                    aux = {"x0": 0.0, "lbx": -bound, "ubx": bound, "lam_x0": 0.0}
-                    for key, val in aux.items():
-                        if key in args:
-                            args[key] = np.append(args[key], np.full(self.n_aux, val))
-                solver = solvers[keys[i]]
-                self._solver = solver
-                sol = solver(**args)
-                st = solver.stats()
-                status = str(st.get("return_status", "unknown"))
-                success = bool(st.get("success", False)) and status == "Solve_Succeeded"
-                iters = int(st.get("iter_count", state["iter"]))
-                totals["iterations"] += iters
-                totals["t_eval"] += sum(float(st.get(f"t_wall_{k}", 0.0)) for k in EVAL_STATS)
-                totals["t_ipopt"] += float(st.get("t_wall_total", time.perf_counter() - t0))
-                stage_reports.append(
-                    HomotopyStage(
-                        index=stage_offset + i,
-                        name=f"{name}/again" if i == retried else name,
-                        params=self.tr.reported_params(name, params),
-                        iterations=iters,
-                        status=status,
-                        success=success,
-                        objective=float(sol["f"]),
-                        wall_time_s=time.perf_counter() - t0,
+            try:
+                while i < len(stages):
+                    name, params = stages[i]
+                    state.update(stage=i, name=name, iter=0)
+                    t0 = time.perf_counter()
+                    if prev is not None:
+                        v = self.tr.transfer(v, stages[prev][1], params)
+                    solved = prev is not None and success  # v solves the previous stage
+                    lbx_i, ubx_i = self.tr.stage_bounds(name, params, v, solved)
+                    v = np.clip(v, lbx_i, ubx_i)
+                    args = {
+                        "x0": v,
+                        "p": params,
+                        "lbx": lbx_i,
+                        "ubx": ubx_i,
+                        "lbg": lbg,
+                        "ubg": ubg,
+                    }
+                    if lam_g is not None:
+                        args.update(lam_g0=self.tr.stage_multipliers(name, lam_g), lam_x0=lam_x)
+                    if self.n_aux:  # the free auxiliary variable: 0, unbounded
+                        # except with "carry_warm" in the cold stage: fixed at 0, IPOPT leaves it
+                        # out (a fixed variable is a parameter to it), so that stage keeps IPOPT's
+                        # own policy
+                        fixed = reg == "carry_warm" and keys[i][0] == "cold"
+                        bound = 0.0 if fixed else np.inf
+                        aux = {"x0": 0.0, "lbx": -bound, "ubx": bound, "lam_x0": 0.0}
+                        for key, val in aux.items():
+                            if key in args:
+                                args[key] = np.append(args[key], np.full(self.n_aux, val))
+                    solver = solvers[keys[i]]
+                    self._solver = solver
+                    sol = solver(**args)
+                    st = solver.stats()
+                    status = str(st.get("return_status", "unknown"))
+                    success = bool(st.get("success", False)) and status == "Solve_Succeeded"
+                    iters = int(st.get("iter_count", state["iter"]))
+                    totals["iterations"] += iters
+                    totals["t_eval"] += sum(float(st.get(f"t_wall_{k}", 0.0)) for k in EVAL_STATS)
+                    totals["t_ipopt"] += float(st.get("t_wall_total", time.perf_counter() - t0))
+                    stage_reports.append(
+                        HomotopyStage(
+                            index=stage_offset + i,
+                            name=f"{name}/again" if i == retried else name,
+                            params=self.tr.reported_params(name, params),
+                            iterations=iters,
+                            status=status,
+                            success=success,
+                            objective=float(sol["f"]),
+                            wall_time_s=time.perf_counter() - t0,
+                        )
                     )
-                )
-                v = np.array(sol["x"]).ravel()[: self.n]
-                lam_g = np.array(sol["lam_g"]).ravel()
-                lam_x = np.array(sol["lam_x"]).ravel()[: self.n]
-                prev, i = i, i + 1
-                if state["stop"]:
-                    status, success = "User_Requested_Stop", False
-                    break
-                if success:
-                    last_good = (v, lam_g, lam_x)
-                elif (
-                    status == "Solved_To_Acceptable_Level"
-                    and i == len(stages)
-                    and retried < 0
-                    and (rescue is None or stages[-1] is rescue)
-                ):
-                    # the final stage (the rescue stage, if there is one) stopped at IPOPT's
-                    # acceptable level: near a solution, its line search or restoration gave up.
-                    # Once more from its own primal-dual point, with a fresh (small, monotone)
-                    # barrier.
-                    retried = i
-                    stages, keys = [*stages, stages[-1]], [*keys, ("warm", True)]
-                elif rescue is not None and stages[-1] is not rescue:
-                    # e.g. a relaxation stage that failed: the rescue stage (polishing) from the
-                    # latest good point replaces the rest of the homotopy
-                    if last_good is not None:
-                        v, lam_g, lam_x = last_good
-                    stages, keys = [*stages[:i], rescue], [*keys[:i], ("warm", True)]
-                # otherwise a soft stage that failed still warm-starts the next one: keep going
-                if i < len(keys) and keys[i] not in solvers:  # a stage added above
-                    wait_for_work()  # no construction beside the work ahead
-                    solvers[keys[i]] = self.solver(callback, *keys[i])
+                    v = np.array(sol["x"]).ravel()[: self.n]
+                    lam_g = np.array(sol["lam_g"]).ravel()
+                    lam_x = np.array(sol["lam_x"]).ravel()[: self.n]
+                    prev, i = i, i + 1
+                    if state["stop"]:
+                        status, success = "User_Requested_Stop", False
+                        break
+                    swap()  # after the first stage: the compiled instances for the others
+                    if success:
+                        last_good = (v, lam_g, lam_x)
+                    elif (
+                        status == "Solved_To_Acceptable_Level"
+                        and i == len(stages)
+                        and retried < 0
+                        and (rescue is None or stages[-1] is rescue)
+                    ):
+                        # the final stage (the rescue stage, if there is one) stopped at IPOPT's
+                        # acceptable level: near a solution, its line search or restoration gave up.
+                        # Once more from its own primal-dual point, with a fresh (small, monotone)
+                        # barrier.
+                        retried = i
+                        stages, keys = [*stages, stages[-1]], [*keys, ("warm", True)]
+                    elif rescue is not None and stages[-1] is not rescue:
+                        # e.g. a relaxation stage that failed: the rescue stage (polishing) from the
+                        # latest good point replaces the rest of the homotopy
+                        if last_good is not None:
+                            v, lam_g, lam_x = last_good
+                        stages, keys = [*stages[:i], rescue], [*keys[:i], ("warm", True)]
+                    # otherwise a soft stage that failed still warm-starts the next one: keep going
+                    if i < len(keys) and keys[i] not in solvers:  # a stage added above
+                        wait_for_work()  # no construction beside the work ahead
+                        solvers[keys[i]] = self.solver(callback, *keys[i])
+            finally:
+                swapped.set()  # the work ahead goes on (or ends, if stopped)
         params = stages[prev][1]
         g = np.array(sol["g"]).ravel()
         groups = self.constraint_groups(g, v)
