@@ -2,6 +2,8 @@
 plan leave the fine grid's NLP, only their gaps stay constrained, and the plan and its checks
 are the full model's."""
 
+import threading
+
 import casadi as ca
 import numpy as np
 import pytest
@@ -124,3 +126,25 @@ def test_contacts_near_the_coarse_plan_or_in_a_constraint_are_not_screened(scree
     assert planner.screen(res.trajectory) == frozenset({"O.1-wall"})
     d = _slide_with_wall(refine_from_N=20, screen_distance=0.5)  # the wall is nearer than that
     assert Planner(parse_scenario(d)).screen(res.trajectory) == frozenset()
+
+
+def test_the_screened_planner_is_built_beside_the_coarse_stages(monkeypatch):
+    """With two cores the coarse grid's first plan picks the contacts, and the fine grid's
+    screened planner is built (and its derivatives prepared) by the work ahead, not after
+    the coarse solve; the full fine grid's derivatives are then not prepared at all."""
+    from worker.planning.solve import work_ahead_enabled
+
+    assert work_ahead_enabled()  # the test machine has two cores
+    built: list[tuple[frozenset[str], str]] = []
+    real = Planner.__init__
+
+    def spy(self, scenario, screened=()):
+        real(self, scenario, screened)
+        built.append((frozenset(screened), threading.current_thread().name))
+
+    monkeypatch.setattr(Planner, "__init__", spy)
+    top = Planner(parse_scenario(_slide_with_wall(refine_from_N=20, screen_distance=0.05)))
+    res = top.solve()
+    assert res.report.success and res.report.screened_contacts == WALL
+    assert (frozenset(WALL), "ecplan-work-ahead") in built
+    assert top._derivatives is None  # the unscreened fine NLP was never needed

@@ -243,6 +243,9 @@ class Planner:
         self._coarse: Planner | None = None
         # this grid's planners without the contacts screened on a coarse plan, by that set
         self._screening: dict[frozenset[str], Planner] = {}
+        # called with the first stage's plan by the planner that runs the first stage (handed
+        # down with the work ahead), or with None if it ends without one
+        self._first_plan_hooks: list[Callable[[Trajectory | None], None]] = []
         self.build_time = time.perf_counter() - t0
 
     # -- report helpers -------------------------------------------------------------------
@@ -498,8 +501,12 @@ class Planner:
             coarse_planner = self._coarse
             # this grid's derivatives (and those of the finer grids above) are generated on
             # the other core while the coarsest grid's homotopy stages solve
-            coarse_planner._work_ahead = [self.prepare_derivatives, *self._work_ahead]
-            self._work_ahead = []
+            ahead = self.prepare_derivatives
+            if self.scenario.solver.screen_distance is not None:
+                ahead = self._screen_ahead()
+            coarse_planner._work_ahead = [ahead, *self._work_ahead]
+            coarse_planner._first_plan_hooks = [*self._first_plan_hooks]
+            self._work_ahead, self._first_plan_hooks = [], []
             coarse = coarse_planner.solve(on_iteration, stage_offset, guess)
             r = coarse.report
             prior = [
@@ -566,10 +573,46 @@ class Planner:
             if c.name in environment and c.name not in kept and min(c.gap) > d
         )
 
+    def _screen_ahead(self) -> Callable[[], None]:
+        """Work ahead with contact screening: once the first grid's first stage has a plan,
+        the contacts that plan screens get this grid's planner built and its derivatives
+        prepared (this planner's, if none is screened), on the other core while the coarse
+        stages go on. The coarse plan moves little after its first stage; the planner is used
+        only if the final coarse plan screens those contacts too (``screening_planner``)."""
+        first = threading.Event()
+        plan: dict[str, Trajectory | None] = {}
+
+        def hook(traj: Trajectory | None) -> None:
+            plan["first"] = traj
+            first.set()
+
+        self._first_plan_hooks.append(hook)
+
+        def job() -> None:
+            first.wait()  # set after the first stage, or when the stages end without one
+            traj = plan.get("first")
+            if traj is None:
+                return
+            screened = self.screen(traj)
+            if screened == self.screened:
+                self.prepare_derivatives()
+                return
+            if screened not in self._screening:
+                self._screening[screened] = type(self)(self.scenario, screened)
+            self._screening[screened].prepare_derivatives()
+
+        return job
+
     def screening_planner(self, coarse: Trajectory) -> Planner:
-        """This planner, or one on the same grid without the contacts ``screen`` picks
-        (built on first use and kept for further guesses)."""
+        """This planner, or one on the same grid without the contacts ``screen`` picks on the
+        coarse plan: of the planners whose derivatives are prepared (``_screen_ahead``), the
+        one that screens most of those contacts and no others; without one, a planner for
+        exactly those (built on first use and kept for further guesses)."""
         screened = self.screen(coarse)
+        options = {self.screened: self, **self._screening}
+        ready = [k for k, p in options.items() if k <= screened and p._derivatives is not None]
+        if ready:
+            return options[max(ready, key=len)]
         if screened == self.screened:
             return self
         if screened not in self._screening:
@@ -652,6 +695,7 @@ class Planner:
             "cost_terms", [self.nlp["x"], self.nlp["p"]], list(self.tr.cost_terms.values())
         )
         work_ahead, self._work_ahead = self._work_ahead, []
+        hooks, self._first_plan_hooks = self._first_plan_hooks, []
         compiled_ready, swapped = threading.Event(), threading.Event()
         if deferred:
             ready: dict[str, Any] = {}
@@ -752,6 +796,11 @@ class Planner:
                         status, success = "User_Requested_Stop", False
                         break
                     swap()  # after the first stage: the compiled instances for the others
+                    if hooks:  # the first stage's plan, e.g. for contact screening ahead
+                        first_plan = self.tr.decode(v, params)
+                        for hook in hooks:
+                            hook(first_plan)
+                        hooks = []
                     if success:
                         last_good = (v, lam_g, lam_x)
                     elif (
@@ -778,6 +827,8 @@ class Planner:
                         solvers[keys[i]] = self.solver(callback, *keys[i])
             finally:
                 swapped.set()  # the work ahead goes on (or ends, if stopped)
+                for hook in hooks:  # no first plan: the jobs waiting for one end
+                    hook(None)
         params = stages[prev][1]
         g = np.array(sol["g"]).ravel()
         groups = self.constraint_groups(g, v)
