@@ -205,6 +205,22 @@ def test_a_cold_start_runs_its_first_stage_in_the_vm_while_the_compiler_works(
         assert r.trajectory.model_dump() == ref.trajectory.model_dump()
 
 
+def test_a_stop_in_the_vm_stage_leaves_no_work_ahead_waiting(monkeypatch, tmp_path):
+    """A stop during the first stage, while the compiler works: the solve reports at once,
+    and the work ahead (the compile, then the wait for the compiled instances) ends, so the
+    next solve in the process builds and solves normally."""
+    monkeypatch.setattr(derivatives, "COMPILE_MIN_WORK", 0)
+    monkeypatch.setenv("ECPLAN_COMPILE_CACHE", str(tmp_path))
+    monkeypatch.setattr(derivatives, "_compiled", {})
+    sc = load_scenario("disk_push_small", {"solver": {"derivatives": "compiled"}})
+    stopped = Planner(sc).solve(on_iteration=lambda info, snap: info.iteration >= 2)
+    assert stopped.report.status == "User_Requested_Stop"
+    assert len(stopped.report.stages) == 1
+    again = Planner(sc).solve()  # waits for the stopped solve's work ahead, then solves
+    assert again.report.success and again.checks.passed
+    assert not [t for t in threading.enumerate() if t.name == "ecplan-work-ahead"]
+
+
 def _full(triu: ca.DM) -> np.ndarray:
     H = np.array(ca.densify(triu))
     return H + np.triu(H, 1).T

@@ -148,3 +148,14 @@ def test_the_screened_planner_is_built_beside_the_coarse_stages(monkeypatch):
     assert res.report.success and res.report.screened_contacts == WALL
     assert (frozenset(WALL), "ecplan-work-ahead") in built
     assert top._derivatives is None  # the unscreened fine NLP was never needed
+
+
+def test_a_stop_before_the_first_coarse_plan_leaves_no_work_ahead_waiting():
+    """The screening job waits for the coarse grid's first plan; a stop in that first stage
+    hands it None instead, so it ends and the next solve runs normally."""
+    sc = parse_scenario(_slide_with_wall(refine_from_N=20, screen_distance=0.05))
+    stopped = Planner(sc).solve(on_iteration=lambda info, snap: info.iteration >= 1)
+    assert stopped.report.status == "User_Requested_Stop"
+    again = Planner(sc).solve()
+    assert again.report.success and again.report.screened_contacts == WALL
+    assert not [t for t in threading.enumerate() if t.name == "ecplan-work-ahead"]
