@@ -70,6 +70,11 @@ class JobStatus(JobSummary):
     progress: Progress | None = None
     report: SolveReport | None = None
     error: str | None = None
+    note: str | None = Field(
+        None,
+        description="Set on a succeeded job whose solve was cut short, e.g. by the time limit "
+        "during a later guess of solver.guesses: what the plan returned is.",
+    )
 
 
 class JobPage(BaseModel):
@@ -123,4 +128,5 @@ def status(rec: dict[str, Any]) -> JobStatus:
         progress=rec.get("progress") or None,
         report=rec.get("report") or None,
         error=rec.get("error") or None,
+        note=rec.get("note") or None,
     )

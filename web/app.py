@@ -383,12 +383,14 @@ class Session:
         except ApiError as exc:
             self.live_md.content = f"job `{plan_id}`: {exc}"
             return
+        note = ""
         try:
             plan = api.get_plan(plan_id)
             state = str(plan.get("state", state))
+            note = str(plan.get("error") or plan.get("note") or "")  # why it failed, or a caveat
         except ApiError:
             pass
-        self._update_live(plan_id, state, progress, force=True)
+        self._update_live(plan_id, state, progress, force=True, note=note)
         if state in FINAL_STATES and state != "failed" and state != "cancelled":
             try:
                 self.show_result(api.get_result(plan_id))
@@ -396,13 +398,18 @@ class Session:
                 self.live_md.content += f"\n\nresult unavailable: {exc}"
 
     def _update_live(
-        self, plan_id: str, state: str, progress: dict[str, Any] | None, force: bool = False
+        self,
+        plan_id: str,
+        state: str,
+        progress: dict[str, Any] | None,
+        force: bool = False,
+        note: str = "",
     ) -> None:
         now = time.monotonic()
         if not force and now - getattr(self, "_last_live", 0.0) < 0.2:
             return
         self._last_live = now
-        self.live_md.content = live_markdown(plan_id, state, progress, self.snapshots)
+        self.live_md.content = live_markdown(plan_id, state, progress, self.snapshots, note)
         if self.iterations:
             arr = np.asarray(self.iterations, dtype=np.float64)
             self.iter_plot.data = (arr[:, 0], arr[:, 1], arr[:, 2])

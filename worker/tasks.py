@@ -150,13 +150,16 @@ def _finish(
     settings: CommonSettings,
     report: dict[str, Any] | None = None,
     error: str | None = None,
+    note: str | None = None,
 ) -> bool:
     fields: list[Any] = []
     if report is not None:
         fields += ["report", jobs.dumps(report)]
     if error is not None:
         fields += ["error", error]
-    final = jobs.dumps({"state": state, "report": report, "error": error})
+    if note is not None:
+        fields += ["note", note]
+    final = jobs.dumps({"state": state, "report": report, "error": error, "note": note})
     done = _script(r, jobs.FINISH)(
         keys=[jobs.job_key(job_id), jobs.events_key(job_id)],
         args=[jobs.now(), state, settings.stream_maxlen, jobs.state_event(state), final, *fields],
@@ -217,6 +220,7 @@ def run_job(job_id: str, worker_name: str, settings: CommonSettings | None = Non
     report = result.report.model_dump(mode="json") if result is not None else None
     if result is not None:
         store_result(r, job_id, result.model_dump_json(), s)
+    note = None
     if reporter.cancelled:
         state, error = jobs.CANCELLED, None
     # stopped by the time limit, unless an earlier guess (solver.guesses) converged before it
@@ -224,7 +228,14 @@ def run_job(job_id: str, worker_name: str, settings: CommonSettings | None = Non
         state, error = jobs.FAILED, f"time limit of {time_limit:g} s exceeded"
     else:
         state, error = jobs.SUCCEEDED, None
-    _finish(r, job_id, state, s, report=report, error=error)
+        if reporter.timed_out and result is not None:
+            rep = result.report
+            note = (
+                f"time limit of {time_limit:g} s reached during guess {len(rep.guesses) - 1} of "
+                f"{scenario.solver.guesses}: the plan is guess {rep.chosen_guess}'s, the best "
+                "of those that converged before it"
+            )
+    _finish(r, job_id, state, s, report=report, error=error, note=note)
     log.info("job %s: %s", job_id, state)
     return state
 

@@ -153,8 +153,16 @@ def test_time_limit_during_a_later_guess_keeps_the_plan_before_it(
     report = json.loads(rec["report"]) if isinstance(rec["report"], str) else rec["report"]
     assert [g["index"] for g in report["guesses"]] == list(range(stop_in + 1))
     assert report["guesses"][-1]["status"] == "User_Requested_Stop"
+    job = client.get(f"/v1/plans/{job_id}").json()
     if state == "succeeded":
         assert report["success"] and report["chosen_guess"] == 0 and not rec.get("error")
+        # the job says why the plan is an earlier guess's
+        limit = float(rec["time_limit_s"])
+        assert job["note"] == (
+            f"time limit of {limit:g} s reached during guess 1 of 3: the plan is guess 0's, "
+            "the best of those that converged before it"
+        )
     else:
         assert not report["success"] and "time limit" in rec["error"]
+        assert job["note"] is None
     assert client.get(f"/v1/plans/{job_id}/result").status_code == 200

@@ -324,3 +324,10 @@ def test_report_markdown_names_the_screened_contacts(result):
     md = report_markdown(result.model_copy(update={"report": report}))
     assert "| screened contacts | O.0-P0P1, O.1-P0P1 |" in md
     assert "screened contacts" not in report_markdown(result)
+
+
+def test_live_markdown_shows_the_jobs_note_or_error():
+    note = "time limit of 5 s reached during guess 1 of 3: the plan is guess 0's, the best"
+    live = live_markdown("abc", "succeeded", None, snapshots=0, note=note)
+    assert live.startswith("job `abc`: **succeeded**") and live.endswith(note)
+    assert "time limit" not in live_markdown("abc", "succeeded", None, snapshots=0)
