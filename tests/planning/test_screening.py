@@ -159,3 +159,14 @@ def test_a_stop_before_the_first_coarse_plan_leaves_no_work_ahead_waiting():
     again = Planner(sc).solve()
     assert again.report.success and again.report.screened_contacts == WALL
     assert not [t for t in threading.enumerate() if t.name == "ecplan-work-ahead"]
+
+
+def test_screening_through_a_list_of_grids():
+    """refine_from_N [10, 20] on N = 40: each finer grid screens on the plan below it (the
+    work ahead of both is picked by the coarsest grid's first plan)."""
+    sc = parse_scenario(_slide_with_wall(refine_from_N=[10, 20], screen_distance=0.05))
+    res = solve_scenario(sc)
+    r = res.report
+    assert r.success and res.checks.passed and r.screened_contacts == WALL
+    assert r.stages[0].name.startswith("coarse_N20/coarse_N10/")
+    assert r.n_variables == Planner(sc, WALL).n
