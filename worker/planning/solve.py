@@ -476,6 +476,7 @@ class Planner:
         prior: list[HomotopyStage] = []
         totals = {"iterations": 0, "t_eval": 0.0, "t_ipopt": 0.0}
         v = None
+        runner, built = self, self.build_time  # the planner of this grid's stages, its builds
         grids = self.scenario.solver.coarser_grids(self.tr.N)
         refine = grids[-1] if grids else None  # the next coarser grid; the rest before it
         modes = ["cold"] + ["warm"] * (len(stages) - 1)
@@ -530,20 +531,8 @@ class Planner:
             v = fine.tr.resample(coarse.trajectory, final)  # grid refinement
             v = fine.tr.transfer(v, final, stages[0][1])
             if fine is not self:  # its build is the fine grid's too
-                built = self.build_time + fine.build_time
-                return fine._run_stages(
-                    on_iteration,
-                    stage_offset,
-                    guess,
-                    stages,
-                    modes,
-                    v,
-                    prior,
-                    totals,
-                    t_start - self.build_time,
-                    built,
-                )
-        return self._run_stages(
+                runner, built = fine, self.build_time + fine.build_time
+        return runner._run_stages(
             on_iteration,
             stage_offset,
             guess,
@@ -553,7 +542,7 @@ class Planner:
             prior,
             totals,
             t_start - self.build_time,
-            self.build_time,
+            built,
         )
 
     def screen(self, coarse: Trajectory) -> frozenset[str]:
