@@ -255,6 +255,32 @@ def test_a_stop_during_a_later_guess_returns_the_best_plan_before_it():
     assert "stopped during guess 1" in rep.message
 
 
+def test_guesses_in_processes_give_the_plans_of_guesses_in_turn():
+    """processes = 2: two guesses at a time, each in a spawned process; the same outcomes,
+    choice and plan as one after the other here, every guess's progress relayed."""
+    sc = load_scenario("disk_push_small", {"solver.guesses": 3})
+    seen: set[int] = set()
+    par = solve_scenario(sc, lambda info, _snapshot: seen.add(info.guess), processes=2)
+    seq = solve_scenario(sc)
+
+    def key(r):
+        return [(o.index, o.status, o.objective, o.iterations) for o in r.report.guesses]
+
+    assert key(par) == key(seq) and len(key(par)) == 3
+    assert par.report.chosen_guess == seq.report.chosen_guess
+    assert par.trajectory.model_dump() == seq.trajectory.model_dump()
+    assert par.report.success and par.checks.passed and seen == {0, 1, 2}
+
+
+def test_a_stop_stops_every_guess_running_in_a_process():
+    sc = load_scenario("disk_push_small", {"solver.guesses": 4})
+    r = solve_scenario(sc, lambda info, _snapshot: info.iteration >= 3, processes=2)
+    rep = r.report
+    assert [o.index for o in rep.guesses] == [0, 1]  # none started after the stop
+    assert [o.status for o in rep.guesses] == ["User_Requested_Stop"] * 2
+    assert rep.status == "User_Requested_Stop" and "stopped during guess 0 and 1" in rep.message
+
+
 def test_a_stop_during_the_first_guess_returns_the_stopped_solve():
     sc = load_scenario("disk_push_small", {"solver.guesses": 3})
     r = solve_scenario(sc, lambda info, _snapshot: info.iteration >= 3)

@@ -113,6 +113,16 @@ def plan(
     set_: Annotated[
         list[str] | None, typer.Option("--set", help="Override, e.g. --set horizon.N=40")
     ] = None,
+    processes: Annotated[
+        int,
+        typer.Option(
+            "--processes",
+            "-j",
+            min=0,
+            help="With solver.guesses > 1: guesses solved at a time, each in a process of its "
+            "own (0: one per core).",
+        ),
+    ] = 0,
 ) -> None:
     """Solve a scenario, print the report and checks, write the result JSON."""
     from worker.planning.library import load_scenario
@@ -147,11 +157,13 @@ def plan(
             f"obj {info.objective: .4e}  inf_pr {info.inf_pr:.2e}  inf_du {info.inf_du:.2e}"
         )
 
+    if processes == 0:
+        processes = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else 1
     if quiet:
-        result = solve_scenario(sc)
+        result = solve_scenario(sc, processes=processes)
     else:
         with status:
-            result = solve_scenario(sc, on_iteration=progress)
+            result = solve_scenario(sc, on_iteration=progress, processes=processes)
     out = output or Path("results") / f"{sc.name}.json"
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(result.model_dump_json())

@@ -13,11 +13,11 @@ if TYPE_CHECKING:
     from worker.planning.scenario import Scenario
 
 
-def solve_scenario(scenario: Scenario, on_iteration: Any = None) -> PlanResult:
+def solve_scenario(scenario: Scenario, on_iteration: Any = None, processes: int = 1) -> PlanResult:
     """Plan ``scenario``; never raises on non-convergence (see ``worker.planning.solve``)."""
     from worker.planning.solve import solve_scenario as _solve
 
-    return _solve(scenario, on_iteration=on_iteration)
+    return _solve(scenario, on_iteration=on_iteration, processes=processes)
 
 
 __all__ = ["solve_scenario"]

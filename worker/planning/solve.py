@@ -6,7 +6,9 @@ import atexit
 import contextlib
 import logging
 import math
+import multiprocessing
 import os
+import queue
 import threading
 import time
 from collections.abc import Callable, Collection, Iterator
@@ -411,54 +413,64 @@ class Planner:
         on_iteration: OnIteration | None = None,
         stage_offset: int = 0,
         guess: int | None = None,
+        processes: int = 1,
     ) -> PlanResult:
         """Run the homotopy stages; with ``solver.refine_from_N``, first on the coarse grid.
         From every guess of ``solver.guesses`` in turn (``best_guess`` picks the plan), or
-        from ``guess`` alone.
+        from ``guess`` alone. ``processes`` > 1: that many guesses at a time, each in a
+        process of its own (``_GuessProcesses``; not from a daemonic process, e.g. a service
+        worker, which cannot have children: there in turn).
 
         Freed memory stays in the process meanwhile (``allocator``: MUMPS's workspace is
         not faulted in afresh for every factorisation)."""
         with retained_heap():
             if guess is not None or self.scenario.solver.guesses == 1:
                 return self._solve(on_iteration, stage_offset, guess or 0)
-            return self._solve_guesses(on_iteration, stage_offset)
+            return self._solve_guesses(on_iteration, stage_offset, processes)
 
-    def _solve_guesses(self, on_iteration: OnIteration | None, stage_offset: int) -> PlanResult:
+    def _solve_guesses(
+        self, on_iteration: OnIteration | None, stage_offset: int, processes: int = 1
+    ) -> PlanResult:
         """The homotopy from each of ``solver.guesses`` guesses; the best plan, with every
         guess's outcome in its report. A stop request (cancel, time limit) ends the loop: the
         best plan among the guesses before it that converged with every check passing, or,
-        if there is none, the stopped solve (its status says so)."""
+        if there is none, the stopped solve (its status says so). With ``processes`` > 1 the
+        guesses run that many at a time; a stop then stops every guess running."""
         t_start = time.perf_counter()
-        results: list[PlanResult] = []
-        outcomes: list[GuessOutcome] = []
-        for k in range(self.scenario.solver.guesses):
-            t0 = time.perf_counter()
-            res = self._solve(on_iteration, stage_offset, k)
-            r = res.report
-            results.append(res)
-            outcomes.append(
-                GuessOutcome(
-                    index=k,
-                    success=r.success,
-                    status=r.status,
-                    checks_passed=res.checks.passed,
-                    objective=r.objective,
-                    max_constraint_violation=r.max_constraint_violation,
-                    iterations=r.iterations,
-                    wall_time_s=time.perf_counter() - t0,
-                    time_in_function_evaluations_s=r.time_in_function_evaluations_s,
-                )
+        runs: list[tuple[int, PlanResult, float]] = []  # (guess, result, wall)
+        if processes > 1 and not multiprocessing.current_process().daemon:
+            runs = _GuessProcesses(self.scenario, processes, stage_offset).run(on_iteration)
+        else:
+            for k in range(self.scenario.solver.guesses):
+                t0 = time.perf_counter()
+                res = self._solve(on_iteration, stage_offset, k)
+                runs.append((k, res, time.perf_counter() - t0))
+                if res.report.status == "User_Requested_Stop":
+                    break
+        results = [res for _, res, _ in runs]
+        outcomes = [
+            GuessOutcome(
+                index=k,
+                success=res.report.success,
+                status=res.report.status,
+                checks_passed=res.checks.passed,
+                objective=res.report.objective,
+                max_constraint_violation=res.report.max_constraint_violation,
+                iterations=res.report.iterations,
+                wall_time_s=wall,
+                time_in_function_evaluations_s=res.report.time_in_function_evaluations_s,
             )
-            if r.status == "User_Requested_Stop":
-                break
-        stopped = outcomes[-1].status == "User_Requested_Stop"
+            for k, res, wall in runs
+        ]
+        stops = [o.index for o in outcomes if o.status == "User_Requested_Stop"]
         n_ok = sum(o.accepted for o in outcomes)
-        best = len(outcomes) - 1 if stopped and not n_ok else best_guess(outcomes)
+        best = stops[-1] if stops and not n_ok else best_guess(outcomes)
         res = results[best]
+        during = " and ".join(str(k) for k in stops)
         message = (
             f"{res.report.message}; guess {best} of {len(outcomes)} "
             f"({n_ok} converged with every check passing"
-            + (f"; stopped during guess {len(outcomes) - 1})" if stopped else ")")
+            + (f"; stopped during guess {during})" if stops else ")")
         )
         report = res.report.model_copy(
             update={
@@ -867,6 +879,81 @@ class Planner:
             return {}
 
 
+class _GuessProcesses:
+    """``solver.guesses`` run ``processes`` at a time, each guess in a spawned process of its
+    own (``_guess_process``: a fresh interpreter, so no CasADi state is shared). The parent
+    relays their progress to ``on_iteration`` (without snapshots) and, when that asks to
+    stop, stops every guess running and starts no more."""
+
+    def __init__(self, scenario: Scenario, processes: int, stage_offset: int):
+        self.scenario, self.stage_offset = scenario, stage_offset
+        self.processes = min(processes, scenario.solver.guesses)
+        self.ctx = multiprocessing.get_context("spawn")
+
+    def run(self, on_iteration: OnIteration | None) -> list[tuple[int, PlanResult, float]]:
+        events, stop = self.ctx.Queue(), self.ctx.Event()
+        pending = list(range(self.scenario.solver.guesses))
+        running: dict[int, tuple[Any, float]] = {}
+        done: dict[int, tuple[PlanResult, float]] = {}
+        text = self.scenario.model_dump_json()
+        relay = on_iteration is not None
+        try:
+            while pending or running:
+                while pending and len(running) < self.processes and not stop.is_set():
+                    k = pending.pop(0)
+                    args = (text, k, self.stage_offset, relay, events, stop)
+                    proc = self.ctx.Process(target=_guess_process, args=args, daemon=True)
+                    proc.start()
+                    running[k] = (proc, time.perf_counter())
+                if not running:
+                    break
+                try:
+                    kind, k, payload = events.get(timeout=0.2)
+                except queue.Empty:
+                    dead = [k for k, (proc, _) in running.items() if not proc.is_alive()]
+                    if not dead:
+                        continue
+                    try:  # a process sends "done" or "error" before it ends: still in transit?
+                        kind, k, payload = events.get(timeout=5.0)
+                    except queue.Empty:
+                        code = running[dead[0]][0].exitcode
+                        raise RuntimeError(f"guess {dead[0]}: its process died ({code})") from None
+                if kind == "iteration" and on_iteration is not None:
+                    if on_iteration(IterationInfo.model_validate_json(payload), None):
+                        stop.set()
+                elif kind == "done":
+                    proc, t0 = running.pop(k)
+                    done[k] = (PlanResult.model_validate_json(payload), time.perf_counter() - t0)
+                    proc.join()
+                elif kind == "error":
+                    raise RuntimeError(f"guess {k} failed in its process:\n{payload}")
+        finally:
+            for proc, _ in running.values():
+                proc.terminate()
+                proc.join()
+        return [(k, *done[k]) for k in sorted(done)]
+
+
+def _guess_process(
+    scenario_json: str, guess: int, stage_offset: int, relay: bool, events: Any, stop: Any
+) -> None:
+    """One guess of ``_GuessProcesses`` in its own process: progress and the result (as
+    JSON) to ``events``; stops when ``stop`` is set."""
+    import traceback
+
+    try:
+        scenario = Scenario.model_validate_json(scenario_json)
+
+        def on_iteration(info: IterationInfo, _snapshot: Trajectory | None) -> bool:
+            events.put(("iteration", guess, info.model_dump_json()))
+            return stop.is_set()
+
+        res = Planner(scenario).solve(on_iteration if relay else None, stage_offset, guess)
+        events.put(("done", guess, res.model_dump_json()))
+    except BaseException:  # the parent raises it
+        events.put(("error", guess, traceback.format_exc()))
+
+
 def best_guess(outcomes: list[GuessOutcome]) -> int:
     """The index of the best outcome: converged with every check passing before converged
     before the rest; among the first two the lowest objective, among the rest the lowest
@@ -882,6 +969,9 @@ def best_guess(outcomes: list[GuessOutcome]) -> int:
     return min(range(len(outcomes)), key=lambda i: rank(outcomes[i]))
 
 
-def solve_scenario(scenario: Scenario, on_iteration: OnIteration | None = None) -> PlanResult:
-    """Plan ``scenario``. Never raises on non-convergence: ``report.success`` says."""
-    return Planner(scenario).solve(on_iteration)
+def solve_scenario(
+    scenario: Scenario, on_iteration: OnIteration | None = None, processes: int = 1
+) -> PlanResult:
+    """Plan ``scenario``. Never raises on non-convergence: ``report.success`` says.
+    ``processes``: guesses of ``solver.guesses`` solved at a time (``Planner.solve``)."""
+    return Planner(scenario).solve(on_iteration, processes=processes)
