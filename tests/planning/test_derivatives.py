@@ -5,6 +5,7 @@ import os
 import subprocess
 import tempfile
 import threading
+import time
 
 import casadi as ca
 import numpy as np
@@ -203,6 +204,39 @@ def test_a_cold_start_runs_its_first_stage_in_the_vm_while_the_compiler_works(
         assert [s.iterations for s in r.report.stages] == [s.iterations for s in ref.report.stages]
         assert r.report.objective == ref.report.objective
         assert r.trajectory.model_dump() == ref.trajectory.model_dump()
+
+
+def test_a_fine_grid_nobody_prepared_also_starts_in_the_vm(monkeypatch, tmp_path):
+    """A refined grid's planner whose derivatives no work ahead prepared (e.g. a screened one
+    built after the coarse solve): its first stage runs in the VM beside the compiler too."""
+    monkeypatch.setattr(derivatives, "COMPILE_MIN_WORK", 0)
+    monkeypatch.setenv("ECPLAN_COMPILE_CACHE", str(tmp_path))
+    monkeypatch.setattr(derivatives, "_compiled", {})
+    sc = load_scenario("disk_push_small", {"solver": {"derivatives": "compiled"}})
+    pl = Planner(sc)
+    stages = pl.tr.stage_params()[-2:]
+    seen: list[int] = []
+    real = Planner.solver
+
+    def spy(self, *args, **kwargs):
+        out = real(self, *args, **kwargs)
+        seen.append(len(derivatives._compiled))
+        return out
+
+    monkeypatch.setattr(Planner, "solver", spy)
+    v = pl.initial_guess(stages[0][1])
+    totals = {"iterations": 0, "t_eval": 0.0, "t_ipopt": 0.0}
+    args = (stages, ["refined", "warm"], v, [], totals, time.perf_counter(), 0.0)
+    r = pl._run_stages(None, 0, 0, *args)
+    assert r.report.success and seen == [0, 3], seen
+    monkeypatch.setattr(derivatives, "_compiled", {})
+    monkeypatch.setenv("ECPLAN_WORK_AHEAD", "0")
+    ref = Planner(sc)
+    seen.clear()
+    r2 = ref._run_stages(None, 0, 0, *args)
+    assert seen[0] == 3  # compiled before its first stage
+    assert [s.iterations for s in r.report.stages] == [s.iterations for s in r2.report.stages]
+    assert r.report.objective == r2.report.objective
 
 
 def test_a_stop_in_the_vm_stage_leaves_no_work_ahead_waiting(monkeypatch, tmp_path):

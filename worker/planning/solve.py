@@ -377,9 +377,9 @@ class Planner:
         return out
 
     def defer_compile(self) -> bool:
-        """Before the first stage of a cold start: this grid's derivatives with the stage
-        functions in CasADi's VM where their compilation is still to be done (A.2's coarse
-        grid: ~10 s of gcc, which would come before its first iteration). True if so: the
+        """Before the first stage, if nothing prepared this grid's derivatives: those with the
+        stage functions in CasADi's VM where their compilation is still to be done (A.2's
+        coarse grid: ~10 s of gcc, which would come before its first iteration). True if so: the
         compilation then runs beside the first stage (``_run_stages``), and the later stages'
         instances get the compiled functions. The values are bit-identical, so is the path."""
         if (
@@ -683,8 +683,10 @@ class Planner:
         self._g_fun = ca.Function("g_eval", [self.nlp["x"], self.nlp["p"]], [self.nlp["g"]])
         callback = _IterationCallback(self.n, self.m, handler, self.n_aux) if on_iteration else None
         keys = [(m, i == len(modes) - 1) for i, m in enumerate(modes)]
-        # a cold start: the first stage may run on VM functions while the compiler works
-        deferred = modes[0] == "cold" and self.defer_compile()
+        # derivatives not prepared (a cold start, or a fine grid that no work ahead prepared,
+        # e.g. a screened one built after the coarse solve): the first stage may run on VM
+        # functions while the compiler works
+        deferred = self.defer_compile()
         first = keys[:1] if deferred else keys  # the others once compiled (``swap``)
         solvers = {key: self.solver(callback, *key) for key in dict.fromkeys(first)}
         if v is None:
