@@ -168,6 +168,21 @@ def test_compiled_derivatives_solve_a_small_task(monkeypatch):
     assert "nlp" not in Planner(load_scenario("disk_push_small")).derivative_functions()
 
 
+def _compiled_after_each_instance(monkeypatch) -> list[int]:
+    """How many stage functions this process has compiled, after each IPOPT instance a
+    Planner builds (appended as they are built)."""
+    seen: list[int] = []
+    real = Planner.solver
+
+    def spy(self, *args, **kwargs):
+        out = real(self, *args, **kwargs)
+        seen.append(len(derivatives._compiled))
+        return out
+
+    monkeypatch.setattr(Planner, "solver", spy)
+    return seen
+
+
 def test_a_cold_start_runs_its_first_stage_in_the_vm_while_the_compiler_works(
     monkeypatch, tmp_path
 ):
@@ -179,15 +194,7 @@ def test_a_cold_start_runs_its_first_stage_in_the_vm_while_the_compiler_works(
     monkeypatch.setattr(derivatives, "_compiled", {})  # nothing compiled in this process yet
     sc = load_scenario("disk_push_small", {"solver": {"derivatives": "compiled"}})
     assert len(sc.contact_model.homotopy) >= 1  # several stages: a first one and later ones
-    seen: list[int] = []  # stage functions compiled in this process, after each instance
-    real = Planner.solver
-
-    def spy(self, *args, **kwargs):
-        out = real(self, *args, **kwargs)
-        seen.append(len(derivatives._compiled))
-        return out
-
-    monkeypatch.setattr(Planner, "solver", spy)
+    seen = _compiled_after_each_instance(monkeypatch)
     pl = Planner(sc)
     r = pl.solve()
     assert r.report.success and r.checks.passed
@@ -215,15 +222,7 @@ def test_a_fine_grid_nobody_prepared_also_starts_in_the_vm(monkeypatch, tmp_path
     sc = load_scenario("disk_push_small", {"solver": {"derivatives": "compiled"}})
     pl = Planner(sc)
     stages = pl.tr.stage_params()[-2:]
-    seen: list[int] = []
-    real = Planner.solver
-
-    def spy(self, *args, **kwargs):
-        out = real(self, *args, **kwargs)
-        seen.append(len(derivatives._compiled))
-        return out
-
-    monkeypatch.setattr(Planner, "solver", spy)
+    seen = _compiled_after_each_instance(monkeypatch)
     v = pl.initial_guess(stages[0][1])
     totals = {"iterations": 0, "t_eval": 0.0, "t_ipopt": 0.0}
     args = (stages, ["refined", "warm"], v, [], totals, time.perf_counter(), 0.0)

@@ -147,6 +147,7 @@ def plan(
         raise typer.Exit(EXIT_INVALID) from None
 
     from worker.planning import solve_scenario
+    from worker.planning.solve import usable_cores
 
     status = console.status("building NLP ...", spinner="dots")
 
@@ -157,8 +158,7 @@ def plan(
             f"obj {info.objective: .4e}  inf_pr {info.inf_pr:.2e}  inf_du {info.inf_du:.2e}"
         )
 
-    if processes == 0:
-        processes = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else 1
+    processes = processes or usable_cores()
     if quiet:
         result = solve_scenario(sc, processes=processes)
     else:

@@ -51,11 +51,15 @@ def work_ahead_enabled() -> bool:
         return False
     if "CASADI_WITH_THREADSAFE_SYMBOLICS" not in ca.CasadiMeta.compiler_flags():
         return False
+    return usable_cores() >= 2
+
+
+def usable_cores() -> int:
+    """The cores this process may run on."""
     try:
-        cores = len(os.sched_getaffinity(0))
+        return len(os.sched_getaffinity(0))
     except AttributeError:  # not Linux
-        cores = os.cpu_count() or 1
-    return cores >= 2
+        return os.cpu_count() or 1
 
 
 @contextlib.contextmanager
@@ -107,6 +111,19 @@ def beside_stages(
         _leave_running(thread)
     else:
         thread.join()
+
+
+@contextlib.contextmanager
+def _released(swapped: threading.Event, hooks: list[Callable[[Any], None]]) -> Iterator[None]:
+    """On leaving a stage loop, however it ends: ``swapped`` set (the work ahead waiting
+    for the compiled instances goes on) and the first-plan hooks not called yet given None."""
+    try:
+        yield
+    finally:
+        swapped.set()
+        for hook in hooks:
+            hook(None)
+        hooks.clear()
 
 
 _running: list[threading.Thread] = []  # work ahead of stopped solves, still constructing
@@ -595,12 +612,8 @@ class Planner:
             if traj is None:
                 return
             screened = self.screen(traj)
-            if screened == self.screened:
-                self.prepare_derivatives()
-                return
-            if screened not in self._screening:
-                self._screening[screened] = type(self)(self.scenario, screened)
-            self._screening[screened].prepare_derivatives()
+            planner = self if screened == self.screened else self._screened_planner(screened)
+            planner.prepare_derivatives()
 
         return job
 
@@ -614,8 +627,11 @@ class Planner:
         ready = [k for k, p in options.items() if k <= screened and p._derivatives is not None]
         if ready:
             return options[max(ready, key=len)]
-        if screened == self.screened:
-            return self
+        return self if screened == self.screened else self._screened_planner(screened)
+
+    def _screened_planner(self, screened: frozenset[str]) -> Planner:
+        """This grid's planner without the contacts ``screened``, built on first use and
+        kept (for further guesses)."""
         if screened not in self._screening:
             planner = type(self)(self.scenario, screened)
             log.info(
@@ -700,8 +716,8 @@ class Planner:
         work_ahead, self._work_ahead = self._work_ahead, []
         hooks, self._first_plan_hooks = self._first_plan_hooks, []
         compiled_ready, swapped = threading.Event(), threading.Event()
+        ready: dict[str, Any] = {}  # the compiled derivatives, once the work ahead has them
         if deferred:
-            ready: dict[str, Any] = {}
 
             def compile_stage_functions() -> None:
                 try:
@@ -738,100 +754,90 @@ class Planner:
         # the finer grids' derivatives are generated beside these stages (their IPOPT calls
         # on the instances above and numpy between them); joined when the loop ends, or
         # before a solver is built for a stage the loop adds
-        with beside_stages(work_ahead, stopping) as wait_for_work:
-            try:
-                while i < len(stages):
-                    name, params = stages[i]
-                    state.update(stage=i, name=name, iter=0)
-                    t0 = time.perf_counter()
-                    if prev is not None:
-                        v = self.tr.transfer(v, stages[prev][1], params)
-                    solved = prev is not None and success  # v solves the previous stage
-                    lbx_i, ubx_i = self.tr.stage_bounds(name, params, v, solved)
-                    v = np.clip(v, lbx_i, ubx_i)
-                    args = {
-                        "x0": v,
-                        "p": params,
-                        "lbx": lbx_i,
-                        "ubx": ubx_i,
-                        "lbg": lbg,
-                        "ubg": ubg,
-                    }
-                    if lam_g is not None:
-                        args.update(lam_g0=self.tr.stage_multipliers(name, lam_g), lam_x0=lam_x)
-                    if self.n_aux:  # the free auxiliary variable: 0, unbounded
-                        # except with "carry_warm" in the cold stage: fixed at 0, IPOPT leaves it
-                        # out (a fixed variable is a parameter to it), so that stage keeps IPOPT's
-                        # own policy
-                        fixed = reg == "carry_warm" and keys[i][0] == "cold"
-                        bound = 0.0 if fixed else np.inf
-                        aux = {"x0": 0.0, "lbx": -bound, "ubx": bound, "lam_x0": 0.0}
-                        for key, val in aux.items():
-                            if key in args:
-                                args[key] = np.append(args[key], np.full(self.n_aux, val))
-                    solver = solvers[keys[i]]
-                    self._solver = solver
-                    sol = solver(**args)
-                    st = solver.stats()
-                    status = str(st.get("return_status", "unknown"))
-                    success = bool(st.get("success", False)) and status == "Solve_Succeeded"
-                    iters = int(st.get("iter_count", state["iter"]))
-                    totals["iterations"] += iters
-                    totals["t_eval"] += sum(float(st.get(f"t_wall_{k}", 0.0)) for k in EVAL_STATS)
-                    totals["t_ipopt"] += float(st.get("t_wall_total", time.perf_counter() - t0))
-                    stage_reports.append(
-                        HomotopyStage(
-                            index=stage_offset + i,
-                            name=f"{name}/again" if i == retried else name,
-                            params=self.tr.reported_params(name, params),
-                            iterations=iters,
-                            status=status,
-                            success=success,
-                            objective=float(sol["f"]),
-                            wall_time_s=time.perf_counter() - t0,
-                        )
+        # leaving the loop, however: the work ahead goes on after swap() (or ends, if
+        # stopped), and first-plan hooks not called get None, so no job waits for ever
+        with beside_stages(work_ahead, stopping) as wait_for_work, _released(swapped, hooks):
+            while i < len(stages):
+                name, params = stages[i]
+                state.update(stage=i, name=name, iter=0)
+                t0 = time.perf_counter()
+                if prev is not None:
+                    v = self.tr.transfer(v, stages[prev][1], params)
+                solved = prev is not None and success  # v solves the previous stage
+                lbx_i, ubx_i = self.tr.stage_bounds(name, params, v, solved)
+                v = np.clip(v, lbx_i, ubx_i)
+                args = {"x0": v, "p": params, "lbx": lbx_i, "ubx": ubx_i, "lbg": lbg, "ubg": ubg}
+                if lam_g is not None:
+                    args.update(lam_g0=self.tr.stage_multipliers(name, lam_g), lam_x0=lam_x)
+                if self.n_aux:  # the free auxiliary variable: 0, unbounded
+                    # except with "carry_warm" in the cold stage: fixed at 0, IPOPT leaves it
+                    # out (a fixed variable is a parameter to it), so that stage keeps IPOPT's
+                    # own policy
+                    fixed = reg == "carry_warm" and keys[i][0] == "cold"
+                    bound = 0.0 if fixed else np.inf
+                    aux = {"x0": 0.0, "lbx": -bound, "ubx": bound, "lam_x0": 0.0}
+                    for key, val in aux.items():
+                        if key in args:
+                            args[key] = np.append(args[key], np.full(self.n_aux, val))
+                solver = solvers[keys[i]]
+                self._solver = solver
+                sol = solver(**args)
+                st = solver.stats()
+                status = str(st.get("return_status", "unknown"))
+                success = bool(st.get("success", False)) and status == "Solve_Succeeded"
+                iters = int(st.get("iter_count", state["iter"]))
+                totals["iterations"] += iters
+                totals["t_eval"] += sum(float(st.get(f"t_wall_{k}", 0.0)) for k in EVAL_STATS)
+                totals["t_ipopt"] += float(st.get("t_wall_total", time.perf_counter() - t0))
+                stage_reports.append(
+                    HomotopyStage(
+                        index=stage_offset + i,
+                        name=f"{name}/again" if i == retried else name,
+                        params=self.tr.reported_params(name, params),
+                        iterations=iters,
+                        status=status,
+                        success=success,
+                        objective=float(sol["f"]),
+                        wall_time_s=time.perf_counter() - t0,
                     )
-                    v = np.array(sol["x"]).ravel()[: self.n]
-                    lam_g = np.array(sol["lam_g"]).ravel()
-                    lam_x = np.array(sol["lam_x"]).ravel()[: self.n]
-                    prev, i = i, i + 1
-                    if state["stop"]:
-                        status, success = "User_Requested_Stop", False
-                        break
-                    swap()  # after the first stage: the compiled instances for the others
-                    if hooks:  # the first stage's plan, e.g. for contact screening ahead
-                        first_plan = self.tr.decode(v, params)
-                        for hook in hooks:
-                            hook(first_plan)
-                        hooks = []
-                    if success:
-                        last_good = (v, lam_g, lam_x)
-                    elif (
-                        status == "Solved_To_Acceptable_Level"
-                        and i == len(stages)
-                        and retried < 0
-                        and (rescue is None or stages[-1] is rescue)
-                    ):
-                        # the final stage (the rescue stage, if there is one) stopped at IPOPT's
-                        # acceptable level: near a solution, its line search or restoration gave up.
-                        # Once more from its own primal-dual point, with a fresh (small, monotone)
-                        # barrier.
-                        retried = i
-                        stages, keys = [*stages, stages[-1]], [*keys, ("warm", True)]
-                    elif rescue is not None and stages[-1] is not rescue:
-                        # e.g. a relaxation stage that failed: the rescue stage (polishing) from the
-                        # latest good point replaces the rest of the homotopy
-                        if last_good is not None:
-                            v, lam_g, lam_x = last_good
-                        stages, keys = [*stages[:i], rescue], [*keys[:i], ("warm", True)]
-                    # otherwise a soft stage that failed still warm-starts the next one: keep going
-                    if i < len(keys) and keys[i] not in solvers:  # a stage added above
-                        wait_for_work()  # no construction beside the work ahead
-                        solvers[keys[i]] = self.solver(callback, *keys[i])
-            finally:
-                swapped.set()  # the work ahead goes on (or ends, if stopped)
-                for hook in hooks:  # no first plan: the jobs waiting for one end
-                    hook(None)
+                )
+                v = np.array(sol["x"]).ravel()[: self.n]
+                lam_g = np.array(sol["lam_g"]).ravel()
+                lam_x = np.array(sol["lam_x"]).ravel()[: self.n]
+                prev, i = i, i + 1
+                if state["stop"]:
+                    status, success = "User_Requested_Stop", False
+                    break
+                swap()  # after the first stage: the compiled instances for the others
+                if hooks:  # the first stage's plan, e.g. for contact screening ahead
+                    first_plan = self.tr.decode(v, params)
+                    for hook in hooks:
+                        hook(first_plan)
+                    hooks.clear()
+                if success:
+                    last_good = (v, lam_g, lam_x)
+                elif (
+                    status == "Solved_To_Acceptable_Level"
+                    and i == len(stages)
+                    and retried < 0
+                    and (rescue is None or stages[-1] is rescue)
+                ):
+                    # the final stage (the rescue stage, if there is one) stopped at IPOPT's
+                    # acceptable level: near a solution, its line search or restoration gave up.
+                    # Once more from its own primal-dual point, with a fresh (small, monotone)
+                    # barrier.
+                    retried = i
+                    stages, keys = [*stages, stages[-1]], [*keys, ("warm", True)]
+                elif rescue is not None and stages[-1] is not rescue:
+                    # e.g. a relaxation stage that failed: the rescue stage (polishing) from the
+                    # latest good point replaces the rest of the homotopy
+                    if last_good is not None:
+                        v, lam_g, lam_x = last_good
+                    stages, keys = [*stages[:i], rescue], [*keys[:i], ("warm", True)]
+                # otherwise a soft stage that failed still warm-starts the next one: keep going
+                if i < len(keys) and keys[i] not in solvers:  # a stage added above
+                    wait_for_work()  # no construction beside the work ahead
+                    solvers[keys[i]] = self.solver(callback, *keys[i])
         params = stages[prev][1]
         g = np.array(sol["g"]).ravel()
         groups = self.constraint_groups(g, v)
