@@ -1,12 +1,14 @@
 """Initial-guess hints (scenario ``guess.waypoints``): interpolation, validation, and that
-both transcriptions start from them."""
+both transcriptions start from them; the resting path of a disk, computed for all knots at
+once as point by point."""
 
 import copy
 
 import numpy as np
 import pytest
 
-from worker.planning.guess import waypoint_path
+from worker.planning import reference as ref
+from worker.planning.guess import _lowest_touching_y, _lowest_touching_ys, waypoint_path
 from worker.planning.library import load_scenario, scenario_dict
 from worker.planning.scenario import ScenarioError, parse_scenario
 from worker.planning.system import System
@@ -119,3 +121,30 @@ def test_penalty_guess_follows_finger_waypoints():
     b = p.system.body("H0")
     want = waypoint_path(p.scenario, "H0", p.tr.t)
     np.testing.assert_allclose(X[b.q_offset : b.q_offset + 2].T, want, atol=1e-12)
+
+
+def test_closest_point_of_a_segment_rounds_alike_alone_and_in_an_array():
+    rng = np.random.default_rng(3)
+    pts = rng.normal(size=(5000, 2))
+    a, b = (-0.6, 0.35), (0.2, -0.1)
+    together = ref.closest_on_segment(a, b, pts)
+    alone = np.array([ref.closest_on_segment(a, b, p) for p in pts])
+    assert np.array_equal(together, alone)
+
+
+def test_resting_heights_at_all_abscissae_at_once_are_those_point_by_point():
+    sc = load_scenario("disk_two_fingers")
+    obj = sc.objects[0]
+    edges = [e.name for e in sc.edges()]
+    xs = np.linspace(-0.5, 0.5, 101)
+    together = _lowest_touching_ys(sc, obj, xs, edges, -0.004)
+    alone = np.array([_lowest_touching_y(sc, obj, x, edges, -0.004) for x in xs])
+    assert np.array_equal(together, alone)
+    # resting: at the clearance from the nearer edge, clear of the other
+    gaps = np.array(
+        [
+            [ref.disk_segment(np.array([x, y]), obj.radius, e.a, e.b)[0] for e in sc.edges()]
+            for x, y in zip(xs, together, strict=True)
+        ]
+    )
+    assert np.allclose(gaps.min(axis=1), -0.004, atol=1e-9)

@@ -75,33 +75,45 @@ def _lowest_touching_y(
     """Lowest centre height at abscissa x at which the disk is at distance ``clearance``
     from every listed edge (default: rest_on), found by bisection from above."""
     x = obj.pose.x if x is None else x
+    return float(_lowest_touching_ys(sc, obj, np.array([x]), edges, clearance)[0])
+
+
+def _lowest_touching_ys(
+    sc: Scenario,
+    obj: DiskObject,
+    xs: np.ndarray,
+    edges: list[str] | None = None,
+    clearance: float = 0.0,
+) -> np.ndarray:
+    """``_lowest_touching_y`` at every abscissa of ``xs`` at once: each edge's scan and
+    bisection run on all abscissae together (point by point the same arithmetic)."""
+    xs = np.asarray(xs, float)
     names = obj.rest_on if edges is None else edges
     by_name = {e.name: e for e in sc.edges()}
-    best = -np.inf
+    best = np.full(xs.shape, -np.inf)
+
+    def gap(y: np.ndarray) -> np.ndarray:
+        return ref.disk_segment(np.column_stack([xs, y]), obj.radius, e.a, e.b)[0]
+
     for name in names:
         e = by_name[name]
         ys = [e.a[1], e.b[1]]
         lo, hi = min(ys) - 2 * obj.radius - 1.0, max(ys) + 2 * obj.radius + 1.0
-        gap_hi = ref.disk_segment(np.array([x, hi]), obj.radius, e.a, e.b)[0]
-        if gap_hi < clearance:
-            continue
-        # find the highest y below `hi` where gap == clearance, scanning down
+        above = gap(np.full(xs.shape, hi)) >= clearance
+        # the highest y below `hi` where gap == clearance, scanning down a grid
         ygrid = np.linspace(hi, lo, 400)
-        centres = np.column_stack([np.full_like(ygrid, x), ygrid])
-        gaps = ref.disk_segment(centres, obj.radius, e.a, e.b)[0]  # vectorised over the grid
-        below = np.nonzero(gaps < clearance)[0]
-        if below.size == 0:
-            continue
-        j = below[0]
+        centres = np.stack(np.broadcast_arrays(xs[:, None], ygrid[None, :]), axis=-1)
+        gaps = ref.disk_segment(centres.reshape(-1, 2), obj.radius, e.a, e.b)[0]
+        below = gaps.reshape(xs.size, ygrid.size) < clearance
+        found = above & below.any(axis=1)
+        j = np.where(found, below.argmax(axis=1), 1)
         a, b = ygrid[j], ygrid[j - 1]
         for _ in range(60):
             m = 0.5 * (a + b)
-            if ref.disk_segment(np.array([x, m]), obj.radius, e.a, e.b)[0] < clearance:
-                a = m
-            else:
-                b = m
-        best = max(best, 0.5 * (a + b))
-    return best if np.isfinite(best) else obj.pose.y
+            inside = gap(m) < clearance
+            a, b = np.where(inside, m, a), np.where(inside, b, m)
+        best = np.where(found, np.maximum(best, 0.5 * (a + b)), best)
+    return np.where(np.isfinite(best), best, obj.pose.y)
 
 
 def settle(sc: Scenario) -> Scenario:
@@ -138,7 +150,7 @@ def object_path_guess(sc: Scenario, obj: DiskObject, t: np.ndarray) -> np.ndarra
     edges = [e.name for e in sc.edges()]
     penetration = _rest_penetration(sc, obj)
     if edges and sc.task.terminal.y is None:
-        y = np.array([_lowest_touching_y(sc, obj, xx, edges, -penetration) for xx in x])
+        y = _lowest_touching_ys(sc, obj, x, edges, -penetration)
         y = np.where(np.isfinite(y), y, paths["y"])
     else:
         y = paths["y"]

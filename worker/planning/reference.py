@@ -42,7 +42,9 @@ def closest_on_segment(a, b, c: np.ndarray, blend: float = 0.0) -> np.ndarray:
     a = np.asarray(a, float)
     b = np.asarray(b, float)
     e = b - a
-    s = ((np.asarray(c, float) - a) @ e) / (e @ e)
+    # a sum, not a matrix product: a point alone and the same point in an array of them
+    # (BLAS gemv) would round differently
+    s = np.sum((np.asarray(c, float) - a) * e, axis=-1) / (e @ e)
     if blend == 0:
         s = np.clip(s, 0.0, 1.0)
     else:
