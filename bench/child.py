@@ -18,7 +18,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from bench.common import IPOPT_EXTRA
+from bench.common import IPOPT_EXTRA, cpu_probe
 
 
 def _scenario(task: str, overrides: dict[str, Any]):
@@ -123,6 +123,7 @@ def main(argv: list[str] | None = None) -> int:
         perturb_guesses(a.perturb, a.seed)
     from bench.baseline import BaselineUnavailable
 
+    probe_before = cpu_probe()
     try:
         if a.impl == "equivalence":
             out = run_equivalence(sc)
@@ -130,8 +131,11 @@ def main(argv: list[str] | None = None) -> int:
             out = run_planner(sc, baseline=a.impl == "baseline")
     except BaselineUnavailable as exc:
         out = {"success": False, "status": "unavailable", "unavailable": str(exc)}
+    probe_after = cpu_probe()
     ru = resource.getrusage(resource.RUSAGE_SELF)
     out.update(
+        probe_before_s=probe_before,  # the machine's speed around the solve (cpu_probe)
+        probe_after_s=probe_after,
         impl=a.impl,
         task=a.task,
         N=sc.horizon.N,

@@ -30,6 +30,21 @@ def cpu_model() -> str:
     return platform.processor() or "unknown"
 
 
+PROBE_ADDITIONS = 3_000_000
+
+
+def cpu_probe() -> float:
+    """Seconds for a fixed pure-Python loop (PROBE_ADDITIONS additions; ~0.1 s on a fast
+    core): how fast this process's core runs just now. The machines here drift (the same
+    loop took 1.8-4.4 s at ten times the length within minutes on a session's machine), so
+    the tables carry it beside the walls they explain."""
+    t0 = time.perf_counter()
+    s = 0
+    for i in range(PROBE_ADDITIONS):
+        s += i
+    return time.perf_counter() - t0
+
+
 def machine() -> dict[str, Any]:
     import casadi
 
@@ -41,6 +56,7 @@ def machine() -> dict[str, Any]:
         "casadi": casadi.__version__,
         "blas": child_blas(),
         "load": tuple(round(x, 2) for x in os.getloadavg()),
+        "probe_s": cpu_probe(),
     }
 
 
@@ -61,7 +77,12 @@ def child_blas() -> str:
         return "unknown"
 
 
-def header(title: str, m: dict[str, Any], load_after: tuple[float, ...] | None = None) -> str:
+def header(
+    title: str,
+    m: dict[str, Any],
+    load_after: tuple[float, ...] | None = None,
+    probe_after: float | None = None,
+) -> str:
     load = "/".join(f"{x:.2f}" for x in m["load"])
     out = (
         f"### {title}\n\n{m['date']}; {m['nproc']} cores, {m['cpu']}; Python {m['python']}, "
@@ -70,6 +91,10 @@ def header(title: str, m: dict[str, Any], load_after: tuple[float, ...] | None =
     )
     if load_after is not None:
         out += ", after: " + "/".join(f"{x:.2f}" for x in load_after)
+    if m.get("probe_s") is not None:
+        out += f"; CPU probe (`cpu_probe`) before: {m['probe_s']:.3f} s"
+        if probe_after is not None:
+            out += f", after: {probe_after:.3f} s"
     return out + "\n"
 
 

@@ -26,7 +26,15 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
-from bench.common import ChildRun, child_env, header, machine, run_child, sum_timing
+from bench.common import (
+    ChildRun,
+    child_env,
+    cpu_probe,
+    header,
+    machine,
+    run_child,
+    sum_timing,
+)
 
 PAPER_RE = re.compile(r"[Pp]aper task ([A-Z]\.\d+)")
 LINEAR_SOLVERS = ("mumps", "ma27", "ma57", "ma86", "ma97", "pardiso", "spral")
@@ -119,7 +127,18 @@ def _absorb(s: Summary, run: ChildRun) -> str:
     rec["ipopt_blocks"] = run.timing
     rec["process_s"] = run.elapsed_s
     s.runs.append(rec)
-    return f"{rec['status']}, {_iters(rec)} it, {rec['wall_s']:.2f} s"
+    return f"{rec['status']}, {_iters(rec)} it, {rec['wall_s']:.2f} s{_probes(rec)}"
+
+
+def _probe_pair(rec: dict[str, Any]) -> str | None:
+    """The CPU probe before and after a run (``bench.common.cpu_probe``), if recorded."""
+    b, a = rec.get("probe_before_s"), rec.get("probe_after_s")
+    return None if b is None or a is None else f"{b:.3f} / {a:.3f}"
+
+
+def _probes(rec: dict[str, Any]) -> str:
+    pair = _probe_pair(rec)
+    return f" (CPU probe {pair} s)" if pair else ""
 
 
 def _timed_out(s: Summary) -> float | None:
@@ -178,6 +197,7 @@ def engine_table(sums: list[Summary]) -> str:
         "nnz J",
         "nnz H",
         "peak RSS [MB]",
+        "CPU probe before / after [s]",
     ]
     lines = ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
     for s in sums:
@@ -200,7 +220,8 @@ def engine_table(sums: list[Summary]) -> str:
             f"{_fmt(r.get('cpu_s'), 2)} | {r['build_s']:.2f} | {setup:.2f} | {tot:.2f} | "
             f"{ev:.2f} ({share}) | "
             f"{lin:.2f} ({outside:.2f}) | {rest:.2f} | {r['n']} | {r['m']} | "
-            f"{r['nnz_jacobian']} | {r['nnz_hessian']} | {r['maxrss_mb']:.0f} |"
+            f"{r['nnz_jacobian']} | {r['nnz_hessian']} | {r['maxrss_mb']:.0f} | "
+            f"{_probe_pair(r) or '–'} |"
         )
     return "\n".join(lines)
 
@@ -404,6 +425,7 @@ def run_benchmark(
         return {
             "machine": m,
             "load_after": tuple(round(x, 2) for x in os.getloadavg()),
+            "probe_after": cpu_probe(),
             "runs": runs,
             "baseline_runs": baseline_runs,
             "overrides": overrides,
@@ -475,7 +497,7 @@ def markdown(res: dict[str, Any]) -> str:
             "its compiled stage functions)"
         )
     parts = [
-        header("Paper tasks", m, res["load_after"]),
+        header("Paper tasks", m, res["load_after"], res.get("probe_after")),
         f"R = {res['runs']} engine runs and {res['baseline_runs']} baseline runs per task, "
         f"each in a fresh process (OMP_NUM_THREADS=1){ov}.\n",
         engine_table(res["engine"]),

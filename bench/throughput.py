@@ -1,7 +1,12 @@
 """Throughput of the real service: K jobs with 1 worker process, then with 2.
 
     python -m bench.throughput                       # K = 8 of disk_push_small
+    python -m bench.throughput -K 24 --rounds 3      # 1, 2 | 2, 1 | 1, 2 workers
     python -m bench.throughput -K 8 --scenario disk_two_fingers --set horizon.N=40
+
+With ``--rounds R`` the worker counts are measured R times, in reversed order every other
+round (the machine's speed drifts; ``cpu_probe`` before each measurement shows how), and
+the ratio is that of the median jobs per minute.
 
 Starts its own private stack on loopback, as the integration tests do: redis-server
 (``--save ""``, no AOF), Celery workers (prefork, concurrency 1 each, numeric threads
@@ -15,6 +20,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -23,7 +29,7 @@ from datetime import datetime
 from pathlib import Path
 from typing import Any
 
-from bench.common import ROOT, THREAD_ENV, header, machine
+from bench.common import ROOT, THREAD_ENV, cpu_probe, header, machine
 from worker.cli.procs import spawn_logged, stop_processes, wait_until
 
 
@@ -120,6 +126,7 @@ def _states(c: Any, k: int) -> dict[str, str]:
 def measure(workers: int, k: int, body: dict[str, Any], timeout_s: float) -> dict[str, Any]:
     import httpx
 
+    probe = cpu_probe()
     with tempfile.TemporaryDirectory(prefix="ecplan-throughput-") as tmp:
         stack = LocalStack(Path(tmp))
         try:
@@ -157,7 +164,22 @@ def measure(workers: int, k: int, body: dict[str, Any], timeout_s: float) -> dic
         "client_wall_s": wall,
         "jobs_per_min": 60.0 * k / span if span > 0 else float("nan"),
         "mean_solve_s": sum(solves) / len(solves) if solves else float("nan"),
+        "probe_s": probe,
     }
+
+
+def schedule(counts: list[int], rounds: int) -> list[int]:
+    """The worker counts of ``rounds`` rounds, every other round reversed (1, 2, 2, 1, ...),
+    so that a drift of the machine's speed weighs on every count alike."""
+    return [w for i in range(rounds) for w in (counts if i % 2 == 0 else counts[::-1])]
+
+
+def medians(rows: list[dict[str, Any]]) -> dict[int, float]:
+    """Median jobs per minute per worker count, in the order first measured."""
+    by: dict[int, list[float]] = {}
+    for r in rows:
+        by.setdefault(r["workers"], []).append(r["jobs_per_min"])
+    return {w: statistics.median(v) for w, v in by.items()}
 
 
 def markdown(m: dict[str, Any], body: dict[str, Any], rows: list[dict[str, Any]], after) -> str:
@@ -166,21 +188,34 @@ def markdown(m: dict[str, Any], body: dict[str, Any], rows: list[dict[str, Any]]
         f"K = {rows[0]['jobs']} jobs of `{json.dumps(body)}` submitted at once; Celery "
         "prefork workers with concurrency 1, OMP_NUM_THREADS=1.\n",
         "| workers | jobs succeeded (converged) | first created → last finished [s] | "
-        "jobs/min | mean solve wall in job [s] | ratio to 1 worker |",
-        "|---|---|---|---|---|---|",
+        "jobs/min | mean solve wall in job [s] | ratio to 1 worker | CPU probe before [s] |",
+        "|---|---|---|---|---|---|---|",
     ]
-    base = rows[0]["jobs_per_min"]
+    med = medians(rows)
+    base = med[min(med)]
     for r in rows:
         out.append(
             f"| {r['workers']} | {r['succeeded']}/{r['jobs']} ({r['converged']}) | "
             f"{r['span_s']:.1f} | {r['jobs_per_min']:.1f} | {r['mean_solve_s']:.2f} | "
-            f"{r['jobs_per_min'] / base:.2f}× |"
+            f"{r['jobs_per_min'] / base:.2f}× | {_fmt_probe(r)} |"
         )
-    if len(rows) > 1:
-        ratio = rows[-1]["jobs_per_min"] / base
+    rounds = max(sum(r["workers"] == w for r in rows) for w in med)
+    if rounds > 1:
+        out.append(
+            "\nMedians over the rounds: "
+            + ", ".join(f"{w} worker(s) {v:.1f} jobs/min ({v / base:.2f}×)" for w, v in med.items())
+            + "."
+        )
+    if len(med) > 1:
+        ratio = med[max(med)] / base
         verdict = "met" if ratio >= 1.8 else "MISSED"
-        out.append(f"\nTarget 2 workers >= 1.8× of 1: {verdict} ({ratio:.2f}×).")
+        what = "median " if rounds > 1 else ""
+        out.append(f"\nTarget 2 workers >= 1.8× of 1: {verdict} ({what}{ratio:.2f}×).")
     return "\n".join(out) + "\n"
+
+
+def _fmt_probe(r: dict[str, Any]) -> str:
+    return f"{r['probe_s']:.3f}" if r.get("probe_s") is not None else "–"
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -191,6 +226,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--scenario", default="disk_push_small")
     ap.add_argument("--set", dest="sets", action="append", default=[], help="key=value")
     ap.add_argument("--workers", default="1,2", help="comma list of worker counts")
+    ap.add_argument("--rounds", type=int, default=1, help="measure every worker count R times")
     ap.add_argument("--timeout", type=float, default=1800.0)
     ap.add_argument("--markdown", type=Path)
     ap.add_argument("--json", type=Path)
@@ -200,7 +236,7 @@ def main(argv: list[str] | None = None) -> int:
         body["overrides"] = parse_sets(a.sets)
     m = machine()
     rows = []
-    for w in [int(x) for x in a.workers.split(",")]:
+    for w in schedule([int(x) for x in a.workers.split(",")], a.rounds):
         rows.append(measure(w, a.jobs, body, a.timeout))
         print(json.dumps(rows[-1]), file=sys.stderr, flush=True)
     after = tuple(round(x, 2) for x in os.getloadavg())

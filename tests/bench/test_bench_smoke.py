@@ -120,10 +120,14 @@ def test_paper_table_on_small_task():
         "nnz J",
         "nnz H",
         "peak RSS [MB]",
+        "CPU probe before / after [s]",
     ):
         assert col in header
     row = next(ln for ln in md.splitlines() if ln.startswith(f"| {TASK} | {TASK} (20)"))
     assert "yes (1/1)" in row
+    assert 0 < r["probe_before_s"] < 30 and 0 < r["probe_after_s"] < 30
+    assert row.endswith(f"| {r['probe_before_s']:.3f} / {r['probe_after_s']:.3f} |")
+    assert re.search(r"CPU probe \(`cpu_probe`\) before: \d+\.\d{3} s, after: \d+\.\d{3} s", md)
     assert re.search(r"\| \d+ / \d+ \|", row)  # iterations of both homotopy stages
     brow = next(ln for ln in md.splitlines() if ln.startswith(f"| {TASK} | yes"))
     assert re.search(r"\| \d+\.\d+× \|", brow)  # the speed-up
@@ -151,6 +155,32 @@ def test_throughput_through_the_real_stack(tmp_path, capsys):
     assert row["jobs_per_min"] == pytest.approx(60 * 3 / row["span_s"])
     assert 0 < row["mean_solve_s"] < row["span_s"]
     assert "| 1 | 3/3 (3) |" in capsys.readouterr().out
+
+
+def test_throughput_rounds_alternate_and_the_ratio_is_of_medians():
+    from bench.common import machine
+    from bench.throughput import markdown, schedule
+
+    assert schedule([1, 2], 3) == [1, 2, 2, 1, 1, 2]
+    jpm = {1: [100.0, 60.0, 90.0], 2: [150.0, 190.0, 170.0]}  # medians 90 and 170
+    rows = [
+        {
+            "workers": w,
+            "jobs": 4,
+            "succeeded": 4,
+            "converged": 4,
+            "span_s": 240.0 / jpm[w][i // 2],
+            "jobs_per_min": jpm[w][i // 2],
+            "mean_solve_s": 0.5,
+            "probe_s": 0.1,
+        }
+        for i, w in enumerate(schedule([1, 2], 3))
+    ]
+    md = markdown(machine(), {"scenario": "disk_push_small"}, rows, None)
+    assert "Medians over the rounds: 1 worker(s) 90.0 jobs/min (1.00×)" in md
+    assert "Target 2 workers >= 1.8× of 1: met (median 1.89×)." in md
+    rows[1]["jobs_per_min"] = rows[2]["jobs_per_min"] = 100.0  # two of the three at 100
+    assert "MISSED (median 1.11×)" in markdown(machine(), {}, rows, None)
 
 
 @pytest.mark.parametrize("name", ["capsule_slide_small", "disk_three_fingers_sliding"])
