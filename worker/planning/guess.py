@@ -92,14 +92,14 @@ def _lowest_touching_ys(
     by_name = {e.name: e for e in sc.edges()}
     best = np.full(xs.shape, -np.inf)
 
-    def gap(y: np.ndarray) -> np.ndarray:
+    def gap(e, y: np.ndarray) -> np.ndarray:  # noqa: ANN001 (an edge of sc.edges())
         return ref.disk_segment(np.column_stack([xs, y]), obj.radius, e.a, e.b)[0]
 
     for name in names:
         e = by_name[name]
         ys = [e.a[1], e.b[1]]
         lo, hi = min(ys) - 2 * obj.radius - 1.0, max(ys) + 2 * obj.radius + 1.0
-        above = gap(np.full(xs.shape, hi)) >= clearance
+        above = gap(e, np.full(xs.shape, hi)) >= clearance
         # the highest y below `hi` where gap == clearance, scanning down a grid
         ygrid = np.linspace(hi, lo, 400)
         centres = np.stack(np.broadcast_arrays(xs[:, None], ygrid[None, :]), axis=-1)
@@ -110,7 +110,7 @@ def _lowest_touching_ys(
         a, b = ygrid[j], ygrid[j - 1]
         for _ in range(60):
             m = 0.5 * (a + b)
-            inside = gap(m) < clearance
+            inside = gap(e, m) < clearance
             a, b = np.where(inside, m, a), np.where(inside, b, m)
         best = np.where(found, np.maximum(best, 0.5 * (a + b)), best)
     return np.where(np.isfinite(best), best, obj.pose.y)
@@ -150,8 +150,7 @@ def object_path_guess(sc: Scenario, obj: DiskObject, t: np.ndarray) -> np.ndarra
     edges = [e.name for e in sc.edges()]
     penetration = _rest_penetration(sc, obj)
     if edges and sc.task.terminal.y is None:
-        y = _lowest_touching_ys(sc, obj, x, edges, -penetration)
-        y = np.where(np.isfinite(y), y, paths["y"])
+        y = _lowest_touching_ys(sc, obj, x, edges, -penetration)  # finite: pose.y at worst
     else:
         y = paths["y"]
     theta = paths["theta"]
