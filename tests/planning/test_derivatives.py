@@ -213,6 +213,42 @@ def test_a_cold_start_runs_its_first_stage_in_the_vm_while_the_compiler_works(
         assert r.trajectory.model_dump() == ref.trajectory.model_dump()
 
 
+def test_a_coarse_grid_leaves_the_other_core_to_the_finer_grid(monkeypatch, tmp_path):
+    """With a finer grid to prepare beside it, the coarse grid does not compile its own stage
+    functions (that would come first on the other core and delay the finer grid's): all its
+    stages run in CasADi's VM, the finer grid's instances get compiled ones. The plan is
+    bit-identical to compiling everything before it is used (no work ahead)."""
+    monkeypatch.setattr(derivatives, "COMPILE_MIN_WORK", 0)
+    monkeypatch.setenv("ECPLAN_COMPILE_CACHE", str(tmp_path))
+    monkeypatch.setattr(derivatives, "_compiled", {})
+    sc = load_scenario(
+        "disk_push_small",
+        {"horizon": {"N": 20}, "solver": {"derivatives": "compiled", "refine_from_N": 10}},
+    )
+    built: list[tuple[int, int]] = []  # (grid N, functions compiled so far) per instance
+    real = Planner.solver
+
+    def spy(self, *args, **kwargs):
+        out = real(self, *args, **kwargs)
+        built.append((self.tr.N, len(derivatives._compiled)))
+        return out
+
+    monkeypatch.setattr(Planner, "solver", spy)
+    r = Planner(sc).solve()
+    assert r.report.success and r.checks.passed
+    coarse = [k for n, k in built if n == 10]
+    assert len(coarse) >= 2 and all(k == 0 for k in coarse[:2]), built  # all before the thread
+    assert len(derivatives._compiled) == 3  # the fine grid's three only, never the coarse's
+    assert all(k == 3 for n, k in built if n == 20), built
+    monkeypatch.setattr(derivatives, "_compiled", {})
+    monkeypatch.setenv("ECPLAN_COMPILE_CACHE", "off")
+    monkeypatch.setenv("ECPLAN_WORK_AHEAD", "0")
+    ref = Planner(sc).solve()
+    assert [s.iterations for s in r.report.stages] == [s.iterations for s in ref.report.stages]
+    assert r.report.objective == ref.report.objective
+    assert r.trajectory.model_dump() == ref.trajectory.model_dump()
+
+
 def test_a_fine_grid_nobody_prepared_also_starts_in_the_vm(monkeypatch, tmp_path):
     """A refined grid's planner whose derivatives no work ahead prepared (e.g. a screened one
     built after the coarse solve): its first stage runs in the VM beside the compiler too."""
