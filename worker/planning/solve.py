@@ -706,9 +706,10 @@ class Planner:
         if deferred and self._work_ahead:
             # finer grids to prepare beside these stages: they come first on the other core,
             # and this grid keeps CasADi's VM (bit-identical values). Its own compile would
-            # delay them until after its first stage: on A.2 the coarse grid's gcc took 20 s
-            # of a slow machine, the fine grid's derivatives 17 s more, against ~16 s of coarse
-            # stages (and its VM evaluations cost no more than compiled ones).
+            # delay them until after its first stage: on A.2 (cold) the coarse grid's gcc took
+            # 20 s of a slow machine and the fine grid's derivatives 17 s more, against ~16 s
+            # of coarse stages, so the fine grid waited 21-24 s; the VM's evaluations cost its
+            # coarse stages 8-10 s more instead (bench/README, twenty-fifth session).
             deferred = False
         first = keys[:1] if deferred else keys  # the others once compiled (``swap``)
         solvers = {key: self.solver(callback, *key) for key in dict.fromkeys(first)}
