@@ -11,7 +11,7 @@ import casadi as ca
 import numpy as np
 import pytest
 
-from worker.planning import derivatives
+from worker.planning import derivatives, solve
 from worker.planning.derivatives import c_compiler, stage_derivatives
 from worker.planning.library import load_scenario
 from worker.planning.solve import Planner
@@ -213,12 +213,19 @@ def test_a_cold_start_runs_its_first_stage_in_the_vm_while_the_compiler_works(
         assert r.trajectory.model_dump() == ref.trajectory.model_dump()
 
 
-def test_a_coarse_grid_leaves_the_other_core_to_the_finer_grid(monkeypatch, tmp_path):
-    """With a finer grid to prepare beside it, the coarse grid does not compile its own stage
-    functions (that would come first on the other core and delay the finer grid's): all its
-    stages run in CasADi's VM, the finer grid's instances get compiled ones. The plan is
-    bit-identical to compiling everything before it is used (no work ahead)."""
+@pytest.mark.parametrize("large", [True, False])
+def test_a_coarse_grid_with_large_stage_functions_leaves_the_other_core_to_the_finer_grid(
+    monkeypatch, tmp_path, large
+):
+    """With a finer grid to prepare beside it, a coarse grid whose stage functions are large
+    (``COMPILE_FIRST_MAX``: here every size counts as large) does not compile its own (that
+    would come first on the other core and delay the finer grid's): all its stages run in
+    CasADi's VM, the finer grid's instances get compiled ones. Small ones it compiles beside
+    its first stage, as a cold start does. The plan is bit-identical either way, and to
+    compiling everything before it is used (no work ahead)."""
     monkeypatch.setattr(derivatives, "COMPILE_MIN_WORK", 0)
+    if large:
+        monkeypatch.setattr(solve, "COMPILE_FIRST_MAX", 0)
     monkeypatch.setenv("ECPLAN_COMPILE_CACHE", str(tmp_path))
     monkeypatch.setattr(derivatives, "_compiled", {})
     sc = load_scenario(
@@ -237,9 +244,13 @@ def test_a_coarse_grid_leaves_the_other_core_to_the_finer_grid(monkeypatch, tmp_
     r = Planner(sc).solve()
     assert r.report.success and r.checks.passed
     coarse = [k for n, k in built if n == 10]
-    assert len(coarse) >= 2 and all(k == 0 for k in coarse[:2]), built  # all before the thread
-    assert len(derivatives._compiled) == 3  # the fine grid's three only, never the coarse's
-    assert all(k == 3 for n, k in built if n == 20), built
+    assert len(coarse) >= 2 and coarse[0] == 0, built  # the first stage in the VM
+    if large:  # every coarse instance in the VM; the fine grid's three compiled, only those
+        assert all(k == 0 for k in coarse[:2]) and len(derivatives._compiled) == 3, built
+        assert all(k == 3 for n, k in built if n == 20), built
+    else:  # the coarse grid's three compiled first, for its later stages; then the fine's
+        assert coarse[1] == 3 and len(derivatives._compiled) == 6, built
+        assert all(k == 6 for n, k in built if n == 20), built
     monkeypatch.setattr(derivatives, "_compiled", {})
     monkeypatch.setenv("ECPLAN_COMPILE_CACHE", "off")
     monkeypatch.setenv("ECPLAN_WORK_AHEAD", "0")

@@ -39,6 +39,11 @@ OnIteration = Callable[[IterationInfo, Trajectory | None], bool | None]
 EVAL_STATS = ("nlp_f", "nlp_g", "nlp_grad", "nlp_grad_f", "nlp_jac_g", "nlp_hess_l")
 # nlpsol's options for the derivative functions, and their names inside an instance
 DERIVATIVES = {"grad_f": "nlp_grad_f", "jac_g": "nlp_jac_g", "hess_lag": "nlp_hess_l"}
+# a coarse grid with finer grids to prepare compiles its own stage functions beside its first
+# stage only below this size (instructions of a stage's Jacobian and Hessian): above it the
+# compile (A.2: ~60 000, 13-20 s of gcc) would delay the finer grids' preparation, below it
+# (A.1, A.1-lift, B.1: 3 000-4 400, ~1 s) it is done in time and repays itself
+COMPILE_FIRST_MAX = 20_000
 log = logging.getLogger(__name__)
 
 
@@ -260,6 +265,8 @@ class Planner:
         self._work_ahead: list[Callable[[], None]] = []
         # the next coarser grid's planner (solver.refine_from_N), kept for further guesses
         self._coarse: Planner | None = None
+        # the size of the stage functions ``defer_compile`` left to compile (instructions)
+        self._compile_size = 0
         # this grid's planners without the contacts screened on a coarse plan, by that set
         self._screening: dict[frozenset[str], Planner] = {}
         # called with the first stage's plan by the planner that runs the first stage (handed
@@ -383,6 +390,7 @@ class Planner:
                 defer_compile=defer_compile,
             )
         deferred = out.pop("deferred", False)
+        size = out.pop("stage_instructions", 0)
         if "nlp" in out:
             out["expand"] = False  # its rows call compiled code
         if self.n_aux:
@@ -391,6 +399,7 @@ class Planner:
             out = {**functions, "nlp": nlp}
         if deferred:
             out["deferred"] = True
+            out["stage_instructions"] = size
         return out
 
     def defer_compile(self) -> bool:
@@ -406,6 +415,7 @@ class Planner:
         ):
             return False
         self._derivatives = self.derivative_functions(defer_compile=True)
+        self._compile_size = int(self._derivatives.pop("stage_instructions", 0))
         return bool(self._derivatives.pop("deferred", False))
 
     def prepare_derivatives(self) -> None:
@@ -703,13 +713,14 @@ class Planner:
         # e.g. a screened one built after the coarse solve): the first stage may run on VM
         # functions while the compiler works
         deferred = self.defer_compile()
-        if deferred and self._work_ahead:
-            # finer grids to prepare beside these stages: they come first on the other core,
-            # and this grid keeps CasADi's VM (bit-identical values). Its own compile would
-            # delay them until after its first stage: on A.2 (cold) the coarse grid's gcc took
-            # 20 s of a slow machine and the fine grid's derivatives 17 s more, against ~16 s
-            # of coarse stages, so the fine grid waited 21-24 s; the VM's evaluations cost its
-            # coarse stages 8-10 s more instead (bench/README, twenty-fifth session).
+        if deferred and self._work_ahead and self._compile_size >= COMPILE_FIRST_MAX:
+            # finer grids to prepare beside these stages and a long compile of this grid's
+            # own: the finer grids come first on the other core, and this grid keeps CasADi's
+            # VM (bit-identical values). Its compile would delay them until after its first
+            # stage: on A.2 (cold) the coarse grid's gcc took 20 s of a slow machine and the
+            # fine grid's derivatives 17 s more, against ~16 s of coarse stages, so the fine
+            # grid waited 21-24 s; the VM's evaluations cost its coarse stages 8-10 s more
+            # instead (bench/README, twenty-fifth session)
             deferred = False
         first = keys[:1] if deferred else keys  # the others once compiled (``swap``)
         solvers = {key: self.solver(callback, *key) for key in dict.fromkeys(first)}
