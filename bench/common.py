@@ -168,10 +168,13 @@ def run_child(
     timeout_s: float = 1800.0,
     env: dict[str, str] | None = None,
     extra_args: list[str] | None = None,
+    log_to: Path | None = None,
 ) -> ChildRun:
-    """One solve in a fresh ``python -m bench.child`` process."""
+    """One solve in a fresh ``python -m bench.child`` process (its output kept in
+    ``log_to``, if given)."""
     with tempfile.TemporaryDirectory(prefix="ecplan-bench-") as tmp:
-        out, log = Path(tmp) / "result.json", Path(tmp) / "ipopt.log"
+        out = Path(tmp) / "result.json"
+        log = log_to if log_to is not None else Path(tmp) / "ipopt.log"
         argv = [sys.executable, "-m", "bench.child", impl, task, "--out", str(out)]
         if overrides:
             argv += ["--overrides", json.dumps(overrides)]
