@@ -45,6 +45,13 @@ def cpu_probe() -> float:
     return time.perf_counter() - t0
 
 
+def fmt_probes(*seconds: float | None) -> str | None:
+    """CPU probe readings as "0.123 / 0.456" (None if any is missing)."""
+    if not seconds or any(s is None for s in seconds):
+        return None
+    return " / ".join(f"{s:.3f}" for s in seconds)
+
+
 def machine() -> dict[str, Any]:
     import casadi
 

@@ -14,7 +14,6 @@ scaling or pivoting problem, not a slow machine (bench/README, twenty-fifth sess
 from __future__ import annotations
 
 import argparse
-import json
 import re
 import sys
 import tempfile
@@ -82,7 +81,7 @@ def parse_mumps(text: str) -> list[Analysis]:
                 out.append(Analysis())
                 pending.clear()
             elif not out:
-                pass
+                pass  # before the first analysis
             elif key == "factorisation":
                 cur = out[-1]
                 cur.factorisations_s.append(value)
@@ -133,14 +132,10 @@ def table(rows: list[dict[str, Any]], stages: list[dict[str, Any]]) -> str:
 def _overrides(task: str, sets: list[str]) -> dict[str, Any]:
     """``--set`` overrides, with ``mumps_print_level`` 2 added to the scenario's own
     ``solver.ipopt`` (an override of ``solver.ipopt`` replaces the dict)."""
+    from bench.paper import parse_sets
     from worker.planning.library import load_scenario
 
-    overrides: dict[str, Any] = {}
-    for item in sets:
-        key, sep, value = item.partition("=")
-        if not sep:
-            raise SystemExit(f"--set {item!r}: expected KEY=JSON")
-        overrides[key] = json.loads(value)
+    overrides = parse_sets(sets)
     sc = load_scenario(task, overrides or None)
     overrides["solver.ipopt"] = {**sc.solver.ipopt, "mumps_print_level": 2}
     return overrides

@@ -30,6 +30,7 @@ from bench.common import (
     ChildRun,
     child_env,
     cpu_probe,
+    fmt_probes,
     header,
     machine,
     run_child,
@@ -132,8 +133,7 @@ def _absorb(s: Summary, run: ChildRun) -> str:
 
 def _probe_pair(rec: dict[str, Any]) -> str | None:
     """The CPU probe before and after a run (``bench.common.cpu_probe``), if recorded."""
-    b, a = rec.get("probe_before_s"), rec.get("probe_after_s")
-    return None if b is None or a is None else f"{b:.3f} / {a:.3f}"
+    return fmt_probes(rec.get("probe_before_s"), rec.get("probe_after_s"))
 
 
 def _probes(rec: dict[str, Any]) -> str:

@@ -29,7 +29,7 @@ from datetime import datetime
 from pathlib import Path
 from typing import Any
 
-from bench.common import ROOT, THREAD_ENV, cpu_probe, header, machine
+from bench.common import ROOT, THREAD_ENV, cpu_probe, fmt_probes, header, machine
 from worker.cli.procs import spawn_logged, stop_processes, wait_until
 
 
@@ -197,7 +197,7 @@ def markdown(m: dict[str, Any], body: dict[str, Any], rows: list[dict[str, Any]]
         out.append(
             f"| {r['workers']} | {r['succeeded']}/{r['jobs']} ({r['converged']}) | "
             f"{r['span_s']:.1f} | {r['jobs_per_min']:.1f} | {r['mean_solve_s']:.2f} | "
-            f"{r['jobs_per_min'] / base:.2f}× | {_fmt_probe(r)} |"
+            f"{r['jobs_per_min'] / base:.2f}× | {fmt_probes(r.get('probe_s')) or '–'} |"
         )
     rounds = max(sum(r["workers"] == w for r in rows) for w in med)
     if rounds > 1:
@@ -212,10 +212,6 @@ def markdown(m: dict[str, Any], body: dict[str, Any], rows: list[dict[str, Any]]
         what = "median " if rounds > 1 else ""
         out.append(f"\nTarget 2 workers >= 1.8× of 1: {verdict} ({what}{ratio:.2f}×).")
     return "\n".join(out) + "\n"
-
-
-def _fmt_probe(r: dict[str, Any]) -> str:
-    return f"{r['probe_s']:.3f}" if r.get("probe_s") is not None else "–"
 
 
 def main(argv: list[str] | None = None) -> int:

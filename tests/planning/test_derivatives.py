@@ -168,15 +168,16 @@ def test_compiled_derivatives_solve_a_small_task(monkeypatch):
     assert "nlp" not in Planner(load_scenario("disk_push_small")).derivative_functions()
 
 
-def _compiled_after_each_instance(monkeypatch) -> list[int]:
+def _compiled_after_each_instance(monkeypatch, by_grid: bool = False) -> list:
     """How many stage functions this process has compiled, after each IPOPT instance a
-    Planner builds (appended as they are built)."""
-    seen: list[int] = []
+    Planner builds (appended as they are built); ``by_grid``: as (the grid's N, that count)."""
+    seen: list = []
     real = Planner.solver
 
     def spy(self, *args, **kwargs):
         out = real(self, *args, **kwargs)
-        seen.append(len(derivatives._compiled))
+        count = len(derivatives._compiled)
+        seen.append((self.tr.N, count) if by_grid else count)
         return out
 
     monkeypatch.setattr(Planner, "solver", spy)
@@ -232,15 +233,7 @@ def test_a_coarse_grid_with_large_stage_functions_leaves_the_other_core_to_the_f
         "disk_push_small",
         {"horizon": {"N": 20}, "solver": {"derivatives": "compiled", "refine_from_N": 10}},
     )
-    built: list[tuple[int, int]] = []  # (grid N, functions compiled so far) per instance
-    real = Planner.solver
-
-    def spy(self, *args, **kwargs):
-        out = real(self, *args, **kwargs)
-        built.append((self.tr.N, len(derivatives._compiled)))
-        return out
-
-    monkeypatch.setattr(Planner, "solver", spy)
+    built = _compiled_after_each_instance(monkeypatch, by_grid=True)  # (N, compiled so far)
     r = Planner(sc).solve()
     assert r.report.success and r.checks.passed
     coarse = [k for n, k in built if n == 10]

@@ -306,8 +306,8 @@ def stage_derivatives(
     and ``nlp``: the NLP to give nlpsol unexpanded, its rows from the compiled stage map.
     ``defer_compile``: where that compilation is still to be done (``available``), the same
     functions and NLP with the stage functions in CasADi's VM instead (bit-identical, see the
-    module docstring), and "deferred": True in the result (with "stage_instructions", the
-    stage functions' size); the caller compiles later (the
+    module docstring), and "deferred" in the result: the stage functions' size left to
+    compile (instructions of a stage's Jacobian and Hessian); the caller compiles later (the
     same call without ``defer_compile``) and swaps the functions."""
     V, P, f, g = nlp["x"], nlp["p"], nlp["f"], nlp["g"]
     n, m = V.shape[0], g.shape[0]
@@ -402,8 +402,7 @@ def stage_derivatives(
         ["triu_hess_gamma_x_x"],
     )
     if deferred:
-        out["deferred"] = True
         # what the compiler would have to do: its time grows with it (A.2 ~60 000 a stage,
         # 13-20 s of gcc; A.1 ~4 400, ~1 s)
-        out["stage_instructions"] = jfun.n_instructions() + hfun.n_instructions()
+        out["deferred"] = jfun.n_instructions() + hfun.n_instructions()
     return {"jac_g": jac_g, "hess_lag": hess_lag, **out}

@@ -265,8 +265,6 @@ class Planner:
         self._work_ahead: list[Callable[[], None]] = []
         # the next coarser grid's planner (solver.refine_from_N), kept for further guesses
         self._coarse: Planner | None = None
-        # the size of the stage functions ``defer_compile`` left to compile (instructions)
-        self._compile_size = 0
         # this grid's planners without the contacts screened on a coarse plan, by that set
         self._screening: dict[frozenset[str], Planner] = {}
         # called with the first stage's plan by the planner that runs the first stage (handed
@@ -378,7 +376,7 @@ class Planner:
         nlpsol options (``grad_f``, ``expand``) it may hold "nlp", the NLP IPOPT solves
         instead of ``self.nlp`` (rows from compiled code, a free auxiliary variable).
         ``defer_compile``: stage functions still to compile stay in CasADi's VM, and
-        "deferred" in the result says so (``stage_derivatives``)."""
+        "deferred" in the result says so, with their size (``stage_derivatives``)."""
         sv = self.scenario.solver
         out: dict[str, Any] = {}
         if sv.derivatives in ("stages", "compiled"):
@@ -389,8 +387,7 @@ class Planner:
                 compile_stages=sv.derivatives == "compiled",
                 defer_compile=defer_compile,
             )
-        deferred = out.pop("deferred", False)
-        size = out.pop("stage_instructions", 0)
+        deferred = out.pop("deferred", 0)
         if "nlp" in out:
             out["expand"] = False  # its rows call compiled code
         if self.n_aux:
@@ -398,25 +395,24 @@ class Planner:
             nlp, functions = with_free_variable(nlp, out)
             out = {**functions, "nlp": nlp}
         if deferred:
-            out["deferred"] = True
-            out["stage_instructions"] = size
+            out["deferred"] = deferred
         return out
 
-    def defer_compile(self) -> bool:
+    def defer_compile(self) -> int:
         """Before the first stage, if nothing prepared this grid's derivatives: those with the
         stage functions in CasADi's VM where their compilation is still to be done (A.2's
         coarse grid: ~10 s of gcc, which would come before its first iteration). True if so: the
         compilation then runs beside the first stage (``_run_stages``), and the later stages'
-        instances get the compiled functions. The values are bit-identical, so is the path."""
+        instances get the compiled functions. The values are bit-identical, so is the path.
+        Returns the size left to compile (instructions a stage), 0 if nothing is deferred."""
         if (
             self._derivatives is not None
             or self.scenario.solver.derivatives != "compiled"
             or not work_ahead_enabled()
         ):
-            return False
+            return 0
         self._derivatives = self.derivative_functions(defer_compile=True)
-        self._compile_size = int(self._derivatives.pop("stage_instructions", 0))
-        return bool(self._derivatives.pop("deferred", False))
+        return int(self._derivatives.pop("deferred", 0))
 
     def prepare_derivatives(self) -> None:
         """Generate the gradient, constraint Jacobian and Lagrangian Hessian now, by an IPOPT
@@ -712,8 +708,8 @@ class Planner:
         # derivatives not prepared (a cold start, or a fine grid that no work ahead prepared,
         # e.g. a screened one built after the coarse solve): the first stage may run on VM
         # functions while the compiler works
-        deferred = self.defer_compile()
-        if deferred and self._work_ahead and self._compile_size >= COMPILE_FIRST_MAX:
+        deferred = self.defer_compile()  # its size, 0 if nothing is left to compile
+        if self._work_ahead and deferred >= COMPILE_FIRST_MAX:
             # finer grids to prepare beside these stages and a long compile of this grid's
             # own: the finer grids come first on the other core, and this grid keeps CasADi's
             # VM (bit-identical values). Its compile would delay them until after its first
@@ -721,7 +717,7 @@ class Planner:
             # fine grid's derivatives 17 s more, against ~16 s of coarse stages, so the fine
             # grid waited 21-24 s; the VM's evaluations cost its coarse stages 8-10 s more
             # instead (bench/README, twenty-fifth session)
-            deferred = False
+            deferred = 0
         first = keys[:1] if deferred else keys  # the others once compiled (``swap``)
         solvers = {key: self.solver(callback, *key) for key in dict.fromkeys(first)}
         if v is None:
