@@ -15,8 +15,9 @@ COPY service ./service
 COPY worker ./worker
 COPY web ./web
 # gcc compiles the stage derivatives (solver.derivatives "compiled"; without it the engine
-# evaluates the same functions in CasADi's virtual machine, bit-identical but slower)
-RUN apt-get update && apt-get install -y --no-install-recommends gcc libc6-dev \
+# evaluates the same functions in CasADi's virtual machine, bit-identical but slower), tcc
+# builds interim ones in a fraction of a second for the stages that run while gcc works
+RUN apt-get update && apt-get install -y --no-install-recommends gcc libc6-dev tcc \
     && rm -rf /var/lib/apt/lists/*
 RUN pip install . && useradd --create-home --uid 1000 ecplan && mkdir -p /data /cache \
     && chown ecplan /data /cache

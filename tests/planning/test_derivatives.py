@@ -99,6 +99,65 @@ def test_compiled_stage_derivatives_are_bit_identical(name, overrides, monkeypat
     assert float(ca.mmax(ca.fabs(H1))) > 0
 
 
+@pytest.mark.parametrize(("name", "overrides"), CASES)
+def test_quickly_compiled_interim_functions_are_bit_identical(name, overrides, monkeypatch):
+    """A deferred compile's interim stage functions come from the quick compiler (tcc): real
+    compiled code, not kept in the process's or the disk's cache of optimised builds, and
+    the NLP's rows, Jacobian and Hessian to the bit those of CasADi's VM."""
+    monkeypatch.setattr(derivatives, "COMPILE_MIN_WORK", 0)
+    monkeypatch.setattr(derivatives, "_compiled", {})
+    monkeypatch.setattr(derivatives, "_quick", {})
+    monkeypatch.setenv("ECPLAN_COMPILE_CACHE", "off")
+    assert derivatives.quick_compiler() is not None  # the test machine has tcc (CI installs it)
+    pl = Planner(load_scenario(name, overrides))
+    vm = stage_derivatives(pl.tr.stage_map, pl.nlp)
+    made: list[ca.Function] = []
+    real = derivatives.quickly_compiled
+
+    def spy(*funs: ca.Function) -> list[ca.Function]:
+        made.extend(real(*funs))
+        return made[-len(funs) :]
+
+    monkeypatch.setattr(derivatives, "quickly_compiled", spy)
+    qc = stage_derivatives(pl.tr.stage_map, pl.nlp, compile_stages=True, defer_compile=True)
+    assert qc["deferred"] > 0
+    assert [f.class_name() for f in made] == ["External"] * 3
+    assert derivatives._compiled == {} and len(derivatives._quick) == 3
+    rng = np.random.default_rng(11)
+    p = pl.tr.stage_params()[0][1]
+    for _ in range(3):
+        x = pl.tr.initial_guess(p) + 0.5 * rng.standard_normal(pl.n)
+        lam_g = rng.standard_normal(pl.m)
+        outs = [
+            (vm["jac_g"](x, p), qc["jac_g"](x, p)),
+            ([vm["hess_lag"](x, p, 0.7, lam_g)], [qc["hess_lag"](x, p, 0.7, lam_g)]),
+        ]
+        nlp = qc["nlp"]
+        g_q = ca.Function("g_q", [nlp["x"], nlp["p"]], [nlp["g"]])(x, p)
+        outs.append(([vm["jac_g"](x, p)[0]], [g_q]))
+        for ref, got in outs:
+            for a, b in zip(ref, got, strict=True):
+                assert a.sparsity() == b.sparsity()
+                assert np.array(a.nonzeros()).tobytes() == np.array(b.nonzeros()).tobytes()
+
+
+def test_no_quick_compiler_leaves_the_interim_functions_in_the_vm(monkeypatch, caplog):
+    x = ca.SX.sym("x", 2)
+    f = ca.Function("quick_probe", [x], [ca.sin(x[0]) * x[1]])
+    monkeypatch.setattr(derivatives, "_quick", {})
+    monkeypatch.setenv("ECPLAN_QUICK_CC", "off")
+    assert derivatives.quick_compiler() is None
+    assert derivatives.quickly_compiled(f)[0] is f
+    monkeypatch.setenv("ECPLAN_QUICK_CC", "false")  # /bin/false: a compiler that fails
+    assert derivatives.quickly_compiled(f)[0] is f
+    assert "quick compile of quick_probe failed" in caplog.text
+    monkeypatch.delenv("ECPLAN_QUICK_CC")
+    q = derivatives.quickly_compiled(f)[0]
+    assert q.class_name() == "External"
+    assert derivatives.quickly_compiled(f)[0] is q  # built once per process
+    assert float(q([0.4, -2.0])) == float(f([0.4, -2.0]))
+
+
 def test_compiled_functions_outlive_their_files_and_agree_with_the_vm(tmp_path, monkeypatch):
     monkeypatch.setenv("TMPDIR", str(tmp_path))
     tempfile.tempdir = None  # re-read TMPDIR
@@ -184,15 +243,17 @@ def _compiled_after_each_instance(monkeypatch, by_grid: bool = False) -> list:
     return seen
 
 
-def test_a_cold_start_runs_its_first_stage_in_the_vm_while_the_compiler_works(
+def test_a_cold_start_runs_its_first_stage_on_interim_code_while_the_compiler_works(
     monkeypatch, tmp_path
 ):
-    """The first grid's stage functions compile beside its first stage, which runs them in
-    CasADi's VM; the later stages' instances get the compiled ones. Bit-identical values:
-    the same path and plan as compiling first (no work ahead) and as the VM throughout."""
+    """The first grid's stage functions compile beside its first stage, which runs the quick
+    compiler's build of them (tcc); the later stages' instances get the optimised ones.
+    Bit-identical values: the same path and plan as compiling first (no work ahead) and as
+    the VM throughout."""
     monkeypatch.setattr(derivatives, "COMPILE_MIN_WORK", 0)
     monkeypatch.setenv("ECPLAN_COMPILE_CACHE", str(tmp_path))
     monkeypatch.setattr(derivatives, "_compiled", {})  # nothing compiled in this process yet
+    monkeypatch.setattr(derivatives, "_quick", {})
     sc = load_scenario("disk_push_small", {"solver": {"derivatives": "compiled"}})
     assert len(sc.contact_model.homotopy) >= 1  # several stages: a first one and later ones
     seen = _compiled_after_each_instance(monkeypatch)
@@ -201,6 +262,7 @@ def test_a_cold_start_runs_its_first_stage_in_the_vm_while_the_compiler_works(
     assert r.report.success and r.checks.passed
     assert seen[0] == 0 and seen[1:] and all(k == 3 for k in seen[1:]), seen
     assert pl._solver.get_function("nlp_g").class_name() == "MXFunction"  # the compiled layout
+    assert len(derivatives._quick) == 3  # the first stage ran tcc's build meanwhile
     monkeypatch.setattr(derivatives, "_compiled", {})
     monkeypatch.setenv("ECPLAN_COMPILE_CACHE", "off")
     monkeypatch.setenv("ECPLAN_WORK_AHEAD", "0")  # compiled before the first stage
@@ -220,15 +282,16 @@ def test_a_coarse_grid_with_large_stage_functions_leaves_the_other_core_to_the_f
 ):
     """With a finer grid to prepare beside it, a coarse grid whose stage functions are large
     (``COMPILE_FIRST_MAX``: here every size counts as large) does not compile its own (that
-    would come first on the other core and delay the finer grid's): all its stages run in
-    CasADi's VM, the finer grid's instances get compiled ones. Small ones it compiles beside
-    its first stage, as a cold start does. The plan is bit-identical either way, and to
-    compiling everything before it is used (no work ahead)."""
+    would come first on the other core and delay the finer grid's): all its stages run
+    tcc's interim build, the finer grid's instances get compiled ones. Small ones it
+    compiles beside its first stage, as a cold start does. The plan is bit-identical either
+    way, and to compiling everything before it is used (no work ahead)."""
     monkeypatch.setattr(derivatives, "COMPILE_MIN_WORK", 0)
     if large:
         monkeypatch.setattr(solve, "COMPILE_FIRST_MAX", 0)
     monkeypatch.setenv("ECPLAN_COMPILE_CACHE", str(tmp_path))
     monkeypatch.setattr(derivatives, "_compiled", {})
+    monkeypatch.setattr(derivatives, "_quick", {})
     sc = load_scenario(
         "disk_push_small",
         {"horizon": {"N": 20}, "solver": {"derivatives": "compiled", "refine_from_N": 10}},
@@ -237,8 +300,9 @@ def test_a_coarse_grid_with_large_stage_functions_leaves_the_other_core_to_the_f
     r = Planner(sc).solve()
     assert r.report.success and r.checks.passed
     coarse = [k for n, k in built if n == 10]
-    assert len(coarse) >= 2 and coarse[0] == 0, built  # the first stage in the VM
-    if large:  # every coarse instance in the VM; the fine grid's three compiled, only those
+    assert len(coarse) >= 2 and coarse[0] == 0, built  # the first stage on interim code
+    assert len(derivatives._quick) == 3  # the coarse grid's interim build (tcc)
+    if large:  # every coarse instance on interim code; the fine grid's three compiled, only those
         assert all(k == 0 for k in coarse[:2]) and len(derivatives._compiled) == 3, built
         assert all(k == 3 for n, k in built if n == 20), built
     else:  # the coarse grid's three compiled first, for its later stages; then the fine's
@@ -253,9 +317,9 @@ def test_a_coarse_grid_with_large_stage_functions_leaves_the_other_core_to_the_f
     assert r.trajectory.model_dump() == ref.trajectory.model_dump()
 
 
-def test_a_fine_grid_nobody_prepared_also_starts_in_the_vm(monkeypatch, tmp_path):
+def test_a_fine_grid_nobody_prepared_also_starts_on_interim_code(monkeypatch, tmp_path):
     """A refined grid's planner whose derivatives no work ahead prepared (e.g. a screened one
-    built after the coarse solve): its first stage runs in the VM beside the compiler too."""
+    built after the coarse solve): its first stage runs interim code beside the compiler too."""
     monkeypatch.setattr(derivatives, "COMPILE_MIN_WORK", 0)
     monkeypatch.setenv("ECPLAN_COMPILE_CACHE", str(tmp_path))
     monkeypatch.setattr(derivatives, "_compiled", {})
@@ -278,7 +342,7 @@ def test_a_fine_grid_nobody_prepared_also_starts_in_the_vm(monkeypatch, tmp_path
     assert r.report.objective == r2.report.objective
 
 
-def test_a_stop_in_the_vm_stage_leaves_no_work_ahead_waiting(monkeypatch, tmp_path):
+def test_a_stop_in_the_interim_stage_leaves_no_work_ahead_waiting(monkeypatch, tmp_path):
     """A stop during the first stage, while the compiler works: the solve reports at once,
     and the work ahead (the compile, then the wait for the compiled instances) ends, so the
     next solve in the process builds and solves normally."""

@@ -19,6 +19,8 @@ loaded back (``compiled``): the same operations in the same order, so the values
 bit-identical to "stages" (CasADi's virtual machine), and 3-4x faster to evaluate than the
 whole NLP's derivatives. Those could not be compiled this way: A.1's Jacobian alone is 13 MB
 of straight-line C, on which gcc -O1 ran for 9 minutes in 13 GB before it was stopped.
+Stages that run while gcc still works get tcc's build of the same C (``quickly_compiled``):
+~0.1 s to compile, 2-3x faster than the VM, bit-identical too.
 """
 
 from __future__ import annotations
@@ -69,6 +71,11 @@ COMPILE_MIN_WORK = 300_000
 COMPILE_FLAGS = ("-O1", "-ffp-contract=off", "-fno-fast-math", "-fPIC", "-shared")
 # compiled libraries kept on disk (``compile_cache``), the least recently used removed beyond
 CACHE_MAX_FILES = 120
+# the quick compiler's stage functions of this process, by their C source (never on disk: it
+# builds them again in a fraction of a second)
+_quick: dict[str, ca.Function] = {}
+# tcc needs no optimisation flags: it has none to speak of, and never fuses multiply-adds
+QUICK_FLAGS = ("-shared", "-fPIC")
 
 
 def compile_cache() -> Path | None:
@@ -135,6 +142,51 @@ def c_compiler() -> str | None:
     if os.environ.get("CC"):
         return shutil.which(os.environ["CC"])
     return shutil.which("cc") or shutil.which("gcc")
+
+
+def quick_compiler() -> str | None:
+    """The compiler for stage functions whose optimising compile is still to come
+    (``quickly_compiled``): ``$ECPLAN_QUICK_CC`` if set ("off", "0" or "": none), else ``tcc``
+    on the path (Debian's package ``tcc``), else none."""
+    value = os.environ.get("ECPLAN_QUICK_CC")
+    if value is not None:
+        return None if value.strip().lower() in ("", "0", "off") else shutil.which(value)
+    return shutil.which("tcc")
+
+
+def quickly_compiled(*funs: ca.Function, timeout_s: float = 60.0) -> list[ca.Function]:
+    """Each of ``funs`` built by the quick compiler (``quick_compiler``) and loaded back, for
+    the stages that run while the optimising compiler (``compiled``) still works; a function
+    itself where there is no quick compiler or it fails. tcc builds A.2's stage Hessian
+    (~44 000 operations) in ~0.1 s where gcc -O1 takes ~20 s; its code evaluates that
+    Hessian over N = 160 in ~21 ms against gcc's ~3.8 ms and the VM's ~44 ms. The same
+    operations in the same order without fused multiply-adds: bit-identical to the VM and
+    to gcc's code (tested), so a solve takes the same path with either."""
+    cc = quick_compiler()
+    out: list[ca.Function] = list(funs)
+    if cc is None:
+        return out
+    with _compile_lock, tempfile.TemporaryDirectory(prefix="ecplan-qcc-") as d:
+        for i, fun in enumerate(funs):
+            source, key = cache_key(fun)
+            if key in _quick:
+                out[i] = _quick[key]
+                continue
+            src, lib = os.path.join(d, f"{key}.c"), os.path.join(d, f"{key}.so")
+            with open(src, "w") as fh:
+                fh.write(source)
+            cmd = [cc, *QUICK_FLAGS, src, "-o", lib, "-lm"]
+            try:
+                proc = subprocess.run(cmd, capture_output=True, timeout=timeout_s)
+            except (OSError, subprocess.TimeoutExpired) as exc:
+                log.warning("quick compiler %s: %s; %s stays in CasADi's VM", cc, exc, fun.name())
+                continue
+            if proc.returncode != 0:
+                tail = (proc.stdout + proc.stderr).decode(errors="replace")[-500:]
+                log.warning("quick compile of %s failed, it stays in the VM: %s", fun.name(), tail)
+                continue
+            out[i] = _quick[key] = ca.external(fun.name(), lib)  # outlives its file
+    return out
 
 
 def _finish(proc: subprocess.Popen, timeout_s: float) -> str:
@@ -305,7 +357,8 @@ def stage_derivatives(
     compiler (``COMPILE_MIN_WORK``); then the result also holds ``grad_f`` (x, p) -> (f, ∇f)
     and ``nlp``: the NLP to give nlpsol unexpanded, its rows from the compiled stage map.
     ``defer_compile``: where that compilation is still to be done (``available``), the same
-    functions and NLP with the stage functions in CasADi's VM instead (bit-identical, see the
+    functions and NLP with interim stage functions instead: the quick compiler's
+    (``quickly_compiled``), or CasADi's VM without one (bit-identical either way, see the
     module docstring), and "deferred" in the result: the stage functions' size left to
     compile (instructions of a stage's Jacobian and Hessian); the caller compiles later (the
     same call without ``defer_compile``) and swaps the functions."""
@@ -329,10 +382,15 @@ def stage_derivatives(
     jfun = ca.Function("stage_jac", ins, [gk, ca.vertcat(*Jk.nonzeros())])
     hfun = ca.Function("stage_hess", [*ins, lam], [ca.vertcat(*Hk.nonzeros())])
     gfun = ca.Function("stage_g", ins, [gk])  # the rows alone: IPOPT's nlp_g (line searches)
-    is_compiled = deferred = False
+    is_compiled, deferred = False, 0
     if compile_stages and N * (jfun.n_instructions() + hfun.n_instructions()) >= COMPILE_MIN_WORK:
         if defer_compile and not available(jfun, hfun, gfun) and c_compiler() is not None:
-            deferred = is_compiled = True  # the compiled layout, the VM's functions
+            # the compiled layout, the interim functions: the quick compiler's if there is
+            # one, else the VM's; "deferred" says what the compiler has to do: its time grows
+            # with it (A.2 ~60 000 a stage, 13-20 s of gcc; A.1 ~4 400, ~1 s)
+            deferred = jfun.n_instructions() + hfun.n_instructions()
+            is_compiled = True
+            jfun, hfun, gfun = quickly_compiled(jfun, hfun, gfun)
         else:
             jfun, hfun, gfun = compiled(jfun, hfun, gfun)
             is_compiled = gfun.class_name() == "External"
@@ -402,7 +460,5 @@ def stage_derivatives(
         ["triu_hess_gamma_x_x"],
     )
     if deferred:
-        # what the compiler would have to do: its time grows with it (A.2 ~60 000 a stage,
-        # 13-20 s of gcc; A.1 ~4 400, ~1 s)
-        out["deferred"] = jfun.n_instructions() + hfun.n_instructions()
+        out["deferred"] = deferred
     return {"jac_g": jac_g, "hess_lag": hess_lag, **out}

@@ -375,7 +375,8 @@ class Planner:
         with "nlp") the first IPOPT instance generates and the later ones reuse. Besides
         nlpsol options (``grad_f``, ``expand``) it may hold "nlp", the NLP IPOPT solves
         instead of ``self.nlp`` (rows from compiled code, a free auxiliary variable).
-        ``defer_compile``: stage functions still to compile stay in CasADi's VM, and
+        ``defer_compile``: stage functions still to compile are interim ones (the quick
+        compiler's, or CasADi's VM without one: ``quickly_compiled``), and
         "deferred" in the result says so, with their size (``stage_derivatives``)."""
         sv = self.scenario.solver
         out: dict[str, Any] = {}
@@ -399,11 +400,12 @@ class Planner:
         return out
 
     def defer_compile(self) -> int:
-        """Before the first stage, if nothing prepared this grid's derivatives: those with the
-        stage functions in CasADi's VM where their compilation is still to be done (A.2's
-        coarse grid: ~10 s of gcc, which would come before its first iteration). True if so: the
-        compilation then runs beside the first stage (``_run_stages``), and the later stages'
-        instances get the compiled functions. The values are bit-identical, so is the path.
+        """Before the first stage, if nothing prepared this grid's derivatives: those with
+        interim stage functions (tcc's build, else CasADi's VM) where their optimising
+        compilation is still to be done (A.2's coarse grid: ~10-20 s of gcc, which would come
+        before its first iteration). If so, the compilation then runs beside the first stage
+        (``_run_stages``), and the later stages' instances get the compiled functions. The
+        values are bit-identical, so is the path.
         Returns the size left to compile (instructions a stage), 0 if nothing is deferred."""
         if (
             self._derivatives is not None
@@ -706,17 +708,18 @@ class Planner:
         callback = _IterationCallback(self.n, self.m, handler, self.n_aux) if on_iteration else None
         keys = [(m, i == len(modes) - 1) for i, m in enumerate(modes)]
         # derivatives not prepared (a cold start, or a fine grid that no work ahead prepared,
-        # e.g. a screened one built after the coarse solve): the first stage may run on VM
-        # functions while the compiler works
+        # e.g. a screened one built after the coarse solve): the first stage may run on the
+        # interim functions (tcc's build or the VM's) while the compiler works
         deferred = self.defer_compile()  # its size, 0 if nothing is left to compile
         if self._work_ahead and deferred >= COMPILE_FIRST_MAX:
             # finer grids to prepare beside these stages and a long compile of this grid's
-            # own: the finer grids come first on the other core, and this grid keeps CasADi's
-            # VM (bit-identical values). Its compile would delay them until after its first
-            # stage: on A.2 (cold) the coarse grid's gcc took 20 s of a slow machine and the
-            # fine grid's derivatives 17 s more, against ~16 s of coarse stages, so the fine
-            # grid waited 21-24 s; the VM's evaluations cost its coarse stages 8-10 s more
-            # instead (bench/README, twenty-fifth session)
+            # own: the finer grids come first on the other core, and this grid keeps its
+            # interim functions (bit-identical values). Its compile would delay them until
+            # after its first stage: on A.2 (cold) the coarse grid's gcc took 20 s of a slow
+            # machine and the fine grid's derivatives 17 s more, against ~16 s of coarse
+            # stages, so the fine grid waited 21-24 s; the VM's evaluations cost its coarse
+            # stages 8-10 s more instead (bench/README, twenty-fifth session), tcc's build
+            # about half of that (twenty-sixth session)
             deferred = 0
         first = keys[:1] if deferred else keys  # the others once compiled (``swap``)
         solvers = {key: self.solver(callback, *key) for key in dict.fromkeys(first)}
@@ -746,7 +749,7 @@ class Planner:
 
         def swap() -> None:
             """After the first stage: the compiled functions (once the work ahead has them;
-            if it failed, the VM's stay) for the other stages' instances."""
+            if it failed, the interim ones stay) for the other stages' instances."""
             if not deferred or swapped.is_set():
                 return
             compiled_ready.wait()
