@@ -223,7 +223,15 @@ def test_compiled_derivatives_solve_a_small_task(monkeypatch):
     # IPOPT's rows came from the compiled map, its NLP unexpanded (an MX graph of few nodes)
     assert "nlp" in pl._derivatives and "grad_f" in pl._derivatives
     assert pl._solver.get_function("nlp_g").class_name() == "MXFunction"
-    monkeypatch.undo()  # the real threshold: this small map stays in the VM, NLP expanded
+    monkeypatch.undo()  # the real threshold: this small map is not worth gcc, but tcc's build
+    monkeypatch.setattr(derivatives, "_compiled", {})
+    small = Planner(load_scenario("disk_push_small"))
+    assert "nlp" in small.derivative_functions()  # rows from the quick compiler's build
+    assert derivatives._compiled == {}
+    quick = small.solve()
+    assert [s.iterations for s in quick.report.stages] == [s.iterations for s in ref.report.stages]
+    assert quick.trajectory.model_dump() == ref.trajectory.model_dump()
+    monkeypatch.setenv("ECPLAN_QUICK_CC", "off")  # without tcc: the VM, NLP expanded
     assert "nlp" not in Planner(load_scenario("disk_push_small")).derivative_functions()
 
 

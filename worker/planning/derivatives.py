@@ -63,9 +63,10 @@ class StageMap:
 # scenarios again; each grid has its own, its time step is a constant in the stage function)
 _compiled: dict[str, ca.Function] = {}
 _compile_lock = threading.Lock()
-# compile a stage map only if N times its functions' operations reach this: below it the
-# compiler costs more than the VM's evaluations over a solve (disk_push_small: 46 000, a
-# 0.3 s compile for a 0.6 s solve; A.1's fine grid: 860 000); bit-identical either way
+# compile a stage map with gcc only if N times its functions' operations reach this: below
+# it gcc costs more than it saves over a solve (disk_push_small: 46 000, a 0.3 s compile for
+# a 0.6 s solve; A.1's fine grid: 860 000), and the quick compiler's build (tcc) runs it
+# instead where there is one, else the VM; bit-identical either way
 COMPILE_MIN_WORK = 300_000
 # -ffp-contract=off: no fused multiply-adds, so every operation rounds as the VM's does
 COMPILE_FLAGS = ("-O1", "-ffp-contract=off", "-fno-fast-math", "-fPIC", "-shared")
@@ -394,6 +395,12 @@ def stage_derivatives(
         else:
             jfun, hfun, gfun = compiled(jfun, hfun, gfun)
             is_compiled = gfun.class_name() == "External"
+    elif compile_stages and quick_compiler() is not None:
+        # below the compiler's threshold the quick compiler's build (~0.05 s) still beats
+        # the VM over a solve (A.1's and A.1-lift's coarse grids, B.1's: 2-3x faster
+        # evaluations), bit-identical
+        jfun, hfun, gfun = quickly_compiled(jfun, hfun, gfun)
+        is_compiled = gfun.class_name() == "External"
     m_stage = N * ng
     lam_g = ca.MX.sym("lam_g", m)
     lam_f = ca.MX.sym("lam_f")
