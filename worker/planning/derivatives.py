@@ -75,6 +75,7 @@ CACHE_MAX_FILES = 120
 # the quick compiler's stage functions of this process, by their C source (never on disk: it
 # builds them again in a fraction of a second)
 _quick: dict[str, ca.Function] = {}
+_quick_lock = threading.Lock()  # its own: a tcc build never waits behind gcc's (tens of s)
 # tcc needs no optimisation flags: it has none to speak of, and never fuses multiply-adds
 QUICK_FLAGS = ("-shared", "-fPIC")
 
@@ -167,7 +168,7 @@ def quickly_compiled(*funs: ca.Function, timeout_s: float = 60.0) -> list[ca.Fun
     out: list[ca.Function] = list(funs)
     if cc is None:
         return out
-    with _compile_lock, tempfile.TemporaryDirectory(prefix="ecplan-qcc-") as d:
+    with _quick_lock, tempfile.TemporaryDirectory(prefix="ecplan-qcc-") as d:
         for i, fun in enumerate(funs):
             source, key = cache_key(fun)
             if key in _quick:
