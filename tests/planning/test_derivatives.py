@@ -58,20 +58,27 @@ def test_stage_derivatives_solve_a_small_task():
     assert whole._derivatives["hess_lag"].class_name() == "SXFunction"
 
 
+def _functions_made_by(monkeypatch, builder: str) -> list[ca.Function]:
+    """The functions ``derivatives.<builder>`` ("compiled", "quickly_compiled") returns from
+    now on, appended as they are made."""
+    made: list[ca.Function] = []
+    real = getattr(derivatives, builder)
+
+    def spy(*funs: ca.Function) -> list[ca.Function]:
+        made.extend(real(*funs))
+        return made[-len(funs) :]
+
+    monkeypatch.setattr(derivatives, builder, spy)
+    return made
+
+
 @pytest.mark.parametrize(("name", "overrides"), CASES)
 def test_compiled_stage_derivatives_are_bit_identical(name, overrides, monkeypatch):
     monkeypatch.setattr(derivatives, "COMPILE_MIN_WORK", 0)  # these small maps too
     pl = Planner(load_scenario(name, overrides))
     vm = stage_derivatives(pl.tr.stage_map, pl.nlp)
     assert c_compiler() is not None  # the test machine has one (CI installs gcc)
-    made: list[ca.Function] = []
-    real = derivatives.compiled
-
-    def spy(*funs: ca.Function) -> list[ca.Function]:
-        made.extend(real(*funs))
-        return made[-len(funs) :]
-
-    monkeypatch.setattr(derivatives, "compiled", spy)
+    made = _functions_made_by(monkeypatch, "compiled")
     cc = stage_derivatives(pl.tr.stage_map, pl.nlp, compile_stages=True)
     # the stage functions inside really are compiled code: Jacobian, Hessian, rows
     assert [f.class_name() for f in made] == ["External"] * 3
@@ -111,14 +118,7 @@ def test_quickly_compiled_interim_functions_are_bit_identical(name, overrides, m
     assert derivatives.quick_compiler() is not None  # the test machine has tcc (CI installs it)
     pl = Planner(load_scenario(name, overrides))
     vm = stage_derivatives(pl.tr.stage_map, pl.nlp)
-    made: list[ca.Function] = []
-    real = derivatives.quickly_compiled
-
-    def spy(*funs: ca.Function) -> list[ca.Function]:
-        made.extend(real(*funs))
-        return made[-len(funs) :]
-
-    monkeypatch.setattr(derivatives, "quickly_compiled", spy)
+    made = _functions_made_by(monkeypatch, "quickly_compiled")
     qc = stage_derivatives(pl.tr.stage_map, pl.nlp, compile_stages=True, defer_compile=True)
     assert qc["deferred"] > 0
     assert [f.class_name() for f in made] == ["External"] * 3

@@ -146,6 +146,16 @@ def c_compiler() -> str | None:
     return shutil.which("cc") or shutil.which("gcc")
 
 
+def _build_command(
+    cc: str, flags: tuple[str, ...], d: str, key: str, source: str
+) -> tuple[list[str], str]:
+    """``source`` written to ``d``: the compiler's command line and the library it makes."""
+    src, lib = os.path.join(d, f"{key}.c"), os.path.join(d, f"{key}.so")
+    with open(src, "w") as fh:
+        fh.write(source)
+    return [cc, *flags, src, "-o", lib, "-lm"], lib
+
+
 def quick_compiler() -> str | None:
     """The compiler for stage functions whose optimising compile is still to come
     (``quickly_compiled``): ``$ECPLAN_QUICK_CC`` if set ("off", "0" or "": none), else ``tcc``
@@ -174,10 +184,7 @@ def quickly_compiled(*funs: ca.Function, timeout_s: float = 60.0) -> list[ca.Fun
             if key in _quick:
                 out[i] = _quick[key]
                 continue
-            src, lib = os.path.join(d, f"{key}.c"), os.path.join(d, f"{key}.so")
-            with open(src, "w") as fh:
-                fh.write(source)
-            cmd = [cc, *QUICK_FLAGS, src, "-o", lib, "-lm"]
+            cmd, lib = _build_command(cc, QUICK_FLAGS, d, key, source)
             try:
                 proc = subprocess.run(cmd, capture_output=True, timeout=timeout_s)
             except (OSError, subprocess.TimeoutExpired) as exc:
@@ -273,10 +280,7 @@ def compiled(*funs: ca.Function, timeout_s: float = 600.0) -> list[ca.Function]:
                 if cc is None:
                     log.warning("no C compiler (cc, gcc or $CC): %s runs in CasADi's VM", name)
                     continue
-                src, lib = os.path.join(d, f"{key}.c"), os.path.join(d, f"{key}.so")
-                with open(src, "w") as fh:
-                    fh.write(source)
-                cmd = [cc, *COMPILE_FLAGS, src, "-o", lib, "-lm"]
+                cmd, lib = _build_command(cc, COMPILE_FLAGS, d, key, source)
                 try:
                     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
                 except OSError as exc:
