@@ -152,6 +152,14 @@ def test_no_quick_compiler_leaves_the_interim_functions_in_the_vm(monkeypatch, c
     assert derivatives.quickly_compiled(f)[0] is f
     assert "quick compile of quick_probe failed" in caplog.text
     monkeypatch.delenv("ECPLAN_QUICK_CC")
+    with monkeypatch.context() as m:  # nowhere to write the C: the VM, no exception
+
+        def no_directory(*args, **kwargs):
+            raise OSError(28, "No space left on device")
+
+        m.setattr(tempfile, "TemporaryDirectory", no_directory)
+        assert derivatives.quickly_compiled(f)[0] is f
+    assert "interim functions stay in CasADi's VM" in caplog.text
     q = derivatives.quickly_compiled(f)[0]
     assert q.class_name() == "External"
     assert derivatives.quickly_compiled(f)[0] is q  # built once per process

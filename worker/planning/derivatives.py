@@ -178,24 +178,37 @@ def quickly_compiled(*funs: ca.Function, timeout_s: float = 60.0) -> list[ca.Fun
     out: list[ca.Function] = list(funs)
     if cc is None:
         return out
-    with _quick_lock, tempfile.TemporaryDirectory(prefix="ecplan-qcc-") as d:
-        for i, fun in enumerate(funs):
-            source, key = cache_key(fun)
-            if key in _quick:
-                out[i] = _quick[key]
-                continue
-            cmd, lib = _build_command(cc, QUICK_FLAGS, d, key, source)
-            try:
-                proc = subprocess.run(cmd, capture_output=True, timeout=timeout_s)
-            except (OSError, subprocess.TimeoutExpired) as exc:
-                log.warning("quick compiler %s: %s; %s stays in CasADi's VM", cc, exc, fun.name())
-                continue
-            if proc.returncode != 0:
-                tail = (proc.stdout + proc.stderr).decode(errors="replace")[-500:]
-                log.warning("quick compile of %s failed, it stays in the VM: %s", fun.name(), tail)
-                continue
-            out[i] = _quick[key] = ca.external(fun.name(), lib)  # outlives its file
+    with _quick_lock:
+        try:
+            with tempfile.TemporaryDirectory(prefix="ecplan-qcc-") as d:
+                for i, fun in enumerate(funs):
+                    out[i] = _quick_build(cc, fun, d, timeout_s)
+        except OSError as exc:  # e.g. no writable temporary directory: never fail a solve
+            log.warning("quick compiler %s: %s; interim functions stay in CasADi's VM", cc, exc)
     return out
+
+
+def _quick_build(cc: str, fun: ca.Function, d: str, timeout_s: float) -> ca.Function:
+    """``fun`` built by the quick compiler ``cc`` in ``d`` (once per process), or ``fun``."""
+    source, key = cache_key(fun)
+    if key in _quick:
+        return _quick[key]
+    cmd, lib = _build_command(cc, QUICK_FLAGS, d, key, source)
+    try:
+        proc = subprocess.run(cmd, capture_output=True, timeout=timeout_s)
+    except (OSError, subprocess.TimeoutExpired) as exc:
+        log.warning("quick compiler %s: %s; %s stays in CasADi's VM", cc, exc, fun.name())
+        return fun
+    if proc.returncode != 0:
+        tail = (proc.stdout + proc.stderr).decode(errors="replace")[-500:]
+        log.warning("quick compile of %s failed, it stays in the VM: %s", fun.name(), tail)
+        return fun
+    try:
+        _quick[key] = ca.external(fun.name(), lib)  # loaded now: outlives its file
+    except RuntimeError as exc:
+        log.warning("cannot load the quick build of %s (%s): it stays in the VM", fun.name(), exc)
+        return fun
+    return _quick[key]
 
 
 def _finish(proc: subprocess.Popen, timeout_s: float) -> str:
