@@ -78,6 +78,11 @@ _quick: dict[str, ca.Function] = {}
 _quick_lock = threading.Lock()  # its own: a tcc build never waits behind gcc's (tens of s)
 # tcc needs no optimisation flags: it has none to speak of, and never fuses multiply-adds
 QUICK_FLAGS = ("-shared", "-fPIC")
+# ``cache_key``'s latest results, by the function's id (with the function, the flags, the
+# source and the key), oldest first
+_keys: dict[int, tuple[ca.Function, tuple[str, ...], str, str]] = {}
+_keys_lock = threading.Lock()
+KEYS_KEPT = 12
 
 
 def compile_cache() -> Path | None:
@@ -223,12 +228,23 @@ def _finish(proc: subprocess.Popen, timeout_s: float) -> str:
 
 def cache_key(fun: ca.Function) -> tuple[str, str]:
     """The C source of ``fun`` and its key: the hash of the source and the flags (any
-    compiler does the same IEEE operations with them)."""
+    compiler does the same IEEE operations with them). The last few are remembered: a
+    deferred compile asks for the same functions' keys twice before its first stage
+    (``available``, then the quick build), and A.2's three sources take 0.17-0.3 s."""
+    with _keys_lock:
+        hit = _keys.get(id(fun))
+    if hit is not None and hit[0] is fun and hit[1] == COMPILE_FLAGS:
+        return hit[2], hit[3]
     gen = ca.CodeGenerator(f"{fun.name()}.c", {"with_header": False})
     gen.add(fun)
     source = gen.dump()
     recipe = "\0".join([source, *COMPILE_FLAGS])
-    return source, hashlib.sha256(recipe.encode()).hexdigest()[:24]
+    key = hashlib.sha256(recipe.encode()).hexdigest()[:24]
+    with _keys_lock:  # the entry holds ``fun``, so its id is not reused while it is there
+        _keys[id(fun)] = (fun, COMPILE_FLAGS, source, key)
+        while len(_keys) > KEYS_KEPT:
+            _keys.pop(next(iter(_keys)))
+    return source, key
 
 
 @contextlib.contextmanager
@@ -401,24 +417,22 @@ def stage_derivatives(
     jfun = ca.Function("stage_jac", ins, [gk, ca.vertcat(*Jk.nonzeros())])
     hfun = ca.Function("stage_hess", [*ins, lam], [ca.vertcat(*Hk.nonzeros())])
     gfun = ca.Function("stage_g", ins, [gk])  # the rows alone: IPOPT's nlp_g (line searches)
-    is_compiled, deferred = False, 0
-    if compile_stages and N * (jfun.n_instructions() + hfun.n_instructions()) >= COMPILE_MIN_WORK:
-        if defer_compile and not available(jfun, hfun, gfun) and c_compiler() is not None:
-            # the compiled layout, the interim functions: the quick compiler's if there is
-            # one, else the VM's; "deferred" says what the compiler has to do: its time grows
-            # with it (A.2 ~60 000 a stage, 13-20 s of gcc; A.1 ~4 400, ~1 s)
-            deferred = jfun.n_instructions() + hfun.n_instructions()
-            is_compiled = True
-            jfun, hfun, gfun = quickly_compiled(jfun, hfun, gfun)
-        else:
-            jfun, hfun, gfun = compiled(jfun, hfun, gfun)
-            is_compiled = gfun.class_name() == "External"
-    elif compile_stages and quick_compiler() is not None:
-        # below the compiler's threshold the quick compiler's build (~0.05 s) still beats
-        # the VM over a solve (A.1's and A.1-lift's coarse grids, B.1's: 2-3x faster
-        # evaluations), bit-identical
+    # what the compiler has to do: its time grows with it (A.2 ~60 000 a stage, 13-20 s of
+    # gcc; A.1 ~4 400, ~1 s)
+    size = jfun.n_instructions() + hfun.n_instructions()
+    deferred = 0
+    if not compile_stages:
+        pass  # CasADi's VM (solver.derivatives "stages")
+    elif N * size < COMPILE_MIN_WORK:
+        # below gcc's threshold the quick compiler's build (~0.05 s) still beats the VM over
+        # a solve (A.1's, A.1-lift's and B.1's coarse grids: 2-3x faster evaluations)
         jfun, hfun, gfun = quickly_compiled(jfun, hfun, gfun)
-        is_compiled = gfun.class_name() == "External"
+    elif defer_compile and not available(jfun, hfun, gfun) and c_compiler() is not None:
+        deferred = size  # the compiled layout, the interim functions (tcc's, else the VM's)
+        jfun, hfun, gfun = quickly_compiled(jfun, hfun, gfun)
+    else:
+        jfun, hfun, gfun = compiled(jfun, hfun, gfun)
+    is_compiled = bool(deferred) or gfun.class_name() == "External"
     m_stage = N * ng
     lam_g = ca.MX.sym("lam_g", m)
     lam_f = ca.MX.sym("lam_f")
