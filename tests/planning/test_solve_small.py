@@ -153,6 +153,37 @@ def test_fine_grid_starts_from_the_refinement_barrier(monkeypatch, scenario, ove
     assert seen[1]["mu_init"] == 1e-4
 
 
+def test_cold_ipopt_options_reach_the_cold_stage_only(monkeypatch):
+    """``solver.cold_ipopt`` is applied to the cold first stage after ``solver.ipopt``; the
+    warm and refined stages keep ``solver.ipopt`` and ecplan's own bound push."""
+    import casadi as ca
+
+    from worker.planning import solve
+
+    seen: dict[str, dict] = {}
+    real = ca.nlpsol
+
+    def recording(name, plugin, nlp, opts):
+        seen[mode] = dict(opts["ipopt"])
+        return real(name, plugin, nlp, opts)
+
+    monkeypatch.setattr(solve.ca, "nlpsol", recording)
+    sc = load_scenario(
+        "disk_push_small",
+        {
+            "solver.ipopt": {"bound_push": 0.05, "max_soc": 2},
+            "solver.cold_ipopt": {"bound_push": 1e-3, "bound_frac": 1e-3},
+        },
+    )
+    planner = solve.Planner(sc)
+    for mode in ("cold", "warm", "refined"):
+        planner.solver(None, mode)
+    assert seen["cold"]["bound_push"] == 1e-3 and seen["cold"]["bound_frac"] == 1e-3
+    assert seen["cold"]["max_soc"] == 2
+    assert seen["warm"]["bound_push"] == 0.05 and "bound_frac" not in seen["warm"]
+    assert seen["refined"]["bound_push"] == 0.05 and seen["refined"]["bound_frac"] == 1e-6
+
+
 @pytest.mark.parametrize("reg", ["zero_first", "carry"])
 def test_the_callbacks_last_iterate_is_the_solution(reg):
     """The iteration callback reads IPOPT's iterate from CasADi's buffers (without the free

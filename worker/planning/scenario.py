@@ -740,6 +740,16 @@ class Solver(Model):
         description="Extra IPOPT options, applied to every stage after ecplan's own "
         '(e.g. {"mu_oracle": "probing"}); names as in IPOPT\'s documentation.',
     )
+    cold_ipopt: dict[str, float | int | str] = Field(
+        default_factory=dict,
+        description="Extra IPOPT options of the cold first stage only (the one from the "
+        "initial guess, on the coarsest grid), applied after ipopt. E.g. "
+        '{"bound_push": 1e-3, "bound_frac": 1e-3}: IPOPT moves the guess less far into the '
+        "interior of the variable bounds (its default 1e-2 each). On B.1 and B.2 that "
+        "shortened the cold stage (median over five nearby guesses 413 -> 330 and 170 -> "
+        "135 iterations); on A.1 and A.1-lift it was longer or failed (bench/README, "
+        "twenty-seventh session).",
+    )
     refine_from_N: int | list[int] | None = Field(
         None,
         description="Grid refinement: solve every homotopy stage on this coarser grid first, "
