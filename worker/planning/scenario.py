@@ -746,9 +746,9 @@ class Solver(Model):
         "initial guess, on the coarsest grid), applied after ipopt. E.g. "
         '{"bound_push": 1e-3, "bound_frac": 1e-3}: IPOPT moves the guess less far into the '
         "interior of the variable bounds (its default 1e-2 each). On B.1 and B.2 that "
-        "shortened the cold stage (median over five nearby guesses 413 -> 330 and 170 -> "
-        "135 iterations); on A.1 and A.1-lift it was longer or failed (bench/README, "
-        "twenty-seventh session).",
+        "shortened the cold stage (medians over six nearby guesses: 395 -> 330 and 172 -> "
+        "132 iterations); on A.1 and A.1-lift it was longer or failed, and A.2's shipped "
+        "guess no longer converged (bench/README, twenty-seventh session).",
     )
     refine_from_N: int | list[int] | None = Field(
         None,
