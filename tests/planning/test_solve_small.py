@@ -153,9 +153,10 @@ def test_fine_grid_starts_from_the_refinement_barrier(monkeypatch, scenario, ove
     assert seen[1]["mu_init"] == 1e-4
 
 
-def test_cold_ipopt_options_reach_the_cold_stage_only(monkeypatch):
-    """``solver.cold_ipopt`` is applied to the cold first stage after ``solver.ipopt``; the
-    warm and refined stages keep ``solver.ipopt`` and ecplan's own bound push."""
+def test_stage_ipopt_options_reach_their_stages_only(monkeypatch):
+    """``solver.cold_ipopt`` is applied to the cold first stage after ``solver.ipopt``, and
+    ``solver.warm_ipopt`` to the warm stages after ecplan's own barrier options; the other
+    stages keep ``solver.ipopt`` and ecplan's own options."""
     import casadi as ca
 
     from worker.planning import solve
@@ -173,6 +174,7 @@ def test_cold_ipopt_options_reach_the_cold_stage_only(monkeypatch):
         {
             "solver.ipopt": {"bound_push": 0.05, "max_soc": 2},
             "solver.cold_ipopt": {"bound_push": 1e-3, "bound_frac": 1e-3},
+            "solver.warm_ipopt": {"mu_strategy": "adaptive", "max_soc": 3},
         },
     )
     planner = solve.Planner(sc)
@@ -182,6 +184,13 @@ def test_cold_ipopt_options_reach_the_cold_stage_only(monkeypatch):
     assert seen["cold"]["max_soc"] == 2
     assert seen["warm"]["bound_push"] == 0.05 and "bound_frac" not in seen["warm"]
     assert seen["refined"]["bound_push"] == 0.05 and seen["refined"]["bound_frac"] == 1e-6
+    assert seen["warm"]["mu_strategy"] == "adaptive" and seen["warm"]["max_soc"] == 3
+    assert seen["warm"]["mu_init"] == 1e-4  # ecplan's warm start, not overridden
+    for mode in ("cold", "refined"):
+        assert seen[mode]["max_soc"] == 2
+    assert (
+        seen["cold"]["mu_strategy"] == "adaptive" and seen["refined"]["mu_strategy"] == "monotone"
+    )
 
 
 @pytest.mark.parametrize("reg", ["zero_first", "carry"])

@@ -750,6 +750,16 @@ class Solver(Model):
         "132 iterations); on A.1 and A.1-lift it was longer or failed, and A.2's shipped "
         "guess no longer converged (bench/README, twenty-seventh session).",
     )
+    warm_ipopt: dict[str, float | int | str] = Field(
+        default_factory=dict,
+        description="Extra IPOPT options of the warm stages only (the homotopy's later stages, "
+        "each from the previous stage's primal-dual point; not the fine grid's first, "
+        "refined stage), applied after ipopt. ecplan starts them with a monotone barrier "
+        'from mu_init = 1e-4; e.g. {"mu_strategy": "adaptive"} lets IPOPT choose the '
+        "barrier parameter as in the cold stage (B.1's fine calibrated stage: a median of 187 "
+        "against 254 iterations over six nearby guesses; B.2's sigma stages took twice as many; "
+        "bench/README, twenty-eighth session).",
+    )
     refine_from_N: int | list[int] | None = Field(
         None,
         description="Grid refinement: solve every homotopy stage on this coarser grid first, "
