@@ -13,7 +13,7 @@ from typing import Annotated
 
 import typer
 
-KINDS = {"paper": "bench.paper", "throughput": "bench.throughput"}
+KINDS = {"paper": "bench.paper", "throughput": "bench.throughput", "replay": "bench.replay"}
 
 
 def _bench_root() -> Path | None:
@@ -30,11 +30,13 @@ def register(app: typer.Typer) -> None:
         context_settings={"allow_extra_args": True, "ignore_unknown_options": True},
         help="Benchmarks: `ecplan bench paper [--runs R --tasks ...]` (paper tasks, engine "
         "vs baseline, linear solvers) or `ecplan bench throughput [-K 8]` (the service, 1 vs "
-        "2 workers). Options after the kind go to `python -m bench.<kind> --help`.",
+        "2 workers) or `ecplan bench replay capture|run ...` (one homotopy stage's IPOPT call "
+        "again, with other options). Options after the kind go to `python -m bench.<kind> "
+        "--help`.",
     )
     def bench(
         ctx: typer.Context,
-        kind: Annotated[str, typer.Argument(help="paper | throughput")] = "paper",
+        kind: Annotated[str, typer.Argument(help="paper | throughput | replay")] = "paper",
     ) -> None:
         if kind not in KINDS:
             typer.echo(f"unknown benchmark '{kind}': one of {', '.join(KINDS)}", err=True)

@@ -1,0 +1,203 @@
+"""Replay one homotopy stage's IPOPT call with other IPOPT options (stage-option screening).
+
+    python -m bench.replay capture TASK CALLS.pkl [--seed S] [--set key=value ...]
+    python -m bench.replay run CALLS.pkl INDEX [--variant JSON ...]
+
+``capture`` solves TASK once in this process and keeps every IPOPT call it makes (each grid's
+stages in order): the planner's scenario and screened contacts, the stage kind (cold, warm,
+refined), the call's arguments (start, bounds, parameters, multipliers) and its outcome.
+``run`` rebuilds that planner and calls IPOPT again from the same arguments, once per
+``--variant`` (extra IPOPT options, applied last for that stage kind; ``{}`` is the call as
+captured), and prints a markdown table. The same functions and options take the same
+iterations to the digit, so one stage can be screened alone in seconds instead of whole
+solves (bench/README, twenty-seventh and twenty-eighth sessions). A stage is one path:
+an option that shortens it must still be checked over whole solves from several guesses
+(``python -m bench.paper --perturb``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import pickle
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from worker.planning.scenario import Scenario
+from worker.planning.solve import Planner
+
+
+@dataclass
+class Call:
+    """One IPOPT call of a solve, as ``Planner._run_stages`` made it."""
+
+    scenario: str  # the planner's scenario (JSON)
+    screened: list[str]
+    mode: str  # cold, warm or refined
+    final: bool
+    N: int
+    args: dict[str, np.ndarray]
+    iterations: int
+    status: str
+    objective: float
+    wall_s: float
+
+
+@dataclass
+class Recorder:
+    calls: list[Call] = field(default_factory=list)
+
+
+class _RecordingSolver:
+    """An nlpsol instance that records its calls; everything else is the instance's."""
+
+    def __init__(self, fn: Any, planner: Planner, mode: str, final: bool, rec: Recorder):
+        self._fn, self._planner, self._mode, self._final, self._rec = (
+            fn,
+            planner,
+            mode,
+            final,
+            rec,
+        )
+
+    def __call__(self, **args: Any) -> dict[str, Any]:
+        t0 = time.perf_counter()
+        out = self._fn(**args)
+        st = self._fn.stats()
+        p = self._planner
+        self._rec.calls.append(
+            Call(
+                scenario=p.scenario.model_dump_json(),
+                screened=sorted(p.screened),
+                mode=self._mode,
+                final=self._final,
+                N=p.tr.N,
+                args={k: np.array(v, dtype=float) for k, v in args.items()},
+                iterations=int(st.get("iter_count", -1)),
+                status=str(st.get("return_status", "unknown")),
+                objective=float(out["f"]),
+                wall_s=time.perf_counter() - t0,
+            )
+        )
+        return out
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._fn, name)
+
+
+def recording_planner(rec: Recorder) -> type[Planner]:
+    """A Planner class whose IPOPT instances record their calls into ``rec`` (coarse and
+    screened planners are made with ``type(self)``, so they record too)."""
+
+    class RecordingPlanner(Planner):
+        def solver(self, callback: Any, mode: str = "cold", final: bool = True) -> Any:
+            return _RecordingSolver(super().solver(callback, mode, final), self, mode, final, rec)
+
+    return RecordingPlanner
+
+
+def capture(scenario: Scenario) -> tuple[list[Call], Any]:
+    """Solve ``scenario`` once; its IPOPT calls and the result."""
+    rec = Recorder()
+    result = recording_planner(rec)(scenario).solve(None)
+    return rec.calls, result
+
+
+def with_options(scenario: Scenario, mode: str, extra: dict[str, Any]) -> Scenario:
+    """``scenario`` with ``extra`` IPOPT options applied last for a stage of kind ``mode``
+    (after ``solver.ipopt`` and, for cold and warm stages, ``solver.cold_ipopt`` /
+    ``solver.warm_ipopt``)."""
+    sv = scenario.solver
+    key = {"cold": "cold_ipopt", "warm": "warm_ipopt"}.get(mode, "ipopt")
+    update = {key: {**getattr(sv, key), **extra}}
+    return scenario.model_copy(update={"solver": sv.model_copy(update=update)})
+
+
+def replay(call: Call, variants: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """IPOPT once per variant from ``call``'s arguments; one row per variant."""
+    base = Scenario.model_validate_json(call.scenario)
+    planner = Planner(base, call.screened)
+    rows = []
+    for extra in variants:
+        planner.scenario = with_options(base, call.mode, extra)
+        fn = planner.solver(None, call.mode, call.final)
+        t0 = time.perf_counter()
+        out = fn(**call.args)
+        st = fn.stats()
+        rows.append(
+            {
+                "variant": extra,
+                "iterations": int(st.get("iter_count", -1)),
+                "status": str(st.get("return_status", "unknown")),
+                "objective": float(out["f"]),
+                "wall_s": time.perf_counter() - t0,
+            }
+        )
+    planner.scenario = base
+    return rows
+
+
+def _table(call: Call, index: int, rows: list[dict[str, Any]]) -> str:
+    head = (
+        f"Call {index}: N = {call.N}, {call.mode} stage{' (final)' if call.final else ''}; "
+        f"captured {call.iterations} iterations, {call.status}, objective {call.objective:.6g}\n\n"
+        "| IPOPT options added | iterations | status | objective | wall [s] |\n"
+        "|---|---|---|---|---|\n"
+    )
+    body = "".join(
+        f"| `{json.dumps(r['variant'])}` | {r['iterations']} | {r['status']} | "
+        f"{r['objective']:.6g} | {r['wall_s']:.2f} |\n"
+        for r in rows
+    )
+    return head + body
+
+
+def main(argv: list[str] | None = None) -> int:
+    from bench.child import perturb_guesses
+    from bench.paper import parse_sets
+    from worker.planning.library import load_scenario
+
+    ap = argparse.ArgumentParser(prog="python -m bench.replay", description=__doc__.split("\n")[0])
+    sub = ap.add_subparsers(dest="cmd", required=True)
+    cap = sub.add_parser("capture", help="solve a task once and keep its IPOPT calls")
+    cap.add_argument("task")
+    cap.add_argument("out", type=Path)
+    cap.add_argument("--seed", type=int, default=0, help="guesses perturbed by 1e-12 (0: none)")
+    cap.add_argument("--set", dest="sets", action="append", default=[], help="key=value")
+    run = sub.add_parser("run", help="replay one captured call with option variants")
+    run.add_argument("calls", type=Path)
+    run.add_argument("index", type=int)
+    run.add_argument(
+        "--variant", action="append", default=[], help='extra IPOPT options as JSON, e.g. "{}"'
+    )
+    a = ap.parse_args(argv)
+    if a.cmd == "capture":
+        if a.seed:
+            perturb_guesses(1e-12, a.seed)
+        calls, result = capture(load_scenario(a.task, parse_sets(a.sets) or None))
+        # plain dicts: loadable whether this module ran as __main__ or was imported
+        a.out.write_bytes(pickle.dumps([asdict(c) for c in calls]))
+        for i, c in enumerate(calls):
+            print(
+                f"{i}: N = {c.N} {c.mode}{' final' if c.final else ''}: {c.iterations} "
+                f"iterations, {c.status}, objective {c.objective:.6g}, {c.wall_s:.1f} s"
+            )
+        print(f"solve: {result.report.status}, {result.report.iterations} iterations")
+        return 0
+    calls = [Call(**d) for d in pickle.loads(a.calls.read_bytes())]
+    if not 0 <= a.index < len(calls):
+        ap.error(f"index {a.index}: the capture holds calls 0-{len(calls) - 1}")
+    variants = [json.loads(v) for v in a.variant] or [{}]
+    for v in variants:
+        if not isinstance(v, dict):
+            ap.error(f"--variant {json.dumps(v)}: expected a JSON object of IPOPT options")
+    print(_table(calls[a.index], a.index, replay(calls[a.index], variants)), end="")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,62 @@
+"""bench.replay: captured IPOPT calls replay to the same iterations; variants reach IPOPT."""
+
+from __future__ import annotations
+
+import pickle
+
+import pytest
+
+from bench.replay import capture, main, replay, with_options
+from worker.planning.library import load_scenario
+
+# a refined grid: cold and warm stages on N = 20, then the refined stage on N = 40
+OVERRIDES = {"horizon": {"N": 40}, "solver": {"refine_from_N": 20}}
+
+
+@pytest.fixture(scope="module")
+def captured():
+    return capture(load_scenario("disk_push_small", OVERRIDES))
+
+
+def test_capture_keeps_every_stage_of_every_grid(captured):
+    calls, result = captured
+    stages = result.report.stages
+    assert result.report.success
+    assert len(calls) == len(stages)
+    assert [c.iterations for c in calls] == [st.iterations for st in stages]
+    assert calls[0].mode == "cold" and calls[0].N == 20
+    assert any(c.mode == "refined" and c.N == 40 for c in calls)
+    assert calls[-1].final and calls[-1].N == 40
+
+
+def test_a_replay_without_options_is_the_captured_call(captured):
+    calls, _ = captured
+    for call in (calls[0], calls[-1]):
+        (row,) = replay(call, [{}])
+        assert row["iterations"] == call.iterations
+        assert row["objective"] == pytest.approx(call.objective, rel=1e-12)
+
+
+def test_variant_options_reach_ipopt_for_that_stage_kind(captured):
+    calls, _ = captured
+    call = calls[0]
+    (row,) = replay(call, [{"max_iter": 2}])
+    assert call.iterations > 2
+    assert row["iterations"] == 2 and row["status"] == "Maximum_Iterations_Exceeded"
+    sc = load_scenario("disk_push_small")
+    assert with_options(sc, "cold", {"mu_init": 0.5}).solver.cold_ipopt["mu_init"] == 0.5
+    assert with_options(sc, "warm", {"mu_init": 0.5}).solver.warm_ipopt["mu_init"] == 0.5
+    assert with_options(sc, "refined", {"mu_init": 0.5}).solver.ipopt["mu_init"] == 0.5
+
+
+def test_cli_capture_then_run_prints_a_table(tmp_path, capsys):
+    out = tmp_path / "calls.pkl"
+    assert main(["capture", "disk_push_small", str(out), "--set", "horizon.N=20"]) == 0
+    calls = pickle.loads(out.read_bytes())  # plain dicts
+    assert main(["run", str(out), "0", "--variant", "{}", "--variant", '{"max_iter": 1}']) == 0
+    text = capsys.readouterr().out
+    assert f"captured {calls[0]['iterations']} iterations" in text
+    assert f"| `{{}}` | {calls[0]['iterations']} |" in text
+    assert '| `{"max_iter": 1}` | 1 | Maximum_Iterations_Exceeded |' in text
+    with pytest.raises(SystemExit):
+        main(["run", str(out), str(len(calls))])  # no such call: a clear usage error
