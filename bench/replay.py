@@ -21,7 +21,7 @@ import argparse
 import json
 import pickle
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
@@ -47,29 +47,22 @@ class Call:
     wall_s: float
 
 
-@dataclass
-class Recorder:
-    calls: list[Call] = field(default_factory=list)
-
-
 class _RecordingSolver:
     """An nlpsol instance that records its calls; everything else is the instance's."""
 
-    def __init__(self, fn: Any, planner: Planner, mode: str, final: bool, rec: Recorder):
-        self._fn, self._planner, self._mode, self._final, self._rec = (
-            fn,
-            planner,
-            mode,
-            final,
-            rec,
-        )
+    def __init__(self, fn: Any, planner: Planner, mode: str, final: bool, calls: list[Call]):
+        self._fn = fn
+        self._planner = planner
+        self._mode = mode
+        self._final = final
+        self._calls = calls
 
     def __call__(self, **args: Any) -> dict[str, Any]:
         t0 = time.perf_counter()
         out = self._fn(**args)
         st = self._fn.stats()
         p = self._planner
-        self._rec.calls.append(
+        self._calls.append(
             Call(
                 scenario=p.scenario.model_dump_json(),
                 screened=sorted(p.screened),
@@ -89,30 +82,30 @@ class _RecordingSolver:
         return getattr(self._fn, name)
 
 
-def recording_planner(rec: Recorder) -> type[Planner]:
-    """A Planner class whose IPOPT instances record their calls into ``rec`` (coarse and
+def recording_planner(calls: list[Call]) -> type[Planner]:
+    """A Planner class whose IPOPT instances append their calls to ``calls`` (coarse and
     screened planners are made with ``type(self)``, so they record too)."""
 
     class RecordingPlanner(Planner):
         def solver(self, callback: Any, mode: str = "cold", final: bool = True) -> Any:
-            return _RecordingSolver(super().solver(callback, mode, final), self, mode, final, rec)
+            fn = super().solver(callback, mode, final)
+            return _RecordingSolver(fn, self, mode, final, calls)
 
     return RecordingPlanner
 
 
 def capture(scenario: Scenario) -> tuple[list[Call], Any]:
     """Solve ``scenario`` once; its IPOPT calls and the result."""
-    rec = Recorder()
-    result = recording_planner(rec)(scenario).solve(None)
-    return rec.calls, result
+    calls: list[Call] = []
+    result = recording_planner(calls)(scenario).solve(None)
+    return calls, result
 
 
 def with_options(scenario: Scenario, mode: str, extra: dict[str, Any]) -> Scenario:
     """``scenario`` with ``extra`` IPOPT options applied last for a stage of kind ``mode``
-    (after ``solver.ipopt`` and, for cold and warm stages, ``solver.cold_ipopt`` /
-    ``solver.warm_ipopt``)."""
+    (after ``solver.ipopt`` and that kind's own, ``Solver.stage_ipopt``)."""
     sv = scenario.solver
-    key = {"cold": "cold_ipopt", "warm": "warm_ipopt"}.get(mode, "ipopt")
+    key = sv.STAGE_IPOPT_FIELDS.get(mode, "ipopt")
     update = {key: {**getattr(sv, key), **extra}}
     return scenario.model_copy(update={"solver": sv.model_copy(update=update)})
 
@@ -137,7 +130,6 @@ def replay(call: Call, variants: list[dict[str, Any]]) -> list[dict[str, Any]]:
                 "wall_s": time.perf_counter() - t0,
             }
         )
-    planner.scenario = base
     return rows
 
 

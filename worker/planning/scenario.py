@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import json
 import math
-from typing import Annotated, Any, Literal
+from typing import Annotated, Any, ClassVar, Literal
 
 from pydantic import (
     BaseModel,
@@ -766,6 +766,15 @@ class Solver(Model):
         "then resample the plan onto horizon.N and solve the last refine_stages stages there. "
         "A list of increasing grids (e.g. [40, 80]) refines through each in turn.",
     )
+
+    #: the field of extra IPOPT options of each stage kind that has its own (``stage_ipopt``)
+    STAGE_IPOPT_FIELDS: ClassVar[dict[str, str]] = {"cold": "cold_ipopt", "warm": "warm_ipopt"}
+
+    def stage_ipopt(self, mode: str) -> dict[str, float | int | str]:
+        """Extra IPOPT options of one stage kind (cold, warm), applied after ipopt; the
+        refined stage has none of its own."""
+        name = self.STAGE_IPOPT_FIELDS.get(mode)
+        return getattr(self, name) if name else {}
 
     def refine_grids(self) -> list[int]:
         """refine_from_N as a list of increasing grids (empty: no refinement)."""

@@ -339,10 +339,7 @@ class Planner:
             )
         ipopt.update(self.tr.ipopt_options())  # model-specific
         ipopt.update(s.ipopt)
-        if mode == "cold":
-            ipopt.update(s.cold_ipopt)
-        elif mode == "warm":
-            ipopt.update(s.warm_ipopt)
+        ipopt.update(s.stage_ipopt(mode))
         if s.max_wall_time_s:
             ipopt["max_wall_time"] = s.max_wall_time_s
         # The stage functions are SX, expanded and mapped; expanding the whole NLP to SX as
