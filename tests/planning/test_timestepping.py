@@ -362,6 +362,56 @@ def test_resample_onto_a_finer_grid_keeps_kinematics_and_mean_forces(slide):
     assert res.report.stages[0].name.startswith("coarse_N40/")
 
 
+def test_resampled_plan_fixes_its_clear_pairs_only_when_asked(slide):
+    """relaxation.fix_resampled_ratio: the fine grid's first stage starts with the resampled
+    plan's clear pairs fixed, by that ratio; unset, every pair stays relaxed, and a guess is
+    never fixed."""
+    over = {"horizon.N": 80, "solver.refine_from_N": 40}
+    sc = load_scenario("capsule_slide_small", {**over, "solver.relaxation.fix_resampled_ratio": 3})
+    tr = TimeSteppingTranscription(System.of(sc))
+    tr.build()
+    v = tr.resample(slide.trajectory, tr.stage_params()[-1][1])
+    lo = np.array([1e-8])
+    lb, ub = tr.stage_bounds("sigma=1e-08", lo, v, solved=False, resampled=True)
+    assert np.array_equal(lb, tr.lbx) and np.array_equal(ub, tr.polish_bounds(v, 3.0)[1])
+    assert np.sum(ub < tr.ubx) > 0
+    assert tr.stage_bounds("sigma=1e-08", lo, v, solved=False)[1] is tr.ubx  # a guess
+    plain = TimeSteppingTranscription(System.of(load_scenario("capsule_slide_small", over)))
+    plain.build()
+    assert plain.stage_bounds("sigma=1e-08", lo, v, False, True)[1] is plain.ubx
+
+
+def test_a_failed_fixed_fine_stage_runs_again_relaxed(monkeypatch):
+    """If the fine grid's first stage fails with the resampled modes fixed, it runs once
+    more from the same resampled start with every pair relaxed, and the homotopy goes on
+    from there. Forced here: every contact variable fixed at 0 (no impulse can hold the
+    capsule up, so that stage is infeasible)."""
+    sc = load_scenario(
+        "capsule_slide_small",
+        {"horizon.N": 80, "solver.refine_from_N": 40, "solver.relaxation.fix_resampled_ratio": 3},
+    )
+    starts: list[np.ndarray] = []
+    orig = TimeSteppingTranscription.stage_bounds
+
+    def stage_bounds(self, name, params, v, solved=True, resampled=False):
+        lb, ub = orig(self, name, params, v, solved, resampled)
+        if self.N == 80:
+            starts.append(np.array(v, copy=True))
+        if resampled:
+            _, C = self.layout.split(ub)
+            C[:] = 0.0
+            ub = np.maximum(self.layout.join(self.layout.split(ub)[0], C), lb)
+        return lb, ub
+
+    monkeypatch.setattr(TimeSteppingTranscription, "stage_bounds", stage_bounds)
+    res = solve_scenario(sc)
+    fine = [s for s in res.report.stages if not s.name.startswith("coarse")]
+    assert not fine[0].success
+    assert fine[1].name == f"{fine[0].name}/relaxed" and fine[1].params == fine[0].params
+    assert len(starts) == 2 and np.array_equal(starts[0], starts[1])  # the same start
+    assert res.report.success and res.checks.passed
+
+
 def test_refinement_through_a_list_of_grids():
     """refine_from_N = [20, 40] on N = 80: every stage on 20, the last refine_stages on 40,
     then on 80; grids must increase."""

@@ -686,6 +686,16 @@ class Relaxation(Model):
         "is already clear (one factor fix_ratio times the other) and relax only the rest.",
     )
     fix_ratio: float = Field(100.0, gt=1)
+    fix_resampled_ratio: float | None = Field(
+        None,
+        ge=1,
+        description="Scholtes with solver.refine_from_N: the fine grid's first stage starts with "
+        "the pairs fixed whose mode is clear at the resampled coarse plan (fix_from's rule: one "
+        "factor this many times the other; 1: every pair, by its larger factor). None: that "
+        "stage relaxes every pair. The resampled products are interpolated, not a solved "
+        "stage's, so a mode there is the coarse plan's guess; if the stage fails with them "
+        "fixed, it runs again from the same point with every pair relaxed.",
+    )
     rho_start: float = Field(1.0, gt=0, le=1e8, description="First penalty weight (penalty).")
     rho_end: float = Field(1e3, gt=0, le=1e8, description="Last penalty weight (penalty).")
     rho_factor: float = Field(10.0, gt=1, le=1e4)

@@ -769,6 +769,11 @@ class Planner:
         rescue = self.tr.rescue_stage()
         last_good = None  # (v, lam_g, lam_x) of the latest stage that succeeded
         retried = -1  # the index of the final stage's second run, if it had one
+        # the fine grid's first stage with the resampled plan's clear pairs fixed
+        # (relaxation.fix_resampled_ratio): its start, to run it again with every pair
+        # relaxed if it fails; and the index of that second run
+        resampled_start: np.ndarray | None = None
+        relaxed = -1
         i, prev = 0, None
         # the finer grids' derivatives are generated beside these stages (their IPOPT calls
         # on the instances above and numpy between them); joined when the loop ends, or
@@ -783,7 +788,10 @@ class Planner:
                 if prev is not None:
                     v = self.tr.transfer(v, stages[prev][1], params)
                 solved = prev is not None and success  # v solves the previous stage
-                lbx_i, ubx_i = self.tr.stage_bounds(name, params, v, solved)
+                resampled = prev is None and keys[i][0] == "refined"  # a coarser grid's plan
+                lbx_i, ubx_i = self.tr.stage_bounds(name, params, v, solved, resampled)
+                if resampled and np.any(ubx_i < self.tr.ubx):
+                    resampled_start = v.copy()
                 v = np.clip(v, lbx_i, ubx_i)
                 args = {"x0": v, "p": params, "lbx": lbx_i, "ubx": ubx_i, "lbg": lbg, "ubg": ubg}
                 if lam_g is not None:
@@ -811,7 +819,11 @@ class Planner:
                 stage_reports.append(
                     HomotopyStage(
                         index=stage_offset + i,
-                        name=f"{name}/again" if i == retried else name,
+                        name=f"{name}/again"
+                        if i == retried
+                        else f"{name}/relaxed"
+                        if i == relaxed
+                        else name,
                         params=self.tr.reported_params(name, params),
                         iterations=iters,
                         status=status,
@@ -835,6 +847,20 @@ class Planner:
                     hooks.clear()
                 if success:
                     last_good = (v, lam_g, lam_x)
+                elif resampled_start is not None and prev == 0 and relaxed < 0:
+                    # the fine grid's first stage failed with the resampled plan's modes
+                    # fixed (a mode change the fine grid moves): once more from the same
+                    # start with every pair relaxed, as without fix_resampled_ratio
+                    relaxed = i
+                    v, lam_g, lam_x = resampled_start, None, None
+                    stages, keys = (
+                        [*stages[:i], stages[i - 1], *stages[i:]],
+                        [
+                            *keys[:i],
+                            keys[i - 1],
+                            *keys[i:],
+                        ],
+                    )
                 elif (
                     status == "Solved_To_Acceptable_Level"
                     and i == len(stages)

@@ -200,18 +200,32 @@ class TimeSteppingTranscription(TranscriptionBase):
         return 2 if not self.penalty and self.relax.polish == "always" else 1
 
     def stage_bounds(
-        self, name: str, params: np.ndarray, v: np.ndarray, solved: bool = True
+        self,
+        name: str,
+        params: np.ndarray,
+        v: np.ndarray,
+        solved: bool = True,
+        resampled: bool = False,
     ) -> tuple[np.ndarray, np.ndarray]:
         """Polish: every pair fixed. σ stages at or below ``relaxation.fix_from``, started
-        from a solved stage (``solved``; not a guess or a resampled plan): the pairs whose
-        mode is already clear at v (one factor ``fix_ratio`` times the other) fixed, the rest
-        relaxed by σ (an active-set homotopy: fewer degenerate products each σ)."""
+        from a solved stage (``solved``; not a guess): the pairs whose mode is already clear
+        at v (one factor ``fix_ratio`` times the other) fixed, the rest relaxed by σ (an
+        active-set homotopy: fewer degenerate products each σ). A stage started from a
+        coarser grid's plan resampled onto this one (``resampled``): the same with
+        ``fix_resampled_ratio``, at any σ, if that is set; otherwise every pair relaxed."""
         if name == POLISH:
             return self.polish_bounds(v)
-        fix_from = self.relax.fix_from
-        active = solved and not self.penalty and fix_from is not None
-        if active and params[0] <= fix_from * (1 + 1e-9):
-            return self.polish_bounds(v, self.relax.fix_ratio)
+        relax = self.relax
+        if self.penalty:
+            return self.lbx, self.ubx
+        if resampled:
+            ratio = relax.fix_resampled_ratio
+            if ratio is not None:
+                return self.polish_bounds(v, ratio)
+            return self.lbx, self.ubx
+        fix_from = relax.fix_from
+        if solved and fix_from is not None and params[0] <= fix_from * (1 + 1e-9):
+            return self.polish_bounds(v, relax.fix_ratio)
         return self.lbx, self.ubx
 
     def stage_multipliers(self, name: str, lam_g: np.ndarray) -> np.ndarray:

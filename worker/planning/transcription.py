@@ -86,7 +86,7 @@ class Transcription(Protocol):
     def min_refine_stages(self) -> int: ...
 
     def stage_bounds(
-        self, name: str, params: np.ndarray, v: np.ndarray, solved: bool
+        self, name: str, params: np.ndarray, v: np.ndarray, solved: bool, resampled: bool = False
     ) -> tuple[np.ndarray, np.ndarray]: ...
 
     def rescue_stage(self) -> tuple[str, np.ndarray] | None: ...
@@ -179,10 +179,11 @@ class TranscriptionBase:
         return 1
 
     def stage_bounds(
-        self, name: str, params: np.ndarray, v: np.ndarray, solved: bool
+        self, name: str, params: np.ndarray, v: np.ndarray, solved: bool, resampled: bool = False
     ) -> tuple[np.ndarray, np.ndarray]:
         """Variable bounds of one stage, from its start point ``v`` (``solved``: ``v``
-        solves the previous stage)."""
+        solves the previous stage; ``resampled``: ``v`` is a coarser grid's plan resampled
+        onto this one)."""
         return self.lbx, self.ubx
 
     def rescue_stage(self) -> tuple[str, np.ndarray] | None:
