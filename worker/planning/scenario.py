@@ -694,7 +694,10 @@ class Relaxation(Model):
         "factor this many times the other; 1: every pair, by its larger factor). None: that "
         "stage relaxes every pair. The resampled products are interpolated, not a solved "
         "stage's, so a mode there is the coarse plan's guess; if the stage fails with them "
-        "fixed, it runs again from the same point with every pair relaxed.",
+        "fixed, it runs again from the same point with every pair relaxed. On A.2 (bench/README, "
+        "twenty-ninth session): 6-13 % fewer iterations in the median of five guesses, plans no "
+        "better, and the fixed stage failed from one or two of them; off in every bundled "
+        "scenario.",
     )
     rho_start: float = Field(1.0, gt=0, le=1e8, description="First penalty weight (penalty).")
     rho_end: float = Field(1e3, gt=0, le=1e8, description="Last penalty weight (penalty).")
