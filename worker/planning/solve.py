@@ -816,14 +816,11 @@ class Planner:
                 totals["iterations"] += iters
                 totals["t_eval"] += sum(float(st.get(f"t_wall_{k}", 0.0)) for k in EVAL_STATS)
                 totals["t_ipopt"] += float(st.get("t_wall_total", time.perf_counter() - t0))
+                rerun = "/again" if i == retried else "/relaxed" if i == relaxed else ""
                 stage_reports.append(
                     HomotopyStage(
                         index=stage_offset + i,
-                        name=f"{name}/again"
-                        if i == retried
-                        else f"{name}/relaxed"
-                        if i == relaxed
-                        else name,
+                        name=name + rerun,
                         params=self.tr.reported_params(name, params),
                         iterations=iters,
                         status=status,
@@ -853,14 +850,8 @@ class Planner:
                     # start with every pair relaxed, as without fix_resampled_ratio
                     relaxed = i
                     v, lam_g, lam_x = resampled_start, None, None
-                    stages, keys = (
-                        [*stages[:i], stages[i - 1], *stages[i:]],
-                        [
-                            *keys[:i],
-                            keys[i - 1],
-                            *keys[i:],
-                        ],
-                    )
+                    stages = [*stages[:i], stages[i - 1], *stages[i:]]
+                    keys = [*keys[:i], keys[i - 1], *keys[i:]]
                 elif (
                     status == "Solved_To_Acceptable_Level"
                     and i == len(stages)
