@@ -10,6 +10,7 @@ import sys
 import time
 
 import httpx
+import pytest
 
 from worker.cli.service_cmds import free_port
 
@@ -34,7 +35,19 @@ def test_api_keys_on_real_server(stack, until):
         assert c.get(f"/v1/plans/{job_id}/result", headers=a).status_code == 200
 
 
-def test_ecplan_serve_runs_the_stack_and_stops_on_ctrl_c(tmp_path):
+def _ignore_sigint() -> None:
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
+@pytest.mark.parametrize(
+    "how",
+    [
+        "ctrl_c",  # SIGINT to the whole process group, as a terminal's Ctrl-C
+        "ctrl_c_ignored",  # the same, serve started with SIGINT ignored (a background job)
+        "sigterm",  # SIGTERM to serve alone (kill, docker stop, systemd)
+    ],
+)
+def test_ecplan_serve_runs_the_stack_and_stops_on_ctrl_c(tmp_path, how):
     api_port, viewer_port = free_port(), free_port()
     env = {k: v for k, v in os.environ.items() if not k.startswith("ECPLAN_")}
     proc = subprocess.Popen(
@@ -55,6 +68,7 @@ def test_ecplan_serve_runs_the_stack_and_stops_on_ctrl_c(tmp_path):
         stderr=subprocess.PIPE,
         text=True,
         start_new_session=True,
+        preexec_fn=_ignore_sigint if how == "ctrl_c_ignored" else None,
     )
     try:
         lines = []
@@ -80,9 +94,14 @@ def test_ecplan_serve_runs_the_stack_and_stops_on_ctrl_c(tmp_path):
             time.sleep(0.2)
         assert (tmp_path / "redis" / "appendonlydir").exists()  # private redis, persistent
     finally:
-        os.killpg(proc.pid, signal.SIGINT)
+        if how == "sigterm":
+            proc.send_signal(signal.SIGTERM)
+        else:
+            os.killpg(proc.pid, signal.SIGINT)
         rc = proc.wait(30)
-    assert rc in (0, 130, -2), proc.stderr.read()
+    err = proc.stderr.read()
+    assert rc in (0, 130, -2), err
+    assert "stopping ..." in err and "a process exited" not in err, err
     for port in (api_port, viewer_port):
         with socket.socket() as s:
             assert s.connect_ex(("127.0.0.1", port)) != 0, f"port {port} still served"

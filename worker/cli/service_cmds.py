@@ -5,6 +5,7 @@ from __future__ import annotations
 import importlib.util
 import os
 import shutil
+import signal
 import socket
 import subprocess
 import sys
@@ -151,6 +152,18 @@ def register(app: typer.Typer) -> None:
         os.environ.update(THREAD_ENV)
         os.execv(sys.executable, worker_argv(concurrency, name, log_level))
 
+    def _stop_on_signals() -> None:
+        """SIGINT and SIGTERM stop the stack in order (KeyboardInterrupt in serve's loop),
+        also where serve was started with SIGINT ignored (a background job of a shell
+        without job control): its children, in its process group, still get a Ctrl-C or
+        a group's SIGINT and exit, and serve would report them as crashed instead."""
+
+        def interrupt(signum: int, _frame: object) -> None:
+            raise KeyboardInterrupt(signal.Signals(signum).name)
+
+        signal.signal(signal.SIGINT, interrupt)
+        signal.signal(signal.SIGTERM, interrupt)
+
     @app.command()
     def serve(
         host: Annotated[str, typer.Option(help="Interface for API and viewer.")] = "127.0.0.1",
@@ -166,6 +179,7 @@ def register(app: typer.Typer) -> None:
         set), the API, workers and the viewer. Ctrl-C stops everything it started."""
         data_dir = data_dir.resolve()
         data_dir.mkdir(parents=True, exist_ok=True)
+        _stop_on_signals()
         env = dict(os.environ, **THREAD_ENV)
         env.setdefault("ECPLAN_DATA_DIR", str(data_dir))
         procs: list[subprocess.Popen] = []
