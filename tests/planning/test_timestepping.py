@@ -654,6 +654,31 @@ def test_cone_smoothing_homotopy_follows_sigma_down_to_cone_epsilon():
     assert [s.params.get("cone_epsilon") for s in res.report.stages][0] == 0.1
 
 
+def test_cone_smoothing_can_fall_slower_than_sigma():
+    """contact_model.cone_epsilon_exponent: ε ∝ σ^exponent after the first stage (0.5: a
+    factor sqrt(10) a stage where σ falls by 10), from the start down to cone_epsilon, and
+    cone_epsilon at the last σ whatever the exponent."""
+    for exponent in (0.5, 0.3):
+        sc = load_scenario(
+            "capsule_slide_small",
+            {
+                "contact_model.cone_epsilon_start": 0.01,
+                "contact_model.cone_epsilon_exponent": exponent,
+            },
+        )
+        tr = TimeSteppingTranscription(System.of(sc))
+        tr.build()
+        stages = tr.stage_params()
+        sig = [p[0] for _, p in stages]
+        eps = [p[1] for _, p in stages]
+        want = [min(0.01, max(1e-4, 0.01 * (s / sig[0]) ** exponent)) for s in sig]
+        np.testing.assert_allclose(eps[:-1], want[:-1], rtol=1e-12)
+        assert eps[-1] == sc.contact_model.cone_epsilon == 1e-4
+    assert want[-2] > 3e-4 and want[-1] > 1.5e-4  # 0.3 alone would not reach it
+    with pytest.raises(ScenarioError):
+        load_scenario("capsule_slide_small", {"contact_model.cone_epsilon_exponent": 0})
+
+
 def test_cone_smoothing_homotopy_validation():
     base = scenario_dict("capsule_slide_small")
     for over, msg in (

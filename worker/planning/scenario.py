@@ -446,6 +446,15 @@ class TimeSteppingModel(Model):
         "sigma, down to cone_epsilon (which the last stages and the polish use). Off (None) by "
         "default; metric cone, Scholtes relaxation.",
     )
+    cone_epsilon_exponent: float = Field(
+        1.0,
+        gt=0,
+        le=1,
+        description="With cone_epsilon_start: the later stages' eps proportional to sigma to "
+        "this power (1: proportional to sigma; 0.5: eps falls by sqrt(10) where sigma falls "
+        "by 10, so each stage tightens (9c) less at once); the last sigma stage always uses "
+        "cone_epsilon.",
+    )
     impulse_limit: float = Field(
         100.0, gt=0, description="Bound on each impulse, in units of m g h (safety limit)."
     )

@@ -179,12 +179,17 @@ class TimeSteppingTranscription(TranscriptionBase):
         return out
 
     def smoothing(self, sigma: float) -> float:
-        """(9c)'s ε at a σ stage: ``cone_epsilon_start`` at the first σ, proportional to σ
-        after it, never below ``cone_epsilon`` (without a start: cone_epsilon throughout)."""
+        """(9c)'s ε at a σ stage: ``cone_epsilon_start`` at the first σ, proportional to
+        σ^``cone_epsilon_exponent`` after it, never below ``cone_epsilon``, and
+        ``cone_epsilon`` at the last σ (without a start: cone_epsilon throughout)."""
         eps, start = self.cm.cone_epsilon, self.cm.cone_epsilon_start
         if start is None:
             return eps
-        return float(min(start, max(eps, start * sigma / self.relax.sigmas()[0])))
+        sigmas = self.relax.sigmas()
+        if sigma <= sigmas[-1] * (1 + 1e-9):  # the last σ stage: the model's own ε
+            return eps
+        ratio = (sigma / sigmas[0]) ** self.cm.cone_epsilon_exponent
+        return float(min(start, max(eps, start * ratio)))
 
     def rescue_stage(self) -> tuple[str, np.ndarray] | None:
         """The stage that replaces the rest of the homotopy when a σ stage fails (solved from
