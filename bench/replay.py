@@ -2,6 +2,7 @@
 
     python -m bench.replay capture TASK CALLS.pkl [--seed S] [--set key=value ...]
     python -m bench.replay run CALLS.pkl INDEX [--variant JSON ...]
+    python -m bench.replay curvature CALLS.pkl INDEX --stop K
 
 ``capture`` solves TASK once in this process and keeps every IPOPT call it makes (each grid's
 stages in order): the planner's scenario and screened contacts, the stage kind (cold, warm,
@@ -12,7 +13,10 @@ captured), and prints a markdown table. The same functions and options take the 
 iterations to the digit, so one stage can be screened alone in seconds instead of whole
 solves (bench/README, twenty-seventh and twenty-eighth sessions). A stage is one path:
 an option that shortens it must still be checked over whole solves from several guesses
-(``python -m bench.paper --perturb``).
+(``python -m bench.paper --perturb``). ``curvature`` runs a call for K iterations and splits
+IPOPT's Lagrangian Hessian at the point it stopped by constraint group (each group's rows
+with their multipliers, the objective alone): the lowest and highest eigenvalue of each part
+say which rows need IPOPT's inertia correction (bench/README, twenty-ninth session).
 """
 
 from __future__ import annotations
@@ -133,6 +137,69 @@ def replay(call: Call, variants: list[dict[str, Any]]) -> list[dict[str, Any]]:
     return rows
 
 
+#: ``curvature`` computes dense eigenvalues: grids up to this many variables
+CURVATURE_MAX_N = 8000
+
+
+def hessian_parts(call: Call, stop: int) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
+    """IPOPT from ``call``'s arguments for at most ``stop`` iterations; its stats and, at
+    the point it stopped, the Lagrangian Hessian (dense, symmetric) split into the
+    objective's part and each constraint group's (its rows' multipliers only); the parts
+    sum to the whole (``"total"``)."""
+    base = Scenario.model_validate_json(call.scenario)
+    planner = Planner(base, call.screened)
+    planner.scenario = with_options(base, call.mode, {"max_iter": stop})
+    fn = planner.solver(None, call.mode, call.final)
+    out = fn(**call.args)
+    st = fn.stats()
+    x, lam = np.array(out["x"]).ravel(), np.array(out["lam_g"]).ravel()
+    hess = fn.get_function("nlp_hess_l")
+
+    def part(lam_f: float, lam_g: np.ndarray) -> np.ndarray:
+        res = hess(x, call.args["p"], lam_f, lam_g)
+        t = np.array((res[0] if isinstance(res, list | tuple) else res).full())
+        return t + t.T - np.diag(np.diag(t)) if not np.allclose(t, t.T) else t
+
+    parts = {"objective": part(1.0, np.zeros_like(lam))}
+    for grp in planner.tr.groups:
+        y = np.zeros_like(lam)
+        y[grp.rows] = lam[grp.rows]
+        parts[grp.name] = part(0.0, y)
+    parts["total"] = part(1.0, lam)
+    info = {
+        "iterations": int(st.get("iter_count", -1)),
+        "status": str(st.get("return_status", "unknown")),
+        "max_multiplier": {
+            g.name: float(np.abs(lam[g.rows]).max(initial=0.0)) for g in planner.tr.groups
+        },
+        "rows": {g.name: int(g.rows.size) for g in planner.tr.groups},
+    }
+    return info, parts
+
+
+def curvature(call: Call, stop: int) -> str:
+    """``hessian_parts`` as a markdown table: per part its rows, largest multiplier and
+    lowest / highest eigenvalue."""
+    if call.args["x0"].size > CURVATURE_MAX_N:
+        raise ValueError(
+            f"{call.args['x0'].size} variables: dense eigenvalues up to {CURVATURE_MAX_N} "
+            "(capture with a coarser grid)"
+        )
+    info, parts = hessian_parts(call, stop)
+    out = [
+        f"After {info['iterations']} iterations ({info['status']}):\n",
+        "| part | rows | max multiplier | lowest eigenvalue | highest eigenvalue |",
+        "|---|---|---|---|---|",
+    ]
+    for name, h in parts.items():
+        w = np.linalg.eigvalsh(h)
+        rows = info["rows"].get(name, "")
+        ymax = info["max_multiplier"].get(name)
+        y = f"{ymax:.3g}" if ymax is not None else ""
+        out.append(f"| {name} | {rows} | {y} | {w[0]:.3g} | {w[-1]:.3g} |")
+    return "\n".join(out) + "\n"
+
+
 def _table(call: Call, index: int, rows: list[dict[str, Any]]) -> str:
     head = (
         f"Call {index}: N = {call.N}, {call.mode} stage{' (final)' if call.final else ''}; "
@@ -166,6 +233,10 @@ def main(argv: list[str] | None = None) -> int:
     run.add_argument(
         "--variant", action="append", default=[], help='extra IPOPT options as JSON, e.g. "{}"'
     )
+    cur = sub.add_parser("curvature", help="a captured call's Hessian by constraint group")
+    cur.add_argument("calls", type=Path)
+    cur.add_argument("index", type=int)
+    cur.add_argument("--stop", type=int, default=50, help="IPOPT iterations before the split")
     a = ap.parse_args(argv)
     if a.cmd == "capture":
         if a.seed:
@@ -183,6 +254,9 @@ def main(argv: list[str] | None = None) -> int:
     calls = [Call(**d) for d in pickle.loads(a.calls.read_bytes())]
     if not 0 <= a.index < len(calls):
         ap.error(f"index {a.index}: the capture holds calls 0-{len(calls) - 1}")
+    if a.cmd == "curvature":
+        print(curvature(calls[a.index], a.stop), end="")
+        return 0
     variants = [json.loads(v) for v in a.variant] or [{}]
     for v in variants:
         if not isinstance(v, dict):

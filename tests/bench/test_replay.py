@@ -4,10 +4,13 @@ from __future__ import annotations
 
 import pickle
 
+import numpy as np
 import pytest
 
-from bench.replay import capture, main, replay, with_options
+from bench.replay import capture, curvature, hessian_parts, main, replay, with_options
 from worker.planning.library import load_scenario
+from worker.planning.scenario import Scenario
+from worker.planning.solve import Planner
 
 # a refined grid: cold and warm stages on N = 20, then the refined stage on N = 40
 OVERRIDES = {"horizon": {"N": 40}, "solver": {"refine_from_N": 20}}
@@ -60,3 +63,21 @@ def test_cli_capture_then_run_prints_a_table(tmp_path, capsys):
     assert '| `{"max_iter": 1}` | 1 | Maximum_Iterations_Exceeded |' in text
     with pytest.raises(SystemExit):
         main(["run", str(out), str(len(calls))])  # no such call: a clear usage error
+
+
+def test_the_hessian_splits_by_constraint_group(captured):
+    """curvature: IPOPT's Lagrangian Hessian at the point a call stopped, split into the
+    objective's part and each group's; the parts sum to the whole, each is symmetric."""
+    calls, _ = captured
+    call = calls[1]  # a warm stage: multipliers from the stage before
+    info, parts = hessian_parts(call, 3)
+    assert info["iterations"] == 3
+    planner = Planner(Scenario.model_validate_json(call.scenario), call.screened)
+    names = [g.name for g in planner.tr.groups]
+    assert len(names) >= 2 and list(parts) == ["objective", *names, "total"]
+    total = parts.pop("total")
+    np.testing.assert_allclose(sum(parts.values()), total, rtol=1e-9, atol=1e-9)
+    assert all(np.array_equal(h, h.T) for h in parts.values())
+    assert any(np.abs(h).max() > 0 for name, h in parts.items() if name != "objective")
+    text = curvature(call, 3)
+    assert text.startswith("After 3 iterations") and "| total |" in text
