@@ -30,9 +30,9 @@ def register(app: typer.Typer) -> None:
         context_settings={"allow_extra_args": True, "ignore_unknown_options": True},
         help="Benchmarks: `ecplan bench paper [--runs R --tasks ...]` (paper tasks, engine "
         "vs baseline, linear solvers) or `ecplan bench throughput [-K 8]` (the service, 1 vs "
-        "2 workers) or `ecplan bench replay capture|run ...` (one homotopy stage's IPOPT call "
-        "again, with other options). Options after the kind go to `python -m bench.<kind> "
-        "--help`.",
+        "2 workers) or `ecplan bench replay capture|run|curvature ...` (one homotopy stage's "
+        "IPOPT call again, with other options, or its Hessian by constraint group). Options "
+        "after the kind go to `python -m bench.<kind> --help`.",
     )
     def bench(
         ctx: typer.Context,
