@@ -769,10 +769,10 @@ class Planner:
         rescue = self.tr.rescue_stage()
         last_good = None  # (v, lam_g, lam_x) of the latest stage that succeeded
         retried = -1  # the index of the final stage's second run, if it had one
-        # the fine grid's first stage with the resampled plan's clear pairs fixed
-        # (relaxation.fix_resampled_ratio): its start, to run it again with every pair
-        # relaxed if it fails; and the index of that second run
-        resampled_start: np.ndarray | None = None
+        # the start of the stage just run, if it was the fine grid's first with the resampled
+        # plan's clear pairs fixed (relaxation.fix_resampled_ratio), to run it again with
+        # every pair relaxed if it fails; and the index of that second run
+        fixed_start: np.ndarray | None = None
         relaxed = -1
         i, prev = 0, None
         # the finer grids' derivatives are generated beside these stages (their IPOPT calls
@@ -790,8 +790,7 @@ class Planner:
                 solved = prev is not None and success  # v solves the previous stage
                 resampled = prev is None and keys[i][0] == "refined"  # a coarser grid's plan
                 lbx_i, ubx_i = self.tr.stage_bounds(name, params, v, solved, resampled)
-                if resampled and np.any(ubx_i < self.tr.ubx):
-                    resampled_start = v.copy()
+                fixed_start = v.copy() if resampled and np.any(ubx_i < self.tr.ubx) else None
                 v = np.clip(v, lbx_i, ubx_i)
                 args = {"x0": v, "p": params, "lbx": lbx_i, "ubx": ubx_i, "lbg": lbg, "ubg": ubg}
                 if lam_g is not None:
@@ -844,12 +843,13 @@ class Planner:
                     hooks.clear()
                 if success:
                     last_good = (v, lam_g, lam_x)
-                elif resampled_start is not None and prev == 0 and relaxed < 0:
+                elif fixed_start is not None:
                     # the fine grid's first stage failed with the resampled plan's modes
                     # fixed (a mode change the fine grid moves): once more from the same
-                    # start with every pair relaxed, as without fix_resampled_ratio
+                    # start with every pair relaxed, as without fix_resampled_ratio (that
+                    # run is not resampled, so it fixes nothing and is not rerun)
                     relaxed = i
-                    v, lam_g, lam_x = resampled_start, None, None
+                    v, lam_g, lam_x = fixed_start, None, None
                     stages = [*stages[:i], stages[i - 1], *stages[i:]]
                     keys = [*keys[:i], keys[i - 1], *keys[i:]]
                 elif (
