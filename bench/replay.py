@@ -1,7 +1,7 @@
 """Replay one homotopy stage's IPOPT call with other IPOPT options (stage-option screening).
 
     python -m bench.replay capture TASK CALLS.pkl [--seed S] [--set key=value ...]
-    python -m bench.replay run CALLS.pkl INDEX [--variant JSON ...]
+    python -m bench.replay run CALLS.pkl INDEX [--variant JSON ...] [--param NAME=VALUE ...]
     python -m bench.replay curvature CALLS.pkl INDEX --stop K
 
 ``capture`` solves TASK once in this process and keeps every IPOPT call it makes (each grid's
@@ -9,7 +9,8 @@ stages in order): the planner's scenario and screened contacts, the stage kind (
 refined), the call's arguments (start, bounds, parameters, multipliers) and its outcome.
 ``run`` rebuilds that planner and calls IPOPT again from the same arguments, once per
 ``--variant`` (extra IPOPT options, applied last for that stage kind; ``{}`` is the call as
-captured), and prints a markdown table. The same functions and options take the same
+captured), and prints a markdown table; ``--param`` replaces a stage parameter (σ, ε) of the
+call, to screen a homotopy schedule stage by stage. The same functions and options take the same
 iterations to the digit, so one stage can be screened alone in seconds instead of whole
 solves (bench/README, twenty-seventh and twenty-eighth sessions). A stage is one path:
 an option that shortens it must still be checked over whole solves from several guesses
@@ -114,16 +115,36 @@ def with_options(scenario: Scenario, mode: str, extra: dict[str, Any]) -> Scenar
     return scenario.model_copy(update={"solver": sv.model_copy(update=update)})
 
 
-def replay(call: Call, variants: list[dict[str, Any]]) -> list[dict[str, Any]]:
-    """IPOPT once per variant from ``call``'s arguments; one row per variant."""
+def stage_args(call: Call, planner: Planner, params: dict[str, float]) -> dict[str, np.ndarray]:
+    """``call``'s arguments with some of its stage parameters replaced, by name (the model's
+    ``param_names``, e.g. sigma and cone_epsilon of the time-stepping model; its
+    cone_epsilon reaches the NLP only with ``contact_model.cone_epsilon_start``)."""
+    names = planner.tr.param_names()
+    unknown = sorted(set(params) - set(names))
+    if unknown:
+        raise ValueError(f"unknown stage parameter(s) {unknown}: this model's are {list(names)}")
+    args = dict(call.args)
+    p = np.array(args["p"], dtype=float)
+    for name, value in params.items():
+        p[names.index(name)] = value
+    args["p"] = p
+    return args
+
+
+def replay(
+    call: Call, variants: list[dict[str, Any]], params: dict[str, float] | None = None
+) -> list[dict[str, Any]]:
+    """IPOPT once per variant from ``call``'s arguments (its stage parameters replaced by
+    ``params``, ``stage_args``); one row per variant."""
     base = Scenario.model_validate_json(call.scenario)
     planner = Planner(base, call.screened)
+    args = stage_args(call, planner, params or {})
     rows = []
     for extra in variants:
         planner.scenario = with_options(base, call.mode, extra)
         fn = planner.solver(None, call.mode, call.final)
         t0 = time.perf_counter()
-        out = fn(**call.args)
+        out = fn(**args)
         st = fn.stats()
         rows.append(
             {
@@ -200,10 +221,14 @@ def curvature(call: Call, stop: int) -> str:
     return "\n".join(out) + "\n"
 
 
-def _table(call: Call, index: int, rows: list[dict[str, Any]]) -> str:
+def _table(
+    call: Call, index: int, rows: list[dict[str, Any]], params: dict[str, float] | None = None
+) -> str:
+    changed = ", ".join(f"{k} = {v:g}" for k, v in (params or {}).items())
     head = (
         f"Call {index}: N = {call.N}, {call.mode} stage{' (final)' if call.final else ''}; "
-        f"captured {call.iterations} iterations, {call.status}, objective {call.objective:.6g}\n\n"
+        f"captured {call.iterations} iterations, {call.status}, objective {call.objective:.6g}"
+        f"{f'; replayed with {changed}' if changed else ''}\n\n"
         "| IPOPT options added | iterations | status | objective | wall [s] |\n"
         "|---|---|---|---|---|\n"
     )
@@ -233,6 +258,13 @@ def main(argv: list[str] | None = None) -> int:
     run.add_argument(
         "--variant", action="append", default=[], help='extra IPOPT options as JSON, e.g. "{}"'
     )
+    run.add_argument(
+        "--param",
+        dest="params",
+        action="append",
+        default=[],
+        help="a stage parameter replaced, NAME=VALUE (e.g. sigma=1e-5, cone_epsilon=1e-3)",
+    )
     cur = sub.add_parser("curvature", help="a captured call's Hessian by constraint group")
     cur.add_argument("calls", type=Path)
     cur.add_argument("index", type=int)
@@ -261,7 +293,20 @@ def main(argv: list[str] | None = None) -> int:
     for v in variants:
         if not isinstance(v, dict):
             ap.error(f"--variant {json.dumps(v)}: expected a JSON object of IPOPT options")
-    print(_table(calls[a.index], a.index, replay(calls[a.index], variants)), end="")
+    params: dict[str, float] = {}
+    for item in a.params:
+        name, sep, value = item.partition("=")
+        try:
+            if not sep:
+                raise ValueError(item)
+            params[name] = float(value)
+        except ValueError:
+            ap.error(f"--param {item}: expected NAME=VALUE with a number")
+    try:
+        rows = replay(calls[a.index], variants, params)
+    except ValueError as e:
+        ap.error(str(e))
+    print(_table(calls[a.index], a.index, rows, params), end="")
     return 0
 
 

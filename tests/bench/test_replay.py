@@ -7,7 +7,15 @@ import pickle
 import numpy as np
 import pytest
 
-from bench.replay import capture, curvature, hessian_parts, main, replay, with_options
+from bench.replay import (
+    capture,
+    curvature,
+    hessian_parts,
+    main,
+    replay,
+    stage_args,
+    with_options,
+)
 from worker.planning.library import load_scenario
 from worker.planning.scenario import Scenario
 from worker.planning.solve import Planner
@@ -52,6 +60,26 @@ def test_variant_options_reach_ipopt_for_that_stage_kind(captured):
     assert with_options(sc, "refined", {"mu_init": 0.5}).solver.ipopt["mu_init"] == 0.5
 
 
+def test_stage_parameters_can_be_replaced_by_name(captured):
+    """--param: a call replayed with one of its stage parameters changed solves another NLP;
+    the captured values by name are the captured call; an unknown name is refused."""
+    calls, _ = captured
+    call = calls[-1]
+    planner = Planner(Scenario.model_validate_json(call.scenario), call.screened)
+    names = planner.tr.param_names()
+    same = dict(zip(names, call.args["p"].tolist(), strict=True))
+    assert np.array_equal(stage_args(call, planner, same)["p"], call.args["p"])
+    (row,) = replay(call, [{}], same)
+    assert row["iterations"] == call.iterations
+    changed = {names[0]: 2.0 * float(call.args["p"][0])}
+    moved = stage_args(call, planner, changed)["p"]
+    assert moved[0] == changed[names[0]] and np.array_equal(moved[1:], call.args["p"][1:])
+    (other,) = replay(call, [{}], changed)
+    assert other["objective"] != pytest.approx(call.objective, rel=1e-9)
+    with pytest.raises(ValueError, match="unknown stage parameter"):
+        stage_args(call, planner, {"no_such_parameter": 1.0})
+
+
 def test_cli_capture_then_run_prints_a_table(tmp_path, capsys):
     out = tmp_path / "calls.pkl"
     assert main(["capture", "disk_push_small", str(out), "--set", "horizon.N=20"]) == 0
@@ -63,6 +91,11 @@ def test_cli_capture_then_run_prints_a_table(tmp_path, capsys):
     assert '| `{"max_iter": 1}` | 1 | Maximum_Iterations_Exceeded |' in text
     with pytest.raises(SystemExit):
         main(["run", str(out), str(len(calls))])  # no such call: a clear usage error
+    assert main(["run", str(out), "0", "--param", "c1=150"]) == 0
+    assert "replayed with c1 = 150" in capsys.readouterr().out
+    for bad in ("c1", "c1=x", "nope=1"):  # no value, not a number, not this model's
+        with pytest.raises(SystemExit):
+            main(["run", str(out), "0", "--param", bad])
 
 
 def test_the_hessian_splits_by_constraint_group(captured):
