@@ -30,6 +30,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
+import casadi as ca
 import numpy as np
 
 from worker.planning.scenario import Scenario
@@ -158,15 +159,24 @@ def replay(
     return rows
 
 
-#: ``curvature`` computes dense eigenvalues: grids up to this many variables
+#: ``curvature`` computes dense eigenvalues up to this many variables, Lanczos estimates above
 CURVATURE_MAX_N = 8000
+#: Lanczos steps of ``curvature`` on grids above CURVATURE_MAX_N
+LANCZOS_STEPS = 150
 
 
-def hessian_parts(call: Call, stop: int) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
+def _symmetric(t: ca.DM) -> ca.DM:
+    """The full symmetric matrix of a Hessian CasADi may give as one triangle."""
+    return t if t.sparsity().is_symmetric() else t + t.T - ca.diag(ca.diag(t))
+
+
+def hessian_parts(
+    call: Call, stop: int, sparse: bool = False
+) -> tuple[dict[str, Any], dict[str, Any]]:
     """IPOPT from ``call``'s arguments for at most ``stop`` iterations; its stats and, at
-    the point it stopped, the Lagrangian Hessian (dense, symmetric) split into the
-    objective's part and each constraint group's (its rows' multipliers only); the parts
-    sum to the whole (``"total"``)."""
+    the point it stopped, the Lagrangian Hessian (symmetric; dense numpy arrays, or sparse
+    ``casadi.DM`` with ``sparse``) split into the objective's part and each constraint
+    group's (its rows' multipliers only); the parts sum to the whole (``"total"``)."""
     base = Scenario.model_validate_json(call.scenario)
     planner = Planner(base, call.screened)
     planner.scenario = with_options(base, call.mode, {"max_iter": stop})
@@ -176,10 +186,10 @@ def hessian_parts(call: Call, stop: int) -> tuple[dict[str, Any], dict[str, np.n
     x, lam = np.array(out["x"]).ravel(), np.array(out["lam_g"]).ravel()
     hess = fn.get_function("nlp_hess_l")
 
-    def part(lam_f: float, lam_g: np.ndarray) -> np.ndarray:
+    def part(lam_f: float, lam_g: np.ndarray) -> Any:
         res = hess(x, call.args["p"], lam_f, lam_g)
-        t = np.array((res[0] if isinstance(res, list | tuple) else res).full())
-        return t + t.T - np.diag(np.diag(t)) if not np.allclose(t, t.T) else t
+        t = _symmetric(ca.DM(res[0] if isinstance(res, list | tuple) else res))
+        return t if sparse else np.array(t.full())
 
     parts = {"objective": part(1.0, np.zeros_like(lam))}
     for grp in planner.tr.groups:
@@ -198,26 +208,64 @@ def hessian_parts(call: Call, stop: int) -> tuple[dict[str, Any], dict[str, np.n
     return info, parts
 
 
+def lanczos_extremes(h: ca.DM, steps: int = LANCZOS_STEPS, seed: int = 0) -> tuple[float, float]:
+    """Estimates of the lowest and highest eigenvalue of the symmetric sparse ``h``: the
+    extreme Ritz values of ``steps`` Lanczos steps (full reorthogonalisation) from a seeded
+    random start. They lie inside the spectrum and reach its ends first (exact once
+    ``steps`` >= the size); enough to say which part needs an inertia correction of 1e9."""
+    n = h.shape[0]
+    rows, cols = (np.array(a, dtype=np.int64) for a in h.sparsity().get_triplet())
+    vals = np.array(h.nonzeros(), dtype=float)
+
+    def matvec(v: np.ndarray) -> np.ndarray:
+        return np.bincount(rows, weights=vals * v[cols], minlength=n)
+
+    m = min(steps, n)
+    basis = np.zeros((m, n))
+    q = np.random.default_rng(seed).standard_normal(n)
+    q /= np.linalg.norm(q)
+    alpha: list[float] = []
+    beta: list[float] = []
+    for j in range(m):
+        basis[j] = q
+        w = matvec(q) - (beta[-1] * basis[j - 1] if beta else 0.0)
+        alpha.append(float(w @ q))
+        for _ in range(2):  # against every basis vector so far; twice is enough
+            w -= basis[: j + 1].T @ (basis[: j + 1] @ w)
+        b = float(np.linalg.norm(w))
+        scale = max(abs(a) for a in [*alpha, *beta])
+        if j == m - 1 or b <= 1e-10 * scale:
+            break  # an invariant subspace (or the last step): T's eigenvalues are h's
+        beta.append(b)
+        q = w / b
+    k = len(alpha)
+    t = np.diag(alpha) + np.diag(beta[: k - 1], 1) + np.diag(beta[: k - 1], -1)
+    ev = np.linalg.eigvalsh(t)
+    return float(ev[0]), float(ev[-1])
+
+
 def curvature(call: Call, stop: int) -> str:
     """``hessian_parts`` as a markdown table: per part its rows, largest multiplier and
-    lowest / highest eigenvalue."""
-    if call.args["x0"].size > CURVATURE_MAX_N:
-        raise ValueError(
-            f"{call.args['x0'].size} variables: dense eigenvalues up to {CURVATURE_MAX_N} "
-            "(capture with a coarser grid)"
-        )
-    info, parts = hessian_parts(call, stop)
+    lowest / highest eigenvalue (dense up to CURVATURE_MAX_N variables, Lanczos estimates
+    of LANCZOS_STEPS steps above)."""
+    dense = call.args["x0"].size <= CURVATURE_MAX_N
+    info, parts = hessian_parts(call, stop, sparse=not dense)
+    how = "eigenvalues" if dense else f"eigenvalues: Lanczos estimates ({LANCZOS_STEPS} steps)"
     out = [
-        f"After {info['iterations']} iterations ({info['status']}):\n",
+        f"After {info['iterations']} iterations ({info['status']}; {how}):\n",
         "| part | rows | max multiplier | lowest eigenvalue | highest eigenvalue |",
         "|---|---|---|---|---|",
     ]
     for name, h in parts.items():
-        w = np.linalg.eigvalsh(h)
+        if dense:
+            w = np.linalg.eigvalsh(h)
+            lo, hi = w[0], w[-1]
+        else:
+            lo, hi = lanczos_extremes(h)
         rows = info["rows"].get(name, "")
         ymax = info["max_multiplier"].get(name)
         y = f"{ymax:.3g}" if ymax is not None else ""
-        out.append(f"| {name} | {rows} | {y} | {w[0]:.3g} | {w[-1]:.3g} |")
+        out.append(f"| {name} | {rows} | {y} | {lo:.3g} | {hi:.3g} |")
     return "\n".join(out) + "\n"
 
 

@@ -11,6 +11,7 @@ from bench.replay import (
     capture,
     curvature,
     hessian_parts,
+    lanczos_extremes,
     main,
     replay,
     stage_args,
@@ -114,3 +115,26 @@ def test_the_hessian_splits_by_constraint_group(captured):
     assert any(np.abs(h).max() > 0 for name, h in parts.items() if name != "objective")
     text = curvature(call, 3)
     assert text.startswith("After 3 iterations") and "| total |" in text
+
+
+def test_lanczos_estimates_the_extreme_eigenvalues(captured, monkeypatch):
+    """curvature on grids too large for dense eigenvalues: Lanczos on the sparse parts is
+    exact once its steps cover the size, and lies inside the spectrum with fewer steps."""
+    import bench.replay as rp
+
+    calls, _ = captured
+    call = calls[1]
+    info, dense = hessian_parts(call, 3)
+    _, sparse = hessian_parts(call, 3, sparse=True)
+    for name, h in dense.items():
+        np.testing.assert_array_equal(np.array(sparse[name].full()), h)
+        w = np.linalg.eigvalsh(h)
+        radius = max(abs(w[0]), abs(w[-1]), 1e-300)
+        lo, hi = lanczos_extremes(sparse[name], steps=h.shape[0])
+        assert abs(lo - w[0]) <= 1e-8 * radius and abs(hi - w[-1]) <= 1e-8 * radius, name
+        lo, hi = lanczos_extremes(sparse[name], steps=10)
+        assert w[0] - 1e-9 * radius <= lo <= hi <= w[-1] + 1e-9 * radius, name
+    assert any(np.abs(h).max() > 0 for h in dense.values())
+    monkeypatch.setattr(rp, "CURVATURE_MAX_N", 0)
+    text = curvature(call, 3)
+    assert "Lanczos estimates" in text and "| total |" in text
