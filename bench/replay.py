@@ -226,6 +226,7 @@ def lanczos_extremes(h: ca.DM, steps: int = LANCZOS_STEPS, seed: int = 0) -> tup
     q /= np.linalg.norm(q)
     alpha: list[float] = []
     beta: list[float] = []
+    scale = 0.0  # the largest |α|, β so far: breakdown is relative to it
     for j in range(m):
         basis[j] = q
         w = matvec(q) - (beta[-1] * basis[j - 1] if beta else 0.0)
@@ -233,7 +234,7 @@ def lanczos_extremes(h: ca.DM, steps: int = LANCZOS_STEPS, seed: int = 0) -> tup
         for _ in range(2):  # against every basis vector so far; twice is enough
             w -= basis[: j + 1].T @ (basis[: j + 1] @ w)
         b = float(np.linalg.norm(w))
-        scale = max(abs(a) for a in [*alpha, *beta])
+        scale = max(scale, abs(alpha[-1]), beta[-1] if beta else 0.0)
         if j == m - 1 or b <= 1e-10 * scale:
             break  # an invariant subspace (or the last step): T's eigenvalues are h's
         beta.append(b)
@@ -288,6 +289,17 @@ def _table(
     return head + body
 
 
+def _name_value(item: str) -> tuple[str, float]:
+    """``--param``'s NAME=VALUE, VALUE a number (argparse reports anything else)."""
+    name, sep, value = item.partition("=")
+    try:
+        if sep:
+            return name, float(value)
+    except ValueError:
+        pass
+    raise argparse.ArgumentTypeError(f"{item!r}: expected NAME=VALUE with a number")
+
+
 def main(argv: list[str] | None = None) -> int:
     from bench.child import perturb_guesses
     from bench.paper import parse_sets
@@ -311,6 +323,7 @@ def main(argv: list[str] | None = None) -> int:
         dest="params",
         action="append",
         default=[],
+        type=_name_value,
         help="a stage parameter replaced, NAME=VALUE (e.g. sigma=1e-5, cone_epsilon=1e-3)",
     )
     cur = sub.add_parser("curvature", help="a captured call's Hessian by constraint group")
@@ -341,15 +354,7 @@ def main(argv: list[str] | None = None) -> int:
     for v in variants:
         if not isinstance(v, dict):
             ap.error(f"--variant {json.dumps(v)}: expected a JSON object of IPOPT options")
-    params: dict[str, float] = {}
-    for item in a.params:
-        name, sep, value = item.partition("=")
-        try:
-            if not sep:
-                raise ValueError(item)
-            params[name] = float(value)
-        except ValueError:
-            ap.error(f"--param {item}: expected NAME=VALUE with a number")
+    params = dict(a.params)
     try:
         rows = replay(calls[a.index], variants, params)
     except ValueError as e:
