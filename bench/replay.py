@@ -12,12 +12,12 @@ refined), the call's arguments (start, bounds, parameters, multipliers) and its 
 captured), and prints a markdown table; ``--param`` replaces a stage parameter (σ, ε) of the
 call, to screen a homotopy schedule stage by stage. The same functions and options take the same
 iterations to the digit, so one stage can be screened alone in seconds instead of whole
-solves (bench/README, twenty-seventh and twenty-eighth sessions). A stage is one path:
+solves (bench/HISTORY.md, twenty-seventh and twenty-eighth sessions). A stage is one path:
 an option that shortens it must still be checked over whole solves from several guesses
 (``python -m bench.paper --perturb``). ``curvature`` runs a call for K iterations and splits
 IPOPT's Lagrangian Hessian at the point it stopped by constraint group (each group's rows
 with their multipliers, the objective alone): the lowest and highest eigenvalue of each part
-say which rows need IPOPT's inertia correction (bench/README, twenty-ninth session).
+say which rows need IPOPT's inertia correction (bench/HISTORY.md, twenty-ninth session).
 """
 
 from __future__ import annotations
@@ -109,10 +109,12 @@ def capture(scenario: Scenario) -> tuple[list[Call], Any]:
 
 def with_options(scenario: Scenario, mode: str, extra: dict[str, Any]) -> Scenario:
     """``scenario`` with ``extra`` IPOPT options applied last for a stage of kind ``mode``
-    (after ``solver.ipopt`` and that kind's own, ``Solver.stage_ipopt``)."""
+    (after ``solver.ipopt`` and that kind's own, ``Solver.stage_ipopt``; a warm stage's also
+    after ``solver.fine_warm_ipopt``, which a refined grid's warm stages take last)."""
     sv = scenario.solver
     key = sv.STAGE_IPOPT_FIELDS.get(mode, "ipopt")
-    update = {key: {**getattr(sv, key), **extra}}
+    keys = [key, "fine_warm_ipopt"] if mode == "warm" else [key]  # the fine grid's come last
+    update = {k: {**getattr(sv, k), **extra} for k in keys}
     return scenario.model_copy(update={"solver": sv.model_copy(update=update)})
 
 

@@ -58,6 +58,11 @@ def test_variant_options_reach_ipopt_for_that_stage_kind(captured):
     sc = load_scenario("disk_push_small")
     assert with_options(sc, "cold", {"mu_init": 0.5}).solver.cold_ipopt["mu_init"] == 0.5
     assert with_options(sc, "warm", {"mu_init": 0.5}).solver.warm_ipopt["mu_init"] == 0.5
+    fine = load_scenario("capsule_gripper")  # its fine grid's warm stages set mu_init
+    assert fine.solver.fine_warm_ipopt["mu_init"] != 0.5
+    assert with_options(fine, "warm", {"mu_init": 0.5}).solver.stage_ipopt("warm", fine=True) == {
+        "mu_init": 0.5
+    }
     assert with_options(sc, "refined", {"mu_init": 0.5}).solver.ipopt["mu_init"] == 0.5
 
 

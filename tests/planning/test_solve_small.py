@@ -193,6 +193,39 @@ def test_stage_ipopt_options_reach_their_stages_only(monkeypatch):
     )
 
 
+def test_fine_warm_ipopt_reaches_a_refined_grids_warm_stages_only(monkeypatch):
+    """``solver.fine_warm_ipopt`` is applied after ``solver.warm_ipopt`` to the warm stages of
+    a grid that refines a coarser one, and to no other stage: not the coarse grid's warm
+    stages, not the fine grid's first (refined) stage, not a cold one."""
+    import casadi as ca
+
+    from worker.planning import solve
+
+    seen: dict[str, dict] = {}
+    real = ca.nlpsol
+
+    def recording(name, plugin, nlp, opts):
+        seen[key] = dict(opts["ipopt"])
+        return real(name, plugin, nlp, opts)
+
+    monkeypatch.setattr(solve.ca, "nlpsol", recording)
+    options = {
+        "horizon.N": 20,
+        "solver.warm_ipopt": {"mu_init": 1e-5, "max_soc": 3},
+        "solver.fine_warm_ipopt": {"mu_init": 1e-7},
+    }
+    fine = solve.Planner(load_scenario("disk_push_small", {**options, "solver.refine_from_N": 10}))
+    coarse = solve.Planner(load_scenario("disk_push_small", {**options, "horizon.N": 10}))
+    for name, planner in (("fine", fine), ("coarse", coarse)):
+        for mode in ("cold", "warm", "refined"):
+            key = f"{name}/{mode}"
+            planner.solver(None, mode)
+    assert seen["fine/warm"]["mu_init"] == 1e-7 and seen["fine/warm"]["max_soc"] == 3
+    assert seen["coarse/warm"]["mu_init"] == 1e-5 and seen["coarse/warm"]["max_soc"] == 3
+    assert seen["fine/refined"]["mu_init"] != 1e-7 and "max_soc" not in seen["fine/refined"]
+    assert seen["fine/cold"] == seen["coarse/cold"]
+
+
 @pytest.mark.parametrize("reg", ["zero_first", "carry"])
 def test_the_callbacks_last_iterate_is_the_solution(reg):
     """The iteration callback reads IPOPT's iterate from CasADi's buffers (without the free

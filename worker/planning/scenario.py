@@ -703,10 +703,10 @@ class Relaxation(Model):
         "factor this many times the other; 1: every pair, by its larger factor). None: that "
         "stage relaxes every pair. The resampled products are interpolated, not a solved "
         "stage's, so a mode there is the coarse plan's guess; if the stage fails with them "
-        "fixed, it runs again from the same point with every pair relaxed. On A.2 (bench/README, "
-        "twenty-ninth session): 6-13 % fewer iterations in the median of five guesses, plans no "
-        "better, and the fixed stage failed from one or two of them; off in every bundled "
-        "scenario.",
+        "fixed, it runs again from the same point with every pair relaxed. On A.2 "
+        "(bench/HISTORY.md, twenty-ninth session): 6-13 % fewer iterations in the median of "
+        "five guesses, plans no better, and the fixed stage failed from one or two of them; "
+        "off in every bundled scenario.",
     )
     rho_start: float = Field(1.0, gt=0, le=1e8, description="First penalty weight (penalty).")
     rho_end: float = Field(1e3, gt=0, le=1e8, description="Last penalty weight (penalty).")
@@ -770,7 +770,7 @@ class Solver(Model):
         "interior of the variable bounds (its default 1e-2 each). On B.1 and B.2 that "
         "shortened the cold stage (medians over six nearby guesses: 395 -> 330 and 172 -> "
         "132 iterations); on A.1 and A.1-lift it was longer or failed, and A.2's shipped "
-        "guess no longer converged (bench/README, twenty-seventh session).",
+        "guess no longer converged (bench/HISTORY.md, twenty-seventh session).",
     )
     warm_ipopt: dict[str, float | int | str] = Field(
         default_factory=dict,
@@ -780,7 +780,18 @@ class Solver(Model):
         'from mu_init = 1e-4; e.g. {"mu_strategy": "adaptive"} lets IPOPT choose the '
         "barrier parameter as in the cold stage (B.1's fine calibrated stage: a median of 187 "
         "against 254 iterations over six nearby guesses; B.2's sigma stages took twice as many; "
-        "bench/README, twenty-eighth session).",
+        "bench/HISTORY.md, twenty-eighth session).",
+    )
+    fine_warm_ipopt: dict[str, float | int | str] = Field(
+        default_factory=dict,
+        description="Extra IPOPT options of the warm stages on a refined grid only (those "
+        "after the fine grid's first stage, with refine_from_N), applied after warm_ipopt. "
+        "A warm stage starts its barrier at mu_init = 1e-4, far above the last sigma stages' "
+        "relaxation (1e-7, 1e-8): a product row's slack is then at most sigma, so the "
+        "barrier's centrality asks for its multiplier to reach mu / sigma, and the first "
+        'iterations move the plan away from its warm start. {"mu_init": 1e-6} on A.2 '
+        "(bench/HISTORY.md, thirty-first session): a median of 905 against 915 iterations "
+        "over five nearby guesses, plans of objective 0.024-0.028 against 0.028-0.044.",
     )
     refine_from_N: int | list[int] | None = Field(
         None,
@@ -792,11 +803,15 @@ class Solver(Model):
     #: the field of extra IPOPT options of each stage kind that has its own (``stage_ipopt``)
     STAGE_IPOPT_FIELDS: ClassVar[dict[str, str]] = {"cold": "cold_ipopt", "warm": "warm_ipopt"}
 
-    def stage_ipopt(self, mode: str) -> dict[str, float | int | str]:
+    def stage_ipopt(self, mode: str, fine: bool = False) -> dict[str, float | int | str]:
         """Extra IPOPT options of one stage kind (cold, warm), applied after ipopt; the
-        refined stage has none of its own."""
+        refined stage has none of its own. ``fine``: the stage is on a refined grid, where a
+        warm stage also takes fine_warm_ipopt (last)."""
         name = self.STAGE_IPOPT_FIELDS.get(mode)
-        return getattr(self, name) if name else {}
+        extra = dict(getattr(self, name)) if name else {}
+        if fine and mode == "warm":
+            extra.update(self.fine_warm_ipopt)
+        return extra
 
     def refine_grids(self) -> list[int]:
         """refine_from_N as a list of increasing grids (empty: no refinement)."""
@@ -830,7 +845,7 @@ class Solver(Model):
         "back to, with a warning in the log, where there is no compiler). 'nlp': CasADi "
         "differentiates the whole expanded NLP (the default until the eighteenth session). "
         "All are exact and agree to round-off, but the homotopy paths are sensitive to "
-        "round-off, so 'nlp' takes other paths than the other two (bench/README).",
+        "round-off, so 'nlp' takes other paths than the other two (bench/HISTORY.md).",
     )
     cone_curvature: Literal["exact", "absolute"] = Field(
         "exact",
@@ -840,7 +855,7 @@ class Solver(Model):
         "f = 0; y the row's multiplier), a positive semidefinite term, so those rows no longer "
         "make IPOPT correct the Hessian's inertia. Only the steps change: IPOPT's convergence "
         "test uses exact gradients, the result is a KKT point of the same NLP. On B.2 "
-        "(bench/README, eleventh session): better plans from four of five guesses, cheaper "
+        "(bench/HISTORY.md, eleventh session): better plans from four of five guesses, cheaper "
         "iterations, but more of them (about twice the time).",
     )
     hessian_regularization: Literal["zero_first", "carry", "carry_warm"] = Field(
@@ -855,11 +870,11 @@ class Solver(Model):
         "one more variable that nothing depends on: without regularisation the KKT matrix is "
         "singular, so IPOPT concludes within three iterations that the Hessian is "
         "structurally degenerate. The NLP's solution is unchanged; the paths change "
-        "(bench/README, nineteenth session, medians over five guesses: A.1 7 % and A.1-lift "
+        "(bench/HISTORY.md, nineteenth session, medians over five guesses: A.1 7 % and A.1-lift "
         "17 % faster, B.1 as fast with 33 % more iterations, B.2's plans worse from every "
         "guess; A.2 ~38 % faster from two of three guesses, 2.3x longer from the third). "
         "'carry_warm': 'zero_first' in the cold first stage (where 'carry' led B.2 to worse "
-        "plans), 'carry' in every warm-started stage after it (warm, refined; bench/README, "
+        "plans), 'carry' in every warm-started stage after it (warm, refined; bench/HISTORY.md, "
         "twentieth session).",
     )
     refine_mu_init: float | None = Field(
@@ -883,7 +898,7 @@ class Solver(Model):
         "as not converged). Guess 0 is the scenario's own; guess k multiplies it elementwise "
         "by 1 + guess_perturbation N(0, 1) from a generator seeded with k, so every guess is "
         "reproducible. The homotopy's paths are sensitive to round-off-sized changes, and "
-        "nearby guesses can end at plans of half the objective (bench/README, twenty-second "
+        "nearby guesses can end at plans of half the objective (bench/HISTORY.md, twenty-second "
         "session: A.1 0.42 from its own guess and 0.18 from each of four nearby ones on one "
         "machine). Costs about this many solves; the report lists every guess's outcome.",
     )
@@ -905,7 +920,7 @@ class Solver(Model):
         "one of the full model with that contact apart (zero impulse), and the checks run on "
         "the full model; the report names the screened contacts. Contacts of a scenario "
         "constraint are never screened. Fewer variables per step make IPOPT's factorisations "
-        "cheaper (bench/README, twenty-third session).",
+        "cheaper (bench/HISTORY.md, twenty-third session).",
     )
 
 

@@ -81,7 +81,7 @@ def beside_stages(
     numpy between the stages (the caller builds everything they use first and calls
     ``wait`` before it builds a solver for a stage it adds). Never two constructions of
     CasADi functions at once: two ``nlpsol`` calls in two threads corrupted the heap
-    (bench/README, fifteenth session). A job only prepares what later code would do anyway,
+    (bench/HISTORY.md, fifteenth session). A job only prepares what later code would do anyway,
     so one that fails is logged and left to that code, which redoes it and meets the error
     itself.
 
@@ -339,7 +339,7 @@ class Planner:
             )
         ipopt.update(self.tr.ipopt_options())  # model-specific
         ipopt.update(s.ipopt)
-        ipopt.update(s.stage_ipopt(mode))
+        ipopt.update(s.stage_ipopt(mode, fine=bool(s.coarser_grids(self.tr.N))))
         if s.max_wall_time_s:
             ipopt["max_wall_time"] = s.max_wall_time_s
         # The stage functions are SX, expanded and mapped; expanding the whole NLP to SX as
@@ -719,7 +719,7 @@ class Planner:
             # after its first stage: on A.2 (cold) the coarse grid's gcc took 20 s of a slow
             # machine and the fine grid's derivatives 17 s more, against ~16 s of coarse
             # stages, so the fine grid waited 21-24 s; the VM's evaluations cost its coarse
-            # stages 8-10 s more instead (bench/README, twenty-fifth session), tcc's build
+            # stages 8-10 s more instead (bench/HISTORY.md, twenty-fifth session), tcc's build
             # about half of that (twenty-sixth session)
             deferred = 0
         first = keys[:1] if deferred else keys  # the others once compiled (``swap``)
