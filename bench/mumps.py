@@ -8,7 +8,7 @@ One engine solve in a fresh ``bench.child`` process, with the scenario's IPOPT o
 factorisation on stdout; ~10 MB for A.2). IPOPT runs MUMPS's analysis once per IPOPT call,
 so the k-th analysis is the k-th stage. A stage whose factorisations grow from a few ms to
 hundreds within it (A.2 before `mumps_scaling` 7: delayed pivots to 45 000 and more) shows a
-scaling or pivoting problem, not a slow machine (bench/README, twenty-fifth session).
+scaling or pivoting problem, not a slow machine (bench/HISTORY.md, twenty-fifth session).
 """
 
 from __future__ import annotations

@@ -5,7 +5,7 @@ MUMPS allocates its factorisation workspace for every numerical factorisation (I
 afterwards. glibc's defaults hand such memory back to the kernel at once: blocks above
 ``M_MMAP_THRESHOLD`` are unmapped, and a free top of the heap larger than
 ``M_TRIM_THRESHOLD`` is trimmed. The next factorisation then faults every page in again,
-zeroed by the kernel: A.1 took 16-24 % longer for it, B.1 35 % (bench/README, fifteenth
+zeroed by the kernel: A.1 took 16-24 % longer for it, B.1 35 % (bench/HISTORY.md, fifteenth
 session). With ``M_MMAP_MAX`` 0 and a huge ``M_TRIM_THRESHOLD`` the freed memory
 stays in the heap and is reused; the peak memory is the same (the workspace is needed at
 its peak either way) and the numbers are bit-identical.

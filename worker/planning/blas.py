@@ -1,7 +1,7 @@
 """MUMPS on an OpenBLAS built for this CPU.
 
 The CasADi 3.8.2 wheel's IPOPT and MUMPS link ``libcasadi-tp-openblas.so.0``, an OpenBLAS
-0.3.24 built for CORE2 only (SSE2 kernels on every CPU, no DYNAMIC_ARCH; bench/README,
+0.3.24 built for CORE2 only (SSE2 kernels on every CPU, no DYNAMIC_ARCH; bench/HISTORY.md,
 sixteenth session): its ``dgemm`` kernel alone was 17 % of a B.1 solve. PyPI's
 ``scipy-openblas32`` is OpenBLAS with DYNAMIC_ARCH (the kernels for the CPU it runs on), its
 symbols prefixed ``scipy_``. ``use_native_blas`` compiles a small library with the wheel's
@@ -11,7 +11,7 @@ dynamic linker then resolves the plugin's dependency on that soname to this libr
 dlopens plugins with ``RTLD_DEEPBIND``, so ``LD_PRELOAD`` alone does not reach them).
 
 Opt-in (``ECPLAN_NATIVE_BLAS=1``, with ``pip install scipy-openblas32``; off by default).
-Measured on an AMD EPYC (bench/README, eighteenth session): Haswell kernels, ~10 % less time
+Measured on an AMD EPYC (bench/HISTORY.md, eighteenth session): Haswell kernels, ~10 % less time
 per IPOPT iteration on B.1 (240 iterations on N = 200: 18.2-19.4 s against 20.5-21.1 s).
 Other kernels round differently, so every homotopy path moves (A.1 from its shipped guess:
 1031 iterations against 635; B.1 1131 against 874): the bundled scenarios' paths are the

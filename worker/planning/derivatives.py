@@ -10,7 +10,7 @@ triangle of its Lagrangian Hessian (adding the entries of x_{k+1}, which stages 
 share). The objective and the rows outside the map (e.g. the normal-force sums) are small and
 keep CasADi's SX derivatives. The functions have the signatures of nlpsol's ``jac_g`` and
 ``hess_lag`` options; tests compare them with CasADi's on every model. Equal to round-off,
-they still take other homotopy paths than CasADi's (bench/README, ninth and eighteenth
+they still take other homotopy paths than CasADi's (bench/HISTORY.md, ninth and eighteenth
 sessions).
 
 With ``solver.derivatives`` = "compiled" (the default) the stage functions (hundreds to tens

@@ -14,7 +14,7 @@ its optimum, and there x̄_k = (x_k + x_{k+1}) / 2 is an expression: the KKT sys
 quarter smaller and an iteration 20-30 % cheaper (B.1's fine grid over five perturbed
 guesses: 52 against 64 ms, ~10 % less time with ~9 % more iterations). From the initial
 guess the lifted midpoints take fewer iterations (B.1's coarse grid: median ~500 against
-~1000 over coarse grids of 55-70; bench/README, ninth session). Per interval k the stage
+~1000 over coarse grids of 55-70; bench/HISTORY.md, ninth session). Per interval k the stage
 function returns the named constraint groups
 
 - ``dynamics``      eq. (6)  x_{k+1} = x_k + h F(x̄_k, u_k)              (= 0)

@@ -238,7 +238,7 @@ class TimeSteppingTranscription(TranscriptionBase):
         by the bounds there and its row inactive (σ = POLISH_SIGMA), and the fixed factors
         take over what those multipliers did at the relaxed point. Carried over, they were
         large (~ 1/σ) on inactive rows, and IPOPT began A.2's rescue polish at dual
-        infeasibility ~7e3 and took 2-7x the iterations (bench/README, twenty-second
+        infeasibility ~7e3 and took 2-7x the iterations (bench/HISTORY.md, twenty-second
         session)."""
         if name != POLISH:
             return lam_g
