@@ -157,6 +157,11 @@ def _iters(r: dict[str, Any]) -> str:
     return " / ".join(str(st["iterations"]) for st in r["stages"])
 
 
+def _stage_walls(r: dict[str, Any]) -> str:
+    """Each homotopy stage's wall time in the run, in the order of ``_iters``."""
+    return " / ".join(f"{st['wall_s']:.1f}" for st in r["stages"])
+
+
 def _total_range(s: Summary) -> str:
     """' (total a–b)' when the runs took different numbers of iterations."""
     tot = [sum(st["iterations"] for st in r["stages"]) for r in s.ok_runs]
@@ -184,6 +189,7 @@ def engine_table(sums: list[Summary]) -> str:
         "scenario (N)",
         "converged",
         "IPOPT iterations per stage",
+        "wall per stage [s]",
         "wall median [s] (min–max)",
         "process CPU [s]",
         "build [s]",
@@ -216,6 +222,7 @@ def engine_table(sums: list[Summary]) -> str:
         share = f"{100 * ev / tot:.0f} %" if tot > 0 else "–"
         lines.append(
             f"| {s.label} | {s.task} ({r['N']}) | {_conv(s)} | {_iters(r)}{_total_range(s)} | "
+            f"{_stage_walls(r)} | "
             f"{statistics.median(walls):.2f} ({min(walls):.2f}–{max(walls):.2f}) | "
             f"{_fmt(r.get('cpu_s'), 2)} | {r['build_s']:.2f} | {setup:.2f} | {tot:.2f} | "
             f"{ev:.2f} ({share}) | "

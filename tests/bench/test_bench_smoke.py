@@ -110,6 +110,7 @@ def test_paper_table_on_small_task():
     for col in (
         "converged",
         "IPOPT iterations per stage",
+        "wall per stage [s]",
         "wall median [s]",
         "process CPU [s]",
         "f-evals [s] (% of IPOPT)",
@@ -129,6 +130,9 @@ def test_paper_table_on_small_task():
     assert row.endswith(f"| {r['probe_before_s']:.3f} / {r['probe_after_s']:.3f} |")
     assert re.search(r"CPU probe \(`cpu_probe`\) before: \d+\.\d{3} s, after: \d+\.\d{3} s", md)
     assert re.search(r"\| \d+ / \d+ \|", row)  # iterations of both homotopy stages
+    walls = " / ".join(f"{st['wall_s']:.1f}" for st in r["stages"])
+    assert f"| {walls} |" in row  # and each one's wall time
+    assert 0 < sum(st["wall_s"] for st in r["stages"]) <= r["wall_s"]
     brow = next(ln for ln in md.splitlines() if ln.startswith(f"| {TASK} | yes"))
     assert re.search(r"\| \d+\.\d+× \|", brow)  # the speed-up
     objectives = f"| {rb['objective']:.4g} ({r['objective']:.4g}) |"
