@@ -153,22 +153,36 @@ def test_fine_grid_starts_from_the_refinement_barrier(monkeypatch, scenario, ove
     assert seen[1]["mu_init"] == 1e-4
 
 
-def test_stage_ipopt_options_reach_their_stages_only(monkeypatch):
-    """``solver.cold_ipopt`` is applied to the cold first stage after ``solver.ipopt``, and
-    ``solver.warm_ipopt`` to the warm stages after ecplan's own barrier options; the other
-    stages keep ``solver.ipopt`` and ecplan's own options."""
+def _ipopt_options(monkeypatch):
+    """A function (planner, mode) -> the IPOPT options that ``planner.solver(None, mode)``
+    hands to nlpsol (which still builds the solver)."""
     import casadi as ca
 
     from worker.planning import solve
 
-    seen: dict[str, dict] = {}
+    seen: list[dict] = []
     real = ca.nlpsol
 
     def recording(name, plugin, nlp, opts):
-        seen[mode] = dict(opts["ipopt"])
+        seen.append(dict(opts["ipopt"]))
         return real(name, plugin, nlp, opts)
 
     monkeypatch.setattr(solve.ca, "nlpsol", recording)
+
+    def options(planner, mode: str) -> dict:
+        planner.solver(None, mode)
+        return seen[-1]
+
+    return options
+
+
+def test_stage_ipopt_options_reach_their_stages_only(monkeypatch):
+    """``solver.cold_ipopt`` is applied to the cold first stage after ``solver.ipopt``, and
+    ``solver.warm_ipopt`` to the warm stages after ecplan's own barrier options; the other
+    stages keep ``solver.ipopt`` and ecplan's own options."""
+    from worker.planning import solve
+
+    options = _ipopt_options(monkeypatch)
     sc = load_scenario(
         "disk_push_small",
         {
@@ -178,8 +192,7 @@ def test_stage_ipopt_options_reach_their_stages_only(monkeypatch):
         },
     )
     planner = solve.Planner(sc)
-    for mode in ("cold", "warm", "refined"):
-        planner.solver(None, mode)
+    seen = {mode: options(planner, mode) for mode in ("cold", "warm", "refined")}
     assert seen["cold"]["bound_push"] == 1e-3 and seen["cold"]["bound_frac"] == 1e-3
     assert seen["cold"]["max_soc"] == 2
     assert seen["warm"]["bound_push"] == 0.05 and "bound_frac" not in seen["warm"]
@@ -197,29 +210,23 @@ def test_fine_warm_ipopt_reaches_a_refined_grids_warm_stages_only(monkeypatch):
     """``solver.fine_warm_ipopt`` is applied after ``solver.warm_ipopt`` to the warm stages of
     a grid that refines a coarser one, and to no other stage: not the coarse grid's warm
     stages, not the fine grid's first (refined) stage, not a cold one."""
-    import casadi as ca
-
     from worker.planning import solve
 
-    seen: dict[str, dict] = {}
-    real = ca.nlpsol
-
-    def recording(name, plugin, nlp, opts):
-        seen[key] = dict(opts["ipopt"])
-        return real(name, plugin, nlp, opts)
-
-    monkeypatch.setattr(solve.ca, "nlpsol", recording)
-    options = {
+    options = _ipopt_options(monkeypatch)
+    overrides = {
         "horizon.N": 20,
         "solver.warm_ipopt": {"mu_init": 1e-5, "max_soc": 3},
         "solver.fine_warm_ipopt": {"mu_init": 1e-7},
     }
-    fine = solve.Planner(load_scenario("disk_push_small", {**options, "solver.refine_from_N": 10}))
-    coarse = solve.Planner(load_scenario("disk_push_small", {**options, "horizon.N": 10}))
-    for name, planner in (("fine", fine), ("coarse", coarse)):
-        for mode in ("cold", "warm", "refined"):
-            key = f"{name}/{mode}"
-            planner.solver(None, mode)
+    fine = solve.Planner(
+        load_scenario("disk_push_small", {**overrides, "solver.refine_from_N": 10})
+    )
+    coarse = solve.Planner(load_scenario("disk_push_small", {**overrides, "horizon.N": 10}))
+    seen = {
+        f"{name}/{mode}": options(planner, mode)
+        for name, planner in (("fine", fine), ("coarse", coarse))
+        for mode in ("cold", "warm", "refined")
+    }
     assert seen["fine/warm"]["mu_init"] == 1e-7 and seen["fine/warm"]["max_soc"] == 3
     assert seen["coarse/warm"]["mu_init"] == 1e-5 and seen["coarse/warm"]["max_soc"] == 3
     assert seen["fine/refined"]["mu_init"] != 1e-7 and "max_soc" not in seen["fine/refined"]
