@@ -127,8 +127,30 @@ def _absorb(s: Summary, run: ChildRun) -> str:
     rec["ipopt"] = sum_timing(run.timing)
     rec["ipopt_blocks"] = run.timing
     rec["process_s"] = run.elapsed_s
+    rec["attempt"] = len(s.runs) + len(s.errors)  # engine and baseline attempt i ran back to back
     s.runs.append(rec)
     return f"{rec['status']}, {_iters(rec)} it, {rec['wall_s']:.2f} s{_probes(rec)}"
+
+
+def paired_speedups(eng: Summary, base: Summary) -> list[float]:
+    """Baseline wall / engine wall of each engine and baseline run made back to back (attempt
+    i of each, interleaved by ``run_benchmark``; with ``--perturb`` both from the same guess):
+    a drift of the machine's speed between spells minutes apart (~25 % within an hour on the
+    thirty-first session's machine) cancels within a pair, not in a ratio of medians."""
+    ours = {r["attempt"]: r["wall_s"] for r in eng.ok_runs if "attempt" in r}
+    return [
+        r["wall_s"] / ours[r["attempt"]]
+        for r in base.ok_runs
+        if r.get("attempt") in ours and ours[r["attempt"]] > 0
+    ]
+
+
+def _paired_text(eng: Summary, base: Summary) -> str:
+    sp = paired_speedups(eng, base)
+    if not sp:
+        return "–"
+    text = " / ".join(f"{x:.2f}" for x in sp) + "×"
+    return text + (f" (median {statistics.median(sp):.2f}×)" if len(sp) > 1 else "")
 
 
 def _probe_pair(rec: dict[str, Any]) -> str | None:
@@ -271,6 +293,7 @@ def baseline_table(pairs: list[tuple[Summary, Summary, dict[str, Any] | None]]) 
         "ours [s]",
         "ours / baseline",
         "speed-up",
+        "speed-up run by run",
         "per iteration, ours vs baseline: IPOPT / f-evals [ms]",
         "same NLP at the guess (f, violation)",
         "peak RSS [MB]",
@@ -284,7 +307,7 @@ def baseline_table(pairs: list[tuple[Summary, Summary, dict[str, Any] | None]]) 
                 lines.append(
                     f"| {eng.label} | not within {limit:.0f} s | – | – | > {limit:.0f} "
                     "| – | – | – | "
-                    f"{eng.wall:.2f} | < {eng.wall / limit:.3f} | > {limit / eng.wall:.2f}× | "
+                    f"{eng.wall:.2f} | < {eng.wall / limit:.3f} | > {limit / eng.wall:.2f}× | – | "
                     f"{_per_iter(eng.median_run())} vs – | {_eq_text(eq)} | – |"
                 )
                 continue
@@ -301,6 +324,7 @@ def baseline_table(pairs: list[tuple[Summary, Summary, dict[str, Any] | None]]) 
             f"{_fmt(rb.get('cpu_s'), 2)} | {rb['build_s']:.2f} | {rb['t_eval_s']:.2f} ({share}) | "
             f"{_fmt(eng.wall, 2)} | "
             f"{_fmt(ratio, 3)} | {_fmt(1 / ratio if ratio else None, 2)}× | "
+            f"{_paired_text(eng, base)} | "
             f"{_per_iter(re_)} vs {_per_iter(rb)} | {_eq_text(eq)} | "
             f"{rb['maxrss_mb']:.0f} |"
         )
@@ -383,6 +407,8 @@ def targets(pairs: list[tuple[Summary, Summary | None]]) -> str:
                 fo, fb = (r or {}).get("objective"), (rb or {}).get("objective")
                 if fo is not None and fb is not None and abs(fo - fb) > UNEQUAL_PLANS_REL * abs(fb):
                     what += f" (unequal plans: objective {fo:.4g}, the baseline's {fb:.4g})"
+                if len(paired_speedups(eng, base)) > 1:
+                    what += f"; run by run {_paired_text(eng, base)}"
                 checks.append((what, sp >= TARGET_SPEEDUP))
         elif limit is not None and eng.wall:
             sp = limit / eng.wall

@@ -135,6 +135,8 @@ def test_paper_table_on_small_task():
     assert 0 < sum(st["wall_s"] for st in r["stages"]) <= r["wall_s"]
     brow = next(ln for ln in md.splitlines() if ln.startswith(f"| {TASK} | yes"))
     assert re.search(r"\| \d+\.\d+× \|", brow)  # the speed-up
+    assert r["attempt"] == rb["attempt"] == 0  # made back to back: one pair, run by run
+    assert f"| {rb['wall_s'] / r['wall_s']:.2f}× |" in brow
     objectives = f"| {rb['objective']:.4g} ({r['objective']:.4g}) |"
     assert objectives in brow  # both plans' objectives, the baseline's first
     assert "rel. Δf 0e+00" in brow or "rel. Δf" in brow
@@ -310,6 +312,31 @@ def test_targets_name_unequal_plans():
     text = targets([(eng, unequal)])
     assert "4.50× the baseline >= 5× (unequal plans: objective 0.42, the baseline's 0.18)" in text
     assert "unequal plans" not in targets([(eng, equal)])
+
+
+def test_paired_speedups_pair_the_runs_made_back_to_back():
+    """Run by run, each baseline run is divided by the engine run of the same attempt (made
+    just before it), skipping attempts that failed on either side; the targets list them."""
+    from bench.paper import Summary, paired_speedups, targets
+
+    def run(attempt: int, wall: float) -> dict:
+        return {
+            "attempt": attempt,
+            "wall_s": wall,
+            "success": True,
+            "objective": 0.2,
+            "t_eval_s": 0.1,
+            "ipopt": {"ipopt_total": wall},
+        }
+
+    # engine attempt 1 failed (not among the runs); the machine slowed 2x after attempt 0
+    eng = Summary("t", "T", "engine", "mumps", [run(0, 2.0), run(2, 4.0)], ["timeout"])
+    base = Summary("t", "T", "baseline", "mumps", [run(0, 10.0), run(1, 21.0), run(2, 22.0)])
+    assert paired_speedups(eng, base) == [5.0, 5.5]
+    # the ratio of medians (3.0 s against 21.0 s) mixes spells; run by run does not
+    text = targets([(eng, base)])
+    assert "7.00× the baseline >= 5×; run by run 5.00 / 5.50× (median 5.25×)" in text
+    assert paired_speedups(eng, Summary("t", "T", "baseline", "mumps")) == []
 
 
 def test_guesses_table_lists_each_guess_of_the_median_run():
