@@ -127,11 +127,16 @@ class BaselinePlanner(Planner):
         kind = type(self.tr).__name__
         if kind not in ("PenaltyTranscription", "TimeSteppingTranscription"):
             raise BaselineUnavailable(f"no baseline for the transcription {kind}")
-        if scenario.solver.cone_curvature != "exact":  # another algorithm, not the formulation
-            raise BaselineUnavailable(
-                "the baseline uses the exact Hessian; solver.cone_curvature "
-                f"'{scenario.solver.cone_curvature}' changes the steps"
-            )
+        sv, N = scenario.solver, scenario.horizon.N
+        for n in [*sv.coarser_grids(N), N]:  # every grid the solve takes
+            value = sv.cone_curvature_on(n)
+            if value != "exact":  # another algorithm, not the formulation
+                fine = sv.coarser_grids(n) and sv.fine_cone_curvature is not None
+                name = "fine_cone_curvature" if fine else "cone_curvature"
+                raise BaselineUnavailable(
+                    f"the baseline uses the exact Hessian; solver.{name} '{value}' changes "
+                    f"the steps (on the grid of N = {n})"
+                )
         self.engine_nlp = self.nlp
         self.engine_build_time = self.build_time
         t0 = time.perf_counter()

@@ -422,6 +422,42 @@ def test_absolute_cone_curvature_solves_a_sliding_capsule():
     assert r.report.success and r.checks.passed
 
 
+def test_fine_cone_curvature_changes_the_refined_grids_hessian_only(monkeypatch):
+    """``solver.fine_cone_curvature`` "absolute": the fine grid's stage derivatives are built
+    with the absolute cone curvature, the coarse grid's (solved first) with the exact one;
+    the plan converges with every check passing, and the baseline refuses the scenario."""
+    from bench.baseline import BaselinePlanner, BaselineUnavailable
+
+    seen: dict[int, bool] = {}
+    original = solve.stage_derivatives
+
+    def recording(stage_map, nlp, **kw):
+        seen[stage_map.args[0].shape[1]] = kw["absolute_curvature"]  # a column per stage
+        return original(stage_map, nlp, **kw)
+
+    monkeypatch.setattr(solve, "stage_derivatives", recording)
+    sc = load_scenario(
+        "capsule_slide_small",
+        {
+            "solver": {
+                "derivatives": "stages",
+                "refine_from_N": 20,
+                # as A.2: sigma = 1e-6 to 1e-8 on the fine grid (its last stage alone, from
+                # the resampled plan, ends at IPOPT's acceptable level here: the absolute
+                # curvature is not Newton's, so it is no help close to a solution)
+                "refine_stages": 3,
+                "fine_cone_curvature": "absolute",
+            }
+        },
+    )
+    r = Planner(sc).solve()
+    assert len(seen) == 2 and seen[max(seen)] and not seen[min(seen)]  # fine, coarse
+    assert r.report.success and r.checks.passed
+    assert [st.name.startswith("coarse_N20/") for st in r.report.stages].count(False) >= 1
+    with pytest.raises(BaselineUnavailable, match="fine_cone_curvature 'absolute'"):
+        BaselinePlanner(sc)
+
+
 def test_compiled_code_is_kept_for_later_processes(tmp_path, monkeypatch, caplog):
     cache = tmp_path / "cache"
     monkeypatch.setenv("ECPLAN_COMPILE_CACHE", str(cache))

@@ -90,6 +90,10 @@ def _set(path, value):
             "solver.cone_curvature 'absolute' needs solver.derivatives 'stages' or 'compiled'",
         ),
         (_set("solver.cone_curvature", "signed"), "solver.cone_curvature"),
+        (
+            _set("solver.fine_cone_curvature", "absolute"),  # A.1 again: the penalty model
+            "solver.fine_cone_curvature 'absolute' needs contact_model.type 'time_stepping'",
+        ),
         (_set("solver.guesses", 0), "solver.guesses Input should be greater than or equal to 1"),
         (_set("solver.guesses", 17), "solver.guesses Input should be less than or equal to 16"),
         (_set("solver.guess_perturbation", 0.0), "solver.guess_perturbation"),
@@ -193,6 +197,20 @@ def test_gripper_orientation_range_is_validated_bounded_and_checked():
     items = {c.name: c for c in check_result(p.scenario, turned).items}
     assert not items["workspace_and_actuator_bounds"].passed
     assert items["workspace_and_actuator_bounds"].value == pytest.approx(0.2, abs=1e-9)
+
+
+def test_fine_cone_curvature_is_a_refined_grids_only():
+    d = scenario_dict("capsule_slide_small")
+    d["solver"].update(derivatives="stages", fine_cone_curvature="absolute")
+    # without refine_from_N no grid is refined (A.2 with its refinement switched off)
+    assert parse_scenario(d).solver.cone_curvature_on(40) == "exact"
+    d["solver"]["refine_from_N"] = 20
+    sv = parse_scenario(d).solver
+    assert sv.cone_curvature_on(40) == "absolute" and sv.cone_curvature_on(20) == "exact"
+    d["solver"]["fine_cone_curvature"] = "exact"  # fine exact, coarse absolute
+    d["solver"]["cone_curvature"] = "absolute"
+    sv = parse_scenario(d).solver
+    assert sv.cone_curvature_on(40) == "exact" and sv.cone_curvature_on(20) == "absolute"
 
 
 def test_absolute_cone_curvature_needs_the_metric_cone():

@@ -858,6 +858,27 @@ class Solver(Model):
         "(bench/HISTORY.md, eleventh session): better plans from four of five guesses, cheaper "
         "iterations, but more of them (about twice the time).",
     )
+    fine_cone_curvature: Literal["exact", "absolute"] | None = Field(
+        None,
+        description="cone_curvature on a refined grid only (one solved after a coarser one, "
+        "with refine_from_N; without refine_from_N no grid is, as with fine_warm_ipopt); "
+        "None: cone_curvature there too. The fine grid's first stage "
+        "starts from the resampled coarse plan, where the exact cone curvature (down to "
+        "-1e9 on A.2) has IPOPT shift the Hessian by up to 1e8 and crawl for ~170 "
+        "iterations; 'absolute' there, exact on the coarse grid. On A.2 (bench/HISTORY.md, "
+        "thirty-second session): a median of 797 against 905 iterations over five nearby "
+        "guesses (the fine grid's: 229 against 397 from the shipped one), plans of objective "
+        "0.024-0.029 against 0.024-0.028. Not Newton's steps, so slower close to a solution: "
+        "a fine grid that solves only the last sigma from the resampled plan may end at "
+        "IPOPT's acceptable level (capsule_slide_small with refine_from_N 20).",
+    )
+
+    def cone_curvature_on(self, N: int) -> Literal["exact", "absolute"]:
+        """The cone curvature of the grid of N (fine_cone_curvature on a refined grid)."""
+        if self.fine_cone_curvature is not None and self.coarser_grids(N):
+            return self.fine_cone_curvature
+        return self.cone_curvature
+
     hessian_regularization: Literal["zero_first", "carry", "carry_warm"] = Field(
         "zero_first",
         description="How IPOPT regularises an indefinite Lagrangian Hessian (W + δ_w I, until "
@@ -1137,20 +1158,22 @@ def cross_check(s: Scenario, grid_rules: bool = True) -> list[str]:
                 problems.append(f"manipulators[{i}] the penalty model supports point fingers only")
     if s.task.object is not None and s.task.object not in objects:
         problems.append(f"task.object names unknown object '{s.task.object}'")
-    if s.solver.cone_curvature != "exact":
+    for name in ("cone_curvature", "fine_cone_curvature"):
+        if getattr(s.solver, name) in (None, "exact"):
+            continue
         if s.contact_model.type != "time_stepping":
             problems.append(
-                "solver.cone_curvature 'absolute' needs contact_model.type 'time_stepping' "
+                f"solver.{name} 'absolute' needs contact_model.type 'time_stepping' "
                 "(the penalty model's friction cone, eq. 3, is linear)"
             )
         if s.solver.derivatives == "nlp":
             problems.append(
-                "solver.cone_curvature 'absolute' needs solver.derivatives 'stages' or 'compiled' "
+                f"solver.{name} 'absolute' needs solver.derivatives 'stages' or 'compiled' "
                 "(the stage-wise Hessian carries the change)"
             )
         elif getattr(s.contact_model, "friction_cone", "metric") != "metric":
             problems.append(
-                "solver.cone_curvature 'absolute' needs contact_model.friction_cone 'metric' "
+                f"solver.{name} 'absolute' needs contact_model.friction_cone 'metric' "
                 "(the other cone forms have linear rows, no curvature to change)"
             )
     if s.solver.screen_distance is not None:
