@@ -453,7 +453,7 @@ def test_fine_cone_curvature_changes_the_refined_grids_hessian_only(monkeypatch)
     r = Planner(sc).solve()
     assert len(seen) == 2 and seen[max(seen)] and not seen[min(seen)]  # fine, coarse
     assert r.report.success and r.checks.passed
-    assert [st.name.startswith("coarse_N20/") for st in r.report.stages].count(False) >= 1
+    assert any(not st.name.startswith("coarse_N20/") for st in r.report.stages)  # fine ran
     with pytest.raises(BaselineUnavailable, match="fine_cone_curvature 'absolute'"):
         BaselinePlanner(sc)
 

@@ -529,10 +529,6 @@ class Planner:
                         "solver": self.scenario.solver.model_copy(
                             update={
                                 "refine_from_N": grids[:-1] or None,
-                                # a refined grid's option: the coarsest grid is none
-                                "fine_cone_curvature": sv.fine_cone_curvature
-                                if grids[:-1]
-                                else None,
                                 "tol": coarse_tol,
                                 # screening needs a grid coarser still
                                 "screen_distance": sv.screen_distance if grids[:-1] else None,
