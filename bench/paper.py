@@ -145,8 +145,8 @@ def paired_speedups(eng: Summary, base: Summary) -> list[float]:
     ]
 
 
-def _paired_text(eng: Summary, base: Summary) -> str:
-    sp = paired_speedups(eng, base)
+def _paired_text(sp: list[float]) -> str:
+    """``paired_speedups`` as a table cell: each pair, and their median if more than one."""
     if not sp:
         return "–"
     text = " / ".join(f"{x:.2f}" for x in sp) + "×"
@@ -324,7 +324,7 @@ def baseline_table(pairs: list[tuple[Summary, Summary, dict[str, Any] | None]]) 
             f"{_fmt(rb.get('cpu_s'), 2)} | {rb['build_s']:.2f} | {rb['t_eval_s']:.2f} ({share}) | "
             f"{_fmt(eng.wall, 2)} | "
             f"{_fmt(ratio, 3)} | {_fmt(1 / ratio if ratio else None, 2)}× | "
-            f"{_paired_text(eng, base)} | "
+            f"{_paired_text(paired_speedups(eng, base))} | "
             f"{_per_iter(re_)} vs {_per_iter(rb)} | {_eq_text(eq)} | "
             f"{rb['maxrss_mb']:.0f} |"
         )
@@ -407,8 +407,8 @@ def targets(pairs: list[tuple[Summary, Summary | None]]) -> str:
                 fo, fb = (r or {}).get("objective"), (rb or {}).get("objective")
                 if fo is not None and fb is not None and abs(fo - fb) > UNEQUAL_PLANS_REL * abs(fb):
                     what += f" (unequal plans: objective {fo:.4g}, the baseline's {fb:.4g})"
-                if len(paired_speedups(eng, base)) > 1:
-                    what += f"; run by run {_paired_text(eng, base)}"
+                if len(paired := paired_speedups(eng, base)) > 1:
+                    what += f"; run by run {_paired_text(paired)}"
                 checks.append((what, sp >= TARGET_SPEEDUP))
         elif limit is not None and eng.wall:
             sp = limit / eng.wall

@@ -292,23 +292,25 @@ def test_warm_cache_runs_share_one_cache_filled_by_an_untimed_run(tmp_path):
     assert res["warm_cache"] and "compile cache warm" in markdown(res)
 
 
+def _run(wall: float, objective: float) -> dict:
+    """A converged child run as ``Summary`` holds it, with what ``targets`` reads."""
+    return {
+        "wall_s": wall,
+        "success": True,
+        "objective": objective,
+        "t_eval_s": 0.1,
+        "ipopt": {"ipopt_total": wall},
+    }
+
+
 def test_targets_name_unequal_plans():
     """A wall ratio between plans of different objectives is marked as such; equal plans
     (within 1 %) are not."""
     from bench.paper import Summary, targets
 
-    def run(wall: float, objective: float) -> dict:
-        return {
-            "wall_s": wall,
-            "success": True,
-            "objective": objective,
-            "t_eval_s": 0.1,
-            "ipopt": {"ipopt_total": wall},
-        }
-
-    eng = Summary("t", "T", "engine", "mumps", [run(2.0, 0.42)])
-    unequal = Summary("t", "T", "baseline", "mumps", [run(9.0, 0.18)])
-    equal = Summary("t", "T", "baseline", "mumps", [run(9.0, 0.4201)])
+    eng = Summary("t", "T", "engine", "mumps", [_run(2.0, 0.42)])
+    unequal = Summary("t", "T", "baseline", "mumps", [_run(9.0, 0.18)])
+    equal = Summary("t", "T", "baseline", "mumps", [_run(9.0, 0.4201)])
     text = targets([(eng, unequal)])
     assert "4.50× the baseline >= 5× (unequal plans: objective 0.42, the baseline's 0.18)" in text
     assert "unequal plans" not in targets([(eng, equal)])
@@ -320,14 +322,7 @@ def test_paired_speedups_pair_the_runs_made_back_to_back():
     from bench.paper import Summary, paired_speedups, targets
 
     def run(attempt: int, wall: float) -> dict:
-        return {
-            "attempt": attempt,
-            "wall_s": wall,
-            "success": True,
-            "objective": 0.2,
-            "t_eval_s": 0.1,
-            "ipopt": {"ipopt_total": wall},
-        }
+        return {**_run(wall, 0.2), "attempt": attempt}
 
     # engine attempt 1 failed (not among the runs); the machine slowed 2x after attempt 0
     eng = Summary("t", "T", "engine", "mumps", [run(0, 2.0), run(2, 4.0)], ["timeout"])
