@@ -14,7 +14,11 @@ Everything else is the engine's: ``BaselinePlanner`` is a ``Planner`` whose NLP 
 problem (``opti.x``, ``opti.p``, ``opti.f``, ``opti.g``), solved by the engine's own solve
 loop, so initial guess, variable bounds (as IPOPT bounds, like Opti's
 ``detect_simple_bounds``), homotopy stages, stage transfer, warm starts, grid refinement and
-IPOPT options are identical by construction and only the formulation differs. (Opti's own
+IPOPT options are identical by construction and only the formulation differs. Where the
+scenario takes the cone rows' absolute curvature on a grid (``solver.cone_curvature``,
+``fine_cone_curvature``: the algorithm's steps, not the NLP), the baseline's Hessian on that
+grid is CasADi's of the Opti problem plus the engine's correction
+(``BaselinePlanner.absolute_hessian``). (Opti's own
 ``solve`` wrapper, which re-bakes the problem on each call, is not timed: that would make the
 baseline slower still, so the measured ratio is conservative.)
 """
@@ -27,6 +31,7 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
+from worker.planning.derivatives import pair_curvature_correction
 from worker.planning.penalty import PARAM_NAMES
 from worker.planning.solve import Planner, with_free_variable
 
@@ -110,8 +115,7 @@ def opti_problem_ts(tr: Any) -> ca.Opti:
 
 
 class BaselineUnavailable(RuntimeError):
-    """No baseline for this problem: an unknown transcription, or solver options that change
-    the algorithm rather than the formulation."""
+    """No baseline for this problem: a transcription the baseline does not know."""
 
 
 class BaselinePlanner(Planner):
@@ -127,16 +131,6 @@ class BaselinePlanner(Planner):
         kind = type(self.tr).__name__
         if kind not in ("PenaltyTranscription", "TimeSteppingTranscription"):
             raise BaselineUnavailable(f"no baseline for the transcription {kind}")
-        sv, N = scenario.solver, scenario.horizon.N
-        for n in [*sv.coarser_grids(N), N]:  # every grid the solve takes
-            value = sv.cone_curvature_on(n)
-            if value != "exact":  # another algorithm, not the formulation
-                fine = sv.coarser_grids(n) and sv.fine_cone_curvature is not None
-                name = "fine_cone_curvature" if fine else "cone_curvature"
-                raise BaselineUnavailable(
-                    f"the baseline uses the exact Hessian; solver.{name} '{value}' changes "
-                    f"the steps (on the grid of N = {n})"
-                )
         self.engine_nlp = self.nlp
         self.engine_build_time = self.build_time
         t0 = time.perf_counter()
@@ -154,10 +148,44 @@ class BaselinePlanner(Planner):
         (the later ones reuse them, as the engine's do), whatever ``solver.derivatives``.
         ``solver.hessian_regularization`` "carry" (or "carry_warm") is IPOPT's regularisation
         policy, so the baseline's problem gets the same free variable (``with_free_variable``).
-        Nothing is compiled, so nothing is deferred (``defer_compile``)."""
+        Nothing is compiled, so nothing is deferred (``defer_compile``).
+
+        Where the scenario's solve takes the cone rows' absolute curvature on this grid
+        (``solver.cone_curvature`` / ``fine_cone_curvature`` "absolute": a change of the
+        algorithm's steps, not of the NLP), the baseline takes it too: CasADi's Hessian of
+        the Opti problem, generated as nlpsol would (the oracle's factory), plus the
+        engine's ``pair_curvature_correction``. The correction is evaluated the engine's way
+        (its stage function mapped), which keeps the baseline's Hessian cheaper than a
+        newcomer's own version would be, so the measured ratio stays conservative."""
+        out: dict[str, Any] = {}
+        if self.scenario.solver.cone_curvature_on(self.tr.N) == "absolute":
+            out["hess_lag"] = self.absolute_hessian()
         if self.n_aux:
-            return {"nlp": with_free_variable(self.nlp, {})[0]}
-        return {}
+            nlp, out = with_free_variable(self.nlp, out)
+            out["nlp"] = nlp
+        return out
+
+    def absolute_hessian(self) -> ca.Function:
+        """nlpsol's ``hess_lag`` with the cone rows' absolute curvature: CasADi's exact
+        Hessian of the Opti problem plus the engine's correction (same variable layout, the
+        stage rows first in the same order: ``equivalence``)."""
+        x, p, f, g = self.nlp["x"], self.nlp["p"], self.nlp["f"], self.nlp["g"]
+        oracle = ca.Function("nlp", [x, p], [f, g], ["x", "p"], ["f", "g"])
+        exact = oracle.factory(
+            "nlp_hess_l",
+            ["x", "p", "lam:f", "lam:g"],
+            ["triu:hess:gamma:x:x"],
+            {"gamma": ["f", "g"]},
+        )
+        correction = pair_curvature_correction(self.tr.stage_map, self.engine_nlp)
+        lam_f, lam_g = ca.MX.sym("lam_f"), ca.MX.sym("lam_g", g.shape[0])
+        return ca.Function(
+            "nlp_hess_l",
+            [x, p, lam_f, lam_g],
+            [exact(x, p, lam_f, lam_g) + correction(x, p, lam_g)],
+            ["x", "p", "lam_f", "lam_g"],
+            ["triu_hess_gamma_x_x"],
+        )
 
 
 def equivalence(bp: BaselinePlanner, seed: int = 0) -> dict[str, float]:

@@ -4,12 +4,14 @@ from __future__ import annotations
 
 import re
 
+import casadi as ca
 import numpy as np
 import pytest
 
-from bench.baseline import BaselinePlanner, BaselineUnavailable, equivalence
+from bench.baseline import BaselinePlanner, equivalence
 from bench.common import parse_ipopt_timing
 from bench.paper import linear_systems, markdown, run_benchmark
+from worker.planning.derivatives import stage_derivatives
 from worker.planning.library import load_scenario
 
 TASK = "disk_push_small"
@@ -53,8 +55,10 @@ def test_baseline_with_screened_contacts_is_the_same_nlp():
         assert eq[f"{tag}_g_max_abs_diff"] < 1e-10
 
 
-def test_no_baseline_for_an_inexact_hessian():
-    """The baseline solves the same NLP the same way; a changed Hessian is another algorithm."""
+def test_baseline_takes_the_same_absolute_cone_curvature():
+    """solver.cone_curvature 'absolute' changes the steps, not the NLP: the baseline's Hessian
+    (CasADi's of the Opti problem plus the engine's correction) is the engine's to round-off,
+    and differs from the exact one where some cone row's curvature term is negative."""
     sc = load_scenario(
         "disk_three_fingers_sliding",
         {
@@ -63,8 +67,34 @@ def test_no_baseline_for_an_inexact_hessian():
             "solver": {"derivatives": "stages", "cone_curvature": "absolute"},
         },
     )
-    with pytest.raises(BaselineUnavailable, match="cone_curvature 'absolute'"):
-        BaselinePlanner(sc)
+    bp = BaselinePlanner(sc)
+    engine = stage_derivatives(bp.tr.stage_map, bp.engine_nlp, absolute_curvature=True)
+    exact = stage_derivatives(bp.tr.stage_map, bp.engine_nlp)["hess_lag"]
+    baseline = bp.derivative_functions()["hess_lag"]
+    rng = np.random.default_rng(3)
+    p = bp.tr.stage_params()[0][1]
+    v = bp.tr.initial_guess(p)
+    nx, nw, sl = bp.tr.layout.nx, bp.tr.layout.nw, bp.tr.sl
+    for key in ("lam_Tp", "lam_Tm"):  # net friction impulses inside the smoothing (|f| < ε)
+        for k in range(bp.tr.N):
+            i = nx + k * nw + nx + np.arange(sl[key].start, sl[key].stop)
+            v[i] = 1e-5 * rng.random(i.size)
+    lam_g = rng.standard_normal(bp.m)
+    args = (v, p, 0.7, lam_g)
+    # the baseline's functions take the free variable of hessian_regularization "carry"
+    assert bp.n_aux == 1
+    H_base = np.array(ca.densify(baseline(np.append(v, 0.0), *args[1:])))[:-1, :-1]
+    H_eng = np.array(ca.densify(engine["hess_lag"](*args)))
+    H_exact = np.array(ca.densify(exact(*args)))
+    scale = np.abs(H_eng).max()
+    assert np.abs(H_base - H_eng).max() <= 1e-12 * scale
+    assert np.abs(H_eng - H_exact).max() > 1e-6 * scale  # the correction is not empty here
+    # with the exact curvature the baseline leaves its Hessian to nlpsol
+    exact_sc = load_scenario(
+        "disk_three_fingers_sliding",
+        {"horizon": {"N": 8}, "contact_model": {"friction_cone": "metric"}},
+    )
+    assert "hess_lag" not in BaselinePlanner(exact_sc).derivative_functions()
 
 
 def test_ipopt_timing_parser():

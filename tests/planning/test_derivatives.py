@@ -425,8 +425,8 @@ def test_absolute_cone_curvature_solves_a_sliding_capsule():
 def test_fine_cone_curvature_changes_the_refined_grids_hessian_only(monkeypatch):
     """``solver.fine_cone_curvature`` "absolute": the fine grid's stage derivatives are built
     with the absolute cone curvature, the coarse grid's (solved first) with the exact one;
-    the plan converges with every check passing, and the baseline refuses the scenario."""
-    from bench.baseline import BaselinePlanner, BaselineUnavailable
+    the plan converges with every check passing, and the baseline takes the same Hessians."""
+    from bench.baseline import BaselinePlanner
 
     seen: dict[int, bool] = {}
     original = solve.stage_derivatives
@@ -454,8 +454,16 @@ def test_fine_cone_curvature_changes_the_refined_grids_hessian_only(monkeypatch)
     assert len(seen) == 2 and seen[max(seen)] and not seen[min(seen)]  # fine, coarse
     assert r.report.success and r.checks.passed
     assert any(not st.name.startswith("coarse_N20/") for st in r.report.stages)  # fine ran
-    with pytest.raises(BaselineUnavailable, match="fine_cone_curvature 'absolute'"):
-        BaselinePlanner(sc)
+    # the baseline takes the same Hessians: its own with the correction on the fine grid
+    bp = BaselinePlanner(sc)
+    assert "hess_lag" in bp.derivative_functions()
+    coarse = sc.model_copy(
+        update={
+            "horizon": sc.horizon.model_copy(update={"N": 20}),
+            "solver": sc.solver.model_copy(update={"refine_from_N": None}),
+        }
+    )
+    assert "hess_lag" not in BaselinePlanner(coarse).derivative_functions()
 
 
 def test_compiled_code_is_kept_for_later_processes(tmp_path, monkeypatch, caplog):

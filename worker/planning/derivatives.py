@@ -366,6 +366,37 @@ def absolute_pair_curvature(g: ca.SX, w: ca.SX, lam: ca.SX, rows: list[int]) -> 
     return add
 
 
+def pair_curvature_correction(sm: StageMap, nlp: dict[str, ca.MX]) -> ca.Function:
+    """(x, p, λ_g) -> triu of what ``absolute_pair_curvature`` adds to the Lagrangian Hessian
+    of the NLP ``nlp`` (whose first rows are ``vec(G)`` of ``sm``), summed over the stages:
+    the exact Hessian plus this is the one ``stage_derivatives`` builds with
+    ``absolute_curvature`` (equal to round-off, summed in another order). For a Hessian
+    built some other way, e.g. CasADi's own of the baseline's formulation (bench.baseline)."""
+    V, P = nlp["x"], nlp["p"]
+    n, m = V.shape[0], nlp["g"].shape[0]
+    st = sm.stage
+    N = sm.args[0].shape[1]
+    ins = [ca.SX.sym(st.name_in(i), st.sparsity_in(i)) for i in range(st.n_in())]
+    used = [i for i, ix in enumerate(sm.index) if ix is not None]
+    w = ca.vertcat(*[ins[i] for i in used])
+    W = np.vstack([np.asarray(sm.index[i], dtype=np.int64) for i in used])
+    gk = st(*ins)
+    ng = gk.shape[0]
+    lam = ca.SX.sym("lam", ng)
+    Ck = ca.sparsify(absolute_pair_curvature(gk, w, lam, sm.pair_curvature_rows))
+    cfun = ca.Function("stage_pair_curvature", [*ins, lam], [ca.vertcat(*Ck.nonzeros())])
+    lam_g = ca.MX.sym("lam_g", m)
+    Lam = ca.reshape(lam_g[: N * ng], ng, N)
+    Cnz = cfun.map(N)(*sm.args, ca.repmat(P, 1, N), Lam)
+    cr, cc = np.array(Ck.sparsity().get_triplet(), dtype=np.int64).reshape(2, -1)
+    k = np.repeat(np.arange(N), cr.size)
+    gr, gc = W[np.tile(cr, N), k], W[np.tile(cc, N), k]
+    upper = gr <= gc
+    sp, scat = _scatter((n, n), gr[upper], gc[upper])
+    C = ca.MX(sp, ca.mtimes(scat, ca.vec(Cnz)[np.flatnonzero(upper).tolist()]))
+    return ca.Function("pair_curvature_correction", [V, P, lam_g], [C], ["x", "p", "lam_g"], ["C"])
+
+
 def available(*funs: ca.Function) -> bool:
     """Whether each of ``funs`` is compiled already, in this process or in the compile cache
     (``compiled`` would then only load it)."""
