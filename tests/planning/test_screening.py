@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from worker.planning import solve_scenario
-from worker.planning.library import scenario_dict
+from worker.planning.library import load_scenario, scenario_dict
 from worker.planning.scenario import ScenarioError, parse_scenario
 from worker.planning.solve import Planner
 from worker.planning.system import System
@@ -73,16 +73,21 @@ def test_a_mid_step_bound_is_kept_for_screened_contacts():
     assert np.isclose(grp.lb.min(), -0.001 / part.system.scaling.length)
 
 
-def test_screening_needs_the_time_stepping_model_and_a_coarser_grid():
-    with pytest.raises(ScenarioError) as exc:
-        parse_scenario(_slide_with_wall(screen_distance=0.05))
-    assert any(
-        "solver.screen_distance needs solver.refine_from_N" in e["message"]
-        for e in exc.value.errors
-    )
+def test_screening_needs_the_time_stepping_model_and_is_inert_without_a_coarser_grid():
+    # it screens on a coarser grid's plan: without one (refine_from_N at or above N, as in
+    # the tests that take A.2 at a few steps) there is nothing to screen on, as with the
+    # other refinement options
+    sc = parse_scenario(_slide_with_wall(screen_distance=0.05))
+    assert sc.solver.screen_distance == 0.05 and not sc.solver.coarser_grids(sc.horizon.N)
     with pytest.raises(ScenarioError) as exc:
         parse_scenario(_slide_with_wall(screen_distance=-1, refine_from_N=20))
     assert any(e["path"] == "solver.screen_distance" for e in exc.value.errors)
+    with pytest.raises(ScenarioError) as exc:
+        load_scenario("disk_push_small", {"solver": {"screen_distance": 0.05}})
+    assert any(
+        "solver.screen_distance needs contact_model.type 'time_stepping'" in e["message"]
+        for e in exc.value.errors
+    )
 
 
 @pytest.fixture(scope="module")

@@ -941,7 +941,8 @@ class Solver(Model):
         "one of the full model with that contact apart (zero impulse), and the checks run on "
         "the full model; the report names the screened contacts. Contacts of a scenario "
         "constraint are never screened. Fewer variables per step make IPOPT's factorisations "
-        "cheaper (bench/HISTORY.md, twenty-third session).",
+        "cheaper (bench/HISTORY.md, twenty-third session). Without a coarser grid "
+        "(refine_from_N at or above horizon.N) it has no plan to screen on and does nothing.",
     )
 
 
@@ -1176,17 +1177,11 @@ def cross_check(s: Scenario, grid_rules: bool = True) -> list[str]:
                 f"solver.{name} 'absolute' needs contact_model.friction_cone 'metric' "
                 "(the other cone forms have linear rows, no curvature to change)"
             )
-    if s.solver.screen_distance is not None:
-        if s.contact_model.type != "time_stepping":
-            problems.append(
-                "solver.screen_distance needs contact_model.type 'time_stepping' (the penalty "
-                "model's forces are functions of the gaps, eq. 2: no variables to leave out)"
-            )
-        if not s.solver.coarser_grids(s.horizon.N):
-            problems.append(
-                "solver.screen_distance needs solver.refine_from_N below horizon.N (it screens "
-                "on a coarser grid's plan)"
-            )
+    if s.solver.screen_distance is not None and s.contact_model.type != "time_stepping":
+        problems.append(
+            "solver.screen_distance needs contact_model.type 'time_stepping' (the penalty "
+            "model's forces are functions of the gaps, eq. 2: no variables to leave out)"
+        )
     eps_start = getattr(s.contact_model, "cone_epsilon_start", None)
     if eps_start is not None:
         if s.contact_model.friction_cone != "metric":
