@@ -3,6 +3,7 @@ plan leave the fine grid's NLP, only their gaps stay constrained, and the plan a
 are the full model's."""
 
 import threading
+import time
 
 import casadi as ca
 import numpy as np
@@ -133,10 +134,46 @@ def test_contacts_near_the_coarse_plan_or_in_a_constraint_are_not_screened(scree
     assert Planner(parse_scenario(d)).screen(res.trajectory) == frozenset()
 
 
+def test_the_initial_guess_screens_by_the_same_rule():
+    """``screen_guess``: the gaps of the initial guess's motion, as the decoded initial guess
+    has them, screened by ``screen``'s rule."""
+    planner = Planner(parse_scenario(_slide_with_wall(refine_from_N=20, screen_distance=0.05)))
+    p0 = planner.tr.stage_params()[0][1]
+    traj = planner.tr.decode(planner.tr.initial_guess(p0), p0)
+    gaps = planner.tr.guess_gaps()
+    assert set(gaps) == {c.name for c in traj.contacts}
+    for c in traj.contacts:
+        np.testing.assert_allclose(gaps[c.name], c.gap, atol=1e-9)
+    assert planner.screen_guess() == planner.screen(traj) == frozenset(WALL)
+
+
+def test_the_work_ahead_prepares_the_guess_screened_planner_before_any_plan():
+    """The screening job first prepares the planner for the contacts the initial guess
+    screens, and only then waits for the coarse grid's first plan (which here screens the
+    same contacts: nothing more is built)."""
+    top = Planner(parse_scenario(_slide_with_wall(refine_from_N=20, screen_distance=0.05)))
+    job = top._screen_ahead()
+    worker = threading.Thread(target=job, name="test-screen-ahead")
+    worker.start()
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline:
+        ready = top._screening.get(frozenset(WALL))
+        if ready is not None and ready._derivatives is not None:
+            break
+        time.sleep(0.05)
+    assert ready is not None and ready._derivatives is not None
+    assert worker.is_alive()  # waiting for the first plan
+    res = solve_scenario(top.scenario)  # a first plan that screens the same contacts
+    for hook in top._first_plan_hooks:
+        hook(res.trajectory)
+    worker.join(60)
+    assert not worker.is_alive() and set(top._screening) == {frozenset(WALL)}
+
+
 def test_the_screened_planner_is_built_beside_the_coarse_stages(monkeypatch):
-    """With two cores the coarse grid's first plan picks the contacts, and the fine grid's
-    screened planner is built (and its derivatives prepared) by the work ahead, not after
-    the coarse solve; the full fine grid's derivatives are then not prepared at all."""
+    """With two cores the fine grid's screened planner is built (and its derivatives
+    prepared) by the work ahead, not after the coarse solve; the full fine grid's
+    derivatives are then not prepared at all."""
     from worker.planning.solve import work_ahead_enabled
 
     assert work_ahead_enabled()  # the test machine has two cores

@@ -730,6 +730,14 @@ class TimeSteppingTranscription(TranscriptionBase):
         self._fill_lifted(Xs, C, self._eps(params), D)  # γ = |ġ_T|, the slacks from (9a)-(9c)
         return np.clip(self.layout.join(Xs, C), self.lbx, self.ubx)
 
+    def guess_gaps(self) -> dict[str, np.ndarray]:
+        """Each contact's gap (m) at the knots t_1 .. t_N of the initial guess's motion
+        (``object_guess``: what ``initial_guess`` starts from, without its impulses)."""
+        X = self.object_guess()
+        D = np.array(self.diagnostics_map((X / self.x_scale[:, None])[:, 1:]))
+        s = self.system
+        return {cb.name: D[6 * i] for i, cb in enumerate([*s.contacts, *s.screened])}
+
     def resample(self, coarse: Trajectory, params: np.ndarray) -> np.ndarray:
         """Initial point on this grid from a plan on a coarser one (grid refinement).
 
