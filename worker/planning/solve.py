@@ -620,7 +620,6 @@ class Planner:
         no longer delays the fine grid's start (by ~3.5 s, thirty-third session)."""
         first = threading.Event()
         plan: dict[str, Trajectory | None] = {}
-        expected = self.screen_guess()
 
         def hook(traj: Trajectory | None) -> None:
             plan["first"] = traj
@@ -633,6 +632,7 @@ class Planner:
             planner.prepare_derivatives()
 
         def job() -> None:
+            expected = self.screen_guess()  # here, not before the first stage: ~0.2 s on A.2
             prepare(expected)
             first.wait()  # set after the first stage, or when the stages end without one
             traj = plan.get("first")
