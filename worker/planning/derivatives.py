@@ -366,6 +366,41 @@ def absolute_pair_curvature(g: ca.SX, w: ca.SX, lam: ca.SX, rows: list[int]) -> 
     return add
 
 
+@dataclass
+class _StageSymbols:
+    """One stage's symbolic inputs (SX), its decision variables ``w`` with their indices
+    ``W`` (nw, N) in the NLP's variables, its rows ``gk`` and their multipliers ``lam``."""
+
+    ins: list[ca.SX]
+    w: ca.SX
+    W: np.ndarray
+    gk: ca.SX
+    lam: ca.SX
+    N: int
+
+    @classmethod
+    def of(cls, sm: StageMap) -> _StageSymbols:
+        st = sm.stage
+        ins = [ca.SX.sym(st.name_in(i), st.sparsity_in(i)) for i in range(st.n_in())]
+        used = [i for i, ix in enumerate(sm.index) if ix is not None]
+        w = ca.vertcat(*[ins[i] for i in used])  # the stage's decision variables
+        W = np.vstack([np.asarray(sm.index[i], dtype=np.int64) for i in used])  # (nw, N) in V
+        gk = st(*ins)
+        lam = ca.SX.sym("lam", gk.shape[0])
+        return cls(ins, w, W, gk, lam, sm.args[0].shape[1])
+
+    def upper(self, local: ca.Sparsity, n: int, nz: ca.MX) -> ca.MX:
+        """The n x n upper triangle summing, over the stages, the stage matrices of sparsity
+        ``local`` (in ``w``) whose nonzeros are the columns of ``nz`` (nnz, N): entries
+        (W[r, k], W[c, k]), those of x_{k+1} shared by stages k and k + 1 added."""
+        r, c = np.array(local.get_triplet(), dtype=np.int64).reshape(2, -1)
+        k = np.repeat(np.arange(self.N), r.size)
+        gr, gc = self.W[np.tile(r, self.N), k], self.W[np.tile(c, self.N), k]
+        keep = gr <= gc
+        sp, scatter = _scatter((n, n), gr[keep], gc[keep])
+        return ca.MX(sp, ca.mtimes(scatter, ca.vec(nz)[np.flatnonzero(keep).tolist()]))
+
+
 def pair_curvature_correction(sm: StageMap, nlp: dict[str, ca.MX]) -> ca.Function:
     """(x, p, λ_g) -> triu of what ``absolute_pair_curvature`` adds to the Lagrangian Hessian
     of the NLP ``nlp`` (whose first rows are ``vec(G)`` of ``sm``), summed over the stages:
@@ -374,26 +409,14 @@ def pair_curvature_correction(sm: StageMap, nlp: dict[str, ca.MX]) -> ca.Functio
     built some other way, e.g. CasADi's own of the baseline's formulation (bench.baseline)."""
     V, P = nlp["x"], nlp["p"]
     n, m = V.shape[0], nlp["g"].shape[0]
-    st = sm.stage
-    N = sm.args[0].shape[1]
-    ins = [ca.SX.sym(st.name_in(i), st.sparsity_in(i)) for i in range(st.n_in())]
-    used = [i for i, ix in enumerate(sm.index) if ix is not None]
-    w = ca.vertcat(*[ins[i] for i in used])
-    W = np.vstack([np.asarray(sm.index[i], dtype=np.int64) for i in used])
-    gk = st(*ins)
-    ng = gk.shape[0]
-    lam = ca.SX.sym("lam", ng)
-    Ck = ca.sparsify(absolute_pair_curvature(gk, w, lam, sm.pair_curvature_rows))
-    cfun = ca.Function("stage_pair_curvature", [*ins, lam], [ca.vertcat(*Ck.nonzeros())])
+    ss = _StageSymbols.of(sm)
+    ng, N = ss.gk.shape[0], ss.N
+    Ck = ca.sparsify(absolute_pair_curvature(ss.gk, ss.w, ss.lam, sm.pair_curvature_rows))
+    cfun = ca.Function("stage_pair_curvature", [*ss.ins, ss.lam], [ca.vertcat(*Ck.nonzeros())])
     lam_g = ca.MX.sym("lam_g", m)
     Lam = ca.reshape(lam_g[: N * ng], ng, N)
     Cnz = cfun.map(N)(*sm.args, ca.repmat(P, 1, N), Lam)
-    cr, cc = np.array(Ck.sparsity().get_triplet(), dtype=np.int64).reshape(2, -1)
-    k = np.repeat(np.arange(N), cr.size)
-    gr, gc = W[np.tile(cr, N), k], W[np.tile(cc, N), k]
-    upper = gr <= gc
-    sp, scat = _scatter((n, n), gr[upper], gc[upper])
-    C = ca.MX(sp, ca.mtimes(scat, ca.vec(Cnz)[np.flatnonzero(upper).tolist()]))
+    C = ss.upper(Ck.sparsity(), n, Cnz)
     return ca.Function("pair_curvature_correction", [V, P, lam_g], [C], ["x", "p", "lam_g"], ["C"])
 
 
@@ -430,15 +453,9 @@ def stage_derivatives(
     same call without ``defer_compile``) and swaps the functions."""
     V, P, f, g = nlp["x"], nlp["p"], nlp["f"], nlp["g"]
     n, m = V.shape[0], g.shape[0]
-    st = sm.stage
-    N = sm.args[0].shape[1]
-    ins = [ca.SX.sym(st.name_in(i), st.sparsity_in(i)) for i in range(st.n_in())]
-    used = [i for i, ix in enumerate(sm.index) if ix is not None]
-    w = ca.vertcat(*[ins[i] for i in used])  # the stage's decision variables
-    W = np.vstack([np.asarray(sm.index[i], dtype=np.int64) for i in used])  # (nw, N) in V
-    gk = st(*ins)
+    ss = _StageSymbols.of(sm)
+    ins, w, W, gk, lam, N = ss.ins, ss.w, ss.W, ss.gk, ss.lam, ss.N
     ng = gk.shape[0]
-    lam = ca.SX.sym("lam", ng)
     Jk = ca.jacobian(gk, w)
     Hk = ca.hessian(ca.dot(lam, gk), w)[0]  # full (symmetric): local and global orders differ
     if absolute_curvature:
@@ -481,12 +498,7 @@ def stage_derivatives(
     J_stage = ca.MX(sp_j, ca.mtimes(scat_j, ca.vec(Jnz)))
 
     # Hessian of the mapped rows: entries (W[r, k], W[c, k]) in the upper triangle, summed
-    hr, hc = np.array(Hk.sparsity().get_triplet())
-    k = np.repeat(np.arange(N), hr.size)
-    gr, gc = W[np.tile(hr, N), k], W[np.tile(hc, N), k]
-    upper = gr <= gc
-    sp_h, scat_h = _scatter((n, n), gr[upper], gc[upper])
-    H_stage = ca.MX(sp_h, ca.mtimes(scat_h, ca.vec(Hnz)[np.flatnonzero(upper).tolist()]))
+    H_stage = ss.upper(Hk.sparsity(), n, Hnz)
 
     # the objective and the rows outside the map: CasADi's SX derivatives (small)
     rest = ca.Function("rest", [V, P], [f, g[m_stage:]]).expand()
