@@ -170,6 +170,26 @@ def test_the_work_ahead_prepares_the_guess_screened_planner_before_any_plan():
     assert not worker.is_alive() and set(top._screening) == {frozenset(WALL)}
 
 
+def test_a_first_plan_that_screens_otherwise_gets_its_own_planner(monkeypatch):
+    """If the initial guess screens other contacts than the coarse grid's first plan (here:
+    none), the work ahead prepares the guess's planner (this one) and then the first plan's;
+    the fine grid solves on the latter."""
+    monkeypatch.setattr(Planner, "screen_guess", lambda self: frozenset())
+    built: list[tuple[frozenset[str], str]] = []
+    real = Planner.__init__
+
+    def spy(self, scenario, screened=()):
+        real(self, scenario, screened)
+        built.append((frozenset(screened), threading.current_thread().name))
+
+    monkeypatch.setattr(Planner, "__init__", spy)
+    top = Planner(parse_scenario(_slide_with_wall(refine_from_N=20, screen_distance=0.05)))
+    res = top.solve()
+    assert res.report.success and res.checks.passed and res.report.screened_contacts == WALL
+    assert top._derivatives is not None  # the guess's (unscreened) planner was prepared
+    assert (frozenset(WALL), "ecplan-work-ahead") in built  # and the first plan's, ahead
+
+
 def test_the_screened_planner_is_built_beside_the_coarse_stages(monkeypatch):
     """With two cores the fine grid's screened planner is built (and its derivatives
     prepared) by the work ahead, not after the coarse solve; the full fine grid's
