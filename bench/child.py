@@ -1,6 +1,6 @@
 """One benchmark solve in this (fresh) process; the parent reads ``--out`` and our stdout.
 
-    python -m bench.child engine|baseline|equivalence TASK --out FILE [--overrides JSON]
+    python -m bench.child engine|baseline|equivalence|compile TASK --out FILE [--overrides JSON]
                           [--perturb EPS --seed S]
 
 IPOPT prints its timing statistics to stdout (``IPOPT_EXTRA`` through the scenario's
@@ -111,7 +111,7 @@ def run_equivalence(sc) -> dict[str, Any]:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m bench.child")
-    ap.add_argument("impl", choices=["engine", "baseline", "equivalence"])
+    ap.add_argument("impl", choices=["engine", "baseline", "equivalence", "compile"])
     ap.add_argument("task")
     ap.add_argument("--out", type=Path, required=True)
     ap.add_argument("--overrides", default="{}")
@@ -127,6 +127,10 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if a.impl == "equivalence":
             out = run_equivalence(sc)
+        elif a.impl == "compile":  # every grid's stage functions into the compile cache
+            from worker.planning.solve import precompile
+
+            out = {"success": True, "status": "compiled", "grids": precompile(sc)}
         else:
             out = run_planner(sc, baseline=a.impl == "baseline")
     except BaselineUnavailable as exc:

@@ -483,6 +483,10 @@ def run_benchmark(
             eq = er.result if er.ok and n_base else None
             log(f"{label}: equivalence {'ok' if eq else (base.errors or [er.error])[-1]}")
         if cache_dir is not None and runs > 0:
+            # every grid's stage functions (a solve leaves out those it cannot compile beside
+            # its stages: A.2's coarse grid), then a solve for anything else it builds
+            warm = run_child("compile", task, overrides, timeout_s, env=cache_env)
+            log(f"{label}: every grid compiled into the cache: {warm.error or 'done'}")
             warm = run_child("engine", task, overrides, timeout_s, env=cache_env)
             log(f"{label}: untimed run to fill the compile cache: {warm.error or 'done'}")
         for i in range(max(runs, n_base)):  # interleaved: drifting load hits both

@@ -81,3 +81,21 @@ def test_plan_with_two_guesses_prints_both(tmp_path):
     assert f"guess {chosen} (chosen)" in text and f"guess {1 - chosen}" in text
     objective = report["guesses"][chosen]["objective"]
     assert f"objective {objective:.6g}" in text
+
+
+def test_compile_fills_the_cache_and_needs_one(tmp_path):
+    env = {**os.environ, "ECPLAN_COMPILE_CACHE": str(tmp_path / "cache")}
+    p = subprocess.run(
+        [*ECPLAN, "compile", "capsule_slide_small", "--set", "solver.refine_from_N=20"],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=600,
+    )
+    assert p.returncode == 0, p.stderr
+    assert "N = 20:" in p.stdout and "compiled libraries" in p.stdout
+    env["ECPLAN_COMPILE_CACHE"] = "off"
+    p = subprocess.run(
+        [*ECPLAN, "compile", "disk_push_small"], capture_output=True, text=True, env=env
+    )
+    assert p.returncode == 2 and "compile cache is off" in p.stderr

@@ -568,3 +568,29 @@ def test_a_function_being_compiled_elsewhere_is_waited_for_and_loaded(tmp_path, 
     assert not waiting.is_alive()
     assert got[0].class_name() == "External"  # loaded: without a compiler it would be SX
     assert float(got[0]([0.3, 0.5])) == float(f([0.3, 0.5]))
+
+
+def test_precompile_adds_the_grids_a_solve_leaves_out_to_the_cache(tmp_path, monkeypatch):
+    """A coarse grid whose compile would not fit beside its stages keeps tcc's build (as
+    A.2's: COMPILE_FIRST_MAX, lowered here so that a small scenario has one), so a solve
+    leaves only the fine grid's libraries in the cache; ``precompile`` adds the coarse
+    grid's, which a later process then loads, and a solve after it compiles nothing new."""
+    cache = tmp_path / "cache"
+    monkeypatch.setenv("ECPLAN_COMPILE_CACHE", str(cache))
+    monkeypatch.setattr(derivatives, "_compiled", {})
+    monkeypatch.setattr(derivatives, "COMPILE_MIN_WORK", 1)  # gcc for every grid
+    monkeypatch.setattr(solve, "COMPILE_FIRST_MAX", 1)
+    assert solve.work_ahead_enabled()  # the test machine has two cores
+    sc = load_scenario("capsule_slide_small", {"solver": {"refine_from_N": 20}})
+    assert Planner(sc).solve().report.success
+    after_solve = {p.name for p in cache.glob("*.so")}
+    assert len(after_solve) == 3  # the fine grid's Jacobian, Hessian and rows
+    grids = solve.precompile(sc)
+    assert [g["N"] for g in grids] == [20, sc.horizon.N]  # the coarsest first
+    after = {p.name for p in cache.glob("*.so")}
+    assert after_solve < after and len(after) == 6
+    monkeypatch.setattr(derivatives, "_compiled", {})  # as in a fresh process
+    coarse = Planner(sc).coarse_planner()
+    assert coarse is not None and coarse.defer_compile() == 0  # all there: nothing deferred
+    assert Planner(sc).solve().report.success
+    assert {p.name for p in cache.glob("*.so")} == after

@@ -105,6 +105,31 @@ def _print_checks(checks) -> None:  # noqa: ANN001
     console.print("checks passed" if checks.passed else "[red]checks FAILED[/red]")
 
 
+def _load(scenario: str, set_: list[str] | None):  # noqa: ANN202 - a Scenario, imported lazily
+    """The scenario with the ``--set key=value`` overrides (values as JSON where they parse);
+    exits with EXIT_INVALID and the problems if it is invalid or unknown."""
+    from worker.planning.library import load_scenario
+    from worker.planning.scenario import ScenarioError
+
+    overrides = {}
+    for item in set_ or []:
+        key, _, raw = item.partition("=")
+        try:
+            overrides[key] = json.loads(raw)
+        except json.JSONDecodeError:
+            overrides[key] = raw
+    try:
+        return load_scenario(scenario, overrides)
+    except ScenarioError as exc:
+        console.print("[red]invalid scenario[/red]")
+        for e in exc.errors:
+            console.print(f"  {e['message']}")
+        raise typer.Exit(EXIT_INVALID) from None
+    except KeyError as exc:
+        console.print(f"[red]{exc.args[0]}[/red]")
+        raise typer.Exit(EXIT_INVALID) from None
+
+
 @app.command()
 def plan(
     scenario: Annotated[str, typer.Argument(help="Bundled scenario name or path to a JSON file.")],
@@ -125,26 +150,7 @@ def plan(
     ] = 0,
 ) -> None:
     """Solve a scenario, print the report and checks, write the result JSON."""
-    from worker.planning.library import load_scenario
-    from worker.planning.scenario import ScenarioError
-
-    overrides = {}
-    for item in set_ or []:
-        key, _, raw = item.partition("=")
-        try:
-            overrides[key] = json.loads(raw)
-        except json.JSONDecodeError:
-            overrides[key] = raw
-    try:
-        sc = load_scenario(scenario, overrides)
-    except ScenarioError as exc:
-        console.print("[red]invalid scenario[/red]")
-        for e in exc.errors:
-            console.print(f"  {e['message']}")
-        raise typer.Exit(EXIT_INVALID) from None
-    except KeyError as exc:
-        console.print(f"[red]{exc.args[0]}[/red]")
-        raise typer.Exit(EXIT_INVALID) from None
+    sc = _load(scenario, set_)
 
     from worker.planning import solve_scenario
     from worker.planning.solve import usable_cores
@@ -172,6 +178,33 @@ def plan(
     console.print(f"result written to {out}")
     ok = result.report.success and result.checks.passed
     raise typer.Exit(EXIT_OK if ok else EXIT_NOT_CONVERGED)
+
+
+@app.command()
+def compile(  # noqa: A001 - the command's name
+    scenario: Annotated[str, typer.Argument(help="Bundled scenario name or path to a JSON file.")],
+    set_: Annotated[
+        list[str] | None, typer.Option("--set", help="Override, e.g. --set horizon.N=40")
+    ] = None,
+) -> None:
+    """Compile the stage functions of every grid a solve of the scenario takes into the
+    compile cache ($ECPLAN_COMPILE_CACHE, else ~/.cache/ecplan/compiled), so that later
+    solves in any process load them: e.g. before starting workers. A solve compiles only
+    what fits beside its stages (A.2's coarse grid never gets compiled there)."""
+    from worker.planning.derivatives import compile_cache
+    from worker.planning.solve import precompile
+
+    sc = _load(scenario, set_)
+    cache = compile_cache()
+    if cache is None:
+        console.print("[red]the compile cache is off (ECPLAN_COMPILE_CACHE): nothing to keep[/red]")
+        raise typer.Exit(EXIT_INVALID)
+    before = len(list(cache.glob("*.so"))) if cache.is_dir() else 0
+    for grid in precompile(sc):
+        screened = f", {len(grid['screened'])} contacts screened" if grid["screened"] else ""
+        typer.echo(f"N = {grid['N']}{screened}: {grid['seconds']:.1f} s")
+    after = len(list(cache.glob("*.so"))) if cache.is_dir() else 0
+    typer.echo(f"{cache}: {after} compiled libraries ({after - before} new)")
 
 
 @app.command()

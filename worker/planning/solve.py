@@ -508,6 +508,32 @@ class Planner:
         )
         return res.model_copy(update={"report": report})
 
+    def coarse_planner(self) -> Planner | None:
+        """The planner of the next coarser grid (``solver.refine_from_N``), built on first use
+        and kept; None without one. Its scenario is this one on that grid, solved to the
+        stage tolerance throughout (its plan only warm-starts this grid), with the grids
+        coarser still as its own refinement."""
+        grids = self.scenario.solver.coarser_grids(self.tr.N)
+        if not grids:
+            return None
+        if self._coarse is None:
+            sv = self.scenario.solver
+            coarse_sc = self.scenario.model_copy(
+                update={
+                    "horizon": self.scenario.horizon.model_copy(update={"N": grids[-1]}),
+                    "solver": sv.model_copy(
+                        update={
+                            "refine_from_N": grids[:-1] or None,
+                            "tol": max(sv.tol, sv.stage_tol),
+                            # screening needs a grid coarser still
+                            "screen_distance": sv.screen_distance if grids[:-1] else None,
+                        }
+                    ),
+                }
+            )
+            self._coarse = type(self)(coarse_sc)
+        return self._coarse
+
     def _solve(self, on_iteration: OnIteration | None, stage_offset: int, guess: int) -> PlanResult:
         t_start = time.perf_counter()
         stages = self.tr.stage_params()
@@ -519,25 +545,7 @@ class Planner:
         refine = grids[-1] if grids else None  # the next coarser grid; the rest before it
         modes = ["cold"] + ["warm"] * (len(stages) - 1)
         if refine is not None:
-            # the coarse plan only warm-starts the fine grid: stage tolerance throughout
-            sv = self.scenario.solver
-            coarse_tol = max(sv.tol, sv.stage_tol)
-            if self._coarse is None:
-                coarse_sc = self.scenario.model_copy(
-                    update={
-                        "horizon": self.scenario.horizon.model_copy(update={"N": refine}),
-                        "solver": self.scenario.solver.model_copy(
-                            update={
-                                "refine_from_N": grids[:-1] or None,
-                                "tol": coarse_tol,
-                                # screening needs a grid coarser still
-                                "screen_distance": sv.screen_distance if grids[:-1] else None,
-                            }
-                        ),
-                    }
-                )
-                self._coarse = type(self)(coarse_sc)
-            coarse_planner = self._coarse
+            coarse_planner = self.coarse_planner()
             # this grid's derivatives (and those of the finer grids above) are generated on
             # the other core while the coarsest grid's homotopy stages solve
             ahead = self.prepare_derivatives
@@ -1037,3 +1045,38 @@ def solve_scenario(
     """Plan ``scenario``. Never raises on non-convergence: ``report.success`` says.
     ``processes``: guesses of ``solver.guesses`` solved at a time (``Planner.solve``)."""
     return Planner(scenario).solve(on_iteration, processes=processes)
+
+
+def precompile(scenario: Scenario) -> list[dict[str, Any]]:
+    """Compile the stage functions of every grid a solve of ``scenario`` takes into the compile
+    cache (``derivatives.compile_cache``), now and one after another: the coarser grids'
+    (``solver.refine_from_N``) and horizon.N's; with ``solver.screen_distance``, the one
+    without the contacts the initial guess screens (as a solve's work ahead prepares it).
+    A solve compiles only what fits beside its stages: A.2's coarse grid (~60 000
+    instructions a stage, ~12 s of gcc) keeps tcc's build there, so its gcc build never
+    reaches the cache and every later solve evaluates the slower code (bench/HISTORY.md,
+    thirty-third session). Grids below ``COMPILE_MIN_WORK`` get tcc's build, which is not
+    kept. Returns, per grid, N, the screened contacts and the seconds it took."""
+    top = Planner(scenario)
+    fine = top  # horizon.N's planner, the screened one if the guess screens contacts
+    if scenario.solver.screen_distance is not None and top.coarse_planner() is not None:
+        screened = top.screen_guess()
+        if screened:
+            fine = top._screened_planner(screened)
+    planners: list[Planner] = [fine]
+    p = top.coarse_planner()
+    while p is not None:
+        planners.append(p)
+        p = p.coarse_planner()
+    out = []
+    for planner in reversed(planners):  # the coarsest first, as a solve needs them
+        t0 = time.perf_counter()
+        planner.derivative_functions()
+        out.append(
+            {
+                "N": planner.tr.N,
+                "screened": sorted(planner.screened),
+                "seconds": time.perf_counter() - t0,
+            }
+        )
+    return out
