@@ -530,8 +530,8 @@ def markdown(res: dict[str, Any]) -> str:
         )
     if res.get("warm_cache"):
         ov += (
-            "; compile cache warm (one untimed engine run per task first, the timed runs load "
-            "its compiled stage functions)"
+            "; compile cache warm (every grid's stage functions compiled first, as `ecplan "
+            "compile` does, then one untimed engine run per task; the timed runs load them)"
         )
     parts = [
         header("Paper tasks", m, res["load_after"], res.get("probe_after")),
@@ -614,8 +614,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument(
         "--warm-cache",
         action="store_true",
-        help="engine runs share a compile cache that one untimed run per task fills first "
-        "(what a long-running worker sees); default: every run compiles",
+        help="engine runs share a compile cache that every grid's compile (`ecplan compile`) "
+        "and one untimed run per task fill first (a worker whose cache was filled so); "
+        "default: every run compiles",
     )
     ap.add_argument("--markdown", type=Path)
     ap.add_argument("--json", type=Path)
