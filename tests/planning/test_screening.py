@@ -170,11 +170,8 @@ def test_the_work_ahead_prepares_the_guess_screened_planner_before_any_plan():
     assert not worker.is_alive() and set(top._screening) == {frozenset(WALL)}
 
 
-def test_a_first_plan_that_screens_otherwise_gets_its_own_planner(monkeypatch):
-    """If the initial guess screens other contacts than the coarse grid's first plan (here:
-    none), the work ahead prepares the guess's planner (this one) and then the first plan's;
-    the fine grid solves on the latter."""
-    monkeypatch.setattr(Planner, "screen_guess", lambda self: frozenset())
+def _record_builds(monkeypatch) -> list[tuple[frozenset[str], str]]:
+    """Every Planner built from now on, as (its screened contacts, the building thread)."""
     built: list[tuple[frozenset[str], str]] = []
     real = Planner.__init__
 
@@ -183,6 +180,15 @@ def test_a_first_plan_that_screens_otherwise_gets_its_own_planner(monkeypatch):
         built.append((frozenset(screened), threading.current_thread().name))
 
     monkeypatch.setattr(Planner, "__init__", spy)
+    return built
+
+
+def test_a_first_plan_that_screens_otherwise_gets_its_own_planner(monkeypatch):
+    """If the initial guess screens other contacts than the coarse grid's first plan (here:
+    none), the work ahead prepares the guess's planner (this one) and then the first plan's;
+    the fine grid solves on the latter."""
+    monkeypatch.setattr(Planner, "screen_guess", lambda self: frozenset())
+    built = _record_builds(monkeypatch)
     top = Planner(parse_scenario(_slide_with_wall(refine_from_N=20, screen_distance=0.05)))
     res = top.solve()
     assert res.report.success and res.checks.passed and res.report.screened_contacts == WALL
@@ -197,14 +203,7 @@ def test_the_screened_planner_is_built_beside_the_coarse_stages(monkeypatch):
     from worker.planning.solve import work_ahead_enabled
 
     assert work_ahead_enabled()  # the test machine has two cores
-    built: list[tuple[frozenset[str], str]] = []
-    real = Planner.__init__
-
-    def spy(self, scenario, screened=()):
-        real(self, scenario, screened)
-        built.append((frozenset(screened), threading.current_thread().name))
-
-    monkeypatch.setattr(Planner, "__init__", spy)
+    built = _record_builds(monkeypatch)
     top = Planner(parse_scenario(_slide_with_wall(refine_from_N=20, screen_distance=0.05)))
     res = top.solve()
     assert res.report.success and res.report.screened_contacts == WALL
