@@ -635,20 +635,16 @@ class Planner:
 
         self._first_plan_hooks.append(hook)
 
-        def prepare(screened: frozenset[str]) -> None:
-            planner = self if screened == self.screened else self._screened_planner(screened)
-            planner.prepare_derivatives()
-
         def job() -> None:
             expected = self.screen_guess()  # here, not before the first stage: ~0.2 s on A.2
-            prepare(expected)
+            self._screened_planner(expected).prepare_derivatives()
             first.wait()  # set after the first stage, or when the stages end without one
             traj = plan.get("first")
             if traj is None:
                 return
             screened = self.screen(traj)
             if screened != expected:
-                prepare(screened)
+                self._screened_planner(screened).prepare_derivatives()
 
         return job
 
@@ -662,11 +658,13 @@ class Planner:
         ready = [k for k, p in options.items() if k <= screened and p._derivatives is not None]
         if ready:
             return options[max(ready, key=len)]
-        return self if screened == self.screened else self._screened_planner(screened)
+        return self._screened_planner(screened)
 
     def _screened_planner(self, screened: frozenset[str]) -> Planner:
-        """This grid's planner without the contacts ``screened``, built on first use and
-        kept (for further guesses)."""
+        """This grid's planner without the contacts ``screened``: this one if it screens
+        exactly those, else one built on first use and kept (for further guesses)."""
+        if screened == self.screened:
+            return self
         if screened not in self._screening:
             planner = type(self)(self.scenario, screened)
             log.info(
@@ -1058,13 +1056,11 @@ def precompile(scenario: Scenario) -> list[dict[str, Any]]:
     thirty-third session). Grids below ``COMPILE_MIN_WORK`` get tcc's build, which is not
     kept. Returns, per grid, N, the screened contacts and the seconds it took."""
     top = Planner(scenario)
-    fine = top  # horizon.N's planner, the screened one if the guess screens contacts
-    if scenario.solver.screen_distance is not None and top.coarse_planner() is not None:
-        screened = top.screen_guess()
-        if screened:
-            fine = top._screened_planner(screened)
+    # horizon.N's planner: without the contacts the guess screens (none without screening)
+    coarse = top.coarse_planner()
+    fine = top._screened_planner(top.screen_guess()) if coarse is not None else top
     planners: list[Planner] = [fine]
-    p = top.coarse_planner()
+    p = coarse
     while p is not None:
         planners.append(p)
         p = p.coarse_planner()
