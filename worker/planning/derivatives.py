@@ -431,6 +431,18 @@ def available(*funs: ca.Function) -> bool:
     return True
 
 
+def _merged(outs: dict[str, tuple[list[ca.SX], list[ca.SX]]]) -> list[ca.Function]:
+    """The stage functions ``outs`` (name: inputs, outputs) with the common subexpressions of
+    each function's outputs computed once (``casadi.cse``: one node for the same operation on
+    the same operands), so their values are bit-identical to the functions as differentiated
+    (tested) and a solve takes the same path. For CasADi's VM and the quick compiler, whose
+    time goes with the number of operations: A.2's stage Hessian 43 791 -> 31 622
+    instructions, its tcc build over N = 40 6.8 -> 4.4 ms a call. Not for gcc, whose -O1 code
+    of the merged Hessian is ~10 % slower (2.6 against 2.3 ms a call: more values live at
+    once, thirty-fourth session)."""
+    return [ca.Function(name, i, ca.cse(o)) for name, (i, o) in outs.items()]
+
+
 def stage_derivatives(
     sm: StageMap,
     nlp: dict[str, ca.MX],
@@ -462,22 +474,25 @@ def stage_derivatives(
         Hk = Hk + absolute_pair_curvature(gk, w, lam, sm.pair_curvature_rows)
     # separate functions: a Jacobian evaluation must not compute the Hessian too; the rows
     # come with the Jacobian (the same operations: nlp_jac_g's g output costs nothing more)
-    jfun = ca.Function("stage_jac", ins, [gk, ca.vertcat(*Jk.nonzeros())])
-    hfun = ca.Function("stage_hess", [*ins, lam], [ca.vertcat(*Hk.nonzeros())])
-    gfun = ca.Function("stage_g", ins, [gk])  # the rows alone: IPOPT's nlp_g (line searches)
+    outs = {
+        "stage_jac": (ins, [gk, ca.vertcat(*Jk.nonzeros())]),
+        "stage_hess": ([*ins, lam], [ca.vertcat(*Hk.nonzeros())]),
+        "stage_g": (ins, [gk]),  # the rows alone: IPOPT's nlp_g (line searches)
+    }
+    jfun, hfun, gfun = (ca.Function(name, i, o) for name, (i, o) in outs.items())
     # what the compiler has to do: its time grows with it (A.2 ~60 000 a stage, 13-20 s of
     # gcc; A.1 ~4 400, ~1 s)
     size = jfun.n_instructions() + hfun.n_instructions()
     deferred = 0
     if not compile_stages:
-        pass  # CasADi's VM (solver.derivatives "stages")
+        jfun, hfun, gfun = _merged(outs)  # CasADi's VM (solver.derivatives "stages")
     elif N * size < COMPILE_MIN_WORK:
         # below gcc's threshold the quick compiler's build (~0.05 s) still beats the VM over
         # a solve (A.1's, A.1-lift's and B.1's coarse grids: 2-3x faster evaluations)
-        jfun, hfun, gfun = quickly_compiled(jfun, hfun, gfun)
+        jfun, hfun, gfun = quickly_compiled(*_merged(outs))
     elif defer_compile and not available(jfun, hfun, gfun) and c_compiler() is not None:
         deferred = size  # the compiled layout, the interim functions (tcc's, else the VM's)
-        jfun, hfun, gfun = quickly_compiled(jfun, hfun, gfun)
+        jfun, hfun, gfun = quickly_compiled(*_merged(outs))
     else:
         jfun, hfun, gfun = compiled(jfun, hfun, gfun)
     is_compiled = bool(deferred) or gfun.class_name() == "External"
