@@ -40,7 +40,9 @@ services:
 
   worker:
     image: ecplan:latest
-    command: ["ecplan", "worker", "--concurrency", "1", "--name", "ecplan@%h"]
+    # --precompile: A.2's grids compiled into the shared cache before the first job (a
+    # solve compiles only what fits beside its stages; ~30 s on the first start, then loaded)
+    command: ["ecplan", "worker", "--concurrency", "1", "--name", "ecplan@%h", "--precompile", "capsule_gripper"]
     environment:
       <<: *ecplan-env
       OMP_NUM_THREADS: "1"
@@ -61,6 +63,7 @@ services:
       interval: 30s
       timeout: 15s
       retries: 3
+      start_period: 120s
     stop_grace_period: 60s
     restart: unless-stopped
 

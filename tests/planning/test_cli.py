@@ -86,16 +86,65 @@ def test_plan_with_two_guesses_prints_both(tmp_path):
 def test_compile_fills_the_cache_and_needs_one(tmp_path):
     env = {**os.environ, "ECPLAN_COMPILE_CACHE": str(tmp_path / "cache")}
     p = subprocess.run(
-        [*ECPLAN, "compile", "capsule_slide_small", "--set", "solver.refine_from_N=20"],
+        [
+            *ECPLAN,
+            "compile",
+            "capsule_slide_small",
+            "--set",
+            "solver.refine_from_N=20",
+            "--set",
+            "horizon.N=120",  # worth gcc (N = 40 is not: tcc's build, never kept)
+        ],
         capture_output=True,
         text=True,
         env=env,
         timeout=600,
     )
     assert p.returncode == 0, p.stderr
-    assert "N = 20:" in p.stdout and "compiled libraries" in p.stdout
+    assert "N = 20:" in p.stdout and "N = 120:" in p.stdout
+    assert "3 compiled libraries (3 new)" in p.stdout  # the fine grid's three functions
+    assert len(list((tmp_path / "cache").glob("*.so"))) == 3
     env["ECPLAN_COMPILE_CACHE"] = "off"
     p = subprocess.run(
         [*ECPLAN, "compile", "disk_push_small"], capture_output=True, text=True, env=env
     )
     assert p.returncode == 2 and "compile cache is off" in p.stderr
+
+
+def test_worker_precompiles_its_scenarios_before_it_starts(tmp_path, monkeypatch):
+    """``ecplan worker --precompile``: the scenarios' grids are in the compile cache before
+    the Celery worker is exec'd (the exec itself is recorded, not made); an unknown
+    scenario stops the command before anything is compiled or started."""
+    from typer.testing import CliRunner
+
+    from worker.cli import app
+    from worker.planning import derivatives
+    from worker.planning.library import scenario_dict
+
+    cache = tmp_path / "cache"
+    monkeypatch.setenv("ECPLAN_COMPILE_CACHE", str(cache))
+    # both grids of this small scenario worth gcc, nothing compiled in this process yet
+    monkeypatch.setattr(derivatives, "COMPILE_MIN_WORK", 0)
+    monkeypatch.setattr(derivatives, "_compiled", {})
+    scenario = tmp_path / "slide.json"
+    data = scenario_dict("capsule_slide_small")
+    data["solver"] = {**data.get("solver", {}), "refine_from_N": 20}
+    scenario.write_text(json.dumps(data))
+    execs: list[list[str]] = []
+
+    def execv(path: str, argv: list[str]) -> None:
+        execs.append([path, *argv])
+        assert any(cache.glob("*.so"))  # compiled before the worker starts
+
+    monkeypatch.setattr(os, "execv", execv)
+    r = CliRunner().invoke(app, ["worker", "--precompile", str(scenario), "-c", "2"])
+    assert r.exit_code == 0, r.output
+    assert "N = 20:" in r.output and "N = 40:" in r.output
+    assert len(list(cache.glob("*.so"))) == 6  # each grid's Jacobian, Hessian and rows
+    assert "6 compiled libraries (6 new)" in r.output
+    assert len(execs) == 1 and execs[0][2:6] == ["-m", "celery", "-A", "worker.celery_app"]
+    assert execs[0][execs[0].index("--concurrency") + 1] == "2"
+    before = sorted(cache.glob("*.so"))
+    r = CliRunner().invoke(app, ["worker", "--precompile", str(scenario), "--precompile", "nope"])
+    assert r.exit_code == 2 and len(execs) == 1
+    assert sorted(cache.glob("*.so")) == before

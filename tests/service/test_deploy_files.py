@@ -40,6 +40,8 @@ def test_compose_stack():
     cache = worker["environment"]["ECPLAN_COMPILE_CACHE"]
     assert f"compile-cache:{cache}" in worker["volumes"] and "compile-cache" in doc["volumes"]
     assert worker["command"][:2] == ["ecplan", "worker"]
+    # A.2's coarse grid is compiled into that cache before the first job
+    assert worker["command"][worker["command"].index("--precompile") + 1] == "capsule_gripper"
     assert services["api"]["build"] == "."
 
 

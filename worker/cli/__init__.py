@@ -8,11 +8,14 @@ import json
 import os
 import sys
 from pathlib import Path
-from typing import Annotated
+from typing import TYPE_CHECKING, Annotated
 
 import typer
 from rich.console import Console
 from rich.table import Table
+
+if TYPE_CHECKING:
+    from worker.planning.scenario import Scenario
 
 # One numeric thread per process, before casadi/numpy load: concurrency here means processes,
 # and a solve is then reproducible bit for bit (IPOPT's path through a nonconvex problem
@@ -191,18 +194,24 @@ def compile(  # noqa: A001 - the command's name
     compile cache ($ECPLAN_COMPILE_CACHE, else ~/.cache/ecplan/compiled), so that later
     solves in any process load them: e.g. before starting workers. A solve compiles only
     what fits beside its stages (A.2's coarse grid never gets compiled there)."""
+    compile_into_cache([_load(scenario, set_)])
+
+
+def compile_into_cache(scenarios: list[Scenario]) -> None:
+    """``solve.precompile`` of each scenario, its grids and the cache's count echoed; exits
+    with EXIT_INVALID where the compile cache is off (nothing would be kept)."""
     from worker.planning.derivatives import compile_cache
     from worker.planning.solve import precompile
 
-    sc = _load(scenario, set_)
     cache = compile_cache()
     if cache is None:
         console.print("[red]the compile cache is off (ECPLAN_COMPILE_CACHE): nothing to keep[/red]")
         raise typer.Exit(EXIT_INVALID)
     before = len(list(cache.glob("*.so"))) if cache.is_dir() else 0
-    for grid in precompile(sc):
-        screened = f", {len(grid['screened'])} contacts screened" if grid["screened"] else ""
-        typer.echo(f"N = {grid['N']}{screened}: {grid['seconds']:.1f} s")
+    for sc in scenarios:
+        for grid in precompile(sc):
+            screened = f", {len(grid['screened'])} contacts screened" if grid["screened"] else ""
+            typer.echo(f"{sc.name}: N = {grid['N']}{screened}: {grid['seconds']:.1f} s")
     after = len(list(cache.glob("*.so"))) if cache.is_dir() else 0
     typer.echo(f"{cache}: {after} compiled libraries ({after - before} new)")
 

@@ -147,9 +147,25 @@ def register(app: typer.Typer) -> None:
         concurrency: Annotated[int, typer.Option("--concurrency", "-c", min=1)] = 1,
         name: Annotated[str, typer.Option(help="Celery node name.")] = "ecplan@%h",
         log_level: Annotated[str, typer.Option()] = "info",
+        precompile: Annotated[
+            list[str] | None,
+            typer.Option(
+                "--precompile",
+                help="Bundled scenario name or JSON file whose grids to compile into the "
+                "compile cache first (ecplan compile; repeatable), e.g. capsule_gripper.",
+            ),
+        ] = None,
     ) -> None:
-        """Run a Celery worker: one solve per process, numeric threads pinned to 1."""
+        """Run a Celery worker: one solve per process, numeric threads pinned to 1. With
+        --precompile, the scenarios' stage functions are compiled into the compile cache
+        before it starts (loaded there if another worker has done so): a solve compiles only
+        what fits beside its stages, so A.2's coarse grid would otherwise run tcc's slower
+        build in every solve."""
         os.environ.update(THREAD_ENV)
+        if precompile:
+            from worker.cli import _load, compile_into_cache
+
+            compile_into_cache([_load(s, None) for s in precompile])
         os.execv(sys.executable, worker_argv(concurrency, name, log_level))
 
     def _stop_on_signals() -> None:

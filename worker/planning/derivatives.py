@@ -176,7 +176,8 @@ def quickly_compiled(*funs: ca.Function, timeout_s: float = 60.0) -> list[ca.Fun
     the stages that run while the optimising compiler (``compiled``) still works; a function
     itself where there is no quick compiler or it fails. tcc builds A.2's stage Hessian
     (~44 000 operations) in ~0.1 s where gcc -O1 takes ~20 s; its code evaluates that
-    Hessian over N = 160 in ~21 ms against gcc's ~3.8 ms and the VM's ~44 ms. The same
+    Hessian over N = 160 in ~21 ms against gcc's ~3.8 ms and the VM's ~44 ms (before the
+    common subexpressions were merged for it, ``_merged``: ~1/3 less since). The same
     operations in the same order without fused multiply-adds: bit-identical to the VM and
     to gcc's code (tested), so a solve takes the same path with either."""
     cc = quick_compiler()
