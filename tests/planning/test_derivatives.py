@@ -141,39 +141,37 @@ def test_quickly_compiled_interim_functions_are_bit_identical(name, overrides, m
                 assert np.array(a.nonzeros()).tobytes() == np.array(b.nonzeros()).tobytes()
 
 
-def test_the_vm_and_tcc_get_the_stage_functions_merged_gcc_as_differentiated(monkeypatch):
-    """The VM's and the quick compiler's stage functions compute each common subexpression
-    once (``casadi.cse``): fewer operations than gcc's, whose -O1 code of the merged
-    functions is slower, and to the bit the same values."""
+def test_stage_functions_compute_each_common_subexpression_once(monkeypatch):
+    """The stage functions gcc, tcc and the VM get have their common subexpressions merged
+    (``casadi.cse``): fewer operations than the functions as differentiated, and to the bit
+    the same values (so the same paths)."""
     monkeypatch.setattr(derivatives, "COMPILE_MIN_WORK", 0)
-    monkeypatch.setattr(derivatives, "_compiled", {})
-    monkeypatch.setenv("ECPLAN_COMPILE_CACHE", "off")  # nothing available: defer_compile defers
-    given: dict[str, list[ca.Function]] = {}
-    for builder in ("compiled", "quickly_compiled"):  # record what each is given, build nothing
-        monkeypatch.setattr(derivatives, builder, lambda *f, b=builder: given.setdefault(b, f))
+    given: list[ca.Function] = []
+    monkeypatch.setattr(derivatives, "compiled", lambda *f: given.extend(f) or f)  # no build
     pl = Planner(load_scenario(*CASES[2]))  # capsule_gripper: 15 contacts
     stage_derivatives(pl.tr.stage_map, pl.nlp, compile_stages=True)
-    assert stage_derivatives(pl.tr.stage_map, pl.nlp, compile_stages=True, defer_compile=True)[
-        "deferred"
+    ss = derivatives._StageSymbols.of(pl.tr.stage_map)
+    jac = ca.jacobian(ss.gk, ss.w)
+    hess = ca.hessian(ca.dot(ss.lam, ss.gk), ss.w)[0]
+    as_differentiated = [
+        ca.Function("stage_jac", ss.ins, [ss.gk, ca.vertcat(*jac.nonzeros())]),
+        ca.Function("stage_hess", [*ss.ins, ss.lam], [ca.vertcat(*hess.nonzeros())]),
+        ca.Function("stage_g", ss.ins, [ss.gk]),
     ]
+    assert [f.name() for f in given] == [f.name() for f in as_differentiated]
+    ratio = [
+        m.n_instructions() / f.n_instructions()
+        for m, f in zip(given, as_differentiated, strict=True)
+    ]
+    assert ratio[0] < 0.9 and ratio[1] < 0.8 and ratio[2] <= 1  # measured: 0.74, 0.72
     vm = stage_derivatives(pl.tr.stage_map, pl.nlp)["hess_lag"]
-    gcc, quick = given["compiled"], given["quickly_compiled"]
-    assert (
-        [f.name() for f in gcc]
-        == [f.name() for f in quick]
-        == ["stage_jac", "stage_hess", "stage_g"]
-    )
-    jac, hess = (
-        q.n_instructions() / g.n_instructions() for q, g in zip(quick[:2], gcc[:2], strict=True)
-    )
-    assert jac < 0.9 and hess < 0.8  # measured: 0.74 and 0.72
     vm_hess = [f for f in vm.find_functions() if f.name() == "stage_hess"]
-    assert [f.n_instructions() for f in vm_hess] == [quick[1].n_instructions()]
+    assert [f.n_instructions() for f in vm_hess] == [given[1].n_instructions()]
     rng = np.random.default_rng(2)
-    for g, q in zip(gcc, quick, strict=True):
+    for merged, ref in zip(given, as_differentiated, strict=True):
         for _ in range(3):
-            args = [rng.standard_normal(g.sparsity_in(i).shape) for i in range(g.n_in())]
-            for a, b in zip(g.call(args), q.call(args), strict=True):
+            args = [0.1 * rng.standard_normal(ref.sparsity_in(i).shape) for i in range(ref.n_in())]
+            for a, b in zip(merged.call(args), ref.call(args), strict=True):
                 assert np.array(a).tobytes() == np.array(b).tobytes()
                 assert np.any(np.array(a) != 0)
 

@@ -64,8 +64,8 @@ class StageMap:
 _compiled: dict[str, ca.Function] = {}
 _compile_lock = threading.Lock()
 # compile a stage map with gcc only if N times its functions' operations reach this: below
-# it gcc costs more than it saves over a solve (disk_push_small: 46 000, a 0.3 s compile for
-# a 0.6 s solve; A.1's fine grid: 860 000), and the quick compiler's build (tcc) runs it
+# it gcc costs more than it saves over a solve (disk_push_small: 44 000, a 0.3 s compile for
+# a 0.6 s solve; A.1's fine grid: 940 000), and the quick compiler's build (tcc) runs it
 # instead where there is one, else the VM; bit-identical either way
 COMPILE_MIN_WORK = 300_000
 # -ffp-contract=off: no fused multiply-adds, so every operation rounds as the VM's does
@@ -176,8 +176,8 @@ def quickly_compiled(*funs: ca.Function, timeout_s: float = 60.0) -> list[ca.Fun
     the stages that run while the optimising compiler (``compiled``) still works; a function
     itself where there is no quick compiler or it fails. tcc builds A.2's stage Hessian
     (~44 000 operations) in ~0.1 s where gcc -O1 takes ~20 s; its code evaluates that
-    Hessian over N = 160 in ~21 ms against gcc's ~3.8 ms and the VM's ~44 ms (before the
-    common subexpressions were merged for it, ``_merged``: ~1/3 less since). The same
+    Hessian over N = 160 in ~21 ms against gcc's ~3.8 ms and the VM's ~44 ms (before its
+    common subexpressions were merged, ``stage_derivatives``: ~1/3 less since). The same
     operations in the same order without fused multiply-adds: bit-identical to the VM and
     to gcc's code (tested), so a solve takes the same path with either."""
     cc = quick_compiler()
@@ -432,18 +432,6 @@ def available(*funs: ca.Function) -> bool:
     return True
 
 
-def _merged(outs: dict[str, tuple[list[ca.SX], list[ca.SX]]]) -> list[ca.Function]:
-    """The stage functions ``outs`` (name: inputs, outputs) with the common subexpressions of
-    each function's outputs computed once (``casadi.cse``: one node for the same operation on
-    the same operands), so their values are bit-identical to the functions as differentiated
-    (tested) and a solve takes the same path. For CasADi's VM and the quick compiler, whose
-    time goes with the number of operations: A.2's stage Hessian 43 791 -> 31 622
-    instructions, its tcc build over N = 40 6.8 -> 4.4 ms a call. Not for gcc, whose -O1 code
-    of the merged Hessian is ~10 % slower (2.6 against 2.3 ms a call: more values live at
-    once, thirty-fourth session)."""
-    return [ca.Function(name, i, ca.cse(o)) for name, (i, o) in outs.items()]
-
-
 def stage_derivatives(
     sm: StageMap,
     nlp: dict[str, ca.MX],
@@ -474,26 +462,29 @@ def stage_derivatives(
     if absolute_curvature:
         Hk = Hk + absolute_pair_curvature(gk, w, lam, sm.pair_curvature_rows)
     # separate functions: a Jacobian evaluation must not compute the Hessian too; the rows
-    # come with the Jacobian (the same operations: nlp_jac_g's g output costs nothing more)
-    outs = {
-        "stage_jac": (ins, [gk, ca.vertcat(*Jk.nonzeros())]),
-        "stage_hess": ([*ins, lam], [ca.vertcat(*Hk.nonzeros())]),
-        "stage_g": (ins, [gk]),  # the rows alone: IPOPT's nlp_g (line searches)
-    }
-    jfun, hfun, gfun = (ca.Function(name, i, o) for name, (i, o) in outs.items())
-    # what the compiler has to do: its time grows with it (A.2 ~60 000 a stage, 13-20 s of
-    # gcc; A.1 ~4 400, ~1 s)
+    # come with the Jacobian (the same operations: nlp_jac_g's g output costs nothing more).
+    # Each function's common subexpressions are computed once (``casadi.cse``: one node for
+    # the same operation on the same operands), so the values are bit-identical to the
+    # functions as differentiated (tested) and the paths the same: a quarter fewer
+    # operations on A.2 (its stage Hessian 43 791 -> 31 622 instructions, tcc's build over
+    # N = 40 5.1 -> 3.3 ms a call), the same time for gcc, whose -O1 does that itself
+    # (bench/HISTORY.md, thirty-fourth session)
+    jfun = ca.Function("stage_jac", ins, ca.cse([gk, ca.vertcat(*Jk.nonzeros())]))
+    hfun = ca.Function("stage_hess", [*ins, lam], ca.cse([ca.vertcat(*Hk.nonzeros())]))
+    gfun = ca.Function("stage_g", ins, ca.cse([gk]))  # the rows alone: IPOPT's nlp_g
+    # what the compiler has to do: its time grows with it (A.2 ~44 000 a stage, 9-20 s of
+    # gcc; A.1 ~5 200, ~1 s)
     size = jfun.n_instructions() + hfun.n_instructions()
     deferred = 0
     if not compile_stages:
-        jfun, hfun, gfun = _merged(outs)  # CasADi's VM (solver.derivatives "stages")
+        pass  # CasADi's VM (solver.derivatives "stages")
     elif N * size < COMPILE_MIN_WORK:
         # below gcc's threshold the quick compiler's build (~0.05 s) still beats the VM over
         # a solve (A.1's, A.1-lift's and B.1's coarse grids: 2-3x faster evaluations)
-        jfun, hfun, gfun = quickly_compiled(*_merged(outs))
+        jfun, hfun, gfun = quickly_compiled(jfun, hfun, gfun)
     elif defer_compile and not available(jfun, hfun, gfun) and c_compiler() is not None:
         deferred = size  # the compiled layout, the interim functions (tcc's, else the VM's)
-        jfun, hfun, gfun = quickly_compiled(*_merged(outs))
+        jfun, hfun, gfun = quickly_compiled(jfun, hfun, gfun)
     else:
         jfun, hfun, gfun = compiled(jfun, hfun, gfun)
     is_compiled = bool(deferred) or gfun.class_name() == "External"
