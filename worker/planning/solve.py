@@ -42,7 +42,7 @@ DERIVATIVES = {"grad_f": "nlp_grad_f", "jac_g": "nlp_jac_g", "hess_lag": "nlp_he
 # a coarse grid with finer grids to prepare compiles its own stage functions beside its first
 # stage only below this size (instructions of a stage's Jacobian and Hessian): above it the
 # compile (A.2: ~44 000, 9-20 s of gcc) would delay the finer grids' preparation, below it
-# (A.1, A.1-lift, B.1: 3 200-4 600, ~1 s) it is done in time and repays itself
+# (A.1, A.1-lift, B.1: 3 200-5 200, ~1 s) it is done in time and repays itself
 COMPILE_FIRST_MAX = 20_000
 log = logging.getLogger(__name__)
 
@@ -1051,7 +1051,7 @@ def precompile(scenario: Scenario) -> list[dict[str, Any]]:
     (``solver.refine_from_N``) and horizon.N's; with ``solver.screen_distance``, the one
     without the contacts the initial guess screens (as a solve's work ahead prepares it).
     A solve compiles only what fits beside its stages: A.2's coarse grid (~44 000
-    instructions a stage, ~12 s of gcc) keeps tcc's build there, so its gcc build never
+    instructions a stage, 9-12 s of gcc) keeps tcc's build there, so its gcc build never
     reaches the cache and every later solve evaluates the slower code (bench/HISTORY.md,
     thirty-third session). Grids below ``COMPILE_MIN_WORK`` get tcc's build, which is not
     kept. Returns, per grid, N, the screened contacts and the seconds it took."""
