@@ -108,7 +108,7 @@ def _print_checks(checks) -> None:  # noqa: ANN001
     console.print("checks passed" if checks.passed else "[red]checks FAILED[/red]")
 
 
-def _load(scenario: str, set_: list[str] | None):  # noqa: ANN202 - a Scenario, imported lazily
+def load_or_exit(scenario: str, set_: list[str] | None):  # noqa: ANN202 - a Scenario, imported lazily
     """The scenario with the ``--set key=value`` overrides (values as JSON where they parse);
     exits with EXIT_INVALID and the problems if it is invalid or unknown."""
     from worker.planning.library import load_scenario
@@ -153,7 +153,7 @@ def plan(
     ] = 0,
 ) -> None:
     """Solve a scenario, print the report and checks, write the result JSON."""
-    sc = _load(scenario, set_)
+    sc = load_or_exit(scenario, set_)
 
     from worker.planning import solve_scenario
     from worker.planning.solve import usable_cores
@@ -194,7 +194,7 @@ def compile(  # noqa: A001 - the command's name
     compile cache ($ECPLAN_COMPILE_CACHE, else ~/.cache/ecplan/compiled), so that later
     solves in any process load them: e.g. before starting workers. A solve compiles only
     what fits beside its stages (A.2's coarse grid never gets compiled there)."""
-    compile_into_cache([_load(scenario, set_)])
+    compile_into_cache([load_or_exit(scenario, set_)])
 
 
 def compile_into_cache(scenarios: list[Scenario]) -> None:

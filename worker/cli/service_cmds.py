@@ -163,9 +163,9 @@ def register(app: typer.Typer) -> None:
         build in every solve."""
         os.environ.update(THREAD_ENV)
         if precompile:
-            from worker.cli import _load, compile_into_cache
+            from worker.cli import compile_into_cache, load_or_exit
 
-            compile_into_cache([_load(s, None) for s in precompile])
+            compile_into_cache([load_or_exit(s, None) for s in precompile])
         os.execv(sys.executable, worker_argv(concurrency, name, log_level))
 
     def _stop_on_signals() -> None:

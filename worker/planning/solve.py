@@ -541,11 +541,9 @@ class Planner:
         totals = {"iterations": 0, "t_eval": 0.0, "t_ipopt": 0.0}
         v = None
         runner, built = self, self.build_time  # the planner of this grid's stages, its builds
-        grids = self.scenario.solver.coarser_grids(self.tr.N)
-        refine = grids[-1] if grids else None  # the next coarser grid; the rest before it
         modes = ["cold"] + ["warm"] * (len(stages) - 1)
-        if refine is not None:
-            coarse_planner = self.coarse_planner()
+        coarse_planner = self.coarse_planner()  # the next coarser grid's, if there is one
+        if coarse_planner is not None:
             # this grid's derivatives (and those of the finer grids above) are generated on
             # the other core while the coarsest grid's homotopy stages solve
             ahead = self.prepare_derivatives
@@ -557,7 +555,8 @@ class Planner:
             coarse = coarse_planner.solve(on_iteration, stage_offset, guess)
             r = coarse.report
             prior = [
-                st.model_copy(update={"name": f"coarse_N{refine}/{st.name}"}) for st in r.stages
+                st.model_copy(update={"name": f"coarse_N{coarse_planner.tr.N}/{st.name}"})
+                for st in r.stages
             ]
             totals = {
                 "iterations": r.iterations,
