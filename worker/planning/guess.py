@@ -5,8 +5,11 @@ Both in numpy, on the exact geometry of ``reference``.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
+from worker.planning import libm
 from worker.planning import reference as ref
 from worker.planning.scenario import DiskObject, PenaltyParams, Scenario, TrackingCost
 
@@ -136,7 +139,7 @@ def object_path_guess(sc: Scenario, obj: DiskObject, t: np.ndarray) -> np.ndarra
 
     T = sc.horizon.T
     s = np.clip(t / T, 0, 1)
-    blend = 10 * s**3 - 15 * s**4 + 6 * s**5
+    blend = 10 * libm.power(s, 3) - 15 * libm.power(s, 4) + 6 * libm.power(s, 5)
     term = sc.task.terminal
     paths = {}
     for comp in ("x", "y", "theta"):
@@ -168,7 +171,7 @@ def _rest_penetration(sc: Scenario, obj: DiskObject) -> float:
     """Penetration at which one spring carries the object's weight."""
     cm = sc.contact_model
     w = obj.mass * float(np.hypot(*sc.world.gravity))
-    return max(0.0, -cm.g_hat * np.log(max(w / cm.f_N0, 1.0)) / np.log(cm.f_hat / cm.f_N0))
+    return max(0.0, -cm.g_hat * math.log(max(w / cm.f_N0, 1.0)) / math.log(cm.f_hat / cm.f_N0))
 
 
 def finger_path_guess(
@@ -191,5 +194,5 @@ def finger_path_guess(
     target[:, 0] = np.clip(target[:, 0], ws.x[0], ws.x[1])
     target[:, 1] = np.clip(target[:, 1], ws.y[0], ws.y[1])
     s = np.clip(t / (approach * sc.horizon.T), 0.0, 1.0)
-    blend = (3 * s**2 - 2 * s**3)[:, None]
+    blend = (3 * s**2 - 2 * libm.power(s, 3))[:, None]
     return (1 - blend) * p0[None, :] + blend * target

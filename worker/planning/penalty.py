@@ -42,6 +42,7 @@ from typing import Any, ClassVar
 import casadi as ca
 import numpy as np
 
+from worker.planning import libm
 from worker.planning.derivatives import StageMap
 from worker.planning.guess import finger_path_guess, object_path_guess, waypoint_path
 from worker.planning.result import BodyTrajectory, ContactTrajectory, SuggestedPath, Trajectory
@@ -112,7 +113,10 @@ def reference_path(sc: Scenario, term: TrackingCost, t: np.ndarray) -> np.ndarra
     start = ref.start if ref.start is not None else getattr(obj.pose, term.component)
     goal = ref.goal if ref.goal is not None else getattr(sc.task.terminal, term.component)
     s = np.clip(t / sc.horizon.T, 0.0, 1.0)
-    blend = 3 * s**2 - 2 * s**3 if ref.degree == 3 else 10 * s**3 - 15 * s**4 + 6 * s**5
+    if ref.degree == 3:
+        blend = 3 * s**2 - 2 * libm.power(s, 3)
+    else:
+        blend = 10 * libm.power(s, 3) - 15 * libm.power(s, 4) + 6 * libm.power(s, 5)
     return start + (goal - start) * blend
 
 
@@ -452,7 +456,7 @@ class PenaltyTranscription(TranscriptionBase):
         na, nc = sys_.n_accel, sys_.nc
         gaps = D[0::6, :][:nc]
         f0, fhat, ghat = params[:3]
-        fN = f0 * (fhat / f0) ** (gaps / ghat)
+        fN = f0 * libm.power(fhat / f0, gaps / ghat)  # eq. (2)
         U[na : na + nc, :] = np.minimum(fN / sys_.scaling.force, 50.0)
         U[na + 2 * nc : na + 3 * nc, :] = gaps / sys_.scaling.length
         U[na + 3 * nc :, :] = D[1::6, :][:nc] / sys_.scaling.length
@@ -520,11 +524,11 @@ class PenaltyTranscription(TranscriptionBase):
         gT = U[na + 3 * nc :] * L
         f0, fhat, ghat, c1, c2, c3 = new
         near = gN < TRANSFER_RANGE
-        g_same_force = ghat * np.log(np.maximum(fN, 1e-300) / f0) / np.log(fhat / f0)
+        g_same_force = ghat * libm.log(np.maximum(fN, 1e-300) / f0) / libm.log(fhat / f0)
         gN_new = np.where(near, g_same_force, gN)
-        bound = np.exp(np.minimum(c1 * (gN_new + c2), 50.0)) + c3
+        bound = libm.exp(np.minimum(c1 * (gN_new + c2), 50.0)) + c3  # eq. (5)
         gT_new = np.where(near, np.clip(gT, -bound, bound), gT)
-        fN_new = np.where(near, fN, f0 * (fhat / f0) ** (gN_new / ghat))
+        fN_new = np.where(near, fN, f0 * libm.power(fhat / f0, gN_new / ghat))
         U[na : na + nc] = fN_new / F
         U[na + 2 * nc : na + 3 * nc] = gN_new / L
         U[na + 3 * nc :] = gT_new / L

@@ -16,6 +16,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from worker.planning import libm
+
 # Side-to-cap blend length (m) of the point-capsule gap; equal to geometry.CAPSULE_BLEND.
 CAPSULE_BLEND = 1e-3
 # Rounding (m) of an edge's ends for a contact's closest point; geometry.SEGMENT_SMOOTHING.
@@ -96,12 +98,12 @@ def slip(normal, point, v_other, center, v_center, omega):
 
 def spring_force(gap, f_N0: float, f_hat: float, g_hat: float):
     """Eq. (2): f_N = f_N0 (f_hat / f_N0)^(g_N / g_hat)."""
-    return f_N0 * (f_hat / f_N0) ** (np.asarray(gap) / g_hat)
+    return f_N0 * libm.power(f_hat / f_N0, np.asarray(gap) / g_hat)
 
 
 def funnel_bound(gap, c1: float, c2: float, c3: float):
     """Eq. (5): upper sliding-velocity bound exp(c1 (g_N + c2)) + c3."""
-    return np.exp(np.minimum(c1 * (np.asarray(gap) + c2), 700.0)) + c3
+    return libm.exp(np.minimum(c1 * (np.asarray(gap) + c2), 700.0)) + c3
 
 
 # ----------------------------------------------------------------------------- capsule
@@ -118,12 +120,13 @@ def capsule_ends(center, theta, half_length: float) -> tuple[np.ndarray, np.ndar
 def _ramp(s: np.ndarray, delta: float) -> np.ndarray:
     """max(0, s), on |s| < delta the C2 blend 2 delta (u^3 - u^4 / 2), u = (s + delta)/(2 delta)."""
     u = (s + delta) / (2 * delta)
-    return np.where(s <= -delta, 0.0, np.where(s >= delta, s, 2 * delta * (u**3 - u**4 / 2)))
+    blend = 2 * delta * (libm.power(u, 3) - libm.power(u, 4) / 2)
+    return np.where(s <= -delta, 0.0, np.where(s >= delta, s, blend))
 
 
 def _inner_ramp(s: np.ndarray, delta: float) -> np.ndarray:
     """C2: _ramp and the smootherstep 6u^5 - 15u^4 + 10u^3."""
-    return _shifted(s, delta, _ramp, lambda u, d: d * u**3 * (10 - 15 * u + 6 * u * u))
+    return _shifted(s, delta, _ramp, lambda u, d: d * libm.power(u, 3) * (10 - 15 * u + 6 * u * u))
 
 
 def blended_clamp01(s: np.ndarray, delta: float) -> np.ndarray:

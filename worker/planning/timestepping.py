@@ -39,6 +39,7 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
+from worker.planning import libm
 from worker.planning import reference as ref
 from worker.planning.derivatives import StageMap
 from worker.planning.geometry import wrench_on_object
@@ -670,7 +671,7 @@ class TimeSteppingTranscription(TranscriptionBase):
         obj = s.body(sc.task_object().name)
         qo = X[obj.q_offset : obj.q_offset + 3]
         approach = np.clip(t / (APPROACH * sc.horizon.T), 0.0, 1.0)
-        approach = (3 * approach**2 - 2 * approach**3)[None, :]
+        approach = (3 * approach**2 - 2 * libm.power(approach, 3))[None, :]
         for b in s.hands:
             hinted = waypoint_path(sc, b.name, t)
             if hinted is not None and unmoved is not None:
@@ -972,7 +973,7 @@ def _hand_limits(spec) -> tuple[list[float], list[float]]:
 
 def _quintic(s: np.ndarray) -> np.ndarray:
     s = np.clip(s, 0.0, 1.0)
-    return 10 * s**3 - 15 * s**4 + 6 * s**5
+    return 10 * libm.power(s, 3) - 15 * libm.power(s, 4) + 6 * libm.power(s, 5)
 
 
 def _exact_gap(sc: Scenario, spec, q: np.ndarray) -> np.ndarray:
