@@ -1,17 +1,19 @@
 """The engine's numerics do not depend on the CPU numpy finds (worker/planning/libm.py).
 
-numpy picks vectorised loops for exp, log, power, ... by the CPU at import; with AVX-512 they
-round differently from the C library, and the homotopy paths follow the last bit. Here every
-scenario's initial guesses, warm starts and grid resamples, and two whole small solves, are
-computed twice in fresh processes: once with numpy's loops as found, once with every
-dispatched loop of this CPU disabled (``NPY_DISABLE_CPU_FEATURES``, numpy's baseline code),
-and must agree to the bit. On a CPU with no dispatched loops both runs are the same.
+numpy picks vectorised loops for exp, log, power, ... by the CPU at import, and its OpenBLAS
+picks kernels (SkylakeX, Haswell, ...) by the CPU too; both round differently from CPU to
+CPU, and the homotopy paths follow the last bit. Here every scenario's initial guesses, warm
+starts and grid resamples, and two whole small solves, are computed twice in fresh
+processes: once as numpy finds this CPU, once with every dispatched numpy loop of this CPU
+disabled (``NPY_DISABLE_CPU_FEATURES``: numpy's baseline code) and numpy's OpenBLAS on its
+generic SSE kernels (``OPENBLAS_CORETYPE=Prescott``), and must agree to the bit.
 """
 
 import hashlib
 import json
 import math
 import os
+import re
 import subprocess
 import sys
 
@@ -97,11 +99,15 @@ def _dispatched_features() -> str:
     return " ".join(f for f in __cpu_dispatch__ if __cpu_features__.get(f))
 
 
-def _run(script: str, names: list[str], disable: str) -> dict:
+def _run(script: str, names: list[str], generic: bool) -> dict:
+    """``script`` in a fresh process, as numpy finds this CPU or (generic) on numpy's
+    baseline loops and OpenBLAS's generic kernels."""
     env = {**os.environ, "OMP_NUM_THREADS": "1", "ECPLAN_COMPILE_CACHE": "off"}
-    env.pop("NPY_DISABLE_CPU_FEATURES", None)
-    if disable:
-        env["NPY_DISABLE_CPU_FEATURES"] = disable
+    for key in ("NPY_DISABLE_CPU_FEATURES", "OPENBLAS_CORETYPE"):
+        env.pop(key, None)
+    if generic:
+        env["NPY_DISABLE_CPU_FEATURES"] = _dispatched_features()
+        env["OPENBLAS_CORETYPE"] = "Prescott"
     proc = subprocess.run(
         [sys.executable, "-c", script, json.dumps(names)],
         env=env,
@@ -136,17 +142,31 @@ def test_numpys_own_loops_are_what_is_disabled():
     assert hashlib.sha256(libm.exp(x).tobytes()).hexdigest() == _numpy_exp_digest(disable)
 
 
+def test_numpys_openblas_takes_its_generic_kernels_when_asked():
+    """The generic runs' BLAS really is another kernel set than the one found (OpenBLAS
+    names the Prescott kernels Katmai)."""
+    script = "import numpy as np; np.ones((4, 4)) @ np.ones((4, 4))"
+
+    def core(coretype: str) -> str:
+        env = {**os.environ, "OPENBLAS_VERBOSE": "2", "OPENBLAS_CORETYPE": coretype}
+        err = subprocess.run(
+            [sys.executable, "-c", script], env=env, capture_output=True, text=True, check=True
+        ).stderr
+        return re.search(r"Core: (\w+)", err).group(1)
+
+    assert core("Prescott") in ("Prescott", "Katmai")
+
+
 @pytest.mark.timeout(1800)
-def test_every_scenarios_starting_points_are_the_same_with_numpys_loops_disabled():
+def test_every_scenarios_starting_points_are_the_same_with_generic_numpy():
     names = list_scenarios()
-    found = _run(_DIGEST, names, "")
-    baseline = _run(_DIGEST, names, _dispatched_features())
+    found = _run(_DIGEST, names, generic=False)
     assert set(found) == set(names)
-    assert found == baseline
+    assert found == _run(_DIGEST, names, generic=True)
 
 
 @pytest.mark.timeout(1800)
-def test_small_solves_take_the_same_path_with_numpys_loops_disabled():
+def test_small_solves_take_the_same_path_with_generic_numpy():
     names = ["disk_push_small", "capsule_slide_small"]
-    found = _run(_SOLVE, names, "")
-    assert found == _run(_SOLVE, names, _dispatched_features())
+    found = _run(_SOLVE, names, generic=False)
+    assert found == _run(_SOLVE, names, generic=True)

@@ -836,11 +836,8 @@ class TimeSteppingTranscription(TranscriptionBase):
                             w0.append(hf[k] / hc[kc] if kc == km[k] else 0.0)
                 if not cols:
                     continue
-                A, w0 = np.array(cols).T, np.array(w0)
-                rhs = P[:, k] * rows / unit[k]
-                reg = 1e-2 * np.eye(len(w0))
-                w = np.maximum(np.linalg.solve(A.T @ A + reg, A.T @ rhs + reg @ w0), 0.0)
-                if np.linalg.norm(A @ w - rhs) >= np.linalg.norm(A @ w0 - rhs):
+                w = _pulled_fit(np.array(cols).T, P[:, k] * rows / unit[k], np.array(w0))
+                if w is None:
                     continue  # no better than the mean force: keep it
                 fine[:, mine, k] = 0.0
                 for (i, kc), wi in zip(keys, w, strict=True):
@@ -969,6 +966,24 @@ def _hand_limits(spec) -> tuple[list[float], list[float]]:
         ]
         return v, a
     return [spec.max_velocity] * 2, [spec.max_acceleration] * 2
+
+
+def _pulled_fit(A: np.ndarray, rhs: np.ndarray, w0: np.ndarray, pull: float = 1e-2):
+    """argmin |A w - rhs|^2 + pull |w - w0|^2, clipped to w >= 0; None where the clipped w
+    fits no better than w0.
+
+    In CasADi's dense arithmetic, not numpy's: numpy's products and solves go through its
+    OpenBLAS, whose kernels it picks by the CPU (SkylakeX, Haswell, ...) and which round
+    differently, and A.2's resampled point followed them. CasADi's own loops are the same on
+    every CPU (tests/planning/test_libm.py)."""
+    Ad, r = ca.DM(A), ca.DM(rhs)
+    normal = ca.mtimes(Ad.T, Ad) + pull * ca.DM.eye(A.shape[1])
+    w = np.maximum(np.array(ca.solve(normal, ca.mtimes(Ad.T, r) + pull * ca.DM(w0))).ravel(), 0.0)
+
+    def misfit(x: np.ndarray) -> float:
+        return float(ca.norm_2(ca.mtimes(Ad, ca.DM(x)) - r))
+
+    return None if misfit(w) >= misfit(w0) else w
 
 
 def _quintic(s: np.ndarray) -> np.ndarray:
