@@ -408,7 +408,8 @@ def test_a_failed_fixed_fine_stage_runs_again_relaxed(monkeypatch):
     fine = [s for s in res.report.stages if not s.name.startswith("coarse")]
     assert not fine[0].success
     assert fine[1].name == f"{fine[0].name}/relaxed" and fine[1].params == fine[0].params
-    assert len(starts) == 2 and np.array_equal(starts[0], starts[1])  # the same start
+    # the fixed stage's start and the relaxed one's (a rescue stage may follow, by the path)
+    assert len(starts) >= 2 and np.array_equal(starts[0], starts[1])
     assert res.report.success and res.checks.passed
 
 
