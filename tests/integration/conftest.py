@@ -183,3 +183,18 @@ def sse():
 @pytest.fixture(scope="session")
 def until():
     return wait_state
+
+
+@pytest.fixture()
+def gcc_worthy_scenario(tmp_path: Path) -> Path:
+    """capsule_slide_small on N = 120, refined from N = 20, as a JSON file: precompiling it
+    keeps three libraries (N = 120's stage functions are worth gcc; N = 20 gets tcc's build,
+    never kept)."""
+    from worker.planning.library import scenario_dict
+
+    data = scenario_dict("capsule_slide_small")
+    data["horizon"]["N"] = 120
+    data["solver"] = {**data.get("solver", {}), "refine_from_N": 20}
+    path = tmp_path / "slide.json"
+    path.write_text(json.dumps(data))
+    return path

@@ -105,3 +105,59 @@ def test_ecplan_serve_runs_the_stack_and_stops_on_ctrl_c(tmp_path, how):
     for port in (api_port, viewer_port):
         with socket.socket() as s:
             assert s.connect_ex(("127.0.0.1", port)) != 0, f"port {port} still served"
+
+
+def _serve(tmp_path, *args: str, **env_extra: str) -> subprocess.Popen:
+    env = {k: v for k, v in os.environ.items() if not k.startswith("ECPLAN_")}
+    return subprocess.Popen(
+        [sys.executable, "-c", "import sys; from worker.cli import app; sys.exit(app())"]
+        + ["serve", "--data-dir", str(tmp_path / "data"), "--no-viewer", *args],
+        env={**env, **env_extra},
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        start_new_session=True,
+    )
+
+
+def test_ecplan_serve_precompiles_before_its_workers_start(tmp_path, gcc_worthy_scenario):
+    api_port = free_port()
+    cache = tmp_path / "cache"
+    proc = _serve(
+        tmp_path,
+        "--port",
+        str(api_port),
+        "--precompile",
+        str(gcc_worthy_scenario),
+        ECPLAN_COMPILE_CACHE=str(cache),
+    )
+    try:
+        lines: list[str] = []
+        deadline = time.monotonic() + 300
+        while time.monotonic() < deadline:
+            line = proc.stdout.readline()
+            if not line:
+                break
+            lines.append(line)
+            if line.startswith("API"):
+                break
+        text = "".join(lines)
+        assert "capsule_slide_small: N = 120:" in text, text
+        assert "3 compiled libraries (3 new)" in text, text
+        assert text.index("compiled libraries") < text.index("API"), text
+        assert len(list(cache.glob("*.so"))) == 3
+        ready = httpx.get(f"http://127.0.0.1:{api_port}/readyz", timeout=10)
+        assert ready.status_code == 200 and ready.json()["workers"], ready.text
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        rc = proc.wait(30)
+    assert rc in (0, 130, -2), proc.stderr.read()
+
+
+def test_ecplan_serve_with_an_unknown_scenario_to_precompile_starts_nothing(tmp_path):
+    proc = _serve(tmp_path, "--port", str(free_port()), "--precompile", "no_such_scenario")
+    rc = proc.wait(60)
+    err = proc.stderr.read() + proc.stdout.read()
+    assert rc == 2, err
+    assert "no_such_scenario" in err
+    assert not (tmp_path / "data").exists()  # no Redis, no API, no worker was started

@@ -235,22 +235,16 @@ def test_twenty_jobs_two_workers(api, stack, until):
         stack.stop_worker("w2")
 
 
-def test_a_worker_started_with_precompile_answers_with_the_cache_filled(stack, tmp_path):
+def test_a_worker_started_with_precompile_answers_with_the_cache_filled(
+    stack, tmp_path, gcc_worthy_scenario
+):
     """``ecplan worker --precompile``, the real command: the scenario's grid is compiled into
     the compile cache, then the same process becomes the Celery worker and answers."""
-    import json
-
     from worker.cli.service_cmds import THREAD_ENV, _ecplan_argv
-    from worker.planning.library import scenario_dict
 
-    data = scenario_dict("capsule_slide_small")
-    data["horizon"]["N"] = 120  # worth gcc: three libraries kept (N = 20 gets tcc's build)
-    data["solver"] = {**data.get("solver", {}), "refine_from_N": 20}
-    scenario = tmp_path / "slide.json"
-    scenario.write_text(json.dumps(data))
     cache = tmp_path / "cache"
     env = dict(stack.env, ECPLAN_COMPILE_CACHE=str(cache), **THREAD_ENV)
-    argv = _ecplan_argv("worker", "--precompile", str(scenario), "--name", "pre@test")
+    argv = _ecplan_argv("worker", "--precompile", str(gcc_worthy_scenario), "--name", "pre@test")
     stack.workers["pre"] = proc = stack._spawn("pre", argv, env)
     try:
         stack.wait_worker("pre", timeout=120)

@@ -190,9 +190,30 @@ def register(app: typer.Typer) -> None:
             "data"
         ),
         viewer: Annotated[bool, typer.Option(help="Start the viewer too.")] = True,
+        precompile: Annotated[
+            list[str] | None,
+            typer.Option(
+                "--precompile",
+                help="Bundled scenario name or JSON file whose grids to compile into the "
+                "compile cache before the workers start (repeatable), e.g. capsule_gripper.",
+            ),
+        ] = None,
     ) -> None:
         """The whole stack as local processes: Redis (private, unless ECPLAN_REDIS_URL is
-        set), the API, workers and the viewer. Ctrl-C stops everything it started."""
+        set), the API, workers and the viewer. Ctrl-C stops everything it started. With
+        --precompile the scenarios are compiled once, after the API is up (jobs queue
+        meanwhile) and before the workers start, as ``ecplan worker --precompile`` does."""
+        scenarios = []
+        if precompile:  # every one validated, and the cache on, before anything starts
+            from worker.cli import EXIT_INVALID, load_or_exit
+            from worker.planning.derivatives import compile_cache
+
+            scenarios = [load_or_exit(s, None) for s in precompile]
+            if compile_cache() is None:
+                typer.echo(
+                    "the compile cache is off (ECPLAN_COMPILE_CACHE): nothing to keep", err=True
+                )
+                raise typer.Exit(EXIT_INVALID)
         data_dir = data_dir.resolve()
         data_dir.mkdir(parents=True, exist_ok=True)
         _stop_on_signals()
@@ -226,6 +247,10 @@ def register(app: typer.Typer) -> None:
                 env["ECPLAN_REDIS_URL"] = f"redis://127.0.0.1:{rport}/0"
                 typer.echo(f"private redis on 127.0.0.1:{rport} (data in {rdir})", err=True)
             spawn("api", api_argv(host, port, "warning"))
+            if scenarios:
+                from worker.cli import compile_into_cache
+
+                compile_into_cache(scenarios)
             for i in range(workers):
                 spawn(f"worker{i + 1}", worker_argv(1, f"w{i + 1}@%h", "warning"))
             shown = "localhost" if host in ("0.0.0.0", "127.0.0.1") else host
