@@ -49,6 +49,25 @@ def test_result_round_trips_and_checks_are_recomputable(small, tmp_path):
     assert again.passed and [c.value for c in again.items] == [c.value for c in r.checks.items]
 
 
+def test_report_names_the_software_the_plan_depends_on(small):
+    import importlib.metadata
+    import platform
+
+    import casadi as ca
+
+    from worker.planning.blas import use_native_blas
+
+    sw = small[0].report.software
+    assert sw == {
+        "ecplan": importlib.metadata.version("ecplan"),
+        "casadi": ca.__version__,
+        "numpy": np.__version__,
+        "python": platform.python_version(),
+        "blas": use_native_blas(),  # "casadi" unless ECPLAN_NATIVE_BLAS=1
+    }
+    assert sw["blas"].startswith(("casadi", "scipy-openblas32"))
+
+
 def test_checks_fail_on_a_tampered_trajectory(small):
     r, _ = small
     bad = json.loads(r.trajectory.model_dump_json())

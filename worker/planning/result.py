@@ -118,6 +118,13 @@ class SolveReport(Model):
         "the final grid's NLP (apart throughout the coarser grid's plan; only their gaps "
         "constrained). n_variables and the other sizes are that NLP's.",
     )
+    software: dict[str, str] = Field(
+        default_factory=dict,
+        description="What the plan's bits depend on besides the scenario: the versions of "
+        "ecplan, CasADi (with its IPOPT and MUMPS), numpy and Python, and the BLAS under "
+        "MUMPS. With the same ones a scenario takes the same path on every CPU tested "
+        "(README, Engine).",
+    )
 
 
 class BodyTrajectory(Model):

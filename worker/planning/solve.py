@@ -4,10 +4,12 @@ from __future__ import annotations
 
 import atexit
 import contextlib
+import importlib.metadata
 import logging
 import math
 import multiprocessing
 import os
+import platform
 import queue
 import threading
 import time
@@ -236,6 +238,21 @@ def with_free_variable(
             ["triu_hess_gamma_x_x"],
         )
     return {"x": xz, "p": p, "f": nlp["f"], "g": nlp["g"]}, out
+
+
+def software(blas: str) -> dict[str, str]:
+    """``SolveReport.software``: the versions a plan's bits depend on, and the BLAS."""
+    try:
+        ecplan = importlib.metadata.version("ecplan")
+    except importlib.metadata.PackageNotFoundError:  # a checkout that is not installed
+        ecplan = "unknown"
+    return {
+        "ecplan": ecplan,
+        "casadi": ca.__version__,
+        "numpy": np.__version__,
+        "python": platform.python_version(),
+        "blas": blas,
+    }
 
 
 class Planner:
@@ -923,6 +940,7 @@ class Planner:
             stages=prior + stage_reports,
             complementarity_residual=self.tr.complementarity_residual(v),
             screened_contacts=[c.name for c in self.system.screened],
+            software=software(self.blas),
         )
         checks = check_result(self.scenario, traj)
         return PlanResult(scenario=self.scenario, report=report, trajectory=traj, checks=checks)
