@@ -968,7 +968,9 @@ def _hand_limits(spec) -> tuple[list[float], list[float]]:
     return [spec.max_velocity] * 2, [spec.max_acceleration] * 2
 
 
-def _pulled_fit(A: np.ndarray, rhs: np.ndarray, w0: np.ndarray, pull: float = 1e-2):
+def _pulled_fit(
+    A: np.ndarray, rhs: np.ndarray, w0: np.ndarray, pull: float = 1e-2
+) -> np.ndarray | None:
     """argmin |A w - rhs|^2 + pull |w - w0|^2, clipped to w >= 0; None where the clipped w
     fits no better than w0.
 
