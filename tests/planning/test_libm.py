@@ -94,7 +94,10 @@ print(json.dumps(out))
 
 def _dispatched_features() -> str:
     """This CPU's features that numpy has dispatched loops for (all of them, disabled)."""
-    from numpy._core._multiarray_umath import __cpu_dispatch__, __cpu_features__
+    try:
+        from numpy._core._multiarray_umath import __cpu_dispatch__, __cpu_features__
+    except ImportError:  # numpy < 2
+        from numpy.core._multiarray_umath import __cpu_dispatch__, __cpu_features__
 
     return " ".join(f for f in __cpu_dispatch__ if __cpu_features__.get(f))
 
