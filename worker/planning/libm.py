@@ -12,7 +12,7 @@ iterations to a plan in which one finger never stepped.
 Everything the engine computes with numpy that feeds IPOPT (initial guesses, warm starts
 between homotopy stages, resamples onto a finer grid, the homotopy schedule) takes these
 functions instead. They call the C library through ``math``, as CasADi's numeric evaluation
-does, so the paths are the same on every CPU (tested with numpy's dispatch disabled,
+does, so the paths do not depend on numpy's choice of loops (tested with its dispatch disabled,
 tests/planning/test_libm.py). ``x ** 2`` is left to numpy: it squares, exactly.
 """
 
