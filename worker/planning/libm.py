@@ -9,11 +9,12 @@ scalars take the same loops. The homotopy paths are sensitive to round-off (benc
 ninth session), so those last bits moved the plans: there B.2 took 353 instead of 297
 iterations to a plan in which one finger never stepped.
 
-Everything the engine computes with numpy that feeds IPOPT (initial guesses, warm starts
-between homotopy stages, resamples onto a finer grid, the homotopy schedule) takes these
-functions instead. They call the C library through ``math``, as CasADi's numeric evaluation
-does, so the paths do not depend on numpy's choice of loops (tested with its dispatch disabled,
-tests/planning/test_libm.py). ``x ** 2`` is left to numpy: it squares, exactly.
+Everything the engine computes with numpy arrays that feeds IPOPT (initial guesses, warm
+starts between homotopy stages, resamples onto a finer grid) takes these functions instead
+(``**`` on a numpy float64 scalar already calls the C library's ``pow``). They call the C
+library through ``math``, as CasADi's numeric evaluation does, so the paths do not depend on
+numpy's choice of loops (tested with its dispatch disabled, tests/planning/test_libm.py).
+``x ** 2`` is left to numpy: it squares, exactly.
 """
 
 from __future__ import annotations
