@@ -76,6 +76,18 @@ def test_a1_rolls_on_e1_inside_the_funnel(a1):
     assert q[-1, 2] < -2.0  # it rolled (clockwise, up the slope), not slid
 
 
+def test_a1_takes_the_same_path_where_numpy_computes_as_on_a_generic_cpu(
+    a1, tmp_path, generic_cpu_env
+):
+    """With numpy's loops and BLAS kernels as on a generic x86-64 CPU: the same iterations in
+    every stage and the same objective to the bit (worker/planning/libm.py)."""
+    _, r = a1
+    code, g = plan_via_cli("disk_two_fingers", tmp_path, timeout=1500, env=generic_cpu_env)
+    assert code == 0
+    path = [(s.name, s.iterations) for s in r.report.stages] + [r.report.objective]
+    assert [(s.name, s.iterations) for s in g.report.stages] + [g.report.objective] == path
+
+
 def test_a1_lift_variant_converges(tmp_path):
     code, r = _plan("disk_two_fingers_lift", tmp_path)
     assert r.report.success, r.report.status

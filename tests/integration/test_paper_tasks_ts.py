@@ -119,3 +119,24 @@ def test_b2_disk_three_fingers_sliding_finger_gait(tmp_path_factory):
     _assert_disk_turned(code, r)
     _assert_finger_gait(r)
     assert r.report.cost_terms["friction_work"] > 0
+
+
+def _path(r: PlanResult) -> list:
+    return [(s.name, s.iterations) for s in r.report.stages] + [r.report.objective]
+
+
+@pytest.mark.parametrize(
+    "name", ["capsule_gripper", "disk_three_fingers", "disk_three_fingers_sliding"]
+)
+def test_the_same_path_where_numpy_computes_as_on_a_generic_cpu(
+    name, tmp_path_factory, generic_cpu_env
+):
+    """The plan does not depend on what numpy chooses by the CPU (worker/planning/libm.py):
+    with numpy's loops and BLAS kernels as on a generic x86-64 CPU, the same iterations in
+    every stage and the same objective to the bit."""
+    _, r = _plan(name, tmp_path_factory)
+    code, g = plan_via_cli(
+        name, tmp_path_factory.mktemp(f"{name}-generic"), timeout=3000, env=generic_cpu_env
+    )
+    assert code == 0
+    assert _path(g) == _path(r)

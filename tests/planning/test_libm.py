@@ -6,7 +6,8 @@ CPU, and the homotopy paths follow the last bit. Here every scenario's initial g
 starts and grid resamples, and two whole small solves, are computed twice in fresh
 processes: once as numpy finds this CPU, once with every dispatched numpy loop of this CPU
 disabled (``NPY_DISABLE_CPU_FEATURES``: numpy's baseline code) and numpy's OpenBLAS on its
-generic SSE kernels (``OPENBLAS_CORETYPE=Prescott``), and must agree to the bit.
+generic SSE kernels (``OPENBLAS_CORETYPE=Prescott``), and must agree to the bit. The paper
+tasks are solved whole both ways in tests/integration/test_paper_*.py.
 """
 
 import hashlib
@@ -92,25 +93,13 @@ print(json.dumps(out))
 """
 
 
-def _dispatched_features() -> str:
-    """This CPU's features that numpy has dispatched loops for (all of them, disabled)."""
-    try:
-        from numpy._core._multiarray_umath import __cpu_dispatch__, __cpu_features__
-    except ImportError:  # numpy < 2
-        from numpy.core._multiarray_umath import __cpu_dispatch__, __cpu_features__
-
-    return " ".join(f for f in __cpu_dispatch__ if __cpu_features__.get(f))
-
-
-def _run(script: str, names: list[str], generic: bool) -> dict:
-    """``script`` in a fresh process, as numpy finds this CPU or (generic) on numpy's
-    baseline loops and OpenBLAS's generic kernels."""
+def _run(script: str, names: list[str], generic: dict[str, str] | None = None) -> dict:
+    """``script`` in a fresh process, as numpy finds this CPU or with ``generic``'s
+    variables (numpy's baseline loops and OpenBLAS's generic kernels)."""
     env = {**os.environ, "OMP_NUM_THREADS": "1", "ECPLAN_COMPILE_CACHE": "off"}
     for key in ("NPY_DISABLE_CPU_FEATURES", "OPENBLAS_CORETYPE"):
         env.pop(key, None)
-    if generic:
-        env["NPY_DISABLE_CPU_FEATURES"] = _dispatched_features()
-        env["OPENBLAS_CORETYPE"] = "Prescott"
+    env.update(generic or {})
     proc = subprocess.run(
         [sys.executable, "-c", script, json.dumps(names)],
         env=env,
@@ -133,11 +122,11 @@ def _numpy_exp_digest(disable: str) -> str:
     ).stdout.strip()
 
 
-def test_numpys_own_loops_are_what_is_disabled():
+def test_numpys_own_loops_are_what_is_disabled(generic_cpu_env):
     """Where this CPU has dispatched loops, disabling them really changes numpy's exp (the
     comparison below is not between two identical numpys). Recorded, not assumed: on a CPU
     without AVX-512 numpy's exp is the C library's either way."""
-    disable = _dispatched_features()
+    disable = generic_cpu_env["NPY_DISABLE_CPU_FEATURES"]
     base = _numpy_exp_digest("")
     if "X86_V4" in disable.split():
         assert _numpy_exp_digest(disable) != base
@@ -161,15 +150,15 @@ def test_numpys_openblas_takes_its_generic_kernels_when_asked():
 
 
 @pytest.mark.timeout(1800)
-def test_every_scenarios_starting_points_are_the_same_with_generic_numpy():
+def test_every_scenarios_starting_points_are_the_same_with_generic_numpy(generic_cpu_env):
     names = list_scenarios()
-    found = _run(_DIGEST, names, generic=False)
+    found = _run(_DIGEST, names)
     assert set(found) == set(names)
-    assert found == _run(_DIGEST, names, generic=True)
+    assert found == _run(_DIGEST, names, generic_cpu_env)
 
 
 @pytest.mark.timeout(1800)
-def test_small_solves_take_the_same_path_with_generic_numpy():
+def test_small_solves_take_the_same_path_with_generic_numpy(generic_cpu_env):
     names = ["disk_push_small", "capsule_slide_small"]
-    found = _run(_SOLVE, names, generic=False)
-    assert found == _run(_SOLVE, names, generic=True)
+    found = _run(_SOLVE, names)
+    assert found == _run(_SOLVE, names, generic_cpu_env)
