@@ -35,6 +35,20 @@ def test_api_keys_on_real_server(stack, until):
         assert c.get(f"/v1/plans/{job_id}/result", headers=a).status_code == 200
 
 
+def _stdout_until(proc: subprocess.Popen, prefix: str, timeout: float) -> list[str]:
+    """``proc``'s stdout lines up to the first that starts with ``prefix`` (or its end)."""
+    lines: list[str] = []
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        line = proc.stdout.readline()
+        if not line:
+            break
+        lines.append(line)
+        if line.startswith(prefix):
+            break
+    return lines
+
+
 def _ignore_sigint() -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)
 
@@ -71,15 +85,7 @@ def test_ecplan_serve_runs_the_stack_and_stops_on_ctrl_c(tmp_path, how):
         preexec_fn=_ignore_sigint if how == "ctrl_c_ignored" else None,
     )
     try:
-        lines = []
-        deadline = time.monotonic() + 120
-        while time.monotonic() < deadline:
-            line = proc.stdout.readline()
-            if not line:
-                break
-            lines.append(line)
-            if line.startswith("viewer"):
-                break
+        lines = _stdout_until(proc, "viewer", 120)
         assert any(f"http://localhost:{api_port}" in ln for ln in lines), lines
         assert any(f"http://localhost:{viewer_port}" in ln for ln in lines), lines
         ready = httpx.get(f"http://127.0.0.1:{api_port}/readyz", timeout=10)
@@ -132,16 +138,7 @@ def test_ecplan_serve_precompiles_before_its_workers_start(tmp_path, gcc_worthy_
         ECPLAN_COMPILE_CACHE=str(cache),
     )
     try:
-        lines: list[str] = []
-        deadline = time.monotonic() + 300
-        while time.monotonic() < deadline:
-            line = proc.stdout.readline()
-            if not line:
-                break
-            lines.append(line)
-            if line.startswith("API"):
-                break
-        text = "".join(lines)
+        text = "".join(_stdout_until(proc, "API", 300))
         assert "capsule_slide_small: N = 120:" in text, text
         assert "3 compiled libraries (3 new)" in text, text
         assert text.index("compiled libraries") < text.index("API"), text

@@ -197,16 +197,24 @@ def compile(  # noqa: A001 - the command's name
     compile_into_cache([load_or_exit(scenario, set_)])
 
 
-def compile_into_cache(scenarios: list[Scenario]) -> None:
-    """``solve.precompile`` of each scenario, its grids and the cache's count echoed; exits
-    with EXIT_INVALID where the compile cache is off (nothing would be kept)."""
+def require_compile_cache() -> Path:
+    """The compile cache's directory; exits with EXIT_INVALID where it is off (nothing that
+    is compiled would be kept)."""
     from worker.planning.derivatives import compile_cache
-    from worker.planning.solve import precompile
 
     cache = compile_cache()
     if cache is None:
         console.print("[red]the compile cache is off (ECPLAN_COMPILE_CACHE): nothing to keep[/red]")
         raise typer.Exit(EXIT_INVALID)
+    return cache
+
+
+def compile_into_cache(scenarios: list[Scenario]) -> None:
+    """``solve.precompile`` of each scenario, its grids and the cache's count echoed; exits
+    with EXIT_INVALID where the compile cache is off (``require_compile_cache``)."""
+    from worker.planning.solve import precompile
+
+    cache = require_compile_cache()
     before = len(list(cache.glob("*.so"))) if cache.is_dir() else 0
     for sc in scenarios:
         for grid in precompile(sc):

@@ -205,15 +205,10 @@ def register(app: typer.Typer) -> None:
         meanwhile) and before the workers start, as ``ecplan worker --precompile`` does."""
         scenarios = []
         if precompile:  # every one validated, and the cache on, before anything starts
-            from worker.cli import EXIT_INVALID, load_or_exit
-            from worker.planning.derivatives import compile_cache
+            from worker.cli import load_or_exit, require_compile_cache
 
             scenarios = [load_or_exit(s, None) for s in precompile]
-            if compile_cache() is None:
-                typer.echo(
-                    "the compile cache is off (ECPLAN_COMPILE_CACHE): nothing to keep", err=True
-                )
-                raise typer.Exit(EXIT_INVALID)
+            require_compile_cache()
         data_dir = data_dir.resolve()
         data_dir.mkdir(parents=True, exist_ok=True)
         _stop_on_signals()

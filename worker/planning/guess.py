@@ -132,6 +132,16 @@ def settle(sc: Scenario) -> Scenario:
     return sc.model_copy(update={"objects": objects})
 
 
+def smoothstep(s: np.ndarray) -> np.ndarray:
+    """3 s^2 - 2 s^3 (s in [0, 1]): a blend with zero slope at both ends."""
+    return 3 * s**2 - 2 * libm.power(s, 3)
+
+
+def smootherstep(s: np.ndarray) -> np.ndarray:
+    """10 s^3 - 15 s^4 + 6 s^5 (s in [0, 1]): zero slope and curvature at both ends."""
+    return 10 * libm.power(s, 3) - 15 * libm.power(s, 4) + 6 * libm.power(s, 5)
+
+
 def object_path_guess(sc: Scenario, obj: DiskObject, t: np.ndarray) -> np.ndarray:
     """(x, y, theta) at times t: the suggested x (or a smooth blend to the goal), the disk
     resting on whatever edge lies below it, and theta rolling without slip."""
@@ -139,7 +149,7 @@ def object_path_guess(sc: Scenario, obj: DiskObject, t: np.ndarray) -> np.ndarra
 
     T = sc.horizon.T
     s = np.clip(t / T, 0, 1)
-    blend = 10 * libm.power(s, 3) - 15 * libm.power(s, 4) + 6 * libm.power(s, 5)
+    blend = smootherstep(s)
     term = sc.task.terminal
     paths = {}
     for comp in ("x", "y", "theta"):
@@ -194,5 +204,5 @@ def finger_path_guess(
     target[:, 0] = np.clip(target[:, 0], ws.x[0], ws.x[1])
     target[:, 1] = np.clip(target[:, 1], ws.y[0], ws.y[1])
     s = np.clip(t / (approach * sc.horizon.T), 0.0, 1.0)
-    blend = (3 * s**2 - 2 * libm.power(s, 3))[:, None]
+    blend = smoothstep(s)[:, None]
     return (1 - blend) * p0[None, :] + blend * target

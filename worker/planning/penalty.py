@@ -42,9 +42,15 @@ from typing import Any, ClassVar
 import casadi as ca
 import numpy as np
 
-from worker.planning import libm
+from worker.planning import libm, reference
 from worker.planning.derivatives import StageMap
-from worker.planning.guess import finger_path_guess, object_path_guess, waypoint_path
+from worker.planning.guess import (
+    finger_path_guess,
+    object_path_guess,
+    smootherstep,
+    smoothstep,
+    waypoint_path,
+)
 from worker.planning.result import BodyTrajectory, ContactTrajectory, SuggestedPath, Trajectory
 from worker.planning.scenario import PenaltyParams, Scenario, TrackingCost
 from worker.planning.system import System
@@ -113,10 +119,7 @@ def reference_path(sc: Scenario, term: TrackingCost, t: np.ndarray) -> np.ndarra
     start = ref.start if ref.start is not None else getattr(obj.pose, term.component)
     goal = ref.goal if ref.goal is not None else getattr(sc.task.terminal, term.component)
     s = np.clip(t / sc.horizon.T, 0.0, 1.0)
-    if ref.degree == 3:
-        blend = 3 * s**2 - 2 * libm.power(s, 3)
-    else:
-        blend = 10 * libm.power(s, 3) - 15 * libm.power(s, 4) + 6 * libm.power(s, 5)
+    blend = smoothstep(s) if ref.degree == 3 else smootherstep(s)
     return start + (goal - start) * blend
 
 
@@ -456,7 +459,7 @@ class PenaltyTranscription(TranscriptionBase):
         na, nc = sys_.n_accel, sys_.nc
         gaps = D[0::6, :][:nc]
         f0, fhat, ghat = params[:3]
-        fN = f0 * libm.power(fhat / f0, gaps / ghat)  # eq. (2)
+        fN = reference.spring_force(gaps, f0, fhat, ghat)  # eq. (2)
         U[na : na + nc, :] = np.minimum(fN / sys_.scaling.force, 50.0)
         U[na + 2 * nc : na + 3 * nc, :] = gaps / sys_.scaling.length
         U[na + 3 * nc :, :] = D[1::6, :][:nc] / sys_.scaling.length
@@ -528,7 +531,7 @@ class PenaltyTranscription(TranscriptionBase):
         gN_new = np.where(near, g_same_force, gN)
         bound = libm.exp(np.minimum(c1 * (gN_new + c2), 50.0)) + c3  # eq. (5)
         gT_new = np.where(near, np.clip(gT, -bound, bound), gT)
-        fN_new = np.where(near, fN, f0 * libm.power(fhat / f0, gN_new / ghat))
+        fN_new = np.where(near, fN, reference.spring_force(gN_new, f0, fhat, ghat))
         U[na : na + nc] = fN_new / F
         U[na + 2 * nc : na + 3 * nc] = gN_new / L
         U[na + 3 * nc :] = gT_new / L

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import atexit
 import contextlib
+import functools
 import importlib.metadata
 import logging
 import math
@@ -240,19 +241,25 @@ def with_free_variable(
     return {"x": xz, "p": p, "f": nlp["f"], "g": nlp["g"]}, out
 
 
-def software(blas: str) -> dict[str, str]:
-    """``SolveReport.software``: the versions a plan's bits depend on, and the BLAS."""
+@functools.cache
+def _versions() -> tuple[tuple[str, str], ...]:
+    """The versions a plan's bits depend on (read once a process: the package metadata is on
+    disk)."""
     try:
         ecplan = importlib.metadata.version("ecplan")
     except importlib.metadata.PackageNotFoundError:  # a checkout that is not installed
         ecplan = "unknown"
-    return {
-        "ecplan": ecplan,
-        "casadi": ca.__version__,
-        "numpy": np.__version__,
-        "python": platform.python_version(),
-        "blas": blas,
-    }
+    return (
+        ("ecplan", ecplan),
+        ("casadi", ca.__version__),
+        ("numpy", np.__version__),
+        ("python", platform.python_version()),
+    )
+
+
+def software(blas: str) -> dict[str, str]:
+    """``SolveReport.software``: the versions a plan's bits depend on, and the BLAS."""
+    return {**dict(_versions()), "blas": blas}
 
 
 class Planner:

@@ -39,11 +39,10 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from worker.planning import libm
 from worker.planning import reference as ref
 from worker.planning.derivatives import StageMap
 from worker.planning.geometry import wrench_on_object
-from worker.planning.guess import waypoint_path
+from worker.planning.guess import smootherstep, smoothstep, waypoint_path
 from worker.planning.penalty import reference_path
 from worker.planning.result import BodyTrajectory, ContactTrajectory, SuggestedPath, Trajectory
 from worker.planning.scenario import Scenario, TrackingCost
@@ -671,7 +670,7 @@ class TimeSteppingTranscription(TranscriptionBase):
         obj = s.body(sc.task_object().name)
         qo = X[obj.q_offset : obj.q_offset + 3]
         approach = np.clip(t / (APPROACH * sc.horizon.T), 0.0, 1.0)
-        approach = (3 * approach**2 - 2 * libm.power(approach, 3))[None, :]
+        approach = smoothstep(approach)[None, :]
         for b in s.hands:
             hinted = waypoint_path(sc, b.name, t)
             if hinted is not None and unmoved is not None:
@@ -702,7 +701,7 @@ class TimeSteppingTranscription(TranscriptionBase):
     def _default_object_path(self, b) -> np.ndarray:  # noqa: ANN001 - a BodyBlock
         """(N+1, 3): a smooth blend to the terminal values, tracking references where given."""
         sc, t = self.sc, self.t
-        blend = _quintic(t / sc.horizon.T)
+        blend = smootherstep(np.clip(t / sc.horizon.T, 0.0, 1.0))
         q = np.empty((self.N + 1, 3))
         for j, comp in enumerate(("x", "y", "theta")):
             start = getattr(b.spec.pose, comp)
@@ -986,11 +985,6 @@ def _pulled_fit(
         return float(ca.norm_2(ca.mtimes(Ad, ca.DM(x)) - r))
 
     return None if misfit(w) >= misfit(w0) else w
-
-
-def _quintic(s: np.ndarray) -> np.ndarray:
-    s = np.clip(s, 0.0, 1.0)
-    return 10 * libm.power(s, 3) - 15 * libm.power(s, 4) + 6 * libm.power(s, 5)
 
 
 def _exact_gap(sc: Scenario, spec, q: np.ndarray) -> np.ndarray:
