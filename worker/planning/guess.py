@@ -142,11 +142,23 @@ def smootherstep(s: np.ndarray) -> np.ndarray:
     return 10 * libm.power(s, 3) - 15 * libm.power(s, 4) + 6 * libm.power(s, 5)
 
 
+def reference_path(sc: Scenario, term: TrackingCost, t: np.ndarray) -> np.ndarray:
+    """The suggested trajectory of a tracking term at times t (physical units)."""
+    obj = next(o for o in sc.objects if o.name == (term.object or sc.task_object().name))
+    ref = term.reference
+    if ref.kind == "waypoints":
+        pts = np.array(ref.points, dtype=float)
+        return np.interp(t, pts[:, 0], pts[:, 1])
+    start = ref.start if ref.start is not None else getattr(obj.pose, term.component)
+    goal = ref.goal if ref.goal is not None else getattr(sc.task.terminal, term.component)
+    s = np.clip(t / sc.horizon.T, 0.0, 1.0)
+    blend = smoothstep(s) if ref.degree == 3 else smootherstep(s)
+    return start + (goal - start) * blend
+
+
 def object_path_guess(sc: Scenario, obj: DiskObject, t: np.ndarray) -> np.ndarray:
     """(x, y, theta) at times t: the suggested x (or a smooth blend to the goal), the disk
     resting on whatever edge lies below it, and theta rolling without slip."""
-    from worker.planning.penalty import reference_path
-
     T = sc.horizon.T
     s = np.clip(t / T, 0, 1)
     blend = smootherstep(s)

@@ -47,12 +47,11 @@ from worker.planning.derivatives import StageMap
 from worker.planning.guess import (
     finger_path_guess,
     object_path_guess,
-    smootherstep,
-    smoothstep,
+    reference_path,
     waypoint_path,
 )
-from worker.planning.result import BodyTrajectory, ContactTrajectory, SuggestedPath, Trajectory
-from worker.planning.scenario import PenaltyParams, Scenario, TrackingCost
+from worker.planning.result import BodyTrajectory, ContactTrajectory, Trajectory
+from worker.planning.scenario import PenaltyParams
 from worker.planning.system import System
 from worker.planning.transcription import Group, TranscriptionBase, fix_boundary_states
 
@@ -107,20 +106,6 @@ class Layout:
         else:
             W = np.vstack([X[:, :-1], 0.5 * (X[:, :-1] + X[:, 1:]) if Xm is None else Xm, U])
         return np.concatenate([W.T.ravel(), X[:, -1]])
-
-
-def reference_path(sc: Scenario, term: TrackingCost, t: np.ndarray) -> np.ndarray:
-    """The suggested trajectory of a tracking term at times t (physical units)."""
-    obj = next(o for o in sc.objects if o.name == (term.object or sc.task_object().name))
-    ref = term.reference
-    if ref.kind == "waypoints":
-        pts = np.array(ref.points, dtype=float)
-        return np.interp(t, pts[:, 0], pts[:, 1])
-    start = ref.start if ref.start is not None else getattr(obj.pose, term.component)
-    goal = ref.goal if ref.goal is not None else getattr(sc.task.terminal, term.component)
-    s = np.clip(t / sc.horizon.T, 0.0, 1.0)
-    blend = smoothstep(s) if ref.degree == 3 else smootherstep(s)
-    return start + (goal - start) * blend
 
 
 @dataclass
@@ -408,18 +393,6 @@ class PenaltyTranscription(TranscriptionBase):
         Ulo, Uhi = np.tile(ulo[:, None], (1, N)), np.tile(uhi[:, None], (1, N))
         return lay.join(Xlo, Ulo, Xmlo), lay.join(Xhi, Uhi, Xmhi)
 
-    def object_region(self, radius: float) -> tuple[np.ndarray, np.ndarray]:
-        """A sanity box for object centres: everything the scenario mentions (edges, initial
-        poses, finite finger workspaces), enlarged by 5 radii. Never active at a plan."""
-        pts = [p for e in self.sc.edges() for p in (e.a, e.b)]
-        pts += [(o.pose.x, o.pose.y) for o in self.sc.objects]
-        for m in self.sc.manipulators:
-            pts.append(m.position)
-            ws = m.workspace
-            pts += [(x, y) for x in ws.x for y in ws.y if np.isfinite(x) and np.isfinite(y)]
-        arr = np.array(pts, dtype=float)
-        return arr.min(axis=0) - 5 * radius, arr.max(axis=0) + 5 * radius
-
     # -- initial guess --------------------------------------------------------------------
     def initial_guess(self, params: np.ndarray) -> np.ndarray:
         """The initial state mapped over the horizon (paper sec. 4.3), improved where cheap:
@@ -588,16 +561,9 @@ class PenaltyTranscription(TranscriptionBase):
                     normal_direction=d[4:6].T.tolist(),
                 )
             )
-        suggested = [
-            SuggestedPath(
-                object=c.object or self.sc.task_object().name,
-                component=c.component,
-                values=reference_path(self.sc, c, tr.t).tolist(),
-            )
-            for c in self.sc.cost
-            if isinstance(c, TrackingCost)
-        ]
-        return Trajectory(t=tr.t.tolist(), bodies=bodies, contacts=contacts, suggested=suggested)
+        return Trajectory(
+            t=tr.t.tolist(), bodies=bodies, contacts=contacts, suggested=self.suggested_paths()
+        )
 
 
 def _wrench(frame, center, f_n, f_t):

@@ -42,9 +42,8 @@ import numpy as np
 from worker.planning import reference as ref
 from worker.planning.derivatives import StageMap
 from worker.planning.geometry import wrench_on_object
-from worker.planning.guess import smootherstep, smoothstep, waypoint_path
-from worker.planning.penalty import reference_path
-from worker.planning.result import BodyTrajectory, ContactTrajectory, SuggestedPath, Trajectory
+from worker.planning.guess import reference_path, smootherstep, smoothstep, waypoint_path
+from worker.planning.result import BodyTrajectory, ContactTrajectory, Trajectory
 from worker.planning.scenario import Scenario, TrackingCost
 from worker.planning.system import HAND_KINDS, System
 from worker.planning.transcription import Group, TranscriptionBase, fix_boundary_states
@@ -635,18 +634,6 @@ class TimeSteppingTranscription(TranscriptionBase):
                 out += [(i, k) for k in knots]
         return out
 
-    def object_region(self, size: float) -> tuple[np.ndarray, np.ndarray]:
-        """A sanity box for object centres (edges, initial poses, finite hand workspaces,
-        enlarged by 5 object sizes). Never active at a plan."""
-        pts = [p for e in self.sc.edges() for p in (e.a, e.b)]
-        pts += [(o.pose.x, o.pose.y) for o in self.sc.objects]
-        for m in self.sc.manipulators:
-            pts.append(m.position)
-            ws = m.workspace
-            pts += [(x, y) for x in ws.x for y in ws.y if np.isfinite(x) and np.isfinite(y)]
-        arr = np.array(pts, dtype=float)
-        return arr.min(axis=0) - 5 * size, arr.max(axis=0) + 5 * size
-
     # -- initial guess --------------------------------------------------------------------
     def object_guess(self) -> np.ndarray:
         """Physical X: objects along a smooth blend to the terminal values (tracking
@@ -938,20 +925,11 @@ class TimeSteppingTranscription(TranscriptionBase):
                 gamma=gamma.tolist(),
                 feature=cb.tip if cb.kind == "finger" else cb.cap,
             )
-        suggested = [
-            SuggestedPath(
-                object=c.object or self.sc.task_object().name,
-                component=c.component,
-                values=reference_path(self.sc, c, self.t).tolist(),
-            )
-            for c in self.sc.cost
-            if isinstance(c, TrackingCost)
-        ]
         return Trajectory(
             t=self.t.tolist(),
             bodies=bodies,
             contacts=[contacts[cb.name] for cb in s.all_contacts],
-            suggested=suggested,
+            suggested=self.suggested_paths(),
         )
 
 

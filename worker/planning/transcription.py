@@ -18,8 +18,9 @@ import casadi as ca
 import numpy as np
 
 from worker.planning.geometry import point_segment_distance
-from worker.planning.result import Trajectory
-from worker.planning.scenario import Scenario, clearance_samples
+from worker.planning.guess import reference_path
+from worker.planning.result import SuggestedPath, Trajectory
+from worker.planning.scenario import Scenario, TrackingCost, clearance_samples
 from worker.planning.system import BodyBlock, System
 
 
@@ -105,6 +106,7 @@ class TranscriptionBase:
     ubx: np.ndarray
     N: int
     h: float
+    t: np.ndarray
     sc: Scenario
     system: System
 
@@ -123,6 +125,31 @@ class TranscriptionBase:
                 con.min / self.system.scaling.force,
             )
             for con in self.sc.constraints
+        ]
+
+    def object_region(self, size: float) -> tuple[np.ndarray, np.ndarray]:
+        """A sanity box for object centres: everything the scenario mentions (edges, initial
+        poses, finite hand workspaces), enlarged by 5 object sizes (a disk's radius, a
+        capsule's ``size``). Never active at a plan."""
+        pts = [p for e in self.sc.edges() for p in (e.a, e.b)]
+        pts += [(o.pose.x, o.pose.y) for o in self.sc.objects]
+        for m in self.sc.manipulators:
+            pts.append(m.position)
+            ws = m.workspace
+            pts += [(x, y) for x in ws.x for y in ws.y if np.isfinite(x) and np.isfinite(y)]
+        arr = np.array(pts, dtype=float)
+        return arr.min(axis=0) - 5 * size, arr.max(axis=0) + 5 * size
+
+    def suggested_paths(self) -> list[SuggestedPath]:
+        """The tracking terms' suggested trajectories at this grid's knots, for decoding."""
+        return [
+            SuggestedPath(
+                object=c.object or self.sc.task_object().name,
+                component=c.component,
+                values=reference_path(self.sc, c, self.t).tolist(),
+            )
+            for c in self.sc.cost
+            if isinstance(c, TrackingCost)
         ]
 
     def clearance_samples(self, spec) -> int:
