@@ -82,7 +82,7 @@ def test_viewer_client_uses_the_jobs_scenario_not_the_bundled_one(client):
         client, {"scenario": "disk_push_small", "overrides": {"environment.segments": FLOOR}}
     )
     api = ApiClient("http://testserver")
-    api._http = client  # the TestClient is an httpx.Client over the ASGI app
+    api._http = client  # the TestClient has httpx's client API, over the ASGI app
     plan = api.get_plan(job["id"])
     assert plan["scenario_name"] == "disk_push_small"
     sc = api.scenario_of(plan)
