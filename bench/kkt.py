@@ -158,7 +158,9 @@ def spring_elimination(sub: Subproblem, tr: Any) -> tuple[Subproblem, ca.DM, np.
 
 def run_ipopt(sub: Subproblem, iterations: int, extra: dict[str, Any]) -> None:
     """IPOPT on the subproblem for ``iterations`` iterations, MUMPS printing its statistics
-    (in this process: MUMPS writes to its Fortran unit 6, so call it in a child)."""
+    (in this process: MUMPS writes to its Fortran unit 6, so call it in a child). Freed
+    memory stays in the process, as in the engine's solves (``allocator.retained_heap``)."""
+    from worker.planning.allocator import retained_heap
     from worker.planning.blas import use_native_blas
 
     use_native_blas()  # ECPLAN_NATIVE_BLAS, before CasADi loads IPOPT
@@ -181,13 +183,14 @@ def run_ipopt(sub: Subproblem, iterations: int, extra: dict[str, Any]) -> None:
         }
     )
     solver = ca.nlpsol("kkt", "ipopt", nlp, opts)
-    solver(
-        x0=np.zeros(n),
-        lbx=sub.lbx - sub.x0,
-        ubx=sub.ubx - sub.x0,
-        lbg=sub.lbg,
-        ubg=sub.ubg,
-    )
+    with retained_heap():
+        solver(
+            x0=np.zeros(n),
+            lbx=sub.lbx - sub.x0,
+            ubx=sub.ubx - sub.x0,
+            lbg=sub.lbg,
+            ubg=sub.ubg,
+        )
 
 
 def measure(sub: Subproblem, variant: dict[str, Any], iterations: int) -> dict[str, Any]:
