@@ -13,7 +13,7 @@ def small():
     return kkt.subproblem("disk_push_small")
 
 
-def test_the_subproblem_is_the_nlp_linearised_at_the_calls_start(small):
+def test_the_subproblem_has_the_nlps_variables_rows_and_start(small):
     sub, planner = small
     n, m = planner.tr.layout.n, planner.tr.lbg.size
     assert sub.J.shape == (m, sub.H.shape[0]) and sub.H.shape[0] >= n
