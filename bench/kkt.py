@@ -71,14 +71,10 @@ class Subproblem:
         return np.array(ca.mtimes(self.J, ca.DM(dx))).ravel() + self.g0
 
 
-def _symmetric(t: ca.DM) -> ca.DM:
-    return t if t.sparsity().is_symmetric() else t + t.T - ca.diag(ca.diag(t))
-
-
 def subproblem(task: str, call_index: int = -1, overrides: dict[str, Any] | None = None):
     """TASK solved once; the SQP subproblem at the start of its IPOPT call ``call_index``,
     and that call's planner."""
-    from bench.replay import capture
+    from bench.replay import _symmetric, capture
     from worker.planning.library import load_scenario
     from worker.planning.scenario import Scenario
     from worker.planning.solve import Planner

@@ -476,17 +476,16 @@ def stage_derivatives(
     # gcc; A.1 ~5 200, ~1 s)
     size = jfun.n_instructions() + hfun.n_instructions()
     deferred = 0
-    if not compile_stages:
-        pass  # CasADi's VM (solver.derivatives "stages")
-    elif N * size < COMPILE_MIN_WORK:
-        # below gcc's threshold the quick compiler's build (~0.05 s) still beats the VM over
-        # a solve (A.1's, A.1-lift's and B.1's coarse grids: 2-3x faster evaluations)
-        jfun, hfun, gfun = quickly_compiled(jfun, hfun, gfun)
-    elif defer_compile and not available(jfun, hfun, gfun) and c_compiler() is not None:
-        deferred = size  # the compiled layout, the interim functions (tcc's, else the VM's)
-        jfun, hfun, gfun = quickly_compiled(jfun, hfun, gfun)
-    else:
-        jfun, hfun, gfun = compiled(jfun, hfun, gfun)
+    if compile_stages:  # else CasADi's VM runs them (solver.derivatives "stages")
+        if N * size < COMPILE_MIN_WORK:
+            # below gcc's threshold the quick compiler's build (~0.05 s) still beats the VM
+            # over a solve (A.1's, A.1-lift's and B.1's coarse grids: 2-3x faster evaluations)
+            jfun, hfun, gfun = quickly_compiled(jfun, hfun, gfun)
+        elif defer_compile and not available(jfun, hfun, gfun) and c_compiler() is not None:
+            deferred = size  # the compiled layout, the interim functions (tcc's, else VM's)
+            jfun, hfun, gfun = quickly_compiled(jfun, hfun, gfun)
+        else:
+            jfun, hfun, gfun = compiled(jfun, hfun, gfun)
     is_compiled = bool(deferred) or gfun.class_name() == "External"
     m_stage = N * ng
     lam_g = ca.MX.sym("lam_g", m)

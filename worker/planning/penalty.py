@@ -502,7 +502,9 @@ class PenaltyTranscription(TranscriptionBase):
         near = gN < TRANSFER_RANGE
         g_same_force = ghat * libm.log(np.maximum(fN, 1e-300) / f0) / libm.log(fhat / f0)
         gN_new = np.where(near, g_same_force, gN)
-        bound = libm.exp(np.minimum(c1 * (gN_new + c2), 50.0)) + c3  # eq. (5)
+        # eq. (5); where its exponent passes 50 the bound is far beyond SLIP_LIMIT, so the
+        # clip is the same whatever the cap
+        bound = reference.funnel_bound(gN_new, c1, c2, c3)
         gT_new = np.where(near, np.clip(gT, -bound, bound), gT)
         fN_new = np.where(near, fN, reference.spring_force(gN_new, f0, fhat, ghat))
         U[na : na + nc] = fN_new / F
