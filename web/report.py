@@ -12,6 +12,7 @@ def report_markdown(result: PlanResult) -> str:
     ok = "converged" if r.success else "NOT converged"
     lines = [
         f"**{result.scenario.name}**: {ok} (`{r.status}`)",
+        *(["", r.message] if not r.success else []),  # why, e.g. IPOPT's own reason
         "",
         "| | |",
         "|---|---|",

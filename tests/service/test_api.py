@@ -75,7 +75,11 @@ def test_malformed_requests_422_with_paths(client, r):
     assert resp.status_code == 422 and resp.json()["errors"][0]["path"] == "extra"
     resp = client.post("/v1/plans", json={**SMALL, "overrides": {"horizon.N.x": 3}})
     assert resp.status_code == 422
-    assert r.llen("ecplan") == 0
+    bad_option = {"solver.warm_ipopt": {"mu_strategy": "fast"}}  # not one of IPOPT's values
+    resp = client.post("/v1/plans", json={**SMALL, "overrides": bad_option})
+    assert resp.status_code == 422
+    assert resp.json()["errors"][0]["path"] == "solver.warm_ipopt.mu_strategy"
+    assert r.llen("ecplan") == 0 and not r.keys("ecplan:job:*")
 
 
 def test_idempotency_key_returns_same_job(client, r):

@@ -331,3 +331,14 @@ def test_live_markdown_shows_the_jobs_note_or_error():
     live = live_markdown("abc", "succeeded", None, snapshots=0, note=note)
     assert live.startswith("job `abc`: **succeeded**") and live.endswith(note)
     assert "time limit" not in live_markdown("abc", "succeeded", None, snapshots=0)
+
+
+def test_report_markdown_says_why_a_solve_did_not_converge(result):
+    why = "IPOPT stopped with Invalid_Option in stage 'soft_0': libhsl.so: cannot open"
+    failed = result.report.model_copy(
+        update={"success": False, "status": "Invalid_Option", "message": why}
+    )
+    md = report_markdown(result.model_copy(update={"report": failed}))
+    assert "NOT converged" in md and why in md
+    ok = result.report.model_copy(update={"success": True, "message": "converged"})
+    assert "\nconverged\n" not in report_markdown(result.model_copy(update={"report": ok}))

@@ -66,6 +66,7 @@ def _print_report(result) -> None:  # noqa: ANN001 - PlanResult, imported lazily
     for k, v in [
         ("success", r.success),
         ("status", r.status),
+        ("message", r.message),
         ("iterations", r.iterations),
         ("objective", f"{r.objective:.6g}"),
         ("wall time [s]", f"{r.wall_time_s:.2f}"),

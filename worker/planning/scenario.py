@@ -27,6 +27,8 @@ from pydantic import (
 )
 from pydantic_core import PydanticCustomError
 
+from worker.planning.ipopt_options import option_problems
+
 SCHEMA_VERSION = 1
 USER_INPUT = "user_input"  # validation context key set by parse_scenario
 N_MIN, N_MAX = 2, 2000
@@ -799,6 +801,20 @@ class Solver(Model):
         "then resample the plan onto horizon.N and solve the last refine_stages stages there. "
         "A list of increasing grids (e.g. [40, 80]) refines through each in turn.",
     )
+
+    @field_validator("ipopt", "cold_ipopt", "warm_ipopt", "fine_warm_ipopt")
+    @classmethod
+    def _ipopt_names_and_values(
+        cls, v: dict[str, float | int | str], info: ValidationInfo
+    ) -> dict[str, float | int | str]:
+        # against the installed IPOPT's documented options, each problem with its own JSON
+        # path (a Solver is always a scenario's "solver")
+        problems = option_problems(f"solver.{info.field_name}", v)
+        if problems:
+            raise PydanticCustomError(
+                "cross_reference", "{summary}", {"summary": "; ".join(problems)}
+            )
+        return v
 
     #: the field of extra IPOPT options of each stage kind that has its own (``stage_ipopt``)
     STAGE_IPOPT_FIELDS: ClassVar[dict[str, str]] = {"cold": "cold_ipopt", "warm": "warm_ipopt"}

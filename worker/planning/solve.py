@@ -12,9 +12,11 @@ import multiprocessing
 import os
 import platform
 import queue
+import tempfile
 import threading
 import time
 from collections.abc import Callable, Collection, Iterator
+from pathlib import Path
 from typing import Any
 
 import casadi as ca
@@ -47,7 +49,40 @@ DERIVATIVES = {"grad_f": "nlp_grad_f", "jac_g": "nlp_jac_g", "hess_lag": "nlp_he
 # compile (A.2: ~44 000, 9-20 s of gcc) would delay the finer grids' preparation, below it
 # (A.1, A.1-lift, B.1: 3 200-5 200, ~1 s) it is done in time and repays itself
 COMPILE_FIRST_MAX = 20_000
+# IPOPT statuses of a call that could not solve at all: the problem or the options were
+# rejected before the first iteration (NOT_STARTED), or IPOPT failed outside its algorithm.
+# Every later stage would end the same way, so the homotopy stops there (ABORTING).
+NOT_STARTED = frozenset(
+    {"Invalid_Option", "Invalid_Problem_Definition", "Not_Enough_Degrees_Of_Freedom"}
+)
+ABORTING = NOT_STARTED | {
+    "Insufficient_Memory",
+    "Internal_Error",
+    "Unrecoverable_Exception",
+    "NonIpopt_Exception_Thrown",
+}
 log = logging.getLogger(__name__)
+
+
+def ipopt_error(options: dict[str, Any]) -> str:
+    """IPOPT's own words for what it rejects in ``options`` (IPOPT's names), e.g. a linear
+    solver whose library does not load: a one-variable NLP with the same options, IPOPT's
+    error messages written to a file (at print level 0 IPOPT prints none)."""
+    x = ca.SX.sym("x")
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "ipopt.txt"
+        opts = {**options, "print_level": 0, "sb": "yes"}
+        opts.update(output_file=str(path), file_print_level=1)
+        try:
+            probe = ca.nlpsol(
+                "probe", "ipopt", {"x": x, "f": x**2}, {"ipopt": opts, "print_time": False}
+            )
+            probe(x0=1.0)
+        except RuntimeError as exc:  # CasADi's own check (e.g. an unknown name)
+            return str(exc).strip().splitlines()[-1]
+        lines = [ln.strip() for ln in path.read_text().splitlines()] if path.exists() else []
+    said = [ln.removeprefix("Exception message:").strip() for ln in lines if "message:" in ln]
+    return "; ".join(said or [ln for ln in lines if ln]) or "IPOPT gave no reason"
 
 
 def work_ahead_enabled() -> bool:
@@ -329,6 +364,38 @@ class Planner:
         multipliers): small monotone barrier, no multiplier warm start. Stages before the
         final one (``final=False``) stop at ``solver.stage_tol`` (and ``solver.stage_max_iter``):
         they only warm-start."""
+        ipopt = self.ipopt_options(mode, final)
+        # The stage functions are SX, expanded and mapped; expanding the whole NLP to SX as
+        # well makes its evaluation ~4x faster than the MX map (measured on A.1, N = 60).
+        # no_nlp_grad: CasADi would build the Lagrangian's gradient for every instance (a
+        # third of a second on B.1) only to report multipliers of the parameters, unused here
+        opts: dict[str, Any] = {
+            "ipopt": ipopt,
+            "print_time": False,
+            "expand": self.expand_nlp,
+            "no_nlp_grad": True,
+            "calc_lam_p": False,
+        }
+        if callback is not None:
+            opts["iteration_callback"] = callback
+        # The stages need IPOPT instances with different options, all on the same NLP: the
+        # first one generates the gradient, Jacobian and Lagrangian Hessian (unless they are
+        # built stage by stage, ``derivative_functions``) and the others reuse them
+        # (generating them is most of an instance's cost: 7-10 s of 8-11 s on A.2).
+        if self._derivatives is None:
+            self._derivatives = self.derivative_functions()
+        functions = dict(self._derivatives)
+        # the NLP IPOPT solves, if not self.nlp (compiled stage functions, an auxiliary variable)
+        nlp = functions.pop("nlp", self.nlp)
+        opts.update(functions)
+        solver = ca.nlpsol("ecplan", "ipopt", nlp, opts)
+        for key, name in DERIVATIVES.items():
+            self._derivatives.setdefault(key, solver.get_function(name))
+        return solver
+
+    def ipopt_options(self, mode: str = "cold", final: bool = True) -> dict[str, Any]:
+        """IPOPT's options of a stage of kind ``mode`` (``solver``): ecplan's, the model's,
+        then the scenario's own (``solver.ipopt``, then the stage kind's)."""
         s = self.scenario.solver
         ipopt: dict[str, Any] = {
             "tol": s.tol if final else max(s.tol, s.stage_tol),
@@ -366,33 +433,7 @@ class Planner:
         ipopt.update(s.stage_ipopt(mode, fine=bool(s.coarser_grids(self.tr.N))))
         if s.max_wall_time_s:
             ipopt["max_wall_time"] = s.max_wall_time_s
-        # The stage functions are SX, expanded and mapped; expanding the whole NLP to SX as
-        # well makes its evaluation ~4x faster than the MX map (measured on A.1, N = 60).
-        # no_nlp_grad: CasADi would build the Lagrangian's gradient for every instance (a
-        # third of a second on B.1) only to report multipliers of the parameters, unused here
-        opts: dict[str, Any] = {
-            "ipopt": ipopt,
-            "print_time": False,
-            "expand": self.expand_nlp,
-            "no_nlp_grad": True,
-            "calc_lam_p": False,
-        }
-        if callback is not None:
-            opts["iteration_callback"] = callback
-        # The stages need IPOPT instances with different options, all on the same NLP: the
-        # first one generates the gradient, Jacobian and Lagrangian Hessian (unless they are
-        # built stage by stage, ``derivative_functions``) and the others reuse them
-        # (generating them is most of an instance's cost: 7-10 s of 8-11 s on A.2).
-        if self._derivatives is None:
-            self._derivatives = self.derivative_functions()
-        functions = dict(self._derivatives)
-        # the NLP IPOPT solves, if not self.nlp (compiled stage functions, an auxiliary variable)
-        nlp = functions.pop("nlp", self.nlp)
-        opts.update(functions)
-        solver = ca.nlpsol("ecplan", "ipopt", nlp, opts)
-        for key, name in DERIVATIVES.items():
-            self._derivatives.setdefault(key, solver.get_function(name))
-        return solver
+        return ipopt
 
     def derivative_functions(self, defer_compile: bool = False) -> dict[str, Any]:
         """nlpsol's ``jac_g`` and ``hess_lag``, built stage by stage with
@@ -587,8 +628,8 @@ class Planner:
                 "t_eval": r.time_in_function_evaluations_s,
                 "t_ipopt": r.time_in_function_evaluations_s + r.time_in_solver_s,
             }
-            if r.status == "User_Requested_Stop":
-                return coarse
+            if r.status == "User_Requested_Stop" or r.status in ABORTING:
+                return coarse  # stopped, or IPOPT could not solve at all: no finer grid
             # e.g. the polishing stage needs a solved σ stage on the fine grid first
             k_min = self.tr.min_refine_stages
             k = min(max(self.scenario.solver.refine_stages, k_min), len(stages))
@@ -809,6 +850,7 @@ class Planner:
             swapped.set()
 
         reg = self.scenario.solver.hessian_regularization
+        aborted = ""  # IPOPT's reason, if a stage could not solve at all (ABORTING)
         stage_reports: list[HomotopyStage] = []
         sol = None
         status, success = "Not_Run", False
@@ -859,6 +901,10 @@ class Planner:
                 status = str(st.get("return_status", "unknown"))
                 success = bool(st.get("success", False)) and status == "Solve_Succeeded"
                 iters = int(st.get("iter_count", state["iter"]))
+                max_iter = int(self.ipopt_options(*keys[i])["max_iter"])
+                if status in NOT_STARTED or not 0 <= iters <= max_iter:
+                    # CasADi's count is not set when IPOPT stops before its first iteration
+                    iters = 0 if status in NOT_STARTED else state["iter"]
                 totals["iterations"] += iters
                 totals["t_eval"] += sum(float(st.get(f"t_wall_{k}", 0.0)) for k in EVAL_STATS)
                 totals["t_ipopt"] += float(st.get("t_wall_total", time.perf_counter() - t0))
@@ -881,6 +927,9 @@ class Planner:
                 prev, i = i, i + 1
                 if state["stop"]:
                     status, success = "User_Requested_Stop", False
+                    break
+                if status in ABORTING:  # every later stage would end the same way
+                    aborted = f"stage '{name}': " + ipopt_error(self.ipopt_options(*keys[i - 1]))
                     break
                 swap()  # after the first stage: the compiled instances for the others
                 if hooks:  # the first stage's plan, e.g. for contact screening ahead
@@ -930,7 +979,9 @@ class Planner:
         report = SolveReport(
             success=success,
             status=status,
-            message="converged" if success else f"IPOPT stopped with {status}",
+            message="converged"
+            if success
+            else f"IPOPT stopped with {status}" + (f" in {aborted}" if aborted else ""),
             iterations=totals["iterations"],
             objective=float(sol["f"]),
             wall_time_s=time.perf_counter() - t_start,
