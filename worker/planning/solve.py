@@ -49,18 +49,15 @@ DERIVATIVES = {"grad_f": "nlp_grad_f", "jac_g": "nlp_jac_g", "hess_lag": "nlp_he
 # compile (A.2: ~44 000, 9-20 s of gcc) would delay the finer grids' preparation, below it
 # (A.1, A.1-lift, B.1: 3 200-5 200, ~1 s) it is done in time and repays itself
 COMPILE_FIRST_MAX = 20_000
-# IPOPT statuses of a call that could not solve at all: the problem or the options were
-# rejected before the first iteration (NOT_STARTED), or IPOPT failed outside its algorithm.
-# Every later stage would end the same way, so the homotopy stops there (ABORTING).
+# IPOPT statuses of a call that stopped before its first iteration (CasADi's iteration count
+# is then not set), and of one that no later stage can end otherwise: IPOPT rejected its
+# options (e.g. a linear solver whose library does not load) or ran out of memory, so the
+# homotopy stops there. A stage's own problem (its bounds, its degrees of freedom) is not
+# among them: a later stage has other bounds.
 NOT_STARTED = frozenset(
     {"Invalid_Option", "Invalid_Problem_Definition", "Not_Enough_Degrees_Of_Freedom"}
 )
-ABORTING = NOT_STARTED | {
-    "Insufficient_Memory",
-    "Internal_Error",
-    "Unrecoverable_Exception",
-    "NonIpopt_Exception_Thrown",
-}
+ABORTING = frozenset({"Invalid_Option", "Insufficient_Memory"})
 log = logging.getLogger(__name__)
 
 
@@ -929,7 +926,9 @@ class Planner:
                     status, success = "User_Requested_Stop", False
                     break
                 if status in ABORTING:  # every later stage would end the same way
-                    aborted = f"stage '{name}': " + ipopt_error(self.ipopt_options(*keys[i - 1]))
+                    aborted = f"stage '{name}'"
+                    if status == "Invalid_Option":  # IPOPT's reason, which it did not print
+                        aborted += ": " + ipopt_error(self.ipopt_options(*keys[i - 1]))
                     break
                 swap()  # after the first stage: the compiled instances for the others
                 if hooks:  # the first stage's plan, e.g. for contact screening ahead
