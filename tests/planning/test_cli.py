@@ -41,6 +41,17 @@ def test_plan_invalid_scenario_exits_2_and_names_the_path(tmp_path):
     assert not (tmp_path / "r.json").exists()
 
 
+def test_check_of_a_file_that_is_not_a_result_exits_2_and_says_what_is_missing(tmp_path):
+    scenario = tmp_path / "scenario.json"
+    scenario.write_text(run("show", "disk_push_small").stdout)  # a scenario, not a result
+    p = run("check", str(scenario))
+    said = " ".join(p.stderr.split())  # as the console wrapped it
+    assert p.returncode == 2 and "is not an ecplan result" in said
+    assert "report Field required" in said and "Traceback" not in said
+    p = run("check", str(tmp_path / "missing.json"))
+    assert p.returncode == 2 and "cannot read" in p.stderr
+
+
 def test_scenarios_show_schema():
     names = run("scenarios").stdout
     assert "disk_two_fingers" in names and "disk_push_small" in names
