@@ -82,7 +82,10 @@ class Reporter:
         self.errors = 0
 
     def progress(self, info: Any) -> dict[str, Any]:
-        return {**info.model_dump(), "elapsed_s": round(time.monotonic() - self.t0, 3)}
+        # through the model's JSON: a NaN (inf_du before IPOPT reports one) as "NaN", not an
+        # error of the strict JSON encoder that would drop the event
+        data = json.loads(info.model_dump_json())
+        return {**data, "elapsed_s": round(time.monotonic() - self.t0, 3)}
 
     def __call__(self, info: Any, snapshot: Any = None) -> bool:
         try:
@@ -201,6 +204,7 @@ def run_job(job_id: str, worker_name: str, settings: CommonSettings | None = Non
     try:
         from worker.planning import solve_scenario
         from worker.planning.scenario import parse_scenario
+        from worker.planning.solve import ABORTING
 
         scenario = parse_scenario(json.loads(rec["scenario"]))
         wall = scenario.solver.max_wall_time_s
@@ -217,7 +221,9 @@ def run_job(job_id: str, worker_name: str, settings: CommonSettings | None = Non
     finally:
         beat.stop.set()
 
-    report = result.report.model_dump(mode="json") if result is not None else None
+    # as in the stored result's JSON (NaN as "NaN": model_dump would keep the float, which
+    # the strict JSON encoder of the job record refuses, and the job would never finish)
+    report = json.loads(result.report.model_dump_json()) if result is not None else None
     if result is not None:
         store_result(r, job_id, result.model_dump_json(), s)
     note = None
@@ -226,6 +232,10 @@ def run_job(job_id: str, worker_name: str, settings: CommonSettings | None = Non
     # stopped by the time limit, unless an earlier guess (solver.guesses) converged before it
     elif reporter.timed_out and not (result is not None and result.report.success):
         state, error = jobs.FAILED, f"time limit of {time_limit:g} s exceeded"
+    elif result is not None and result.report.status in ABORTING:
+        # IPOPT could not run at all here (its options, e.g. a linear solver's library that
+        # does not load on this worker; memory): not a plan that did not converge
+        state, error = jobs.FAILED, result.report.message
     else:
         state, error = jobs.SUCCEEDED, None
         if reporter.timed_out and result is not None:

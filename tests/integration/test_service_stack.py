@@ -135,6 +135,10 @@ INVALID = [
     ),
     ({"scenario": PUSH, "overrides": {"solver.tol": 0}}, "solver.tol"),
     ({"scenario": PUSH, "overrides": {"solver.linear_solver": "x"}}, "solver.linear_solver"),
+    (
+        {"scenario": PUSH, "overrides": {"solver.ipopt": {"mu_stratgy": "adaptive"}}},
+        "solver.ipopt.mu_stratgy",
+    ),
     ({"scenario": PUSH, "overrides": {"colour": "red"}}, "colour"),
     ({"scenario": PUSH, "overrides": {"task.object": "Q"}}, "task.object"),
     ({"scenario": PUSH, "overrides": {"name": "bad name!"}}, "name"),
@@ -154,6 +158,24 @@ def test_invalid_scenario_rejected_nothing_queued(api, stack, body, path):
     assert all(e["message"] for e in errors)
     assert (r.zcard("ecplan:jobs:-"), len(r.keys("ecplan:job:*"))) == before
     assert r.llen("ecplan") == 0
+
+
+def test_a_linear_solver_the_worker_cannot_load_fails_the_job_with_ipopts_reason(api, stack, until):
+    """Valid to the API (whether a library loads is the worker's machine's to say); the
+    worker's IPOPT refuses it at the first stage: a failed job, its report kept."""
+    library = "/nonexistent/ecplan-test/libhsl.so"
+    overrides = {"solver.linear_solver": "ma57", "solver.ipopt": {"hsllib": library}}
+    job_id = submit(api, {**SMALL, "overrides": {**SMALL["overrides"], **overrides}})
+    body = until(api, job_id, {"succeeded", "failed", "cancelled"}, 90)
+    assert body["state"] == "failed" and library in body["error"], body
+    rep = body["report"]
+    assert rep["status"] == "Invalid_Option" and rep["iterations"] == 0
+    assert len(rep["stages"]) == 1 and rep["message"] == body["error"]
+    result = api.get(f"/v1/plans/{job_id}/result")
+    assert result.status_code == 200 and result.json()["report"]["status"] == "Invalid_Option"
+    assert result.json()["report"]["objective"] == "NaN"  # never evaluated, and says so
+    csv = api.get(f"/v1/plans/{job_id}/result", params={"format": "csv"})
+    assert csv.status_code == 200 and csv.text.startswith("k,t,")
 
 
 def test_cancel_queued_and_running(api, sse, stack):

@@ -3,10 +3,13 @@ it with JSON paths, and a stage IPOPT cannot run at all is reported with IPOPT's
 
 from __future__ import annotations
 
+import math
+
 import pytest
 
 from worker.planning import ipopt_options
 from worker.planning.library import load_scenario, scenario_dict
+from worker.planning.result import PlanResult
 from worker.planning.scenario import ScenarioError, parse_scenario
 
 NO_LIBRARY = "/nonexistent/ecplan-test/libhsl.so"  # a library that cannot load anywhere
@@ -111,11 +114,18 @@ def test_a_linear_solver_that_does_not_load_stops_at_the_first_stage_with_the_re
             "solver.ipopt": {"hsllib": NO_LIBRARY},
         },
     )
-    r = solve_scenario(sc).report
+    result = solve_scenario(sc)
+    r = result.report
     assert not r.success and r.status == "Invalid_Option"
     assert [(s.name, s.iterations) for s in r.stages] == [("soft_0", 0)]  # the coarse grid's
     assert r.iterations == 0
     assert "stage 'soft_0'" in r.message and NO_LIBRARY in r.message
+    # IPOPT never evaluated the objective: NaN, which the result's JSON keeps as "NaN" and
+    # reads back (pydantic's default null could not be read back into the float)
+    assert math.isnan(r.objective)
+    text = result.model_dump_json()
+    assert '"objective":"NaN"' in text
+    assert math.isnan(PlanResult.model_validate_json(text).report.stages[0].objective)
 
 
 def test_every_tabled_name_is_one_casadis_ipopt_accepts(tmp_path, monkeypatch):

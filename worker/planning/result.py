@@ -20,7 +20,11 @@ RESULT_SCHEMA_VERSION = 1
 
 
 class Model(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    # NaN and infinities are results too (the objective of a stage IPOPT could not start,
+    # an iteration without IPOPT's dual infeasibility): JSON has no number for them, and
+    # pydantic's default writes null, which a float field then refuses to read back. As the
+    # strings "NaN", "Infinity", "-Infinity" they round-trip.
+    model_config = ConfigDict(extra="forbid", ser_json_inf_nan="strings")
 
 
 class IterationInfo(Model):
