@@ -245,7 +245,15 @@ def run_job(job_id: str, worker_name: str, settings: CommonSettings | None = Non
                 f"{scenario.solver.guesses}: the plan is guess {rep.chosen_guess}'s, the best "
                 "of those that converged before it"
             )
-    _finish(r, job_id, state, s, report=report, error=error, note=note)
+    try:
+        _finish(r, job_id, state, s, report=report, error=error, note=note)
+    except redis.RedisError:
+        raise  # the job stays running; the reaper re-queues it once Redis is back
+    except Exception as exc:  # e.g. a report the job record cannot hold: say so, not "died"
+        log.error("job %s: recording its outcome failed:\n%s", job_id, traceback.format_exc())
+        why = f"the solve ended ({state}) but its outcome could not be recorded: {exc!r}"
+        _finish(r, job_id, jobs.FAILED, s, error=why)
+        return jobs.FAILED
     log.info("job %s: %s", job_id, state)
     return state
 

@@ -69,6 +69,37 @@ def test_reporter_streams_progress_and_stops_on_cancel(client, r, settings):
     assert kinds == ["state", "state", "iteration", "iteration", "iteration"]
 
 
+def test_reporter_streams_an_iteration_with_nan_as_the_string(client, r, settings):
+    """Before IPOPT reports its dual infeasibility the callback has NaN there: the event is
+    still sent ("NaN"), not dropped by the strict JSON encoder."""
+    job_id = client.post("/v1/plans", json=SMALL).json()["id"]
+    start(r, job_id, settings)
+    rep = tasks.Reporter(tasks.redis_client(), job_id, settings, deadline=time.time() + 60)
+    assert rep(info(0).model_copy(update={"inf_du": float("nan")})) is False
+    assert rep.errors == 0
+    events = [f for _, f in r.xrange(jobs.events_key(job_id)) if f["event"] == "iteration"]
+    assert len(events) == 1 and json.loads(events[0]["data"])["inf_du"] == "NaN"
+    assert client.get(f"/v1/plans/{job_id}").status_code == 200  # the API reads it back
+
+
+def test_an_outcome_that_cannot_be_recorded_fails_the_job_saying_so(
+    client, r, settings, monkeypatch
+):
+    real = tasks._finish
+
+    def refuse_reports(rr, job_id, state, s, report=None, **kw):
+        if report is not None:
+            raise ValueError("Out of range float values are not JSON compliant")
+        return real(rr, job_id, state, s, report=report, **kw)
+
+    monkeypatch.setattr(tasks, "_finish", refuse_reports)
+    job_id = client.post("/v1/plans", json=SMALL).json()["id"]
+    assert tasks.run_job(job_id, "w@x", settings) == "failed"
+    body = client.get(f"/v1/plans/{job_id}").json()
+    assert body["state"] == "failed" and "could not be recorded" in body["error"]
+    assert "JSON compliant" in body["error"] and body["deliveries"] == 1
+
+
 def test_reporter_stops_at_deadline(client, r, settings):
     job_id = client.post("/v1/plans", json=SMALL).json()["id"]
     rep = tasks.Reporter(tasks.redis_client(), job_id, settings, deadline=time.time() - 1)
