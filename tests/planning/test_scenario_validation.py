@@ -125,6 +125,23 @@ def test_bundled_scenarios_are_valid():
         assert load_scenario(n).name == n
 
 
+def test_an_unbounded_workspace_round_trips_through_json_and_the_schema_is_json():
+    """A manipulator without a workspace box has the unbounded default (-inf, inf): written
+    as "-Infinity", "Infinity", it reads back (pydantic's default wrote null, and a stored
+    result with such a scenario could not be read). The JSON Schema holds no such number."""
+    import json
+
+    from worker.planning.scenario import Scenario, scenario_json_schema
+
+    data = scenario_dict("disk_push_small")
+    del data["manipulators"][0]["workspace"]
+    sc = parse_scenario(data)
+    text = sc.model_dump_json()
+    assert '"workspace":{"x":["-Infinity","Infinity"]' in text
+    assert Scenario.model_validate_json(text) == sc
+    json.dumps(scenario_json_schema(), allow_nan=False)  # raises on a NaN or an infinity
+
+
 def test_overrides_merge_dotted_and_nested():
     merged = merge_overrides(BASE, {"horizon.N": 40, "solver": {"tol": 1e-4}})
     sc = parse_scenario(merged)

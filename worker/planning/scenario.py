@@ -38,7 +38,9 @@ Interval = tuple[float, float]
 
 
 class Model(BaseModel):
-    model_config = ConfigDict(extra="forbid", validate_default=True)
+    # infinite values are part of the contract (an unbounded workspace box, the default):
+    # written as "Infinity" / "-Infinity" they read back, pydantic's default null did not
+    model_config = ConfigDict(extra="forbid", validate_default=True, ser_json_inf_nan="strings")
 
 
 def _finite(v: float, what: str = "value") -> float:
@@ -126,11 +128,18 @@ class Twist(Model):
     omega: float = 0.0
 
 
+def _unbounded(schema: dict[str, Any]) -> None:
+    """The JSON Schema of an interval unbounded by default: (-inf, inf) is no JSON number (a
+    result writes it "-Infinity", "Infinity"), so the schema names no default but says so."""
+    schema.pop("default", None)
+    schema["description"] = "Default: unbounded."
+
+
 class Box(Model):
     """Axis-aligned box ``x in [x0, x1]``, ``y in [y0, y1]``."""
 
-    x: Interval = (-math.inf, math.inf)
-    y: Interval = (-math.inf, math.inf)
+    x: Interval = Field((-math.inf, math.inf), json_schema_extra=_unbounded)
+    y: Interval = Field((-math.inf, math.inf), json_schema_extra=_unbounded)
 
     @model_validator(mode="after")
     def _not_empty(self) -> Box:
