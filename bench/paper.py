@@ -585,6 +585,23 @@ def parse_sets(items: list[str]) -> dict[str, Any]:
     return out
 
 
+def scenario_problems(names: list[str], sets: dict[str, Any]) -> list[str]:
+    """What is wrong with the tasks and ``--set`` overrides (unknown scenarios, invalid
+    overrides with their JSON paths), checked in this process before any run."""
+    from worker.planning.library import load_scenario
+    from worker.planning.scenario import ScenarioError
+
+    out: list[str] = []
+    for name in names:
+        try:
+            load_scenario(name, sets)
+        except KeyError as exc:
+            out.append(str(exc.args[0]))
+        except ScenarioError as exc:
+            out += [f"{name}: {e['message']}" for e in exc.errors]
+    return out
+
+
 def write(res: dict[str, Any], md: Path | None, js: Path | None) -> None:
     if md:
         md.write_text(markdown(res))
@@ -633,6 +650,10 @@ def main(argv: list[str] | None = None) -> int:
         tasks = paper_tasks()
     if not tasks:
         print("no paper tasks bundled", file=sys.stderr)
+        return 2
+    problems = scenario_problems(list(tasks), parse_sets(a.sets))
+    if problems:  # before any child runs: each would only fail the same way
+        print("\n".join(problems), file=sys.stderr)
         return 2
     if a.linear_solvers == "auto":
         lss = [ls for ls in LINEAR_SOLVERS if probe_linear_solver(ls)]

@@ -386,3 +386,14 @@ def test_guesses_table_lists_each_guess_of_the_median_run():
     assert row.endswith(f"| {r['chosen_guess']} |")
     plain = run_benchmark({TASK: TASK}, 1, 0, [], 1, {}, timeout_s=120, log=lambda _: None)
     assert "Guesses (" not in markdown(plain)
+
+
+def test_paper_refuses_unknown_tasks_and_invalid_overrides_before_any_run(capsys):
+    from bench.paper import main
+
+    args = ["--tasks", "no_such_task,disk_push_small", "--runs", "1", "--set", "horizon.N=1"]
+    assert main(args) == 2
+    err = capsys.readouterr().err
+    assert "'no_such_task' is neither a bundled scenario" in err
+    assert "disk_push_small: horizon.N must be in [2, 2000]" in err
+    assert "engine run" not in err  # no child was started
