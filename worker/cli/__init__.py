@@ -228,22 +228,10 @@ def compile_into_cache(scenarios: list[Scenario]) -> None:
 @app.command()
 def check(result_file: Path) -> None:
     """Re-run the independent checks on a saved result."""
-    from pydantic import ValidationError
-
+    from worker.cli.viewer_cmds import load_result
     from worker.planning.checks import check_result
-    from worker.planning.result import PlanResult
-    from worker.planning.scenario import format_errors
 
-    try:
-        result = PlanResult.model_validate_json(result_file.read_text())
-    except OSError as exc:
-        console.print(f"[red]cannot read {result_file}: {exc.strerror or exc}[/red]")
-        raise typer.Exit(EXIT_INVALID) from None
-    except ValidationError as exc:
-        console.print(f"[red]{result_file} is not an ecplan result[/red]")
-        for e in format_errors(exc)[:20]:
-            console.print(f"  {e['message']}")
-        raise typer.Exit(EXIT_INVALID) from None
+    result = load_result(result_file)
     checks = check_result(result.scenario, result.trajectory)
     _print_checks(checks)
     raise typer.Exit(EXIT_OK if checks.passed else EXIT_NOT_CONVERGED)

@@ -10,16 +10,27 @@ from typing import Annotated
 import typer
 
 
-def _load_result(path: Path):  # noqa: ANN202 - PlanResult, imported lazily
-    from worker.planning.result import PlanResult
+def load_result(path: Path):  # noqa: ANN202 - PlanResult, imported lazily
+    """The plan result in ``path``; exits 2 saying what is wrong (each field by its path)
+    where the file cannot be read or is not a result (``view``, ``figure``, ``check``)."""
+    from pydantic import ValidationError
 
-    if not path.exists():
-        typer.echo(f"no such file: {path}", err=True)
-        raise typer.Exit(2)
+    from worker.planning.result import PlanResult
+    from worker.planning.scenario import format_errors
+
     try:
-        return PlanResult.model_validate_json(path.read_text())
-    except ValueError as exc:
-        typer.echo(f"{path}: not a plan result ({exc})", err=True)
+        text = path.read_text()
+    except OSError as exc:
+        typer.echo(f"cannot read {path}: {exc.strerror or exc}", err=True)
+        raise typer.Exit(2) from None
+    try:
+        return PlanResult.model_validate_json(text)
+    except ValidationError as exc:
+        problems = [e["message"] for e in format_errors(exc)]
+        more = f"\n  ... and {len(problems) - 20} more" if len(problems) > 20 else ""
+        typer.echo(
+            f"{path} is not an ecplan result:\n  " + "\n  ".join(problems[:20]) + more, err=True
+        )
         raise typer.Exit(2) from None
 
 
@@ -53,7 +64,7 @@ def view(
     ] = None,
 ) -> None:
     """Show a saved result in the browser (or export it with --export)."""
-    result = _load_result(result_file)
+    result = load_result(result_file)
     if export is not None:
         from web.export import export_plan
 
@@ -78,7 +89,7 @@ def figure(
     dpi: Annotated[int, typer.Option("--dpi")] = 120,
 ) -> None:
     """Paper-style static figure: force and coordinate panels plus a filmstrip."""
-    result = _load_result(result_file)
+    result = load_result(result_file)
     from web.figure import render_figure
 
     out = render_figure(result, output, frames=frames, dpi=dpi)
