@@ -242,3 +242,20 @@ def test_absolute_cone_curvature_needs_the_metric_cone():
     with pytest.raises(ScenarioError) as exc:
         parse_scenario(d)
     assert any(e["path"] == "contact_model.friction_cone" for e in exc.value.errors)
+
+
+def test_numbers_must_be_finite_except_a_boxs_bounds():
+    """JSON's 1e400 parses as an infinity: rejected where it would only make NaNs, kept where
+    it means "unbounded" (a workspace box)."""
+    data = scenario_dict("disk_push_small")
+    data["world"]["gravity"] = [0.0, -1e400]
+    data["manipulators"][0]["max_velocity"] = 1e400
+    with pytest.raises(ScenarioError) as exc:
+        parse_scenario(data)
+    assert {e["path"] for e in exc.value.errors} == {
+        "world.gravity[1]",
+        "manipulators[0].max_velocity",
+    }
+    data = scenario_dict("disk_push_small")
+    data["manipulators"][0]["workspace"] = {"x": [-1e400, 1e400], "y": [0.0, 0.3]}
+    assert parse_scenario(data).manipulators[0].workspace.x == (-float("inf"), float("inf"))

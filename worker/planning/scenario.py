@@ -35,12 +35,19 @@ N_MIN, N_MAX = 2, 2000
 
 Vec2 = tuple[float, float]
 Interval = tuple[float, float]
+# a bound that may be infinite (a box unbounded on a side); every other number of a scenario
+# must be finite (``Model``)
+Bound = Annotated[float, Field(allow_inf_nan=True)]
+BoundInterval = tuple[Bound, Bound]
 
 
 class Model(BaseModel):
-    # infinite values are part of the contract (an unbounded workspace box, the default):
-    # written as "Infinity" / "-Infinity" they read back, pydantic's default null did not
-    model_config = ConfigDict(extra="forbid", validate_default=True, ser_json_inf_nan="strings")
+    # Numbers are finite (JSON's 1e400 parses as an infinity: a gravity of -inf would only
+    # make NaNs), except a ``Bound``: a workspace box is unbounded by default. Written as
+    # "Infinity" / "-Infinity" those read back; pydantic's default null did not.
+    model_config = ConfigDict(
+        extra="forbid", validate_default=True, ser_json_inf_nan="strings", allow_inf_nan=False
+    )
 
 
 def _finite(v: float, what: str = "value") -> float:
@@ -138,8 +145,8 @@ def _unbounded(schema: dict[str, Any]) -> None:
 class Box(Model):
     """Axis-aligned box ``x in [x0, x1]``, ``y in [y0, y1]``."""
 
-    x: Interval = Field((-math.inf, math.inf), json_schema_extra=_unbounded)
-    y: Interval = Field((-math.inf, math.inf), json_schema_extra=_unbounded)
+    x: BoundInterval = Field((-math.inf, math.inf), json_schema_extra=_unbounded)
+    y: BoundInterval = Field((-math.inf, math.inf), json_schema_extra=_unbounded)
 
     @model_validator(mode="after")
     def _not_empty(self) -> Box:
