@@ -50,12 +50,6 @@ class Model(BaseModel):
     )
 
 
-def _finite(v: float, what: str = "value") -> float:
-    if not math.isfinite(v):
-        raise ValueError(f"{what} must be finite")
-    return v
-
-
 # ----------------------------------------------------------------------------- world
 
 
