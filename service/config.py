@@ -25,6 +25,12 @@ class ApiSettings(CommonSettings):
     sse_block_ms: int = Field(5000, ge=100, description="Redis XREAD block per SSE poll.")
     worker_ping_timeout_s: float = Field(1.0, gt=0)
     cors_origins: str = Field("*", description="Comma-separated origins allowed by CORS.")
+    allow_ipopt_files: bool = Field(
+        False,
+        description="Accept IPOPT options in a scenario that name a file or library on the "
+        "worker (output_file, option_file_name, hsllib, pardisolib); off: 422, since a caller "
+        "could have a worker write or load any path.",
+    )
 
     @property
     def keys(self) -> list[str]:

@@ -27,9 +27,16 @@ from service.schemas import summary as to_summary
 from service.store import STREAM_ID
 from worker import jobs
 from worker.celery_app import send_solve
+from worker.planning.ipopt_options import path_options
 from worker.planning.library import list_scenarios, scenario_dict
 from worker.planning.result import PlanResult
-from worker.planning.scenario import Scenario, ScenarioError, merge_overrides, parse_scenario
+from worker.planning.scenario import (
+    IPOPT_FIELDS,
+    Scenario,
+    ScenarioError,
+    merge_overrides,
+    parse_scenario,
+)
 
 router = APIRouter(prefix="/v1/plans", tags=["plans"])
 
@@ -60,6 +67,10 @@ def resolve_scenario(body: PlanRequest, settings: ApiSettings) -> tuple[dict[str
         sc = parse_scenario(data)
     except ScenarioError as exc:
         raise Rejected(422, "invalid scenario", exc.errors) from None
+    if not settings.allow_ipopt_files:
+        refused = file_options(sc)
+        if refused:
+            raise Rejected(422, "IPOPT option not allowed here", refused)
     if settings.max_horizon_n < sc.horizon.N:
         msg = f"horizon.N = {sc.horizon.N} exceeds this server's limit of {settings.max_horizon_n}"
         raise Rejected(413, "problem too large", [{"path": "horizon.N", "message": msg}])
@@ -71,6 +82,21 @@ def resolve_scenario(body: PlanRequest, settings: ApiSettings) -> tuple[dict[str
         )
         raise Rejected(413, "problem too large", [{"path": "horizon.N", "message": msg}])
     return data, sc
+
+
+def file_options(sc: Scenario) -> list[dict[str, str]]:
+    """The scenario's IPOPT options that name a file or library on the worker, as errors."""
+    out = []
+    for field in IPOPT_FIELDS:
+        for name in getattr(sc.solver, field):
+            if name in path_options():
+                path = f"solver.{field}.{name}"
+                msg = (
+                    f"{path} names a file or library on the worker: this server does not "
+                    "accept that (ECPLAN_ALLOW_IPOPT_FILES)"
+                )
+                out.append({"path": path, "message": msg})
+    return out
 
 
 def _location(response: Response, job_id: str) -> None:

@@ -162,12 +162,12 @@ def test_invalid_scenario_rejected_nothing_queued(api, stack, body, path):
 
 def test_a_linear_solver_the_worker_cannot_load_fails_the_job_with_ipopts_reason(api, stack, until):
     """Valid to the API (whether a library loads is the worker's machine's to say); the
-    worker's IPOPT refuses it at the first stage: a failed job, its report kept."""
-    library = "/nonexistent/ecplan-test/libhsl.so"
-    overrides = {"solver.linear_solver": "ma57", "solver.ipopt": {"hsllib": library}}
+    worker's IPOPT refuses it at the first stage: a failed job, its report kept. (Pardiso is
+    not in CasADi's wheel: IPOPT looks for pardiso-project's libpardiso.so.)"""
+    overrides = {"solver.linear_solver": "pardiso"}
     job_id = submit(api, {**SMALL, "overrides": {**SMALL["overrides"], **overrides}})
     body = until(api, job_id, {"succeeded", "failed", "cancelled"}, 90)
-    assert body["state"] == "failed" and library in body["error"], body
+    assert body["state"] == "failed" and "libpardiso.so" in body["error"], body
     rep = body["report"]
     assert rep["status"] == "Invalid_Option" and rep["iterations"] == 0
     assert len(rep["stages"]) == 1 and rep["message"] == body["error"]

@@ -82,6 +82,23 @@ def test_malformed_requests_422_with_paths(client, r):
     assert r.llen("ecplan") == 0 and not r.keys("ecplan:job:*")
 
 
+def test_ipopt_options_naming_a_file_on_the_worker_are_refused_unless_allowed(make_client, r):
+    body = {
+        **SMALL,
+        "overrides": {
+            "solver.ipopt": {"output_file": "/etc/ecplan-would-be-overwritten"},
+            "solver.cold_ipopt": {"hsllib": "/tmp/anything.so", "bound_push": 1e-3},
+        },
+    }
+    resp = make_client().post("/v1/plans", json=body)
+    assert resp.status_code == 422
+    paths = [e["path"] for e in resp.json()["errors"]]
+    assert paths == ["solver.ipopt.output_file", "solver.cold_ipopt.hsllib"]
+    assert "ECPLAN_ALLOW_IPOPT_FILES" in resp.json()["errors"][0]["message"]
+    assert r.llen("ecplan") == 0 and not r.keys("ecplan:job:*")
+    assert make_client(allow_ipopt_files=True).post("/v1/plans", json=body).status_code == 202
+
+
 def test_idempotency_key_returns_same_job(client, r):
     h = {"Idempotency-Key": "abc-1"}
     first = client.post("/v1/plans", json=SMALL, headers=h)

@@ -58,6 +58,12 @@ def table() -> dict[str, dict[str, Any]]:
     return json.loads(TABLE.read_text())
 
 
+def path_options() -> frozenset[str]:
+    """The options whose value is any string: a file or library on the machine that runs
+    IPOPT (output_file, option_file_name, hsllib, pardisolib)."""
+    return frozenset(k for k, v in table().items() if v["type"] == "string" and v["values"] is None)
+
+
 def _bound_text(name: str, spec: dict[str, Any]) -> str:
     parts = []
     if spec["lower"] is not None:

@@ -32,6 +32,8 @@ from worker.planning.ipopt_options import option_problems
 SCHEMA_VERSION = 1
 USER_INPUT = "user_input"  # validation context key set by parse_scenario
 N_MIN, N_MAX = 2, 2000
+# the Solver fields of extra IPOPT options (every stage's, then each stage kind's)
+IPOPT_FIELDS = ("ipopt", "cold_ipopt", "warm_ipopt", "fine_warm_ipopt")
 
 Vec2 = tuple[float, float]
 Interval = tuple[float, float]
@@ -812,7 +814,7 @@ class Solver(Model):
         "A list of increasing grids (e.g. [40, 80]) refines through each in turn.",
     )
 
-    @field_validator("ipopt", "cold_ipopt", "warm_ipopt", "fine_warm_ipopt")
+    @field_validator(*IPOPT_FIELDS)
     @classmethod
     def _ipopt_names_and_values(
         cls, v: dict[str, float | int | str], info: ValidationInfo
