@@ -58,6 +58,7 @@ def table() -> dict[str, dict[str, Any]]:
     return json.loads(TABLE.read_text())
 
 
+@functools.cache
 def path_options() -> frozenset[str]:
     """The options whose value is any string: a file or library on the machine that runs
     IPOPT (output_file, option_file_name, hsllib, pardisolib)."""

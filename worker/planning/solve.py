@@ -897,11 +897,8 @@ class Planner:
                 st = solver.stats()
                 status = str(st.get("return_status", "unknown"))
                 success = bool(st.get("success", False)) and status == "Solve_Succeeded"
-                iters = int(st.get("iter_count", state["iter"]))
-                max_iter = int(self.ipopt_options(*keys[i])["max_iter"])
-                if status in NOT_STARTED or not 0 <= iters <= max_iter:
-                    # CasADi's count is not set when IPOPT stops before its first iteration
-                    iters = 0 if status in NOT_STARTED else state["iter"]
+                # CasADi's count is not set when IPOPT stops before its first iteration
+                iters = 0 if status in NOT_STARTED else int(st.get("iter_count", state["iter"]))
                 totals["iterations"] += iters
                 totals["t_eval"] += sum(float(st.get(f"t_wall_{k}", 0.0)) for k in EVAL_STATS)
                 totals["t_ipopt"] += float(st.get("t_wall_total", time.perf_counter() - t0))
