@@ -30,6 +30,26 @@ def cpu_model() -> str:
     return platform.processor() or "unknown"
 
 
+def task_problems(tasks: list[str], sets: list[str]) -> list[str]:
+    """What is wrong with the tasks (bundled scenarios or scenario files) and the ``--set``
+    items, one line each, prefixed by the task; checked before any solve, which would only
+    fail the same way after a while."""
+    from worker.planning.library import scenario_problems
+
+    return [f"{task}: {line}" for task in tasks for line in scenario_problems(task, sets)]
+
+
+def parse_overrides_or_exit(tasks: list[str], sets: list[str]) -> dict[str, Any]:
+    """The ``--set`` overrides, after :func:`task_problems` found nothing wrong with them
+    and the tasks; else the problems on stderr and exit status 2."""
+    from worker.planning.library import parse_overrides
+
+    if problems := task_problems(tasks, sets):
+        print("\n".join(problems), file=sys.stderr)
+        raise SystemExit(2)
+    return parse_overrides(sets)
+
+
 PROBE_ADDITIONS = 3_000_000
 
 

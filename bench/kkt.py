@@ -39,7 +39,7 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from bench.common import ROOT, child_env
+from bench.common import ROOT, child_env, parse_overrides_or_exit
 from bench.mumps import parse_mumps
 
 
@@ -255,13 +255,12 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     if not a.task:
         ap.error("a task is needed")
-    from bench.paper import parse_sets
-
+    overrides = parse_overrides_or_exit([a.task], a.sets)
     variants = [json.loads(v) for v in a.variant]
     for v in variants:  # before the solve, which takes a while
         if v.get("eliminate") not in (None, "spring"):
             ap.error(f"unknown elimination {v['eliminate']!r} (only 'spring')")
-    sub, planner = subproblem(a.task, a.call, parse_sets(a.sets) or None)
+    sub, planner = subproblem(a.task, a.call, overrides or None)
     if not variants:
         variants = [{"name": "as it is"}]
         if planner.scenario.contact_model.type == "penalty":

@@ -21,7 +21,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from bench.common import run_child
+from bench.common import parse_overrides_or_exit, run_child
 
 _NUMBER = r"([-+]?\d+(?:\.\d*)?(?:[DEde][-+]?\d+)?)"
 _PATTERNS = {
@@ -132,10 +132,9 @@ def table(rows: list[dict[str, Any]], stages: list[dict[str, Any]]) -> str:
 def _overrides(task: str, sets: list[str]) -> dict[str, Any]:
     """``--set`` overrides, with ``mumps_print_level`` 2 added to the scenario's own
     ``solver.ipopt`` (an override of ``solver.ipopt`` replaces the dict)."""
-    from bench.paper import parse_sets
     from worker.planning.library import load_scenario
 
-    overrides = parse_sets(sets)
+    overrides = parse_overrides_or_exit([task], sets)
     sc = load_scenario(task, overrides or None)
     overrides["solver.ipopt"] = {**sc.solver.ipopt, "mumps_print_level": 2}
     return overrides

@@ -35,6 +35,7 @@ from bench.common import (
     machine,
     run_child,
     sum_timing,
+    task_problems,
 )
 
 PAPER_RE = re.compile(r"[Pp]aper task ([A-Z]\.\d+)")
@@ -574,34 +575,6 @@ def from_json(data: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
-def parse_sets(items: list[str]) -> dict[str, Any]:
-    out: dict[str, Any] = {}
-    for item in items:
-        key, _, raw = item.partition("=")
-        try:
-            out[key] = json.loads(raw)
-        except json.JSONDecodeError:
-            out[key] = raw
-    return out
-
-
-def scenario_problems(names: list[str], sets: dict[str, Any]) -> list[str]:
-    """What is wrong with the tasks and ``--set`` overrides (unknown scenarios, invalid
-    overrides with their JSON paths), checked in this process before any run."""
-    from worker.planning.library import load_scenario
-    from worker.planning.scenario import ScenarioError
-
-    out: list[str] = []
-    for name in names:
-        try:
-            load_scenario(name, sets)
-        except KeyError as exc:
-            out.append(str(exc.args[0]))
-        except ScenarioError as exc:
-            out += [f"{name}: {e['message']}" for e in exc.errors]
-    return out
-
-
 def write(res: dict[str, Any], md: Path | None, js: Path | None) -> None:
     if md:
         md.write_text(markdown(res))
@@ -651,10 +624,11 @@ def main(argv: list[str] | None = None) -> int:
     if not tasks:
         print("no paper tasks bundled", file=sys.stderr)
         return 2
-    problems = scenario_problems(list(tasks), parse_sets(a.sets))
-    if problems:  # before any child runs: each would only fail the same way
-        print("\n".join(problems), file=sys.stderr)
+    if problems := task_problems(list(tasks), a.sets):  # before any child runs: each
+        print("\n".join(problems), file=sys.stderr)  # would only fail the same way
         return 2
+    from worker.planning.library import parse_overrides
+
     if a.linear_solvers == "auto":
         lss = [ls for ls in LINEAR_SOLVERS if probe_linear_solver(ls)]
         print(f"linear solvers that load: {', '.join(lss)}", file=sys.stderr)
@@ -668,7 +642,7 @@ def main(argv: list[str] | None = None) -> int:
             a.runs if a.baseline_runs is None else a.baseline_runs,
             lss,
             a.solver_runs,
-            parse_sets(a.sets),
+            parse_overrides(a.sets),
             a.timeout,
             log=lambda s: print(s, file=sys.stderr, flush=True),
             on_task=lambda r: write(r, a.markdown, a.json),

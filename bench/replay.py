@@ -33,6 +33,7 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
+from bench.common import parse_overrides_or_exit
 from worker.planning.scenario import Scenario
 from worker.planning.solve import Planner
 
@@ -304,7 +305,6 @@ def _name_value(item: str) -> tuple[str, float]:
 
 def main(argv: list[str] | None = None) -> int:
     from bench.child import perturb_guesses
-    from bench.paper import parse_sets
     from worker.planning.library import load_scenario
 
     ap = argparse.ArgumentParser(prog="python -m bench.replay", description=__doc__.split("\n")[0])
@@ -336,7 +336,8 @@ def main(argv: list[str] | None = None) -> int:
     if a.cmd == "capture":
         if a.seed:
             perturb_guesses(1e-12, a.seed)
-        calls, result = capture(load_scenario(a.task, parse_sets(a.sets) or None))
+        overrides = parse_overrides_or_exit([a.task], a.sets)
+        calls, result = capture(load_scenario(a.task, overrides or None))
         # plain dicts: loadable whether this module ran as __main__ or was imported
         a.out.write_bytes(pickle.dumps([asdict(c) for c in calls]))
         for i, c in enumerate(calls):

@@ -29,7 +29,15 @@ from datetime import datetime
 from pathlib import Path
 from typing import Any
 
-from bench.common import ROOT, THREAD_ENV, cpu_probe, fmt_probes, header, machine
+from bench.common import (
+    ROOT,
+    THREAD_ENV,
+    cpu_probe,
+    fmt_probes,
+    header,
+    machine,
+    parse_overrides_or_exit,
+)
 from worker.cli.procs import spawn_logged, stop_processes, wait_until
 
 
@@ -215,8 +223,6 @@ def markdown(m: dict[str, Any], body: dict[str, Any], rows: list[dict[str, Any]]
 
 
 def main(argv: list[str] | None = None) -> int:
-    from bench.paper import parse_sets
-
     ap = argparse.ArgumentParser(prog="python -m bench.throughput")
     ap.add_argument("-K", "--jobs", type=int, default=8)
     ap.add_argument("--scenario", default="disk_push_small")
@@ -227,9 +233,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--markdown", type=Path)
     ap.add_argument("--json", type=Path)
     a = ap.parse_args(argv)
+    overrides = parse_overrides_or_exit([a.scenario], a.sets)  # before the stack starts
     body: dict[str, Any] = {"scenario": a.scenario}
-    if a.sets:
-        body["overrides"] = parse_sets(a.sets)
+    if overrides:
+        body["overrides"] = overrides
     m = machine()
     rows = []
     for w in schedule([int(x) for x in a.workers.split(",")], a.rounds):

@@ -397,3 +397,27 @@ def test_paper_refuses_unknown_tasks_and_invalid_overrides_before_any_run(capsys
     assert "'no_such_task' is neither a bundled scenario" in err
     assert "disk_push_small: horizon.N must be in [2, 2000]" in err
     assert "engine run" not in err  # no child was started
+
+
+@pytest.mark.parametrize(
+    "module, args",
+    [
+        ("bench.kkt", ["no_such_task", "--set", "horizon.N"]),
+        ("bench.mumps", ["no_such_task", "--set", "horizon.N"]),
+        ("bench.replay", ["capture", "no_such_task", "calls.pkl", "--set", "horizon.N"]),
+        ("bench.throughput", ["--scenario", "no_such_task", "--set", "horizon.N"]),
+    ],
+)
+def test_every_tool_refuses_unknown_tasks_and_malformed_overrides_with_status_2(
+    module, args, capsys, tmp_path, monkeypatch
+):
+    import importlib
+
+    monkeypatch.chdir(tmp_path)
+    with pytest.raises(SystemExit) as exc:
+        importlib.import_module(module).main(args)
+    assert exc.value.code == 2
+    err = capsys.readouterr().err
+    assert "no_such_task: --set 'horizon.N': expected key=value" in err
+    assert "no_such_task: 'no_such_task' is neither a bundled scenario" in err
+    assert list(tmp_path.iterdir()) == []  # nothing captured, no stack started

@@ -41,6 +41,27 @@ def test_plan_invalid_scenario_exits_2_and_names_the_path(tmp_path):
     assert not (tmp_path / "r.json").exists()
 
 
+def test_plan_with_a_set_item_that_is_not_key_value_exits_2_and_quotes_it(tmp_path):
+    p = run("plan", "disk_push_small", "-o", str(tmp_path / "r.json"), "--set", "horizon.N")
+    assert p.returncode == 2
+    assert "--set 'horizon.N': expected key=value" in p.stdout + p.stderr
+    assert not (tmp_path / "r.json").exists()
+
+
+def test_plan_refuses_an_output_it_could_not_write_before_solving(tmp_path):
+    (tmp_path / "file").write_text("")
+    p = run("plan", "disk_capsule_gripper_is_not_solved", "-o", str(tmp_path))
+    assert p.returncode == 2  # an unknown scenario comes first
+    for out, why in [
+        (tmp_path, "it is a directory"),
+        (tmp_path / "file" / "r.json", f"{tmp_path / 'file'} is not a directory"),
+    ]:
+        p = run("plan", "capsule_gripper", "-o", str(out))  # minutes, were it solved
+        assert p.returncode == 2
+        assert f"cannot write the result to {out}: {why}" in " ".join(p.stderr.split())
+        assert "building NLP" not in p.stderr
+
+
 def test_check_of_a_file_that_is_not_a_result_exits_2_and_says_what_is_missing(tmp_path):
     scenario = tmp_path / "scenario.json"
     scenario.write_text(run("show", "disk_push_small").stdout)  # a scenario, not a result

@@ -112,18 +112,11 @@ def _print_checks(checks) -> None:  # noqa: ANN001
 def load_or_exit(scenario: str, set_: list[str] | None):  # noqa: ANN202 - a Scenario, imported lazily
     """The scenario with the ``--set key=value`` overrides (values as JSON where they parse);
     exits with EXIT_INVALID and the problems if it is invalid or unknown."""
-    from worker.planning.library import load_scenario
+    from worker.planning.library import load_scenario, parse_overrides
     from worker.planning.scenario import ScenarioError
 
-    overrides = {}
-    for item in set_ or []:
-        key, _, raw = item.partition("=")
-        try:
-            overrides[key] = json.loads(raw)
-        except json.JSONDecodeError:
-            overrides[key] = raw
     try:
-        return load_scenario(scenario, overrides)
+        return load_scenario(scenario, parse_overrides(set_ or []))
     except ScenarioError as exc:
         console.print("[red]invalid scenario[/red]")
         for e in exc.errors:
@@ -134,11 +127,38 @@ def load_or_exit(scenario: str, set_: list[str] | None):  # noqa: ANN202 - a Sce
         raise typer.Exit(EXIT_INVALID) from None
 
 
+def writable_or_exit(out: Path) -> Path:
+    """``out`` once its directory exists and it can be written there; else exits with
+    EXIT_INVALID saying why, before a solve whose result could not be kept."""
+    existing = next(d for d in (out.parent, *out.parent.parents) if d.exists())
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        problem = f"{existing} is not a directory" if existing.is_file() else exc.strerror
+        console.print(f"[red]cannot write the result to {out}: {problem}[/red]")
+        raise typer.Exit(EXIT_INVALID) from None
+    if out.is_dir():
+        problem = "it is a directory"
+    elif not os.access(out.parent, os.W_OK | os.X_OK):
+        problem = f"{out.parent} is not writable"
+    elif out.exists() and not os.access(out, os.W_OK):
+        problem = "it is not writable"
+    else:
+        return out
+    console.print(f"[red]cannot write the result to {out}: {problem}[/red]")
+    raise typer.Exit(EXIT_INVALID)
+
+
 @app.command()
 def plan(
     scenario: Annotated[str, typer.Argument(help="Bundled scenario name or path to a JSON file.")],
-    output: Annotated[Path | None, typer.Option("--output", "-o")] = None,
-    quiet: Annotated[bool, typer.Option("--quiet", "-q")] = False,
+    output: Annotated[
+        Path | None,
+        typer.Option("--output", "-o", help="Result JSON [default: results/<name>.json]"),
+    ] = None,
+    quiet: Annotated[
+        bool, typer.Option("--quiet", "-q", help="No progress line and no report.")
+    ] = False,
     set_: Annotated[
         list[str] | None, typer.Option("--set", help="Override, e.g. --set horizon.N=40")
     ] = None,
@@ -155,6 +175,7 @@ def plan(
 ) -> None:
     """Solve a scenario, print the report and checks, write the result JSON."""
     sc = load_or_exit(scenario, set_)
+    out = writable_or_exit(output or Path("results") / f"{sc.name}.json")
 
     from worker.planning import solve_scenario
     from worker.planning.solve import usable_cores
@@ -174,8 +195,6 @@ def plan(
     else:
         with status:
             result = solve_scenario(sc, on_iteration=progress, processes=processes)
-    out = output or Path("results") / f"{sc.name}.json"
-    out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(result.model_dump_json())
     if not quiet:
         _print_report(result)
@@ -191,10 +210,12 @@ def compile(  # noqa: A001 - the command's name
         list[str] | None, typer.Option("--set", help="Override, e.g. --set horizon.N=40")
     ] = None,
 ) -> None:
-    """Compile the stage functions of every grid a solve of the scenario takes into the
-    compile cache ($ECPLAN_COMPILE_CACHE, else ~/.cache/ecplan/compiled), so that later
-    solves in any process load them: e.g. before starting workers. A solve compiles only
-    what fits beside its stages (A.2's coarse grid never gets compiled there)."""
+    """Compile a scenario's stage functions into the compile cache.
+
+    Every grid a solve of the scenario takes goes into the compile cache
+    ($ECPLAN_COMPILE_CACHE, else ~/.cache/ecplan/compiled), so that later solves in any
+    process load them: e.g. before starting workers. A solve compiles only what fits beside
+    its stages (A.2's coarse grid never gets compiled there)."""
     compile_into_cache([load_or_exit(scenario, set_)])
 
 

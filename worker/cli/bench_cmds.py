@@ -13,7 +13,7 @@ from typing import Annotated
 
 import typer
 
-KINDS = {"paper": "bench.paper", "throughput": "bench.throughput", "replay": "bench.replay"}
+KINDS = {k: f"bench.{k}" for k in ("paper", "throughput", "replay", "kkt", "mumps")}
 
 
 def _bench_root() -> Path | None:
@@ -31,12 +31,13 @@ def register(app: typer.Typer) -> None:
         help="Benchmarks: `ecplan bench paper [--runs R --tasks ...]` (paper tasks, engine "
         "vs baseline, linear solvers) or `ecplan bench throughput [-K 8]` (the service, 1 vs "
         "2 workers) or `ecplan bench replay capture|run|curvature ...` (one homotopy stage's "
-        "IPOPT call again, with other options, or its Hessian by constraint group). Options "
+        "IPOPT call again, with other options, or its Hessian by constraint group) or "
+        "`ecplan bench kkt|mumps TASK` (fixed-work factorisations, MUMPS's statistics). Options "
         "after the kind go to `python -m bench.<kind> --help`.",
     )
     def bench(
         ctx: typer.Context,
-        kind: Annotated[str, typer.Argument(help="paper | throughput | replay")] = "paper",
+        kind: Annotated[str, typer.Argument(help=" | ".join(KINDS))] = "paper",
     ) -> None:
         if kind not in KINDS:
             typer.echo(f"unknown benchmark '{kind}': one of {', '.join(KINDS)}", err=True)

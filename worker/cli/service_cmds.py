@@ -156,8 +156,9 @@ def register(app: typer.Typer) -> None:
             ),
         ] = None,
     ) -> None:
-        """Run a Celery worker: one solve per process, numeric threads pinned to 1. With
-        --precompile, the scenarios' stage functions are compiled into the compile cache
+        """Run a Celery worker: one solve per process, numeric threads pinned to 1.
+
+        With --precompile, the scenarios' stage functions are compiled into the compile cache
         before it starts (loaded there if another worker has done so): a solve compiles only
         what fits beside its stages, so A.2's coarse grid would otherwise run tcc's slower
         build in every solve."""
@@ -199,9 +200,10 @@ def register(app: typer.Typer) -> None:
             ),
         ] = None,
     ) -> None:
-        """The whole stack as local processes: Redis (private, unless ECPLAN_REDIS_URL is
-        set), the API, workers and the viewer. Ctrl-C stops everything it started. With
-        --precompile the scenarios are compiled once, after the API is up (jobs queue
+        """Run the whole stack as local processes: Redis, the API, workers, the viewer.
+
+        Redis is private unless ECPLAN_REDIS_URL is set. Ctrl-C stops everything it
+        started. With --precompile the scenarios are compiled once, after the API is up (jobs queue
         meanwhile) and before the workers start, as ``ecplan worker --precompile`` does."""
         scenarios = []
         if precompile:  # every one validated, and the cache on, before anything starts

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from collections.abc import Iterable
 from importlib import resources
 from pathlib import Path
 from typing import Any
@@ -25,6 +26,47 @@ def scenario_dict(name: str) -> dict[str, Any]:
     if name not in list_scenarios():
         raise KeyError(f"unknown scenario '{name}'; bundled: {', '.join(list_scenarios())}")
     return json.loads(path.read_text())
+
+
+def parse_overrides(items: Iterable[str]) -> dict[str, Any]:
+    """``key=value`` items (the command lines' ``--set``) as overrides for
+    :func:`load_scenario`: each value as JSON where it parses (``40``, ``true``, ``[1, 2]``),
+    else the string itself. Raises ScenarioError naming every item without a key."""
+    out: dict[str, Any] = {}
+    bad: list[dict[str, str]] = []
+    for item in items:
+        key, sep, raw = item.partition("=")
+        if not sep or not key.strip():
+            bad.append(
+                {"path": "$", "message": f"--set {item!r}: expected key=value, e.g. horizon.N=40"}
+            )
+            continue
+        try:
+            out[key.strip()] = json.loads(raw)
+        except json.JSONDecodeError:
+            out[key.strip()] = raw
+    if bad:
+        raise ScenarioError(bad)
+    return out
+
+
+def scenario_problems(name_or_path: str, items: Iterable[str] = ()) -> list[str]:
+    """What is wrong with a scenario name or file and its ``--set`` items, one line each
+    (malformed items, an unknown scenario, invalid values with their JSON paths); empty if
+    it loads. Malformed items do not hide what is wrong with the scenario itself."""
+    out: list[str] = []
+    try:
+        overrides = parse_overrides(items)
+    except ScenarioError as exc:
+        out += [str(e["message"]) for e in exc.errors]
+        overrides = {}
+    try:
+        load_scenario(name_or_path, overrides)
+    except KeyError as exc:
+        out.append(str(exc.args[0]))
+    except ScenarioError as exc:
+        out += [str(e["message"]) for e in exc.errors]
+    return out
 
 
 def load_scenario(name_or_path: str, overrides: dict[str, Any] | None = None) -> Scenario:

@@ -1,0 +1,43 @@
+"""Bundled scenarios and the command lines' ``--set`` overrides (worker/planning/library.py)."""
+
+import json
+
+import pytest
+
+from worker.planning.library import load_scenario, parse_overrides, scenario_problems
+from worker.planning.scenario import ScenarioError
+
+
+def test_overrides_are_json_where_they_parse_and_strings_elsewhere():
+    got = parse_overrides(["horizon.N=40", 'solver.ipopt={"tol": 1e-6}', "name=a=b", " x =on"])
+    assert got == {"horizon.N": 40, "solver.ipopt": {"tol": 1e-6}, "name": "a=b", "x": "on"}
+    assert load_scenario("disk_push_small", parse_overrides(["horizon.N=41"])).horizon.N == 41
+
+
+def test_items_without_a_key_are_refused_together():
+    with pytest.raises(ScenarioError) as exc:
+        parse_overrides(["horizon.N", "horizon.N=40", "=3"])
+    assert [e["message"] for e in exc.value.errors] == [
+        "--set 'horizon.N': expected key=value, e.g. horizon.N=40",
+        "--set '=3': expected key=value, e.g. horizon.N=40",
+    ]
+
+
+def test_problems_name_the_scenario_the_items_and_the_paths(tmp_path):
+    assert scenario_problems("disk_push_small", ["horizon.N=40"]) == []
+    assert scenario_problems("disk_push_small", ["horizon.N=1"]) == [
+        "horizon.N must be in [2, 2000]"
+    ]
+    unknown = scenario_problems("no_such", ["horizon.N"])
+    assert unknown[0].startswith("--set 'horizon.N'")
+    assert "'no_such' is neither a bundled scenario" in unknown[1]
+    bad = tmp_path / "bad.json"
+    bad.write_text("{")
+    assert "not valid JSON" in scenario_problems(str(bad))[0]
+    data = json.loads(json.dumps(load_scenario("disk_push_small").model_dump(mode="json")))
+    data["horizon"]["N"] = 1
+    bad.write_text(json.dumps(data))
+    assert scenario_problems(str(bad), ["x"]) == [
+        "--set 'x': expected key=value, e.g. horizon.N=40",
+        "horizon.N must be in [2, 2000]",
+    ]
