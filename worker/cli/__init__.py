@@ -23,7 +23,12 @@ if TYPE_CHECKING:
 for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_var, "1")
 
-app = typer.Typer(add_completion=False, no_args_is_help=True, help="ecplan: contact-rich plans.")
+app = typer.Typer(
+    add_completion=False,
+    no_args_is_help=True,
+    help="ecplan: contact-rich plans.",
+    rich_markup_mode="markdown",  # a docstring's paragraphs are reflowed, not broken at its lines
+)
 console = Console(stderr=True)
 
 EXIT_OK, EXIT_INVALID, EXIT_NOT_CONVERGED = 0, 2, 3

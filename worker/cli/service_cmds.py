@@ -203,8 +203,9 @@ def register(app: typer.Typer) -> None:
         """Run the whole stack as local processes: Redis, the API, workers, the viewer.
 
         Redis is private unless ECPLAN_REDIS_URL is set. Ctrl-C stops everything it
-        started. With --precompile the scenarios are compiled once, after the API is up (jobs queue
-        meanwhile) and before the workers start, as ``ecplan worker --precompile`` does."""
+        started. With --precompile the scenarios are compiled once, after the API is up
+        (jobs queue meanwhile) and before the workers start, as ``ecplan worker
+        --precompile`` does."""
         scenarios = []
         if precompile:  # every one validated, and the cache on, before anything starts
             from worker.cli import load_or_exit, require_compile_cache
