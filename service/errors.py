@@ -29,10 +29,31 @@ def unavailable(detail: str) -> JSONResponse:
     return JSONResponse({"detail": detail}, status_code=503, headers={"Retry-After": "5"})
 
 
-def _request_errors(exc: RequestValidationError) -> list[dict[str, str]]:
+def _request_errors(exc: RequestValidationError, content_type: str) -> list[dict[str, str]]:
     out = []
     for err in exc.errors():
         loc: tuple[Any, ...] = tuple(err.get("loc", ()))
+        body = bool(loc) and loc[0] == "body"
+        if err.get("type") == "json_invalid" and body:
+            # loc[1] is a character offset into the body, not a JSON path
+            why = (err.get("ctx") or {}).get("error", "invalid")
+            at = f" at character {loc[1]}" if len(loc) > 1 else ""
+            out.append({"path": "$", "message": f"the request body is not valid JSON{at}: {why}"})
+            continue
+        if body and len(loc) == 1 and err.get("type") == "missing":
+            message = (
+                'the request body is missing: a JSON object, e.g. {"scenario": "disk_push_small"}'
+            )
+            out.append({"path": "$", "message": message})
+            continue
+        if body and len(loc) == 1 and "json" not in content_type:
+            sent = f"Content-Type {content_type!r}" if content_type else "no Content-Type"
+            message = (
+                "the request body must be a JSON object sent with Content-Type "
+                f"application/json ({sent} here)"
+            )
+            out.append({"path": "$", "message": message})
+            continue
         if loc and loc[0] in ("body", "query", "path", "header"):
             loc = loc[1:]
         path = json_path(loc) or "$"
@@ -42,8 +63,9 @@ def _request_errors(exc: RequestValidationError) -> list[dict[str, str]]:
 
 def install(app: FastAPI) -> None:
     @app.exception_handler(RequestValidationError)
-    async def _validation(_: Request, exc: RequestValidationError) -> JSONResponse:
-        return invalid("invalid request", _request_errors(exc))
+    async def _validation(request: Request, exc: RequestValidationError) -> JSONResponse:
+        content_type = request.headers.get("content-type", "").lower()
+        return invalid("invalid request", _request_errors(exc, content_type))
 
     @app.exception_handler(RedisError)
     async def _redis(_: Request, exc: RedisError) -> JSONResponse:

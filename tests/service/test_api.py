@@ -191,3 +191,27 @@ def test_redis_down_is_503_never_500(make_client):
 def test_readyz_without_workers_503(client):
     resp = client.get("/readyz")
     assert resp.status_code == 503 and "no worker" in resp.json()["detail"]
+
+
+def test_a_body_that_is_not_a_json_object_is_refused_saying_why(client, r):
+    cases = [
+        (
+            {"content": b'{"scenario":', "headers": {"content-type": "application/json"}},
+            "the request body is not valid JSON at character 12: ",
+        ),
+        (
+            {
+                "content": b"scenario=disk_push_small",
+                "headers": {"content-type": "application/x-www-form-urlencoded"},
+            },
+            "application/json (Content-Type 'application/x-www-form-urlencoded' here)",
+        ),
+        ({"content": json.dumps(SMALL).encode()}, "(no Content-Type here)"),
+        ({}, 'the request body is missing: a JSON object, e.g. {"scenario":'),
+    ]
+    for kwargs, why in cases:
+        resp = client.post("/v1/plans", **kwargs)
+        assert resp.status_code == 422, resp.text
+        [err] = resp.json()["errors"]
+        assert err["path"] == "$" and why in err["message"], err
+    assert r.llen("ecplan") == 0
