@@ -12,6 +12,7 @@ from typing import Annotated, Any, Literal
 
 import anyio
 from fastapi import APIRouter, Depends, Header, HTTPException, Query, Request, Response, status
+from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse, PlainTextResponse
 from fastapi.sse import EventSourceResponse, ServerSentEvent
 from redis.exceptions import RedisError
@@ -303,9 +304,11 @@ def resume_from(
         str | None, Query(description="Same as Last-Event-ID, for clients without headers.")
     ] = None,
 ) -> str:
+    where = ("header", "last-event-id") if last_event_id else ("query", "after")
     cursor = last_event_id or after or "0-0"
     if not STREAM_ID.match(cursor):
-        raise HTTPException(422, f"Last-Event-ID '{cursor}' is not an event id like 1712-0")
+        why = f"is not an event id like 1712-0: {cursor!r}"
+        raise RequestValidationError([{"loc": where, "msg": why, "type": "value_error"}])
     return cursor
 
 

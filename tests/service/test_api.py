@@ -133,6 +133,12 @@ def test_unknown_job_404_and_bad_event_id_422(client):
     job_id = client.post("/v1/plans", json=SMALL).json()["id"]
     resp = client.get(f"/v1/plans/{job_id}/events", headers={"Last-Event-ID": "zzz"})
     assert resp.status_code == 422
+    assert resp.json()["errors"] == [
+        {"path": "last-event-id", "message": "last-event-id is not an event id like 1712-0: 'zzz'"}
+    ]
+    resp = client.get(f"/v1/plans/{job_id}/events", params={"after": "-3"})
+    assert resp.status_code == 422
+    assert resp.json()["errors"][0]["path"] == "after"  # the parameter the caller used
 
 
 def test_list_paginated(client):
