@@ -116,7 +116,7 @@ def _ts(s: str) -> float:
     return datetime.fromisoformat(s.replace("Z", "+00:00")).timestamp()
 
 
-TERMINAL = ("succeeded", "failed", "cancelled")
+TERMINAL = ("succeeded", "not_converged", "failed", "cancelled")
 POLL_S = 0.5
 
 

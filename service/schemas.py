@@ -9,7 +9,9 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from worker.planning.result import IterationInfo, SolveReport
 
-State = Literal["queued", "running", "succeeded", "failed", "cancelled"]
+# succeeded: a plan (IPOPT converged, every independent check passed); not_converged: the solve
+# ran to its end without one (report and result kept); failed: it did not run to its end
+State = Literal["queued", "running", "succeeded", "not_converged", "failed", "cancelled"]
 
 
 class PlanRequest(BaseModel):
@@ -69,7 +71,12 @@ class JobStatus(JobSummary):
     cancel_requested: bool = False
     progress: Progress | None = None
     report: SolveReport | None = None
-    error: str | None = None
+    error: str | None = Field(
+        None,
+        description="Why a failed job has no plan (an exception, the time limit, IPOPT unable "
+        "to run) or why a not_converged job's plan is not valid (IPOPT's status, or the "
+        "independent checks that failed; its result is kept).",
+    )
     note: str | None = Field(
         None,
         description="Set on a succeeded job whose solve was cut short, e.g. by the time limit "

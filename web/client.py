@@ -19,7 +19,7 @@ from worker.planning.scenario import Scenario
 
 log = logging.getLogger(__name__)
 
-FINAL_STATES = {"succeeded", "failed", "cancelled"}
+FINAL_STATES = {"succeeded", "not_converged", "failed", "cancelled"}
 
 
 @dataclass

@@ -18,15 +18,16 @@ import json
 import time
 from typing import Any
 
-QUEUED, RUNNING, SUCCEEDED, FAILED, CANCELLED = (
+QUEUED, RUNNING, SUCCEEDED, NOT_CONVERGED, FAILED, CANCELLED = (
     "queued",
     "running",
-    "succeeded",
-    "failed",
+    "succeeded",  # a plan: IPOPT converged and every independent check passed
+    "not_converged",  # the solve ran to its end without a valid plan (result kept, error why)
+    "failed",  # no solve to its end: an exception, the time limit, IPOPT unable to run
     "cancelled",
 )
-STATES = (QUEUED, RUNNING, SUCCEEDED, FAILED, CANCELLED)
-TERMINAL = frozenset({SUCCEEDED, FAILED, CANCELLED})
+STATES = (QUEUED, RUNNING, SUCCEEDED, NOT_CONVERGED, FAILED, CANCELLED)
+TERMINAL = frozenset({SUCCEEDED, NOT_CONVERGED, FAILED, CANCELLED})
 
 TASK_SOLVE = "ecplan.solve"
 RUNNING_SET = "ecplan:running"

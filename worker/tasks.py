@@ -236,6 +236,8 @@ def run_job(job_id: str, worker_name: str, settings: CommonSettings | None = Non
         # IPOPT could not run at all here (its options, e.g. a linear solver's library that
         # does not load on this worker; memory): not a plan that did not converge
         state, error = jobs.FAILED, result.report.message
+    elif result is not None and (error := result.problem()) is not None:
+        state = jobs.NOT_CONVERGED  # a finished solve without a valid plan: never "succeeded"
     else:
         state, error = jobs.SUCCEEDED, None
         if reporter.timed_out and result is not None:

@@ -288,7 +288,7 @@ async def cancel_plan(job: JobDep, store: StoreDep, response: Response) -> JobSt
     outcome = await store.cancel(job["id"])
     if outcome == "missing":
         raise HTTPException(404, f"no job '{job['id']}'")
-    if outcome in (jobs.SUCCEEDED, jobs.FAILED):
+    if outcome in jobs.TERMINAL - {jobs.CANCELLED}:
         raise HTTPException(409, f"job already {outcome}")
     if outcome == "cancelling":
         response.status_code = status.HTTP_202_ACCEPTED

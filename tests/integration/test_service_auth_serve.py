@@ -12,6 +12,7 @@ import time
 import httpx
 import pytest
 
+from worker import jobs
 from worker.cli.service_cmds import free_port
 
 SMALL = {"scenario": "disk_push_small", "overrides": {"horizon.N": 6, "solver.max_iter": 50}}
@@ -93,9 +94,10 @@ def test_ecplan_serve_runs_the_stack_and_stops_on_ctrl_c(tmp_path, how):
         assert httpx.get(f"http://127.0.0.1:{viewer_port}/", timeout=10).status_code == 200
         job = httpx.post(f"http://127.0.0.1:{api_port}/v1/plans", json=SMALL).json()
         deadline = time.monotonic() + 60
-        while httpx.get(f"http://127.0.0.1:{api_port}/v1/plans/{job['id']}").json()[
-            "state"
-        ] not in ("succeeded", "failed"):
+        while (
+            httpx.get(f"http://127.0.0.1:{api_port}/v1/plans/{job['id']}").json()["state"]
+            not in jobs.TERMINAL
+        ):
             assert time.monotonic() < deadline
             time.sleep(0.2)
         assert (tmp_path / "redis" / "appendonlydir").exists()  # private redis, persistent

@@ -10,10 +10,12 @@ from concurrent.futures import ThreadPoolExecutor
 
 import pytest
 
+from worker import jobs
+
 SMALL = {"scenario": "disk_push_small", "overrides": {"horizon.N": 10}}
 LONG = {"scenario": "disk_two_fingers", "time_limit_s": 200}
-# converged or not does not matter here: a finished solve is a succeeded job
-TINY = {"scenario": "disk_push_small", "overrides": {"horizon.N": 6, "solver.max_iter": 150}}
+# converges in ~0.1 s of IPOPT (a succeeded job; with max_iter 150 it would end not_converged)
+TINY = {"scenario": "disk_push_small", "overrides": {"horizon.N": 6, "solver.max_iter": 50}}
 
 
 def submit(api, body=SMALL, **kw) -> str:
@@ -160,13 +162,24 @@ def test_invalid_scenario_rejected_nothing_queued(api, stack, body, path):
     assert r.llen("ecplan") == 0
 
 
+def test_a_solve_that_does_not_converge_is_not_converged_with_its_result(api, stack, until):
+    job_id = submit(api, {**SMALL, "overrides": {**SMALL["overrides"], "solver.max_iter": 3}})
+    body = until(api, job_id, jobs.TERMINAL, 90)
+    assert body["state"] == "not_converged", body
+    assert body["error"].startswith("not converged: IPOPT stopped with ")
+    assert body["report"]["success"] is False
+    assert state_events(stack, job_id) == ["queued", "running", "not_converged"]
+    result = api.get(f"/v1/plans/{job_id}/result")
+    assert result.status_code == 200 and result.json()["report"]["success"] is False
+
+
 def test_a_linear_solver_the_worker_cannot_load_fails_the_job_with_ipopts_reason(api, stack, until):
     """Valid to the API (whether a library loads is the worker's machine's to say); the
     worker's IPOPT refuses it at the first stage: a failed job, its report kept. (Pardiso is
     not in CasADi's wheel: IPOPT looks for pardiso-project's libpardiso.so.)"""
     overrides = {"solver.linear_solver": "pardiso"}
     job_id = submit(api, {**SMALL, "overrides": {**SMALL["overrides"], **overrides}})
-    body = until(api, job_id, {"succeeded", "failed", "cancelled"}, 90)
+    body = until(api, job_id, jobs.TERMINAL, 90)
     assert body["state"] == "failed" and "libpardiso.so" in body["error"], body
     rep = body["report"]
     assert rep["status"] == "Invalid_Option" and rep["iterations"] == 0
@@ -218,7 +231,7 @@ def test_kill_9_worker_mid_solve_job_completes(api, stack, until):
     stack.kill_worker("w1")
     t0 = time.monotonic()
     stack.start_worker("w1")
-    body = until(api, job_id, {"succeeded", "failed", "cancelled"}, 90)
+    body = until(api, job_id, jobs.TERMINAL, 90)
     assert body["state"] == "succeeded" and body["report"]["success"], body
     assert body["deliveries"] == 2
     assert state_events(stack, job_id) == ["queued", "running", "running", "succeeded"]
@@ -234,7 +247,7 @@ def test_kill_9_pool_process_job_completes(api, stack, until):
     assert pids, "no pool process"
     for pid in pids:
         subprocess.run(["kill", "-9", str(pid)], check=True)
-    body = until(api, job_id, {"succeeded", "failed", "cancelled"}, 90)
+    body = until(api, job_id, jobs.TERMINAL, 90)
     assert body["state"] == "succeeded" and body["deliveries"] == 2, body
 
 
@@ -246,7 +259,7 @@ def test_twenty_jobs_two_workers(api, stack, until):
         with ThreadPoolExecutor(10) as pool:
             ids = list(pool.map(lambda _: submit(stack.client(), TINY), range(20)))
         assert len(set(ids)) == 20
-        finals = [until(api, j, {"succeeded", "failed", "cancelled"}, 240) for j in ids]
+        finals = [until(api, j, jobs.TERMINAL, 240) for j in ids]
         assert [f["state"] for f in finals] == ["succeeded"] * 20
         assert all(f["deliveries"] == 1 for f in finals)
         assert all(state_events(stack, j) == ["queued", "running", "succeeded"] for j in ids)
@@ -296,4 +309,4 @@ def test_redis_down_503_then_recovers(api, stack, until):
         assert time.monotonic() < deadline, "service did not recover after Redis came back"
         time.sleep(0.5)
     job_id = submit(api)
-    assert until(api, job_id, {"succeeded", "failed"}, 90)["state"] == "succeeded"
+    assert until(api, job_id, jobs.TERMINAL, 90)["state"] == "succeeded"

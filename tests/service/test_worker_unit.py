@@ -197,3 +197,47 @@ def test_time_limit_during_a_later_guess_keeps_the_plan_before_it(
         assert not report["success"] and "time limit" in rec["error"]
         assert job["note"] is None
     assert client.get(f"/v1/plans/{job_id}/result").status_code == 200
+
+
+def test_a_solve_without_a_valid_plan_is_not_converged_never_succeeded(client, r, settings):
+    """IPOPT stopped by max_iter: the job is not_converged with IPOPT's reason as its error;
+    the report and result are kept and it cannot be cancelled any more."""
+    body = {"scenario": "disk_push_small", "overrides": {"horizon.N": 10, "solver.max_iter": 2}}
+    job_id = client.post("/v1/plans", json=body).json()["id"]
+    assert tasks.run_job(job_id, "w@x", settings) == "not_converged"
+    job = client.get(f"/v1/plans/{job_id}").json()
+    assert job["state"] == "not_converged" and job["report"]["success"] is False
+    assert job["error"] == "not converged: IPOPT stopped with Maximum_Iterations_Exceeded"
+    result = client.get(f"/v1/plans/{job_id}/result")
+    assert result.status_code == 200 and result.json()["report"]["success"] is False
+    events = r.xrange(jobs.events_key(job_id))
+    finals = [json.loads(f["data"]) for _, f in events if f["event"] == "final"]
+    assert [f["state"] for f in finals] == ["not_converged"]
+    cancel = client.delete(f"/v1/plans/{job_id}")
+    assert cancel.status_code == 409 and cancel.json()["detail"] == "job already not_converged"
+
+
+def test_a_converged_solve_whose_checks_fail_is_not_converged_naming_the_checks(
+    client, r, settings, monkeypatch
+):
+    from worker.planning import solve as planning_solve
+
+    real = planning_solve.solve_scenario
+
+    def strict_checks(scenario, **kwargs):
+        result = real(scenario, **kwargs)
+        assert result.report.success and result.checks.passed
+        result.checks.items[0].passed = False
+        result.checks.passed = False
+        return result
+
+    monkeypatch.setattr(planning_solve, "solve_scenario", strict_checks)
+    job_id = client.post("/v1/plans", json=SMALL).json()["id"]
+    assert tasks.run_job(job_id, "w@x", settings) == "not_converged"
+    job = client.get(f"/v1/plans/{job_id}").json()
+    first = client.get(f"/v1/plans/{job_id}/result").json()["checks"]["items"][0]
+    assert job["report"]["success"] is True
+    assert job["error"] == (
+        "IPOPT converged, but independent checks failed: "
+        f"{first['name']} {first['value']:.3g} > {first['tolerance']:.3g}"
+    )

@@ -207,6 +207,17 @@ class PlanResult(Model):
     trajectory: Trajectory
     checks: Checks
 
+    def problem(self) -> str | None:
+        """Why this is not a valid plan, or None: IPOPT did not converge, or it did and an
+        independent check failed (each named with its value and tolerance)."""
+        if not self.report.success:
+            return f"not converged: {self.report.message or self.report.status}"
+        failed = [c for c in self.checks.items if not c.passed]
+        if failed or not self.checks.passed:
+            named = ", ".join(f"{c.name} {c.value:.3g} > {c.tolerance:.3g}" for c in failed)
+            return f"IPOPT converged, but independent checks failed: {named or 'see checks'}"
+        return None
+
     def body(self, name: str) -> BodyTrajectory:
         return next(b for b in self.trajectory.bodies if b.name == name)
 
