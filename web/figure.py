@@ -100,15 +100,43 @@ def draw_scene(  # noqa: ANN001 - matplotlib Axes
     ax.set_title(f"t = {t:.2f} s", fontsize=8)
 
 
+MAX_FRAMES = 24  # the strip is 3 in a frame wide
+MIN_DPI, MAX_DPI = 20, 600
+
+
+def figure_path(output: Path | str) -> Path:
+    """Where the figure goes: ``output``, with ``.png`` added if it has no suffix; a
+    ValueError for a format matplotlib cannot write or a directory."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    out = Path(output)
+    if out.is_dir():
+        raise ValueError(f"{out} is a directory: name the figure's file, e.g. {out / 'figure.png'}")
+    if not out.suffix:
+        out = out.with_name(out.name + ".png")
+    formats = FigureCanvasAgg(Figure()).get_supported_filetypes()
+    if out.suffix[1:].lower() not in formats:
+        raise ValueError(
+            f"{out}: matplotlib cannot write {out.suffix!r} figures; one of "
+            + ", ".join(f".{f}" for f in sorted(formats))
+        )
+    return out
+
+
 def render_figure(result: PlanResult, output: Path, frames: int = 5, dpi: int = 120) -> Path:
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    output = figure_path(output)
+    if not 1 <= frames <= MAX_FRAMES:
+        raise ValueError(f"frames must be in [1, {MAX_FRAMES}], not {frames}")
+    if not MIN_DPI <= dpi <= MAX_DPI:
+        raise ValueError(f"dpi must be in [{MIN_DPI}, {MAX_DPI}], not {dpi}")
     model = SceneModel.from_result(result)
     panels = paper_panels(result.trajectory)
-    frames = max(frames, 1)
     fig = plt.figure(figsize=(max(3.0 * frames, 12.0), 8.0), constrained_layout=True)
     grid = fig.add_gridspec(2, 1, height_ratios=[1.0, 1.1])
     strip = grid[0].subgridspec(1, frames)
@@ -136,7 +164,6 @@ def render_figure(result: PlanResult, output: Path, frames: int = 5, dpi: int = 
         f"{'passed' if result.checks.passed else 'FAILED'}",
         fontsize=10,
     )
-    output = Path(output)
     output.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(output, dpi=dpi)
     plt.close(fig)

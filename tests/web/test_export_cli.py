@@ -90,6 +90,23 @@ def test_figure_command_writes_paper_style_png(result_file, tmp_path):
     assert drawn_share(img) > 0.01
 
 
+def test_figure_refuses_what_it_cannot_draw_or_write_before_drawing(result_file, tmp_path):
+    cases = [
+        (["--frames", "0"], "frames must be in [1, 24], not 0"),
+        (["--frames", "100000"], "frames must be in [1, 24], not 100000"),
+        (["--dpi", "0"], "dpi must be in [20, 600], not 0"),
+        (["-o", str(tmp_path / "f.txt")], "matplotlib cannot write '.txt' figures; one of"),
+        (["-o", str(tmp_path)], f"{tmp_path} is a directory"),
+    ]
+    for args, why in cases:
+        r = CliRunner().invoke(cli, ["figure", str(result_file), *args])
+        assert r.exit_code == 2 and why in r.output, (args, r.output)
+    assert list(tmp_path.iterdir()) == []
+    r = CliRunner().invoke(cli, ["figure", str(result_file), "-o", str(tmp_path / "fig")])
+    assert r.exit_code == 0 and f"figure written to {tmp_path / 'fig.png'}" in r.output
+    assert Image.open(tmp_path / "fig.png").format == "PNG"  # the file it names
+
+
 def test_cli_rejects_a_file_that_is_not_a_result(tmp_path):
     bad = tmp_path / "bad.json"
     bad.write_text('{"hello": 1}')

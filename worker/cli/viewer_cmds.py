@@ -92,7 +92,11 @@ def figure(
     result = load_result(result_file)
     from web.figure import render_figure
 
-    out = render_figure(result, output, frames=frames, dpi=dpi)
+    try:
+        out = render_figure(result, output, frames=frames, dpi=dpi)
+    except ValueError as exc:  # the output's format or place, frames, dpi: before drawing
+        typer.echo(str(exc), err=True)
+        raise typer.Exit(2) from None
     typer.echo(f"figure written to {out}")
 
 
