@@ -52,9 +52,11 @@ def record_plan(
 def export_plan(result: PlanResult, path: Path, fps: float = 20.0, speed: float = 1.0) -> Path:
     """Write ``path`` (``.html`` or ``.viser``)."""
     path = Path(path)
-    if path.suffix not in (".html", ".viser"):
-        raise ValueError(f"export to .html or .viser, not {path.suffix!r}")
-    data = record_plan(result, as_html=path.suffix == ".html", fps=fps, speed=speed)
+    kind = path.suffix.lower()
+    if path.is_dir() or kind not in (".html", ".htm", ".viser"):
+        what = "a directory" if path.is_dir() else repr(path.suffix or path.name)
+        raise ValueError(f"{path}: export to a .html or .viser file, not {what}")
+    data = record_plan(result, as_html=kind != ".viser", fps=fps, speed=speed)
     path.parent.mkdir(parents=True, exist_ok=True)
     if isinstance(data, str):
         path.write_text(data, encoding="utf-8")

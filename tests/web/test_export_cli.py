@@ -74,8 +74,9 @@ def test_view_export_viser_recording(result_file, tmp_path):
 
     inner = zstandard.ZstdDecompressor().decompress(data[8:])
     assert int.from_bytes(data[:8], "little") == len(inner)
-    r = CliRunner().invoke(cli, ["view", str(result_file), "--export", str(tmp_path / "x.gif")])
-    assert r.exit_code == 2
+    for bad, what in [("x.gif", "'.gif'"), ("noext", "'noext'"), (".", "a directory")]:
+        r = CliRunner().invoke(cli, ["view", str(result_file), "--export", str(tmp_path / bad)])
+        assert r.exit_code == 2 and f"export to a .html or .viser file, not {what}" in r.output
 
 
 def test_figure_command_writes_paper_style_png(result_file, tmp_path):
