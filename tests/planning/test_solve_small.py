@@ -120,6 +120,16 @@ def test_callback_returning_true_stops_the_solve():
     assert len(calls) <= 8
 
 
+def test_a_world_without_gravity_is_planned_and_checked():
+    """Forces are scaled by m |g|: without gravity by m · 9.81 (it divided by zero)."""
+    sc = load_scenario("disk_push_small", {"world.gravity": [0.0, 0.0], "horizon.N": 10})
+    res = solve_scenario(sc)
+    assert res.report.success and res.checks.passed, res.report.message
+    assert all(np.isfinite(c.value) for c in res.checks.items)
+    # nothing pulls the disk onto the floor: it rests where it was put
+    assert res.body("O").q[0][1] == sc.objects[0].pose.y
+
+
 def test_non_convergence_is_reported_not_raised():
     sc = load_scenario("disk_push_small", {"solver.max_iter": 3})
     r = solve_scenario(sc)

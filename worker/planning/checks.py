@@ -142,7 +142,7 @@ def check_penalty(sc: Scenario, traj: Trajectory) -> Checks:
     g = np.asarray(sc.world.gravity, float)
     task_obj = sc.task_object()
     L = task_obj.size
-    F = task_obj.mass * float(np.hypot(*g))
+    F = sc.force_scale()
     items: list[CheckItem] = []
 
     q = {n: np.asarray(b.q, float) for n, b in bodies.items()}
@@ -349,7 +349,7 @@ def check_time_stepping(sc: Scenario, traj: Trajectory) -> Checks:
     g = np.asarray(sc.world.gravity, float)
     task = sc.task_object()
     L = task.size
-    lam0 = task.mass * float(np.hypot(*g)) * float(h.mean())  # Λ = m g h
+    lam0 = sc.force_scale() * float(h.mean())  # Λ = m g h
     vel0 = L / float(h.mean())
     eps = sc.contact_model.cone_epsilon
     linear_cone = sc.contact_model.friction_cone == "linear"

@@ -1002,6 +1002,15 @@ class Scenario(Model):
         name = self.task.object or self.objects[0].name
         return next(o for o in self.objects if o.name == name)
 
+    def gravity_scale(self) -> float:
+        """|g| in m/s^2, the scale of accelerations and (times the task object's mass) of
+        forces; 9.81 in a world without gravity, which is a valid world."""
+        return math.hypot(*self.world.gravity) or 9.81
+
+    def force_scale(self) -> float:
+        """The task object's weight m |g| (N): forces are scaled by it."""
+        return self.task_object().mass * self.gravity_scale()
+
     def contact_pairs(self) -> list[ContactPair]:
         """Candidate contacts with their friction coefficients resolved."""
         mu = self.contacts.default_mu

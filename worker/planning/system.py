@@ -44,8 +44,7 @@ class Scaling:
     @classmethod
     def of(cls, sc: Scenario) -> Scaling:
         obj = sc.task_object()
-        g = float(np.hypot(*sc.world.gravity)) or 9.81
-        return cls(length=obj.size, force=obj.mass * g, accel=g)
+        return cls(length=obj.size, force=sc.force_scale(), accel=sc.gravity_scale())
 
 
 @dataclass
