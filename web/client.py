@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import json
 import logging
+import re
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -27,6 +28,18 @@ class SseEvent:
     event: str
     data: Any
     id: str | None = None
+
+
+SEGMENT = re.compile(r"^[A-Za-z0-9_.-]{1,64}$")  # job ids (hex) and scenario names
+
+
+def segment(text: str) -> str:
+    """``text`` as one URL path segment; an ApiError for anything that is not a job id or a
+    scenario name, so that what a user types ("x/../y", "x/result", "?") cannot reach
+    another endpoint: the API's server decodes %2F before routing."""
+    if not SEGMENT.match(text) or text in (".", ".."):
+        raise ApiError(f"{text!r} is not a job id or scenario name (letters, digits, _ . -)")
+    return text
 
 
 def parse_sse(lines: Iterator[str]) -> Iterator[SseEvent]:
@@ -102,17 +115,17 @@ class ApiClient:
         return list(data)
 
     def get_plan(self, plan_id: str) -> dict[str, Any]:
-        return self._get(f"/v1/plans/{plan_id}")
+        return self._get(f"/v1/plans/{segment(plan_id)}")
 
     def get_result(self, plan_id: str) -> PlanResult:
-        return PlanResult.model_validate(self._get(f"/v1/plans/{plan_id}/result"))
+        return PlanResult.model_validate(self._get(f"/v1/plans/{segment(plan_id)}/result"))
 
     def get_scenario(self, name: str) -> Scenario:
-        return Scenario.model_validate(self._get(f"/v1/scenarios/{name}"))
+        return Scenario.model_validate(self._get(f"/v1/scenarios/{segment(name)}"))
 
     def get_plan_scenario(self, plan_id: str) -> Scenario:
         """The job's own scenario as the API validated it (``GET /v1/plans/{id}/scenario``)."""
-        return Scenario.model_validate(self._get(f"/v1/plans/{plan_id}/scenario"))
+        return Scenario.model_validate(self._get(f"/v1/plans/{segment(plan_id)}/scenario"))
 
     def scenario_of(self, plan: dict[str, Any]) -> Scenario | None:
         """The scenario of a job record: embedded in it, else the job's own scenario from the
@@ -154,7 +167,7 @@ class ApiClient:
             try:
                 with self._http.stream(
                     "GET",
-                    f"/v1/plans/{plan_id}/events",
+                    f"/v1/plans/{segment(plan_id)}/events",
                     headers=headers,
                     timeout=httpx.Timeout(10.0, read=60.0),
                 ) as r:
