@@ -160,3 +160,23 @@ def test_ecplan_serve_with_an_unknown_scenario_to_precompile_starts_nothing(tmp_
     assert rc == 2, err
     assert "no_such_scenario" in err
     assert not (tmp_path / "data").exists()  # no Redis, no API, no worker was started
+
+
+@pytest.mark.parametrize("which", ["--port", "--viewer-port"])
+def test_ecplan_serve_on_a_port_in_use_starts_nothing(tmp_path, which):
+    """Another server on the port: before, serve probed that server's /readyz, printed its
+    URL as the stack's, and viser moved the viewer to the next port unannounced."""
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        port = taken.getsockname()[1]
+        other = str(free_port())
+        ports = ["--port", str(port), "--viewer-port", other]
+        if which == "--viewer-port":
+            ports = ["--port", other, "--viewer-port", str(port)]
+        proc = _serve(tmp_path, *ports, "--viewer")
+        rc = proc.wait(60)
+    err = proc.stderr.read() + proc.stdout.read()
+    assert rc == 2, err
+    assert f"port {port} on 127.0.0.1 for the " in err and f"choose another ({which})" in err
+    assert not (tmp_path / "data").exists()

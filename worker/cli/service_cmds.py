@@ -26,6 +26,17 @@ def free_port(host: str = "127.0.0.1") -> int:
         return s.getsockname()[1]
 
 
+def port_taken(host: str, port: int) -> bool:
+    """Whether something listens on ``host:port`` already (a bind as uvicorn's fails)."""
+    with socket.socket() as s:
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            s.bind((host, port))
+        except OSError:
+            return True
+    return False
+
+
 def worker_argv(concurrency: int, name: str, loglevel: str = "info") -> list[str]:
     return [
         sys.executable,
@@ -212,6 +223,20 @@ def register(app: typer.Typer) -> None:
 
             scenarios = [load_or_exit(s, None) for s in precompile]
             require_compile_cache()
+        # before anything starts: another stack's API would answer our readiness probe, and
+        # viser would move the viewer to the next free port, so the URLs shown would be wrong
+        wanted = [(port, "the API", "--port")]
+        if viewer:
+            wanted.append((viewer_port, "the viewer", "--viewer-port"))
+        if port == viewer_port and viewer:
+            typer.echo(f"--port and --viewer-port are both {port}", err=True)
+            raise typer.Exit(2)
+        for p, what, option in wanted:
+            if port_taken(host, p):
+                typer.echo(
+                    f"port {p} on {host} for {what} is in use: choose another ({option})", err=True
+                )
+                raise typer.Exit(2)
         data_dir = data_dir.resolve()
         data_dir.mkdir(parents=True, exist_ok=True)
         _stop_on_signals()
