@@ -259,3 +259,43 @@ def test_numbers_must_be_finite_except_a_boxs_bounds():
     data = scenario_dict("disk_push_small")
     data["manipulators"][0]["workspace"] = {"x": [-1e400, 1e400], "y": [0.0, 0.3]}
     assert parse_scenario(data).manipulators[0].workspace.x == (-float("inf"), float("inf"))
+
+
+def test_bodies_that_start_inside_one_another_are_refused_by_how_deep():
+    """Deeper than a tenth of the object's radius is a misplaced body; touching (and a shallow
+    overlap, as of a resting spring contact) is a start like any other."""
+
+    def problems(name, overrides):
+        try:
+            load_scenario(name, overrides)
+        except ScenarioError as exc:
+            return [e["message"] for e in exc.errors]
+        return []
+
+    # the finger H0 of B.2 starts on the disk (r = 0.1 m, centre at the origin)
+    b2 = "disk_three_fingers_sliding"
+    assert problems(b2, {"manipulators.0.position": [0.0, 0.091]}) == []
+    assert problems(b2, {"manipulators.0.position": [0.0, 0.05]}) == [
+        "manipulators[0].position puts H0 50.0 mm inside object 'O' at the start (at most 0.1 "
+        "of its radius): start it on or off the object's boundary"
+    ]
+    # a gripper's fingertip (capsule_gripper: w = 0.1, the capsule lies flat at y = 0.03)
+    inside = {"manipulators.0.position": [0.1, 0.03], "manipulators.0.opening": 0.06}
+    assert problems("capsule_gripper", inside) == [
+        "manipulators[0].position puts G.0 30.0 mm inside object 'O' at the start (at most 0.1 "
+        "of its radius): start it on or off the object's boundary"
+    ]
+    # an object in the floor, unless rest_on places it
+    sunk = {"objects.0.rest_on": [], "objects.0.pose.y": 0.01}
+    assert problems("disk_push_small", sunk) == [
+        "objects[0].pose puts 'O' 40.0 mm into edge 'floor' at the start (at most 0.1 of its "
+        "radius): lift it, or list the edge in rest_on to have it placed there"
+    ]
+    assert problems("disk_push_small", {**sunk, "objects.0.pose.y": 0.046}) == []
+    assert problems("disk_push_small", {"objects.0.pose.y": -0.5}) == []  # rest_on places it
+    # two objects
+    data = scenario_dict("disk_push_small")
+    data["objects"].append({**data["objects"][0], "name": "Q", "pose": {"x": 0.05, "y": 0.05}})
+    with pytest.raises(ScenarioError) as exc:
+        parse_scenario(data)
+    assert "objects[0].pose puts 'O' 50.0 mm into object 'Q' at the start" in str(exc.value)

@@ -1116,6 +1116,79 @@ def _initial_clearance_problems(
     return out
 
 
+#: How deep a body may start inside another, as a share of the object's radius. Deeper is a
+#: misplaced body, not a contact: a penalty spring (eq. 2) would start it with a force orders
+#: of magnitude above the object's weight, and the time-stepping model (eq. 9a: gaps >= 0)
+#: has no state inside a body at all. (Objects with rest_on are placed by the engine.)
+START_OVERLAP_SHARE = 0.1
+
+
+def object_axis(o: DiskObject | CapsuleObject) -> tuple[Vec2, Vec2]:
+    """The segment whose points within ``o.radius`` make up the object at its initial pose:
+    a disk's centre (twice), a capsule's axis between its caps' centres."""
+    c = (o.pose.x, o.pose.y)
+    if o.type == "disk":
+        return c, c
+    ax, ay = -math.sin(o.pose.theta) * o.half_length, math.cos(o.pose.theta) * o.half_length
+    return (c[0] - ax, c[1] - ay), (c[0] + ax, c[1] + ay)
+
+
+def segment_segment_distance(a: Vec2, b: Vec2, c: Vec2, d: Vec2) -> float:
+    """Euclidean distance between the segments [a, b] and [c, d] (0 where they cross)."""
+
+    def side(p: Vec2, q: Vec2, r: Vec2) -> float:
+        return (q[0] - p[0]) * (r[1] - p[1]) - (q[1] - p[1]) * (r[0] - p[0])
+
+    d1, d2, d3, d4 = side(c, d, a), side(c, d, b), side(a, b, c), side(a, b, d)
+    if d1 * d2 < 0 and d3 * d4 < 0:
+        return 0.0
+    return min(
+        point_segment_distance(a, c, d),
+        point_segment_distance(b, c, d),
+        point_segment_distance(c, a, b),
+        point_segment_distance(d, a, b),
+    )
+
+
+def _initial_overlap_problems(s: Scenario, edges: list[Segment]) -> list[str]:
+    """Bodies that start inside one another by more than START_OVERLAP_SHARE of the object's
+    radius: fingertips in objects, objects (without rest_on) in edges, objects in objects."""
+    out = []
+
+    def depth_mm(d: float) -> str:
+        return f"{-d * 1e3:.1f} mm"
+
+    for i, m in enumerate(s.manipulators):
+        for tip, p in m.tip_positions():
+            for o in s.objects:
+                d = point_segment_distance(p, *object_axis(o)) - o.radius
+                if d < -START_OVERLAP_SHARE * o.radius:
+                    out.append(
+                        f"manipulators[{i}].position puts {tip} {depth_mm(d)} inside object "
+                        f"'{o.name}' at the start (at most {START_OVERLAP_SHARE:g} of its "
+                        "radius): start it on or off the object's boundary"
+                    )
+    for i, o in enumerate(s.objects):
+        axis = object_axis(o)
+        if not o.rest_on:
+            for e in edges:
+                d = segment_segment_distance(*axis, e.a, e.b) - o.radius
+                if d < -START_OVERLAP_SHARE * o.radius:
+                    out.append(
+                        f"objects[{i}].pose puts '{o.name}' {depth_mm(d)} into edge "
+                        f"'{e.name}' at the start (at most {START_OVERLAP_SHARE:g} of its "
+                        "radius): lift it, or list the edge in rest_on to have it placed there"
+                    )
+        for o2 in s.objects[i + 1 :]:
+            d = segment_segment_distance(*axis, *object_axis(o2)) - o.radius - o2.radius
+            if d < -START_OVERLAP_SHARE * min(o.radius, o2.radius):
+                out.append(
+                    f"objects[{i}].pose puts '{o.name}' {depth_mm(d)} into object "
+                    f"'{o2.name}' at the start"
+                )
+    return out
+
+
 def cross_check(s: Scenario, grid_rules: bool = True) -> list[str]:
     """Consistency between sections; each problem starts with its JSON path. ``grid_rules``:
     also the rules that depend on horizon.N (the engine's coarse grids skip them)."""
@@ -1152,6 +1225,7 @@ def cross_check(s: Scenario, grid_rules: bool = True) -> list[str]:
         if not m.workspace.contains(*m.position):
             problems.append(f"manipulators[{i}].position {m.position} lies outside its workspace")
         problems += _initial_clearance_problems(s, i, m, segments, grid_rules)
+    problems += _initial_overlap_problems(s, segments)
 
     if s.contacts.pairs is not None:
         seen: set[tuple[str, str]] = set()
