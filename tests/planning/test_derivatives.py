@@ -629,3 +629,16 @@ def test_precompile_adds_the_grids_a_solve_leaves_out_to_the_cache(tmp_path, mon
     assert coarse is not None and coarse.defer_compile() == 0  # all there: nothing deferred
     assert Planner(sc).solve().report.success
     assert {p.name for p in cache.glob("*.so")} == after
+
+
+def test_precompile_takes_a_penalty_scenarios_grids_too(tmp_path, monkeypatch):
+    """``ecplan compile disk_two_fingers`` raised AttributeError: precompile asked the penalty
+    transcription for the guess's gaps, which only contact screening (time-stepping) uses."""
+    cache = tmp_path / "cache"
+    monkeypatch.setenv("ECPLAN_COMPILE_CACHE", str(cache))
+    monkeypatch.setattr(derivatives, "_compiled", {})
+    monkeypatch.setattr(derivatives, "COMPILE_MIN_WORK", 1)  # gcc for every grid
+    sc = load_scenario("disk_push_small", {"solver.refine_from_N": [10]})
+    grids = solve.precompile(sc)
+    assert [(g["N"], sorted(g["screened"])) for g in grids] == [(10, []), (20, [])]
+    assert len(list(cache.glob("*.so"))) == 6

@@ -660,7 +660,10 @@ class Planner:
 
     def screen_guess(self) -> frozenset[str]:
         """``screen``'s rule on the initial guess's motion (its gaps at this grid's knots):
-        the contacts a first plan is expected to screen, known before any stage runs."""
+        the contacts a first plan is expected to screen, known before any stage runs (none
+        without ``solver.screen_distance``, which only the time-stepping model has)."""
+        if self.scenario.solver.screen_distance is None:
+            return frozenset()
         return self._screened_by({k: float(np.min(g)) for k, g in self.tr.guess_gaps().items()})
 
     def _screened_by(self, min_gap: dict[str, float]) -> frozenset[str]:
