@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import argparse
 import json
 import os
 import platform
@@ -10,6 +11,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -28,6 +30,30 @@ def cpu_model() -> str:
     except OSError:
         pass
     return platform.processor() or "unknown"
+
+
+def at_least(lo: float, kind: type = int, strict: bool = False) -> Callable[[str], Any]:
+    """An argparse ``type``: a number of ``kind`` >= ``lo`` (> ``lo`` if ``strict``), so that
+    a count of 0 or a negative time is refused by the option's name, not run."""
+
+    def parse(text: str) -> Any:
+        try:
+            value = kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+        if value < lo or (strict and value == lo):
+            raise argparse.ArgumentTypeError(f"must be {'>' if strict else '>='} {lo:g}: {text}")
+        return value
+
+    return parse
+
+
+def count_list(text: str) -> list[int]:
+    """An argparse ``type``: a comma list of counts >= 1 (e.g. worker counts ``1,2``)."""
+    out = [at_least(1)(x.strip()) for x in text.split(",") if x.strip()]
+    if not out:
+        raise argparse.ArgumentTypeError("needs at least one count")
+    return out
 
 
 def task_problems(tasks: list[str], sets: list[str]) -> list[str]:

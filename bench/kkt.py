@@ -39,7 +39,7 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from bench.common import ROOT, child_env, parse_overrides_or_exit
+from bench.common import ROOT, at_least, child_env, parse_overrides_or_exit
 from bench.mumps import parse_mumps
 
 
@@ -80,6 +80,8 @@ def subproblem(task: str, call_index: int = -1, overrides: dict[str, Any] | None
     from worker.planning.solve import Planner
 
     calls, _ = capture(load_scenario(task, overrides))
+    if not -len(calls) <= call_index < len(calls):
+        raise SystemExit(f"--call {call_index}: {task} made IPOPT calls 0-{len(calls) - 1}")
     call = calls[call_index]
     planner = Planner(Scenario.model_validate_json(call.scenario), call.screened)
     fn = planner.solver(None, call.mode, call.final)
@@ -244,7 +246,7 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m bench.kkt", description=__doc__.split("\n")[0])
     ap.add_argument("task", nargs="?", help="a bundled scenario, e.g. disk_three_fingers")
     ap.add_argument("--call", type=int, default=-1, help="which IPOPT call (default: the last)")
-    ap.add_argument("--iterations", type=int, default=25, help="IPOPT iterations a variant")
+    ap.add_argument("--iterations", type=at_least(1), default=25, help="IPOPT iterations a variant")
     ap.add_argument("--variant", action="append", default=[], help="JSON, see above")
     ap.add_argument("--set", dest="sets", action="append", default=[], help="key=value")
     ap.add_argument("--child", type=Path, help=argparse.SUPPRESS)

@@ -21,7 +21,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from bench.common import parse_overrides_or_exit, run_child
+from bench.common import at_least, parse_overrides_or_exit, run_child
 
 _NUMBER = r"([-+]?\d+(?:\.\d*)?(?:[DEde][-+]?\d+)?)"
 _PATTERNS = {
@@ -144,7 +144,12 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m bench.mumps", description=__doc__.split("\n")[0])
     ap.add_argument("task", help="a bundled scenario, e.g. capsule_gripper")
     ap.add_argument("--set", dest="sets", action="append", default=[], metavar="KEY=JSON")
-    ap.add_argument("--timeout", type=float, default=1800.0, help="seconds for the solve")
+    ap.add_argument(
+        "--timeout",
+        type=at_least(0, float, strict=True),
+        default=1800.0,
+        help="seconds for the solve",
+    )
     args = ap.parse_args(argv)
     overrides = _overrides(args.task, args.sets)
     with tempfile.TemporaryDirectory(prefix="ecplan-mumps-") as tmp:

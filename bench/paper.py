@@ -28,6 +28,7 @@ from typing import Any
 
 from bench.common import (
     ChildRun,
+    at_least,
     child_env,
     cpu_probe,
     fmt_probes,
@@ -585,16 +586,20 @@ def write(res: dict[str, Any], md: Path | None, js: Path | None) -> None:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m bench.paper", description=__doc__.split("\n")[0])
     ap.add_argument("--tasks", help="comma-separated scenario names (default: paper tasks)")
-    ap.add_argument("--runs", "-R", type=int, default=3)
-    ap.add_argument("--baseline-runs", type=int, help="default: --runs; 0 skips the baseline")
+    ap.add_argument("--runs", "-R", type=at_least(1), default=3)
+    ap.add_argument(
+        "--baseline-runs", type=at_least(0), help="default: --runs; 0 skips the baseline"
+    )
     ap.add_argument(
         "--linear-solvers",
         default="",
         help="'auto' (every one that loads), a comma list, or empty (MUMPS only, default)",
     )
-    ap.add_argument("--solver-runs", type=int, default=1)
+    ap.add_argument("--solver-runs", type=at_least(1), default=1)
     ap.add_argument("--set", dest="sets", action="append", default=[], help="key=value")
-    ap.add_argument("--timeout", type=float, default=1800.0, help="per run, seconds")
+    ap.add_argument(
+        "--timeout", type=at_least(0, float, strict=True), default=1800.0, help="per run, seconds"
+    )
     ap.add_argument(
         "--perturb",
         type=float,
@@ -613,7 +618,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--render", type=Path, help="print the tables of an earlier --json file")
     a = ap.parse_args(argv)
     if a.render:
-        print(markdown(from_json(json.loads(a.render.read_text()))))
+        try:
+            print(markdown(from_json(json.loads(a.render.read_text()))))
+        except (OSError, ValueError, KeyError, TypeError) as exc:
+            why = exc.strerror if isinstance(exc, OSError) else f"{type(exc).__name__}: {exc}"
+            print(f"--render {a.render}: not a --json file of bench.paper ({why})", file=sys.stderr)
+            return 2
         return 0
     if a.tasks:
         names = [t.strip() for t in a.tasks.split(",") if t.strip()]

@@ -33,7 +33,7 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from bench.common import parse_overrides_or_exit
+from bench.common import at_least, parse_overrides_or_exit
 from worker.planning.scenario import Scenario
 from worker.planning.solve import Planner
 
@@ -312,7 +312,9 @@ def main(argv: list[str] | None = None) -> int:
     cap = sub.add_parser("capture", help="solve a task once and keep its IPOPT calls")
     cap.add_argument("task")
     cap.add_argument("out", type=Path)
-    cap.add_argument("--seed", type=int, default=0, help="guesses perturbed by 1e-12 (0: none)")
+    cap.add_argument(
+        "--seed", type=at_least(0), default=0, help="guesses perturbed by 1e-12 (0: none)"
+    )
     cap.add_argument("--set", dest="sets", action="append", default=[], help="key=value")
     run = sub.add_parser("run", help="replay one captured call with option variants")
     run.add_argument("calls", type=Path)
@@ -331,7 +333,9 @@ def main(argv: list[str] | None = None) -> int:
     cur = sub.add_parser("curvature", help="a captured call's Hessian by constraint group")
     cur.add_argument("calls", type=Path)
     cur.add_argument("index", type=int)
-    cur.add_argument("--stop", type=int, default=50, help="IPOPT iterations before the split")
+    cur.add_argument(
+        "--stop", type=at_least(1), default=50, help="IPOPT iterations before the split"
+    )
     a = ap.parse_args(argv)
     if a.cmd == "capture":
         if a.seed:

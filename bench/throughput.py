@@ -32,6 +32,8 @@ from typing import Any
 from bench.common import (
     ROOT,
     THREAD_ENV,
+    at_least,
+    count_list,
     cpu_probe,
     fmt_probes,
     header,
@@ -224,12 +226,16 @@ def markdown(m: dict[str, Any], body: dict[str, Any], rows: list[dict[str, Any]]
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m bench.throughput")
-    ap.add_argument("-K", "--jobs", type=int, default=8)
+    ap.add_argument("-K", "--jobs", type=at_least(1), default=8)
     ap.add_argument("--scenario", default="disk_push_small")
     ap.add_argument("--set", dest="sets", action="append", default=[], help="key=value")
-    ap.add_argument("--workers", default="1,2", help="comma list of worker counts")
-    ap.add_argument("--rounds", type=int, default=1, help="measure every worker count R times")
-    ap.add_argument("--timeout", type=float, default=1800.0)
+    ap.add_argument(
+        "--workers", type=count_list, default=[1, 2], help="comma list of worker counts"
+    )
+    ap.add_argument(
+        "--rounds", type=at_least(1), default=1, help="measure every worker count R times"
+    )
+    ap.add_argument("--timeout", type=at_least(0, float, strict=True), default=1800.0)
     ap.add_argument("--markdown", type=Path)
     ap.add_argument("--json", type=Path)
     a = ap.parse_args(argv)
@@ -239,7 +245,7 @@ def main(argv: list[str] | None = None) -> int:
         body["overrides"] = overrides
     m = machine()
     rows = []
-    for w in schedule([int(x) for x in a.workers.split(",")], a.rounds):
+    for w in schedule(a.workers, a.rounds):
         rows.append(measure(w, a.jobs, body, a.timeout))
         print(json.dumps(rows[-1]), file=sys.stderr, flush=True)
     after = tuple(round(x, 2) for x in os.getloadavg())

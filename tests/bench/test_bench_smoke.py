@@ -421,3 +421,35 @@ def test_every_tool_refuses_unknown_tasks_and_malformed_overrides_with_status_2(
     assert "no_such_task: --set 'horizon.N': expected key=value" in err
     assert "no_such_task: 'no_such_task' is neither a bundled scenario" in err
     assert list(tmp_path.iterdir()) == []  # nothing captured, no stack started
+
+
+@pytest.mark.parametrize(
+    "module, args, why",
+    [
+        ("bench.paper", ["--runs", "0"], "argument --runs/-R: must be >= 1: 0"),
+        ("bench.paper", ["--baseline-runs", "-1"], "argument --baseline-runs: must be >= 0: -1"),
+        ("bench.paper", ["--timeout", "0"], "argument --timeout: must be > 0: 0"),
+        ("bench.throughput", ["-K", "0"], "argument -K/--jobs: must be >= 1: 0"),
+        ("bench.throughput", ["--workers", "1,0"], "argument --workers: must be >= 1: 0"),
+        ("bench.throughput", ["--rounds", "x"], "argument --rounds: not a number: 'x'"),
+        ("bench.kkt", ["disk_push_small", "--iterations", "0"], "must be >= 1: 0"),
+        ("bench.mumps", ["disk_push_small", "--timeout", "-5"], "must be > 0: -5"),
+        ("bench.replay", ["curvature", "c.pkl", "0", "--stop", "0"], "must be >= 1: 0"),
+    ],
+)
+def test_counts_and_times_out_of_range_are_refused_by_their_option(module, args, why, capsys):
+    import importlib
+
+    with pytest.raises(SystemExit) as exc:
+        importlib.import_module(module).main(args)
+    assert exc.value.code == 2
+    assert why in capsys.readouterr().err
+
+
+def test_render_of_a_file_that_is_not_a_benchmarks_json_says_so(tmp_path, capsys):
+    from bench.paper import main
+
+    (tmp_path / "e.json").write_text("{}")
+    for path, why in [("none.json", "No such file or directory"), ("e.json", "KeyError")]:
+        assert main(["--render", str(tmp_path / path)]) == 2
+        assert "not a --json file of bench.paper" in (err := capsys.readouterr().err) and why in err
