@@ -180,3 +180,22 @@ def test_worker_precompiles_its_scenarios_before_it_starts(tmp_path, monkeypatch
     r = CliRunner().invoke(app, ["worker", "--precompile", str(scenario), "--precompile", "nope"])
     assert r.exit_code == 2 and len(execs) == 1
     assert sorted(cache.glob("*.so")) == before
+
+
+def test_ports_out_of_range_are_refused_before_anything_starts(tmp_path):
+    from typer.testing import CliRunner
+
+    from worker.cli import app
+
+    cases = [
+        ["serve", "--port", "70000", "--data-dir", str(tmp_path / "d")],
+        ["serve", "--viewer-port", "0", "--data-dir", str(tmp_path / "d")],
+        ["api", "--port", "0"],
+        ["viewer", "--port", "65536"],
+        ["view", str(tmp_path / "r.json"), "--port", "-1"],
+    ]
+    for args in cases:
+        r = CliRunner().invoke(app, args)
+        assert r.exit_code == 2, (args, r.output)
+        assert "Invalid value for '--" in " ".join(r.output.split()), r.output
+    assert not (tmp_path / "d").exists()

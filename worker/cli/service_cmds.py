@@ -147,7 +147,7 @@ def register(app: typer.Typer) -> None:
     @app.command()
     def api(
         host: Annotated[str, typer.Option(help="Interface to bind.")] = "127.0.0.1",
-        port: Annotated[int, typer.Option(help="API port.")] = 8000,
+        port: Annotated[int, typer.Option(help="API port.", min=1, max=65535)] = 8000,
         log_level: Annotated[str, typer.Option()] = "info",
     ) -> None:
         """Run the REST API (uvicorn). Configuration: ECPLAN_* environment variables."""
@@ -195,8 +195,8 @@ def register(app: typer.Typer) -> None:
     @app.command()
     def serve(
         host: Annotated[str, typer.Option(help="Interface for API and viewer.")] = "127.0.0.1",
-        port: Annotated[int, typer.Option(help="API port.")] = 8000,
-        viewer_port: Annotated[int, typer.Option(help="Viewer port.")] = 8080,
+        port: Annotated[int, typer.Option(help="API port.", min=1, max=65535)] = 8000,
+        viewer_port: Annotated[int, typer.Option(help="Viewer port.", min=1, max=65535)] = 8080,
         workers: Annotated[int, typer.Option("--workers", "-w", min=1)] = 1,
         data_dir: Annotated[Path, typer.Option(help="Results and the private Redis.")] = Path(
             "data"

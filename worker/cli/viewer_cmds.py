@@ -39,7 +39,7 @@ def viewer(
         "http://127.0.0.1:8000"
     ),
     host: Annotated[str, typer.Option("--host")] = "127.0.0.1",
-    port: Annotated[int, typer.Option("--port", "-p")] = 8080,
+    port: Annotated[int, typer.Option("--port", "-p", min=1, max=65535)] = 8080,
     job: Annotated[str | None, typer.Option("--job", help="Open this job id in new tabs.")] = None,
     api_key: Annotated[
         str | None, typer.Option("--api-key", envvar="ECPLAN_API_KEY", help="Bearer key.")
@@ -57,7 +57,7 @@ def viewer(
 def view(
     result_file: Annotated[Path, typer.Argument(help="A result JSON written by `ecplan plan`.")],
     host: Annotated[str, typer.Option("--host")] = "127.0.0.1",
-    port: Annotated[int, typer.Option("--port", "-p")] = 8080,
+    port: Annotated[int, typer.Option("--port", "-p", min=1, max=65535)] = 8080,
     export: Annotated[
         Path | None,
         typer.Option("--export", help="Write a self-contained .html or .viser and exit."),
