@@ -9,8 +9,10 @@ from functools import lru_cache
 from pathlib import Path
 from typing import Literal
 
-from pydantic import Field
+from pydantic import Field, ValidationError, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
+
+REDIS_SCHEMES = ("redis://", "rediss://", "unix://")
 
 
 class CommonSettings(BaseSettings):
@@ -48,6 +50,23 @@ class CommonSettings(BaseSettings):
     )
     cancel_poll_s: float = Field(0.2, gt=0, description="How often a solve checks its flag.")
 
+    @model_validator(mode="after")
+    def _consistent(self) -> CommonSettings:
+        """Settings that are valid one by one but not together, named by their variables."""
+        problems = []
+        if not self.redis_url.startswith(REDIS_SCHEMES):
+            problems.append(
+                f"ECPLAN_REDIS_URL {self.redis_url!r} must start with {', '.join(REDIS_SCHEMES)}"
+            )
+        if self.heartbeat_s >= self.stale_after_s:
+            problems.append(
+                f"ECPLAN_HEARTBEAT_S {self.heartbeat_s:g} must be below ECPLAN_STALE_AFTER_S "
+                f"{self.stale_after_s:g}: the reaper would take running jobs for dead ones"
+            )
+        if problems:
+            raise ValueError("; ".join(problems))
+        return self
+
     @property
     def celery_broker_url(self) -> str:
         if self.broker_url:
@@ -59,6 +78,23 @@ class CommonSettings(BaseSettings):
         if self.visibility_timeout_s is not None:
             return self.visibility_timeout_s
         return self.time_limit_max_s + 2 * self.time_limit_margin_s + 60.0
+
+
+def settings_problems(*models: type[BaseSettings]) -> list[str]:
+    """What is wrong with the ``ECPLAN_*`` environment for each settings class, one line per
+    problem, each naming its variable (empty: they all load)."""
+    out: list[str] = []
+    for model in models:
+        try:
+            model()
+        except ValidationError as exc:
+            for err in exc.errors():
+                if err["loc"]:
+                    var = f"ECPLAN_{str(err['loc'][0]).upper()}"
+                    out.append(f"{var}: {err['msg']} (got {err.get('input')!r})")
+                else:  # _consistent: the message names its variables
+                    out += str(err["msg"]).removeprefix("Value error, ").split("; ")
+    return sorted(set(out), key=out.index)
 
 
 def redis_to_celery_url(url: str) -> str:

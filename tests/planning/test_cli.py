@@ -199,3 +199,31 @@ def test_ports_out_of_range_are_refused_before_anything_starts(tmp_path):
         assert r.exit_code == 2, (args, r.output)
         assert "Invalid value for '--" in " ".join(r.output.split()), r.output
     assert not (tmp_path / "d").exists()
+
+
+def test_invalid_configuration_is_refused_naming_each_variable(tmp_path, monkeypatch):
+    from typer.testing import CliRunner
+
+    from worker.cli import app
+
+    for k in [k for k in os.environ if k.startswith("ECPLAN_")]:
+        monkeypatch.delenv(k)
+    cases = [
+        ({"ECPLAN_HEARTBEAT_S": "abc"}, "ECPLAN_HEARTBEAT_S: Input should be a valid number"),
+        (
+            {"ECPLAN_HEARTBEAT_S": "40"},
+            "ECPLAN_HEARTBEAT_S 40 must be below ECPLAN_STALE_AFTER_S 30",
+        ),
+        (
+            {"ECPLAN_REDIS_URL": "localhost:6379"},
+            "ECPLAN_REDIS_URL 'localhost:6379' must start with",
+        ),
+        ({"ECPLAN_MAX_BODY_BYTES": "1"}, "ECPLAN_MAX_BODY_BYTES: Input should be greater than or"),
+    ]
+    for env, why in cases:
+        for cmd in (["api"], ["worker"], ["serve", "--data-dir", str(tmp_path / "d")]):
+            if "MAX_BODY" in why and cmd == ["worker"]:
+                continue  # an API setting: the worker does not read it
+            r = CliRunner().invoke(app, cmd, env=env)
+            assert r.exit_code == 2 and why in r.output, (cmd, env, r.output)
+    assert not (tmp_path / "d").exists()

@@ -17,7 +17,11 @@ SMALL = {"scenario": "disk_push_small", "overrides": {"horizon.N": 10}}
 @pytest.fixture()
 def settings(redis_url, monkeypatch):
     s = CommonSettings(
-        redis_url=redis_url, max_deliveries=2, stale_after_s=1.0, event_min_interval_s=0.0
+        redis_url=redis_url,
+        max_deliveries=2,
+        stale_after_s=1.0,
+        heartbeat_s=0.2,
+        event_min_interval_s=0.0,
     )
     monkeypatch.setattr(tasks, "common_settings", lambda: s)
     tasks._clients.clear()

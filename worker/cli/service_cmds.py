@@ -143,6 +143,21 @@ def _wait_ready(url: str, procs: list[subprocess.Popen], timeout: float = 90.0) 
     return True
 
 
+def settings_or_exit(api: bool) -> None:
+    """Exit 2 naming each ``ECPLAN_*`` variable that is invalid (alone or with another), before
+    a process starts that would die on it with a traceback, or run with it."""
+    from worker.settings import CommonSettings, settings_problems
+
+    models: list[type] = [CommonSettings]
+    if api:
+        from service.config import ApiSettings
+
+        models.append(ApiSettings)
+    if problems := settings_problems(*models):
+        typer.echo("invalid configuration:\n" + "\n".join(f"  {p}" for p in problems), err=True)
+        raise typer.Exit(2)
+
+
 def register(app: typer.Typer) -> None:
     @app.command()
     def api(
@@ -151,6 +166,7 @@ def register(app: typer.Typer) -> None:
         log_level: Annotated[str, typer.Option()] = "info",
     ) -> None:
         """Run the REST API (uvicorn). Configuration: ECPLAN_* environment variables."""
+        settings_or_exit(api=True)
         os.execv(sys.executable, api_argv(host, port, log_level))
 
     @app.command()
@@ -173,6 +189,7 @@ def register(app: typer.Typer) -> None:
         before it starts (loaded there if another worker has done so): a solve compiles only
         what fits beside its stages, so A.2's coarse grid would otherwise run tcc's slower
         build in every solve."""
+        settings_or_exit(api=False)
         os.environ.update(THREAD_ENV)
         if precompile:
             from worker.cli import compile_into_cache, load_or_exit
@@ -217,6 +234,7 @@ def register(app: typer.Typer) -> None:
         started. With --precompile the scenarios are compiled once, after the API is up
         (jobs queue meanwhile) and before the workers start, as ``ecplan worker
         --precompile`` does."""
+        settings_or_exit(api=True)
         scenarios = []
         if precompile:  # every one validated, and the cache on, before anything starts
             from worker.cli import load_or_exit, require_compile_cache
