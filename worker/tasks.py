@@ -224,10 +224,19 @@ def run_job(job_id: str, worker_name: str, settings: CommonSettings | None = Non
     # as in the stored result's JSON (NaN as "NaN": model_dump would keep the float, which
     # the strict JSON encoder of the job record refuses, and the job would never finish)
     report = json.loads(result.report.model_dump_json()) if result is not None else None
+    unstored = None
     if result is not None:
-        store_result(r, job_id, result.model_dump_json(), s)
+        try:
+            store_result(r, job_id, result.model_dump_json(), s)
+        except (redis.ConnectionError, redis.TimeoutError):
+            raise  # the job stays running; the reaper re-queues it once Redis is back
+        except Exception as exc:  # a full disk, an unwritable data dir, Redis out of memory
+            log.error("job %s: storing its result failed:\n%s", job_id, traceback.format_exc())
+            unstored = f"the solve ended but its result could not be stored: {exc!r}"
     note = None
-    if reporter.cancelled:
+    if unstored is not None:
+        state, error = jobs.FAILED, unstored  # the report is kept in the job record
+    elif reporter.cancelled:
         state, error = jobs.CANCELLED, None
     # stopped by the time limit, unless an earlier guess (solver.guesses) converged before it
     elif reporter.timed_out and not (result is not None and result.report.success):

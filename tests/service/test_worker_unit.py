@@ -245,3 +245,21 @@ def test_a_converged_solve_whose_checks_fail_is_not_converged_naming_the_checks(
         "IPOPT converged, but independent checks failed: "
         f"{first['name']} {first['value']:.3g} > {first['tolerance']:.3g}"
     )
+
+
+def test_a_result_that_cannot_be_stored_fails_the_job_and_keeps_its_report(
+    client, r, settings, monkeypatch, tmp_path
+):
+    """A data dir that is a file (as a full or read-only disk): the job failed at once with
+    the reason and the report; before, the exception left it running for the reaper to
+    re-solve until it gave up, report lost."""
+    blocked = tmp_path / "data"
+    blocked.write_text("not a directory")
+    disk = settings.model_copy(update={"result_store": "disk", "data_dir": blocked})
+    monkeypatch.setattr(tasks, "common_settings", lambda: disk)
+    job_id = client.post("/v1/plans", json=SMALL).json()["id"]
+    assert tasks.run_job(job_id, "w@x", disk) == "failed"
+    job = client.get(f"/v1/plans/{job_id}").json()
+    assert job["state"] == "failed" and job["report"]["success"] is True
+    assert job["error"].startswith("the solve ended but its result could not be stored: ")
+    assert job_id not in r.smembers(jobs.RUNNING_SET)
