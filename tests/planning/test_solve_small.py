@@ -130,6 +130,22 @@ def test_a_world_without_gravity_is_planned_and_checked():
     assert res.body("O").q[0][1] == sc.objects[0].pose.y
 
 
+def test_solve_scenario_takes_a_dict_or_a_name_and_validates_a_changed_scenario():
+    from worker.planning.library import scenario_dict
+    from worker.planning.scenario import ScenarioError
+
+    data = scenario_dict("disk_push_small")
+    data["horizon"]["N"] = 10
+    assert solve_scenario(data).report.success
+    assert solve_scenario("disk_push_small").scenario.horizon.N == 20
+    sc = load_scenario("disk_push_small")
+    sc.horizon.N = 1  # pydantic does not validate assignments
+    with pytest.raises(ScenarioError, match=r"horizon\.N must be in \[2, 2000\]"):
+        solve_scenario(sc)
+    with pytest.raises(TypeError, match="not int"):
+        solve_scenario(42)
+
+
 def test_non_convergence_is_reported_not_raised():
     sc = load_scenario("disk_push_small", {"solver.max_iter": 3})
     r = solve_scenario(sc)

@@ -6,6 +6,7 @@ that needs casadi is imported lazily by ``solve_scenario``.
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
@@ -13,11 +14,17 @@ if TYPE_CHECKING:
     from worker.planning.scenario import Scenario
 
 
-def solve_scenario(scenario: Scenario, on_iteration: Any = None, processes: int = 1) -> PlanResult:
-    """Plan ``scenario``; never raises on non-convergence (see ``worker.planning.solve``)."""
+def solve_scenario(
+    scenario: Scenario | Mapping[str, Any] | str, on_iteration: Any = None, processes: int = 1
+) -> PlanResult:
+    """Plan ``scenario``: a Scenario, a dict of scenario JSON, or a bundled scenario's name
+    (or a JSON file's path), validated here in any case (a ScenarioError names every
+    problem's JSON path: a Scenario changed after its validation is checked again). Never
+    raises on non-convergence (see ``worker.planning.solve``)."""
+    from worker.planning.library import as_scenario
     from worker.planning.solve import solve_scenario as _solve
 
-    return _solve(scenario, on_iteration=on_iteration, processes=processes)
+    return _solve(as_scenario(scenario), on_iteration=on_iteration, processes=processes)
 
 
 __all__ = ["solve_scenario"]

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import json
-from collections.abc import Iterable
+from collections.abc import Iterable, Mapping
 from importlib import resources
 from pathlib import Path
 from typing import Any
@@ -67,6 +67,20 @@ def scenario_problems(name_or_path: str, items: Iterable[str] = ()) -> list[str]
     except ScenarioError as exc:
         out += [str(e["message"]) for e in exc.errors]
     return out
+
+
+def as_scenario(scenario: Scenario | Mapping[str, Any] | str) -> Scenario:
+    """``scenario`` validated now, whatever it came as: a Scenario (which may have been
+    changed since it was validated: pydantic does not check assignments), a dict of scenario
+    JSON, or a bundled scenario's name or a JSON file's path. Raises ScenarioError with the
+    JSON paths of every problem, or TypeError for anything else."""
+    if isinstance(scenario, Scenario):
+        return parse_scenario(scenario.model_dump(mode="json"))
+    if isinstance(scenario, Mapping):
+        return parse_scenario(dict(scenario))
+    if isinstance(scenario, str):
+        return load_scenario(scenario)
+    raise TypeError(f"a Scenario, a dict of scenario JSON or a name, not {type(scenario).__name__}")
 
 
 def load_scenario(name_or_path: str, overrides: dict[str, Any] | None = None) -> Scenario:
