@@ -146,6 +146,15 @@ def test_solve_scenario_takes_a_dict_or_a_name_and_validates_a_changed_scenario(
         solve_scenario(42)
 
 
+def test_bodies_and_contacts_are_looked_up_by_name_and_a_wrong_one_is_named(small):
+    r, _ = small
+    assert r.body("O").name == "O" and r.contact("H0-O").name == "H0-O"
+    with pytest.raises(KeyError, match="no body 'Q': O, H0"):
+        r.body("Q")
+    with pytest.raises(KeyError, match="no contact 'O-H0': H0-O, O-floor"):
+        r.contact("O-H0")
+
+
 def test_non_convergence_is_reported_not_raised():
     sc = load_scenario("disk_push_small", {"solver.max_iter": 3})
     r = solve_scenario(sc)

@@ -219,7 +219,16 @@ class PlanResult(Model):
         return None
 
     def body(self, name: str) -> BodyTrajectory:
-        return next(b for b in self.trajectory.bodies if b.name == name)
+        """The trajectory of the object or manipulator ``name``; KeyError naming those there are."""
+        for b in self.trajectory.bodies:
+            if b.name == name:
+                return b
+        raise KeyError(f"no body {name!r}: {', '.join(b.name for b in self.trajectory.bodies)}")
 
     def contact(self, name: str) -> ContactTrajectory:
-        return next(c for c in self.trajectory.contacts if c.name == name)
+        """The contact ``name`` (``a-b``, e.g. ``H0-O``); KeyError naming those there are."""
+        for c in self.trajectory.contacts:
+            if c.name == name:
+                return c
+        names = ", ".join(c.name for c in self.trajectory.contacts)
+        raise KeyError(f"no contact {name!r}: {names}")
