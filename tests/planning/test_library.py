@@ -41,3 +41,14 @@ def test_problems_name_the_scenario_the_items_and_the_paths(tmp_path):
         "--set 'x': expected key=value, e.g. horizon.N=40",
         "horizon.N must be in [2, 2000]",
     ]
+
+
+def test_a_scenario_file_that_cannot_be_read_is_named_with_why(tmp_path):
+    (tmp_path / "dir.json").mkdir()
+    (tmp_path / "bin.json").write_bytes(b"\xff\xfe{}")
+    assert scenario_problems(str(tmp_path / "dir.json")) == [
+        f"{tmp_path / 'dir.json'}: cannot be read (Is a directory)"
+    ]
+    assert scenario_problems(str(tmp_path / "bin.json")) == [
+        f"{tmp_path / 'bin.json'}: not UTF-8 text, so not JSON (invalid start byte)"
+    ]

@@ -90,10 +90,18 @@ def load_scenario(name_or_path: str, overrides: dict[str, Any] | None = None) ->
         data = scenario_dict(name_or_path)
     elif p.suffix == ".json" and p.exists():
         try:
-            data = json.loads(p.read_text())
+            data = json.loads(p.read_text(encoding="utf-8"))
         except json.JSONDecodeError as exc:
             raise ScenarioError(
                 [{"path": "$", "message": f"{p}: not valid JSON ({exc})"}]
+            ) from None
+        except UnicodeDecodeError as exc:
+            raise ScenarioError(
+                [{"path": "$", "message": f"{p}: not UTF-8 text, so not JSON ({exc.reason})"}]
+            ) from None
+        except OSError as exc:  # a directory, no permission
+            raise ScenarioError(
+                [{"path": "$", "message": f"{p}: cannot be read ({exc.strerror})"}]
             ) from None
     else:
         raise KeyError(
