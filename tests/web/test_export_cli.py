@@ -111,7 +111,11 @@ def test_figure_refuses_what_it_cannot_draw_or_write_before_drawing(result_file,
 def test_cli_rejects_a_file_that_is_not_a_result(tmp_path):
     bad = tmp_path / "bad.json"
     bad.write_text('{"hello": 1}')
-    for cmd in (["figure", str(bad)], ["view", str(bad)], ["view", str(tmp_path / "none.json")]):
+    binary = tmp_path / "bin.json"
+    binary.write_bytes(b"\xff\xfe")
+    cmds = [["figure", str(bad)], ["view", str(bad)], ["view", str(tmp_path / "none.json")]]
+    cmds += [["check", str(binary)], ["view", str(tmp_path)]]
+    for cmd in cmds:
         r = CliRunner().invoke(cli, cmd)
         assert r.exit_code == 2, (cmd, r.output)
 

@@ -19,9 +19,12 @@ def load_result(path: Path):  # noqa: ANN202 - PlanResult, imported lazily
     from worker.planning.scenario import format_errors
 
     try:
-        text = path.read_text()
+        text = path.read_text(encoding="utf-8")
     except OSError as exc:
         typer.echo(f"cannot read {path}: {exc.strerror or exc}", err=True)
+        raise typer.Exit(2) from None
+    except UnicodeDecodeError as exc:
+        typer.echo(f"{path} is not an ecplan result: not UTF-8 text ({exc.reason})", err=True)
         raise typer.Exit(2) from None
     try:
         return PlanResult.model_validate_json(text)
