@@ -234,10 +234,10 @@ def run_job(job_id: str, worker_name: str, settings: CommonSettings | None = Non
             log.error("job %s: storing its result failed:\n%s", job_id, traceback.format_exc())
             unstored = f"the solve ended but its result could not be stored: {exc!r}"
     note = None
-    if unstored is not None:
-        state, error = jobs.FAILED, unstored  # the report is kept in the job record
-    elif reporter.cancelled:
+    if reporter.cancelled:
         state, error = jobs.CANCELLED, None
+    elif unstored is not None:
+        state, error = jobs.FAILED, unstored  # the report is kept in the job record
     # stopped by the time limit, unless an earlier guess (solver.guesses) converged before it
     elif reporter.timed_out and not (result is not None and result.report.success):
         state, error = jobs.FAILED, f"time limit of {time_limit:g} s exceeded"
