@@ -50,8 +50,9 @@ def test_waypoint_path_passes_the_points_at_rest_and_holds_outside():
         ({"H0": [{"t": 1, "q": [5.0, 0.3]}]}, "guess.waypoints.H0[0].q [5.0, 0.3] lies outside"),
         (
             {"O": [{"t": 2, "q": [0, 0, 0]}, {"t": 1, "q": [0, 0, 0]}]},
-            "waypoint times must be strictly increasing",
+            "guess.waypoints.O[1].t = 1.0 is not after guess.waypoints.O[0].t = 2.0",
         ),
+        ({"O": []}, "guess.waypoints.O has no waypoints"),
     ],
 )
 def test_bad_waypoints_name_their_json_path(waypoints, expected):

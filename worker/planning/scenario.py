@@ -642,18 +642,6 @@ class Guess(Model):
 
     waypoints: dict[str, list[GuessPoint]] = Field(default_factory=dict)
 
-    @field_validator("waypoints")
-    @classmethod
-    def _increasing(cls, v: dict[str, list[GuessPoint]]) -> dict[str, list[GuessPoint]]:
-        for name, pts in v.items():
-            if not pts:
-                raise PydanticCustomError("empty", f"'{name}' has no waypoints")
-            if any(b.t <= a.t for a, b in zip(pts, pts[1:], strict=False)):
-                raise PydanticCustomError(
-                    "order", f"'{name}': waypoint times must be strictly increasing"
-                )
-        return v
-
 
 class Relaxation(Model):
     """Homotopy on the complementarity conditions of the time-stepping model, each solve
@@ -1368,9 +1356,16 @@ def _guess_problems(s: Scenario) -> list[str]:
         if b is None:
             problems.append(f"{where} names unknown body '{name}'")
             continue
+        if not pts:
+            problems.append(f"{where} has no waypoints")
         nq = len(COORDS[b.type])
         for k, p in enumerate(pts):
             at = f"{where}[{k}]"
+            if k > 0 and p.t <= pts[k - 1].t:
+                problems.append(
+                    f"{at}.t = {p.t} is not after {where}[{k - 1}].t = {pts[k - 1].t} "
+                    "(waypoint times increase)"
+                )
             if len(p.q) != nq:
                 problems.append(f"{at}.q has {len(p.q)} values, a {b.type} has {nq}")
                 continue
