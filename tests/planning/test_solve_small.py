@@ -155,6 +155,25 @@ def test_bodies_and_contacts_are_looked_up_by_name_and_a_wrong_one_is_named(smal
         r.contact("O-H0")
 
 
+def test_a_plan_is_sampled_at_any_time_not_indexed_by_knot(small):
+    r, _ = small
+    t, q, v = r.trajectory.t, r.body("O").q, r.body("H0").v
+    assert r.sample("O", t[3]) == q[3] and r.sample("H0", t[-1], "v") == v[-1]
+    mid = 0.25 * t[3] + 0.75 * t[4]
+    between = [0.25 * a + 0.75 * b for a, b in zip(q[3], q[4], strict=True)]
+    assert r.sample("O", mid) == pytest.approx(between)
+    assert r.sample("O", np.array([t[0], mid])) == [q[0], r.sample("O", mid)]  # numpy times too
+    normal = r.contact("H0-O").normal
+    assert r.sample_contact("H0-O", [t[0], mid, t[4], t[-1]]) == [
+        normal[0],
+        normal[3],
+        normal[4],
+        normal[-1],
+    ]  # constant over an interval, a knot starts its own, t_N ends the last
+    with pytest.raises(ValueError, match=r"t = 2.5 lies outside the plan's horizon \[0.0, 2.0\]"):
+        r.sample("O", 2.5)
+
+
 def test_non_convergence_is_reported_not_raised():
     sc = load_scenario("disk_push_small", {"solver.max_iter": 3})
     r = solve_scenario(sc)

@@ -10,7 +10,10 @@ normal) at the end knot t_{k+1}, where the backward-Euler scheme evaluates it.
 
 from __future__ import annotations
 
-from typing import Literal
+import bisect
+import numbers
+from collections.abc import Sequence
+from typing import Literal, overload
 
 from pydantic import BaseModel, ConfigDict, Field
 
@@ -224,6 +227,51 @@ class PlanResult(Model):
             if b.name == name:
                 return b
         raise KeyError(f"no body {name!r}: {', '.join(b.name for b in self.trajectory.bodies)}")
+
+    @overload
+    def sample(self, name: str, t: float, what: Literal["q", "v"] = "q") -> list[float]: ...
+    @overload
+    def sample(
+        self, name: str, t: Sequence[float], what: Literal["q", "v"] = "q"
+    ) -> list[list[float]]: ...
+    def sample(
+        self, name: str, t: float | Sequence[float], what: Literal["q", "v"] = "q"
+    ) -> list[float] | list[list[float]]:
+        """Body ``name``'s configuration (``q``) or velocity (``v``) at time(s) ``t`` in
+        [t_0, t_N]: linear between the knots, as the plan moves within an interval (both
+        transcriptions advance q by h times one velocity over it). One list of its
+        coordinates (``body(name).coordinates``) per time."""
+        values = getattr(self.body(name), what)
+
+        def at(time: float) -> list[float]:
+            k, w = self._interval(float(time))
+            return [(1 - w) * a + w * b for a, b in zip(values[k], values[k + 1], strict=True)]
+
+        return at(t) if isinstance(t, numbers.Real) else [at(x) for x in t]
+
+    def sample_contact(
+        self,
+        name: str,
+        t: float | Sequence[float],
+        what: Literal["normal", "tangential", "gap", "sliding_velocity"] = "normal",
+    ) -> float | list[float]:
+        """Contact ``name``'s ``what`` at time(s) ``t`` in [t_0, t_N]: the value of the
+        interval holding t (constant over it, as the NLP has it; t_N belongs to the last)."""
+        values = getattr(self.contact(name), what)
+
+        def at(time: float) -> float:
+            return values[self._interval(float(time))[0]]
+
+        return at(t) if isinstance(t, numbers.Real) else [at(x) for x in t]
+
+    def _interval(self, t: float) -> tuple[int, float]:
+        """The interval k with t_k <= t <= t_{k+1} (the last for t_N) and t's share of it;
+        ValueError outside the horizon."""
+        knots = self.trajectory.t
+        if not knots[0] <= t <= knots[-1]:
+            raise ValueError(f"t = {t} lies outside the plan's horizon [{knots[0]}, {knots[-1]}]")
+        k = min(max(bisect.bisect_right(knots, t) - 1, 0), len(knots) - 2)
+        return k, (t - knots[k]) / (knots[k + 1] - knots[k])
 
     def contact(self, name: str) -> ContactTrajectory:
         """The contact ``name`` (``a-b``, e.g. ``H0-O``); KeyError naming those there are."""
