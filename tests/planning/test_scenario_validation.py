@@ -173,6 +173,25 @@ def test_polygon_expands_into_named_edges():
     assert [e.name for e in sc.edges()] == ["P0P1", "P1P2"]
 
 
+@pytest.mark.parametrize(
+    ("points", "closed", "expected"),
+    [
+        ([[0, 0], [0, 0], [1, 0]], False, "points[1] repeats points[0]: the edge P0P1"),
+        ([[0, 0], [1, 0], [0, 0]], True, "points[0] repeats points[2]: the edge P2P0"),
+    ],
+)
+def test_a_polygon_edge_of_zero_length_is_named(points, closed, expected):
+    """Before, the edges that failed to build were dropped silently and every edge (also
+    the lone segments) went unknown: 'rest_on[0] names unknown edge floor'."""
+    data = copy.deepcopy(BASE)
+    data["environment"]["polygons"] = [{"points": points, "closed": closed}]
+    with pytest.raises(ScenarioError) as exc:
+        parse_scenario(data)
+    assert [e["message"] for e in exc.value.errors] == [
+        f"environment.polygons[0] {expected} would have zero length"
+    ]
+
+
 def test_scenario_models_import_only_pydantic():
     import subprocess
     import sys

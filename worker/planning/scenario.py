@@ -83,11 +83,27 @@ class Polygon(Model):
     prefix: str = Field("P", min_length=1, max_length=8)
     closed: bool = False
 
-    def edges(self) -> list[Segment]:
+    @model_validator(mode="after")
+    def _no_zero_length_edge(self) -> Polygon:
+        for i, j in self._pairs():
+            if math.dist(self.points[i], self.points[j]) < 1e-9:
+                p, q = f"{self.prefix}{i}", f"{self.prefix}{j}"
+                raise PydanticCustomError(
+                    "zero_length",
+                    "points[{j}] repeats points[{i}]: the edge {edge} would have zero length",
+                    {"i": i, "j": j, "edge": p + q},
+                )
+        return self
+
+    def _pairs(self) -> list[tuple[int, int]]:
         n = len(self.points)
         pairs = [(i, i + 1) for i in range(n - 1)]
         if self.closed and n > 2:
             pairs.append((n - 1, 0))
+        return pairs
+
+    def edges(self) -> list[Segment]:
+        pairs = self._pairs()
         return [
             Segment(name=f"{self.prefix}{i}{self.prefix}{j}", a=self.points[i], b=self.points[j])
             for i, j in pairs
