@@ -48,6 +48,17 @@ def at_least(lo: float, kind: type = int, strict: bool = False) -> Callable[[str
     return parse
 
 
+def json_object(text: str) -> dict[str, Any]:
+    """An argparse ``type``: a JSON object (a ``--variant``)."""
+    try:
+        value = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise argparse.ArgumentTypeError(f"not JSON ({exc.msg} at {exc.pos}): {text}") from None
+    if not isinstance(value, dict):
+        raise argparse.ArgumentTypeError(f"expected a JSON object: {text}")
+    return value
+
+
 def count_list(text: str) -> list[int]:
     """An argparse ``type``: a comma list of counts >= 1 (e.g. worker counts ``1,2``)."""
     out = [at_least(1)(x.strip()) for x in text.split(",") if x.strip()]

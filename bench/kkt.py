@@ -39,7 +39,7 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from bench.common import ROOT, at_least, child_env, parse_overrides_or_exit
+from bench.common import ROOT, at_least, child_env, json_object, parse_overrides_or_exit
 from bench.mumps import parse_mumps
 
 
@@ -247,7 +247,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("task", nargs="?", help="a bundled scenario, e.g. disk_three_fingers")
     ap.add_argument("--call", type=int, default=-1, help="which IPOPT call (default: the last)")
     ap.add_argument("--iterations", type=at_least(1), default=25, help="IPOPT iterations a variant")
-    ap.add_argument("--variant", action="append", default=[], help="JSON, see above")
+    ap.add_argument(
+        "--variant", action="append", default=[], type=json_object, help="JSON, see above"
+    )
     ap.add_argument("--set", dest="sets", action="append", default=[], help="key=value")
     ap.add_argument("--child", type=Path, help=argparse.SUPPRESS)
     ap.add_argument("--ipopt", default="{}", help=argparse.SUPPRESS)
@@ -258,7 +260,7 @@ def main(argv: list[str] | None = None) -> int:
     if not a.task:
         ap.error("a task is needed")
     overrides = parse_overrides_or_exit([a.task], a.sets)
-    variants = [json.loads(v) for v in a.variant]
+    variants = list(a.variant)
     for v in variants:  # before the solve, which takes a while
         if v.get("eliminate") not in (None, "spring"):
             ap.error(f"unknown elimination {v['eliminate']!r} (only 'spring')")

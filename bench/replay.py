@@ -33,7 +33,7 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from bench.common import at_least, parse_overrides_or_exit
+from bench.common import at_least, json_object, parse_overrides_or_exit
 from worker.planning.scenario import Scenario
 from worker.planning.solve import Planner
 
@@ -320,7 +320,11 @@ def main(argv: list[str] | None = None) -> int:
     run.add_argument("calls", type=Path)
     run.add_argument("index", type=int)
     run.add_argument(
-        "--variant", action="append", default=[], help='extra IPOPT options as JSON, e.g. "{}"'
+        "--variant",
+        action="append",
+        default=[],
+        type=json_object,
+        help='extra IPOPT options as JSON, e.g. "{}"',
     )
     run.add_argument(
         "--param",
@@ -351,16 +355,18 @@ def main(argv: list[str] | None = None) -> int:
             )
         print(f"solve: {result.report.status}, {result.report.iterations} iterations")
         return 0
-    calls = [Call(**d) for d in pickle.loads(a.calls.read_bytes())]
+    try:
+        calls = [Call(**d) for d in pickle.loads(a.calls.read_bytes())]
+    except OSError as exc:
+        ap.error(f"{a.calls}: {exc.strerror}")
+    except (pickle.UnpicklingError, EOFError, TypeError, AttributeError) as exc:
+        ap.error(f"{a.calls}: not a file of `bench.replay capture` ({type(exc).__name__})")
     if not 0 <= a.index < len(calls):
         ap.error(f"index {a.index}: the capture holds calls 0-{len(calls) - 1}")
     if a.cmd == "curvature":
         print(curvature(calls[a.index], a.stop), end="")
         return 0
-    variants = [json.loads(v) for v in a.variant] or [{}]
-    for v in variants:
-        if not isinstance(v, dict):
-            ap.error(f"--variant {json.dumps(v)}: expected a JSON object of IPOPT options")
+    variants = a.variant or [{}]
     params = dict(a.params)
     try:
         rows = replay(calls[a.index], variants, params)

@@ -435,6 +435,10 @@ def test_every_tool_refuses_unknown_tasks_and_malformed_overrides_with_status_2(
         ("bench.kkt", ["disk_push_small", "--iterations", "0"], "must be >= 1: 0"),
         ("bench.mumps", ["disk_push_small", "--timeout", "-5"], "must be > 0: -5"),
         ("bench.replay", ["curvature", "c.pkl", "0", "--stop", "0"], "must be >= 1: 0"),
+        ("bench.kkt", ["disk_push_small", "--variant", "{bad"], "argument --variant: not JSON"),
+        ("bench.replay", ["run", "c.pkl", "0", "--variant", "[1]"], "expected a JSON object"),
+        ("bench.replay", ["run", "none.pkl", "0"], "none.pkl: No such file or directory"),
+        ("bench.replay", ["run", "/dev/null", "0"], "not a file of `bench.replay capture`"),
     ],
 )
 def test_counts_and_times_out_of_range_are_refused_by_their_option(module, args, why, capsys):
