@@ -159,7 +159,11 @@ def plan(
     scenario: Annotated[str, typer.Argument(help="Bundled scenario name or path to a JSON file.")],
     output: Annotated[
         Path | None,
-        typer.Option("--output", "-o", help="Result JSON [default: results/<name>.json]"),
+        typer.Option(
+            "--output",
+            "-o",
+            help="Result JSON (default: results/NAME.json, NAME the scenario's name).",
+        ),
     ] = None,
     quiet: Annotated[
         bool, typer.Option("--quiet", "-q", help="No progress line and no report.")
