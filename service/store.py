@@ -69,10 +69,26 @@ class JobStore:
         raw = await self.r.hgetall(jobs.job_key(job_id))
         return jobs.decode_record(raw) if raw else None
 
-    async def page(self, owner: str, offset: int, limit: int) -> tuple[int, list[dict[str, Any]]]:
+    async def page(
+        self, owner: str, offset: int, limit: int, states: frozenset[str] | None = None
+    ) -> tuple[int, list[dict[str, Any]]]:
+        """The owner's jobs, newest first, ``limit`` from ``offset`` (only those in ``states``
+        if given) and how many there are in all."""
         index = jobs.owner_index(owner)
-        total = await self.r.zcard(index)
-        ids = await self.r.zrevrange(index, offset, offset + limit - 1)
+        if states is None:
+            total = await self.r.zcard(index)
+            ids = await self.r.zrevrange(index, offset, offset + limit - 1)
+        else:  # every job's state, in one round trip: the index holds a TTL's worth of jobs
+            every = await self.r.zrevrange(index, 0, -1)
+            pipe = self.r.pipeline(transaction=False)
+            for job_id in every:
+                pipe.hget(jobs.job_key(job_id), "state")
+            found = await pipe.execute()
+            gone = [j for j, st in zip(every, found, strict=True) if st is None]
+            if gone:
+                await self.r.zrem(index, *gone)
+            matching = [j for j, st in zip(every, found, strict=True) if st in states]
+            total, ids = len(matching), matching[offset : offset + limit]
         out = []
         stale = []
         for job_id in ids:

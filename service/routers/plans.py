@@ -192,9 +192,13 @@ async def list_plans(
     settings: SettingsDep,
     limit: Annotated[int, Query(ge=1, le=1000)] = 20,
     offset: Annotated[int, Query(ge=0, le=10_000_000)] = 0,
+    state: Annotated[
+        list[State] | None,
+        Query(description="Only jobs in these states (repeatable), e.g. state=not_converged"),
+    ] = None,
 ) -> JobPage:
     limit = min(limit, settings.page_size_max)
-    total, recs = await store.page(owner, offset, limit)
+    total, recs = await store.page(owner, offset, limit, frozenset(state) if state else None)
     nxt = None
     if offset + limit < total:
         nxt = str(request.url.include_query_params(offset=offset + limit, limit=limit))

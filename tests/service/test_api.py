@@ -150,6 +150,23 @@ def test_list_paginated(client):
     assert [i["id"] for i in last["items"]] == [ids[0]] and last["next"] is None
 
 
+def test_list_filtered_by_state(client, r):
+    ids = [client.post("/v1/plans", json=SMALL).json()["id"] for _ in range(5)]
+    for job_id in ids[1::2]:
+        assert client.delete(f"/v1/plans/{job_id}").status_code == 200  # queued: cancelled
+    r.delete(jobs.job_key(ids[0]))  # expired meanwhile: no longer listed, nor counted
+    page = client.get("/v1/plans", params={"state": "cancelled", "limit": 1}).json()
+    assert page["total"] == 2 and [i["id"] for i in page["items"]] == [ids[3]]
+    assert "state=cancelled" in page["next"] and "offset=1" in page["next"]
+    rest = client.get(page["next"]).json()
+    assert [i["id"] for i in rest["items"]] == [ids[1]] and rest["next"] is None
+    both = client.get("/v1/plans", params=[("state", "queued"), ("state", "cancelled")]).json()
+    assert [i["id"] for i in both["items"]] == ids[:0:-1] and both["total"] == 4
+    assert client.get("/v1/plans", params={"state": "not_converged"}).json()["total"] == 0
+    bad = client.get("/v1/plans", params={"state": "done"})
+    assert bad.status_code == 422 and bad.json()["errors"][0]["path"].startswith("state")
+
+
 def test_scenarios_endpoints(client):
     names = [s["name"] for s in client.get("/v1/scenarios").json()]
     assert {"disk_push_small", "disk_two_fingers"} <= set(names)
