@@ -174,6 +174,21 @@ def test_a_plan_is_sampled_at_any_time_not_indexed_by_knot(small):
         r.sample("O", 2.5)
 
 
+def test_a_result_written_with_null_for_nan_still_loads(small):
+    """Before results wrote NaN as "NaN" they wrote null, which no float field reads."""
+    r, _ = small
+    data = json.loads(r.model_dump_json())
+    data["report"]["objective"] = None
+    data["report"]["stages"][0]["objective"] = None
+    data["trajectory"]["contacts"][0]["normal"][2] = None
+    data["trajectory"]["bodies"][0]["q"][1][0] = None
+    old = PlanResult.model_validate_json(json.dumps(data))
+    assert np.isnan(old.report.objective) and np.isnan(old.report.stages[0].objective)
+    assert np.isnan(old.trajectory.contacts[0].normal[2])
+    assert np.isnan(old.trajectory.bodies[0].q[1][0])
+    assert old.report.complementarity_residual is None  # null where null is a value
+
+
 def test_non_convergence_is_reported_not_raised():
     sc = load_scenario("disk_push_small", {"solver.max_iter": 3})
     r = solve_scenario(sc)

@@ -11,15 +11,22 @@ normal) at the end knot t_{k+1}, where the backward-Euler scheme evaluates it.
 from __future__ import annotations
 
 import bisect
+import math
 import numbers
 from collections.abc import Sequence
-from typing import Literal, overload
+from typing import Any, Literal, overload
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from worker.planning.scenario import Scenario
 
 RESULT_SCHEMA_VERSION = 1
+
+
+def _nan_for_null(values: list[Any]) -> list[Any]:
+    return [
+        math.nan if v is None else _nan_for_null(v) if isinstance(v, list) else v for v in values
+    ]
 
 
 class Model(BaseModel):
@@ -28,6 +35,22 @@ class Model(BaseModel):
     # pydantic's default writes null, which a float field then refuses to read back. As the
     # strings "NaN", "Infinity", "-Infinity" they round-trip.
     model_config = ConfigDict(extra="forbid", ser_json_inf_nan="strings")
+
+    @model_validator(mode="before")
+    @classmethod
+    def _null_is_nan(cls, data: Any) -> Any:
+        """Results written before NaN was written "NaN" hold null where a number is NaN or
+        infinite: read as NaN (no float field takes null otherwise), so they still load."""
+        if not isinstance(data, dict):
+            return data
+        fixed = dict(data)
+        for name, field in cls.model_fields.items():
+            value = data.get(name)
+            if field.annotation is float and value is None and name in data:
+                fixed[name] = math.nan
+            elif field.annotation in (list[float], list[list[float]]) and isinstance(value, list):
+                fixed[name] = _nan_for_null(value)
+        return fixed
 
 
 class IterationInfo(Model):
