@@ -227,3 +227,20 @@ def test_invalid_configuration_is_refused_naming_each_variable(tmp_path, monkeyp
             r = CliRunner().invoke(app, cmd, env=env)
             assert r.exit_code == 2 and why in r.output, (cmd, env, r.output)
     assert not (tmp_path / "d").exists()
+
+
+def test_compile_refuses_a_cache_it_could_not_keep_anything_in(tmp_path):
+    (tmp_path / "file").write_text("")
+    for cache, why in [("file", "is not a directory"), ("file/sub", "is unusable (Not a")]:
+        env = {**os.environ, "ECPLAN_COMPILE_CACHE": str(tmp_path / cache)}
+        p = subprocess.run(
+            [*ECPLAN, "compile", "disk_two_fingers"],
+            capture_output=True,
+            text=True,
+            env=env,
+            timeout=120,
+        )
+        assert p.returncode == 2, p.stderr
+        assert f"the compile cache {tmp_path / cache} (ECPLAN_COMPILE_CACHE) {why}" in " ".join(
+            p.stderr.split()
+        )

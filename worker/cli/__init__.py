@@ -237,6 +237,16 @@ def require_compile_cache() -> Path:
     if cache is None:
         console.print("[red]the compile cache is off (ECPLAN_COMPILE_CACHE): nothing to keep[/red]")
         raise typer.Exit(EXIT_INVALID)
+    try:
+        cache.mkdir(parents=True, exist_ok=True)
+        usable = os.access(cache, os.W_OK | os.X_OK)
+        why = "not writable"
+    except OSError as exc:
+        usable = False
+        why = "not a directory" if cache.exists() else f"unusable ({exc.strerror})"
+    if not usable:  # every library would be compiled and then thrown away
+        console.print(f"[red]the compile cache {cache} (ECPLAN_COMPILE_CACHE) is {why}[/red]")
+        raise typer.Exit(EXIT_INVALID)
     return cache
 
 
