@@ -318,3 +318,16 @@ def test_bodies_that_start_inside_one_another_are_refused_by_how_deep():
     with pytest.raises(ScenarioError) as exc:
         parse_scenario(data)
     assert "objects[0].pose puts 'O' 50.0 mm into object 'Q' at the start" in str(exc.value)
+
+
+def test_a_cross_reference_problem_holding_a_semicolon_stays_one_problem(monkeypatch):
+    from worker.planning import scenario
+
+    problems = ["horizon.N is odd; here even", "task.object is round"]
+    monkeypatch.setattr(scenario, "cross_check", lambda s, grid_rules=True: problems)
+    with pytest.raises(ScenarioError) as exc:
+        parse_scenario(copy.deepcopy(BASE))
+    assert exc.value.errors == [
+        {"path": "horizon.N", "message": "horizon.N is odd; here even"},
+        {"path": "task.object", "message": "task.object is round"},
+    ]

@@ -43,6 +43,10 @@ Bound = Annotated[float, Field(allow_inf_nan=True)]
 BoundInterval = tuple[Bound, Bound]
 
 
+#: Between the problems of one cross-reference error (one line each; a problem may hold "; ").
+PROBLEM_SEPARATOR = "\n"
+
+
 class Model(BaseModel):
     # Numbers are finite (JSON's 1e400 parses as an infinity: a gravity of -inf would only
     # make NaNs), except a ``Bound``: a workspace box is unbounded by default. Written as
@@ -828,7 +832,7 @@ class Solver(Model):
         problems = option_problems(f"solver.{info.field_name}", v)
         if problems:
             raise PydanticCustomError(
-                "cross_reference", "{summary}", {"summary": "; ".join(problems)}
+                "cross_reference", "{summary}", {"summary": PROBLEM_SEPARATOR.join(problems)}
             )
         return v
 
@@ -1071,7 +1075,7 @@ class Scenario(Model):
         problems = cross_check(self, grid_rules=user)
         if problems:
             raise PydanticCustomError(
-                "cross_reference", "{summary}", {"summary": "; ".join(problems)}
+                "cross_reference", "{summary}", {"summary": PROBLEM_SEPARATOR.join(problems)}
             )
         return self
 
@@ -1457,7 +1461,7 @@ def format_errors(exc: ValidationError) -> list[dict[str, str]]:
         if msg.startswith("Value error, "):
             msg = msg[len("Value error, ") :]
         if err["type"] == "cross_reference":
-            for part in msg.split("; "):
+            for part in msg.split(PROBLEM_SEPARATOR):
                 out.append({"path": part.split(" ", 1)[0], "message": part})
             continue
         out.append({"path": path or "$", "message": f"{path} {msg}" if path else msg})
