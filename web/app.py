@@ -101,6 +101,8 @@ class Session:
             self.job_dropdown.on_update(lambda _: self._show_selected(self.job_dropdown.value))
             with g.add_folder("Live"):
                 self.live_md = g.add_markdown("no job selected")
+                self.cancel_button = g.add_button("Cancel job", disabled=True)
+                self.cancel_md = g.add_markdown("")
                 self.iter_plot = g.add_uplot(
                     data=(np.zeros(1), np.ones(1), np.ones(1)),
                     series=(
@@ -112,6 +114,7 @@ class Session:
                     title="Infeasibility",
                     aspect=2.0,
                 )
+            self.cancel_button.on_click(lambda _: self.cancel_shown())
         with g.add_folder("Playback"):
             self.play_button = g.add_button("Play", icon=viser.Icon.PLAYER_PLAY)
             self.slider = g.add_slider("Time [s]", min=0.0, max=1.0, step=0.01, initial_value=0.0)
@@ -333,10 +336,25 @@ class Session:
         self.first_snapshot_at = None
         self.live_scenario = None
         self.iterations = []
+        self.cancel_md.content = ""
+        self.cancel_button.disabled = True  # until the job's state is known
         stop = self.live_stop
         with self.lock:
             self._set_dropdown()  # the dropdown names the job shown (or none of them)
         threading.Thread(target=self._follow, args=(plan_id, stop), daemon=True).start()
+
+    def cancel_shown(self) -> None:
+        """Cancel the job shown (``DELETE /v1/plans/{id}``); its events then end it."""
+        api, plan_id = self.app.api, self.plan_id
+        if api is None or plan_id is None:
+            return
+        try:
+            state = api.cancel_plan(plan_id).get("state", "?")
+        except ApiError as exc:
+            self.cancel_md.content = f"cannot cancel job `{plan_id}`: {exc}"
+            return
+        what = "cancelled" if state == "cancelled" else "cancel requested, stopping"
+        self.cancel_md.content = f"job `{plan_id}`: {what}"
 
     def _follow(self, plan_id: str, stop: threading.Event) -> None:
         api = self.app.api
@@ -351,6 +369,7 @@ class Session:
         scenario = api.scenario_of(plan)
         self.live_scenario = scenario
         self.live_md.content = live_markdown(plan_id, state, progress, self.snapshots)
+        self.cancel_button.disabled = state in FINAL_STATES
         last_draw = 0.0
         try:
             for ev in api.events(plan_id, stop=stop):
@@ -410,6 +429,7 @@ class Session:
             return
         self._last_live = now
         self.live_md.content = live_markdown(plan_id, state, progress, self.snapshots, note)
+        self.cancel_button.disabled = state in FINAL_STATES  # queued or running: cancellable
         if self.iterations:
             arr = np.asarray(self.iterations, dtype=np.float64)
             self.iter_plot.data = (arr[:, 0], arr[:, 1], arr[:, 2])

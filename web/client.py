@@ -105,6 +105,19 @@ class ApiClient:
             raise ApiError(f"GET {path}: HTTP {r.status_code} {r.text[:200]}")
         return r.json()
 
+    def cancel_plan(self, plan_id: str) -> dict[str, Any]:
+        """``DELETE /v1/plans/{id}``: a queued job is cancelled at once, a running one stops
+        within seconds. The job's status; ApiError if it had finished already (409)."""
+        path = f"/v1/plans/{segment(plan_id)}"
+        try:
+            r = self._http.delete(path)
+        except httpx.HTTPError as exc:
+            raise ApiError(f"DELETE {path}: {exc}") from exc
+        if r.status_code >= 400:
+            detail = r.json().get("detail") if "json" in r.headers.get("content-type", "") else None
+            raise ApiError(str(detail or f"DELETE {path}: HTTP {r.status_code} {r.text[:200]}"))
+        return r.json()
+
     def list_plans(self, limit: int = 20) -> list[dict[str, Any]]:
         data = self._get("/v1/plans", params={"limit": limit})
         if isinstance(data, dict):

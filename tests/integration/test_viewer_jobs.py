@@ -111,3 +111,44 @@ def test_refresh_list_and_pick_a_job_from_the_dropdown(stack, api, until):
             b.close()
     finally:
         viewer.stop()
+
+
+def test_cancel_job_stops_the_job_shown_and_is_offered_only_while_it_can(stack, api, until):
+    """A long job (B.1, ~20 s) opened by id: "Cancel job" is enabled while it is queued or
+    running; a click cancels it through the API, the live panel ends on cancelled and the
+    button is disabled again. A finished job's button stays disabled."""
+    long_job = _submit(api, {"scenario": "disk_three_fingers", "time_limit_s": 120})
+    viewer = ViewerApp(port=free_port(), api=ApiClient(stack.url))
+    try:
+        with sync_playwright() as p:
+            b = p.chromium.launch(executable_path=CHROMIUM, args=ARGS)
+            page = b.new_page(viewport=VIEWPORT)
+            page.goto(viewer.url)
+            page.get_by_text("Refresh list").wait_for(timeout=30000)
+            close_notifications(page)
+            wait_for(lambda: len(viewer.sessions) == 1, 10, "the tab's session")
+            session = next(iter(viewer.sessions.values()))
+            open_job(page, long_job)
+            wait_for(lambda: not session.cancel_button.disabled, 30, "cancel enabled")
+            button = page.get_by_role("button", name="Cancel job")
+            assert button.is_enabled()
+            button.click()
+            assert until(api, long_job, {"cancelled"}, 60)["state"] == "cancelled"
+            wait_for(lambda: session.cancel_button.disabled, 30, "cancel disabled at the end")
+            said = session.cancel_md.content.replace("`", "")  # running, or still queued:
+            assert said in (
+                f"job {long_job}: cancel requested, stopping",
+                f"job {long_job}: cancelled",
+            )
+            wait_for(lambda: said in page.inner_text("body").replace("`", ""), 10, "the answer")
+            assert f"job {long_job}: cancelled" in page.inner_text("body").replace("`", "")
+            # a finished job cannot be cancelled: the button stays off
+            done = _submit(api, TINY)
+            until(api, done, {"succeeded"}, 90)
+            open_job(page, done)
+            wait_for(lambda: session.plan_id == done, 10, "the finished job")
+            page.get_by_text("Checks: all passed").wait_for(timeout=60000)
+            assert session.cancel_button.disabled and not button.is_enabled()
+            b.close()
+    finally:
+        viewer.stop()

@@ -10,7 +10,13 @@ from web.client import ApiClient, ApiError
 @pytest.mark.parametrize("typed", ["x/result", "nope/../x", "..", "a?b=1", "a#b", "", "a" * 65])
 def test_a_typed_job_id_that_is_not_one_is_refused_before_any_request(typed):
     api = ApiClient("http://127.0.0.1:9")  # nothing listens there: a request would say so
-    for call in (api.get_plan, api.get_result, api.get_plan_scenario, api.get_scenario):
+    for call in (
+        api.get_plan,
+        api.get_result,
+        api.get_plan_scenario,
+        api.get_scenario,
+        api.cancel_plan,
+    ):
         with pytest.raises(ApiError, match="is not a job id or scenario name"):
             call(typed)
     with pytest.raises(ApiError, match="is not a job id or scenario name"):
