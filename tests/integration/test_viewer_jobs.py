@@ -131,7 +131,7 @@ def test_cancel_job_stops_the_job_shown_and_is_offered_only_while_it_can(stack, 
             open_job(page, long_job)
             wait_for(lambda: not session.cancel_button.disabled, 30, "cancel enabled")
             button = page.get_by_role("button", name="Cancel job")
-            assert button.is_enabled()
+            wait_for(button.is_enabled, 10, "the page's button enabled")  # the update's trip
             button.click()
             assert until(api, long_job, {"cancelled"}, 60)["state"] == "cancelled"
             wait_for(lambda: session.cancel_button.disabled, 30, "cancel disabled at the end")
@@ -148,7 +148,8 @@ def test_cancel_job_stops_the_job_shown_and_is_offered_only_while_it_can(stack, 
             open_job(page, done)
             wait_for(lambda: session.plan_id == done, 10, "the finished job")
             page.get_by_text("Checks: all passed").wait_for(timeout=60000)
-            assert session.cancel_button.disabled and not button.is_enabled()
+            assert session.cancel_button.disabled
+            wait_for(lambda: not button.is_enabled(), 10, "the page's button disabled")
             b.close()
     finally:
         viewer.stop()
