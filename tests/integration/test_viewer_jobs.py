@@ -4,8 +4,10 @@ brings in a job submitted after the page opened, and choosing a job in the dropd
 
 from __future__ import annotations
 
+import contextlib
 import sys
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
@@ -49,9 +51,9 @@ def _options(page: Page) -> list[str]:
     return texts
 
 
-def test_refresh_list_and_pick_a_job_from_the_dropdown(stack, api, until):
-    first = _submit(api, TINY)
-    until(api, first, {"succeeded"}, 90)
+@contextlib.contextmanager
+def viewer_tab(stack) -> Iterator[tuple[Page, object]]:  # noqa: ANN001
+    """A viewer on the stack's API, one headless Chromium tab on it: (the page, its session)."""
     viewer = ViewerApp(port=free_port(), api=ApiClient(stack.url))
     try:
         with sync_playwright() as p:
@@ -61,56 +63,61 @@ def test_refresh_list_and_pick_a_job_from_the_dropdown(stack, api, until):
             page.get_by_text("Refresh list").wait_for(timeout=30000)
             close_notifications(page)
             wait_for(lambda: len(viewer.sessions) == 1, 10, "the tab's session")
-            session = next(iter(viewer.sessions.values()))
-
-            # Listed on connect, newest first, with the scenario and the state, after a
-            # placeholder: the dropdown's value rests on it, so that even the only job listed
-            # can be chosen (choosing fires only when the value changes).
-            options = _options(page)
-            assert options[:2] == ["(choose a job)", f"{first} | disk_push_small | succeeded"]
-            assert session.job_dropdown.value == "(choose a job)"
-
-            # Nothing to export yet: the viewer says so instead of failing.
-            page.get_by_text("Export", exact=True).click()
-            page.get_by_role("button", name="Download HTML").click()
-            page.get_by_text("No finished plan to export.").wait_for(timeout=10000)
-
-            # A job submitted after the page opened appears on "Refresh list" only.
-            second = _submit(api, TINY)
-            assert not any(o.startswith(second) for o in _options(page))
-            page.get_by_role("button", name="Refresh list").click()
-            wait_for(lambda: session.job_dropdown.options[1].startswith(second), 10, "new list")
-            options = _options(page)
-            assert options[0] == "(choose a job)"
-            assert options[1].startswith(f"{second} | disk_push_small | ")
-            assert options[2] == f"{first} | disk_push_small | succeeded"
-            assert session.plan_id is None, "refreshing the list must not open a job"
-
-            # Choosing the first job in the dropdown shows it: live panel, then its plan.
-            _dropdown(page).click()
-            page.get_by_role("option", name=f"{first} | disk_push_small | succeeded").click()
-            wait_for(lambda: session.plan_id == first, 10, "the chosen job")
-            page.get_by_text("Checks: all passed").wait_for(timeout=60000)
-            text = page.inner_text("body").replace("`", "")
-            assert f"job {first}" in text and "disk_push_small" in text
-            assert session.result is not None and session.result.report.success
-            # The dropdown names the job shown, also after another refresh.
-            page.get_by_role("button", name="Refresh list").click()
-            time.sleep(0.5)
-            assert session.job_dropdown.value == f"{first} | disk_push_small | succeeded"
-            assert _dropdown(page).input_value() == session.job_dropdown.value
-
-            # A job opened by id: the dropdown follows, so the first job can be chosen again.
-            until(api, second, {"succeeded"}, 90)
-            open_job(page, second)
-            wait_for(lambda: session.plan_id == second, 10, "job 2 opened by id")
-            wait_for(lambda: session.job_dropdown.value.startswith(second), 10, "dropdown at job 2")
-            _dropdown(page).click()
-            page.get_by_role("option", name=f"{first} | disk_push_small | succeeded").click()
-            wait_for(lambda: session.plan_id == first, 10, "the first job again")
+            yield page, next(iter(viewer.sessions.values()))
             b.close()
     finally:
         viewer.stop()
+
+
+def test_refresh_list_and_pick_a_job_from_the_dropdown(stack, api, until):
+    first = _submit(api, TINY)
+    until(api, first, {"succeeded"}, 90)
+    with viewer_tab(stack) as (page, session):
+        # Listed on connect, newest first, with the scenario and the state, after a
+        # placeholder: the dropdown's value rests on it, so that even the only job listed
+        # can be chosen (choosing fires only when the value changes).
+        options = _options(page)
+        assert options[:2] == ["(choose a job)", f"{first} | disk_push_small | succeeded"]
+        assert session.job_dropdown.value == "(choose a job)"
+
+        # Nothing to export yet: the viewer says so instead of failing.
+        page.get_by_text("Export", exact=True).click()
+        page.get_by_role("button", name="Download HTML").click()
+        page.get_by_text("No finished plan to export.").wait_for(timeout=10000)
+
+        # A job submitted after the page opened appears on "Refresh list" only.
+        second = _submit(api, TINY)
+        assert not any(o.startswith(second) for o in _options(page))
+        page.get_by_role("button", name="Refresh list").click()
+        wait_for(lambda: session.job_dropdown.options[1].startswith(second), 10, "new list")
+        options = _options(page)
+        assert options[0] == "(choose a job)"
+        assert options[1].startswith(f"{second} | disk_push_small | ")
+        assert options[2] == f"{first} | disk_push_small | succeeded"
+        assert session.plan_id is None, "refreshing the list must not open a job"
+
+        # Choosing the first job in the dropdown shows it: live panel, then its plan.
+        _dropdown(page).click()
+        page.get_by_role("option", name=f"{first} | disk_push_small | succeeded").click()
+        wait_for(lambda: session.plan_id == first, 10, "the chosen job")
+        page.get_by_text("Checks: all passed").wait_for(timeout=60000)
+        text = page.inner_text("body").replace("`", "")
+        assert f"job {first}" in text and "disk_push_small" in text
+        assert session.result is not None and session.result.report.success
+        # The dropdown names the job shown, also after another refresh.
+        page.get_by_role("button", name="Refresh list").click()
+        time.sleep(0.5)
+        assert session.job_dropdown.value == f"{first} | disk_push_small | succeeded"
+        assert _dropdown(page).input_value() == session.job_dropdown.value
+
+        # A job opened by id: the dropdown follows, so the first job can be chosen again.
+        until(api, second, {"succeeded"}, 90)
+        open_job(page, second)
+        wait_for(lambda: session.plan_id == second, 10, "job 2 opened by id")
+        wait_for(lambda: session.job_dropdown.value.startswith(second), 10, "dropdown at job 2")
+        _dropdown(page).click()
+        page.get_by_role("option", name=f"{first} | disk_push_small | succeeded").click()
+        wait_for(lambda: session.plan_id == first, 10, "the first job again")
 
 
 def test_cancel_job_stops_the_job_shown_and_is_offered_only_while_it_can(stack, api, until):
@@ -118,38 +125,26 @@ def test_cancel_job_stops_the_job_shown_and_is_offered_only_while_it_can(stack, 
     running; a click cancels it through the API, the live panel ends on cancelled and the
     button is disabled again. A finished job's button stays disabled."""
     long_job = _submit(api, {"scenario": "disk_three_fingers", "time_limit_s": 120})
-    viewer = ViewerApp(port=free_port(), api=ApiClient(stack.url))
-    try:
-        with sync_playwright() as p:
-            b = p.chromium.launch(executable_path=CHROMIUM, args=ARGS)
-            page = b.new_page(viewport=VIEWPORT)
-            page.goto(viewer.url)
-            page.get_by_text("Refresh list").wait_for(timeout=30000)
-            close_notifications(page)
-            wait_for(lambda: len(viewer.sessions) == 1, 10, "the tab's session")
-            session = next(iter(viewer.sessions.values()))
-            open_job(page, long_job)
-            wait_for(lambda: not session.cancel_button.disabled, 30, "cancel enabled")
-            button = page.get_by_role("button", name="Cancel job")
-            wait_for(button.is_enabled, 10, "the page's button enabled")  # the update's trip
-            button.click()
-            assert until(api, long_job, {"cancelled"}, 60)["state"] == "cancelled"
-            wait_for(lambda: session.cancel_button.disabled, 30, "cancel disabled at the end")
-            said = session.cancel_md.content.replace("`", "")  # running, or still queued:
-            assert said in (
-                f"job {long_job}: cancel requested, stopping",
-                f"job {long_job}: cancelled",
-            )
-            wait_for(lambda: said in page.inner_text("body").replace("`", ""), 10, "the answer")
-            assert f"job {long_job}: cancelled" in page.inner_text("body").replace("`", "")
-            # a finished job cannot be cancelled: the button stays off
-            done = _submit(api, TINY)
-            until(api, done, {"succeeded"}, 90)
-            open_job(page, done)
-            wait_for(lambda: session.plan_id == done, 10, "the finished job")
-            page.get_by_text("Checks: all passed").wait_for(timeout=60000)
-            assert session.cancel_button.disabled
-            wait_for(lambda: not button.is_enabled(), 10, "the page's button disabled")
-            b.close()
-    finally:
-        viewer.stop()
+    with viewer_tab(stack) as (page, session):
+        open_job(page, long_job)
+        wait_for(lambda: not session.cancel_button.disabled, 30, "cancel enabled")
+        button = page.get_by_role("button", name="Cancel job")
+        wait_for(button.is_enabled, 10, "the page's button enabled")  # the update's trip
+        button.click()
+        assert until(api, long_job, {"cancelled"}, 60)["state"] == "cancelled"
+        wait_for(lambda: session.cancel_button.disabled, 30, "cancel disabled at the end")
+        said = session.cancel_md.content.replace("`", "")  # running, or still queued:
+        assert said in (
+            f"job {long_job}: cancel requested, stopping",
+            f"job {long_job}: cancelled",
+        )
+        wait_for(lambda: said in page.inner_text("body").replace("`", ""), 10, "the answer")
+        assert f"job {long_job}: cancelled" in page.inner_text("body").replace("`", "")
+        # a finished job cannot be cancelled: the button stays off
+        done = _submit(api, TINY)
+        until(api, done, {"succeeded"}, 90)
+        open_job(page, done)
+        wait_for(lambda: session.plan_id == done, 10, "the finished job")
+        page.get_by_text("Checks: all passed").wait_for(timeout=60000)
+        assert session.cancel_button.disabled
+        wait_for(lambda: not button.is_enabled(), 10, "the page's button disabled")
