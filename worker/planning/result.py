@@ -11,22 +11,18 @@ normal) at the end knot t_{k+1}, where the backward-Euler scheme evaluates it.
 from __future__ import annotations
 
 import bisect
+import copy
+import json
 import math
 import numbers
 from collections.abc import Sequence
 from typing import Any, Literal, overload
 
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from worker.planning.scenario import Scenario
 
 RESULT_SCHEMA_VERSION = 1
-
-
-def _nan_for_null(values: list[Any]) -> list[Any]:
-    return [
-        math.nan if v is None else _nan_for_null(v) if isinstance(v, list) else v for v in values
-    ]
 
 
 class Model(BaseModel):
@@ -36,21 +32,46 @@ class Model(BaseModel):
     # strings "NaN", "Infinity", "-Infinity" they round-trip.
     model_config = ConfigDict(extra="forbid", ser_json_inf_nan="strings")
 
-    @model_validator(mode="before")
+    # Results written before that hold null where a number was NaN or infinite: read as NaN,
+    # so they still load. Only where validation fails (a valid document pays nothing), and
+    # only a result's own floats (a scenario's null is an error of the scenario).
     @classmethod
-    def _null_is_nan(cls, data: Any) -> Any:
-        """Results written before NaN was written "NaN" hold null where a number is NaN or
-        infinite: read as NaN (no float field takes null otherwise), so they still load."""
-        if not isinstance(data, dict):
-            return data
-        fixed = dict(data)
-        for name, field in cls.model_fields.items():
-            value = data.get(name)
-            if field.annotation is float and value is None and name in data:
-                fixed[name] = math.nan
-            elif field.annotation in (list[float], list[list[float]]) and isinstance(value, list):
-                fixed[name] = _nan_for_null(value)
-        return fixed
+    def model_validate_json(cls, json_data: str | bytes | bytearray, **kw: Any) -> Any:
+        try:
+            return super().model_validate_json(json_data, **kw)
+        except ValidationError as exc:
+            data = _nan_for_nulls(json.loads(json_data), exc)
+            if data is None:
+                raise
+        return super().model_validate(data, **kw)
+
+    @classmethod
+    def model_validate(cls, obj: Any, **kw: Any) -> Any:
+        try:
+            return super().model_validate(obj, **kw)
+        except ValidationError as exc:
+            data = _nan_for_nulls(copy.deepcopy(obj), exc)
+            if data is None:
+                raise
+        return super().model_validate(data, **kw)
+
+
+def _nan_for_nulls(data: Any, exc: ValidationError) -> Any:
+    """``data`` with NaN at each null that ``exc`` says a result's float field refused; None if
+    any error is another (the document is invalid for other reasons than old NaNs)."""
+    errors = exc.errors()
+    if not all(
+        e["type"] == "float_type" and e["input"] is None and e["loc"][:1] != ("scenario",)
+        for e in errors
+    ):
+        return None
+    for e in errors:
+        *parents, last = e["loc"]
+        target = data
+        for key in parents:
+            target = target[key]
+        target[last] = math.nan
+    return data
 
 
 class IterationInfo(Model):
