@@ -40,6 +40,7 @@ from bench.common import (
     machine,
     parse_overrides_or_exit,
 )
+from worker import jobs
 from worker.cli.procs import spawn_logged, stop_processes, wait_until
 
 
@@ -118,7 +119,6 @@ def _ts(s: str) -> float:
     return datetime.fromisoformat(s.replace("Z", "+00:00")).timestamp()
 
 
-TERMINAL = ("succeeded", "not_converged", "failed", "cancelled")
 POLL_S = 0.5
 
 
@@ -154,7 +154,9 @@ def measure(workers: int, k: int, body: dict[str, Any], timeout_s: float) -> dic
                 finished: set[str] = set()
                 while len(finished) < k and time.monotonic() < deadline:
                     time.sleep(POLL_S)
-                    finished = {j for j, st in _states(c, k).items() if st in TERMINAL} & set(ids)
+                    finished = {j for j, st in _states(c, k).items() if st in jobs.TERMINAL} & set(
+                        ids
+                    )
                 wall = time.perf_counter() - t0
                 done = {j: c.get(f"/v1/plans/{j}").json() for j in finished}
         finally:

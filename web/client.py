@@ -15,12 +15,13 @@ from typing import Any
 
 import httpx
 
+from worker import jobs
 from worker.planning.result import PlanResult, Trajectory
 from worker.planning.scenario import Scenario
 
 log = logging.getLogger(__name__)
 
-FINAL_STATES = {"succeeded", "not_converged", "failed", "cancelled"}
+FINAL_STATES = jobs.TERMINAL  # the job states that end a job
 
 
 @dataclass

@@ -64,7 +64,7 @@ class CommonSettings(BaseSettings):
                 f"{self.stale_after_s:g}: the reaper would take running jobs for dead ones"
             )
         if problems:
-            raise ValueError("; ".join(problems))
+            raise ValueError("\n".join(problems))  # one problem a line (one may hold "; ")
         return self
 
     @property
@@ -93,7 +93,7 @@ def settings_problems(*models: type[BaseSettings]) -> list[str]:
                     var = f"ECPLAN_{str(err['loc'][0]).upper()}"
                     out.append(f"{var}: {err['msg']} (got {err.get('input')!r})")
                 else:  # _consistent: the message names its variables
-                    out += str(err["msg"]).removeprefix("Value error, ").split("; ")
+                    out += str(err["msg"]).removeprefix("Value error, ").splitlines()
     return sorted(set(out), key=out.index)
 
 
