@@ -97,27 +97,27 @@ class ApiClient:
     def close(self) -> None:
         self._http.close()
 
-    def _get(self, path: str, **kw: Any) -> Any:
+    def _request(self, method: str, path: str, detail: bool = False, **kw: Any) -> Any:
+        """The JSON answer; ApiError for a transport error or an HTTP error (with
+        ``detail``: the API's own ``detail`` where it gives one)."""
         try:
-            r = self._http.get(path, **kw)
+            r = self._http.request(method, path, **kw)
         except httpx.HTTPError as exc:
-            raise ApiError(f"GET {path}: {exc}") from exc
+            raise ApiError(f"{method} {path}: {exc}") from exc
         if r.status_code >= 400:
-            raise ApiError(f"GET {path}: HTTP {r.status_code} {r.text[:200]}")
+            said = None
+            if detail and "json" in r.headers.get("content-type", ""):
+                said = r.json().get("detail")
+            raise ApiError(str(said or f"{method} {path}: HTTP {r.status_code} {r.text[:200]}"))
         return r.json()
+
+    def _get(self, path: str, **kw: Any) -> Any:
+        return self._request("GET", path, **kw)
 
     def cancel_plan(self, plan_id: str) -> dict[str, Any]:
         """``DELETE /v1/plans/{id}``: a queued job is cancelled at once, a running one stops
         within seconds. The job's status; ApiError if it had finished already (409)."""
-        path = f"/v1/plans/{segment(plan_id)}"
-        try:
-            r = self._http.delete(path)
-        except httpx.HTTPError as exc:
-            raise ApiError(f"DELETE {path}: {exc}") from exc
-        if r.status_code >= 400:
-            detail = r.json().get("detail") if "json" in r.headers.get("content-type", "") else None
-            raise ApiError(str(detail or f"DELETE {path}: HTTP {r.status_code} {r.text[:200]}"))
-        return r.json()
+        return self._request("DELETE", f"/v1/plans/{segment(plan_id)}", detail=True)
 
     def list_plans(self, limit: int = 20) -> list[dict[str, Any]]:
         data = self._get("/v1/plans", params={"limit": limit})
