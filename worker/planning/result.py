@@ -40,20 +40,21 @@ class Model(BaseModel):
         try:
             return super().model_validate_json(json_data, **kw)
         except ValidationError as exc:
-            data = _nan_for_nulls(json.loads(json_data), exc)
-            if data is None:
-                raise
-        return super().model_validate(data, **kw)
+            return cls._mended(json.loads(json_data), exc, kw)
 
     @classmethod
     def model_validate(cls, obj: Any, **kw: Any) -> Any:
         try:
             return super().model_validate(obj, **kw)
         except ValidationError as exc:
-            data = _nan_for_nulls(copy.deepcopy(obj), exc)
-            if data is None:
-                raise
-        return super().model_validate(data, **kw)
+            return cls._mended(copy.deepcopy(obj), exc, kw)
+
+    @classmethod
+    def _mended(cls, data: Any, exc: ValidationError, kw: dict[str, Any]) -> Any:
+        """``data`` validated with NaN for its old nulls; ``exc`` again if that is not all."""
+        if (mended := _nan_for_nulls(data, exc)) is None:
+            raise exc
+        return super().model_validate(mended, **kw)
 
 
 def _nan_for_nulls(data: Any, exc: ValidationError) -> Any:
