@@ -324,7 +324,7 @@ def test_a_cross_reference_problem_holding_a_semicolon_stays_one_problem(monkeyp
     from worker.planning import scenario
 
     problems = ["horizon.N is odd; here even", "task.object is round"]
-    monkeypatch.setattr(scenario, "cross_check", lambda s, grid_rules=True: problems)
+    monkeypatch.setattr(scenario, "cross_check", lambda s, submitted=True: problems)
     with pytest.raises(ScenarioError) as exc:
         parse_scenario(copy.deepcopy(BASE))
     assert exc.value.errors == [

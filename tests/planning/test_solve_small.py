@@ -189,6 +189,22 @@ def test_a_result_written_with_null_for_nan_still_loads(small):
     assert old.report.complementarity_residual is None  # null where null is a value
 
 
+def test_a_result_whose_scenario_starts_bodies_inside_one_another_still_loads(small):
+    """The start-overlap rule (thirty-eighth session) refuses such a scenario as submitted;
+    a result solved before the rule existed is a record, and loads and re-checks."""
+    from worker.planning.scenario import ScenarioError, parse_scenario
+
+    r, _ = small
+    data = json.loads(r.model_dump_json())
+    o = data["scenario"]["objects"][0]["pose"]
+    data["scenario"]["manipulators"][0]["position"] = [o["x"], o["y"]]  # at the disk's centre
+    old = PlanResult.model_validate_json(json.dumps(data))
+    assert old.scenario.manipulators[0].position == (o["x"], o["y"])
+    assert check_result(old.scenario, old.trajectory).items
+    with pytest.raises(ScenarioError, match=r"manipulators\[0\].position puts H0 .* inside"):
+        parse_scenario(data["scenario"])
+
+
 def test_non_convergence_is_reported_not_raised():
     sc = load_scenario("disk_push_small", {"solver.max_iter": 3})
     r = solve_scenario(sc)

@@ -1069,10 +1069,10 @@ class Scenario(Model):
 
     @model_validator(mode="after")
     def _cross_references(self, info: ValidationInfo) -> Scenario:
-        # grid-dependent rules only for what a user submits (parse_scenario): the engine's
-        # coarse copies of a scenario (grid refinement) are validated again without them
+        # some rules only for what a user submits (parse_scenario): the engine's coarse
+        # copies of a scenario (grid refinement) and a stored result's scenario skip them
         user = bool(info.context and info.context.get(USER_INPUT))
-        problems = cross_check(self, grid_rules=user)
+        problems = cross_check(self, submitted=user)
         if problems:
             raise PydanticCustomError(
                 "cross_reference", "{summary}", {"summary": PROBLEM_SEPARATOR.join(problems)}
@@ -1197,9 +1197,12 @@ def _initial_overlap_problems(s: Scenario, edges: list[Segment]) -> list[str]:
     return out
 
 
-def cross_check(s: Scenario, grid_rules: bool = True) -> list[str]:
-    """Consistency between sections; each problem starts with its JSON path. ``grid_rules``:
-    also the rules that depend on horizon.N (the engine's coarse grids skip them)."""
+def cross_check(s: Scenario, submitted: bool = True) -> list[str]:
+    """Consistency between sections; each problem starts with its JSON path. ``submitted``:
+    also the rules for a scenario as a user submits it, which say whether it is worth
+    solving rather than whether it is well formed: those that depend on horizon.N (the
+    engine's coarse grids skip them) and the start-overlap rule (a result's stored scenario
+    skips it, so results solved before the rule existed still load)."""
     problems: list[str] = []
     objects = [o.name for o in s.objects]
     fingers = [m.name for m in s.manipulators]
@@ -1232,8 +1235,9 @@ def cross_check(s: Scenario, grid_rules: bool = True) -> list[str]:
     for i, m in enumerate(s.manipulators):
         if not m.workspace.contains(*m.position):
             problems.append(f"manipulators[{i}].position {m.position} lies outside its workspace")
-        problems += _initial_clearance_problems(s, i, m, segments, grid_rules)
-    problems += _initial_overlap_problems(s, segments)
+        problems += _initial_clearance_problems(s, i, m, segments, submitted)
+    if submitted:
+        problems += _initial_overlap_problems(s, segments)
 
     if s.contacts.pairs is not None:
         seen: set[tuple[str, str]] = set()
