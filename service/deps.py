@@ -11,6 +11,7 @@ from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 
 from service.config import ApiSettings
 from service.store import JobStore, owner_of
+from worker import jobs
 
 
 def get_settings(request: Request) -> ApiSettings:
@@ -59,7 +60,10 @@ async def get_job(
     store: StoreDep,
     owner: OwnerDep,
 ) -> dict[str, Any]:
-    """The job record, if it exists and belongs to the caller (otherwise 404 either way)."""
+    """The job record, if it exists and belongs to the caller (otherwise 404 either way; an
+    id not of a job id's form is looked up nowhere)."""
+    if not jobs.is_job_id(job_id):
+        raise HTTPException(status.HTTP_404_NOT_FOUND, f"no job '{job_id}'")
     rec = await store.get(job_id)
     if rec is None or rec.get("owner", "") != owner:
         raise HTTPException(status.HTTP_404_NOT_FOUND, f"no job '{job_id}'")

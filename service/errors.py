@@ -5,14 +5,17 @@ from __future__ import annotations
 from typing import Any
 
 from fastapi import FastAPI, Request
+from fastapi.exception_handlers import http_exception_handler
 from fastapi.exceptions import RequestValidationError
-from fastapi.responses import JSONResponse
+from fastapi.responses import JSONResponse, Response
 from kombu.exceptions import OperationalError as BrokerError
 from redis.exceptions import ConnectionError as RedisConnectionError
 from redis.exceptions import RedisError
 from redis.exceptions import TimeoutError as RedisTimeoutError
+from starlette.exceptions import HTTPException as StarletteHTTPException
 
-from worker.planning.scenario import json_path
+from service.body import BodyTooLarge, too_large
+from worker.planning.scenario import json_path, merge_union_errors
 
 
 class ServiceUnavailable(Exception):
@@ -31,7 +34,7 @@ def unavailable(detail: str) -> JSONResponse:
 
 def _request_errors(exc: RequestValidationError, content_type: str) -> list[dict[str, str]]:
     out = []
-    for err in exc.errors():
+    for err in merge_union_errors(list(exc.errors())):
         loc: tuple[Any, ...] = tuple(err.get("loc", ()))
         body = bool(loc) and loc[0] == "body"
         if err.get("type") == "json_invalid" and body:
@@ -66,6 +69,16 @@ def install(app: FastAPI) -> None:
     async def _validation(request: Request, exc: RequestValidationError) -> JSONResponse:
         content_type = request.headers.get("content-type", "").lower()
         return invalid("invalid request", _request_errors(exc, content_type))
+
+    @app.exception_handler(StarletteHTTPException)
+    async def _http(request: Request, exc: StarletteHTTPException) -> Response:
+        if isinstance(exc, BodyTooLarge):
+            return too_large(exc.limit)
+        if exc.status_code == 400 and isinstance(exc.__cause__, RecursionError):
+            # FastAPI's answer to a body its JSON parser gave up on: "error parsing the body"
+            why = "the request body is JSON nested too deeply to read"
+            return invalid("invalid request", [{"path": "$", "message": why}])
+        return await http_exception_handler(request, exc)
 
     @app.exception_handler(RedisError)
     async def _redis(_: Request, exc: RedisError) -> JSONResponse:

@@ -10,6 +10,7 @@ from fastapi.middleware.cors import CORSMiddleware
 from redis.asyncio import Redis
 
 from service import errors
+from service.body import BodyLimit
 from service.config import ApiSettings, api_settings
 from service.routers import health, plans, scenarios
 from service.store import JobStore
@@ -45,9 +46,9 @@ def create_app(settings: ApiSettings | None = None) -> FastAPI:
         version="1",
         description=DESCRIPTION,
         lifespan=lifespan,
-        max_body_size=settings.max_body_bytes,
     )
-    app.add_middleware(
+    app.add_middleware(BodyLimit, max_bytes=settings.max_body_bytes)  # inside CORS: its 413
+    app.add_middleware(  # carries the CORS headers too
         CORSMiddleware,
         allow_origins=settings.origins,
         allow_methods=["*"],

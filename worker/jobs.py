@@ -15,7 +15,9 @@ Imports only the standard library.
 from __future__ import annotations
 
 import json
+import re
 import time
+import uuid
 from typing import Any
 
 QUEUED, RUNNING, SUCCEEDED, NOT_CONVERGED, FAILED, CANCELLED = (
@@ -31,6 +33,19 @@ TERMINAL = frozenset({SUCCEEDED, NOT_CONVERGED, FAILED, CANCELLED})
 
 TASK_SOLVE = "ecplan.solve"
 RUNNING_SET = "ecplan:running"
+
+
+JOB_ID = re.compile(r"[0-9a-f]{32}")  # what new_job_id makes: no key of another kind can match
+
+
+def new_job_id() -> str:
+    return uuid.uuid4().hex
+
+
+def is_job_id(text: str) -> bool:
+    """Whether ``text`` has the form of a job id (a job's own keys then hold it, never
+    another job's events, result or cancel key, e.g. an id ending in ':events')."""
+    return JOB_ID.fullmatch(text) is not None
 
 
 def job_key(job_id: str) -> str:
@@ -109,7 +124,7 @@ if st == 'running' then
     return {{'duplicate', 0}}
   end
 end
-local n = redis.call('HINCRBY', KEYS[1], 'deliveries', 1)
+local n = tonumber(redis.call('HGET', KEYS[1], 'deliveries') or '0') + 1
 if n > tonumber(ARGV[4]) then
   local msg = 'gave up after ' .. (n - 1) .. ' deliveries: the worker process died each time'
   redis.call('HSET', KEYS[1], 'state', 'failed', 'finished_at', ARGV[1], 'error', msg)
@@ -119,7 +134,7 @@ if n > tonumber(ARGV[4]) then
   return {{'failed', n}}
 end
 redis.call('HSET', KEYS[1], 'state', 'running', 'started_at', ARGV[1], 'worker', ARGV[2],
-           'heartbeat', ARGV[1])
+           'heartbeat', ARGV[1], 'deliveries', n)
 redis.call('SADD', '{RUNNING_SET}', id)
 {_XADD % (5, "'state'", "ARGV[6]")}
 return {{'running', n}}

@@ -80,12 +80,15 @@ class Reporter:
         self.timed_out = False
         self.iterations = 0
         self.errors = 0
+        self.unsent: tuple[Any, float] | None = None  # the latest iteration and its time, if
+        # the throttle held it back
 
-    def progress(self, info: Any) -> dict[str, Any]:
+    def progress(self, info: Any, t: float) -> dict[str, Any]:
+        """The event of the iteration ``info`` seen at ``t`` (time.monotonic)."""
         # through the model's JSON: a NaN (inf_du before IPOPT reports one) as "NaN", not an
         # error of the strict JSON encoder that would drop the event
         data = json.loads(info.model_dump_json())
-        return {**data, "elapsed_s": round(time.monotonic() - self.t0, 3)}
+        return {**data, "elapsed_s": round(t - self.t0, 3)}
 
     def __call__(self, info: Any, snapshot: Any = None) -> bool:
         try:
@@ -99,6 +102,28 @@ class Reporter:
                 log.exception("job %s: progress callback failed", self.job_id)
             return self.cancelled or self.timed_out
 
+    def flush(self) -> None:
+        """Send the latest iteration if the throttle held it back, so that a finished job's
+        progress and last ``iteration`` event are its solve's last iteration."""
+        if self.unsent is None:
+            return
+        try:
+            pipe = self.r.pipeline(transaction=False)
+            self._emit(pipe, *self.unsent)
+            pipe.execute()
+        except Exception:  # as in the callback: progress never decides a job's outcome
+            log.exception("job %s: sending the last iteration failed", self.job_id)
+        self.unsent = None
+
+    def _emit(self, pipe: Any, info: Any, t: float) -> None:
+        data = jobs.dumps(self.progress(info, t))
+        pipe.xadd(
+            jobs.events_key(self.job_id),
+            {"event": "iteration", "data": data},
+            maxlen=self.s.stream_maxlen,
+        )
+        pipe.hset(jobs.job_key(self.job_id), mapping={"progress": data, "heartbeat": jobs.now()})
+
     def _step(self, info: Any, snapshot: Any) -> bool:
         self.iterations += 1
         t = time.monotonic()
@@ -108,11 +133,10 @@ class Reporter:
         stage = (info.guess, info.stage)  # every stage of every guess is seen
         emit = t - self.last_emit >= s.event_min_interval_s or stage != self.last_stage
         if emit:
-            data = jobs.dumps(self.progress(info))
-            pipe.xadd(events, {"event": "iteration", "data": data}, maxlen=s.stream_maxlen)
-            fields = {"progress": data, "heartbeat": jobs.now()}
-            pipe.hset(jobs.job_key(self.job_id), mapping=fields)
-            self.last_emit, self.last_stage = t, stage
+            self._emit(pipe, info, t)
+            self.last_emit, self.last_stage, self.unsent = t, stage, None
+        else:
+            self.unsent = (info, t)
         if snapshot is not None:
             data = (
                 f'{{"iteration":{info.iteration},"stage":{info.stage},'
@@ -220,6 +244,7 @@ def run_job(job_id: str, worker_name: str, settings: CommonSettings | None = Non
         return jobs.FAILED
     finally:
         beat.stop.set()
+    reporter.flush()
 
     # as in the stored result's JSON (NaN as "NaN": model_dump would keep the float, which
     # the strict JSON encoder of the job record refuses, and the job would never finish)

@@ -5,7 +5,6 @@ from __future__ import annotations
 import contextlib
 import hashlib
 import json
-import uuid
 from collections.abc import AsyncIterable
 from functools import partial
 from typing import Annotated, Any, Literal
@@ -127,12 +126,12 @@ async def submit(
         Header(min_length=1, max_length=200, description="Retries with the same key: same job."),
     ] = None,
 ) -> JobStatus:
-    try:
-        data, sc = resolve_scenario(body, settings)
+    try:  # in a thread: validating a large scenario must not hold up every other request
+        data, sc = await anyio.to_thread.run_sync(resolve_scenario, body, settings)
     except Rejected as exc:
         return invalid(exc.detail, exc.errors, exc.status_code)  # type: ignore[return-value]
 
-    job_id = uuid.uuid4().hex
+    job_id = jobs.new_job_id()
     if idempotency_key is not None:
         digest = hashlib.sha256(
             json.dumps(body.model_dump(mode="json"), sort_keys=True).encode()

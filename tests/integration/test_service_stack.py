@@ -299,7 +299,7 @@ def test_redis_down_503_then_recovers(api, stack, until):
         assert r.status_code == 503 and "Redis" in r.json()["detail"]
         r = api.post("/v1/plans", json=SMALL)
         assert r.status_code == 503 and "Redis" in r.json()["detail"], r.text
-        assert api.get("/v1/plans/abc").status_code == 503
+        assert api.get(f"/v1/plans/{'0' * 32}").status_code == 503
         assert api.get("/v1/plans").status_code == 503
         assert api.get("/healthz").status_code == 200
     finally:

@@ -80,6 +80,22 @@ def test_scenario_names_each_bad_option_by_its_json_path():
     assert "did you mean" not in by_path["solver.fine_warm_ipopt.not_an_option_at_all"]
 
 
+def test_many_unknown_options_cost_little_and_say_little():
+    """Suggestions are for the first MAX_SUGGESTIONS unknown names of a field; a field with
+    more options than IPOPT has is one message (a request of 20 000 was 12 s of the API)."""
+    from worker.planning.ipopt_options import MAX_SUGGESTIONS, option_problems, table
+
+    typos = {"mu_stratgy" if i == 0 else f"max_iterr{i}": 1 for i in range(MAX_SUGGESTIONS + 5)}
+    problems = option_problems("solver.ipopt", typos)
+    assert len(problems) == len(typos)
+    hinted = [p for p in problems if "did you mean" in p]
+    assert len(hinted) == MAX_SUGGESTIONS and "did you mean 'mu_strategy'?" in hinted[0]
+    too_many = {f"x{i}": 1 for i in range(len(table()) + 1)}
+    assert option_problems("solver.ipopt", too_many) == [
+        f"solver.ipopt holds {len(too_many)} options, more than IPOPT has ({len(table())})"
+    ]
+
+
 def test_scenario_accepts_what_ipopt_accepts():
     data = scenario_dict("disk_push_small")
     data["solver"]["ipopt"] = {

@@ -56,7 +56,15 @@ def test_time_limit_capped_by_server_maximum(make_client):
 def test_limits_body_horizon_variables(make_client, r):
     c = make_client(max_body_bytes=4096, max_horizon_n=50, max_variables=300)
     big = {"scenario": "disk_push_small", "overrides": {"description": "x" * 10_000}}
-    assert c.post("/v1/plans", json=big).status_code == 413
+    resp = c.post("/v1/plans", json=big)
+    assert resp.status_code == 413 and resp.headers["content-type"] == "application/json"
+    message = resp.json()["errors"][0]["message"]
+    assert message.startswith("the request body is 10") and "at most 4096 bytes" in message
+    # without a Content-Length (chunked): the same answer once the body passes the limit
+    chunks = iter([json.dumps(big).encode()[i : i + 1000] for i in range(0, 11_000, 1000)])
+    resp = c.post("/v1/plans", content=chunks, headers={"content-type": "application/json"})
+    assert resp.status_code == 413 and resp.json()["detail"] == "request body too large"
+    assert "at most 4096 bytes (ECPLAN_MAX_BODY_BYTES)" in resp.json()["errors"][0]["message"]
     resp = c.post("/v1/plans", json={"scenario": "disk_push_small", "overrides": {"horizon.N": 51}})
     assert resp.status_code == 413 and resp.json()["errors"][0]["path"] == "horizon.N"
     resp = c.post("/v1/plans", json={"scenario": "disk_push_small", "overrides": {"horizon.N": 50}})
@@ -79,6 +87,40 @@ def test_malformed_requests_422_with_paths(client, r):
     resp = client.post("/v1/plans", json={**SMALL, "overrides": bad_option})
     assert resp.status_code == 422
     assert resp.json()["errors"][0]["path"] == "solver.warm_ipopt.mu_strategy"
+    # a value that is no member of a union: one error at its own path, not one per member
+    resp = client.post("/v1/plans", json={"scenario": ["disk_push_small"]})
+    assert resp.status_code == 422
+    assert resp.json()["errors"] == [
+        {
+            "path": "scenario",
+            "message": 'scenario must be a JSON object or a string (got ["disk_push_small"])',
+        }
+    ]
+    resp = client.post("/v1/plans", json={**SMALL, "overrides": {"solver.ipopt": {"tol": [1]}}})
+    assert resp.status_code == 422
+    assert resp.json()["errors"] == [
+        {
+            "path": "solver.ipopt.tol",
+            "message": "solver.ipopt.tol must be a finite number or a string (got [1])",
+        }
+    ]
+    # a list index in a digit that is not an ASCII one: an error of the path, not a 500
+    resp = client.post("/v1/plans", json={**SMALL, "overrides": {"manipulators.\u00b2.x": 1}})
+    assert resp.status_code == 422
+    assert resp.json()["errors"][0]["message"] == (
+        "override manipulators.\u00b2.x: no element \u00b2 in a list of 1"
+    )
+    assert r.llen("ecplan") == 0 and not r.keys("ecplan:job:*")
+
+
+def test_a_body_nested_too_deeply_is_refused_saying_so(client, r):
+    deep = '{"scenario": "disk_push_small", "overrides": {"description": ' + "[" * 5000
+    deep += "]" * 5000 + "}}"
+    resp = client.post("/v1/plans", content=deep, headers={"content-type": "application/json"})
+    assert resp.status_code == 422
+    assert resp.json()["errors"] == [
+        {"path": "$", "message": "the request body is JSON nested too deeply to read"}
+    ]
     assert r.llen("ecplan") == 0 and not r.keys("ecplan:job:*")
 
 
@@ -131,6 +173,12 @@ def test_unknown_job_404_and_bad_event_id_422(client):
     assert client.delete("/v1/plans/nope").status_code == 404
     assert client.get("/v1/plans/nope/result").status_code == 404
     job_id = client.post("/v1/plans", json=SMALL).json()["id"]
+    client.delete(f"/v1/plans/{job_id}")  # now it has a cancel key too
+    for other in (f"{job_id}:events", f"{job_id}:cancel", f"{job_id}%3Aevents"):
+        # another key of the job, not a job: looked up nowhere (was a 503 from Redis)
+        assert client.get(f"/v1/plans/{other}").status_code == 404
+        assert client.delete(f"/v1/plans/{other}").status_code == 404
+    assert client.get(f"/v1/plans/{job_id.upper()}").status_code == 404
     resp = client.get(f"/v1/plans/{job_id}/events", headers={"Last-Event-ID": "zzz"})
     assert resp.status_code == 422
     assert resp.json()["errors"] == [
@@ -197,12 +245,13 @@ def test_api_keys(make_client):
 
 def test_redis_down_is_503_never_500(make_client):
     c = make_client(redis_url=f"redis://127.0.0.1:{free_port()}/0")
+    job = "0" * 32  # of a job id's form: only Redis can say whether it exists
     for method, path, kw in [
         ("POST", "/v1/plans", {"json": SMALL}),
         ("GET", "/v1/plans", {}),
-        ("GET", "/v1/plans/abc", {}),
-        ("GET", "/v1/plans/abc/events", {}),
-        ("DELETE", "/v1/plans/abc", {}),
+        ("GET", f"/v1/plans/{job}", {}),
+        ("GET", f"/v1/plans/{job}/events", {}),
+        ("DELETE", f"/v1/plans/{job}", {}),
         ("GET", "/readyz", {}),
     ]:
         resp = c.request(method, path, **kw)

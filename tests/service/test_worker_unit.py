@@ -73,6 +73,24 @@ def test_reporter_streams_progress_and_stops_on_cancel(client, r, settings):
     assert kinds == ["state", "state", "iteration", "iteration", "iteration"]
 
 
+def test_reporter_sends_the_last_iteration_the_throttle_held_back(client, r, settings):
+    """Events are throttled (event_min_interval_s); a finished job's progress is still its
+    solve's last iteration, sent by ``flush`` before the job finishes."""
+    job_id = client.post("/v1/plans", json=SMALL).json()["id"]
+    start(r, job_id, settings)
+    rep = tasks.Reporter(tasks.redis_client(), job_id, settings, deadline=time.time() + 60)
+    rep.s = settings.model_copy(update={"event_min_interval_s": 60.0})
+    for i in range(4):
+        rep(info(i))
+    sent = [json.loads(f["data"]) for _, f in r.xrange(jobs.events_key(job_id))[2:]]
+    assert [e["iteration"] for e in sent] == [0]  # held back: 1, 2, 3
+    rep.flush()
+    rep.flush()  # nothing more to send
+    sent = [json.loads(f["data"]) for _, f in r.xrange(jobs.events_key(job_id))[2:]]
+    assert [e["iteration"] for e in sent] == [0, 3]
+    assert json.loads(r.hget(jobs.job_key(job_id), "progress"))["iteration"] == 3
+
+
 def test_reporter_streams_an_iteration_with_nan_as_the_string(client, r, settings):
     """Before IPOPT reports its dual infeasibility the callback has NaN there: the event is
     still sent ("NaN"), not dropped by the strict JSON encoder."""
@@ -148,7 +166,8 @@ def test_delivery_counting_gives_up(client, r, settings):
         assert start(r, job_id, settings) == ["running", n]
     assert start(r, job_id, settings)[0] == "failed"
     rec = jobs.decode_record(r.hgetall(jobs.job_key(job_id)))
-    assert rec["state"] == "failed" and "deliveries" in rec["error"]
+    assert rec["state"] == "failed" and "gave up after 2 deliveries" in rec["error"]
+    assert rec["deliveries"] == 2  # the starts that ran, not the refused third
     assert not r.sismember(jobs.RUNNING_SET, job_id)
 
 

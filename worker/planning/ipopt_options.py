@@ -82,16 +82,27 @@ def _in_range(x: float, spec: dict[str, Any]) -> bool:
     return not (hi is not None and (x >= hi if spec["upper_strict"] else x > hi))
 
 
+MAX_SUGGESTIONS = 10  # unknown option names of one field that get a "did you mean"
+
+
 def option_problems(where: str, options: Mapping[str, Any]) -> list[str]:
     """What is wrong with ``options`` (IPOPT's names and values), one message per option,
     each starting with its JSON path ``where.name``."""
     known = table()
+    if len(options) > len(known):  # some are not IPOPT's: one message, not thousands
+        return [f"{where} holds {len(options)} options, more than IPOPT has ({len(known)})"]
     out: list[str] = []
+    unknown = 0
     for name, value in options.items():
         path = f"{where}.{name}"
         spec = known.get(name)
         if spec is None:
-            close = difflib.get_close_matches(name, list(known), n=1, cutoff=0.75)
+            unknown += 1  # a suggestion costs ~1 ms: for the first few only
+            close = (
+                difflib.get_close_matches(name, list(known), n=1, cutoff=0.75)
+                if unknown <= MAX_SUGGESTIONS
+                else []
+            )
             hint = f" (did you mean '{close[0]}'?)" if close else ""
             out.append(f"{path} is not an IPOPT option{hint}")
             continue

@@ -1455,9 +1455,52 @@ def _clean_loc(loc: tuple[Any, ...]) -> tuple[Any, ...]:
     return tuple(p for p in loc if not (isinstance(p, str) and p in _DISCRIMINATED | kinds))
 
 
+# the tags pydantic appends to an error's location for each member of a plain union (an
+# IPOPT option's float | int | str, a request's scenario object or name), and what each is
+_UNION_MEMBERS = {
+    "float": "a finite number",
+    "int": "an integer",
+    "str": "a string",
+    "bool": "true or false",
+    "dict[str,any]": "a JSON object",
+}
+
+
+def merge_union_errors(errors: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """pydantic's errors with those of one value that matched no member of a plain union
+    (one error per member, each at the value's location plus the member's tag) merged into
+    one error at the value's own location that names what it may be."""
+    groups: dict[tuple[Any, ...], list[dict[str, Any]]] = {}
+    for err in errors:
+        loc = tuple(err.get("loc", ()))
+        if loc and isinstance(loc[-1], str) and loc[-1] in _UNION_MEMBERS:
+            groups.setdefault(loc[:-1], []).append(err)
+    out, done = [], set()
+    for err in errors:
+        loc = tuple(err.get("loc", ()))
+        group = groups.get(loc[:-1]) if loc else None
+        if group is None or len(group) < 2 or err not in group:
+            out.append(err)
+            continue
+        if loc[:-1] in done:
+            continue
+        done.add(loc[:-1])
+        kinds = list(dict.fromkeys(_UNION_MEMBERS[str(e["loc"][-1])] for e in group))
+        if "a finite number" in kinds and "an integer" in kinds:
+            kinds.remove("an integer")  # an integer is a finite number
+        try:
+            got = json.dumps(err.get("input"), allow_nan=True)
+        except (TypeError, ValueError):
+            got = repr(err.get("input"))
+        got = got if len(got) <= 40 else got[:37] + "..."
+        msg = f"must be {' or '.join(kinds)} (got {got})"
+        out.append({**err, "loc": loc[:-1], "msg": msg, "type": "union"})
+    return out
+
+
 def format_errors(exc: ValidationError) -> list[dict[str, str]]:
     out: list[dict[str, str]] = []
-    for err in exc.errors(include_url=False):
+    for err in merge_union_errors(exc.errors(include_url=False)):
         path = json_path(_clean_loc(tuple(err["loc"])))
         msg = err["msg"]
         if err["type"] == "invalid_type":  # a union on "type" with an unknown tag
@@ -1486,7 +1529,7 @@ def parse_scenario(data: dict[str, Any] | str | bytes) -> Scenario:
 def _child_key(target: Any, part: str, key: str) -> str | int:
     """The key ``part`` of an override path names in ``target``: a dict key or a list index."""
     if isinstance(target, list):
-        if not part.isdigit() or int(part) >= len(target):
+        if not (part.isascii() and part.isdigit()) or int(part) >= len(target):  # not '²'
             msg = f"override {key}: no element {part} in a list of {len(target)}"
             raise ScenarioError([{"path": key, "message": msg}])
         return int(part)
