@@ -80,6 +80,36 @@ def test_checks_fail_on_a_tampered_trajectory(small):
     assert {"spring_law_eq2", "dynamics_residual_eq6"} <= failed and not checks.passed
 
 
+def test_checks_fail_on_a_trajectory_holding_nan(small):
+    """The checks take maxima, and max(0.0, nan) is 0.0: a NaN passed every one of them."""
+    r, _ = small
+    bad = r.trajectory.model_copy(deep=True)
+    bad.bodies[0].q[10][0] = float("nan")
+    checks = check_result(r.scenario, bad)
+    failed = [c for c in checks.items if not c.passed]
+    assert [c.name for c in failed] == ["trajectory_finite"] and failed[0].value == 1
+    assert not checks.passed
+    assert check_result(r.scenario, r.trajectory).items[0].name == "trajectory_finite"
+
+
+def test_a_result_whose_trajectory_does_not_fit_its_scenario_is_refused(small):
+    from pydantic import ValidationError
+
+    r, _ = small
+    data = json.loads(r.model_dump_json())
+    data["scenario"]["horizon"]["T"] = 4.0  # the trajectory ends at 2 s
+    data["trajectory"]["contacts"][0]["name"] = "zzz"
+    data["trajectory"]["bodies"][1]["q"][3] = [1.0]
+    del data["trajectory"]["contacts"][1]["normal"][:3]
+    with pytest.raises(ValidationError) as exc:
+        PlanResult.model_validate_json(json.dumps(data))
+    text = str(exc.value)
+    assert "trajectory.t must rise from 0 to horizon.T = 4 (got 0 ... 2)" in text
+    assert "trajectory.bodies[1].q (H0) must be 21 rows of 2 (x, y)" in text
+    assert "trajectory.contacts are ['zzz', 'O-floor']; the scenario's contacts are" in text
+    assert "trajectory.contacts[1].normal (O-floor) must hold 20 values" in text
+
+
 @pytest.mark.parametrize(
     ("body", "k", "j", "delta", "check"),
     [

@@ -125,10 +125,26 @@ def _clearance_items(sc: Scenario, q: dict[str, np.ndarray]) -> list[CheckItem]:
     ]
 
 
+def _finite_item(traj: Trajectory) -> CheckItem:
+    """Every number of the trajectory is finite. The other checks take maxima, which pass
+    over a NaN (max(0.0, nan) is 0.0): a trajectory of NaN would pass them all."""
+    values = [traj.t]
+    for b in traj.bodies:
+        values += [np.ravel(b.q), np.ravel(b.v), np.ravel(b.u or [])]
+    for c in traj.contacts:
+        values += [c.normal, c.tangential, c.gap, c.sliding_velocity, c.gamma]
+        values += [np.ravel(c.point), np.ravel(c.normal_direction), np.ravel(c.tangential_pm)]
+    bad = sum(int(np.count_nonzero(~np.isfinite(np.asarray(v, dtype=float)))) for v in values)
+    return _item("trajectory_finite", bad, 0, "NaN or infinite values in the trajectory")
+
+
 def check_result(sc: Scenario, traj: Trajectory) -> Checks:
     if sc.contact_model.type == "time_stepping":
-        return check_time_stepping(sc, traj)
-    return check_penalty(sc, traj)
+        checks = check_time_stepping(sc, traj)
+    else:
+        checks = check_penalty(sc, traj)
+    items = [_finite_item(traj), *checks.items]
+    return Checks(passed=all(i.passed for i in items), items=items)
 
 
 def check_penalty(sc: Scenario, traj: Trajectory) -> Checks:

@@ -18,7 +18,7 @@ import numbers
 from collections.abc import Sequence
 from typing import Any, Literal, overload
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from worker.planning.scenario import Scenario
 
@@ -40,7 +40,11 @@ class Model(BaseModel):
         try:
             return super().model_validate_json(json_data, **kw)
         except ValidationError as exc:
-            return cls._mended(json.loads(json_data), exc, kw)
+            try:
+                data = json.loads(json_data)
+            except ValueError:  # not JSON at all (pydantic's json_invalid says where)
+                raise exc from None
+            return cls._mended(data, exc, kw)
 
     @classmethod
     def model_validate(cls, obj: Any, **kw: Any) -> Any:
@@ -248,12 +252,64 @@ class Checks(Model):
     items: list[CheckItem]
 
 
+def trajectory_problems(sc: Scenario, traj: Trajectory) -> list[str]:
+    """Where the trajectory does not fit its scenario: the knot times of horizon.N and T, a
+    body per object and hand with a row per knot of its coordinates, a contact per contact
+    point with a value per interval. Each problem starts with its JSON path."""
+    N, T = sc.horizon.N, sc.horizon.T
+    out: list[str] = []
+    t = traj.t
+    if len(t) != N + 1:
+        out.append(f"trajectory.t holds {len(t)} knot times; horizon.N = {N} needs {N + 1}")
+    elif not (
+        t[0] == 0.0
+        and abs(t[-1] - T) <= 1e-9 * T
+        and all(a < b for a, b in zip(t, t[1:], strict=False))
+    ):
+        out.append(
+            f"trajectory.t must rise from 0 to horizon.T = {T:g} (got {t[0]:g} ... {t[-1]:g})"
+        )
+    want = [o.name for o in sc.objects] + [m.name for m in sc.manipulators]
+    have = [b.name for b in traj.bodies]
+    if sorted(have) != sorted(want):
+        out.append(f"trajectory.bodies are {have}; the scenario's bodies are {want}")
+    for i, b in enumerate(traj.bodies):
+        width = len(b.coordinates)
+        rows = [("q", b.q, N + 1), ("v", b.v, N + 1)] + ([("u", b.u, N)] if b.u else [])
+        for what, values, n in rows:
+            if len(values) != n or any(len(row) != width for row in values):
+                out.append(
+                    f"trajectory.bodies[{i}].{what} ({b.name}) must be {n} rows of "
+                    f"{width} ({', '.join(b.coordinates)})"
+                )
+    want = sc.contact_names()
+    have = [c.name for c in traj.contacts]
+    if sorted(have) != sorted(want):
+        out.append(f"trajectory.contacts are {have}; the scenario's contacts are {want}")
+    for i, c in enumerate(traj.contacts):
+        for what in ("normal", "tangential", "gap", "sliding_velocity"):
+            if len(getattr(c, what)) != N:
+                out.append(f"trajectory.contacts[{i}].{what} ({c.name}) must hold {N} values")
+        for what in ("point", "normal_direction", "tangential_pm", "gamma"):
+            values = getattr(c, what)
+            if values and len(values) != N:  # optional: empty, or one per interval
+                out.append(f"trajectory.contacts[{i}].{what} ({c.name}) must hold {N} values")
+    return out
+
+
 class PlanResult(Model):
     schema_version: Literal[1] = RESULT_SCHEMA_VERSION
     scenario: Scenario
     report: SolveReport
     trajectory: Trajectory
     checks: Checks
+
+    @model_validator(mode="after")
+    def _fits_its_scenario(self) -> PlanResult:
+        problems = trajectory_problems(self.scenario, self.trajectory)
+        if problems:
+            raise ValueError("the trajectory does not fit the scenario: " + "; ".join(problems))
+        return self
 
     def problem(self) -> str | None:
         """Why this is not a valid plan, or None: IPOPT did not converge, or it did and an
