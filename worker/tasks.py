@@ -268,7 +268,8 @@ def run_job(job_id: str, worker_name: str, settings: CommonSettings | None = Non
         state, error = jobs.FAILED, f"time limit of {time_limit:g} s exceeded"
     elif result is not None and result.report.status in ABORTING:
         # IPOPT could not run at all here (its options, e.g. a linear solver's library that
-        # does not load on this worker; memory): not a plan that did not converge
+        # does not load on this worker; memory; an exception in its call): not a plan that
+        # did not converge
         state, error = jobs.FAILED, result.report.message
     elif result is not None and (error := result.problem()) is not None:
         state = jobs.NOT_CONVERGED  # a finished solve without a valid plan: never "succeeded"

@@ -62,6 +62,43 @@ def test_plan_refuses_an_output_it_could_not_write_before_solving(tmp_path):
         assert "building NLP" not in p.stderr
 
 
+def test_ctrl_c_stops_the_solve_exits_130_and_keeps_the_result_file(tmp_path):
+    """SIGINT had reached IPOPT's call, where CasADi made it a failed stage: the homotopy
+    went on from that point and wrote a plan of another path, exit 0."""
+    import signal
+    import time
+
+    out = tmp_path / "r.json"
+    out.write_text("an earlier result")
+    # A.1: ~5-12 s of solving after ~1-2 s of start; interrupted 3 s in, while it solves
+    p = subprocess.Popen(
+        [*ECPLAN, "plan", "disk_two_fingers", "-q", "-o", str(out)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    time.sleep(3.0)
+    t0 = time.monotonic()
+    p.send_signal(signal.SIGINT)
+    _, err = p.communicate(timeout=60)
+    assert p.returncode == 130, err
+    assert time.monotonic() - t0 < 5.0  # at the next iteration, not the end of the stage
+    assert f"interrupted: the solve stopped; {out} kept as it was" in " ".join(err.split())
+    assert "Traceback" not in err
+    assert out.read_text() == "an earlier result"
+
+
+def test_plan_refuses_outputs_root_could_not_write_either(tmp_path):
+    """os.access says yes to root everywhere: the output's directory is tried for real."""
+    for out, why in [
+        ("/proc/ecplan-r.json", "/proc is not writable"),
+        ("/dev/null", "it is not a regular file"),
+    ]:
+        p = run("plan", "capsule_gripper", "-o", out)  # minutes, were it solved
+        assert p.returncode == 2
+        assert f"cannot write the result to {out}: {why}" in " ".join(p.stderr.split())
+
+
 def test_check_of_a_file_that_is_not_a_result_exits_2_and_says_what_is_missing(tmp_path):
     scenario = tmp_path / "scenario.json"
     scenario.write_text(run("show", "disk_push_small").stdout)  # a scenario, not a result

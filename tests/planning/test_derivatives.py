@@ -192,7 +192,7 @@ def test_no_quick_compiler_leaves_the_interim_functions_in_the_vm(monkeypatch, c
         def no_directory(*args, **kwargs):
             raise OSError(28, "No space left on device")
 
-        m.setattr(tempfile, "TemporaryDirectory", no_directory)
+        m.setattr(tempfile, "mkdtemp", no_directory)
         assert derivatives.quickly_compiled(f)[0] is f
     assert "interim functions stay in CasADi's VM" in caplog.text
     q = derivatives.quickly_compiled(f)[0]

@@ -235,6 +235,49 @@ def test_a_result_whose_scenario_starts_bodies_inside_one_another_still_loads(sm
         parse_scenario(data["scenario"])
 
 
+def test_what_on_iteration_raises_stops_the_solve_and_is_raised():
+    """It had been swallowed by CasADi's callback (IPOPT stopped, stderr flooded with the
+    iterate, and the result said User_Requested_Stop)."""
+    calls = []
+
+    def on_iteration(info, snapshot):
+        calls.append(info.iteration)
+        if len(calls) == 3:
+            raise LookupError("from the callback")
+
+    with pytest.raises(LookupError, match="from the callback"):
+        solve_scenario("disk_push_small", on_iteration)
+    assert len(calls) == 3
+    with pytest.raises(TypeError, match="on_iteration must be callable"):
+        solve_scenario("disk_push_small", on_iteration=5)
+
+
+def test_ctrl_c_stops_a_library_solve_and_raises_keyboard_interrupt():
+    """In a process of its own, Python's SIGINT handler as in a script or a notebook."""
+    import subprocess
+    import sys
+
+    code = (
+        "import os, signal\n"
+        "from worker.planning import solve_scenario\n"
+        "seen = []\n"
+        "def on_iteration(info, snapshot):\n"
+        "    seen.append(info.iteration)\n"
+        "    if len(seen) == 5:\n"
+        "        os.kill(os.getpid(), signal.SIGINT)\n"
+        "try:\n"
+        "    solve_scenario('disk_push_small', on_iteration)\n"
+        "except KeyboardInterrupt as exc:\n"
+        "    print('interrupted after', len(seen), exc)\n"
+        "print('handler restored', signal.getsignal(signal.SIGINT) is signal.default_int_handler)\n"
+    )
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert p.returncode == 0, p.stderr
+    lines = p.stdout.splitlines()
+    assert lines[0].startswith("interrupted after ") and int(lines[0].split()[2]) <= 7
+    assert "(SIGINT)" in lines[0] and lines[1] == "handler restored True"
+
+
 def test_non_convergence_is_reported_not_raised():
     sc = load_scenario("disk_push_small", {"solver.max_iter": 3})
     r = solve_scenario(sc)

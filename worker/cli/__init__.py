@@ -15,6 +15,7 @@ from rich.console import Console
 from rich.table import Table
 
 if TYPE_CHECKING:
+    from worker.planning.result import PlanResult
     from worker.planning.scenario import Scenario
 
 # One numeric thread per process, before casadi/numpy load: concurrency here means processes,
@@ -32,6 +33,7 @@ app = typer.Typer(
 console = Console(stderr=True)
 
 EXIT_OK, EXIT_INVALID, EXIT_NOT_CONVERGED = 0, 2, 3
+EXIT_INTERRUPTED = 130  # Ctrl-C, as a shell reports a process that SIGINT ended
 
 
 @app.command()
@@ -144,14 +146,43 @@ def writable_or_exit(out: Path) -> Path:
         raise typer.Exit(EXIT_INVALID) from None
     if out.is_dir():
         problem = "it is a directory"
-    elif not os.access(out.parent, os.W_OK | os.X_OK):
-        problem = f"{out.parent} is not writable"
+    elif out.exists() and not out.is_file():
+        problem = "it is not a regular file"
     elif out.exists() and not os.access(out, os.W_OK):
         problem = "it is not writable"
-    else:
+    elif (problem := _cannot_create_in(out.parent)) is None:
         return out
     console.print(f"[red]cannot write the result to {out}: {problem}[/red]")
     raise typer.Exit(EXIT_INVALID)
+
+
+def _cannot_create_in(directory: Path) -> str | None:
+    """Why no file can be made in ``directory``, found by making one (os.access says yes to
+    root everywhere, also in /proc or on a read-only mount); None if one can."""
+    import tempfile
+
+    try:
+        fd, name = tempfile.mkstemp(dir=directory, prefix=".ecplan-", suffix=".tmp")
+    except OSError as exc:
+        return f"{directory} is not writable ({exc.strerror})"
+    os.close(fd)
+    os.unlink(name)
+    return None
+
+
+def write_atomically(out: Path, text: str) -> None:
+    """``out`` holds ``text`` or, if writing fails, what it held before (a temporary file in
+    its directory, renamed over it)."""
+    import tempfile
+
+    fd, name = tempfile.mkstemp(dir=out.parent, prefix=f".{out.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8") as f:
+            f.write(text)
+        os.replace(name, out)
+    except BaseException:
+        Path(name).unlink(missing_ok=True)
+        raise
 
 
 @app.command()
@@ -186,6 +217,26 @@ def plan(
     sc = load_or_exit(scenario, set_)
     out = writable_or_exit(output or Path("results") / f"{sc.name}.json")
 
+    try:
+        result = _solve_for_plan(sc, quiet, processes)
+    except KeyboardInterrupt:  # Ctrl-C: the solve stops at its next iteration (or never began)
+        kept = "kept as it was" if out.exists() else "not written"
+        console.print(f"[red]interrupted: the solve stopped; {out} {kept}[/red]")
+        raise typer.Exit(EXIT_INTERRUPTED) from None
+    if not quiet:
+        _print_report(result)
+    try:
+        write_atomically(out, result.model_dump_json())
+    except OSError as exc:
+        console.print(f"[red]cannot write the result to {out}: {exc.strerror or exc}[/red]")
+        raise typer.Exit(EXIT_INVALID) from None
+    console.print(f"result written to {out}")
+    ok = result.report.success and result.checks.passed
+    raise typer.Exit(EXIT_OK if ok else EXIT_NOT_CONVERGED)
+
+
+def _solve_for_plan(sc: Scenario, quiet: bool, processes: int) -> PlanResult:
+    """``plan``'s solve, with a live line of progress unless ``quiet``."""
     from worker.planning import solve_scenario
     from worker.planning.solve import usable_cores
 
@@ -200,16 +251,9 @@ def plan(
 
     processes = processes or usable_cores()
     if quiet:
-        result = solve_scenario(sc, processes=processes)
-    else:
-        with status:
-            result = solve_scenario(sc, on_iteration=progress, processes=processes)
-    out.write_text(result.model_dump_json())
-    if not quiet:
-        _print_report(result)
-    console.print(f"result written to {out}")
-    ok = result.report.success and result.checks.passed
-    raise typer.Exit(EXIT_OK if ok else EXIT_NOT_CONVERGED)
+        return solve_scenario(sc, processes=processes)
+    with status:
+        return solve_scenario(sc, on_iteration=progress, processes=processes)
 
 
 @app.command()

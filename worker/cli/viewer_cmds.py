@@ -76,6 +76,9 @@ def view(
         except ValueError as exc:
             typer.echo(str(exc), err=True)
             raise typer.Exit(2) from None
+        except OSError as exc:  # /proc, a read-only mount, a path through a file
+            typer.echo(f"cannot write {export}: {exc.strerror or exc}", err=True)
+            raise typer.Exit(2) from None
         typer.echo(f"exported {out}")
         return
     from web.app import ViewerApp
@@ -99,6 +102,9 @@ def figure(
         out = render_figure(result, output, frames=frames, dpi=dpi)
     except ValueError as exc:  # the output's format or place, frames, dpi: before drawing
         typer.echo(str(exc), err=True)
+        raise typer.Exit(2) from None
+    except OSError as exc:  # /proc, a read-only mount, a path through a file
+        typer.echo(f"cannot write {output}: {exc.strerror or exc}", err=True)
         raise typer.Exit(2) from None
     typer.echo(f"figure written to {out}")
 

@@ -186,7 +186,7 @@ def quickly_compiled(*funs: ca.Function, timeout_s: float = 60.0) -> list[ca.Fun
         return out
     with _quick_lock:
         try:
-            with tempfile.TemporaryDirectory(prefix="ecplan-qcc-") as d:
+            with _scratch_dir("ecplan-qcc-") as d:
                 for i, fun in enumerate(funs):
                     out[i] = _quick_build(cc, fun, d, timeout_s)
         except OSError as exc:  # e.g. no writable temporary directory: never fail a solve
@@ -201,7 +201,7 @@ def _quick_build(cc: str, fun: ca.Function, d: str, timeout_s: float) -> ca.Func
         return _quick[key]
     cmd, lib = _build_command(cc, QUICK_FLAGS, d, key, source)
     try:
-        proc = subprocess.run(cmd, capture_output=True, timeout=timeout_s)
+        proc = subprocess.run(cmd, capture_output=True, timeout=timeout_s, process_group=0)
     except (OSError, subprocess.TimeoutExpired) as exc:
         log.warning("quick compiler %s: %s; %s stays in CasADi's VM", cc, exc, fun.name())
         return fun
@@ -215,6 +215,18 @@ def _quick_build(cc: str, fun: ca.Function, d: str, timeout_s: float) -> ca.Func
         log.warning("cannot load the quick build of %s (%s): it stays in the VM", fun.name(), exc)
         return fun
     return _quick[key]
+
+
+@contextlib.contextmanager
+def _scratch_dir(prefix: str) -> Iterator[str]:
+    """A temporary directory, removed when the block ends. Not TemporaryDirectory, whose
+    finalizer removes it at the interpreter's exit before ``wait_for_work_ahead`` lets a
+    compile that a stopped solve left running finish in it."""
+    d = tempfile.mkdtemp(prefix=prefix)
+    try:
+        yield d
+    finally:
+        shutil.rmtree(d, ignore_errors=True)
 
 
 def _finish(proc: subprocess.Popen, timeout_s: float) -> str:
@@ -298,7 +310,7 @@ def compiled(*funs: ca.Function, timeout_s: float = 600.0) -> list[ca.Function]:
             return out
         with (
             cache_locks(cache, [key for _, _, key in todo]),
-            tempfile.TemporaryDirectory(prefix="ecplan-cc-") as d,
+            _scratch_dir("ecplan-cc-") as d,
         ):
             jobs = []
             for i, source, key in todo:
@@ -312,7 +324,11 @@ def compiled(*funs: ca.Function, timeout_s: float = 600.0) -> list[ca.Function]:
                     continue
                 cmd, lib = _build_command(cc, COMPILE_FLAGS, d, key, source)
                 try:
-                    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+                    # a process group of its own: a Ctrl-C at the terminal stops the solve,
+                    # and the compiler that work ahead left running still finishes
+                    proc = subprocess.Popen(
+                        cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, process_group=0
+                    )
                 except OSError as exc:
                     log.warning("cannot run %s (%s): %s stays in CasADi's VM", cc, exc, name)
                     continue

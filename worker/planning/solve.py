@@ -12,6 +12,7 @@ import multiprocessing
 import os
 import platform
 import queue
+import signal
 import tempfile
 import threading
 import time
@@ -51,14 +52,43 @@ DERIVATIVES = {"grad_f": "nlp_grad_f", "jac_g": "nlp_jac_g", "hess_lag": "nlp_he
 COMPILE_FIRST_MAX = 20_000
 # IPOPT statuses of a call that stopped before its first iteration (CasADi's iteration count
 # is then not set), and of one that no later stage can end otherwise: IPOPT rejected its
-# options (e.g. a linear solver whose library does not load) or ran out of memory, so the
-# homotopy stops there. A stage's own problem (its bounds, its degrees of freedom) is not
-# among them: a later stage has other bounds.
+# options (e.g. a linear solver whose library does not load), ran out of memory, or an
+# exception ended its call (in an evaluation; CasADi's own check for Ctrl-C), which leaves no
+# point to go on from, so the homotopy stops there. A stage's own problem (its bounds, its
+# degrees of freedom) is not among them: a later stage has other bounds.
 NOT_STARTED = frozenset(
     {"Invalid_Option", "Invalid_Problem_Definition", "Not_Enough_Degrees_Of_Freedom"}
 )
-ABORTING = frozenset({"Invalid_Option", "Insufficient_Memory"})
+ABORTING = frozenset({"Invalid_Option", "Insufficient_Memory", "NonIpopt_Exception_Thrown"})
 log = logging.getLogger(__name__)
+
+# set by SIGINT while ``solve_scenario`` runs in the main thread (``_interruptible``): every
+# stage stops at its next iteration, and solve_scenario then raises KeyboardInterrupt
+_INTERRUPT = threading.Event()
+
+
+@contextlib.contextmanager
+def _interruptible() -> Iterator[None]:
+    """While the body runs, Ctrl-C (SIGINT) stops the solve cleanly instead of raising
+    inside IPOPT's call, where CasADi turns the KeyboardInterrupt into a failed stage and
+    the homotopy went on from its broken point; KeyboardInterrupt is raised when the solve
+    has stopped. Only where SIGINT would raise KeyboardInterrupt anyway (Python's default
+    handler, in the main thread): a service worker's own handling is left alone."""
+    if (
+        threading.current_thread() is not threading.main_thread()
+        or signal.getsignal(signal.SIGINT) is not signal.default_int_handler
+    ):
+        yield
+        return
+    _INTERRUPT.clear()
+    previous = signal.signal(signal.SIGINT, lambda *_: _INTERRUPT.set())
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, previous)
+    if _INTERRUPT.is_set():
+        _INTERRUPT.clear()
+        raise KeyboardInterrupt("the solve was interrupted (SIGINT) and stopped")
 
 
 def ipopt_error(options: dict[str, Any]) -> str:
@@ -195,6 +225,7 @@ class _IterationCallback(ca.Callback):
         ca.Callback.__init__(self)
         # IPOPT's x ends with n_aux auxiliary variables (``with_free_variable``), not passed on
         self.n, self.nx, self.ng, self.handler = nx, nx + n_aux, ng, handler
+        self.raised: BaseException | None = None  # what the handler raised, for the caller
         self.construct("ecplan_iteration", {})
 
     def get_n_in(self) -> int:
@@ -227,7 +258,11 @@ class _IterationCallback(ca.Callback):
     def eval_buffer(self, arg: list[Any], res: list[Any]) -> int:
         x = np.frombuffer(arg[0], dtype=np.float64, count=self.n).copy()  # valid only now
         f = float(np.frombuffer(arg[1], dtype=np.float64, count=1)[0])
-        stop = self.handler(x, f)
+        try:
+            stop = self.handler(x, f)
+        except BaseException as exc:  # e.g. the user's on_iteration: stop IPOPT, raise it after
+            self.raised = self.raised or exc
+            stop = True
         np.frombuffer(res[0], dtype=np.float64, count=1)[0] = 1.0 if stop else 0.0
         return 0
 
@@ -767,6 +802,10 @@ class Planner:
         def handler(x: np.ndarray, f: float) -> bool:
             it = state["iter"]
             state["iter"] += 1
+            if _INTERRUPT.is_set():
+                state["stop"] = True
+                stopping.set()
+                return True
             if on_iteration is None:
                 return False
             params = stages[state["stage"]][1]
@@ -794,7 +833,8 @@ class Planner:
             return state["stop"]
 
         self._g_fun = ca.Function("g_eval", [self.nlp["x"], self.nlp["p"]], [self.nlp["g"]])
-        callback = _IterationCallback(self.n, self.m, handler, self.n_aux) if on_iteration else None
+        # always: besides on_iteration it is what stops IPOPT on Ctrl-C (``_interruptible``)
+        callback = _IterationCallback(self.n, self.m, handler, self.n_aux)
         keys = [(m, i == len(modes) - 1) for i, m in enumerate(modes)]
         # derivatives not prepared (a cold start, or a fine grid that no work ahead prepared,
         # e.g. a screened one built after the coarse solve): the first stage may run on the
@@ -897,6 +937,9 @@ class Planner:
                 solver = solvers[keys[i]]
                 self._solver = solver
                 sol = solver(**args)
+                if callback.raised is not None:  # on_iteration raised: IPOPT stopped for it
+                    raised, callback.raised = callback.raised, None
+                    raise raised
                 st = solver.stats()
                 status = str(st.get("return_status", "unknown"))
                 success = bool(st.get("success", False)) and status == "Solve_Succeeded"
@@ -1041,6 +1084,8 @@ class _GuessProcesses:
         relay = on_iteration is not None
         try:
             while pending or running:
+                if _INTERRUPT.is_set():
+                    stop.set()  # Ctrl-C: the guesses ignore SIGINT and stop as asked
                 while pending and len(running) < self.processes and not stop.is_set():
                     k = pending.pop(0)
                     args = (text, k, self.stage_offset, relay, events, stop)
@@ -1083,14 +1128,16 @@ def _guess_process(
     JSON) to ``events``; stops when ``stop`` is set."""
     import traceback
 
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # a Ctrl-C reaches the parent, which stops us
     try:
         scenario = Scenario.model_validate_json(scenario_json)
 
         def on_iteration(info: IterationInfo, _snapshot: Trajectory | None) -> bool:
-            events.put(("iteration", guess, info.model_dump_json()))
+            if relay:
+                events.put(("iteration", guess, info.model_dump_json()))
             return stop.is_set()
 
-        res = Planner(scenario).solve(on_iteration if relay else None, stage_offset, guess)
+        res = Planner(scenario).solve(on_iteration, stage_offset, guess)
         events.put(("done", guess, res.model_dump_json()))
     except BaseException:  # the parent raises it
         events.put(("error", guess, traceback.format_exc()))
@@ -1115,8 +1162,15 @@ def solve_scenario(
     scenario: Scenario, on_iteration: OnIteration | None = None, processes: int = 1
 ) -> PlanResult:
     """Plan ``scenario``. Never raises on non-convergence: ``report.success`` says.
-    ``processes``: guesses of ``solver.guesses`` solved at a time (``Planner.solve``)."""
-    return Planner(scenario).solve(on_iteration, processes=processes)
+    ``processes``: guesses of ``solver.guesses`` solved at a time (``Planner.solve``).
+    ``on_iteration`` (info, snapshot) -> True stops the solve; what it raises stops the solve
+    and is raised here. Ctrl-C stops the solve and raises KeyboardInterrupt
+    (``_interruptible``)."""
+    if on_iteration is not None and not callable(on_iteration):
+        raise TypeError(f"on_iteration must be callable (info, snapshot), got {on_iteration!r}")
+    planner = Planner(scenario)
+    with _interruptible():
+        return planner.solve(on_iteration, processes=processes)
 
 
 def precompile(scenario: Scenario) -> list[dict[str, Any]]:
