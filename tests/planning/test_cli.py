@@ -23,6 +23,12 @@ def test_plan_small_exits_0_and_writes_result(tmp_path):
     assert c.returncode == 0 and "checks passed" in c.stderr
 
 
+def test_plan_prints_its_report_with_units(tmp_path):
+    p = run("plan", "disk_push_small", "-o", str(tmp_path / "r.json"))
+    assert p.returncode == 0, p.stderr
+    assert "wall time [s]" in p.stderr and "function evaluations [s]" in p.stderr  # not tags
+
+
 def test_plan_not_converged_exits_3_and_still_writes(tmp_path):
     out = tmp_path / "r.json"
     p = run("plan", "disk_push_small", "-o", str(out), "-q", "--set", "solver.max_iter=2")

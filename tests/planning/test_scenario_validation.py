@@ -139,7 +139,31 @@ def test_an_unbounded_workspace_round_trips_through_json_and_the_schema_is_json(
     text = sc.model_dump_json()
     assert '"workspace":{"x":["-Infinity","Infinity"]' in text
     assert Scenario.model_validate_json(text) == sc
-    json.dumps(scenario_json_schema(), allow_nan=False)  # raises on a NaN or an infinity
+    schema = scenario_json_schema()
+    json.dumps(schema, allow_nan=False)  # raises on a NaN or an infinity
+    # and the schema takes those bounds as written
+    bound = schema["$defs"]["Box"]["properties"]["x"]["prefixItems"][0]
+    assert bound == {"anyOf": [{"type": "number"}, {"enum": ["-Infinity", "Infinity"]}]}
+
+
+def test_a_box_bound_must_be_a_number_or_an_infinity_that_leaves_room():
+    """NaN, or a lower bound of +Infinity (an upper of -Infinity), passed the empty-box
+    rule and reached IPOPT as an assertion failure of its bounds."""
+
+    def errors(box):
+        try:
+            load_scenario("disk_push_small", {"task.position_box": box})
+        except ScenarioError as exc:
+            return [e["message"] for e in exc.errors]
+        return []
+
+    inf = float("inf")
+    assert errors({"x": [float("nan"), 1.0]}) == [
+        "task.position_box.x holds NaN (nan, 1.0): each bound is a number or +-Infinity"
+    ]
+    assert errors({"y": [inf, inf]})[0].startswith("task.position_box.y (inf, inf) holds no")
+    assert errors({"y": [-inf, -inf]})[0].startswith("task.position_box.y (-inf, -inf) holds")
+    assert errors({"x": [-inf, inf], "y": [-inf, 1.0]}) == []
 
 
 def test_overrides_merge_dotted_and_nested():
@@ -331,3 +355,54 @@ def test_a_cross_reference_problem_holding_a_semicolon_stays_one_problem(monkeyp
         {"path": "horizon.N", "message": "horizon.N is odd; here even"},
         {"path": "task.object", "message": "task.object is round"},
     ]
+
+
+def test_two_contacts_of_one_name_are_refused():
+    """A finger 'O-x' on object 'O' and 'O' on an edge 'x-O' were both contact 'O-x-O': the
+    result, the checks' gaps and sample_contact saw only one of them."""
+    data = scenario_dict("disk_push_small")
+    data["manipulators"][0]["name"] = "O-x"
+    data["environment"]["segments"].append({"name": "x-O", "a": [0.3, 0.0], "b": [0.3, 0.5]})
+    with pytest.raises(ScenarioError) as exc:
+        parse_scenario(data)
+    assert exc.value.errors == [
+        {
+            "path": "contacts",
+            "message": "contacts name two contact points 'O-x-O' (a '-' in a body's or an "
+            "edge's name makes one pair's name another's): rename one of the bodies or edges",
+        }
+    ]
+
+
+def test_rest_on_names_edges_that_can_carry_the_object_under_the_penalty_model():
+    """rest_on had been ignored by the time-stepping model (the capsule started 30 mm in the
+    floor), and an edge beside the object 'placed' it 5 |g_hat| below where it touched."""
+
+    def errors(name, overrides, edge=None):
+        data = merge_overrides(scenario_dict(name), overrides)
+        if edge is not None:
+            data["environment"]["segments"].append(edge)
+        try:
+            parse_scenario(data)
+        except ScenarioError as exc:
+            return [e["message"] for e in exc.errors]
+        return []
+
+    wall = {"name": "wall", "a": [2.0, 0.0], "b": [2.0, 1.0]}
+    far = {"name": "far", "a": [2.0, 0.0], "b": [3.0, 0.1]}
+    assert errors("disk_push_small", {"objects.0.rest_on": ["wall"]}, wall) == [
+        "objects[0].rest_on[0] names edge 'wall', which is vertical: it carries no weight"
+    ]
+    assert errors("disk_push_small", {"objects.0.rest_on": ["far"]}, far) == [
+        "objects[0].rest_on[0] names edge 'far', which is not under the object (x from 2 to 3; "
+        "the object spans x from -0.05 to 0.05)"
+    ]
+    assert errors("disk_push_small", {"objects.0.rest_on": ["floor", "floor"]}) == [
+        "objects[0].rest_on[1] names edge 'floor' again (its spring would count twice)"
+    ]
+    ts = {"objects.0.rest_on": ["floor"], "objects.0.pose.y": 0.0}
+    assert errors("capsule_slide_small", ts)[0].startswith(
+        "objects[0].rest_on places the object at the static equilibrium of the penalty "
+        "model's springs: with contact_model.type 'time_stepping' put pose.y on the edge"
+    )
+    assert errors("disk_two_fingers", {}) == []  # the V-groove: both edges beside the centre

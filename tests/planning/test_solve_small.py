@@ -204,6 +204,20 @@ def test_a_plan_is_sampled_at_any_time_not_indexed_by_knot(small):
         r.sample("O", 2.5)
 
 
+def test_sampling_refuses_what_is_not_a_time_or_a_quantity(small):
+    r, _ = small
+    one = r.sample("O", 1.0)
+    assert r.sample("O", np.array(1.0)) == one and r.sample("O", np.float32(1.0)) == one
+    with pytest.raises(TypeError, match="t must be a time or a sequence of times, got '1'"):
+        r.sample("O", "1")  # had been iterated as the times '1'
+    with pytest.raises(TypeError, match="sequence of times"):
+        r.sample("O", [1.0, "x"])
+    with pytest.raises(ValueError, match="what must be 'q' or 'v', got 'u'"):
+        r.sample("H0", 1.0, what="u")
+    with pytest.raises(ValueError, match="what must be one of normal, tangential, gap"):
+        r.sample_contact("H0-O", 1.0, "mu")
+
+
 def test_a_result_written_with_null_for_nan_still_loads(small):
     """Before results wrote NaN as "NaN" they wrote null, which no float field reads."""
     r, _ = small

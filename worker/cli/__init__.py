@@ -12,6 +12,7 @@ from typing import TYPE_CHECKING, Annotated
 
 import typer
 from rich.console import Console
+from rich.markup import escape
 from rich.table import Table
 
 if TYPE_CHECKING:
@@ -82,16 +83,17 @@ def _print_report(result) -> None:  # noqa: ANN001 - PlanResult, imported lazily
         ("constraints m", r.n_constraints),
         ("max constraint violation", f"{r.max_constraint_violation:.2e}"),
     ]:
-        t.add_row(k, str(v))
+        t.add_row(escape(k), escape(str(v)))  # text, not markup: "[s]" was dropped as a tag
     for s in r.stages:
         t.add_row(
-            f"stage {s.index} {s.name}", f"{s.status}, {s.iterations} it, {s.wall_time_s:.1f} s"
+            escape(f"stage {s.index} {s.name}"),
+            escape(f"{s.status}, {s.iterations} it, {s.wall_time_s:.1f} s"),
         )
     for g in r.guesses:  # solver.guesses > 1
         chosen = " (chosen)" if g.index == r.chosen_guess else ""
-        t.add_row(f"guess {g.index}{chosen}", g.describe())
+        t.add_row(f"guess {g.index}{chosen}", escape(g.describe()))
     if r.screened_contacts:  # solver.screen_distance
-        t.add_row("screened contacts", ", ".join(r.screened_contacts))
+        t.add_row("screened contacts", escape(", ".join(r.screened_contacts)))
     console.print(t)
     worst = sorted(r.constraint_groups, key=lambda g: -g.max_violation)[:5]
     if worst and worst[0].max_violation > 0:
@@ -100,7 +102,7 @@ def _print_report(result) -> None:  # noqa: ANN001 - PlanResult, imported lazily
         g.add_column("size", justify="right")
         g.add_column("max violation", justify="right")
         for grp in worst:
-            g.add_row(grp.name, str(grp.size), f"{grp.max_violation:.2e}")
+            g.add_row(escape(grp.name), str(grp.size), f"{grp.max_violation:.2e}")
         console.print(g)
     _print_checks(result.checks)
 
@@ -111,7 +113,7 @@ def _print_checks(checks) -> None:  # noqa: ANN001
         t.add_column(col)
     for c in checks.items:
         mark = "[green]yes[/green]" if c.passed else "[red]NO[/red]"
-        t.add_row(c.name, f"{c.value:.3e}", f"{c.tolerance:.1e}", mark)
+        t.add_row(escape(c.name), f"{c.value:.3e}", f"{c.tolerance:.1e}", mark)
     console.print(t)
     console.print("checks passed" if checks.passed else "[red]checks FAILED[/red]")
 

@@ -15,7 +15,7 @@ import copy
 import json
 import math
 import numbers
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
 from typing import Any, Literal, overload
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
@@ -297,6 +297,29 @@ def trajectory_problems(sc: Scenario, traj: Trajectory) -> list[str]:
     return out
 
 
+CONTACT_SAMPLES = ("normal", "tangential", "gap", "sliding_velocity")
+
+
+def _at_times(at: Any, t: Any) -> Any:
+    """``at(t)`` for one time (a real number, a numpy scalar or 0-d array), else a list of
+    ``at`` for each of the times ``t``; TypeError for anything else (a string)."""
+    if isinstance(t, numbers.Real) or (getattr(t, "shape", None) == () and _real(t)):
+        return at(float(t))
+    if isinstance(t, str | bytes) or not isinstance(t, Sequence | Iterable):
+        raise TypeError(f"t must be a time or a sequence of times, got {t!r}")
+    times = list(t)
+    if not all(_real(x) for x in times):
+        raise TypeError(f"t must be a time or a sequence of times, got {t!r}")
+    return [at(float(x)) for x in times]
+
+
+def _real(x: Any) -> bool:
+    try:
+        return isinstance(x, numbers.Real) or isinstance(x.item(), numbers.Real)
+    except (AttributeError, ValueError):
+        return False
+
+
 class PlanResult(Model):
     schema_version: Literal[1] = RESULT_SCHEMA_VERSION
     scenario: Scenario
@@ -342,13 +365,15 @@ class PlanResult(Model):
         [t_0, t_N]: linear between the knots, as the plan moves within an interval (both
         transcriptions advance q by h times one velocity over it). One list of its
         coordinates (``body(name).coordinates``) per time."""
+        if what not in ("q", "v"):
+            raise ValueError(f"what must be 'q' or 'v', got {what!r}")
         values = getattr(self.body(name), what)
 
         def at(time: float) -> list[float]:
-            k, w = self._interval(float(time))
+            k, w = self._interval(time)
             return [(1 - w) * a + w * b for a, b in zip(values[k], values[k + 1], strict=True)]
 
-        return at(t) if isinstance(t, numbers.Real) else [at(x) for x in t]
+        return _at_times(at, t)
 
     def sample_contact(
         self,
@@ -358,12 +383,14 @@ class PlanResult(Model):
     ) -> float | list[float]:
         """Contact ``name``'s ``what`` at time(s) ``t`` in [t_0, t_N]: the value of the
         interval holding t (constant over it, as the NLP has it; t_N belongs to the last)."""
+        if what not in CONTACT_SAMPLES:
+            raise ValueError(f"what must be one of {', '.join(CONTACT_SAMPLES)}, got {what!r}")
         values = getattr(self.contact(name), what)
 
         def at(time: float) -> float:
-            return values[self._interval(float(time))[0]]
+            return values[self._interval(time)[0]]
 
-        return at(t) if isinstance(t, numbers.Real) else [at(x) for x in t]
+        return _at_times(at, t)
 
     def _interval(self, t: float) -> tuple[int, float]:
         """The interval k with t_k <= t <= t_{k+1} (the last for t_N) and t's share of it;

@@ -22,6 +22,7 @@ from pydantic import (
     Tag,
     ValidationError,
     ValidationInfo,
+    WithJsonSchema,
     field_validator,
     model_validator,
 )
@@ -39,7 +40,12 @@ Vec2 = tuple[float, float]
 Interval = tuple[float, float]
 # a bound that may be infinite (a box unbounded on a side); every other number of a scenario
 # must be finite (``Model``)
-Bound = Annotated[float, Field(allow_inf_nan=True)]
+Bound = Annotated[
+    float,
+    Field(allow_inf_nan=True),
+    # as results write an infinite bound, and as it reads back
+    WithJsonSchema({"anyOf": [{"type": "number"}, {"enum": ["-Infinity", "Infinity"]}]}),
+]
 BoundInterval = tuple[Bound, Bound]
 
 
@@ -163,6 +169,19 @@ class Box(Model):
 
     x: BoundInterval = Field((-math.inf, math.inf), json_schema_extra=_unbounded)
     y: BoundInterval = Field((-math.inf, math.inf), json_schema_extra=_unbounded)
+
+    @field_validator("x", "y")
+    @classmethod
+    def _real_bounds(cls, v: tuple[float, float]) -> tuple[float, float]:
+        lo, hi = v
+        if math.isnan(lo) or math.isnan(hi):
+            raise ValueError(f"holds NaN ({lo}, {hi}): each bound is a number or +-Infinity")
+        if lo == math.inf or hi == -math.inf:
+            raise ValueError(
+                f"({lo}, {hi}) holds no number: a lower bound below +Infinity and an upper "
+                "bound above -Infinity"
+            )
+        return v
 
     @model_validator(mode="after")
     def _not_empty(self) -> Box:
@@ -1227,10 +1246,32 @@ def cross_check(s: Scenario, submitted: bool = True) -> list[str]:
     if clash:
         problems.append(f"names used by more than one body, edge or end point: {clash}")
 
+    by_edge = {e.name: e for e in segments}
     for i, o in enumerate(s.objects):
+        if o.rest_on and s.contact_model.type != "penalty":
+            problems.append(
+                f"objects[{i}].rest_on places the object at the static equilibrium of the "
+                "penalty model's springs: with contact_model.type "
+                f"'{s.contact_model.type}' put pose.y on the edge instead"
+            )
+        (ax, _), (bx, _) = object_axis(o)
+        shadow = (min(ax, bx) - o.radius, max(ax, bx) + o.radius)  # the object's x-span
         for j, e in enumerate(o.rest_on):
+            where = f"objects[{i}].rest_on[{j}]"
             if e not in edges:
-                problems.append(f"objects[{i}].rest_on[{j}] names unknown edge '{e}'")
+                problems.append(f"{where} names unknown edge '{e}'")
+            elif e in o.rest_on[:j]:
+                problems.append(f"{where} names edge '{e}' again (its spring would count twice)")
+            elif (seg := by_edge[e]).a[0] == seg.b[0]:
+                problems.append(
+                    f"{where} names edge '{e}', which is vertical: it carries no weight"
+                )
+            elif max(seg.a[0], seg.b[0]) < shadow[0] or min(seg.a[0], seg.b[0]) > shadow[1]:
+                lo, hi = sorted((seg.a[0], seg.b[0]))
+                problems.append(
+                    f"{where} names edge '{e}', which is not under the object (x from {lo:g} "
+                    f"to {hi:g}; the object spans x from {shadow[0]:g} to {shadow[1]:g})"
+                )
 
     for i, m in enumerate(s.manipulators):
         if not m.workspace.contains(*m.position):
@@ -1270,7 +1311,14 @@ def cross_check(s: Scenario, submitted: bool = True) -> list[str]:
                 problems.append(f"{where} repeats contact '{p.name}'")
             seen.add((p.a, p.b))
 
-    contact_names = set(s.contact_names()) if not problems else set()
+    every_contact = s.contact_names() if not problems else []
+    contact_names = set(every_contact)
+    same = sorted({n for n in every_contact if every_contact.count(n) > 1})
+    if same:  # e.g. finger 'O-x' on object 'O' and object 'O' on edge 'x-O'
+        problems.append(
+            f"contacts name two contact points {same[0]!r} (a '-' in a body's or an edge's "
+            "name makes one pair's name another's): rename one of the bodies or edges"
+        )
     if contact_names:
         contact_names |= {p.name for p in s.contact_pairs()}  # a capsule pair: both caps
     if s.contact_model.type == "penalty":
