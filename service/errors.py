@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import logging
 from typing import Any
 
+import anyio
 from fastapi import FastAPI, Request
 from fastapi.exception_handlers import http_exception_handler
 from fastapi.exceptions import RequestValidationError
@@ -64,7 +66,33 @@ def _request_errors(exc: RequestValidationError, content_type: str) -> list[dict
     return out
 
 
+def _only_disconnects(exc: BaseException | None) -> bool:
+    """Whether ``exc`` is nothing but a peer gone away: anyio's broken or closed stream,
+    alone or in (nested) exception groups."""
+    if isinstance(exc, BaseExceptionGroup):
+        return all(_only_disconnects(e) for e in exc.exceptions)
+    return isinstance(exc, anyio.BrokenResourceError | anyio.ClosedResourceError)
+
+
+class SseDisconnectFilter(logging.Filter):
+    """Drops uvicorn's "Exception in ASGI application" for an SSE client that disconnected:
+    FastAPI's keepalive task can be writing to the stream the request's end has closed
+    (fastapi/fastapi discussion 15725), which logged a traceback for most disconnects."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        exc = record.exc_info[1] if record.exc_info else None
+        return not (exc is not None and _only_disconnects(exc))
+
+
+def quiet_sse_disconnects() -> None:
+    log = logging.getLogger("uvicorn.error")
+    if not any(isinstance(f, SseDisconnectFilter) for f in log.filters):
+        log.addFilter(SseDisconnectFilter())
+
+
 def install(app: FastAPI) -> None:
+    quiet_sse_disconnects()
+
     @app.exception_handler(RequestValidationError)
     async def _validation(request: Request, exc: RequestValidationError) -> JSONResponse:
         content_type = request.headers.get("content-type", "").lower()

@@ -287,3 +287,36 @@ def test_a_body_that_is_not_a_json_object_is_refused_saying_why(client, r):
         [err] = resp.json()["errors"]
         assert err["path"] == "$" and why in err["message"], err
     assert r.llen("ecplan") == 0
+
+
+def test_a_disconnected_sse_clients_traceback_is_not_logged():
+    """FastAPI's SSE keepalive can write to a stream the client's disconnect closed: uvicorn
+    logged "Exception in ASGI application" for most disconnects (a broken stream in a group)."""
+    import logging
+
+    import anyio
+
+    from service.errors import SseDisconnectFilter
+
+    def record(exc: BaseException) -> logging.LogRecord:
+        return logging.LogRecord(
+            "uvicorn.error",
+            logging.ERROR,
+            __file__,
+            1,
+            "Exception in ASGI application",
+            (),
+            (type(exc), exc, None),
+        )
+
+    f = SseDisconnectFilter()
+    gone = ExceptionGroup("", [ExceptionGroup("", [anyio.BrokenResourceError()])])
+    assert not f.filter(record(gone))
+    assert not f.filter(record(anyio.ClosedResourceError()))
+    other = ExceptionGroup("", [anyio.BrokenResourceError(), ValueError("a real error")])
+    assert f.filter(record(other)) and f.filter(record(ValueError("x")))
+    plain = logging.LogRecord("uvicorn.error", logging.INFO, __file__, 1, "started", (), None)
+    assert f.filter(plain)
+    assert any(
+        isinstance(x, SseDisconnectFilter) for x in logging.getLogger("uvicorn.error").filters
+    )
