@@ -9,6 +9,14 @@ from pathlib import Path
 ECPLAN = [sys.executable, "-m", "worker.cli"]
 
 
+def default_sigint() -> None:
+    """In a child: SIGINT as at a terminal. A shell's background job (CI may run as one)
+    starts with SIGINT ignored, and its children inherit that."""
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def run(*args, cwd=None):
     return subprocess.run([*ECPLAN, *args], capture_output=True, text=True, cwd=cwd, timeout=600)
 
@@ -82,6 +90,7 @@ def test_ctrl_c_stops_the_solve_exits_130_and_keeps_the_result_file(tmp_path):
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
+        preexec_fn=default_sigint,  # as at a terminal (a background job inherits it ignored)
     )
     time.sleep(3.0)
     t0 = time.monotonic()

@@ -268,6 +268,7 @@ def test_what_on_iteration_raises_stops_the_solve_and_is_raised():
 
 def test_ctrl_c_stops_a_library_solve_and_raises_keyboard_interrupt():
     """In a process of its own, Python's SIGINT handler as in a script or a notebook."""
+    import signal
     import subprocess
     import sys
 
@@ -285,7 +286,15 @@ def test_ctrl_c_stops_a_library_solve_and_raises_keyboard_interrupt():
         "    print('interrupted after', len(seen), exc)\n"
         "print('handler restored', signal.getsignal(signal.SIGINT) is signal.default_int_handler)\n"
     )
-    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    p = subprocess.run(
+        [sys.executable, "-c", code],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        # SIGINT as at a terminal: a shell's background job (CI may run as one) starts with
+        # it ignored, and its children inherit that
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
+    )
     assert p.returncode == 0, p.stderr
     lines = p.stdout.splitlines()
     assert lines[0].startswith("interrupted after ") and int(lines[0].split()[2]) <= 7

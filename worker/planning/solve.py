@@ -1168,9 +1168,8 @@ def solve_scenario(
     (``_interruptible``)."""
     if on_iteration is not None and not callable(on_iteration):
         raise TypeError(f"on_iteration must be callable (info, snapshot), got {on_iteration!r}")
-    planner = Planner(scenario)
     with _interruptible():
-        return planner.solve(on_iteration, processes=processes)
+        return Planner(scenario).solve(on_iteration, processes=processes)
 
 
 def precompile(scenario: Scenario) -> list[dict[str, Any]]:
