@@ -406,3 +406,19 @@ def test_rest_on_names_edges_that_can_carry_the_object_under_the_penalty_model()
         "model's springs: with contact_model.type 'time_stepping' put pose.y on the edge"
     )
     assert errors("disk_two_fingers", {}) == []  # the V-groove: both edges beside the centre
+
+
+def test_a_position_box_must_hold_the_objects_start_and_goal():
+    """The start and the terminal values are fixed knots, where the NLP drops the box: the
+    plan converged and left the box in its last step."""
+    box = {"x": [-0.1, 0.03]}  # disk_push_small pushes the disk from x = 0 to 0.05
+    with pytest.raises(ScenarioError) as exc:
+        load_scenario("disk_push_small", {"task.position_box": box})
+    assert [e["message"] for e in exc.value.errors] == [
+        "task.position_box.x [-0.1, 0.03] leaves out task.terminal.x = 0.05"
+    ]
+    with pytest.raises(ScenarioError) as exc:
+        load_scenario("disk_push_small", {"task.position_box": {"x": [0.01, 0.1]}})
+    assert "leaves out the object's start (x = 0)" in exc.value.errors[0]["message"]
+    # y of an object placed by rest_on is computed, not the pose's: not held to the box
+    load_scenario("disk_push_small", {"task.position_box": {"x": [-0.1, 0.1], "y": [0.0, 0.01]}})

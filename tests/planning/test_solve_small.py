@@ -92,6 +92,62 @@ def test_checks_fail_on_a_trajectory_holding_nan(small):
     assert check_result(r.scenario, r.trajectory).items[0].name == "trajectory_finite"
 
 
+def test_penetration_is_checked_where_no_contact_models_the_pair(small):
+    """The penalty checks looked at modelled contacts only: with contacts.pairs leaving out
+    O-floor, a disk that sank through the floor passed."""
+    r, _ = small
+    sc = load_scenario("disk_push_small", {"contacts.pairs": [{"a": "H0", "b": "O"}]})
+    traj = r.trajectory.model_copy(deep=True)
+    traj.contacts = [c for c in traj.contacts if c.name == "H0-O"]
+    # (the floor's forces are left out of the dynamics now: only penetration is looked at)
+    pen = {c.name: c for c in check_result(sc, traj).items}["penetration"]
+    assert pen.passed  # the plan itself rests on the floor within the spring's calibration
+    traj.bodies[0].q[10][1] -= 0.03  # O 3 cm into the floor at one knot
+    pen = {c.name: c for c in check_result(sc, traj).items}["penetration"]
+    assert not pen.passed and pen.value == pytest.approx(0.05 - (r.body("O").q[10][1] - 0.03))
+
+
+def test_objects_passing_through_each_other_fail_the_checks():
+    """Neither model has object-object contact: a disk that drifts through another (no
+    gravity, no edges) was a plan that passed every check."""
+    sc = {
+        "name": "drift_two",
+        "world": {"gravity": [0, 0]},
+        "objects": [
+            {"name": "O", "radius": 0.05, "mass": 0.2, "velocity": {"vx": 1.0}},
+            {"name": "Q", "radius": 0.05, "mass": 0.2, "pose": {"x": 0.15, "y": 0.0}},
+        ],
+        "contact_model": {"type": "time_stepping"},
+        "horizon": {"T": 0.2, "N": 10},
+        "task": {"object": "O", "terminal": {"zero_velocity": False}},
+    }
+    res = solve_scenario(sc)
+    assert res.report.success  # IPOPT's plan of the model: O drifts on, through Q
+    items = {c.name: c for c in res.checks.items}
+    assert not items["penetration"].passed and items["penetration"].value == pytest.approx(0.09)
+    assert not items["penetration_between_knots"].passed
+    assert "O-Q" in items["penetration_between_knots"].detail and not res.checks.passed
+
+
+def test_a_free_object_may_drift_beyond_the_scenes_box_and_faster_than_the_sanity_speed():
+    """The objects' sanity box (what the scenario mentions, 5 sizes around) and speed bound
+    (5 m/s) made a free disk drifting at 1 m/s for 1 s, or one thrown at 6 m/s, infeasible."""
+    sc = {
+        "name": "drift",
+        "world": {"gravity": [0, 0]},
+        "objects": [{"name": "O", "radius": 0.05, "mass": 0.2, "velocity": {"vx": 1.0}}],
+        "contact_model": {"type": "time_stepping"},
+        "horizon": {"T": 1.0, "N": 10},
+        "task": {"object": "O", "terminal": {"zero_velocity": False}},
+    }
+    res = solve_scenario(sc)
+    assert res.report.success and res.checks.passed, res.report.message
+    assert res.body("O").q[-1][0] == pytest.approx(1.0)
+    sc["objects"][0]["velocity"]["vx"], sc["horizon"]["T"] = 6.0, 0.02
+    res = solve_scenario(sc)
+    assert res.report.success and res.checks.passed, res.report.message
+
+
 def test_a_result_whose_trajectory_does_not_fit_its_scenario_is_refused(small):
     from pydantic import ValidationError
 

@@ -232,13 +232,18 @@ def check_penalty(sc: Scenario, traj: Trajectory) -> Checks:
             "sliding_funnel_eq4", max(slip_err, 0.0), TOL_SLIP, "|ġ_T| above the funnel bound, m/s"
         )
     )
+    # also what no contact models (contacts.pairs leaving a pair out, two objects): exact
+    # distances at the knots to every edge and between the objects
+    for gaps in [*_edge_gaps(sc, q).values(), *_object_gaps(sc, q).values()]:
+        min_gap = min(min_gap, float(np.min(gaps)))
     pen = max(0.0, -min_gap) if np.isfinite(min_gap) else 0.0
     items.append(
         _item(
             "penetration",
             pen,
             2 * abs(cm.g_hat),
-            "largest penetration, m (tolerance: twice the calibration gap)",
+            "largest penetration, m, of the contacts and of every object against every edge "
+            "and object (tolerance: twice the calibration gap)",
         )
     )
 
@@ -299,9 +304,28 @@ def _edge_gaps(sc: Scenario, q: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
     return out
 
 
+def _object_gaps(sc: Scenario, q: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """Exact signed distances between every two objects at poses q (name -> (K, nq)): the
+    distance between their axes (a disk's is its centre) minus both radii. Neither contact
+    model has object-object contacts, so a plan may pass one object through another."""
+
+    def axis(o) -> tuple[np.ndarray, np.ndarray]:  # noqa: ANN001 - a scenario object
+        qo = q[o.name]
+        if o.type == "capsule":
+            return ref.capsule_ends(qo[:, :2], qo[:, 2], o.half_length)
+        return qo[:, :2], qo[:, :2]
+
+    out: dict[str, np.ndarray] = {}
+    for i, o in enumerate(sc.objects):
+        for o2 in sc.objects[i + 1 :]:
+            d = ref.segment_distance(*axis(o), *axis(o2))
+            out[f"{o.name}-{o2.name}"] = d - o.radius - o2.radius
+    return out
+
+
 def _exact_gaps(sc: Scenario, q: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
     """Exact signed distances at poses q (name -> (K, nq)): every finger (point finger or
-    gripper fingertip) against every object, and ``_edge_gaps``."""
+    gripper fingertip) against every object, ``_edge_gaps`` and ``_object_gaps``."""
     out: dict[str, np.ndarray] = {}
     tips: dict[str, np.ndarray] = {}
     for m in sc.manipulators:
@@ -318,7 +342,7 @@ def _exact_gaps(sc: Scenario, q: dict[str, np.ndarray]) -> dict[str, np.ndarray]
                 out[f"{tip}-{o.name}"] = dist - o.radius
             else:
                 out[f"{tip}-{o.name}"] = ref.disk_point(qo[:, :2], o.radius, p)[0]
-    return {**out, **_edge_gaps(sc, q)}
+    return {**out, **_edge_gaps(sc, q), **_object_gaps(sc, q)}
 
 
 def gaps_between_knots(
@@ -433,7 +457,8 @@ def check_time_stepping(sc: Scenario, traj: Trajectory) -> Checks:
             c_f = max(c_f, float(np.max(np.abs(gam / vel0 * phi))))
             neg_side = max(neg_side, float(np.max(-gam / vel0)))
     # every object against every edge, exactly (also what no contact point models)
-    for gaps in _edge_gaps(sc, {n: qq[1:] for n, qq in q.items()}).values():
+    after = {n: qq[1:] for n, qq in q.items()}
+    for gaps in [*_edge_gaps(sc, after).values(), *_object_gaps(sc, after).values()]:
         min_gap = min(min_gap, float(np.min(gaps)))
 
     kin = dyn = 0.0
@@ -454,7 +479,7 @@ def check_time_stepping(sc: Scenario, traj: Trajectory) -> Checks:
             "penetration",
             max(0.0, -min_gap),
             TOL_TS_PENETRATION,
-            "largest penetration at the knots, m, exact distances to every edge",
+            "largest penetration at the knots, m, exact distances to every edge and object",
         )
     )
     swept, where = gaps_between_knots(sc, traj)

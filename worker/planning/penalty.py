@@ -53,7 +53,11 @@ from worker.planning.guess import (
 from worker.planning.result import BodyTrajectory, ContactTrajectory, Trajectory
 from worker.planning.scenario import PenaltyParams
 from worker.planning.system import System
-from worker.planning.transcription import Group, TranscriptionBase, fix_boundary_states
+from worker.planning.transcription import (
+    Group,
+    TranscriptionBase,
+    fix_boundary_states,
+)
 
 PARAM_NAMES = ("f_N0", "f_hat", "g_hat", "c1", "c2", "c3")
 FORCE_LIMIT = 100.0  # upper bound on |f| in units of m g (safety limit, sec. 4.1)
@@ -61,7 +65,6 @@ FUNNEL_CAP = 20.0  # exponent beyond which the funnel factor continues linearly
 GAP_FLOOR = 3.0  # lifted gaps stay above GAP_FLOOR times the softest calibration gap
 TRANSFER_RANGE = 0.01  # m: contacts nearer than this are remapped between homotopy stages
 SLIP_LIMIT = 10.0  # m/s, bound on the lifted sliding velocity
-OBJECT_SPEED_LIMIT = 5.0  # m/s and OBJECT_SPEED_LIMIT / r rad/s: sanity bounds on objects
 
 
 def capped_exp(z: ca.SX, z_cap) -> ca.SX:
@@ -363,9 +366,9 @@ class PenaltyTranscription(TranscriptionBase):
             lo, hi = self.object_region(b.spec.radius)
             o = b.q_offset
             xlo[o : o + 2], xhi[o : o + 2] = lo, hi
-            vmax = OBJECT_SPEED_LIMIT
-            xlo[o + 3 : o + 6] = [-vmax, -vmax, -vmax / b.spec.radius]
-            xhi[o + 3 : o + 6] = [vmax, vmax, vmax / b.spec.radius]
+            vmax, w_max = self.object_speed_limits(b.spec, b.spec.radius)
+            xlo[o + 3 : o + 6] = [-vmax, -vmax, -w_max]
+            xhi[o + 3 : o + 6] = [vmax, vmax, w_max]
         obj = s.body(sc.task_object().name)
         if sc.task.position_box is not None:
             bx = sc.task.position_box

@@ -794,7 +794,13 @@ class Solver(Model):
         "A stage that runs into it has failed: the time-stepping homotopy then polishes "
         "from the latest stage that succeeded instead of spending max_iter on it.",
     )
-    max_wall_time_s: float | None = Field(None, gt=0)
+    max_wall_time_s: float | None = Field(
+        None,
+        gt=0,
+        description="IPOPT's max_wall_time: a bound on each IPOPT call (every homotopy stage, "
+        "grid and guess), not on the whole solve. A service job's time_limit_s bounds the "
+        "whole job.",
+    )
     linear_solver: Literal["mumps", "ma27", "ma57", "ma86", "ma97", "pardiso", "spral"] = "mumps"
     print_level: int = Field(0, ge=0, le=12)
     iterate_every: int = Field(10, ge=1, description="Decode a snapshot every k iterations.")
@@ -1330,6 +1336,24 @@ def cross_check(s: Scenario, submitted: bool = True) -> list[str]:
                 problems.append(f"manipulators[{i}] the penalty model supports point fingers only")
     if s.task.object is not None and s.task.object not in objects:
         problems.append(f"task.object names unknown object '{s.task.object}'")
+    elif (box := s.task.position_box) is not None:
+        # the start and the goal are fixed knots: the box cannot hold there, IPOPT would
+        # never see it, and the plan would leave it in one step at either end
+        o = s.task_object()
+        for comp, lo_hi in (("x", box.x), ("y", box.y)):
+            lo, hi = lo_hi
+            start = getattr(o.pose, comp)
+            if not (comp == "y" and o.rest_on) and not lo <= start <= hi:
+                problems.append(
+                    f"task.position_box.{comp} [{lo:g}, {hi:g}] leaves out the object's start "
+                    f"({comp} = {start:g})"
+                )
+            goal = getattr(s.task.terminal, comp)
+            if goal is not None and not lo <= goal <= hi:
+                problems.append(
+                    f"task.position_box.{comp} [{lo:g}, {hi:g}] leaves out task.terminal.{comp} "
+                    f"= {goal:g}"
+                )
     for name in ("cone_curvature", "fine_cone_curvature"):
         if getattr(s.solver, name) in (None, "exact"):
             continue

@@ -46,14 +46,18 @@ from worker.planning.guess import reference_path, smootherstep, smoothstep, wayp
 from worker.planning.result import BodyTrajectory, ContactTrajectory, Trajectory
 from worker.planning.scenario import Scenario, TrackingCost
 from worker.planning.system import HAND_KINDS, System
-from worker.planning.transcription import Group, TranscriptionBase, fix_boundary_states
+from worker.planning.transcription import (
+    OBJECT_SPEED_LIMIT,
+    Group,
+    TranscriptionBase,
+    fix_boundary_states,
+)
 
 POLISH = "polish"  # the exact-complementarity stage (``polish_bounds``)
 CLEAR_FACTOR = 1e-3  # scaled: a pair's larger factor must reach this for its mode to be clear
 POLISH_SIGMA = 1.0  # σ there: products are 0 by the bounds, their constraints inactive
 # Scholtes relaxation's σ (the penalty homotopy's is "rho") and (9c)'s smoothing ε
 PARAM_NAMES = ("sigma", "cone_epsilon")
-OBJECT_SPEED_LIMIT = 5.0  # m/s (and / size in rad/s): sanity bounds, never active at a plan
 GAMMA_LIMIT = 10.0  # m/s, bound on γ and on the lifted s_T
 NEAR_CONTACT = 1e-3  # m: contacts this close carry the weight in the initial guess
 APPROACH = 0.15  # fraction of the horizon over which a gripper's guess closes on the object
@@ -581,8 +585,7 @@ class TimeSteppingTranscription(TranscriptionBase):
             o = b.q_offset
             lo, hi = self.object_region(b.spec.size)
             xlo[o : o + 2], xhi[o : o + 2] = lo, hi
-            vmax = OBJECT_SPEED_LIMIT
-            w_max = vmax / b.spec.size
+            vmax, w_max = self.object_speed_limits(b.spec, b.spec.size)
             xlo[o + 3 : o + 6], xhi[o + 3 : o + 6] = [-vmax, -vmax, -w_max], [vmax, vmax, w_max]
         obj = s.body(sc.task_object().name)
         if sc.task.position_box is not None:

@@ -20,8 +20,16 @@ import numpy as np
 from worker.planning.geometry import point_segment_distance
 from worker.planning.guess import reference_path
 from worker.planning.result import SuggestedPath, Trajectory
-from worker.planning.scenario import Scenario, TrackingCost, clearance_samples
+from worker.planning.scenario import (
+    CapsuleObject,
+    DiskObject,
+    Scenario,
+    TrackingCost,
+    clearance_samples,
+)
 from worker.planning.system import BodyBlock, System
+
+OBJECT_SPEED_LIMIT = 5.0  # m/s (and per object size in rad/s): sanity bounds on objects
 
 
 @dataclass
@@ -130,7 +138,9 @@ class TranscriptionBase:
     def object_region(self, size: float) -> tuple[np.ndarray, np.ndarray]:
         """A sanity box for object centres: everything the scenario mentions (edges, initial
         poses, finite hand workspaces), enlarged by 5 object sizes (a disk's radius, a
-        capsule's ``size``). Never active at a plan."""
+        capsule's ``size``), and reaching past where the scenario sends an object. Meant
+        never to be active at a plan; an object thrown or falling for long can still meet it
+        (README, Engine)."""
         pts = [p for e in self.sc.edges() for p in (e.a, e.b)]
         pts += [(o.pose.x, o.pose.y) for o in self.sc.objects]
         for m in self.sc.manipulators:
@@ -138,7 +148,35 @@ class TranscriptionBase:
             ws = m.workspace
             pts += [(x, y) for x in ws.x for y in ws.y if np.isfinite(x) and np.isfinite(y)]
         arr = np.array(pts, dtype=float)
-        return arr.min(axis=0) - 5 * size, arr.max(axis=0) + 5 * size
+        lo, hi = arr.min(axis=0) - 5 * size, arr.max(axis=0) + 5 * size
+        # where the scenario sends an object beyond that box (its terminal values, a guess's
+        # waypoints, its initial velocity kept for T), the box reaches one size past it: a
+        # free disk drifting at 1 m/s for 1 s had been infeasible
+        T, task = self.sc.horizon.T, self.sc.task
+        ext = [
+            (o.pose.x + o.velocity.vx * T, o.pose.y + o.velocity.vy * T) for o in self.sc.objects
+        ]
+        obj = self.sc.task_object()
+        term = task.terminal
+        ext.append(
+            (obj.pose.x if term.x is None else term.x, obj.pose.y if term.y is None else term.y)
+        )
+        for points in self.sc.guess.waypoints.values():
+            ext += [(w.q[0], w.q[1]) for w in points]
+        far = np.array(ext, dtype=float)
+        return np.minimum(lo, far.min(axis=0) - size), np.maximum(hi, far.max(axis=0) + size)
+
+    def object_speed_limits(
+        self, o: DiskObject | CapsuleObject, size: float
+    ) -> tuple[float, float]:
+        """Sanity bounds on an object's speed (m/s) and turning rate (rad/s):
+        OBJECT_SPEED_LIMIT and OBJECT_SPEED_LIMIT / size, or twice its initial ones where
+        those are more (a disk thrown at 6 m/s had been infeasible from its first knot)."""
+        v = o.velocity
+        return (
+            max(OBJECT_SPEED_LIMIT, 2 * float(np.hypot(v.vx, v.vy))),
+            max(OBJECT_SPEED_LIMIT / size, 2 * abs(v.omega)),
+        )
 
     def suggested_paths(self) -> list[SuggestedPath]:
         """The tracking terms' suggested trajectories at this grid's knots, for decoding."""
