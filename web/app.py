@@ -106,7 +106,7 @@ class Session:
                 self.iter_plot = g.add_uplot(
                     data=(np.zeros(1), np.ones(1), np.ones(1)),
                     series=(
-                        uplot.Series(label="iteration"),
+                        uplot.Series(label="iterations so far"),
                         uplot.Series(label="inf_pr", stroke="#d9534f", width=2),
                         uplot.Series(label="inf_du", stroke="#2e86de", width=2),
                     ),
@@ -327,10 +327,30 @@ class Session:
         if pid and not pid.startswith("(") and pid != self.plan_id:
             self.watch(pid)
 
+    def _clear_plan(self, title: str) -> None:
+        """Forget the plan shown (scene, plots, report, result, infeasibility curve), before
+        another job's: a failed or cancelled job has no result to replace it, and the last
+        job's plan and report had stayed under the new job's name."""
+        with self.lock:
+            if self.drawer is not None:
+                self.drawer.remove()
+            self.drawer, self.model, self.result = None, None, None
+            for h in self.plot_handles:
+                h.remove()
+            self.plot_handles, self.panels = [], []
+            self.plots_md.content = "no plan loaded"
+            self.report_md.content = "no plan loaded"
+            self.title.content = f"### ecplan viewer: {title}"
+            self.iter_plot.data = (np.zeros(1), np.ones(1), np.ones(1))
+            self.playing = False
+            self.play_button.label, self.play_button.icon = "Play", viser.Icon.PLAYER_PLAY
+            self._camera_done = False  # aimed again at the next job's plane
+
     def watch(self, plan_id: str) -> None:
         """Show a job: follow its events while it runs, then play back its result."""
         self.live_stop.set()
         self.live_stop = threading.Event()
+        self._clear_plan(f"job {plan_id}")
         self.plan_id = plan_id
         self.snapshots = 0
         self.first_snapshot_at = None
@@ -382,7 +402,7 @@ class Session:
                     progress = data
                     self.iterations.append(
                         (
-                            int(data.get("iteration", len(self.iterations))),
+                            len(self.iterations),  # IPOPT's count restarts in each stage
                             max(float(data.get("inf_pr", 1.0)), 1e-20),
                             max(float(data.get("inf_du", 1.0)), 1e-20),
                         )
@@ -430,6 +450,8 @@ class Session:
         self._last_live = now
         self.live_md.content = live_markdown(plan_id, state, progress, self.snapshots, note)
         self.cancel_button.disabled = state in FINAL_STATES  # queued or running: cancellable
+        if state in FINAL_STATES and self.cancel_md.content:
+            self.cancel_md.content = f"job `{plan_id}`: {state}"  # no longer "stopping"
         if self.iterations:
             arr = np.asarray(self.iterations, dtype=np.float64)
             self.iter_plot.data = (arr[:, 0], arr[:, 1], arr[:, 2])
@@ -458,8 +480,14 @@ class ViewerApp:
         self.sessions: dict[int, Session] = {}
         warnings.filterwarnings("ignore", message=CLOSED_TAB_WARNING, category=UserWarning)
         self.server = viser.ViserServer(host=host, port=port, label="ecplan", verbose=verbose)
+        # y up, looking down +z, before any tab connects: a tab's camera then starts square
+        # to the plane whatever it reports first (in API mode it had started viser's default,
+        # and in one tab of four the aimed camera ended edge-on to the plane)
+        self.server.scene.set_up_direction("+y")
         if result is not None:
             set_camera(self.server.initial_camera, SceneModel.from_result(result))
+        else:
+            set_camera(self.server.initial_camera, None)
         self.server.on_client_connect(self._connect)
         self.server.on_client_disconnect(self._disconnect)
 

@@ -171,10 +171,14 @@ class ApiClient:
         self, plan_id: str, stop: Any = None, retry_s: float = 1.0, max_retries: int = 30
     ) -> Iterator[SseEvent]:
         """Follow ``/v1/plans/{id}/events`` until the ``final`` event; reconnects with
-        ``Last-Event-ID`` after a dropped connection. ``stop``: an object with ``is_set()``."""
+        ``Last-Event-ID`` after a dropped connection, waiting ``retry_s`` and then twice as
+        long each time, up to 10 ``retry_s`` (30 tries: ~4.5 min of an unreachable API by
+        default). Raises ApiError once ``max_retries`` reconnections in a row have failed:
+        the stream is lost, not ended. ``stop``: an object with ``is_set()``."""
         last_id: str | None = None
         failures = 0
-        while failures <= max_retries and not (stop is not None and stop.is_set()):
+        why = "the stream ended without its final event"
+        while not (stop is not None and stop.is_set()):
             headers = {"Accept": "text/event-stream"}
             if last_id is not None:
                 headers["Last-Event-ID"] = last_id
@@ -197,8 +201,8 @@ class ApiClient:
                             return
             except ApiError:
                 raise
-            except httpx.HTTPError:
-                failures += 1
+            except httpx.HTTPError as exc:
+                why = f"{type(exc).__name__}: {exc}"
             # The stream ended without a final event: the job may have finished meanwhile.
             try:
                 state = self.get_plan(plan_id).get("state")
@@ -206,5 +210,9 @@ class ApiClient:
                 state = None
             if state in FINAL_STATES and last_id is None:
                 return
-            time.sleep(retry_s)
-            failures += 1
+            failures += 1  # one per attempt that brought nothing
+            if failures > max_retries:
+                raise ApiError(
+                    f"lost the events of job {plan_id}: {max_retries} reconnections failed ({why})"
+                )
+            time.sleep(retry_s * min(2 ** (failures - 1), 10))

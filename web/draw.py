@@ -150,12 +150,17 @@ class SceneDrawer:
         self.handles.clear()
 
 
-def set_camera(camera: Any, model: SceneModel) -> None:
-    """Point a camera (client camera or ``server.initial_camera``) down the +z axis."""
-    cam = model.camera()
-    camera.position = cam["position"]
-    camera.look_at = cam["look_at"]
+def set_camera(camera: Any, model: SceneModel | None) -> None:
+    """Point a camera (client camera or ``server.initial_camera``) down the +z axis at the
+    model's plane (None: at the origin, 2 m away), y up: the up direction first, so that
+    the position and the point looked at are taken in that frame."""
+    cam = model.camera() if model is not None else DEFAULT_CAMERA
     if hasattr(camera, "up_direction"):
         camera.up_direction = cam["up"]
     else:
         camera.up = cam["up"]
+    camera.position = cam["position"]
+    camera.look_at = cam["look_at"]
+
+
+DEFAULT_CAMERA = {"position": (0.0, 0.0, 2.0), "look_at": (0.0, 0.0, 0.0), "up": (0.0, 1.0, 0.0)}

@@ -148,3 +148,41 @@ def test_cancel_job_stops_the_job_shown_and_is_offered_only_while_it_can(stack, 
         page.get_by_text("Checks: all passed").wait_for(timeout=60000)
         assert session.cancel_button.disabled
         wait_for(lambda: not button.is_enabled(), 10, "the page's button disabled")
+
+
+def _square_to_the_plane(camera) -> bool:  # noqa: ANN001 - a viser client camera
+    """The browser's camera, as it last reported it, looks down -z with y up."""
+    import numpy as np
+    import viser.transforms as tf
+
+    try:
+        R = tf.SO3(np.asarray(camera.wxyz)).as_matrix()
+    except AssertionError:  # not reported yet
+        return False
+    look, up = R[:, 2], -R[:, 1]
+    return bool(np.allclose(look, [0, 0, -1], atol=1e-3) and np.allclose(up, [0, 1, 0], atol=1e-3))
+
+
+def test_another_job_replaces_the_plan_shown_and_the_camera_faces_the_plane(stack, api, until):
+    """A tab's camera had ended edge-on to the plane in one tab of four (it started at
+    viser's default); and a job without a result (cancelled, failed) had left the last job's
+    plan, report and title on show under its own name."""
+    done = _submit(api, TINY)
+    until(api, done, {"succeeded"}, 90)
+    gone = _submit(api, {"scenario": "disk_three_fingers", "time_limit_s": 120})
+    api.delete(f"/v1/plans/{gone}")
+    until(api, gone, {"cancelled"}, 60)
+    with viewer_tab(stack) as (page, session):
+        open_job(page, done)
+        page.get_by_text("Checks: all passed").wait_for(timeout=60000)
+        wait_for(lambda: _square_to_the_plane(session.client.camera), 20, "the camera aimed")
+        assert session.result is not None and "disk_push_small" in session.title.content
+        open_job(page, gone)
+        wait_for(lambda: session.plan_id == gone, 10, "the cancelled job")
+        wait_for(lambda: "cancelled" in session.live_md.content, 30, "its state")
+        # no result; drawn, if at all, its own last snapshot (it may have started running)
+        assert session.result is None
+        assert session.model is None or session.model.scenario.name == "disk_three_fingers"
+        assert session.title.content == f"### ecplan viewer: job {gone}"
+        assert session.report_md.content == "no plan loaded"
+        wait_for(lambda: "Checks: all passed" not in page.inner_text("body"), 10, "no old report")

@@ -28,3 +28,14 @@ def test_a_well_formed_id_is_requested():
     with pytest.raises(ApiError) as exc:
         api.get_plan("0123456789abcdef0123456789abcdef")
     assert "is not a job id" not in str(exc.value)  # it got as far as the (absent) server
+
+
+def test_an_event_stream_that_cannot_be_reached_again_is_lost_not_ended():
+    """The viewer had given up after ~15 s of an unreachable API (two failures counted per
+    try) and taken the silence for the job's end: it showed "running" for ever."""
+    from worker.cli.service_cmds import free_port
+
+    api = ApiClient(f"http://127.0.0.1:{free_port()}")
+    job = "0" * 32
+    with pytest.raises(ApiError, match=f"lost the events of job {job}: 3 reconnections failed"):
+        list(api.events(job, retry_s=0.01, max_retries=3))
