@@ -5,6 +5,7 @@ actual versus suggested object coordinate)."""
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -18,6 +19,7 @@ from web.scene import (
     PATH_COLOR,
     TANGENTIAL_COLOR,
     SceneModel,
+    capsule_points,
 )
 from worker.planning.result import PlanResult
 
@@ -40,11 +42,23 @@ def scene_limits(model: SceneModel, times: np.ndarray) -> tuple[float, float, fl
     return x0, x1, cy - h / 2, cy + h / 2
 
 
+def _body(obj: Any, x: float, y: float, th: float, **style: Any) -> Any:
+    """An object's shape at pose (x, y, θ), a matplotlib patch: a disk's circle, a capsule's
+    stadium (it had been drawn as a disk of its size)."""
+    from matplotlib.patches import Circle, Polygon
+
+    if obj.type != "capsule":
+        return Circle((x, y), obj.radius, lw=0, **style)
+    c, s = np.cos(th), np.sin(th)
+    pts = capsule_points(obj) @ np.array([[c, s], [-s, c]]) + [x, y]  # body frame +y axis
+    return Polygon(pts, closed=True, lw=0, **style)
+
+
 def draw_scene(  # noqa: ANN001 - matplotlib Axes
     ax, model: SceneModel, t: float, limits: tuple[float, float, float, float] | None = None
 ) -> None:
     """The planar scene at time t on a matplotlib axes."""
-    from matplotlib.patches import Circle, FancyArrowPatch
+    from matplotlib.patches import FancyArrowPatch
 
     frame = model.frame_at(t)
     for e in model.scenario.edges():
@@ -58,17 +72,17 @@ def draw_scene(  # noqa: ANN001 - matplotlib Axes
             ha="center",
         )
     for name in model.object_names:
-        r = model._objects[name].size
+        obj = model._objects[name]
+        r = obj.size
         ghost = model.ghost_path(name)
         if ghost is not None:
             ax.plot(ghost[:, 0], ghost[:, 1], color=_c(GHOST_COLOR), lw=1, ls="--")
-            gx, gy, _ = frame.ghost_poses[name]
-            ax.add_patch(Circle((gx, gy), r, color=_c(GHOST_COLOR), alpha=0.3, lw=0))
+            ax.add_patch(_body(obj, *frame.ghost_poses[name], color=_c(GHOST_COLOR), alpha=0.3))
         ax.plot(
             model.coordinate(name, "x"), model.coordinate(name, "y"), color=_c(PATH_COLOR), lw=0.8
         )
         x, y, th = frame.object_poses[name]
-        ax.add_patch(Circle((x, y), r, color=_c(OBJECT_COLOR), alpha=0.85, lw=0))
+        ax.add_patch(_body(obj, x, y, th, color=_c(OBJECT_COLOR), alpha=0.85))
         ax.plot(
             [x, x + 0.95 * r * np.cos(th)], [y, y + 0.95 * r * np.sin(th)], color="white", lw=1.5
         )

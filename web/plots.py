@@ -41,20 +41,19 @@ def force_panels(traj: Trajectory) -> tuple[Panel, Panel]:
     t = np.asarray(traj.t, dtype=float)
     fingers = Panel("fingers", "Finger normal forces [N]", _midpoints(t, len(t) - 1), y_label="N")
     env = Panel("environment", "Environment normal forces [N]", _midpoints(t, len(t) - 1))
-    impulses = False
+    impulses = {"fingers": False, "environment": False}  # time-stepping: impulses, N s
     for c in traj.contacts:
         vals = np.asarray(c.normal, dtype=float)
         if vals.size != len(t) - 1:
             continue
-        if c.kind == "finger":
-            fingers.series[c.name] = vals
+        panel = fingers if c.kind == "finger" else env
+        panel.series[c.name] = vals
+        impulses[panel.key] |= c.quantity == "impulse"
+    for panel, what in ((fingers, "Finger"), (env, "Environment")):
+        if impulses[panel.key]:
+            panel.title, panel.y_label = f"{what} normal impulses [N s]", "N s"
         else:
-            env.series[c.name] = vals
-            impulses |= c.quantity == "impulse"
-    if impulses:
-        env.title, env.y_label = "Environment normal impulses [N s]", "N s"
-    else:
-        env.y_label = "N"
+            panel.y_label = "N"
     return fingers, env
 
 

@@ -450,9 +450,9 @@ def _polyline(xy: np.ndarray, z: float) -> np.ndarray:
     return np.stack([p[:-1], p[1:]], axis=1)
 
 
-def capsule_outline(obj: Any, z: float, n_arc: int = 17) -> np.ndarray:
-    """Closed outline of a capsule in its body frame (axis along +y) as (M, 2, 3) segments:
-    the two straight sides and the two semicircular end caps."""
+def capsule_points(obj: Any, n_arc: int = 17) -> np.ndarray:
+    """Closed outline of a capsule in its body frame (axis along +y) as (M, 2) points: the
+    two semicircular end caps, joined by the straight sides; the first point again last."""
     l_half, r = obj.half_length, obj.radius
     top = np.linspace(0.0, math.pi, n_arc)  # cap at +l: from +x over the top to -x
     bottom = np.linspace(math.pi, 2 * math.pi, n_arc)
@@ -462,5 +462,9 @@ def capsule_outline(obj: Any, z: float, n_arc: int = 17) -> np.ndarray:
             np.column_stack([r * np.cos(bottom), -l_half + r * np.sin(bottom)]),
         ]
     )
-    pts = np.vstack([pts, pts[:1]])
-    return _polyline(pts, z)
+    return np.vstack([pts, pts[:1]])
+
+
+def capsule_outline(obj: Any, z: float, n_arc: int = 17) -> np.ndarray:
+    """``capsule_points`` as (M, 2, 3) segments at height z."""
+    return _polyline(capsule_points(obj, n_arc), z)

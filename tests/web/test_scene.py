@@ -342,3 +342,33 @@ def test_report_markdown_says_why_a_solve_did_not_converge(result):
     assert "NOT converged" in md and why in md
     ok = result.report.model_copy(update={"success": True, "message": "converged"})
     assert "\nconverged\n" not in report_markdown(result.model_copy(update={"report": ok}))
+
+
+def test_panels_of_impulses_say_so_for_fingers_too(result):
+    """Time-stepping contacts carry impulses: the finger panel had said forces [N]."""
+    fingers, env, _ = paper_panels(result.trajectory)
+    assert (fingers.title, fingers.y_label) == ("Finger normal forces [N]", "N")
+    traj = result.trajectory.model_copy(deep=True)
+    for c in traj.contacts:
+        c.quantity = "impulse"
+    fingers, env, _ = paper_panels(traj)
+    assert (fingers.title, fingers.y_label) == ("Finger normal impulses [N s]", "N s")
+    assert (env.title, env.y_label) == ("Environment normal impulses [N s]", "N s")
+
+
+def test_the_figure_draws_a_capsule_as_its_stadium():
+    """ecplan figure had drawn every object as a disk of its size."""
+    from matplotlib.patches import Circle, Polygon
+
+    from web.figure import _body
+    from worker.planning.library import load_scenario
+
+    capsule = load_scenario("capsule_gripper").objects[0]  # l = 0.06, r = 0.03
+    patch = _body(capsule, 0.2, 0.1, math.pi / 2)  # lying along x
+    assert isinstance(patch, Polygon)
+    pts = patch.get_xy() - [0.2, 0.1]
+    x_clamped = np.clip(pts[:, 0], -0.06, 0.06)  # the axis, turned from +y to -x
+    np.testing.assert_allclose(np.hypot(pts[:, 0] - x_clamped, pts[:, 1]), 0.03, atol=1e-9)
+    assert np.ptp(pts[:, 0]) == pytest.approx(0.18) and np.ptp(pts[:, 1]) == pytest.approx(0.06)
+    disk = load_scenario("disk_push_small").objects[0]
+    assert isinstance(_body(disk, 0.0, 0.05, 0.0), Circle)
