@@ -1,7 +1,9 @@
 # The ecplan stack: `docker compose up --build`, more solvers with `--scale worker=N`.
+# Results live in Redis (ECPLAN_RESULT_STORE redis, the default: a week's TTL, like the job
+# records), kept across restarts by its append-only file on redis-data. For results on disk
+# instead, set ECPLAN_RESULT_STORE=disk and mount one volume at /data on the api and workers.
 x-ecplan-env: &ecplan-env
   ECPLAN_REDIS_URL: redis://redis:6379/0
-  ECPLAN_DATA_DIR: /data
   ECPLAN_API_KEYS: ${ECPLAN_API_KEYS:-}
   ECPLAN_API_KEY: ${ECPLAN_API_KEY:-}
   ECPLAN_TIME_LIMIT_MAX_S: ${ECPLAN_TIME_LIMIT_MAX_S:-3600}
@@ -26,8 +28,6 @@ services:
     environment: *ecplan-env
     ports:
       - "${ECPLAN_API_PORT:-8000}:8000"
-    volumes:
-      - results:/data
     depends_on:
       redis:
         condition: service_healthy
@@ -51,7 +51,6 @@ services:
       # compiled stage functions, shared by every worker and kept across restarts
       ECPLAN_COMPILE_CACHE: /cache
     volumes:
-      - results:/data
       - compile-cache:/cache
     depends_on:
       redis:
@@ -80,5 +79,4 @@ services:
 
 volumes:
   redis-data:
-  results:
   compile-cache:

@@ -102,7 +102,8 @@ def test_compose_config_accepts_the_file(compose):
     assert services["worker"]["environment"]["OMP_NUM_THREADS"] == "1"
     assert services["api"]["environment"]["ECPLAN_TIME_LIMIT_MAX_S"] == "3600"
     assert services["viewer"]["depends_on"]["api"]["condition"] == "service_healthy"
-    assert {"redis-data", "results"} <= set(resolved["volumes"])
+    # results live in Redis (its append-only file on redis-data): no volume unused
+    assert set(resolved["volumes"]) == {"redis-data", "compile-cache"}
     names = run_config(compose, ROOT / "docker-compose.yml", "--services")
     assert set(names.stdout.split()) == {"redis", "api", "worker", "viewer"}
 
