@@ -57,3 +57,38 @@ def test_wait_until_times_out_and_tolerates_errors():
     with pytest.raises(TimeoutError, match="waiting for thing"):
         wait_until(flaky, 0.3, "thing", poll_s=0.05)
     assert len(calls) >= 2
+
+
+# on SIGTERM: note, half a second later, whether the process given (started before) still runs
+SLOW_TO_STOP = (
+    "import os, signal, sys, time\n"
+    "def stop(*_):\n"
+    "    time.sleep(0.5)\n"
+    "    try:\n"
+    "        os.kill(int(sys.argv[1]), 0); alive = 'alive'\n"
+    "    except ProcessLookupError:\n"
+    "        alive = 'gone'\n"
+    "    open(sys.argv[2], 'w').write(alive); sys.exit(0)\n"
+    "signal.signal(signal.SIGTERM, stop)\n"
+    "print('ready', flush=True)\n"
+    "time.sleep(60)\n"
+)
+
+
+def test_processes_stop_newest_first_each_before_the_next(tmp_path):
+    """A worker finishing its job needs the Redis started before it: ``ecplan serve`` had
+    sent SIGTERM to everything at once."""
+    older = spawn_logged(
+        "older", [sys.executable, "-c", "import time; time.sleep(60)"], os.environ, tmp_path
+    )
+    note = tmp_path / "note"
+    newer = spawn_logged(
+        "newer",
+        [sys.executable, "-c", SLOW_TO_STOP, str(older.pid), str(note)],
+        os.environ,
+        tmp_path,
+    )
+    wait_until(lambda: "ready" in (tmp_path / "newer.log").read_text(), 20, "ready", [newer])
+    stop_processes([older, newer], grace=5)
+    assert note.read_text() == "alive"  # the older one was still up while the newer stopped
+    assert older.poll() is not None and newer.poll() is not None

@@ -73,16 +73,15 @@ def _signal(p: subprocess.Popen, sig: signal.Signals) -> None:
 
 
 def stop_processes(procs: Iterable[subprocess.Popen], grace: float = 10.0) -> None:
-    """SIGTERM each running process (its whole group if it leads one), newest first; after
-    ``grace`` s in total, SIGKILL whatever is still there."""
-    procs = list(reversed(list(procs)))
-    for p in procs:
+    """Stop the processes one after another, newest first: SIGTERM (its whole group if it
+    leads one), then SIGKILL if it is still there after ``grace`` s. A stack started as
+    Redis, API, workers, viewer so stops its viewer and workers while the API and Redis they
+    report to are still up (all at once, a worker finishing its job met a Redis gone)."""
+    for p in reversed(list(procs)):
         if p.poll() is None:
             _signal(p, signal.SIGTERM)
-    deadline = time.monotonic() + grace
-    for p in procs:
         try:
-            p.wait(max(0.1, deadline - time.monotonic()))
+            p.wait(grace)
         except subprocess.TimeoutExpired:
             _signal(p, signal.SIGKILL)
             p.wait(10)
