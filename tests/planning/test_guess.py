@@ -149,3 +149,19 @@ def test_resting_heights_at_all_abscissae_at_once_are_those_point_by_point():
         ]
     )
     assert np.allclose(gaps.min(axis=1), -0.004, atol=1e-9)
+
+
+def test_a_rest_on_edge_that_cannot_carry_the_object_is_an_error_not_a_bad_start():
+    """Under the object and not vertical, but too steep for its springs to carry the weight:
+    the bisection had returned its deepest bracket, the disk 20 mm into the edge."""
+    from worker.planning import solve_scenario
+
+    data = scenario_dict("disk_push_small")
+    data["environment"]["segments"].append({"name": "steep", "a": [0.0, -0.2], "b": [0.049, 0.3]})
+    data["objects"][0]["rest_on"] = ["steep"]
+    with pytest.raises(ScenarioError) as exc:
+        solve_scenario(data)
+    (err,) = exc.value.errors
+    assert err["path"] == "objects[0].rest_on"
+    assert err["message"].startswith("objects[0].rest_on: the springs of ['steep'] carry at most")
+    assert "of the object's weight of 1.96 N" in err["message"]

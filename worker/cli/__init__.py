@@ -219,8 +219,15 @@ def plan(
     sc = load_or_exit(scenario, set_)
     out = writable_or_exit(output or Path("results") / f"{sc.name}.json")
 
+    from worker.planning.scenario import ScenarioError
+
     try:
         result = _solve_for_plan(sc, quiet, processes)
+    except ScenarioError as exc:  # what only the engine can tell, e.g. an unbalanced rest_on
+        console.print("[red]invalid scenario[/red]")
+        for e in exc.errors:
+            console.print(f"  {escape(e['message'])}")
+        raise typer.Exit(EXIT_INVALID) from None
     except KeyboardInterrupt:  # Ctrl-C: the solve stops at its next iteration (or never began)
         kept = "kept as it was" if out.exists() else "not written"
         console.print(f"[red]interrupted: the solve stopped; {out} {kept}[/red]")

@@ -11,7 +11,13 @@ import numpy as np
 
 from worker.planning import libm
 from worker.planning import reference as ref
-from worker.planning.scenario import DiskObject, PenaltyParams, Scenario, TrackingCost
+from worker.planning.scenario import (
+    DiskObject,
+    PenaltyParams,
+    Scenario,
+    ScenarioError,
+    TrackingCost,
+)
 
 
 def waypoint_path(sc: Scenario, name: str, t: np.ndarray) -> np.ndarray | None:
@@ -58,6 +64,7 @@ def equilibrium_height(sc: Scenario, obj: DiskObject, p: PenaltyParams) -> float
     # bracket: from deep penetration (large support) to well above (no support)
     y_touch = _lowest_touching_y(sc, obj)
     lo, hi = y_touch - 5 * abs(p.g_hat), y_touch + obj.radius
+    deepest = lo
     for _ in range(200):
         mid = 0.5 * (lo + hi)
         fy = _support_force(sc, obj, obj.pose.x, mid, p, obj.rest_on)[1]
@@ -65,7 +72,16 @@ def equilibrium_height(sc: Scenario, obj: DiskObject, p: PenaltyParams) -> float
             lo = mid
         else:
             hi = mid
-    return 0.5 * (lo + hi)
+    y = 0.5 * (lo + hi)
+    carried = _support_force(sc, obj, obj.pose.x, y, p, obj.rest_on)[1]
+    if abs(carried - weight) > 1e-3 * weight:  # the bracket held no balance: a steep edge
+        most = _support_force(sc, obj, obj.pose.x, deepest, p, obj.rest_on)[1]
+        raise ValueError(
+            f"the springs of {obj.rest_on} carry at most {most:.3g} N of the object's weight "
+            f"of {weight:.3g} N (as deep as {5 * abs(p.g_hat) * 1e3:g} mm in): place it with "
+            "pose.y instead"
+        )
+    return y
 
 
 def _lowest_touching_y(
@@ -124,9 +140,13 @@ def settle(sc: Scenario) -> Scenario:
     cm = sc.contact_model
     p = PenaltyParams(**{k: getattr(cm, k) for k in ("f_N0", "f_hat", "g_hat", "c1", "c2", "c3")})
     objects = []
-    for o in sc.objects:
+    for i, o in enumerate(sc.objects):
         if o.rest_on:
-            y = equilibrium_height(sc, o, p)
+            try:
+                y = equilibrium_height(sc, o, p)
+            except ValueError as exc:
+                path = f"objects[{i}].rest_on"
+                raise ScenarioError([{"path": path, "message": f"{path}: {exc}"}]) from None
             o = o.model_copy(update={"pose": o.pose.model_copy(update={"y": y})})
         objects.append(o)
     return sc.model_copy(update={"objects": objects})
