@@ -8,7 +8,7 @@ import json
 import os
 import sys
 from pathlib import Path
-from typing import TYPE_CHECKING, Annotated
+from typing import TYPE_CHECKING, Annotated, NoReturn
 
 import typer
 from rich.console import Console
@@ -118,6 +118,14 @@ def _print_checks(checks) -> None:  # noqa: ANN001
     console.print("checks passed" if checks.passed else "[red]checks FAILED[/red]")
 
 
+def scenario_errors_exit(exc: Exception) -> NoReturn:
+    """Print a ScenarioError's problems, one a line, and exit with EXIT_INVALID."""
+    console.print("[red]invalid scenario[/red]")
+    for e in exc.errors:  # type: ignore[attr-defined]
+        console.print(f"  {escape(e['message'])}")
+    raise typer.Exit(EXIT_INVALID) from None
+
+
 def load_or_exit(scenario: str, set_: list[str] | None):  # noqa: ANN202 - a Scenario, imported lazily
     """The scenario with the ``--set key=value`` overrides (values as JSON where they parse);
     exits with EXIT_INVALID and the problems if it is invalid or unknown."""
@@ -127,10 +135,7 @@ def load_or_exit(scenario: str, set_: list[str] | None):  # noqa: ANN202 - a Sce
     try:
         return load_scenario(scenario, parse_overrides(set_ or []))
     except ScenarioError as exc:
-        console.print("[red]invalid scenario[/red]")
-        for e in exc.errors:
-            console.print(f"  {e['message']}")
-        raise typer.Exit(EXIT_INVALID) from None
+        scenario_errors_exit(exc)
     except KeyError as exc:
         console.print(f"[red]{exc.args[0]}[/red]")
         raise typer.Exit(EXIT_INVALID) from None
@@ -224,10 +229,7 @@ def plan(
     try:
         result = _solve_for_plan(sc, quiet, processes)
     except ScenarioError as exc:  # what only the engine can tell, e.g. an unbalanced rest_on
-        console.print("[red]invalid scenario[/red]")
-        for e in exc.errors:
-            console.print(f"  {escape(e['message'])}")
-        raise typer.Exit(EXIT_INVALID) from None
+        scenario_errors_exit(exc)
     except KeyboardInterrupt:  # Ctrl-C: the solve stops at its next iteration (or never began)
         kept = "kept as it was" if out.exists() else "not written"
         console.print(f"[red]interrupted: the solve stopped; {out} {kept}[/red]")

@@ -234,8 +234,7 @@ def check_penalty(sc: Scenario, traj: Trajectory) -> Checks:
     )
     # also what no contact models (contacts.pairs leaving a pair out, two objects): exact
     # distances at the knots to every edge and between the objects
-    for gaps in [*_edge_gaps(sc, q).values(), *_object_gaps(sc, q).values()]:
-        min_gap = min(min_gap, float(np.min(gaps)))
+    min_gap = min(min_gap, _least_body_gap(sc, q))
     pen = max(0.0, -min_gap) if np.isfinite(min_gap) else 0.0
     items.append(
         _item(
@@ -323,6 +322,16 @@ def _object_gaps(sc: Scenario, q: dict[str, np.ndarray]) -> dict[str, np.ndarray
     return out
 
 
+def _body_gaps(sc: Scenario, q: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """``_edge_gaps`` and ``_object_gaps``: every object against every edge and object."""
+    return {**_edge_gaps(sc, q), **_object_gaps(sc, q)}
+
+
+def _least_body_gap(sc: Scenario, q: dict[str, np.ndarray]) -> float:
+    """The smallest of ``_body_gaps`` at poses q (inf without any pair)."""
+    return min((float(np.min(g)) for g in _body_gaps(sc, q).values()), default=np.inf)
+
+
 def _exact_gaps(sc: Scenario, q: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
     """Exact signed distances at poses q (name -> (K, nq)): every finger (point finger or
     gripper fingertip) against every object, ``_edge_gaps`` and ``_object_gaps``."""
@@ -342,7 +351,7 @@ def _exact_gaps(sc: Scenario, q: dict[str, np.ndarray]) -> dict[str, np.ndarray]
                 out[f"{tip}-{o.name}"] = dist - o.radius
             else:
                 out[f"{tip}-{o.name}"] = ref.disk_point(qo[:, :2], o.radius, p)[0]
-    return {**out, **_edge_gaps(sc, q), **_object_gaps(sc, q)}
+    return {**out, **_body_gaps(sc, q)}
 
 
 def gaps_between_knots(
@@ -457,9 +466,7 @@ def check_time_stepping(sc: Scenario, traj: Trajectory) -> Checks:
             c_f = max(c_f, float(np.max(np.abs(gam / vel0 * phi))))
             neg_side = max(neg_side, float(np.max(-gam / vel0)))
     # every object against every edge, exactly (also what no contact point models)
-    after = {n: qq[1:] for n, qq in q.items()}
-    for gaps in [*_edge_gaps(sc, after).values(), *_object_gaps(sc, after).values()]:
-        min_gap = min(min_gap, float(np.min(gaps)))
+    min_gap = min(min_gap, _least_body_gap(sc, {n: qq[1:] for n, qq in q.items()}))
 
     kin = dyn = 0.0
     for name, b in bodies.items():

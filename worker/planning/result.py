@@ -305,7 +305,7 @@ def _at_times(at: Any, t: Any) -> Any:
     ``at`` for each of the times ``t``; TypeError for anything else (a string)."""
     if isinstance(t, numbers.Real) or (getattr(t, "shape", None) == () and _real(t)):
         return at(float(t))
-    if isinstance(t, str | bytes) or not isinstance(t, Sequence | Iterable):
+    if isinstance(t, str | bytes) or not isinstance(t, Iterable):
         raise TypeError(f"t must be a time or a sequence of times, got {t!r}")
     times = list(t)
     if not all(_real(x) for x in times):

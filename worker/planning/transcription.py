@@ -152,17 +152,14 @@ class TranscriptionBase:
         # where the scenario sends an object beyond that box (its terminal values, a guess's
         # waypoints, its initial velocity kept for T), the box reaches one size past it: a
         # free disk drifting at 1 m/s for 1 s had been infeasible
-        T, task = self.sc.horizon.T, self.sc.task
-        ext = [
-            (o.pose.x + o.velocity.vx * T, o.pose.y + o.velocity.vy * T) for o in self.sc.objects
-        ]
-        obj = self.sc.task_object()
-        term = task.terminal
+        T, objects = self.sc.horizon.T, self.sc.objects
+        ext = [(o.pose.x + o.velocity.vx * T, o.pose.y + o.velocity.vy * T) for o in objects]
+        obj, term = self.sc.task_object(), self.sc.task.terminal
         ext.append(
             (obj.pose.x if term.x is None else term.x, obj.pose.y if term.y is None else term.y)
         )
-        for points in self.sc.guess.waypoints.values():
-            ext += [(w.q[0], w.q[1]) for w in points]
+        for o in objects:  # the objects' waypoints (a hand's lie in its workspace, above)
+            ext += [(w.q[0], w.q[1]) for w in self.sc.guess.waypoints.get(o.name, [])]
         far = np.array(ext, dtype=float)
         return np.minimum(lo, far.min(axis=0) - size), np.maximum(hi, far.max(axis=0) + size)
 
