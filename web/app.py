@@ -103,15 +103,17 @@ class Session:
                 self.live_md = g.add_markdown("no job selected")
                 self.cancel_button = g.add_button("Cancel job", disabled=True)
                 self.cancel_md = g.add_markdown("")
+                # log10 on a linear axis: uPlot's log axis labels its ticks with at most
+                # three decimals, so that every tick below 1e-3 read "0"
                 self.iter_plot = g.add_uplot(
-                    data=(np.zeros(1), np.ones(1), np.ones(1)),
+                    data=(np.zeros(1), np.zeros(1), np.zeros(1)),
                     series=(
                         uplot.Series(label="iterations so far"),
-                        uplot.Series(label="inf_pr", stroke="#d9534f", width=2),
-                        uplot.Series(label="inf_du", stroke="#2e86de", width=2),
+                        uplot.Series(label="log10 inf_pr", stroke="#d9534f", width=2),
+                        uplot.Series(label="log10 inf_du", stroke="#2e86de", width=2),
                     ),
-                    scales={"x": uplot.Scale(time=False), "y": uplot.Scale(distr=3)},
-                    title="Infeasibility",
+                    scales={"x": uplot.Scale(time=False), "y": uplot.Scale(auto=True)},
+                    title="Infeasibility (log10)",
                     aspect=2.0,
                 )
             self.cancel_button.on_click(lambda _: self.cancel_shown())
@@ -341,7 +343,7 @@ class Session:
             self.plots_md.content = "no plan loaded"
             self.report_md.content = "no plan loaded"
             self.title.content = f"### ecplan viewer: {title}"
-            self.iter_plot.data = (np.zeros(1), np.ones(1), np.ones(1))
+            self.iter_plot.data = (np.zeros(1), np.zeros(1), np.zeros(1))
             self.playing = False
             self.play_button.label, self.play_button.icon = "Play", viser.Icon.PLAYER_PLAY
             self._camera_done = False  # aimed again at the next job's plane
@@ -454,7 +456,7 @@ class Session:
             self.cancel_md.content = f"job `{plan_id}`: {state}"  # no longer "stopping"
         if self.iterations:
             arr = np.asarray(self.iterations, dtype=np.float64)
-            self.iter_plot.data = (arr[:, 0], arr[:, 1], arr[:, 2])
+            self.iter_plot.data = (arr[:, 0], np.log10(arr[:, 1]), np.log10(arr[:, 2]))
 
     def close(self) -> None:
         self.closed.set()

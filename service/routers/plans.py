@@ -27,6 +27,7 @@ from service.schemas import summary as to_summary
 from service.store import STREAM_ID
 from worker import jobs
 from worker.celery_app import send_solve
+from worker.planning.guess import settle
 from worker.planning.ipopt_options import path_options
 from worker.planning.library import list_scenarios, scenario_dict
 from worker.planning.result import PlanResult
@@ -65,6 +66,8 @@ def resolve_scenario(body: PlanRequest, settings: ApiSettings) -> tuple[dict[str
         if body.overrides:
             data = merge_overrides(data, body.overrides)
         sc = parse_scenario(data)
+        if sc.contact_model.type == "penalty":
+            settle(sc)  # rest_on edges that cannot carry their object: the scenario's error
     except ScenarioError as exc:
         raise Rejected(422, "invalid scenario", exc.errors) from None
     if not settings.allow_ipopt_files:

@@ -94,6 +94,18 @@ def test_live_job_streams_snapshots_then_plays_back(stack, api):
             assert session.first_snapshot_at is not None
             assert session.first_snapshot_at < finished - 0.2, (session.first_snapshot_at, finished)
             assert session.snapshots >= 2
+            # The infeasibility chart's y ticks: one distinct label each (uPlot's log axis
+            # had labelled every tick below 1e-3 "0").
+            ticks = page.evaluate(
+                """() => Object.values(window.__viserTestpoints?.uplots ?? {})
+                     .map(({chart}) => chart)
+                     .filter((c) => String(c.series[1]?.label).endsWith("inf_pr"))
+                     .map((c) => ({values: c.axes[1]._values, y: c.data[1]}))"""
+            )
+            assert len(ticks) == 1, ticks
+            labels, ys = ticks[0]["values"], ticks[0]["y"]
+            assert len(labels) >= 2 and len(set(labels)) == len(labels), labels
+            assert min(ys) < -3, ys  # the solve drove inf_pr below 1e-3
             page.wait_for_timeout(1500)
             png = page.screenshot(clip=SCENE_CLIP)
             (stack.tmp / "viewer_live.png").write_bytes(png)

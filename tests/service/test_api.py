@@ -113,6 +113,19 @@ def test_malformed_requests_422_with_paths(client, r):
     assert r.llen("ecplan") == 0 and not r.keys("ecplan:job:*")
 
 
+def test_a_rest_on_edge_too_steep_to_carry_the_object_is_refused_not_queued(client, r):
+    """The engine's own placement finds it (a job would fail at once): refused at submission."""
+    data = scenario_dict("disk_push_small")
+    data["environment"]["segments"].append({"name": "steep", "a": [0.0, -0.2], "b": [0.049, 0.3]})
+    data["objects"][0]["rest_on"] = ["steep"]
+    resp = client.post("/v1/plans", json={"scenario": data})
+    assert resp.status_code == 422, resp.text
+    (err,) = resp.json()["errors"]
+    assert err["path"] == "objects[0].rest_on"
+    assert "carry at most" in err["message"] and "weight of 1.96 N" in err["message"]
+    assert r.llen("ecplan") == 0 and not r.keys("ecplan:job:*")
+
+
 def test_a_body_nested_too_deeply_is_refused_saying_so(client, r):
     deep = '{"scenario": "disk_push_small", "overrides": {"description": ' + "[" * 5000
     deep += "]" * 5000 + "}}"
