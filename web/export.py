@@ -3,10 +3,13 @@ scene serializer) that plays offline with play/pause and a scrub bar."""
 
 from __future__ import annotations
 
+import contextlib
 import socket
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
+import rich
 import viser
 
 from web.draw import SceneDrawer
@@ -20,6 +23,19 @@ def _free_port() -> int:
         return int(s.getsockname()[1])
 
 
+@contextlib.contextmanager
+def _quiet_viser() -> Iterator[None]:
+    """viser prints its server's address panel and "Server stopped" through rich's global
+    console whatever ``verbose`` says: silenced while the private server lives."""
+    console = rich.get_console()
+    was = console.quiet
+    console.quiet = True
+    try:
+        yield
+    finally:
+        console.quiet = was
+
+
 def record_plan(
     result: PlanResult, as_html: bool = True, fps: float = 20.0, speed: float = 1.0
 ) -> str | bytes:
@@ -28,6 +44,11 @@ def record_plan(
     Uses a private, loopback-only viser server (nobody connects to it): the serializer
     records the messages sent to its scene."""
     model = SceneModel.from_result(result)
+    with _quiet_viser():
+        return _record(model, as_html, fps, speed)
+
+
+def _record(model: SceneModel, as_html: bool, fps: float, speed: float) -> str | bytes:
     server = viser.ViserServer(host="127.0.0.1", port=_free_port(), verbose=False)
     try:
         cam = model.camera()

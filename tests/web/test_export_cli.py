@@ -30,6 +30,8 @@ def test_view_export_html_opens_offline_and_plays(result_file, tmp_path):
     out = tmp_path / "plan.html"
     r = CliRunner().invoke(cli, ["view", str(result_file), "--export", str(out)])
     assert r.exit_code == 0, r.output
+    # one line saying where the page is, not the private server's address panel
+    assert r.output.strip().splitlines() == [f"exported {out}"], r.output
     html = out.read_text()
     assert "__VISER_EMBED_DATA__" in html and len(html) > 100_000
     with sync_playwright() as p:
