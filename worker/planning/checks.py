@@ -22,6 +22,8 @@ TOL_SLIP = 1e-4  # m/s above the funnel bound
 TOL_BOUNDS = 1e-6
 TOL_TERMINAL = 1e-3  # m, rad, m/s
 TOL_CLEARANCE = 1e-5  # m below a hand's environment_clearance
+TOL_REPORTED = 1e-4  # a contact's reported geometry against its recomputed one, relative (the
+# lifted gaps and slips are NLP variables, equal to their geometry to IPOPT's tolerance)
 
 
 def _item(name: str, value: float, tol: float, detail: str = "") -> CheckItem:
@@ -62,17 +64,23 @@ def _position_box_excess(sc: Scenario, q: dict[str, np.ndarray]) -> float:
     return 0.0 if bx is None else _box_excess(q[sc.task_object().name], bx)
 
 
-def _initial_state_item(sc: Scenario, q: dict[str, np.ndarray]) -> CheckItem:
-    """Every body starts where the scenario puts it (objects' poses, hands' configurations)."""
+def _initial_state_item(
+    sc: Scenario, q: dict[str, np.ndarray], v: dict[str, np.ndarray]
+) -> CheckItem:
+    """Every body starts where and as fast as the scenario says (x_0 of sec. 4.1: objects'
+    poses and twists, hands' configurations and velocities)."""
     err = 0.0
     for o in sc.objects:
         err = max(err, float(np.abs(q[o.name][0] - [o.pose.x, o.pose.y, o.pose.theta]).max()))
+        twist = [o.velocity.vx, o.velocity.vy, o.velocity.omega]
+        err = max(err, float(np.abs(v[o.name][0] - twist).max()))
     for m in sc.manipulators:
         want = list(m.position)
         if m.type == "parallel_gripper":
             want += [m.orientation, m.opening]
         err = max(err, float(np.abs(q[m.name][0] - want).max()))
-    return _item("initial_state", err, TOL_BOUNDS)
+        err = max(err, float(np.abs(v[m.name][0] - list(m.velocity)).max()))
+    return _item("initial_state", err, TOL_BOUNDS, "configurations and velocities at t_0")
 
 
 def _hand_tip_paths(sc: Scenario, q: dict[str, np.ndarray]) -> list[tuple[str, float, np.ndarray]]:
@@ -138,6 +146,23 @@ def _finite_item(traj: Trajectory) -> CheckItem:
     return _item("trajectory_finite", bad, 0, "NaN or infinite values in the trajectory")
 
 
+def _reported_error(
+    c, gap: np.ndarray, slip: np.ndarray, p: np.ndarray, n: np.ndarray, L: float, vel: float
+) -> float:  # noqa: ANN001 - c: a ContactTrajectory
+    """How far a contact's reported gap, sliding velocity, point and normal direction lie
+    from the ones recomputed here (lengths relative to L, velocities to ``vel``): what
+    ``PlanResult.sample_contact`` and the viewer show must be the plan's own."""
+    err = max(
+        float(np.max(np.abs(np.asarray(c.gap) - gap), initial=0.0)) / L,
+        float(np.max(np.abs(np.asarray(c.sliding_velocity) - slip), initial=0.0)) / vel,
+    )
+    if c.point:
+        err = max(err, float(np.max(np.abs(np.asarray(c.point) - p))) / L)
+    if c.normal_direction:
+        err = max(err, float(np.max(np.abs(np.asarray(c.normal_direction) - n))))
+    return err
+
+
 def check_result(sc: Scenario, traj: Trajectory) -> Checks:
     if sc.contact_model.type == "time_stepping":
         checks = check_time_stepping(sc, traj)
@@ -168,8 +193,9 @@ def check_penalty(sc: Scenario, traj: Trajectory) -> Checks:
 
     # contact geometry at midpoints, exact
     wrench = {n: np.zeros((len(h), 3)) for n in obj_specs}
-    spring_err = cone_err = slip_err = 0.0
+    spring_err = cone_err = slip_err = reported = 0.0
     min_gap = np.inf
+    mu = {p.name: p.mu for p in sc.contact_points()}  # the scenario's, not the result's
     for c in traj.contacts:
         fN, fT = np.asarray(c.normal), np.asarray(c.tangential)
         if c.kind == "finger":
@@ -191,10 +217,11 @@ def check_penalty(sc: Scenario, traj: Trajectory) -> Checks:
         wrench[oname][:, 2] += r[:, 0] * force[:, 1] - r[:, 1] * force[:, 0]
         spring = ref.spring_force(gap, cm.f_N0, cm.f_hat, cm.g_hat)  # eq. (2)
         spring_err = max(spring_err, float(np.max(np.abs(fN - spring)) / F))
-        cone_err = max(cone_err, float(np.max(np.abs(fT) - c.mu * fN)) / F)  # eq. (3)
+        cone_err = max(cone_err, float(np.max(np.abs(fT) - mu[c.name] * fN)) / F)  # eq. (3)
         bound = ref.funnel_bound(gap, cm.c1, cm.c2, cm.c3)  # eq. (5)
         slip_err = max(slip_err, float(np.max(np.abs(slip) - bound)))  # eq. (4)
         min_gap = min(min_gap, float(gap.min()))
+        reported = max(reported, _reported_error(c, gap, slip, p, n, L, L / float(h.mean())))
 
     # dynamics residual of eq. (6): x_{k+1} - x_k - h F(x̄_k, u_k)
     dyn = 0.0
@@ -232,17 +259,39 @@ def check_penalty(sc: Scenario, traj: Trajectory) -> Checks:
             "sliding_funnel_eq4", max(slip_err, 0.0), TOL_SLIP, "|ġ_T| above the funnel bound, m/s"
         )
     )
-    # also what no contact models (contacts.pairs leaving a pair out, two objects): exact
-    # distances at the knots to every edge and between the objects
-    min_gap = min(min_gap, _least_body_gap(sc, q))
+    # also at the knots, where the model measures no gap (eq. 2 at the midpoints), and what
+    # no contact models (contacts.pairs leaving a pair out, two objects): exact distances of
+    # every finger and edge to every object, and between the objects
+    knot_gap = min((float(np.min(gk)) for gk in _exact_gaps(sc, q).values()), default=np.inf)
+    min_gap = min(min_gap, knot_gap)
     pen = max(0.0, -min_gap) if np.isfinite(min_gap) else 0.0
     items.append(
         _item(
             "penetration",
             pen,
             2 * abs(cm.g_hat),
-            "largest penetration, m, of the contacts and of every object against every edge "
-            "and object (tolerance: twice the calibration gap)",
+            "largest penetration, m, of the contacts at the midpoints and of every finger, "
+            "edge and object against every object at the knots (tolerance: twice the "
+            "calibration gap)",
+        )
+    )
+    swept, where = gaps_between_knots(sc, traj)
+    items.append(
+        _item(
+            "penetration_between_knots",
+            max(0.0, -swept),
+            2 * abs(cm.g_hat),
+            f"largest penetration at {len(SUBSTEPS)} samples inside each step, bodies moving "
+            "straight between the knots, m" + (f"; worst {where}" if swept < 0 else ""),
+        )
+    )
+    items.append(
+        _item(
+            "reported_contact_values",
+            reported,
+            TOL_REPORTED,
+            "gap, sliding velocity, point and normal of each contact against their recomputed "
+            "values (lengths / L, velocities / (L/h))",
         )
     )
 
@@ -258,7 +307,7 @@ def check_penalty(sc: Scenario, traj: Trajectory) -> Checks:
         )
     items.append(_item("workspace_and_actuator_bounds", bviol, TOL_BOUNDS))
     items += _clearance_items(sc, q)
-    items.append(_initial_state_item(sc, q))
+    items.append(_initial_state_item(sc, q, v))
     items += _terminal_items(sc, q[task_obj.name], v[task_obj.name])
     return Checks(passed=all(i.passed for i in items), items=items)
 
@@ -410,12 +459,14 @@ def check_time_stepping(sc: Scenario, traj: Trajectory) -> Checks:
 
     impulse = {n: np.zeros((len(h), 3)) for n in objs}
     c_n = c_t = c_f = 0.0  # complementarity products (9a), (9b), (9c)
-    neg_side = cone = 0.0
+    neg_side = cone = reported = 0.0
     min_gap = np.inf
+    mu = {p.name: p.mu for p in sc.contact_points()}  # the scenario's, not the result's
     for c in traj.contacts:
         lN = np.asarray(c.normal)
         lpm = np.asarray(c.tangential_pm) if c.tangential_pm else None
         gam = np.asarray(c.gamma) if c.gamma else None
+        mu_c = mu[c.name]
         if c.kind == "finger":
             oname, (hand, j) = c.b, tips[c.a]
             qh, vh = q[hand][1:], v[hand][1:]
@@ -443,6 +494,11 @@ def check_time_stepping(sc: Scenario, traj: Trajectory) -> Checks:
         tan = ref.perp(n)
         D = -ref.slip(n, p, v_other, qo[:, :2], vo[:, :2], vo[:, 2])  # object rel. other
         f_net = lpm[:, 0] - lpm[:, 1] if lpm is not None else np.asarray(c.tangential)
+        reported = max(
+            reported,
+            _reported_error(c, gap, -D, p, n, L, vel0),  # reported: ġ_T of the other body
+            float(np.max(np.abs(np.asarray(c.tangential) - f_net), initial=0.0)) / lam0,
+        )
         force = lN[:, None] * n + f_net[:, None] * tan
         r = p - qo[:, :2]
         impulse[oname][:, :2] += force
@@ -450,14 +506,14 @@ def check_time_stepping(sc: Scenario, traj: Trajectory) -> Checks:
         min_gap = min(min_gap, float(gap.min()))
         c_n = max(c_n, float(np.max(np.abs(lN / lam0 * gap / L))))  # (9a)
         neg_side = max(neg_side, float(np.max(-lN / lam0)))
-        phi_exact = (c.mu * lN - np.abs(f_net)) / lam0  # (9c) bracket, exact H metric
+        phi_exact = (mu_c * lN - np.abs(f_net)) / lam0  # (9c) bracket, exact H metric
         cone = max(cone, float(np.max(-phi_exact)))
         if linear_cone and lpm is not None:  # (9c) as modelled: E^T λ_T
-            phi = (c.mu * lN - lpm[:, 0] - lpm[:, 1]) / lam0
+            phi = (mu_c * lN - lpm[:, 0] - lpm[:, 1]) / lam0
         elif polyhedral_cone:  # s_F <= μ λ_N − |f|, the bracket's upper end
             phi = phi_exact
         else:  # (9c) as modelled: the smoothed H metric
-            phi = c.mu * lN / lam0 - _smooth_magnitude(f_net / lam0, eps)
+            phi = mu_c * lN / lam0 - _smooth_magnitude(f_net / lam0, eps)
         if lpm is not None and gam is not None:
             for sgn, col in ((1.0, 0), (-1.0, 1)):
                 psi = (sgn * D + gam) / vel0  # (9b)
@@ -497,6 +553,15 @@ def check_time_stepping(sc: Scenario, traj: Trajectory) -> Checks:
             TOL_TS_SWEPT,
             f"largest penetration at {len(SUBSTEPS)} samples inside each step, m, exact "
             f"distances of fingers, objects and edges" + (f"; worst {where}" if swept < 0 else ""),
+        )
+    )
+    items.append(
+        _item(
+            "reported_contact_values",
+            reported,
+            TOL_REPORTED,
+            "gap, sliding velocity, point and normal of each contact against their recomputed "
+            "values (lengths / L, velocities / (L/h)), tangential against λ_T+ − λ_T− / (m g h)",
         )
     )
     items.append(_item("complementarity_normal_eq9a", c_n, TOL_TS_COMPLEMENTARITY, "λ_N g_N"))
@@ -558,6 +623,6 @@ def check_time_stepping(sc: Scenario, traj: Trajectory) -> Checks:
         )
     )
     items += _clearance_items(sc, q)
-    items.append(_initial_state_item(sc, q))
+    items.append(_initial_state_item(sc, q, v))
     items += _terminal_items(sc, q[task.name], v[task.name])
     return Checks(passed=all(i.passed for i in items), items=items)

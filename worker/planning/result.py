@@ -282,19 +282,54 @@ def trajectory_problems(sc: Scenario, traj: Trajectory) -> list[str]:
                     f"trajectory.bodies[{i}].{what} ({b.name}) must be {n} rows of "
                     f"{width} ({', '.join(b.coordinates)})"
                 )
-    want = sc.contact_names()
+    time_stepping = sc.contact_model.type == "time_stepping"
+    kinds = {o.name: o.type for o in [*sc.objects, *sc.manipulators]}
+    for i, b in enumerate(traj.bodies):
+        if b.name in kinds and b.kind != kinds[b.name]:
+            out.append(
+                f"trajectory.bodies[{i}].kind ({b.name}) is {b.kind}; it is a {kinds[b.name]}"
+            )
+        if not time_stepping and kinds.get(b.name) in HANDS and not b.u:
+            # the penalty model's controls: its dynamics and bounds are checked on them
+            out.append(f"trajectory.bodies[{i}].u ({b.name}) is missing: a hand's accelerations")
+    points = {p.name: p for p in sc.contact_points()}
     have = [c.name for c in traj.contacts]
-    if sorted(have) != sorted(want):
-        out.append(f"trajectory.contacts are {have}; the scenario's contacts are {want}")
+    if sorted(have) != sorted(points):
+        out.append(f"trajectory.contacts are {have}; the scenario's contacts are {list(points)}")
+    quantity = "impulse" if time_stepping else "force"
     for i, c in enumerate(traj.contacts):
+        where = f"trajectory.contacts[{i}]"
+        p = points.get(c.name)
+        if p is not None:
+            for what in ("a", "b", "kind"):
+                if getattr(c, what) != getattr(p, what):
+                    out.append(
+                        f"{where}.{what} ({c.name}) is {getattr(c, what)!r}; the scenario's "
+                        f"is {getattr(p, what)!r}"
+                    )
+            if not math.isclose(c.mu, p.mu, rel_tol=1e-12, abs_tol=1e-15):
+                out.append(f"{where}.mu ({c.name}) is {c.mu:g}; the scenario's is {p.mu:g}")
+            # the penalty model writes no feature; time stepping names each one
+            if c.feature != p.feature and (time_stepping or c.feature is not None):
+                out.append(f"{where}.feature ({c.name}) is {c.feature}; it is {p.feature}")
+        if c.quantity != quantity:
+            out.append(f"{where}.quantity ({c.name}) is {c.quantity}; this model's is {quantity}")
         for what in ("normal", "tangential", "gap", "sliding_velocity"):
             if len(getattr(c, what)) != N:
-                out.append(f"trajectory.contacts[{i}].{what} ({c.name}) must hold {N} values")
+                out.append(f"{where}.{what} ({c.name}) must hold {N} values")
         for what in ("point", "normal_direction", "tangential_pm", "gamma"):
             values = getattr(c, what)
-            if values and len(values) != N:  # optional: empty, or one per interval
-                out.append(f"trajectory.contacts[{i}].{what} ({c.name}) must hold {N} values")
+            # the time-stepping checks need the impulses along ±t and γ; else optional
+            needed = time_stepping and what in ("tangential_pm", "gamma")
+            if (values or needed) and len(values) != N:
+                out.append(f"{where}.{what} ({c.name}) must hold {N} values")
+        for what, width in (("point", 2), ("normal_direction", 2), ("tangential_pm", 2)):
+            if any(len(row) != width for row in getattr(c, what)):
+                out.append(f"{where}.{what} ({c.name}) must be rows of {width}")
     return out
+
+
+HANDS = ("point_finger", "parallel_gripper")
 
 
 CONTACT_SAMPLES = ("normal", "tangential", "gap", "sliding_velocity")
@@ -362,15 +397,20 @@ class PlanResult(Model):
         self, name: str, t: float | Sequence[float], what: Literal["q", "v"] = "q"
     ) -> list[float] | list[list[float]]:
         """Body ``name``'s configuration (``q``) or velocity (``v``) at time(s) ``t`` in
-        [t_0, t_N]: linear between the knots, as the plan moves within an interval (both
-        transcriptions advance q by h times one velocity over it). One list of its
+        [t_0, t_N], as the plan moves within an interval: q linear between the knots (both
+        transcriptions advance q by h times one velocity over it); v linear too under the
+        penalty model's midpoint rule, and under time stepping's backward Euler (8a) the
+        interval's own v_{k+1} on (t_k, t_{k+1}] (the knot's value at t_k). One list of its
         coordinates (``body(name).coordinates``) per time."""
         if what not in ("q", "v"):
             raise ValueError(f"what must be 'q' or 'v', got {what!r}")
         values = getattr(self.body(name), what)
+        held = what == "v" and self.scenario.contact_model.type == "time_stepping"
 
         def at(time: float) -> list[float]:
             k, w = self._interval(time)
+            if held:
+                return list(values[k + 1] if w > 0 else values[k])
             return [(1 - w) * a + w * b for a, b in zip(values[k], values[k + 1], strict=True)]
 
         return _at_times(at, t)

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import json
 import math
-from typing import Annotated, Any, ClassVar, Literal
+from typing import Annotated, Any, ClassVar, Literal, NamedTuple
 
 from pydantic import (
     BaseModel,
@@ -1064,19 +1064,36 @@ class Scenario(Model):
         out += [ContactPair(a=o.name, b=e.name, mu=mu) for o in self.objects for e in self.edges()]
         return out
 
-    def contact_names(self) -> list[str]:
-        """Names of the contact points. A capsule on an edge is two contacts, one per end
-        cap: ``O.0-P2P3`` and ``O.1-P2P3``; every other pair is one, named as the pair (a
-        capsule's side on an edge's end point: ``O-P4``)."""
+    def contact_points(self) -> list[ContactPoint]:
+        """The contact points, as a plan's trajectory reports them. A capsule on an edge is
+        two contacts, one per end cap: ``O.0-P2P3`` and ``O.1-P2P3`` (feature 0 and 1); every
+        other pair is one, named as the pair (a capsule's side on an edge's end point:
+        ``O-P4``; a gripper's fingertip ``G.1-O``, feature 1)."""
         caps = {o.name for o in self.objects if o.type == "capsule"}
         edges = {e.name for e in self.edges()}
+        vertices = self.environment.vertices()
+        tip_index: dict[str, int | None] = {}
+        for m in self.manipulators:
+            if m.type == "parallel_gripper":
+                tip_index.update({tip: j for j, tip in enumerate(m.fingertips())})
+            else:
+                tip_index[m.name] = None
         out = []
         for p in self.contact_pairs():
+            mu = float(p.mu if p.mu is not None else self.contacts.default_mu)
             if p.a in caps and p.b in edges:
-                out += [f"{p.a}.0-{p.b}", f"{p.a}.1-{p.b}"]
+                out += [
+                    ContactPoint(f"{p.a}.{j}-{p.b}", p.a, p.b, "environment", mu, j) for j in (0, 1)
+                ]
+            elif p.b in edges or p.b in vertices:
+                out.append(ContactPoint(p.name, p.a, p.b, "environment", mu, None))
             else:
-                out.append(p.name)
+                out.append(ContactPoint(p.name, p.a, p.b, "finger", mu, tip_index.get(p.a)))
         return out
+
+    def contact_names(self) -> list[str]:
+        """Names of the contact points (``contact_points``)."""
+        return [c.name for c in self.contact_points()]
 
     def resolve_contacts(self, names: list[str] | None) -> list[str]:
         """Contact-point names from a list of contact or pair names (None: all)."""
@@ -1103,6 +1120,20 @@ class Scenario(Model):
                 "cross_reference", "{summary}", {"summary": PROBLEM_SEPARATOR.join(problems)}
             )
         return self
+
+
+class ContactPoint(NamedTuple):
+    """One contact point of a scenario: ``name``, the bodies ``a`` and ``b`` (a finger or
+    fingertip and an object, or an object and an edge or edge end), ``kind`` ("finger" or
+    "environment"), the resolved friction coefficient ``mu`` and ``feature`` (a gripper's
+    fingertip, or a capsule's end cap on an edge; None for the rest)."""
+
+    name: str
+    a: str
+    b: str
+    kind: str
+    mu: float
+    feature: int | None
 
 
 def _tips(m: PointFinger | ParallelGripper) -> list[str]:

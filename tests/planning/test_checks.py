@@ -1,0 +1,163 @@
+"""The independent checks and the result's fit to its scenario, against plans made wrong on
+purpose: each check must fail on the plan it exists to catch."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from pydantic import ValidationError
+
+from worker.planning import solve_scenario
+from worker.planning.checks import check_result
+from worker.planning.library import load_scenario
+from worker.planning.result import PlanResult
+
+
+@pytest.fixture(scope="module")
+def push() -> PlanResult:
+    return solve_scenario(load_scenario("disk_push_small"))
+
+
+@pytest.fixture(scope="module")
+def slide() -> PlanResult:
+    return solve_scenario(load_scenario("capsule_slide_small"))
+
+
+def _items(checks) -> dict:  # noqa: ANN001
+    return {i.name: i for i in checks.items}
+
+
+def _edited(result: PlanResult, edit) -> dict:  # noqa: ANN001
+    data = json.loads(result.model_dump_json())
+    edit(data)
+    return data
+
+
+def test_the_shipped_plans_pass_the_new_checks(push, slide):
+    for r in (push, slide):
+        assert r.report.success and r.checks.passed, r.problem()
+        items = _items(r.checks)
+        assert items["reported_contact_values"].value < 1e-12
+        assert items["initial_state"].value < 1e-12
+    assert _items(push.checks)["penetration_between_knots"].passed
+
+
+def test_a_finger_inside_the_disk_at_a_knot_fails_the_penalty_checks():
+    """Pushed further, the finger zig-zags about its midpoints, where alone the model measures
+    its gap: 3 mm there, 14 mm inside the disk at a knot (the spring there would push with
+    10^6 N). IPOPT converges; the checks must not pass the plan."""
+    r = solve_scenario(load_scenario("disk_push_small", {"task.terminal.x": 0.35}))
+    assert r.report.success
+    items = _items(r.checks)
+    assert not items["penetration"].passed and items["penetration"].value > 0.01
+    assert not items["penetration_between_knots"].passed
+    assert "H0-O" in items["penetration_between_knots"].detail
+    assert not r.checks.passed and "penetration" in r.problem()
+
+
+def test_a_start_faster_than_the_scenario_says_fails_initial_state(push, slide):
+    for r, name in ((push, "O"), (slide, "O")):
+        sc = r.scenario.model_copy(deep=True)
+        obj = next(o for o in sc.objects if o.name == name)
+        obj.velocity.vx += 0.3
+        items = _items(check_result(sc, r.trajectory))
+        assert not items["initial_state"].passed
+        assert items["initial_state"].value == pytest.approx(0.3)
+    # a finger's first velocity too (the penalty model's hands are controlled from v_0)
+    sc = push.scenario.model_copy(deep=True)
+    sc.manipulators[0].velocity = (0.05, 0.0)
+    assert _items(check_result(sc, push.trajectory))["initial_state"].value == pytest.approx(0.05)
+
+
+def test_friction_is_checked_against_the_scenarios_mu(push, slide):
+    """The checks take μ from the scenario, not from the contact records."""
+    for r, key in ((push, "friction_cone_eq3"), (slide, "friction_cone_eq9c")):
+        sc = r.scenario.model_copy(deep=True)
+        sc.contacts.default_mu = 0.01
+        assert not _items(check_result(sc, r.trajectory))[key].passed, key
+
+
+def test_reported_contact_values_must_be_the_plans_own(push, slide):
+    for r in (push, slide):
+        for field in ("gap", "sliding_velocity"):
+            data = _edited(
+                r, lambda d, f=field: d["trajectory"]["contacts"][0][f].__setitem__(3, 0.5)
+            )
+            rr = PlanResult.model_validate(data)
+            assert not _items(check_result(rr.scenario, rr.trajectory))[
+                "reported_contact_values"
+            ].passed
+    # time stepping: ``tangential`` is λ_T+ − λ_T−; the sign flipped is another plan
+
+    def flip(d: dict) -> None:
+        for c in d["trajectory"]["contacts"]:
+            c["tangential"] = [-x for x in c["tangential"]]
+
+    rr = PlanResult.model_validate(_edited(slide, flip))
+    item = _items(check_result(rr.scenario, rr.trajectory))["reported_contact_values"]
+    assert not item.passed and item.value > 0.1
+
+
+@pytest.mark.parametrize(
+    ("which", "edit", "message"),
+    [
+        (
+            "slide",
+            lambda d: [c.update(tangential_pm=[], gamma=[]) for c in d["trajectory"]["contacts"]],
+            "trajectory.contacts[0].tangential_pm (O.0-floor) must hold 40 values",
+        ),
+        (
+            "push",
+            lambda d: d["trajectory"]["bodies"][1].update(u=None),
+            "trajectory.bodies[1].u (H0) is missing: a hand's accelerations",
+        ),
+        (
+            "push",
+            lambda d: d["trajectory"]["contacts"][0].update(a="O", b="H0"),
+            "trajectory.contacts[0].a (H0-O) is 'O'; the scenario's is 'H0'",
+        ),
+        (
+            "push",
+            lambda d: d["scenario"]["contacts"].update(default_mu=0.05),
+            "trajectory.contacts[0].mu (H0-O) is 1; the scenario's is 0.05",
+        ),
+        (
+            "slide",
+            lambda d: d["trajectory"]["contacts"][1].update(feature=0),
+            "trajectory.contacts[1].feature (O.1-floor) is 0; it is 1",
+        ),
+        (
+            "push",
+            lambda d: d["trajectory"]["contacts"][1].update(quantity="impulse"),
+            "trajectory.contacts[1].quantity (O-floor) is impulse; this model's is force",
+        ),
+        (
+            "push",
+            lambda d: d["trajectory"]["bodies"][0].update(kind="capsule"),
+            "trajectory.bodies[0].kind (O) is capsule; it is a disk",
+        ),
+    ],
+)
+def test_a_result_whose_records_do_not_fit_its_scenario_is_refused(request, which, edit, message):
+    """What the checks would skip or misread (no λ_T± or γ: the friction complementarity
+    unevaluated; no u: a hand's dynamics read as NaN, which max() passes over; swapped
+    bodies: a traceback) is refused on load, naming the path."""
+    r = request.getfixturevalue(which)
+    assert r.trajectory.bodies[0].name == "O"
+    with pytest.raises(ValidationError) as exc:
+        PlanResult.model_validate(_edited(r, edit))
+    assert message in str(exc.value)
+
+
+def test_time_stepping_velocity_is_held_over_each_step(slide):
+    """Backward Euler (8a): q moves at v_{k+1} over (t_k, t_{k+1}]."""
+    t = slide.trajectory.t
+    v = np.asarray(slide.body("O").v)
+    mid = 0.5 * (t[0] + t[1])
+    assert slide.sample("O", mid, "v") == pytest.approx(list(v[1]))
+    assert slide.sample("O", t[0], "v") == pytest.approx(list(v[0]))
+    assert slide.sample("O", t[1], "v") == pytest.approx(list(v[1]))
+    q0, q1 = (np.asarray(slide.sample("O", x)) for x in (t[0] + 1e-3, t[0] + 2e-3))
+    assert (q1 - q0) / 1e-3 == pytest.approx(list(v[1]), rel=1e-6, abs=1e-9)
