@@ -67,7 +67,10 @@ class JobStore:
 
     async def get(self, job_id: str) -> dict[str, Any] | None:
         raw = await self.r.hgetall(jobs.job_key(job_id))
-        return jobs.decode_record(raw) if raw else None
+        rec = jobs.decode_record(raw) if raw else None
+        # a record without id or state is no job's (an older worker's heartbeat could
+        # recreate a vanished record with nothing else in it)
+        return rec if rec and "id" in rec and "state" in rec else None
 
     async def page(
         self, owner: str, offset: int, limit: int, states: frozenset[str] | None = None

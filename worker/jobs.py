@@ -152,6 +152,20 @@ redis.call('SREM', '{RUNNING_SET}', redis.call('HGET', KEYS[1], 'id'))
 return 1
 """
 
+# KEYS: job, events. ARGV: maxlen, heartbeat (now), progress data or '', then event/data
+# pairs to append. A running solve's progress and heartbeat, written only while its record
+# exists: a record gone (expired, or Redis restarted empty) is not recreated as a ghost
+# with neither id, state nor expiry. Returns 1 if written, 0 if the record is gone.
+PROGRESS = """
+if redis.call('EXISTS', KEYS[1]) == 0 then return 0 end
+redis.call('HSET', KEYS[1], 'heartbeat', ARGV[2])
+if ARGV[3] ~= '' then redis.call('HSET', KEYS[1], 'progress', ARGV[3]) end
+for i = 4, #ARGV, 2 do
+  redis.call('XADD', KEYS[2], 'MAXLEN', '~', ARGV[1], '*', 'event', ARGV[i], 'data', ARGV[i + 1])
+end
+return 1
+"""
+
 # KEYS: job, events, cancel. ARGV: now, ttl, maxlen, state-event data, final data.
 # Returns the outcome: 'cancelled' (was queued), 'cancelling' (running), or the terminal state.
 CANCEL = f"""

@@ -16,7 +16,7 @@ from typing import Any
 
 import redis
 from celery import signals
-from celery.exceptions import SoftTimeLimitExceeded
+from celery.exceptions import Reject, SoftTimeLimitExceeded
 
 from worker import jobs
 from worker.celery_app import app, send_solve
@@ -78,6 +78,8 @@ class Reporter:
         self.last_stage: tuple[int, int] | None = None  # (guess, stage) of the last event
         self.cancelled = False
         self.timed_out = False
+        self.gone = False  # the job's record vanished: the solve stops, nothing is written
+        self.progress_script = _script(r, jobs.PROGRESS)
         self.iterations = 0
         self.errors = 0
         self.unsent: tuple[Any, float] | None = None  # the latest iteration and its time, if
@@ -92,7 +94,7 @@ class Reporter:
 
     def __call__(self, info: Any, snapshot: Any = None) -> bool:
         try:
-            return self._step(info, snapshot)
+            return self._step(info, snapshot) or self.gone
         except SoftTimeLimitExceeded:
             self.timed_out = True
             return True
@@ -108,32 +110,33 @@ class Reporter:
         if self.unsent is None:
             return
         try:
-            pipe = self.r.pipeline(transaction=False)
-            self._emit(pipe, *self.unsent)
-            pipe.execute()
+            self._write(*self._emit(*self.unsent), [])
         except Exception:  # as in the callback: progress never decides a job's outcome
             log.exception("job %s: sending the last iteration failed", self.job_id)
         self.unsent = None
 
-    def _emit(self, pipe: Any, info: Any, t: float) -> None:
+    def _emit(self, info: Any, t: float) -> tuple[str, list[str]]:
+        """The progress field and the ``iteration`` event of ``info``."""
         data = jobs.dumps(self.progress(info, t))
-        pipe.xadd(
-            jobs.events_key(self.job_id),
-            {"event": "iteration", "data": data},
-            maxlen=self.s.stream_maxlen,
-        )
-        pipe.hset(jobs.job_key(self.job_id), mapping={"progress": data, "heartbeat": jobs.now()})
+        return data, ["iteration", data]
+
+    def _write(self, progress: str, events: list[str], pipe: Any = None) -> None:
+        """Progress (or '') and events through ``jobs.PROGRESS``, in ``pipe`` if given."""
+        args = [self.s.stream_maxlen, jobs.now(), progress, *events]
+        keys = [jobs.job_key(self.job_id), jobs.events_key(self.job_id)]
+        if pipe is not None:
+            self.progress_script(keys=keys, args=args, client=pipe)
+        elif not self.progress_script(keys=keys, args=args):
+            self.gone = True
 
     def _step(self, info: Any, snapshot: Any) -> bool:
         self.iterations += 1
         t = time.monotonic()
         s = self.s
-        pipe = self.r.pipeline(transaction=False)
-        events = jobs.events_key(self.job_id)
         stage = (info.guess, info.stage)  # every stage of every guess is seen
-        emit = t - self.last_emit >= s.event_min_interval_s or stage != self.last_stage
-        if emit:
-            self._emit(pipe, info, t)
+        progress, events = "", []
+        if t - self.last_emit >= s.event_min_interval_s or stage != self.last_stage:
+            progress, events = self._emit(info, t)
             self.last_emit, self.last_stage, self.unsent = t, stage, None
         else:
             self.unsent = (info, t)
@@ -143,13 +146,20 @@ class Reporter:
                 f'"guess":{info.guess},'
                 f'"trajectory":{snapshot.model_dump_json()}}}'
             )
-            pipe.xadd(events, {"event": "iterate", "data": data}, maxlen=s.stream_maxlen)
+            events += ["iterate", data]
         check = t - self.last_check >= s.cancel_poll_s
+        if not (progress or events or check):
+            return self.cancelled or self.timed_out
+        pipe = self.r.pipeline(transaction=False)
+        if progress or events:
+            self._write(progress, events, pipe)
         if check:
             pipe.exists(jobs.cancel_key(self.job_id))
             self.last_check = t
-        out = pipe.execute() if len(pipe) else []
-        if check and out and out[-1]:
+        out = pipe.execute()
+        if (progress or events) and out[0] == 0:
+            self.gone = True  # the record expired or Redis lost it: stop, recreate nothing
+        if check and out[-1]:
             self.cancelled = True
         if time.time() > self.deadline:
             self.timed_out = True
@@ -165,9 +175,11 @@ class Heartbeat(threading.Thread):
         self.stop = threading.Event()
 
     def run(self) -> None:
+        beat = _script(self.r, jobs.PROGRESS)
+        keys = [jobs.job_key(self.job_id), jobs.events_key(self.job_id)]
         while not self.stop.wait(self.every):
-            with contextlib.suppress(redis.RedisError):
-                self.r.hset(jobs.job_key(self.job_id), "heartbeat", jobs.now())
+            with contextlib.suppress(redis.RedisError):  # never recreates a vanished record
+                beat(keys=keys, args=[0, jobs.now(), ""])
 
 
 def _finish(
@@ -199,21 +211,24 @@ def run_job(job_id: str, worker_name: str, settings: CommonSettings | None = Non
     s = settings or common_settings()
     r = redis_client()
     gave_up = f"gave up after {s.max_deliveries} deliveries: the worker process died each time"
-    outcome, deliveries = _script(r, jobs.START)(
-        keys=[jobs.job_key(job_id), jobs.events_key(job_id), jobs.cancel_key(job_id)],
-        args=[
-            jobs.now(),
-            worker_name,
-            s.stale_after_s,
-            s.max_deliveries,
-            s.stream_maxlen,
-            jobs.state_event(jobs.RUNNING, worker=worker_name),
-            jobs.state_event(jobs.CANCELLED),
-            jobs.dumps({"state": jobs.CANCELLED, "report": None, "error": None}),
-            jobs.state_event(jobs.FAILED),
-            jobs.dumps({"state": jobs.FAILED, "report": None, "error": gave_up}),
-        ],
-    )
+    try:
+        outcome, deliveries = _script(r, jobs.START)(
+            keys=[jobs.job_key(job_id), jobs.events_key(job_id), jobs.cancel_key(job_id)],
+            args=[
+                jobs.now(),
+                worker_name,
+                s.stale_after_s,
+                s.max_deliveries,
+                s.stream_maxlen,
+                jobs.state_event(jobs.RUNNING, worker=worker_name),
+                jobs.state_event(jobs.CANCELLED),
+                jobs.dumps({"state": jobs.CANCELLED, "report": None, "error": None}),
+                jobs.state_event(jobs.FAILED),
+                jobs.dumps({"state": jobs.FAILED, "report": None, "error": gave_up}),
+            ],
+        )
+    except (redis.ConnectionError, redis.TimeoutError) as exc:
+        raise StoreUnreachable(f"{type(exc).__name__}: {exc}") from exc
     if outcome != jobs.RUNNING:
         log.info("job %s: not run (%s)", job_id, outcome)
         return str(outcome)
@@ -245,6 +260,13 @@ def run_job(job_id: str, worker_name: str, settings: CommonSettings | None = Non
     finally:
         beat.stop.set()
     reporter.flush()
+    if reporter.gone:
+        log.warning(
+            "job %s: its record vanished during the solve (expired, or Redis lost its data): "
+            "the solve was stopped and nothing is recorded",
+            job_id,
+        )
+        return "missing"
 
     # as in the stored result's JSON (NaN as "NaN": model_dump would keep the float, which
     # the strict JSON encoder of the job record refuses, and the job would never finish)
@@ -283,7 +305,7 @@ def run_job(job_id: str, worker_name: str, settings: CommonSettings | None = Non
                 "of those that converged before it"
             )
     try:
-        _finish(r, job_id, state, s, report=report, error=error, note=note)
+        finished = _finish(r, job_id, state, s, report=report, error=error, note=note)
     except redis.RedisError:
         raise  # the job stays running; the reaper re-queues it once Redis is back
     except Exception as exc:  # e.g. a report the job record cannot hold: say so, not "died"
@@ -291,14 +313,36 @@ def run_job(job_id: str, worker_name: str, settings: CommonSettings | None = Non
         why = f"the solve ended ({state}) but its outcome could not be recorded: {exc!r}"
         _finish(r, job_id, jobs.FAILED, s, error=why)
         return jobs.FAILED
+    if not finished:  # its record vanished, or another delivery finished it first
+        log.warning("job %s: ended %s, but its record was no longer running", job_id, state)
+        return "missing"
     log.info("job %s: %s", job_id, state)
     return state
+
+
+class StoreUnreachable(Exception):
+    """The job store did not answer before the job started: nothing of the job was run."""
+
+
+STORE_RETRY_S = 2.0  # between deliveries of a task whose job store is unreachable
 
 
 @app.task(name=jobs.TASK_SOLVE, bind=True, acks_late=True, reject_on_worker_lost=True)
 def solve(self: Any, job_id: str) -> dict[str, str]:
     worker_name = self.request.hostname or socket.gethostname()
-    return {"job": job_id, "outcome": run_job(job_id, worker_name)}
+    try:
+        return {"job": job_id, "outcome": run_job(job_id, worker_name)}
+    except StoreUnreachable as exc:
+        # Acknowledged, the task would be gone while its record still says queued (no
+        # reaper looks at queued jobs): give it back to the broker and try again.
+        log.warning(
+            "job %s: job store unreachable before the job started (%s): the task goes back "
+            "to the broker",
+            job_id,
+            exc,
+        )
+        time.sleep(STORE_RETRY_S)
+        raise Reject(str(exc), requeue=True) from exc
 
 
 # --------------------------------------------------------------------------- reaper

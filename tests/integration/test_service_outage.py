@@ -1,0 +1,105 @@
+"""The job store (Redis) failing under a running stack: a job delivered while the store is
+down runs once it is back, and a record that vanishes during a solve is not recreated.
+Real processes: two redis-servers (broker and job store apart, as ECPLAN_BROKER_URL allows),
+a Celery worker and uvicorn."""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import pytest
+import redis
+from conftest import Stack, wait_state
+
+from worker import jobs
+from worker.celery_app import make_celery
+from worker.cli.procs import spawn_logged, stop_processes, wait_until
+from worker.cli.service_cmds import free_port, redis_argv
+from worker.settings import CommonSettings
+
+pytestmark = pytest.mark.timeout(240)
+
+QUICK = {"scenario": "disk_push_small", "overrides": {"horizon.N": 20}}
+
+
+def test_a_job_delivered_while_its_store_is_down_runs_when_the_store_is_back(tmp_path: Path):
+    """The worker takes the task from the broker, cannot start the job (its record is out of
+    reach) and gives the task back to the broker, instead of acknowledging it: the job had
+    stayed queued for ever with no task left in any queue."""
+    s = Stack(tmp_path)
+    broker_port = free_port()
+    broker_dir = tmp_path / "broker"
+    broker_dir.mkdir()
+    s.env["ECPLAN_BROKER_URL"] = f"redis://127.0.0.1:{broker_port}/0"
+    store_dir = tmp_path / "store"
+    store_dir.mkdir()
+    procs = []
+    try:
+        procs.append(
+            spawn_logged(
+                "broker", redis_argv("redis-server", broker_port, broker_dir, False), s.env, s.logs
+            )
+        )
+        # the job store persists (append-only file), so that it comes back with the record
+        store_argv = redis_argv("redis-server", s.redis_port, store_dir, persist=True)
+        store = spawn_logged("store", store_argv, s.env, s.logs)
+        wait_until(lambda: s.redis().ping(), 10, "job store", [store])
+        s.start_api(s.api_port)
+        with s.client() as api:
+            resp = api.post("/v1/plans", json=QUICK)
+            assert resp.status_code == 202, resp.text
+            job = resp.json()["id"]
+            stop_processes([store])  # the record is on disk; the task waits in the broker
+            worker = s.start_worker("w1")
+            app = make_celery(
+                CommonSettings(redis_url=s.redis_url, broker_url=s.env["ECPLAN_BROKER_URL"])
+            )
+            wait_until(
+                lambda: any("w1@test" in r for r in app.control.ping(timeout=0.5)),
+                60,
+                "worker w1",
+                [worker],
+            )
+            time.sleep(4)  # the worker has taken the task and found the store down
+            store = spawn_logged("store-again", store_argv, s.env, s.logs)
+            wait_until(lambda: s.redis().ping(), 10, "job store again", [store])
+            rec = wait_state(api, job, ("succeeded",), 90)
+            assert rec["deliveries"] == 1
+        log = (s.logs / "w1.log").read_text()
+        assert "job store unreachable" in log, log[-2000:]
+        procs.append(store)
+    finally:
+        s.close()
+        stop_processes(procs)
+
+
+def test_a_record_gone_during_the_solve_stops_it_and_is_not_recreated(api, stack):
+    """Expired, or Redis restarted empty: the worker's heartbeat and progress had recreated
+    the record with only those two fields and no expiry (GET answered 500 for ever)."""
+    body = {"scenario": "disk_push_small", "overrides": {"horizon.N": 150, "solver.tol": 1e-12}}
+    job = api.post("/v1/plans", json=body).json()["id"]
+    wait_state(api, job, ("running",), 60)
+    r: redis.Redis = stack.redis()
+    wait_until(lambda: r.hget(jobs.job_key(job), "progress") is not None, 60, "progress", [])
+    r.delete(jobs.job_key(job), jobs.events_key(job))
+    time.sleep(3)  # several heartbeats (0.5 s) and, unless it stopped, iterations
+    assert not r.exists(jobs.job_key(job)), r.hgetall(jobs.job_key(job))
+    assert not r.exists(jobs.events_key(job))
+    assert api.get(f"/v1/plans/{job}").status_code == 404
+    # the worker is free again at once: the next job runs
+    other = api.post("/v1/plans", json=QUICK).json()["id"]
+    assert wait_state(api, other, ("succeeded",), 60)["state"] == "succeeded"
+    log = (stack.logs / "w1.log").read_text()
+    assert f"job {job}: its record vanished during the solve" in log
+
+
+def test_a_ghost_record_without_id_is_not_found_not_a_500(api, stack):
+    r: redis.Redis = stack.redis()
+    ghost = jobs.new_job_id()
+    r.hset(jobs.job_key(ghost), mapping={"heartbeat": jobs.now(), "progress": "{}"})
+    try:
+        resp = api.get(f"/v1/plans/{ghost}")
+        assert resp.status_code == 404, resp.text
+    finally:
+        r.delete(jobs.job_key(ghost))
