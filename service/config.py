@@ -23,6 +23,15 @@ class ApiSettings(CommonSettings):
     idempotency_ttl_s: int = Field(24 * 3600, gt=0)
     page_size_max: int = Field(100, ge=1)
     sse_block_ms: int = Field(5000, ge=100, description="Redis XREAD block per SSE poll.")
+    max_event_streams: int = Field(
+        500,
+        ge=1,
+        description="Event streams open at once in one API process; more: 503. Each holds a "
+        "Redis connection of its own pool while it waits for events.",
+    )
+    redis_max_connections: int = Field(
+        100, ge=2, description="Redis connections of one API process for everything else."
+    )
     worker_ping_timeout_s: float = Field(1.0, gt=0)
     cors_origins: str = Field("*", description="Comma-separated origins allowed by CORS.")
     allow_ipopt_files: bool = Field(

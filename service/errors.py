@@ -12,7 +12,7 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse, Response
 from kombu.exceptions import OperationalError as BrokerError
 from redis.exceptions import ConnectionError as RedisConnectionError
-from redis.exceptions import RedisError
+from redis.exceptions import MaxConnectionsError, RedisError
 from redis.exceptions import TimeoutError as RedisTimeoutError
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
@@ -111,6 +111,10 @@ def install(app: FastAPI) -> None:
     @app.exception_handler(RedisError)
     async def _redis(_: Request, exc: RedisError) -> JSONResponse:
         why = f"{type(exc).__name__}: {exc}"
+        # ConnectionErrors, but Redis is there: the pool's connections are all in use
+        if isinstance(exc, MaxConnectionsError) or str(exc).startswith("No connection available"):
+            busy = "every Redis connection of this API process is in use"
+            return unavailable(f"job store busy: {busy} ({why})")
         if isinstance(exc, RedisConnectionError | RedisTimeoutError):
             return unavailable(f"job store unavailable: cannot reach Redis ({why})")
         return unavailable(f"job store unavailable: Redis refused the operation ({why})")

@@ -7,7 +7,7 @@ from contextlib import asynccontextmanager
 
 from fastapi import FastAPI
 from fastapi.middleware.cors import CORSMiddleware
-from redis.asyncio import Redis
+from redis.asyncio import BlockingConnectionPool, Redis
 
 from service import errors
 from service.body import BodyLimit
@@ -26,20 +26,33 @@ def create_app(settings: ApiSettings | None = None) -> FastAPI:
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
-        r = Redis.from_url(
-            settings.redis_url,
-            decode_responses=True,
-            socket_connect_timeout=2,
-            socket_timeout=settings.sse_block_ms / 1000 + 5,
-            health_check_interval=10,
-        )
+        def client(max_connections: int) -> Redis:
+            # a blocking pool: a request finding every connection in use waits for one (up
+            # to 5 s) instead of failing at once with MaxConnectionsError
+            pool = BlockingConnectionPool.from_url(
+                settings.redis_url,
+                decode_responses=True,
+                socket_connect_timeout=2,
+                socket_timeout=settings.sse_block_ms / 1000 + 5,
+                health_check_interval=10,
+                max_connections=max_connections,
+                timeout=5,
+            )
+            return Redis(connection_pool=pool)
+
+        # the event streams wait on Redis (XREAD BLOCK) with connections of their own pool:
+        # however many are open, they never take the connections every other request needs
+        r = client(settings.redis_max_connections)
+        events = client(settings.max_event_streams + 1)
         app.state.settings = settings
-        app.state.store = JobStore(r, settings)
+        app.state.store = JobStore(r, settings, events=events)
         app.state.celery = make_celery(settings)
+        app.state.event_streams = 0
         try:
             yield
         finally:
             await r.aclose()
+            await events.aclose()
 
     app = FastAPI(
         title="ecplan",

@@ -22,8 +22,9 @@ def owner_of(api_key: str | None) -> str:
 
 
 class JobStore:
-    def __init__(self, r: Redis, settings: CommonSettings) -> None:
+    def __init__(self, r: Redis, settings: CommonSettings, events: Redis | None = None) -> None:
         self.r = r
+        self.events = events or r  # the client the event streams wait on
         self.s = settings
         self._create = r.register_script(jobs.CREATE)
         self._cancel = r.register_script(jobs.CANCEL)
@@ -158,7 +159,8 @@ class JobStore:
         self, job_id: str, after: str, block_ms: int | None, count: int = 500
     ) -> list[tuple[str, str, str]]:
         """Events after stream id ``after`` as (id, event, data); waits up to ``block_ms``."""
-        reply = await self.r.xread({jobs.events_key(job_id): after}, count=count, block=block_ms)
+        key = jobs.events_key(job_id)
+        reply = await self.events.xread({key: after}, count=count, block=block_ms)
         out = []
         for _stream, entries in reply or []:
             for entry_id, fields in entries:

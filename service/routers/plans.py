@@ -5,7 +5,7 @@ from __future__ import annotations
 import contextlib
 import hashlib
 import json
-from collections.abc import AsyncIterable
+from collections.abc import AsyncIterable, AsyncIterator
 from functools import partial
 from typing import Annotated, Any, Literal
 
@@ -24,7 +24,7 @@ from service.limits import estimate_variables
 from service.schemas import ErrorBody, JobPage, JobStatus, PlanRequest, State
 from service.schemas import status as to_status
 from service.schemas import summary as to_summary
-from service.store import STREAM_ID
+from service.store import STREAM_ID, JobStore
 from worker import jobs
 from worker.celery_app import send_solve
 from worker.planning.guess import settle
@@ -318,8 +318,25 @@ def resume_from(
     return cursor
 
 
+async def stream_slot(request: Request, settings: SettingsDep) -> AsyncIterator[None]:
+    """One of this process's ``max_event_streams`` slots, held until the stream has ended
+    (FastAPI runs a dependency's exit after the response is sent); 503 when none is free."""
+    state = request.app.state
+    if state.event_streams >= settings.max_event_streams:
+        raise ServiceUnavailable(
+            f"{state.event_streams} event streams are open on this server, its limit "
+            f"(ECPLAN_MAX_EVENT_STREAMS = {settings.max_event_streams}): retry later"
+        )
+    state.event_streams += 1
+    try:
+        yield
+    finally:
+        state.event_streams -= 1
+
+
 @router.get(
     "/{job_id}/events",
+    dependencies=[Depends(stream_slot)],
     response_class=EventSourceResponse,
     summary="Server-Sent Events: state, iteration, iterate, final (then the stream closes)",
     description="Every event has an id; reconnecting with Last-Event-ID (or ?after=) resumes "
@@ -332,8 +349,13 @@ async def plan_events(
     settings: SettingsDep,
     cursor: Annotated[str, Depends(resume_from)],
 ) -> AsyncIterable[ServerSentEvent]:
-    job_id = job["id"]
-    finished = job["state"] in jobs.TERMINAL
+    async for event in _events(job["id"], cursor, job["state"] in jobs.TERMINAL, store, settings):
+        yield event
+
+
+async def _events(
+    job_id: str, cursor: str, finished: bool, store: JobStore, settings: ApiSettings
+) -> AsyncIterable[ServerSentEvent]:
     while True:
         try:
             batch = await store.read_events(

@@ -1,0 +1,86 @@
+"""Many open event streams against a real uvicorn and redis-server (no worker: the job stays
+queued and its streams wait on Redis): they must not take the connections that every other
+request needs, and past the configured limit a new stream gets a 503 saying so."""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+from pathlib import Path
+
+import httpx
+import pytest
+from conftest import Stack
+
+from worker.cli.service_cmds import free_port
+
+pytestmark = pytest.mark.timeout(180)
+
+QUEUED = {"scenario": "disk_push_small", "overrides": {"horizon.N": 10}}
+
+
+async def _open_streams(url: str, job: str, n: int) -> tuple[list[int], list[str], dict]:
+    """Open n event streams at once and keep them open while the API is asked other things;
+    the statuses of the streams, the first event line of each one opened, and the answers."""
+    statuses: list[int] = []
+    first: list[str] = []
+    opened = asyncio.Event()
+    release = asyncio.Event()
+    limits = httpx.Limits(max_connections=n + 10, max_keepalive_connections=0)
+    async with httpx.AsyncClient(base_url=url, timeout=60, limits=limits) as client:
+
+        async def one() -> None:
+            async with client.stream("GET", f"/v1/plans/{job}/events") as resp:
+                statuses.append(resp.status_code)
+                if resp.status_code == 200:
+                    async for line in resp.aiter_lines():
+                        if line.startswith("event:"):
+                            first.append(line)
+                            break
+                else:
+                    first.append((await resp.aread()).decode())
+                if len(statuses) == n:
+                    opened.set()
+                await release.wait()
+
+        tasks = [asyncio.create_task(one()) for _ in range(n)]
+        await asyncio.wait_for(opened.wait(), 60)
+        await asyncio.sleep(1.0)  # every stream is now waiting on Redis (XREAD BLOCK)
+        answers = {
+            "get": (await client.get(f"/v1/plans/{job}")).status_code,
+            "list": (await client.get("/v1/plans")).status_code,
+            "post": (await client.post("/v1/plans", json=QUEUED)).status_code,
+        }
+        release.set()
+        for t in tasks:
+            t.cancel()
+            with contextlib.suppress(asyncio.CancelledError, httpx.HTTPError):
+                await t
+    return statuses, first, answers
+
+
+def test_many_event_streams_leave_the_api_answering(tmp_path: Path):
+    """redis-py's pool holds 100 connections by default; 110 streams had taken them all and
+    every other request got 503 "cannot reach Redis" (MaxConnectionsError)."""
+    s = Stack(tmp_path)
+    try:
+        s.start_redis()
+        s.start_api(s.api_port, ECPLAN_SSE_BLOCK_MS="5000")
+        job = httpx.post(f"{s.url}/v1/plans", json=QUEUED, timeout=30).json()["id"]
+        statuses, first, answers = asyncio.run(_open_streams(s.url, job, 110))
+        assert statuses == [200] * 110, [f for f in first if not f.startswith("event")][:2]
+        assert first == ["event: state"] * 110
+        assert answers == {"get": 200, "list": 200, "post": 202}, answers
+
+        # past ECPLAN_MAX_EVENT_STREAMS a new stream is refused, saying why
+        port = free_port()
+        s.start_api(port, ECPLAN_MAX_EVENT_STREAMS="5", ECPLAN_SSE_BLOCK_MS="5000")
+        url = f"http://127.0.0.1:{port}"
+        statuses, first, answers = asyncio.run(_open_streams(url, job, 8))
+        assert sorted(statuses) == [200] * 5 + [503] * 3, statuses
+        refused = [f for f in first if not f.startswith("event:")]
+        assert len(refused) == 3
+        assert all("ECPLAN_MAX_EVENT_STREAMS = 5" in f for f in refused), refused
+        assert answers == {"get": 200, "list": 200, "post": 202}, answers
+    finally:
+        s.close()
