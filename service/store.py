@@ -14,6 +14,14 @@ from worker import jobs
 from worker.settings import CommonSettings
 
 STREAM_ID = re.compile(r"^\d{1,19}-\d{1,19}$")
+CLAIM_GRACE_S = 30.0  # an idempotency key's job may lack its record this long (creation)
+
+# KEYS: an idempotency key. ARGV: the value it must still hold, the new value, ttl.
+RECLAIM_KEY = """
+if redis.call('GET', KEYS[1]) ~= ARGV[1] then return 0 end
+redis.call('SET', KEYS[1], ARGV[2], 'EX', ARGV[3])
+return 1
+"""
 
 
 def owner_of(api_key: str | None) -> str:
@@ -29,6 +37,7 @@ class JobStore:
         self._create = r.register_script(jobs.CREATE)
         self._cancel = r.register_script(jobs.CANCEL)
         self._fail_queued = r.register_script(jobs.FAIL_QUEUED)
+        self._reclaim = r.register_script(RECLAIM_KEY)
 
     async def ping(self) -> bool:
         return bool(await self.r.ping())
@@ -139,16 +148,24 @@ class JobStore:
     async def claim_idempotency(
         self, owner: str, key: str, body_hash: str, job_id: str, ttl: int
     ) -> tuple[str, str] | None:
-        """Reserve ``key`` for ``job_id``; if taken, return the (job id, body hash) it holds."""
+        """Reserve ``key`` for ``job_id``; if taken, return the (job id, body hash) it holds.
+        A key whose job has vanished (its record expired before the key, or was lost) and
+        that was claimed more than ``CLAIM_GRACE_S`` ago goes to ``job_id``: a job that is
+        only being created has no record for a few milliseconds."""
         k = jobs.idempotency_key(owner, key)
-        if await self.r.set(k, f"{job_id} {body_hash}", nx=True, ex=ttl):
+        mine = f"{job_id} {body_hash} {jobs.now()}"
+        if await self.r.set(k, mine, nx=True, ex=ttl):
             return None
         held = await self.r.get(k)
         if held is None:  # expired in between: try once more
-            if await self.r.set(k, f"{job_id} {body_hash}", nx=True, ex=ttl):
+            if await self.r.set(k, mine, nx=True, ex=ttl):
                 return None
-            held = await self.r.get(k) or f"{job_id} {body_hash}"
-        other, _, h = held.partition(" ")
+            held = await self.r.get(k) or mine
+        other, h, claimed = (held.split(" ") + ["0"])[:3]
+        stale = jobs.now() - float(claimed or 0) > CLAIM_GRACE_S
+        gone = stale and not await self.r.exists(jobs.job_key(other))
+        if gone and await self._reclaim(keys=[k], args=[held, mine, ttl]):
+            return None
         return other, h
 
     async def release_idempotency(self, owner: str, key: str) -> None:

@@ -140,7 +140,11 @@ async def submit(
             json.dumps(body.model_dump(mode="json"), sort_keys=True).encode()
         ).hexdigest()
         held = await store.claim_idempotency(
-            owner, idempotency_key, digest, job_id, settings.idempotency_ttl_s
+            owner,
+            idempotency_key,
+            digest,
+            job_id,
+            min(settings.idempotency_ttl_s, settings.result_ttl_s),  # not past its job's life
         )
         if held is not None:
             other, other_digest = held

@@ -167,6 +167,25 @@ def test_idempotency_key_returns_same_job(client, r):
     assert client.post("/v1/plans", json=SMALL).json()["id"] != first.json()["id"]
 
 
+def test_an_idempotency_key_whose_job_expired_makes_a_new_job(client, r):
+    """The key had outlived its job (24 h against the job's TTL): every retry got 409 "being
+    created" for the rest of the day."""
+    h = {"Idempotency-Key": "abc-2"}
+    first = client.post("/v1/plans", json=SMALL, headers=h).json()["id"]
+    key = jobs.idempotency_key("", "abc-2")
+    job, digest, claimed = r.get(key).split(" ")
+    assert job == first and float(claimed) <= jobs.now()
+    r.delete(jobs.job_key(first))  # the job's record expired
+    # just claimed: as for a job that is still being created, 409
+    assert client.post("/v1/plans", json=SMALL, headers=h).status_code == 409
+    r.set(key, f"{job} {digest} {jobs.now() - 60}", keepttl=True)  # claimed a minute ago
+    again = client.post("/v1/plans", json=SMALL, headers=h)
+    assert again.status_code == 202, again.text
+    assert again.json()["id"] != first and r.get(key).split(" ")[0] == again.json()["id"]
+    replay = client.post("/v1/plans", json=SMALL, headers=h)
+    assert replay.status_code == 200 and replay.json()["id"] == again.json()["id"]
+
+
 def test_cancel_queued_job_and_event_history(client, r):
     job_id = client.post("/v1/plans", json=SMALL).json()["id"]
     resp = client.delete(f"/v1/plans/{job_id}")
