@@ -76,6 +76,8 @@ class Session:
         self.first_snapshot_at: float | None = None  # wall time of the first live snapshot
         self.live_scenario: Scenario | None = None  # what live snapshots are drawn with
         self.iterations: list[tuple[int, float, float]] = []
+        self._stage_key: tuple[Any, Any] | None = None  # (guess, stage) of the last iteration
+        self._stage_offset = self._stage_last = 0  # iterations of the stages before it, its own
         self._job_options: list[str] = []  # the dropdown's jobs, "id | scenario | state"
         self.playing = False
         self._camera_done = False
@@ -108,7 +110,7 @@ class Session:
                 self.iter_plot = g.add_uplot(
                     data=(np.zeros(1), np.zeros(1), np.zeros(1)),
                     series=(
-                        uplot.Series(label="iterations so far"),
+                        uplot.Series(label="IPOPT iterations so far"),
                         uplot.Series(label="log10 inf_pr", stroke="#d9534f", width=2),
                         uplot.Series(label="log10 inf_du", stroke="#2e86de", width=2),
                     ),
@@ -358,6 +360,7 @@ class Session:
         self.first_snapshot_at = None
         self.live_scenario = None
         self.iterations = []
+        self._stage_key, self._stage_offset, self._stage_last = None, 0, 0
         self.cancel_md.content = ""
         self.cancel_button.disabled = True  # until the job's state is known
         stop = self.live_stop
@@ -404,7 +407,7 @@ class Session:
                     progress = data
                     self.iterations.append(
                         (
-                            len(self.iterations),  # IPOPT's count restarts in each stage
+                            self._ipopt_count(data),
                             max(float(data.get("inf_pr", 1.0)), 1e-20),
                             max(float(data.get("inf_du", 1.0)), 1e-20),
                         )
@@ -437,6 +440,17 @@ class Session:
                 self.show_result(api.get_result(plan_id))
             except (ApiError, ValueError) as exc:
                 self.live_md.content += f"\n\nresult unavailable: {exc}"
+
+    def _ipopt_count(self, data: dict[str, Any]) -> int:
+        """IPOPT iterations so far over the job's stages and guesses: IPOPT counts from 0 in
+        each stage, and the events are throttled (not one per iteration)."""
+        key = (data.get("guess", 0), data.get("stage", 0))
+        it = int(data.get("iteration", 0) or 0)
+        if key != self._stage_key:
+            self._stage_offset += self._stage_last
+            self._stage_key, self._stage_last = key, 0
+        self._stage_last = max(self._stage_last, it)
+        return self._stage_offset + it
 
     def _update_live(
         self,

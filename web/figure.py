@@ -158,13 +158,17 @@ def render_figure(result: PlanResult, output: Path, frames: int = 5, dpi: int = 
     limits = scene_limits(model, times)
     for i, t in enumerate(times):
         draw_scene(fig.add_subplot(strip[0, i]), model, float(t), limits)
+    knots = np.asarray(result.trajectory.t, dtype=float)
     row = grid[1].subgridspec(1, len(panels))
     for j, panel in enumerate(panels):
         ax = fig.add_subplot(row[0, j])
         for name, y in panel.series.items():
             style = "--" if name in panel.dashed else "-"
-            drawstyle = "steps-mid" if panel.key != "coordinate" else "default"
-            ax.plot(panel.x, y, style, label=name, drawstyle=drawstyle)
+            if panel.key != "coordinate" and len(y) == len(knots) - 1:
+                # a value per interval: a step over the whole of each, [t_k, t_{k+1})
+                ax.plot(knots, np.append(y, y[-1]), style, label=name, drawstyle="steps-post")
+            else:
+                ax.plot(panel.x, y, style, label=name)
         ax.set_title(panel.title, fontsize=9)
         ax.set_xlabel("t [s]")
         ax.set_ylabel(panel.y_label)

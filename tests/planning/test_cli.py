@@ -296,3 +296,17 @@ def test_compile_refuses_a_cache_it_could_not_keep_anything_in(tmp_path):
         assert f"the compile cache {tmp_path / cache} (ECPLAN_COMPILE_CACHE) {why}" in " ".join(
             p.stderr.split()
         )
+
+
+def test_a_result_file_takes_the_umask_or_the_old_files_mode(tmp_path):
+    """mkstemp's 0600 had made every result unreadable to the rest of a shared directory."""
+    out = tmp_path / "r.json"
+    code = (
+        "import os, sys; os.umask(0o022); from worker.cli import write_atomically; "
+        "from pathlib import Path; write_atomically(Path(sys.argv[1]), '{}')"
+    )
+    subprocess.run([sys.executable, "-c", code, str(out)], check=True, timeout=60)
+    assert out.stat().st_mode & 0o777 == 0o644
+    out.chmod(0o640)
+    subprocess.run([sys.executable, "-c", code, str(out)], check=True, timeout=60)
+    assert out.stat().st_mode & 0o777 == 0o640 and out.read_text() == "{}"

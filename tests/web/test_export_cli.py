@@ -128,3 +128,38 @@ def test_cli_commands_are_registered():
         assert name in r.output
     r = CliRunner().invoke(cli, ["viewer", "--help"])
     assert "--api" in r.output and "--port" in r.output
+
+
+def test_view_and_viewer_refuse_a_port_in_use(result_file):
+    """viser would move to the next free port, and the URL printed would be wrong."""
+    import socket
+
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        port = str(taken.getsockname()[1])
+        for cmd in (["view", str(result_file), "--port", port], ["viewer", "--port", port]):
+            r = CliRunner().invoke(cli, cmd)
+            assert r.exit_code == 2, (cmd, r.output)
+            assert f"port {port} on 127.0.0.1 is in use: choose another (--port)" in r.output
+
+
+def test_figure_draws_each_intervals_force_over_the_whole_interval(monkeypatch, tmp_path):
+    """A force is constant over [t_k, t_{k+1}); steps at the midpoints had drawn the first
+    and last intervals half wide."""
+    import matplotlib.pyplot as plt
+
+    from web.figure import render_figure
+
+    result = make_result()
+    kept = []
+    monkeypatch.setattr(plt, "close", kept.append)
+    render_figure(result, tmp_path / "f.png", frames=2, dpi=60)
+    t = result.trajectory.t
+    lines = [ln for ax in kept[0].axes for ln in ax.get_lines()]
+    steps = [ln for ln in lines if ln.get_drawstyle() == "steps-post"]
+    assert steps, "no force panel drawn as steps"
+    for ln in steps:
+        x, y = ln.get_xdata(), ln.get_ydata()
+        assert x[0] == t[0] and x[-1] == t[-1] and len(x) == len(t)
+        assert y[-1] == y[-2]

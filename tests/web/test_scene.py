@@ -372,3 +372,18 @@ def test_the_figure_draws_a_capsule_as_its_stadium():
     assert np.ptp(pts[:, 0]) == pytest.approx(0.18) and np.ptp(pts[:, 1]) == pytest.approx(0.06)
     disk = load_scenario("disk_push_small").objects[0]
     assert isinstance(_body(disk, 0.0, 0.05, 0.0), Circle)
+
+
+def test_the_live_chart_counts_ipopt_iterations_over_stages_not_events():
+    """Iteration events are throttled and IPOPT counts from 0 in each stage: the x of the
+    infeasibility chart had been the number of events (180 where IPOPT had run 489)."""
+    from types import SimpleNamespace
+
+    from web.app import Session
+
+    s = SimpleNamespace(_stage_key=None, _stage_offset=0, _stage_last=0)
+    events = [(0, 0, 0), (0, 0, 5), (0, 0, 9), (0, 1, 0), (0, 1, 3), (1, 0, 2), (1, 0, 7)]
+    xs = [
+        Session._ipopt_count(s, {"guess": g, "stage": st, "iteration": it}) for g, st, it in events
+    ]
+    assert xs == [0, 5, 9, 9, 12, 14, 19]

@@ -179,11 +179,20 @@ def _cannot_create_in(directory: Path) -> str | None:
 
 def write_atomically(out: Path, text: str) -> None:
     """``out`` holds ``text`` or, if writing fails, what it held before (a temporary file in
-    its directory, renamed over it)."""
+    its directory, renamed over it). Its mode is the old file's, else what the umask gives a
+    new file (mkstemp's own is 0600: nobody else could read a shared results directory)."""
+    import stat
     import tempfile
 
+    try:
+        mode = stat.S_IMODE(out.stat().st_mode)
+    except OSError:
+        umask = os.umask(0)
+        os.umask(umask)
+        mode = 0o666 & ~umask
     fd, name = tempfile.mkstemp(dir=out.parent, prefix=f".{out.name}.", suffix=".tmp")
     try:
+        os.fchmod(fd, mode)
         with os.fdopen(fd, "w", encoding="utf-8") as f:
             f.write(text)
         os.replace(name, out)

@@ -37,6 +37,16 @@ def load_result(path: Path):  # noqa: ANN202 - PlanResult, imported lazily
         raise typer.Exit(2) from None
 
 
+def port_free_or_exit(host: str, port: int) -> None:
+    """Exit 2 where ``host:port`` is taken: viser would move to the next free port, and the
+    URL printed would be another server's."""
+    from worker.cli.service_cmds import port_taken
+
+    if port_taken(host, port):
+        typer.echo(f"port {port} on {host} is in use: choose another (--port)", err=True)
+        raise typer.Exit(2)
+
+
 def viewer(
     api: Annotated[str, typer.Option("--api", help="Base URL of the planning API.")] = (
         "http://127.0.0.1:8000"
@@ -52,6 +62,7 @@ def viewer(
     from web.app import ViewerApp
     from web.client import ApiClient
 
+    port_free_or_exit(host, port)
     app = ViewerApp(host=host, port=port, api=ApiClient(api, api_key=api_key), plan_id=job)
     typer.echo(f"viewer: {app.url}  (API {api})", err=False)
     app.serve_forever()
@@ -83,6 +94,7 @@ def view(
         return
     from web.app import ViewerApp
 
+    port_free_or_exit(host, port)
     app = ViewerApp(host=host, port=port, result=result)
     typer.echo(f"viewer: {app.url}")
     app.serve_forever()
