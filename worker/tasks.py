@@ -110,7 +110,7 @@ class Reporter:
         if self.unsent is None:
             return
         try:
-            self._write(*self._emit(*self.unsent), [])
+            self._write(*self._emit(*self.unsent))
         except Exception:  # as in the callback: progress never decides a job's outcome
             log.exception("job %s: sending the last iteration failed", self.job_id)
         self.unsent = None
@@ -253,10 +253,14 @@ def run_job(job_id: str, worker_name: str, settings: CommonSettings | None = Non
         reporter.timed_out = True
         result = None
     except Exception as exc:
-        beat.stop.set()
-        log.error("job %s failed:\n%s", job_id, traceback.format_exc())
-        _finish(r, job_id, jobs.FAILED, s, error=f"{type(exc).__name__}: {exc}")
-        return jobs.FAILED
+        if _soft_time_limit_in(exc):  # raised inside a CasADi call, it comes back wrapped
+            reporter.timed_out = True
+            result = None
+        else:
+            beat.stop.set()
+            log.error("job %s failed:\n%s", job_id, traceback.format_exc())
+            _finish(r, job_id, jobs.FAILED, s, error=f"{type(exc).__name__}: {exc}")
+            return jobs.FAILED
     finally:
         beat.stop.set()
     reporter.flush()
@@ -274,7 +278,16 @@ def run_job(job_id: str, worker_name: str, settings: CommonSettings | None = Non
     unstored = None
     if result is not None:
         try:
-            store_result(r, job_id, result.model_dump_json(), s)
+            try:
+                store_result(r, job_id, result.model_dump_json(), s)
+            except Exception as exc:
+                if not _soft_time_limit_in(exc):
+                    raise
+                # Celery's soft limit struck while the result was written (the solve ended
+                # by its own deadline, the checks and the writing took the margin): once more,
+                # before the hard limit
+                reporter.timed_out = True
+                store_result(r, job_id, result.model_dump_json(), s)
         except (redis.ConnectionError, redis.TimeoutError):
             raise  # the job stays running; the reaper re-queues it once Redis is back
         except Exception as exc:  # a full disk, an unwritable data dir, Redis out of memory
@@ -305,7 +318,12 @@ def run_job(job_id: str, worker_name: str, settings: CommonSettings | None = Non
                 "of those that converged before it"
             )
     try:
-        finished = _finish(r, job_id, state, s, report=report, error=error, note=note)
+        try:
+            finished = _finish(r, job_id, state, s, report=report, error=error, note=note)
+        except Exception as exc:
+            if not _soft_time_limit_in(exc):
+                raise
+            finished = _finish(r, job_id, state, s, report=report, error=error, note=note)
     except redis.RedisError:
         raise  # the job stays running; the reaper re-queues it once Redis is back
     except Exception as exc:  # e.g. a report the job record cannot hold: say so, not "died"
@@ -318,6 +336,19 @@ def run_job(job_id: str, worker_name: str, settings: CommonSettings | None = Non
         return "missing"
     log.info("job %s: %s", job_id, state)
     return state
+
+
+def _soft_time_limit_in(exc: BaseException | None) -> bool:
+    """Whether Celery's soft time limit is ``exc`` or its cause: raised by the signal inside
+    a C extension's call, it surfaces as that call's SystemError ("returned a result with an
+    exception set"), and as a time limit it must be reported, not as that error."""
+    seen: set[int] = set()
+    while exc is not None and id(exc) not in seen:
+        if isinstance(exc, SoftTimeLimitExceeded):
+            return True
+        seen.add(id(exc))
+        exc = exc.__cause__ or exc.__context__
+    return False
 
 
 class StoreUnreachable(Exception):

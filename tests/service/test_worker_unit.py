@@ -282,3 +282,49 @@ def test_a_result_that_cannot_be_stored_fails_the_job_and_keeps_its_report(
     assert job["state"] == "failed" and job["report"]["success"] is True
     assert job["error"].startswith("the solve ended but its result could not be stored: ")
     assert job_id not in r.smembers(jobs.RUNNING_SET)
+
+
+def test_celerys_soft_time_limit_inside_a_c_call_is_the_time_limit(
+    client, r, settings, monkeypatch
+):
+    """Raised by its signal inside CasADi, the soft limit surfaces as a SystemError; the job
+    had failed with that error instead of "time limit ... exceeded"."""
+    from celery.exceptions import SoftTimeLimitExceeded
+
+    from worker.planning import solve as planning_solve
+
+    def struck(scenario, **kwargs):
+        try:
+            raise SoftTimeLimitExceeded()
+        except SoftTimeLimitExceeded as exc:
+            raise SystemError(
+                "<function DM.__array__> returned a result with an exception set"
+            ) from exc
+
+    monkeypatch.setattr(planning_solve, "solve_scenario", struck)
+    job_id = client.post("/v1/plans", json=SMALL).json()["id"]
+    assert tasks.run_job(job_id, "w@x", settings) == "failed"
+    job = client.get(f"/v1/plans/{job_id}").json()
+    assert job["error"] == f"time limit of {job['time_limit_s']:g} s exceeded"
+
+
+def test_celerys_soft_time_limit_while_the_result_is_stored_keeps_the_result(
+    client, r, settings, monkeypatch
+):
+    """The solve ended by its own deadline and the soft limit struck while the result was
+    written: the job had failed as "could not be stored", its result lost."""
+    from celery.exceptions import SoftTimeLimitExceeded
+
+    real, calls = tasks.store_result, []
+
+    def interrupted_once(*args, **kwargs):
+        calls.append(1)
+        if len(calls) == 1:
+            raise SoftTimeLimitExceeded()
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(tasks, "store_result", interrupted_once)
+    job_id = client.post("/v1/plans", json=SMALL).json()["id"]
+    assert tasks.run_job(job_id, "w@x", settings) == "succeeded"  # converged before the limit
+    assert len(calls) == 2
+    assert client.get(f"/v1/plans/{job_id}/result").status_code == 200
