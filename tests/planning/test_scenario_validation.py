@@ -422,3 +422,18 @@ def test_a_position_box_must_hold_the_objects_start_and_goal():
     assert "leaves out the object's start (x = 0)" in exc.value.errors[0]["message"]
     # y of an object placed by rest_on is computed, not the pose's: not held to the box
     load_scenario("disk_push_small", {"task.position_box": {"x": [-0.1, 0.1], "y": [0.0, 0.01]}})
+
+
+def test_a_boolean_where_a_number_belongs_is_refused_saying_so():
+    """pydantic reads true as 1: "horizon.N": true was refused as "must be in [2, 2000]",
+    and a gravity of [true, 0] was taken as [1, 0]."""
+    assert _errors(_set("horizon.N", True)) == ["horizon.N must be a number, not the boolean true"]
+    assert _errors(_set("world.gravity", [False, -9.81])) == [
+        "world.gravity[0] must be a number, not the boolean false"
+    ]
+    assert _errors(_set("objects.0.mass", True)) == [
+        "objects[0].mass must be a number, not the boolean true"
+    ]
+    # where a field takes booleans, they stay booleans
+    sc = parse_scenario(merge_overrides(BASE, {"task.terminal.zero_velocity": False}))
+    assert sc.task.terminal.zero_velocity is False

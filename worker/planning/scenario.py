@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import json
 import math
-from typing import Annotated, Any, ClassVar, Literal, NamedTuple
+from typing import Annotated, Any, ClassVar, Literal, NamedTuple, get_args, get_origin
 
 from pydantic import (
     BaseModel,
@@ -26,6 +26,7 @@ from pydantic import (
     field_validator,
     model_validator,
 )
+from pydantic.fields import FieldInfo
 from pydantic_core import PydanticCustomError
 
 from worker.planning.ipopt_options import option_problems
@@ -49,6 +50,30 @@ Bound = Annotated[
 BoundInterval = tuple[Bound, Bound]
 
 
+class JsonBoolean:
+    """A JSON true or false given where a number belongs: no type accepts it, and
+    ``format_errors`` says what it is."""
+
+    def __init__(self, value: bool) -> None:
+        self.value = value
+
+    def __repr__(self) -> str:
+        return "true" if self.value else "false"
+
+
+def _admits_bool(annotation: Any) -> bool:
+    """Whether a field's type takes booleans anywhere (bool, a Literal of them, a union with
+    one, Any, a model: its own fields decide)."""
+    if annotation is bool or annotation is Any:
+        return True
+    if isinstance(annotation, type) and issubclass(annotation, BaseModel):
+        return True
+    args = get_args(annotation)
+    if get_origin(annotation) is Literal:
+        return any(isinstance(a, bool) for a in args)
+    return any(_admits_bool(a) for a in args if not isinstance(a, FieldInfo))
+
+
 #: Between the problems of one cross-reference error (one line each; a problem may hold "; ").
 PROBLEM_SEPARATOR = "\n"
 
@@ -60,6 +85,33 @@ class Model(BaseModel):
     model_config = ConfigDict(
         extra="forbid", validate_default=True, ser_json_inf_nan="strings", allow_inf_nan=False
     )
+
+    @model_validator(mode="before")
+    @classmethod
+    def _no_bool_for_a_number(cls, data: Any) -> Any:
+        """JSON's true and false are no numbers, but pydantic reads them as 1 and 0
+        (``"horizon.N": true`` was refused as "must be in [2, 2000]"): a boolean where a
+        field takes none goes on as a ``JsonBoolean``, which the field refuses at its path."""
+        if not isinstance(data, dict):
+            return data
+        out = None
+        for name, field in cls.model_fields.items():
+            value = data.get(name)
+            if value is None or _admits_bool(field.annotation):
+                continue
+            if isinstance(value, bool):
+                fixed: Any = JsonBoolean(value)
+            elif isinstance(value, list | tuple) and any(isinstance(v, bool) for v in value):
+                fixed = [JsonBoolean(v) if isinstance(v, bool) else v for v in value]
+            else:
+                continue
+            out = dict(data) if out is None else out
+            out[name] = fixed
+        return data if out is None else out
+        items = value if isinstance(value, list | tuple) else [value]
+        if any(isinstance(v, bool) for v in items):
+            raise PydanticCustomError("bool_number", "a number, not a boolean (true or false)")
+        return value
 
 
 # ----------------------------------------------------------------------------- world
@@ -1610,6 +1662,8 @@ def format_errors(exc: ValidationError) -> list[dict[str, str]]:
             path = f"{path}.type" if path else "type"
         if msg.startswith("Value error, "):
             msg = msg[len("Value error, ") :]
+        if isinstance(err.get("input"), JsonBoolean):
+            msg = f"must be a number, not the boolean {err['input']!r}"
         if err["type"] == "cross_reference":
             for part in msg.split(PROBLEM_SEPARATOR):
                 out.append({"path": part.split(" ", 1)[0], "message": part})
