@@ -55,6 +55,11 @@ def _series(panel: Panel) -> tuple[uplot.Series, ...]:
     return tuple(out)
 
 
+def _layout(panel: Panel) -> tuple[str, tuple[str, ...]]:
+    """What a chart is made of, besides its data: its title and its series."""
+    return panel.title, tuple(panel.series)
+
+
 class Session:
     """The state of one browser tab."""
 
@@ -155,12 +160,12 @@ class Session:
 
     def _set_model(self, model: SceneModel) -> None:
         with self.lock:
-            if self.drawer is not None:
-                self.drawer.remove()
-            self.model = model
+            old, self.model = self.drawer, model
             self.drawer = SceneDrawer(self.scene, model)
             self.drawer.show_forces = bool(self.forces_box.value)
-            with self.app.server.atomic():
+            with self.app.server.atomic():  # the old scene goes as the new one comes: no
+                if old is not None:  # frame without fingers between live snapshots
+                    old.remove()
                 self.drawer.build()
                 self.drawer.set_ghost_visible(bool(self.ghost_box.value))
             if not self._camera_done:
@@ -195,10 +200,18 @@ class Session:
 
     def _set_plots(self, traj: Trajectory, t: float) -> None:
         with self.lock:
+            panels = [p for p in paper_panels(traj) if not p.empty]
+            if panels and [_layout(p) for p in panels] == [_layout(p) for p in self.panels]:
+                # the same charts (a live snapshot after another): new data in place, not
+                # every chart removed and made again (they flickered, squeezed to a column)
+                self.panels = panels
+                for h, panel in zip(self.plot_handles, panels, strict=True):
+                    h.data = with_time_marker(panel, t)
+                return
             for h in self.plot_handles:
                 h.remove()
             self.plot_handles = []
-            self.panels = [p for p in paper_panels(traj) if not p.empty]
+            self.panels = panels
             with self.plots_folder:
                 for panel in self.panels:
                     self.plot_handles.append(

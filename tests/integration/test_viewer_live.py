@@ -76,6 +76,10 @@ def test_live_job_streams_snapshots_then_plays_back(stack, api):
             assert f"job {job}" in text.replace("`", "") and "iteration" in text
             session = next(iter(viewer.sessions.values()))
             assert session.iterations, "no iteration events reached the live panel"
+            deadline = time.monotonic() + 30
+            while not session.plot_handles and time.monotonic() < deadline:
+                time.sleep(0.05)  # the first snapshot's charts
+            charts = list(session.plot_handles)
             live = session.live_scenario
             assert live is not None and [e.name for e in live.edges()] == ["floor"]
             assert (tuple(live.edges()[0].a), tuple(live.edges()[0].b)) == (
@@ -94,6 +98,9 @@ def test_live_job_streams_snapshots_then_plays_back(stack, api):
             assert session.first_snapshot_at is not None
             assert session.first_snapshot_at < finished - 0.2, (session.first_snapshot_at, finished)
             assert session.snapshots >= 2
+            # later snapshots and the final plan filled the same charts, not new ones (every
+            # chart removed and made again had flickered, squeezed to a column)
+            assert charts and session.plot_handles == charts
             # The infeasibility chart's y ticks: one distinct label each (uPlot's log axis
             # had labelled every tick below 1e-3 "0").
             ticks = page.evaluate(
