@@ -15,7 +15,7 @@ import pytest
 from worker import jobs
 from worker.cli.service_cmds import free_port
 
-SMALL = {"scenario": "disk_push_small", "overrides": {"horizon.N": 10, "solver.max_iter": 50}}
+SMALL = {"scenario": "disk_push_small", "overrides": {"horizon.N": 10}}
 
 
 def test_api_keys_on_real_server(stack, until):

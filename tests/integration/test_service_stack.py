@@ -15,7 +15,7 @@ from worker import jobs
 SMALL = {"scenario": "disk_push_small", "overrides": {"horizon.N": 10}}
 LONG = {"scenario": "disk_two_fingers", "time_limit_s": 200}
 # converges in ~0.1 s of IPOPT (a succeeded job; with max_iter 150 it would end not_converged)
-TINY = {"scenario": "disk_push_small", "overrides": {"horizon.N": 10, "solver.max_iter": 50}}
+TINY = {"scenario": "disk_push_small", "overrides": {"horizon.N": 10}}
 
 
 def submit(api, body=SMALL, **kw) -> str:
