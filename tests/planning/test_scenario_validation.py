@@ -59,7 +59,8 @@ def _set(path, value):
         ),
         (
             _set("environment.polygons", [{"points": [[1.0, 0.0], [2.0, 0.0]], "prefix": "e"}]),
-            "names used by more than one body, edge or end point: ['e0', 'e1']",
+            "environment.polygons[0].prefix makes the end point 'e0', as "
+            "environment.segments[0].name makes the edge 'e0'",
         ),
         (_set("objects.0.radius", -0.1), "objects[0].radius"),
         (_set("objects.0.mass", 0), "objects[0].mass"),
@@ -437,3 +438,63 @@ def test_a_boolean_where_a_number_belongs_is_refused_saying_so():
     # where a field takes booleans, they stay booleans
     sc = parse_scenario(merge_overrides(BASE, {"task.terminal.zero_velocity": False}))
     assert sc.task.terminal.zero_velocity is False
+
+
+def test_name_problems_name_the_json_path_that_gives_the_name():
+    """Duplicates and clashes had the paths 'duplicate' and 'names' (the API's errors[].path),
+    and a gripper pair with one of its own fingertips a wrong cause ("a '-' in a name")."""
+    data = scenario_dict("capsule_gripper")
+    data["objects"].append(copy.deepcopy(data["objects"][0]))
+    with pytest.raises(ScenarioError) as exc:
+        parse_scenario(data)
+    assert exc.value.errors[0]["path"] == "objects[1].name"
+    data = scenario_dict("capsule_gripper")
+    data["contacts"]["pairs"] = [{"a": "G", "b": "O"}, {"a": "G.0", "b": "O"}]
+    with pytest.raises(ScenarioError) as exc:
+        parse_scenario(data)
+    assert {
+        "path": "contacts.pairs[1]",
+        "message": "contacts.pairs[1] repeats contact 'G.0-O' of contacts.pairs[0] (a "
+        "gripper's pair stands for both its fingertips)",
+    } in exc.value.errors, exc.value.errors
+    # an end point named twice by two polygons (P with 11 points and P1 both make 'P10')
+    data = scenario_dict("capsule_slide_small")
+    data["environment"]["polygons"] = [
+        {"points": [[0.5 + i, 1.0] for i in range(11)], "prefix": "P"},
+        {"points": [[-1.0, 0.5], [-2.0, 0.5]], "prefix": "P1"},
+    ]
+    with pytest.raises(ScenarioError) as exc:
+        parse_scenario(data)
+    assert exc.value.errors[0]["path"] == "environment.polygons[1].prefix"
+    assert "end point 'P10'" in exc.value.errors[0]["message"]
+
+
+def test_a_gripper_pair_name_selects_both_fingertips_in_costs():
+    data = scenario_dict("capsule_gripper")
+    data["constraints"] = [
+        {"kind": "normal_force_sum", "name": "grip", "contacts": ["G-O"], "min": 0.1}
+    ]
+    parse_scenario(data)  # "names unknown contact 'G-O'" before
+
+
+def test_tracking_another_object_needs_its_own_goal():
+    """The task's terminal value is the task object's: B's polynomial reference had run to
+    O's goal."""
+    data = scenario_dict("disk_push_small")
+    data["objects"].append(
+        {"type": "disk", "name": "B", "radius": 0.04, "mass": 0.1, "pose": {"x": 0.25, "y": 0.04}}
+    )
+    data["cost"].append(
+        {
+            "kind": "tracking",
+            "name": "b_x",
+            "object": "B",
+            "component": "x",
+            "weight": 1.0,
+            "reference": {"kind": "polynomial"},
+        }
+    )
+    with pytest.raises(ScenarioError) as exc:
+        parse_scenario(data)
+    messages = [e["message"] for e in exc.value.errors]
+    assert any("reference.goal is required: task.terminal is O's, not B's" in m for m in messages)

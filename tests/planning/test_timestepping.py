@@ -697,3 +697,19 @@ def test_cone_smoothing_homotopy_validation():
         with pytest.raises(ScenarioError) as exc:
             parse_scenario(merge_overrides(base, over))
         assert msg in str(exc.value), (over, str(exc.value))
+
+
+def test_a_heavy_object_beside_the_task_object_rests_on_its_edge():
+    """The impulse limit is in units of the task object's m g h: a 60 kg disk beside the
+    0.3 kg capsule could not be carried by the floor (impulse_limit 100 is 30 kg) and the
+    trivially feasible scene ended Maximum_Iterations_Exceeded."""
+    data = scenario_dict("capsule_slide_small")
+    data["objects"].append(
+        {"type": "disk", "name": "D", "radius": 0.03, "mass": 60.0, "pose": {"x": -0.3, "y": 0.03}}
+    )
+    sc = parse_scenario(merge_overrides(data, {"horizon.N": 20, "horizon.T": 0.3}))
+    assert sc.weight_ratio() == pytest.approx(200.0)
+    r = solve_scenario(sc)
+    assert r.report.success and r.checks.passed, r.problem()
+    d = np.asarray(r.body("D").q)
+    assert np.abs(d - d[0]).max() < 1e-3  # it stays where it rests

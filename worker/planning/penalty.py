@@ -60,7 +60,7 @@ from worker.planning.transcription import (
 )
 
 PARAM_NAMES = ("f_N0", "f_hat", "g_hat", "c1", "c2", "c3")
-FORCE_LIMIT = 100.0  # upper bound on |f| in units of m g (safety limit, sec. 4.1)
+FORCE_LIMIT = 100.0  # bound on |f| in units of m g (safety limit, sec. 4.1), m the heaviest's
 FUNNEL_CAP = 20.0  # exponent beyond which the funnel factor continues linearly
 GAP_FLOOR = 3.0  # lifted gaps stay above GAP_FLOOR times the softest calibration gap
 TRANSFER_RANGE = 0.01  # m: contacts nearer than this are remapped between homotopy stages
@@ -175,7 +175,8 @@ class PenaltyTranscription(TranscriptionBase):
         bounded derivatives instead of exp(10^2)."""
         f0, fhat, ghat = p[0], p[1], p[2]
         z = ca.log(fhat / f0) * gap / ghat
-        z_cap = ca.log(2 * FORCE_LIMIT * self.system.scaling.force / f0)
+        limit = FORCE_LIMIT * self.system.scenario.weight_ratio()
+        z_cap = ca.log(2 * limit * self.system.scaling.force / f0)
         return f0 * capped_exp(z, z_cap)
 
     @staticmethod
@@ -382,8 +383,9 @@ class PenaltyTranscription(TranscriptionBase):
             ulo[2 * i : 2 * i + 2], uhi[2 * i : 2 * i + 2] = -amax, amax
         na, nc = s.n_accel, self.nc
         L = s.scaling.length
-        uhi[na : na + nc] = FORCE_LIMIT
-        ulo[na + nc : na + 2 * nc], uhi[na + nc : na + 2 * nc] = -FORCE_LIMIT, FORCE_LIMIT
+        f_max = FORCE_LIMIT * sc.weight_ratio()  # in units of the task object's m g
+        uhi[na : na + nc] = f_max
+        ulo[na + nc : na + 2 * nc], uhi[na + nc : na + 2 * nc] = -f_max, f_max
         # lifted gap: never deeper than GAP_FLOOR times the softest calibration gap, so that
         # no iterate sees the exponentials of eqs. (2) and (5) far outside their range
         g_floor = GAP_FLOOR * min(p[2] for _, p in self.stage_params())

@@ -561,7 +561,10 @@ class TimeSteppingModel(Model):
         "cone_epsilon.",
     )
     impulse_limit: float = Field(
-        100.0, gt=0, description="Bound on each impulse, in units of m g h (safety limit)."
+        100.0,
+        gt=0,
+        description="Bound on each impulse, in units of m g h with m the heaviest object's "
+        "mass (safety limit).",
     )
     gamma_weight: float = Field(
         1e-3,
@@ -1096,6 +1099,12 @@ class Scenario(Model):
         """The task object's weight m |g| (N): forces are scaled by it."""
         return self.task_object().mass * self.gravity_scale()
 
+    def weight_ratio(self) -> float:
+        """The heaviest object's mass over the task object's (>= 1): the force and impulse
+        safety limits, in units of the task object's m g (h), are raised by it, so that a
+        heavier object can rest on its edges."""
+        return max(o.mass for o in self.objects) / self.task_object().mass
+
     def contact_pairs(self) -> list[ContactPair]:
         """Candidate contacts with their friction coefficients resolved."""
         mu = self.contacts.default_mu
@@ -1322,18 +1331,45 @@ def cross_check(s: Scenario, submitted: bool = True) -> list[str]:
         segments, vertices = [], {}
     edges = [e.name for e in segments]
     capsules = {o.name for o in s.objects if o.type == "capsule"}
-    for kind, names in (("object", objects), ("manipulator", fingers), ("edge", edges)):
-        dup = sorted({n for n in names if names.count(n) > 1})
-        if dup:
-            problems.append(f"duplicate {kind} names {dup}")
-    clash = sorted(
-        set(objects) & set(fingers + tips)
-        | set(objects) & set(edges)
-        | set(fingers + tips) & set(edges)
-        | set(objects + fingers + tips + edges) & set(vertices)
-    )
-    if clash:
-        problems.append(f"names used by more than one body, edge or end point: {clash}")
+    # every name with the JSON path that gives it, in order (a polygon's edges and end
+    # points by its prefix)
+    named: list[tuple[str, str, str]] = [  # (name, kind, path)
+        *((o.name, "object", f"objects[{i}].name") for i, o in enumerate(s.objects)),
+        *((m.name, "manipulator", f"manipulators[{i}].name") for i, m in enumerate(s.manipulators)),
+        *(
+            (t, "fingertip", f"manipulators[{i}].name")
+            for i, m in enumerate(s.manipulators)
+            if m.type == "parallel_gripper"
+            for t in _tips(m)
+        ),
+        *(
+            (g.name, "edge", f"environment.segments[{i}].name")
+            for i, g in enumerate(s.environment.segments)
+        ),
+        *(
+            (f"{g.name}.{end}", "end point", f"environment.segments[{i}].name")
+            for i, g in enumerate(s.environment.segments)
+            for end in "ab"
+        ),
+    ]
+    for i, poly in enumerate(s.environment.polygons):
+        where = f"environment.polygons[{i}].prefix"
+        named += [(e.name, "edge", where) for e in poly.edges()]
+        named += [(f"{poly.prefix}{j}", "end point", where) for j in range(len(poly.points))]
+    first: dict[str, tuple[str, str]] = {}
+    reported: set[str] = set()  # one problem per path (a segment's name and its ends)
+    for name, kind, where in named:
+        if name not in first:
+            first[name] = (kind, where)
+            continue
+        kind0, where0 = first[name]
+        if where0 == where or where in reported:  # a polygon's own names are distinct
+            continue
+        reported.add(where)
+        problems.append(
+            f"{where} makes the {kind} '{name}', as {where0} makes the {kind0} '{name}': "
+            "names must be unique among bodies, edges and end points"
+        )
 
     by_edge = {e.name: e for e in segments}
     for i, o in enumerate(s.objects):
@@ -1370,7 +1406,8 @@ def cross_check(s: Scenario, submitted: bool = True) -> list[str]:
         problems += _initial_overlap_problems(s, segments)
 
     if s.contacts.pairs is not None:
-        seen: set[tuple[str, str]] = set()
+        seen: dict[tuple[str, str], int] = {}  # contact point -> the pair that made it
+        gripper_tips = {m.name: _tips(m) for m in s.manipulators if m.type == "parallel_gripper"}
         for i, p in enumerate(s.contacts.pairs):
             where = f"contacts.pairs[{i}]"
             if p.a not in objects and p.b not in objects:
@@ -1396,9 +1433,20 @@ def cross_check(s: Scenario, submitted: bool = True) -> list[str]:
                     problems.append(f"{where} names unknown edge or end point '{p.b}'{hint}")
             else:
                 problems.append(f"{where} names unknown finger or object '{p.a}'")
-            if (p.a, p.b) in seen:
-                problems.append(f"{where} repeats contact '{p.name}'")
-            seen.add((p.a, p.b))
+            points = [(a, p.b) for a in gripper_tips.get(p.a, [p.a])]  # a gripper: both tips
+            again = [pt for pt in points if pt in seen]
+            if again:
+                k = seen[again[0]]
+                why = (
+                    " (a gripper's pair stands for both its fingertips)"
+                    if s.contacts.pairs[k].a in gripper_tips or p.a in gripper_tips
+                    else ""
+                )
+                problems.append(
+                    f"{where} repeats contact '{'-'.join(again[0])}' of contacts.pairs[{k}]{why}"
+                )
+            for pt in points:
+                seen.setdefault(pt, i)
 
     every_contact = s.contact_names() if not problems else []
     contact_names = set(every_contact)
@@ -1410,6 +1458,9 @@ def cross_check(s: Scenario, submitted: bool = True) -> list[str]:
         )
     if contact_names:
         contact_names |= {p.name for p in s.contact_pairs()}  # a capsule pair: both caps
+        for m in s.manipulators:  # a gripper's pair: both fingertips (resolve_contacts)
+            if m.type == "parallel_gripper":
+                contact_names |= {f"{m.name}-{o}" for o in objects}
     if s.contact_model.type == "penalty":
         for i, o in enumerate(s.objects):
             if o.type != "disk":
@@ -1494,7 +1545,19 @@ def cross_check(s: Scenario, submitted: bool = True) -> list[str]:
                     problems.append(f"{where}.manipulators[{j}] names unknown manipulator '{n}'")
         if c.kind == "tracking" and c.object is not None and c.object not in objects:
             problems.append(f"{where}.object names unknown object '{c.object}'")
+        task_name = s.task.object or (objects[0] if objects else None)
+        tracks_other = c.kind == "tracking" and c.object is not None and c.object != task_name
         if (
+            tracks_other
+            and c.reference.kind == "polynomial"
+            and c.reference.goal is None
+            and c.object in objects
+        ):
+            problems.append(
+                f"{where}.reference.goal is required: task.terminal is {task_name}'s, not "
+                f"{c.object}'s"
+            )
+        elif (
             c.kind == "tracking"
             and c.reference.kind == "polynomial"
             and c.reference.goal is None
@@ -1504,9 +1567,9 @@ def cross_check(s: Scenario, submitted: bool = True) -> list[str]:
                 f"{where}.reference.goal is required: task.terminal.{c.component} is 'any'"
             )
     names = [c.name for c in s.cost]
-    dup = sorted({n for n in names if names.count(n) > 1})
-    if dup:
-        problems.append(f"cost has duplicate term names {dup}")
+    for i, n in enumerate(names):
+        if n in names[:i]:
+            problems.append(f"cost[{i}].name '{n}' repeats cost[{names.index(n)}].name")
     for i, c in enumerate(s.constraints):
         for j, n in enumerate(c.contacts):
             if contact_names and n not in contact_names:

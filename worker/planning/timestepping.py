@@ -597,7 +597,7 @@ class TimeSteppingTranscription(TranscriptionBase):
         fix_boundary_states(Xlo, Xhi, s, obj, self.x_scale)
         nc, sl = self.nc, self.sl
         clo, chi = np.zeros(CV * nc), np.full(CV * nc, np.inf)
-        lim = self.cm.impulse_limit
+        lim = self.cm.impulse_limit * s.scenario.weight_ratio()  # carries a heavier weight too
         for k in ("lam_N", "lam_Tp", "lam_Tm", "s_F"):
             chi[sl[k]] = (
                 lim if k != "s_F" else lim * (1 + max((c.mu for c in s.contacts), default=0))
