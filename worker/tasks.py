@@ -210,6 +210,16 @@ def run_job(job_id: str, worker_name: str, settings: CommonSettings | None = Non
     """Run one job to a terminal state; returns the outcome. Never raises for a solve error."""
     s = settings or common_settings()
     r = redis_client()
+    # An earlier job stopped early (time limit, cancel) may have left its gcc work ahead
+    # running in this process; the engine waits for it before it builds anything. Waited for
+    # here, before the job starts, the wait takes nothing from this job's time limit, and a
+    # cancel meanwhile finds the job queued and cancels it at once.
+    from worker.planning.solve import wait_for_work_ahead
+
+    try:
+        wait_for_work_ahead()
+    except SoftTimeLimitExceeded as exc:  # Celery's backstop struck during a long leftover
+        raise NotStarted("the worker was still finishing an earlier job's compile") from exc
     gave_up = f"gave up after {s.max_deliveries} deliveries: the worker process died each time"
     try:
         outcome, deliveries = _script(r, jobs.START)(
@@ -351,8 +361,13 @@ def _soft_time_limit_in(exc: BaseException | None) -> bool:
     return False
 
 
-class StoreUnreachable(Exception):
-    """The job store did not answer before the job started: nothing of the job was run."""
+class NotStarted(Exception):
+    """The job could not start on this delivery, and nothing of it ran: the task goes back
+    to the broker."""
+
+
+class StoreUnreachable(NotStarted):
+    """The job store did not answer before the job started."""
 
 
 STORE_RETRY_S = 2.0  # between deliveries of a task whose job store is unreachable
@@ -363,13 +378,14 @@ def solve(self: Any, job_id: str) -> dict[str, str]:
     worker_name = self.request.hostname or socket.gethostname()
     try:
         return {"job": job_id, "outcome": run_job(job_id, worker_name)}
-    except StoreUnreachable as exc:
+    except NotStarted as exc:
         # Acknowledged, the task would be gone while its record still says queued (no
         # reaper looks at queued jobs): give it back to the broker and try again.
+        what = "job store unreachable" if isinstance(exc, StoreUnreachable) else "not started"
         log.warning(
-            "job %s: job store unreachable before the job started (%s): the task goes back "
-            "to the broker",
+            "job %s: %s before the job started (%s): the task goes back to the broker",
             job_id,
+            what,
             exc,
         )
         time.sleep(STORE_RETRY_S)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import time
+from datetime import datetime
 
 import pytest
 
@@ -328,3 +329,24 @@ def test_celerys_soft_time_limit_while_the_result_is_stored_keeps_the_result(
     assert tasks.run_job(job_id, "w@x", settings) == "succeeded"  # converged before the limit
     assert len(calls) == 2
     assert client.get(f"/v1/plans/{job_id}/result").status_code == 200
+
+
+def test_an_earlier_jobs_leftover_compile_takes_nothing_from_the_next_jobs_time_limit(
+    client, r, settings
+):
+    """A job stopped early leaves its gcc work ahead running; the next job on the worker had
+    waited for it inside its own time limit (failed without one iteration) and could not be
+    cancelled meanwhile. The worker now waits before the job starts."""
+    import threading
+
+    from worker.planning import solve as planning_solve
+
+    leftover = threading.Thread(target=time.sleep, args=(2.0,))
+    leftover.start()
+    planning_solve._leave_running(leftover)
+    job_id = client.post("/v1/plans", json={**SMALL, "time_limit_s": 1.5}).json()["id"]
+    t0 = jobs.now()
+    assert tasks.run_job(job_id, "w@x", settings) == "succeeded"
+    job = client.get(f"/v1/plans/{job_id}").json()
+    started = datetime.fromisoformat(job["started_at"]).timestamp()
+    assert started - t0 >= 1.9  # after the leftover, not before it
