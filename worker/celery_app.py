@@ -36,6 +36,7 @@ def celery_config(settings: CommonSettings) -> dict[str, Any]:
         "task_soft_time_limit": settings.time_limit_max_s,
         "worker_prefetch_multiplier": 1,
         "worker_concurrency": 1,
+        "worker_max_tasks_per_child": settings.worker_max_tasks_per_child,
         "worker_hijack_root_logger": False,
         "broker_connection_retry_on_startup": True,
         "broker_connection_timeout": 3,

@@ -49,6 +49,12 @@ class CommonSettings(BaseSettings):
         0.05, ge=0, description="Throttle for iteration events and progress updates."
     )
     cancel_poll_s: float = Field(0.2, gt=0, description="How often a solve checks its flag.")
+    worker_max_tasks_per_child: int = Field(
+        200,
+        ge=1,
+        description="A worker's pool process is replaced after this many jobs: each distinct "
+        "scenario leaves its compiled libraries loaded in the process that solved it.",
+    )
 
     @model_validator(mode="after")
     def _consistent(self) -> CommonSettings:

@@ -242,7 +242,13 @@ def run_job(job_id: str, worker_name: str, settings: CommonSettings | None = Non
     if outcome != jobs.RUNNING:
         log.info("job %s: not run (%s)", job_id, outcome)
         return str(outcome)
-    log.info("job %s: running (delivery %s) on %s", job_id, deliveries, worker_name)
+    log.info(
+        "job %s: running (delivery %s) on %s, process %d",
+        job_id,
+        deliveries,
+        worker_name,
+        os.getpid(),
+    )
 
     rec = jobs.decode_record(r.hgetall(jobs.job_key(job_id)))
     time_limit = float(rec.get("time_limit_s") or s.time_limit_default_s)

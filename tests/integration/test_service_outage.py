@@ -103,3 +103,25 @@ def test_a_ghost_record_without_id_is_not_found_not_a_500(api, stack):
         assert resp.status_code == 404, resp.text
     finally:
         r.delete(jobs.job_key(ghost))
+
+
+def test_a_workers_pool_process_is_replaced_after_its_share_of_jobs(tmp_path: Path):
+    """Each distinct scenario's compiled libraries stay mapped in the process that solved it
+    (a worker grew from 425 to 1135 mappings over 80 jobs): the pool process is recycled."""
+    s = Stack(tmp_path)
+    try:
+        s.start_redis()
+        s.env["ECPLAN_WORKER_MAX_TASKS_PER_CHILD"] = "2"
+        s.start_worker("w1")
+        s.start_api(s.api_port)
+        s.wait_worker("w1")
+        with s.client() as api:
+            for k in range(3):
+                body = {**QUICK, "overrides": {"horizon.N": 10 + k}}
+                job = api.post("/v1/plans", json=body).json()["id"]
+                assert wait_state(api, job, ("succeeded",), 90)["state"] == "succeeded"
+        log = (s.logs / "w1.log").read_text()
+        pids = [line.rsplit("process ", 1)[1] for line in log.splitlines() if ": running (" in line]
+        assert len(pids) == 3 and pids[0] == pids[1] != pids[2], pids
+    finally:
+        s.close()
