@@ -419,11 +419,31 @@ def reap_once(settings: CommonSettings | None = None) -> list[str]:
     return requeued
 
 
+def sweep_results(settings: CommonSettings, now: float | None = None) -> int:
+    """Delete result files (``result_store`` disk) older than ``result_ttl_s``, as Redis
+    expires the records they belong to; returns how many. Redis results expire by themselves."""
+    if settings.result_store != "disk":
+        return 0
+    folder = Path(settings.data_dir) / "results"
+    cutoff = (time.time() if now is None else now) - settings.result_ttl_s
+    gone = 0
+    for path in folder.glob("*.json"):
+        with contextlib.suppress(OSError):  # another worker's sweep took it first
+            if path.stat().st_mtime < cutoff:
+                path.unlink()
+                gone += 1
+    return gone
+
+
 def _reaper_loop(stop: threading.Event) -> None:
     s = common_settings()
+    last_sweep = -math.inf
     while not stop.wait(s.reaper_interval_s):
         try:
             reap_once(s)
+            if time.monotonic() - last_sweep >= 60.0:
+                last_sweep = time.monotonic()
+                sweep_results(s)
         except Exception:
             log.exception("reaper pass failed")
 

@@ -350,3 +350,22 @@ def test_an_earlier_jobs_leftover_compile_takes_nothing_from_the_next_jobs_time_
     job = client.get(f"/v1/plans/{job_id}").json()
     started = datetime.fromisoformat(job["started_at"]).timestamp()
     assert started - t0 >= 1.9  # after the leftover, not before it
+
+
+def test_result_files_older_than_the_ttl_are_swept(settings, tmp_path):
+    """With result_store disk the files had stayed for good, their records long expired."""
+    import os
+
+    disk = settings.model_copy(
+        update={"result_store": "disk", "data_dir": tmp_path, "result_ttl_s": 100}
+    )
+    folder = tmp_path / "results"
+    folder.mkdir()
+    old, new = folder / f"{jobs.new_job_id()}.json", folder / f"{jobs.new_job_id()}.json"
+    for p in (old, new):
+        p.write_text("{}")
+    now = time.time()
+    os.utime(old, (now - 101, now - 101))
+    assert tasks.sweep_results(disk, now) == 1
+    assert not old.exists() and new.exists()
+    assert tasks.sweep_results(settings, now) == 0  # results in Redis expire there
