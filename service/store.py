@@ -88,6 +88,9 @@ class JobStore:
         """The owner's jobs, newest first, ``limit`` from ``offset`` (only those in ``states``
         if given) and how many there are in all."""
         index = jobs.owner_index(owner)
+        # records expire result_ttl_s after their creation, the index's score: the entries
+        # of expired ones go first, so that the total and the pages count live jobs only
+        await self.r.zremrangebyscore(index, "-inf", f"({jobs.now() - self.s.result_ttl_s}")
         if states is None:
             total = await self.r.zcard(index)
             ids = await self.r.zrevrange(index, offset, offset + limit - 1)

@@ -230,6 +230,19 @@ def test_list_paginated(client):
     assert [i["id"] for i in last["items"]] == [ids[0]] and last["next"] is None
 
 
+def test_expired_jobs_leave_the_total_and_the_pages(client, r):
+    """The owner index kept expired jobs: the total counted them and pages came up short
+    (total 258 with 1 item of 5 and a next link)."""
+    ids = [client.post("/v1/plans", json=SMALL).json()["id"] for _ in range(4)]
+    index = jobs.owner_index("")
+    for job_id in ids[:2]:  # expired a week ago: record gone, index entry left behind
+        r.delete(jobs.job_key(job_id))
+        r.zadd(index, {job_id: jobs.now() - 8 * 24 * 3600})
+    page = client.get("/v1/plans", params={"limit": 2}).json()
+    assert page["total"] == 2 and [i["id"] for i in page["items"]] == ids[:1:-1]
+    assert page["next"] is None and r.zcard(index) == 2
+
+
 def test_list_filtered_by_state(client, r):
     ids = [client.post("/v1/plans", json=SMALL).json()["id"] for _ in range(5)]
     for job_id in ids[1::2]:
