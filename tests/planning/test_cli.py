@@ -310,3 +310,24 @@ def test_a_result_file_takes_the_umask_or_the_old_files_mode(tmp_path):
     out.chmod(0o640)
     subprocess.run([sys.executable, "-c", code, str(out)], check=True, timeout=60)
     assert out.stat().st_mode & 0o777 == 0o640 and out.read_text() == "{}"
+
+
+def test_compile_counts_the_libraries_it_added_when_the_cache_prunes(tmp_path, monkeypatch):
+    """The count was the change in files: a cache at its limit read "(-5 new)"."""
+    from typer.testing import CliRunner
+
+    from worker.cli import app
+    from worker.planning import derivatives
+
+    cache = tmp_path / "cache"
+    cache.mkdir()
+    monkeypatch.setenv("ECPLAN_COMPILE_CACHE", str(cache))
+    monkeypatch.setattr(derivatives, "_compiled", {})
+    monkeypatch.setattr(derivatives, "CACHE_MAX_FILES", 3)
+    monkeypatch.setattr(derivatives, "COMPILE_MIN_WORK", 0)  # worth gcc, however small
+    for i in range(5):  # old libraries, pruned first
+        (cache / f"old{i}.so").write_bytes(b"")
+        os.utime(cache / f"old{i}.so", (1, 1))
+    r = CliRunner().invoke(app, ["compile", "capsule_slide_small"])
+    assert r.exit_code == 0, r.output
+    assert f"{cache}: 3 compiled libraries (3 new)" in r.output.replace("\n", "")

@@ -550,6 +550,24 @@ def test_the_compile_cache_keeps_the_most_recently_used(tmp_path, monkeypatch):
     assert got == ["SXFunction", "External", "External"]
 
 
+def test_a_copy_into_the_cache_that_fails_leaves_no_partial_file(tmp_path, monkeypatch):
+    """On a full disk the partial .tmp copies stayed, holding the space for good."""
+    import shutil
+
+    cache = tmp_path / "cache"
+    lib = tmp_path / "lib.so"
+    lib.write_bytes(b"x" * 1000)
+
+    def half_copy(src, dst):
+        with open(dst, "wb") as f:
+            f.write(b"x" * 500)
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(shutil, "copyfile", half_copy)
+    derivatives._to_cache(cache, "abc", str(lib))  # warns, does not raise
+    assert list(cache.iterdir()) == []
+
+
 def test_no_compile_cache_when_it_is_off(tmp_path, monkeypatch):
     monkeypatch.setenv("ECPLAN_COMPILE_CACHE", "off")
     assert derivatives.compile_cache() is None

@@ -320,13 +320,14 @@ def compile_into_cache(scenarios: list[Scenario]) -> None:
     from worker.planning.solve import precompile
 
     cache = require_compile_cache()
-    before = len(list(cache.glob("*.so"))) if cache.is_dir() else 0
+    before = {f.name for f in cache.glob("*.so")} if cache.is_dir() else set()
     for sc in scenarios:
         for grid in precompile(sc):
             screened = f", {len(grid['screened'])} contacts screened" if grid["screened"] else ""
             typer.echo(f"{sc.name}: N = {grid['N']}{screened}: {grid['seconds']:.1f} s")
-    after = len(list(cache.glob("*.so"))) if cache.is_dir() else 0
-    typer.echo(f"{cache}: {after} compiled libraries ({after - before} new)")
+    after = {f.name for f in cache.glob("*.so")} if cache.is_dir() else set()
+    # by name: the cache's pruning of the least recently used must not read as "-5 new"
+    typer.echo(f"{cache}: {len(after)} compiled libraries ({len(after - before)} new)")
 
 
 @app.command()

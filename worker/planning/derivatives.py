@@ -131,11 +131,14 @@ def _to_cache(cache: Path | None, key: str, lib: str) -> None:
     processes that use it); the least recently used beyond ``CACHE_MAX_FILES`` are removed."""
     if cache is None:
         return
+    tmp = cache / f".{key}.{os.getpid()}.{threading.get_ident()}.tmp"
     try:
         cache.mkdir(parents=True, exist_ok=True)
-        tmp = cache / f".{key}.{os.getpid()}.{threading.get_ident()}.tmp"
-        shutil.copyfile(lib, tmp)
-        os.replace(tmp, _lib(cache, key))
+        try:
+            shutil.copyfile(lib, tmp)
+            os.replace(tmp, _lib(cache, key))
+        finally:  # a copy that failed (a full disk) must not hold the space it took
+            tmp.unlink(missing_ok=True)
         libs = sorted(cache.glob("*.so"), key=lambda f: f.stat().st_mtime)
         for old in libs[: max(0, len(libs) - CACHE_MAX_FILES)]:
             old.unlink(missing_ok=True)  # a process that has it mapped keeps its copy
