@@ -453,6 +453,11 @@ _reaper_stop = threading.Event()
 
 @signals.worker_ready.connect
 def _start_reaper(**_: Any) -> None:
+    from worker.planning.derivatives import sweep_scratch
+
+    with contextlib.suppress(Exception):  # what killed pool processes left behind
+        if gone := sweep_scratch():
+            log.info("removed %d stale compile scratch directories", gone)
     threading.Thread(target=_reaper_loop, args=(_reaper_stop,), daemon=True, name="reaper").start()
 
 

@@ -660,3 +660,20 @@ def test_precompile_takes_a_penalty_scenarios_grids_too(tmp_path, monkeypatch):
     grids = solve.precompile(sc)
     assert [(g["N"], sorted(g["screened"])) for g in grids] == [(10, []), (20, [])]
     assert len(list(cache.glob("*.so"))) == 6
+
+
+def test_stale_compile_scratch_directories_are_swept(tmp_path, monkeypatch):
+    """A pool process killed while it compiled left its scratch directory for good."""
+    import tempfile
+    import time
+
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))
+    old, young, other = tmp_path / "ecplan-cc-old", tmp_path / "ecplan-qcc-young", tmp_path / "x"
+    for d in (old, young, other):
+        d.mkdir()
+        (d / "f.c").write_text("")
+    now = time.time()
+    os.utime(old, (now - 7 * 3600, now - 7 * 3600))
+    os.utime(other, (now - 7 * 3600, now - 7 * 3600))
+    assert derivatives.sweep_scratch(now=now) == 1
+    assert not old.exists() and young.exists() and other.exists()

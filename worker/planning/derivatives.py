@@ -34,6 +34,7 @@ import shutil
 import subprocess
 import tempfile
 import threading
+import time
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -230,6 +231,24 @@ def _scratch_dir(prefix: str) -> Iterator[str]:
         yield d
     finally:
         shutil.rmtree(d, ignore_errors=True)
+
+
+SCRATCH_PREFIXES = ("ecplan-cc-", "ecplan-qcc-")
+
+
+def sweep_scratch(max_age_s: float = 6 * 3600.0, now: float | None = None) -> int:
+    """Remove compile scratch directories older than ``max_age_s`` in the temporary
+    directory: a process killed while it compiled (a worker's pool process stopped or
+    killed) leaves its own behind. No compile runs that long. Returns how many."""
+    cutoff = (time.time() if now is None else now) - max_age_s
+    gone = 0
+    for prefix in SCRATCH_PREFIXES:
+        for d in Path(tempfile.gettempdir()).glob(f"{prefix}*"):
+            with contextlib.suppress(OSError):
+                if d.is_dir() and d.stat().st_mtime < cutoff:
+                    shutil.rmtree(d)
+                    gone += 1
+    return gone
 
 
 def _finish(proc: subprocess.Popen, timeout_s: float) -> str:
