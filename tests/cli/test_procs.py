@@ -92,3 +92,29 @@ def test_processes_stop_newest_first_each_before_the_next(tmp_path):
     stop_processes([older, newer], grace=5)
     assert note.read_text() == "alive"  # the older one was still up while the newer stopped
     assert older.poll() is not None and newer.poll() is not None
+
+
+# on SIGTERM: take 1.5 s to stop
+TAKES_A_WHILE = (
+    "import signal, sys, time\n"
+    "signal.signal(signal.SIGTERM, lambda *_: (time.sleep(1.5), sys.exit(0)))\n"
+    "print('ready', flush=True)\n"
+    "time.sleep(60)\n"
+)
+
+
+def test_processes_of_one_tier_stop_together(tmp_path):
+    """Busy workers stopped one after another took a grace each (22 s for two): a tier stops
+    within one, after the newer tier and before the older."""
+    first = spawn_logged("api", [sys.executable, "-c", TAKES_A_WHILE], os.environ, tmp_path)
+    workers = [
+        spawn_logged(f"w{i}", [sys.executable, "-c", TAKES_A_WHILE], os.environ, tmp_path)
+        for i in range(3)
+    ]
+    for name, p in [("api", first)] + [(f"w{i}", w) for i, w in enumerate(workers)]:
+        wait_until(lambda n=name: "ready" in (tmp_path / f"{n}.log").read_text(), 20, name, [p])
+    t0 = time.monotonic()
+    stop_processes([first, *workers], grace=5, tiers=["api", "worker", "worker", "worker"])
+    took = time.monotonic() - t0
+    assert all(p.poll() == 0 for p in [first, *workers])  # each stopped on SIGTERM
+    assert 2.9 < took < 5.4, took  # the workers' 1.5 s together, then the API's (6 s in turn)

@@ -8,7 +8,7 @@ import os
 import signal
 import subprocess
 import time
-from collections.abc import Callable, Iterable, Mapping
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from pathlib import Path
 
 
@@ -72,16 +72,33 @@ def _signal(p: subprocess.Popen, sig: signal.Signals) -> None:
         pass
 
 
-def stop_processes(procs: Iterable[subprocess.Popen], grace: float = 10.0) -> None:
-    """Stop the processes one after another, newest first: SIGTERM (its whole group if it
-    leads one), then SIGKILL if it is still there after ``grace`` s. A stack started as
-    Redis, API, workers, viewer so stops its viewer and workers while the API and Redis they
-    report to are still up (all at once, a worker finishing its job met a Redis gone)."""
-    for p in reversed(list(procs)):
-        if p.poll() is None:
-            _signal(p, signal.SIGTERM)
-        try:
-            p.wait(grace)
-        except subprocess.TimeoutExpired:
-            _signal(p, signal.SIGKILL)
-            p.wait(10)
+def stop_processes(
+    procs: Iterable[subprocess.Popen], grace: float = 10.0, tiers: Sequence[str] | None = None
+) -> None:
+    """Stop the processes newest first: SIGTERM (its whole group if it leads one), then
+    SIGKILL if it is still there after ``grace`` s. A stack started as Redis, API, workers,
+    viewer so stops its viewer and workers while the API and Redis they report to are still
+    up (all at once, a worker finishing its job met a Redis gone). ``tiers``: a label per
+    process; neighbours with the same label (the workers) are stopped together, within one
+    ``grace`` (one after another, n busy workers took n times the grace)."""
+    procs = list(procs)
+    labels = list(tiers) if tiers is not None else [str(i) for i in range(len(procs))]
+    groups: list[list[subprocess.Popen]] = []
+    last = None
+    for p, label in reversed(list(zip(procs, labels, strict=True))):
+        if groups and label == last:
+            groups[-1].append(p)
+        else:
+            groups.append([p])
+        last = label
+    for group in groups:
+        for p in group:
+            if p.poll() is None:
+                _signal(p, signal.SIGTERM)
+        deadline = time.monotonic() + grace
+        for p in group:
+            try:
+                p.wait(max(deadline - time.monotonic(), 0.0))
+            except subprocess.TimeoutExpired:
+                _signal(p, signal.SIGKILL)
+                p.wait(10)

@@ -261,6 +261,7 @@ def register(app: typer.Typer) -> None:
         env = dict(os.environ, **THREAD_ENV)
         env.setdefault("ECPLAN_DATA_DIR", str(data_dir))
         procs: list[subprocess.Popen] = []
+        kinds: list[str] = []  # "worker" for each worker: they are stopped together
         logs = data_dir / "logs"
         logs.mkdir(exist_ok=True)
 
@@ -268,6 +269,7 @@ def register(app: typer.Typer) -> None:
             # in serve's own process group: a Ctrl-C in the terminal reaches them all
             p = spawn_logged(name, argv, env, logs, own_group=False)
             procs.append(p)
+            kinds.append("worker" if name.startswith("worker") else name)
             return p
 
         try:
@@ -293,7 +295,8 @@ def register(app: typer.Typer) -> None:
 
                 compile_into_cache(scenarios)
             for i in range(workers):
-                spawn(f"worker{i + 1}", worker_argv(1, f"w{i + 1}@%h", "warning"))
+                # info: a line per job (running, its outcome), as an operator wants them
+                spawn(f"worker{i + 1}", worker_argv(1, f"w{i + 1}@%h", "info"))
             shown = "localhost" if host in ("0.0.0.0", "127.0.0.1") else host
             api_url = f"http://{shown}:{port}"
             viewer_url = None
@@ -316,4 +319,4 @@ def register(app: typer.Typer) -> None:
         except KeyboardInterrupt:
             typer.echo("stopping ...", err=True)
         finally:
-            stop_processes(procs)
+            stop_processes(procs, tiers=kinds)
