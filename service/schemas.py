@@ -41,6 +41,14 @@ class ErrorBody(BaseModel):
     errors: list[ErrorItem] = Field(default_factory=list)
 
 
+#: The error bodies every /v1 route may answer with (service.errors writes them all so).
+ERROR_RESPONSES: dict[int | str, dict[str, Any]] = {
+    401: {"model": ErrorBody, "description": "API keys are set and none was given"},
+    422: {"model": ErrorBody, "description": "Invalid request, each error at its path"},
+    503: {"model": ErrorBody, "description": "Redis or the broker unreachable"},
+}
+
+
 class Progress(IterationInfo):
     """The latest IPOPT iteration of a running job, and the seconds since it started."""
 

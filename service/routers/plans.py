@@ -21,7 +21,7 @@ from service.csvout import result_csv
 from service.deps import CeleryDep, JobDep, OwnerDep, SettingsDep, StoreDep
 from service.errors import ServiceUnavailable, invalid
 from service.limits import estimate_variables
-from service.schemas import ErrorBody, JobPage, JobStatus, PlanRequest, State
+from service.schemas import ERROR_RESPONSES, ErrorBody, JobPage, JobStatus, PlanRequest, State
 from service.schemas import status as to_status
 from service.schemas import summary as to_summary
 from service.store import STREAM_ID, JobStore
@@ -39,9 +39,14 @@ from worker.planning.scenario import (
     parse_scenario,
 )
 
-router = APIRouter(prefix="/v1/plans", tags=["plans"])
+router = APIRouter(
+    prefix="/v1/plans",
+    tags=["plans"],
+    responses=ERROR_RESPONSES,  # ErrorBody everywhere, not FastAPI's default 422 body
+)
 
 _ERR = {"model": ErrorBody}
+ERROR_BODY_REF = {"$ref": "#/components/schemas/ErrorBody"}
 
 
 class Rejected(Exception):
@@ -249,11 +254,9 @@ async def get_plan_scenario(job: JobDep) -> Scenario:
     summary="The plan result (report, trajectory, checks) as JSON, or CSV per knot",
     responses={
         200: {
-            "content": {
-                "application/json": {"schema": PlanResult.model_json_schema()},
-                "text/csv": {},
-            },
-            "description": "The result",
+            "model": PlanResult,  # its schema in components, where its $refs resolve
+            "content": {"text/csv": {"schema": {"type": "string"}}},
+            "description": "The result: JSON, or CSV with ?format=csv or Accept: text/csv",
         },
         404: {"description": "Unknown job"},
         409: {"description": "The job has not finished, or finished without a result"},
@@ -263,8 +266,14 @@ async def get_plan_scenario(job: JobDep) -> Scenario:
 async def get_result(
     job: JobDep,
     store: StoreDep,
-    format: Annotated[Literal["json", "csv"], Query(description="json or csv")] = "json",
+    request: Request,
+    format: Annotated[
+        Literal["json", "csv"] | None,
+        Query(description="json or csv; default: by the Accept header, else json"),
+    ] = None,
 ) -> Response:
+    if format is None:
+        format = "csv" if _prefers_csv(request.headers.get("accept", "")) else "json"
     state: State = job["state"]
     if state not in jobs.TERMINAL:
         return JSONResponse({"detail": f"job is {state}: no result yet", "state": state}, 409)
@@ -282,6 +291,22 @@ async def get_result(
             headers={"Content-Disposition": f'attachment; filename="{job["id"]}.csv"'},
         )
     return Response(raw, media_type="application/json")
+
+
+def _prefers_csv(accept: str) -> bool:
+    """Whether an Accept header ranks text/csv above application/json (q values)."""
+    ranks: dict[str, float] = {}
+    for part in accept.split(","):
+        kind, *params = (x.strip() for x in part.split(";"))
+        q = 1.0
+        for param in params:
+            if param.startswith("q="):
+                try:
+                    q = float(param[2:])
+                except ValueError:
+                    q = 0.0
+        ranks[kind.lower()] = max(ranks.get(kind.lower(), 0.0), q)
+    return ranks.get("text/csv", 0.0) > ranks.get("application/json", ranks.get("*/*", 0.0))
 
 
 @router.delete(
@@ -345,7 +370,17 @@ async def stream_slot(request: Request, settings: SettingsDep) -> AsyncIterator[
     summary="Server-Sent Events: state, iteration, iterate, final (then the stream closes)",
     description="Every event has an id; reconnecting with Last-Event-ID (or ?after=) resumes "
     "after it. A client that connects late gets the whole history, then the live events.",
-    responses={404: {"description": "Unknown job"}},
+    responses={
+        404: {"description": "Unknown job"},
+        # its errors are JSON, not the stream's media type
+        **{
+            code: {
+                "description": spec["description"],
+                "content": {"application/json": {"schema": ERROR_BODY_REF}},
+            }
+            for code, spec in ERROR_RESPONSES.items()
+        },
+    },
 )
 async def plan_events(
     job: JobDep,

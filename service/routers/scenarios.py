@@ -7,10 +7,10 @@ from typing import Any
 from fastapi import APIRouter, HTTPException
 
 from service.deps import OwnerDep
-from service.schemas import ScenarioInfo
+from service.schemas import ERROR_RESPONSES, ScenarioInfo
 from worker.planning.library import list_scenarios, scenario_dict
 
-router = APIRouter(prefix="/v1/scenarios", tags=["scenarios"])
+router = APIRouter(prefix="/v1/scenarios", tags=["scenarios"], responses=ERROR_RESPONSES)
 
 
 @router.get("", summary="List the bundled scenarios")

@@ -365,3 +365,55 @@ def test_a_disconnected_sse_clients_traceback_is_not_logged():
     assert any(
         isinstance(x, SseDisconnectFilter) for x in logging.getLogger("uvicorn.error").filters
     )
+
+
+def _resolves(doc: dict, node) -> None:  # noqa: ANN001
+    """Every $ref under ``node`` points at something in ``doc``."""
+    if isinstance(node, dict):
+        ref = node.get("$ref")
+        if ref is not None:
+            target = doc
+            for part in ref.removeprefix("#/").split("/"):
+                assert part in target, f"{ref} resolves to nothing"
+                target = target[part]
+        for value in node.values():
+            _resolves(doc, value)
+    elif isinstance(node, list):
+        for value in node:
+            _resolves(doc, value)
+
+
+def test_the_openapi_document_resolves_and_says_what_the_routes_return(client):
+    """The result's schema had $refs to a #/$defs that the document lacks; every GET route
+    declared FastAPI's 422 body, not the ErrorBody it returns; a NaN objective ("NaN") was
+    no number of the schema."""
+    doc = client.get("/openapi.json").json()
+    _resolves(doc, doc)
+    result = doc["paths"]["/v1/plans/{job_id}/result"]["get"]["responses"]
+    assert result["200"]["content"]["application/json"]["schema"] == {
+        "$ref": "#/components/schemas/PlanResult"
+    }
+    for path, item in doc["paths"].items():
+        for method, op in item.items():
+            if "422" in op.get("responses", {}):
+                schema = op["responses"]["422"]["content"]["application/json"]["schema"]
+                assert schema == {"$ref": "#/components/schemas/ErrorBody"}, (path, method)
+    objective = doc["components"]["schemas"]["SolveReport"]["properties"]["objective"]
+    assert {"enum": ["NaN", "Infinity", "-Infinity"]} in objective["anyOf"]
+
+
+def test_result_format_by_accept_header(client, r):
+    job_id = client.post("/v1/plans", json=SMALL).json()["id"]
+    from worker.planning import solve_scenario
+    from worker.planning.library import load_scenario
+
+    result = solve_scenario(load_scenario("disk_push_small", {"horizon.N": 10}))
+    r.set(jobs.result_key(job_id), result.model_dump_json())
+    r.hset(jobs.job_key(job_id), "state", "succeeded")
+    csv = client.get(f"/v1/plans/{job_id}/result", headers={"Accept": "text/csv"})
+    assert csv.headers["content-type"].startswith("text/csv") and csv.text.startswith("k,t,")
+    for accept in ("*/*", "application/json", "text/csv;q=0.5, application/json"):
+        resp = client.get(f"/v1/plans/{job_id}/result", headers={"Accept": accept})
+        assert resp.headers["content-type"] == "application/json", accept
+    forced = client.get(f"/v1/plans/{job_id}/result?format=json", headers={"Accept": "text/csv"})
+    assert forced.headers["content-type"] == "application/json"

@@ -16,13 +16,27 @@ import json
 import math
 import numbers
 from collections.abc import Iterable, Sequence
-from typing import Any, Literal, overload
+from typing import Annotated, Any, Literal, overload
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    ValidationError,
+    WithJsonSchema,
+    model_validator,
+)
 
 from worker.planning.scenario import Scenario
 
 RESULT_SCHEMA_VERSION = 1
+
+#: A result's number: JSON has none for NaN and the infinities, which a result holds (the
+#: objective of a stage IPOPT could not start) and writes as the strings below.
+Real = Annotated[
+    float,
+    WithJsonSchema({"anyOf": [{"type": "number"}, {"enum": ["NaN", "Infinity", "-Infinity"]}]}),
+]
 
 
 class Model(BaseModel):
@@ -83,10 +97,10 @@ class IterationInfo(Model):
     """One IPOPT iteration, as passed to ``on_iteration`` and streamed to clients."""
 
     iteration: int
-    objective: float
-    inf_pr: float
-    inf_du: float
-    mu: float
+    objective: Real
+    inf_pr: Real
+    inf_du: Real
+    mu: Real
     stage: int = 0
     stage_name: str = ""
     guess: int = Field(0, description="The initial guess being solved (solver.guesses).")
@@ -95,12 +109,12 @@ class IterationInfo(Model):
 class HomotopyStage(Model):
     index: int
     name: str
-    params: dict[str, float] = Field(default_factory=dict)
+    params: dict[str, Real] = Field(default_factory=dict)
     iterations: int
     status: str
     success: bool
-    objective: float
-    wall_time_s: float
+    objective: Real
+    wall_time_s: Real
 
 
 class ConstraintGroup(Model):
@@ -108,7 +122,7 @@ class ConstraintGroup(Model):
 
     name: str
     size: int
-    max_violation: float
+    max_violation: Real
 
 
 class GuessOutcome(Model):
@@ -118,11 +132,11 @@ class GuessOutcome(Model):
     success: bool
     status: str
     checks_passed: bool
-    objective: float
-    max_constraint_violation: float
+    objective: Real
+    max_constraint_violation: Real
     iterations: int
-    wall_time_s: float
-    time_in_function_evaluations_s: float = 0.0
+    wall_time_s: Real
+    time_in_function_evaluations_s: Real = 0.0
 
     @property
     def accepted(self) -> bool:
@@ -143,20 +157,20 @@ class SolveReport(Model):
     status: str = Field(description="IPOPT's return status of the final stage.")
     message: str = ""
     iterations: int = Field(description="IPOPT iterations summed over all stages.")
-    objective: float
-    wall_time_s: float
-    time_in_function_evaluations_s: float
-    time_in_solver_s: float = Field(0.0, description="Time inside IPOPT minus evaluations.")
-    build_time_s: float = 0.0
+    objective: Real
+    wall_time_s: Real
+    time_in_function_evaluations_s: Real
+    time_in_solver_s: Real = Field(0.0, description="Time inside IPOPT minus evaluations.")
+    build_time_s: Real = 0.0
     n_variables: int
     n_constraints: int
     nnz_jacobian: int = 0
     nnz_hessian: int = 0
-    max_constraint_violation: float
+    max_constraint_violation: Real
     constraint_groups: list[ConstraintGroup] = Field(default_factory=list)
-    cost_terms: dict[str, float] = Field(default_factory=dict)
+    cost_terms: dict[str, Real] = Field(default_factory=dict)
     stages: list[HomotopyStage] = Field(default_factory=list)
-    complementarity_residual: float | None = Field(
+    complementarity_residual: Real | None = Field(
         None,
         description="Time-stepping: largest complementarity product at the returned point, "
         "scaled units (impulses by m g h, gaps by L, velocities by L/h).",
@@ -187,9 +201,9 @@ class BodyTrajectory(Model):
     name: str
     kind: Literal["disk", "capsule", "point_finger", "parallel_gripper"]
     coordinates: list[str] = Field(description="Names of q's components, e.g. x, y, theta.")
-    q: list[list[float]] = Field(description="Configuration at each knot, (N+1) x nq.")
-    v: list[list[float]] = Field(description="Velocity at each knot, (N+1) x nq.")
-    u: list[list[float]] | None = Field(
+    q: list[list[Real]] = Field(description="Configuration at each knot, (N+1) x nq.")
+    v: list[list[Real]] = Field(description="Velocity at each knot, (N+1) x nq.")
+    u: list[list[Real]] | None = Field(
         None,
         description="Hand accelerations per interval, N x nq (penalty: the controls; "
         "time-stepping: Δv/h of the velocity-controlled hands).",
@@ -201,24 +215,24 @@ class ContactTrajectory(Model):
     a: str
     b: str
     kind: Literal["finger", "environment"]
-    mu: float
+    mu: Real
     quantity: Literal["force", "impulse"] = "force"
-    normal: list[float] = Field(description="Normal force per interval (N values).")
-    tangential: list[float] = Field(description="Tangential force per interval.")
-    gap: list[float] = Field(description="Normal gap at the interval's midpoint.")
-    sliding_velocity: list[float] = Field(description="Tangential relative velocity, midpoint.")
-    point: list[list[float]] = Field(
+    normal: list[Real] = Field(description="Normal force per interval (N values).")
+    tangential: list[Real] = Field(description="Tangential force per interval.")
+    gap: list[Real] = Field(description="Normal gap at the interval's midpoint.")
+    sliding_velocity: list[Real] = Field(description="Tangential relative velocity, midpoint.")
+    point: list[list[Real]] = Field(
         default_factory=list, description="Contact point on the object at the midpoint, N x 2."
     )
-    normal_direction: list[list[float]] = Field(
+    normal_direction: list[list[Real]] = Field(
         default_factory=list, description="Unit normal (force on the object), N x 2."
     )
-    tangential_pm: list[list[float]] = Field(
+    tangential_pm: list[list[Real]] = Field(
         default_factory=list,
         description="Time-stepping: impulses along +t and -t (λ_T, d = 2), N x 2; "
         "``tangential`` is their difference.",
     )
-    gamma: list[float] = Field(
+    gamma: list[Real] = Field(
         default_factory=list, description="Time-stepping: γ of eqs. (9b)-(9c), m/s."
     )
     feature: int | None = Field(
@@ -229,11 +243,11 @@ class ContactTrajectory(Model):
 class SuggestedPath(Model):
     object: str
     component: Literal["x", "y", "theta"]
-    values: list[float] = Field(description="Reference value at each knot.")
+    values: list[Real] = Field(description="Reference value at each knot.")
 
 
 class Trajectory(Model):
-    t: list[float] = Field(description="Knot times, N+1 values.")
+    t: list[Real] = Field(description="Knot times, N+1 values.")
     bodies: list[BodyTrajectory]
     contacts: list[ContactTrajectory]
     suggested: list[SuggestedPath] = Field(default_factory=list)
@@ -241,8 +255,8 @@ class Trajectory(Model):
 
 class CheckItem(Model):
     name: str
-    value: float
-    tolerance: float
+    value: Real
+    tolerance: Real
     passed: bool
     detail: str = ""
 
