@@ -106,7 +106,12 @@ class Summary:
 
     @property
     def converged(self) -> int:
-        return sum(bool(r.get("success")) for r in self.ok_runs)
+        """Runs that converged with every independent check passing (the target's
+        "converges"; a run whose checks fail is no plan)."""
+        return sum(
+            bool(r.get("success")) and r.get("checks_passed", True) is not False
+            for r in self.ok_runs
+        )
 
     @property
     def wall(self) -> float | None:
@@ -344,7 +349,13 @@ def _objective(rb: dict[str, Any], re_: dict[str, Any] | None) -> str:
 def _per_iter(r: dict[str, Any] | None) -> str:
     if r is None:
         return "–"
-    its = sum(st["iterations"] for st in r["stages"])
+    # every guess's iterations when solver.guesses > 1: the timers cover all of them (the
+    # stages are the chosen guess's only: its iterations alone overstated the cost 2.6-fold)
+    guesses = r.get("guesses") or []
+    if len(guesses) > 1:
+        its = sum(g["iterations"] for g in guesses)
+    else:
+        its = sum(st["iterations"] for st in r["stages"])
     if its == 0:
         return "–"
     return f"{1e3 * r['ipopt']['ipopt_total'] / its:.0f} / {1e3 * r['t_eval_s'] / its:.0f}"
@@ -384,23 +395,42 @@ def solver_table(sums: list[Summary]) -> str:
     return "\n".join(lines)
 
 
+def _unwritable(path: Path) -> str | None:
+    """Why ``path`` cannot be written (its directory missing or read-only, a directory
+    itself), or None."""
+    if path.is_dir():
+        return "a directory"
+    parent = path.parent if str(path.parent) else Path(".")
+    if not parent.is_dir():
+        return f"no directory {parent}"
+    if not os.access(parent, os.W_OK):
+        return f"{parent} is not writable"
+    return None
+
+
 def targets(pairs: list[tuple[Summary, Summary | None]]) -> str:
     out = []
     for eng, base in pairs:
         r = eng.median_run()
         n = len(eng.runs) + len(eng.errors)
-        checks: list[tuple[str, bool | None]] = [("converges", eng.converged == n and n > 0)]
+        converges = eng.converged == n and n > 0
+        checks: list[tuple[str, bool | None]] = [("converges", converges)]
+        # the times of runs that did not converge (or timed out, left out of the medians)
+        # measure no plan: undecided
+        unplanned = "" if converges else ", of runs that did not all converge"
         if r is not None:
             tot = r["ipopt"]["ipopt_total"]
-            checks.append(
-                (f"wall {eng.wall:.1f} s <= {TARGET_WALL_S:.0f} s", eng.wall <= TARGET_WALL_S)
-            )
+            wall_ok = eng.wall <= TARGET_WALL_S if converges else None
+            checks.append((f"wall {eng.wall:.1f} s <= {TARGET_WALL_S:.0f} s{unplanned}", wall_ok))
             share = r["t_eval_s"] / tot if tot else 0.0
-            checks.append((f"f-evals {100 * share:.0f} % <= 15 %", share <= TARGET_EVAL_SHARE))
+            share_ok = share <= TARGET_EVAL_SHARE if converges else None
+            checks.append((f"f-evals {100 * share:.0f} % <= 15 %{unplanned}", share_ok))
         limit = _timed_out(base) if base is not None else None
         if base is not None and base.wall and eng.wall:
             sp = base.wall / eng.wall
-            if base.converged < len(base.ok_runs):  # not like for like
+            if not converges:
+                checks.append((f"{sp:.2f}× the baseline >= 5×{unplanned}", None))
+            elif base.converged < len(base.ok_runs):  # not like for like
                 what = f"{sp:.2f}× the baseline, which did not converge, >= 5×"
                 checks.append((what, None))
             else:
@@ -414,7 +444,8 @@ def targets(pairs: list[tuple[Summary, Summary | None]]) -> str:
                 checks.append((what, sp >= TARGET_SPEEDUP))
         elif limit is not None and eng.wall:
             sp = limit / eng.wall
-            ok = True if sp >= TARGET_SPEEDUP else None  # a lower bound below 5: undecided
+            # a lower bound below 5: undecided
+            ok = True if sp >= TARGET_SPEEDUP and converges else None
             checks.append((f"> {sp:.2f}× the baseline (it timed out) >= 5×", ok))
         word = {True: "met", False: "MISSED", None: "undecided"}
         marks = "; ".join(f"{word[ok]}: {what}" for what, ok in checks)
@@ -634,6 +665,10 @@ def main(argv: list[str] | None = None) -> int:
     if not tasks:
         print("no paper tasks bundled", file=sys.stderr)
         return 2
+    for out in (a.markdown, a.json):  # before anything runs: not after half an hour
+        if out is not None and (why := _unwritable(out)):
+            print(f"cannot write {out}: {why}", file=sys.stderr)
+            return 2
     if problems := task_problems(list(tasks), a.sets):  # before any child runs: each
         print("\n".join(problems), file=sys.stderr)  # would only fail the same way
         return 2

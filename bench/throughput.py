@@ -200,11 +200,13 @@ def markdown(m: dict[str, Any], body: dict[str, Any], rows: list[dict[str, Any]]
         f"K = {rows[0]['jobs']} jobs of `{json.dumps(body)}` submitted at once; Celery "
         "prefork workers with concurrency 1, OMP_NUM_THREADS=1.\n",
         "| workers | jobs succeeded (converged) | first created → last finished [s] | "
-        "jobs/min | mean solve wall in job [s] | ratio to 1 worker | CPU probe before [s] |",
+        "jobs/min | mean solve wall in job [s] | ratio to the fewest workers | "
+        "CPU probe before [s] |",
         "|---|---|---|---|---|---|---|",
     ]
     med = medians(rows)
-    base = med[min(med)]
+    fewest = min(med)
+    base = med[fewest]
     for r in rows:
         out.append(
             f"| {r['workers']} | {r['succeeded']}/{r['jobs']} ({r['converged']}) | "
@@ -218,9 +220,12 @@ def markdown(m: dict[str, Any], body: dict[str, Any], rows: list[dict[str, Any]]
             + ", ".join(f"{w} worker(s) {v:.1f} jobs/min ({v / base:.2f}×)" for w, v in med.items())
             + "."
         )
-    if len(med) > 1:
-        ratio = med[max(med)] / base
+    if {1, 2} <= set(med):  # the target compares 2 workers with 1
+        ratio = med[2] / med[1]
         verdict = "met" if ratio >= 1.8 else "MISSED"
+        failed = sum(r["jobs"] - r["succeeded"] for r in rows if r["workers"] in (1, 2))
+        if failed:  # jobs per minute of failed jobs measure nothing the target means
+            verdict = f"undecided, {failed} job(s) did not succeed"
         what = "median " if rounds > 1 else ""
         out.append(f"\nTarget 2 workers >= 1.8× of 1: {verdict} ({what}{ratio:.2f}×).")
     return "\n".join(out) + "\n"

@@ -358,7 +358,9 @@ def test_paired_speedups_pair_the_runs_made_back_to_back():
     eng = Summary("t", "T", "engine", "mumps", [run(0, 2.0), run(2, 4.0)], ["timeout"])
     base = Summary("t", "T", "baseline", "mumps", [run(0, 10.0), run(1, 21.0), run(2, 22.0)])
     assert paired_speedups(eng, base) == [5.0, 5.5]
-    # the ratio of medians (3.0 s against 21.0 s) mixes spells; run by run does not
+    # the ratio of medians (3.0 s against 21.0 s) mixes spells; run by run does not (the
+    # targets are judged on an engine whose every run converged: the timeout left out)
+    eng.errors.clear()
     text = targets([(eng, base)])
     assert "7.00× the baseline >= 5×; run by run 5.00 / 5.50× (median 5.25×)" in text
     assert paired_speedups(eng, Summary("t", "T", "baseline", "mumps")) == []
@@ -457,3 +459,62 @@ def test_render_of_a_file_that_is_not_a_benchmarks_json_says_so(tmp_path, capsys
     for path, why in [("none.json", "No such file or directory"), ("e.json", "KeyError")]:
         assert main(["--render", str(tmp_path / path)]) == 2
         assert "not a --json file of bench.paper" in (err := capsys.readouterr().err) and why in err
+
+
+def test_a_run_whose_checks_fail_has_not_converged_and_leaves_the_targets_undecided():
+    """IPOPT's success alone had counted: "converged yes" and "met: converges" for a plan
+    whose checks failed, and the wall and speed-up were judged on engine runs that did not
+    converge (they could read "met")."""
+    from bench.paper import Summary, targets
+
+    bad = {**_run(2.0, 0.2), "checks_passed": False}
+    eng = Summary("t", "T", "engine", "mumps", [bad])
+    base = Summary("t", "T", "baseline", "mumps", [_run(20.0, 0.2)])
+    assert eng.converged == 0
+    text = targets([(eng, base)])
+    assert "MISSED: converges" in text
+    assert "undecided: wall 2.0 s <= 30 s, of runs that did not all converge" in text
+    assert "undecided: 10.00× the baseline >= 5×, of runs that did not all converge" in text
+    assert "met:" not in text
+
+
+def test_an_output_path_that_cannot_be_written_is_refused_before_anything_runs(tmp_path):
+    from bench.paper import main
+
+    assert main(["--tasks", TASK, "--markdown", str(tmp_path / "nodir" / "x.md")]) == 2
+    assert main(["--tasks", TASK, "--json", str(tmp_path)]) == 2
+
+
+def test_the_throughput_target_is_undecided_when_jobs_failed():
+    from bench.throughput import markdown
+
+    def row(workers: int, ok: int, rate: float) -> dict:
+        return {
+            "workers": workers,
+            "jobs": 4,
+            "succeeded": ok,
+            "converged": ok,
+            "span_s": 1.0,
+            "jobs_per_min": rate,
+            "mean_solve_s": 0.1,
+        }
+
+    m = {"date": "d", "nproc": 2, "cpu": "c", "python": "3", "casadi": "3", "load": (0, 0, 0)}
+    good = markdown(m, {}, [row(1, 4, 100.0), row(2, 4, 190.0)], None)
+    assert "Target 2 workers >= 1.8× of 1: met (1.90×)." in good
+    failed = markdown(m, {}, [row(1, 0, 100.0), row(2, 0, 190.0)], None)
+    assert "undecided, 8 job(s) did not succeed" in failed
+    assert "Target" not in markdown(m, {}, [row(2, 4, 190.0), row(4, 4, 380.0)], None)
+
+
+def test_per_iteration_costs_count_every_guess():
+    from bench.paper import _per_iter
+
+    r = {
+        "stages": [{"iterations": 100}],
+        "guesses": [{"iterations": 100}, {"iterations": 150}, {"iterations": 150}],
+        "ipopt": {"ipopt_total": 4.0},
+        "t_eval_s": 0.4,
+    }
+    assert _per_iter(r) == "10 / 1"  # 4 s over 400 iterations, not over the chosen's 100
+    assert _per_iter({**r, "guesses": [{"iterations": 100}]}) == "40 / 4"
