@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import platform
 import re
@@ -41,6 +42,8 @@ def at_least(lo: float, kind: type = int, strict: bool = False) -> Callable[[str
             value = kind(text)
         except ValueError:
             raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+        if isinstance(value, float) and not math.isfinite(value):
+            raise argparse.ArgumentTypeError(f"must be a finite number: {text}")
         if value < lo or (strict and value == lo):
             raise argparse.ArgumentTypeError(f"must be {'>' if strict else '>='} {lo:g}: {text}")
         return value

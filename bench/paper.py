@@ -633,7 +633,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     ap.add_argument(
         "--perturb",
-        type=float,
+        type=at_least(0, float),
         default=0.0,
         help="relative perturbation of the initial guesses, run i with seed i + 1 (e.g. 1e-12)",
     )

@@ -162,7 +162,7 @@ def measure(workers: int, k: int, body: dict[str, Any], timeout_s: float) -> dic
         finally:
             stack.close()
     if len(done) < k:
-        raise TimeoutError(f"{k - len(done)} of {k} jobs unfinished after {timeout_s:.0f} s")
+        raise TimeoutError(f"{k - len(done)} of {k} jobs unfinished after {timeout_s:g} s")
     created = min(_ts(s["created_at"]) for s in done.values())
     finished = max(_ts(s["finished_at"]) for s in done.values())
     span = finished - created
@@ -250,11 +250,25 @@ def main(argv: list[str] | None = None) -> int:
     body: dict[str, Any] = {"scenario": a.scenario}
     if overrides:
         body["overrides"] = overrides
+    from bench.paper import _unwritable
+
+    for out in (a.markdown, a.json):  # before anything runs
+        if out is not None and (why := _unwritable(out)):
+            print(f"cannot write {out}: {why}", file=sys.stderr)
+            return 2
     m = machine()
     rows = []
+    failed = None
     for w in schedule(a.workers, a.rounds):
-        rows.append(measure(w, a.jobs, body, a.timeout))
+        try:
+            rows.append(measure(w, a.jobs, body, a.timeout))
+        except TimeoutError as exc:  # the rounds measured so far are kept and printed
+            failed = f"round of {w} worker(s): {exc}"
+            print(failed, file=sys.stderr, flush=True)
+            break
         print(json.dumps(rows[-1]), file=sys.stderr, flush=True)
+    if not rows:
+        return 1
     after = tuple(round(x, 2) for x in os.getloadavg())
     md = markdown(m, body, rows, after)
     print(md)
@@ -262,6 +276,9 @@ def main(argv: list[str] | None = None) -> int:
         a.markdown.write_text(md)
     if a.json:
         a.json.write_text(json.dumps({"machine": m, "body": body, "rows": rows}, indent=1))
+    if failed:
+        print(f"incomplete: {failed}", file=sys.stderr)
+        return 1
     return 0
 
 

@@ -518,3 +518,25 @@ def test_per_iteration_costs_count_every_guess():
     }
     assert _per_iter(r) == "10 / 1"  # 4 s over 400 iterations, not over the chosen's 100
     assert _per_iter({**r, "guesses": [{"iterations": 100}]}) == "40 / 4"
+
+
+def test_a_negative_or_nan_perturbation_is_refused(capsys):
+    """They were accepted, and the header claimed a perturbation the runs never had."""
+    from bench.paper import main
+
+    for bad in ("-0.5", "nan"):
+        with pytest.raises(SystemExit) as exc:
+            main(["--tasks", TASK, "--perturb", bad])
+        assert exc.value.code == 2
+    assert "argument --perturb: must be a finite number: nan" in capsys.readouterr().err
+
+
+def test_ecplan_bench_kind_help_is_the_tools_own():
+    from typer.testing import CliRunner
+
+    from worker.cli import app
+
+    r = CliRunner().invoke(app, ["bench", "paper", "--help"])
+    assert r.exit_code == 0 and "--perturb" in r.output and "--baseline-runs" in r.output
+    r = CliRunner().invoke(app, ["bench", "--help"])
+    assert r.exit_code == 0 and "Benchmarks:" in r.output

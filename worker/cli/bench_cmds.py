@@ -27,7 +27,12 @@ def _bench_root() -> Path | None:
 
 def register(app: typer.Typer) -> None:
     @app.command(
-        context_settings={"allow_extra_args": True, "ignore_unknown_options": True},
+        # --help goes to the benchmark named (its own options), or, with none named, here
+        context_settings={
+            "allow_extra_args": True,
+            "ignore_unknown_options": True,
+            "help_option_names": [],
+        },
         help="Benchmarks: `ecplan bench paper [--runs R --tasks ...]` (paper tasks, engine "
         "vs baseline, linear solvers) or `ecplan bench throughput [-K 8]` (the service, 1 vs "
         "2 workers) or `ecplan bench replay capture|run|curvature ...` (one homotopy stage's "
@@ -37,8 +42,12 @@ def register(app: typer.Typer) -> None:
     )
     def bench(
         ctx: typer.Context,
-        kind: Annotated[str, typer.Argument(help=" | ".join(KINDS))] = "paper",
+        kind: Annotated[str | None, typer.Argument(help=" | ".join(KINDS))] = None,
     ) -> None:
+        if kind in (None, "--help", "-h") and (kind or "--help" in ctx.args):
+            typer.echo(ctx.get_help())
+            raise typer.Exit(0)
+        kind = kind or "paper"
         if kind not in KINDS:
             typer.echo(f"unknown benchmark '{kind}': one of {', '.join(KINDS)}", err=True)
             raise typer.Exit(2)
