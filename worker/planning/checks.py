@@ -275,16 +275,7 @@ def check_penalty(sc: Scenario, traj: Trajectory) -> Checks:
             "calibration gap)",
         )
     )
-    swept, where = gaps_between_knots(sc, traj)
-    items.append(
-        _item(
-            "penetration_between_knots",
-            max(0.0, -swept),
-            2 * abs(cm.g_hat),
-            f"largest penetration at {len(SUBSTEPS)} samples inside each step, bodies moving "
-            "straight between the knots, m" + (f"; worst {where}" if swept < 0 else ""),
-        )
-    )
+    items.append(_between_knots_item(sc, traj, 2 * abs(cm.g_hat)))
     items.append(
         _item(
             "reported_contact_values",
@@ -422,6 +413,19 @@ def gaps_between_knots(
     return worst, where
 
 
+def _between_knots_item(sc: Scenario, traj: Trajectory, tol: float) -> CheckItem:
+    """``penetration_between_knots``: ``gaps_between_knots`` against ``tol``."""
+    swept, where = gaps_between_knots(sc, traj)
+    return _item(
+        "penetration_between_knots",
+        max(0.0, -swept),
+        tol,
+        f"largest penetration at {len(SUBSTEPS)} samples inside each step (bodies moving "
+        "straight between the knots), m, exact distances of fingers, objects and edges"
+        + (f"; worst {where}" if swept < 0 else ""),
+    )
+
+
 CONE_BRACKET = {  # the (9c) bracket of each contact_model.friction_cone, as modelled
     "metric": "γ (μ λ_N − (λ_T^T H λ_T)^(1/2)), the square root smoothed below ε",
     "linear": "γ (μ λ_N − E^T λ_T), the linear bracket",
@@ -545,16 +549,7 @@ def check_time_stepping(sc: Scenario, traj: Trajectory) -> Checks:
             "largest penetration at the knots, m, exact distances to every edge and object",
         )
     )
-    swept, where = gaps_between_knots(sc, traj)
-    items.append(
-        _item(
-            "penetration_between_knots",
-            max(0.0, -swept),
-            TOL_TS_SWEPT,
-            f"largest penetration at {len(SUBSTEPS)} samples inside each step, m, exact "
-            f"distances of fingers, objects and edges" + (f"; worst {where}" if swept < 0 else ""),
-        )
-    )
+    items.append(_between_knots_item(sc, traj, TOL_TS_SWEPT))
     items.append(
         _item(
             "reported_contact_values",
