@@ -56,17 +56,18 @@ OwnerDep = Annotated[str, Depends(get_owner)]
 
 
 async def get_job(
-    job_id: Annotated[str, Path(description="Job id.", max_length=64)],
+    job_id: Annotated[str, Path(description="Job id (32 hex digits).")],
     store: StoreDep,
     owner: OwnerDep,
 ) -> dict[str, Any]:
-    """The job record, if it exists and belongs to the caller (otherwise 404 either way; an
-    id not of a job id's form is looked up nowhere)."""
+    """The job record, if it exists and belongs to the caller (otherwise 404 either way,
+    however long the id; an id not of a job id's form is looked up nowhere)."""
+    shown = job_id if len(job_id) <= 64 else job_id[:64] + "..."
     if not jobs.is_job_id(job_id):
-        raise HTTPException(status.HTTP_404_NOT_FOUND, f"no job '{job_id}'")
+        raise HTTPException(status.HTTP_404_NOT_FOUND, f"no job '{shown}'")
     rec = await store.get(job_id)
     if rec is None or rec.get("owner", "") != owner:
-        raise HTTPException(status.HTTP_404_NOT_FOUND, f"no job '{job_id}'")
+        raise HTTPException(status.HTTP_404_NOT_FOUND, f"no job '{shown}'")
     return rec
 
 

@@ -211,6 +211,9 @@ def test_unknown_job_404_and_bad_event_id_422(client):
         assert client.get(f"/v1/plans/{other}").status_code == 404
         assert client.delete(f"/v1/plans/{other}").status_code == 404
     assert client.get(f"/v1/plans/{job_id.upper()}").status_code == 404
+    # however long: 404 (an id over 64 characters had been 422), its echo cut short
+    resp = client.get(f"/v1/plans/{'a' * 5000}")
+    assert resp.status_code == 404 and len(resp.json()["detail"]) < 100
     resp = client.get(f"/v1/plans/{job_id}/events", headers={"Last-Event-ID": "zzz"})
     assert resp.status_code == 422
     assert resp.json()["errors"] == [
