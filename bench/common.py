@@ -271,3 +271,16 @@ def run_child(
             tail = [ln for ln in text.splitlines() if ln.strip()][-3:]
             run.error = f"exit code {rc}: " + " | ".join(tail)[-300:]
         return run
+
+
+def unwritable(path: Path) -> str | None:
+    """Why ``path`` cannot be written (its directory missing or read-only, a directory
+    itself), or None."""
+    if path.is_dir():
+        return "a directory"
+    parent = path.parent if str(path.parent) else Path(".")
+    if not parent.is_dir():
+        return f"no directory {parent}"
+    if not os.access(parent, os.W_OK):
+        return f"{parent} is not writable"
+    return None

@@ -37,6 +37,7 @@ from bench.common import (
     run_child,
     sum_timing,
     task_problems,
+    unwritable,
 )
 
 PAPER_RE = re.compile(r"[Pp]aper task ([A-Z]\.\d+)")
@@ -395,19 +396,6 @@ def solver_table(sums: list[Summary]) -> str:
     return "\n".join(lines)
 
 
-def _unwritable(path: Path) -> str | None:
-    """Why ``path`` cannot be written (its directory missing or read-only, a directory
-    itself), or None."""
-    if path.is_dir():
-        return "a directory"
-    parent = path.parent if str(path.parent) else Path(".")
-    if not parent.is_dir():
-        return f"no directory {parent}"
-    if not os.access(parent, os.W_OK):
-        return f"{parent} is not writable"
-    return None
-
-
 def targets(pairs: list[tuple[Summary, Summary | None]]) -> str:
     out = []
     for eng, base in pairs:
@@ -666,7 +654,7 @@ def main(argv: list[str] | None = None) -> int:
         print("no paper tasks bundled", file=sys.stderr)
         return 2
     for out in (a.markdown, a.json):  # before anything runs: not after half an hour
-        if out is not None and (why := _unwritable(out)):
+        if out is not None and (why := unwritable(out)):
             print(f"cannot write {out}: {why}", file=sys.stderr)
             return 2
     if problems := task_problems(list(tasks), a.sets):  # before any child runs: each

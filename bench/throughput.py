@@ -39,6 +39,7 @@ from bench.common import (
     header,
     machine,
     parse_overrides_or_exit,
+    unwritable,
 )
 from worker import jobs
 from worker.cli.procs import spawn_logged, stop_processes, wait_until
@@ -250,10 +251,8 @@ def main(argv: list[str] | None = None) -> int:
     body: dict[str, Any] = {"scenario": a.scenario}
     if overrides:
         body["overrides"] = overrides
-    from bench.paper import _unwritable
-
     for out in (a.markdown, a.json):  # before anything runs
-        if out is not None and (why := _unwritable(out)):
+        if out is not None and (why := unwritable(out)):
             print(f"cannot write {out}: {why}", file=sys.stderr)
             return 2
     m = machine()

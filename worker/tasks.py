@@ -11,6 +11,7 @@ import socket
 import threading
 import time
 import traceback
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -293,17 +294,13 @@ def run_job(job_id: str, worker_name: str, settings: CommonSettings | None = Non
     report = json.loads(result.report.model_dump_json()) if result is not None else None
     unstored = None
     if result is not None:
+        payload = result.model_dump_json()
         try:
-            try:
-                store_result(r, job_id, result.model_dump_json(), s)
-            except Exception as exc:
-                if not _soft_time_limit_in(exc):
-                    raise
-                # Celery's soft limit struck while the result was written (the solve ended
-                # by its own deadline, the checks and the writing took the margin): once more,
-                # before the hard limit
+            # Celery's soft limit striking while the result is written (the solve ended by its
+            # own deadline, the checks and the writing took the margin): once more, before
+            # the hard limit
+            if _again_after_soft_limit(lambda: store_result(r, job_id, payload, s))[1]:
                 reporter.timed_out = True
-                store_result(r, job_id, result.model_dump_json(), s)
         except (redis.ConnectionError, redis.TimeoutError):
             raise  # the job stays running; the reaper re-queues it once Redis is back
         except Exception as exc:  # a full disk, an unwritable data dir, Redis out of memory
@@ -334,12 +331,9 @@ def run_job(job_id: str, worker_name: str, settings: CommonSettings | None = Non
                 "of those that converged before it"
             )
     try:
-        try:
-            finished = _finish(r, job_id, state, s, report=report, error=error, note=note)
-        except Exception as exc:
-            if not _soft_time_limit_in(exc):
-                raise
-            finished = _finish(r, job_id, state, s, report=report, error=error, note=note)
+        finished, _ = _again_after_soft_limit(
+            lambda: _finish(r, job_id, state, s, report=report, error=error, note=note)
+        )
     except redis.RedisError:
         raise  # the job stays running; the reaper re-queues it once Redis is back
     except Exception as exc:  # e.g. a report the job record cannot hold: say so, not "died"
@@ -365,6 +359,18 @@ def _soft_time_limit_in(exc: BaseException | None) -> bool:
         seen.add(id(exc))
         exc = exc.__cause__ or exc.__context__
     return False
+
+
+def _again_after_soft_limit(call: Callable[[], Any]) -> tuple[Any, bool]:
+    """``call()``, and once more if Celery's soft time limit struck in it (the hard limit is
+    its margin later): its value and whether the limit struck. Any other exception is
+    raised."""
+    try:
+        return call(), False
+    except Exception as exc:
+        if not _soft_time_limit_in(exc):
+            raise
+    return call(), True
 
 
 class NotStarted(Exception):

@@ -163,6 +163,17 @@ def _reported_error(
     return err
 
 
+def _reported_item(value: float, more: str = "") -> CheckItem:
+    """``reported_contact_values``: the largest ``_reported_error`` (and what ``more`` says)."""
+    return _item(
+        "reported_contact_values",
+        value,
+        TOL_REPORTED,
+        "gap, sliding velocity, point and normal of each contact against their recomputed "
+        f"values (lengths / L, velocities / (L/h)){more}",
+    )
+
+
 def check_result(sc: Scenario, traj: Trajectory) -> Checks:
     if sc.contact_model.type == "time_stepping":
         checks = check_time_stepping(sc, traj)
@@ -276,15 +287,7 @@ def check_penalty(sc: Scenario, traj: Trajectory) -> Checks:
         )
     )
     items.append(_between_knots_item(sc, traj, 2 * abs(cm.g_hat)))
-    items.append(
-        _item(
-            "reported_contact_values",
-            reported,
-            TOL_REPORTED,
-            "gap, sliding velocity, point and normal of each contact against their recomputed "
-            "values (lengths / L, velocities / (L/h))",
-        )
-    )
+    items.append(_reported_item(reported))
 
     # workspace, velocity and acceleration bounds of the fingers
     bviol = _position_box_excess(sc, q)
@@ -550,15 +553,7 @@ def check_time_stepping(sc: Scenario, traj: Trajectory) -> Checks:
         )
     )
     items.append(_between_knots_item(sc, traj, TOL_TS_SWEPT))
-    items.append(
-        _item(
-            "reported_contact_values",
-            reported,
-            TOL_REPORTED,
-            "gap, sliding velocity, point and normal of each contact against their recomputed "
-            "values (lengths / L, velocities / (L/h)), tangential against λ_T+ − λ_T− / (m g h)",
-        )
-    )
+    items.append(_reported_item(reported, ", tangential against λ_T+ − λ_T− / (m g h)"))
     items.append(_item("complementarity_normal_eq9a", c_n, TOL_TS_COMPLEMENTARITY, "λ_N g_N"))
     items.append(
         _item("complementarity_tangential_eq9b", c_t, TOL_TS_COMPLEMENTARITY, "λ_T (ġ_T + E γ)")

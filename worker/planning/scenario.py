@@ -10,6 +10,7 @@ or ``"O-e1"`` (object O on environment edge e1).
 
 from __future__ import annotations
 
+import functools
 import json
 import math
 from typing import Annotated, Any, ClassVar, Literal, NamedTuple, get_args, get_origin
@@ -61,6 +62,12 @@ class JsonBoolean:
         return "true" if self.value else "false"
 
 
+@functools.cache
+def _numeric_fields(cls: type[BaseModel]) -> tuple[str, ...]:
+    """The fields of a model whose types take no boolean (worked out once per model)."""
+    return tuple(n for n, f in cls.model_fields.items() if not _admits_bool(f.annotation))
+
+
 def _admits_bool(annotation: Any) -> bool:
     """Whether a field's type takes booleans anywhere (bool, a Literal of them, a union with
     one, Any, a model: its own fields decide)."""
@@ -95,9 +102,9 @@ class Model(BaseModel):
         if not isinstance(data, dict):
             return data
         out = None
-        for name, field in cls.model_fields.items():
+        for name in _numeric_fields(cls):
             value = data.get(name)
-            if value is None or _admits_bool(field.annotation):
+            if value is None:
                 continue
             if isinstance(value, bool):
                 fixed: Any = JsonBoolean(value)
@@ -108,10 +115,6 @@ class Model(BaseModel):
             out = dict(data) if out is None else out
             out[name] = fixed
         return data if out is None else out
-        items = value if isinstance(value, list | tuple) else [value]
-        if any(isinstance(v, bool) for v in items):
-            raise PydanticCustomError("bool_number", "a number, not a boolean (true or false)")
-        return value
 
 
 # ----------------------------------------------------------------------------- world
@@ -1161,14 +1164,7 @@ class Scenario(Model):
         points = self.contact_names()
         if names is None:
             return points
-        out: list[str] = []
-        for n in names:
-            if n in points:
-                out.append(n)
-            else:
-                a, _, b = n.partition("-")
-                out += [c for c in points if c in (f"{a}.0-{b}", f"{a}.1-{b}")]
-        return out
+        return [c for n in names for c in _points_named(n, points)]
 
     @model_validator(mode="after")
     def _cross_references(self, info: ValidationInfo) -> Scenario:
@@ -1181,6 +1177,15 @@ class Scenario(Model):
                 "cross_reference", "{summary}", {"summary": PROBLEM_SEPARATOR.join(problems)}
             )
         return self
+
+
+def _points_named(name: str, points: list[str]) -> list[str]:
+    """The contact points of ``points`` that ``name`` names: itself, or the two of a pair
+    that stands for two (a capsule's end caps on an edge, a gripper's fingertips)."""
+    if name in points:
+        return [name]
+    a, _, b = name.partition("-")
+    return [c for c in points if c in (f"{a}.0-{b}", f"{a}.1-{b}")]
 
 
 class ContactPoint(NamedTuple):
@@ -1449,18 +1454,16 @@ def cross_check(s: Scenario, submitted: bool = True) -> list[str]:
                 seen.setdefault(pt, i)
 
     every_contact = s.contact_names() if not problems else []
-    contact_names = set(every_contact)
     same = sorted({n for n in every_contact if every_contact.count(n) > 1})
     if same:  # e.g. finger 'O-x' on object 'O' and object 'O' on edge 'x-O'
         problems.append(
             f"contacts name two contact points {same[0]!r} (a '-' in a body's or an edge's "
             "name makes one pair's name another's): rename one of the bodies or edges"
         )
-    if contact_names:
-        contact_names |= {p.name for p in s.contact_pairs()}  # a capsule pair: both caps
-        for m in s.manipulators:  # a gripper's pair: both fingertips (resolve_contacts)
-            if m.type == "parallel_gripper":
-                contact_names |= {f"{m.name}-{o}" for o in objects}
+
+    def unknown(n: str) -> bool:  # as resolve_contacts reads it (none known with problems)
+        return bool(every_contact) and not _points_named(n, every_contact)
+
     if s.contact_model.type == "penalty":
         for i, o in enumerate(s.objects):
             if o.type != "disk":
@@ -1537,7 +1540,7 @@ def cross_check(s: Scenario, submitted: bool = True) -> list[str]:
             )
         if getattr(c, "contacts", None) is not None:  # terms that select contacts
             for j, n in enumerate(c.contacts):
-                if contact_names and n not in contact_names:
+                if unknown(n):
                     problems.append(f"{where}.contacts[{j}] names unknown contact '{n}'")
         if c.kind == "acceleration" and c.manipulators is not None:
             for j, n in enumerate(c.manipulators):
@@ -1572,7 +1575,7 @@ def cross_check(s: Scenario, submitted: bool = True) -> list[str]:
             problems.append(f"cost[{i}].name '{n}' repeats cost[{names.index(n)}].name")
     for i, c in enumerate(s.constraints):
         for j, n in enumerate(c.contacts):
-            if contact_names and n not in contact_names:
+            if unknown(n):
                 problems.append(f"constraints[{i}].contacts[{j}] names unknown contact '{n}'")
     problems += _guess_problems(s)
     return problems
