@@ -41,6 +41,7 @@ import numpy as np
 
 from bench.common import ROOT, at_least, child_env, json_object, parse_overrides_or_exit
 from bench.mumps import parse_mumps
+from worker.planning.ipopt_options import option_problems
 
 
 @dataclass
@@ -264,6 +265,10 @@ def main(argv: list[str] | None = None) -> int:
     for v in variants:  # before the solve, which takes a while
         if v.get("eliminate") not in (None, "spring"):
             ap.error(f"unknown elimination {v['eliminate']!r} (only 'spring')")
+        if not isinstance(v.get("ipopt", {}), dict):
+            ap.error(f"variant {json.dumps(v)}: 'ipopt' must be a JSON object")
+        if problems := option_problems(f"variant {json.dumps(v)}: ipopt", v.get("ipopt", {})):
+            ap.error("; ".join(problems))  # the child would fail after the solve
     sub, planner = subproblem(a.task, a.call, overrides or None)
     if not variants:
         variants = [{"name": "as it is"}]

@@ -124,6 +124,11 @@ class Summary:
         return ok[(len(ok) - 1) // 2] if ok else None
 
 
+def _cell(text: str) -> str:
+    """``text`` as one markdown table cell: a child's error may hold ``|`` or line breaks."""
+    return " ".join(text.split()).replace("|", "\\|")
+
+
 def _absorb(s: Summary, run: ChildRun) -> str:
     """Add a child's run to ``s``; a one-line description of it."""
     if run.ok and "unavailable" in run.result:
@@ -319,7 +324,7 @@ def baseline_table(pairs: list[tuple[Summary, Summary, dict[str, Any] | None]]) 
                     f"{_per_iter(eng.median_run())} vs – | {_eq_text(eq)} | – |"
                 )
                 continue
-            err = base.errors[0] if base.errors else "not run"
+            err = _cell(base.errors[0]) if base.errors else "not run"
             lines.append(f"| {eng.label} | {err} |" + " – |" * (len(cols) - 2))
             continue
         tot = rb["ipopt"]["ipopt_total"]
@@ -385,7 +390,7 @@ def solver_table(sums: list[Summary]) -> str:
     for s in sums:
         r = s.median_run()
         if r is None:
-            err = s.errors[0] if s.errors else "not run"
+            err = _cell(s.errors[0]) if s.errors else "not run"
             lines.append(f"| {s.label} | {s.linear_solver} | {err} |" + " – |" * 5)
             continue
         ip = r["ipopt"]
@@ -667,6 +672,13 @@ def main(argv: list[str] | None = None) -> int:
         print(f"linear solvers that load: {', '.join(lss)}", file=sys.stderr)
     else:
         lss = [x.strip() for x in a.linear_solvers.split(",") if x.strip()]
+        if unknown := [x for x in lss if x not in LINEAR_SOLVERS]:  # before any child runs
+            print(
+                f"--linear-solvers: unknown {', '.join(map(repr, unknown))} "
+                f"(known: {', '.join(LINEAR_SOLVERS)}, or 'auto')",
+                file=sys.stderr,
+            )
+            return 2
     warm = tempfile.TemporaryDirectory(prefix="ecplan-cache-") if a.warm_cache else None
     with warm or contextlib.nullcontext():
         res = run_benchmark(
@@ -684,7 +696,11 @@ def main(argv: list[str] | None = None) -> int:
         )
     print(markdown(res))
     write(res, a.markdown, a.json)
-    crashed = any(s.errors for s in res["engine"])
+    # an engine run or a requested linear solver's run that crashed or timed out; a solver
+    # that does not load ("n/a") is a finding of the table, not a failure of the run
+    crashed = any(s.errors for s in res["engine"]) or any(
+        not e.startswith("n/a") for s in res["solvers"] for e in s.errors
+    )
     return 1 if crashed else 0
 
 

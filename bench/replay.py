@@ -34,6 +34,7 @@ import casadi as ca
 import numpy as np
 
 from bench.common import at_least, json_object, parse_overrides_or_exit
+from worker.planning.ipopt_options import option_problems
 from worker.planning.scenario import Scenario
 from worker.planning.solve import Planner
 
@@ -367,6 +368,10 @@ def main(argv: list[str] | None = None) -> int:
         print(curvature(calls[a.index], a.stop), end="")
         return 0
     variants = a.variant or [{}]
+    if problems := [
+        m for i, v in enumerate(variants) for m in option_problems(f"--variant {i + 1}", v)
+    ]:
+        ap.error("; ".join(problems))  # CasADi raises on an unknown name, mid-table
     params = dict(a.params)
     try:
         rows = replay(calls[a.index], variants, params)

@@ -540,3 +540,23 @@ def test_ecplan_bench_kind_help_is_the_tools_own():
     assert r.exit_code == 0 and "--perturb" in r.output and "--baseline-runs" in r.output
     r = CliRunner().invoke(app, ["bench", "--help"])
     assert r.exit_code == 0 and "Benchmarks:" in r.output
+
+
+def test_an_unknown_linear_solver_is_refused_before_any_run(capsys):
+    """It had been refused only in the child, after the task's engine and baseline runs."""
+    from bench.paper import main
+
+    assert main(["--tasks", "disk_push_small", "--linear-solvers", "mumps,mumsp"]) == 2
+    err = capsys.readouterr().err
+    assert "--linear-solvers: unknown 'mumsp'" in err
+    assert "engine run" not in err
+
+
+def test_an_error_cell_keeps_the_markdown_row_whole():
+    """A child's error holding '|' or a line break split its row into extra columns."""
+    from bench.paper import Summary, solver_table
+
+    s = Summary("t", "T", "engine", "spral", errors=["exit 1: a | b\nc"])
+    row = solver_table([s]).splitlines()[-1]
+    assert row.replace("\\|", "").count("|") == 9  # 8 cells
+    assert "a \\| b c" in row

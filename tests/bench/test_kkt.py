@@ -60,3 +60,19 @@ def test_one_task_end_to_end(capsys):
     (name0, kkt0, fact0, *_), (name1, kkt1, fact1, *_) = rows
     assert name0.strip() == "as it is" and name1.strip() == "f_N eliminated"
     assert int(kkt1) < int(kkt0) and int(fact0) > 0 and int(fact1) > 0
+
+
+@pytest.mark.parametrize(
+    "variant, why",
+    [
+        ('{"ipopt": {"mu_stratgy": "adaptive"}}', "ipopt.mu_stratgy is not an IPOPT option"),
+        ('{"ipopt": {"tol": -1}}', "ipopt.tol must satisfy 0 < tol"),
+        ('{"ipopt": 3}', "'ipopt' must be a JSON object"),
+    ],
+)
+def test_a_variant_with_bad_ipopt_options_is_refused_before_the_solve(variant, why, capsys):
+    """The child process had failed on it after the task's solve, with a traceback."""
+    with pytest.raises(SystemExit):
+        kkt.main(["disk_push_small", "--variant", variant])
+    err = capsys.readouterr().err
+    assert why in err

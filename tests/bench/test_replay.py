@@ -102,6 +102,10 @@ def test_cli_capture_then_run_prints_a_table(tmp_path, capsys):
     for bad in ("c1", "c1=x", "nope=1"):  # no value, not a number, not this model's
         with pytest.raises(SystemExit):
             main(["run", str(out), "0", "--param", bad])
+    # a misspelt IPOPT option: a usage error naming it, not CasADi's traceback mid-table
+    with pytest.raises(SystemExit):
+        main(["run", str(out), "0", "--variant", "{}", "--variant", '{"mu_stratgy": "adaptive"}'])
+    assert "--variant 2.mu_stratgy is not an IPOPT option" in capsys.readouterr().err
 
 
 def test_the_hessian_splits_by_constraint_group(captured):
