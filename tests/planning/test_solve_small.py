@@ -641,3 +641,53 @@ def test_guesses_on_a_refined_grid_reuse_the_coarse_planner(monkeypatch):
     assert built == [20, 10]  # the coarse grid's planner once, for both guesses
     assert len(r.report.guesses) == 2 and all(o.success for o in r.report.guesses)
     assert r.report.stages[0].name.startswith("coarse_N10/")
+
+
+def _beside_a_heavy_disk(ratio: float) -> dict:
+    """disk_push_small with a second disk, ``ratio`` times the task disk's mass, resting on
+    the floor out of the finger's way."""
+    sc = json.loads(json.dumps(load_scenario("disk_push_small").model_dump(mode="json")))
+    sc["name"] = "push_beside_heavy"
+    light = sc["objects"][0]
+    sc["objects"].append(
+        {**light, "name": "B", "mass": ratio * light["mass"], "pose": {"x": 0.2, "y": 0.05}}
+    )
+    sc["contacts"]["pairs"] = [
+        {"a": "H0", "b": "O"},
+        {"a": "O", "b": "floor"},
+        {"a": "B", "b": "floor"},
+    ]
+    return sc
+
+
+def test_a_resting_object_starts_each_soft_stage_at_rest_under_that_stages_spring():
+    """A 4 kg disk beside the 0.2 kg task disk: it started the soft stage at the calibrated
+    spring's rest, 11 mm above the soft spring's, oscillated undamped and the soft stage
+    was infeasible (Infeasible_Problem_Detected)."""
+    from worker.planning.guess import equilibrium_height
+    from worker.planning.scenario import PenaltyParams, Scenario
+    from worker.planning.solve import Planner
+
+    sc = Scenario.model_validate(_beside_a_heavy_disk(20.0))
+    planner = Planner(sc)
+    tr = planner.tr
+    (soft, p_soft), (_, p_cal) = tr.stage_params()
+    b = next(b for b in tr.system.bodies if b.name == "B")
+    o = next(b for b in tr.system.bodies if b.name == "O")
+    iy, oy = b.q_offset + 1, o.q_offset + 1
+    lo, hi = tr.stage_bounds(soft, p_soft, tr.lbx, solved=False)
+    y_soft = equilibrium_height(
+        planner.scenario,
+        planner.scenario.objects[1],
+        PenaltyParams(**sc.contact_model.homotopy[0].model_dump()),
+    )
+    assert lo[iy] == hi[iy] == pytest.approx(y_soft / tr.x_scale[iy], rel=1e-12)
+    assert y_soft < tr.system.x_initial()[iy] - 0.01  # the soft spring's rest is deeper
+    assert lo[oy] == tr.lbx[oy]  # the task object keeps the scenario's start
+    cal_lo, cal_hi = tr.stage_bounds("calibrated", p_cal, tr.lbx, solved=True)
+    assert cal_lo is tr.lbx and cal_hi is tr.ubx
+
+    res = solve_scenario(sc)
+    assert res.report.success and res.checks.passed, res.report.message
+    y = np.array(res.body("B").q)[:, 1]
+    assert np.ptp(y) < 1e-4  # at rest throughout

@@ -45,6 +45,7 @@ import numpy as np
 from worker.planning import libm, reference
 from worker.planning.derivatives import StageMap
 from worker.planning.guess import (
+    equilibrium_height,
     finger_path_guess,
     object_path_guess,
     reference_path,
@@ -139,6 +140,7 @@ class PenaltyTranscription(TranscriptionBase):
             ]
         )
         self.t = np.linspace(0.0, self.sc.horizon.T, self.N + 1)
+        self._rest_cache: dict[tuple[float, ...], dict[int, float]] = {}
 
     @property
     def n(self) -> int:
@@ -516,6 +518,47 @@ class PenaltyTranscription(TranscriptionBase):
         U[na + 2 * nc : na + 3 * nc] = gN_new / L
         U[na + 3 * nc :] = gT_new / L
         return np.clip(self.layout.join(X, U, Xm), self.lbx, self.ubx)
+
+    def stage_bounds(
+        self, name: str, params: np.ndarray, v: np.ndarray, solved: bool, resampled: bool = False
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """The fixed initial state of a softer homotopy stage puts each object other than
+        the task's that rests on edges (``rest_on``) at rest under *that stage's* spring,
+        eq. (2). Started at the calibrated equilibrium, which is shallower than the soft
+        one, such an object oscillates undamped through the whole horizon, nothing driving
+        it: beside a 0.2 kg task object a 4 kg one made the soft stage infeasible. The task
+        object keeps the scenario's start (fingers act on it from the start; at its soft
+        rest A.1 took 484 against 445 iterations, A.1-lift 1260 against 550). The
+        calibrated stage is the scenario's own start for every object."""
+        heights = self._rest_heights(tuple(float(x) for x in params))
+        if not heights:
+            return self.lbx, self.ubx
+        lo, hi = self.lbx.copy(), self.ubx.copy()
+        for i, y in heights.items():  # x_0 leads the stage-wise layout
+            lo[i] = hi[i] = y / self.x_scale[i]
+        return lo, hi
+
+    def _rest_heights(self, params: tuple[float, ...]) -> dict[int, float]:
+        """{index of y in x_0: rest height under the spring ``params``}, for the objects
+        with ``rest_on`` whose height differs from the scenario's (settled) start."""
+        cached = self._rest_cache.get(params)
+        if cached is not None:
+            return cached
+        if params == tuple(float(x) for x in self.stage_params()[-1][1]):
+            return {}  # the calibrated spring: the scenario's start (settled by it)
+        p = PenaltyParams(**dict(zip(PARAM_NAMES, params, strict=True)))
+        x0 = self.system.x_initial()
+        task = self.sc.task_object().name
+        out = {}
+        for b in self.system.bodies:
+            spec = b.spec
+            if b.kind == "disk" and b.name != task and getattr(spec, "rest_on", None):
+                i = b.q_offset + 1
+                y = equilibrium_height(self.sc, spec, p)
+                if y != x0[i]:
+                    out[i] = y
+        self._rest_cache[params] = out
+        return out
 
     def _x_bounds(self) -> tuple[np.ndarray, np.ndarray]:
         X_lo, _, _ = self.layout.split(self.lbx)
