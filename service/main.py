@@ -8,6 +8,9 @@ from contextlib import asynccontextmanager
 from fastapi import FastAPI
 from fastapi.middleware.cors import CORSMiddleware
 from redis.asyncio import BlockingConnectionPool, Redis
+from redis.asyncio.retry import Retry
+from redis.backoff import ExponentialWithJitterBackoff
+from redis.exceptions import ConnectionError as RedisConnectionError
 
 from service import errors
 from service.body import BodyLimit
@@ -21,29 +24,35 @@ solve's progress as Server-Sent Events, fetch the planned trajectory. Solves run
 workers; this API only validates, queues and reads Redis."""
 
 
+def redis_client(settings: ApiSettings, max_connections: int) -> Redis:
+    """An asyncio client on a blocking pool: a request finding every connection in use
+    waits for one (up to 5 s) instead of failing at once with MaxConnectionsError."""
+    pool = BlockingConnectionPool.from_url(
+        settings.redis_url,
+        decode_responses=True,
+        socket_connect_timeout=2,
+        socket_timeout=settings.sse_block_ms / 1000 + 5,
+        health_check_interval=10,
+        max_connections=max_connections,
+        timeout=5,
+        # a pool's connections retry nothing unless told: after a Redis restart a pooled
+        # connection's next command failed ("Connection closed by server"), a 503 for a
+        # Redis that was back. One retry, on a new connection.
+        retry=Retry(ExponentialWithJitterBackoff(base=0.05, cap=0.5), 1),
+        retry_on_error=[RedisConnectionError],
+    )
+    return Redis(connection_pool=pool)
+
+
 def create_app(settings: ApiSettings | None = None) -> FastAPI:
     settings = settings or api_settings()
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
-        def client(max_connections: int) -> Redis:
-            # a blocking pool: a request finding every connection in use waits for one (up
-            # to 5 s) instead of failing at once with MaxConnectionsError
-            pool = BlockingConnectionPool.from_url(
-                settings.redis_url,
-                decode_responses=True,
-                socket_connect_timeout=2,
-                socket_timeout=settings.sse_block_ms / 1000 + 5,
-                health_check_interval=10,
-                max_connections=max_connections,
-                timeout=5,
-            )
-            return Redis(connection_pool=pool)
-
         # the event streams wait on Redis (XREAD BLOCK) with connections of their own pool:
         # however many are open, they never take the connections every other request needs
-        r = client(settings.redis_max_connections)
-        events = client(settings.max_event_streams + 1)
+        r = redis_client(settings, settings.redis_max_connections)
+        events = redis_client(settings, settings.max_event_streams + 1)
         app.state.settings = settings
         app.state.store = JobStore(r, settings, events=events)
         app.state.celery = make_celery(settings)

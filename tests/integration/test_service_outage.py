@@ -125,3 +125,30 @@ def test_a_workers_pool_process_is_replaced_after_its_share_of_jobs(tmp_path: Pa
         assert len(pids) == 3 and pids[0] == pids[1] != pids[2], pids
     finally:
         s.close()
+
+
+def test_the_apis_redis_client_survives_a_redis_restart(tmp_path: Path):
+    """A pooled connection to the restarted Redis is closed by then: its next command had
+    failed ("Connection closed by server", a 503 of the API) although Redis was back."""
+    import asyncio
+
+    from service.config import ApiSettings
+    from service.main import redis_client
+
+    s = Stack(tmp_path)
+
+    async def ping_across_a_restart() -> bool:
+        r = redis_client(ApiSettings(redis_url=s.redis_url), 4)
+        try:
+            assert await r.ping()
+            s.stop_redis()
+            s.start_redis()
+            return await r.ping()
+        finally:
+            await r.aclose()
+
+    try:
+        s.start_redis()
+        assert asyncio.run(ping_across_a_restart())
+    finally:
+        s.close()
