@@ -57,6 +57,59 @@ def test_a_finger_inside_the_disk_at_a_knot_fails_the_penalty_checks():
     assert not r.checks.passed and "penetration" in r.problem()
 
 
+def _shelf(radius: float) -> dict:
+    """A disk dropped from 1 m onto a shelf at 0.5 m, its goal on the floor below: N = 5,
+    so that in one step it moves 45 cm and can pass the shelf between two knots."""
+    return {
+        "name": "shelf",
+        "environment": {
+            "segments": [
+                {"name": "floor", "a": [-0.5, 0], "b": [0.5, 0]},
+                {"name": "shelf", "a": [-0.3, 0.5], "b": [0.3, 0.5]},
+            ]
+        },
+        "objects": [{"name": "O", "radius": radius, "mass": 0.2, "pose": {"x": 0, "y": 1.0}}],
+        "contacts": {"default_mu": 0.5},
+        "contact_model": {"type": "time_stepping"},
+        "horizon": {"T": 1.0, "N": 5},
+        "task": {"object": "O", "terminal": {"x": 0, "y": radius, "zero_velocity": True}},
+        "solver": {"tol": 1e-8},
+    }
+
+
+def test_a_disk_passing_through_an_edge_within_one_step_fails_the_checks():
+    """It lands on the shelf, and in the next step its centre moves from above the shelf to
+    below it: the samples at a quarter, half and three quarters of that step were all clear
+    of the thin shelf, and the plan passed every check."""
+    r = solve_scenario(_shelf(0.05))
+    q = np.array(r.body("O").q)
+    k = int(np.flatnonzero((q[:-1, 1] > 0.5) & (q[1:, 1] < 0.5))[0])  # it crosses in step k
+    items = _items(r.checks)
+    assert items["penetration"].passed  # at the knots it is clear
+    item = items["penetration_between_knots"]
+    assert not item.passed and item.value == pytest.approx(0.05)  # the centre on the shelf
+    assert f"O-shelf within step {k}" in item.detail
+    assert not r.checks.passed
+
+
+def test_a_finger_in_an_object_it_has_no_contact_with_fails_the_time_stepping_checks():
+    """No contact models H0 against O; the finger starts 1.5 mm inside the disk and stays:
+    the time-stepping penetration check measured edges and objects only."""
+    sc = load_scenario("disk_push_small").model_dump(mode="json")
+    sc["objects"][0]["rest_on"] = []
+    sc["manipulators"][0]["position"] = [0.0, 0.0985]
+    sc.update(
+        contacts={"default_mu": 1.0, "pairs": [{"a": "O", "b": "floor"}]},
+        contact_model={"type": "time_stepping"},
+        task={"object": "O", "terminal": {"x": 0.0, "zero_velocity": True}},
+        cost=[{"kind": "acceleration", "name": "acc", "weight": 0.01}],
+    )
+    r = solve_scenario(sc)
+    item = _items(r.checks)["penetration"]
+    assert not item.passed and item.value > 1e-3
+    assert not r.checks.passed
+
+
 def test_a_start_faster_than_the_scenario_says_fails_initial_state(push, slide):
     for r, name in ((push, "O"), (slide, "O")):
         sc = r.scenario.model_copy(deep=True)

@@ -375,9 +375,9 @@ def _least_body_gap(sc: Scenario, q: dict[str, np.ndarray]) -> float:
     return min((float(np.min(g)) for g in _body_gaps(sc, q).values()), default=np.inf)
 
 
-def _exact_gaps(sc: Scenario, q: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
-    """Exact signed distances at poses q (name -> (K, nq)): every finger (point finger or
-    gripper fingertip) against every object, ``_edge_gaps`` and ``_object_gaps``."""
+def _finger_gaps(sc: Scenario, q: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """Exact signed distances of every finger (point finger or gripper fingertip) against
+    every object at poses q (name -> (K, nq)), named like their contacts (``H0-O``)."""
     out: dict[str, np.ndarray] = {}
     tips: dict[str, np.ndarray] = {}
     for m in sc.manipulators:
@@ -394,16 +394,48 @@ def _exact_gaps(sc: Scenario, q: dict[str, np.ndarray]) -> dict[str, np.ndarray]
                 out[f"{tip}-{o.name}"] = dist - o.radius
             else:
                 out[f"{tip}-{o.name}"] = ref.disk_point(qo[:, :2], o.radius, p)[0]
-    return {**out, **_body_gaps(sc, q)}
+    return out
+
+
+def _exact_gaps(sc: Scenario, q: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """Exact signed distances at poses q (name -> (K, nq)): ``_finger_gaps``,
+    ``_edge_gaps`` and ``_object_gaps``."""
+    return {**_finger_gaps(sc, q), **_body_gaps(sc, q)}
+
+
+def _swept_gaps(sc: Scenario, q: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """Exact least gaps over each step (name -> (K - 1,)) of the pairs whose gap is a
+    distance between points moving straight: a disk's centre against an edge, a point
+    finger and another disk's centre (their relative position moves straight too). A body
+    that passes through an edge, a finger or a disk within one step is seen however fast;
+    samples inside the step can all fall clear of a thin edge it crossed."""
+    disks = [o for o in sc.objects if o.type != "capsule"]
+    out: dict[str, np.ndarray] = {}
+    origin = np.zeros(2)
+    for i, o in enumerate(disks):
+        c = q[o.name][:, :2]
+        for e in sc.edges():
+            out[f"{o.name}-{e.name}"] = ref.segment_distance(c[:-1], c[1:], e.a, e.b) - o.radius
+        for m in sc.manipulators:
+            if m.type == "point_finger":
+                rel = q[m.name][:, :2] - c
+                d = ref.segment_distance(rel[:-1], rel[1:], origin, origin)
+                out[f"{m.name}-{o.name}"] = d - o.radius
+        for o2 in disks[i + 1 :]:
+            rel = q[o2.name][:, :2] - c
+            d = ref.segment_distance(rel[:-1], rel[1:], origin, origin)
+            out[f"{o.name}-{o2.name}"] = d - o.radius - o2.radius
+    return out
 
 
 def gaps_between_knots(
     sc: Scenario, traj: Trajectory, taus: tuple[float, ...] = SUBSTEPS
 ) -> tuple[float, str]:
     """The smallest exact gap inside the steps, and where: under (8a) every body moves
-    linearly in q within a step (q_k + τ h v_{k+1} = (1 − τ) q_k + τ q_{k+1}), so the poses
-    at the fractions ``taus`` of each step are the plan's own. The knots constrain gaps only
-    at t_k (eq. 9a); a body can pass through another between them."""
+    linearly in q within a step (q_k + τ h v_{k+1} = (1 − τ) q_k + τ q_{k+1}; the midpoint
+    rule's q_{k+1} = q_k + h v̄_k alike), so the poses at the fractions ``taus`` of each step
+    are the plan's own, and the pairs of ``_swept_gaps`` are exact over the whole step. The
+    knots constrain gaps only at t_k (eq. 9a); a body can pass through another between them."""
     q = {b.name: np.asarray(b.q, float) for b in traj.bodies}
     worst, where = np.inf, ""
     for tau in taus:
@@ -413,6 +445,11 @@ def gaps_between_knots(
             if gap[k] < worst:
                 t = (1 - tau) * traj.t[k] + tau * traj.t[k + 1]
                 worst, where = float(gap[k]), f"{pair} at t = {t:.3f} s (step {k}, tau {tau})"
+    for pair, gap in _swept_gaps(sc, q).items():
+        k = int(np.argmin(gap))
+        if gap[k] < worst:
+            span = f"{traj.t[k]:.3f}-{traj.t[k + 1]:.3f} s"
+            worst, where = float(gap[k]), f"{pair} within step {k} ({span}, straight path)"
     return worst, where
 
 
@@ -423,8 +460,9 @@ def _between_knots_item(sc: Scenario, traj: Trajectory, tol: float) -> CheckItem
         "penetration_between_knots",
         max(0.0, -swept),
         tol,
-        f"largest penetration at {len(SUBSTEPS)} samples inside each step (bodies moving "
-        "straight between the knots), m, exact distances of fingers, objects and edges"
+        "largest penetration inside each step (bodies moving straight between the knots), "
+        "m: exact over the step for disks against edges, point fingers and disks, at "
+        f"{len(SUBSTEPS)} samples for capsules and gripper fingertips"
         + (f"; worst {where}" if swept < 0 else ""),
     )
 
@@ -528,8 +566,15 @@ def check_time_stepping(sc: Scenario, traj: Trajectory) -> Checks:
                 neg_side = max(neg_side, float(np.max(-psi)), float(np.max(-lpm[:, col] / lam0)))
             c_f = max(c_f, float(np.max(np.abs(gam / vel0 * phi))))
             neg_side = max(neg_side, float(np.max(-gam / vel0)))
-    # every object against every edge, exactly (also what no contact point models)
-    min_gap = min(min_gap, _least_body_gap(sc, {n: qq[1:] for n, qq in q.items()}))
+    # every object against every edge and object, exactly (also what no contact point
+    # models), and every finger against every object no contact models (the modelled ones
+    # are their contacts' gaps above)
+    knots = {n: qq[1:] for n, qq in q.items()}
+    min_gap = min(min_gap, _least_body_gap(sc, knots))
+    modelled = {c.name for c in traj.contacts}
+    for pair, gap in _finger_gaps(sc, knots).items():
+        if pair not in modelled:
+            min_gap = min(min_gap, float(np.min(gap)))
 
     kin = dyn = 0.0
     for name, b in bodies.items():
@@ -549,7 +594,8 @@ def check_time_stepping(sc: Scenario, traj: Trajectory) -> Checks:
             "penetration",
             max(0.0, -min_gap),
             TOL_TS_PENETRATION,
-            "largest penetration at the knots, m, exact distances to every edge and object",
+            "largest penetration at the knots, m: the contacts' gaps, and exact distances of "
+            "every object to every edge and object and of every finger no contact models",
         )
     )
     items.append(_between_knots_item(sc, traj, TOL_TS_SWEPT))
