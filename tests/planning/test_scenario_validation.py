@@ -340,9 +340,91 @@ def test_bodies_that_start_inside_one_another_are_refused_by_how_deep():
     # two objects
     data = scenario_dict("disk_push_small")
     data["objects"].append({**data["objects"][0], "name": "Q", "pose": {"x": 0.05, "y": 0.05}})
+    for o in data["objects"]:  # placed by rest_on, they are checked once placed (below)
+        o["rest_on"] = []
     with pytest.raises(ScenarioError) as exc:
         parse_scenario(data)
     assert "objects[0].pose puts 'O' 50.0 mm into object 'Q' at the start" in str(exc.value)
+
+
+def test_the_start_overlap_rule_holds_for_an_object_at_its_rest_height():
+    """An object with rest_on has its start height only once placed (guess.settle): the
+    rule had measured fingertips against the pose.y given (any, it is replaced) and left out
+    every edge, not only those the object rests on. Such starts were accepted and the solve
+    ended Infeasible_Problem_Detected."""
+    from worker.planning.guess import settle
+
+    def problems(overrides):
+        try:
+            settle(load_scenario("disk_push_small", overrides))
+        except ScenarioError as exc:
+            return [(e["path"], e["message"]) for e in exc.errors]
+        return []
+
+    # H0 at y = 0.07 is clear of the disk as given (y = 0), 26.5 mm inside it at rest
+    finger = {"objects.0.pose.y": 0.0, "manipulators.0.position": [0.0, 0.07]}
+    assert problems(finger) == [
+        (
+            "manipulators[0].position",
+            "manipulators[0].position puts H0 26.5 mm inside object 'O' at the start (at its "
+            "rest height) (at most 0.1 of its radius): start it on or off the object's boundary",
+        )
+    ]
+    curb = [
+        {"name": "floor", "a": [-0.4, 0], "b": [0.4, 0]},
+        {"name": "curb", "a": [-0.03, 0], "b": [-0.03, 0.03]},
+    ]
+    ((path, message),) = problems({"environment.segments": curb})
+    assert path == "objects[0].rest_on"
+    assert "places 'O' 15.7 mm into edge 'curb' at the start" in message
+    curb[1]["a"], curb[1]["b"] = [-0.06, 0], [-0.06, 0.03]  # beside the disk: a start
+    assert problems({"environment.segments": curb}) == []
+    assert problems({}) == []
+
+
+def test_rest_on_edges_must_all_bear_on_the_object_and_have_a_contact():
+    """A lid listed with the floor placed the disk on top of the lid, through it (the
+    highest touching height wins), and the plan pushed it along there, checks passing."""
+    from worker.planning.guess import settle
+
+    slot = {
+        "environment.segments": [
+            {"name": "floor", "a": [-0.4, 0], "b": [0.4, 0]},
+            {"name": "lid", "a": [-0.4, 0.101], "b": [0.4, 0.101]},
+        ],
+        "objects.0.rest_on": ["floor", "lid"],
+        "manipulators.0.position": [-0.1, 0.18],
+    }
+    with pytest.raises(ScenarioError) as exc:
+        settle(load_scenario("disk_push_small", slot))
+    assert "edge 'floor' (rest_on[0]) is 97.5 mm away from the object" in str(exc.value)
+    # the weight carried by an edge no contact models: the disk had fallen through it
+    with pytest.raises(ScenarioError) as exc:
+        load_scenario("disk_push_small", {"contacts.pairs": [{"a": "H0", "b": "O"}]})
+    assert exc.value.errors[0]["path"] == "objects[0].rest_on[0]"
+    assert "contacts.pairs has no contact of 'O' with it" in exc.value.errors[0]["message"]
+
+
+@pytest.mark.parametrize(
+    "name, overrides, message",
+    [
+        (
+            "disk_push_small",
+            {"manipulators.0.velocity": [1.5, 0.0]},
+            "manipulators[0].velocity[0] = 1.5 exceeds max_velocity 1 (|component|)",
+        ),
+        (
+            "capsule_gripper",
+            {"manipulators.0.velocity": [0.0, 0.0, -4.0, 0.0]},
+            "manipulators[0].velocity[2] = -4 exceeds max_angular_velocity 3 (|component|)",
+        ),
+    ],
+)
+def test_a_hand_starting_faster_than_its_bounds_is_refused(name, overrides, message):
+    """x_0 is fixed: the solve was infeasible from the first knot, nothing naming why."""
+    with pytest.raises(ScenarioError) as exc:
+        load_scenario(name, overrides)
+    assert [e["message"] for e in exc.value.errors] == [message]
 
 
 def test_a_cross_reference_problem_holding_a_semicolon_stays_one_problem(monkeypatch):

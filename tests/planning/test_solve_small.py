@@ -96,7 +96,8 @@ def test_penetration_is_checked_where_no_contact_models_the_pair(small):
     """The penalty checks looked at modelled contacts only: with contacts.pairs leaving out
     O-floor, a disk that sank through the floor passed."""
     r, _ = small
-    sc = load_scenario("disk_push_small", {"contacts.pairs": [{"a": "H0", "b": "O"}]})
+    pairs = {"contacts.pairs": [{"a": "H0", "b": "O"}], "objects.0.rest_on": []}
+    sc = load_scenario("disk_push_small", pairs)  # (rest_on needs the floor's contact)
     traj = r.trajectory.model_copy(deep=True)
     traj.contacts = [c for c in traj.contacts if c.name == "H0-O"]
     # (the floor's forces are left out of the dynamics now: only penetration is looked at)
@@ -292,6 +293,7 @@ def test_a_result_written_with_null_for_nan_still_loads(small):
 def test_a_result_whose_scenario_starts_bodies_inside_one_another_still_loads(small):
     """The start-overlap rule (thirty-eighth session) refuses such a scenario as submitted;
     a result solved before the rule existed is a record, and loads and re-checks."""
+    from worker.planning.guess import settle
     from worker.planning.scenario import ScenarioError, parse_scenario
 
     r, _ = small
@@ -302,7 +304,7 @@ def test_a_result_whose_scenario_starts_bodies_inside_one_another_still_loads(sm
     assert old.scenario.manipulators[0].position == (o["x"], o["y"])
     assert check_result(old.scenario, old.trajectory).items
     with pytest.raises(ScenarioError, match=r"manipulators\[0\].position puts H0 .* inside"):
-        parse_scenario(data["scenario"])
+        settle(parse_scenario(data["scenario"]))  # the disk rests on the floor: once placed
 
 
 def test_what_on_iteration_raises_stops_the_solve_and_is_raised():

@@ -17,6 +17,7 @@ from worker.planning.scenario import (
     Scenario,
     ScenarioError,
     TrackingCost,
+    placed_overlap_problems,
 )
 
 
@@ -73,6 +74,17 @@ def equilibrium_height(sc: Scenario, obj: DiskObject, p: PenaltyParams) -> float
         else:
             hi = mid
     y = 0.5 * (lo + hi)
+    by_name = {e.name: e for e in sc.edges()}
+    for j, name in enumerate(obj.rest_on):  # each listed edge must bear on the object there
+        e = by_name[name]
+        gap = float(ref.disk_segment(np.array([[obj.pose.x, y]]), obj.radius, e.a, e.b)[0][0])
+        if gap > 0:
+            others = [n for n in obj.rest_on if n != name]
+            raise ValueError(
+                f"edge '{name}' (rest_on[{j}]) is {gap * 1e3:.1f} mm away from the object at "
+                f"its rest height y = {y:.4g} on {others}: list only the edges under it that "
+                "it rests on together"
+            )
     carried = _support_force(sc, obj, obj.pose.x, y, p, obj.rest_on)[1]
     if abs(carried - weight) > 1e-3 * weight:  # the bracket held no balance: a steep edge
         most = _support_force(sc, obj, obj.pose.x, deepest, p, obj.rest_on)[1]
@@ -149,7 +161,10 @@ def settle(sc: Scenario) -> Scenario:
                 raise ScenarioError([{"path": path, "message": f"{path}: {exc}"}]) from None
             o = o.model_copy(update={"pose": o.pose.model_copy(update={"y": y})})
         objects.append(o)
-    return sc.model_copy(update={"objects": objects})
+    settled = sc.model_copy(update={"objects": objects})
+    if problems := placed_overlap_problems(settled):  # the start-overlap rule, now placed
+        raise ScenarioError([{"path": m.split(" ", 1)[0], "message": m} for m in problems])
+    return settled
 
 
 def smoothstep(s: np.ndarray) -> np.ndarray:

@@ -1216,6 +1216,21 @@ def point_segment_distance(p: Vec2, a: Vec2, b: Vec2) -> float:
     return math.hypot(p[0] - a[0] - t * ex, p[1] - a[1] - t * ey)
 
 
+def _initial_velocity_problems(i: int, m: PointFinger | ParallelGripper) -> list[str]:
+    """The hand's initial velocity within its bounds: x_0 is fixed, and a start beyond
+    them left the solve infeasible from the first knot, with nothing naming the cause."""
+    if isinstance(m, ParallelGripper):
+        bounds = [m.max_velocity, m.max_velocity, m.max_angular_velocity, m.max_opening_velocity]
+        names = ["max_velocity", "max_velocity", "max_angular_velocity", "max_opening_velocity"]
+    else:
+        bounds, names = [m.max_velocity] * 2, ["max_velocity"] * 2
+    return [
+        f"manipulators[{i}].velocity[{j}] = {v:g} exceeds {names[j]} {b:g} (|component|)"
+        for j, (v, b) in enumerate(zip(m.velocity, bounds, strict=True))
+        if abs(v) > b
+    ]
+
+
 def _initial_clearance_problems(
     s: Scenario, i: int, m: PointFinger | ParallelGripper, edges: list[Segment], grid_rules: bool
 ) -> list[str]:
@@ -1280,43 +1295,67 @@ def segment_segment_distance(a: Vec2, b: Vec2, c: Vec2, d: Vec2) -> float:
     )
 
 
-def _initial_overlap_problems(s: Scenario, edges: list[Segment]) -> list[str]:
+def _initial_overlap_problems(s: Scenario, edges: list[Segment], placed: bool = False) -> list[str]:
     """Bodies that start inside one another by more than START_OVERLAP_SHARE of the object's
-    radius: fingertips in objects, objects (without rest_on) in edges, objects in objects."""
+    radius: fingertips in objects, objects in edges (but those they rest on), objects in
+    objects. An object with ``rest_on`` has its start height only once it is placed there
+    (``guess.settle``): ``placed`` False checks the pairs without such an object, True
+    (``s`` settled) only the pairs with one."""
     out = []
+    at = "objects[{}].rest_on places" if placed else "objects[{}].pose puts"
 
     def depth_mm(d: float) -> str:
         return f"{-d * 1e3:.1f} mm"
+
+    def wanted(*objs: Any) -> bool:
+        return any(bool(o.rest_on) for o in objs) == placed
 
     for i, m in enumerate(s.manipulators):
         for tip, p in m.tip_positions():
             for o in s.objects:
                 d = point_segment_distance(p, *object_axis(o)) - o.radius
-                if d < -START_OVERLAP_SHARE * o.radius:
+                if wanted(o) and d < -START_OVERLAP_SHARE * o.radius:
                     out.append(
                         f"manipulators[{i}].position puts {tip} {depth_mm(d)} inside object "
-                        f"'{o.name}' at the start (at most {START_OVERLAP_SHARE:g} of its "
-                        "radius): start it on or off the object's boundary"
+                        f"'{o.name}' at the start{' (at its rest height)' if placed else ''} "
+                        f"(at most {START_OVERLAP_SHARE:g} of its radius): start it on or off "
+                        "the object's boundary"
                     )
     for i, o in enumerate(s.objects):
         axis = object_axis(o)
-        if not o.rest_on:
+        if wanted(o):
             for e in edges:
+                if e.name in o.rest_on:
+                    continue
                 d = segment_segment_distance(*axis, e.a, e.b) - o.radius
                 if d < -START_OVERLAP_SHARE * o.radius:
+                    hint = (
+                        "move it, or the edge"
+                        if placed
+                        else "lift it, or list the edge in rest_on to have it placed there"
+                    )
                     out.append(
-                        f"objects[{i}].pose puts '{o.name}' {depth_mm(d)} into edge "
+                        f"{at.format(i)} '{o.name}' {depth_mm(d)} into edge "
                         f"'{e.name}' at the start (at most {START_OVERLAP_SHARE:g} of its "
-                        "radius): lift it, or list the edge in rest_on to have it placed there"
+                        f"radius): {hint}"
                     )
         for o2 in s.objects[i + 1 :]:
             d = segment_segment_distance(*axis, *object_axis(o2)) - o.radius - o2.radius
-            if d < -START_OVERLAP_SHARE * min(o.radius, o2.radius):
+            if wanted(o, o2) and d < -START_OVERLAP_SHARE * min(o.radius, o2.radius):
                 out.append(
-                    f"objects[{i}].pose puts '{o.name}' {depth_mm(d)} into object "
-                    f"'{o2.name}' at the start"
+                    f"{at.format(i)} '{o.name}' {depth_mm(d)} into object '{o2.name}' at the start"
                 )
     return out
+
+
+def placed_overlap_problems(s: Scenario) -> list[str]:
+    """The start-overlap rule for the objects with ``rest_on``, ``s`` settled (their start
+    heights computed): ``guess.settle`` raises them."""
+    try:
+        segments = s.edges()
+    except ValidationError:
+        return []
+    return _initial_overlap_problems(s, segments, placed=True)
 
 
 def cross_check(s: Scenario, submitted: bool = True) -> list[str]:
@@ -1392,6 +1431,14 @@ def cross_check(s: Scenario, submitted: bool = True) -> list[str]:
                 problems.append(f"{where} names unknown edge '{e}'")
             elif e in o.rest_on[:j]:
                 problems.append(f"{where} names edge '{e}' again (its spring would count twice)")
+            elif s.contacts.pairs is not None and not any(
+                {p.a, p.b} == {o.name, e} for p in s.contacts.pairs
+            ):
+                problems.append(
+                    f"{where} names edge '{e}', but contacts.pairs has no contact of "
+                    f"'{o.name}' with it: nothing would carry the weight the start is "
+                    f'computed for (add {{"a": "{o.name}", "b": "{e}"}})'
+                )
             elif (seg := by_edge[e]).a[0] == seg.b[0]:
                 problems.append(
                     f"{where} names edge '{e}', which is vertical: it carries no weight"
@@ -1406,6 +1453,7 @@ def cross_check(s: Scenario, submitted: bool = True) -> list[str]:
     for i, m in enumerate(s.manipulators):
         if not m.workspace.contains(*m.position):
             problems.append(f"manipulators[{i}].position {m.position} lies outside its workspace")
+        problems += _initial_velocity_problems(i, m)
         problems += _initial_clearance_problems(s, i, m, segments, submitted)
     if submitted:
         problems += _initial_overlap_problems(s, segments)
