@@ -195,3 +195,15 @@ def test_wrench_torque_is_minus_radius_times_tangential_force():
     n = -np.array([0.3, 0.4]) / 0.5
     np.testing.assert_allclose(out[:2], 2.0 * n + 0.5 * np.array([-n[1], n[0]]), atol=1e-12)
     assert out[2] == pytest.approx(-0.1 * 0.5)  # r = -R n, so τ = r × f_T t = -R f_T
+
+
+def test_a_disk_centred_on_a_segment_has_a_gap_and_no_normal_without_a_warning():
+    """The start-height scan of a polygon step puts a centre on the vertical riser: numpy's
+    'invalid value encountered in divide' was printed even under --quiet."""
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        gap, n, _ = ref.disk_segment(np.array([[0.0, 0.02]]), 0.05, (0.0, 0.0), (0.0, 0.04))
+    assert gap[0] == pytest.approx(-0.05)
+    assert np.all(n == 0.0)

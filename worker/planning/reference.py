@@ -84,7 +84,7 @@ def disk_segment(center: np.ndarray, radius: float, a, b, blend: float = 0.0):
     q = closest_on_segment(a, b, center, blend)
     d = np.asarray(center, float) - q
     dist = np.linalg.norm(d, axis=-1)
-    n = d / dist[..., None]
+    n = d / np.maximum(dist, 1e-300)[..., None]  # a centre on the segment: no normal (0, 0)
     return dist - radius, n, np.asarray(center) - radius * n
 
 
