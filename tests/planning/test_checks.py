@@ -214,3 +214,16 @@ def test_time_stepping_velocity_is_held_over_each_step(slide):
     assert slide.sample("O", t[1], "v") == pytest.approx(list(v[1]))
     q0, q1 = (np.asarray(slide.sample("O", x)) for x in (t[0] + 1e-3, t[0] + 2e-3))
     assert (q1 - q0) / 1e-3 == pytest.approx(list(v[1]), rel=1e-6, abs=1e-9)
+
+
+def test_time_stepping_contacts_are_sampled_over_the_steps_velocity_is(slide):
+    """At a knot t_k sample(v) is v_k, the step ending there, while sample_contact gave
+    the next step's impulse: a velocity and an impulse of different steps."""
+    t = slide.trajectory.t
+    c = slide.trajectory.contacts[0]
+    for k in (1, 2, len(t) - 1):
+        assert slide.sample_contact(c.name, t[k], "normal") == c.normal[k - 1]
+        assert slide.sample_contact(c.name, t[k], "gap") == c.gap[k - 1]
+    mid = 0.5 * (t[1] + t[2])
+    assert slide.sample_contact(c.name, mid, "normal") == c.normal[1]
+    assert slide.sample_contact(c.name, t[0], "normal") == c.normal[0]  # the first step

@@ -436,13 +436,18 @@ class PlanResult(Model):
         what: Literal["normal", "tangential", "gap", "sliding_velocity"] = "normal",
     ) -> float | list[float]:
         """Contact ``name``'s ``what`` at time(s) ``t`` in [t_0, t_N]: the value of the
-        interval holding t (constant over it, as the NLP has it; t_N belongs to the last)."""
+        interval holding t (constant over it, as the NLP has it). Penalty model: interval k
+        is [t_k, t_{k+1}) (its midpoint's values; t_N belongs to the last). Time stepping:
+        (t_k, t_{k+1}], the step whose impulse λ_{k+1} and gap at q_{k+1} the value is, as
+        ``sample(v)`` holds v_{k+1} (a knot takes the step ending there; t_0 the first)."""
         if what not in CONTACT_SAMPLES:
             raise ValueError(f"what must be one of {', '.join(CONTACT_SAMPLES)}, got {what!r}")
         values = getattr(self.contact(name), what)
+        left_open = self.scenario.contact_model.type == "time_stepping"
 
         def at(time: float) -> float:
-            return values[self._interval(time)[0]]
+            k, w = self._interval(time)
+            return values[k - 1 if left_open and w == 0 and k > 0 else k]
 
         return _at_times(at, t)
 
