@@ -580,3 +580,16 @@ def test_tracking_another_object_needs_its_own_goal():
         parse_scenario(data)
     messages = [e["message"] for e in exc.value.errors]
     assert any("reference.goal is required: task.terminal is O's, not B's" in m for m in messages)
+
+
+def test_an_unknown_contact_is_reported_beside_other_cross_section_problems():
+    """Any other cross-check problem had turned the unknown-contact checks off."""
+    with pytest.raises(ScenarioError) as exc:
+        load_scenario(
+            "disk_push_small",
+            {"manipulators.0.position": [5, 5], "cost.0.contacts": ["H9-O"]},
+        )
+    assert [e["path"] for e in exc.value.errors] == [
+        "manipulators[0].position",
+        "cost[0].contacts[0]",
+    ]

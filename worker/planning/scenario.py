@@ -1458,6 +1458,7 @@ def cross_check(s: Scenario, submitted: bool = True) -> list[str]:
     if submitted:
         problems += _initial_overlap_problems(s, segments)
 
+    before_pairs = len(problems)
     if s.contacts.pairs is not None:
         seen: dict[tuple[str, str], int] = {}  # contact point -> the pair that made it
         gripper_tips = {m.name: _tips(m) for m in s.manipulators if m.type == "parallel_gripper"}
@@ -1501,7 +1502,14 @@ def cross_check(s: Scenario, submitted: bool = True) -> list[str]:
             for pt in points:
                 seen.setdefault(pt, i)
 
-    every_contact = s.contact_names() if not problems else []
+    # the contacts' names, unless the pairs that make them are wrong (the other problems
+    # leave them well defined: costs and constraints naming unknown ones are reported too)
+    every_contact: list[str] = []
+    if len(problems) == before_pairs:
+        try:
+            every_contact = s.contact_names()
+        except (ValueError, KeyError):  # a section these problems already name
+            every_contact = []
     same = sorted({n for n in every_contact if every_contact.count(n) > 1})
     if same:  # e.g. finger 'O-x' on object 'O' and object 'O' on edge 'x-O'
         problems.append(
