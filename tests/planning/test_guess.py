@@ -124,6 +124,28 @@ def test_penalty_guess_follows_finger_waypoints():
     np.testing.assert_allclose(X[b.q_offset : b.q_offset + 2].T, want, atol=1e-12)
 
 
+def test_penalty_guess_lifts_object_waypoints_clear_of_the_edges():
+    """As the guess's description says (it held for time stepping only): waypoints through
+    the floor gave spring forces at 5 cm deep gaps, and the solve ended infeasible."""
+    from worker.planning.solve import Planner
+
+    d = scenario_dict("disk_push_small")
+    sunk = [{"t": 0.0, "q": [0.0, 0.0, 0.0]}, {"t": 2.0, "q": [0.05, 0.0, -1.0]}]
+    p = Planner(parse_scenario(_with_guess("disk_push_small", {"O": sunk})))
+    v = p.tr.initial_guess(p.tr.stage_params()[0][1])
+    X = p.tr.layout.split(v)[0] * p.tr.x_scale[:, None]
+    b = p.system.body("O")
+    q = X[b.q_offset : b.q_offset + 3].T
+    r = d["objects"][0]["radius"]
+    assert q[1:, 1] == pytest.approx(r, abs=1e-4)  # on the floor, not in it
+    np.testing.assert_allclose(q[1:, 0], waypoint_path(p.scenario, "O", p.tr.t)[1:, 0], atol=1e-8)
+    assert q[0, 1] == p.system.x_initial()[b.q_offset + 1]  # x_0 is the scenario's
+    from worker.planning import solve_scenario
+
+    res = solve_scenario(_with_guess("disk_push_small", {"O": sunk}))
+    assert res.report.success and res.checks.passed, res.report.message
+
+
 def test_closest_point_of_a_segment_rounds_alike_alone_and_in_an_array():
     rng = np.random.default_rng(3)
     pts = rng.normal(size=(5000, 2))

@@ -54,6 +54,7 @@ from worker.planning.guess import (
 from worker.planning.result import BodyTrajectory, ContactTrajectory, Trajectory
 from worker.planning.scenario import PenaltyParams
 from worker.planning.system import System
+from worker.planning.timestepping import push_clear
 from worker.planning.transcription import (
     Group,
     TranscriptionBase,
@@ -414,6 +415,8 @@ class PenaltyTranscription(TranscriptionBase):
             path = waypoint_path(self.sc, b.name, t)
             if path is None:
                 path = object_path_guess(self.sc, b.spec, t)
+            else:  # hinted poses lifted clear of the edges (x_0 is the scenario's)
+                path[1:, :2] += push_clear(self.sc, b.spec, path[1:])
             X[b.q_offset : b.q_offset + 3, :] = path.T
             vel = np.gradient(path, t, axis=0)
             vel[0] = x0[b.q_offset + 3 : b.q_offset + 6]

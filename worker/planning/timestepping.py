@@ -641,7 +641,7 @@ class TimeSteppingTranscription(TranscriptionBase):
     def object_guess(self) -> np.ndarray:
         """Physical X: objects along a smooth blend to the terminal values (tracking
         references where given) or through their ``guess.waypoints``, moved clear of the
-        environment (``_push_clear``); grippers close on the task object and turn with it,
+        environment (``push_clear``); grippers close on the task object and turn with it,
         point fingers wait (bodies with waypoints follow them instead, moved with the task
         object where they hold it)."""
         s, sc, t = self.system, self.sc, self.t
@@ -652,7 +652,7 @@ class TimeSteppingTranscription(TranscriptionBase):
             q = waypoint_path(sc, b.name, t)
             if q is None:
                 q = self._default_object_path(b)
-            dq = np.vstack([[0.0, 0.0], _push_clear(sc, spec, q[1:])])
+            dq = np.vstack([[0.0, 0.0], push_clear(sc, spec, q[1:])])
             if b.name == sc.task_object().name:
                 unmoved, moved = q.copy(), dq
             q[:, :2] += dq
@@ -998,7 +998,7 @@ def _tip_gaps(hand, spec, qo: np.ndarray, qh: np.ndarray) -> np.ndarray:  # noqa
     return np.min([gap(p) for p in tips], axis=0)
 
 
-def _push_clear(sc: Scenario, spec, q: np.ndarray) -> np.ndarray:
+def push_clear(sc: Scenario, spec, q: np.ndarray) -> np.ndarray:
     """Per pose of q (K, 3): a small translation (K, 2) that clears the object of every
     edge (0 where already clear): Newton steps on the smallest exact gap along its gradient
     in (x, y) (finite differences), all poses at once, for poses deeper than PUSH_TOL;
