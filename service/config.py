@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from functools import lru_cache
 
-from pydantic import Field
+from pydantic import Field, field_validator
 
 from worker.planning.scenario import N_MAX
 from worker.settings import CommonSettings
@@ -40,6 +40,14 @@ class ApiSettings(CommonSettings):
         "worker (output_file, option_file_name, hsllib, pardisolib); off: 422, since a caller "
         "could have a worker write or load any path.",
     )
+
+    @field_validator("api_keys")
+    @classmethod
+    def _some_key_or_none(cls, v: str) -> str:
+        # "${K1},${K2}" with both unset: authentication off, silently (it fails open)
+        if v.strip() and not any(k.strip() for k in v.split(",")):
+            raise ValueError("holds separators and blanks but no key: unset it to run without keys")
+        return v
 
     @property
     def keys(self) -> list[str]:

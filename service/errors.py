@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import logging
 from typing import Any
 
@@ -26,12 +27,22 @@ class ServiceUnavailable(Exception):
         self.detail = detail
 
 
+class EchoSafeJSONResponse(JSONResponse):
+    """JSON whose text may echo what a client sent: a lone UTF-16 surrogate (JSON's
+    "\\ud800" is valid input) cannot be encoded as UTF-8 and had made the answer a 500; it
+    is written as its JSON escape instead."""
+
+    def render(self, content: Any) -> bytes:
+        text = json.dumps(content, ensure_ascii=False, allow_nan=False, separators=(",", ":"))
+        return text.encode("utf-8", "backslashreplace")
+
+
 def invalid(detail: str, errors: list[dict[str, str]], status_code: int = 422) -> JSONResponse:
-    return JSONResponse({"detail": detail, "errors": errors}, status_code=status_code)
+    return EchoSafeJSONResponse({"detail": detail, "errors": errors}, status_code=status_code)
 
 
 def unavailable(detail: str) -> JSONResponse:
-    return JSONResponse({"detail": detail}, status_code=503, headers={"Retry-After": "5"})
+    return EchoSafeJSONResponse({"detail": detail}, status_code=503, headers={"Retry-After": "5"})
 
 
 def _request_errors(exc: RequestValidationError, content_type: str) -> list[dict[str, str]]:
@@ -105,6 +116,13 @@ def install(app: FastAPI) -> None:
         if exc.status_code == 400 and isinstance(exc.__cause__, RecursionError):
             # FastAPI's answer to a body its JSON parser gave up on: "error parsing the body"
             why = "the request body is JSON nested too deeply to read"
+            return invalid("invalid request", [{"path": "$", "message": why}])
+        if exc.status_code == 400 and isinstance(exc.__cause__, UnicodeDecodeError):
+            why = f"the request body is not valid JSON: not UTF-8 ({exc.__cause__.reason})"
+            return invalid("invalid request", [{"path": "$", "message": why}])
+        if exc.status_code == 400 and isinstance(exc.__cause__, ValueError):
+            # Python's own limits, e.g. an integer of more than 4300 digits
+            why = f"the request body is not valid JSON here: {exc.__cause__}"
             return invalid("invalid request", [{"path": "$", "message": why}])
         return await http_exception_handler(request, exc)
 

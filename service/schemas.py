@@ -27,7 +27,11 @@ class PlanRequest(BaseModel):
         description='Merged into the scenario; keys may be dotted paths, e.g. {"horizon.N": 40}.',
     )
     time_limit_s: float | None = Field(
-        None, gt=0, description="Wall-time limit of the solve; capped by the server's maximum."
+        None,
+        gt=0,
+        allow_inf_nan=False,
+        strict=True,  # a number: JSON's true is not 1 s
+        description="Wall-time limit of the solve; capped by the server's maximum.",
     )
 
 

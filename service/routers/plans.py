@@ -229,6 +229,7 @@ async def get_plan(job: JobDep) -> JobStatus:
 
 @router.get(
     "/{job_id}/scenario",
+    response_model=Scenario,
     summary="The job's scenario as validated at submission (bundled or inline, after overrides)",
     description="What the worker solves: the full scenario object with defaults filled in, so "
     "that a client can draw the job's geometry before the result exists.",
@@ -237,16 +238,19 @@ async def get_plan(job: JobDep) -> JobStatus:
         409: {"model": ErrorBody, "description": "The stored scenario no longer validates"},
     },
 )
-async def get_plan_scenario(job: JobDep) -> Scenario:
+async def get_plan_scenario(job: JobDep) -> Response:
     raw = job.get("scenario")
     if not raw:
         raise HTTPException(404, f"job '{job['id']}' has no stored scenario")
     try:
-        return parse_scenario(raw)
+        sc = parse_scenario(raw)
     except ScenarioError as exc:
-        return invalid(  # type: ignore[return-value]
+        return invalid(
             "the stored scenario does not validate with this server's contract", exc.errors, 409
         )
+    # the model's own JSON: an unbounded box is "-Infinity"/"Infinity" there (as in results,
+    # and as the contract reads them back); FastAPI's encoder had written null
+    return Response(sc.model_dump_json(), media_type="application/json")
 
 
 @router.get(

@@ -6,9 +6,11 @@ import json
 import subprocess
 import sys
 
+import pytest
+
 from worker import jobs
 from worker.cli.service_cmds import free_port
-from worker.planning.library import scenario_dict
+from worker.planning.library import load_scenario, scenario_dict
 
 SMALL = {"scenario": "disk_push_small", "overrides": {"horizon.N": 10}}
 
@@ -135,6 +137,59 @@ def test_a_body_nested_too_deeply_is_refused_saying_so(client, r):
         {"path": "$", "message": "the request body is JSON nested too deeply to read"}
     ]
     assert r.llen("ecplan") == 0 and not r.keys("ecplan:job:*")
+
+
+@pytest.mark.parametrize(
+    "body, path, why",
+    [
+        (  # a dotted key deeper than the JSON parser's limit: a RecursionError, a 500
+            '{"scenario": "disk_push_small", "overrides": {"solver.ipopt.tol.'
+            + ".".join(["a"] * 1000)
+            + '": 1}}',
+            "solver.ipopt.tol.a.a.a",
+            "1003 levels deep (at most 32)",
+        ),
+        (  # a lone surrogate echoed in the message could not be encoded: a 500
+            '{"scenario": "\\ud800"}',
+            "scenario",
+            "is not a bundled scenario",
+        ),
+        ('{"scenario": "disk_push_small", "time_limit_s": true}', "time_limit_s", "valid number"),
+        ('{"scenario": "disk_push_small", "time_limit_s": 1e400}', "time_limit_s", "finite"),
+        (  # 400 "There was an error parsing the body"
+            b'{"scenario": "disk_push_small\xff"}',
+            "$",
+            "not valid JSON: not UTF-8",
+        ),
+        (
+            '{"scenario": "disk_push_small", "overrides": {"horizon.N": 1' + "0" * 5000 + "}}",
+            "$",
+            "not valid JSON here: Exceeds the limit",
+        ),
+    ],
+)
+def test_odd_requests_are_422_at_their_path_not_500_or_400(client, r, body, path, why):
+    headers = {"content-type": "application/json"}
+    resp = client.post("/v1/plans", content=body, headers=headers)
+    assert resp.status_code == 422, resp.text
+    errs = resp.json()["errors"]
+    assert any(e["path"].startswith(path) and why in e["message"] for e in errs), errs
+    assert r.llen("ecplan") == 0 and not r.keys("ecplan:job:*")
+
+
+def test_a_jobs_scenario_writes_an_unbounded_box_as_the_contract_reads_it(client):
+    """FastAPI's encoder wrote the infinite bounds as null, which the API itself refused
+    when the scenario was submitted again, and the viewer fell back to the bundled one."""
+    data = load_scenario("disk_push_small", {"horizon.N": 10}).model_dump(mode="json")
+    del data["manipulators"][0]["workspace"]
+    resp = client.post("/v1/plans", json={"scenario": data})
+    assert resp.status_code == 202, resp.text
+    got = client.get(f"/v1/plans/{resp.json()['id']}/scenario")
+    assert got.status_code == 200 and got.headers["content-type"] == "application/json"
+    ws = got.json()["manipulators"][0]["workspace"]
+    assert ws == {"x": ["-Infinity", "Infinity"], "y": ["-Infinity", "Infinity"]}
+    again = client.post("/v1/plans", json={"scenario": got.json()})
+    assert again.status_code == 202, again.text
 
 
 def test_ipopt_options_naming_a_file_on_the_worker_are_refused_unless_allowed(make_client, r):

@@ -1767,7 +1767,7 @@ def merge_union_errors(errors: list[dict[str, Any]]) -> list[dict[str, Any]]:
             kinds.remove("an integer")  # an integer is a finite number
         try:
             got = json.dumps(err.get("input"), allow_nan=True)
-        except (TypeError, ValueError):
+        except (TypeError, ValueError, RecursionError):
             got = repr(err.get("input"))
         got = got if len(got) <= 40 else got[:37] + "..."
         msg = f"must be {' or '.join(kinds)} (got {got})"
@@ -1805,6 +1805,9 @@ def parse_scenario(data: dict[str, Any] | str | bytes) -> Scenario:
         raise ScenarioError(format_errors(exc)) from None
 
 
+MAX_OVERRIDE_DEPTH = 32  # parts of a dotted override key (the deepest field is ~8 down)
+
+
 def _child_key(target: Any, part: str, key: str) -> str | int:
     """The key ``part`` of an override path names in ``target``: a dict key or a list index."""
     if isinstance(target, list):
@@ -1825,6 +1828,10 @@ def merge_overrides(base: dict[str, Any], overrides: dict[str, Any]) -> dict[str
     out = json.loads(json.dumps(base))
     for key, value in overrides.items():
         *path, last = key.split(".")
+        if len(path) >= MAX_OVERRIDE_DEPTH:  # no scenario field lies that deep
+            where = key[:64] + ("…" if len(key) > 64 else "")
+            msg = f"override {where}: {len(path) + 1} levels deep (at most {MAX_OVERRIDE_DEPTH})"
+            raise ScenarioError([{"path": where, "message": msg}])
         target: Any = out
         for part in path:
             k = _child_key(target, part, key)
