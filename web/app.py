@@ -154,6 +154,9 @@ class Session:
             return
         try:
             set_camera(self.client.camera, self.model)
+            # and viser's "Reset View" target, which the client also falls back to: at its
+            # default (the origin, 2 m away) the view had jumped off a plan elsewhere
+            set_camera(self.app.server.initial_camera, self.model)
             self._camera_done = True
         except (AssertionError, ValueError):
             log.debug("camera not synced yet", exc_info=True)

@@ -186,3 +186,33 @@ def test_another_job_replaces_the_plan_shown_and_the_camera_faces_the_plane(stac
         assert session.title.content == f"### ecplan viewer: job {gone}"
         assert session.report_md.content == "no plan loaded"
         wait_for(lambda: "Checks: all passed" not in page.inner_text("body"), 10, "no old report")
+
+
+def test_the_camera_stays_on_a_plan_away_from_the_origin(stack, api, until):
+    """The tab's camera was aimed at the plan, and then the client fell back to viser's
+    initial camera (the origin, 2 m away; also "Reset View"'s target): a plan 2 m to the
+    right was off-screen."""
+    far = {
+        "scenario": "disk_push_small",
+        "overrides": {
+            "horizon.N": 10,
+            "environment.segments": [{"name": "floor", "a": [1.6, 0.0], "b": [2.4, 0.0]}],
+            "objects.0.pose.x": 2.0,
+            "manipulators.0.position": [1.9, 0.08],
+            "manipulators.0.workspace.x": [1.7, 2.3],
+            "task.terminal.x": 2.05,
+        },
+    }
+    job = _submit(api, far)
+    until(api, job, {"succeeded"}, 90)
+    with viewer_tab(stack) as (page, session):
+        open_job(page, job)
+        page.get_by_text("Checks: all passed").wait_for(timeout=60000)
+        want = session.model.camera()["look_at"]
+        assert want[0] > 1.9
+        end = time.monotonic() + 8  # the fall-back came some seconds after the aim
+        while time.monotonic() < end:
+            got = session.client.camera.look_at
+            assert abs(got[0] - want[0]) < 0.01 and abs(got[1] - want[1]) < 0.01, got
+            time.sleep(0.5)
+        assert abs(session.app.server.initial_camera.look_at[0] - want[0]) < 0.01
