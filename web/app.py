@@ -34,7 +34,20 @@ CHOOSE_JOB, NO_JOBS = "(choose a job)", "(no jobs)"
 # calls ``on_client_disconnect``, so no check of ours can close that window. The session
 # stops writing once ``Session.close`` has run; the frames dropped before are expected.
 CLOSED_TAB_WARNING = r"Queued a \w+ on a closed connection"
-PALETTE = ["#d9534f", "#2e86de", "#27ae60", "#8e44ad", "#e67e22", "#16a085", "#7f8c8d"]
+PALETTE = [  # ten colours apart; series beyond them repeat a colour with another dash
+    "#d9534f",
+    "#2e86de",
+    "#27ae60",
+    "#8e44ad",
+    "#e67e22",
+    "#16a085",
+    "#7f8c8d",
+    "#c2185b",
+    "#8d6e63",
+    "#1a237e",
+]
+DASHES = [None, (8, 4), (2, 3), (10, 3, 2, 3)]
+MARKER_COLOR = "#000000"  # the "now" line: apart from every series colour
 
 
 def _rgb(c: tuple[int, int, int]) -> str:
@@ -45,13 +58,16 @@ def _series(panel: Panel) -> tuple[uplot.Series, ...]:
     out = [uplot.Series(label="t [s]")]
     for i, name in enumerate(panel.series):
         color = PALETTE[i % len(PALETTE)]
+        dash = DASHES[(i // len(PALETTE)) % len(DASHES)]
         if panel.key == "fingers" and i < len(FINGER_COLORS):
             color = _rgb(FINGER_COLORS[i])
-        s = uplot.Series(label=name, stroke=color, width=2)
+        s = uplot.Series(label=name, stroke=color, width=2, **({"dash": dash} if dash else {}))
         if name in panel.dashed:
             s = uplot.Series(label=name, stroke="#888888", width=2, dash=(6, 4))
         out.append(s)
-    out.append(uplot.Series(label="now", stroke="#f0a000", width=1.5, points={"show": False}))
+    out.append(
+        uplot.Series(label="now", stroke=MARKER_COLOR, width=1, dash=(3, 3), points={"show": False})
+    )
     return tuple(out)
 
 
@@ -132,7 +148,7 @@ class Session:
             self.forces_box = g.add_checkbox("Force arrows", True)
             self.ghost_box = g.add_checkbox("Suggested (ghost)", True)
         self.play_button.on_click(lambda _: self.toggle_play())
-        self.slider.on_update(lambda _: self.render(float(self.slider.value)))
+        self.slider.on_update(lambda _: self._slid())
         self.forces_box.on_update(lambda _: self._set_forces(self.forces_box.value))
         self.ghost_box.on_update(lambda _: self._set_ghost(self.ghost_box.value))
         self.plots_folder = g.add_folder("Plots")
@@ -145,6 +161,16 @@ class Session:
             self.export_viser_button = g.add_button("Download .viser")
         self.export_html_button.on_click(lambda _: self._export("html"))
         self.export_viser_button.on_click(lambda _: self._export("viser"))
+
+    def _slid(self) -> None:
+        """The time box takes any number typed into it: held to [t_0, t_N], so that it
+        shows the time drawn (at 5 s of a 2 s plan it had read 5, the scene at 2)."""
+        t = float(self.slider.value)
+        held = min(max(t, float(self.slider.min)), float(self.slider.max))
+        if held != t:
+            self.slider.value = held  # comes back here, in range
+            return
+        self.render(t)
 
     # ------------------------------------------------------------------ drawing
     def _aim_camera(self) -> None:

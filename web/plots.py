@@ -102,8 +102,11 @@ def with_time_marker(panel: Panel, t: float) -> tuple[np.ndarray, ...]:
     t = float(np.clip(t, x[0], x[-1]))
     allv = np.concatenate(ys) if ys else np.zeros(1)
     lo, hi = float(min(allv.min(), 0.0)), float(max(allv.max(), 0.0))
-    if panel.key == "coordinate":
-        lo = float(allv.min())
+    if panel.key == "coordinate":  # a position: its own range, whatever its sign
+        lo, hi = float(allv.min()), float(allv.max())
+        if hi <= lo:  # constant: a band about it of its own size
+            half = 0.05 * abs(lo) or 0.5
+            lo, hi = lo - half, lo + half
     if hi <= lo:
         hi = lo + 1.0
     i = int(np.searchsorted(x, t, side="right"))

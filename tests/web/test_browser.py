@@ -137,6 +137,17 @@ def test_slider_moves_the_object(page, app, result):
     assert slider_input(page, "Time [s]").input_value() == "6"
 
 
+def test_a_time_typed_beyond_the_plan_is_held_to_it(page, app, result):
+    """At 5 s of a plan's [0, T] the box had read 5 and the scene stood at T."""
+    session = session_of(app)
+    T = result.trajectory.t[-1]
+    set_slider(page, "Time [s]", 10 * T)
+    wait_for(lambda: abs(session.slider.value - T) < 1e-9, what="slider held at T")
+    wait_for(lambda: float(slider_input(page, "Time [s]").input_value()) == pytest.approx(T))
+    set_slider(page, "Time [s]", -1)
+    wait_for(lambda: abs(session.slider.value) < 1e-9, what="slider held at 0")
+
+
 def test_play_advances_and_marks_the_plots(page, app):
     session = session_of(app)
     set_slider(page, "Time [s]", 0)

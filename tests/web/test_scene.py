@@ -183,6 +183,25 @@ def test_time_marker_is_a_vertical_line_at_t(result):
     assert h0[i] == pytest.approx(np.interp(3.3, panel.x, panel.series["H0-O"]))
 
 
+@pytest.mark.parametrize(
+    "values, lo, hi",
+    [
+        ([-0.2, -0.18, -0.15], -0.2, -0.15),  # had been stretched up to 0
+        ([0.2, 0.25], 0.2, 0.25),
+        ([0.3, 0.3], 0.285, 0.315),  # constant: about itself (had been 0.3 to 1.3)
+    ],
+)
+def test_a_coordinate_panels_marker_spans_the_data_whatever_its_sign(values, lo, hi):
+    """The marker's ends set uPlot's auto range: for a negative coordinate it rose to 0,
+    and the data filled a quarter of the chart."""
+    from web.plots import Panel
+
+    v = np.array(values)
+    panel = Panel("coordinate", "O.x", np.linspace(0, 1, v.size), {"O.x": v})
+    marker = with_time_marker(panel, 0.5)[-1]
+    assert marker.min() == pytest.approx(lo) and marker.max() == pytest.approx(hi)
+
+
 def test_report_markdown_lists_checks(result):
     md = report_markdown(result)
     assert "disk_two_fingers" in md and "converged" in md and "123" in md
@@ -387,3 +406,17 @@ def test_the_live_chart_counts_ipopt_iterations_over_stages_not_events():
         Session._ipopt_count(s, {"guess": g, "stage": st, "iteration": it}) for g, st, it in events
     ]
     assert xs == [0, 5, 9, 9, 12, 14, 19]
+
+
+def test_chart_series_are_told_apart_beyond_the_palette():
+    """A.2's environment chart has 13 contacts: the colours repeated after 7, and the "now"
+    marker was nearly the palette's orange."""
+    from web.app import _series
+    from web.plots import Panel
+
+    names = [f"O.{i}-e{i}" for i in range(13)]
+    panel = Panel("environment", "env", np.linspace(0, 1, 3), {n: np.zeros(3) for n in names})
+    series = _series(panel)
+    looks = [(s["stroke"], tuple(s.get("dash") or ())) for s in series[1:-1]]
+    assert len(set(looks)) == len(names)
+    assert series[-1]["stroke"] not in {s for s, _ in looks}
