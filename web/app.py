@@ -553,6 +553,7 @@ class ViewerApp:
     def url(self) -> str:
         host = self.server.get_host()
         host = "127.0.0.1" if host in ("0.0.0.0", "") else host
+        host = f"[{host}]" if ":" in host else host  # an IPv6 address in a URL
         return f"http://{host}:{self.server.get_port()}/"
 
     def _connect(self, client: viser.ClientHandle) -> None:

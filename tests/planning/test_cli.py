@@ -333,3 +333,79 @@ def test_compile_counts_the_libraries_it_added_when_the_cache_prunes(tmp_path, m
     r = CliRunner().invoke(app, ["compile", "capsule_slide_small"])
     assert r.exit_code == 0, r.output
     assert f"{cache}: 3 compiled libraries (3 new)" in r.output.replace("\n", "")
+
+
+def test_plan_writes_its_result_when_the_reader_of_its_report_goes_away(tmp_path):
+    """`ecplan plan ... | head -3`: the report's printing had failed on the closed pipe
+    before the result was written, and the exit code was 1 (rich's answer to it)."""
+    out = tmp_path / "r.json"
+    p = subprocess.Popen(
+        [*ECPLAN, "plan", "disk_push_small", "-o", str(out)],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+    )
+    assert p.stderr is not None
+    p.stderr.readline()  # the report has begun, or the progress line
+    p.stderr.close()
+    assert p.wait(timeout=300) == 0
+    assert json.loads(out.read_text())["report"]["success"]
+
+
+def test_a_listening_address_is_judged_for_what_is_wrong_with_it():
+    """Every bind failure, also of an IPv6 host (an IPv4 socket) or of a host that does not
+    resolve, had been reported as "port ... is in use"."""
+    import socket
+
+    from worker.cli.service_cmds import free_port, port_problem
+
+    assert port_problem("127.0.0.1", free_port()) is None
+    if socket.has_ipv6:
+        with socket.socket(socket.AF_INET6) as s:
+            try:
+                s.bind(("::1", 0))
+                port = s.getsockname()[1]
+            except OSError:
+                port = None
+        if port is not None:
+            assert port_problem("::1", port) is None
+    assert "does not resolve" in port_problem("nosuch.invalid", 8000)
+    assert port_problem("10.99.99.99", 8000) == "10.99.99.99 is not an address of this machine"
+    with socket.socket() as held:
+        held.bind(("127.0.0.1", 0))
+        held.listen()
+        port = held.getsockname()[1]
+        assert port_problem("127.0.0.1", port) == f"port {port} on 127.0.0.1 is in use"
+
+
+def test_serve_and_api_refuse_an_unusable_data_dir_or_busy_port_with_status_2(tmp_path):
+    import socket
+
+    from typer.testing import CliRunner
+
+    from worker.cli import app
+
+    (tmp_path / "afile").write_text("")
+    r = CliRunner().invoke(app, ["serve", "--data-dir", str(tmp_path / "afile")])
+    assert r.exit_code == 2 and "is not a directory" in r.output, r.output  # a traceback
+    with socket.socket() as held:
+        held.bind(("127.0.0.1", 0))
+        held.listen()
+        port = held.getsockname()[1]
+        r = CliRunner().invoke(app, ["api", "--port", str(port)])  # uvicorn's exit 3
+        assert r.exit_code == 2 and f"port {port} on 127.0.0.1 is in use" in r.output
+
+
+def test_compile_refuses_a_scenario_whose_rest_height_puts_a_finger_in_the_object(tmp_path):
+    """The start rule at the rest height (guess.settle) had been a traceback, exit 1."""
+    from typer.testing import CliRunner
+
+    from worker.cli import app
+
+    args = ["compile", "disk_push_small", "--set", "objects.0.pose.y=0.3"]
+    args += ["--set", "manipulators.0.position=[0,0.08]"]
+    env = {"ECPLAN_COMPILE_CACHE": str(tmp_path / "cache")}
+    r = CliRunner().invoke(app, args, env=env)
+    assert r.exit_code == 2, r.output
+    assert "H0 16.5 mm inside object 'O' at the start (at its rest height)" in " ".join(
+        r.output.split()
+    )

@@ -3,6 +3,7 @@ are registered by ``worker.cli.service_cmds`` and ``worker.cli.viewer_cmds``."""
 
 from __future__ import annotations
 
+import contextlib
 import importlib
 import json
 import os
@@ -31,7 +32,18 @@ app = typer.Typer(
     help="ecplan: contact-rich plans.",
     rich_markup_mode="markdown",  # a docstring's paragraphs are reflowed, not broken at its lines
 )
-console = Console(stderr=True)
+
+
+class _Console(Console):
+    def on_broken_pipe(self) -> None:
+        """The reader went away (``| head``): print nothing more and go on, so that what the
+        command does (``plan`` writes its result) and its exit code do not depend on the
+        pipe. (rich's own answer is exit 1.)"""
+        self.quiet = True
+        _mute_closed_pipes()
+
+
+console = _Console(stderr=True)
 
 EXIT_OK, EXIT_INVALID, EXIT_NOT_CONVERGED = 0, 2, 3
 EXIT_INTERRUPTED = 130  # Ctrl-C, as a shell reports a process that SIGINT ended
@@ -128,12 +140,18 @@ def scenario_errors_exit(exc: Exception) -> NoReturn:
 
 def load_or_exit(scenario: str, set_: list[str] | None):  # noqa: ANN202 - a Scenario, imported lazily
     """The scenario with the ``--set key=value`` overrides (values as JSON where they parse);
-    exits with EXIT_INVALID and the problems if it is invalid or unknown."""
+    exits with EXIT_INVALID and the problems if it is invalid or unknown, or its objects'
+    rest heights are (``guess.settle``: for ``compile`` and ``serve --precompile`` too,
+    before anything starts)."""
+    from worker.planning.guess import settle
     from worker.planning.library import load_scenario, parse_overrides
     from worker.planning.scenario import ScenarioError
 
     try:
-        return load_scenario(scenario, parse_overrides(set_ or []))
+        sc = load_scenario(scenario, parse_overrides(set_ or []))
+        if sc.contact_model.type == "penalty":
+            settle(sc)  # what the start heights tell (the engine settles again): up front
+        return sc
     except ScenarioError as exc:
         scenario_errors_exit(exc)
     except KeyError as exc:
@@ -243,16 +261,25 @@ def plan(
         kept = "kept as it was" if out.exists() else "not written"
         console.print(f"[red]interrupted: the solve stopped; {out} {kept}[/red]")
         raise typer.Exit(EXIT_INTERRUPTED) from None
-    if not quiet:
-        _print_report(result)
-    try:
+    try:  # before the report: its reader may be gone (`| head`), the solve is done
         write_atomically(out, result.model_dump_json())
     except OSError as exc:
         console.print(f"[red]cannot write the result to {out}: {exc.strerror or exc}[/red]")
         raise typer.Exit(EXIT_INVALID) from None
+    if not quiet:
+        _print_report(result)
     console.print(f"result written to {out}")
     ok = result.report.success and result.checks.passed
     raise typer.Exit(EXIT_OK if ok else EXIT_NOT_CONVERGED)
+
+
+def _mute_closed_pipes() -> None:
+    """stdout and stderr to /dev/null, so that Python's flush at exit does not fail again on
+    the closed pipe (and turn the exit code into 1)."""
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    for stream in (sys.stdout, sys.stderr):
+        with contextlib.suppress(OSError, ValueError):
+            os.dup2(devnull, stream.fileno())
 
 
 def _solve_for_plan(sc: Scenario, quiet: bool, processes: int) -> PlanResult:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import errno
 import importlib.util
 import os
 import shutil
@@ -26,15 +27,26 @@ def free_port(host: str = "127.0.0.1") -> int:
         return s.getsockname()[1]
 
 
-def port_taken(host: str, port: int) -> bool:
-    """Whether something listens on ``host:port`` already (a bind as uvicorn's fails)."""
-    with socket.socket() as s:
+def port_problem(host: str, port: int) -> str | None:
+    """Why ``host:port`` cannot be listened on (a bind as uvicorn's would fail), or None:
+    the port in use, a host that does not resolve or is not this machine's. IPv6 hosts
+    (``::1``) are bound as IPv6 (an IPv4 socket had called every one of them "in use")."""
+    try:
+        infos = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM, flags=socket.AI_PASSIVE)
+    except socket.gaierror as exc:
+        return f"host {host!r} does not resolve ({exc.strerror})"
+    family, kind, proto, _, address = infos[0]
+    with socket.socket(family, kind, proto) as s:
         s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         try:
-            s.bind((host, port))
-        except OSError:
-            return True
-    return False
+            s.bind(address)
+        except OSError as exc:
+            if exc.errno == errno.EADDRINUSE:
+                return f"port {port} on {host} is in use"
+            if exc.errno == errno.EADDRNOTAVAIL:
+                return f"{host} is not an address of this machine"
+            return f"cannot listen on {host}:{port} ({exc.strerror or exc})"
+    return None
 
 
 def worker_argv(concurrency: int, name: str, loglevel: str = "info") -> list[str]:
@@ -167,6 +179,10 @@ def register(app: typer.Typer) -> None:
     ) -> None:
         """Run the REST API (uvicorn). Configuration: ECPLAN_* environment variables."""
         settings_or_exit(api=True)
+        if why := port_problem(host, port):  # uvicorn's own failure there is exit code 3
+            hint = "choose another (--port)" if "in use" in why else "check --host"
+            typer.echo(f"{why}: {hint}", err=True)
+            raise typer.Exit(2)
         os.execv(sys.executable, api_argv(host, port, log_level))
 
     @app.command()
@@ -250,13 +266,19 @@ def register(app: typer.Typer) -> None:
             typer.echo(f"--port and --viewer-port are both {port}", err=True)
             raise typer.Exit(2)
         for p, what, option in wanted:
-            if port_taken(host, p):
-                typer.echo(
-                    f"port {p} on {host} for {what} is in use: choose another ({option})", err=True
-                )
+            if why := port_problem(host, p):
+                hint = f"choose another ({option})" if "in use" in why else "check --host"
+                typer.echo(f"{why}, for {what}: {hint}", err=True)
                 raise typer.Exit(2)
         data_dir = data_dir.resolve()
-        data_dir.mkdir(parents=True, exist_ok=True)
+        try:
+            data_dir.mkdir(parents=True, exist_ok=True)
+            (data_dir / "logs").mkdir(exist_ok=True)
+        except OSError as exc:
+            existing = next(d for d in (data_dir, *data_dir.parents) if d.exists())
+            why = f"{existing} is not a directory" if existing.is_file() else exc.strerror
+            typer.echo(f"--data-dir {data_dir}: cannot use it ({why})", err=True)
+            raise typer.Exit(2) from None
         _stop_on_signals()
         env = dict(os.environ, **THREAD_ENV)
         env.setdefault("ECPLAN_DATA_DIR", str(data_dir))

@@ -40,10 +40,11 @@ def load_result(path: Path):  # noqa: ANN202 - PlanResult, imported lazily
 def port_free_or_exit(host: str, port: int) -> None:
     """Exit 2 where ``host:port`` is taken: viser would move to the next free port, and the
     URL printed would be another server's."""
-    from worker.cli.service_cmds import port_taken
+    from worker.cli.service_cmds import port_problem
 
-    if port_taken(host, port):
-        typer.echo(f"port {port} on {host} is in use: choose another (--port)", err=True)
+    if why := port_problem(host, port):
+        hint = "choose another (--port)" if "in use" in why else "check --host"
+        typer.echo(f"{why}: {hint}", err=True)
         raise typer.Exit(2)
 
 
