@@ -693,3 +693,16 @@ def test_a_resting_object_starts_each_soft_stage_at_rest_under_that_stages_sprin
     assert res.report.success and res.checks.passed, res.report.message
     y = np.array(res.body("B").q)[:, 1]
     assert np.ptp(y) < 1e-4  # at rest throughout
+
+
+def test_a_solve_ipopt_could_not_start_reports_the_violation_of_its_start():
+    """IPOPT ends at once (no linear solver loads) and returns the start with g = 0,
+    unevaluated: the report had said 0 constraint violation for a guess far from feasible."""
+    sc = load_scenario(
+        "disk_push_small",
+        {"solver.linear_solver": "ma27", "solver.ipopt": {"hsllib": "/nonexistent/libhsl.so"}},
+    )
+    r = solve_scenario(sc)
+    assert r.report.status == "Invalid_Option" and not r.report.success
+    assert r.report.max_constraint_violation > 1.0
+    assert max(g.max_violation for g in r.report.constraint_groups) > 1.0

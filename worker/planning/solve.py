@@ -1014,6 +1014,8 @@ class Planner:
                     solvers[keys[i]] = self.solver(callback, *keys[i])
         params = stages[prev][1]
         g = np.array(sol["g"]).ravel()
+        if status in ABORTING:  # IPOPT returned x_0 and g = 0, unevaluated: g at x_0
+            g = np.array(self._g_fun(v, params)).ravel()
         groups = self.constraint_groups(g, v)
         traj = self.tr.decode(v, params)
         costs = [float(c) for c in cost_fun.call([v, params])] if self.tr.cost_terms else []
