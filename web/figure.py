@@ -9,6 +9,7 @@ from typing import Any
 
 import numpy as np
 
+from web.files import make_parent
 from web.plots import paper_panels
 from web.scene import (
     EDGE_COLOR,
@@ -149,6 +150,7 @@ def render_figure(result: PlanResult, output: Path, frames: int = 5, dpi: int = 
         raise ValueError(f"frames must be in [1, {MAX_FRAMES}], not {frames}")
     if not MIN_DPI <= dpi <= MAX_DPI:
         raise ValueError(f"dpi must be in [{MIN_DPI}, {MAX_DPI}], not {dpi}")
+    make_parent(output)  # before drawing
     model = SceneModel.from_result(result)
     panels = paper_panels(result.trajectory)
     fig = plt.figure(figsize=(max(3.0 * frames, 12.0), 8.0), constrained_layout=True)
@@ -182,7 +184,6 @@ def render_figure(result: PlanResult, output: Path, frames: int = 5, dpi: int = 
         f"{'passed' if result.checks.passed else 'FAILED'}",
         fontsize=10,
     )
-    output.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(output, dpi=dpi)
     plt.close(fig)
     return output

@@ -110,6 +110,31 @@ def test_figure_refuses_what_it_cannot_draw_or_write_before_drawing(result_file,
     assert Image.open(tmp_path / "fig.png").format == "PNG"  # the file it names
 
 
+def test_figure_and_export_under_a_file_name_the_file_in_the_way(result_file, tmp_path):
+    """mkdir's "File exists" had been the message, of a path that does not exist."""
+    (tmp_path / "afile").write_text("")
+    for cmd in (["figure", str(result_file), "-o"], ["view", str(result_file), "--export"]):
+        out = tmp_path / "afile" / ("fig.png" if cmd[0] == "figure" else "plan.html")
+        r = CliRunner().invoke(cli, [*cmd, str(out)])
+        assert r.exit_code == 2, r.output
+        assert f"cannot write {out}: {tmp_path / 'afile'} is not a directory" in r.output
+
+
+def test_an_export_replaces_the_last_whole_or_not_at_all(tmp_path, monkeypatch):
+    from web import files
+
+    out = tmp_path / "plan.html"
+    out.write_text("the last export")
+
+    def fail(*_a, **_k):  # noqa: ANN002, ANN003
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(files.os, "replace", fail)
+    with pytest.raises(OSError):
+        files.write_replacing(out, b"<html>half")
+    assert out.read_text() == "the last export" and list(tmp_path.iterdir()) == [out]
+
+
 def test_cli_rejects_a_file_that_is_not_a_result(tmp_path):
     bad = tmp_path / "bad.json"
     bad.write_text('{"hello": 1}')
