@@ -713,3 +713,48 @@ def test_a_heavy_object_beside_the_task_object_rests_on_its_edge():
     assert r.report.success and r.checks.passed, r.problem()
     d = np.asarray(r.body("D").q)
     assert np.abs(d - d[0]).max() < 1e-3  # it stays where it rests
+
+
+def _ramp_slide(radius: float) -> dict:
+    """A disk at rest on a 30-degree ramp, mu = 0.1 < tan 30: it slides down from the start
+    (N = 20, T = 0.4 s, no hands)."""
+    import math
+
+    a = math.radians(30.0)
+    down = (math.cos(a), -math.sin(a))
+    normal = (math.sin(a), math.cos(a))
+    top = (-0.5 * down[0], -0.5 * down[1])
+    end = (1.5 * down[0], 1.5 * down[1])
+    x, y = radius * normal[0] + 0.1 * down[0], radius * normal[1] + 0.1 * down[1]
+    return {
+        "name": f"ramp_slide_{radius:g}",
+        "environment": {"segments": [{"name": "ramp", "a": list(top), "b": list(end)}]},
+        "objects": [{"name": "O", "radius": radius, "mass": 0.2, "pose": {"x": x, "y": y}}],
+        "contacts": {"default_mu": 0.1},
+        "contact_model": {"type": "time_stepping"},
+        "horizon": {"T": 0.4, "N": 20},
+        "task": {"object": "O", "terminal": {"zero_velocity": False}},
+        "solver": {"tol": 1e-8, "max_iter": 500},
+    }
+
+
+@pytest.mark.parametrize("radius, restarted", [(0.2, False), (0.5, True)])
+def test_a_relaxation_stage_that_fails_runs_again_with_a_smaller_barrier(radius, restarted):
+    """Sliding down a ramp, a 0.2 m disk ended Infeasible_Problem_Detected at sigma = 1e-4
+    (the warm stages' barrier starts at sigma's size), a 0.5 m one also from the smaller
+    barrier there (the earlier stages' point): the stage runs again from PATIENT_MU_INIT,
+    then the whole relaxation if need be. The plan is the physics': a = g (sin - mu cos)."""
+    import math
+
+    from worker.planning import solve_scenario
+
+    r = solve_scenario(_ramp_slide(radius))
+    names = [s.name for s in r.report.stages]
+    assert r.report.success and r.checks.passed, (names, r.report.message)
+    assert any(n.endswith("/patient") for n in names)
+    assert ("sigma=1e-03/patient" in names) == restarted
+    a = math.radians(30.0)
+    v = np.asarray(r.body("O").v)
+    speed = np.hypot(v[:, 0], v[:, 1])
+    accel = np.diff(speed) / np.diff(r.trajectory.t)
+    assert accel[2:] == pytest.approx(9.81 * (math.sin(a) - 0.1 * math.cos(a)), rel=1e-3)

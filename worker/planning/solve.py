@@ -59,6 +59,11 @@ COMPILE_FIRST_MAX = 20_000
 NOT_STARTED = frozenset(
     {"Invalid_Option", "Invalid_Problem_Definition", "Not_Enough_Degrees_Of_Freedom"}
 )
+PATIENT_MU_INIT = 1e-6  # IPOPT's mu_init when a failed warm relaxation stage runs again
+# the failures that run again so: IPOPT lost its way (not a budget of iterations or time)
+PATIENT_STATUSES = frozenset(
+    {"Infeasible_Problem_Detected", "Restoration_Failed", "Error_In_Step_Computation"}
+)
 ABORTING = frozenset({"Invalid_Option", "Insufficient_Memory", "NonIpopt_Exception_Thrown"})
 log = logging.getLogger(__name__)
 
@@ -440,7 +445,7 @@ class Planner:
             "nlp_scaling_method": "gradient-based",
             "sb": "yes",
         }
-        if mode == "warm":
+        if mode in ("warm", "patient"):
             ipopt.update(
                 {
                     "warm_start_init_point": "yes",
@@ -462,7 +467,10 @@ class Planner:
             )
         ipopt.update(self.tr.ipopt_options())  # model-specific
         ipopt.update(s.ipopt)
-        ipopt.update(s.stage_ipopt(mode, fine=bool(s.coarser_grids(self.tr.N))))
+        kind = "warm" if mode == "patient" else mode
+        ipopt.update(s.stage_ipopt(kind, fine=bool(s.coarser_grids(self.tr.N))))
+        if mode == "patient":  # a failed warm stage once more: a barrier closer to 0
+            ipopt["mu_init"] = min(float(ipopt.get("mu_init", PATIENT_MU_INIT)), PATIENT_MU_INIT)
         if s.max_wall_time_s:
             ipopt["max_wall_time"] = s.max_wall_time_s
         return ipopt
@@ -898,6 +906,10 @@ class Planner:
         rescue = self.tr.rescue_stage()
         last_good = None  # (v, lam_g, lam_x) of the latest stage that succeeded
         retried = -1  # the index of the final stage's second run, if it had one
+        patient = -1  # the index of a failed relaxation stage's second run (PATIENT_MU_INIT)
+        restarted = False  # the relaxation run again from its first stage's point, patiently
+        first_good = None  # (v, lam_g, lam_x) of the first stage, if it succeeded
+        planned = (list(stages), list(keys))  # the stages as first planned
         # the start of the stage just run, if it was the fine grid's first with the resampled
         # plan's clear pairs fixed (relaxation.fix_resampled_ratio), to run it again with
         # every pair relaxed if it fails; and the index of that second run
@@ -948,7 +960,8 @@ class Planner:
                 totals["iterations"] += iters
                 totals["t_eval"] += sum(float(st.get(f"t_wall_{k}", 0.0)) for k in EVAL_STATS)
                 totals["t_ipopt"] += float(st.get("t_wall_total", time.perf_counter() - t0))
-                rerun = "/again" if i == retried else "/relaxed" if i == relaxed else ""
+                rerun = {retried: "/again", relaxed: "/relaxed"}.get(i, "")
+                rerun = rerun or ("/patient" if keys[i][0] == "patient" else "")
                 stage_reports.append(
                     HomotopyStage(
                         index=stage_offset + i,
@@ -981,6 +994,11 @@ class Planner:
                     hooks.clear()
                 if success:
                     last_good = (v, lam_g, lam_x)
+                    if i == 1:
+                        first_good = last_good
+                    if i - 1 == patient:  # the rest of the relaxation from the smaller barrier
+                        later = [("patient", f) if m == "warm" else (m, f) for m, f in keys[i:]]
+                        keys = [*keys[:i], *later]
                 elif fixed_start is not None:
                     # the fine grid's first stage failed with the resampled plan's modes
                     # fixed (a mode change the fine grid moves): once more from the same
@@ -1002,9 +1020,41 @@ class Planner:
                     # barrier.
                     retried = i
                     stages, keys = [*stages, stages[-1]], [*keys, ("warm", True)]
+                elif (
+                    rescue is not None
+                    and stages[i - 1] is not rescue
+                    and keys[i - 1][0] == "warm"
+                    and status in PATIENT_STATUSES
+                    and last_good is not None
+                ):
+                    # a relaxation stage that failed from the last one's point: once more from
+                    # there with the barrier started at PATIENT_MU_INIT instead of the warm
+                    # stages' 1e-4. At a σ of 1e-4 that barrier is σ's size, and IPOPT left
+                    # the warm start for a corner it could not leave (a disk sliding down a
+                    # ramp, r = 0.2 m: Infeasible_Problem_Detected, then the polish too).
+                    # No stage of the bundled scenarios fails: their paths are unchanged.
+                    patient = i
+                    v, lam_g, lam_x = last_good
+                    stages = [*stages[:i], stages[i - 1], *stages[i:]]
+                    keys = [*keys[:i], ("patient", keys[i - 1][1]), *keys[i:]]
+                elif (
+                    keys[i - 1][0] == "patient"
+                    and status in PATIENT_STATUSES
+                    and not restarted
+                    and first_good is not None
+                    and len(planned[0]) > 2
+                ):
+                    # it failed again: the point the earlier stages left is the trouble (their
+                    # barrier started at 1e-4 too). The whole relaxation once more, from the
+                    # first stage's point, every warm stage from PATIENT_MU_INIT (a disk of
+                    # r = 0.5 m sliding down a ramp solved so; and r = 1 m on N = 40)
+                    restarted, patient = True, i
+                    v, lam_g, lam_x = first_good
+                    again = [("patient", f) if m == "warm" else (m, f) for m, f in planned[1][1:]]
+                    stages, keys = [*stages[:i], *planned[0][1:]], [*keys[:i], *again]
                 elif rescue is not None and stages[-1] is not rescue:
-                    # e.g. a relaxation stage that failed: the rescue stage (polishing) from the
-                    # latest good point replaces the rest of the homotopy
+                    # e.g. a relaxation stage that failed (twice): the rescue stage (polishing)
+                    # from the latest good point replaces the rest of the homotopy
                     if last_good is not None:
                         v, lam_g, lam_x = last_good
                     stages, keys = [*stages[:i], rescue], [*keys[:i], ("warm", True)]
