@@ -289,8 +289,10 @@ class SceneModel:
                     )
                 )
             # Rotation mark: a spoke from the centre to the rim along the body's x axis.
+            # (light on a filled disk; a capsule is an outline on the white page: its colour)
             spoke = np.array([[[0.0, 0.0, Z_MARK], [0.95 * r, 0.0, Z_MARK]]], dtype=np.float32)
-            out.append(StaticNode(f"/objects/{name}/mark", "mark", MARK_COLOR, {"points": spoke}))
+            mark = OBJECT_COLOR if obj.type == "capsule" else MARK_COLOR
+            out.append(StaticNode(f"/objects/{name}/mark", "mark", mark, {"points": spoke}))
             path = np.column_stack([self.coordinate(name, "x"), self.coordinate(name, "y")])
             out.append(
                 StaticNode(

@@ -319,6 +319,8 @@ def test_capsule_is_drawn_as_its_outline_in_the_body_frame():
     # closed: the last segment ends where the first starts
     seg = body.geometry["points"]
     np.testing.assert_allclose(seg[-1, 1], seg[0, 0], atol=1e-7)
+    # its rotation mark in the outline's colour: the disks' light one was white on white
+    assert nodes["/objects/O/mark"].color == body.color
 
 
 def test_gripper_fingertips_and_jaws_follow_x_y_psi_w():
