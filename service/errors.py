@@ -18,6 +18,7 @@ from redis.exceptions import TimeoutError as RedisTimeoutError
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from service.body import BodyTooLarge, too_large
+from service.methods import allowed_methods
 from worker.planning.scenario import json_path, merge_union_errors
 
 
@@ -124,6 +125,9 @@ def install(app: FastAPI) -> None:
             # Python's own limits, e.g. an integer of more than 4300 digits
             why = f"the request body is not valid JSON here: {exc.__cause__}"
             return invalid("invalid request", [{"path": "$", "message": why}])
+        if exc.status_code == 405:  # every method of the path, not the first route's only
+            allow = ", ".join(sorted(allowed_methods(request.app, request.scope)))
+            exc = StarletteHTTPException(405, exc.detail, headers={"Allow": allow})
         return await http_exception_handler(request, exc)
 
     @app.exception_handler(RedisError)

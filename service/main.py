@@ -15,6 +15,7 @@ from redis.exceptions import ConnectionError as RedisConnectionError
 from service import errors
 from service.body import BodyLimit
 from service.config import ApiSettings, api_settings
+from service.methods import HeadAsGet
 from service.routers import health, plans, scenarios
 from service.store import JobStore
 from worker.celery_app import make_celery
@@ -77,6 +78,7 @@ def create_app(settings: ApiSettings | None = None) -> FastAPI:
         allow_headers=["*"],
         expose_headers=["Location", "Idempotent-Replayed"],
     )
+    app.add_middleware(HeadAsGet)  # outermost: HEAD is GET everywhere, CORS headers too
     errors.install(app)
     app.include_router(health.router)
     app.include_router(scenarios.router)

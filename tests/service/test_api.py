@@ -475,3 +475,23 @@ def test_result_format_by_accept_header(client, r):
         assert resp.headers["content-type"] == "application/json", accept
     forced = client.get(f"/v1/plans/{job_id}/result?format=json", headers={"Accept": "text/csv"})
     assert forced.headers["content-type"] == "application/json"
+
+
+def test_head_is_get_without_the_body_and_405_names_every_method_of_the_path(client):
+    """HEAD had been 405 on every GET route (/healthz included); a 405's Allow named only
+    the first route matching the path (GET for /v1/plans/{id}, which DELETE serves too)."""
+    got, head = client.get("/healthz"), client.head("/healthz")
+    assert head.status_code == 200 and head.content == b""
+    assert head.headers["content-length"] == got.headers["content-length"]
+    job = client.post("/v1/plans", json=SMALL).json()["id"]
+    assert client.head(f"/v1/plans/{job}").status_code == 200
+    assert client.head("/v1/plans/nope").status_code == 404
+    # an event stream does not end: its HEAD answers with the stream's headers, at once
+    events = client.head(f"/v1/plans/{job}/events")
+    assert events.status_code == 200 and events.content == b""
+    assert events.headers["content-type"].startswith("text/event-stream")
+    assert client.app.state.event_streams == 0  # its stream slot given back
+    put = client.put(f"/v1/plans/{job}")
+    assert put.status_code == 405
+    assert put.headers["allow"] == "DELETE, GET, HEAD"
+    assert client.put("/v1/plans").headers["allow"] == "GET, HEAD, POST"
