@@ -14,6 +14,7 @@ from fastapi import APIRouter, Depends, Header, HTTPException, Query, Request, R
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse, PlainTextResponse
 from fastapi.sse import EventSourceResponse, ServerSentEvent
+from pydantic import ValidationError
 from redis.exceptions import RedisError
 
 from service.config import ApiSettings
@@ -35,6 +36,7 @@ from worker.planning.scenario import (
     IPOPT_FIELDS,
     Scenario,
     ScenarioError,
+    json_path,
     merge_overrides,
     parse_scenario,
 )
@@ -288,7 +290,17 @@ async def get_result(
             detail += f": {job['error']}"
         return JSONResponse({"detail": detail, "state": state}, 409)
     if format == "csv":
-        text = result_csv(PlanResult.model_validate_json(raw))
+        try:  # the stored JSON is served as it is; its CSV needs this server's contract
+            parsed = PlanResult.model_validate_json(raw)
+        except ValidationError as exc:
+            errors = [{"path": json_path(e["loc"]), "message": e["msg"]} for e in exc.errors()]
+            return invalid(
+                "the stored result does not validate with this server's contract: its JSON "
+                "is served as it is (format=json), not as CSV",
+                errors[:20],
+                409,
+            )
+        text = result_csv(parsed)
         return PlainTextResponse(
             text,
             media_type="text/csv",

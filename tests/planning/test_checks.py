@@ -191,6 +191,32 @@ def test_reported_contact_values_must_be_the_plans_own(push, slide):
             lambda d: d["trajectory"]["bodies"][0].update(kind="capsule"),
             "trajectory.bodies[0].kind (O) is capsule; it is a disk",
         ),
+        (  # relabelled: every check passed, the CSV put x under O.y
+            "push",
+            lambda d: d["trajectory"]["bodies"][0].update(coordinates=["y", "x", "theta"]),
+            "trajectory.bodies[0].coordinates (O) are ['y', 'x', 'theta']; a disk's are",
+        ),
+        (  # short rows: ecplan check's IndexError
+            "push",
+            lambda d: d["trajectory"]["bodies"][0].update(
+                coordinates=["x", "y"],
+                q=[row[:2] for row in d["trajectory"]["bodies"][0]["q"]],
+                v=[row[:2] for row in d["trajectory"]["bodies"][0]["v"]],
+            ),
+            "trajectory.bodies[0].coordinates (O) are ['x', 'y']; a disk's are",
+        ),
+        (
+            "push",
+            lambda d: d["trajectory"]["suggested"][0].update(object="Z"),
+            "trajectory.suggested[0].object is 'Z', not an object of the scenario",
+        ),
+        (
+            "push",
+            lambda d: d["trajectory"]["suggested"][0].update(
+                values=d["trajectory"]["suggested"][0]["values"][:3]
+            ),
+            "trajectory.suggested[0].values (O.x) must hold 21 values",
+        ),
     ],
 )
 def test_a_result_whose_records_do_not_fit_its_scenario_is_refused(request, which, edit, message):
@@ -227,3 +253,18 @@ def test_time_stepping_contacts_are_sampled_over_the_steps_velocity_is(slide):
     mid = 0.5 * (t[1] + t[2])
     assert slide.sample_contact(c.name, mid, "normal") == c.normal[1]
     assert slide.sample_contact(c.name, t[0], "normal") == c.normal[0]  # the first step
+
+
+def test_a_time_stepping_hands_u_is_checked_against_its_velocities():
+    """u (Δv/h of a velocity-controlled hand) was never read: u of 1000 m/s² against a
+    bound of 5, or any other, passed every check and went into the CSV."""
+    sc = load_scenario("disk_push_small").model_dump(mode="json")
+    sc["objects"][0]["rest_on"] = []
+    sc.update(contact_model={"type": "time_stepping"}, horizon={"T": 2.0, "N": 10})
+    sc["cost"] = [c for c in sc["cost"] if c["kind"] != "contact_force_rate"]
+    r = solve_scenario(sc)
+    assert _items(r.checks)["hand_controls"].value < 1e-9
+    bad = _edited(r, lambda d: d["trajectory"]["bodies"][1]["u"].__setitem__(3, [1000, -1000]))
+    edited = PlanResult.model_validate(bad)
+    item = _items(check_result(edited.scenario, edited.trajectory))["hand_controls"]
+    assert not item.passed and item.value > 50

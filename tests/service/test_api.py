@@ -495,3 +495,24 @@ def test_head_is_get_without_the_body_and_405_names_every_method_of_the_path(cli
     assert put.status_code == 405
     assert put.headers["allow"] == "DELETE, GET, HEAD"
     assert client.put("/v1/plans").headers["allow"] == "GET, HEAD, POST"
+
+
+def test_a_stored_result_outside_this_servers_contract_is_409_as_csv_not_500(client, r):
+    """A result a newer or older worker wrote (results live a week): its JSON is served as
+    it is, and its CSV had been a 500 with a ValidationError in the log."""
+    job_id = client.post("/v1/plans", json=SMALL).json()["id"]
+    from worker.planning import solve_scenario
+    from worker.planning.library import load_scenario
+
+    data = json.loads(
+        solve_scenario(load_scenario("disk_push_small", {"horizon.N": 10})).model_dump_json()
+    )
+    data["report"]["new_field"] = 1
+    r.set(jobs.result_key(job_id), json.dumps(data))
+    r.hset(jobs.job_key(job_id), "state", "succeeded")
+    assert client.get(f"/v1/plans/{job_id}/result").json()["report"]["new_field"] == 1
+    resp = client.get(f"/v1/plans/{job_id}/result?format=csv")
+    assert resp.status_code == 409, resp.text
+    body = resp.json()
+    assert "does not validate with this server's contract" in body["detail"]
+    assert body["errors"][0]["path"] == "report.new_field"

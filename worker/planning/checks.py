@@ -630,9 +630,13 @@ def check_time_stepping(sc: Scenario, traj: Trajectory) -> Checks:
     )
 
     bviol = _position_box_excess(sc, q)
+    controls = 0.0  # a hand's reported u against the Δv/h it stands for
     for name, spec in hands.items():
         qq, vv = q[name], v[name]
         acc = np.diff(vv, axis=0) / h[:, None]
+        if bodies[name].u:
+            u = np.asarray(bodies[name].u, float)
+            controls = max(controls, float(np.max(np.abs(u - acc))) / float(np.hypot(*g) or 9.81))
         if spec.type == "parallel_gripper":
             vmax = [spec.max_velocity] * 2 + [spec.max_angular_velocity, spec.max_opening_velocity]
             amax = [spec.max_acceleration] * 2 + [
@@ -656,6 +660,14 @@ def check_time_stepping(sc: Scenario, traj: Trajectory) -> Checks:
             bviol,
             TOL_BOUNDS,
             "positions, velocities (m/s), accelerations times h",
+        )
+    )
+    items.append(
+        _item(
+            "hand_controls",
+            controls,
+            TOL_TS_RESIDUAL,
+            "each hand's u against Δv/h of its velocities, relative to g",
         )
     )
     items += _clearance_items(sc, q)

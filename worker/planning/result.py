@@ -27,7 +27,7 @@ from pydantic import (
     model_validator,
 )
 
-from worker.planning.scenario import Scenario
+from worker.planning.scenario import COORDS, Scenario
 
 RESULT_SCHEMA_VERSION = 1
 
@@ -303,9 +303,23 @@ def trajectory_problems(sc: Scenario, traj: Trajectory) -> list[str]:
             out.append(
                 f"trajectory.bodies[{i}].kind ({b.name}) is {b.kind}; it is a {kinds[b.name]}"
             )
+        elif b.name in kinds and b.coordinates != COORDS[kinds[b.name]]:
+            # the checks read q by position: x, y, theta of an object (a relabelled or
+            # short row had passed, or crashed them)
+            out.append(
+                f"trajectory.bodies[{i}].coordinates ({b.name}) are {b.coordinates}; a "
+                f"{kinds[b.name]}'s are {COORDS[kinds[b.name]]}"
+            )
         if not time_stepping and kinds.get(b.name) in HANDS and not b.u:
             # the penalty model's controls: its dynamics and bounds are checked on them
             out.append(f"trajectory.bodies[{i}].u ({b.name}) is missing: a hand's accelerations")
+    objects = {o.name for o in sc.objects}
+    for i, sg in enumerate(traj.suggested):
+        where = f"trajectory.suggested[{i}]"
+        if sg.object not in objects:
+            out.append(f"{where}.object is {sg.object!r}, not an object of the scenario")
+        if len(sg.values) != N + 1:
+            out.append(f"{where}.values ({sg.object}.{sg.component}) must hold {N + 1} values")
     points = {p.name: p for p in sc.contact_points()}
     have = [c.name for c in traj.contacts]
     if sorted(have) != sorted(points):
