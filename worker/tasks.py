@@ -264,8 +264,17 @@ def run_job(job_id: str, worker_name: str, settings: CommonSettings | None = Non
 
         scenario = parse_scenario(json.loads(rec["scenario"]))
         wall = scenario.solver.max_wall_time_s
-        scenario.solver.max_wall_time_s = min(wall or time_limit, time_limit)
-        result = solve_scenario(scenario, on_iteration=reporter)
+        # the job's limit bounds each IPOPT call too, in a copy: the result keeps the
+        # scenario as submitted (a re-solve of it had inherited the job's 2.5 s)
+        solved = scenario.model_copy(
+            update={
+                "solver": scenario.solver.model_copy(
+                    update={"max_wall_time_s": min(wall or time_limit, time_limit)}
+                )
+            }
+        )
+        result = solve_scenario(solved, on_iteration=reporter)
+        result.scenario.solver.max_wall_time_s = wall
     except SoftTimeLimitExceeded:
         reporter.timed_out = True
         result = None

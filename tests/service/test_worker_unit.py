@@ -369,3 +369,15 @@ def test_result_files_older_than_the_ttl_are_swept(settings, tmp_path):
     assert tasks.sweep_results(disk, now) == 1
     assert not old.exists() and new.exists()
     assert tasks.sweep_results(settings, now) == 0  # results in Redis expire there
+
+
+def test_the_results_scenario_keeps_the_submitted_wall_time(client, r, settings):
+    """The job's time limit was written into the scenario the result keeps, as
+    solver.max_wall_time_s: a re-solve of result.scenario inherited the job's limit."""
+    body = {"scenario": "disk_push_small", "overrides": {"horizon.N": 10}, "time_limit_s": 60}
+    job_id = client.post("/v1/plans", json=body).json()["id"]
+    assert tasks.run_job(job_id, "w@x", settings) == "succeeded"
+    result = client.get(f"/v1/plans/{job_id}/result").json()
+    submitted = client.get(f"/v1/plans/{job_id}/scenario").json()
+    assert result["scenario"]["solver"]["max_wall_time_s"] is None
+    assert result["scenario"]["solver"] == submitted["solver"]
