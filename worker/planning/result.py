@@ -216,16 +216,35 @@ class ContactTrajectory(Model):
     b: str
     kind: Literal["finger", "environment"]
     mu: Real
-    quantity: Literal["force", "impulse"] = "force"
-    normal: list[Real] = Field(description="Normal force per interval (N values).")
-    tangential: list[Real] = Field(description="Tangential force per interval.")
-    gap: list[Real] = Field(description="Normal gap at the interval's midpoint.")
-    sliding_velocity: list[Real] = Field(description="Tangential relative velocity, midpoint.")
+    quantity: Literal["force", "impulse"] = Field(
+        "force",
+        description="What normal and tangential hold: 'force' (N; penalty model, per interval "
+        "k its midpoint's, eq. 7) or 'impulse' (N s; time stepping, per step k the impulse "
+        "λ_{k+1} over (t_k, t_{k+1}], the geometry at q_{k+1}).",
+    )
+    normal: list[Real] = Field(
+        description="Normal force (N) or impulse (N s) per interval, N values, >= 0."
+    )
+    tangential: list[Real] = Field(
+        description="Tangential force or impulse per interval along the tangent "
+        "t = (-n_y, n_x), n the normal_direction."
+    )
+    gap: list[Real] = Field(
+        description="Normal gap (m, negative: penetration) per interval: at its midpoint "
+        "(penalty) or at q_{k+1} (time stepping)."
+    )
+    sliding_velocity: list[Real] = Field(
+        description="ġ_T (m/s) per interval, where gap is taken: the velocity of the other "
+        "body's contact point relative to the object's material point, along t."
+    )
     point: list[list[Real]] = Field(
-        default_factory=list, description="Contact point on the object at the midpoint, N x 2."
+        default_factory=list,
+        description="Contact point on the object per interval, where gap is taken, N x 2.",
     )
     normal_direction: list[list[Real]] = Field(
-        default_factory=list, description="Unit normal (force on the object), N x 2."
+        default_factory=list,
+        description="Unit normal per interval, the direction of the normal force on the object "
+        "(into it), N x 2.",
     )
     tangential_pm: list[list[Real]] = Field(
         default_factory=list,
