@@ -591,6 +591,8 @@ def test_a_stop_during_a_later_guess_returns_the_best_plan_before_it():
     assert rep.chosen_guess == 0 and rep.success and rep.status == "Solve_Succeeded"
     assert rep.objective == rep.guesses[0].objective and r.checks.passed
     assert "stopped during guess 1" in rep.message
+    # of the 2 solved, not "of 2" as if two had been asked for
+    assert "guess 0 of the 2 solved of 3 (numbered from 0)" in rep.message
 
 
 def test_guesses_in_processes_give_the_plans_of_guesses_in_turn():

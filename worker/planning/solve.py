@@ -598,8 +598,10 @@ class Planner:
         best = stops[-1] if stops and not n_ok else best_guess(outcomes)
         res = results[best]
         during = " and ".join(str(k) for k in stops)
+        asked, n = self.scenario.solver.guesses, len(outcomes)
+        solved = f"{n}" if n == asked else f"the {n} solved of {asked} (numbered from 0)"
         message = (
-            f"{res.report.message}; guess {best} of {len(outcomes)} "
+            f"{res.report.message}; guess {best} of {solved} "
             f"({n_ok} converged with every check passing"
             + (f"; stopped during guess {during})" if stops else ")")
         )
