@@ -205,6 +205,13 @@ def test_reported_contact_values_must_be_the_plans_own(push, slide):
             ),
             "trajectory.bodies[0].coordinates (O) are ['x', 'y']; a disk's are",
         ),
+        (  # the viewer drew every arrow of a capsule's contacts at one wrong point
+            "slide",
+            lambda d: [
+                c.update(point=[], normal_direction=[]) for c in d["trajectory"]["contacts"]
+            ],
+            "trajectory.contacts[0].point (O.0-floor) must hold 40 values",
+        ),
         (
             "push",
             lambda d: d["trajectory"]["suggested"][0].update(object="Z"),

@@ -344,6 +344,9 @@ def trajectory_problems(sc: Scenario, traj: Trajectory) -> list[str]:
     if sorted(have) != sorted(points):
         out.append(f"trajectory.contacts are {have}; the scenario's contacts are {list(points)}")
     quantity = "impulse" if time_stepping else "force"
+    fingertips = {
+        t for m in sc.manipulators if m.type == "parallel_gripper" for t in m.fingertips()
+    }
     for i, c in enumerate(traj.contacts):
         where = f"trajectory.contacts[{i}]"
         p = points.get(c.name)
@@ -364,10 +367,15 @@ def trajectory_problems(sc: Scenario, traj: Trajectory) -> list[str]:
         for what in ("normal", "tangential", "gap", "sliding_velocity"):
             if len(getattr(c, what)) != N:
                 out.append(f"{where}.{what} ({c.name}) must hold {N} values")
+        # the viewer rebuilds a disk's contact points and normals where a result lacks them,
+        # not a capsule's or a gripper fingertip's (it drew them all at one wrong point)
+        drawn_as_given = p is not None and (p.a in fingertips or _capsule(sc, p))
         for what in ("point", "normal_direction", "tangential_pm", "gamma"):
             values = getattr(c, what)
             # the time-stepping checks need the impulses along ±t and γ; else optional
-            needed = time_stepping and what in ("tangential_pm", "gamma")
+            needed = (time_stepping and what in ("tangential_pm", "gamma")) or (
+                drawn_as_given and what in ("point", "normal_direction")
+            )
             if (values or needed) and len(values) != N:
                 out.append(f"{where}.{what} ({c.name}) must hold {N} values")
         for what, width in (("point", 2), ("normal_direction", 2), ("tangential_pm", 2)):
@@ -377,6 +385,11 @@ def trajectory_problems(sc: Scenario, traj: Trajectory) -> list[str]:
 
 
 HANDS = ("point_finger", "parallel_gripper")
+
+
+def _capsule(sc: Scenario, p: Any) -> bool:  # p: a Scenario.contact_points() entry
+    obj = p.b if p.kind == "finger" else p.a
+    return any(o.name == obj and o.type == "capsule" for o in sc.objects)
 
 
 CONTACT_SAMPLES = ("normal", "tangential", "gap", "sliding_velocity")
