@@ -758,3 +758,24 @@ def test_a_relaxation_stage_that_fails_runs_again_with_a_smaller_barrier(radius,
     speed = np.hypot(v[:, 0], v[:, 1])
     accel = np.diff(speed) / np.diff(r.trajectory.t)
     assert accel[2:] == pytest.approx(9.81 * (math.sin(a) - 0.1 * math.cos(a)), rel=1e-3)
+
+
+def test_a_failed_first_warm_stage_is_not_run_again_from_the_same_point():
+    """An upright capsule launched sideways (its sigma = 1e-3 stage fails, also patiently):
+    the restart from the first stage's point repeated the patient run just failed, to the
+    same iterations and objective."""
+    d = copy.deepcopy(scenario_dict("capsule_slide_small"))
+    d.update(
+        horizon={"T": 0.5, "N": 40}, task={"object": "O", "terminal": {"zero_velocity": False}}
+    )
+    d["objects"][0].update(pose={"x": 0, "y": 0.09, "theta": 0.0}, velocity={"vx": 0.1})
+    r = solve_scenario(parse_scenario(d))
+    names = [s.name for s in r.report.stages]
+    assert len(names) == len(set(names)), names
+
+
+def test_a_capsule_shorter_than_its_blend_is_refused():
+    """Below 2 mm the two ends' side-to-cap blends (1 mm each) overlap: gaps off by 0.3 mm."""
+    with pytest.raises(ScenarioError) as exc:
+        load_scenario("capsule_slide_small", {"objects.0.half_length": 5e-4})
+    assert exc.value.errors[0]["path"] == "objects[0].half_length"

@@ -283,7 +283,13 @@ class CapsuleObject(Model):
 
     type: Literal["capsule"] = "capsule"
     name: str = Field("O", min_length=1, max_length=32)
-    half_length: float = Field(gt=0, le=10)
+    half_length: float = Field(
+        ge=2e-3,  # twice the side-to-cap blend (geometry.CAPSULE_BLEND, 1 mm): below it the
+        # two ends' blends overlap and a fingertip's gap is off by up to a third of a mm
+        le=10,
+        description="Half the distance between the end caps' centres, m (at least 2 mm; a "
+        "shorter capsule is a disk).",
+    )
     radius: float = Field(gt=0, le=10)
     mass: float = Field(gt=0, le=1e4)
     inertia: float | None = Field(None, gt=0, description="Default: uniform planar capsule.")

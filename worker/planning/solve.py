@@ -1044,6 +1044,7 @@ class Planner:
                     and status in PATIENT_STATUSES
                     and not restarted
                     and first_good is not None
+                    and first_good is not last_good  # else the run just failed was this one
                     and len(planned[0]) > 2
                 ):
                     # it failed again: the point the earlier stages left is the trouble (their
