@@ -188,3 +188,10 @@ def test_figure_draws_each_intervals_force_over_the_whole_interval(monkeypatch, 
         x, y = ln.get_xdata(), ln.get_ydata()
         assert x[0] == t[0] and x[-1] == t[-1] and len(x) == len(t)
         assert y[-1] == y[-2]
+
+
+def test_viewer_refuses_an_api_that_is_not_a_url():
+    """It had started, every request of the page failing."""
+    for bad in ("notaurl", "127.0.0.1:8000", "ftp://host"):
+        r = CliRunner().invoke(cli, ["viewer", "--api", bad])
+        assert r.exit_code == 2 and "is not an http(s) URL" in r.output, (bad, r.output)

@@ -60,9 +60,15 @@ def viewer(
     ] = None,
 ) -> None:
     """Serve the viewer page for the API's jobs (live streaming and playback)."""
+    from urllib.parse import urlsplit
+
     from web.app import ViewerApp
     from web.client import ApiClient
 
+    parts = urlsplit(api)
+    if parts.scheme not in ("http", "https") or not parts.hostname:
+        typer.echo(f"--api {api!r} is not an http(s) URL, e.g. http://127.0.0.1:8000", err=True)
+        raise typer.Exit(2)
     port_free_or_exit(host, port)
     app = ViewerApp(host=host, port=port, api=ApiClient(api, api_key=api_key), plan_id=job)
     typer.echo(f"viewer: {app.url}  (API {api})", err=False)
