@@ -267,8 +267,11 @@ def register(app: typer.Typer) -> None:
             raise typer.Exit(2)
         for p, what, option in wanted:
             if why := port_problem(host, p):
-                hint = f"choose another ({option})" if "in use" in why else "check --host"
-                typer.echo(f"{why}, for {what}: {hint}", err=True)
+                if "in use" in why:
+                    why = f"port {p} on {host} for {what} is in use: choose another ({option})"
+                else:
+                    why = f"{why}, for {what}: check --host"
+                typer.echo(why, err=True)
                 raise typer.Exit(2)
         data_dir = data_dir.resolve()
         try:
