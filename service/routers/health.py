@@ -3,13 +3,29 @@
 from __future__ import annotations
 
 import anyio
+from celery import Celery
 from fastapi import APIRouter
+from kombu.exceptions import OperationalError as BrokerError
+from redis.exceptions import ConnectionError as RedisConnectionError
 
 from service.deps import CeleryDep, SettingsDep, StoreDep
 from service.errors import ServiceUnavailable
 from service.schemas import Readiness
 
 router = APIRouter(tags=["health"])
+
+
+def ping_workers(celery: Celery, timeout: float) -> list[dict]:
+    """The workers' replies to Celery's ping. Once more on a broker connection error: the
+    Celery client's pooled connection to a restarted Redis fails its next command
+    ("Connection closed by server"), which had read as the job store down, Redis back."""
+    for again in (False, True):
+        try:
+            return celery.control.ping(timeout=timeout) or []
+        except (RedisConnectionError, BrokerError):
+            if again:
+                raise
+    return []
 
 
 @router.get("/healthz", summary="The API process is alive")
@@ -25,10 +41,7 @@ async def healthz() -> dict[str, str]:
 async def readyz(store: StoreDep, celery: CeleryDep, settings: SettingsDep) -> Readiness:
     await store.ping()  # a RedisError becomes 503
 
-    def ping() -> list[dict]:
-        return celery.control.ping(timeout=settings.worker_ping_timeout_s) or []
-
-    replies = await anyio.to_thread.run_sync(ping)
+    replies = await anyio.to_thread.run_sync(ping_workers, celery, settings.worker_ping_timeout_s)
     workers = sorted(name for reply in replies for name in reply)
     if not workers:
         raise ServiceUnavailable("no worker answering: start one with `ecplan worker`")

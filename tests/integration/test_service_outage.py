@@ -152,3 +152,20 @@ def test_the_apis_redis_client_survives_a_redis_restart(tmp_path: Path):
         assert asyncio.run(ping_across_a_restart())
     finally:
         s.close()
+
+
+def test_the_worker_ping_of_readyz_survives_a_redis_restart(tmp_path: Path):
+    """The Celery client's first ping after a Redis restart raised ConnectionError
+    ("Connection closed by server"): /readyz said the job store was down, Redis back."""
+    from service.routers.health import ping_workers
+
+    s = Stack(tmp_path)
+    try:
+        s.start_redis()
+        app = make_celery(CommonSettings(redis_url=s.redis_url))
+        assert ping_workers(app, 0.3) == []  # no worker, but an answer
+        s.stop_redis()
+        s.start_redis()
+        assert ping_workers(app, 0.3) == []
+    finally:
+        s.close()
