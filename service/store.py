@@ -107,15 +107,18 @@ class JobStore:
             total, ids = len(matching), matching[offset : offset + limit]
         out = []
         stale = []
+        moved = 0  # left the states asked for between the two reads (a job that started)
         for job_id in ids:
             rec = await self.get(job_id)
             if rec is None:  # expired
                 stale.append(job_id)
+            elif states is not None and rec.get("state") not in states:
+                moved += 1
             else:
                 out.append(rec)
         if stale:
             await self.r.zrem(index, *stale)
-        return total - len(stale), out
+        return total - len(stale) - moved, out
 
     async def cancel(self, job_id: str) -> str:
         return await self._cancel(

@@ -516,3 +516,21 @@ def test_a_stored_result_outside_this_servers_contract_is_409_as_csv_not_500(cli
     body = resp.json()
     assert "does not validate with this server's contract" in body["detail"]
     assert body["errors"][0]["path"] == "report.new_field"
+
+
+def test_a_job_that_changes_state_while_a_filtered_page_is_read_is_left_out(client, r, monkeypatch):
+    """The filter read every job's state, then each record again: a job started between the
+    two reads came back in a page of ?state=queued as running."""
+    from service.store import JobStore
+
+    job_id = client.post("/v1/plans", json=SMALL).json()["id"]
+    original = JobStore.get
+
+    async def started_meanwhile(self, jid):  # noqa: ANN001, ANN202
+        r.hset(jobs.job_key(jid), "state", "running")
+        return await original(self, jid)
+
+    monkeypatch.setattr(JobStore, "get", started_meanwhile)
+    page = client.get("/v1/plans?state=queued").json()
+    assert page["items"] == [] and page["total"] == 0, page
+    assert r.hget(jobs.job_key(job_id), "state") == "running"
