@@ -7,6 +7,7 @@ import json
 import logging
 import math
 import os
+import signal
 import socket
 import threading
 import time
@@ -80,6 +81,7 @@ class Reporter:
         self.cancelled = False
         self.timed_out = False
         self.gone = False  # the job's record vanished: the solve stops, nothing is written
+        self.terminated = False  # this process was asked to stop (SIGTERM): the job goes back
         self.progress_script = _script(r, jobs.PROGRESS)
         self.iterations = 0
         self.errors = 0
@@ -94,6 +96,9 @@ class Reporter:
         return {**data, "elapsed_s": round(t - self.t0, 3)}
 
     def __call__(self, info: Any, snapshot: Any = None) -> bool:
+        if TERMINATING.is_set():
+            self.terminated = True
+            return True
         try:
             return self._step(info, snapshot) or self.gone
         except SoftTimeLimitExceeded:
@@ -290,6 +295,8 @@ def run_job(job_id: str, worker_name: str, settings: CommonSettings | None = Non
     finally:
         beat.stop.set()
     reporter.flush()
+    if reporter.terminated or TERMINATING.is_set():
+        return _give_back(r, job_id, s)
     if reporter.gone:
         log.warning(
             "job %s: its record vanished during the solve (expired, or Redis lost its data): "
@@ -357,6 +364,35 @@ def run_job(job_id: str, worker_name: str, settings: CommonSettings | None = Non
     return state
 
 
+# --------------------------------------------------------------------------- SIGTERM
+#: set by SIGTERM in a pool process (``_on_sigterm``): the solve stops at its next iteration
+#: and its job goes back to the queue (``_give_back``)
+TERMINATING = threading.Event()
+
+
+def _on_sigterm(_signum: int, _frame: Any) -> None:
+    """SIGTERM while a job runs in a pool process (a stop of the whole process group:
+    systemd, ``tini -g``, ``killpg``). billiard's own handler there raises SystemExit, which
+    IPOPT took for an exception in its call: the job ended failed with
+    NonIpopt_Exception_Thrown, for good, and the process went on. Now the solve stops at its
+    next iteration and the job is given back (``_give_back``)."""
+    TERMINATING.set()
+
+
+def _give_back(r: redis.Redis, job_id: str, s: CommonSettings) -> str:
+    """The job back to the queue at once, as the reaper gives back a dead worker's (its
+    record released, the task sent again); stays running for the reaper if that fails."""
+    log.warning("job %s: this worker process was asked to stop (SIGTERM): job re-queued", job_id)
+    try:
+        released = _script(r, jobs.RECLAIM)(keys=[jobs.job_key(job_id)], args=[jobs.now(), 0])
+        if released == 1:
+            tl = r.hget(jobs.job_key(job_id), "time_limit_s")
+            send_solve(app, job_id, float(tl or s.time_limit_default_s), s)
+    except Exception:  # the reaper re-queues it once its heartbeat is stale
+        log.exception("job %s: giving it back failed", job_id)
+    return "requeued"
+
+
 def _soft_time_limit_in(exc: BaseException | None) -> bool:
     """Whether Celery's soft time limit is ``exc`` or its cause: raised by the signal inside
     a C extension's call, it surfaces as that call's SystemError ("returned a result with an
@@ -397,6 +433,8 @@ STORE_RETRY_S = 2.0  # between deliveries of a task whose job store is unreachab
 @app.task(name=jobs.TASK_SOLVE, bind=True, acks_late=True, reject_on_worker_lost=True)
 def solve(self: Any, job_id: str) -> dict[str, str]:
     worker_name = self.request.hostname or socket.gethostname()
+    in_main = threading.current_thread() is threading.main_thread()
+    previous = signal.signal(signal.SIGTERM, _on_sigterm) if in_main else None
     try:
         return {"job": job_id, "outcome": run_job(job_id, worker_name)}
     except NotStarted as exc:
@@ -411,6 +449,12 @@ def solve(self: Any, job_id: str) -> dict[str, str]:
         )
         time.sleep(STORE_RETRY_S)
         raise Reject(str(exc), requeue=True) from exc
+    finally:
+        if previous is not None:
+            signal.signal(signal.SIGTERM, previous)
+        # the job given back, the process is the worker's again: in a stop of the whole
+        # group its main process shuts the pool down; a lone SIGTERM leaves it serving
+        TERMINATING.clear()
 
 
 # --------------------------------------------------------------------------- reaper

@@ -169,3 +169,79 @@ def test_the_worker_ping_of_readyz_survives_a_redis_restart(tmp_path: Path):
         assert ping_workers(app, 0.3) == []
     finally:
         s.close()
+
+
+def test_a_sigterm_to_the_solving_pool_process_gives_the_job_back(tmp_path: Path):
+    """systemd, `tini -g` and killpg stop a worker's whole process group with SIGTERM: in
+    the pool process it raised inside IPOPT, and the job ended failed for good
+    (NonIpopt_Exception_Thrown). The solve stops, the job goes back to the queue and runs
+    again; the process ends once its task is reported."""
+    import os
+    import signal
+    import subprocess
+
+    s = Stack(tmp_path)
+    try:
+        s.start_redis()
+        s.start_api(s.api_port)
+        worker = s.start_worker("w1")
+        s.wait_worker("w1")
+        with s.client() as api:
+            body = {"scenario": "disk_push_small", "overrides": {"horizon.N": 150}}
+            job = api.post("/v1/plans", json=body).json()["id"]
+
+            def solving() -> bool:
+                rec = api.get(f"/v1/plans/{job}").json()
+                return (
+                    rec["state"] == "running"
+                    and (rec.get("progress") or {}).get("iteration", 0) > 5
+                )
+
+            wait_until(solving, 120, "the job solving", [worker])
+            out = subprocess.run(["pgrep", "-P", str(worker.pid)], capture_output=True, text=True)
+            (child,) = [int(p) for p in out.stdout.split()]
+            os.kill(child, signal.SIGTERM)
+            rec = wait_state(api, job, ("succeeded", "failed", "not_converged"), 180)
+            assert rec["state"] == "succeeded", rec
+            assert rec["deliveries"] == 2
+        log = (s.logs / "w1.log").read_text()
+        assert "asked to stop (SIGTERM): job re-queued" in log, log[-3000:]
+        assert "NonIpopt_Exception_Thrown" not in log
+    finally:
+        s.close()
+
+
+def test_a_sigterm_to_the_whole_worker_group_leaves_the_job_to_the_next_worker(tmp_path: Path):
+    """A stop of the worker's process group (systemd's KillMode, `docker stop` with tini -g,
+    `ecplan serve`'s own stop): the job had ended failed; now the worker shuts down and the
+    next one runs the job."""
+    import os
+    import signal
+
+    s = Stack(tmp_path)
+    try:
+        s.start_redis()
+        s.start_api(s.api_port)
+        worker = s.start_worker("w1")
+        s.wait_worker("w1")
+        with s.client() as api:
+            body = {"scenario": "disk_push_small", "overrides": {"horizon.N": 150}}
+            job = api.post("/v1/plans", json=body).json()["id"]
+
+            def solving() -> bool:
+                rec = api.get(f"/v1/plans/{job}").json()
+                return (
+                    rec["state"] == "running"
+                    and (rec.get("progress") or {}).get("iteration", 0) > 5
+                )
+
+            wait_until(solving, 120, "the job solving", [worker])
+            os.killpg(worker.pid, signal.SIGTERM)
+            worker.wait(60)
+            s.workers.pop("w1")
+            assert api.get(f"/v1/plans/{job}").json()["state"] in ("running", "queued")
+            s.start_worker("w2")
+            rec = wait_state(api, job, ("succeeded", "failed", "not_converged"), 180)
+            assert rec["state"] == "succeeded" and rec["deliveries"] == 2, rec
+    finally:
+        s.close()
