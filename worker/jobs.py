@@ -140,27 +140,34 @@ redis.call('SADD', '{RUNNING_SET}', id)
 return {{'running', n}}
 """
 
-# KEYS: job, events. ARGV: now, state, maxlen, state-event data, final data, then field/value
-# pairs. Only a running job finishes; returns 1 if this call finished it.
+# KEYS: job, events. ARGV: now, state, maxlen, state-event data, final data, the delivery
+# finishing it ('' = any), then field/value pairs. Only a running job finishes, and only by
+# its latest delivery (a stalled run the reaper replaced does not); returns 1 if this call
+# finished it.
 FINISH = f"""
 if redis.call('HGET', KEYS[1], 'state') ~= 'running' then return 0 end
+if ARGV[6] ~= '' and redis.call('HGET', KEYS[1], 'deliveries') ~= ARGV[6] then return 0 end
 redis.call('HSET', KEYS[1], 'state', ARGV[2], 'finished_at', ARGV[1])
-for i = 6, #ARGV, 2 do redis.call('HSET', KEYS[1], ARGV[i], ARGV[i + 1]) end
+for i = 7, #ARGV, 2 do redis.call('HSET', KEYS[1], ARGV[i], ARGV[i + 1]) end
 redis.call('SREM', '{RUNNING_SET}', redis.call('HGET', KEYS[1], 'id'))
 {_XADD % (3, "'state'", "ARGV[4]")}
 {_XADD % (3, "'final'", "ARGV[5]")}
 return 1
 """
 
-# KEYS: job, events. ARGV: maxlen, heartbeat (now), progress data or '', then event/data
-# pairs to append. A running solve's progress and heartbeat, written only while its record
-# exists: a record gone (expired, or Redis restarted empty) is not recreated as a ghost
-# with neither id, state nor expiry. Returns 1 if written, 0 if the record is gone.
+# KEYS: job, events. ARGV: maxlen, heartbeat (now), progress data or '', the delivery writing
+# ('' = any), then event/data pairs to append. A running solve's progress and heartbeat,
+# written only while its record exists: a record gone (expired, or Redis restarted empty) is
+# not recreated as a ghost with neither id, state nor expiry; and only by the job's latest
+# delivery while it runs (a run that stalled past the stale time and was re-queued wrote on
+# after the job had finished). Returns 1 if written, 0 if not this run's to write.
 PROGRESS = """
 if redis.call('EXISTS', KEYS[1]) == 0 then return 0 end
+if ARGV[4] ~= '' and (redis.call('HGET', KEYS[1], 'state') ~= 'running'
+    or redis.call('HGET', KEYS[1], 'deliveries') ~= ARGV[4]) then return 0 end
 redis.call('HSET', KEYS[1], 'heartbeat', ARGV[2])
 if ARGV[3] ~= '' then redis.call('HSET', KEYS[1], 'progress', ARGV[3]) end
-for i = 4, #ARGV, 2 do
+for i = 5, #ARGV, 2 do
   redis.call('XADD', KEYS[2], 'MAXLEN', '~', ARGV[1], '*', 'event', ARGV[i], 'data', ARGV[i + 1])
 end
 return 1

@@ -68,10 +68,16 @@ class Reporter:
     """The ``on_iteration`` callback: streams progress, checks the cancel flag and deadline."""
 
     def __init__(
-        self, r: redis.Redis, job_id: str, settings: CommonSettings, deadline: float
+        self,
+        r: redis.Redis,
+        job_id: str,
+        settings: CommonSettings,
+        deadline: float,
+        delivery: int | None = None,
     ) -> None:
         self.r = r
         self.job_id = job_id
+        self.delivery = "" if delivery is None else str(delivery)  # whose writes these are
         self.s = settings
         self.deadline = deadline
         self.t0 = time.monotonic()
@@ -128,7 +134,7 @@ class Reporter:
 
     def _write(self, progress: str, events: list[str], pipe: Any = None) -> None:
         """Progress (or '') and events through ``jobs.PROGRESS``, in ``pipe`` if given."""
-        args = [self.s.stream_maxlen, jobs.now(), progress, *events]
+        args = [self.s.stream_maxlen, jobs.now(), progress, self.delivery, *events]
         keys = [jobs.job_key(self.job_id), jobs.events_key(self.job_id)]
         if pipe is not None:
             self.progress_script(keys=keys, args=args, client=pipe)
@@ -175,9 +181,10 @@ class Reporter:
 class Heartbeat(threading.Thread):
     """Keeps the job's heartbeat fresh while the solve builds or runs."""
 
-    def __init__(self, r: redis.Redis, job_id: str, every: float) -> None:
+    def __init__(self, r: redis.Redis, job_id: str, every: float, delivery: int | None = None):
         super().__init__(daemon=True, name=f"heartbeat-{job_id}")
         self.r, self.job_id, self.every = r, job_id, every
+        self.delivery = "" if delivery is None else str(delivery)
         self.stop = threading.Event()
 
     def run(self) -> None:
@@ -185,7 +192,14 @@ class Heartbeat(threading.Thread):
         keys = [jobs.job_key(self.job_id), jobs.events_key(self.job_id)]
         while not self.stop.wait(self.every):
             with contextlib.suppress(redis.RedisError):  # never recreates a vanished record
-                beat(keys=keys, args=[0, jobs.now(), ""])
+                beat(keys=keys, args=[0, jobs.now(), "", self.delivery])
+
+
+def _still_ours(r: redis.Redis, job_id: str, delivery: int) -> bool:
+    """Whether the job still runs as this delivery: its result may be stored (FINISH then
+    checks it again, atomically, for the outcome)."""
+    state, current = r.hmget(jobs.job_key(job_id), ["state", "deliveries"])
+    return state == jobs.RUNNING and current == str(delivery)
 
 
 def _finish(
@@ -196,6 +210,7 @@ def _finish(
     report: dict[str, Any] | None = None,
     error: str | None = None,
     note: str | None = None,
+    delivery: int | None = None,
 ) -> bool:
     fields: list[Any] = []
     if report is not None:
@@ -207,7 +222,15 @@ def _finish(
     final = jobs.dumps({"state": state, "report": report, "error": error, "note": note})
     done = _script(r, jobs.FINISH)(
         keys=[jobs.job_key(job_id), jobs.events_key(job_id)],
-        args=[jobs.now(), state, settings.stream_maxlen, jobs.state_event(state), final, *fields],
+        args=[
+            jobs.now(),
+            state,
+            settings.stream_maxlen,
+            jobs.state_event(state),
+            final,
+            "" if delivery is None else str(delivery),
+            *fields,
+        ],
     )
     return bool(done)
 
@@ -259,9 +282,9 @@ def run_job(job_id: str, worker_name: str, settings: CommonSettings | None = Non
     rec = jobs.decode_record(r.hgetall(jobs.job_key(job_id)))
     time_limit = float(rec.get("time_limit_s") or s.time_limit_default_s)
     deadline = float(rec["started_at"]) + time_limit
-    beat = Heartbeat(r, job_id, s.heartbeat_s)
+    beat = Heartbeat(r, job_id, s.heartbeat_s, deliveries)
     beat.start()
-    reporter = Reporter(r, job_id, s, deadline)
+    reporter = Reporter(r, job_id, s, deadline, deliveries)
     try:
         from worker.planning import solve_scenario
         from worker.planning.scenario import parse_scenario
@@ -290,16 +313,19 @@ def run_job(job_id: str, worker_name: str, settings: CommonSettings | None = Non
         else:
             beat.stop.set()
             log.error("job %s failed:\n%s", job_id, traceback.format_exc())
-            _finish(r, job_id, jobs.FAILED, s, error=f"{type(exc).__name__}: {exc}")
+            _finish(
+                r, job_id, jobs.FAILED, s, error=f"{type(exc).__name__}: {exc}", delivery=deliveries
+            )
             return jobs.FAILED
     finally:
         beat.stop.set()
     reporter.flush()
     if reporter.terminated or TERMINATING.is_set():
         return _give_back(r, job_id, s)
-    if reporter.gone:
+    if reporter.gone or not _still_ours(r, job_id, deliveries):
         log.warning(
-            "job %s: its record vanished during the solve (expired, or Redis lost its data): "
+            "job %s: its record vanished during the solve (expired, or Redis lost its data), "
+            "or a later delivery took the job over (this run stalled past the stale time): "
             "the solve was stopped and nothing is recorded",
             job_id,
         )
@@ -348,14 +374,16 @@ def run_job(job_id: str, worker_name: str, settings: CommonSettings | None = Non
             )
     try:
         finished, _ = _again_after_soft_limit(
-            lambda: _finish(r, job_id, state, s, report=report, error=error, note=note)
+            lambda: _finish(
+                r, job_id, state, s, report=report, error=error, note=note, delivery=deliveries
+            )
         )
     except redis.RedisError:
         raise  # the job stays running; the reaper re-queues it once Redis is back
     except Exception as exc:  # e.g. a report the job record cannot hold: say so, not "died"
         log.error("job %s: recording its outcome failed:\n%s", job_id, traceback.format_exc())
         why = f"the solve ended ({state}) but its outcome could not be recorded: {exc!r}"
-        _finish(r, job_id, jobs.FAILED, s, error=why)
+        _finish(r, job_id, jobs.FAILED, s, error=why, delivery=deliveries)
         return jobs.FAILED
     if not finished:  # its record vanished, or another delivery finished it first
         log.warning("job %s: ended %s, but its record was no longer running", job_id, state)

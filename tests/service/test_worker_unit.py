@@ -381,3 +381,27 @@ def test_the_results_scenario_keeps_the_submitted_wall_time(client, r, settings)
     submitted = client.get(f"/v1/plans/{job_id}/scenario").json()
     assert result["scenario"]["solver"]["max_wall_time_s"] is None
     assert result["scenario"]["solver"] == submitted["solver"]
+
+
+def test_a_run_another_delivery_took_over_stops_and_records_nothing(
+    client, r, settings, monkeypatch
+):
+    """A run that stalled past the stale time (a paused VM, a network partition) and was
+    re-queued ran on beside the new delivery: its progress and events went on after the job
+    had finished, and its result overwrote the new run's."""
+
+    class TakenOver(tasks.Reporter):
+        def _step(self, info, snapshot):
+            if info.iteration == 3:  # the reaper re-queued it, another worker started it
+                r.hset(jobs.job_key(self.job_id), "deliveries", 2)
+            return super()._step(info, snapshot)
+
+    monkeypatch.setattr(tasks, "Reporter", TakenOver)
+    body = {"scenario": "disk_push_small", "overrides": {"horizon.N": 10}}
+    job_id = client.post("/v1/plans", json=body).json()["id"]
+    assert tasks.run_job(job_id, "w@x", settings) == "missing"
+    rec = jobs.decode_record(r.hgetall(jobs.job_key(job_id)))
+    assert rec["state"] == "running" and rec["deliveries"] == 2  # the new delivery's
+    assert r.get(jobs.result_key(job_id)) is None
+    iterations = [f for _, f in r.xrange(jobs.events_key(job_id)) if f["event"] == "iteration"]
+    assert len(iterations) <= 3  # nothing written after the takeover
