@@ -320,7 +320,7 @@ def run_job(job_id: str, worker_name: str, settings: CommonSettings | None = Non
     finally:
         beat.stop.set()
     reporter.flush()
-    if reporter.terminated or TERMINATING.is_set():
+    if reporter.terminated:  # stopped by it; a solve that ended meanwhile is recorded
         return _give_back(r, job_id, s)
     if reporter.gone or not _still_ours(r, job_id, deliveries):
         log.warning(
