@@ -13,7 +13,7 @@ def make_parent(path: Path) -> None:
     where a parent is a file (mkdir's own says "File exists" of a path that does not)."""
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
-    except FileExistsError:
+    except (FileExistsError, NotADirectoryError):
         blocking = next(d for d in (path.parent, *path.parent.parents) if d.exists())
         raise NotADirectoryError(errno.ENOTDIR, f"{blocking} is not a directory") from None
 

@@ -205,6 +205,19 @@ return 1
 """
 
 
+# KEYS: job. ARGV: now, the delivery giving it back. A run stopped by its worker (SIGTERM)
+# releases the job as RECLAIM does a dead worker's, and takes back its delivery: a give-back
+# is not a worker that died (three of them had failed the job, "the worker process died
+# each time"). Returns 1 if released, 0 if not this delivery's to give back.
+GIVE_BACK = """
+if redis.call('HGET', KEYS[1], 'state') ~= 'running' then return 0 end
+if redis.call('HGET', KEYS[1], 'deliveries') ~= ARGV[2] then return 0 end
+redis.call('HSET', KEYS[1], 'worker', '', 'heartbeat', ARGV[1])
+redis.call('HINCRBY', KEYS[1], 'deliveries', -1)
+return 1
+"""
+
+
 def decode_record(raw: dict[Any, Any]) -> dict[str, Any]:
     """Hash fields (bytes or str) -> a dict with JSON fields decoded."""
     rec: dict[str, Any] = {}

@@ -321,7 +321,7 @@ def run_job(job_id: str, worker_name: str, settings: CommonSettings | None = Non
         beat.stop.set()
     reporter.flush()
     if reporter.terminated:  # stopped by it; a solve that ended meanwhile is recorded
-        return _give_back(r, job_id, s)
+        return _give_back(r, job_id, s, deliveries)
     if reporter.gone or not _still_ours(r, job_id, deliveries):
         log.warning(
             "job %s: its record vanished during the solve (expired, or Redis lost its data), "
@@ -407,12 +407,14 @@ def _on_sigterm(_signum: int, _frame: Any) -> None:
     TERMINATING.set()
 
 
-def _give_back(r: redis.Redis, job_id: str, s: CommonSettings) -> str:
+def _give_back(r: redis.Redis, job_id: str, s: CommonSettings, delivery: int) -> str:
     """The job back to the queue at once, as the reaper gives back a dead worker's (its
-    record released, the task sent again); stays running for the reaper if that fails."""
+    record released, the task sent again), its delivery taken back (``jobs.GIVE_BACK``);
+    stays running for the reaper if that fails."""
     log.warning("job %s: this worker process was asked to stop (SIGTERM): job re-queued", job_id)
     try:
-        released = _script(r, jobs.RECLAIM)(keys=[jobs.job_key(job_id)], args=[jobs.now(), 0])
+        args = [jobs.now(), str(delivery)]
+        released = _script(r, jobs.GIVE_BACK)(keys=[jobs.job_key(job_id)], args=args)
         if released == 1:
             tl = r.hget(jobs.job_key(job_id), "time_limit_s")
             send_solve(app, job_id, float(tl or s.time_limit_default_s), s)

@@ -203,7 +203,7 @@ def test_a_sigterm_to_the_solving_pool_process_gives_the_job_back(tmp_path: Path
             os.kill(child, signal.SIGTERM)
             rec = wait_state(api, job, ("succeeded", "failed", "not_converged"), 180)
             assert rec["state"] == "succeeded", rec
-            assert rec["deliveries"] == 2
+            assert rec["deliveries"] == 1  # a give-back is no delivery used up
         log = (s.logs / "w1.log").read_text()
         assert "asked to stop (SIGTERM): job re-queued" in log, log[-3000:]
         assert "NonIpopt_Exception_Thrown" not in log
@@ -242,6 +242,6 @@ def test_a_sigterm_to_the_whole_worker_group_leaves_the_job_to_the_next_worker(t
             assert api.get(f"/v1/plans/{job}").json()["state"] in ("running", "queued")
             s.start_worker("w2")
             rec = wait_state(api, job, ("succeeded", "failed", "not_converged"), 180)
-            assert rec["state"] == "succeeded" and rec["deliveries"] == 2, rec
+            assert rec["state"] == "succeeded" and rec["deliveries"] == 1, rec
     finally:
         s.close()

@@ -708,3 +708,18 @@ def test_a_solve_ipopt_could_not_start_reports_the_violation_of_its_start():
     assert r.report.status == "Invalid_Option" and not r.report.success
     assert r.report.max_constraint_violation > 1.0
     assert max(g.max_violation for g in r.report.constraint_groups) > 1.0
+
+
+def test_a_resting_object_without_a_rest_under_a_soft_spring_keeps_its_start_there():
+    """A second disk resting on the floor and a ledge 2 mm up: at rest under the
+    calibrated spring on both, but under this soft one the ledge bears nothing. The soft
+    stage's rest height had raised ValueError mid-solve (a traceback, a failed job)."""
+    sc = _beside_a_heavy_disk(1.0)
+    sc["environment"]["segments"].append({"name": "ledge", "a": [0.27, 0.002], "b": [0.35, 0.002]})
+    sc["objects"][1].update(rest_on=["floor", "ledge"], pose={"x": 0.25, "y": 0.05})
+    sc["contacts"]["pairs"].append({"a": "B", "b": "ledge"})
+    sc["contact_model"]["homotopy"] = [
+        {"f_N0": 0.5, "f_hat": 4.0, "g_hat": -0.004, "c1": 100.0, "c2": -0.03, "c3": 0.05}
+    ]
+    res = solve_scenario(sc)  # raises no more
+    assert [s.name for s in res.report.stages] == ["soft_0", "calibrated"]

@@ -113,8 +113,10 @@ def test_figure_refuses_what_it_cannot_draw_or_write_before_drawing(result_file,
 def test_figure_and_export_under_a_file_name_the_file_in_the_way(result_file, tmp_path):
     """mkdir's "File exists" had been the message, of a path that does not exist."""
     (tmp_path / "afile").write_text("")
-    for cmd in (["figure", str(result_file), "-o"], ["view", str(result_file), "--export"]):
-        out = tmp_path / "afile" / ("fig.png" if cmd[0] == "figure" else "plan.html")
+    cmds = (["figure", str(result_file), "-o"], ["view", str(result_file), "--export"])
+    for cmd, sub in [(c, s) for c in cmds for s in ("", "sub")]:  # the parent, or above it
+        name = "fig.png" if cmd[0] == "figure" else "plan.html"
+        out = tmp_path / "afile" / sub / name if sub else tmp_path / "afile" / name
         r = CliRunner().invoke(cli, [*cmd, str(out)])
         assert r.exit_code == 2, r.output
         assert f"cannot write {out}: {tmp_path / 'afile'} is not a directory" in r.output
@@ -192,6 +194,13 @@ def test_figure_draws_each_intervals_force_over_the_whole_interval(monkeypatch, 
 
 def test_viewer_refuses_an_api_that_is_not_a_url():
     """It had started, every request of the page failing."""
-    for bad in ("notaurl", "127.0.0.1:8000", "ftp://host"):
+    for bad in (
+        "notaurl",
+        "127.0.0.1:8000",
+        "ftp://host",
+        "https://[::1",
+        "http://h:abc",
+        "http://h:99999",
+    ):
         r = CliRunner().invoke(cli, ["viewer", "--api", bad])
         assert r.exit_code == 2 and "is not an http(s) URL" in r.output, (bad, r.output)

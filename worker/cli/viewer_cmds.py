@@ -65,8 +65,13 @@ def viewer(
     from web.app import ViewerApp
     from web.client import ApiClient
 
-    parts = urlsplit(api)
-    if parts.scheme not in ("http", "https") or not parts.hostname:
+    try:
+        parts = urlsplit(api)
+        ok = parts.scheme in ("http", "https") and bool(parts.hostname)
+        parts.port  # noqa: B018 - raises ValueError on a port that is no number or > 65535
+    except ValueError:
+        ok = False
+    if not ok:
         typer.echo(f"--api {api!r} is not an http(s) URL, e.g. http://127.0.0.1:8000", err=True)
         raise typer.Exit(2)
     port_free_or_exit(host, port)

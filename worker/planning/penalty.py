@@ -557,7 +557,10 @@ class PenaltyTranscription(TranscriptionBase):
             spec = b.spec
             if b.kind == "disk" and b.name != task and getattr(spec, "rest_on", None):
                 i = b.q_offset + 1
-                y = equilibrium_height(self.sc, spec, p)
+                try:
+                    y = equilibrium_height(self.sc, spec, p)
+                except ValueError:  # no rest on all its edges under this spring: as given
+                    continue  # (the scenario's own spring was checked by guess.settle)
                 if y != x0[i]:
                     out[i] = y
         self._rest_cache[params] = out
