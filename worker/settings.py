@@ -69,6 +69,20 @@ class CommonSettings(BaseSettings):
                 f"ECPLAN_HEARTBEAT_S {self.heartbeat_s:g} must be below ECPLAN_STALE_AFTER_S "
                 f"{self.stale_after_s:g}: the reaper would take running jobs for dead ones"
             )
+        if self.time_limit_default_s > self.time_limit_max_s:
+            problems.append(
+                f"ECPLAN_TIME_LIMIT_DEFAULT_S {self.time_limit_default_s:g} must not exceed "
+                f"ECPLAN_TIME_LIMIT_MAX_S {self.time_limit_max_s:g} (it was capped there, "
+                "silently)"
+            )
+        hard = self.time_limit_max_s + self.time_limit_margin_s  # celery_app.task_limits
+        if self.visibility_timeout_s is not None and self.visibility_timeout_s <= hard:
+            problems.append(
+                f"ECPLAN_VISIBILITY_TIMEOUT_S {self.visibility_timeout_s:g} must be above the "
+                f"largest hard limit, {hard:g} s (ECPLAN_TIME_LIMIT_MAX_S + "
+                "ECPLAN_TIME_LIMIT_MARGIN_S): the broker would give a running job's task to "
+                "another worker"
+            )
         if problems:
             raise ValueError("\n".join(problems))  # one problem a line (one may hold "; ")
         return self

@@ -273,6 +273,14 @@ def test_invalid_configuration_is_refused_naming_each_variable(tmp_path, monkeyp
         ({"ECPLAN_MAX_BODY_BYTES": "1"}, "ECPLAN_MAX_BODY_BYTES: Input should be greater than or"),
         # "${K1},${K2}" with both unset had turned authentication off, silently
         ({"ECPLAN_API_KEYS": " , "}, "ECPLAN_API_KEYS: Value error, holds separators and blanks"),
+        (
+            {"ECPLAN_VISIBILITY_TIMEOUT_S": "10"},
+            "ECPLAN_VISIBILITY_TIMEOUT_S 10 must be above the largest hard limit, 3630 s",
+        ),
+        (
+            {"ECPLAN_TIME_LIMIT_DEFAULT_S": "5000"},
+            "ECPLAN_TIME_LIMIT_DEFAULT_S 5000 must not exceed ECPLAN_TIME_LIMIT_MAX_S 3600",
+        ),
     ]
     for env, why in cases:
         for cmd in (["api"], ["worker"], ["serve", "--data-dir", str(tmp_path / "d")]):

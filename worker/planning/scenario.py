@@ -604,7 +604,11 @@ ContactModel = _union(
 
 class Horizon(Model):
     T: float = Field(gt=0, le=3600, description="Final time, s.")
-    N: int = Field(description=f"Number of intervals, in [{N_MIN}, {N_MAX}].")
+    N: int = Field(
+        description=f"Number of intervals, in [{N_MIN}, {N_MAX}].",
+        # in the JSON Schema too (the validator below gives the message with the range)
+        json_schema_extra={"minimum": N_MIN, "maximum": N_MAX},
+    )
 
     @field_validator("N")
     @classmethod
