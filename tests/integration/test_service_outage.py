@@ -171,11 +171,24 @@ def test_the_worker_ping_of_readyz_survives_a_redis_restart(tmp_path: Path):
         s.close()
 
 
+def _a_job_solving(api, worker) -> str:  # noqa: ANN001 - an httpx client, a Popen
+    """A job of some seconds submitted, once its solve has begun iterating."""
+    body = {"scenario": "disk_push_small", "overrides": {"horizon.N": 150}}
+    job = api.post("/v1/plans", json=body).json()["id"]
+
+    def solving() -> bool:
+        rec = api.get(f"/v1/plans/{job}").json()
+        return rec["state"] == "running" and (rec.get("progress") or {}).get("iteration", 0) > 5
+
+    wait_until(solving, 120, "the job solving", [worker])
+    return job
+
+
 def test_a_sigterm_to_the_solving_pool_process_gives_the_job_back(tmp_path: Path):
     """systemd, `tini -g` and killpg stop a worker's whole process group with SIGTERM: in
     the pool process it raised inside IPOPT, and the job ended failed for good
-    (NonIpopt_Exception_Thrown). The solve stops, the job goes back to the queue and runs
-    again; the process ends once its task is reported."""
+    (NonIpopt_Exception_Thrown). The solve stops, the job goes back to the queue (its
+    delivery taken back) and runs again; the process serves on."""
     import os
     import signal
     import subprocess
@@ -187,17 +200,7 @@ def test_a_sigterm_to_the_solving_pool_process_gives_the_job_back(tmp_path: Path
         worker = s.start_worker("w1")
         s.wait_worker("w1")
         with s.client() as api:
-            body = {"scenario": "disk_push_small", "overrides": {"horizon.N": 150}}
-            job = api.post("/v1/plans", json=body).json()["id"]
-
-            def solving() -> bool:
-                rec = api.get(f"/v1/plans/{job}").json()
-                return (
-                    rec["state"] == "running"
-                    and (rec.get("progress") or {}).get("iteration", 0) > 5
-                )
-
-            wait_until(solving, 120, "the job solving", [worker])
+            job = _a_job_solving(api, worker)
             out = subprocess.run(["pgrep", "-P", str(worker.pid)], capture_output=True, text=True)
             (child,) = [int(p) for p in out.stdout.split()]
             os.kill(child, signal.SIGTERM)
@@ -225,17 +228,7 @@ def test_a_sigterm_to_the_whole_worker_group_leaves_the_job_to_the_next_worker(t
         worker = s.start_worker("w1")
         s.wait_worker("w1")
         with s.client() as api:
-            body = {"scenario": "disk_push_small", "overrides": {"horizon.N": 150}}
-            job = api.post("/v1/plans", json=body).json()["id"]
-
-            def solving() -> bool:
-                rec = api.get(f"/v1/plans/{job}").json()
-                return (
-                    rec["state"] == "running"
-                    and (rec.get("progress") or {}).get("iteration", 0) > 5
-                )
-
-            wait_until(solving, 120, "the job solving", [worker])
+            job = _a_job_solving(api, worker)
             os.killpg(worker.pid, signal.SIGTERM)
             worker.wait(60)
             s.workers.pop("w1")
