@@ -69,7 +69,9 @@ class CommonSettings(BaseSettings):
                 f"ECPLAN_HEARTBEAT_S {self.heartbeat_s:g} must be below ECPLAN_STALE_AFTER_S "
                 f"{self.stale_after_s:g}: the reaper would take running jobs for dead ones"
             )
-        if self.time_limit_default_s > self.time_limit_max_s:
+        # (left unset, the default is capped at the maximum: a lower maximum alone is fine)
+        explicit = "time_limit_default_s" in self.model_fields_set
+        if explicit and self.time_limit_default_s > self.time_limit_max_s:
             problems.append(
                 f"ECPLAN_TIME_LIMIT_DEFAULT_S {self.time_limit_default_s:g} must not exceed "
                 f"ECPLAN_TIME_LIMIT_MAX_S {self.time_limit_max_s:g} (it was capped there, "

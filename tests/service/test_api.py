@@ -50,9 +50,10 @@ def test_full_scenario_object_accepted(client):
 
 
 def test_time_limit_capped_by_server_maximum(make_client):
-    c = make_client(time_limit_max_s=60)
+    c = make_client(time_limit_max_s=60)  # the default (900 s) left unset: capped too
     resp = c.post("/v1/plans", json={**SMALL, "time_limit_s": 1e6})
     assert resp.json()["time_limit_s"] == 60
+    assert c.post("/v1/plans", json=SMALL).json()["time_limit_s"] == 60
 
 
 def test_limits_body_horizon_variables(make_client, r):
