@@ -13,8 +13,8 @@ import rich
 import viser
 
 from web.draw import SceneDrawer
-from web.files import make_parent, write_replacing
 from web.scene import SceneModel
+from worker.files import ensure_dir, replace_file
 from worker.planning.result import PlanResult
 
 
@@ -78,7 +78,7 @@ def export_plan(result: PlanResult, path: Path, fps: float = 20.0, speed: float 
     if path.is_dir() or kind not in (".html", ".htm", ".viser"):
         what = "a directory" if path.is_dir() else repr(path.suffix or path.name)
         raise ValueError(f"{path}: export to a .html or .viser file, not {what}")
-    make_parent(path)  # before recording: the place first
+    ensure_dir(path.parent)  # before recording: the place first
     data = record_plan(result, as_html=kind != ".viser", fps=fps, speed=speed)
-    write_replacing(path, data.encode("utf-8") if isinstance(data, str) else data)
+    replace_file(path, data.encode("utf-8") if isinstance(data, str) else data)
     return path

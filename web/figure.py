@@ -9,7 +9,6 @@ from typing import Any
 
 import numpy as np
 
-from web.files import make_parent
 from web.plots import paper_panels
 from web.scene import (
     EDGE_COLOR,
@@ -22,6 +21,7 @@ from web.scene import (
     SceneModel,
     capsule_points,
 )
+from worker.files import ensure_dir
 from worker.planning.result import PlanResult
 
 
@@ -150,7 +150,7 @@ def render_figure(result: PlanResult, output: Path, frames: int = 5, dpi: int = 
         raise ValueError(f"frames must be in [1, {MAX_FRAMES}], not {frames}")
     if not MIN_DPI <= dpi <= MAX_DPI:
         raise ValueError(f"dpi must be in [{MIN_DPI}, {MAX_DPI}], not {dpi}")
-    make_parent(output)  # before drawing
+    ensure_dir(output.parent)  # before drawing
     model = SceneModel.from_result(result)
     panels = paper_panels(result.trajectory)
     fig = plt.figure(figsize=(max(3.0 * frames, 12.0), 8.0), constrained_layout=True)

@@ -77,7 +77,7 @@ class Reporter:
     ) -> None:
         self.r = r
         self.job_id = job_id
-        self.delivery = "" if delivery is None else str(delivery)  # whose writes these are
+        self.delivery = _token(delivery)  # whose writes these are
         self.s = settings
         self.deadline = deadline
         self.t0 = time.monotonic()
@@ -184,7 +184,7 @@ class Heartbeat(threading.Thread):
     def __init__(self, r: redis.Redis, job_id: str, every: float, delivery: int | None = None):
         super().__init__(daemon=True, name=f"heartbeat-{job_id}")
         self.r, self.job_id, self.every = r, job_id, every
-        self.delivery = "" if delivery is None else str(delivery)
+        self.delivery = _token(delivery)
         self.stop = threading.Event()
 
     def run(self) -> None:
@@ -193,6 +193,17 @@ class Heartbeat(threading.Thread):
         while not self.stop.wait(self.every):
             with contextlib.suppress(redis.RedisError):  # never recreates a vanished record
                 beat(keys=keys, args=[0, jobs.now(), "", self.delivery])
+
+
+def _token(delivery: int | None) -> str:
+    """A delivery as the Lua scripts take it: its number, or '' for any (no owner check)."""
+    return "" if delivery is None else str(delivery)
+
+
+def _send_again(r: redis.Redis, job_id: str, s: CommonSettings) -> None:
+    """The job's task sent to the broker once more, with the job's own time limit."""
+    tl = r.hget(jobs.job_key(job_id), "time_limit_s")
+    send_solve(app, job_id, float(tl or s.time_limit_default_s), s)
 
 
 def _still_ours(r: redis.Redis, job_id: str, delivery: int) -> bool:
@@ -228,7 +239,7 @@ def _finish(
             settings.stream_maxlen,
             jobs.state_event(state),
             final,
-            "" if delivery is None else str(delivery),
+            _token(delivery),
             *fields,
         ],
     )
@@ -413,11 +424,9 @@ def _give_back(r: redis.Redis, job_id: str, s: CommonSettings, delivery: int) ->
     stays running for the reaper if that fails."""
     log.warning("job %s: this worker process was asked to stop (SIGTERM): job re-queued", job_id)
     try:
-        args = [jobs.now(), str(delivery)]
-        released = _script(r, jobs.GIVE_BACK)(keys=[jobs.job_key(job_id)], args=args)
-        if released == 1:
-            tl = r.hget(jobs.job_key(job_id), "time_limit_s")
-            send_solve(app, job_id, float(tl or s.time_limit_default_s), s)
+        args = [jobs.now(), _token(delivery)]
+        if _script(r, jobs.GIVE_BACK)(keys=[jobs.job_key(job_id)], args=args) == 1:
+            _send_again(r, job_id, s)
     except Exception:  # the reaper re-queues it once its heartbeat is stale
         log.exception("job %s: giving it back failed", job_id)
     return "requeued"
@@ -501,8 +510,7 @@ def reap_once(settings: CommonSettings | None = None) -> list[str]:
         if released == -1:
             r.srem(jobs.RUNNING_SET, job_id)
         elif released == 1:
-            tl = r.hget(jobs.job_key(job_id), "time_limit_s")
-            send_solve(app, job_id, float(tl or s.time_limit_default_s), s)
+            _send_again(r, job_id, s)
             log.warning("job %s: heartbeat stale, re-queued", job_id)
             requeued.append(job_id)
     return requeued

@@ -5,7 +5,10 @@ a Celery worker and uvicorn."""
 
 from __future__ import annotations
 
+import contextlib
+import subprocess
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
@@ -171,6 +174,20 @@ def test_the_worker_ping_of_readyz_survives_a_redis_restart(tmp_path: Path):
         s.close()
 
 
+@contextlib.contextmanager
+def _a_stack_with_a_worker(tmp_path: Path) -> Iterator[tuple[Stack, subprocess.Popen]]:
+    """Redis, the API and one worker ("w1") of a stack of its own, closed afterwards."""
+    s = Stack(tmp_path)
+    try:
+        s.start_redis()
+        s.start_api(s.api_port)
+        worker = s.start_worker("w1")
+        s.wait_worker("w1")
+        yield s, worker
+    finally:
+        s.close()
+
+
 def _a_job_solving(api, worker) -> str:  # noqa: ANN001 - an httpx client, a Popen
     """A job of some seconds submitted, once its solve has begun iterating."""
     body = {"scenario": "disk_push_small", "overrides": {"horizon.N": 150}}
@@ -191,14 +208,8 @@ def test_a_sigterm_to_the_solving_pool_process_gives_the_job_back(tmp_path: Path
     delivery taken back) and runs again; the process serves on."""
     import os
     import signal
-    import subprocess
 
-    s = Stack(tmp_path)
-    try:
-        s.start_redis()
-        s.start_api(s.api_port)
-        worker = s.start_worker("w1")
-        s.wait_worker("w1")
+    with _a_stack_with_a_worker(tmp_path) as (s, worker):
         with s.client() as api:
             job = _a_job_solving(api, worker)
             out = subprocess.run(["pgrep", "-P", str(worker.pid)], capture_output=True, text=True)
@@ -210,8 +221,6 @@ def test_a_sigterm_to_the_solving_pool_process_gives_the_job_back(tmp_path: Path
         log = (s.logs / "w1.log").read_text()
         assert "asked to stop (SIGTERM): job re-queued" in log, log[-3000:]
         assert "NonIpopt_Exception_Thrown" not in log
-    finally:
-        s.close()
 
 
 def test_a_sigterm_to_the_whole_worker_group_leaves_the_job_to_the_next_worker(tmp_path: Path):
@@ -221,20 +230,12 @@ def test_a_sigterm_to_the_whole_worker_group_leaves_the_job_to_the_next_worker(t
     import os
     import signal
 
-    s = Stack(tmp_path)
-    try:
-        s.start_redis()
-        s.start_api(s.api_port)
-        worker = s.start_worker("w1")
-        s.wait_worker("w1")
-        with s.client() as api:
-            job = _a_job_solving(api, worker)
-            os.killpg(worker.pid, signal.SIGTERM)
-            worker.wait(60)
-            s.workers.pop("w1")
-            assert api.get(f"/v1/plans/{job}").json()["state"] in ("running", "queued")
-            s.start_worker("w2")
-            rec = wait_state(api, job, ("succeeded", "failed", "not_converged"), 180)
-            assert rec["state"] == "succeeded" and rec["deliveries"] == 1, rec
-    finally:
-        s.close()
+    with _a_stack_with_a_worker(tmp_path) as (s, worker), s.client() as api:
+        job = _a_job_solving(api, worker)
+        os.killpg(worker.pid, signal.SIGTERM)
+        worker.wait(60)
+        s.workers.pop("w1")
+        assert api.get(f"/v1/plans/{job}").json()["state"] in ("running", "queued")
+        s.start_worker("w2")
+        rec = wait_state(api, job, ("succeeded", "failed", "not_converged"), 180)
+        assert rec["state"] == "succeeded" and rec["deliveries"] == 1, rec

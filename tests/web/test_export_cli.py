@@ -123,7 +123,7 @@ def test_figure_and_export_under_a_file_name_the_file_in_the_way(result_file, tm
 
 
 def test_an_export_replaces_the_last_whole_or_not_at_all(tmp_path, monkeypatch):
-    from web import files
+    from worker import files
 
     out = tmp_path / "plan.html"
     out.write_text("the last export")
@@ -133,7 +133,7 @@ def test_an_export_replaces_the_last_whole_or_not_at_all(tmp_path, monkeypatch):
 
     monkeypatch.setattr(files.os, "replace", fail)
     with pytest.raises(OSError):
-        files.write_replacing(out, b"<html>half")
+        files.replace_file(out, b"<html>half")
     assert out.read_text() == "the last export" and list(tmp_path.iterdir()) == [out]
 
 

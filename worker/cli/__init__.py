@@ -162,11 +162,12 @@ def load_or_exit(scenario: str, set_: list[str] | None):  # noqa: ANN202 - a Sce
 def writable_or_exit(out: Path) -> Path:
     """``out`` once its directory exists and it can be written there; else exits with
     EXIT_INVALID saying why, before a solve whose result could not be kept."""
-    existing = next(d for d in (out.parent, *out.parent.parents) if d.exists())
+    from worker.files import ensure_dir
+
     try:
-        out.parent.mkdir(parents=True, exist_ok=True)
+        ensure_dir(out.parent)
     except OSError as exc:
-        problem = f"{existing} is not a directory" if existing.is_file() else exc.strerror
+        problem = exc.strerror
         console.print(f"[red]cannot write the result to {out}: {problem}[/red]")
         raise typer.Exit(EXIT_INVALID) from None
     if out.is_dir():
@@ -196,27 +197,11 @@ def _cannot_create_in(directory: Path) -> str | None:
 
 
 def write_atomically(out: Path, text: str) -> None:
-    """``out`` holds ``text`` or, if writing fails, what it held before (a temporary file in
-    its directory, renamed over it). Its mode is the old file's, else what the umask gives a
-    new file (mkstemp's own is 0600: nobody else could read a shared results directory)."""
-    import stat
-    import tempfile
+    """``out`` holds ``text`` (UTF-8) or, if writing fails, what it held before
+    (``worker.files.replace_file``)."""
+    from worker.files import replace_file
 
-    try:
-        mode = stat.S_IMODE(out.stat().st_mode)
-    except OSError:
-        umask = os.umask(0)
-        os.umask(umask)
-        mode = 0o666 & ~umask
-    fd, name = tempfile.mkstemp(dir=out.parent, prefix=f".{out.name}.", suffix=".tmp")
-    try:
-        os.fchmod(fd, mode)
-        with os.fdopen(fd, "w", encoding="utf-8") as f:
-            f.write(text)
-        os.replace(name, out)
-    except BaseException:
-        Path(name).unlink(missing_ok=True)
-        raise
+    replace_file(out, text.encode("utf-8"))
 
 
 @app.command()

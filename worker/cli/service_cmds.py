@@ -273,22 +273,20 @@ def register(app: typer.Typer) -> None:
                     why = f"{why}, for {what}: check --host"
                 typer.echo(why, err=True)
                 raise typer.Exit(2)
+        from worker.files import ensure_dir
+
         data_dir = data_dir.resolve()
+        logs = data_dir / "logs"
         try:
-            data_dir.mkdir(parents=True, exist_ok=True)
-            (data_dir / "logs").mkdir(exist_ok=True)
+            ensure_dir(logs)
         except OSError as exc:
-            existing = next(d for d in (data_dir, *data_dir.parents) if d.exists())
-            why = f"{existing} is not a directory" if existing.is_file() else exc.strerror
-            typer.echo(f"--data-dir {data_dir}: cannot use it ({why})", err=True)
+            typer.echo(f"--data-dir {data_dir}: cannot use it ({exc.strerror})", err=True)
             raise typer.Exit(2) from None
         _stop_on_signals()
         env = dict(os.environ, **THREAD_ENV)
         env.setdefault("ECPLAN_DATA_DIR", str(data_dir))
         procs: list[subprocess.Popen] = []
         kinds: list[str] = []  # "worker" for each worker: they are stopped together
-        logs = data_dir / "logs"
-        logs.mkdir(exist_ok=True)
 
         def spawn(name: str, argv: list[str]) -> subprocess.Popen:
             # in serve's own process group: a Ctrl-C in the terminal reaches them all
