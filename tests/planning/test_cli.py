@@ -6,6 +6,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 ECPLAN = [sys.executable, "-m", "worker.cli"]
 
 
@@ -357,6 +359,25 @@ def test_plan_writes_its_result_when_the_reader_of_its_report_goes_away(tmp_path
     p.stderr.close()
     assert p.wait(timeout=300) == 0
     assert json.loads(out.read_text())["report"]["success"]
+
+
+@pytest.mark.parametrize("argv", [["scenarios"], ["schema"], ["show", "disk_push_small"]])
+def test_listing_commands_end_as_usual_when_their_reader_goes_away(argv):
+    """`ecplan scenarios | head -1` had exited 1 (click's answer to the closed pipe). The
+    reader here is gone before the first line, so every write meets the closed pipe."""
+    read_end, write_end = os.pipe()
+    os.close(read_end)
+    try:
+        p = subprocess.run(
+            [*ECPLAN, *argv],
+            stdout=write_end,
+            capture_output=False,
+            stderr=subprocess.PIPE,
+            timeout=120,
+        )
+    finally:
+        os.close(write_end)
+    assert (p.returncode, p.stderr) == (0, b"")
 
 
 def test_a_listening_address_is_judged_for_what_is_wrong_with_it():

@@ -3,7 +3,6 @@ are registered by ``worker.cli.service_cmds`` and ``worker.cli.viewer_cmds``."""
 
 from __future__ import annotations
 
-import contextlib
 import importlib
 import json
 import os
@@ -15,6 +14,8 @@ import typer
 from rich.console import Console
 from rich.markup import escape
 from rich.table import Table
+
+from worker.cli.output import echo, mute_closed_pipes
 
 if TYPE_CHECKING:
     from worker.planning.result import PlanResult
@@ -40,7 +41,7 @@ class _Console(Console):
         command does (``plan`` writes its result) and its exit code do not depend on the
         pipe. (rich's own answer is exit 1.)"""
         self.quiet = True
-        _mute_closed_pipes()
+        mute_closed_pipes()
 
 
 console = _Console(stderr=True)
@@ -57,7 +58,7 @@ def scenarios() -> None:
     for name in list_scenarios():
         desc = load_scenario(name).description
         short = desc if len(desc) <= 90 else desc[:87].rsplit(" ", 1)[0] + " ..."
-        typer.echo(f"{name:28s} {short}")
+        echo(f"{name:28s} {short}")
 
 
 @app.command()
@@ -66,7 +67,7 @@ def show(name: str) -> None:
     from worker.planning.library import scenario_dict
 
     try:
-        typer.echo(json.dumps(scenario_dict(name), indent=2))
+        echo(json.dumps(scenario_dict(name), indent=2))
     except KeyError as exc:
         console.print(f"[red]{exc.args[0]}[/red]")
         raise typer.Exit(EXIT_INVALID) from None
@@ -77,7 +78,7 @@ def schema() -> None:
     """Print the scenario JSON Schema."""
     from worker.planning.scenario import scenario_json_schema
 
-    typer.echo(json.dumps(scenario_json_schema(), indent=2))
+    echo(json.dumps(scenario_json_schema(), indent=2))
 
 
 def _print_report(result) -> None:  # noqa: ANN001 - PlanResult, imported lazily
@@ -258,15 +259,6 @@ def plan(
     raise typer.Exit(EXIT_OK if ok else EXIT_NOT_CONVERGED)
 
 
-def _mute_closed_pipes() -> None:
-    """stdout and stderr to /dev/null, so that Python's flush at exit does not fail again on
-    the closed pipe (and turn the exit code into 1)."""
-    devnull = os.open(os.devnull, os.O_WRONLY)
-    for stream in (sys.stdout, sys.stderr):
-        with contextlib.suppress(OSError, ValueError):
-            os.dup2(devnull, stream.fileno())
-
-
 def _solve_for_plan(sc: Scenario, quiet: bool, processes: int) -> PlanResult:
     """``plan``'s solve, with a live line of progress unless ``quiet``."""
     from worker.planning import solve_scenario
@@ -336,10 +328,10 @@ def compile_into_cache(scenarios: list[Scenario]) -> None:
     for sc in scenarios:
         for grid in precompile(sc):
             screened = f", {len(grid['screened'])} contacts screened" if grid["screened"] else ""
-            typer.echo(f"{sc.name}: N = {grid['N']}{screened}: {grid['seconds']:.1f} s")
+            echo(f"{sc.name}: N = {grid['N']}{screened}: {grid['seconds']:.1f} s")
     after = {f.name for f in cache.glob("*.so")} if cache.is_dir() else set()
     # by name: the cache's pruning of the least recently used must not read as "-5 new"
-    typer.echo(f"{cache}: {len(after)} compiled libraries ({len(after - before)} new)")
+    echo(f"{cache}: {len(after)} compiled libraries ({len(after - before)} new)")
 
 
 @app.command()

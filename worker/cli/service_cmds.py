@@ -16,6 +16,7 @@ from typing import Annotated
 
 import typer
 
+from worker.cli.output import echo
 from worker.cli.procs import spawn_logged, stop_processes, wait_until
 
 THREAD_ENV = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
@@ -330,9 +331,9 @@ def register(app: typer.Typer) -> None:
             if not _wait_ready(f"http://127.0.0.1:{port}", procs):
                 typer.echo(f"the stack did not become ready; logs in {logs}", err=True)
                 raise typer.Exit(1)
-            typer.echo(f"API     {api_url}  (docs {api_url}/docs)")
+            echo(f"API     {api_url}  (docs {api_url}/docs)")
             if viewer_url:
-                typer.echo(f"viewer  {viewer_url}")
+                echo(f"viewer  {viewer_url}")
             typer.echo(f"logs    {logs}   — Ctrl-C stops everything", err=True)
             while all(p.poll() is None for p in procs):
                 time.sleep(0.5)

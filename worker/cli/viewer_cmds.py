@@ -9,6 +9,8 @@ from typing import Annotated
 
 import typer
 
+from worker.cli.output import echo
+
 
 def load_result(path: Path):  # noqa: ANN202 - PlanResult, imported lazily
     """The plan result in ``path``; exits 2 saying what is wrong (each field by its path)
@@ -76,7 +78,7 @@ def viewer(
         raise typer.Exit(2)
     port_free_or_exit(host, port)
     app = ViewerApp(host=host, port=port, api=ApiClient(api, api_key=api_key), plan_id=job)
-    typer.echo(f"viewer: {app.url}  (API {api})", err=False)
+    echo(f"viewer: {app.url}  (API {api})")
     app.serve_forever()
 
 
@@ -102,13 +104,13 @@ def view(
         except OSError as exc:  # /proc, a read-only mount, a path through a file
             typer.echo(f"cannot write {export}: {exc.strerror or exc}", err=True)
             raise typer.Exit(2) from None
-        typer.echo(f"exported {out}")
+        echo(f"exported {out}")
         return
     from web.app import ViewerApp
 
     port_free_or_exit(host, port)
     app = ViewerApp(host=host, port=port, result=result)
-    typer.echo(f"viewer: {app.url}")
+    echo(f"viewer: {app.url}")
     app.serve_forever()
 
 
@@ -130,7 +132,7 @@ def figure(
     except OSError as exc:  # /proc, a read-only mount, a path through a file
         typer.echo(f"cannot write {output}: {exc.strerror or exc}", err=True)
         raise typer.Exit(2) from None
-    typer.echo(f"figure written to {out}")
+    echo(f"figure written to {out}")
 
 
 def register(app: typer.Typer) -> None:
