@@ -45,11 +45,34 @@ class ErrorBody(BaseModel):
     errors: list[ErrorItem] = Field(default_factory=list)
 
 
-#: The error bodies every /v1 route may answer with (service.errors writes them all so).
+class NoResult(ErrorBody):
+    """Why a job's result cannot be served (409)."""
+
+    state: State | None = Field(None, description="The job's state, when that is why.")
+
+
+def header(description: str) -> dict[str, Any]:
+    """A response header as OpenAPI declares one."""
+    return {"description": description, "schema": {"type": "string"}}
+
+
+def error(description: str, model: type[BaseModel] = ErrorBody, **headers: str) -> dict[str, Any]:
+    """An error response as the routes declare it: its body (``ErrorBody``: service.errors
+    writes every error so) and the headers it carries (``Retry_After`` for Retry-After)."""
+    spec: dict[str, Any] = {"model": model, "description": description}
+    if headers:
+        spec["headers"] = {k.replace("_", "-"): header(v) for k, v in headers.items()}
+    return spec
+
+
+#: The error bodies every /v1 route may answer with.
 ERROR_RESPONSES: dict[int | str, dict[str, Any]] = {
-    401: {"model": ErrorBody, "description": "API keys are set and none was given"},
-    422: {"model": ErrorBody, "description": "Invalid request, each error at its path"},
-    503: {"model": ErrorBody, "description": "Redis or the broker unreachable"},
+    401: error(
+        "API keys are set and none, or an unknown one, was given",
+        WWW_Authenticate="Bearer: the key goes in an Authorization: Bearer header",
+    ),
+    422: error("Invalid request, each error at its path"),
+    503: error("Redis or the broker unreachable", Retry_After="Seconds to wait before retrying"),
 }
 
 

@@ -10,7 +10,7 @@ from redis.exceptions import ConnectionError as RedisConnectionError
 
 from service.deps import CeleryDep, SettingsDep, StoreDep
 from service.errors import ServiceUnavailable
-from service.schemas import Readiness
+from service.schemas import Readiness, error
 
 router = APIRouter(tags=["health"])
 
@@ -36,7 +36,12 @@ async def healthz() -> dict[str, str]:
 @router.get(
     "/readyz",
     summary="Redis reachable and at least one worker answering",
-    responses={503: {"description": "Redis unreachable or no worker answering"}},
+    responses={
+        503: error(
+            "Redis unreachable or no worker answering",
+            Retry_After="Seconds to wait before retrying",
+        )
+    },
 )
 async def readyz(store: StoreDep, celery: CeleryDep, settings: SettingsDep) -> Readiness:
     await store.ping()  # a RedisError becomes 503

@@ -22,7 +22,16 @@ from service.csvout import result_csv
 from service.deps import CeleryDep, JobDep, OwnerDep, SettingsDep, StoreDep
 from service.errors import ServiceUnavailable, invalid
 from service.limits import estimate_variables
-from service.schemas import ERROR_RESPONSES, ErrorBody, JobPage, JobStatus, PlanRequest, State
+from service.schemas import (
+    ERROR_RESPONSES,
+    JobPage,
+    JobStatus,
+    NoResult,
+    PlanRequest,
+    State,
+    error,
+    header,
+)
 from service.schemas import status as to_status
 from service.schemas import summary as to_summary
 from service.store import STREAM_ID, JobStore
@@ -47,7 +56,6 @@ router = APIRouter(
     responses=ERROR_RESPONSES,  # ErrorBody everywhere, not FastAPI's default 422 body
 )
 
-_ERR = {"model": ErrorBody}
 ERROR_BODY_REF = {"$ref": "#/components/schemas/ErrorBody"}
 
 
@@ -118,10 +126,22 @@ def _location(response: Response, job_id: str) -> None:
     status_code=status.HTTP_202_ACCEPTED,
     summary="Submit a scenario to plan",
     responses={
-        200: {"model": JobStatus, "description": "Idempotent replay: the job made earlier"},
-        413: {**_ERR, "description": "Body, horizon or problem too large"},
-        422: {**_ERR, "description": "Invalid scenario: JSON paths and messages"},
-        503: {"description": "Redis or the broker unreachable; nothing queued"},
+        202: {"headers": {"Location": header("The job's URL")}},
+        200: {
+            "model": JobStatus,
+            "description": "Idempotent replay: the job made earlier",
+            "headers": {
+                "Location": header("The job's URL"),
+                "Idempotent-Replayed": header("true"),
+            },
+        },
+        409: error("The job of this Idempotency-Key is still being created: retry"),
+        413: error("Body, horizon or problem too large"),
+        422: error("Invalid scenario: JSON paths and messages"),
+        503: error(
+            "Redis or the broker unreachable; nothing queued",
+            Retry_After="Seconds to wait before retrying",
+        ),
     },
 )
 async def submit(
@@ -223,7 +243,7 @@ async def list_plans(
 @router.get(
     "/{job_id}",
     summary="State, timestamps, latest progress and (when finished) the report",
-    responses={404: {"description": "Unknown job (or another key's)"}},
+    responses={404: error("Unknown job (or another key's)")},
 )
 async def get_plan(job: JobDep) -> JobStatus:
     return to_status(job)
@@ -236,8 +256,8 @@ async def get_plan(job: JobDep) -> JobStatus:
     description="What the worker solves: the full scenario object with defaults filled in, so "
     "that a client can draw the job's geometry before the result exists.",
     responses={
-        404: {"description": "Unknown job"},
-        409: {"model": ErrorBody, "description": "The stored scenario no longer validates"},
+        404: error("Unknown job, or a job without a stored scenario"),
+        409: error("The stored scenario no longer validates"),
     },
 )
 async def get_plan_scenario(job: JobDep) -> Response:
@@ -263,9 +283,14 @@ async def get_plan_scenario(job: JobDep) -> Response:
             "model": PlanResult,  # its schema in components, where its $refs resolve
             "content": {"text/csv": {"schema": {"type": "string"}}},
             "description": "The result: JSON, or CSV with ?format=csv or Accept: text/csv",
+            "headers": {"Content-Disposition": header("CSV only: attachment; filename=ID.csv")},
         },
-        404: {"description": "Unknown job"},
-        409: {"description": "The job has not finished, or finished without a result"},
+        404: error("Unknown job"),
+        409: error(
+            "The job has not finished, or finished without a result, or (CSV) its stored "
+            "result does not validate with this server's contract",
+            NoResult,
+        ),
     },
     response_class=Response,
 )
@@ -331,8 +356,8 @@ def _prefers_csv(accept: str) -> bool:
     responses={
         200: {"model": JobStatus, "description": "Cancelled (it was queued, or already)"},
         202: {"model": JobStatus, "description": "Cancellation requested; the solve is stopping"},
-        404: {"description": "Unknown job"},
-        409: {"description": "The job already finished"},
+        404: error("Unknown job"),
+        409: error("The job already finished"),
     },
 )
 async def cancel_plan(job: JobDep, store: StoreDep, response: Response) -> JobStatus:
@@ -387,14 +412,13 @@ async def stream_slot(request: Request, settings: SettingsDep) -> AsyncIterator[
     description="Every event has an id; reconnecting with Last-Event-ID (or ?after=) resumes "
     "after it. A client that connects late gets the whole history, then the live events.",
     responses={
-        404: {"description": "Unknown job"},
         # its errors are JSON, not the stream's media type
         **{
             code: {
-                "description": spec["description"],
+                **{k: v for k, v in spec.items() if k != "model"},
                 "content": {"application/json": {"schema": ERROR_BODY_REF}},
             }
-            for code, spec in ERROR_RESPONSES.items()
+            for code, spec in {**ERROR_RESPONSES, 404: error("Unknown job")}.items()
         },
     },
 )

@@ -7,7 +7,7 @@ from typing import Any
 from fastapi import APIRouter, HTTPException
 
 from service.deps import OwnerDep
-from service.schemas import ERROR_RESPONSES, ScenarioInfo
+from service.schemas import ERROR_RESPONSES, ScenarioInfo, error
 from worker.planning.library import list_scenarios, scenario_dict
 
 router = APIRouter(prefix="/v1/scenarios", tags=["scenarios"], responses=ERROR_RESPONSES)
@@ -24,7 +24,7 @@ async def scenarios(_: OwnerDep) -> list[ScenarioInfo]:
 @router.get(
     "/{name}",
     summary="One bundled scenario, as a full scenario object",
-    responses={404: {"description": "No such bundled scenario"}},
+    responses={404: error("No such bundled scenario")},
 )
 async def scenario(name: str, _: OwnerDep) -> dict[str, Any]:
     try:

@@ -452,11 +452,33 @@ def test_the_openapi_document_resolves_and_says_what_the_routes_return(client):
     assert result["200"]["content"]["application/json"]["schema"] == {
         "$ref": "#/components/schemas/PlanResult"
     }
+    bodies = {"#/components/schemas/ErrorBody", "#/components/schemas/NoResult"}
     for path, item in doc["paths"].items():
         for method, op in item.items():
-            if "422" in op.get("responses", {}):
-                schema = op["responses"]["422"]["content"]["application/json"]["schema"]
-                assert schema == {"$ref": "#/components/schemas/ErrorBody"}, (path, method)
+            for code, spec in op.get("responses", {}).items():
+                if code == "422":
+                    schema = spec["content"]["application/json"]["schema"]
+                    assert schema == {"$ref": "#/components/schemas/ErrorBody"}, (path, method)
+                if code[0] in "45":  # 404s and 409s had declared no body at all
+                    schema = spec["content"]["application/json"]["schema"]
+                    assert schema["$ref"] in bodies, (path, method, code)
+                if code == "503":
+                    assert "Retry-After" in spec["headers"], (path, method)
+    submit = doc["paths"]["/v1/plans"]["post"]["responses"]
+    assert "Location" in submit["202"]["headers"]
+    assert {"Location", "Idempotent-Replayed"} <= set(submit["200"]["headers"])
+    assert submit["202"]["content"]["application/json"]["schema"] == {
+        "$ref": "#/components/schemas/JobStatus"
+    }
+    assert result["409"]["content"]["application/json"]["schema"] == {
+        "$ref": "#/components/schemas/NoResult"
+    }
+    assert "WWW-Authenticate" in submit["401"]["headers"]
+    from service.schemas import NoResult
+
+    job = client.post("/v1/plans", json=SMALL).json()["id"]
+    early = client.get(f"/v1/plans/{job}/result")
+    assert early.status_code == 409 and NoResult.model_validate(early.json()).state == "queued"
     objective = doc["components"]["schemas"]["SolveReport"]["properties"]["objective"]
     assert {"enum": ["NaN", "Infinity", "-Infinity"]} in objective["anyOf"]
 
