@@ -103,8 +103,8 @@ return 1
 """
 
 # KEYS: job, events, cancel. ARGV: now, worker, stale_after, max_deliveries, maxlen,
-# running-event data, cancelled-event data, final-cancelled data, failed-final data.
-# Returns {outcome, deliveries}.
+# running-event data, cancelled-event data, final-cancelled data, failed-event data,
+# failed-final data, the pool process's pid (or ''). Returns {outcome, deliveries}.
 START = f"""
 local st = redis.call('HGET', KEYS[1], 'state')
 if not st then return {{'missing', 0}} end
@@ -134,7 +134,7 @@ if n > tonumber(ARGV[4]) then
   return {{'failed', n}}
 end
 redis.call('HSET', KEYS[1], 'state', 'running', 'started_at', ARGV[1], 'worker', ARGV[2],
-           'heartbeat', ARGV[1], 'deliveries', n)
+           'heartbeat', ARGV[1], 'deliveries', n, 'pid', ARGV[11] or '')
 redis.call('SADD', '{RUNNING_SET}', id)
 {_XADD % (5, "'state'", "ARGV[6]")}
 return {{'running', n}}
@@ -204,6 +204,19 @@ redis.call('HSET', KEYS[1], 'worker', '', 'heartbeat', ARGV[1])
 return 1
 """
 
+
+# KEYS: job. ARGV: now, worker, pid. The worker's main process saw the pool process running
+# the job die (SIGKILL, the OOM killer): the job is released at once, as RECLAIM releases a
+# stale one, so that the task Celery sends again starts it now rather than take the dead
+# run's fresh heartbeat for a live run's. The delivery stays used up (a death). Returns 1 if
+# released, 0 if the job is not that process's run.
+RELEASE_LOST = """
+if redis.call('HGET', KEYS[1], 'state') ~= 'running' then return 0 end
+if redis.call('HGET', KEYS[1], 'worker') ~= ARGV[2] then return 0 end
+if redis.call('HGET', KEYS[1], 'pid') ~= ARGV[3] then return 0 end
+redis.call('HSET', KEYS[1], 'worker', '', 'pid', '', 'heartbeat', ARGV[1])
+return 1
+"""
 
 # KEYS: job. ARGV: now, the delivery giving it back. A run stopped by its worker (SIGTERM)
 # releases the job as RECLAIM does a dead worker's, and takes back its delivery: a give-back

@@ -17,8 +17,10 @@ from pathlib import Path
 from typing import Any
 
 import redis
+from billiard.exceptions import WorkerLostError
 from celery import signals
 from celery.exceptions import Reject, SoftTimeLimitExceeded
+from celery.worker.request import Request
 
 from worker import jobs
 from worker.celery_app import app, send_solve
@@ -275,6 +277,7 @@ def run_job(job_id: str, worker_name: str, settings: CommonSettings | None = Non
                 jobs.dumps({"state": jobs.CANCELLED, "report": None, "error": None}),
                 jobs.state_event(jobs.FAILED),
                 jobs.dumps({"state": jobs.FAILED, "report": None, "error": gave_up}),
+                os.getpid(),
             ],
         )
     except (redis.ConnectionError, redis.TimeoutError) as exc:
@@ -469,7 +472,44 @@ class StoreUnreachable(NotStarted):
 STORE_RETRY_S = 2.0  # between deliveries of a task whose job store is unreachable
 
 
-@app.task(name=jobs.TASK_SOLVE, bind=True, acks_late=True, reject_on_worker_lost=True)
+class SolveRequest(Request):
+    """A solve task's request in the worker's main process. When the pool process running
+    it dies (SIGKILL, the OOM killer), Celery sends the task back to the broker at once; the
+    job is released first (``jobs.RELEASE_LOST``), or the next delivery would take the dead
+    run's fresh heartbeat for a live run's and leave the job to the reaper, a stale time
+    later."""
+
+    def on_failure(self, exc_info: Any, send_failed_event: bool = True, return_ok: bool = False):  # noqa: ANN201
+        exc = getattr(exc_info.exception, "exc", exc_info.exception)
+        if isinstance(exc, (WorkerLostError, SystemExit, KeyboardInterrupt)):
+            _release_lost(self.hostname, self.worker_pid, self.args)
+        return super().on_failure(exc_info, send_failed_event, return_ok)
+
+
+def _release_lost(worker: str, pid: int | None, args: Any) -> None:
+    """Release the job of a pool process that died (``SolveRequest``)."""
+    if pid is None or not args or not isinstance(args[0], str):
+        return
+    job_id = args[0]
+    try:
+        r = redis_client()
+        if _script(r, jobs.RELEASE_LOST)(
+            keys=[jobs.job_key(job_id)], args=[jobs.now(), worker, pid]
+        ):
+            log.warning(
+                "job %s: its pool process %d died: job released for the next delivery", job_id, pid
+            )
+    except Exception:  # the reaper re-queues it once its heartbeat is stale
+        log.exception("job %s: releasing the dead pool process's job failed", job_id)
+
+
+@app.task(
+    name=jobs.TASK_SOLVE,
+    bind=True,
+    acks_late=True,
+    reject_on_worker_lost=True,
+    Request=SolveRequest,
+)
 def solve(self: Any, job_id: str) -> dict[str, str]:
     worker_name = self.request.hostname or socket.gethostname()
     in_main = threading.current_thread() is threading.main_thread()

@@ -175,9 +175,10 @@ def test_the_worker_ping_of_readyz_survives_a_redis_restart(tmp_path: Path):
 
 
 @contextlib.contextmanager
-def _a_stack_with_a_worker(tmp_path: Path) -> Iterator[tuple[Stack, subprocess.Popen]]:
+def _a_stack_with_a_worker(tmp_path: Path, **env: str) -> Iterator[tuple[Stack, subprocess.Popen]]:
     """Redis, the API and one worker ("w1") of a stack of its own, closed afterwards."""
     s = Stack(tmp_path)
+    s.env.update(env)
     try:
         s.start_redis()
         s.start_api(s.api_port)
@@ -239,3 +240,38 @@ def test_a_sigterm_to_the_whole_worker_group_leaves_the_job_to_the_next_worker(t
         s.start_worker("w2")
         rec = wait_state(api, job, ("succeeded", "failed", "not_converged"), 180)
         assert rec["state"] == "succeeded" and rec["deliveries"] == 1, rec
+
+
+def test_a_killed_pool_process_s_job_runs_again_at_once(tmp_path: Path):
+    """kill -9 of the pool process solving a job (the OOM killer): Celery sends the task
+    again at once, but a delivery to another worker took the dead run's fresh heartbeat for
+    a live run's ("duplicate") and the job waited for the reaper, a whole stale time. The
+    worker's main process releases it now, whichever worker takes it next; the death uses
+    up a delivery."""
+    import os
+    import signal
+
+    stale = 600  # the reaper cannot be what runs it again within this test's time
+    s = Stack(tmp_path)
+    s.env["ECPLAN_STALE_AFTER_S"] = str(stale)
+    try:
+        s.start_redis()
+        s.start_api(s.api_port)
+        workers = {name: s.start_worker(name) for name in ("w1", "w2")}
+        for name in workers:
+            s.wait_worker(name)
+        with s.client() as api:
+            job = _a_job_solving(api, workers["w1"])
+            name = s.redis().hget(jobs.job_key(job), "worker").split("@")[0]
+            out = subprocess.run(
+                ["pgrep", "-P", str(workers[name].pid)], capture_output=True, text=True
+            )
+            (child,) = [int(p) for p in out.stdout.split()]
+            os.kill(child, signal.SIGKILL)
+            rec = wait_state(api, job, ("succeeded", "failed", "not_converged"), 180)
+            assert rec["state"] == "succeeded", rec
+            assert rec["deliveries"] == 2
+        log = (s.logs / f"{name}.log").read_text()
+        assert f"its pool process {child} died: job released" in log, log[-3000:]
+    finally:
+        s.close()
