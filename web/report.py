@@ -43,7 +43,7 @@ def report_markdown(result: PlanResult) -> str:
         "|---|---|---|---|",
     ]
     for item in c.items:
-        mark = "PASS" if item.passed else "FAIL"
+        mark = "PASS" if item.passed else ("FAIL" + (f": {item.where}" if item.where else ""))
         lines.append(f"| {item.name} | {item.value:.2e} | {item.tolerance:.0e} | {mark} |")
     return "\n".join(lines)
 

@@ -13,6 +13,7 @@ from worker.planning import solve_scenario
 from worker.planning.checks import check_result
 from worker.planning.library import load_scenario
 from worker.planning.result import PlanResult
+from worker.planning.scenario import NormalForceSum
 
 
 @pytest.fixture(scope="module")
@@ -53,7 +54,7 @@ def test_a_finger_inside_the_disk_at_a_knot_fails_the_penalty_checks():
     items = _items(r.checks)
     assert not items["penetration"].passed and items["penetration"].value > 0.01
     assert not items["penetration_between_knots"].passed
-    assert "H0-O" in items["penetration_between_knots"].detail
+    assert "H0-O" in items["penetration_between_knots"].where
     assert not r.checks.passed and "penetration" in r.problem()
 
 
@@ -88,7 +89,7 @@ def test_a_disk_passing_through_an_edge_within_one_step_fails_the_checks():
     assert items["penetration"].passed  # at the knots it is clear
     item = items["penetration_between_knots"]
     assert not item.passed and item.value == pytest.approx(0.05)  # the centre on the shelf
-    assert f"O-shelf within step {k}" in item.detail
+    assert f"O-shelf within step {k}" in item.where
     assert not r.checks.passed
 
 
@@ -224,6 +225,11 @@ def test_reported_contact_values_must_be_the_plans_own(push, slide):
             ),
             "trajectory.suggested[0].values (O.x) must hold 21 values",
         ),
+        (  # the checks take each step as h = T / N; an uneven grid had loaded
+            "push",
+            lambda d: d["trajectory"]["t"].__setitem__(1, 1e-6),
+            "trajectory.t must be the uniform grid k T / N (step 0.1 s): t[1] = 1e-06, not 0.1",
+        ),
     ],
 )
 def test_a_result_whose_records_do_not_fit_its_scenario_is_refused(request, which, edit, message):
@@ -275,3 +281,51 @@ def test_a_time_stepping_hands_u_is_checked_against_its_velocities():
     edited = PlanResult.model_validate(bad)
     item = _items(check_result(edited.scenario, edited.trajectory))["hand_controls"]
     assert not item.passed and item.value > 50
+
+
+def test_a_failed_check_says_where(push):
+    """Which contact or body, which interval or knot: a failed check had named only itself
+    and its value (and the CLI printed no more)."""
+    data = _edited(
+        push,
+        lambda d: d["trajectory"]["bodies"][0]["q"][10].__setitem__(
+            1, d["trajectory"]["bodies"][0]["q"][10][1] - 0.006
+        ),
+    )
+    r = PlanResult.model_validate(data)
+    items = _items(check_result(r.scenario, r.trajectory))
+    assert items["penetration"].where == "O-floor, knot 10 (t = 1.000 s)"
+    assert items["dynamics_residual_eq6"].where.startswith("body O, interval ")
+    r = r.model_copy(update={"checks": check_result(r.scenario, r.trajectory)})
+    assert "penetration 0.00947 > 0.008 (O-floor, knot 10 (t = 1.000 s))" in r.problem()
+
+
+def test_the_scenarios_normal_force_sums_are_checked(push, slide):
+    """Sec. 4.1's sums of normal forces >= min (scenario ``constraints``) were enforced in
+    the NLP only: a plan breaking them passed every check."""
+    for r, contact in ((push, "H0-O"), (slide, "O.0-floor")):
+        assert "normal_force_sums" not in _items(r.checks)  # the scenario has none
+        sc = r.scenario.model_copy(deep=True)
+        sc.constraints = [NormalForceSum(name="always", contacts=[contact], min=50.0)]
+        item = _items(check_result(sc, r.trajectory))["normal_force_sums"]
+        assert not item.passed and item.where.startswith("constraint always, interval ")
+        weight = sc.force_scale()
+        assert item.value == pytest.approx(50.0 / weight, rel=0.2)
+
+
+def test_time_stepping_midstep_penetration_is_checked(slide):
+    """contact_model.midstep_penetration bounds each contact's gap at the steps' midpoints
+    in the NLP; the checks took the general 2 mm between the knots for it."""
+    assert "midstep_penetration" not in _items(slide.checks)
+    sc = slide.scenario.model_copy(deep=True)
+    sc.contact_model.midstep_penetration = 1e-3
+    assert _items(check_result(sc, slide.trajectory))["midstep_penetration"].passed
+
+    def sink(d: dict) -> None:  # knot 8 2 mm lower, knot 9 too: their midpoint 2 mm in
+        for k in (8, 9):
+            d["trajectory"]["bodies"][0]["q"][k][1] -= 0.002
+
+    r = PlanResult.model_validate(_edited(slide, sink))
+    item = _items(check_result(sc, r.trajectory))["midstep_penetration"]
+    assert not item.passed and item.value > 1.5e-3
+    assert "interval 8 " in item.where and "-floor" in item.where

@@ -127,7 +127,7 @@ def test_objects_passing_through_each_other_fail_the_checks():
     items = {c.name: c for c in res.checks.items}
     assert not items["penetration"].passed and items["penetration"].value == pytest.approx(0.09)
     assert not items["penetration_between_knots"].passed
-    assert "O-Q" in items["penetration_between_knots"].detail and not res.checks.passed
+    assert "O-Q" in items["penetration_between_knots"].where and not res.checks.passed
 
 
 def test_a_free_object_may_drift_beyond_the_scenes_box_and_faster_than_the_sanity_speed():

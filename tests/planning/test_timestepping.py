@@ -187,7 +187,7 @@ def test_checks_catch_a_body_passing_through_between_knots(slide):
     assert not swept.passed
     # the signed distance of crossing bodies saturates at −r (axis through the segment)
     assert swept.value == pytest.approx(slide.scenario.objects[0].radius, abs=1e-12)
-    assert "O-floor at" in swept.detail and "(step 19," in swept.detail
+    assert "O-floor at" in swept.where and "(step 19," in swept.where
     assert {i.name: i for i in slide.checks.items}["penetration_between_knots"].passed
 
 

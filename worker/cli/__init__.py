@@ -128,6 +128,10 @@ def _print_checks(checks) -> None:  # noqa: ANN001
         mark = "[green]yes[/green]" if c.passed else "[red]NO[/red]"
         t.add_row(escape(c.name), f"{c.value:.3e}", f"{c.tolerance:.1e}", mark)
     console.print(t)
+    for c in checks.items:  # where each failed check found its value, and what it measures
+        if not c.passed:
+            where = f" at {c.where}" if c.where else ""
+            console.print(f"[red]{escape(c.name)}[/red]{escape(where)}: {escape(c.detail)}")
     console.print("checks passed" if checks.passed else "[red]checks FAILED[/red]")
 
 

@@ -26,11 +26,44 @@ TOL_REPORTED = 1e-4  # a contact's reported geometry against its recomputed one,
 # lifted gaps and slips are NLP variables, equal to their geometry to IPOPT's tolerance)
 
 
-def _item(name: str, value: float, tol: float, detail: str = "") -> CheckItem:
+def _item(name: str, value: float, tol: float, detail: str = "", where: str = "") -> CheckItem:
     value = float(value)
     return CheckItem(
-        name=name, value=value, tolerance=tol, passed=bool(value <= tol), detail=detail
+        name=name,
+        value=value,
+        tolerance=tol,
+        passed=bool(value <= tol),
+        detail=detail,
+        where=where,
     )
+
+
+class _Worst:
+    """The largest value a check has seen so far, and where: a contact, body or constraint,
+    and the interval (t_k to t_k+1) or knot of it."""
+
+    def __init__(self, t: np.ndarray) -> None:
+        self.t, self.value, self.where = t, 0.0, ""
+
+    def interval(self, values: np.ndarray, what: str) -> None:
+        """``values`` per interval k (the penalty model's midpoints; the time-stepping
+        model's step k, evaluated at t_k+1)."""
+        values = np.asarray(values, float)
+        if values.size and np.nanmax(values) > self.value:
+            k = int(np.nanargmax(values))
+            self.value = float(values[k])
+            self.where = f"{what}, interval {k} ({self.t[k]:.3f}-{self.t[k + 1]:.3f} s)"
+
+    def knot(self, values: np.ndarray, what: str, first: int = 0) -> None:
+        """``values`` per knot, the first of them knot ``first``."""
+        values = np.asarray(values, float)
+        if values.size and np.nanmax(values) > self.value:
+            k = int(np.nanargmax(values))
+            self.value = float(values[k])
+            self.where = f"{what}, knot {k + first} (t = {self.t[k + first]:.3f} s)"
+
+    def item(self, name: str, tol: float, detail: str) -> CheckItem:
+        return _item(name, self.value, tol, detail, self.where)
 
 
 def _terminal_items(sc: Scenario, q: np.ndarray, v: np.ndarray) -> list[CheckItem]:
@@ -121,14 +154,15 @@ def _clearance_items(sc: Scenario, q: dict[str, np.ndarray]) -> list[CheckItem]:
             "hand_clearance",
             short,
             TOL_CLEARANCE,
-            f"m closer to an edge than environment_clearance{': ' + where if where else ''}",
+            "m closer to an edge than environment_clearance",
+            where,
         ),
         _item(
             "hand_path_crosses_environment",
             len(crossings),
             0,
-            "steps whose straight fingertip path meets an edge"
-            + (f": {crossings[0]}" if crossings else ""),
+            "steps whose straight fingertip path meets an edge",
+            crossings[0] if crossings else "",
         ),
     ]
 
@@ -183,6 +217,26 @@ def check_result(sc: Scenario, traj: Trajectory) -> Checks:
     return Checks(passed=all(i.passed for i in items), items=items)
 
 
+def _normal_sum_items(
+    sc: Scenario, t: np.ndarray, normal: dict[str, np.ndarray], F: float, tol: float, what: str
+) -> list[CheckItem]:
+    """``normal_force_sums``: each scenario constraint of sec. 4.1 (the sum of its contacts'
+    normal forces >= min at every interval), its shortfall / (m g); none without one."""
+    if not sc.constraints:
+        return []
+    short = _Worst(t)
+    for con in sc.constraints:
+        total = sum(normal[n] for n in sc.resolve_contacts(con.contacts))
+        short.interval((con.min - total) / F, f"constraint {con.name}")
+    return [
+        short.item(
+            "normal_force_sums",
+            tol,
+            f"sec. 4.1: each constraint's min less the sum of its contacts' {what}, / (m g)",
+        )
+    ]
+
+
 def check_penalty(sc: Scenario, traj: Trajectory) -> Checks:
     t = np.asarray(traj.t)
     h = np.diff(t)
@@ -204,8 +258,9 @@ def check_penalty(sc: Scenario, traj: Trajectory) -> Checks:
 
     # contact geometry at midpoints, exact
     wrench = {n: np.zeros((len(h), 3)) for n in obj_specs}
-    spring_err = cone_err = slip_err = reported = 0.0
-    min_gap = np.inf
+    spring_err, cone_err, slip_err, pen = _Worst(t), _Worst(t), _Worst(t), _Worst(t)
+    reported = 0.0
+    normal = {}  # each contact's f_N per interval
     mu = {p.name: p.mu for p in sc.contact_points()}  # the scenario's, not the result's
     for c in traj.contacts:
         fN, fT = np.asarray(c.normal), np.asarray(c.tangential)
@@ -226,16 +281,18 @@ def check_penalty(sc: Scenario, traj: Trajectory) -> Checks:
         r = p - center
         wrench[oname][:, :2] += force
         wrench[oname][:, 2] += r[:, 0] * force[:, 1] - r[:, 1] * force[:, 0]
+        where = f"contact {c.name}"
         spring = ref.spring_force(gap, cm.f_N0, cm.f_hat, cm.g_hat)  # eq. (2)
-        spring_err = max(spring_err, float(np.max(np.abs(fN - spring)) / F))
-        cone_err = max(cone_err, float(np.max(np.abs(fT) - mu[c.name] * fN)) / F)  # eq. (3)
+        spring_err.interval(np.abs(fN - spring) / F, where)
+        cone_err.interval((np.abs(fT) - mu[c.name] * fN) / F, where)  # eq. (3)
         bound = ref.funnel_bound(gap, cm.c1, cm.c2, cm.c3)  # eq. (5)
-        slip_err = max(slip_err, float(np.max(np.abs(slip) - bound)))  # eq. (4)
-        min_gap = min(min_gap, float(gap.min()))
+        slip_err.interval(np.abs(slip) - bound, where)  # eq. (4)
+        pen.interval(-gap, f"{where} at the midpoint")
+        normal[c.name] = fN
         reported = max(reported, _reported_error(c, gap, slip, p, n, L, L / float(h.mean())))
 
     # dynamics residual of eq. (6): x_{k+1} - x_k - h F(x̄_k, u_k)
-    dyn = 0.0
+    dyn = _Worst(t)
     for name, spec in obj_specs.items():
         m, inertia = spec.mass, spec.inertia_value
         acc = np.column_stack(
@@ -249,37 +306,27 @@ def check_penalty(sc: Scenario, traj: Trajectory) -> Checks:
         rv = v[name][1:] - v[name][:-1] - h[:, None] * acc
         rq[:, :2] /= L
         rv[:, :2] /= L
-        dyn = max(dyn, float(np.abs(rq).max()), float(np.abs(rv).max()))
+        dyn.interval(np.abs(np.hstack([rq, rv])).max(axis=1), f"body {name}")
     for name in finger_specs:
         a = np.asarray(bodies[name].u, float)
         rq = (q[name][1:] - q[name][:-1] - h[:, None] * vm[name]) / L
         rv = (v[name][1:] - v[name][:-1] - h[:, None] * a) / L
-        dyn = max(dyn, float(np.abs(rq).max()), float(np.abs(rv).max()))
+        dyn.interval(np.abs(np.hstack([rq, rv])).max(axis=1), f"body {name}")
     items.append(
-        _item(
-            "dynamics_residual_eq6",
-            dyn,
-            TOL_DYNAMICS,
-            "implicit midpoint rule, lengths relative to L",
-        )
+        dyn.item("dynamics_residual_eq6", TOL_DYNAMICS, "implicit midpoint rule, lengths / L")
     )
-    items.append(_item("spring_law_eq2", spring_err, TOL_FORCE, "|f_N - f_N(g_N(x̄))| / (m g)"))
-    items.append(_item("friction_cone_eq3", max(cone_err, 0.0), TOL_FORCE, "(|f_T| - μ f_N)/(m g)"))
-    items.append(
-        _item(
-            "sliding_funnel_eq4", max(slip_err, 0.0), TOL_SLIP, "|ġ_T| above the funnel bound, m/s"
-        )
-    )
+    items.append(spring_err.item("spring_law_eq2", TOL_FORCE, "|f_N - f_N(g_N(x̄))| / (m g)"))
+    items.append(cone_err.item("friction_cone_eq3", TOL_FORCE, "(|f_T| - μ f_N)/(m g)"))
+    items.append(slip_err.item("sliding_funnel_eq4", TOL_SLIP, "|ġ_T| above the funnel bound, m/s"))
+    items += _normal_sum_items(sc, t, normal, F, TOL_FORCE, "f_N")
     # also at the knots, where the model measures no gap (eq. 2 at the midpoints), and what
     # no contact models (contacts.pairs leaving a pair out, two objects): exact distances of
     # every finger and edge to every object, and between the objects
-    knot_gap = min((float(np.min(gk)) for gk in _exact_gaps(sc, q).values()), default=np.inf)
-    min_gap = min(min_gap, knot_gap)
-    pen = max(0.0, -min_gap) if np.isfinite(min_gap) else 0.0
+    for pair, gk in _exact_gaps(sc, q).items():
+        pen.knot(-gk, pair)
     items.append(
-        _item(
+        pen.item(
             "penetration",
-            pen,
             2 * abs(cm.g_hat),
             "largest penetration, m, of the contacts at the midpoints and of every finger, "
             "edge and object against every object at the knots (tolerance: twice the "
@@ -462,8 +509,8 @@ def _between_knots_item(sc: Scenario, traj: Trajectory, tol: float) -> CheckItem
         tol,
         "largest penetration inside each step (bodies moving straight between the knots), "
         "m: exact over the step for disks against edges, point fingers and disks, at "
-        f"{len(SUBSTEPS)} samples for capsules and gripper fingertips"
-        + (f"; worst {where}" if swept < 0 else ""),
+        f"{len(SUBSTEPS)} samples for capsules and gripper fingertips",
+        where if swept < 0 else "",
     )
 
 
@@ -474,13 +521,42 @@ CONE_BRACKET = {  # the (9c) bracket of each contact_model.friction_cone, as mod
 }
 
 
+def _ts_geometry(
+    sc: Scenario, c, at: dict[str, np.ndarray], tips: dict[str, tuple[str, int | None]]
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:  # noqa: ANN001 - c: a ContactTrajectory
+    """A time-stepping contact's gap, normal and point at poses ``at`` (name -> (K, nq)),
+    with the model's rounded edge ends; ``tips``: each fingertip's hand and index."""
+    blend = ref.SEGMENT_SMOOTHING  # the model's rounded edge ends: its impulse directions
+    tip = None
+    if c.kind == "finger":
+        oname, (hand, j) = c.b, tips[c.a]
+        tip = at[hand][:, :2] if j is None else ref.gripper_fingertip(at[hand], j)
+    else:
+        oname = c.a
+    o = next(ob for ob in sc.objects if ob.name == oname)
+    qo = at[oname]
+    edges = {e.name: e for e in sc.edges()}
+    if o.type == "capsule":
+        vertices = sc.environment.vertices()
+        if tip is None and c.b in vertices:  # the capsule's side on an edge's end point
+            tip = np.broadcast_to(np.asarray(vertices[c.b], float), qo[:, :2].shape)
+        if tip is not None:
+            return ref.capsule_point(qo[:, :2], qo[:, 2], o.half_length, o.radius, tip)
+        e = edges[c.b]
+        return ref.capsule_cap_segment(
+            qo[:, :2], qo[:, 2], o.half_length, o.radius, c.feature or 0, e.a, e.b, blend
+        )
+    if tip is not None:
+        return ref.disk_point(qo[:, :2], o.radius, tip)
+    e = edges[c.b]
+    return ref.disk_segment(qo[:, :2], o.radius, e.a, e.b, blend)
+
+
 def check_time_stepping(sc: Scenario, traj: Trajectory) -> Checks:
     """Eqs. (8)-(9) re-evaluated at the knots t_{k+1} from states and impulses."""
     t = np.asarray(traj.t)
     h = np.diff(t)
     bodies = {b.name: b for b in traj.bodies}
-    edges = {e.name: e for e in sc.edges()}
-    vertices = sc.environment.vertices()
     objs = {o.name: o for o in sc.objects}
     hands = {m.name: m for m in sc.manipulators}
     tips = {}
@@ -497,45 +573,35 @@ def check_time_stepping(sc: Scenario, traj: Trajectory) -> Checks:
     eps = sc.contact_model.cone_epsilon
     linear_cone = sc.contact_model.friction_cone == "linear"
     polyhedral_cone = sc.contact_model.friction_cone == "polyhedral"
-    blend = ref.SEGMENT_SMOOTHING  # the model's rounded edge ends: its impulse directions
     q = {n: np.asarray(b.q, float) for n, b in bodies.items()}
     v = {n: np.asarray(b.v, float) for n, b in bodies.items()}
+    knots = {n: qq[1:] for n, qq in q.items()}  # t_1 ... t_N, where (8)-(9) hold
     items: list[CheckItem] = []
 
     impulse = {n: np.zeros((len(h), 3)) for n in objs}
-    c_n = c_t = c_f = 0.0  # complementarity products (9a), (9b), (9c)
-    neg_side = cone = reported = 0.0
-    min_gap = np.inf
+    c_n, c_t, c_f = _Worst(t), _Worst(t), _Worst(t)  # complementarity products (9a)-(9c)
+    neg_side, cone, pen, midstep = _Worst(t), _Worst(t), _Worst(t), _Worst(t)
+    reported = 0.0
+    normal = {}  # each contact's λ_N / h per step
+    qmid = {n: 0.5 * (qq[:-1] + qq[1:]) for n, qq in q.items()}  # (8a): q at t_k + h/2
     mu = {p.name: p.mu for p in sc.contact_points()}  # the scenario's, not the result's
     for c in traj.contacts:
         lN = np.asarray(c.normal)
         lpm = np.asarray(c.tangential_pm) if c.tangential_pm else None
         gam = np.asarray(c.gamma) if c.gamma else None
         mu_c = mu[c.name]
+
         if c.kind == "finger":
             oname, (hand, j) = c.b, tips[c.a]
             qh, vh = q[hand][1:], v[hand][1:]
-            tip = qh[:, :2] if j is None else ref.gripper_fingertip(qh, j)
             v_other = vh[:, :2] if j is None else _tip_velocity(qh, vh, j)
         else:
-            oname, tip, v_other = c.a, None, np.zeros((len(h), 2))
+            oname, v_other = c.a, np.zeros((len(h), 2))
         o = objs[oname]
         qo, vo = q[oname][1:], v[oname][1:]
-        if o.type == "capsule":
-            if tip is None and c.b in vertices:  # the capsule's side on an edge's end point
-                tip = np.broadcast_to(np.asarray(vertices[c.b], float), qo[:, :2].shape)
-            if tip is not None:
-                gap, n, p = ref.capsule_point(qo[:, :2], qo[:, 2], o.half_length, o.radius, tip)
-            else:
-                e = edges[c.b]
-                gap, n, p = ref.capsule_cap_segment(
-                    qo[:, :2], qo[:, 2], o.half_length, o.radius, c.feature or 0, e.a, e.b, blend
-                )
-        elif tip is not None:
-            gap, n, p = ref.disk_point(qo[:, :2], o.radius, tip)
-        else:
-            e = edges[c.b]
-            gap, n, p = ref.disk_segment(qo[:, :2], o.radius, e.a, e.b, blend)
+        gap, n, p = _ts_geometry(sc, c, knots, tips)
+        if sc.contact_model.midstep_penetration is not None:
+            midstep.interval(-_ts_geometry(sc, c, qmid, tips)[0], f"contact {c.name}")
         tan = ref.perp(n)
         D = -ref.slip(n, p, v_other, qo[:, :2], vo[:, :2], vo[:, 2])  # object rel. other
         f_net = lpm[:, 0] - lpm[:, 1] if lpm is not None else np.asarray(c.tangential)
@@ -548,11 +614,13 @@ def check_time_stepping(sc: Scenario, traj: Trajectory) -> Checks:
         r = p - qo[:, :2]
         impulse[oname][:, :2] += force
         impulse[oname][:, 2] += r[:, 0] * force[:, 1] - r[:, 1] * force[:, 0]
-        min_gap = min(min_gap, float(gap.min()))
-        c_n = max(c_n, float(np.max(np.abs(lN / lam0 * gap / L))))  # (9a)
-        neg_side = max(neg_side, float(np.max(-lN / lam0)))
+        where = f"contact {c.name}"
+        pen.knot(-gap, where, first=1)
+        normal[c.name] = lN / h
+        c_n.interval(np.abs(lN / lam0 * gap / L), where)  # (9a)
+        neg_side.interval(-lN / lam0, f"{where}: λ_N")
         phi_exact = (mu_c * lN - np.abs(f_net)) / lam0  # (9c) bracket, exact H metric
-        cone = max(cone, float(np.max(-phi_exact)))
+        cone.interval(-phi_exact, where)
         if linear_cone and lpm is not None:  # (9c) as modelled: E^T λ_T
             phi = (mu_c * lN - lpm[:, 0] - lpm[:, 1]) / lam0
         elif polyhedral_cone:  # s_F <= μ λ_N − |f|, the bracket's upper end
@@ -560,70 +628,78 @@ def check_time_stepping(sc: Scenario, traj: Trajectory) -> Checks:
         else:  # (9c) as modelled: the smoothed H metric
             phi = mu_c * lN / lam0 - _smooth_magnitude(f_net / lam0, eps)
         if lpm is not None and gam is not None:
-            for sgn, col in ((1.0, 0), (-1.0, 1)):
+            for sgn, col, side in ((1.0, 0, "+"), (-1.0, 1, "−")):
                 psi = (sgn * D + gam) / vel0  # (9b)
-                c_t = max(c_t, float(np.max(np.abs(lpm[:, col] / lam0 * psi))))
-                neg_side = max(neg_side, float(np.max(-psi)), float(np.max(-lpm[:, col] / lam0)))
-            c_f = max(c_f, float(np.max(np.abs(gam / vel0 * phi))))
-            neg_side = max(neg_side, float(np.max(-gam / vel0)))
+                c_t.interval(np.abs(lpm[:, col] / lam0 * psi), f"{where}: λ_T{side}")
+                neg_side.interval(-psi, f"{where}: ψ_T{side}")
+                neg_side.interval(-lpm[:, col] / lam0, f"{where}: λ_T{side}")
+            c_f.interval(np.abs(gam / vel0 * phi), where)
+            neg_side.interval(-gam / vel0, f"{where}: γ")
     # every object against every edge and object, exactly (also what no contact point
     # models), and every finger against every object no contact models (the modelled ones
     # are their contacts' gaps above)
-    knots = {n: qq[1:] for n, qq in q.items()}
-    min_gap = min(min_gap, _least_body_gap(sc, knots))
+    for pair, gap in _body_gaps(sc, knots).items():
+        pen.knot(-gap, pair, first=1)
     modelled = {c.name for c in traj.contacts}
     for pair, gap in _finger_gaps(sc, knots).items():
         if pair not in modelled:
-            min_gap = min(min_gap, float(np.min(gap)))
+            pen.knot(-gap, pair, first=1)
 
-    kin = dyn = 0.0
+    kin, dyn = _Worst(t), _Worst(t)
     for name, b in bodies.items():
         scale = np.array([L if c in ("x", "y", "w") else 1.0 for c in b.coordinates])
         r8a = (q[name][1:] - q[name][:-1] - h[:, None] * v[name][1:]) / scale  # (8a)
-        kin = max(kin, float(np.abs(r8a).max()))
+        kin.interval(np.abs(r8a).max(axis=1), f"body {name}")
     for name, o in objs.items():
         dv = v[name][1:] - v[name][:-1]
         P = impulse[name]
         rt = o.mass * dv[:, :2] - h[:, None] * o.mass * g - P[:, :2]  # (8b)
         rr = o.inertia_value * dv[:, 2] - P[:, 2]
-        dyn = max(dyn, float(np.abs(rt).max()) / lam0, float(np.abs(rr).max()) / (lam0 * L))
-    items.append(_item("kinematics_residual_eq8a", kin, TOL_TS_RESIDUAL, "lengths relative to L"))
-    items.append(_item("dynamics_residual_eq8b", dyn, TOL_TS_RESIDUAL, "relative to m g h"))
+        residual = np.column_stack([np.abs(rt) / lam0, np.abs(rr) / (lam0 * L)])
+        dyn.interval(residual.max(axis=1), f"body {name}")
+    items.append(kin.item("kinematics_residual_eq8a", TOL_TS_RESIDUAL, "lengths relative to L"))
+    items.append(dyn.item("dynamics_residual_eq8b", TOL_TS_RESIDUAL, "relative to m g h"))
+    items += _normal_sum_items(sc, t, normal, sc.force_scale(), TOL_TS_RESIDUAL, "λ_N / h")
     items.append(
-        _item(
+        pen.item(
             "penetration",
-            max(0.0, -min_gap),
             TOL_TS_PENETRATION,
             "largest penetration at the knots, m: the contacts' gaps, and exact distances of "
             "every object to every edge and object and of every finger no contact models",
         )
     )
+    if sc.contact_model.midstep_penetration is not None:
+        items.append(
+            midstep.item(
+                "midstep_penetration",
+                sc.contact_model.midstep_penetration + TOL_TS_PENETRATION,
+                "largest penetration of the contacts at each step's midpoint (q_k + "
+                "q_k+1) / 2, m, against contact_model.midstep_penetration",
+            )
+        )
     items.append(_between_knots_item(sc, traj, TOL_TS_SWEPT))
     items.append(_reported_item(reported, ", tangential against λ_T+ − λ_T− / (m g h)"))
-    items.append(_item("complementarity_normal_eq9a", c_n, TOL_TS_COMPLEMENTARITY, "λ_N g_N"))
+    items.append(c_n.item("complementarity_normal_eq9a", TOL_TS_COMPLEMENTARITY, "λ_N g_N"))
     items.append(
-        _item("complementarity_tangential_eq9b", c_t, TOL_TS_COMPLEMENTARITY, "λ_T (ġ_T + E γ)")
+        c_t.item("complementarity_tangential_eq9b", TOL_TS_COMPLEMENTARITY, "λ_T (ġ_T + E γ)")
     )
     items.append(
-        _item(
+        c_f.item(
             "complementarity_cone_eq9c",
-            c_f,
             TOL_TS_COMPLEMENTARITY,
             CONE_BRACKET[sc.contact_model.friction_cone],
         )
     )
     items.append(
-        _item(
+        neg_side.item(
             "complementarity_signs",
-            max(neg_side, 0.0),
             TOL_TS_COMPLEMENTARITY,
             "λ, γ, ġ_T + E γ >= 0 (largest negative part)",
         )
     )
     items.append(
-        _item(
+        cone.item(
             "friction_cone_eq9c",
-            max(cone, 0.0),
             TOL_TS_CONE + CONE_DEFICIT * eps,
             "exact (|λ_T+ − λ_T−| − μ λ_N)/(m g h); tolerance includes the smoothing's bound",
         )

@@ -278,6 +278,12 @@ class CheckItem(Model):
     tolerance: Real
     passed: bool
     detail: str = ""
+    where: str = Field(
+        "",
+        description="Where the value was found, when the check locates it: the contact, "
+        "body or constraint, and the knot or interval (e.g. 'contact O-floor, interval 9 "
+        "(0.450-0.500 s)').",
+    )
 
 
 class Checks(Model):
@@ -302,6 +308,13 @@ def trajectory_problems(sc: Scenario, traj: Trajectory) -> list[str]:
         out.append(
             f"trajectory.t must rise from 0 to horizon.T = {T:g} (got {t[0]:g} ... {t[-1]:g})"
         )
+    else:  # both models have one fixed step h = T / N (the checks take each step as h)
+        k = max(range(N + 1), key=lambda i: abs(t[i] - i * T / N))
+        if abs(t[k] - k * T / N) > 1e-9 * T:
+            out.append(
+                f"trajectory.t must be the uniform grid k T / N (step {T / N:g} s): "
+                f"t[{k}] = {t[k]:g}, not {k * T / N:g}"
+            )
     want = [o.name for o in sc.objects] + [m.name for m in sc.manipulators]
     have = [b.name for b in traj.bodies]
     if sorted(have) != sorted(want):
@@ -436,7 +449,10 @@ class PlanResult(Model):
             return f"not converged: {self.report.message or self.report.status}"
         failed = [c for c in self.checks.items if not c.passed]
         if failed or not self.checks.passed:
-            named = ", ".join(f"{c.name} {c.value:.3g} > {c.tolerance:.3g}" for c in failed)
+            named = ", ".join(
+                f"{c.name} {c.value:.3g} > {c.tolerance:.3g}" + (f" ({c.where})" if c.where else "")
+                for c in failed
+            )
             return f"IPOPT converged, but independent checks failed: {named or 'see checks'}"
         return None
 
