@@ -593,3 +593,21 @@ def test_an_unknown_contact_is_reported_beside_other_cross_section_problems():
         "manipulators[0].position",
         "cost[0].contacts[0]",
     ]
+
+
+def test_a_cost_term_may_not_take_an_engine_terms_name_nor_constraints_repeat_one():
+    """A time-stepping cost named 'gamma_regularisation' had been replaced by the engine's
+    own term of that name: the plan ignored it and the job succeeded."""
+    from worker.planning.scenario import ENGINE_COST_TERMS
+
+    data = scenario_dict("capsule_slide_small")
+    data["cost"] = [{"kind": "friction_work", "name": ENGINE_COST_TERMS[0], "weight": 1000}]
+    data["constraints"] = [
+        {"kind": "normal_force_sum", "name": "c", "contacts": ["O.0-floor"], "min": 0.1},
+        {"kind": "normal_force_sum", "name": "c", "contacts": ["O.1-floor"], "min": 0.1},
+    ]
+    with pytest.raises(ScenarioError) as exc:
+        parse_scenario(data)
+    paths = {e["path"]: e["message"] for e in exc.value.errors}
+    assert "a term the engine adds itself" in paths["cost[0].name"]
+    assert "repeats constraints[0].name" in paths["constraints[1].name"]

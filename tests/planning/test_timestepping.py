@@ -11,7 +11,13 @@ import pytest
 from worker.planning import solve_scenario
 from worker.planning.checks import check_result
 from worker.planning.library import load_scenario, scenario_dict
-from worker.planning.scenario import Relaxation, ScenarioError, merge_overrides, parse_scenario
+from worker.planning.scenario import (
+    ENGINE_COST_TERMS,
+    Relaxation,
+    ScenarioError,
+    merge_overrides,
+    parse_scenario,
+)
 from worker.planning.system import System
 from worker.planning.timestepping import (
     CV,
@@ -441,6 +447,8 @@ def test_penalty_relaxation_solves_the_slide_exactly():
     assert not any(g.name.startswith("complementarity") for g in res.report.constraint_groups)
     assert res.report.complementarity_residual <= 1e-6
     assert "complementarity_penalty" in res.report.cost_terms
+    # every term the engine adds itself is one a scenario's cost may not be named after
+    assert set(res.report.cost_terms) - {c.name for c in sc.cost} <= set(ENGINE_COST_TERMS)
     q = np.asarray(res.body("O").q)
     v0, mu, g, h = 0.5, 0.3, 9.81, sc.horizon.h
     v = [v0]

@@ -1639,6 +1639,17 @@ def cross_check(s: Scenario, submitted: bool = True) -> list[str]:
     for i, n in enumerate(names):
         if n in names[:i]:
             problems.append(f"cost[{i}].name '{n}' repeats cost[{names.index(n)}].name")
+        elif n in ENGINE_COST_TERMS:
+            problems.append(
+                f"cost[{i}].name '{n}' is the name of a term the engine adds itself (the "
+                f"time-stepping model's {', '.join(ENGINE_COST_TERMS)}): choose another"
+            )
+    con_names = [c.name for c in s.constraints]
+    for i, n in enumerate(con_names):
+        if n in con_names[:i]:
+            problems.append(
+                f"constraints[{i}].name '{n}' repeats constraints[{con_names.index(n)}].name"
+            )
     for i, c in enumerate(s.constraints):
         for j, n in enumerate(c.contacts):
             if unknown(n):
@@ -1646,6 +1657,13 @@ def cross_check(s: Scenario, submitted: bool = True) -> list[str]:
     problems += _guess_problems(s)
     return problems
 
+
+#: cost terms the time-stepping model adds to the objective itself, under these names
+ENGINE_COST_TERMS = (
+    "gamma_regularisation",
+    "friction_split_regularisation",
+    "complementarity_penalty",
+)
 
 # configuration coordinates of each body type (the engine's state layout uses the same)
 COORDS = {
