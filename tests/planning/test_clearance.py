@@ -119,5 +119,15 @@ def test_a_clearance_needing_too_many_points_per_step_is_rejected_with_the_minim
     (msg,) = [e["message"] for e in exc.value.errors]
     assert "manipulators[0].environment_clearance 0.05 m needs 17 points per step" in msg
     c_min = float(msg.split("use at least ")[1].split(" m")[0])
-    assert _with_clearance("capsule_gripper", c_min * 1.01, N=4).manipulators[0]
+    # the value given fits as it is written (it had been rounded to nearest: below the bound)
+    assert _with_clearance("capsule_gripper", c_min, N=4).manipulators[0]
     assert c_min == pytest.approx(1.25 * 1.367 / (2 * 9), rel=1e-3)
+    # disk_push_small: 0.0039 m was suggested for 0.001 m and then refused in turn
+    sc = scenario_dict("disk_push_small")
+    sc["manipulators"][0].update(max_velocity=0.5, environment_clearance=0.001)
+    with pytest.raises(ScenarioError) as exc:
+        parse_scenario(sc)
+    msg = " ".join(e["message"] for e in exc.value.errors)
+    fits = msg.split("use at least ")[1].split(" m")[0]
+    sc["manipulators"][0]["environment_clearance"] = float(fits)
+    assert parse_scenario(sc).manipulators[0].environment_clearance == float(fits)

@@ -1254,11 +1254,15 @@ def _initial_clearance_problems(
     h = s.horizon.T / s.horizon.N
     need = clearance_points_needed(m, h)
     if grid_rules and need > CLEARANCE_MAX_SAMPLES:
-        c_min = h * m.max_tip_speed() / (2 * (CLEARANCE_MAX_SAMPLES + 1))
+        # floor(D / (2 c)) <= max holds for c > D / (2 (max + 1)): the next 0.1 mm above
+        reach = h * m.max_tip_speed()
+        fits = (math.floor(reach / (2 * (CLEARANCE_MAX_SAMPLES + 1)) / 1e-4) + 1) * 1e-4
+        while math.floor(reach / (2 * fits)) > CLEARANCE_MAX_SAMPLES:  # round-off
+            fits += 1e-4
         out.append(
             f"manipulators[{i}].environment_clearance {c} m needs {need} points per step "
             f"between the knots at h = {h:.4g} s (at most {CLEARANCE_MAX_SAMPLES}): use at "
-            f"least {c_min:.4f} m, or a larger horizon.N"
+            f"least {fits:.4f} m, or a larger horizon.N"
         )
     for tip, p in m.tip_positions():
         for e in edges:
