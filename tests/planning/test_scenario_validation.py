@@ -1,6 +1,7 @@
 """Bad scenarios are rejected with the JSON path and the rule broken."""
 
 import copy
+import math
 
 import pytest
 
@@ -520,6 +521,32 @@ def test_a_boolean_where_a_number_belongs_is_refused_saying_so():
     # where a field takes booleans, they stay booleans
     sc = parse_scenario(merge_overrides(BASE, {"task.terminal.zero_velocity": False}))
     assert sc.task.terminal.zero_velocity is False
+
+
+def test_no_lax_conversion_of_strings_numbers_and_booleans():
+    """pydantic's lax mode took "20" for 20, "no" for false, 1 for true and, inside
+    solver.ipopt, true for 1.0 (a solve at tol 1), all against the JSON Schema."""
+    assert _errors(_set("horizon.N", "20")) == ['horizon.N must be a number, not the string "20"']
+    assert _errors(_set("objects.0.radius", "0.05")) == [
+        'objects[0].radius must be a number, not the string "0.05"'
+    ]
+    assert _errors(_set("task.terminal.zero_velocity", "no")) == [
+        'task.terminal.zero_velocity must be true or false, not the string "no"'
+    ]
+    assert _errors(_set("task.terminal.zero_velocity", 1)) == [
+        "task.terminal.zero_velocity must be true or false, not the number 1"
+    ]
+    assert _errors(_set("solver.ipopt", {"tol": True})) == [
+        "solver.ipopt.tol must be a finite number or a string (got true)"
+    ]
+    # a union's members are named once, at the value's own path (not at .int, .list[int])
+    assert _errors(_set("solver.refine_from_N", "40")) == [
+        'solver.refine_from_N must be an integer or a list of integers (got "40")'
+    ]
+    # a bound is written "Infinity" and reads back
+    data = copy.deepcopy(BASE)
+    _set("manipulators.0.workspace", {"x": ["-Infinity", "Infinity"], "y": [-1, 1]})(data)
+    assert parse_scenario(data).manipulators[0].workspace.x == (-math.inf, math.inf)
 
 
 def test_name_problems_name_the_json_path_that_gives_the_name():

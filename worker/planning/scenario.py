@@ -13,6 +13,7 @@ from __future__ import annotations
 import functools
 import json
 import math
+from collections.abc import Callable
 from typing import Annotated, Any, ClassVar, Literal, NamedTuple, get_args, get_origin
 
 from pydantic import (
@@ -51,34 +52,86 @@ Bound = Annotated[
 BoundInterval = tuple[Bound, Bound]
 
 
-class JsonBoolean:
-    """A JSON true or false given where a number belongs: no type accepts it, and
+class JsonMismatch:
+    """A JSON value of a kind its field takes none of, which pydantic's lax mode would
+    convert: a boolean or a string where a number belongs (true read as 1, "20" as 20), a
+    number or a string where a boolean does ("no" read as false). No type accepts it, and
     ``format_errors`` says what it is."""
 
-    def __init__(self, value: bool) -> None:
-        self.value = value
+    KINDS: ClassVar[dict[type, str]] = {bool: "the boolean", str: "the string"}
+
+    def __init__(self, value: Any, want: str) -> None:
+        self.value, self.want = value, want
 
     def __repr__(self) -> str:
-        return "true" if self.value else "false"
+        return json.dumps(self.value)
+
+    def message(self) -> str:
+        got = self.KINDS.get(type(self.value), "the number")
+        return f"must be {self.want}, not {got} {self!r}"
+
+
+#: the strings a bound (a float that may be infinite) is written as, and reads back
+_INFINITIES = ("Infinity", "-Infinity", "+Infinity")
 
 
 @functools.cache
 def _numeric_fields(cls: type[BaseModel]) -> tuple[str, ...]:
     """The fields of a model whose types take no boolean (worked out once per model)."""
-    return tuple(n for n, f in cls.model_fields.items() if not _admits_bool(f.annotation))
+    return tuple(n for n, f in cls.model_fields.items() if not _admits(f.annotation, bool))
 
 
-def _admits_bool(annotation: Any) -> bool:
-    """Whether a field's type takes booleans anywhere (bool, a Literal of them, a union with
-    one, Any, a model: its own fields decide)."""
-    if annotation is bool or annotation is Any:
+@functools.cache
+def _stringless_fields(cls: type[BaseModel]) -> tuple[str, ...]:
+    """The fields of a model whose types take no string (numbers, lists of them)."""
+    return tuple(n for n, f in cls.model_fields.items() if not _admits(f.annotation, str))
+
+
+@functools.cache
+def _boolean_fields(cls: type[BaseModel]) -> tuple[str, ...]:
+    """The fields of a model that take a boolean and nothing else (but null)."""
+    return tuple(
+        n
+        for n, f in cls.model_fields.items()
+        if f.annotation is bool or set(get_args(f.annotation)) == {bool, type(None)}
+    )
+
+
+def _admits(annotation: Any, kind: type) -> bool:
+    """Whether a field's type takes values of ``kind`` (bool or str) anywhere: that type,
+    a Literal of such values, a union with one, Any, a model (its own fields decide)."""
+    if annotation is kind or annotation is Any:
         return True
     if isinstance(annotation, type) and issubclass(annotation, BaseModel):
         return True
     args = get_args(annotation)
     if get_origin(annotation) is Literal:
-        return any(isinstance(a, bool) for a in args)
-    return any(_admits_bool(a) for a in args if not isinstance(a, FieldInfo))
+        return any(isinstance(a, kind) for a in args)
+    return any(_admits(a, kind) for a in args if not isinstance(a, FieldInfo))
+
+
+def _mismatch(value: Any, wrong: Callable[[Any], bool], want: str) -> Any:
+    """``value`` with every part ``wrong`` says is of the wrong kind wrapped in a
+    ``JsonMismatch``: the value itself, the items of a list, the values of an object."""
+    if wrong(value):
+        return JsonMismatch(value, want)
+    if isinstance(value, list | tuple) and any(wrong(v) for v in value):
+        return [JsonMismatch(v, want) if wrong(v) else v for v in value]
+    if isinstance(value, dict) and any(wrong(v) for v in value.values()):
+        return {k: JsonMismatch(v, want) if wrong(v) else v for k, v in value.items()}
+    return value
+
+
+def _is_bool(v: Any) -> bool:
+    return isinstance(v, bool)
+
+
+def _is_text(v: Any) -> bool:
+    return isinstance(v, str) and v not in _INFINITIES
+
+
+def _is_not_bool(v: Any) -> bool:
+    return isinstance(v, str | int | float) and not isinstance(v, bool)
 
 
 #: Between the problems of one cross-reference error (one line each; a problem may hold "; ").
@@ -95,25 +148,36 @@ class Model(BaseModel):
 
     @model_validator(mode="before")
     @classmethod
-    def _no_bool_for_a_number(cls, data: Any) -> Any:
-        """JSON's true and false are no numbers, but pydantic reads them as 1 and 0
-        (``"horizon.N": true`` was refused as "must be in [2, 2000]"): a boolean where a
-        field takes none goes on as a ``JsonBoolean``, which the field refuses at its path."""
+    def _no_lax_conversions(cls, data: Any) -> Any:
+        """JSON's true and false are no numbers, nor "20" one, nor "no" a boolean, but
+        pydantic's lax mode reads them so (``"horizon.N": true`` had been refused as "must
+        be in [2, 2000]", ``solver.ipopt {"tol": true}`` solved at tol 1, ``"N": "20"``
+        passed): such a value goes on as a ``JsonMismatch``, which the field refuses at its
+        path."""
         if not isinstance(data, dict):
             return data
         out = None
-        for name in _numeric_fields(cls):
-            value = data.get(name)
-            if value is None:
-                continue
-            if isinstance(value, bool):
-                fixed: Any = JsonBoolean(value)
-            elif isinstance(value, list | tuple) and any(isinstance(v, bool) for v in value):
-                fixed = [JsonBoolean(v) if isinstance(v, bool) else v for v in value]
-            else:
-                continue
-            out = dict(data) if out is None else out
-            out[name] = fixed
+        booleans = _boolean_fields(cls)
+        texts = set(_numeric_fields(cls)) - set(_stringless_fields(cls))
+        rules = (
+            (booleans, _is_not_bool),
+            (_numeric_fields(cls), _is_bool),
+            (tuple(n for n in _stringless_fields(cls) if n not in booleans), _is_text),
+        )
+        for fields, wrong in rules:
+            for name in fields:
+                value = (out or data).get(name)
+                if value is None or isinstance(value, JsonMismatch):
+                    continue
+                want = (
+                    "true or false"
+                    if name in booleans
+                    else ("a number or a string" if name in texts else "a number")
+                )
+                fixed = _mismatch(value, wrong, want)
+                if fixed is not value:
+                    out = dict(data) if out is None else out
+                    out[name] = fixed
         return data if out is None else out
 
 
@@ -1772,6 +1836,7 @@ _UNION_MEMBERS = {
     "str": "a string",
     "bool": "true or false",
     "dict[str,any]": "a JSON object",
+    "list[int]": "a list of integers",
 }
 
 
@@ -1816,8 +1881,8 @@ def format_errors(exc: ValidationError) -> list[dict[str, str]]:
             path = f"{path}.type" if path else "type"
         if msg.startswith("Value error, "):
             msg = msg[len("Value error, ") :]
-        if isinstance(err.get("input"), JsonBoolean):
-            msg = f"must be a number, not the boolean {err['input']!r}"
+        if isinstance(err.get("input"), JsonMismatch) and err["type"] != "union":
+            msg = err["input"].message()
         if err["type"] == "cross_reference":
             for part in msg.split(PROBLEM_SEPARATOR):
                 out.append({"path": part.split(" ", 1)[0], "message": part})
