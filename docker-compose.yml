@@ -1,7 +1,9 @@
 # The ecplan stack: `docker compose up --build`, more solvers with `--scale worker=N`.
 # Results live in Redis (ECPLAN_RESULT_STORE redis, the default: a week's TTL, like the job
 # records), kept across restarts by its append-only file on redis-data. For results on disk
-# instead, set ECPLAN_RESULT_STORE=disk and mount one volume at /data on the api and workers.
+# instead, edit this file: add ECPLAN_RESULT_STORE: disk and ECPLAN_DATA_DIR: /data to
+# x-ecplan-env below and mount one shared volume at /data on the api and the workers (the
+# shell's ECPLAN_RESULT_STORE does not reach the containers; only the variables below do).
 x-ecplan-env: &ecplan-env
   ECPLAN_REDIS_URL: redis://redis:6379/0
   ECPLAN_API_KEYS: ${ECPLAN_API_KEYS:-}

@@ -74,8 +74,8 @@ class CommonSettings(BaseSettings):
         if explicit and self.time_limit_default_s > self.time_limit_max_s:
             problems.append(
                 f"ECPLAN_TIME_LIMIT_DEFAULT_S {self.time_limit_default_s:g} must not exceed "
-                f"ECPLAN_TIME_LIMIT_MAX_S {self.time_limit_max_s:g} (it was capped there, "
-                "silently)"
+                f"ECPLAN_TIME_LIMIT_MAX_S {self.time_limit_max_s:g}: lower it, or leave it unset "
+                "(it is then capped at the maximum)"
             )
         hard = self.time_limit_max_s + self.time_limit_margin_s  # celery_app.task_limits
         if self.visibility_timeout_s is not None and self.visibility_timeout_s <= hard:

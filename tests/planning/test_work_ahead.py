@@ -195,3 +195,40 @@ def test_a_refined_solve_stopped_at_once_reports_without_waiting(
     assert not solve._running
     after = solve.solve_scenario(load_scenario("disk_push_small"))  # the process goes on
     assert after.report.success
+
+
+def test_work_ahead_that_waits_for_work_ahead_does_not_wait_for_itself() -> None:
+    """The work ahead of a screened grid builds a planner, which waits for the work ahead
+    stopped solves left running: after a cancel that list held the thread itself, and it
+    logged "work ahead failed" with RuntimeError: cannot join current thread."""
+    errors: list[BaseException] = []
+
+    def work() -> None:
+        solve._leave_running(threading.current_thread())  # what a stopped solve does
+        try:
+            solve.wait_for_work_ahead()  # what the planner built in the thread does
+        except BaseException as exc:  # noqa: BLE001 - the test reports it
+            errors.append(exc)
+
+    thread = threading.Thread(target=work)
+    thread.start()
+    thread.join(10)
+    assert errors == []
+    assert thread in solve._running  # still to be waited for, by the others
+    solve.wait_for_work_ahead()
+    assert thread not in solve._running
+
+
+@pytest.mark.parametrize(
+    ("value", "on"), [("off", False), ("OFF", False), ("0", False), ("on", True), ("", True)]
+)
+def test_a_switch_is_off_for_off_too(monkeypatch: pytest.MonkeyPatch, value: str, on: bool):
+    """ECPLAN_WORK_AHEAD=off had left it on (only 0, no, false switched it off), as for
+    ECPLAN_RETAIN_HEAP; ECPLAN_COMPILE_CACHE takes off."""
+    from worker.planning import allocator
+
+    monkeypatch.setenv("ECPLAN_WORK_AHEAD", value)
+    monkeypatch.setenv("ECPLAN_RETAIN_HEAP", value)
+    monkeypatch.setattr(solve, "usable_cores", lambda: 2)
+    assert solve.work_ahead_enabled() is on
+    assert allocator.enabled() is on

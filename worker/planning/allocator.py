@@ -21,9 +21,10 @@ from __future__ import annotations
 
 import contextlib
 import ctypes
-import os
 import threading
 from collections.abc import Iterator
+
+from worker.planning import env
 
 M_TRIM_THRESHOLD = -1  # glibc's <malloc.h>
 M_MMAP_MAX = -4
@@ -53,7 +54,7 @@ def _glibc() -> ctypes.CDLL | None:
 
 
 def enabled() -> bool:
-    return os.environ.get("ECPLAN_RETAIN_HEAP", "1").strip().lower() not in ("0", "no", "false")
+    return env.flag("ECPLAN_RETAIN_HEAP", True)
 
 
 def retain_freed_memory() -> bool:

@@ -29,6 +29,8 @@ import tempfile
 import threading
 from pathlib import Path
 
+from worker.planning import env
+
 log = logging.getLogger(__name__)
 
 SONAME = "libcasadi-tp-openblas.so.0"
@@ -118,7 +120,7 @@ def _loaded(soname: str) -> bool:
 
 
 def _load() -> str:
-    if os.environ.get("ECPLAN_NATIVE_BLAS", "0").strip().lower() not in ("1", "yes", "true"):
+    if not env.flag("ECPLAN_NATIVE_BLAS", False):
         return "casadi"
     if os.uname().machine != "x86_64" or not Path("/proc/self/maps").exists():
         return "casadi (not x86-64 Linux)"

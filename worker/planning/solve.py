@@ -23,6 +23,7 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
+from worker.planning import env
 from worker.planning.allocator import retained_heap
 from worker.planning.blas import use_native_blas
 from worker.planning.checks import check_result
@@ -122,7 +123,7 @@ def work_ahead_enabled() -> bool:
     CasADi's symbolics are thread-safe (``CASADI_WITH_THREADSAFE_SYMBOLICS``; the PyPI
     wheel's are) and the process may run on two cores or more (on one core the thread would
     only take turns with IPOPT)."""
-    if os.environ.get("ECPLAN_WORK_AHEAD", "1").strip().lower() in ("0", "no", "false"):
+    if not env.flag("ECPLAN_WORK_AHEAD", True):
         return False
     if "CASADI_WITH_THREADSAFE_SYMBOLICS" not in ca.CasadiMeta.compiler_flags():
         return False
@@ -214,9 +215,10 @@ def _leave_running(thread: threading.Thread) -> None:
 def wait_for_work_ahead() -> None:
     """Wait for the work ahead that stopped solves left running: before anything else
     constructs CasADi functions (``Planner`` calls it first) and at the interpreter's exit."""
+    me = threading.current_thread()  # the work ahead builds a planner itself (screening)
     with _running_lock:
-        threads = list(_running)
-        _running.clear()
+        threads = [t for t in _running if t is not me]
+        _running[:] = [t for t in _running if t is me]
     for thread in threads:
         thread.join()
 
