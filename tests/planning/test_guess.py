@@ -187,3 +187,50 @@ def test_a_rest_on_edge_that_cannot_carry_the_object_is_an_error_not_a_bad_start
     assert err["path"] == "objects[0].rest_on"
     assert err["message"].startswith("objects[0].rest_on: the springs of ['steep'] carry at most")
     assert "of the object's weight of 1.96 N" in err["message"]
+
+
+def _at_rest(overrides: dict) -> tuple[float, float, float]:
+    """disk_push_small settled with ``overrides``: (the object's spring force on its
+    rest_on edge, its weight, that edge's slope cos α)."""
+    from worker.planning.guess import settle
+
+    sc = settle(load_scenario("disk_push_small", overrides))
+    o, e = sc.objects[0], sc.edges()[0]
+    gap = ref.disk_segment(np.array([[o.pose.x, o.pose.y]]), o.radius, e.a, e.b)[0][0]
+    cm = sc.contact_model
+    force = float(ref.spring_force(gap, cm.f_N0, cm.f_hat, cm.g_hat))
+    dx, dy = np.subtract(e.b, e.a)
+    return force, -o.mass * sc.world.gravity[1], abs(dx) / float(np.hypot(dx, dy))
+
+
+SLOPE = {  # 30 degrees down to the right through the disk's foot, the finger clear above
+    "environment.segments": [
+        {
+            "name": "floor",
+            "a": [-0.4, 0.4 * np.tan(np.pi / 6)],
+            "b": [0.4, -0.4 * np.tan(np.pi / 6)],
+        }
+    ],
+    "manipulators.0.position": [-0.1, 0.25],
+}
+
+
+def test_a_disk_resting_on_a_slope_starts_in_equilibrium():
+    """rest_on a 30 degree slope: the spring carried the whole weight vertically, f_N =
+    m g / cos α (1.33 times the m g cos α of equilibrium), and the disk bounced on the
+    undamped spring all the horizon."""
+    force, weight, cos_a = _at_rest(SLOPE)
+    assert cos_a == pytest.approx(np.cos(np.pi / 6))
+    assert force == pytest.approx(weight * cos_a, rel=1e-6)
+    # no rest without the friction to hold it: μ < tan α
+    with pytest.raises(
+        ScenarioError, match=r"only with μ >= tan α = 0.577 \(its contact's μ is 0.2\)"
+    ):
+        _at_rest({**SLOPE, "contacts.default_mu": 0.2})
+
+
+def test_a_light_object_rests_above_its_edge():
+    """Lighter than f_N0 (the spring's force at zero gap), a disk rests at a positive gap:
+    it had been refused, "edge 'floor' is 0.5 mm away ... on []"."""
+    force, weight, _ = _at_rest({"objects.0.mass": 0.001})
+    assert weight < 0.02 and force == pytest.approx(weight, rel=1e-6)

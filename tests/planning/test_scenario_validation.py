@@ -398,7 +398,9 @@ def test_rest_on_edges_must_all_bear_on_the_object_and_have_a_contact():
     }
     with pytest.raises(ScenarioError) as exc:
         settle(load_scenario("disk_push_small", slot))
-    assert "edge 'floor' (rest_on[0]) is 97.5 mm away from the object" in str(exc.value)
+    assert "edge 'floor' (rest_on[0]) carries 0.0% of the object's weight, 97.5 mm away" in str(
+        exc.value
+    )
     # the weight carried by an edge no contact models: the disk had fallen through it
     with pytest.raises(ScenarioError) as exc:
         load_scenario("disk_push_small", {"contacts.pairs": [{"a": "H0", "b": "O"}]})

@@ -54,14 +54,44 @@ def _support_force(
     return total
 
 
-def equilibrium_height(sc: Scenario, obj: DiskObject, p: PenaltyParams) -> float:
-    """y such that the springs of the ``rest_on`` edges carry the object's weight (eq. 2).
+def _slope(sc: Scenario, obj: DiskObject) -> tuple[float, float] | None:
+    """(n_y, tangential share t / n of the weight) of a lone sloped ``rest_on`` edge: its
+    normal's vertical component and tan α; None for several edges or a level one."""
+    if len(obj.rest_on) != 1:
+        return None
+    e = next(e for e in sc.edges() if e.name == obj.rest_on[0])
+    dx, dy = e.b[0] - e.a[0], e.b[1] - e.a[1]
+    if dy == 0.0:
+        return None
+    cos_a = abs(dx) / float(np.hypot(dx, dy))
+    return cos_a, abs(dy) / abs(dx)
 
-    Vertical balance is solved by bisection with x fixed; any horizontal remainder (for an
-    asymmetric support) is left to static friction."""
+
+def equilibrium_height(sc: Scenario, obj: DiskObject, p: PenaltyParams) -> float:
+    """y such that the springs of the ``rest_on`` edges carry the object's weight (eq. 2),
+    with x fixed, by bisection.
+
+    On level edges, or several edges, the springs carry the weight vertically; a horizontal
+    remainder (an asymmetric support) is left to static friction. On a lone sloped edge at
+    angle α the spring carries the weight's normal part, f_N = m g cos α, and static
+    friction its part along the slope, m g sin α (eq. 3: μ >= tan α, or it has no rest);
+    carrying the whole weight vertically had made f_N = m g / cos α, and the object started
+    out of equilibrium, bouncing on the undamped spring for the whole horizon."""
     weight = -obj.mass * sc.world.gravity[1]
     if weight <= 0:
         return obj.pose.y
+    slope = _slope(sc, obj)
+    carry = weight
+    if slope is not None:
+        cos_a, tan_a = slope
+        mu = next(c.mu for c in sc.contact_points() if c.name == f"{obj.name}-{obj.rest_on[0]}")
+        if mu < tan_a:
+            raise ValueError(
+                f"edge '{obj.rest_on[0]}' slopes at {np.degrees(np.arctan(tan_a)):.1f} degrees: "
+                f"the object rests on it only with μ >= tan α = {tan_a:.3g} (its contact's μ "
+                f"is {mu:g}): place it with pose.y instead"
+            )
+        carry = weight * cos_a**2  # f_N = m g cos α, of which n_y = cos α is vertical
     # bracket: from deep penetration (large support) to well above (no support)
     y_touch = _lowest_touching_y(sc, obj)
     lo, hi = y_touch - 5 * abs(p.g_hat), y_touch + obj.radius
@@ -69,7 +99,7 @@ def equilibrium_height(sc: Scenario, obj: DiskObject, p: PenaltyParams) -> float
     for _ in range(200):
         mid = 0.5 * (lo + hi)
         fy = _support_force(sc, obj, obj.pose.x, mid, p, obj.rest_on)[1]
-        if fy > weight:
+        if fy > carry:
             lo = mid
         else:
             hi = mid
@@ -77,16 +107,17 @@ def equilibrium_height(sc: Scenario, obj: DiskObject, p: PenaltyParams) -> float
     by_name = {e.name: e for e in sc.edges()}
     for j, name in enumerate(obj.rest_on):  # each listed edge must bear on the object there
         e = by_name[name]
-        gap = float(ref.disk_segment(np.array([[obj.pose.x, y]]), obj.radius, e.a, e.b)[0][0])
-        if gap > 0:
+        share = _support_force(sc, obj, obj.pose.x, y, p, [name])[1] / carry
+        if share < 0.01 and len(obj.rest_on) > 1:  # (a light object rests at a positive gap)
+            gap = float(ref.disk_segment(np.array([[obj.pose.x, y]]), obj.radius, e.a, e.b)[0][0])
             others = [n for n in obj.rest_on if n != name]
             raise ValueError(
-                f"edge '{name}' (rest_on[{j}]) is {gap * 1e3:.1f} mm away from the object at "
-                f"its rest height y = {y:.4g} on {others}: list only the edges under it that "
-                "it rests on together"
+                f"edge '{name}' (rest_on[{j}]) carries {share:.1%} of the object's weight, "
+                f"{gap * 1e3:.1f} mm away from it at its rest height y = {y:.4g} on {others}: "
+                "list only the edges under it that it rests on together"
             )
     carried = _support_force(sc, obj, obj.pose.x, y, p, obj.rest_on)[1]
-    if abs(carried - weight) > 1e-3 * weight:  # the bracket held no balance: a steep edge
+    if abs(carried - carry) > 1e-3 * carry:  # the bracket held no balance: a steep edge
         most = _support_force(sc, obj, obj.pose.x, deepest, p, obj.rest_on)[1]
         raise ValueError(
             f"the springs of {obj.rest_on} carry at most {most:.3g} N of the object's weight "
