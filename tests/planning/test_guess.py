@@ -179,13 +179,23 @@ def test_a_rest_on_edge_that_cannot_carry_the_object_is_an_error_not_a_bad_start
     from worker.planning import solve_scenario
 
     data = scenario_dict("disk_push_small")
-    data["environment"]["segments"].append({"name": "steep", "a": [0.0, -0.2], "b": [0.049, 0.3]})
-    data["objects"][0]["rest_on"] = ["steep"]
+    data["environment"]["segments"] += [
+        {"name": "steep", "a": [0.0, -0.2], "b": [0.049, 0.3]},
+        {"name": "steep2", "a": [-0.049, 0.3], "b": [0.0, -0.2]},
+    ]
+    data["objects"][0]["rest_on"] = ["steep", "steep2"]  # a narrow V
     with pytest.raises(ScenarioError) as exc:
         solve_scenario(data)
     (err,) = exc.value.errors
     assert err["path"] == "objects[0].rest_on"
-    assert err["message"].startswith("objects[0].rest_on: the springs of ['steep'] carry at most")
+    assert err["message"].startswith(
+        "objects[0].rest_on: the springs of ['steep', 'steep2'] carry at most"
+    )
+    # one such edge: friction would have to hold the disk (μ 1 < tan 84.4 degrees)
+    data["objects"][0]["rest_on"] = ["steep"]
+    with pytest.raises(ScenarioError) as exc:
+        solve_scenario(data)
+    assert "slopes at 84.4 degrees: the object rests on it only with μ >= tan α" in str(exc.value)
     assert "of the object's weight of 1.96 N" in err["message"]
 
 
