@@ -640,3 +640,29 @@ def test_a_cost_term_may_not_take_an_engine_terms_name_nor_constraints_repeat_on
     paths = {e["path"]: e["message"] for e in exc.value.errors}
     assert "a term the engine adds itself" in paths["cost[0].name"]
     assert "repeats constraints[0].name" in paths["constraints[1].name"]
+
+
+def test_overrides_replace_an_object_of_another_kind_and_an_empty_one_clears():
+    """Objects always merged: a waypoint reference over the polynomial one kept its degree
+    ("Extra inputs are not permitted"), {} could not clear solver.ipopt, and an index into
+    an unset list made an object there ("Input should be a valid list")."""
+    ref = {"kind": "waypoints", "points": [[0, 0], [2, 0.05]]}
+    sc = load_scenario("disk_push_small", {"cost.3.reference": ref})
+    assert sc.cost[3].reference.kind == "waypoints"
+    assert load_scenario("disk_two_fingers", {"solver.ipopt": {}}).solver.ipopt == {}
+    with pytest.raises(ScenarioError) as exc:
+        load_scenario("disk_push_small", {"contacts.pairs.0.mu": 0.5})
+    assert "contacts.pairs is not set, so it has no element 0" in exc.value.errors[0]["message"]
+
+
+def test_tracking_waypoints_lie_within_the_horizon():
+    """Times in the wrong unit (ms) were clamped to the first waypoint's value: the term
+    pulled x to 0 all the horizon."""
+    ref = {"kind": "waypoints", "points": [[-1, 0], [2, 0.05], [50, 0.1]]}
+    with pytest.raises(ScenarioError) as exc:
+        load_scenario("disk_push_small", {"cost.3.reference": ref})
+    assert [e["path"] for e in exc.value.errors] == [
+        "cost[3].reference.points[0]",
+        "cost[3].reference.points[2]",
+    ]
+    assert "t = 50 lies outside the horizon [0, 2] s" in exc.value.errors[1]["message"]

@@ -1682,6 +1682,14 @@ def cross_check(s: Scenario, submitted: bool = True) -> list[str]:
                     problems.append(f"{where}.manipulators[{j}] names unknown manipulator '{n}'")
         if c.kind == "tracking" and c.object is not None and c.object not in objects:
             problems.append(f"{where}.object names unknown object '{c.object}'")
+        if c.kind == "tracking" and c.reference.kind == "waypoints":
+            T = s.horizon.T  # beyond it the path would be clamped to its first or last value
+            for j, (tj, _) in enumerate(c.reference.points):
+                if tj < 0 or tj > T * (1 + 1e-9):
+                    problems.append(
+                        f"{where}.reference.points[{j}] t = {tj:g} lies outside the horizon "
+                        f"[0, {T:g}] s"
+                    )
         task_name = s.task.object or (objects[0] if objects else None)
         tracks_other = c.kind == "tracking" and c.object is not None and c.object != task_name
         if (
@@ -1917,8 +1925,19 @@ def _child_key(target: Any, part: str, key: str) -> str | int:
     return part
 
 
+def _replaces(old: Any, value: Any) -> bool:
+    """Whether an override's object replaces the object it lands on instead of merging
+    into it: an empty object (``"solver.ipopt": {}`` clears the options), or one of another
+    ``kind`` or ``type`` (a waypoint reference in place of a polynomial one)."""
+    if not value:
+        return True
+    return any(tag in value and tag in old and value[tag] != old[tag] for tag in ("kind", "type"))
+
+
 def merge_overrides(base: dict[str, Any], overrides: dict[str, Any]) -> dict[str, Any]:
-    """Deep-merge ``overrides`` into a copy of ``base`` (dicts merge, everything else replaces).
+    """Deep-merge ``overrides`` into a copy of ``base``: objects merge, except an empty
+    one or one of another ``kind`` or ``type`` (``_replaces``), and everything else
+    replaces.
 
     Keys may be dotted paths (``"horizon.N": 40``); a number indexes a list
     (``"manipulators.0.environment_clearance": 0.01``)."""
@@ -1930,14 +1949,21 @@ def merge_overrides(base: dict[str, Any], overrides: dict[str, Any]) -> dict[str
             msg = f"override {where}: {len(path) + 1} levels deep (at most {MAX_OVERRIDE_DEPTH})"
             raise ScenarioError([{"path": where, "message": msg}])
         target: Any = out
-        for part in path:
+        for i, part in enumerate([*path, last][:-1]):
             k = _child_key(target, part, key)
+            if isinstance(target, dict) and k not in target and ([*path, last][i + 1]).isdigit():
+                where = ".".join(path[: i + 1])
+                msg = (
+                    f"override {key}: {where} is not set, so it has no element "
+                    f"{[*path, last][i + 1]}: give {where} whole (a list)"
+                )
+                raise ScenarioError([{"path": key, "message": msg}])
             target = target.setdefault(k, {}) if isinstance(target, dict) else target[k]
         k = _child_key(target, last, key)
         old = target.get(k) if isinstance(target, dict) else target[k]
         target[k] = (
             merge_overrides(old, value)
-            if isinstance(value, dict) and isinstance(old, dict)
+            if isinstance(value, dict) and isinstance(old, dict) and not _replaces(old, value)
             else value
         )
     return out
