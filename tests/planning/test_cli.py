@@ -438,3 +438,26 @@ def test_compile_refuses_a_scenario_whose_rest_height_puts_a_finger_in_the_objec
     assert "H0 16.5 mm inside object 'O' at the start (at its rest height)" in " ".join(
         r.output.split()
     )
+
+
+def test_a_malformed_set_item_does_not_hide_the_scenarios_other_problems(tmp_path):
+    """`--set foo` (no =) had been the only problem reported, objects[0].name's unsaid."""
+    p = subprocess.run(
+        [
+            *ECPLAN,
+            "plan",
+            "disk_push_small",
+            "-o",
+            str(tmp_path / "r.json"),
+            "--set",
+            "objects.0.name=1",
+            "--set",
+            "foo",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert p.returncode == 2
+    assert "--set 'foo': expected key=value" in p.stderr
+    assert "objects[0].name Input should be a valid string" in p.stderr

@@ -149,19 +149,24 @@ def load_or_exit(scenario: str, set_: list[str] | None):  # noqa: ANN202 - a Sce
     rest heights are (``guess.settle``: for ``compile`` and ``serve --precompile`` too,
     before anything starts)."""
     from worker.planning.guess import settle
-    from worker.planning.library import load_scenario, parse_overrides
+    from worker.planning.library import load_scenario, split_overrides
     from worker.planning.scenario import ScenarioError
 
+    overrides, bad = split_overrides(set_ or [])  # every problem at once, these first
     try:
-        sc = load_scenario(scenario, parse_overrides(set_ or []))
+        sc = load_scenario(scenario, overrides)
         if sc.contact_model.type == "penalty":
             settle(sc)  # what the start heights tell (the engine settles again): up front
-        return sc
     except ScenarioError as exc:
-        scenario_errors_exit(exc)
+        scenario_errors_exit(ScenarioError([*bad, *exc.errors]))
     except KeyError as exc:
+        for e in bad:
+            console.print(f"[red]{escape(e['message'])}[/red]")
         console.print(f"[red]{exc.args[0]}[/red]")
         raise typer.Exit(EXIT_INVALID) from None
+    if bad:
+        scenario_errors_exit(ScenarioError(bad))
+    return sc
 
 
 def writable_or_exit(out: Path) -> Path:

@@ -32,6 +32,14 @@ def parse_overrides(items: Iterable[str]) -> dict[str, Any]:
     """``key=value`` items (the command lines' ``--set``) as overrides for
     :func:`load_scenario`: each value as JSON where it parses (``40``, ``true``, ``[1, 2]``),
     else the string itself. Raises ScenarioError naming every item without a key."""
+    out, bad = split_overrides(items)
+    if bad:
+        raise ScenarioError(bad)
+    return out
+
+
+def split_overrides(items: Iterable[str]) -> tuple[dict[str, Any], list[dict[str, str]]]:
+    """``parse_overrides``' overrides of the well-formed items, and the errors of the others."""
     out: dict[str, Any] = {}
     bad: list[dict[str, str]] = []
     for item in items:
@@ -45,21 +53,15 @@ def parse_overrides(items: Iterable[str]) -> dict[str, Any]:
             out[key.strip()] = json.loads(raw)
         except json.JSONDecodeError:
             out[key.strip()] = raw
-    if bad:
-        raise ScenarioError(bad)
-    return out
+    return out, bad
 
 
 def scenario_problems(name_or_path: str, items: Iterable[str] = ()) -> list[str]:
     """What is wrong with a scenario name or file and its ``--set`` items, one line each
     (malformed items, an unknown scenario, invalid values with their JSON paths); empty if
     it loads. Malformed items do not hide what is wrong with the scenario itself."""
-    out: list[str] = []
-    try:
-        overrides = parse_overrides(items)
-    except ScenarioError as exc:
-        out += [str(e["message"]) for e in exc.errors]
-        overrides = {}
+    overrides, bad = split_overrides(items)
+    out = [e["message"] for e in bad]
     try:
         load_scenario(name_or_path, overrides)
     except KeyError as exc:
