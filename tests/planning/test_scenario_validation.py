@@ -666,3 +666,23 @@ def test_tracking_waypoints_lie_within_the_horizon():
         "cost[3].reference.points[2]",
     ]
     assert "t = 50 lies outside the horizon [0, 2] s" in exc.value.errors[1]["message"]
+
+
+def test_the_json_schema_requires_the_tags_the_validator_needs():
+    """A capsule, a gripper or a time-stepping model without "type" are read as the union's
+    first member (a disk, a point finger, the penalty model) by the validator, and a cost,
+    reference or constraint without "kind" is refused; the JSON Schema had accepted them all
+    (a capsule matched as a capsule)."""
+    from worker.planning.scenario import scenario_json_schema
+
+    defs = scenario_json_schema()["$defs"]
+    for name in ("CapsuleObject", "ParallelGripper", "TimeSteppingModel"):
+        assert "type" in defs[name]["required"], name
+    for name in ("DiskObject", "PointFinger", "PenaltyModel"):  # the defaults need none
+        assert "type" not in defs[name].get("required", []), name
+    for name in ("ContactForceCost", "TrackingCost", "WaypointReference", "NormalForceSum"):
+        assert "kind" in defs[name]["required"], name
+    data = scenario_dict("capsule_slide_small")
+    del data["objects"][0]["type"]
+    with pytest.raises(ScenarioError):
+        parse_scenario(data)

@@ -181,6 +181,19 @@ class Model(BaseModel):
         return data if out is None else out
 
 
+def _schema_requires(*names: str) -> ConfigDict:
+    """A config whose JSON Schema lists ``names`` as required although the model gives
+    them defaults: the tag of a union member. The validator takes an object without
+    ``type`` for the union's first member (the JSON Schema had matched it to whichever
+    member it fitted: a capsule without type, "contact_model": {}), and requires the
+    ``kind`` of a discriminated union."""
+
+    def extra(schema: dict[str, Any]) -> None:
+        schema["required"] = [*schema.get("required", []), *names]
+
+    return ConfigDict(json_schema_extra=extra)
+
+
 # ----------------------------------------------------------------------------- world
 
 
@@ -345,6 +358,8 @@ class CapsuleObject(Model):
     theta = +-pi/2 is a capsule lying horizontally (paper Fig. 5: q_o(0) = pi/2 lying on the
     floor). Its two end caps are the circles of radius ``radius`` at c -+ half_length a."""
 
+    model_config = _schema_requires("type")
+
     type: Literal["capsule"] = "capsule"
     name: str = Field("O", min_length=1, max_length=32)
     half_length: float = Field(
@@ -472,6 +487,8 @@ class ParallelGripper(Model):
     (x, y) -+ w (cos psi, sin psi); the jaws (drawn ``jaw_length`` long) rise from the
     fingertips along (-sin psi, cos psi). Four degrees of freedom (paper: q in R^{4+3})."""
 
+    model_config = _schema_requires("type")
+
     type: Literal["parallel_gripper"] = "parallel_gripper"
     name: str = Field(min_length=1, max_length=30)
     position: Vec2
@@ -592,6 +609,8 @@ class TimeSteppingModel(Model):
     complementarity conditions (9a)-(9c), relaxed by the homotopy of ``solver.relaxation``.
     Hands are velocity controlled. ``d = 2`` friction directions (+t, -t) per contact."""
 
+    model_config = _schema_requires("type")
+
     type: Literal["time_stepping"] = "time_stepping"
     friction_cone: Literal["metric", "linear", "polyhedral"] = Field(
         "metric",
@@ -707,6 +726,8 @@ Component = Literal["x", "y", "theta"]
 class PolynomialReference(Model):
     """Smooth (quintic, rest-to-rest) path from the initial value to ``goal`` over [0, T]."""
 
+    model_config = _schema_requires("kind")
+
     kind: Literal["polynomial"] = "polynomial"
     goal: float | None = Field(None, description="Default: the task's terminal value.")
     start: float | None = Field(None, description="Default: the object's initial value.")
@@ -715,6 +736,8 @@ class PolynomialReference(Model):
 
 class WaypointReference(Model):
     """Piecewise-linear path through ``(t, value)`` waypoints."""
+
+    model_config = _schema_requires("kind")
 
     kind: Literal["waypoints"] = "waypoints"
     points: list[tuple[float, float]] = Field(min_length=2)
@@ -731,6 +754,7 @@ Reference = Annotated[PolynomialReference | WaypointReference, Field(discriminat
 
 
 class _Cost(Model):
+    model_config = _schema_requires("kind")
     name: str = Field(min_length=1, max_length=64)
     weight: float = Field(ge=0, le=1e8)
 
@@ -783,6 +807,8 @@ CostTerm = Annotated[
 
 class NormalForceSum(Model):
     """Sum of the chosen normal forces >= ``min`` at every interval (sec. 4.1)."""
+
+    model_config = _schema_requires("kind")
 
     kind: Literal["normal_force_sum"] = "normal_force_sum"
     name: str = Field(min_length=1, max_length=64)
