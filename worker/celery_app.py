@@ -24,14 +24,14 @@ for _var in THREAD_VARS:
 def celery_config(settings: CommonSettings) -> dict[str, Any]:
     return {
         "broker_url": settings.celery_broker_url,
-        "result_backend": settings.celery_broker_url,
-        "result_expires": settings.result_ttl_s,
+        # no result backend: a job's state, events and result live in its own records
+        # (worker.jobs), which the API reads; a backend on the broker's URL had made a
+        # submission with the broker down wait ~19 s for its reconnects before the 503
+        "task_ignore_result": True,
         "task_serializer": "json",
-        "result_serializer": "json",
         "accept_content": ["json"],
         "task_acks_late": True,
         "task_reject_on_worker_lost": True,
-        "task_track_started": True,
         "task_time_limit": settings.time_limit_max_s + settings.time_limit_margin_s,
         "task_soft_time_limit": settings.time_limit_max_s,
         "worker_prefetch_multiplier": 1,
@@ -45,7 +45,6 @@ def celery_config(settings: CommonSettings) -> dict[str, Any]:
             "socket_timeout": 5,
             "socket_connect_timeout": 3,
         },
-        "result_backend_transport_options": {"socket_connect_timeout": 3},
         "redis_socket_connect_timeout": 3,
         "redis_socket_timeout": 5,
         "task_routes": {TASK_SOLVE: {"queue": "ecplan"}},
@@ -82,5 +81,6 @@ def send_solve(
         soft_time_limit=soft,
         time_limit=hard,
         queue="ecplan",
+        ignore_result=True,
         **kw,
     )

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import socket
 import subprocess
 import sys
 
@@ -557,3 +558,24 @@ def test_a_job_that_changes_state_while_a_filtered_page_is_read_is_left_out(clie
     page = client.get("/v1/plans?state=queued").json()
     assert page["items"] == [] and page["total"] == 0, page
     assert r.hget(jobs.job_key(job_id), "state") == "running"
+
+
+def test_a_submission_with_the_broker_down_is_a_quick_503_that_queues_nothing(make_client, r):
+    """Celery's result backend sat on the broker's URL: with the broker down a submission
+    waited ~19 s for its reconnects, and the 503 said "The Celery application must be
+    restarted" (it need not be). There is no result backend now."""
+    import time
+
+    with socket.socket() as s:  # a port nothing listens on
+        s.bind(("127.0.0.1", 0))
+        dead = s.getsockname()[1]
+    client = make_client(broker_url=f"redis://127.0.0.1:{dead}/0")
+    t0 = time.monotonic()
+    resp = client.post("/v1/plans", json=SMALL)
+    took = time.monotonic() - t0
+    assert resp.status_code == 503 and resp.headers["retry-after"] == "5"
+    assert "cannot reach the broker" in resp.json()["detail"]
+    assert "result store" not in resp.json()["detail"]
+    assert took < 15, took
+    (job,) = [k for k in r.keys("ecplan:job:*") if r.type(k) == "hash"]
+    assert r.hget(job, "state") == "failed"
