@@ -76,7 +76,14 @@ def create_app(settings: ApiSettings | None = None) -> FastAPI:
         allow_origins=settings.origins,
         allow_methods=["*"],
         allow_headers=["*"],
-        expose_headers=["Location", "Idempotent-Replayed"],
+        # the headers the API documents, beyond CORS's safelisted ones
+        expose_headers=[
+            "Location",
+            "Idempotent-Replayed",
+            "Retry-After",
+            "Content-Disposition",
+            "WWW-Authenticate",
+        ],
     )
     app.add_middleware(HeadAsGet)  # outermost: HEAD is GET everywhere, CORS headers too
     errors.install(app)

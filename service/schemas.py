@@ -124,7 +124,7 @@ class JobPage(BaseModel):
     total: int
     offset: int
     limit: int
-    next: str | None = None
+    next: str | None = Field(None, description="The next page, relative to the server.")
 
 
 class ScenarioInfo(BaseModel):

@@ -234,7 +234,9 @@ async def list_plans(
     total, recs = await store.page(owner, offset, limit, frozenset(state) if state else None)
     nxt = None
     if offset + limit < total:
-        nxt = str(request.url.include_query_params(offset=offset + limit, limit=limit))
+        # relative, as every other link: the client's Host header had been echoed into it
+        url = request.url.include_query_params(offset=offset + limit, limit=limit)
+        nxt = f"{url.path}?{url.query}"
     return JobPage(
         items=[to_summary(r) for r in recs], total=total, offset=offset, limit=limit, next=nxt
     )
@@ -406,11 +408,12 @@ async def stream_slot(request: Request, settings: SettingsDep) -> AsyncIterator[
 
 @router.get(
     "/{job_id}/events",
-    dependencies=[Depends(stream_slot)],
     response_class=EventSourceResponse,
     summary="Server-Sent Events: state, iteration, iterate, final (then the stream closes)",
-    description="Every event has an id; reconnecting with Last-Event-ID (or ?after=) resumes "
-    "after it. A client that connects late gets the whole history, then the live events.",
+    description="Every event of the job has an id; reconnecting with Last-Event-ID (or "
+    "?after=) resumes after it. A client that connects late gets the whole history, then the "
+    "live events. Should the job store fail mid-stream, an `error` event (no id: it is no "
+    "event of the job) gives the reason and the stream closes: reconnect from the last id.",
     responses={
         # its errors are JSON, not the stream's media type
         **{
@@ -427,6 +430,8 @@ async def plan_events(
     store: StoreDep,
     settings: SettingsDep,
     cursor: Annotated[str, Depends(resume_from)],
+    # last: a full pool had answered 503 before the key, the job and the cursor were judged
+    _slot: Annotated[None, Depends(stream_slot)],
 ) -> AsyncIterable[ServerSentEvent]:
     async for event in _events(job["id"], cursor, job["state"] in jobs.TERMINAL, store, settings):
         yield event

@@ -50,6 +50,11 @@ async def _open_streams(url: str, job: str, n: int) -> tuple[list[int], list[str
             "get": (await client.get(f"/v1/plans/{job}")).status_code,
             "list": (await client.get("/v1/plans")).status_code,
             "post": (await client.post("/v1/plans", json=QUEUED)).status_code,
+            # judged before a stream slot is asked for (a full pool had answered 503)
+            "unknown stream": (await client.get(f"/v1/plans/{'0' * 32}/events")).status_code,
+            "bad cursor": (
+                await client.get(f"/v1/plans/{job}/events", headers={"Last-Event-ID": "junk"})
+            ).status_code,
         }
         release.set()
         for t in tasks:
@@ -70,7 +75,13 @@ def test_many_event_streams_leave_the_api_answering(tmp_path: Path):
         statuses, first, answers = asyncio.run(_open_streams(s.url, job, 110))
         assert statuses == [200] * 110, [f for f in first if not f.startswith("event")][:2]
         assert first == ["event: state"] * 110
-        assert answers == {"get": 200, "list": 200, "post": 202}, answers
+        assert answers == {
+            "get": 200,
+            "list": 200,
+            "post": 202,
+            "unknown stream": 404,
+            "bad cursor": 422,
+        }, answers
 
         # past ECPLAN_MAX_EVENT_STREAMS a new stream is refused, saying why
         port = free_port()
@@ -81,6 +92,12 @@ def test_many_event_streams_leave_the_api_answering(tmp_path: Path):
         refused = [f for f in first if not f.startswith("event:")]
         assert len(refused) == 3
         assert all("ECPLAN_MAX_EVENT_STREAMS = 5" in f for f in refused), refused
-        assert answers == {"get": 200, "list": 200, "post": 202}, answers
+        assert answers == {
+            "get": 200,
+            "list": 200,
+            "post": 202,
+            "unknown stream": 404,
+            "bad cursor": 422,
+        }, answers
     finally:
         s.close()

@@ -311,6 +311,9 @@ def test_list_filtered_by_state(client, r):
     page = client.get("/v1/plans", params={"state": "cancelled", "limit": 1}).json()
     assert page["total"] == 2 and [i["id"] for i in page["items"]] == [ids[3]]
     assert "state=cancelled" in page["next"] and "offset=1" in page["next"]
+    assert page["next"].startswith("/v1/plans?")  # relative: no client's Host header in it
+    forged = client.get("/v1/plans?state=cancelled&limit=1", headers={"Host": "evil.example"})
+    assert "evil" not in forged.json()["next"]
     rest = client.get(page["next"]).json()
     assert [i["id"] for i in rest["items"]] == [ids[1]] and rest["next"] is None
     both = client.get("/v1/plans", params=[("state", "queued"), ("state", "cancelled")]).json()
@@ -579,3 +582,19 @@ def test_a_submission_with_the_broker_down_is_a_quick_503_that_queues_nothing(ma
     assert took < 15, took
     (job,) = [k for k in r.keys("ecplan:job:*") if r.type(k) == "hash"]
     assert r.hget(job, "state") == "failed"
+
+
+def test_a_browser_may_read_the_headers_the_api_documents(client):
+    """CORS had exposed only Location and Idempotent-Replayed: a page's script could not
+    read Retry-After, Content-Disposition or WWW-Authenticate, which the OpenAPI promises."""
+    resp = client.get("/v1/plans", headers={"Origin": "http://viewer.example"})
+    exposed = {h.strip() for h in resp.headers["access-control-expose-headers"].split(",")}
+    doc = client.get("/openapi.json").json()
+    promised = {
+        name
+        for item in doc["paths"].values()
+        for op in item.values()
+        for spec in op.get("responses", {}).values()
+        for name in spec.get("headers", {})
+    }
+    assert promised and promised <= exposed, promised - exposed
