@@ -99,6 +99,10 @@ for i = 7, #ARGV, 2 do redis.call('HSET', KEYS[1], ARGV[i], ARGV[i + 1]) end
 redis.call('EXPIRE', KEYS[1], ARGV[5])
 redis.call('EXPIRE', KEYS[2], ARGV[5])
 redis.call('ZADD', KEYS[3], ARGV[3], ARGV[1])
+-- the index holds a TTL's worth of jobs and lives as long as its newest: a key that only
+-- submits had grown it without bound (GET /v1/plans alone pruned it)
+redis.call('ZREMRANGEBYSCORE', KEYS[3], '-inf', '(' .. (tonumber(ARGV[3]) - tonumber(ARGV[5])))
+redis.call('EXPIRE', KEYS[3], ARGV[5])
 return 1
 """
 
@@ -194,13 +198,18 @@ end
 return st
 """
 
-# KEYS: job. ARGV: now, stale_after. A running job whose heartbeat is stale is released
-# (worker cleared) so that a re-sent task may take it over; returns 1 if released.
+# KEYS: job. ARGV: now, stale_after, resend_after. A running job whose heartbeat is stale is
+# released (worker cleared) so that a re-sent task may take it over; returns 1 if released.
+# A job released already (its task sent again, waiting for a worker) is sent once more only
+# after resend_after (the broker's redelivery time): it had been sent again every stale
+# time while the workers were busy, and the copies ran it again later.
 RECLAIM = """
 if redis.call('HGET', KEYS[1], 'state') ~= 'running' then return -1 end
 local hb = tonumber(redis.call('HGET', KEYS[1], 'heartbeat') or '0')
-if (tonumber(ARGV[1]) - hb) < tonumber(ARGV[2]) then return 0 end
-redis.call('HSET', KEYS[1], 'worker', '', 'heartbeat', ARGV[1])
+local wait = tonumber(ARGV[2])
+if (redis.call('HGET', KEYS[1], 'worker') or '') == '' then wait = tonumber(ARGV[3]) end
+if (tonumber(ARGV[1]) - hb) < wait then return 0 end
+redis.call('HSET', KEYS[1], 'worker', '', 'pid', '', 'heartbeat', ARGV[1])
 return 1
 """
 
@@ -215,6 +224,22 @@ if redis.call('HGET', KEYS[1], 'state') ~= 'running' then return 0 end
 if redis.call('HGET', KEYS[1], 'worker') ~= ARGV[2] then return 0 end
 if redis.call('HGET', KEYS[1], 'pid') ~= ARGV[3] then return 0 end
 redis.call('HSET', KEYS[1], 'worker', '', 'pid', '', 'heartbeat', ARGV[1])
+return 1
+"""
+
+# KEYS: job, events. ARGV: now, worker, pid, maxlen, state-event data, final data, error.
+# Celery's hard time limit killed the pool process running the job (its solve did not stop
+# at the soft limit): the job fails now, with that reason. Acknowledged, its task is not
+# sent again; left running, the reaper had re-run it from scratch, twice, and then failed it
+# as "the worker process died each time". Returns 1 if failed, 0 if not that process's run.
+KILLED = f"""
+if redis.call('HGET', KEYS[1], 'state') ~= 'running' then return 0 end
+if redis.call('HGET', KEYS[1], 'worker') ~= ARGV[2] then return 0 end
+if redis.call('HGET', KEYS[1], 'pid') ~= ARGV[3] then return 0 end
+redis.call('HSET', KEYS[1], 'state', 'failed', 'finished_at', ARGV[1], 'error', ARGV[7])
+redis.call('SREM', '{RUNNING_SET}', redis.call('HGET', KEYS[1], 'id'))
+{_XADD % (4, "'state'", "ARGV[5]")}
+{_XADD % (4, "'final'", "ARGV[6]")}
 return 1
 """
 

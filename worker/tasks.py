@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import functools
 import json
 import logging
 import math
@@ -197,6 +198,25 @@ class Heartbeat(threading.Thread):
                 beat(keys=keys, args=[0, jobs.now(), "", self.delivery])
 
 
+def _held_by_a_sibling(r: redis.Redis, job_id: str, worker: str, s: CommonSettings) -> bool:
+    """Whether another live pool process of this worker (``--concurrency`` 2 and up, whose
+    processes share the worker's name) runs the job: START's duplicate check takes a run of
+    the same worker name for this worker's own earlier, dead one (a restarted worker), and a
+    sibling's copy of the task had started the job a second time."""
+    holder, pid, beat = r.hmget(jobs.job_key(job_id), ["worker", "pid", "heartbeat"])
+    if holder != worker or not pid or int(pid) == os.getpid():
+        return False
+    if jobs.now() - float(beat or 0) >= s.stale_after_s:
+        return False
+    try:
+        os.kill(int(pid), 0)  # on this host: the worker's processes share it
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
 def _token(delivery: int | None) -> str:
     """A delivery as the Lua scripts take it: its number, or '' for any (no owner check)."""
     return "" if delivery is None else str(delivery)
@@ -264,6 +284,11 @@ def run_job(job_id: str, worker_name: str, settings: CommonSettings | None = Non
         raise NotStarted("the worker was still finishing an earlier job's compile") from exc
     gave_up = f"gave up after {s.max_deliveries} deliveries: the worker process died each time"
     try:
+        if _held_by_a_sibling(r, job_id, worker_name, s):
+            log.info(
+                "job %s: not run (duplicate: another process of %s runs it)", job_id, worker_name
+            )
+            return "duplicate"
         outcome, deliveries = _script(r, jobs.START)(
             keys=[jobs.job_key(job_id), jobs.events_key(job_id), jobs.cancel_key(job_id)],
             args=[
@@ -317,6 +342,8 @@ def run_job(job_id: str, worker_name: str, settings: CommonSettings | None = Non
         )
         result = solve_scenario(solved, on_iteration=reporter)
         result.scenario.solver.max_wall_time_s = wall
+        if SOFT_LIMIT.is_set() and result.report.status == "NonIpopt_Exception_Thrown":
+            reporter.timed_out = True  # the limit, raised in IPOPT's call: not its failure
     except SoftTimeLimitExceeded:
         reporter.timed_out = True
         result = None
@@ -406,6 +433,22 @@ def run_job(job_id: str, worker_name: str, settings: CommonSettings | None = Non
     return state
 
 
+# --------------------------------------------------------------------------- soft limit
+#: billiard's soft time limit signal; ``SOFT_LIMIT`` is set when it strikes in a pool process
+SIG_SOFT_LIMIT = getattr(signal, "SIGUSR1", signal.SIGTERM)
+SOFT_LIMIT = threading.Event()
+
+
+def _on_soft_limit(raise_it: Callable[[int, Any], Any], signum: int, frame: Any) -> None:
+    """Celery's soft time limit: noted, then raised as billiard raises it. Raised inside
+    IPOPT's callbacks, IPOPT takes it for an exception in its call and stops with
+    NonIpopt_Exception_Thrown, which had been reported as the job's failure (the limit
+    strikes before the job's own deadline when the task waited for an earlier job's work
+    before the job started)."""
+    SOFT_LIMIT.set()
+    raise_it(signum, frame)
+
+
 # --------------------------------------------------------------------------- SIGTERM
 #: set by SIGTERM in a pool process (``_on_sigterm``): the solve stops at its next iteration
 #: and its job goes back to the queue (``_give_back``)
@@ -485,6 +528,39 @@ class SolveRequest(Request):
             _release_lost(self.hostname, self.worker_pid, self.args)
         return super().on_failure(exc_info, send_failed_event, return_ok)
 
+    def on_timeout(self, soft: bool, timeout: float) -> None:
+        if not soft:  # the hard limit: billiard kills the process, Celery acknowledges
+            _fail_killed(self.hostname, self.worker_pid, self.args, timeout)
+        super().on_timeout(soft, timeout)
+
+
+def _fail_killed(worker: str, pid: int | None, args: Any, timeout: float) -> None:
+    """Fail the job of a pool process Celery's hard time limit killed (``jobs.KILLED``)."""
+    if pid is None or not args or not isinstance(args[0], str):
+        return
+    job_id, s = args[0], common_settings()
+    why = (
+        f"time limit exceeded: the solve did not stop at its time limit, and Celery killed "
+        f"its process {timeout:g} s after the task started (the hard limit)"
+    )
+    try:
+        r = redis_client()
+        script_args = [
+            jobs.now(),
+            worker,
+            pid,
+            s.stream_maxlen,
+            jobs.state_event(jobs.FAILED),
+            jobs.dumps({"state": jobs.FAILED, "report": None, "error": why}),
+            why,
+        ]
+        if _script(r, jobs.KILLED)(
+            keys=[jobs.job_key(job_id), jobs.events_key(job_id)], args=script_args
+        ):
+            log.warning("job %s: %s", job_id, why)
+    except Exception:  # the reaper re-queues it once its heartbeat is stale
+        log.exception("job %s: failing the killed pool process's job failed", job_id)
+
 
 def _release_lost(worker: str, pid: int | None, args: Any) -> None:
     """Release the job of a pool process that died (``SolveRequest``)."""
@@ -514,6 +590,9 @@ def solve(self: Any, job_id: str) -> dict[str, str]:
     worker_name = self.request.hostname or socket.gethostname()
     in_main = threading.current_thread() is threading.main_thread()
     previous = signal.signal(signal.SIGTERM, _on_sigterm) if in_main else None
+    soft = signal.getsignal(SIG_SOFT_LIMIT) if in_main else None
+    if callable(soft):  # billiard's, which raises SoftTimeLimitExceeded: noted first
+        signal.signal(SIG_SOFT_LIMIT, functools.partial(_on_soft_limit, soft))
     try:
         return {"job": job_id, "outcome": run_job(job_id, worker_name)}
     except NotStarted as exc:
@@ -529,6 +608,9 @@ def solve(self: Any, job_id: str) -> dict[str, str]:
         time.sleep(STORE_RETRY_S)
         raise Reject(str(exc), requeue=True) from exc
     finally:
+        if callable(soft):
+            signal.signal(SIG_SOFT_LIMIT, soft)
+        SOFT_LIMIT.clear()
         if previous is not None:
             signal.signal(signal.SIGTERM, previous)
         # the job given back, the process is the worker's again: in a stop of the whole
@@ -546,7 +628,8 @@ def reap_once(settings: CommonSettings | None = None) -> list[str]:
     reclaim = _script(r, jobs.RECLAIM)
     requeued = []
     for job_id in r.smembers(jobs.RUNNING_SET):
-        released = reclaim(keys=[jobs.job_key(job_id)], args=[jobs.now(), s.stale_after_s])
+        args = [jobs.now(), s.stale_after_s, max(s.stale_after_s, s.visibility_timeout)]
+        released = reclaim(keys=[jobs.job_key(job_id)], args=args)
         if released == -1:
             r.srem(jobs.RUNNING_SET, job_id)
         elif released == 1:

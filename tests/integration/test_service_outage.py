@@ -189,9 +189,9 @@ def _a_stack_with_a_worker(tmp_path: Path, **env: str) -> Iterator[tuple[Stack, 
         s.close()
 
 
-def _a_job_solving(api, worker) -> str:  # noqa: ANN001 - an httpx client, a Popen
+def _a_job_solving(api, worker, **extra: float) -> str:  # noqa: ANN001 - httpx client, Popen
     """A job of some seconds submitted, once its solve has begun iterating."""
-    body = {"scenario": "disk_push_small", "overrides": {"horizon.N": 150}}
+    body = {"scenario": "disk_push_small", "overrides": {"horizon.N": 150}, **extra}
     job = api.post("/v1/plans", json=body).json()["id"]
 
     def solving() -> bool:
@@ -275,3 +275,24 @@ def test_a_killed_pool_process_s_job_runs_again_at_once(tmp_path: Path):
         assert f"its pool process {child} died: job released" in log, log[-3000:]
     finally:
         s.close()
+
+
+def test_a_job_celerys_hard_limit_kills_fails_at_once(tmp_path: Path):
+    """A solve that does not stop at its soft limit (a long C call; here its process
+    stopped) is killed by Celery's hard limit: the job had stayed running, been re-run
+    twice from scratch by the reaper and then failed as "the worker process died each
+    time". It fails at once, saying why, and runs no more."""
+    import os
+    import signal
+
+    margin = {"ECPLAN_TIME_LIMIT_MARGIN_S": "0.5"}
+    with _a_stack_with_a_worker(tmp_path, **margin) as (s, worker), s.client() as api:
+        job = _a_job_solving(api, worker, time_limit_s=4)
+        out = subprocess.run(["pgrep", "-P", str(worker.pid)], capture_output=True, text=True)
+        (child,) = [int(p) for p in out.stdout.split()]
+        os.kill(child, signal.SIGSTOP)
+        rec = wait_state(api, job, ("succeeded", "failed", "not_converged"), 60)
+        assert rec["state"] == "failed" and "Celery killed its process" in rec["error"], rec
+        time.sleep(2 * 4)  # the stale time of the stack: no reaper re-runs it
+        rec = api.get(f"/v1/plans/{job}").json()
+        assert rec["state"] == "failed" and rec["deliveries"] == 1, rec

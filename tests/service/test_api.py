@@ -303,6 +303,18 @@ def test_expired_jobs_leave_the_total_and_the_pages(client, r):
     assert page["next"] is None and r.zcard(index) == 2
 
 
+def test_the_owners_index_expires_and_a_submission_prunes_it(client, r):
+    """The index of a key's jobs had no TTL and only GET /v1/plans pruned it: a key that
+    only submits grew it without bound."""
+    ttl = client.app.state.settings.result_ttl_s
+    first = client.post("/v1/plans", json=SMALL).json()["id"]
+    index = jobs.owner_index("")
+    assert 0 < r.ttl(index) <= ttl
+    r.zadd(index, {first: jobs.now() - ttl - 1})  # its job long expired
+    client.post("/v1/plans", json=SMALL)
+    assert first not in r.zrange(index, 0, -1) and r.zcard(index) == 1
+
+
 def test_list_filtered_by_state(client, r):
     ids = [client.post("/v1/plans", json=SMALL).json()["id"] for _ in range(5)]
     for job_id in ids[1::2]:

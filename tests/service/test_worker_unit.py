@@ -182,7 +182,51 @@ def test_reaper_requeues_stale_running_job(client, r, settings, monkeypatch):
     assert tasks.reap_once(settings) == [job_id] and sent == [job_id]
     assert r.hget(jobs.job_key(job_id), "worker") == ""
     assert tasks.reap_once(settings) == []  # released once, not re-sent every pass
+    # nor once its stale time has passed again while it waits for a worker: the copies had
+    # piled up in the queue, one a stale time, and ran the job again later
+    r.hset(jobs.job_key(job_id), "heartbeat", jobs.now() - 10)
+    assert tasks.reap_once(settings) == [] and sent == [job_id]
+    # only past the broker's redelivery time (its message lost with a Redis that lost data)
+    r.hset(jobs.job_key(job_id), "heartbeat", jobs.now() - settings.visibility_timeout - 1)
+    assert tasks.reap_once(settings) == [job_id] and sent == [job_id, job_id]
     assert start(r, job_id, settings, "new@x") == ["running", 2]
+
+
+def test_a_job_celerys_hard_limit_killed_fails_at_once_saying_so(client, r, settings):
+    """The hard limit kills the pool process and Celery acknowledges the task: the record
+    had stayed running, the reaper ran the job twice more from scratch, and failed it as
+    "the worker process died each time"."""
+    job_id = client.post("/v1/plans", json=SMALL).json()["id"]
+    start(r, job_id, settings, "w@x")
+    r.hset(jobs.job_key(job_id), "pid", "4242")
+    tasks._fail_killed("w@x", 4243, [job_id], 31.5)  # another process's: not its job
+    assert r.hget(jobs.job_key(job_id), "state") == "running"
+    tasks._fail_killed("w@x", 4242, [job_id], 31.5)
+    rec = client.get(f"/v1/plans/{job_id}").json()
+    assert rec["state"] == "failed" and "Celery killed its process 31.5 s" in rec["error"]
+    assert not r.sismember(jobs.RUNNING_SET, job_id)
+    finals = [f for _, f in r.xrange(jobs.events_key(job_id)) if f["event"] == "final"]
+    assert len(finals) == 1 and json.loads(finals[0]["data"])["state"] == "failed"
+
+
+def test_a_sibling_pool_process_does_not_start_a_job_another_one_runs(client, r, settings):
+    """The processes of a worker with --concurrency 2 share its name, which START's
+    duplicate check took for the worker's own dead run: a sibling's copy of the task had
+    started the job a second time (and a third failed it, "died each time")."""
+    import subprocess
+
+    job_id = client.post("/v1/plans", json=SMALL).json()["id"]
+    start(r, job_id, settings, "w@x")
+    sibling = subprocess.Popen(["sleep", "30"])
+    try:
+        r.hset(jobs.job_key(job_id), "pid", str(sibling.pid))
+        assert tasks.run_job(job_id, "w@x", settings) == "duplicate"
+        assert r.hget(jobs.job_key(job_id), "deliveries") == "1"
+    finally:
+        sibling.kill()
+        sibling.wait()
+    # the process gone (a restarted worker of that name): this delivery takes the job
+    assert tasks._held_by_a_sibling(r, job_id, "w@x", settings) is False
 
 
 @pytest.mark.parametrize(("stop_in", "state"), [(1, "succeeded"), (0, "failed")])
@@ -309,6 +353,31 @@ def test_celerys_soft_time_limit_inside_a_c_call_is_the_time_limit(
     assert job["error"] == f"time limit of {job['time_limit_s']:g} s exceeded"
 
 
+def test_celerys_soft_limit_raised_inside_ipopt_is_the_time_limit(client, r, settings, monkeypatch):
+    """IPOPT takes the soft limit raised in its callback for an exception and stops with
+    NonIpopt_Exception_Thrown; the job had failed with that status as its reason (the limit
+    strikes before the job's own deadline when the task waited before the job started)."""
+    from worker.planning import solve as planning_solve
+
+    real = planning_solve.solve_scenario
+
+    def struck(scenario, **kwargs):
+        result = real(scenario, **kwargs)
+        tasks.SOFT_LIMIT.set()  # what the signal handler notes before raising
+        result.report.success, result.report.status = False, "NonIpopt_Exception_Thrown"
+        result.report.message = "IPOPT stopped with NonIpopt_Exception_Thrown in stage 'soft_0'"
+        return result
+
+    monkeypatch.setattr(planning_solve, "solve_scenario", struck)
+    job_id = client.post("/v1/plans", json=SMALL).json()["id"]
+    try:
+        assert tasks.run_job(job_id, "w@x", settings) == "failed"
+    finally:
+        tasks.SOFT_LIMIT.clear()
+    job = client.get(f"/v1/plans/{job_id}").json()
+    assert job["error"] == f"time limit of {job['time_limit_s']:g} s exceeded"
+
+
 def test_celerys_soft_time_limit_while_the_result_is_stored_keeps_the_result(
     client, r, settings, monkeypatch
 ):
@@ -341,15 +410,15 @@ def test_an_earlier_jobs_leftover_compile_takes_nothing_from_the_next_jobs_time_
 
     from worker.planning import solve as planning_solve
 
+    t0 = jobs.now()  # before the leftover's 2 s begin
     leftover = threading.Thread(target=time.sleep, args=(2.0,))
     leftover.start()
     planning_solve._leave_running(leftover)
     job_id = client.post("/v1/plans", json={**SMALL, "time_limit_s": 1.5}).json()["id"]
-    t0 = jobs.now()
     assert tasks.run_job(job_id, "w@x", settings) == "succeeded"
     job = client.get(f"/v1/plans/{job_id}").json()
     started = datetime.fromisoformat(job["started_at"]).timestamp()
-    assert started - t0 >= 1.9  # after the leftover, not before it
+    assert started - t0 >= 1.99  # after the leftover, not before it
 
 
 def test_result_files_older_than_the_ttl_are_swept(settings, tmp_path):
