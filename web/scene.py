@@ -371,6 +371,17 @@ class SceneModel:
         k = int(np.searchsorted(self.t, t, side="right")) - 1
         return min(max(k, 0), self.t.size - 2)
 
+    def contact_entry_at(self, t: float) -> int:
+        """Index k of the contact values shown at time t, as ``PlanResult.sample_contact``
+        has them: the penalty model's interval [t_k, t_{k+1}) (its midpoint forces); the
+        time-stepping model's step ending at t_{k+1}, over (t_k, t_{k+1}] (its impulses act
+        at q_{k+1}: at a knot t_k the step ending there, not the next one, drawn a step ahead
+        of the bodies)."""
+        if self.scenario.contact_model.type != "time_stepping":
+            return self.interval_at(t)
+        k = int(np.searchsorted(self.t, t, side="left")) - 1
+        return min(max(k, 0), self.t.size - 2)
+
     def _interp(self, arr: np.ndarray, t: float) -> np.ndarray:
         t = min(max(t, float(self.t[0])), float(self.t[-1]))
         k = self.interval_at(t)
@@ -379,7 +390,7 @@ class SceneModel:
         return (1 - w) * arr[k] + w * arr[k + 1]
 
     def frame_at(self, t: float) -> Frame:
-        k = self.interval_at(t)
+        k = self.contact_entry_at(t)
         poses = {n: self._xyth(n, self._interp(self._q[n], t)) for n in self.object_names}
         ghosts: dict[str, tuple[float, float, float]] = {}
         for n in self.object_names:

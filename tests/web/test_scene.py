@@ -422,3 +422,23 @@ def test_chart_series_are_told_apart_beyond_the_palette():
     looks = [(s["stroke"], tuple(s.get("dash") or ())) for s in series[1:-1]]
     assert len(set(looks)) == len(names)
     assert series[-1]["stroke"] not in {s for s, _ in looks}
+
+
+def test_time_stepping_arrows_are_the_impulses_sample_contact_gives():
+    """At a knot t_k the viewer drew the next step's impulse, at q_{k+1}: arrows up to
+    8.5 cm from the bodies in B.2. It draws the step ending at t_k, as sample_contact."""
+    from worker.planning import solve_scenario
+    from worker.planning.library import load_scenario
+
+    r = solve_scenario(load_scenario("capsule_slide_small", {"horizon.N": 12}))
+    m = SceneModel.from_result(r)
+    t = r.trajectory.t
+    for k in range(1, len(t) - 1):
+        for half in (0.0, 0.5):  # at the knot, and inside the step ending at the next one
+            tk = t[k] if half == 0.0 else 0.5 * (t[k] + t[k + 1])
+            arrows = {(a.contact, a.component): a for a in m.frame_at(tk).arrows}
+            for c in r.trajectory.contacts:
+                drawn = arrows[c.name, "normal"]
+                assert drawn.magnitude == pytest.approx(abs(r.sample_contact(c.name, tk)))
+                entry = k - 1 if half == 0.0 else k
+                np.testing.assert_allclose(drawn.point, c.point[entry])
