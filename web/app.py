@@ -15,9 +15,9 @@ import viser.uplot as uplot
 
 from web.client import FINAL_STATES, ApiClient, ApiError, trajectory_of
 from web.draw import SceneDrawer, set_camera
-from web.plots import Panel, paper_panels, with_time_marker
+from web.plots import Panel, paper_panels, series_styles, with_time_marker
 from web.report import live_markdown, report_markdown
-from web.scene import FINGER_COLORS, SceneModel
+from web.scene import SceneModel
 from worker.planning.result import PlanResult, Trajectory
 from worker.planning.scenario import Scenario
 
@@ -34,37 +34,15 @@ CHOOSE_JOB, NO_JOBS = "(choose a job)", "(no jobs)"
 # calls ``on_client_disconnect``, so no check of ours can close that window. The session
 # stops writing once ``Session.close`` has run; the frames dropped before are expected.
 CLOSED_TAB_WARNING = r"Queued a \w+ on a closed connection"
-PALETTE = [  # ten colours apart; series beyond them repeat a colour with another dash
-    "#d9534f",
-    "#2e86de",
-    "#27ae60",
-    "#8e44ad",
-    "#e67e22",
-    "#16a085",
-    "#7f8c8d",
-    "#c2185b",
-    "#8d6e63",
-    "#1a237e",
-]
-DASHES = [None, (8, 4), (2, 3), (10, 3, 2, 3)]
 MARKER_COLOR = "#000000"  # the "now" line: apart from every series colour
-
-
-def _rgb(c: tuple[int, int, int]) -> str:
-    return "#{:02x}{:02x}{:02x}".format(*c)
 
 
 def _series(panel: Panel) -> tuple[uplot.Series, ...]:
     out = [uplot.Series(label="t [s]")]
-    for i, name in enumerate(panel.series):
-        color = PALETTE[i % len(PALETTE)]
-        dash = DASHES[(i // len(PALETTE)) % len(DASHES)]
-        if panel.key == "fingers" and i < len(FINGER_COLORS):
-            color = _rgb(FINGER_COLORS[i])
-        s = uplot.Series(label=name, stroke=color, width=2, **({"dash": dash} if dash else {}))
-        if name in panel.dashed:
-            s = uplot.Series(label=name, stroke="#888888", width=2, dash=(6, 4))
-        out.append(s)
+    for name, (color, dash) in zip(panel.series, series_styles(panel), strict=True):
+        out.append(
+            uplot.Series(label=name, stroke=color, width=2, **({"dash": dash} if dash else {}))
+        )
     out.append(
         uplot.Series(label="now", stroke=MARKER_COLOR, width=1, dash=(3, 3), points={"show": False})
     )
@@ -394,8 +372,9 @@ class Session:
 
     def watch(self, plan_id: str) -> None:
         """Show a job: follow its events while it runs, then play back its result."""
-        self.live_stop.set()
-        self.live_stop = threading.Event()
+        with self.lock:  # the job followed before stops drawing before this one is shown
+            self.live_stop.set()
+            self.live_stop = threading.Event()
         self._clear_plan(f"job {plan_id}")
         self.plan_id = plan_id
         self.snapshots = 0
@@ -476,12 +455,23 @@ class Session:
             note = str(plan.get("error") or plan.get("note") or "")  # why it failed, or a caveat
         except ApiError:
             pass
-        self._update_live(plan_id, state, progress, force=True, note=note)
+        # the tab may show another job by now (its result took a while): this one draws
+        # nothing more; the earlier job's result had replaced the job shown
+        with self.lock:
+            if stop.is_set():
+                return
+            self._update_live(plan_id, state, progress, force=True, note=note)
         if state in FINAL_STATES and state != "failed" and state != "cancelled":
             try:
-                self.show_result(api.get_result(plan_id))
+                result = api.get_result(plan_id)
             except (ApiError, ValueError) as exc:
-                self.live_md.content += f"\n\nresult unavailable: {exc}"
+                with self.lock:
+                    if not stop.is_set():
+                        self.live_md.content += f"\n\nresult unavailable: {exc}"
+                return
+            with self.lock:
+                if not stop.is_set():
+                    self.show_result(result)
 
     def _ipopt_count(self, data: dict[str, Any]) -> int:
         """IPOPT iterations so far over the job's stages and guesses: IPOPT counts from 0 in

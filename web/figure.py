@@ -9,7 +9,7 @@ from typing import Any
 
 import numpy as np
 
-from web.plots import paper_panels
+from web.plots import paper_panels, series_styles
 from web.scene import (
     EDGE_COLOR,
     FINGER_COLORS,
@@ -74,7 +74,7 @@ def draw_scene(  # noqa: ANN001 - matplotlib Axes
         )
     for name in model.object_names:
         obj = model._objects[name]
-        r = obj.size
+        r = obj.radius  # the rotation mark within the body (a capsule's size is its length)
         ghost = model.ghost_path(name)
         if ghost is not None:
             ax.plot(ghost[:, 0], ghost[:, 1], color=_c(GHOST_COLOR), lw=1, ls="--")
@@ -164,13 +164,15 @@ def render_figure(result: PlanResult, output: Path, frames: int = 5, dpi: int = 
     row = grid[1].subgridspec(1, len(panels))
     for j, panel in enumerate(panels):
         ax = fig.add_subplot(row[0, j])
-        for name, y in panel.series.items():
-            style = "--" if name in panel.dashed else "-"
+        for (name, y), (color, dash) in zip(
+            panel.series.items(), series_styles(panel), strict=True
+        ):
+            style = {"color": color, "linestyle": (0, dash) if dash else "-"}  # the browser's
             if panel.key != "coordinate" and len(y) == len(knots) - 1:
                 # a value per interval: a step over the whole of each, [t_k, t_{k+1})
-                ax.plot(knots, np.append(y, y[-1]), style, label=name, drawstyle="steps-post")
+                ax.plot(knots, np.append(y, y[-1]), label=name, drawstyle="steps-post", **style)
             else:
-                ax.plot(panel.x, y, style, label=name)
+                ax.plot(panel.x, y, label=name, **style)
         ax.set_title(panel.title, fontsize=9)
         ax.set_xlabel("t [s]")
         ax.set_ylabel(panel.y_label)

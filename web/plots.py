@@ -18,6 +18,21 @@ import numpy as np
 
 from worker.planning.result import Trajectory
 
+PALETTE = [  # ten colours apart; series beyond them repeat a colour with another dash
+    "#d9534f",
+    "#2e86de",
+    "#27ae60",
+    "#8e44ad",
+    "#e67e22",
+    "#16a085",
+    "#7f8c8d",
+    "#c2185b",
+    "#8d6e63",
+    "#1a237e",
+]
+DASHES = [None, (8, 4), (2, 3), (10, 3, 2, 3)]
+SUGGESTED_STYLE = ("#888888", (6, 4))  # a panel's dashed series: the suggested path
+
 
 @dataclass
 class Panel:
@@ -119,3 +134,21 @@ def with_time_marker(panel: Panel, t: float) -> tuple[np.ndarray, ...]:
     marker[i + 1] = hi
     out.append(marker)
     return tuple(np.asarray(a, dtype=np.float64) for a in out)
+
+
+def series_styles(panel: Panel) -> list[tuple[str, tuple[int, ...] | None]]:
+    """Each series' colour ("#rrggbb") and dash pattern (on/off lengths; None: solid), the
+    browser's and the static figure's alike: a finger's colour is its dot's in the scene,
+    the panel's suggested path grey and dashed, every other series one of ``PALETTE``, with
+    another dash once the colours repeat."""
+    from web.scene import FINGER_COLORS
+
+    out: list[tuple[str, tuple[int, ...] | None]] = []
+    for i, name in enumerate(panel.series):
+        color, dash = PALETTE[i % len(PALETTE)], DASHES[(i // len(PALETTE)) % len(DASHES)]
+        if panel.key == "fingers" and i < len(FINGER_COLORS):
+            color = "#{:02x}{:02x}{:02x}".format(*FINGER_COLORS[i])
+        if name in panel.dashed:
+            color, dash = SUGGESTED_STYLE
+        out.append((color, dash))
+    return out

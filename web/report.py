@@ -44,7 +44,7 @@ def report_markdown(result: PlanResult) -> str:
     ]
     for item in c.items:
         mark = "PASS" if item.passed else ("FAIL" + (f": {item.where}" if item.where else ""))
-        lines.append(f"| {item.name} | {item.value:.2e} | {item.tolerance:.0e} | {mark} |")
+        lines.append(f"| {item.name} | {item.value:.3g} | {item.tolerance:.3g} | {mark} |")
     return "\n".join(lines)
 
 

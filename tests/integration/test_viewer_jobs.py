@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import contextlib
 import sys
+import threading
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -216,3 +217,41 @@ def test_the_camera_stays_on_a_plan_away_from_the_origin(stack, api, until):
             assert abs(got[0] - want[0]) < 0.01 and abs(got[1] - want[1]) < 0.01, got
             time.sleep(0.5)
         assert abs(session.app.server.initial_camera.look_at[0] - want[0]) < 0.01
+
+
+def test_a_result_still_loading_does_not_replace_the_job_shown_after_it(stack, api, until):
+    """The tab switched to another job while the first one's result was still downloading:
+    when it arrived it replaced the job shown (its title, report, scene and plots)."""
+    done = _submit(api, TINY)
+    until(api, done, {"succeeded"}, 90)
+    gone = _submit(api, {"scenario": "disk_three_fingers", "time_limit_s": 120})
+    api.delete(f"/v1/plans/{gone}")
+    until(api, gone, {"cancelled"}, 60)
+    loading = threading.Event()
+
+    class SlowResults(ApiClient):
+        def get_result(self, plan_id: str):  # noqa: ANN201 - a PlanResult
+            loading.set()
+            time.sleep(4.0)  # a large result's download and validation
+            return super().get_result(plan_id)
+
+    viewer = ViewerApp(port=free_port(), api=SlowResults(stack.url))
+    try:
+        with sync_playwright() as p:
+            b = p.chromium.launch(executable_path=CHROMIUM, args=ARGS)
+            page = b.new_page(viewport=VIEWPORT)
+            page.goto(viewer.url)
+            page.get_by_text("Refresh list").wait_for(timeout=30000)
+            wait_for(lambda: len(viewer.sessions) == 1, 10, "the tab's session")
+            session = next(iter(viewer.sessions.values()))
+            session.watch(done)
+            assert loading.wait(30)
+            session.watch(gone)  # what the dropdown and "Show job" call
+            wait_for(lambda: "cancelled" in session.live_md.content, 30, "its state")
+            time.sleep(6.0)  # the first job's result has arrived meanwhile
+            assert session.result is None
+            assert session.title.content == f"### ecplan viewer: job {gone}"
+            assert session.report_md.content == "no plan loaded"
+            b.close()
+    finally:
+        viewer.stop()

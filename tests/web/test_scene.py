@@ -442,3 +442,21 @@ def test_time_stepping_arrows_are_the_impulses_sample_contact_gives():
                 assert drawn.magnitude == pytest.approx(abs(r.sample_contact(c.name, tk)))
                 entry = k - 1 if half == 0.0 else k
                 np.testing.assert_allclose(drawn.point, c.point[entry])
+
+
+def test_the_figure_and_the_browser_style_each_series_alike(result):
+    """The static figure's force panel took matplotlib's colour cycle: a finger's line had
+    another finger's dot colour, and environment series past ten repeated colour and style.
+    Both now take series_styles."""
+    from web.plots import PALETTE, series_styles
+    from web.scene import FINGER_COLORS
+
+    panels = {p.key: p for p in paper_panels(result.trajectory)}
+    fingers = series_styles(panels["fingers"])
+    for (color, _), rgb in zip(fingers, FINGER_COLORS, strict=False):
+        assert color == "#{:02x}{:02x}{:02x}".format(*rgb)
+    many = type(panels["fingers"])(
+        "environment", "x", np.zeros(1), {f"s{i}": np.zeros(1) for i in range(13)}
+    )
+    styles = series_styles(many)
+    assert len(set(styles)) == 13 and styles[10] == (PALETTE[0], (8, 4))
