@@ -686,3 +686,20 @@ def test_the_json_schema_requires_the_tags_the_validator_needs():
     del data["objects"][0]["type"]
     with pytest.raises(ScenarioError):
         parse_scenario(data)
+
+
+def test_an_environment_has_at_most_max_edges():
+    """15 000 far-away segments (0.9 MB, under every request limit) had held a worker for
+    minutes before its first iteration, its cancel unanswered."""
+    from worker.planning.scenario import MAX_EDGES
+
+    data = scenario_dict("disk_push_small")
+    data["environment"]["polygons"] = [
+        {"points": [[0.01 * i, 1.0] for i in range(MAX_EDGES + 1)], "prefix": "Q"}
+    ]
+    with pytest.raises(ScenarioError) as exc:
+        parse_scenario(data)
+    assert exc.value.errors[0]["message"] == (
+        f"environment has {MAX_EDGES + 1} edges (segments and polygon edges together): at "
+        f"most {MAX_EDGES}"
+    )

@@ -252,9 +252,27 @@ class Polygon(Model):
         ]
 
 
+#: Edges an environment may have (segments and polygon edges together). A.2 has 13; every
+#: edge is measured against every object when the engine places the objects and builds the
+#: initial guess, before the first iteration that could see a cancel or the time limit
+#: (15 000 far-away segments had held a worker for minutes, its cancel unanswered).
+MAX_EDGES = 200
+
+
 class Environment(Model):
-    segments: list[Segment] = Field(default_factory=list)
-    polygons: list[Polygon] = Field(default_factory=list)
+    segments: list[Segment] = Field(default_factory=list, max_length=MAX_EDGES)
+    polygons: list[Polygon] = Field(default_factory=list, max_length=MAX_EDGES)
+
+    @model_validator(mode="after")
+    def _edges_within_bound(self) -> Environment:
+        n = len(self.segments) + sum(len(p.edges()) for p in self.polygons)
+        if n > MAX_EDGES:
+            raise PydanticCustomError(
+                "too_many",
+                "has {n} edges (segments and polygon edges together): at most {m}",
+                {"n": n, "m": MAX_EDGES},
+            )
+        return self
 
     def edges(self) -> list[Segment]:
         out = list(self.segments)
