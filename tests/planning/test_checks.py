@@ -131,6 +131,12 @@ def test_friction_is_checked_against_the_scenarios_mu(push, slide):
         sc = r.scenario.model_copy(deep=True)
         sc.contacts.default_mu = 0.01
         assert not _items(check_result(sc, r.trajectory))[key].passed, key
+    # a finger on its cone with forces of ~1.5 % of m g: 3 % less friction than it uses
+    # fails (an absolute 1e-3 m g had passed down to 0.94 of the μ solved with)
+    sc = push.scenario.model_copy(deep=True)
+    sc.contacts.default_mu *= 0.97
+    item = _items(check_result(sc, push.trajectory))["friction_cone_eq3"]
+    assert not item.passed and "H0-O" in item.where
 
 
 def test_reported_contact_values_must_be_the_plans_own(push, slide):

@@ -18,6 +18,9 @@ from worker.planning.scenario import Scenario
 # Tolerances, in physical units (documented per check below).
 TOL_DYNAMICS = 1e-4  # m, m/s, rad, rad/s per interval, relative to L for lengths
 TOL_FORCE = 1e-3  # fraction of m g
+TOL_CONE = 1e-5  # fraction of m g above the cone, beyond CONE_SLACK of μ f_N
+CONE_SLACK = 1e-3  # the cone's share allowed: an absolute 1e-3 m g had let a finger's small
+# forces (1.5 % of m g) break the cone by 6-10 % and pass
 TOL_SLIP = 1e-4  # m/s above the funnel bound
 TOL_BOUNDS = 1e-6
 TOL_TERMINAL = 1e-3  # m, rad, m/s
@@ -284,7 +287,7 @@ def check_penalty(sc: Scenario, traj: Trajectory) -> Checks:
         where = f"contact {c.name}"
         spring = ref.spring_force(gap, cm.f_N0, cm.f_hat, cm.g_hat)  # eq. (2)
         spring_err.interval(np.abs(fN - spring) / F, where)
-        cone_err.interval((np.abs(fT) - mu[c.name] * fN) / F, where)  # eq. (3)
+        cone_err.interval((np.abs(fT) - (1 + CONE_SLACK) * mu[c.name] * fN) / F, where)  # (3)
         bound = ref.funnel_bound(gap, cm.c1, cm.c2, cm.c3)  # eq. (5)
         slip_err.interval(np.abs(slip) - bound, where)  # eq. (4)
         pen.interval(-gap, f"{where} at the midpoint")
@@ -316,7 +319,7 @@ def check_penalty(sc: Scenario, traj: Trajectory) -> Checks:
         dyn.item("dynamics_residual_eq6", TOL_DYNAMICS, "implicit midpoint rule, lengths / L")
     )
     items.append(spring_err.item("spring_law_eq2", TOL_FORCE, "|f_N - f_N(g_N(x̄))| / (m g)"))
-    items.append(cone_err.item("friction_cone_eq3", TOL_FORCE, "(|f_T| - μ f_N)/(m g)"))
+    items.append(cone_err.item("friction_cone_eq3", TOL_CONE, "(|f_T| - (1 + 1e-3) μ f_N)/(m g)"))
     items.append(slip_err.item("sliding_funnel_eq4", TOL_SLIP, "|ġ_T| above the funnel bound, m/s"))
     items += _normal_sum_items(sc, t, normal, F, TOL_FORCE, "f_N")
     # also at the knots, where the model measures no gap (eq. 2 at the midpoints), and what
