@@ -1,6 +1,7 @@
 """Bad scenarios are rejected with the JSON path and the rule broken."""
 
 import copy
+import json
 import math
 
 import pytest
@@ -703,3 +704,14 @@ def test_an_environment_has_at_most_max_edges():
         f"environment has {MAX_EDGES + 1} edges (segments and polygon edges together): at "
         f"most {MAX_EDGES}"
     )
+
+
+def test_a_pair_of_a_body_whose_name_holds_a_dash_is_named_by_its_pair_name():
+    """'my-cap-floor' (the capsule my-cap on floor: its two end caps) had been split at its
+    first '-' and reported as an unknown contact; 'cap-floor' worked."""
+    data = json.loads(json.dumps(scenario_dict("capsule_slide_small")).replace('"O"', '"my-cap"'))
+    data["cost"] = [
+        {"kind": "friction_work", "name": "fw", "weight": 1.0, "contacts": ["my-cap-floor"]}
+    ]
+    sc = parse_scenario(data)
+    assert sc.resolve_contacts(["my-cap-floor"]) == ["my-cap.0-floor", "my-cap.1-floor"]

@@ -1302,8 +1302,13 @@ def _points_named(name: str, points: list[str]) -> list[str]:
     that stands for two (a capsule's end caps on an edge, a gripper's fingertips)."""
     if name in points:
         return [name]
-    a, _, b = name.partition("-")
-    return [c for c in points if c in (f"{a}.0-{b}", f"{a}.1-{b}")]
+    # at every '-': body names may hold one themselves ("my-cap-floor": my-cap on floor)
+    for i in (i for i, ch in enumerate(name) if ch == "-"):
+        a, b = name[:i], name[i + 1 :]
+        found = [c for c in points if c in (f"{a}.0-{b}", f"{a}.1-{b}")]
+        if found:
+            return found
+    return []
 
 
 class ContactPoint(NamedTuple):
