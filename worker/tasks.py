@@ -50,6 +50,32 @@ def redis_client() -> redis.Redis:
     return client
 
 
+_finishing: dict[int, redis.Redis] = {}
+
+
+def finishing_client() -> redis.Redis:
+    """A client of this process for what a finished solve writes (its result and outcome),
+    which retries a lost connection for ~30 s: a solve that ended during a Redis restart
+    had been thrown away (the reaper ran the whole job again, a delivery used up)."""
+    from redis.backoff import ExponentialBackoff
+    from redis.retry import Retry
+
+    pid = os.getpid()
+    client = _finishing.get(pid)
+    if client is None:
+        client = redis.Redis.from_url(
+            common_settings().redis_url,
+            decode_responses=True,
+            socket_connect_timeout=3,
+            socket_timeout=10,
+            retry=Retry(ExponentialBackoff(cap=4.0, base=0.25), 10),
+            retry_on_error=[redis.ConnectionError, redis.TimeoutError],
+        )
+        _finishing.clear()
+        _finishing[pid] = client
+    return client
+
+
 def _script(r: redis.Redis, src: str) -> Any:
     return r.register_script(src)
 
@@ -363,6 +389,7 @@ def run_job(job_id: str, worker_name: str, settings: CommonSettings | None = Non
     reporter.flush()
     if reporter.terminated:  # stopped by it; a solve that ended meanwhile is recorded
         return _give_back(r, job_id, s, deliveries)
+    r = finishing_client()  # from here on, a Redis restart is waited out
     if reporter.gone or not _still_ours(r, job_id, deliveries):
         log.warning(
             "job %s: its record vanished during the solve (expired, or Redis lost its data), "

@@ -26,6 +26,7 @@ def settings(redis_url, monkeypatch):
     )
     monkeypatch.setattr(tasks, "common_settings", lambda: s)
     tasks._clients.clear()
+    tasks._finishing.clear()
     return s
 
 
@@ -474,3 +475,69 @@ def test_a_run_another_delivery_took_over_stops_and_records_nothing(
     assert r.get(jobs.result_key(job_id)) is None
     iterations = [f for _, f in r.xrange(jobs.events_key(job_id)) if f["event"] == "iteration"]
     assert len(iterations) <= 3  # nothing written after the takeover
+
+
+def test_a_solve_that_ends_while_redis_restarts_is_recorded_once_it_is_back(tmp_path, monkeypatch):
+    """The result and outcome of a finished solve are written through a client that waits
+    out a Redis restart: the solve had been thrown away (ConnectionError), and the reaper
+    ran the whole job again, a delivery used up."""
+    import socket
+    import subprocess
+    import threading
+
+    import redis as redis_py
+    from fastapi.testclient import TestClient
+
+    from service.config import ApiSettings
+    from service.main import create_app
+    from worker.planning import solve as planning_solve
+
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        port = sock.getsockname()[1]
+    argv = ["redis-server", "--port", str(port), "--bind", "127.0.0.1", "--save", "",
+            "--appendonly", "no", "--dir", str(tmp_path)]  # fmt: skip
+    server = subprocess.Popen(argv, stdout=subprocess.DEVNULL)
+    url = f"redis://127.0.0.1:{port}/0"
+    direct = redis_py.Redis.from_url(url, decode_responses=True)
+    for _ in range(100):
+        try:
+            direct.ping()
+            break
+        except redis_py.ConnectionError:
+            time.sleep(0.05)
+    s = CommonSettings(redis_url=url, stale_after_s=60.0, heartbeat_s=0.2)
+    monkeypatch.setattr(tasks, "common_settings", lambda: s)
+    tasks._clients.clear()
+    tasks._finishing.clear()
+    real = planning_solve.solve_scenario
+    restarted: list[subprocess.Popen] = []
+
+    def back() -> None:
+        time.sleep(3.0)
+        restarted.append(subprocess.Popen(argv, stdout=subprocess.DEVNULL))
+
+    restart = threading.Thread(target=back)
+
+    def solve_then_restart(scenario, **kwargs):
+        result = real(scenario, **kwargs)
+        direct.shutdown(save=True)  # the data kept, as with AOF or an RDB
+        server.wait(10)
+        restart.start()
+        return result
+
+    try:
+        with TestClient(create_app(ApiSettings(redis_url=url))) as client:
+            job_id = client.post("/v1/plans", json=SMALL).json()["id"]
+            monkeypatch.setattr(planning_solve, "solve_scenario", solve_then_restart)
+            assert tasks.run_job(job_id, "w@x", s) == "succeeded"
+            assert direct.hget(jobs.job_key(job_id), "deliveries") == "1"
+            assert direct.exists(jobs.result_key(job_id))
+    finally:
+        if restart.is_alive():
+            restart.join(10)
+        for p in [server, *restarted]:
+            p.terminate()
+            p.wait(10)
+        tasks._clients.clear()
+        tasks._finishing.clear()
