@@ -22,10 +22,22 @@ class BodyTooLarge(HTTPException):
 
 
 def too_large_message(limit: int, size: int | None = None) -> str:
-    what = f"is {size} bytes" if size is not None else "is larger than that"
+    if size is None:  # chunked, or a short Content-Length: found while reading it
+        return (
+            f"the request body passes this server's limit of {limit} bytes (ECPLAN_MAX_BODY_BYTES)"
+        )
     return (
-        f"the request body {what}: this server takes at most {limit} bytes (ECPLAN_MAX_BODY_BYTES)"
+        f"the request body is {size} bytes: this server takes at most {limit} bytes "
+        "(ECPLAN_MAX_BODY_BYTES)"
     )
+
+
+def unsupported_encoding(encoding: str) -> JSONResponse:
+    """415 for a compressed body: it had been read as JSON text ("not valid JSON: not
+    UTF-8"), which named the wrong cause."""
+    msg = f"Content-Encoding {encoding!r} is not supported: send the body uncompressed"
+    errors = [{"path": "$", "message": msg}]
+    return JSONResponse({"detail": "unsupported body encoding", "errors": errors}, status_code=415)
 
 
 def too_large(limit: int, size: int | None = None) -> JSONResponse:
@@ -49,6 +61,9 @@ class BodyLimit:
             return
         limit = self.max_bytes
         for name, value in scope.get("headers", []):
+            if name == b"content-encoding" and value.strip().lower() not in (b"", b"identity"):
+                await unsupported_encoding(value.decode("latin-1"))(scope, receive, send)
+                return
             if name == b"content-length":
                 try:
                     size = int(value)

@@ -137,6 +137,7 @@ def _location(response: Response, job_id: str) -> None:
         },
         409: error("The job of this Idempotency-Key is still being created: retry"),
         413: error("Body, horizon or problem too large"),
+        415: error("A compressed body (Content-Encoding): send it uncompressed"),
         422: error("Invalid scenario: JSON paths and messages"),
         503: error(
             "Redis or the broker unreachable; nothing queued",

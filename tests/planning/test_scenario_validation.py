@@ -715,3 +715,13 @@ def test_a_pair_of_a_body_whose_name_holds_a_dash_is_named_by_its_pair_name():
     ]
     sc = parse_scenario(data)
     assert sc.resolve_contacts(["my-cap-floor"]) == ["my-cap.0-floor", "my-cap.1-floor"]
+
+
+def test_an_empty_override_key_is_named():
+    """{"": 5} had been "Extra inputs are not permitted" at $, the key unsaid."""
+    for key in ("", "horizon..N"):
+        with pytest.raises(ScenarioError) as exc:
+            load_scenario("disk_push_small", {key: 5})
+        assert exc.value.errors[0]["message"] == (
+            f"override {key!r}: an empty key, or an empty part of a dotted one"
+        )

@@ -68,7 +68,18 @@ def test_limits_body_horizon_variables(make_client, r):
     chunks = iter([json.dumps(big).encode()[i : i + 1000] for i in range(0, 11_000, 1000)])
     resp = c.post("/v1/plans", content=chunks, headers={"content-type": "application/json"})
     assert resp.status_code == 413 and resp.json()["detail"] == "request body too large"
-    assert "at most 4096 bytes (ECPLAN_MAX_BODY_BYTES)" in resp.json()["errors"][0]["message"]
+    assert resp.json()["errors"][0]["message"] == (
+        "the request body passes this server's limit of 4096 bytes (ECPLAN_MAX_BODY_BYTES)"
+    )
+    # a compressed body: 415 naming the encoding (it had been read as text: "not UTF-8")
+    import gzip
+
+    resp = c.post(
+        "/v1/plans",
+        content=gzip.compress(json.dumps(SMALL).encode()),
+        headers={"content-type": "application/json", "content-encoding": "gzip"},
+    )
+    assert resp.status_code == 415 and "Content-Encoding 'gzip' is not supported" in resp.text
     resp = c.post("/v1/plans", json={"scenario": "disk_push_small", "overrides": {"horizon.N": 51}})
     assert resp.status_code == 413 and resp.json()["errors"][0]["path"] == "horizon.N"
     resp = c.post("/v1/plans", json={"scenario": "disk_push_small", "overrides": {"horizon.N": 50}})

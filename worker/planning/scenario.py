@@ -1993,6 +1993,9 @@ def merge_overrides(base: dict[str, Any], overrides: dict[str, Any]) -> dict[str
     out = json.loads(json.dumps(base))
     for key, value in overrides.items():
         *path, last = key.split(".")
+        if "" in (*path, last):  # "" or "a..b": no field is named so
+            msg = f"override {key!r}: an empty key, or an empty part of a dotted one"
+            raise ScenarioError([{"path": key or "$", "message": msg}])
         if len(path) >= MAX_OVERRIDE_DEPTH:  # no scenario field lies that deep
             where = key[:64] + ("…" if len(key) > 64 else "")
             msg = f"override {where}: {len(path) + 1} levels deep (at most {MAX_OVERRIDE_DEPTH})"
