@@ -188,7 +188,16 @@ def register(app: typer.Typer) -> None:
 
     @app.command()
     def worker(
-        concurrency: Annotated[int, typer.Option("--concurrency", "-c", min=1)] = 1,
+        concurrency: Annotated[
+            int,
+            typer.Option(
+                "--concurrency",
+                "-c",
+                min=1,
+                help="Pool processes. Prefer more workers of 1: with 2 and a job running, a "
+                "Redis restart made the worker exit (kombu 5.7; README).",
+            ),
+        ] = 1,
         name: Annotated[str, typer.Option(help="Celery node name.")] = "ecplan@%h",
         log_level: Annotated[str, typer.Option()] = "info",
         precompile: Annotated[
