@@ -725,3 +725,26 @@ def test_an_empty_override_key_is_named():
         assert exc.value.errors[0]["message"] == (
             f"override {key!r}: an empty key, or an empty part of a dotted one"
         )
+
+
+def test_pair_mistakes_say_what_is_wrong_and_gravity_is_bounded():
+    """A reversed object-edge pair and an object-object pair were "unknown" with no word
+    why; a gravity of 1e308 overflowed to inf and ended the solve Invalid_Number_Detected."""
+
+    def errors(overrides: dict) -> list[str]:
+        with pytest.raises(ScenarioError) as exc:
+            load_scenario("disk_push_small", overrides)
+        return [e["message"] for e in exc.value.errors]
+
+    assert (
+        "(write object-edge pairs as a=object, b=edge)"
+        in errors({"contacts.pairs": [{"a": "floor", "b": "O"}]})[0]
+    )
+    pairs = [{"a": "H0", "b": "O"}, {"a": "O", "b": "floor"}, {"a": "O", "b": "O"}]
+    assert any(
+        "(neither contact model has contact between two objects)" in m
+        for m in errors({"contacts.pairs": pairs})
+    )
+    assert errors({"world.gravity": [0, -1e308]}) == [
+        "world.gravity[1] Input should be greater than or equal to -1000"
+    ]

@@ -197,8 +197,13 @@ def _schema_requires(*names: str) -> ConfigDict:
 # ----------------------------------------------------------------------------- world
 
 
+G_MAX = 1000.0  # m/s², per component (Jupiter's is ~25; 1e308 had overflowed to inf)
+
+
 class World(Model):
-    gravity: Vec2 = Field((0.0, -9.81), description="Gravity vector in the plane, m/s^2.")
+    gravity: tuple[
+        Annotated[float, Field(ge=-G_MAX, le=G_MAX)], Annotated[float, Field(ge=-G_MAX, le=G_MAX)]
+    ] = Field((0.0, -9.81), description="Gravity vector in the plane, m/s^2.")
 
 
 # ----------------------------------------------------------------------------- environment
@@ -1609,11 +1614,18 @@ def cross_check(s: Scenario, submitted: bool = True) -> list[str]:
                     hint = (
                         " (write finger-object pairs as a=finger, b=object)"
                         if p.b in fingers
+                        else " (neither contact model has contact between two objects)"
+                        if p.b in objects
                         else ""
                     )
                     problems.append(f"{where} names unknown edge or end point '{p.b}'{hint}")
             else:
-                problems.append(f"{where} names unknown finger or object '{p.a}'")
+                hint = (
+                    " (write object-edge pairs as a=object, b=edge)"
+                    if p.a in edges or p.a in vertices
+                    else ""
+                )
+                problems.append(f"{where} names unknown finger or object '{p.a}'{hint}")
             points = [(a, p.b) for a in gripper_tips.get(p.a, [p.a])]  # a gripper: both tips
             again = [pt for pt in points if pt in seen]
             if again:
