@@ -23,6 +23,12 @@ class ApiSettings(CommonSettings):
     idempotency_ttl_s: int = Field(24 * 3600, gt=0)
     page_size_max: int = Field(100, ge=1)
     sse_block_ms: int = Field(5000, ge=100, description="Redis XREAD block per SSE poll.")
+    sse_send_timeout_s: float = Field(
+        30.0,
+        gt=0,
+        description="An event stream whose reader takes nothing this long (its socket full) "
+        "is closed, its slot freed.",
+    )
     max_event_streams: int = Field(
         500,
         ge=1,

@@ -18,6 +18,7 @@ from service.config import ApiSettings, api_settings
 from service.methods import HeadAsGet
 from service.routers import health, plans, scenarios
 from service.store import JobStore
+from service.streams import StalledStreams
 from worker.celery_app import make_celery
 
 DESCRIPTION = """Plans robot manipulation through contact: submit a scenario, follow the
@@ -70,6 +71,7 @@ def create_app(settings: ApiSettings | None = None) -> FastAPI:
         description=DESCRIPTION,
         lifespan=lifespan,
     )
+    app.add_middleware(StalledStreams, timeout_s=settings.sse_send_timeout_s)
     app.add_middleware(BodyLimit, max_bytes=settings.max_body_bytes)  # inside CORS: its 413
     app.add_middleware(  # carries the CORS headers too
         CORSMiddleware,

@@ -101,3 +101,46 @@ def test_many_event_streams_leave_the_api_answering(tmp_path: Path):
         }, answers
     finally:
         s.close()
+
+
+def test_a_reader_that_never_reads_gives_its_stream_slot_back(tmp_path: Path):
+    """A client that opened an event stream and never read held one of the process's
+    ECPLAN_MAX_EVENT_STREAMS for as long as it kept the socket open: a few such sockets
+    refused every other stream (503). Past ECPLAN_SSE_SEND_TIMEOUT_S the stream ends."""
+    import socket
+    import time
+
+    from worker import jobs
+
+    s = Stack(tmp_path)
+    try:
+        s.start_redis()
+        s.start_api(s.api_port, ECPLAN_MAX_EVENT_STREAMS="1", ECPLAN_SSE_SEND_TIMEOUT_S="2")
+        job = httpx.post(f"{s.url}/v1/plans", json=QUEUED, timeout=30).json()["id"]
+        r = s.redis()
+        pipe = r.pipeline(transaction=False)
+        for _ in range(1500):  # 15 MB of history: more than every buffer on the way holds
+            pipe.xadd(jobs.events_key(job), {"event": "iterate", "data": "x" * 10_000})
+        pipe.execute()
+        stalled = socket.socket()
+        stalled.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
+        stalled.connect(("127.0.0.1", s.api_port))
+        stalled.sendall(f"GET /v1/plans/{job}/events HTTP/1.1\r\nHost: x\r\n\r\n".encode())
+        time.sleep(1.0)  # the stream is open (its slot taken) and its reader reads nothing
+        busy = httpx.get(f"{s.url}/v1/plans/{job}/events?after=9999999999999-0", timeout=10)
+        assert busy.status_code == 503, busy.text
+        deadline = time.monotonic() + 30
+        while time.monotonic() < deadline:  # the slot comes back once the send timed out
+            with httpx.stream(
+                "GET", f"{s.url}/v1/plans/{job}/events?after=9999999999999-0", timeout=10
+            ) as resp:
+                if resp.status_code == 200:
+                    break
+            time.sleep(0.5)
+        else:
+            raise AssertionError("the stalled reader kept its slot")
+        stalled.close()
+        log = (s.logs / f"api-{s.api_port}.log").read_text()
+        assert "its reader took nothing for 2 s" in log, log[-2000:]
+    finally:
+        s.close()
