@@ -350,7 +350,12 @@ def _prefers_csv(accept: str) -> bool:
                 except ValueError:
                     q = 0.0
         ranks[kind.lower()] = max(ranks.get(kind.lower(), 0.0), q)
-    return ranks.get("text/csv", 0.0) > ranks.get("application/json", ranks.get("*/*", 0.0))
+    # the most specific range decides each type's q (RFC 9110 12.5.1): text/* for text/csv,
+    # application/* for JSON, then */*
+    anything = ranks.get("*/*", 0.0)
+    csv = ranks.get("text/csv", ranks.get("text/*", anything))
+    json_q = ranks.get("application/json", ranks.get("application/*", anything))
+    return csv > json_q
 
 
 @router.delete(

@@ -523,6 +523,10 @@ def test_result_format_by_accept_header(client, r):
     for accept in ("*/*", "application/json", "text/csv;q=0.5, application/json"):
         resp = client.get(f"/v1/plans/{job_id}/result", headers={"Accept": accept})
         assert resp.headers["content-type"] == "application/json", accept
+    # a range counts for the types it covers (only an exact text/csv had)
+    for accept in ("text/*, application/json;q=0.5", "text/*, */*;q=0.1"):
+        resp = client.get(f"/v1/plans/{job_id}/result", headers={"Accept": accept})
+        assert resp.headers["content-type"].startswith("text/csv"), accept
     forced = client.get(f"/v1/plans/{job_id}/result?format=json", headers={"Accept": "text/csv"})
     assert forced.headers["content-type"] == "application/json"
 
