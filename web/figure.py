@@ -15,7 +15,6 @@ from web.scene import (
     FINGER_COLORS,
     GHOST_COLOR,
     NORMAL_COLOR,
-    OBJECT_COLOR,
     PATH_COLOR,
     TANGENTIAL_COLOR,
     SceneModel,
@@ -83,7 +82,9 @@ def draw_scene(  # noqa: ANN001 - matplotlib Axes
             model.coordinate(name, "x"), model.coordinate(name, "y"), color=_c(PATH_COLOR), lw=0.8
         )
         x, y, th = frame.object_poses[name]
-        ax.add_patch(_body(obj, x, y, th, color=_c(OBJECT_COLOR), alpha=0.85))
+        ax.add_patch(_body(obj, x, y, th, color=_c(model.object_color(name)), alpha=0.85))
+        if len(model.object_names) > 1:
+            ax.annotate(name, (x, y), fontsize=7, ha="center", va="center", color="white")
         ax.plot(
             [x, x + 0.95 * r * np.cos(th)], [y, y + 0.95 * r * np.sin(th)], color="white", lw=1.5
         )

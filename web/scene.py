@@ -42,6 +42,9 @@ from worker.planning.scenario import Scenario
 # Colours (RGB 0-255).
 EDGE_COLOR = (60, 60, 60)
 OBJECT_COLOR = (70, 130, 220)
+#: the objects' colours in turn (the first object's is OBJECT_COLOR): two disks had been
+#: drawn alike and unnamed, while the plots named both
+OBJECT_COLORS = [OBJECT_COLOR, (46, 160, 120), (150, 90, 200), (200, 120, 40)]
 MARK_COLOR = (250, 250, 250)
 GHOST_COLOR = (160, 160, 160)
 PATH_COLOR = (70, 130, 220)
@@ -247,6 +250,10 @@ class SceneModel:
                 n = -n
         return n
 
+    def object_color(self, name: str) -> tuple[int, int, int]:
+        """The object's colour, in the scene and in the static figure."""
+        return OBJECT_COLORS[self.object_names.index(name) % len(OBJECT_COLORS)]
+
     # ------------------------------------------------------------------ static nodes
     def static_nodes(self) -> list[StaticNode]:
         out: list[StaticNode] = []
@@ -268,14 +275,19 @@ class SceneModel:
         for name in self.object_names:
             obj = self._objects[name]
             r = obj.size
-            out.append(StaticNode(f"/objects/{name}", "frame", OBJECT_COLOR, {"text": name}))
+            color = self.object_color(name)
+            out.append(StaticNode(f"/objects/{name}", "frame", color, {"text": name}))
+            if len(self.object_names) > 1:  # which is which (one object needs no name)
+                at = (0.0, 0.0, Z_MARK)
+                label = {"text": name, "position": at}
+                out.append(StaticNode(f"/objects/{name}/label", "label", color, label))
             if obj.type == "capsule":
                 r = obj.radius
                 out.append(
                     StaticNode(
                         f"/objects/{name}/body",
                         "mark",
-                        OBJECT_COLOR,
+                        color,
                         {"shape": "capsule", "points": capsule_outline(obj, Z_OBJECT)},
                     )
                 )
@@ -284,14 +296,14 @@ class SceneModel:
                     StaticNode(
                         f"/objects/{name}/body",
                         "object",
-                        OBJECT_COLOR,
+                        color,
                         {"shape": obj.type, "radius": r, "height": OBJECT_THICKNESS},
                     )
                 )
             # Rotation mark: a spoke from the centre to the rim along the body's x axis.
             # (light on a filled disk; a capsule is an outline on the white page: its colour)
             spoke = np.array([[[0.0, 0.0, Z_MARK], [0.95 * r, 0.0, Z_MARK]]], dtype=np.float32)
-            mark = OBJECT_COLOR if obj.type == "capsule" else MARK_COLOR
+            mark = color if obj.type == "capsule" else MARK_COLOR
             out.append(StaticNode(f"/objects/{name}/mark", "mark", mark, {"points": spoke}))
             path = np.column_stack([self.coordinate(name, "x"), self.coordinate(name, "y")])
             out.append(

@@ -460,3 +460,20 @@ def test_the_figure_and_the_browser_style_each_series_alike(result):
     )
     styles = series_styles(many)
     assert len(set(styles)) == 13 and styles[10] == (PALETTE[0], (8, 4))
+
+
+def test_several_objects_are_told_apart_in_the_scene(result):
+    """Two disks had been drawn in one colour and without names (the plots named both)."""
+    from web.scene import OBJECT_COLOR
+
+    one = {n.name: n for n in SceneModel.from_result(result).static_nodes()}
+    assert one["/objects/O/body"].color == OBJECT_COLOR and "/objects/O/label" not in one
+    r = result.model_copy(deep=True)
+    twin = r.trajectory.bodies[0].model_copy(deep=True, update={"name": "O2"})
+    r.trajectory.bodies.append(twin)
+    second = r.scenario.objects[0].model_copy(deep=True, update={"name": "O2"})
+    r.scenario.objects.append(second)
+    m = SceneModel(r.scenario, r.trajectory)
+    nodes = {n.name: n for n in m.static_nodes()}
+    assert nodes["/objects/O/body"].color != nodes["/objects/O2/body"].color
+    assert nodes["/objects/O2/label"].geometry["text"] == "O2"
