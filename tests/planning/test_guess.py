@@ -195,7 +195,9 @@ def test_a_rest_on_edge_that_cannot_carry_the_object_is_an_error_not_a_bad_start
     data["objects"][0]["rest_on"] = ["steep"]
     with pytest.raises(ScenarioError) as exc:
         solve_scenario(data)
-    assert "slopes at 84.4 degrees: the object rests on it only with μ >= tan α" in str(exc.value)
+    assert "edge 'steep' at 84.4 degrees from its normal: the object rests on it only" in str(
+        exc.value
+    )
     assert "of the object's weight of 1.96 N" in err["message"]
 
 
@@ -233,9 +235,7 @@ def test_a_disk_resting_on_a_slope_starts_in_equilibrium():
     assert cos_a == pytest.approx(np.cos(np.pi / 6))
     assert force == pytest.approx(weight * cos_a, rel=1e-6)
     # no rest without the friction to hold it: μ < tan α
-    with pytest.raises(
-        ScenarioError, match=r"only with μ >= tan α = 0.577 \(its contact's μ is 0.2\)"
-    ):
+    with pytest.raises(ScenarioError, match=r"only with μ >= 0.577 \(its contact.s μ is 0.2\)"):
         _at_rest({**SLOPE, "contacts.default_mu": 0.2})
 
 
@@ -244,3 +244,17 @@ def test_a_light_object_rests_above_its_edge():
     it had been refused, "edge 'floor' is 0.5 mm away ... on []"."""
     force, weight, _ = _at_rest({"objects.0.mass": 0.001})
     assert weight < 0.02 and force == pytest.approx(weight, rel=1e-6)
+
+
+def test_a_disk_rests_by_gravitys_direction_not_the_vertical():
+    """Gravity off the vertical: normal to a 30 degree slope it needs no friction (it had
+    been refused, μ < tan 30 degrees); a level floor with g_x = 5 needs μ >= 0.51 (it had been
+    accepted at μ 0.1, the disk unable to rest)."""
+    a = np.pi / 6
+    tilted = {**SLOPE, "world.gravity": [-9.81 * np.sin(a), -9.81 * np.cos(a)]}
+    force, _, _ = _at_rest({**tilted, "contacts.default_mu": 0.1})
+    assert force == pytest.approx(0.2 * 9.81, rel=1e-6)  # all of m g along the normal
+    with pytest.raises(ScenarioError, match=r"only with μ >= 0.51 \(its contact.s μ is 0.1\)"):
+        _at_rest({"world.gravity": [5.0, -9.81], "contacts.default_mu": 0.1})
+    force, _, _ = _at_rest({"world.gravity": [5.0, -9.81]})  # μ 1 holds it
+    assert force == pytest.approx(0.2 * 9.81, rel=1e-6)

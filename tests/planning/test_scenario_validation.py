@@ -639,7 +639,9 @@ def test_a_cost_term_may_not_take_an_engine_terms_name_nor_constraints_repeat_on
     with pytest.raises(ScenarioError) as exc:
         parse_scenario(data)
     paths = {e["path"]: e["message"] for e in exc.value.errors}
-    assert "a term the engine adds itself" in paths["cost[0].name"]
+    assert (
+        "reserved: the time-stepping model adds a term of that name itself" in paths["cost[0].name"]
+    )
     assert "repeats constraints[0].name" in paths["constraints[1].name"]
 
 
@@ -748,3 +750,69 @@ def test_pair_mistakes_say_what_is_wrong_and_gravity_is_bounded():
     assert errors({"world.gravity": [0, -1e308]}) == [
         "world.gravity[1] Input should be greater than or equal to -1000"
     ]
+
+
+def test_a_constraint_may_not_take_an_engine_groups_name():
+    """A constraint named 'spring' made a second group of that name in the solve report
+    (and one named complementarity... lost its multipliers at the time-stepping polish)."""
+    from worker.planning.scenario import ENGINE_GROUPS
+
+    for name in ("spring", "complementarity_extra"):
+        with pytest.raises(ScenarioError) as exc:
+            load_scenario(
+                "disk_push_small",
+                {
+                    "constraints": [
+                        {
+                            "kind": "normal_force_sum",
+                            "name": name,
+                            "contacts": ["O-floor"],
+                            "min": 0.1,
+                        }
+                    ]
+                },
+            )
+        assert "is reserved: the engine names a constraint group" in exc.value.errors[0]["message"]
+    # every group the engine builds is one of them (both models, refined and screened grids)
+    from worker.planning import solve_scenario
+
+    seen: set[str] = set()
+    for name, overrides in (
+        ("disk_push_small", {"horizon.N": 6}),
+        ("disk_three_fingers", {"horizon.N": 6, "solver.refine_from_N": None}),
+        ("capsule_gripper", {"horizon.N": 6, "solver.refine_from_N": None}),
+        ("capsule_slide_small", {"horizon.N": 6}),
+    ):
+        sc = load_scenario(name, overrides)
+        own = {c.name for c in sc.constraints}
+        seen |= {g.name for g in solve_scenario(sc).report.constraint_groups} - own
+    assert seen <= ENGINE_GROUPS, seen - ENGINE_GROUPS
+
+
+def test_the_review_of_the_no_lax_rule_and_the_overrides():
+    """Nested number lists (waypoint and polygon points) had still converted true and "1.1";
+    a list with one bad item had leaked the union's .int and .list[int] paths; an object of
+    another type had merged into one whose type was left to its default; guess.waypoints
+    errors had lost the 'waypoints' of their path."""
+
+    def errors(overrides: dict) -> list[str]:
+        with pytest.raises(ScenarioError) as exc:
+            load_scenario("disk_push_small", overrides)
+        return [e["message"] for e in exc.value.errors]
+
+    ref = {"kind": "waypoints", "points": [[0, "0.0"], [2, True]]}
+    assert errors({"cost.3.reference": ref}) == [
+        'cost[3].reference.points[0][1] must be a number, not the string "0.0"',
+        "cost[3].reference.points[1][1] must be a number, not the boolean true",
+    ]
+    assert errors({"solver.refine_from_N": [10, "15"]}) == [
+        'solver.refine_from_N[1] must be a number, not the string "15"'
+    ]
+    points = [{"t": -1, "q": [0, 0.05, 0]}, {"t": 2, "q": [0.05, 0.05, 0]}]
+    assert errors({"guess.waypoints": {"O": points}}) == [
+        "guess.waypoints.O[0].t Input should be greater than or equal to 0"
+    ]
+    base = scenario_dict("disk_push_small")
+    del base["contact_model"]["type"]  # read as the penalty model
+    merged = merge_overrides(base, {"contact_model": {"type": "time_stepping"}})
+    assert merged["contact_model"] == {"type": "time_stepping"}

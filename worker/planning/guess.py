@@ -54,46 +54,58 @@ def _support_force(
     return total
 
 
-def _slope(sc: Scenario, obj: DiskObject) -> tuple[float, float] | None:
-    """(n_y, tangential share t / n of the weight) of a lone sloped ``rest_on`` edge: its
-    normal's vertical component and tan α; None for several edges or a level one."""
+def _lone_edge_share(sc: Scenario, obj: DiskObject, y_touch: float) -> tuple[float, float] | None:
+    """For a lone ``rest_on`` edge: (the share of the weight its spring carries upright, the
+    friction share μ must reach). The spring carries gravity's part along the edge's normal
+    n, f_N = m (-g · n), of which n_y is upright; friction its part along the edge, |g · t| /
+    (-g · n) of f_N (eq. 3). None for several edges (they carry the weight upright, a
+    sideways remainder left to friction) or a level edge under upright gravity (all of it)."""
     if len(obj.rest_on) != 1:
         return None
     e = next(e for e in sc.edges() if e.name == obj.rest_on[0])
-    dx, dy = e.b[0] - e.a[0], e.b[1] - e.a[1]
-    if dy == 0.0:
+    g = np.asarray(sc.world.gravity, float)
+    if e.b[1] == e.a[1] and g[0] == 0.0:
         return None
-    cos_a = abs(dx) / float(np.hypot(dx, dy))
-    return cos_a, abs(dy) / abs(dx)
+    d = np.subtract(e.b, e.a) / float(np.hypot(*np.subtract(e.b, e.a)))
+    n = np.array([-d[1], d[0]])  # the edge's own normal, towards the object's side
+    if n @ (np.array([obj.pose.x, y_touch]) - np.asarray(e.a, float)) < 0:
+        n = -n
+    g_n, g_t = float(-g @ n), float(g @ ref.perp(n))
+    if g_n <= 0.0:
+        return 0.0, np.inf  # gravity pulls it off the edge
+    return g_n * n[1] / -g[1], abs(g_t) / g_n
 
 
 def equilibrium_height(sc: Scenario, obj: DiskObject, p: PenaltyParams) -> float:
     """y such that the springs of the ``rest_on`` edges carry the object's weight (eq. 2),
     with x fixed, by bisection.
 
-    On level edges, or several edges, the springs carry the weight vertically; a horizontal
-    remainder (an asymmetric support) is left to static friction. On a lone sloped edge at
-    angle α the spring carries the weight's normal part, f_N = m g cos α, and static
-    friction its part along the slope, m g sin α (eq. 3: μ >= tan α, or it has no rest);
-    carrying the whole weight vertically had made f_N = m g / cos α, and the object started
-    out of equilibrium, bouncing on the undamped spring for the whole horizon."""
+    On several edges the springs carry the weight upright; a sideways remainder (an
+    asymmetric support, an object off a groove's middle) is left to static friction, which
+    can carry it only in part (the checks and the solve then tell). On a lone edge the
+    spring carries gravity's part along its normal, f_N = m g cos α on a slope at angle α,
+    and static friction the part along it, m g sin α (eq. 3: μ >= tan α, or it has no
+    rest); carrying the whole weight upright had made f_N = m g / cos α, and the object
+    started out of equilibrium, bouncing on the undamped spring for the whole horizon.
+    Gravity off the vertical counts the same way."""
     weight = -obj.mass * sc.world.gravity[1]
     if weight <= 0:
         return obj.pose.y
-    slope = _slope(sc, obj)
     carry = weight
-    if slope is not None:
-        cos_a, tan_a = slope
-        mu = next(c.mu for c in sc.contact_points() if c.name == f"{obj.name}-{obj.rest_on[0]}")
-        if mu < tan_a:
-            raise ValueError(
-                f"edge '{obj.rest_on[0]}' slopes at {np.degrees(np.arctan(tan_a)):.1f} degrees: "
-                f"the object rests on it only with μ >= tan α = {tan_a:.3g} (its contact's μ "
-                f"is {mu:g}): place it with pose.y instead"
-            )
-        carry = weight * cos_a**2  # f_N = m g cos α, of which n_y = cos α is vertical
-    # bracket: from deep penetration (large support) to well above (no support)
     y_touch = _lowest_touching_y(sc, obj)
+    share = _lone_edge_share(sc, obj, y_touch)
+    if share is not None:
+        upright, friction = share
+        mu = next(c.mu for c in sc.contact_points() if c.name == f"{obj.name}-{obj.rest_on[0]}")
+        if mu < friction:
+            angle = np.degrees(np.arctan(friction))
+            raise ValueError(
+                f"gravity meets edge '{obj.rest_on[0]}' at {angle:.1f} degrees from its "
+                f"normal: the object rests on it only with μ >= {friction:.3g} (its contact's "
+                f"μ is {mu:g}): place it with pose.y instead"
+            )
+        carry = weight * upright  # f_N = m (-g · n), of which n_y is upright
+    # bracket: from deep penetration (large support) to well above (no support)
     lo, hi = y_touch - 5 * abs(p.g_hat), y_touch + obj.radius
     deepest = lo
     for _ in range(200):

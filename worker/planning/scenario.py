@@ -110,14 +110,17 @@ def _admits(annotation: Any, kind: type) -> bool:
     return any(_admits(a, kind) for a in args if not isinstance(a, FieldInfo))
 
 
-def _mismatch(value: Any, wrong: Callable[[Any], bool], want: str) -> Any:
+def _mismatch(value: Any, wrong: Callable[[Any], bool], want: str, depth: int = 0) -> Any:
     """``value`` with every part ``wrong`` says is of the wrong kind wrapped in a
-    ``JsonMismatch``: the value itself, the items of a list, the values of an object."""
+    ``JsonMismatch``: the value itself, the items of a list (and of its lists: polygon and
+    waypoint points), the values of an object."""
     if wrong(value):
         return JsonMismatch(value, want)
-    if isinstance(value, list | tuple) and any(wrong(v) for v in value):
-        return [JsonMismatch(v, want) if wrong(v) else v for v in value]
-    if isinstance(value, dict) and any(wrong(v) for v in value.values()):
+    if isinstance(value, list | tuple) and depth < 3:
+        fixed = [_mismatch(v, wrong, want, depth + 1) for v in value]
+        if any(a is not b for a, b in zip(fixed, value, strict=True)):
+            return fixed
+    if isinstance(value, dict) and depth == 0 and any(wrong(v) for v in value.values()):
         return {k: JsonMismatch(v, want) if wrong(v) else v for k, v in value.items()}
     return value
 
@@ -1778,14 +1781,19 @@ def cross_check(s: Scenario, submitted: bool = True) -> list[str]:
             problems.append(f"cost[{i}].name '{n}' repeats cost[{names.index(n)}].name")
         elif n in ENGINE_COST_TERMS:
             problems.append(
-                f"cost[{i}].name '{n}' is the name of a term the engine adds itself (the "
-                f"time-stepping model's {', '.join(ENGINE_COST_TERMS)}): choose another"
+                f"cost[{i}].name '{n}' is reserved: the time-stepping model adds a term of "
+                f"that name itself ({', '.join(ENGINE_COST_TERMS)}): choose another"
             )
     con_names = [c.name for c in s.constraints]
     for i, n in enumerate(con_names):
         if n in con_names[:i]:
             problems.append(
                 f"constraints[{i}].name '{n}' repeats constraints[{con_names.index(n)}].name"
+            )
+        elif n in ENGINE_GROUPS or n.startswith("complementarity"):
+            problems.append(
+                f"constraints[{i}].name '{n}' is reserved: the engine names a constraint group "
+                "of its own so (a solve report lists its groups by name): choose another"
             )
     for i, c in enumerate(s.constraints):
         for j, n in enumerate(c.contacts):
@@ -1794,6 +1802,18 @@ def cross_check(s: Scenario, submitted: bool = True) -> list[str]:
     problems += _guess_problems(s)
     return problems
 
+
+#: the constraint groups the engine builds itself (a solve report names its groups; a
+#: scenario constraint of one of these names would be a second group so called, and one
+#: named complementarity... is taken for the relaxation's own rows by the time-stepping polish)
+ENGINE_GROUPS = frozenset(
+    {
+        "dynamics", "midpoint", "gap", "slip", "spring", "friction_cone", "funnel",
+        "hand_clearance", "kinematics", "cone", "complementarity_normal",
+        "complementarity_tangential", "complementarity_cone", "hand_acceleration",
+        "gap_midstep", "gap_screened", "variable_bounds",
+    }
+)  # fmt: skip
 
 #: cost terms the time-stepping model adds to the objective itself, under these names
 ENGINE_COST_TERMS = (
@@ -1892,9 +1912,20 @@ _DISCRIMINATED = {
 
 
 def _clean_loc(loc: tuple[Any, ...]) -> tuple[Any, ...]:
-    # pydantic inserts the discriminator tag (e.g. 'disk', 'tracking') into the location.
+    """The location without the discriminator tags pydantic inserts (e.g. 'disk',
+    'tracking'): a tag right after a list index (objects, manipulators, cost, constraints)
+    or a union field (contact_model, reference). Elsewhere such a word is a name of the
+    scenario's own (guess.waypoints, a body called 'disk') and stays."""
     kinds = {"contact_force", "contact_force_rate", "acceleration", "tracking", "normal_force_sum"}
-    return tuple(p for p in loc if not (isinstance(p, str) and p in _DISCRIMINATED | kinds))
+    tags = _DISCRIMINATED | kinds
+    out: list[Any] = []
+    for i, p in enumerate(loc):
+        before = loc[i - 1] if i else None
+        after_union = isinstance(before, int) or before in ("contact_model", "reference")
+        if isinstance(p, str) and p in tags and after_union:
+            continue
+        out.append(p)
+    return tuple(out)
 
 
 # the tags pydantic appends to an error's location for each member of a plain union (an
@@ -1913,21 +1944,39 @@ def merge_union_errors(errors: list[dict[str, Any]]) -> list[dict[str, Any]]:
     """pydantic's errors with those of one value that matched no member of a plain union
     (one error per member, each at the value's location plus the member's tag) merged into
     one error at the value's own location that names what it may be."""
+
+    def tag_at(loc: tuple[Any, ...]) -> int | None:
+        """Where a member's tag sits in the location (the last one), if it has one."""
+        found = [i for i, p in enumerate(loc) if isinstance(p, str) and p in _UNION_MEMBERS]
+        return found[-1] if found else None
+
     groups: dict[tuple[Any, ...], list[dict[str, Any]]] = {}
     for err in errors:
         loc = tuple(err.get("loc", ()))
-        if loc and isinstance(loc[-1], str) and loc[-1] in _UNION_MEMBERS:
-            groups.setdefault(loc[:-1], []).append(err)
+        i = tag_at(loc)
+        if i is not None:
+            groups.setdefault(loc[:i], []).append(err)
     out, done = [], set()
     for err in errors:
         loc = tuple(err.get("loc", ()))
-        group = groups.get(loc[:-1]) if loc else None
+        i = tag_at(loc)
+        key = loc[:i] if i is not None else None
+        group = groups.get(key) if key is not None else None
         if group is None or len(group) < 2 or err not in group:
             out.append(err)
             continue
-        if loc[:-1] in done:
+        if key in done:
             continue
-        done.add(loc[:-1])
+        done.add(key)
+        # a member the value took the shape of, wrong inside (a list with one bad item):
+        # its own errors, at their paths without the tag, say more than "must be A or B"
+        inner = [e for e in group if len(e["loc"]) > len(key) + 1]
+        if inner:
+            for e in inner:
+                j = tag_at(tuple(e["loc"]))
+                out.append({**e, "loc": tuple(e["loc"][:j]) + tuple(e["loc"][j + 1 :])})
+            continue
+        loc = (*key, loc[i])
         kinds = list(dict.fromkeys(_UNION_MEMBERS[str(e["loc"][-1])] for e in group))
         if "a finite number" in kinds and "an integer" in kinds:
             kinds.remove("an integer")  # an integer is a finite number
@@ -1986,12 +2035,18 @@ def _child_key(target: Any, part: str, key: str) -> str | int:
     return part
 
 
+#: what an object without "type" is read as: each union's first member
+DEFAULT_TYPES = frozenset({"disk", "point_finger", "penalty"})
+
+
 def _replaces(old: Any, value: Any) -> bool:
     """Whether an override's object replaces the object it lands on instead of merging
     into it: an empty object (``"solver.ipopt": {}`` clears the options), or one of another
     ``kind`` or ``type`` (a waypoint reference in place of a polynomial one)."""
     if not value:
         return True
+    if "type" in value and "type" not in old:  # old is its union's default member
+        return value["type"] not in DEFAULT_TYPES
     return any(tag in value and tag in old and value[tag] != old[tag] for tag in ("kind", "type"))
 
 
