@@ -61,7 +61,11 @@ class BodyLimit:
             return
         limit = self.max_bytes
         for name, value in scope.get("headers", []):
-            if name == b"content-encoding" and value.strip().lower() not in (b"", b"identity"):
+            if (
+                name == b"content-encoding"
+                and scope.get("method") in ("POST", "PUT", "PATCH")
+                and value.strip().lower() not in (b"", b"identity")
+            ):
                 await unsupported_encoding(value.decode("latin-1"))(scope, receive, send)
                 return
             if name == b"content-length":

@@ -24,10 +24,11 @@ class ApiSettings(CommonSettings):
     page_size_max: int = Field(100, ge=1)
     sse_block_ms: int = Field(5000, ge=100, description="Redis XREAD block per SSE poll.")
     sse_send_timeout_s: float = Field(
-        30.0,
+        120.0,
         gt=0,
-        description="An event stream whose reader takes nothing this long (its socket full) "
-        "is closed, its slot freed.",
+        description="An event stream whose socket stays full this long (its reader stopped, "
+        "or reads very slowly: the kernel frees room in large steps) is closed, its slot "
+        "freed; the client resumes with Last-Event-ID.",
     )
     max_event_streams: int = Field(
         500,

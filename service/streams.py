@@ -1,5 +1,7 @@
 """Event streams whose reader stalls: a send that waits on a full socket longer than
-``ECPLAN_SSE_SEND_TIMEOUT_S`` ends the stream and gives its slot back.
+``ECPLAN_SSE_SEND_TIMEOUT_S`` ends the stream and gives its slot back. (A send waits until
+the kernel frees room in the socket, which it does in large steps: a reader that reads, but
+only a few KB/s of a long history, can be cut too; it resumes with Last-Event-ID.)
 
 A client that opens ``/v1/plans/{id}/events`` and never reads had held its slot (one of
 ``ECPLAN_MAX_EVENT_STREAMS``) for as long as it kept the socket open: a few such sockets
@@ -48,7 +50,8 @@ class StalledStreams:
         except* StalledReader:  # alone, or in a task group's exception group
             client = scope.get("client") or ("?", 0)
             log.warning(
-                "event stream %s to %s:%s closed: its reader took nothing for %g s",
+                "event stream %s to %s:%s closed: its socket stayed full for %g s (the reader "
+                "stopped, or is far too slow)",
                 scope.get("path"),
                 client[0],
                 client[1],

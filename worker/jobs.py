@@ -231,11 +231,16 @@ return 1
 # Celery's hard time limit killed the pool process running the job (its solve did not stop
 # at the soft limit): the job fails now, with that reason. Acknowledged, its task is not
 # sent again; left running, the reaper had re-run it from scratch, twice, and then failed it
-# as "the worker process died each time". Returns 1 if failed, 0 if not that process's run.
+# as "the worker process died each time". Returns 1 if failed, 0 if another run has it.
 KILLED = f"""
 if redis.call('HGET', KEYS[1], 'state') ~= 'running' then return 0 end
-if redis.call('HGET', KEYS[1], 'worker') ~= ARGV[2] then return 0 end
-if redis.call('HGET', KEYS[1], 'pid') ~= ARGV[3] then return 0 end
+local w = redis.call('HGET', KEYS[1], 'worker') or ''
+-- its run, or the job released meanwhile (the hung process's heartbeat went stale before
+-- the hard limit: the reaper had re-run it, and a hang on every delivery had ended as "the
+-- worker process died each time"); another delivery that took it over runs on
+if w ~= '' and (w ~= ARGV[2] or redis.call('HGET', KEYS[1], 'pid') ~= ARGV[3]) then
+  return 0
+end
 redis.call('HSET', KEYS[1], 'state', 'failed', 'finished_at', ARGV[1], 'error', ARGV[7])
 redis.call('SREM', '{RUNNING_SET}', redis.call('HGET', KEYS[1], 'id'))
 {_XADD % (4, "'state'", "ARGV[5]")}

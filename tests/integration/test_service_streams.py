@@ -141,6 +141,6 @@ def test_a_reader_that_never_reads_gives_its_stream_slot_back(tmp_path: Path):
             raise AssertionError("the stalled reader kept its slot")
         stalled.close()
         log = (s.logs / f"api-{s.api_port}.log").read_text()
-        assert "its reader took nothing for 2 s" in log, log[-2000:]
+        assert "its socket stayed full for 2 s" in log, log[-2000:]
     finally:
         s.close()

@@ -80,6 +80,8 @@ def test_limits_body_horizon_variables(make_client, r):
         headers={"content-type": "application/json", "content-encoding": "gzip"},
     )
     assert resp.status_code == 415 and "Content-Encoding 'gzip' is not supported" in resp.text
+    # a request without a body is served whatever it declares
+    assert c.get("/v1/plans", headers={"content-encoding": "gzip"}).status_code == 200
     resp = c.post("/v1/plans", json={"scenario": "disk_push_small", "overrides": {"horizon.N": 51}})
     assert resp.status_code == 413 and resp.json()["errors"][0]["path"] == "horizon.N"
     resp = c.post("/v1/plans", json={"scenario": "disk_push_small", "overrides": {"horizon.N": 50}})

@@ -208,6 +208,14 @@ def test_a_job_celerys_hard_limit_killed_fails_at_once_saying_so(client, r, sett
     assert not r.sismember(jobs.RUNNING_SET, job_id)
     finals = [f for _, f in r.xrange(jobs.events_key(job_id)) if f["event"] == "final"]
     assert len(finals) == 1 and json.loads(finals[0]["data"])["state"] == "failed"
+    # the hung process's heartbeat went stale before the hard limit: the reaper released
+    # the job (and sent it again); the kill still fails it, and its next delivery runs nothing
+    other = client.post("/v1/plans", json=SMALL).json()["id"]
+    start(r, other, settings, "w@x")
+    r.hset(jobs.job_key(other), mapping={"pid": "4242", "worker": "", "heartbeat": jobs.now()})
+    tasks._fail_killed("w@x", 4242, [other], 31.5)
+    assert r.hget(jobs.job_key(other), "state") == "failed"
+    assert tasks.run_job(other, "w2@x", settings) == "failed"
 
 
 def test_a_sibling_pool_process_does_not_start_a_job_another_one_runs(client, r, settings):
