@@ -228,6 +228,18 @@ class ChildRun:
     elapsed_s: float = 0.0  # of the whole child process, imports included
 
 
+def stop_on_sigterm() -> None:
+    """SIGTERM (``timeout``, a cancelled CI job) as SystemExit in the main thread: the
+    ``finally`` blocks stop what the tool started (a child solve, a service stack), which
+    had been left running, orphaned, with their temporary directories."""
+    import signal
+
+    def _exit(signum: int, _frame: Any) -> None:
+        raise SystemExit(128 + signum)
+
+    signal.signal(signal.SIGTERM, _exit)
+
+
 def run_child(
     impl: str,
     task: str,
@@ -239,6 +251,8 @@ def run_child(
 ) -> ChildRun:
     """One solve in a fresh ``python -m bench.child`` process (its output kept in
     ``log_to``, if given)."""
+    if task.endswith(".json") and Path(task).is_file():
+        task = str(Path(task).resolve())  # the child runs in the checkout's root
     with tempfile.TemporaryDirectory(prefix="ecplan-bench-") as tmp:
         out = Path(tmp) / "result.json"
         log = log_to if log_to is not None else Path(tmp) / "ipopt.log"
@@ -257,11 +271,15 @@ def run_child(
                 proc.kill()
                 proc.wait()
                 rc = None
+            except BaseException:  # stopped meanwhile (SIGTERM, Ctrl-C): the child too
+                proc.kill()
+                proc.wait()
+                raise
         elapsed = time.perf_counter() - t0
         text = log.read_text(errors="replace")
         run = ChildRun(ok=False, returncode=rc, elapsed_s=elapsed, timing=parse_ipopt_timing(text))
         if rc is None:
-            run.error = f"timed out after {timeout_s:.0f} s"
+            run.error = f"timed out after {timeout_s:g} s"
         elif out.exists():
             run.result = json.loads(out.read_text())
             run.ok = rc == 0

@@ -35,6 +35,7 @@ from bench.common import (
     header,
     machine,
     run_child,
+    stop_on_sigterm,
     sum_timing,
     task_problems,
     unwritable,
@@ -178,7 +179,7 @@ def _probes(rec: dict[str, Any]) -> str:
 
 def _timed_out(s: Summary) -> float | None:
     """The timeout of a run that hit it, if every run of ``s`` did."""
-    hits = [re.search(r"timed out after (\d+)", e) for e in s.errors]
+    hits = [re.search(r"timed out after ([0-9.]+)", e) for e in s.errors]
     if s.runs or not hits or not all(hits):
         return None
     return min(float(h.group(1)) for h in hits if h)
@@ -317,10 +318,13 @@ def baseline_table(pairs: list[tuple[Summary, Summary, dict[str, Any] | None]]) 
         if rb is None:
             limit = _timed_out(base)
             if limit is not None and eng.wall:
+                # the limit bounds the whole child (imports, probes, build, solve), not its
+                # wall: no ratio follows from it (a bound from it had been above the ratio
+                # the same baseline's measured runs gave)
                 lines.append(
-                    f"| {eng.label} | not within {limit:.0f} s | – | – | > {limit:.0f} "
+                    f"| {eng.label} | not within {limit:g} s (its process) | – | – | – "
                     "| – | – | – | "
-                    f"{eng.wall:.2f} | < {eng.wall / limit:.3f} | > {limit / eng.wall:.2f}× | – | "
+                    f"{eng.wall:.2f} | – | – | – | "
                     f"{_per_iter(eng.median_run())} vs – | {_eq_text(eq)} | – |"
                 )
                 continue
@@ -436,10 +440,8 @@ def targets(pairs: list[tuple[Summary, Summary | None]]) -> str:
                     what += f"; run by run {_paired_text(paired)}"
                 checks.append((what, sp >= TARGET_SPEEDUP))
         elif limit is not None and eng.wall:
-            sp = limit / eng.wall
-            # a lower bound below 5: undecided
-            ok = True if sp >= TARGET_SPEEDUP and converges else None
-            checks.append((f"> {sp:.2f}× the baseline (it timed out) >= 5×", ok))
+            what = f"the baseline did not finish within {limit:g} s (its whole process) >= 5×"
+            checks.append((what, None))
         word = {True: "met", False: "MISSED", None: "undecided"}
         marks = "; ".join(f"{word[ok]}: {what}" for what, ok in checks)
         out.append(f"- {eng.label} ({eng.task}): {marks}")
@@ -641,6 +643,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--json", type=Path)
     ap.add_argument("--render", type=Path, help="print the tables of an earlier --json file")
     a = ap.parse_args(argv)
+    stop_on_sigterm()  # a child solve running is stopped with it
     if a.render:
         try:
             print(markdown(from_json(json.loads(a.render.read_text()))))

@@ -39,6 +39,7 @@ from bench.common import (
     header,
     machine,
     parse_overrides_or_exit,
+    stop_on_sigterm,
     unwritable,
 )
 from worker import jobs
@@ -247,8 +248,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--markdown", type=Path)
     ap.add_argument("--json", type=Path)
     a = ap.parse_args(argv)
+    stop_on_sigterm()  # the stack is stopped on the way out, as at the end
     overrides = parse_overrides_or_exit([a.scenario], a.sets)  # before the stack starts
-    body: dict[str, Any] = {"scenario": a.scenario}
+    scenario: Any = a.scenario
+    if a.scenario.endswith(".json") and Path(a.scenario).is_file():  # inline: the API's
+        scenario = json.loads(Path(a.scenario).read_text())  # names are bundled ones
+    body: dict[str, Any] = {"scenario": scenario}
     if overrides:
         body["overrides"] = overrides
     for out in (a.markdown, a.json):  # before anything runs

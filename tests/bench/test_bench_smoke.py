@@ -560,3 +560,41 @@ def test_an_error_cell_keeps_the_markdown_row_whole():
     row = solver_table([s]).splitlines()[-1]
     assert row.replace("\\|", "").count("|") == 9  # 8 cells
     assert "a \\| b c" in row
+
+
+def test_a_sigterm_to_the_benchmark_stops_its_child_solve(tmp_path):
+    """SIGTERM (timeout, a cancelled CI job) had left the running bench.child solve on,
+    orphaned, with its temporary directory."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    from bench.common import ROOT
+
+    argv = [sys.executable, "-m", "bench.paper", "--tasks", "disk_push_small", "--runs", "1",
+            "--baseline-runs", "0", "--set", "horizon.N=400"]  # fmt: skip
+    parent = subprocess.Popen(argv, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        child = None
+        deadline = time.monotonic() + 120
+        while child is None and time.monotonic() < deadline:
+            out = subprocess.run(["pgrep", "-P", str(parent.pid), "-f", "bench.child engine"],
+                                 capture_output=True, text=True)  # fmt: skip
+            child = int(out.stdout.split()[0]) if out.stdout.split() else None
+            time.sleep(0.2)
+        assert child is not None, "no child solve started"
+        parent.send_signal(signal.SIGTERM)
+        assert parent.wait(30) == 128 + signal.SIGTERM
+        for _ in range(50):  # the child is gone with it
+            try:
+                os.kill(child, 0)
+            except ProcessLookupError:
+                break
+            time.sleep(0.1)
+        else:
+            raise AssertionError(f"bench.child {child} still runs")
+    finally:
+        if parent.poll() is None:
+            parent.kill()
