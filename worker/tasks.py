@@ -384,80 +384,86 @@ def run_job(job_id: str, worker_name: str, settings: CommonSettings | None = Non
                 r, job_id, jobs.FAILED, s, error=f"{type(exc).__name__}: {exc}", delivery=deliveries
             )
             return jobs.FAILED
+    except BaseException:
+        beat.stop.set()
+        raise
+    # the heartbeat beats on until the outcome is recorded: a result written through a
+    # Redis restart (finishing_client) had let the job go stale, and the reaper ran it again
+    try:
+        reporter.flush()
+        if reporter.terminated:  # stopped by it; a solve that ended meanwhile is recorded
+            return _give_back(r, job_id, s, deliveries)
+        r = finishing_client()  # from here on, a Redis restart is waited out
+        if reporter.gone or not _still_ours(r, job_id, deliveries):
+            log.warning(
+                "job %s: its record vanished during the solve (expired, or Redis lost its data), "
+                "or a later delivery took the job over (this run stalled past the stale time): "
+                "the solve was stopped and nothing is recorded",
+                job_id,
+            )
+            return "missing"
+
+        # as in the stored result's JSON (NaN as "NaN": model_dump would keep the float, which
+        # the strict JSON encoder of the job record refuses, and the job would never finish)
+        report = json.loads(result.report.model_dump_json()) if result is not None else None
+        unstored = None
+        if result is not None:
+            payload = result.model_dump_json()
+            try:
+                # Celery's soft limit striking while the result is written (the solve ended by its
+                # own deadline, the checks and the writing took the margin): once more, before
+                # the hard limit
+                if _again_after_soft_limit(lambda: store_result(r, job_id, payload, s))[1]:
+                    reporter.timed_out = True
+            except (redis.ConnectionError, redis.TimeoutError):
+                raise  # the job stays running; the reaper re-queues it once Redis is back
+            except Exception as exc:  # a full disk, an unwritable data dir, Redis out of memory
+                log.error("job %s: storing its result failed:\n%s", job_id, traceback.format_exc())
+                unstored = f"the solve ended but its result could not be stored: {exc!r}"
+        note = None
+        if reporter.cancelled:
+            state, error = jobs.CANCELLED, None
+        elif unstored is not None:
+            state, error = jobs.FAILED, unstored  # the report is kept in the job record
+        # stopped by the time limit, unless an earlier guess (solver.guesses) converged before it
+        elif reporter.timed_out and not (result is not None and result.report.success):
+            state, error = jobs.FAILED, f"time limit of {time_limit:g} s exceeded"
+        elif result is not None and result.report.status in ABORTING:
+            # IPOPT could not run at all here (its options, e.g. a linear solver's library that
+            # does not load on this worker; memory; an exception in its call): not a plan that
+            # did not converge
+            state, error = jobs.FAILED, result.report.message
+        elif result is not None and (error := result.problem()) is not None:
+            state = jobs.NOT_CONVERGED  # a finished solve without a valid plan: never "succeeded"
+        else:
+            state, error = jobs.SUCCEEDED, None
+            if reporter.timed_out and result is not None:
+                rep = result.report
+                during = f"during guess {len(rep.guesses) - 1} of {scenario.solver.guesses}"
+                note = (
+                    f"time limit of {time_limit:g} s reached {during}: the plan is guess "
+                    f"{rep.chosen_guess}'s, the best of those that converged before it"
+                )
+        try:
+            finished, _ = _again_after_soft_limit(
+                lambda: _finish(
+                    r, job_id, state, s, report=report, error=error, note=note, delivery=deliveries
+                )
+            )
+        except redis.RedisError:
+            raise  # the job stays running; the reaper re-queues it once Redis is back
+        except Exception as exc:  # e.g. a report the job record cannot hold: say so, not "died"
+            log.error("job %s: recording its outcome failed:\n%s", job_id, traceback.format_exc())
+            why = f"the solve ended ({state}) but its outcome could not be recorded: {exc!r}"
+            _finish(r, job_id, jobs.FAILED, s, error=why, delivery=deliveries)
+            return jobs.FAILED
+        if not finished:  # its record vanished, or another delivery finished it first
+            log.warning("job %s: ended %s, but its record was no longer running", job_id, state)
+            return "missing"
+        log.info("job %s: %s", job_id, state)
+        return state
     finally:
         beat.stop.set()
-    reporter.flush()
-    if reporter.terminated:  # stopped by it; a solve that ended meanwhile is recorded
-        return _give_back(r, job_id, s, deliveries)
-    r = finishing_client()  # from here on, a Redis restart is waited out
-    if reporter.gone or not _still_ours(r, job_id, deliveries):
-        log.warning(
-            "job %s: its record vanished during the solve (expired, or Redis lost its data), "
-            "or a later delivery took the job over (this run stalled past the stale time): "
-            "the solve was stopped and nothing is recorded",
-            job_id,
-        )
-        return "missing"
-
-    # as in the stored result's JSON (NaN as "NaN": model_dump would keep the float, which
-    # the strict JSON encoder of the job record refuses, and the job would never finish)
-    report = json.loads(result.report.model_dump_json()) if result is not None else None
-    unstored = None
-    if result is not None:
-        payload = result.model_dump_json()
-        try:
-            # Celery's soft limit striking while the result is written (the solve ended by its
-            # own deadline, the checks and the writing took the margin): once more, before
-            # the hard limit
-            if _again_after_soft_limit(lambda: store_result(r, job_id, payload, s))[1]:
-                reporter.timed_out = True
-        except (redis.ConnectionError, redis.TimeoutError):
-            raise  # the job stays running; the reaper re-queues it once Redis is back
-        except Exception as exc:  # a full disk, an unwritable data dir, Redis out of memory
-            log.error("job %s: storing its result failed:\n%s", job_id, traceback.format_exc())
-            unstored = f"the solve ended but its result could not be stored: {exc!r}"
-    note = None
-    if reporter.cancelled:
-        state, error = jobs.CANCELLED, None
-    elif unstored is not None:
-        state, error = jobs.FAILED, unstored  # the report is kept in the job record
-    # stopped by the time limit, unless an earlier guess (solver.guesses) converged before it
-    elif reporter.timed_out and not (result is not None and result.report.success):
-        state, error = jobs.FAILED, f"time limit of {time_limit:g} s exceeded"
-    elif result is not None and result.report.status in ABORTING:
-        # IPOPT could not run at all here (its options, e.g. a linear solver's library that
-        # does not load on this worker; memory; an exception in its call): not a plan that
-        # did not converge
-        state, error = jobs.FAILED, result.report.message
-    elif result is not None and (error := result.problem()) is not None:
-        state = jobs.NOT_CONVERGED  # a finished solve without a valid plan: never "succeeded"
-    else:
-        state, error = jobs.SUCCEEDED, None
-        if reporter.timed_out and result is not None:
-            rep = result.report
-            note = (
-                f"time limit of {time_limit:g} s reached during guess {len(rep.guesses) - 1} of "
-                f"{scenario.solver.guesses}: the plan is guess {rep.chosen_guess}'s, the best "
-                "of those that converged before it"
-            )
-    try:
-        finished, _ = _again_after_soft_limit(
-            lambda: _finish(
-                r, job_id, state, s, report=report, error=error, note=note, delivery=deliveries
-            )
-        )
-    except redis.RedisError:
-        raise  # the job stays running; the reaper re-queues it once Redis is back
-    except Exception as exc:  # e.g. a report the job record cannot hold: say so, not "died"
-        log.error("job %s: recording its outcome failed:\n%s", job_id, traceback.format_exc())
-        why = f"the solve ended ({state}) but its outcome could not be recorded: {exc!r}"
-        _finish(r, job_id, jobs.FAILED, s, error=why, delivery=deliveries)
-        return jobs.FAILED
-    if not finished:  # its record vanished, or another delivery finished it first
-        log.warning("job %s: ended %s, but its record was no longer running", job_id, state)
-        return "missing"
-    log.info("job %s: %s", job_id, state)
-    return state
 
 
 # --------------------------------------------------------------------------- soft limit

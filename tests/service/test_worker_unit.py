@@ -549,3 +549,20 @@ def test_a_solve_that_ends_while_redis_restarts_is_recorded_once_it_is_back(tmp_
             p.wait(10)
         tasks._clients.clear()
         tasks._finishing.clear()
+
+
+def test_the_heartbeat_beats_until_the_outcome_is_recorded(client, r, settings, monkeypatch):
+    """It had stopped when the solve ended: a result written through a Redis restart let
+    the job go stale meanwhile, and the reaper could run it again."""
+    real = tasks.store_result
+    ages = []
+
+    def slow_store(rr, job_id, payload, s):  # noqa: ANN001
+        time.sleep(1.0)  # five heartbeats' time (heartbeat_s 0.2)
+        ages.append(jobs.now() - float(r.hget(jobs.job_key(job_id), "heartbeat")))
+        return real(rr, job_id, payload, s)
+
+    monkeypatch.setattr(tasks, "store_result", slow_store)
+    job_id = client.post("/v1/plans", json=SMALL).json()["id"]
+    assert tasks.run_job(job_id, "w@x", settings) == "succeeded"
+    assert ages and ages[0] < 0.6, ages
