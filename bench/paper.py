@@ -397,6 +397,10 @@ def solver_table(sums: list[Summary]) -> str:
             err = _cell(s.errors[0]) if s.errors else "not run"
             lines.append(f"| {s.label} | {s.linear_solver} | {err} |" + " – |" * 5)
             continue
+        status = r.get("status")
+        if status == "Invalid_Option":  # the solver did not load: no run to time
+            lines.append(f"| {s.label} | {s.linear_solver} | n/a (Invalid_Option) |" + " – |" * 5)
+            continue
         ip = r["ipopt"]
         lines.append(
             f"| {s.label} | {s.linear_solver} | {_conv(s)} | {_iters(r)} | {s.wall:.2f} | "

@@ -598,3 +598,13 @@ def test_a_sigterm_to_the_benchmark_stops_its_child_solve(tmp_path):
     finally:
         if parent.poll() is None:
             parent.kill()
+
+
+def test_a_linear_solver_that_does_not_load_is_not_applicable_not_unconverged():
+    """A solver IPOPT cannot load (Invalid_Option) had been listed as "no (0/1)", as if it
+    had run and not converged; bench/README calls it n/a."""
+    from bench.paper import Summary, solver_table
+
+    run = {"wall_s": 0.3, "success": False, "status": "Invalid_Option", "stages": []}
+    table = solver_table([Summary("t", "T", "engine", "ma27", runs=[run])])
+    assert "| T | ma27 | n/a (Invalid_Option) |" in table
