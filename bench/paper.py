@@ -503,8 +503,12 @@ def run_benchmark(
         }
 
     for task, label in tasks.items():
-        eng = Summary(task, label, "engine", "mumps")
-        base = Summary(task, label, "baseline", "mumps")
+        from worker.planning.library import load_scenario
+
+        own = load_scenario(task, overrides).solver.linear_solver  # the runs' own solver
+        own_env = {**(SPRAL_ENV if own == "spral" else {}), **(cache_env or {})} or None
+        eng = Summary(task, label, "engine", own)
+        base = Summary(task, label, "baseline", own)
         eq = None
         n_base = baseline_runs
         if baseline_runs > 0:
@@ -524,7 +528,7 @@ def run_benchmark(
         for i in range(max(runs, n_base)):  # interleaved: drifting load hits both
             if i < runs:
                 run = run_child(
-                    "engine", task, overrides, timeout_s, env=cache_env, extra_args=seeded(i)
+                    "engine", task, overrides, timeout_s, env=own_env, extra_args=seeded(i)
                 )
                 what = _absorb(eng, run)
                 log(f"{label}: engine run {i + 1}/{runs}: {what}")
@@ -537,7 +541,7 @@ def run_benchmark(
         eqs.append(eq)
         for ls in linear_solvers:
             s = Summary(task, label, "engine", ls)
-            if ls == "mumps" and solver_runs <= runs:  # already measured above
+            if ls == own and solver_runs <= runs:  # already measured above
                 s.runs, s.errors = eng.runs[:solver_runs] or eng.runs, eng.errors
             else:
                 env = {**(SPRAL_ENV if ls == "spral" else {}), **(cache_env or {})} or None
