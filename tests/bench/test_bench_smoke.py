@@ -608,3 +608,22 @@ def test_a_linear_solver_that_does_not_load_is_not_applicable_not_unconverged():
     run = {"wall_s": 0.3, "success": False, "status": "Invalid_Option", "stages": []}
     table = solver_table([Summary("t", "T", "engine", "ma27", runs=[run])])
     assert "| T | ma27 | n/a (Invalid_Option) |" in table
+
+
+def test_the_solvers_rows_are_the_solvers_they_name():
+    """With --set solver.linear_solver=spral the "mumps" row had shown SPRAL's runs."""
+    over = {"horizon.N": 10, "solver.linear_solver": "spral"}
+    res = run_benchmark(
+        {"disk_push_small": "P"},
+        1,
+        0,
+        ["mumps", "spral"],
+        1,
+        over,
+        timeout_s=120,
+        log=lambda _: None,
+    )
+    assert res["engine"][0].linear_solver == "spral"
+    rows = {s.linear_solver: s.median_run() for s in res["solvers"]}
+    assert rows["mumps"]["linear_solver"] == "mumps"
+    assert rows["spral"]["linear_solver"] == "spral"
