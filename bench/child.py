@@ -137,6 +137,7 @@ def main(argv: list[str] | None = None) -> int:
         out = {"success": False, "status": "unavailable", "unavailable": str(exc)}
     probe_after = cpu_probe()
     ru = resource.getrusage(resource.RUSAGE_SELF)
+    kids = resource.getrusage(resource.RUSAGE_CHILDREN)  # the compilers it waited for
     out.update(
         probe_before_s=probe_before,  # the machine's speed around the solve (cpu_probe)
         probe_after_s=probe_after,
@@ -147,7 +148,8 @@ def main(argv: list[str] | None = None) -> int:
         perturb=a.perturb,
         seed=a.seed,
         maxrss_mb=ru.ru_maxrss / 1024.0,
-        cpu_s=ru.ru_utime + ru.ru_stime,  # of the whole process: less load-sensitive
+        # of the whole process and the compilers it ran (gcc, tcc): less load-sensitive
+        cpu_s=ru.ru_utime + ru.ru_stime + kids.ru_utime + kids.ru_stime,
         compile_cache=os.environ.get("ECPLAN_COMPILE_CACHE", ""),
     )
     sys.stdout.flush()
