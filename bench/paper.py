@@ -143,7 +143,8 @@ def _absorb(s: Summary, run: ChildRun) -> str:
     rec["process_s"] = run.elapsed_s
     rec["attempt"] = len(s.runs) + len(s.errors)  # engine and baseline attempt i ran back to back
     s.runs.append(rec)
-    return f"{rec['status']}, {_iters(rec)} it, {rec['wall_s']:.2f} s{_probes(rec)}"
+    checks = ", checks FAILED" if rec.get("checks_passed") is False else ""
+    return f"{rec['status']}{checks}, {_iters(rec)} it, {rec['wall_s']:.2f} s{_probes(rec)}"
 
 
 def paired_speedups(eng: Summary, base: Summary) -> list[float]:
@@ -707,10 +708,12 @@ def main(argv: list[str] | None = None) -> int:
         )
     print(markdown(res))
     write(res, a.markdown, a.json)
-    # an engine run or a requested linear solver's run that crashed or timed out; a solver
-    # that does not load ("n/a") is a finding of the table, not a failure of the run
-    crashed = any(s.errors for s in res["engine"]) or any(
-        not e.startswith("n/a") for s in res["solvers"] for e in s.errors
+    # a run (engine, baseline, or a requested linear solver's) that crashed or timed out; a
+    # solver or a baseline that is not available ("n/a") is a finding, not a failure
+    crashed = any(
+        not e.startswith("n/a")
+        for s in [*res["engine"], *res["baseline"], *res["solvers"]]
+        for e in s.errors
     )
     return 1 if crashed else 0
 
