@@ -274,7 +274,8 @@ def main(argv: list[str] | None = None) -> int:
     if not rows:
         return 1
     after = tuple(round(x, 2) for x in os.getloadavg())
-    md = markdown(m, body, rows, after)
+    shown = {**body, "scenario": a.scenario}  # a file by its name, not its whole JSON
+    md = markdown(m, shown, rows, after)
     print(md)
     if a.markdown:
         a.markdown.write_text(md)

@@ -191,13 +191,11 @@ def test_a_rest_on_edge_that_cannot_carry_the_object_is_an_error_not_a_bad_start
     assert err["message"].startswith(
         "objects[0].rest_on: the springs of ['steep', 'steep2'] carry at most"
     )
-    # one such edge: friction would have to hold the disk (μ 1 < tan 84.4 degrees)
+    # one such edge: the disk would roll down it, slipping at μ 1
     data["objects"][0]["rest_on"] = ["steep"]
     with pytest.raises(ScenarioError) as exc:
         solve_scenario(data)
-    assert "edge 'steep' at 84.4 degrees from its normal: the object rests on it only" in str(
-        exc.value
-    )
+    assert "on edge 'steep' gravity rolls the object from rest" in str(exc.value)
     assert "of the object's weight of 1.96 N" in err["message"]
 
 
@@ -227,16 +225,18 @@ SLOPE = {  # 30 degrees down to the right through the disk's foot, the finger cl
 }
 
 
-def test_a_disk_resting_on_a_slope_starts_in_equilibrium():
+def test_a_disk_on_a_slope_starts_without_a_spring_bounce():
     """rest_on a 30 degree slope: the spring carried the whole weight vertically, f_N =
-    m g / cos α (1.33 times the m g cos α of equilibrium), and the disk bounced on the
-    undamped spring all the horizon."""
+    m g / cos α (1.33 times the m g cos α of the slope's normal balance), and the disk
+    bounced on the undamped spring all the horizon. It rolls down from rest, which without
+    slipping needs μ >= tan α / 3 for a uniform disk (μ >= tan α had been asked, as if
+    friction could hold it: its torque rolls it)."""
     force, weight, cos_a = _at_rest(SLOPE)
     assert cos_a == pytest.approx(np.cos(np.pi / 6))
     assert force == pytest.approx(weight * cos_a, rel=1e-6)
-    # no rest without the friction to hold it: μ < tan α
-    with pytest.raises(ScenarioError, match=r"only with μ >= 0.577 \(its contact.s μ is 0.2\)"):
-        _at_rest({**SLOPE, "contacts.default_mu": 0.2})
+    _at_rest({**SLOPE, "contacts.default_mu": 0.2})  # >= tan 30 degrees / 3 = 0.192
+    with pytest.raises(ScenarioError, match=r"needs μ >= 0.192 \(its contact.s μ is 0.1\)"):
+        _at_rest({**SLOPE, "contacts.default_mu": 0.1})
 
 
 def test_a_light_object_rests_above_its_edge():
@@ -248,13 +248,19 @@ def test_a_light_object_rests_above_its_edge():
 
 def test_a_disk_rests_by_gravitys_direction_not_the_vertical():
     """Gravity off the vertical: normal to a 30 degree slope it needs no friction (it had
-    been refused, μ < tan 30 degrees); a level floor with g_x = 5 needs μ >= 0.51 (it had been
-    accepted at μ 0.1, the disk unable to rest)."""
+    been refused); a level floor with g_x = 5 rolls the disk, which needs μ >= 0.17 (it had
+    been accepted at μ 0.1); gravity along the floor presses nothing onto it (it had been
+    accepted, the disk left where it was put); past the floor's end the spring pushes from
+    the end point, not along the floor's normal."""
     a = np.pi / 6
     tilted = {**SLOPE, "world.gravity": [-9.81 * np.sin(a), -9.81 * np.cos(a)]}
     force, _, _ = _at_rest({**tilted, "contacts.default_mu": 0.1})
     assert force == pytest.approx(0.2 * 9.81, rel=1e-6)  # all of m g along the normal
-    with pytest.raises(ScenarioError, match=r"only with μ >= 0.51 \(its contact.s μ is 0.1\)"):
+    with pytest.raises(ScenarioError, match=r"needs μ >= 0.17 \(its contact.s μ is 0.1\)"):
         _at_rest({"world.gravity": [5.0, -9.81], "contacts.default_mu": 0.1})
-    force, _, _ = _at_rest({"world.gravity": [5.0, -9.81]})  # μ 1 holds it
+    force, _, _ = _at_rest({"world.gravity": [5.0, -9.81]})  # μ 1: it rolls, no bounce
     assert force == pytest.approx(0.2 * 9.81, rel=1e-6)
+    with pytest.raises(ScenarioError, match="gravity does not press the object onto edge"):
+        _at_rest({"world.gravity": [9.81, 0.0]})
+    with pytest.raises(ScenarioError, match="needs μ >= "):  # x = 0.43: 3 cm past the end
+        _at_rest({"objects.0.pose.x": 0.43, "contacts.default_mu": 0.1})

@@ -139,7 +139,7 @@ def test_a_rest_on_edge_too_steep_to_carry_the_object_is_refused_not_queued(clie
     assert resp.status_code == 422, resp.text
     (err,) = resp.json()["errors"]
     assert err["path"] == "objects[0].rest_on"
-    assert "at 84.4 degrees from its normal: the object rests on it only" in err["message"]
+    assert "on edge 'steep' gravity rolls the object from rest" in err["message"]
     assert r.llen("ecplan") == 0 and not r.keys("ecplan:job:*")
 
 

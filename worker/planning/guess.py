@@ -56,53 +56,65 @@ def _support_force(
 
 def _lone_edge_share(sc: Scenario, obj: DiskObject, y_touch: float) -> tuple[float, float] | None:
     """For a lone ``rest_on`` edge: (the share of the weight its spring carries upright, the
-    friction share μ must reach). The spring carries gravity's part along the edge's normal
-    n, f_N = m (-g · n), of which n_y is upright; friction its part along the edge, |g · t| /
-    (-g · n) of f_N (eq. 3). None for several edges (they carry the weight upright, a
-    sideways remainder left to friction) or a level edge under upright gravity (all of it)."""
+    friction share μ must reach). The spring pushes along the contact's normal n (the edge's
+    own, or from its end point past it), carrying gravity's part along n, f_N = m (-g · n),
+    of which n_y is upright; friction takes gravity's part along the edge, |g · t| of m,
+    which also turns the disk: it rolls from rest, and without slipping (the penalty model's
+    contacts stick, eq. 4) friction is I / (I + m r²) of that, so μ >= that share of |g · t|
+    / (-g · n). None for several edges (they carry the weight upright, a sideways remainder
+    left to friction) or a level edge's middle under upright gravity (all of it, no friction).
+    Raises ValueError when gravity does not press the object onto the edge."""
     if len(obj.rest_on) != 1:
         return None
     e = next(e for e in sc.edges() if e.name == obj.rest_on[0])
     g = np.asarray(sc.world.gravity, float)
-    if e.b[1] == e.a[1] and g[0] == 0.0:
+    _, n, _ = ref.disk_segment(np.array([obj.pose.x, y_touch]), obj.radius, e.a, e.b)
+    n = np.asarray(n, float).reshape(2)
+    if g[0] == 0.0 and n[0] == 0.0 and n[1] == 1.0:
         return None
-    d = np.subtract(e.b, e.a) / float(np.hypot(*np.subtract(e.b, e.a)))
-    n = np.array([-d[1], d[0]])  # the edge's own normal, towards the object's side
-    if n @ (np.array([obj.pose.x, y_touch]) - np.asarray(e.a, float)) < 0:
-        n = -n
     g_n, g_t = float(-g @ n), float(g @ ref.perp(n))
     if g_n <= 0.0:
-        return 0.0, np.inf  # gravity pulls it off the edge
-    return g_n * n[1] / -g[1], abs(g_t) / g_n
+        raise ValueError(
+            f"gravity does not press the object onto edge '{e.name}' (it pulls it away from "
+            "the edge, or along it): place it with pose.y instead"
+        )
+    inertia = obj.inertia_value
+    rolling = inertia / (inertia + obj.mass * obj.radius**2)
+    return g_n * n[1] / -g[1], rolling * abs(g_t) / g_n
 
 
 def equilibrium_height(sc: Scenario, obj: DiskObject, p: PenaltyParams) -> float:
     """y such that the springs of the ``rest_on`` edges carry the object's weight (eq. 2),
-    with x fixed, by bisection.
+    with x fixed, by bisection: the object starts with no spring bounce.
 
     On several edges the springs carry the weight upright; a sideways remainder (an
     asymmetric support, an object off a groove's middle) is left to static friction, which
     can carry it only in part (the checks and the solve then tell). On a lone edge the
-    spring carries gravity's part along its normal, f_N = m g cos α on a slope at angle α,
-    and static friction the part along it, m g sin α (eq. 3: μ >= tan α, or it has no
-    rest); carrying the whole weight upright had made f_N = m g / cos α, and the object
-    started out of equilibrium, bouncing on the undamped spring for the whole horizon.
-    Gravity off the vertical counts the same way."""
+    spring carries gravity's part along the contact's normal, f_N = m g cos α on a slope at
+    angle α (carrying the whole weight upright had made f_N = m g / cos α: the object had
+    bounced on the undamped spring for the whole horizon); on a slope the disk then rolls
+    down from rest unless something holds it, which needs μ >= tan α / 3 for a uniform disk
+    to roll without slipping (``_lone_edge_share``). Gravity off the vertical counts the
+    same way; without gravity the object stays where it was put."""
     weight = -obj.mass * sc.world.gravity[1]
-    if weight <= 0:
+    if weight <= 0 and not any(sc.world.gravity):
         return obj.pose.y
     carry = weight
     y_touch = _lowest_touching_y(sc, obj)
     share = _lone_edge_share(sc, obj, y_touch)
+    if share is None and weight <= 0:
+        raise ValueError(
+            f"gravity does not press the object onto {obj.rest_on} (its upright part is "
+            f"{sc.world.gravity[1]:g} m/s²): place it with pose.y instead"
+        )
     if share is not None:
         upright, friction = share
         mu = next(c.mu for c in sc.contact_points() if c.name == f"{obj.name}-{obj.rest_on[0]}")
         if mu < friction:
-            angle = np.degrees(np.arctan(friction))
             raise ValueError(
-                f"gravity meets edge '{obj.rest_on[0]}' at {angle:.1f} degrees from its "
-                f"normal: the object rests on it only with μ >= {friction:.3g} (its contact's "
-                f"μ is {mu:g}): place it with pose.y instead"
+                f"on edge '{obj.rest_on[0]}' gravity rolls the object from rest: rolling "
+                f"without slipping (the penalty model's contacts stick) needs μ >= "
+                f"{friction:.3g} (its contact's μ is {mu:g}): place it with pose.y instead"
             )
         carry = weight * upright  # f_N = m (-g · n), of which n_y is upright
     # bracket: from deep penetration (large support) to well above (no support)

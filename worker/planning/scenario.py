@@ -1916,7 +1916,14 @@ def _clean_loc(loc: tuple[Any, ...]) -> tuple[Any, ...]:
     'tracking'): a tag right after a list index (objects, manipulators, cost, constraints)
     or a union field (contact_model, reference). Elsewhere such a word is a name of the
     scenario's own (guess.waypoints, a body called 'disk') and stays."""
-    kinds = {"contact_force", "contact_force_rate", "acceleration", "tracking", "normal_force_sum"}
+    kinds = {
+        "contact_force",
+        "contact_force_rate",
+        "friction_work",
+        "acceleration",
+        "tracking",
+        "normal_force_sum",
+    }
     tags = _DISCRIMINATED | kinds
     out: list[Any] = []
     for i, p in enumerate(loc):
@@ -1946,8 +1953,15 @@ def merge_union_errors(errors: list[dict[str, Any]]) -> list[dict[str, Any]]:
     one error at the value's own location that names what it may be."""
 
     def tag_at(loc: tuple[Any, ...]) -> int | None:
-        """Where a member's tag sits in the location (the last one), if it has one."""
-        found = [i for i, p in enumerate(loc) if isinstance(p, str) and p in _UNION_MEMBERS]
+        """Where a member's tag sits in the location, if it has one: the last such word,
+        followed by list indices only (a body named 'str' in guess.waypoints is no tag)."""
+        found = [
+            i
+            for i, p in enumerate(loc)
+            if isinstance(p, str)
+            and p in _UNION_MEMBERS
+            and all(isinstance(q, int) for q in loc[i + 1 :])
+        ]
         return found[-1] if found else None
 
     groups: dict[tuple[Any, ...], list[dict[str, Any]]] = {}
