@@ -1,6 +1,7 @@
 """A small scenario solved in the test suite: convergence, checks, progress, cancel."""
 
 import json
+import os
 
 import numpy as np
 import pytest
@@ -64,6 +65,7 @@ def test_report_names_the_software_the_plan_depends_on(small):
         "numpy": np.__version__,
         "python": platform.python_version(),
         "blas": use_native_blas(),  # "casadi" unless ECPLAN_NATIVE_BLAS=1
+        "blas_threads": "1",  # worker.planning sets it, as the CLI and the workers do
     }
     assert sw["blas"].startswith(("casadi", "scipy-openblas32"))
 
@@ -723,3 +725,15 @@ def test_a_resting_object_without_a_rest_under_a_soft_spring_keeps_its_start_the
     ]
     res = solve_scenario(sc)  # raises no more
     assert [s.name for s in res.report.stages] == ["soft_0", "calibrated"]
+
+
+def test_the_library_solves_with_one_blas_thread_as_the_cli_and_the_workers():
+    """A notebook's solve_scenario had run MUMPS on a threaded BLAS, the CLI and the service
+    on one thread: another homotopy path (628 against 582 iterations) for the same scenario."""
+    import subprocess
+    import sys
+
+    env = {k: v for k, v in os.environ.items() if not k.endswith("_NUM_THREADS")}
+    code = "import worker.planning, os; print(os.environ['OPENBLAS_NUM_THREADS'])"
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True)
+    assert out.stdout.strip() == "1", out.stderr

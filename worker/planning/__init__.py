@@ -6,8 +6,18 @@ that needs casadi is imported lazily by ``solve_scenario``.
 
 from __future__ import annotations
 
+import os
 from collections.abc import Mapping
 from typing import TYPE_CHECKING, Any
+
+# One BLAS thread, as the CLI, the workers and the benchmark have (they set these before
+# anything loads): a threaded BLAS under MUMPS sums in another order, and IPOPT takes
+# another homotopy path (a notebook's solve had differed from the service's plan of the same
+# scenario). Set here, before casadi loads its BLAS at the first solve; one loaded before
+# keeps its threads, and report.software records the setting.
+THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
+for _var in THREAD_VARS:
+    os.environ.setdefault(_var, "1")
 
 if TYPE_CHECKING:
     from worker.planning.result import PlanResult

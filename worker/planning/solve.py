@@ -332,8 +332,10 @@ def _versions() -> tuple[tuple[str, str], ...]:
 
 
 def software(blas: str) -> dict[str, str]:
-    """``SolveReport.software``: the versions a plan's bits depend on, and the BLAS."""
-    return {**dict(_versions()), "blas": blas}
+    """``SolveReport.software``: the versions a plan's bits depend on, the BLAS and its
+    threads (``OPENBLAS_NUM_THREADS``: a threaded BLAS takes other paths)."""
+    threads = os.environ.get("OPENBLAS_NUM_THREADS") or os.environ.get("OMP_NUM_THREADS") or "?"
+    return {**dict(_versions()), "blas": blas, "blas_threads": threads}
 
 
 class Planner:
