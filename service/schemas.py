@@ -24,7 +24,9 @@ class PlanRequest(BaseModel):
     )
     overrides: dict[str, Any] = Field(
         default_factory=dict,
-        description='Merged into the scenario; keys may be dotted paths, e.g. {"horizon.N": 40}.',
+        description="Merged into the scenario: keys may be dotted paths, list items by "
+        'index, e.g. {"horizon.N": 40, "objects.0.mass": 0.4} (or "objects[0].mass"); an '
+        "object of another kind or type replaces the one it lands on, {} clears one.",
     )
     time_limit_s: float | None = Field(
         None,

@@ -370,6 +370,13 @@ def run_job(job_id: str, worker_name: str, settings: CommonSettings | None = Non
         result.scenario.solver.max_wall_time_s = wall
         if SOFT_LIMIT.is_set() and result.report.status == "NonIpopt_Exception_Thrown":
             reporter.timed_out = True  # the limit, raised in IPOPT's call: not its failure
+        if reporter.timed_out and result.report.status in TIME_LIMIT_STATUSES:
+            # the result file says why the solve stopped, as the job record does (it had read
+            # as a user's stop: someone with only the file took it for a cancel)
+            result.report.message = (
+                f"the job's time limit of {time_limit:g} s stopped the solve "
+                f"(IPOPT's status: {result.report.status})"
+            )
     except SoftTimeLimitExceeded:
         reporter.timed_out = True
         result = None
@@ -465,6 +472,14 @@ def run_job(job_id: str, worker_name: str, settings: CommonSettings | None = Non
     finally:
         beat.stop.set()
 
+
+#: IPOPT's statuses of a solve the job's time limit stopped: the reporter's stop, the
+#: per-call wall bound (max_wall_time_s, set to the job's limit), the soft limit inside IPOPT
+TIME_LIMIT_STATUSES = (
+    "User_Requested_Stop",
+    "Maximum_WallTime_Exceeded",
+    "NonIpopt_Exception_Thrown",
+)
 
 # --------------------------------------------------------------------------- soft limit
 #: billiard's soft time limit signal; ``SOFT_LIMIT`` is set when it strikes in a pool process

@@ -816,3 +816,10 @@ def test_the_review_of_the_no_lax_rule_and_the_overrides():
     del base["contact_model"]["type"]  # read as the penalty model
     merged = merge_overrides(base, {"contact_model": {"type": "time_stepping"}})
     assert merged["contact_model"] == {"type": "time_stepping"}
+
+
+def test_an_override_key_may_index_a_list_as_the_error_paths_do():
+    """'objects[0].mass' (how every error message writes the path) had been refused as
+    "objects[0] Extra inputs are not permitted"; only 'objects.0.mass' worked."""
+    sc = load_scenario("disk_push_small", {"objects[0].mass": 0.4, "cost[3].weight": 2.0})
+    assert sc.objects[0].mass == 0.4 and sc.cost[3].weight == 2.0

@@ -385,6 +385,9 @@ def test_celerys_soft_limit_raised_inside_ipopt_is_the_time_limit(client, r, set
         tasks.SOFT_LIMIT.clear()
     job = client.get(f"/v1/plans/{job_id}").json()
     assert job["error"] == f"time limit of {job['time_limit_s']:g} s exceeded"
+    # and the result file says so too (it had read as IPOPT's own failure, or a user's stop)
+    stored = json.loads(r.get(jobs.result_key(job_id)))
+    assert stored["report"]["message"].startswith("the job's time limit of ")
 
 
 def test_celerys_soft_time_limit_while_the_result_is_stored_keeps_the_result(

@@ -13,6 +13,7 @@ from __future__ import annotations
 import functools
 import json
 import math
+import re
 from collections.abc import Callable
 from typing import Annotated, Any, ClassVar, Literal, NamedTuple, get_args, get_origin
 
@@ -2072,7 +2073,9 @@ def merge_overrides(base: dict[str, Any], overrides: dict[str, Any]) -> dict[str
     Keys may be dotted paths (``"horizon.N": 40``); a number indexes a list
     (``"manipulators.0.environment_clearance": 0.01``)."""
     out = json.loads(json.dumps(base))
-    for key, value in overrides.items():
+    for given, value in overrides.items():
+        # "objects[0].mass", as the error messages write paths, is "objects.0.mass"
+        key = re.sub(r"\[(\d+)\]", r".\1", given) if "[" in given else given
         *path, last = key.split(".")
         if "" in (*path, last):  # "" or "a..b": no field is named so
             msg = f"override {key!r}: an empty key, or an empty part of a dotted one"
