@@ -461,3 +461,15 @@ def test_a_malformed_set_item_does_not_hide_the_scenarios_other_problems(tmp_pat
     assert p.returncode == 2
     assert "--set 'foo': expected key=value" in p.stderr
     assert "objects[0].name Input should be a valid string" in p.stderr
+
+
+def test_a_result_file_is_planned_again_from_its_scenario(tmp_path):
+    """`ecplan plan r1.json` of a downloaded result had answered "invalid scenario" with
+    every field of the result listed."""
+    from worker.planning.library import load_scenario
+
+    first = tmp_path / "r1.json"
+    args = ["plan", "disk_push_small", "-o", str(first), "--set", "horizon.N=10", "-q"]
+    assert subprocess.run([*ECPLAN, *args], capture_output=True, timeout=300).returncode == 0
+    again = load_scenario(str(first), {"objects.0.mass": 0.3})
+    assert again.horizon.N == 10 and again.objects[0].mass == 0.3

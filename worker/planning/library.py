@@ -86,7 +86,8 @@ def as_scenario(scenario: Scenario | Mapping[str, Any] | str) -> Scenario:
 
 
 def load_scenario(name_or_path: str, overrides: dict[str, Any] | None = None) -> Scenario:
-    """A bundled scenario by name, or a scenario JSON file by path, with optional overrides."""
+    """A bundled scenario by name, or a scenario JSON file by path (or a result file's, whose
+    scenario it plans again), with optional overrides."""
     p = Path(name_or_path)
     if name_or_path in list_scenarios():
         data = scenario_dict(name_or_path)
@@ -110,6 +111,8 @@ def load_scenario(name_or_path: str, overrides: dict[str, Any] | None = None) ->
             f"'{name_or_path}' is neither a bundled scenario ({', '.join(list_scenarios())}) "
             "nor an existing .json file"
         )
+    if isinstance(data, dict) and {"scenario", "report", "trajectory"} <= data.keys():
+        data = data["scenario"]  # a result file (a plan, a job's download): its scenario
     if overrides:
         data = merge_overrides(data, overrides)
     return parse_scenario(data)
