@@ -823,3 +823,15 @@ def test_an_override_key_may_index_a_list_as_the_error_paths_do():
     "objects[0] Extra inputs are not permitted"; only 'objects.0.mass' worked."""
     sc = load_scenario("disk_push_small", {"objects[0].mass": 0.4, "cost[3].weight": 2.0})
     assert sc.objects[0].mass == 0.4 and sc.cost[3].weight == 2.0
+
+
+def test_a_terminal_pose_inside_an_edge_is_refused():
+    """A terminal pose 2 cm into a wall had been queued, and ended Infeasible_Problem_Detected
+    with the plan throwing the disk over the wall."""
+    with pytest.raises(ScenarioError) as exc:
+        load_scenario("disk_push_small", {"task.terminal.y": 0.03})
+    assert exc.value.errors[0]["message"] == (
+        "task.terminal puts 'O' 20.0 mm into edge 'floor' (at most 0.1 of its radius): no plan "
+        "can end there"
+    )
+    load_scenario("disk_push_small", {"task.terminal.y": 0.047})  # resting on its spring

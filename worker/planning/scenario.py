@@ -1484,6 +1484,30 @@ def _initial_overlap_problems(s: Scenario, edges: list[Segment], placed: bool = 
     return out
 
 
+def _terminal_overlap_problems(s: Scenario, edges: list[Segment]) -> list[str]:
+    """A terminal pose (x and y given; a capsule's theta too) that puts the task object
+    inside an edge by more than START_OVERLAP_SHARE of its radius: no plan can end there (a
+    wall 2 cm into the disk had been queued and ended Infeasible_Problem_Detected)."""
+    term = s.task.terminal
+    try:
+        o = s.task_object()
+    except (ValueError, KeyError, StopIteration):
+        return []  # a task.object problem named elsewhere
+    if term.x is None or term.y is None or (o.type == "capsule" and term.theta is None):
+        return []
+    pose = o.pose.model_copy(update={"x": term.x, "y": term.y, "theta": term.theta or 0.0})
+    axis = object_axis(o.model_copy(update={"pose": pose}))
+    out = []
+    for e in edges:
+        d = segment_segment_distance(*axis, e.a, e.b) - o.radius
+        if d < -START_OVERLAP_SHARE * o.radius:
+            out.append(
+                f"task.terminal puts '{o.name}' {-d * 1e3:.1f} mm into edge '{e.name}' (at most "
+                f"{START_OVERLAP_SHARE:g} of its radius): no plan can end there"
+            )
+    return out
+
+
 def placed_overlap_problems(s: Scenario) -> list[str]:
     """The start-overlap rule for the objects with ``rest_on``, ``s`` settled (their start
     heights computed): ``guess.settle`` raises them."""
@@ -1593,6 +1617,7 @@ def cross_check(s: Scenario, submitted: bool = True) -> list[str]:
         problems += _initial_clearance_problems(s, i, m, segments, submitted)
     if submitted:
         problems += _initial_overlap_problems(s, segments)
+        problems += _terminal_overlap_problems(s, segments)
 
     before_pairs = len(problems)
     if s.contacts.pairs is not None:
