@@ -25,6 +25,7 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
+from bench.common import parse_overrides_or_exit
 from worker.planning.library import load_scenario
 from worker.planning.solve import Planner
 
@@ -198,6 +199,7 @@ def main(argv: list[str] | None = None) -> int:
         help="solve the first σ stage by IPOPT, the rest by fatrop and by IPOPT from there",
     )
     a = ap.parse_args(argv)
+    parse_overrides_or_exit([a.task], [])  # an unknown task: its problem, status 2
     planner = Planner(load_scenario(a.task))
     if planner.scenario.contact_model.type != "time_stepping":
         raise SystemExit("a time-stepping task is needed")

@@ -33,7 +33,7 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from bench.common import at_least, json_object, parse_overrides_or_exit
+from bench.common import at_least, json_object, parse_overrides_or_exit, unwritable
 from worker.planning.ipopt_options import option_problems
 from worker.planning.scenario import Scenario
 from worker.planning.solve import Planner
@@ -346,6 +346,8 @@ def main(argv: list[str] | None = None) -> int:
         if a.seed:
             perturb_guesses(1e-12, a.seed)
         overrides = parse_overrides_or_exit([a.task], a.sets)
+        if why := unwritable(a.out):  # before the solve, not after it
+            ap.error(f"cannot write {a.out}: {why}")
         calls, result = capture(load_scenario(a.task, overrides or None))
         # plain dicts: loadable whether this module ran as __main__ or was imported
         a.out.write_bytes(pickle.dumps([asdict(c) for c in calls]))

@@ -627,3 +627,16 @@ def test_the_solvers_rows_are_the_solvers_they_name():
     rows = {s.linear_solver: s.median_run() for s in res["solvers"]}
     assert rows["mumps"]["linear_solver"] == "mumps"
     assert rows["spral"]["linear_solver"] == "spral"
+
+
+def test_fatrop_and_replay_refuse_what_they_cannot_do_before_solving(capsys, tmp_path):
+    """fatrop_ts with an unknown task had been a KeyError traceback; replay capture had
+    solved first and then failed to write its file."""
+    from bench import fatrop_ts, replay
+
+    with pytest.raises(SystemExit) as exc:
+        fatrop_ts.main(["nope"])
+    assert exc.value.code == 2 and "'nope' is neither a bundled scenario" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as exc:
+        replay.main(["capture", "disk_push_small", str(tmp_path / "no" / "calls.pkl")])
+    assert exc.value.code == 2 and "cannot write" in capsys.readouterr().err
