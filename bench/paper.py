@@ -503,9 +503,9 @@ def run_benchmark(
             "solvers": solvers,
         }
 
-    for task, label in tasks.items():
-        from worker.planning.library import load_scenario
+    from worker.planning.library import load_scenario
 
+    for task, label in tasks.items():
         own = load_scenario(task, overrides).solver.linear_solver  # the runs' own solver
         own_env = {**(SPRAL_ENV if own == "spral" else {}), **(cache_env or {})} or None
         eng = Summary(task, label, "engine", own)

@@ -16,6 +16,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from web.scene import FINGER_COLORS
 from worker.planning.result import Trajectory
 
 PALETTE = [  # ten colours apart; series beyond them repeat a colour with another dash
@@ -141,8 +142,6 @@ def series_styles(panel: Panel) -> list[tuple[str, tuple[int, ...] | None]]:
     browser's and the static figure's alike: a finger's colour is its dot's in the scene,
     the panel's suggested path grey and dashed, every other series one of ``PALETTE``, with
     another dash once the colours repeat."""
-    from web.scene import FINGER_COLORS
-
     out: list[tuple[str, tuple[int, ...] | None]] = []
     for i, name in enumerate(panel.series):
         color, dash = PALETTE[i % len(PALETTE)], DASHES[(i // len(PALETTE)) % len(DASHES)]

@@ -30,27 +30,30 @@ from worker.settings import CommonSettings, common_settings
 log = logging.getLogger("ecplan.worker")
 
 _clients: dict[int, redis.Redis] = {}
+_finishing: dict[int, redis.Redis] = {}
 
 
-def redis_client() -> redis.Redis:
-    """One client per process (the prefork pool forks after the module is imported)."""
+def _process_client(cache: dict[int, redis.Redis], **options: Any) -> redis.Redis:
+    """This process's client of ``cache`` (one per process: the prefork pool forks after
+    the module is imported), made with ``options`` on top of the common ones."""
     pid = os.getpid()
-    client = _clients.get(pid)
+    client = cache.get(pid)
     if client is None:
         client = redis.Redis.from_url(
             common_settings().redis_url,
             decode_responses=True,
             socket_connect_timeout=3,
             socket_timeout=10,
-            health_check_interval=30,
-            retry_on_timeout=True,
+            **options,
         )
-        _clients.clear()
-        _clients[pid] = client
+        cache.clear()
+        cache[pid] = client
     return client
 
 
-_finishing: dict[int, redis.Redis] = {}
+def redis_client() -> redis.Redis:
+    """One client per process."""
+    return _process_client(_clients, health_check_interval=30, retry_on_timeout=True)
 
 
 def finishing_client() -> redis.Redis:
@@ -60,20 +63,11 @@ def finishing_client() -> redis.Redis:
     from redis.backoff import ExponentialBackoff
     from redis.retry import Retry
 
-    pid = os.getpid()
-    client = _finishing.get(pid)
-    if client is None:
-        client = redis.Redis.from_url(
-            common_settings().redis_url,
-            decode_responses=True,
-            socket_connect_timeout=3,
-            socket_timeout=10,
-            retry=Retry(ExponentialBackoff(cap=4.0, base=0.25), 10),
-            retry_on_error=[redis.ConnectionError, redis.TimeoutError],
-        )
-        _finishing.clear()
-        _finishing[pid] = client
-    return client
+    return _process_client(
+        _finishing,
+        retry=Retry(ExponentialBackoff(cap=4.0, base=0.25), 10),
+        retry_on_error=[redis.ConnectionError, redis.TimeoutError],
+    )
 
 
 def _script(r: redis.Redis, src: str) -> Any:

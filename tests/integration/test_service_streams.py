@@ -17,6 +17,8 @@ from worker.cli.service_cmds import free_port
 pytestmark = pytest.mark.timeout(180)
 
 QUEUED = {"scenario": "disk_push_small", "overrides": {"horizon.N": 10}}
+#: what the other requests get while the streams are open (``_open_streams``)
+ANSWERS = {"get": 200, "list": 200, "post": 202, "unknown stream": 404, "bad cursor": 422}
 
 
 async def _open_streams(url: str, job: str, n: int) -> tuple[list[int], list[str], dict]:
@@ -75,13 +77,7 @@ def test_many_event_streams_leave_the_api_answering(tmp_path: Path):
         statuses, first, answers = asyncio.run(_open_streams(s.url, job, 110))
         assert statuses == [200] * 110, [f for f in first if not f.startswith("event")][:2]
         assert first == ["event: state"] * 110
-        assert answers == {
-            "get": 200,
-            "list": 200,
-            "post": 202,
-            "unknown stream": 404,
-            "bad cursor": 422,
-        }, answers
+        assert answers == ANSWERS, answers
 
         # past ECPLAN_MAX_EVENT_STREAMS a new stream is refused, saying why
         port = free_port()
@@ -92,13 +88,7 @@ def test_many_event_streams_leave_the_api_answering(tmp_path: Path):
         refused = [f for f in first if not f.startswith("event:")]
         assert len(refused) == 3
         assert all("ECPLAN_MAX_EVENT_STREAMS = 5" in f for f in refused), refused
-        assert answers == {
-            "get": 200,
-            "list": 200,
-            "post": 202,
-            "unknown stream": 404,
-            "bad cursor": 422,
-        }, answers
+        assert answers == ANSWERS, answers
     finally:
         s.close()
 

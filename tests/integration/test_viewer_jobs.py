@@ -53,9 +53,10 @@ def _options(page: Page) -> list[str]:
 
 
 @contextlib.contextmanager
-def viewer_tab(stack) -> Iterator[tuple[Page, object]]:  # noqa: ANN001
-    """A viewer on the stack's API, one headless Chromium tab on it: (the page, its session)."""
-    viewer = ViewerApp(port=free_port(), api=ApiClient(stack.url))
+def viewer_tab(stack, client=None) -> Iterator[tuple[Page, object]]:  # noqa: ANN001
+    """A viewer on the stack's API (through ``client``, an ApiClient; default a plain one),
+    one headless Chromium tab on it: (the page, its session)."""
+    viewer = ViewerApp(port=free_port(), api=client or ApiClient(stack.url))
     try:
         with sync_playwright() as p:
             b = p.chromium.launch(executable_path=CHROMIUM, args=ARGS)
@@ -235,23 +236,12 @@ def test_a_result_still_loading_does_not_replace_the_job_shown_after_it(stack, a
             time.sleep(4.0)  # a large result's download and validation
             return super().get_result(plan_id)
 
-    viewer = ViewerApp(port=free_port(), api=SlowResults(stack.url))
-    try:
-        with sync_playwright() as p:
-            b = p.chromium.launch(executable_path=CHROMIUM, args=ARGS)
-            page = b.new_page(viewport=VIEWPORT)
-            page.goto(viewer.url)
-            page.get_by_text("Refresh list").wait_for(timeout=30000)
-            wait_for(lambda: len(viewer.sessions) == 1, 10, "the tab's session")
-            session = next(iter(viewer.sessions.values()))
-            session.watch(done)
-            assert loading.wait(30)
-            session.watch(gone)  # what the dropdown and "Show job" call
-            wait_for(lambda: "cancelled" in session.live_md.content, 30, "its state")
-            time.sleep(6.0)  # the first job's result has arrived meanwhile
-            assert session.result is None
-            assert session.title.content == f"### ecplan viewer: job {gone}"
-            assert session.report_md.content == "no plan loaded"
-            b.close()
-    finally:
-        viewer.stop()
+    with viewer_tab(stack, SlowResults(stack.url)) as (_page, session):
+        session.watch(done)
+        assert loading.wait(30)
+        session.watch(gone)  # what the dropdown and "Show job" call
+        wait_for(lambda: "cancelled" in session.live_md.content, 30, "its state")
+        time.sleep(6.0)  # the first job's result has arrived meanwhile
+        assert session.result is None
+        assert session.title.content == f"### ecplan viewer: job {gone}"
+        assert session.report_md.content == "no plan loaded"

@@ -492,7 +492,6 @@ def test_a_solve_that_ends_while_redis_restarts_is_recorded_once_it_is_back(tmp_
     """The result and outcome of a finished solve are written through a client that waits
     out a Redis restart: the solve had been thrown away (ConnectionError), and the reaper
     ran the whole job again, a delivery used up."""
-    import socket
     import subprocess
     import threading
 
@@ -501,22 +500,16 @@ def test_a_solve_that_ends_while_redis_restarts_is_recorded_once_it_is_back(tmp_
 
     from service.config import ApiSettings
     from service.main import create_app
+    from worker.cli.procs import wait_until
+    from worker.cli.service_cmds import free_port, redis_argv
     from worker.planning import solve as planning_solve
 
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        port = sock.getsockname()[1]
-    argv = ["redis-server", "--port", str(port), "--bind", "127.0.0.1", "--save", "",
-            "--appendonly", "no", "--dir", str(tmp_path)]  # fmt: skip
+    port = free_port()
+    argv = redis_argv("redis-server", port, tmp_path, persist=False)
     server = subprocess.Popen(argv, stdout=subprocess.DEVNULL)
     url = f"redis://127.0.0.1:{port}/0"
     direct = redis_py.Redis.from_url(url, decode_responses=True)
-    for _ in range(100):
-        try:
-            direct.ping()
-            break
-        except redis_py.ConnectionError:
-            time.sleep(0.05)
+    wait_until(direct.ping, 5, "redis", [server])
     s = CommonSettings(redis_url=url, stale_after_s=60.0, heartbeat_s=0.2)
     monkeypatch.setattr(tasks, "common_settings", lambda: s)
     tasks._clients.clear()

@@ -98,6 +98,27 @@ def _boolean_fields(cls: type[BaseModel]) -> tuple[str, ...]:
     )
 
 
+@functools.cache
+def _lax_rules(cls: type[BaseModel]) -> tuple[tuple[str, Callable[[Any], bool], str], ...]:
+    """(field, what is of the wrong kind for it, what it wants) of each lax conversion
+    ``Model._no_lax_conversions`` refuses, worked out once per model: booleans first, then
+    booleans where numbers belong, then strings where no string belongs."""
+    booleans = _boolean_fields(cls)
+    texts = set(_numeric_fields(cls)) - set(_stringless_fields(cls))
+
+    def want(name: str) -> str:
+        if name in booleans:
+            return "true or false"
+        return "a number or a string" if name in texts else "a number"
+
+    stringless = [n for n in _stringless_fields(cls) if n not in booleans]
+    return (
+        *((n, _is_not_bool, want(n)) for n in booleans),
+        *((n, _is_bool, want(n)) for n in _numeric_fields(cls)),
+        *((n, _is_text, want(n)) for n in stringless),
+    )
+
+
 def _admits(annotation: Any, kind: type) -> bool:
     """Whether a field's type takes values of ``kind`` (bool or str) anywhere: that type,
     a Literal of such values, a union with one, Any, a model (its own fields decide)."""
@@ -161,27 +182,14 @@ class Model(BaseModel):
         if not isinstance(data, dict):
             return data
         out = None
-        booleans = _boolean_fields(cls)
-        texts = set(_numeric_fields(cls)) - set(_stringless_fields(cls))
-        rules = (
-            (booleans, _is_not_bool),
-            (_numeric_fields(cls), _is_bool),
-            (tuple(n for n in _stringless_fields(cls) if n not in booleans), _is_text),
-        )
-        for fields, wrong in rules:
-            for name in fields:
-                value = (out or data).get(name)
-                if value is None or isinstance(value, JsonMismatch):
-                    continue
-                want = (
-                    "true or false"
-                    if name in booleans
-                    else ("a number or a string" if name in texts else "a number")
-                )
-                fixed = _mismatch(value, wrong, want)
-                if fixed is not value:
-                    out = dict(data) if out is None else out
-                    out[name] = fixed
+        for name, wrong, want in _lax_rules(cls):
+            value = (out or data).get(name)
+            if value is None or isinstance(value, JsonMismatch):
+                continue
+            fixed = _mismatch(value, wrong, want)
+            if fixed is not value:
+                out = dict(data) if out is None else out
+                out[name] = fixed
         return data if out is None else out
 
 
