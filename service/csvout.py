@@ -2,8 +2,10 @@
 u) sit on the row of the knot they belong to as ``PlanResult.sample_contact`` holds them:
 the interval's start under the penalty model ([t_k, t_{k+1}): its midpoint's), its end
 under time stepping ((t_k, t_{k+1}]: the impulse λ_{k+1}, the gap at q_{k+1}, u = Δv/h of
-v_{k+1}; they had sat a row early, beside the knot before the contact they describe). Numbers
-are written as in the result JSON: NaN and the infinities as "NaN", "Infinity", "-Infinity"."""
+v_{k+1}; they had sat a row early, beside the knot before the contact they describe). A knot
+with no interval (the last under the penalty model, the first under time stepping) has an
+empty cell there. Numbers are written as in the result JSON: NaN and the infinities as
+"NaN", "Infinity", "-Infinity"."""
 
 from __future__ import annotations
 

@@ -9,6 +9,7 @@ from celery import Celery
 from fastapi import Depends, HTTPException, Path, Request, status
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 
+from service.broker import BrokerProbe
 from service.config import ApiSettings
 from service.store import JobStore, owner_of
 from worker import jobs
@@ -26,9 +27,15 @@ def get_celery(request: Request) -> Celery:
     return request.app.state.celery
 
 
+def get_broker(request: Request) -> BrokerProbe | None:
+    """The probe of a broker apart from the job store (None: the broker is the store)."""
+    return getattr(request.app.state, "broker", None)
+
+
 SettingsDep = Annotated[ApiSettings, Depends(get_settings)]
 StoreDep = Annotated[JobStore, Depends(get_store)]
 CeleryDep = Annotated[Celery, Depends(get_celery)]
+BrokerDep = Annotated[BrokerProbe | None, Depends(get_broker)]
 
 _bearer = HTTPBearer(auto_error=False, description="One of the keys in ECPLAN_API_KEYS.")
 

@@ -14,6 +14,7 @@ from redis.exceptions import ConnectionError as RedisConnectionError
 
 from service import errors
 from service.body import BodyLimit
+from service.broker import BrokerProbe
 from service.config import ApiSettings, api_settings
 from service.methods import HeadAsGet
 from service.routers import health, plans, scenarios
@@ -58,12 +59,15 @@ def create_app(settings: ApiSettings | None = None) -> FastAPI:
         app.state.settings = settings
         app.state.store = JobStore(r, settings, events=events)
         app.state.celery = make_celery(settings)
+        app.state.broker = BrokerProbe.for_settings(settings)
         app.state.event_streams = 0
         try:
             yield
         finally:
             await r.aclose()
             await events.aclose()
+            if app.state.broker is not None:
+                await app.state.broker.aclose()
 
     app = FastAPI(
         title="ecplan",

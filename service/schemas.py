@@ -95,6 +95,11 @@ class JobSummary(BaseModel):
     id: str
     state: State
     scenario_name: str
+    overrides: dict[str, Any] = Field(
+        default_factory=dict,
+        description="The submission's overrides as given (none: {}): what tells this job "
+        "from others of the same scenario.",
+    )
     created_at: datetime
     started_at: datetime | None = None
     finished_at: datetime | None = None
@@ -155,6 +160,7 @@ def summary(rec: dict[str, Any]) -> JobSummary:
         id=rec["id"],
         state=rec["state"],
         scenario_name=rec.get("scenario_name", ""),
+        overrides=rec.get("overrides") or {},
         created_at=_ts(rec["created_at"]),
         started_at=_ts(rec.get("started_at")),
         finished_at=_ts(rec.get("finished_at")),

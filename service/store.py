@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import hashlib
+import json
 import re
 import uuid
 from pathlib import Path
@@ -50,6 +51,7 @@ class JobStore:
         time_limit_s: float,
         estimated_variables: int,
         job_id: str | None = None,
+        overrides: dict[str, Any] | None = None,
     ) -> dict[str, Any]:
         job_id = job_id or uuid.uuid4().hex
         fields = {
@@ -58,6 +60,8 @@ class JobStore:
             "time_limit_s": time_limit_s,
             "estimated_variables": estimated_variables,
         }
+        if overrides:  # as submitted: what tells this job from others of its scenario
+            fields["overrides"] = json.dumps(overrides)  # a bound may be Infinity
         flat: list[Any] = [x for kv in fields.items() for x in kv]
         await self._create(
             keys=[jobs.job_key(job_id), jobs.events_key(job_id), jobs.owner_index(owner)],
@@ -132,15 +136,16 @@ class JobStore:
             ],
         )
 
-    async def fail_queued(self, job_id: str, error: str) -> None:
+    async def fail_queued(self, job_id: str, owner: str, error: str) -> None:
         await self._fail_queued(
-            keys=[jobs.job_key(job_id), jobs.events_key(job_id)],
+            keys=[jobs.job_key(job_id), jobs.events_key(job_id), jobs.owner_index(owner)],
             args=[
                 jobs.now(),
                 error,
                 self.s.stream_maxlen,
                 jobs.state_event(jobs.FAILED),
                 jobs.dumps({"state": jobs.FAILED, "report": None, "error": error}),
+                job_id,
             ],
         )
 

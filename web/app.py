@@ -13,7 +13,7 @@ import numpy as np
 import viser
 import viser.uplot as uplot
 
-from web.client import FINAL_STATES, ApiClient, ApiError, trajectory_of
+from web.client import FINAL_STATES, ApiClient, ApiError, overrides_text, trajectory_of
 from web.draw import SceneDrawer, set_camera
 from web.plots import Panel, paper_panels, series_styles, with_time_marker
 from web.report import live_markdown, report_markdown
@@ -324,6 +324,8 @@ class Session:
                 if isinstance(sc, dict)
                 else ""
             )
+            variant = overrides_text(p.get("overrides"))
+            sc = f"{sc} ({variant})" if variant else sc
             options.append(f"{pid} | {sc} | {p.get('state', '?')}")
         with self.lock:
             self._job_options = options

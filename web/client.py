@@ -31,6 +31,22 @@ class SseEvent:
     id: str | None = None
 
 
+OVERRIDES_SHOWN = 60  # characters of a job's overrides in a one-line label
+
+
+def overrides_text(overrides: Any, limit: int = OVERRIDES_SHOWN) -> str:
+    """A job's overrides (``JobSummary.overrides``) on one line, ``key=value, ...`` with
+    the values as JSON, cut to ``limit`` characters: what tells variants of one scenario
+    apart in a list of jobs. '' for none (or an older server's summary without them)."""
+    if not isinstance(overrides, dict) or not overrides:
+        return ""
+    text = ", ".join(
+        f"{k}={json.dumps(v, separators=(',', ':'), ensure_ascii=False)}"
+        for k, v in overrides.items()
+    )
+    return text if len(text) <= limit else text[: limit - 1] + "…"
+
+
 SEGMENT = re.compile(r"^[A-Za-z0-9_.-]{1,64}$")  # job ids (hex) and scenario names
 
 

@@ -268,7 +268,7 @@ def decode_record(raw: dict[Any, Any]) -> dict[str, Any]:
         k = k.decode() if isinstance(k, bytes) else k
         v = v.decode() if isinstance(v, bytes) else v
         rec[k] = v
-    for k in ("progress", "report", "limits"):
+    for k in ("progress", "report", "limits", "overrides"):
         if rec.get(k):
             rec[k] = json.loads(rec[k])
     for k in ("created_at", "started_at", "finished_at", "heartbeat", "time_limit_s"):
@@ -279,11 +279,14 @@ def decode_record(raw: dict[Any, Any]) -> dict[str, Any]:
     return rec
 
 
-# KEYS: job, events. ARGV: now, error, maxlen, state-event data, final data.
-# A job that could not be queued (broker down) fails at once.
+# KEYS: job, events, owner index. ARGV: now, error, maxlen, state-event data, final data,
+# job id. A job that could not be queued (broker down) fails at once and leaves its owner's
+# listing: the client got a 503 and no job id, so it is nobody's job to see. The failed
+# record stays, so that a message that did reach the broker is not run.
 FAIL_QUEUED = f"""
 if redis.call('HGET', KEYS[1], 'state') ~= 'queued' then return 0 end
 redis.call('HSET', KEYS[1], 'state', 'failed', 'finished_at', ARGV[1], 'error', ARGV[2])
+redis.call('ZREM', KEYS[3], ARGV[6])
 {_XADD % (3, "'state'", "ARGV[4]")}
 {_XADD % (3, "'final'", "ARGV[5]")}
 return 1

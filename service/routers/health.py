@@ -8,7 +8,7 @@ from fastapi import APIRouter
 from kombu.exceptions import OperationalError as BrokerError
 from redis.exceptions import ConnectionError as RedisConnectionError
 
-from service.deps import CeleryDep, SettingsDep, StoreDep
+from service.deps import BrokerDep, CeleryDep, SettingsDep, StoreDep
 from service.errors import ServiceUnavailable
 from service.schemas import Readiness, error
 
@@ -43,8 +43,12 @@ async def healthz() -> dict[str, str]:
         )
     },
 )
-async def readyz(store: StoreDep, celery: CeleryDep, settings: SettingsDep) -> Readiness:
+async def readyz(
+    store: StoreDep, celery: CeleryDep, broker: BrokerDep, settings: SettingsDep
+) -> Readiness:
     await store.ping()  # a RedisError becomes 503
+    if broker is not None:  # at once: Celery's ping had waited ~12 s for a broker down
+        await broker.check()
 
     replies = await anyio.to_thread.run_sync(ping_workers, celery, settings.worker_ping_timeout_s)
     workers = sorted(name for reply in replies for name in reply)

@@ -19,7 +19,7 @@ from redis.exceptions import RedisError
 
 from service.config import ApiSettings
 from service.csvout import result_csv
-from service.deps import CeleryDep, JobDep, OwnerDep, SettingsDep, StoreDep
+from service.deps import BrokerDep, CeleryDep, JobDep, OwnerDep, SettingsDep, StoreDep
 from service.errors import ServiceUnavailable, invalid
 from service.limits import estimate_variables
 from service.schemas import (
@@ -151,6 +151,7 @@ async def submit(
     settings: SettingsDep,
     store: StoreDep,
     celery: CeleryDep,
+    broker: BrokerDep,
     owner: OwnerDep,
     idempotency_key: Annotated[
         str | None,
@@ -191,10 +192,18 @@ async def submit(
 
     time_limit = min(body.time_limit_s or settings.time_limit_default_s, settings.time_limit_max_s)
     try:
+        if broker is not None:  # a broker of its own that is down: 503 before any record
+            await broker.check()
         rec = await store.create(
-            owner, json.dumps(data), sc.name, time_limit, estimate_variables(sc), job_id=job_id
+            owner,
+            json.dumps(data),
+            sc.name,
+            time_limit,
+            estimate_variables(sc),
+            job_id=job_id,
+            overrides=body.overrides,
         )
-    except RedisError:
+    except (RedisError, ServiceUnavailable):
         if idempotency_key is not None:
             await _quietly(store.release_idempotency(owner, idempotency_key))
         raise
@@ -203,7 +212,7 @@ async def submit(
             partial(send_solve, celery, job_id, time_limit, settings, task_id=job_id, retry=False)
         )
     except Exception as exc:
-        await _quietly(store.fail_queued(job_id, f"could not queue the job: {exc}"))
+        await _quietly(store.fail_queued(job_id, owner, f"could not queue the job: {exc}"))
         if idempotency_key is not None:
             await _quietly(store.release_idempotency(owner, idempotency_key))
         raise ServiceUnavailable(

@@ -24,6 +24,8 @@ from worker.cli.service_cmds import free_port  # noqa: E402
 pytestmark = pytest.mark.timeout(180)
 
 TINY = {"scenario": "disk_push_small", "overrides": {"horizon.N": 10}}
+# how the dropdown names a TINY job: its overrides tell it from the bundled scenario's jobs
+TINY_LABEL = "disk_push_small (horizon.N=10)"
 
 
 def _submit(api, body: dict) -> str:
@@ -79,7 +81,7 @@ def test_refresh_list_and_pick_a_job_from_the_dropdown(stack, api, until):
         # placeholder: the dropdown's value rests on it, so that even the only job listed
         # can be chosen (choosing fires only when the value changes).
         options = _options(page)
-        assert options[:2] == ["(choose a job)", f"{first} | disk_push_small | succeeded"]
+        assert options[:2] == ["(choose a job)", f"{first} | {TINY_LABEL} | succeeded"]
         assert session.job_dropdown.value == "(choose a job)"
 
         # Nothing to export yet: the viewer says so instead of failing.
@@ -94,13 +96,13 @@ def test_refresh_list_and_pick_a_job_from_the_dropdown(stack, api, until):
         wait_for(lambda: session.job_dropdown.options[1].startswith(second), 10, "new list")
         options = _options(page)
         assert options[0] == "(choose a job)"
-        assert options[1].startswith(f"{second} | disk_push_small | ")
-        assert options[2] == f"{first} | disk_push_small | succeeded"
+        assert options[1].startswith(f"{second} | {TINY_LABEL} | ")
+        assert options[2] == f"{first} | {TINY_LABEL} | succeeded"
         assert session.plan_id is None, "refreshing the list must not open a job"
 
         # Choosing the first job in the dropdown shows it: live panel, then its plan.
         _dropdown(page).click()
-        page.get_by_role("option", name=f"{first} | disk_push_small | succeeded").click()
+        page.get_by_role("option", name=f"{first} | {TINY_LABEL} | succeeded").click()
         wait_for(lambda: session.plan_id == first, 10, "the chosen job")
         page.get_by_text("Checks: all passed").wait_for(timeout=60000)
         text = page.inner_text("body").replace("`", "")
@@ -109,7 +111,7 @@ def test_refresh_list_and_pick_a_job_from_the_dropdown(stack, api, until):
         # The dropdown names the job shown, also after another refresh.
         page.get_by_role("button", name="Refresh list").click()
         time.sleep(0.5)
-        assert session.job_dropdown.value == f"{first} | disk_push_small | succeeded"
+        assert session.job_dropdown.value == f"{first} | {TINY_LABEL} | succeeded"
         assert _dropdown(page).input_value() == session.job_dropdown.value
 
         # A job opened by id: the dropdown follows, so the first job can be chosen again.
@@ -118,7 +120,7 @@ def test_refresh_list_and_pick_a_job_from_the_dropdown(stack, api, until):
         wait_for(lambda: session.plan_id == second, 10, "job 2 opened by id")
         wait_for(lambda: session.job_dropdown.value.startswith(second), 10, "dropdown at job 2")
         _dropdown(page).click()
-        page.get_by_role("option", name=f"{first} | disk_push_small | succeeded").click()
+        page.get_by_role("option", name=f"{first} | {TINY_LABEL} | succeeded").click()
         wait_for(lambda: session.plan_id == first, 10, "the first job again")
 
 

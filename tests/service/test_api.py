@@ -303,6 +303,22 @@ def test_list_paginated(client):
     assert [i["id"] for i in last["items"]] == [ids[0]] and last["next"] is None
 
 
+def test_a_job_lists_the_overrides_it_was_submitted_with(client):
+    """Jobs of one scenario with different overrides had been listed alike (the viewer's
+    dropdown could not tell variants apart)."""
+    bounds = {
+        "scenario": "disk_push_small",
+        "overrides": {"horizon.N": 12, "solver.ipopt": {"tol": 1e-7}},
+    }
+    a = client.post("/v1/plans", json=SMALL).json()
+    b = client.post("/v1/plans", json=bounds).json()
+    c = client.post("/v1/plans", json={"scenario": "disk_push_small"}).json()
+    assert a["overrides"] == {"horizon.N": 10} and c["overrides"] == {}
+    listed = {i["id"]: i["overrides"] for i in client.get("/v1/plans").json()["items"]}
+    assert listed == {a["id"]: {"horizon.N": 10}, b["id"]: bounds["overrides"], c["id"]: {}}
+    assert client.get(f"/v1/plans/{b['id']}").json()["overrides"] == bounds["overrides"]
+
+
 def test_expired_jobs_leave_the_total_and_the_pages(client, r):
     """The owner index kept expired jobs: the total counted them and pages came up short
     (total 258 with 1 item of 5 and a next link)."""
@@ -595,22 +611,50 @@ def test_a_job_that_changes_state_while_a_filtered_page_is_read_is_left_out(clie
 def test_a_submission_with_the_broker_down_is_a_quick_503_that_queues_nothing(make_client, r):
     """Celery's result backend sat on the broker's URL: with the broker down a submission
     waited ~19 s for its reconnects, and the 503 said "The Celery application must be
-    restarted" (it need not be). There is no result backend now."""
+    restarted" (it need not be). Without it, kombu's connection retries still took ~6 s,
+    and the refused job stayed in the listing as failed; /readyz took ~12 s."""
     import time
 
     with socket.socket() as s:  # a port nothing listens on
         s.bind(("127.0.0.1", 0))
         dead = s.getsockname()[1]
     client = make_client(broker_url=f"redis://127.0.0.1:{dead}/0")
+    for _ in range(2):  # the same key may be tried again once the broker is back
+        t0 = time.monotonic()
+        resp = client.post("/v1/plans", json=SMALL, headers={"Idempotency-Key": "k1"})
+        took = time.monotonic() - t0
+        assert resp.status_code == 503 and resp.headers["retry-after"] == "5"
+        assert "cannot reach the broker" in resp.json()["detail"]
+        assert "result store" not in resp.json()["detail"]
+        assert took < 2, took
+    assert [k for k in r.keys("ecplan:job:*") if r.type(k) == "hash"] == []  # no record
+    page = client.get("/v1/plans").json()
+    assert page["items"] == [] and page["total"] == 0, page
     t0 = time.monotonic()
+    resp = client.get("/readyz")
+    assert resp.status_code == 503 and "cannot reach the broker" in resp.json()["detail"]
+    assert time.monotonic() - t0 < 2
+    # a scenario that is wrong is still told so, broker or not
+    bad = client.post("/v1/plans", json={"scenario": "disk_push_small", "overrides": {"x": 1}})
+    assert bad.status_code == 422
+
+
+def test_a_job_the_broker_refuses_after_its_record_leaves_the_listing(client, r, monkeypatch):
+    """The broker answered the probe and then refused the message: the job's record stays
+    failed (a message that did reach it is not run), but the client got a 503 and no job
+    id, and the job had stayed in the listing as failed."""
+    from service.routers import plans
+
+    def refuse(*_a, **_kw):
+        raise ConnectionError("gone meanwhile")
+
+    monkeypatch.setattr(plans, "send_solve", refuse)
     resp = client.post("/v1/plans", json=SMALL)
-    took = time.monotonic() - t0
-    assert resp.status_code == 503 and resp.headers["retry-after"] == "5"
-    assert "cannot reach the broker" in resp.json()["detail"]
-    assert "result store" not in resp.json()["detail"]
-    assert took < 15, took
+    assert resp.status_code == 503 and "gone meanwhile" in resp.json()["detail"]
     (job,) = [k for k in r.keys("ecplan:job:*") if r.type(k) == "hash"]
     assert r.hget(job, "state") == "failed"
+    page = client.get("/v1/plans").json()
+    assert page["items"] == [] and page["total"] == 0, page
 
 
 def test_a_browser_may_read_the_headers_the_api_documents(client):

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from web.client import ApiClient, ApiError
+from web.client import ApiClient, ApiError, overrides_text
 
 
 @pytest.mark.parametrize("typed", ["x/result", "nope/../x", "..", "a?b=1", "a#b", "", "a" * 65])
@@ -39,3 +39,12 @@ def test_an_event_stream_that_cannot_be_reached_again_is_lost_not_ended():
     job = "0" * 32
     with pytest.raises(ApiError, match=f"lost the events of job {job}: 3 reconnections failed"):
         list(api.events(job, retry_s=0.01, max_retries=3))
+
+
+def test_overrides_text_names_a_variant_on_one_line():
+    assert overrides_text({}) == "" and overrides_text(None) == ""
+    assert overrides_text({"horizon.N": 40, "objects.0.name": "é"}) == (
+        'horizon.N=40, objects.0.name="é"'
+    )
+    long = overrides_text({"cost": [{"kind": "acceleration", "weight": 1.0}] * 5}, limit=30)
+    assert len(long) == 30 and long.endswith("…") and long.startswith('cost=[{"kind"')

@@ -1,0 +1,52 @@
+"""A quick reachability check of a broker apart from the job store (``ECPLAN_BROKER_URL``).
+
+kombu sends through redis-py's default connection retries (three, with backoff): with that
+broker down a submission's 503 had taken ~6 s and ``/readyz``'s ~12 s (its ping, tried
+twice). A client of its own with no retries and a short connect timeout answers in
+milliseconds, before anything is written: a submission refused for the broker leaves no job
+record. Where the broker is the job store's Redis, that Redis's own errors say it.
+"""
+
+from __future__ import annotations
+
+from redis.asyncio import Redis
+from redis.asyncio.retry import Retry
+from redis.backoff import NoBackoff
+from redis.exceptions import RedisError
+
+from service.errors import ServiceUnavailable
+from worker.settings import CommonSettings
+
+PROBED_SCHEMES = ("redis://", "rediss://", "unix://")
+CONNECT_TIMEOUT_S = 1.0
+
+
+class BrokerProbe:
+    def __init__(self, url: str) -> None:
+        self.url = url
+        self.r = Redis.from_url(
+            url,
+            socket_connect_timeout=CONNECT_TIMEOUT_S,
+            socket_timeout=2 * CONNECT_TIMEOUT_S,
+            retry=Retry(NoBackoff(), 0),
+        )
+
+    @classmethod
+    def for_settings(cls, settings: CommonSettings) -> BrokerProbe | None:
+        """A probe of the settings' broker if it is a Redis apart from the job store's."""
+        url = settings.broker_url
+        if not url or url == settings.redis_url or not url.startswith(PROBED_SCHEMES):
+            return None
+        return cls(url)
+
+    async def check(self) -> None:
+        """ServiceUnavailable (503) if the broker does not answer a PING."""
+        try:
+            await self.r.ping()
+        except (RedisError, OSError) as exc:
+            raise ServiceUnavailable(
+                f"task queue unavailable: cannot reach the broker ({type(exc).__name__}: {exc})"
+            ) from exc
+
+    async def aclose(self) -> None:
+        await self.r.aclose()
