@@ -539,8 +539,13 @@ def test_no_lax_conversion_of_strings_numbers_and_booleans():
     assert _errors(_set("task.terminal.zero_velocity", 1)) == [
         "task.terminal.zero_velocity must be true or false, not the number 1"
     ]
+    # what each IPOPT option takes: a real one no string (the message had said "or a string")
     assert _errors(_set("solver.ipopt", {"tol": True})) == [
-        "solver.ipopt.tol must be a finite number or a string (got true)"
+        "solver.ipopt.tol must be a finite number, not the boolean true"
+    ]
+    assert _errors(_set("solver.cold_ipopt", {"max_iter": False, "mu_strategy": True})) == [
+        "solver.cold_ipopt.max_iter must be an integer, not the boolean false",
+        "solver.cold_ipopt.mu_strategy must be a string, not the boolean true",
     ]
     # a union's members are named once, at the value's own path (not at .int, .list[int])
     assert _errors(_set("solver.refine_from_N", "40")) == [
@@ -727,6 +732,28 @@ def test_an_empty_override_key_is_named():
         assert exc.value.errors[0]["message"] == (
             f"override {key!r}: an empty key, or an empty part of a dotted one"
         )
+
+
+def test_a_lone_surrogate_is_named_where_it_is():
+    """JSON's "\\ud800" (a lone UTF-16 surrogate) as an override key, or in a name, had been
+    pydantic's "unable to parse raw data as a unicode string", the key at $."""
+    with pytest.raises(ScenarioError) as exc:
+        load_scenario("disk_push_small", {"horizon.\ud800": 5})
+    assert exc.value.errors == [
+        {
+            "path": "horizon.\\ud800",
+            "message": "override 'horizon.\\ud800': the key holds a lone UTF-16 surrogate",
+        }
+    ]
+    with pytest.raises(ScenarioError) as exc:
+        load_scenario("disk_push_small", {"objects.0.name": "a\udc00"})
+    assert exc.value.errors == [
+        {
+            "path": "objects[0].name",
+            "message": "objects[0].name must be Unicode text: it (or a key in it) holds a "
+            "lone UTF-16 surrogate",
+        }
+    ]
 
 
 def test_pair_mistakes_say_what_is_wrong_and_gravity_is_bounded():

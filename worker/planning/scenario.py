@@ -33,6 +33,7 @@ from pydantic.fields import FieldInfo
 from pydantic_core import PydanticCustomError
 
 from worker.planning.ipopt_options import option_problems
+from worker.planning.ipopt_options import table as ipopt_table
 
 SCHEMA_VERSION = 1
 USER_INPUT = "user_input"  # validation context key set by parse_scenario
@@ -61,8 +62,10 @@ class JsonMismatch:
 
     KINDS: ClassVar[dict[type, str]] = {bool: "the boolean", str: "the string"}
 
-    def __init__(self, value: Any, want: str) -> None:
-        self.value, self.want = value, want
+    def __init__(self, value: Any, want: str, precise: bool = False) -> None:
+        # precise: ``want`` is what this value's own key takes (an IPOPT option's type),
+        # more than the union of what its field's values may be
+        self.value, self.want, self.precise = value, want, precise
 
     def __repr__(self) -> str:
         return json.dumps(self.value)
@@ -106,9 +109,11 @@ def _lax_rules(cls: type[BaseModel]) -> tuple[tuple[str, Callable[[Any], bool], 
     booleans = _boolean_fields(cls)
     texts = set(_numeric_fields(cls)) - set(_stringless_fields(cls))
 
-    def want(name: str) -> str:
+    def want(name: str) -> str | Callable[[str], str]:
         if name in booleans:
             return "true or false"
+        if get_origin(cls.model_fields[name].annotation) is dict and name.endswith("ipopt"):
+            return _ipopt_want  # what each option takes: a real one no string
         return "a number or a string" if name in texts else "a number"
 
     stringless = [n for n in _stringless_fields(cls) if n not in booleans]
@@ -132,18 +137,33 @@ def _admits(annotation: Any, kind: type) -> bool:
     return any(_admits(a, kind) for a in args if not isinstance(a, FieldInfo))
 
 
-def _mismatch(value: Any, wrong: Callable[[Any], bool], want: str, depth: int = 0) -> Any:
+def _ipopt_want(option: str) -> str:
+    """What an IPOPT option's value must be, by the option's type."""
+    spec = ipopt_table().get(option)
+    if spec is None:
+        return "a number or a string"  # not an option: option_problems says so
+    return {"real": "a finite number", "integer": "an integer"}.get(spec["type"], "a string")
+
+
+def _mismatch(
+    value: Any, wrong: Callable[[Any], bool], want: str | Callable[[str], str], depth: int = 0
+) -> Any:
     """``value`` with every part ``wrong`` says is of the wrong kind wrapped in a
     ``JsonMismatch``: the value itself, the items of a list (and of its lists: polygon and
-    waypoint points), the values of an object."""
+    waypoint points), the values of an object (``want`` may then depend on the key)."""
     if wrong(value):
-        return JsonMismatch(value, want)
+        return JsonMismatch(value, want if isinstance(want, str) else "an object")
     if isinstance(value, list | tuple) and depth < 3:
         fixed = [_mismatch(v, wrong, want, depth + 1) for v in value]
         if any(a is not b for a, b in zip(fixed, value, strict=True)):
             return fixed
     if isinstance(value, dict) and depth == 0 and any(wrong(v) for v in value.values()):
-        return {k: JsonMismatch(v, want) if wrong(v) else v for k, v in value.items()}
+        return {
+            k: (JsonMismatch(v, want) if isinstance(want, str) else JsonMismatch(v, want(k), True))
+            if wrong(v)
+            else v
+            for k, v in value.items()
+        }
     return value
 
 
@@ -2034,6 +2054,8 @@ def merge_union_errors(errors: list[dict[str, Any]]) -> list[dict[str, Any]]:
             got = repr(err.get("input"))
         got = got if len(got) <= 40 else got[:37] + "..."
         msg = f"must be {' or '.join(kinds)} (got {got})"
+        if isinstance(err.get("input"), JsonMismatch) and err["input"].precise:  # option's type
+            msg = err["input"].message()
         out.append({**err, "loc": loc[:-1], "msg": msg, "type": "union"})
     return out
 
@@ -2049,6 +2071,8 @@ def format_errors(exc: ValidationError) -> list[dict[str, str]]:
             msg = msg[len("Value error, ") :]
         if isinstance(err.get("input"), JsonMismatch) and err["type"] != "union":
             msg = err["input"].message()
+        if err["type"] == "string_unicode":  # pydantic: "unable to parse raw data as ..."
+            msg = "must be Unicode text: it (or a key in it) holds a lone UTF-16 surrogate"
         if err["type"] == "cross_reference":
             for part in msg.split(PROBLEM_SEPARATOR):
                 out.append({"path": part.split(" ", 1)[0], "message": part})
@@ -2098,6 +2122,14 @@ def _replaces(old: Any, value: Any) -> bool:
     return any(tag in value and tag in old and value[tag] != old[tag] for tag in ("kind", "type"))
 
 
+def _is_unicode(text: str) -> bool:
+    try:
+        text.encode()
+    except UnicodeEncodeError:
+        return False
+    return True
+
+
 def merge_overrides(base: dict[str, Any], overrides: dict[str, Any]) -> dict[str, Any]:
     """Deep-merge ``overrides`` into a copy of ``base``: objects merge, except an empty
     one or one of another ``kind`` or ``type`` (``_replaces``), and everything else
@@ -2110,6 +2142,9 @@ def merge_overrides(base: dict[str, Any], overrides: dict[str, Any]) -> dict[str
         # "objects[0].mass", as the error messages write paths, is "objects.0.mass"
         key = re.sub(r"\[(\d+)\]", r".\1", given) if "[" in given else given
         *path, last = key.split(".")
+        if not _is_unicode(key):  # JSON's "\ud800": no field's name, nor printable as one
+            msg = f"override {ascii(key)}: the key holds a lone UTF-16 surrogate"
+            raise ScenarioError([{"path": ascii(key)[1:-1], "message": msg}])
         if "" in (*path, last):  # "" or "a..b": no field is named so
             msg = f"override {key!r}: an empty key, or an empty part of a dotted one"
             raise ScenarioError([{"path": key or "$", "message": msg}])
