@@ -110,6 +110,12 @@ class JobStatus(JobSummary):
     time_limit_s: float
     estimated_variables: int = 0
     deliveries: int = Field(0, description="How many times a worker started this job.")
+    released: bool = Field(
+        False,
+        description="A running job that no worker runs just now: the one that ran it died or "
+        "gave it back (stopped), and it waits in the queue for another delivery, which starts "
+        "it again from scratch.",
+    )
     cancel_requested: bool = False
     progress: Progress | None = None
     report: SolveReport | None = None
@@ -174,6 +180,8 @@ def status(rec: dict[str, Any]) -> JobStatus:
         time_limit_s=float(rec.get("time_limit_s") or 0),
         estimated_variables=int(rec.get("estimated_variables") or 0),
         deliveries=int(rec.get("deliveries") or 0),
+        # the worker's name cleared by RECLAIM, RELEASE_LOST or GIVE_BACK (worker.jobs)
+        released=rec.get("state") == "running" and rec.get("worker") == "",
         cancel_requested=bool(rec.get("cancel_requested_at")),
         progress=rec.get("progress") or None,
         report=rec.get("report") or None,

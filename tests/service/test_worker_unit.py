@@ -177,11 +177,16 @@ def test_reaper_requeues_stale_running_job(client, r, settings, monkeypatch):
     sent = []
     monkeypatch.setattr(tasks, "send_solve", lambda app, job_id, tl, s: sent.append(job_id))
     job_id = client.post("/v1/plans", json=SMALL).json()["id"]
+    assert client.get(f"/v1/plans/{job_id}").json()["released"] is False  # queued
     start(r, job_id, settings, "dead@x")
     assert tasks.reap_once(settings) == []  # heartbeat fresh
+    assert client.get(f"/v1/plans/{job_id}").json()["released"] is False  # running
     r.hset(jobs.job_key(job_id), "heartbeat", jobs.now() - 10)
     assert tasks.reap_once(settings) == [job_id] and sent == [job_id]
     assert r.hget(jobs.job_key(job_id), "worker") == ""
+    # it had read as running, as if a worker ran it, while it waited in the queue
+    st = client.get(f"/v1/plans/{job_id}").json()
+    assert st["state"] == "running" and st["released"] is True
     assert tasks.reap_once(settings) == []  # released once, not re-sent every pass
     # nor once its stale time has passed again while it waits for a worker: the copies had
     # piled up in the queue, one a stale time, and ran the job again later
@@ -191,6 +196,7 @@ def test_reaper_requeues_stale_running_job(client, r, settings, monkeypatch):
     r.hset(jobs.job_key(job_id), "heartbeat", jobs.now() - settings.visibility_timeout - 1)
     assert tasks.reap_once(settings) == [job_id] and sent == [job_id, job_id]
     assert start(r, job_id, settings, "new@x") == ["running", 2]
+    assert client.get(f"/v1/plans/{job_id}").json()["released"] is False
 
 
 def test_a_job_celerys_hard_limit_killed_fails_at_once_saying_so(client, r, settings):
