@@ -3,11 +3,13 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import math
 import os
 import platform
 import re
+import signal
 import subprocess
 import sys
 import tempfile
@@ -240,6 +242,31 @@ def stop_on_sigterm() -> None:
     signal.signal(signal.SIGTERM, _exit)
 
 
+def session_members(sid: int) -> list[int]:
+    """The live processes of session ``sid`` (from /proc; Linux): zombies, dead and waiting
+    for their parent, are left out."""
+    out = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except (OSError, IndexError):
+            continue  # gone meanwhile
+        if len(fields) > 3 and int(fields[3]) == sid and fields[0] not in ("Z", "X"):
+            out.append(int(stat.parent.name))
+    return out
+
+
+def kill_session(proc: subprocess.Popen) -> None:
+    """SIGKILL a child started with ``start_new_session`` and every process of its session
+    (its compilers, in process groups of their own), and reap the child."""
+    with contextlib.suppress(ProcessLookupError):
+        proc.kill()
+    for pid in session_members(proc.pid):
+        with contextlib.suppress(ProcessLookupError, PermissionError):
+            os.kill(pid, signal.SIGKILL)
+    proc.wait()
+
+
 def run_child(
     impl: str,
     task: str,
@@ -261,19 +288,26 @@ def run_child(
             argv += ["--overrides", json.dumps(overrides)]
         argv += extra_args or []
         t0 = time.perf_counter()
+        # the child's scratch (its compilers' directories) inside ``tmp``, removed with it
+        child = child_env({**(env or {}), "TMPDIR": tmp})
         with open(log, "wb") as fh:
+            # a session of its own: its C compilers, each in a process group of its own,
+            # stay in it, and are stopped with it (they had run on, orphaned)
             proc = subprocess.Popen(
-                argv, cwd=ROOT, env=child_env(env), stdout=fh, stderr=subprocess.STDOUT
+                argv,
+                cwd=ROOT,
+                env=child,
+                stdout=fh,
+                stderr=subprocess.STDOUT,
+                start_new_session=True,
             )
             try:
                 rc = proc.wait(timeout_s)
             except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait()
+                kill_session(proc)
                 rc = None
             except BaseException:  # stopped meanwhile (SIGTERM, Ctrl-C): the child too
-                proc.kill()
-                proc.wait()
+                kill_session(proc)
                 raise
         elapsed = time.perf_counter() - t0
         text = log.read_text(errors="replace")

@@ -42,6 +42,7 @@ import numpy as np
 from bench.common import ROOT, at_least, child_env, json_object, parse_overrides_or_exit
 from bench.mumps import parse_mumps
 from worker.planning.ipopt_options import option_problems
+from worker.planning.library import load_scenario
 
 
 @dataclass
@@ -243,6 +244,35 @@ def table(rows: list[dict[str, Any]]) -> str:
     return "\n".join(out)
 
 
+VARIANT_KEYS = ("name", "ipopt", "env", "eliminate")
+
+
+def variant_problems(v: dict[str, Any], contact_model: str) -> list[str]:
+    """What is wrong with one ``--variant`` for a task of ``contact_model``: found before the
+    solve, which takes a while (an unknown key had been ignored, a bad env value or an
+    elimination on time stepping a traceback after it)."""
+    where = f"variant {json.dumps(v)}"
+    out = [
+        f"{where}: unknown key {k!r} (keys: {', '.join(VARIANT_KEYS)})"
+        for k in v
+        if k not in VARIANT_KEYS
+    ]
+    if not isinstance(v.get("name", ""), str):
+        out.append(f"{where}: 'name' must be a string")
+    env = v.get("env", {})
+    if not isinstance(env, dict) or not all(isinstance(x, str) for x in env.values()):
+        out.append(f"{where}: 'env' must be a JSON object of strings")
+    if v.get("eliminate") not in (None, "spring"):
+        out.append(f"{where}: unknown elimination {v['eliminate']!r} (only 'spring')")
+    elif v.get("eliminate") == "spring" and contact_model != "penalty":
+        out.append(f"{where}: 'eliminate' needs the penalty model (this task: {contact_model})")
+    if not isinstance(v.get("ipopt", {}), dict):
+        out.append(f"{where}: 'ipopt' must be a JSON object")
+    else:
+        out += option_problems(f"{where}: ipopt", v.get("ipopt", {}))
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m bench.kkt", description=__doc__.split("\n")[0])
     ap.add_argument("task", nargs="?", help="a bundled scenario, e.g. disk_three_fingers")
@@ -262,12 +292,9 @@ def main(argv: list[str] | None = None) -> int:
         ap.error("a task is needed")
     overrides = parse_overrides_or_exit([a.task], a.sets)
     variants = list(a.variant)
+    model = load_scenario(a.task, overrides or None).contact_model.type
     for v in variants:  # before the solve, which takes a while
-        if v.get("eliminate") not in (None, "spring"):
-            ap.error(f"unknown elimination {v['eliminate']!r} (only 'spring')")
-        if not isinstance(v.get("ipopt", {}), dict):
-            ap.error(f"variant {json.dumps(v)}: 'ipopt' must be a JSON object")
-        if problems := option_problems(f"variant {json.dumps(v)}: ipopt", v.get("ipopt", {})):
+        if problems := variant_problems(v, model):
             ap.error("; ".join(problems))  # the child would fail after the solve
     sub, planner = subproblem(a.task, a.call, overrides or None)
     if not variants:

@@ -315,7 +315,8 @@ def baseline_table(pairs: list[tuple[Summary, Summary, dict[str, Any] | None]]) 
     ]
     lines = ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
     for eng, base, eq in pairs:
-        rb, re_ = base.median_run(), eng.median_run()
+        rb = base.median_run()
+        re_ = _paired_run(eng, rb)
         if rb is None:
             limit = _timed_out(base)
             if limit is not None and eng.wall:
@@ -347,6 +348,18 @@ def baseline_table(pairs: list[tuple[Summary, Summary, dict[str, Any] | None]]) 
             f"{rb['maxrss_mb']:.0f} |"
         )
     return "\n".join(lines)
+
+
+def _paired_run(eng: Summary, rb: dict[str, Any] | None) -> dict[str, Any] | None:
+    """The engine's run beside the baseline's median run ``rb`` in a table row: the one made
+    back to back with it (with ``--perturb``, from the same guess), else the engine's median
+    run. The two medians could be of different seeds, and their iterations and objectives
+    then compared different paths."""
+    if rb is not None and "attempt" in rb:
+        for r in eng.ok_runs:
+            if r.get("attempt") == rb["attempt"]:
+                return r
+    return eng.median_run()
 
 
 def _objective(rb: dict[str, Any], re_: dict[str, Any] | None) -> str:
@@ -661,14 +674,19 @@ def main(argv: list[str] | None = None) -> int:
             print(f"--render {a.render}: not a --json file of bench.paper ({why})", file=sys.stderr)
             return 2
         return 0
-    if a.tasks:
+    if a.tasks is not None:
         names = [t.strip() for t in a.tasks.split(",") if t.strip()]
         known = paper_tasks()
         tasks = {n: known.get(n, n) for n in names}
     else:
         tasks = paper_tasks()
     if not tasks:
-        print("no paper tasks bundled", file=sys.stderr)
+        why = (
+            f"--tasks {a.tasks!r} names no task"
+            if a.tasks is not None
+            else "no paper tasks bundled"
+        )
+        print(why, file=sys.stderr)
         return 2
     for out in (a.markdown, a.json):  # before anything runs: not after half an hour
         if out is not None and (why := unwritable(out)):

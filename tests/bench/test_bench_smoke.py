@@ -600,6 +600,57 @@ def test_a_sigterm_to_the_benchmark_stops_its_child_solve(tmp_path):
             parent.kill()
 
 
+def test_a_sigterm_while_the_child_compiles_stops_its_compilers_and_removes_their_files(tmp_path):
+    """The child's C compilers run in process groups of their own: SIGTERM to the benchmark
+    had left them running, with their /tmp/ecplan-cc-* directories."""
+    import contextlib
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+    from pathlib import Path
+
+    from bench.common import ROOT, session_members
+
+    # A.1: its stage functions go to gcc at the start (a small task's stay in the VM)
+    argv = [sys.executable, "-m", "bench.paper", "--tasks", "disk_two_fingers", "--runs", "1",
+            "--baseline-runs", "0"]  # fmt: skip
+    env = {**os.environ, "TMPDIR": str(tmp_path)}
+
+    def compilers(sid: int) -> list[str]:
+        out = []
+        for pid in session_members(sid):
+            with contextlib.suppress(OSError):
+                comm = Path(f"/proc/{pid}/comm").read_text().strip()
+                out += [comm] if comm in ("cc", "gcc", "cc1", "tcc", "as", "collect2", "ld") else []
+        return out
+
+    parent = subprocess.Popen(
+        argv, cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
+    )
+    try:
+        child, cc = None, []
+        deadline = time.monotonic() + 120
+        while not (cc and list(tmp_path.glob("ecplan-bench-*/ecplan-cc-*"))):
+            assert time.monotonic() < deadline, "no gcc seen in the child's session"
+            out = subprocess.run(["pgrep", "-P", str(parent.pid), "-f", "bench.child engine"],
+                                 capture_output=True, text=True)  # fmt: skip
+            child = int(out.stdout.split()[0]) if out.stdout.split() else None
+            cc = compilers(child) if child else []
+            time.sleep(0.02)
+        parent.send_signal(signal.SIGTERM)
+        assert parent.wait(30) == 128 + signal.SIGTERM
+        deadline = time.monotonic() + 5  # SIGKILLed: gone as soon as the kernel has run it
+        while session_members(child) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert session_members(child) == []  # the child and its compilers
+        assert list(tmp_path.iterdir()) == []  # the child's scratch went with its directory
+    finally:
+        if parent.poll() is None:
+            parent.kill()
+
+
 def test_a_linear_solver_that_does_not_load_is_not_applicable_not_unconverged():
     """A solver IPOPT cannot load (Invalid_Option) had been listed as "no (0/1)", as if it
     had run and not converged; bench/README calls it n/a."""
@@ -640,3 +691,35 @@ def test_fatrop_and_replay_refuse_what_they_cannot_do_before_solving(capsys, tmp
     with pytest.raises(SystemExit) as exc:
         replay.main(["capture", "disk_push_small", str(tmp_path / "no" / "calls.pkl")])
     assert exc.value.code == 2 and "cannot write" in capsys.readouterr().err
+
+
+def test_the_baseline_row_sets_the_engine_run_of_the_same_pair_beside_its_median_run():
+    """With --perturb each pair starts from its own guess: the row had set the baseline's
+    median run (seed 3 here) beside the engine's median run (seed 1), two paths."""
+    from bench.paper import Summary, baseline_table
+
+    def run(attempt: int, wall: float, iterations: int, objective: float) -> dict:
+        return {
+            **_run(wall, objective),
+            "attempt": attempt,
+            "stages": [{"iterations": iterations, "wall_s": wall}],
+            "build_s": 0.1,
+            "cpu_s": wall,
+            "maxrss_mb": 100.0,
+        }
+
+    eng = Summary("t", "T", "engine", "mumps")
+    base = Summary("t", "T", "baseline", "mumps")
+    eng.runs = [run(0, 2.0, 100, 0.5), run(1, 3.0, 300, 0.7), run(2, 1.0, 200, 0.6)]
+    base.runs = [run(0, 9.0, 110, 0.51), run(1, 7.0, 310, 0.71), run(2, 8.0, 210, 0.61)]
+    (row,) = [ln for ln in baseline_table([(eng, base, None)]).splitlines() if ln.startswith("| T")]
+    cells = [c.strip() for c in row.split("|")[1:-1]]
+    assert cells[2] == "210 (200)" and cells[3] == "0.61 (0.6)", cells  # both of seed 3
+
+
+def test_a_tasks_list_of_no_names_says_so(capsys):
+    """`--tasks ,` had said "no paper tasks bundled"."""
+    from bench.paper import main
+
+    assert main(["--tasks", " , "]) == 2
+    assert "--tasks ' , ' names no task" in capsys.readouterr().err

@@ -68,6 +68,11 @@ def test_one_task_end_to_end(capsys):
         ('{"ipopt": {"mu_stratgy": "adaptive"}}', "ipopt.mu_stratgy is not an IPOPT option"),
         ('{"ipopt": {"tol": -1}}', "ipopt.tol must satisfy 0 < tol"),
         ('{"ipopt": 3}', "'ipopt' must be a JSON object"),
+        # an unknown key had been ignored, a bad env value a traceback after the solve
+        ('{"ipopts": {"tol": 1e-6}}', "unknown key 'ipopts' (keys: name, ipopt, env, eliminate)"),
+        ('{"env": {"OPENBLAS_CORETYPE": 1}}', "'env' must be a JSON object of strings"),
+        ('{"name": 3}', "'name' must be a string"),
+        ('{"eliminate": "gap"}', "unknown elimination 'gap' (only 'spring')"),
     ],
 )
 def test_a_variant_with_bad_ipopt_options_is_refused_before_the_solve(variant, why, capsys):
@@ -76,3 +81,13 @@ def test_a_variant_with_bad_ipopt_options_is_refused_before_the_solve(variant, w
         kkt.main(["disk_push_small", "--variant", variant])
     err = capsys.readouterr().err
     assert why in err
+
+
+def test_an_elimination_on_time_stepping_is_refused_before_the_solve(capsys):
+    """It had been a ValueError traceback once the task had solved."""
+    with pytest.raises(SystemExit) as exc:
+        kkt.main(["capsule_slide_small", "--variant", '{"eliminate": "spring"}'])
+    assert exc.value.code == 2
+    assert "'eliminate' needs the penalty model (this task: time_stepping)" in (
+        capsys.readouterr().err
+    )
