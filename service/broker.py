@@ -15,9 +15,9 @@ from redis.backoff import NoBackoff
 from redis.exceptions import RedisError
 
 from service.errors import ServiceUnavailable
-from worker.settings import CommonSettings
+from worker.settings import CommonSettings, celery_to_redis_url, redis_to_celery_url
 
-PROBED_SCHEMES = ("redis://", "rediss://", "unix://")
+PROBED_SCHEMES = ("redis://", "rediss://", "redis+socket://")  # kombu's Redis brokers
 CONNECT_TIMEOUT_S = 1.0
 
 
@@ -35,9 +35,10 @@ class BrokerProbe:
     def for_settings(cls, settings: CommonSettings) -> BrokerProbe | None:
         """A probe of the settings' broker if it is a Redis apart from the job store's."""
         url = settings.broker_url
-        if not url or url == settings.redis_url or not url.startswith(PROBED_SCHEMES):
+        store = (settings.redis_url, redis_to_celery_url(settings.redis_url))
+        if not url or url in store or not url.startswith(PROBED_SCHEMES):
             return None
-        return cls(url)
+        return cls(celery_to_redis_url(url))
 
     async def check(self) -> None:
         """ServiceUnavailable (503) if the broker does not answer a PING."""

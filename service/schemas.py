@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+import math
 from datetime import UTC, datetime
 from typing import Any, Literal
 
@@ -91,14 +93,23 @@ class JobLinks(BaseModel):
     scenario: str = Field(description="The job's validated scenario (after overrides).")
 
 
+LISTED_OVERRIDE_CHARS = 500  # an override value's JSON, at most, in a listing
+
+
 class JobSummary(BaseModel):
     id: str
     state: State
     scenario_name: str
     overrides: dict[str, Any] = Field(
         default_factory=dict,
-        description="The submission's overrides as given (none: {}): what tells this job "
-        "from others of the same scenario.",
+        description="The submission's overrides as given (none: {}; infinite bounds as "
+        '"Infinity" / "-Infinity", as the scenario writes them): what tells this job from '
+        "others of the same scenario. In a listing, a value longer than "
+        f"{LISTED_OVERRIDE_CHARS} characters of JSON is left out and its key named in "
+        "overrides_elided; GET /v1/plans/{id} has them all.",
+    )
+    overrides_elided: list[str] = Field(
+        default_factory=list, description="The override keys whose long values a listing omits."
     )
     created_at: datetime
     started_at: datetime | None = None
@@ -161,12 +172,42 @@ def links(job_id: str) -> JobLinks:
     )
 
 
-def summary(rec: dict[str, Any]) -> JobSummary:
+def _as_json(value: Any) -> Any:
+    """``value`` with its non-finite numbers as the scenario writes them ("Infinity",
+    "-Infinity", "NaN"): the response encoder had written a bound of -Infinity as null,
+    which the API refuses when the overrides are submitted again."""
+    if isinstance(value, float) and not math.isfinite(value):
+        return "NaN" if math.isnan(value) else ("Infinity" if value > 0 else "-Infinity")
+    if isinstance(value, dict):
+        return {k: _as_json(v) for k, v in value.items()}
+    if isinstance(value, list):
+        return [_as_json(v) for v in value]
+    return value
+
+
+def _overrides(rec: dict[str, Any], listed: bool) -> tuple[dict[str, Any], list[str]]:
+    """The record's overrides, and (in a listing) the keys of those left out for length: a
+    listing had repeated every job's full overrides (1.9 MB each at most)."""
+    given = _as_json(rec.get("overrides") or {})
+    if not listed:
+        return given, []
+    kept, elided = {}, []
+    for k, v in given.items():
+        if len(json.dumps(v)) > LISTED_OVERRIDE_CHARS:
+            elided.append(k)
+        else:
+            kept[k] = v
+    return kept, elided
+
+
+def summary(rec: dict[str, Any], listed: bool = True) -> JobSummary:
+    overrides, elided = _overrides(rec, listed)
     return JobSummary(
         id=rec["id"],
         state=rec["state"],
         scenario_name=rec.get("scenario_name", ""),
-        overrides=rec.get("overrides") or {},
+        overrides=overrides,
+        overrides_elided=elided,
         created_at=_ts(rec["created_at"]),
         started_at=_ts(rec.get("started_at")),
         finished_at=_ts(rec.get("finished_at")),
@@ -176,7 +217,7 @@ def summary(rec: dict[str, Any]) -> JobSummary:
 
 def status(rec: dict[str, Any]) -> JobStatus:
     return JobStatus(
-        **summary(rec).model_dump(),
+        **summary(rec, listed=False).model_dump(),
         time_limit_s=float(rec.get("time_limit_s") or 0),
         estimated_variables=int(rec.get("estimated_variables") or 0),
         deliveries=int(rec.get("deliveries") or 0),

@@ -324,7 +324,7 @@ class Session:
                 if isinstance(sc, dict)
                 else ""
             )
-            variant = overrides_text(p.get("overrides"))
+            variant = overrides_text(p.get("overrides"), p.get("overrides_elided"))
             sc = f"{sc} ({variant})" if variant else sc
             options.append(f"{pid} | {sc} | {p.get('state', '?')}")
         with self.lock:

@@ -34,16 +34,17 @@ class SseEvent:
 OVERRIDES_SHOWN = 60  # characters of a job's overrides in a one-line label
 
 
-def overrides_text(overrides: Any, limit: int = OVERRIDES_SHOWN) -> str:
+def overrides_text(overrides: Any, elided: Any = (), limit: int = OVERRIDES_SHOWN) -> str:
     """A job's overrides (``JobSummary.overrides``) on one line, ``key=value, ...`` with
-    the values as JSON, cut to ``limit`` characters: what tells variants of one scenario
-    apart in a list of jobs. '' for none (or an older server's summary without them)."""
-    if not isinstance(overrides, dict) or not overrides:
-        return ""
-    text = ", ".join(
+    the values as JSON (``key=…`` for those the listing left out, ``elided``), cut to
+    ``limit`` characters: what tells variants of one scenario apart in a list of jobs. ''
+    for none (or an older server's summary without them)."""
+    parts = [
         f"{k}={json.dumps(v, separators=(',', ':'), ensure_ascii=False)}"
-        for k, v in overrides.items()
-    )
+        for k, v in (overrides.items() if isinstance(overrides, dict) else ())
+    ]
+    parts += [f"{k}=…" for k in (elided if isinstance(elided, list) else ())]
+    text = ", ".join(parts)
     return text if len(text) <= limit else text[: limit - 1] + "…"
 
 

@@ -13,6 +13,8 @@ from pydantic import Field, ValidationError, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 REDIS_SCHEMES = ("redis://", "rediss://", "unix://")
+# kombu's names of a Redis broker (a socket is redis+socket://), and RabbitMQ's
+BROKER_SCHEMES = ("redis://", "rediss://", "redis+socket://", "amqp://", "amqps://", "pyamqp://")
 
 
 class CommonSettings(BaseSettings):
@@ -63,6 +65,16 @@ class CommonSettings(BaseSettings):
         if not self.redis_url.startswith(REDIS_SCHEMES):
             problems.append(
                 f"ECPLAN_REDIS_URL {self.redis_url!r} must start with {', '.join(REDIS_SCHEMES)}"
+            )
+        if self.broker_url and not self.broker_url.startswith(BROKER_SCHEMES):
+            hint = (
+                " (kombu names a Redis socket redis+socket:///path)"
+                if self.broker_url.startswith("unix://")
+                else ""
+            )
+            problems.append(
+                f"ECPLAN_BROKER_URL {self.broker_url!r} must start with "
+                f"{', '.join(BROKER_SCHEMES)}{hint}"
             )
         if self.heartbeat_s >= self.stale_after_s:
             problems.append(
@@ -117,6 +129,20 @@ def settings_problems(*models: type[BaseSettings]) -> list[str]:
                 else:  # _consistent: the message names its variables
                     out += str(err["msg"]).removeprefix("Value error, ").splitlines()
     return sorted(set(out), key=out.index)
+
+
+def celery_to_redis_url(url: str) -> str:
+    """kombu's ``redis+socket:///path?virtual_host=N`` -> redis-py's ``unix:///path?db=N``
+    (other URLs as they are)."""
+    if url.startswith("redis+socket://"):
+        path, _, query = url[len("redis+socket://") :].partition("?")
+        db = "0"
+        for part in query.split("&"):
+            k, _, v = part.partition("=")
+            if k == "virtual_host" and v:
+                db = v
+        return f"unix://{path}?db={db}"
+    return url
 
 
 def redis_to_celery_url(url: str) -> str:

@@ -406,10 +406,17 @@ def run_job(job_id: str, worker_name: str, settings: CommonSettings | None = Non
 
         # as in the stored result's JSON (NaN as "NaN": model_dump would keep the float, which
         # the strict JSON encoder of the job record refuses, and the job would never finish)
-        report = json.loads(result.report.model_dump_json()) if result is not None else None
+        try:
+            report = json.loads(result.report.model_dump_json()) if result is not None else None
+            payload = result.model_dump_json() if result is not None else None
+        except Exception as exc:  # text no JSON encoder takes: it had escaped, the job left
+            # running, re-run twice by the reaper and failed as "the worker process died"
+            log.error("job %s: its result is not JSON:\n%s", job_id, traceback.format_exc())
+            why = f"the solve ended but its result could not be written as JSON: {exc}"
+            _finish(r, job_id, jobs.FAILED, s, error=why, delivery=deliveries)
+            return jobs.FAILED
         unstored = None
-        if result is not None:
-            payload = result.model_dump_json()
+        if payload is not None:
             try:
                 # Celery's soft limit striking while the result is written (the solve ended by its
                 # own deadline, the checks and the writing took the margin): once more, before

@@ -7,6 +7,7 @@ from celery import Celery
 from fastapi import APIRouter
 from kombu.exceptions import OperationalError as BrokerError
 from redis.exceptions import ConnectionError as RedisConnectionError
+from redis.exceptions import RedisError
 
 from service.deps import BrokerDep, CeleryDep, SettingsDep, StoreDep
 from service.errors import ServiceUnavailable
@@ -50,7 +51,15 @@ async def readyz(
     if broker is not None:  # at once: Celery's ping had waited ~12 s for a broker down
         await broker.check()
 
-    replies = await anyio.to_thread.run_sync(ping_workers, celery, settings.worker_ping_timeout_s)
+    try:
+        replies = await anyio.to_thread.run_sync(
+            ping_workers, celery, settings.worker_ping_timeout_s
+        )
+    except (RedisError, BrokerError) as exc:  # the job store answered: this is the broker
+        # (a broker out of memory had read "job store unavailable")
+        raise ServiceUnavailable(
+            f"task queue unavailable: the broker failed ({type(exc).__name__}: {exc})"
+        ) from exc
     workers = sorted(name for reply in replies for name in reply)
     if not workers:
         raise ServiceUnavailable("no worker answering: start one with `ecplan worker`")

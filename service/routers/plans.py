@@ -102,6 +102,16 @@ def resolve_scenario(body: PlanRequest, settings: ApiSettings) -> tuple[dict[str
     return data, sc
 
 
+def request_digest(body: PlanRequest) -> str:
+    """What an Idempotency-Key's request is: the scenario and the limit in any key order,
+    the overrides in theirs (applied in turn, a later key over an earlier one: two bodies
+    with them in another order had been taken for the same request)."""
+    data = body.model_dump(mode="json")
+    overrides = data.pop("overrides")
+    text = json.dumps(data, sort_keys=True) + "\n" + json.dumps(overrides)
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
 def file_options(sc: Scenario) -> list[dict[str, str]]:
     """The scenario's IPOPT options that name a file or library on the worker, as errors."""
     out = []
@@ -165,9 +175,7 @@ async def submit(
 
     job_id = jobs.new_job_id()
     if idempotency_key is not None:
-        digest = hashlib.sha256(
-            json.dumps(body.model_dump(mode="json"), sort_keys=True).encode()
-        ).hexdigest()
+        digest = request_digest(body)
         held = await store.claim_idempotency(
             owner,
             idempotency_key,

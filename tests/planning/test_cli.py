@@ -272,6 +272,12 @@ def test_invalid_configuration_is_refused_naming_each_variable(tmp_path, monkeyp
             {"ECPLAN_REDIS_URL": "localhost:6379"},
             "ECPLAN_REDIS_URL 'localhost:6379' must start with",
         ),
+        # a broker URL kombu has no transport for had started, every submission a 503
+        ({"ECPLAN_BROKER_URL": "notaurl"}, "ECPLAN_BROKER_URL 'notaurl' must start with"),
+        (
+            {"ECPLAN_BROKER_URL": "unix:///tmp/r.sock"},
+            "(kombu names a Redis socket redis+socket:///path)",
+        ),
         ({"ECPLAN_MAX_BODY_BYTES": "1"}, "ECPLAN_MAX_BODY_BYTES: Input should be greater than or"),
         # "${K1},${K2}" with both unset had turned authentication off, silently
         ({"ECPLAN_API_KEYS": " , "}, "ECPLAN_API_KEYS: Value error, holds separators and blanks"),

@@ -750,10 +750,17 @@ def test_a_lone_surrogate_is_named_where_it_is():
     assert exc.value.errors == [
         {
             "path": "objects[0].name",
-            "message": "objects[0].name must be Unicode text: it (or a key in it) holds a "
-            "lone UTF-16 surrogate",
+            "message": "objects[0].name must be Unicode text: it holds a lone UTF-16 surrogate",
         }
     ]
+    # free text too: a description with one had been accepted, and its result could not
+    # be written (the job failed as "the worker process died each time")
+    data = scenario_dict("disk_push_small")
+    data["description"] = "x\ud800"
+    data["objects"][0]["\udc00"] = 1
+    with pytest.raises(ScenarioError) as exc:
+        parse_scenario(data)
+    assert [e["path"] for e in exc.value.errors] == ["description", "objects[0].\\udc00"]
 
 
 def test_pair_mistakes_say_what_is_wrong_and_gravity_is_bounded():

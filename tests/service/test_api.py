@@ -319,6 +319,23 @@ def test_a_job_lists_the_overrides_it_was_submitted_with(client):
     assert client.get(f"/v1/plans/{b['id']}").json()["overrides"] == bounds["overrides"]
 
 
+def test_listed_overrides_are_bounded_and_keep_infinite_bounds_resubmittable(client):
+    """A bound of -Infinity had come back as null (refused when submitted again), and the
+    listing repeated each job's full overrides (1.9 MB each at most)."""
+    box = {"manipulators.0.workspace.x": ["-Infinity", "Infinity"]}
+    long = {"description": "x" * 2000}
+    a = client.post("/v1/plans", json={"scenario": "disk_push_small", "overrides": {**box, **long}})
+    assert a.status_code == 202, a.text
+    job = client.get(f"/v1/plans/{a.json()['id']}").json()
+    assert job["overrides"] == {**box, **long} and job["overrides_elided"] == []
+    (item,) = client.get("/v1/plans").json()["items"]
+    assert item["overrides"] == box and item["overrides_elided"] == ["description"]
+    again = client.post(
+        "/v1/plans", json={"scenario": "disk_push_small", "overrides": job["overrides"]}
+    )
+    assert again.status_code == 202, again.text
+
+
 def test_expired_jobs_leave_the_total_and_the_pages(client, r):
     """The owner index kept expired jobs: the total counted them and pages came up short
     (total 258 with 1 item of 5 and a next link)."""
@@ -412,6 +429,60 @@ def test_redis_down_is_503_never_500(make_client):
 def test_readyz_without_workers_503(client):
     resp = client.get("/readyz")
     assert resp.status_code == 503 and "no worker" in resp.json()["detail"]
+
+
+def test_an_idempotency_key_tells_overrides_in_another_order_apart(client):
+    """The overrides are applied in turn, but the digest had sorted them: a body with the
+    same keys in another order (another scenario) was replayed as the first job."""
+    first = {"scenario": "disk_push_small", "overrides": {"horizon": {"N": 12}, "horizon.N": 10}}
+    other = {"scenario": "disk_push_small", "overrides": {"horizon.N": 10, "horizon": {"N": 12}}}
+    h = {"Idempotency-Key": "order"}
+    resp = client.post("/v1/plans", json=first, headers=h)
+    assert resp.status_code == 202, resp.text
+    assert client.get(f"/v1/plans/{resp.json()['id']}/scenario").json()["horizon"]["N"] == 10
+    again = client.post("/v1/plans", json=other, headers=h)
+    assert again.status_code == 422 and "different request body" in again.text, again.text
+    # the scenario object's own key order is no other request
+    inline = client.get("/v1/scenarios/disk_push_small").json()
+    body = {"scenario": inline, "overrides": {"horizon.N": 10}}
+    shuffled = {"overrides": {"horizon.N": 10}, "scenario": dict(reversed(list(inline.items())))}
+    h = {"Idempotency-Key": "inline"}
+    a = client.post("/v1/plans", json=body, headers=h)
+    b = client.post("/v1/plans", json=shuffled, headers=h)
+    assert a.status_code == 202 and b.status_code == 200 and a.json()["id"] == b.json()["id"]
+
+
+def test_two_override_keys_for_one_field_are_refused(client):
+    body = {
+        "scenario": "disk_push_small",
+        "overrides": {"objects.0.mass": 0.3, "objects[0].mass": 0.4},
+    }
+    resp = client.post("/v1/plans", json=body)
+    assert resp.status_code == 422
+    assert resp.json()["errors"] == [
+        {
+            "path": "objects.0.mass",
+            "message": "override keys 'objects.0.mass' and 'objects[0].mass' name the same "
+            "field: give it once",
+        }
+    ]
+
+
+def test_readyz_names_the_broker_for_the_brokers_error(client, monkeypatch):
+    """A broker out of memory (Celery's ping raises redis-py's own error) had read "job store
+    unavailable" while the job store was fine."""
+    from redis.exceptions import OutOfMemoryError
+
+    from service.routers import health
+
+    def oom(*_a):
+        raise OutOfMemoryError("command not allowed when used memory > 'maxmemory'")
+
+    monkeypatch.setattr(health, "ping_workers", oom)
+    resp = client.get("/readyz")
+    assert resp.status_code == 503 and resp.headers["retry-after"] == "5"
+    assert resp.json()["detail"].startswith("task queue unavailable: the broker failed")
+    assert "job store" not in resp.json()["detail"]
 
 
 def test_a_body_that_is_not_a_json_object_is_refused_saying_why(client, r):
@@ -639,6 +710,19 @@ def test_a_submission_with_the_broker_down_is_a_quick_503_that_queues_nothing(ma
     assert bad.status_code == 422
 
 
+def test_a_broker_on_a_socket_is_probed_too(make_client, r, tmp_path):
+    """kombu's redis+socket:// broker had not been probed: its 503 took ~6 s, with a record
+    written and failed."""
+    import time
+
+    client = make_client(broker_url=f"redis+socket://{tmp_path}/none.sock?virtual_host=0")
+    t0 = time.monotonic()
+    resp = client.post("/v1/plans", json=SMALL)
+    assert resp.status_code == 503 and "cannot reach the broker" in resp.json()["detail"]
+    assert time.monotonic() - t0 < 2
+    assert [k for k in r.keys("ecplan:job:*") if r.type(k) == "hash"] == []
+
+
 def test_a_job_the_broker_refuses_after_its_record_leaves_the_listing(client, r, monkeypatch):
     """The broker answered the probe and then refused the message: the job's record stays
     failed (a message that did reach it is not run), but the client got a 503 and no job
@@ -671,3 +755,15 @@ def test_a_browser_may_read_the_headers_the_api_documents(client):
         for name in spec.get("headers", {})
     }
     assert promised and promised <= exposed, promised - exposed
+
+
+def test_a_lone_surrogate_in_free_text_is_refused_at_its_path(client, r):
+    """A description with "\\ud800" had been queued: its listing answered 500 for a week and
+    the worker could not write its result."""
+    body = '{"scenario": "disk_push_small", "overrides": {"description": "\\ud800"}}'
+    resp = client.post("/v1/plans", content=body, headers={"Content-Type": "application/json"})
+    assert resp.status_code == 422, resp.text
+    assert resp.json()["errors"][0]["path"] == "description"
+    assert "lone UTF-16 surrogate" in resp.json()["errors"][0]["message"]
+    assert [k for k in r.keys("ecplan:job:*") if r.type(k) == "hash"] == []
+    assert client.get("/v1/plans").status_code == 200

@@ -124,6 +124,23 @@ def test_an_outcome_that_cannot_be_recorded_fails_the_job_saying_so(
     assert "JSON compliant" in body["error"] and body["deliveries"] == 1
 
 
+def test_a_result_that_is_not_json_fails_the_job_saying_so(client, r, settings, monkeypatch):
+    """Its serialisation raised outside every handler: the job stayed running, the reaper ran
+    it twice more and failed it as "the worker process died each time"."""
+    from worker.planning.result import PlanResult
+
+    def refuse(self, **kw):
+        raise ValueError("surrogates not allowed")
+
+    monkeypatch.setattr(PlanResult, "model_dump_json", refuse)
+    job_id = client.post("/v1/plans", json=SMALL).json()["id"]
+    assert tasks.run_job(job_id, "w@x", settings) == "failed"
+    body = client.get(f"/v1/plans/{job_id}").json()
+    assert body["state"] == "failed" and body["deliveries"] == 1
+    assert "could not be written as JSON: surrogates not allowed" in body["error"]
+    assert not r.sismember(jobs.RUNNING_SET, job_id)
+
+
 def test_reporter_stops_at_deadline(client, r, settings):
     job_id = client.post("/v1/plans", json=SMALL).json()["id"]
     rep = tasks.Reporter(tasks.redis_client(), job_id, settings, deadline=time.time() - 1)

@@ -46,5 +46,8 @@ def test_overrides_text_names_a_variant_on_one_line():
     assert overrides_text({"horizon.N": 40, "objects.0.name": "é"}) == (
         'horizon.N=40, objects.0.name="é"'
     )
+    assert overrides_text({"horizon.N": 40}, ["guess.waypoints"]) == (
+        "horizon.N=40, guess.waypoints=…"
+    )
     long = overrides_text({"cost": [{"kind": "acceleration", "weight": 1.0}] * 5}, limit=30)
     assert len(long) == 30 and long.endswith("…") and long.startswith('cost=[{"kind"')

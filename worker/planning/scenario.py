@@ -2081,8 +2081,49 @@ def format_errors(exc: ValidationError) -> list[dict[str, str]]:
     return out
 
 
+MAX_SURROGATE_ERRORS = 20
+
+
+def surrogate_errors(data: Any, loc: tuple[Any, ...] = ()) -> list[dict[str, str]]:
+    """An error for each text (value or key) in ``data`` that holds a lone UTF-16 surrogate
+    (JSON's "\\ud800" parses so into Python): no UTF-8 can hold it, and a description with
+    one had been accepted, solved three times and failed as "the worker process died"
+    (the result could not be written), with every listing of its owner's jobs a 500."""
+    out: list[dict[str, str]] = []
+    stack: list[tuple[tuple[Any, ...], Any]] = [(loc, data)]
+    while stack and len(out) < MAX_SURROGATE_ERRORS:
+        at, value = stack.pop()
+        if isinstance(value, str):
+            bad = not _is_unicode(value)
+        elif isinstance(value, dict):
+            bad = False
+            for k, v in reversed(list(value.items())):
+                if isinstance(k, str) and not _is_unicode(k):
+                    where = json_path((*at, ascii(k)[1:-1]))
+                    out.append(
+                        {
+                            "path": where,
+                            "message": f"{where}: the key holds a lone UTF-16 surrogate",
+                        }
+                    )
+                else:
+                    stack.append(((*at, k), v))
+        elif isinstance(value, list | tuple):
+            bad = False
+            stack.extend(((*at, i), v) for i, v in reversed(list(enumerate(value))))
+        else:
+            bad = False
+        if bad:
+            where = json_path(at) or "$"
+            msg = "must be Unicode text: it holds a lone UTF-16 surrogate"
+            out.append({"path": where, "message": f"{where} {msg}" if at else msg})
+    return out
+
+
 def parse_scenario(data: dict[str, Any] | str | bytes) -> Scenario:
     """Validate a scenario given as a dict or JSON text; raise ScenarioError with paths."""
+    if isinstance(data, dict) and (bad := surrogate_errors(data)):
+        raise ScenarioError(bad)  # JSON text cannot hold one: pydantic's parser refuses it
     try:
         ctx = {USER_INPUT: True}
         if isinstance(data, str | bytes):
@@ -2138,6 +2179,13 @@ def merge_overrides(base: dict[str, Any], overrides: dict[str, Any]) -> dict[str
     Keys may be dotted paths (``"horizon.N": 40``); a number indexes a list
     (``"manipulators.0.environment_clearance": 0.01``)."""
     out = json.loads(json.dumps(base))
+    same: dict[str, str] = {}
+    for given in overrides:  # "objects.0.mass" and "objects[0].mass": one field, given twice
+        key = re.sub(r"\[(\d+)\]", r".\1", given) if "[" in given else given
+        if key in same:
+            msg = f"override keys {same[key]!r} and {given!r} name the same field: give it once"
+            raise ScenarioError([{"path": key, "message": msg}])
+        same[key] = given
     for given, value in overrides.items():
         # "objects[0].mass", as the error messages write paths, is "objects.0.mass"
         key = re.sub(r"\[(\d+)\]", r".\1", given) if "[" in given else given
