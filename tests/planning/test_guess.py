@@ -264,3 +264,61 @@ def test_a_disk_rests_by_gravitys_direction_not_the_vertical():
         _at_rest({"world.gravity": [9.81, 0.0]})
     with pytest.raises(ScenarioError, match="needs μ >= "):  # x = 0.43: 3 cm past the end
         _at_rest({"objects.0.pose.x": 0.43, "contacts.default_mu": 0.1})
+
+
+def test_an_unlisted_edge_that_bears_on_the_object_at_rest_is_named():
+    """On a floor split at the disk's foot, rest_on ["L"] put the disk where L's spring
+    alone carries it: R pushed as much again, and the disk started bouncing."""
+    split = {
+        "environment.segments": [
+            {"name": "L", "a": [-0.4, 0.0], "b": [0.0, 0.0]},
+            {"name": "R", "a": [0.0, 0.0], "b": [0.4, 0.0]},
+        ],
+        "objects.0.pose.x": 0.0,
+        "task.terminal.x": 0.0,
+    }
+    with pytest.raises(ScenarioError, match="edge 'R' also bears on the object at its rest"):
+        _at_rest({**split, "objects.0.rest_on": ["L"]})
+    _at_rest({**split, "objects.0.rest_on": ["L", "R"]})
+
+
+def test_past_an_edges_end_the_spring_balances_gravity_along_the_normal_where_it_rests():
+    """The normal from the end point turns as the disk sinks: taken at the touching height,
+    the spring had pushed 0.8 N more than gravity's part along the normal at rest."""
+    from worker.planning.guess import settle
+
+    sc = settle(load_scenario("disk_push_small", {"objects.0.pose.x": 0.43}))
+    o, e = sc.objects[0], sc.edges()[0]
+    gap, n, _ = ref.disk_segment(np.array([o.pose.x, o.pose.y]), o.radius, e.a, e.b)
+    cm = sc.contact_model
+    spring = float(ref.spring_force(gap, cm.f_N0, cm.f_hat, cm.g_hat))
+    along = float(-o.mass * np.asarray(sc.world.gravity) @ np.asarray(n, float).ravel())
+    assert abs(float(np.asarray(n).ravel()[0])) > 0.5  # well past the end: a turned normal
+    assert spring == pytest.approx(along, rel=1e-9)
+
+
+def test_rest_that_no_plan_could_pass_is_refused():
+    """100 kg on the bundled spring rests 8.15 mm deep, past the checks' 8 mm: it solved and
+    failed `penetration` at the start. Without gravity nothing presses the disk onto its
+    edge: it had been left where it was put, and f_N0 pushed it off."""
+    with pytest.raises(ScenarioError, match=r"8.15 mm into edge 'floor' .* allow, 8.00 mm"):
+        _at_rest({"objects.0.mass": 100.0})
+    with pytest.raises(ScenarioError, match="there is no gravity to press the object"):
+        _at_rest({"world.gravity": [0.0, 0.0]})
+
+
+def test_a_normal_force_sum_above_what_its_contacts_can_carry_is_refused():
+    """f_N is bounded by 100 times the heaviest object's weight: a minimum of 1000 N on one
+    finger had been queued, and no plan could meet it."""
+    con = {"kind": "normal_force_sum", "name": "c", "contacts": ["H0-O"], "min": 1000.0}
+    with pytest.raises(ScenarioError) as exc:
+        load_scenario("disk_push_small", {"constraints": [con]})
+    assert exc.value.errors == [
+        {
+            "path": "constraints[0].min",
+            "message": "constraints[0].min 1000 N exceeds what its 1 contact point(s) can "
+            "carry: each normal force is bounded by 100 times the heaviest object's weight, "
+            "196.2 N",
+        }
+    ]
+    load_scenario("disk_push_small", {"constraints": [{**con, "min": 190.0}]})

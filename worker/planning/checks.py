@@ -13,7 +13,7 @@ import numpy as np
 
 from worker.planning import reference as ref
 from worker.planning.result import CheckItem, Checks, Trajectory
-from worker.planning.scenario import Scenario
+from worker.planning.scenario import PENALTY_PENETRATION_TOLERANCE, Scenario
 
 # Tolerances, in physical units (documented per check below).
 TOL_DYNAMICS = 1e-4  # m, m/s, rad, rad/s per interval, relative to L for lengths
@@ -330,13 +330,13 @@ def check_penalty(sc: Scenario, traj: Trajectory) -> Checks:
     items.append(
         pen.item(
             "penetration",
-            2 * abs(cm.g_hat),
+            PENALTY_PENETRATION_TOLERANCE * abs(cm.g_hat),
             "largest penetration, m, of the contacts at the midpoints and of every finger, "
             "edge and object against every object at the knots (tolerance: twice the "
             "calibration gap)",
         )
     )
-    items.append(_between_knots_item(sc, traj, 2 * abs(cm.g_hat)))
+    items.append(_between_knots_item(sc, traj, PENALTY_PENETRATION_TOLERANCE * abs(cm.g_hat)))
     items.append(_reported_item(reported))
 
     # workspace, velocity and acceleration bounds of the fingers

@@ -12,6 +12,7 @@ import numpy as np
 from worker.planning import libm
 from worker.planning import reference as ref
 from worker.planning.scenario import (
+    PENALTY_PENETRATION_TOLERANCE,
     DiskObject,
     PenaltyParams,
     Scenario,
@@ -97,18 +98,30 @@ def equilibrium_height(sc: Scenario, obj: DiskObject, p: PenaltyParams) -> float
     to roll without slipping (``_lone_edge_share``). Gravity off the vertical counts the
     same way; without gravity the object stays where it was put."""
     weight = -obj.mass * sc.world.gravity[1]
-    if weight <= 0 and not any(sc.world.gravity):
-        return obj.pose.y
-    carry = weight
-    y_touch = _lowest_touching_y(sc, obj)
-    share = _lone_edge_share(sc, obj, y_touch)
-    if share is None and weight <= 0:
+    if not any(sc.world.gravity):  # it had been left where it was put, pushed off by f_N0
         raise ValueError(
-            f"gravity does not press the object onto {obj.rest_on} (its upright part is "
-            f"{sc.world.gravity[1]:g} m/s²): place it with pose.y instead"
+            "there is no gravity to press the object onto its edges: place it with pose.y instead"
         )
+    y_touch = _lowest_touching_y(sc, obj)
+    y_normal = y_touch  # where the lone edge's contact normal is taken
+    for _ in range(MAX_NORMAL_PASSES):
+        carry = weight
+        share = _lone_edge_share(sc, obj, y_normal)
+        if share is None and weight <= 0:
+            raise ValueError(
+                f"gravity does not press the object onto {obj.rest_on} (its upright part is "
+                f"{sc.world.gravity[1]:g} m/s²): place it with pose.y instead"
+            )
+        if share is not None:
+            carry = weight * share[0]  # f_N = m (-g · n), of which n_y is upright
+        y, deepest = _balance_height(sc, obj, p, y_touch, carry)
+        # past an edge's end the normal from the end point turns as the object sinks: taken
+        # at the touching height, it had given another rest height and μ bound
+        if share is None or _turned_by(sc, obj, y_normal, y) <= 1e-12:
+            break
+        y_normal = y
     if share is not None:
-        upright, friction = share
+        friction = share[1]
         mu = next(c.mu for c in sc.contact_points() if c.name == f"{obj.name}-{obj.rest_on[0]}")
         if mu < friction:
             raise ValueError(
@@ -116,18 +129,6 @@ def equilibrium_height(sc: Scenario, obj: DiskObject, p: PenaltyParams) -> float
                 f"without slipping (the penalty model's contacts stick) needs μ >= "
                 f"{friction:.3g} (its contact's μ is {mu:g}): place it with pose.y instead"
             )
-        carry = weight * upright  # f_N = m (-g · n), of which n_y is upright
-    # bracket: from deep penetration (large support) to well above (no support)
-    lo, hi = y_touch - 5 * abs(p.g_hat), y_touch + obj.radius
-    deepest = lo
-    for _ in range(200):
-        mid = 0.5 * (lo + hi)
-        fy = _support_force(sc, obj, obj.pose.x, mid, p, obj.rest_on)[1]
-        if fy > carry:
-            lo = mid
-        else:
-            hi = mid
-    y = 0.5 * (lo + hi)
     by_name = {e.name: e for e in sc.edges()}
     for j, name in enumerate(obj.rest_on):  # each listed edge must bear on the object there
         e = by_name[name]
@@ -148,7 +149,61 @@ def equilibrium_height(sc: Scenario, obj: DiskObject, p: PenaltyParams) -> float
             f"of {weight:.3g} N (as deep as {5 * abs(p.g_hat) * 1e3:g} mm in): place it with "
             "pose.y instead"
         )
+    # an edge it touches there but that is not listed pushes too: the object had started
+    # with that much more spring force than its weight, bouncing
+    paired = {c.b for c in sc.contact_pairs() if c.a == obj.name}
+    for name in sorted(paired - set(obj.rest_on) - {None}, key=str):
+        if name not in by_name:
+            continue  # an end point (a capsule's corner contact), not an edge
+        extra = _support_force(sc, obj, obj.pose.x, y, p, [name])
+        if float(np.hypot(*extra)) >= 0.01 * carry:
+            raise ValueError(
+                f"edge '{name}' also bears on the object at its rest height y = {y:.4g} "
+                f"({float(np.hypot(*extra)) / carry:.1%} of the weight its rest_on springs "
+                f"carry): list it in rest_on too, or place the object with pose.y"
+            )
+    # a spring that needs more depth than the checks let any plan have: no plan could pass
+    tol = PENALTY_PENETRATION_TOLERANCE * abs(p.g_hat)
+    for name in obj.rest_on:
+        e = by_name[name]
+        gap = float(ref.disk_segment(np.array([[obj.pose.x, y]]), obj.radius, e.a, e.b)[0][0])
+        if -gap > tol:
+            raise ValueError(
+                f"at its rest height the object is {-gap * 1e3:.2f} mm into edge '{name}' (the "
+                f"depth at which the spring carries it), beyond the penetration the checks "
+                f"allow, {tol * 1e3:.2f} mm (twice |g_hat|): a stiffer spring "
+                "(contact_model.f_hat, g_hat) or a lighter object"
+            )
     return y
+
+
+MAX_NORMAL_PASSES = 60  # rest heights with the lone edge's normal taken at the last one
+
+
+def _balance_height(
+    sc: Scenario, obj: DiskObject, p: PenaltyParams, y_touch: float, carry: float
+) -> tuple[float, float]:
+    """(the height at which the rest_on springs carry ``carry`` upright, by bisection; the
+    bracket's deepest end)."""
+    # bracket: from deep penetration (large support) to well above (no support)
+    lo, hi = y_touch - 5 * abs(p.g_hat), y_touch + obj.radius
+    deepest = lo
+    for _ in range(200):
+        mid = 0.5 * (lo + hi)
+        fy = _support_force(sc, obj, obj.pose.x, mid, p, obj.rest_on)[1]
+        if fy > carry:
+            lo = mid
+        else:
+            hi = mid
+    return 0.5 * (lo + hi), deepest
+
+
+def _turned_by(sc: Scenario, obj: DiskObject, y0: float, y1: float) -> float:
+    """How far the lone rest_on edge's contact normal turns between heights y0 and y1."""
+    e = next(e for e in sc.edges() if e.name == obj.rest_on[0])
+    n0 = ref.disk_segment(np.array([obj.pose.x, y0]), obj.radius, e.a, e.b)[1]
+    n1 = ref.disk_segment(np.array([obj.pose.x, y1]), obj.radius, e.a, e.b)[1]
+    return float(np.max(np.abs(np.asarray(n1, float) - np.asarray(n0, float))))
 
 
 def _lowest_touching_y(

@@ -52,7 +52,7 @@ from worker.planning.guess import (
     waypoint_path,
 )
 from worker.planning.result import BodyTrajectory, ContactTrajectory, Trajectory
-from worker.planning.scenario import PenaltyParams
+from worker.planning.scenario import PENALTY_FORCE_LIMIT, PenaltyParams
 from worker.planning.system import System
 from worker.planning.timestepping import push_clear
 from worker.planning.transcription import (
@@ -62,7 +62,7 @@ from worker.planning.transcription import (
 )
 
 PARAM_NAMES = ("f_N0", "f_hat", "g_hat", "c1", "c2", "c3")
-FORCE_LIMIT = 100.0  # bound on |f| in units of m g (safety limit, sec. 4.1), m the heaviest's
+FORCE_LIMIT = PENALTY_FORCE_LIMIT  # bound on |f| in units of m g (sec. 4.1), m the heaviest's
 FUNNEL_CAP = 20.0  # exponent beyond which the funnel factor continues linearly
 GAP_FLOOR = 3.0  # lifted gaps stay above GAP_FLOOR times the softest calibration gap
 TRANSFER_RANGE = 0.01  # m: contacts nearer than this are remapped between homotopy stages

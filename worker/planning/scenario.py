@@ -1853,8 +1853,34 @@ def cross_check(s: Scenario, submitted: bool = True) -> list[str]:
         for j, n in enumerate(c.contacts):
             if unknown(n):
                 problems.append(f"constraints[{i}].contacts[{j}] names unknown contact '{n}'")
+        if not any(unknown(n) for n in c.contacts):
+            problems += _reachable_sum_problems(s, i, c)
     problems += _guess_problems(s)
     return problems
+
+
+#: the penalty model's bound on each contact force, in units of m g with m the heaviest
+#: object's mass (a safety limit, sec. 4.1); time stepping's is contact_model.impulse_limit
+PENALTY_FORCE_LIMIT = 100.0
+#: the penalty checks' penetration tolerance, in units of the calibration gap |g_hat|
+PENALTY_PENETRATION_TOLERANCE = 2.0
+
+
+def _reachable_sum_problems(s: Scenario, i: int, c: NormalForceSum) -> list[str]:
+    """A ``normal_force_sum`` minimum above what its contacts can carry at their bound (it
+    had been queued, and no plan could meet it)."""
+    cm = s.contact_model
+    limit = PENALTY_FORCE_LIMIT if cm.type == "penalty" else cm.impulse_limit
+    each = limit * max(o.mass for o in s.objects) * s.gravity_scale()
+    k = len(s.resolve_contacts(c.contacts))
+    if c.min <= k * each:
+        return []
+    bound = "" if cm.type == "penalty" else " (contact_model.impulse_limit)"
+    return [
+        f"constraints[{i}].min {c.min:g} N exceeds what its {k} contact point(s) can carry: "
+        f"each normal force is bounded by {limit:g}{bound} times the heaviest object's weight, "
+        f"{each:.4g} N"
+    ]
 
 
 #: the constraint groups the engine builds itself (a solve report names its groups; a
