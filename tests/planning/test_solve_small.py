@@ -737,3 +737,28 @@ def test_the_library_solves_with_one_blas_thread_as_the_cli_and_the_workers():
     code = "import worker.planning, os; print(os.environ['OPENBLAS_NUM_THREADS'])"
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True)
     assert out.stdout.strip() == "1", out.stderr
+
+
+def test_a_finger_far_from_the_object_is_guessed_within_its_bounds_and_holding_still_solves():
+    """The finger's guess reached the object in 15 % of T whatever its bounds (0.2 m in
+    0.075 s with 1 m/s and 5 m/s² allowed): the clipped start was inconsistent, and holding
+    a resting disk still ended Infeasible_Problem_Detected after 1253 iterations."""
+    from worker.planning.guess import finger_path_guess, object_path_guess, settle
+
+    hold = {
+        "objects.0.pose.x": 0.0,
+        "manipulators.0.position": [-0.2, 0.2],
+        "task.terminal.x": 0.0,
+        "horizon.T": 0.5,
+        "horizon.N": 20,
+    }
+    sc = settle(load_scenario("disk_push_small", hold))
+    t = np.linspace(0.0, sc.horizon.T, 201)
+    finger, obj = sc.manipulators[0], sc.task_object()
+    path = finger_path_guess(sc, finger, object_path_guess(sc, obj, t), obj, t)
+    v = np.diff(path, axis=0) / np.diff(t)[:, None]
+    a = np.diff(v, axis=0) / np.diff(t)[1:, None]
+    assert np.abs(v).max() <= 1.01 * finger.max_velocity
+    assert np.abs(a).max() <= 1.05 * finger.max_acceleration
+    res = solve_scenario(load_scenario("disk_push_small", hold))
+    assert res.report.success and res.checks.passed, res.report.status

@@ -350,8 +350,9 @@ def finger_path_guess(
     approach: float = 0.15,
 ) -> np.ndarray:
     """(x, y) of a point finger at times t: it moves (over the first ``approach`` fraction
-    of the horizon) from its start to the object's surface on the side it starts from, then
-    follows that surface point as the object moves, clipped to its workspace."""
+    of the horizon, longer if the finger's velocity and acceleration bounds need it) from
+    its start to the object's surface on the side it starts from, then follows that surface
+    point as the object moves, clipped to its workspace."""
     p0 = np.asarray(finger.position, float)
     c0 = obj_path[0, :2]
     d = p0 - c0
@@ -360,6 +361,13 @@ def finger_path_guess(
     ws = finger.workspace
     target[:, 0] = np.clip(target[:, 0], ws.x[0], ws.x[1])
     target[:, 1] = np.clip(target[:, 1], ws.y[0], ws.y[1])
+    # the smoothstep over a time Ta peaks at 1.5 D / Ta in velocity and 6 D / Ta² in
+    # acceleration: 0.2 m in 0.075 s (1 m/s and 5 m/s² allowed) had started the NLP far from
+    # its bounds, and a "hold still" task ended infeasible
+    dist = float(np.max(np.abs(target[0] - p0)))
+    needed = max(1.5 * dist / finger.max_velocity, math.sqrt(6 * dist / finger.max_acceleration))
+    if needed > approach * sc.horizon.T:
+        approach = min(needed / sc.horizon.T, 1.0)
     s = np.clip(t / (approach * sc.horizon.T), 0.0, 1.0)
     blend = smoothstep(s)[:, None]
     return (1 - blend) * p0[None, :] + blend * target
