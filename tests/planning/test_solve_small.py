@@ -210,8 +210,10 @@ def test_callback_returning_true_stops_the_solve():
 
 
 def test_a_world_without_gravity_is_planned_and_checked():
-    """Forces are scaled by m |g|: without gravity by m · 9.81 (it divided by zero)."""
-    sc = load_scenario("disk_push_small", {"world.gravity": [0.0, 0.0], "horizon.N": 10})
+    """Forces are scaled by m |g|: without gravity by m · 9.81 (it divided by zero). (rest_on
+    is refused there: nothing presses the disk onto the floor; test_guess)"""
+    zero_g = {"world.gravity": [0.0, 0.0], "horizon.N": 10, "objects.0.rest_on": []}
+    sc = load_scenario("disk_push_small", zero_g)
     res = solve_scenario(sc)
     assert res.report.success and res.checks.passed, res.report.message
     assert all(np.isfinite(c.value) for c in res.checks.items)
@@ -762,3 +764,12 @@ def test_a_finger_far_from_the_object_is_guessed_within_its_bounds_and_holding_s
     assert np.abs(a).max() <= 1.05 * finger.max_acceleration
     res = solve_scenario(load_scenario("disk_push_small", hold))
     assert res.report.success and res.checks.passed, res.report.status
+
+
+def test_the_engines_own_solve_says_it_takes_a_validated_scenario():
+    """A dict had failed deep inside: AttributeError: 'dict' object has no attribute ..."""
+    from worker.planning.library import scenario_dict
+    from worker.planning.solve import solve_scenario as engine_solve
+
+    with pytest.raises(TypeError, match="worker.planning.solve_scenario validates a dict"):
+        engine_solve(scenario_dict("disk_push_small"))

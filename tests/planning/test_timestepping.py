@@ -787,3 +787,41 @@ def test_a_capsule_shorter_than_its_blend_is_refused():
     with pytest.raises(ScenarioError) as exc:
         load_scenario("capsule_slide_small", {"objects.0.half_length": 5e-4})
     assert exc.value.errors[0]["path"] == "objects[0].half_length"
+
+
+def _ledge(x0: float, v0: float, edge_end: float) -> dict:
+    """capsule_slide_small with the floor ending at x = edge_end (its corner a contact):
+    the capsule slides over the edge, tips about the corner and falls; no terminal rest."""
+    return {
+        "environment.segments": [{"name": "floor", "a": [-0.5, 0.0], "b": [edge_end, 0.0]}],
+        "contacts.pairs": [{"a": "O", "b": "floor"}, {"a": "O", "b": "floor.b"}],
+        "objects.0.pose.x": x0,
+        "objects.0.velocity.vx": v0,
+        "task.terminal.zero_velocity": False,
+    }
+
+
+def test_a_capsule_tipping_off_a_ledge_converges_through_the_stage_reruns():
+    """A failed cold first stage (IPOPT's adaptive barrier had climbed to μ ~ 2e4, the stage
+    spent its iterations in restoration) runs once more with the barrier capped, and a
+    failed warm stage is approached again through σ's geometric midpoint: both had ended in
+    a polish from the failed point, Infeasible_Problem_Detected."""
+    from worker.planning import solve_scenario
+
+    res = solve_scenario(load_scenario("capsule_slide_small", _ledge(-0.1, 1.0, 0.0)))
+    assert res.report.success and res.checks.passed, res.report.status
+    names = [s.name for s in res.report.stages]
+    assert names[1].endswith("/capped"), names  # the first stage's rerun
+    q = np.asarray(res.trajectory.bodies[0].q)
+    assert q[-1, 1] < -0.1  # it fell off the ledge
+
+
+def test_a_failed_warm_relaxation_stage_is_approached_again_through_a_midpoint_sigma():
+    """σ = 1e-4 ran out of iterations (no patient rerun for an iteration limit) and the
+    polish from its point ended infeasible; from σ = 1e-3 through 3e-4 it solves."""
+    from worker.planning import solve_scenario
+
+    res = solve_scenario(load_scenario("capsule_slide_small", _ledge(0.0, 0.5, 0.05)))
+    assert res.report.success and res.checks.passed, res.report.status
+    names = [s.name for s in res.report.stages]
+    assert "sigma=3e-04" in names, names

@@ -65,6 +65,13 @@ PATIENT_MU_INIT = 1e-6  # IPOPT's mu_init when a failed warm relaxation stage ru
 PATIENT_STATUSES = frozenset(
     {"Infeasible_Problem_Detected", "Restoration_Failed", "Error_In_Step_Computation"}
 )
+# a time-stepping relaxation's cold first stage that failed runs once more from the same
+# guess with IPOPT's adaptive barrier capped here (it had climbed to mu ~ 2e4 and the stage
+# spent its iterations in restoration: a capsule tipping off a ledge)
+CAPPED_MU_MAX = 1.0
+# a warm relaxation stage that failed (and whose other reruns did not help) is approached
+# again from the latest good stage through this many geometric midpoints of sigma at most
+MAX_SIGMA_BISECTIONS = 2
 ABORTING = frozenset({"Invalid_Option", "Insufficient_Memory", "NonIpopt_Exception_Thrown"})
 log = logging.getLogger(__name__)
 
@@ -471,8 +478,10 @@ class Planner:
             )
         ipopt.update(self.tr.ipopt_options())  # model-specific
         ipopt.update(s.ipopt)
-        kind = "warm" if mode == "patient" else mode
+        kind = {"patient": "warm", "capped": "cold"}.get(mode, mode)
         ipopt.update(s.stage_ipopt(kind, fine=bool(s.coarser_grids(self.tr.N))))
+        if mode == "capped":  # a failed cold stage once more: the barrier kept <= CAPPED_MU_MAX
+            ipopt["mu_max"] = min(float(ipopt.get("mu_max", CAPPED_MU_MAX)), CAPPED_MU_MAX)
         if mode == "patient":  # a failed warm stage once more: a barrier closer to 0
             ipopt["mu_init"] = min(float(ipopt.get("mu_init", PATIENT_MU_INIT)), PATIENT_MU_INIT)
         if s.max_wall_time_s:
@@ -915,6 +924,10 @@ class Planner:
         patient = -1  # the index of a failed relaxation stage's second run (PATIENT_MU_INIT)
         restarted = False  # the relaxation run again from its first stage's point, patiently
         first_good = None  # (v, lam_g, lam_x) of the first stage, if it succeeded
+        good_sigma = None  # the parameters of the latest stage that succeeded
+        capped = -1  # the index of a failed cold stage's second run (CAPPED_MU_MAX)
+        bisections = 0  # sigma midpoints inserted so far
+        start = None  # the first stage's starting point
         planned = (list(stages), list(keys))  # the stages as first planned
         # the start of the stage just run, if it was the fine grid's first with the resampled
         # plan's clear pairs fixed (relaxation.fix_resampled_ratio), to run it again with
@@ -939,6 +952,8 @@ class Planner:
                 lbx_i, ubx_i = self.tr.stage_bounds(name, params, v, solved, resampled)
                 fixed_start = v.copy() if resampled and np.any(ubx_i < self.tr.ubx) else None
                 v = np.clip(v, lbx_i, ubx_i)
+                if start is None:
+                    start = v.copy()
                 args = {"x0": v, "p": params, "lbx": lbx_i, "ubx": ubx_i, "lbg": lbg, "ubg": ubg}
                 if lam_g is not None:
                     args.update(lam_g0=self.tr.stage_multipliers(name, lam_g), lam_x0=lam_x)
@@ -968,6 +983,7 @@ class Planner:
                 totals["t_ipopt"] += float(st.get("t_wall_total", time.perf_counter() - t0))
                 rerun = {retried: "/again", relaxed: "/relaxed"}.get(i, "")
                 rerun = rerun or ("/patient" if keys[i][0] == "patient" else "")
+                rerun = rerun or ("/capped" if keys[i][0] == "capped" else "")
                 stage_reports.append(
                     HomotopyStage(
                         index=stage_offset + i,
@@ -1000,7 +1016,8 @@ class Planner:
                     hooks.clear()
                 if success:
                     last_good = (v, lam_g, lam_x)
-                    if i == 1:
+                    good_sigma = params
+                    if i == 1 or i - 1 == capped:
                         first_good = last_good
                     if i - 1 == patient:  # the rest of the relaxation from the smaller barrier
                         later = [("patient", f) if m == "warm" else (m, f) for m, f in keys[i:]]
@@ -1014,6 +1031,21 @@ class Planner:
                     v, lam_g, lam_x = fixed_start, None, None
                     stages = [*stages[:i], stages[i - 1], *stages[i:]]
                     keys = [*keys[:i], keys[i - 1], *keys[i:]]
+                elif (
+                    rescue is not None
+                    and keys[i - 1][0] == "cold"
+                    and capped < 0
+                    and last_good is None
+                    and start is not None
+                ):
+                    # the relaxation's cold first stage failed: once more from the same guess
+                    # with the adaptive barrier capped at CAPPED_MU_MAX (rather than the
+                    # polish from the failed point, which had no good stage to start from)
+                    capped = i
+                    v, lam_g, lam_x = start, None, None
+                    prev = None  # nothing to transfer: the same stage's parameters
+                    stages = [*stages[:i], stages[i - 1], *stages[i:]]
+                    keys = [*keys[:i], ("capped", keys[i - 1][1]), *keys[i:]]
                 elif (
                     status == "Solved_To_Acceptable_Level"
                     and i == len(stages)
@@ -1059,6 +1091,23 @@ class Planner:
                     v, lam_g, lam_x = first_good
                     again = [("patient", f) if m == "warm" else (m, f) for m, f in planned[1][1:]]
                     stages, keys = [*stages[:i], *planned[0][1:]], [*keys[:i], *again]
+                elif (
+                    rescue is not None
+                    and stages[i - 1] is not rescue
+                    and keys[i - 1][0] in ("warm", "patient")
+                    and last_good is not None
+                    and good_sigma is not None
+                    and bisections < MAX_SIGMA_BISECTIONS
+                    and float(good_sigma[0]) > float(params[0])
+                ):
+                    # a relaxation stage failed (its reruns too): from the latest good stage
+                    # once more, through the geometric midpoint of the two sigmas
+                    bisections += 1
+                    v, lam_g, lam_x = last_good
+                    sig = math.sqrt(float(good_sigma[0]) * float(params[0]))
+                    mid = (f"sigma={sig:.0e}", np.array([sig, self.tr.smoothing(sig)]))
+                    stages = [*stages[:i], mid, stages[i - 1], *stages[i:]]
+                    keys = [*keys[:i], (keys[i - 1][0], False), keys[i - 1], *keys[i:]]
                 elif rescue is not None and stages[-1] is not rescue:
                     # e.g. a relaxation stage that failed (twice): the rescue stage (polishing)
                     # from the latest good point replaces the rest of the homotopy
@@ -1227,6 +1276,11 @@ def solve_scenario(
     (``_interruptible``)."""
     if on_iteration is not None and not callable(on_iteration):
         raise TypeError(f"on_iteration must be callable (info, snapshot), got {on_iteration!r}")
+    if not isinstance(scenario, Scenario):  # a dict had failed deep inside, an AttributeError
+        raise TypeError(
+            "worker.planning.solve.solve_scenario takes a validated Scenario; worker.planning."
+            f"solve_scenario validates a dict or a name (got {type(scenario).__name__})"
+        )
     with _interruptible():
         return Planner(scenario).solve(on_iteration, processes=processes)
 
