@@ -295,7 +295,11 @@ def guesses_table(sums: list[Summary]) -> str:
     return "\n".join(lines) if len(lines) > 2 else ""
 
 
-def baseline_table(pairs: list[tuple[Summary, Summary, dict[str, Any] | None]]) -> str:
+def baseline_table(
+    pairs: list[tuple[Summary, Summary, dict[str, Any] | None]], perturbed: bool = False
+) -> str:
+    """The baseline's row per task, beside the engine's median run, or with ``perturbed``
+    (each pair from its own guess) beside the engine run of the baseline median's pair."""
     cols = [
         "task",
         "baseline converged",
@@ -316,7 +320,7 @@ def baseline_table(pairs: list[tuple[Summary, Summary, dict[str, Any] | None]]) 
     lines = ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
     for eng, base, eq in pairs:
         rb = base.median_run()
-        re_ = _paired_run(eng, rb)
+        re_ = _paired_run(eng, rb) if perturbed else eng.median_run()
         if rb is None:
             limit = _timed_out(base)
             if limit is not None and eng.wall:
@@ -351,10 +355,10 @@ def baseline_table(pairs: list[tuple[Summary, Summary, dict[str, Any] | None]]) 
 
 
 def _paired_run(eng: Summary, rb: dict[str, Any] | None) -> dict[str, Any] | None:
-    """The engine's run beside the baseline's median run ``rb`` in a table row: the one made
-    back to back with it (with ``--perturb``, from the same guess), else the engine's median
-    run. The two medians could be of different seeds, and their iterations and objectives
-    then compared different paths."""
+    """The engine's run beside the baseline's median run ``rb`` in a ``--perturb`` table row:
+    the one made back to back with it, from the same guess (the two medians could be of
+    different seeds, and their iterations and objectives then compared different paths);
+    the engine's median run if that one failed."""
     if rb is not None and "attempt" in rb:
         for r in eng.ok_runs:
             if r.get("attempt") == rb["attempt"]:
@@ -597,7 +601,8 @@ def markdown(res: dict[str, Any]) -> str:
             "\nBaseline (casadi.Opti, MX per time step, no expand/map; same NLP, guess, "
             "options and stages):\n",
             baseline_table(
-                list(zip(res["engine"], res["baseline"], res["equivalence"], strict=True))
+                list(zip(res["engine"], res["baseline"], res["equivalence"], strict=True)),
+                perturbed=bool(res.get("perturb")),
             ),
         ]
     if res["solvers"]:

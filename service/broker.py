@@ -9,6 +9,9 @@ record. Where the broker is the job store's Redis, that Redis's own errors say i
 
 from __future__ import annotations
 
+import logging
+from urllib.parse import parse_qsl, urlencode, urlsplit, urlunsplit
+
 from redis.asyncio import Redis
 from redis.asyncio.retry import Retry
 from redis.backoff import NoBackoff
@@ -17,15 +20,35 @@ from redis.exceptions import RedisError
 from service.errors import ServiceUnavailable
 from worker.settings import CommonSettings, celery_to_redis_url, redis_to_celery_url
 
+log = logging.getLogger(__name__)
 PROBED_SCHEMES = ("redis://", "rediss://", "redis+socket://")  # kombu's Redis brokers
 CONNECT_TIMEOUT_S = 1.0
+
+
+# kombu's spellings of the TLS certificate check in a rediss:// URL, as redis-py's
+CERT_REQS = {"CERT_REQUIRED": "required", "CERT_OPTIONAL": "optional", "CERT_NONE": "none"}
+
+
+def probe_url(kombu_url: str) -> str:
+    """A kombu Redis broker URL as redis-py reads it: a socket as unix://path?db=N, and of
+    the query only ssl_cert_reqs (kombu's CERT_* names as redis-py's); kombu's own options
+    (connect_timeout, heartbeat, ...) had made redis-py refuse the URL, every submission a 500."""
+    url = celery_to_redis_url(kombu_url)
+    if url.startswith("unix://"):
+        return url  # unix:///path?db=N, nothing else
+    parts = urlsplit(url)
+    tls = parts.scheme == "rediss"
+    query = [
+        (k, CERT_REQS.get(v, v)) for k, v in parse_qsl(parts.query) if tls and k == "ssl_cert_reqs"
+    ]
+    return urlunsplit(parts._replace(query=urlencode(query)))
 
 
 class BrokerProbe:
     def __init__(self, url: str) -> None:
         self.url = url
         self.r = Redis.from_url(
-            url,
+            probe_url(url),
             socket_connect_timeout=CONNECT_TIMEOUT_S,
             socket_timeout=2 * CONNECT_TIMEOUT_S,
             retry=Retry(NoBackoff(), 0),
@@ -38,13 +61,17 @@ class BrokerProbe:
         store = (settings.redis_url, redis_to_celery_url(settings.redis_url))
         if not url or url in store or not url.startswith(PROBED_SCHEMES):
             return None
-        return cls(celery_to_redis_url(url))
+        try:
+            return cls(url)
+        except (ValueError, TypeError) as exc:  # a URL kombu reads and redis-py cannot
+            log.warning("the broker %s is not probed before submissions: %s", url, exc)
+            return None
 
     async def check(self) -> None:
         """ServiceUnavailable (503) if the broker does not answer a PING."""
         try:
             await self.r.ping()
-        except (RedisError, OSError) as exc:
+        except (RedisError, OSError, ValueError, TypeError) as exc:
             raise ServiceUnavailable(
                 f"task queue unavailable: cannot reach the broker ({type(exc).__name__}: {exc})"
             ) from exc

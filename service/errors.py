@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import logging
+import re
 from typing import Any
 
 import anyio
@@ -28,14 +29,19 @@ class ServiceUnavailable(Exception):
         self.detail = detail
 
 
+_SURROGATE = re.compile("[\ud800-\udfff]")
+
+
 class EchoSafeJSONResponse(JSONResponse):
     """JSON whose text may echo what a client sent: a lone UTF-16 surrogate (JSON's
     "\\ud800" is valid input) cannot be encoded as UTF-8 and had made the answer a 500; it
-    is written as its JSON escape instead."""
+    is written as the six characters of its escape, a backslash and "ud800" (as its JSON
+    escape it had been a lone surrogate again, which strict decoders refuse)."""
 
     def render(self, content: Any) -> bytes:
         text = json.dumps(content, ensure_ascii=False, allow_nan=False, separators=(",", ":"))
-        return text.encode("utf-8", "backslashreplace")
+        text = _SURROGATE.sub(lambda m: f"\\\\u{ord(m.group()):04x}", text)
+        return text.encode("utf-8")
 
 
 def invalid(detail: str, errors: list[dict[str, str]], status_code: int = 422) -> JSONResponse:
@@ -74,7 +80,10 @@ def _request_errors(exc: RequestValidationError, content_type: str) -> list[dict
         if loc and loc[0] in ("body", "query", "path", "header"):
             loc = loc[1:]
         path = json_path(loc) or "$"
-        out.append({"path": path, "message": f"{path} {err.get('msg', 'is invalid')}"})
+        msg = err.get("msg", "is invalid")
+        if err.get("type") == "string_unicode":  # pydantic: "unable to parse raw data as ..."
+            msg = "holds a lone UTF-16 surrogate (in its text or a key)"
+        out.append({"path": path, "message": f"{path} {msg}"})
     return out
 
 

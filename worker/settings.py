@@ -14,7 +14,15 @@ from pydantic_settings import BaseSettings, SettingsConfigDict
 
 REDIS_SCHEMES = ("redis://", "rediss://", "unix://")
 # kombu's names of a Redis broker (a socket is redis+socket://), and RabbitMQ's
-BROKER_SCHEMES = ("redis://", "rediss://", "redis+socket://", "amqp://", "amqps://", "pyamqp://")
+BROKER_SCHEMES = (
+    "redis://",
+    "rediss://",
+    "redis+socket://",
+    "sentinel://",
+    "amqp://",
+    "amqps://",
+    "pyamqp://",
+)
 
 
 class CommonSettings(BaseSettings):

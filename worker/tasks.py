@@ -406,12 +406,20 @@ def run_job(job_id: str, worker_name: str, settings: CommonSettings | None = Non
 
         # as in the stored result's JSON (NaN as "NaN": model_dump would keep the float, which
         # the strict JSON encoder of the job record refuses, and the job would never finish)
-        try:
-            report = json.loads(result.report.model_dump_json()) if result is not None else None
-            payload = result.model_dump_json() if result is not None else None
+        def serialised() -> tuple[Any, str | None]:
+            if result is None:
+                return None, None
+            return json.loads(result.report.model_dump_json()), result.model_dump_json()
+
+        try:  # Celery's soft limit striking here too: once more, as when storing below
+            (report, payload), struck = _again_after_soft_limit(serialised)
+            reporter.timed_out = reporter.timed_out or struck
         except Exception as exc:  # text no JSON encoder takes: it had escaped, the job left
             # running, re-run twice by the reaper and failed as "the worker process died"
             log.error("job %s: its result is not JSON:\n%s", job_id, traceback.format_exc())
+            if reporter.cancelled:  # cancelled all the same: no result was asked for
+                _finish(r, job_id, jobs.CANCELLED, s, delivery=deliveries)
+                return jobs.CANCELLED
             why = f"the solve ended but its result could not be written as JSON: {exc}"
             _finish(r, job_id, jobs.FAILED, s, error=why, delivery=deliveries)
             return jobs.FAILED

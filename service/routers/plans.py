@@ -102,13 +102,12 @@ def resolve_scenario(body: PlanRequest, settings: ApiSettings) -> tuple[dict[str
     return data, sc
 
 
-def request_digest(body: PlanRequest) -> str:
-    """What an Idempotency-Key's request is: the scenario and the limit in any key order,
-    the overrides in theirs (applied in turn, a later key over an earlier one: two bodies
-    with them in another order had been taken for the same request)."""
-    data = body.model_dump(mode="json")
-    overrides = data.pop("overrides")
-    text = json.dumps(data, sort_keys=True) + "\n" + json.dumps(overrides)
+def request_digest(scenario: dict[str, Any], time_limit_s: float | None) -> str:
+    """What an Idempotency-Key's request is: the scenario it plans (after the overrides, in
+    any key order) and its time limit. The request's own digest had sorted the overrides,
+    which apply in turn: two bodies planning different scenarios were taken for one; and
+    unsorted, two bodies planning the same one for two."""
+    text = json.dumps({"scenario": scenario, "time_limit_s": time_limit_s}, sort_keys=True)
     return hashlib.sha256(text.encode()).hexdigest()
 
 
@@ -175,7 +174,7 @@ async def submit(
 
     job_id = jobs.new_job_id()
     if idempotency_key is not None:
-        digest = request_digest(body)
+        digest = request_digest(data, body.time_limit_s)
         held = await store.claim_idempotency(
             owner,
             idempotency_key,

@@ -712,9 +712,13 @@ def test_the_baseline_row_sets_the_engine_run_of_the_same_pair_beside_its_median
     base = Summary("t", "T", "baseline", "mumps")
     eng.runs = [run(0, 2.0, 100, 0.5), run(1, 3.0, 300, 0.7), run(2, 1.0, 200, 0.6)]
     base.runs = [run(0, 9.0, 110, 0.51), run(1, 7.0, 310, 0.71), run(2, 8.0, 210, 0.61)]
-    (row,) = [ln for ln in baseline_table([(eng, base, None)]).splitlines() if ln.startswith("| T")]
+    table = baseline_table([(eng, base, None)], perturbed=True)
+    (row,) = [ln for ln in table.splitlines() if ln.startswith("| T")]
     cells = [c.strip() for c in row.split("|")[1:-1]]
     assert cells[2] == "210 (200)" and cells[3] == "0.61 (0.6)", cells  # both of seed 3
+    # without --perturb every run starts from the same guess: the engine's median run
+    (row,) = [ln for ln in baseline_table([(eng, base, None)]).splitlines() if ln.startswith("| T")]
+    assert [c.strip() for c in row.split("|")[1:-1]][2] == "210 (100)"
 
 
 def test_a_tasks_list_of_no_names_says_so(capsys):

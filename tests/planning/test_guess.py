@@ -322,3 +322,38 @@ def test_a_normal_force_sum_above_what_its_contacts_can_carry_is_refused():
         }
     ]
     load_scenario("disk_push_small", {"constraints": [{**con, "min": 190.0}]})
+
+
+def test_a_wall_beside_the_object_and_a_softer_stage_do_not_refuse_its_rest():
+    """A disk touching a wall was refused ("list it in rest_on", which refuses a vertical
+    edge); under a softer homotopy spring an edge the scenario's own spring leaves alone
+    may bear on the object, which had then started at the calibrated height, bouncing."""
+    from worker.planning.guess import equilibrium_height
+    from worker.planning.scenario import PenaltyParams
+
+    wall = {"name": "wall", "a": [0.1, 0.3], "b": [0.1, -0.05]}
+    data = scenario_dict("disk_push_small")
+    data["environment"]["segments"].append(wall)
+    data["objects"][0]["pose"]["x"] = 0.05  # touching the wall
+    data["task"]["terminal"]["x"] = 0.0
+    _settled(data)
+
+    data = scenario_dict("disk_push_small")
+    data["environment"]["segments"] = [
+        {"name": "floor", "a": [-0.4, 0.0], "b": [0.2, 0.0]},
+        {"name": "f2", "a": [0.2, 0.0], "b": [0.4, 0.0]},
+    ]
+    p_disk = {"type": "disk", "name": "P", "radius": 0.05, "mass": 0.2}
+    data["objects"].append({**p_disk, "pose": {"x": 0.22, "y": 0.05}, "rest_on": ["f2"]})
+    sc = _settled(data)
+    soft = PenaltyParams(**sc.contact_model.homotopy[0].model_dump())
+    with pytest.raises(ValueError, match="edge 'floor' also bears"):
+        equilibrium_height(sc, sc.objects[1], soft)
+    y_soft = equilibrium_height(sc, sc.objects[1], soft, submitted=False)
+    assert y_soft < sc.objects[1].pose.y - 1e-3  # deeper under the softer spring
+
+
+def _settled(data: dict):
+    from worker.planning.guess import settle
+
+    return settle(parse_scenario(data))

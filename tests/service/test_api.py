@@ -118,7 +118,7 @@ def test_malformed_requests_422_with_paths(client, r):
     assert resp.json()["errors"] == [
         {
             "path": "solver.ipopt.tol",
-            "message": "solver.ipopt.tol must be a finite number or a string (got [1])",
+            "message": "solver.ipopt.tol must be a finite number (got [1])",
         }
     ]
     # a list index in a digit that is not an ASCII one: an error of the path, not a 500
@@ -154,6 +154,14 @@ def test_a_body_nested_too_deeply_is_refused_saying_so(client, r):
     assert r.llen("ecplan") == 0 and not r.keys("ecplan:job:*")
 
 
+def _unicode_only(obj: dict) -> dict:
+    for k, v in obj.items():
+        for text in (k, *(v if isinstance(v, list) else [v])):
+            if isinstance(text, str):
+                text.encode("utf-8")  # raises on a lone surrogate
+    return obj
+
+
 @pytest.mark.parametrize(
     "body, path, why",
     [
@@ -168,6 +176,11 @@ def test_a_body_nested_too_deeply_is_refused_saying_so(client, r):
             '{"scenario": "\\ud800"}',
             "scenario",
             "is not a bundled scenario",
+        ),
+        (  # pydantic's "unable to parse raw data as a unicode string"
+            '{"scenario": "disk_push_small", "extra\\ud800": 1}',
+            "$",
+            "holds a lone UTF-16 surrogate",
         ),
         ('{"scenario": "disk_push_small", "time_limit_s": true}', "time_limit_s", "valid number"),
         ('{"scenario": "disk_push_small", "time_limit_s": 1e400}', "time_limit_s", "finite"),
@@ -187,6 +200,9 @@ def test_odd_requests_are_422_at_their_path_not_500_or_400(client, r, body, path
     headers = {"content-type": "application/json"}
     resp = client.post("/v1/plans", content=body, headers=headers)
     assert resp.status_code == 422, resp.text
+    # valid Unicode throughout: an echoed lone surrogate is its escape's text, not the
+    # escape (strict decoders refuse a lone surrogate)
+    json.loads(resp.content.decode("utf-8"), object_hook=_unicode_only)
     errs = resp.json()["errors"]
     assert any(e["path"].startswith(path) and why in e["message"] for e in errs), errs
     assert r.llen("ecplan") == 0 and not r.keys("ecplan:job:*")
@@ -450,9 +466,18 @@ def test_an_idempotency_key_tells_overrides_in_another_order_apart(client):
     a = client.post("/v1/plans", json=body, headers=h)
     b = client.post("/v1/plans", json=shuffled, headers=h)
     assert a.status_code == 202 and b.status_code == 200 and a.json()["id"] == b.json()["id"]
+    # nor are overrides in another order that plan the same scenario
+    h = {"Idempotency-Key": "same"}
+    one = {"scenario": "disk_push_small", "overrides": {"horizon.N": 10, "horizon.T": 1.0}}
+    two = {"scenario": "disk_push_small", "overrides": {"horizon.T": 1.0, "horizon.N": 10}}
+    a, b = (client.post("/v1/plans", json=x, headers=h) for x in (one, two))
+    assert a.status_code == 202 and b.status_code == 200 and a.json()["id"] == b.json()["id"]
 
 
 def test_two_override_keys_for_one_field_are_refused(client):
+    spelled = {"objects.00.mass": 0.2, "objects.0.mass": 0.3}  # the last had won
+    resp = client.post("/v1/plans", json={"scenario": "disk_push_small", "overrides": spelled})
+    assert resp.status_code == 422 and "name the same field" in resp.text
     body = {
         "scenario": "disk_push_small",
         "overrides": {"objects.0.mass": 0.3, "objects[0].mass": 0.4},
@@ -708,6 +733,32 @@ def test_a_submission_with_the_broker_down_is_a_quick_503_that_queues_nothing(ma
     # a scenario that is wrong is still told so, broker or not
     bad = client.post("/v1/plans", json={"scenario": "disk_push_small", "overrides": {"x": 1}})
     assert bad.status_code == 422
+
+
+def test_a_broker_url_with_kombus_own_options_is_probed_as_redis_reads_it(
+    make_client, r, redis_url
+):
+    """kombu takes connect_timeout (and heartbeat, CERT_* names) in the URL, redis-py does
+    not: every submission and /readyz had been a 500 (a TypeError in the probe)."""
+    from service.broker import probe_url
+
+    assert probe_url("rediss://:pw@h:6380/1?ssl_cert_reqs=CERT_REQUIRED&heartbeat=3") == (
+        "rediss://:pw@h:6380/1?ssl_cert_reqs=required"
+    )
+    assert probe_url("redis+socket:///tmp/r.sock?virtual_host=2") == "unix:///tmp/r.sock?db=2"
+    assert probe_url("redis://h:1/0?connect_timeout=3&ssl_cert_reqs=CERT_NONE") == "redis://h:1/0"
+    import anyio
+
+    from service.broker import BrokerProbe
+
+    async def probe_once() -> None:
+        probe = BrokerProbe(redis_url.rsplit("/", 1)[0] + "/5?connect_timeout=3")
+        try:
+            await probe.check()  # a live broker answers: no 500, no 503
+        finally:
+            await probe.aclose()
+
+    anyio.run(probe_once)
 
 
 def test_a_broker_on_a_socket_is_probed_too(make_client, r, tmp_path):

@@ -141,6 +141,28 @@ def test_a_result_that_is_not_json_fails_the_job_saying_so(client, r, settings, 
     assert not r.sismember(jobs.RUNNING_SET, job_id)
 
 
+def test_the_soft_limit_striking_while_the_result_is_serialised_writes_it_once_more(
+    client, r, settings, monkeypatch
+):
+    """It had failed the job as "could not be written as JSON: SoftTimeLimitExceeded()"."""
+    from billiard.exceptions import SoftTimeLimitExceeded
+
+    from worker.planning.result import PlanResult
+
+    real, calls = PlanResult.model_dump_json, []
+
+    def strike_once(self, **kw):
+        calls.append(1)
+        if len(calls) == 1:
+            raise SoftTimeLimitExceeded()
+        return real(self, **kw)
+
+    monkeypatch.setattr(PlanResult, "model_dump_json", strike_once)
+    job_id = client.post("/v1/plans", json=SMALL).json()["id"]
+    assert tasks.run_job(job_id, "w@x", settings) == "succeeded"
+    assert client.get(f"/v1/plans/{job_id}/result").status_code == 200
+
+
 def test_reporter_stops_at_deadline(client, r, settings):
     job_id = client.post("/v1/plans", json=SMALL).json()["id"]
     rep = tasks.Reporter(tasks.redis_client(), job_id, settings, deadline=time.time() - 1)

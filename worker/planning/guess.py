@@ -84,7 +84,9 @@ def _lone_edge_share(sc: Scenario, obj: DiskObject, y_touch: float) -> tuple[flo
     return g_n * n[1] / -g[1], rolling * abs(g_t) / g_n
 
 
-def equilibrium_height(sc: Scenario, obj: DiskObject, p: PenaltyParams) -> float:
+def equilibrium_height(
+    sc: Scenario, obj: DiskObject, p: PenaltyParams, submitted: bool = True
+) -> float:
     """y such that the springs of the ``rest_on`` edges carry the object's weight (eq. 2),
     with x fixed, by bisection: the object starts with no spring bounce.
 
@@ -96,7 +98,12 @@ def equilibrium_height(sc: Scenario, obj: DiskObject, p: PenaltyParams) -> float
     bounced on the undamped spring for the whole horizon); on a slope the disk then rolls
     down from rest unless something holds it, which needs μ >= tan α / 3 for a uniform disk
     to roll without slipping (``_lone_edge_share``). Gravity off the vertical counts the
-    same way; without gravity the object stays where it was put."""
+    same way; without gravity there is no rest (refused).
+
+    ``submitted``: the scenario's own spring (``settle``), where what no plan could start
+    from is refused too (an unlisted edge bearing on the object, a rest deeper than the
+    checks allow); a softer homotopy stage's spring (``submitted`` False) only places the
+    object, as deep as that spring needs."""
     weight = -obj.mass * sc.world.gravity[1]
     if not any(sc.world.gravity):  # it had been left where it was put, pushed off by f_N0
         raise ValueError(
@@ -149,18 +156,22 @@ def equilibrium_height(sc: Scenario, obj: DiskObject, p: PenaltyParams) -> float
             f"of {weight:.3g} N (as deep as {5 * abs(p.g_hat) * 1e3:g} mm in): place it with "
             "pose.y instead"
         )
-    # an edge it touches there but that is not listed pushes too: the object had started
-    # with that much more spring force than its weight, bouncing
+    if not submitted:
+        return y
+    # an edge it touches there but that is not listed carries part of the weight too: the
+    # object had started with that much more upright spring force than its weight, bouncing
+    # (a wall's sideways push leaves the rest height as it is)
     paired = {c.b for c in sc.contact_pairs() if c.a == obj.name}
-    for name in sorted(paired - set(obj.rest_on) - {None}, key=str):
-        if name not in by_name:
-            continue  # an end point (a capsule's corner contact), not an edge
-        extra = _support_force(sc, obj, obj.pose.x, y, p, [name])
-        if float(np.hypot(*extra)) >= 0.01 * carry:
+    for name in sorted(paired - set(obj.rest_on), key=str):
+        e = by_name.get(name)
+        if e is None or e.a[0] == e.b[0]:
+            continue  # an end point (a capsule's corner contact), or a wall (vertical)
+        extra = float(_support_force(sc, obj, obj.pose.x, y, p, [name])[1])
+        if abs(extra) >= 0.01 * carry:
             raise ValueError(
                 f"edge '{name}' also bears on the object at its rest height y = {y:.4g} "
-                f"({float(np.hypot(*extra)) / carry:.1%} of the weight its rest_on springs "
-                f"carry): list it in rest_on too, or place the object with pose.y"
+                f"({abs(extra) / carry:.1%} of the weight its rest_on springs carry "
+                f"upright): list it in rest_on too, or place the object with pose.y"
             )
     # a spring that needs more depth than the checks let any plan have: no plan could pass
     tol = PENALTY_PENETRATION_TOLERANCE * abs(p.g_hat)

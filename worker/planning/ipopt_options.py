@@ -116,7 +116,8 @@ def option_problems(where: str, options: Mapping[str, Any]) -> list[str]:
             continue
         number = isinstance(value, int | float) and not isinstance(value, bool)
         if not number or not math.isfinite(value):
-            out.append(f"{path} must be a finite number (IPOPT's {kind} option, got {value!r})")
+            want = "an integer" if kind == "integer" else "a finite number"
+            out.append(f"{path} must be {want} (IPOPT's {kind} option, got {value!r})")
         elif kind == "integer" and not float(value).is_integer():
             out.append(f"{path} must be an integer (got {value!r})")
         elif not _in_range(float(value), spec):

@@ -558,7 +558,7 @@ class PenaltyTranscription(TranscriptionBase):
             if b.kind == "disk" and b.name != task and getattr(spec, "rest_on", None):
                 i = b.q_offset + 1
                 try:
-                    y = equilibrium_height(self.sc, spec, p)
+                    y = equilibrium_height(self.sc, spec, p, submitted=False)
                 except ValueError:  # no rest on all its edges under this spring: as given
                     continue  # (the scenario's own spring was checked by guess.settle)
                 if y != x0[i]:

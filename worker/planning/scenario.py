@@ -145,6 +145,17 @@ def _ipopt_want(option: str) -> str:
     return {"real": "a finite number", "integer": "an integer"}.get(spec["type"], "a string")
 
 
+def _ipopt_value_message(option: str, value: Any, got: str) -> str:
+    """What is wrong with ``value`` for an IPOPT option of a scenario's ``*ipopt`` field:
+    an unknown option first (as option_problems says it), else what that option takes (a
+    union's "a finite number or a string" had been said of every option)."""
+    if option not in ipopt_table():
+        return option_problems("", {option: 0.0})[0].split(" ", 1)[1]
+    if isinstance(value, JsonMismatch):
+        return value.message()
+    return f"must be {_ipopt_want(option)} (got {got})"
+
+
 def _mismatch(
     value: Any, wrong: Callable[[Any], bool], want: str | Callable[[str], str], depth: int = 0
 ) -> Any:
@@ -2080,8 +2091,8 @@ def merge_union_errors(errors: list[dict[str, Any]]) -> list[dict[str, Any]]:
             got = repr(err.get("input"))
         got = got if len(got) <= 40 else got[:37] + "..."
         msg = f"must be {' or '.join(kinds)} (got {got})"
-        if isinstance(err.get("input"), JsonMismatch) and err["input"].precise:  # option's type
-            msg = err["input"].message()
+        if len(key) >= 2 and isinstance(key[-1], str) and str(key[-2]).endswith("ipopt"):
+            msg = _ipopt_value_message(key[-1], err.get("input"), got)  # by the option's type
         out.append({**err, "loc": loc[:-1], "msg": msg, "type": "union"})
     return out
 
@@ -2206,8 +2217,9 @@ def merge_overrides(base: dict[str, Any], overrides: dict[str, Any]) -> dict[str
     (``"manipulators.0.environment_clearance": 0.01``)."""
     out = json.loads(json.dumps(base))
     same: dict[str, str] = {}
-    for given in overrides:  # "objects.0.mass" and "objects[0].mass": one field, given twice
+    for given in overrides:  # "objects.0.mass", "objects[0].mass", "objects.00.mass": one field
         key = re.sub(r"\[(\d+)\]", r".\1", given) if "[" in given else given
+        key = ".".join(str(int(p)) if p.isascii() and p.isdigit() else p for p in key.split("."))
         if key in same:
             msg = f"override keys {same[key]!r} and {given!r} name the same field: give it once"
             raise ScenarioError([{"path": key, "message": msg}])
