@@ -347,10 +347,14 @@ def test_a_wall_beside_the_object_and_a_softer_stage_do_not_refuse_its_rest():
     data["objects"].append({**p_disk, "pose": {"x": 0.22, "y": 0.05}, "rest_on": ["f2"]})
     sc = _settled(data)
     soft = PenaltyParams(**sc.contact_model.homotopy[0].model_dump())
-    with pytest.raises(ValueError, match="edge 'floor' also bears"):
-        equilibrium_height(sc, sc.objects[1], soft)
     y_soft = equilibrium_height(sc, sc.objects[1], soft, submitted=False)
     assert y_soft < sc.objects[1].pose.y - 1e-3  # deeper under the softer spring
+    # the soft stage starts P there (the refusal had left it at the calibrated height)
+    from worker.planning.penalty import PenaltyTranscription
+
+    tr = PenaltyTranscription(System.of(sc))
+    heights = tr._rest_heights(tuple(float(x) for x in tr.stage_params()[0][1]))
+    assert list(heights.values()) == [y_soft]
 
 
 def _settled(data: dict):

@@ -312,11 +312,13 @@ def test_the_polish_starts_with_the_products_multipliers_at_zero():
     assert tr.stage_multipliers("sigma=1e-08", lam) is lam
 
 
-def test_a_failed_sigma_stage_hands_over_to_the_polish(slide):
-    """polish = on_failure: not run while every σ converges; when one fails, the polish
-    replaces the rest of the homotopy, from the latest stage that succeeded."""
+def test_a_failed_sigma_stage_is_approached_through_a_midpoint_before_any_polish(slide):
+    """polish = on_failure: not run while every σ converges. σ = 1e-20 straight after 1e-8
+    does not solve in 60 iterations; from σ = 1e-14, the geometric midpoint, it does (it had
+    handed over to the polish; test_stage_max_iter_caps_the_warm_up_stages_only still
+    does)."""
     assert [s.name for s in slide.report.stages][-1] == "sigma=1e-08"
-    sched = [1e-2, 1e-3, 1e-4, 1e-5, 1e-6, 1e-7, 1e-8, 1e-20]  # 1e-20: no solve in 60
+    sched = [1e-2, 1e-3, 1e-4, 1e-5, 1e-6, 1e-7, 1e-8, 1e-20]
     sc = load_scenario(
         "capsule_slide_small",
         {
@@ -327,8 +329,7 @@ def test_a_failed_sigma_stage_hands_over_to_the_polish(slide):
     res = solve_scenario(sc)
     names = [(s.name, s.success) for s in res.report.stages]
     assert all(ok for _, ok in names[:7]), names
-    assert names[7] == ("sigma=1e-20", False), names
-    assert names[8] == ("polish", True), names
+    assert names[7:] == [("sigma=1e-20", False), ("sigma=1e-14", True), ("sigma=1e-20", True)]
     assert res.report.success and res.checks.passed
     assert res.report.complementarity_residual <= 1e-12
 
@@ -778,8 +779,10 @@ def test_a_failed_first_warm_stage_is_not_run_again_from_the_same_point():
     )
     d["objects"][0].update(pose={"x": 0, "y": 0.09, "theta": 0.0}, velocity={"vx": 0.1})
     r = solve_scenario(parse_scenario(d))
-    names = [s.name for s in r.report.stages]
-    assert len(names) == len(set(names)), names
+    # a stage name may recur (σ again after a midpoint), but from another point: not the
+    # same run, with the same iterations and objective
+    runs = [(s.name, s.iterations, s.objective) for s in r.report.stages]
+    assert len(runs) == len(set(runs)), runs
 
 
 def test_a_capsule_shorter_than_its_blend_is_refused():
@@ -825,3 +828,58 @@ def test_a_failed_warm_relaxation_stage_is_approached_again_through_a_midpoint_s
     assert res.report.success and res.checks.passed, res.report.status
     names = [s.name for s in res.report.stages]
     assert "sigma=3e-04" in names, names
+
+
+def test_relaxation_settings_that_would_do_nothing_are_refused():
+    """polish and fix_from under kind 'penalty', fix_from below the last σ and
+    fix_resampled_ratio without a coarser grid had been accepted and ignored."""
+    from worker.planning.scenario import ScenarioError
+
+    def problems(over: dict) -> list[str]:
+        with pytest.raises(ScenarioError) as exc:
+            load_scenario("capsule_slide_small", over)
+        return [e["message"] for e in exc.value.errors]
+
+    pen = {"solver.relaxation.kind": "penalty"}
+    assert problems({**pen, "solver.relaxation.polish": "always"}) == [
+        "solver.relaxation.polish applies to kind 'scholtes' only (kind 'penalty' has no σ "
+        "stages and no complementarity rows to fix or polish)"
+    ]
+    assert problems({"solver.relaxation.fix_from": 1e-9}) == [
+        "solver.relaxation.fix_from 1e-09 is below the last σ, 1e-08: no stage reaches it"
+    ]
+    assert problems({"solver.relaxation.fix_resampled_ratio": 3})[0].startswith(
+        "solver.relaxation.fix_resampled_ratio needs a coarser grid"
+    )
+    load_scenario("capsule_slide_small", {"solver.relaxation.fix_from": 1e-8})
+
+
+def test_a_failed_plan_says_when_an_impulse_sits_at_its_bound():
+    """A disk thrown at the floor at 22 m/s needs 9.84 N s to stop in one step, above the
+    bound of 100 m g h = 9.81 N s: the solve failed with nothing naming the bound."""
+    from worker.planning import solve_scenario
+
+    throw = {
+        "name": "throw",
+        "environment": {"segments": [{"name": "floor", "a": [-0.5, 0], "b": [0.5, 0]}]},
+        "objects": [
+            {
+                "type": "disk",
+                "name": "O",
+                "radius": 0.05,
+                "mass": 0.5,
+                "pose": {"x": 0, "y": 1.0, "theta": 0},
+                "velocity": {"vx": 0, "vy": -22, "omega": 0},
+            }
+        ],
+        "manipulators": [],
+        "contacts": {"default_mu": 0.5},
+        "contact_model": {"type": "time_stepping"},
+        "horizon": {"T": 0.3, "N": 15},
+        "task": {"object": "O", "terminal": {"zero_velocity": False}},
+        "cost": [],
+    }
+    res = solve_scenario(throw)
+    assert not res.report.success
+    assert "contact O-floor's normal impulse is at its bound at interval 2" in res.report.message
+    assert "(raise contact_model.impulse_limit)" in res.report.message

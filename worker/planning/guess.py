@@ -13,6 +13,7 @@ from worker.planning import libm
 from worker.planning import reference as ref
 from worker.planning.scenario import (
     PENALTY_PENETRATION_TOLERANCE,
+    START_OVERLAP_SHARE,
     DiskObject,
     PenaltyParams,
     Scenario,
@@ -166,6 +167,9 @@ def equilibrium_height(
         e = by_name.get(name)
         if e is None or e.a[0] == e.b[0]:
             continue  # an end point (a capsule's corner contact), or a wall (vertical)
+        gap = float(ref.disk_segment(np.array([[obj.pose.x, y]]), obj.radius, e.a, e.b)[0][0])
+        if gap < -START_OVERLAP_SHARE * obj.radius:
+            continue  # the object starts inside it: the start-overlap rule says so (settle)
         extra = float(_support_force(sc, obj, obj.pose.x, y, p, [name])[1])
         if abs(extra) >= 0.01 * carry:
             raise ValueError(

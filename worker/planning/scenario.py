@@ -1794,6 +1794,8 @@ def cross_check(s: Scenario, submitted: bool = True) -> list[str]:
                 "contact_model.cone_epsilon_start needs solver.relaxation.kind 'scholtes' "
                 "(it follows sigma)"
             )
+    if s.contact_model.type == "time_stepping" and submitted:  # (a coarse copy has no grids)
+        problems += _relaxation_problems(s)
     for i, c in enumerate(s.cost):
         where = f"cost[{i}]"
         if c.kind == "friction_work" and s.contact_model.type != "time_stepping":
@@ -1875,6 +1877,32 @@ def cross_check(s: Scenario, submitted: bool = True) -> list[str]:
 PENALTY_FORCE_LIMIT = 100.0
 #: the penalty checks' penetration tolerance, in units of the calibration gap |g_hat|
 PENALTY_PENETRATION_TOLERANCE = 2.0
+
+
+def _relaxation_problems(s: Scenario) -> list[str]:
+    """Relaxation settings that would do nothing (they had been accepted and ignored)."""
+    relax, out = s.solver.relaxation, []
+    if relax.kind == "penalty":
+        for field, default in (("polish", "on_failure"), ("fix_from", None)):
+            if getattr(relax, field) != default:
+                out.append(
+                    f"solver.relaxation.{field} applies to kind 'scholtes' only (kind "
+                    "'penalty' has no σ stages and no complementarity rows to fix or polish)"
+                )
+    elif relax.fix_from is not None and relax.fix_from < min(relax.sigmas()) * (1 - 1e-9):
+        out.append(
+            f"solver.relaxation.fix_from {relax.fix_from:g} is below the last σ, "
+            f"{min(relax.sigmas()):g}: no stage reaches it"
+        )
+    if relax.fix_resampled_ratio is not None:
+        if relax.kind == "penalty":
+            out.append("solver.relaxation.fix_resampled_ratio applies to kind 'scholtes' only")
+        elif not s.solver.coarser_grids(s.horizon.N):
+            out.append(
+                "solver.relaxation.fix_resampled_ratio needs a coarser grid (solver."
+                "refine_from_N): it fixes pairs at the fine grid's first stage"
+            )
+    return out
 
 
 def _reachable_sum_problems(s: Scenario, i: int, c: NormalForceSum) -> list[str]:

@@ -38,7 +38,7 @@ from worker.planning.result import (
     SolveReport,
     Trajectory,
 )
-from worker.planning.scenario import Scenario
+from worker.planning.scenario import PENALTY_FORCE_LIMIT, Scenario
 from worker.planning.system import System
 from worker.planning.transcription import make_transcription
 
@@ -925,6 +925,7 @@ class Planner:
         restarted = False  # the relaxation run again from its first stage's point, patiently
         first_good = None  # (v, lam_g, lam_x) of the first stage, if it succeeded
         good_sigma = None  # the parameters of the latest stage that succeeded
+        patient_starts: list[Any] = []  # the points patient reruns started from
         capped = -1  # the index of a failed cold stage's second run (CAPPED_MU_MAX)
         bisections = 0  # sigma midpoints inserted so far
         start = None  # the first stage's starting point
@@ -1072,6 +1073,7 @@ class Planner:
                     # ramp, r = 0.2 m: Infeasible_Problem_Detected, then the polish too).
                     # No stage of the bundled scenarios fails: their paths are unchanged.
                     patient = i
+                    patient_starts.append(last_good)
                     v, lam_g, lam_x = last_good
                     stages = [*stages[:i], stages[i - 1], *stages[i:]]
                     keys = [*keys[:i], ("patient", keys[i - 1][1]), *keys[i:]]
@@ -1081,6 +1083,8 @@ class Planner:
                     and not restarted
                     and first_good is not None
                     and first_good is not last_good  # else the run just failed was this one
+                    # nor one from the first stage's point before a σ midpoint moved last_good
+                    and not any(first_good is p for p in patient_starts)
                     and len(planned[0]) > 2
                 ):
                     # it failed again: the point the earlier stages left is the trouble (their
@@ -1099,6 +1103,13 @@ class Planner:
                     and good_sigma is not None
                     and bisections < MAX_SIGMA_BISECTIONS
                     and float(good_sigma[0]) > float(params[0])
+                    # not a warm-up stage stopped by solver.stage_max_iter: its budget is the
+                    # user's, and the midpoints would spend more of it
+                    and not (
+                        status == "Maximum_Iterations_Exceeded"
+                        and not keys[i - 1][1]
+                        and self.scenario.solver.stage_max_iter is not None
+                    )
                 ):
                     # a relaxation stage failed (its reruns too): from the latest good stage
                     # once more, through the geometric midpoint of the two sigmas
@@ -1126,12 +1137,15 @@ class Planner:
         traj = self.tr.decode(v, params)
         costs = [float(c) for c in cost_fun.call([v, params])] if self.tr.cost_terms else []
         jac_nnz, hess_nnz = self.derivative_nnz(solver)
+        message = "converged"
+        if not success:
+            message = f"IPOPT stopped with {status}" + (f" in {aborted}" if aborted else "")
+            if (held := bound_note(self.scenario, traj)) is not None:
+                message += f"; {held}"
         report = SolveReport(
             success=success,
             status=status,
-            message="converged"
-            if success
-            else f"IPOPT stopped with {status}" + (f" in {aborted}" if aborted else ""),
+            message=message,
             iterations=totals["iterations"],
             objective=float(sol["f"]),
             wall_time_s=time.perf_counter() - t_start,
@@ -1170,6 +1184,32 @@ class Planner:
             return {k: float(its[k][-1]) for k in ("inf_pr", "inf_du", "mu")}
         except (KeyError, IndexError, RuntimeError, AttributeError, TypeError):
             return {}
+
+
+def bound_note(sc: Scenario, traj: Trajectory) -> str | None:
+    """Where a plan that did not converge holds a normal force (or impulse) at its safety
+    bound: the plan needed more there (an impact the bound cannot stop in one step, a push
+    beyond it), and nothing had said that the bound was the cause. None if none is."""
+    heaviest = max(o.mass for o in sc.objects) * sc.gravity_scale()
+    cm = sc.contact_model
+    if cm.type == "penalty":
+        bound, what = PENALTY_FORCE_LIMIT * heaviest, "force"
+        why = f"the penalty model's safety limit, {PENALTY_FORCE_LIMIT:g} m g"
+    else:
+        bound = cm.impulse_limit * heaviest * sc.horizon.T / sc.horizon.N
+        what, why = "impulse", f"contact_model.impulse_limit {cm.impulse_limit:g} m g h"
+    worst = max(
+        ((max(c.normal), c.name, int(np.argmax(c.normal))) for c in traj.contacts if c.normal),
+        default=None,
+    )
+    if worst is None or worst[0] < (1 - 1e-4) * bound:
+        return None
+    value, name, k = worst
+    return (
+        f"contact {name}'s normal {what} is at its bound at interval {k} ({value:.4g} of "
+        f"{bound:.4g}: {why}): a plan that needs more there cannot be found"
+        + (" (raise contact_model.impulse_limit)" if cm.type != "penalty" else "")
+    )
 
 
 class _GuessProcesses:
