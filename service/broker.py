@@ -26,21 +26,20 @@ CONNECT_TIMEOUT_S = 1.0
 
 
 # kombu's spellings of the TLS certificate check in a rediss:// URL, as redis-py's
+TLS_KEYS = ("ssl_cert_reqs", "ssl_ca_certs", "ssl_certfile", "ssl_keyfile")  # both read them
 CERT_REQS = {"CERT_REQUIRED": "required", "CERT_OPTIONAL": "optional", "CERT_NONE": "none"}
 
 
 def probe_url(kombu_url: str) -> str:
     """A kombu Redis broker URL as redis-py reads it: a socket as unix://path?db=N, and of
-    the query only ssl_cert_reqs (kombu's CERT_* names as redis-py's); kombu's own options
+    the query only the TLS settings (kombu's CERT_* names as redis-py's); kombu's own options
     (connect_timeout, heartbeat, ...) had made redis-py refuse the URL, every submission a 500."""
     url = celery_to_redis_url(kombu_url)
     if url.startswith("unix://"):
         return url  # unix:///path?db=N, nothing else
     parts = urlsplit(url)
     tls = parts.scheme == "rediss"
-    query = [
-        (k, CERT_REQS.get(v, v)) for k, v in parse_qsl(parts.query) if tls and k == "ssl_cert_reqs"
-    ]
+    query = [(k, CERT_REQS.get(v, v)) for k, v in parse_qsl(parts.query) if tls and k in TLS_KEYS]
     return urlunsplit(parts._replace(query=urlencode(query)))
 
 

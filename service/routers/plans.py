@@ -102,7 +102,7 @@ def resolve_scenario(body: PlanRequest, settings: ApiSettings) -> tuple[dict[str
     return data, sc
 
 
-def request_digest(scenario: dict[str, Any], time_limit_s: float | None) -> str:
+def request_digest(scenario: dict[str, Any], time_limit_s: float) -> str:
     """What an Idempotency-Key's request is: the scenario it plans (after the overrides, in
     any key order) and its time limit. The request's own digest had sorted the overrides,
     which apply in turn: two bodies planning different scenarios were taken for one; and
@@ -173,8 +173,10 @@ async def submit(
         return invalid(exc.detail, exc.errors, exc.status_code)  # type: ignore[return-value]
 
     job_id = jobs.new_job_id()
+    # the limit the job gets: an omitted one and the default are one request
+    time_limit = min(body.time_limit_s or settings.time_limit_default_s, settings.time_limit_max_s)
     if idempotency_key is not None:
-        digest = request_digest(data, body.time_limit_s)
+        digest = request_digest(data, time_limit)
         held = await store.claim_idempotency(
             owner,
             idempotency_key,
@@ -197,7 +199,6 @@ async def submit(
             _location(response, other)
             return to_status(rec)
 
-    time_limit = min(body.time_limit_s or settings.time_limit_default_s, settings.time_limit_max_s)
     try:
         if broker is not None:  # a broker of its own that is down: 503 before any record
             await broker.check()

@@ -773,3 +773,21 @@ def test_the_engines_own_solve_says_it_takes_a_validated_scenario():
 
     with pytest.raises(TypeError, match="worker.planning.solve_scenario validates a dict"):
         engine_solve(scenario_dict("disk_push_small"))
+
+
+def test_a_failed_plan_names_a_force_at_its_bound_and_only_then(small):
+    small, _ = small
+    """The penalty model's forces are bounded by 100 m g: a plan pressing there is named
+    (failed plans had sat at exactly 196.2 N with nothing saying why)."""
+    from worker.planning.scenario import PENALTY_FORCE_LIMIT
+    from worker.planning.solve import bound_note
+
+    assert bound_note(small.scenario, small.trajectory) is None
+    traj = small.trajectory.model_copy(deep=True)
+    bound = PENALTY_FORCE_LIMIT * small.scenario.force_scale()
+    traj.contacts[0].normal[3] = bound
+    note = bound_note(small.scenario, traj)
+    assert note is not None and note.startswith(
+        f"contact {traj.contacts[0].name}'s normal force is at its bound at interval 3"
+    )
+    assert "the penalty model's safety limit, 100 m g" in note

@@ -329,7 +329,7 @@ def test_a_failed_sigma_stage_is_approached_through_a_midpoint_before_any_polish
     res = solve_scenario(sc)
     names = [(s.name, s.success) for s in res.report.stages]
     assert all(ok for _, ok in names[:7]), names
-    assert names[7:] == [("sigma=1e-20", False), ("sigma=1e-14", True), ("sigma=1e-20", True)]
+    assert names[7:] == [("sigma=1e-20", False), ("sigma=1.00e-14", True), ("sigma=1e-20", True)]
     assert res.report.success and res.checks.passed
     assert res.report.complementarity_residual <= 1e-12
 
@@ -811,10 +811,26 @@ def test_a_capsule_tipping_off_a_ledge_converges_through_the_stage_reruns():
     a polish from the failed point, Infeasible_Problem_Detected."""
     from worker.planning import solve_scenario
 
-    res = solve_scenario(load_scenario("capsule_slide_small", _ledge(-0.1, 1.0, 0.0)))
+    live: set[str] = set()
+
+    def progress(info, _snapshot) -> bool:  # noqa: ANN001
+        live.add(info.stage_name)
+        return False
+
+    res = solve_scenario(
+        load_scenario("capsule_slide_small", _ledge(-0.1, 1.0, 0.0)), on_iteration=progress
+    )
     assert res.report.success and res.checks.passed, res.report.status
     names = [s.name for s in res.report.stages]
     assert names[1].endswith("/capped"), names  # the first stage's rerun
+    assert names[1] in live  # the live progress names the rerun as the report does
+    # a first stage stopped by the user's own budget is not run again (it would spend more)
+    capped = solve_scenario(
+        load_scenario(
+            "capsule_slide_small", {**_ledge(-0.1, 1.0, 0.0), "solver.stage_max_iter": 30}
+        )
+    )
+    assert not any(s.name.endswith("/capped") for s in capped.report.stages)
     q = np.asarray(res.trajectory.bodies[0].q)
     assert q[-1, 1] < -0.1  # it fell off the ledge
 
@@ -827,7 +843,7 @@ def test_a_failed_warm_relaxation_stage_is_approached_again_through_a_midpoint_s
     res = solve_scenario(load_scenario("capsule_slide_small", _ledge(0.0, 0.5, 0.05)))
     assert res.report.success and res.checks.passed, res.report.status
     names = [s.name for s in res.report.stages]
-    assert "sigma=3e-04" in names, names
+    assert "sigma=3.16e-04" in names, names
 
 
 def test_relaxation_settings_that_would_do_nothing_are_refused():
@@ -882,4 +898,4 @@ def test_a_failed_plan_says_when_an_impulse_sits_at_its_bound():
     res = solve_scenario(throw)
     assert not res.report.success
     assert "contact O-floor's normal impulse is at its bound at interval 2" in res.report.message
-    assert "(raise contact_model.impulse_limit)" in res.report.message
+    assert "may need more (contact_model.impulse_limit)" in res.report.message

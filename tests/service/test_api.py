@@ -450,12 +450,14 @@ def test_readyz_without_workers_503(client):
 def test_an_idempotency_key_tells_overrides_in_another_order_apart(client):
     """The overrides are applied in turn, but the digest had sorted them: a body with the
     same keys in another order (another scenario) was replayed as the first job."""
-    first = {"scenario": "disk_push_small", "overrides": {"horizon": {"N": 12}, "horizon.N": 10}}
-    other = {"scenario": "disk_push_small", "overrides": {"horizon.N": 10, "horizon": {"N": 12}}}
+    obj0 = client.get("/v1/scenarios/disk_push_small").json()["objects"][0]  # typed: replaces
+    first = {"scenario": "disk_push_small", "overrides": {"objects.0": obj0, "objects.0.mass": 0.3}}
+    other = {"scenario": "disk_push_small", "overrides": {"objects.0.mass": 0.3, "objects.0": obj0}}
     h = {"Idempotency-Key": "order"}
     resp = client.post("/v1/plans", json=first, headers=h)
     assert resp.status_code == 202, resp.text
-    assert client.get(f"/v1/plans/{resp.json()['id']}/scenario").json()["horizon"]["N"] == 10
+    planned = client.get(f"/v1/plans/{resp.json()['id']}/scenario").json()
+    assert planned["objects"][0]["mass"] == 0.3
     again = client.post("/v1/plans", json=other, headers=h)
     assert again.status_code == 422 and "different request body" in again.text, again.text
     # the scenario object's own key order is no other request
@@ -465,6 +467,12 @@ def test_an_idempotency_key_tells_overrides_in_another_order_apart(client):
     h = {"Idempotency-Key": "inline"}
     a = client.post("/v1/plans", json=body, headers=h)
     b = client.post("/v1/plans", json=shuffled, headers=h)
+    assert a.status_code == 202 and b.status_code == 200 and a.json()["id"] == b.json()["id"]
+    # nor an omitted time limit and the default one
+    h = {"Idempotency-Key": "limit"}
+    default = client.app.state.settings.time_limit_default_s
+    a = client.post("/v1/plans", json=SMALL, headers=h)
+    b = client.post("/v1/plans", json={**SMALL, "time_limit_s": default}, headers=h)
     assert a.status_code == 202 and b.status_code == 200 and a.json()["id"] == b.json()["id"]
     # nor are overrides in another order that plan the same scenario
     h = {"Idempotency-Key": "same"}
@@ -477,7 +485,12 @@ def test_an_idempotency_key_tells_overrides_in_another_order_apart(client):
 def test_two_override_keys_for_one_field_are_refused(client):
     spelled = {"objects.00.mass": 0.2, "objects.0.mass": 0.3}  # the last had won
     resp = client.post("/v1/plans", json={"scenario": "disk_push_small", "overrides": spelled})
-    assert resp.status_code == 422 and "name the same field" in resp.text
+    assert resp.status_code == 422 and "(one field)" in resp.text
+    # a nested object and a later dotted key into it layer, in order
+    layered = {"horizon": {"N": 12}, "horizon.N": 14}
+    resp = client.post("/v1/plans", json={"scenario": "disk_push_small", "overrides": layered})
+    assert resp.status_code == 202
+    assert client.get(f"/v1/plans/{resp.json()['id']}/scenario").json()["horizon"]["N"] == 14
     body = {
         "scenario": "disk_push_small",
         "overrides": {"objects.0.mass": 0.3, "objects[0].mass": 0.4},
@@ -487,8 +500,8 @@ def test_two_override_keys_for_one_field_are_refused(client):
     assert resp.json()["errors"] == [
         {
             "path": "objects.0.mass",
-            "message": "override keys 'objects.0.mass' and 'objects[0].mass' name the same "
-            "field: give it once",
+            "message": "overrides 'objects.0.mass' and 'objects[0].mass' both set objects.0.mass "
+            "(one field): give it once",
         }
     ]
 

@@ -165,17 +165,32 @@ def equilibrium_height(
     paired = {c.b for c in sc.contact_pairs() if c.a == obj.name}
     for name in sorted(paired - set(obj.rest_on), key=str):
         e = by_name.get(name)
-        if e is None or e.a[0] == e.b[0]:
-            continue  # an end point (a capsule's corner contact), or a wall (vertical)
+        if e is None:
+            continue  # an end point (a capsule's corner contact), not an edge
         gap = float(ref.disk_segment(np.array([[obj.pose.x, y]]), obj.radius, e.a, e.b)[0][0])
         if gap < -START_OVERLAP_SHARE * obj.radius:
             continue  # the object starts inside it: the start-overlap rule says so (settle)
-        extra = float(_support_force(sc, obj, obj.pose.x, y, p, [name])[1])
-        if abs(extra) >= 0.01 * carry:
+        push = _support_force(sc, obj, obj.pose.x, y, p, [name])
+        upright, sideways = abs(float(push[1])), abs(float(push[0]))
+        if upright >= 0.01 * carry:  # (0 from a wall's flat side)
+            advice = (
+                "move the object off its end (pose.x), or place it with pose.y: rest_on "
+                "takes no vertical edge"
+                if e.a[0] == e.b[0]
+                else "list it in rest_on too, or place the object with pose.y"
+            )
             raise ValueError(
                 f"edge '{name}' also bears on the object at its rest height y = {y:.4g} "
-                f"({abs(extra) / carry:.1%} of the weight its rest_on springs carry "
-                f"upright): list it in rest_on too, or place the object with pose.y"
+                f"({upright / carry:.1%} of the weight its rest_on springs carry "
+                f"upright): {advice}"
+            )
+        # pressed into an edge beside it (a wall): that spring throws it sideways at the
+        # start (touching it, at a gap of 0 or more, f_N0 pushes: the model's own contact)
+        if gap < 0 and sideways >= SIDEWAYS_SHARE * carry:
+            raise ValueError(
+                f"edge '{name}' pushes the object sideways with {sideways:.3g} N at its rest "
+                f"height, {-gap * 1e3:.2f} mm into it ({sideways / carry:.0%} of its weight): "
+                "move it off that edge (pose.x)"
             )
     # a spring that needs more depth than the checks let any plan have: no plan could pass
     tol = PENALTY_PENETRATION_TOLERANCE * abs(p.g_hat)
@@ -192,6 +207,7 @@ def equilibrium_height(
     return y
 
 
+SIDEWAYS_SHARE = 0.1  # of the weight: an unlisted edge pushing harder at the start is refused
 MAX_NORMAL_PASSES = 60  # rest heights with the lone edge's normal taken at the last one
 
 

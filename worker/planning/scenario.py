@@ -10,6 +10,7 @@ or ``"O-e1"`` (object O on environment edge e1).
 
 from __future__ import annotations
 
+import copy
 import functools
 import json
 import math
@@ -1794,7 +1795,7 @@ def cross_check(s: Scenario, submitted: bool = True) -> list[str]:
                 "contact_model.cone_epsilon_start needs solver.relaxation.kind 'scholtes' "
                 "(it follows sigma)"
             )
-    if s.contact_model.type == "time_stepping" and submitted:  # (a coarse copy has no grids)
+    if submitted:  # (the engine's coarse copy has no coarser grid)
         problems += _relaxation_problems(s)
     for i, c in enumerate(s.cost):
         where = f"cost[{i}]"
@@ -1882,9 +1883,23 @@ PENALTY_PENETRATION_TOLERANCE = 2.0
 def _relaxation_problems(s: Scenario) -> list[str]:
     """Relaxation settings that would do nothing (they had been accepted and ignored)."""
     relax, out = s.solver.relaxation, []
+    # fields away from their defaults (a stored result's scenario writes every field)
+    given = [f for f, info in Relaxation.model_fields.items() if getattr(relax, f) != info.default]
+    if s.contact_model.type != "time_stepping":
+        if given:
+            out.append(
+                f"solver.relaxation ({', '.join(given)}) applies to the time-stepping model "
+                "only: the penalty model has no complementarity to relax"
+            )
+        return out
     if relax.kind == "penalty":
-        for field, default in (("polish", "on_failure"), ("fix_from", None)):
-            if getattr(relax, field) != default:
+        scholtes_only = [
+            ("polish", relax.polish not in ("on_failure", "never")),
+            ("fix_from", relax.fix_from is not None),
+            *((f, f in given) for f in ("sigma_start", "sigma_end", "factor", "schedule")),
+        ]
+        for field, set_ in scholtes_only:
+            if set_:
                 out.append(
                     f"solver.relaxation.{field} applies to kind 'scholtes' only (kind "
                     "'penalty' has no σ stages and no complementarity rows to fix or polish)"
@@ -2228,6 +2243,20 @@ def _replaces(old: Any, value: Any) -> bool:
     return any(tag in value and tag in old and value[tag] != old[tag] for tag in ("kind", "type"))
 
 
+def _override_leaves(overrides: dict[str, Any]):  # noqa: ANN202 (a generator of pairs)
+    """(the key as given, its normalised path) of each override: "objects[0].mass" and
+    "objects.00.mass" are "objects.0.mass". (A nested object and a later dotted key into it
+    layer, in order: {"task.terminal": {...}, "task.terminal.y": 0.04} adjusts one field.)"""
+    for given in overrides:
+        if not isinstance(given, str):
+            continue
+        key = re.sub(r"\[(\d+)\]", r".\1", given) if "[" in given else given
+        yield (
+            given,
+            ".".join(str(int(p)) if p.isascii() and p.isdigit() else p for p in key.split(".")),
+        )
+
+
 def _is_unicode(text: str) -> bool:
     try:
         text.encode()
@@ -2245,13 +2274,14 @@ def merge_overrides(base: dict[str, Any], overrides: dict[str, Any]) -> dict[str
     (``"manipulators.0.environment_clearance": 0.01``)."""
     out = json.loads(json.dumps(base))
     same: dict[str, str] = {}
-    for given in overrides:  # "objects.0.mass", "objects[0].mass", "objects.00.mass": one field
-        key = re.sub(r"\[(\d+)\]", r".\1", given) if "[" in given else given
-        key = ".".join(str(int(p)) if p.isascii() and p.isdigit() else p for p in key.split("."))
-        if key in same:
-            msg = f"override keys {same[key]!r} and {given!r} name the same field: give it once"
-            raise ScenarioError([{"path": key, "message": msg}])
-        same[key] = given
+    # "objects.0.mass", "objects[0].mass", "objects.00.mass": one field (the last had won)
+    for given, leaf in _override_leaves(overrides):
+        if leaf in same:
+            msg = (
+                f"overrides {same[leaf]!r} and {given!r} both set {leaf} (one field): give it once"
+            )
+            raise ScenarioError([{"path": leaf, "message": msg}])
+        same[leaf] = given
     for given, value in overrides.items():
         # "objects[0].mass", as the error messages write paths, is "objects.0.mass"
         key = re.sub(r"\[(\d+)\]", r".\1", given) if "[" in given else given
@@ -2282,7 +2312,7 @@ def merge_overrides(base: dict[str, Any], overrides: dict[str, Any]) -> dict[str
         target[k] = (
             merge_overrides(old, value)
             if isinstance(value, dict) and isinstance(old, dict) and not _replaces(old, value)
-            else value
+            else copy.deepcopy(value)  # a later key may write into it: not the caller's
         )
     return out
 

@@ -944,7 +944,11 @@ class Planner:
         with beside_stages(work_ahead, stopping) as wait_for_work, _released(swapped, hooks):
             while i < len(stages):
                 name, params = stages[i]
-                state.update(stage=i, name=name, iter=0)
+                # a rerun's suffix, in the live progress as in the report
+                rerun = {retried: "/again", relaxed: "/relaxed"}.get(i, "")
+                rerun = rerun or ("/patient" if keys[i][0] == "patient" else "")
+                rerun = rerun or ("/capped" if keys[i][0] == "capped" else "")
+                state.update(stage=i, name=name + rerun, iter=0)
                 t0 = time.perf_counter()
                 if prev is not None:
                     v = self.tr.transfer(v, stages[prev][1], params)
@@ -982,9 +986,6 @@ class Planner:
                 totals["iterations"] += iters
                 totals["t_eval"] += sum(float(st.get(f"t_wall_{k}", 0.0)) for k in EVAL_STATS)
                 totals["t_ipopt"] += float(st.get("t_wall_total", time.perf_counter() - t0))
-                rerun = {retried: "/again", relaxed: "/relaxed"}.get(i, "")
-                rerun = rerun or ("/patient" if keys[i][0] == "patient" else "")
-                rerun = rerun or ("/capped" if keys[i][0] == "capped" else "")
                 stage_reports.append(
                     HomotopyStage(
                         index=stage_offset + i,
@@ -1038,6 +1039,10 @@ class Planner:
                     and capped < 0
                     and last_good is None
                     and start is not None
+                    and not self._users_budget(status, keys[i - 1])
+                    # else the rerun would be the same run (a barrier not adaptive, or
+                    # already capped)
+                    and self._capping_changes(keys[i - 1][1])
                 ):
                     # the relaxation's cold first stage failed: once more from the same guess
                     # with the adaptive barrier capped at CAPPED_MU_MAX (rather than the
@@ -1103,20 +1108,15 @@ class Planner:
                     and good_sigma is not None
                     and bisections < MAX_SIGMA_BISECTIONS
                     and float(good_sigma[0]) > float(params[0])
-                    # not a warm-up stage stopped by solver.stage_max_iter: its budget is the
-                    # user's, and the midpoints would spend more of it
-                    and not (
-                        status == "Maximum_Iterations_Exceeded"
-                        and not keys[i - 1][1]
-                        and self.scenario.solver.stage_max_iter is not None
-                    )
+                    # not a stage the user's budget stopped: the midpoints would spend more
+                    and not self._users_budget(status, keys[i - 1])
                 ):
                     # a relaxation stage failed (its reruns too): from the latest good stage
                     # once more, through the geometric midpoint of the two sigmas
                     bisections += 1
                     v, lam_g, lam_x = last_good
                     sig = math.sqrt(float(good_sigma[0]) * float(params[0]))
-                    mid = (f"sigma={sig:.0e}", np.array([sig, self.tr.smoothing(sig)]))
+                    mid = (f"sigma={sig:.2e}", np.array([sig, self.tr.smoothing(sig)]))
                     stages = [*stages[:i], mid, stages[i - 1], *stages[i:]]
                     keys = [*keys[:i], (keys[i - 1][0], False), keys[i - 1], *keys[i:]]
                 elif rescue is not None and stages[-1] is not rescue:
@@ -1167,6 +1167,22 @@ class Planner:
         checks = check_result(self.scenario, traj)
         return PlanResult(scenario=self.scenario, report=report, trajectory=traj, checks=checks)
 
+    def _capping_changes(self, final: bool) -> bool:
+        """Whether the capped rerun of a cold stage differs from it: IPOPT's adaptive barrier
+        (mu_max bounds nothing else) not already capped as low."""
+        cold = self.ipopt_options("cold", final)
+        adaptive = str(cold.get("mu_strategy", "monotone")).lower() == "adaptive"
+        return adaptive and self.ipopt_options("capped", final) != cold
+
+    def _users_budget(self, status: str, key: tuple[str, bool]) -> bool:
+        """Whether a stage of ``key`` stopped at a budget the user set: IPOPT's wall time
+        (solver.max_wall_time_s), or solver.stage_max_iter on a warm-up stage. No rerun
+        then: it would spend more of what the user capped."""
+        if status == "Maximum_WallTime_Exceeded":
+            return True
+        capped = not key[1] and self.scenario.solver.stage_max_iter is not None
+        return status == "Maximum_Iterations_Exceeded" and capped
+
     @staticmethod
     def derivative_nnz(solver: ca.Function) -> tuple[int, int]:
         """Non-zeros of the constraint Jacobian and of the Lagrangian Hessian (lower part)."""
@@ -1207,8 +1223,10 @@ def bound_note(sc: Scenario, traj: Trajectory) -> str | None:
     value, name, k = worst
     return (
         f"contact {name}'s normal {what} is at its bound at interval {k} ({value:.4g} of "
-        f"{bound:.4g}: {why}): a plan that needs more there cannot be found"
-        + (" (raise contact_model.impulse_limit)" if cm.type != "penalty" else "")
+        f"{bound:.4g}: {why}): the solve pressed as hard as allowed there, so the plan may "
+        "need more"
+        + (" (contact_model.impulse_limit)" if cm.type != "penalty" else "")
+        + ", or the task asks for what no force can do"
     )
 
 
