@@ -869,3 +869,18 @@ def test_a_terminal_pose_inside_an_edge_is_refused():
         "can end there"
     )
     load_scenario("disk_push_small", {"task.terminal.y": 0.047})  # resting on its spring
+
+
+def test_corner_points_are_the_end_points_no_end_cap_sees():
+    from worker.planning.scenario import Environment
+
+    env = Environment.model_validate(
+        {
+            "polygons": [{"points": [[0, 0], [1, 0], [2, 0], [2, 1]], "closed": True}],
+            "segments": [{"name": "s", "a": [2, 1], "b": [3, 1]}],
+        }
+    )
+    # P1 joins two collinear edges (left out); P3 is s.a's point (named once, first)
+    assert env.corner_points() == {"s.a": (2, 1), "s.b": (3, 1), "P0": (0, 0), "P2": (2, 0)}
+    sc = load_scenario("capsule_slide_small", {"contacts.pairs": None})  # the default ones
+    assert sc.contact_names() == ["O.0-floor", "O.1-floor", "O-floor.a", "O-floor.b"]

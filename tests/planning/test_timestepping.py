@@ -716,6 +716,7 @@ def test_a_heavy_object_beside_the_task_object_rests_on_its_edge():
     data["objects"].append(
         {"type": "disk", "name": "D", "radius": 0.03, "mass": 60.0, "pose": {"x": -0.3, "y": 0.03}}
     )
+    data["contacts"]["pairs"].append({"a": "D", "b": "floor"})
     sc = parse_scenario(merge_overrides(data, {"horizon.N": 20, "horizon.T": 0.3}))
     assert sc.weight_ratio() == pytest.approx(200.0)
     r = solve_scenario(sc)
@@ -833,6 +834,33 @@ def test_a_capsule_tipping_off_a_ledge_converges_through_the_stage_reruns():
     assert not any(s.name.endswith("/capped") for s in capped.report.stages)
     q = np.asarray(res.trajectory.bodies[0].q)
     assert q[-1, 1] < -0.1  # it fell off the ledge
+
+
+def test_a_capsule_on_a_post_rests_on_its_side_with_the_default_contacts():
+    """A post narrower than the capsule's axis: its end caps never come near it, only the
+    flat side does. The default contacts pair the capsule with the edges' end points, so it
+    lands on the post; with the edge alone listed it falls through, and the independent
+    checks (exact capsule-segment distances) refuse that plan."""
+    over = {
+        "environment.segments": [{"name": "post", "a": [-0.01, 0.0], "b": [0.01, 0.0]}],
+        "contacts.pairs": None,  # the default contacts
+        "objects.0.pose.y": 0.05,
+        "objects.0.velocity.vx": 0.0,
+        "task.terminal.zero_velocity": False,
+    }
+    sc = load_scenario("capsule_slide_small", over)
+    assert sc.contact_names() == ["O.0-post", "O.1-post", "O-post.a", "O-post.b"]
+    res = solve_scenario(sc)
+    assert res.report.success and res.checks.passed, res.report.status
+    q = np.asarray(res.trajectory.bodies[0].q)
+    assert q[-1, 1] == pytest.approx(0.03, abs=1e-4)  # on the post at its radius
+    edge_only = solve_scenario(
+        load_scenario("capsule_slide_small", {**over, "contacts.pairs": [{"a": "O", "b": "post"}]})
+    )
+    assert not edge_only.checks.passed
+    failed = {c.name for c in edge_only.checks.items if not c.passed}
+    assert "penetration" in failed
+    assert np.asarray(edge_only.trajectory.bodies[0].q)[-1, 1] < 0  # through the post
 
 
 def test_a_failed_warm_relaxation_stage_is_approached_again_through_a_midpoint_sigma():

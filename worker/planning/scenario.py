@@ -340,6 +340,27 @@ class Environment(Model):
             out.update({f"{p.prefix}{i}": tuple(pt) for i, pt in enumerate(p.points)})
         return out
 
+    def corner_points(self) -> dict[str, tuple[float, float]]:
+        """The end points a capsule's flat side can meet where no edge's end-cap contacts
+        see it (``vertices``, by name): every end point, coincident ones once (the first
+        name), except the straight join of two collinear edges (a floor drawn in two
+        pieces). The default contacts pair every capsule with these."""
+        ends: list[tuple[tuple[float, float], tuple[float, float]]] = []  # (point, other end)
+        for e in self.edges():
+            ends += [(tuple(e.a), tuple(e.b)), (tuple(e.b), tuple(e.a))]
+        out: dict[str, tuple[float, float]] = {}
+        for name, pt in self.vertices().items():
+            if any(math.dist(pt, seen) < 1e-9 for seen in out.values()):
+                continue
+            away = [(o[0] - pt[0], o[1] - pt[1]) for p, o in ends if math.dist(p, pt) < 1e-9]
+            if len(away) == 2:
+                (ux, uy), (wx, wy) = away
+                scale = math.hypot(ux, uy) * math.hypot(wx, wy)
+                if abs(ux * wy - uy * wx) <= 1e-9 * scale and ux * wx + uy * wy < 0:
+                    continue  # a straight join: the two edges' caps see the point
+            out[name] = pt
+        return out
+
 
 # ----------------------------------------------------------------------------- bodies
 
@@ -1293,6 +1314,15 @@ class Scenario(Model):
             for o in self.objects
         ]
         out += [ContactPair(a=o.name, b=e.name, mu=mu) for o in self.objects for e in self.edges()]
+        # a capsule's flat side against the edges' corners and free ends, which its end
+        # caps' contacts cannot see (without them it passes through a ledge's corner)
+        corners = self.environment.corner_points()
+        out += [
+            ContactPair(a=o.name, b=v, mu=mu)
+            for o in self.objects
+            if o.type == "capsule"
+            for v in corners
+        ]
         return out
 
     def contact_points(self) -> list[ContactPoint]:
