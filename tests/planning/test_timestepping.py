@@ -770,6 +770,37 @@ def test_a_relaxation_stage_that_fails_runs_again_with_a_smaller_barrier(radius,
     assert accel[2:] == pytest.approx(9.81 * (math.sin(a) - 0.1 * math.cos(a)), rel=1e-3)
 
 
+def test_a_frictionless_pair_keeps_no_friction_variables_and_solves_every_stage():
+    """μ = 0 under the metric cone: (9c) holds λ_T at 0 and s_F at its bound, with no
+    interior; λ_T± are fixed at 0 by bounds and s_F keeps no bound. A 0.2 m disk slides down
+    a frictionless 30° ramp as backward Euler has it, every σ stage converging first time
+    (it had taken ~1100 iterations through reruns and the polish)."""
+    import math
+
+    data = _ramp_slide(0.2)
+    data["contacts"]["default_mu"] = 0.0
+    sc = parse_scenario(data)
+    tr = TimeSteppingTranscription(System.of(sc))
+    tr.build()
+    _, Clo = tr.layout.split(tr.lbx)
+    _, Chi = tr.layout.split(tr.ubx)
+    assert np.all(Chi[tr.sl["lam_Tp"]] == 0) and np.all(Chi[tr.sl["lam_Tm"]] == 0)
+    assert np.all(np.isneginf(Clo[tr.sl["s_F"]]))
+    r = solve_scenario(sc)
+    names = [s.name for s in r.report.stages]
+    assert r.report.success and r.checks.passed, (names, r.report.message)
+    assert names == [f"sigma=1e-0{k}" for k in range(2, 9)]
+    q = np.asarray(r.body("O").q)
+    h, a = sc.horizon.h, math.radians(30.0)
+    travelled = sum(h * k * h * 9.81 * math.sin(a) for k in range(1, sc.horizon.N + 1))
+    assert np.linalg.norm(q[-1, :2] - q[0, :2]) == pytest.approx(travelled, rel=1e-6)
+    # with friction the bounds are the usual ones
+    tr = TimeSteppingTranscription(System.of(parse_scenario(_ramp_slide(0.2))))
+    tr.build()
+    assert np.all(tr.layout.split(tr.lbx)[1][tr.sl["s_F"]] == 0)
+    assert np.all(tr.layout.split(tr.ubx)[1][tr.sl["lam_Tp"]] > 0)
+
+
 def test_a_failed_first_warm_stage_is_not_run_again_from_the_same_point():
     """An upright capsule launched sideways (its sigma = 1e-3 stage fails, also patiently):
     the restart from the first stage's point repeated the patient run just failed, to the

@@ -605,6 +605,15 @@ class TimeSteppingTranscription(TranscriptionBase):
         gam = GAMMA_LIMIT / (s.scaling.length / self.h)
         for k in ("gamma", "s_Tp", "s_Tm"):
             chi[sl[k]] = gam if k == "gamma" else 2 * gam + 2 * OBJECT_SPEED_LIMIT
+        if self.cm.friction_cone != "polyhedral":
+            # a frictionless pair (μ = 0): (9c) holds λ_T at 0 and s_F = −‖λ_T‖ at its bound,
+            # a point with no interior (every σ stage had crawled, the polish rescuing the
+            # plan); λ_T± are fixed at 0 by bounds and s_F keeps no bound, (9c) itself
+            # holding it at 0
+            for i, cb in enumerate(s.contacts):
+                if cb.mu == 0.0:
+                    chi[sl["lam_Tp"].start + i] = chi[sl["lam_Tm"].start + i] = 0.0
+                    clo[sl["s_F"].start + i] = -np.inf
         Clo, Chi = np.tile(clo[:, None], (1, N)), np.tile(chi[:, None], (1, N))
         for i, k in self.pinned_gaps(Xlo, Xhi):
             Clo[sl["s_N"].start + i, k - 1] = -np.inf
