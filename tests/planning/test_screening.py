@@ -23,6 +23,7 @@ def _slide_with_wall(**solver) -> dict:
     """The sliding capsule (4.25 cm from x = 0) with a wall at x = 0.3 m it never reaches."""
     d = scenario_dict("capsule_slide_small")
     d["environment"]["segments"].append({"name": "wall", "a": [0.3, 0.0], "b": [0.3, 0.3]})
+    d["contacts"]["pairs"].append({"a": "O", "b": "wall"})
     d["solver"].update(solver)
     return d
 
