@@ -894,6 +894,35 @@ def test_a_capsule_on_a_post_rests_on_its_side_with_the_default_contacts():
     assert np.asarray(edge_only.trajectory.bodies[0].q)[-1, 1] < 0  # through the post
 
 
+def test_a_frictionless_capsule_slides_off_the_floor_s_end_over_its_corner():
+    """With the default contacts the floor's end point carries the capsule's flat side as its
+    centre passes the end (the edge's end-cap contacts alone would let it sink through the
+    corner): it slides on at its radius while its centre is over the floor, then tips and
+    falls, every check passing."""
+    over = {
+        "contacts.pairs": None,  # the default contacts, the floor's end points among them
+        "contacts.default_mu": 0.0,
+        "objects.0.pose.x": 0.3,
+        "task.terminal.zero_velocity": False,
+        "horizon.T": 0.7,
+        "horizon.N": 70,
+    }
+    sc = load_scenario("capsule_slide_small", over)
+    assert "O-floor.b" in sc.contact_names()
+    res = solve_scenario(sc)
+    assert res.report.success and res.checks.passed, res.report.status
+    q = np.asarray(res.trajectory.bodies[0].q)
+    over_floor = q[:, 0] < 0.5 - 1e-3
+    assert over_floor[:30].all()  # v0 = 0.5 m/s: 0.2 m to the end in 0.4 s
+    assert np.abs(q[over_floor, 1] - 0.03).max() < 1e-4  # on its side, no friction
+    assert (
+        np.abs(q[over_floor, 0] - (0.3 + 0.5 * np.asarray(res.trajectory.t)[over_floor])).max()
+        < 1e-3
+    )
+    assert q[-1, 1] < -0.1  # fell off the end
+    assert abs(q[-1, 2] - q[0, 2]) > 0.3  # tipped about the corner on its way
+
+
 def test_a_failed_warm_relaxation_stage_is_approached_again_through_a_midpoint_sigma():
     """σ = 1e-4 ran out of iterations (no patient rerun for an iteration limit) and the
     polish from its point ended infeasible; from σ = 1e-3 through 3e-4 it solves."""
