@@ -14,6 +14,14 @@ def test_overrides_are_json_where_they_parse_and_strings_elsewhere():
     assert load_scenario("disk_push_small", parse_overrides(["horizon.N=41"])).horizon.N == 41
 
 
+def test_a_repeated_item_applies_in_its_last_place():
+    """--set items apply in order: a key given again after a nested object that sets the
+    same field wins (its first place had put it before the object, whose value then won)."""
+    items = ["horizon.N=30", 'horizon={"N": 1}', "horizon.N=30"]
+    assert list(parse_overrides(items)) == ["horizon", "horizon.N"]
+    assert load_scenario("capsule_slide_small", parse_overrides(items)).horizon.N == 30
+
+
 def test_items_without_a_key_are_refused_together():
     with pytest.raises(ScenarioError) as exc:
         parse_overrides(["horizon.N", "horizon.N=40", "=3"])

@@ -472,6 +472,26 @@ def test_stage_max_iter_caps_the_warm_up_stages_only():
     assert res.report.success == (names[3][2] == "Solve_Succeeded")
 
 
+def test_a_fixed_mode_fine_stage_stopped_by_stage_max_iter_is_not_run_again_relaxed():
+    """The fine grid's first stage, its modes fixed from the resampled plan, stopped by the
+    user's stage_max_iter: no `/relaxed` rerun (it would spend more of what the user capped),
+    the relaxation goes on with the next σ."""
+    over = {
+        "solver.refine_from_N": 20,
+        "solver.refine_stages": 2,
+        "solver.relaxation.fix_resampled_ratio": 2,
+        "solver.stage_max_iter": 3,
+        "solver.relaxation.polish": "never",
+    }
+    res = solve_scenario(load_scenario("capsule_slide_small", over))
+    names = [(s.name, s.status) for s in res.report.stages]
+    assert not any(n.endswith("/relaxed") for n, _ in names), names
+    assert names[-2:] == [
+        ("sigma=1e-07", "Maximum_Iterations_Exceeded"),
+        ("sigma=1e-08", "Solve_Succeeded"),  # the final stage: not capped
+    ], names
+
+
 def test_friction_work_is_the_energy_that_sliding_friction_takes():
     """The friction_work term, Σ μ λ_N γ, on the free slide (no hands: the motion is fixed by
     the physics): in physical units it is the work of the friction impulses, μ m g times the

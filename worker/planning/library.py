@@ -50,9 +50,12 @@ def split_overrides(items: Iterable[str]) -> tuple[dict[str, Any], list[dict[str
             )
             continue
         try:
-            out[key.strip()] = json.loads(raw)
+            value = json.loads(raw)
         except json.JSONDecodeError:
-            out[key.strip()] = raw
+            value = raw
+        # a repeated key takes its last place as well as its last value: items apply in order
+        out.pop(key.strip(), None)
+        out[key.strip()] = value
     return out, bad
 
 

@@ -1024,11 +1024,12 @@ class Planner:
                     if i - 1 == patient:  # the rest of the relaxation from the smaller barrier
                         later = [("patient", f) if m == "warm" else (m, f) for m, f in keys[i:]]
                         keys = [*keys[:i], *later]
-                elif fixed_start is not None:
+                elif fixed_start is not None and not self._users_budget(status, keys[i - 1]):
                     # the fine grid's first stage failed with the resampled plan's modes
                     # fixed (a mode change the fine grid moves): once more from the same
                     # start with every pair relaxed, as without fix_resampled_ratio (that
-                    # run is not resampled, so it fixes nothing and is not rerun)
+                    # run is not resampled, so it fixes nothing and is not rerun); not when
+                    # the user's own budget stopped it
                     relaxed = i
                     v, lam_g, lam_x = fixed_start, None, None
                     stages = [*stages[:i], stages[i - 1], *stages[i:]]
