@@ -279,7 +279,7 @@ def test_fine_cone_curvature_is_a_refined_grids_only():
 def test_absolute_cone_curvature_needs_the_metric_cone():
     d = scenario_dict("capsule_slide_small")
     d["solver"].update(derivatives="stages", cone_curvature="absolute")
-    parse_scenario(d)  # the metric cone (default): accepted
+    parse_scenario(d)  # the metric cone (set in the file): accepted
     for form in ("linear", "polyhedral"):
         d["contact_model"]["friction_cone"] = form
         with pytest.raises(ScenarioError, match="needs contact_model.friction_cone 'metric'"):
@@ -884,3 +884,41 @@ def test_corner_points_are_the_end_points_no_end_cap_sees():
     assert env.corner_points() == {"s.a": (2, 1), "s.b": (3, 1), "P0": (0, 0), "P2": (2, 0)}
     sc = load_scenario("capsule_slide_small", {"contacts.pairs": None})  # the default ones
     assert sc.contact_names() == ["O.0-floor", "O.1-floor", "O-floor.a", "O-floor.b"]
+
+
+def test_an_edge_named_as_a_polygon_s_end_point_is_one_problem():
+    """A segment 'P0' beside a polygon of prefix 'P' is a name clash, said once: the default
+    capsule-corner pair (O, P0) then shares its name with the capsule-edge ones, which is not
+    another problem (it had been said too, blaming a '-' in a name)."""
+    d = scenario_dict("capsule_slide_small")
+    d["contacts"].pop("pairs")
+    d["environment"]["segments"].append({"name": "P0", "a": [0.6, 0.0], "b": [0.7, 0.1]})
+    d["environment"]["polygons"] = [{"points": [[1.0, 0.0], [1.0, 1.0]]}]
+    with pytest.raises(ScenarioError) as exc:
+        parse_scenario(d)
+    messages = [e["message"] for e in exc.value.errors]
+    assert len(messages) == 1 and "names must be unique" in messages[0], messages
+
+
+def test_two_end_points_at_one_point_are_not_both_paired_with_a_capsule():
+    """A post's end and a leg's start at one point: listing both for one capsule had made
+    two identical contacts (twice the iterations); one of them is asked for."""
+    d = scenario_dict("capsule_slide_small")
+    d["environment"]["segments"] = [
+        {"name": "post", "a": [-0.01, 0.0], "b": [0.01, 0.0]},
+        {"name": "leg", "a": [0.01, 0.0], "b": [0.01, -0.05]},
+    ]
+    d["objects"][0]["pose"]["y"] = 0.05
+    d["contacts"]["pairs"] = [
+        {"a": "O", "b": "post"},
+        {"a": "O", "b": "post.b"},
+        {"a": "O", "b": "leg.a"},
+    ]
+    with pytest.raises(ScenarioError) as exc:
+        parse_scenario(d)
+    assert [e["message"] for e in exc.value.errors] == [
+        "contacts.pairs[2] pairs 'O' with the end point 'leg.a', at the point of 'post.b' "
+        "that contacts.pairs[1] pairs it with: one contact there, list one of them"
+    ]
+    d["contacts"]["pairs"].pop()
+    parse_scenario(d)

@@ -145,6 +145,30 @@ def test_sliding_capsule_stops_at_the_friction_limited_distance(slide):
     np.testing.assert_allclose(total_n, 0.3 * g * h, rtol=1e-6)
 
 
+def test_the_default_cone_is_polyhedral_and_slides_with_contacts_that_carry_nothing():
+    """Without friction_cone a time-stepping scenario takes (9c)'s polyhedral form (the
+    bundled capsule scenarios set 'metric'). With the default contacts (the floor's far
+    ends too, carrying nothing) the slide stops at backward Euler's distance, every check
+    passing (the metric form took ~3 times the iterations here)."""
+    d = scenario_dict("capsule_slide_small")
+    del d["contact_model"]["friction_cone"]
+    d["contacts"].pop("pairs")
+    sc = parse_scenario(d)
+    assert sc.contact_model.friction_cone == "polyhedral"
+    assert {"O-floor.a", "O-floor.b"} <= set(sc.contact_names())
+    assert load_scenario("capsule_slide_small").contact_model.friction_cone == "metric"
+    assert load_scenario("capsule_gripper").contact_model.friction_cone == "metric"
+    res = solve_scenario(sc)
+    assert res.report.success and res.checks.passed, res.report.status
+    v0, mu, g, h = 0.5, 0.3, 9.81, sc.horizon.h
+    v = [v0]
+    while v[-1] > 0:
+        v.append(max(v[-1] - mu * g * h, 0.0))
+    q = np.asarray(res.body("O").q)
+    assert q[-1, 0] - q[0, 0] == pytest.approx(h * sum(v[1:]), abs=1e-6)
+    np.testing.assert_allclose(q[:, 1], 0.03, atol=1e-7)
+
+
 def test_sliding_report_lists_sigma_stages_and_residual(slide):
     r = slide.report
     sig = [s.params["sigma"] for s in r.stages]
@@ -770,15 +794,18 @@ def _ramp_slide(radius: float) -> dict:
 
 @pytest.mark.parametrize("radius, restarted", [(0.2, False), (0.5, True)])
 def test_a_relaxation_stage_that_fails_runs_again_with_a_smaller_barrier(radius, restarted):
-    """Sliding down a ramp, a 0.2 m disk ended Infeasible_Problem_Detected at sigma = 1e-4
-    (the warm stages' barrier starts at sigma's size), a 0.5 m one also from the smaller
-    barrier there (the earlier stages' point): the stage runs again from PATIENT_MU_INIT,
-    then the whole relaxation if need be. The plan is the physics': a = g (sin - mu cos)."""
+    """Sliding down a ramp under the metric cone, a 0.2 m disk ended
+    Infeasible_Problem_Detected at sigma = 1e-4 (the warm stages' barrier starts at sigma's
+    size), a 0.5 m one also from the smaller barrier there (the earlier stages' point): the
+    stage runs again from PATIENT_MU_INIT, then the whole relaxation if need be. The plan is
+    the physics': a = g (sin - mu cos). (The default polyhedral cone needs no rerun here.)"""
     import math
 
     from worker.planning import solve_scenario
 
-    r = solve_scenario(_ramp_slide(radius))
+    data = _ramp_slide(radius)
+    data["contact_model"]["friction_cone"] = "metric"
+    r = solve_scenario(data)
     names = [s.name for s in r.report.stages]
     assert r.report.success and r.checks.passed, (names, r.report.message)
     assert any(n.endswith("/patient") for n in names)
@@ -790,15 +817,18 @@ def test_a_relaxation_stage_that_fails_runs_again_with_a_smaller_barrier(radius,
     assert accel[2:] == pytest.approx(9.81 * (math.sin(a) - 0.1 * math.cos(a)), rel=1e-3)
 
 
-def test_a_frictionless_pair_keeps_no_friction_variables_and_solves_every_stage():
-    """μ = 0 under the metric cone: (9c) holds λ_T at 0 and s_F at its bound, with no
-    interior; λ_T± are fixed at 0 by bounds and s_F keeps no bound. A 0.2 m disk slides down
-    a frictionless 30° ramp as backward Euler has it, every σ stage converging first time
-    (it had taken ~1100 iterations through reruns and the polish)."""
+@pytest.mark.parametrize("cone", ["metric", "linear", "polyhedral"])
+def test_a_frictionless_pair_keeps_no_friction_variables_and_solves_every_stage(cone):
+    """μ = 0: (9c) holds λ_T at 0 and s_F at its bound, with no interior; λ_T± are fixed at
+    0 by bounds and s_F keeps no bound (the polyhedral form's rows become s_F = 0 and two
+    free rows). A 0.2 m disk slides down a frictionless 30° ramp as backward Euler has it,
+    every σ stage converging first time (metric: ~1100 iterations through reruns and the
+    polish before; polyhedral: 436)."""
     import math
 
     data = _ramp_slide(0.2)
     data["contacts"]["default_mu"] = 0.0
+    data["contact_model"]["friction_cone"] = cone
     sc = parse_scenario(data)
     tr = TimeSteppingTranscription(System.of(sc))
     tr.build()

@@ -701,8 +701,12 @@ class TimeSteppingModel(Model):
 
     type: Literal["time_stepping"] = "time_stepping"
     friction_cone: Literal["metric", "linear", "polyhedral"] = Field(
-        "metric",
-        description="The friction bracket of (9c): 'metric' is the paper's mu lambda_N - "
+        "polyhedral",
+        description="The friction bracket of (9c), 'polyhedral' by default (the paper's "
+        "solution set with linear rows; the metric form's smoothed square root made every "
+        "contact that carries nothing cost iterations: a capsule slide 155 iterations with "
+        "two such contacts against the metric form's 467, and sliding off a ledge converged "
+        "where the metric form did not). 'metric' is the paper's mu lambda_N - "
         "(lambda_T^T H lambda_T)^(1/2), the magnitude of the net friction impulse; 'linear' "
         "is mu lambda_N - E^T lambda_T = mu lambda_N - (lambda_T+ + lambda_T-), the common "
         "form the paper's footnote 4 sets aside. Both admit the same net friction impulses "
@@ -1644,6 +1648,7 @@ def cross_check(s: Scenario, submitted: bool = True) -> list[str]:
             f"{where} makes the {kind} '{name}', as {where0} makes the {kind0} '{name}': "
             "names must be unique among bodies, edges and end points"
         )
+    names_clash = bool(reported)  # then two contacts may share a name: already said
 
     by_edge = {e.name: e for e in segments}
     for i, o in enumerate(s.objects):
@@ -1692,6 +1697,7 @@ def cross_check(s: Scenario, submitted: bool = True) -> list[str]:
     before_pairs = len(problems)
     if s.contacts.pairs is not None:
         seen: dict[tuple[str, str], int] = {}  # contact point -> the pair that made it
+        corner_seen: list[tuple[str, tuple[float, float], str, int]] = []  # capsule-end point
         gripper_tips = {m.name: _tips(m) for m in s.manipulators if m.type == "parallel_gripper"}
         for i, p in enumerate(s.contacts.pairs):
             where = f"contacts.pairs[{i}]"
@@ -1709,6 +1715,20 @@ def cross_check(s: Scenario, submitted: bool = True) -> list[str]:
                             "meets an edge's end through the edge itself (vertex pairs are "
                             "for capsules)"
                         )
+                    at = tuple(vertices[p.b])
+                    same_point = [
+                        (name, k)
+                        for obj, pt, name, k in corner_seen
+                        if obj == p.a and name != p.b and math.dist(pt, at) < 1e-9
+                    ]
+                    if same_point:
+                        name, k = same_point[0]
+                        problems.append(
+                            f"{where} pairs '{p.a}' with the end point '{p.b}', at the point "
+                            f"of '{name}' that contacts.pairs[{k}] pairs it with: one contact "
+                            "there, list one of them"
+                        )
+                    corner_seen.append((p.a, at, p.b, i))
                 elif p.b not in edges:
                     hint = (
                         " (write finger-object pairs as a=finger, b=object)"
@@ -1749,7 +1769,7 @@ def cross_check(s: Scenario, submitted: bool = True) -> list[str]:
         except (ValueError, KeyError):  # a section these problems already name
             every_contact = []
     same = sorted({n for n in every_contact if every_contact.count(n) > 1})
-    if same:  # e.g. finger 'O-x' on object 'O' and object 'O' on edge 'x-O'
+    if same and not names_clash:  # e.g. finger 'O-x' on object 'O' and object 'O' on edge 'x-O'
         problems.append(
             f"contacts name two contact points {same[0]!r} (a '-' in a body's or an edge's "
             "name makes one pair's name another's): rename one of the bodies or edges"

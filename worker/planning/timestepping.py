@@ -356,6 +356,12 @@ class TimeSteppingTranscription(TranscriptionBase):
             slip_rows_p.append((sP[i] - (D + gam[i])) / vel)  # (9b), t_1 = +t
             slip_rows_m.append((sM[i] - (-D + gam[i])) / vel)  # (9b), t_2 = −t
             form = self.cm.friction_cone
+            if form == "polyhedral" and cb.mu == 0.0:
+                # frictionless: s_F = 0 as the one row (λ_T± are fixed at 0 by bounds; the
+                # three rows would pin s_F between two inequalities, with no interior); the
+                # other two are free rows (row_bounds)
+                cone_rows += [sF[i] / lam, f_net / lam, (lamP[i] + lamM[i]) / lam]
+                continue
             if form == "polyhedral":  # (9c) as |f| <= μ λ_N − s_F <= λ_T+ + λ_T−, all >= 0
                 a = (cb.mu * lamN[i] - sF[i]) / lam  # the lifted magnitude
                 cone_rows += [a - f_net / lam, a + f_net / lam, (lamP[i] + lamM[i]) / lam - a]
@@ -422,7 +428,12 @@ class TimeSteppingTranscription(TranscriptionBase):
         eq = [("kinematics", sizes[0]), ("dynamics", sizes[1]), ("gap", nc), ("slip", 2 * nc)]
         out = [(n, np.zeros(k), np.zeros(k)) for n, k in eq]
         if self.cm.friction_cone == "polyhedral":
-            out.append(("cone", np.zeros(3 * nc), np.full(3 * nc, inf)))
+            lo, hi = np.zeros(3 * nc), np.full(3 * nc, inf)
+            for i, cb in enumerate(s.contacts):
+                if cb.mu == 0.0:  # frictionless (stage rows): s_F = 0, then two free rows
+                    hi[3 * i] = 0.0
+                    lo[3 * i + 1 : 3 * i + 3] = -inf
+            out.append(("cone", lo, hi))
         else:
             out.append(("cone", np.zeros(nc), np.zeros(nc)))
         if not self.penalty:
@@ -605,15 +616,14 @@ class TimeSteppingTranscription(TranscriptionBase):
         gam = GAMMA_LIMIT / (s.scaling.length / self.h)
         for k in ("gamma", "s_Tp", "s_Tm"):
             chi[sl[k]] = gam if k == "gamma" else 2 * gam + 2 * OBJECT_SPEED_LIMIT
-        if self.cm.friction_cone != "polyhedral":
-            # a frictionless pair (μ = 0): (9c) holds λ_T at 0 and s_F = −‖λ_T‖ at its bound,
-            # a point with no interior (every σ stage had crawled, the polish rescuing the
-            # plan); λ_T± are fixed at 0 by bounds and s_F keeps no bound, (9c) itself
-            # holding it at 0
-            for i, cb in enumerate(s.contacts):
-                if cb.mu == 0.0:
-                    chi[sl["lam_Tp"].start + i] = chi[sl["lam_Tm"].start + i] = 0.0
-                    clo[sl["s_F"].start + i] = -np.inf
+        # a frictionless pair (μ = 0): (9c) holds λ_T at 0 and s_F = −‖λ_T‖ at its bound, a
+        # point with no interior (every σ stage had crawled, the polish rescuing the plan);
+        # λ_T± are fixed at 0 by bounds and s_F keeps no bound, (9c) itself (the polyhedral
+        # form: its one row s_F = 0) holding it at 0
+        for i, cb in enumerate(s.contacts):
+            if cb.mu == 0.0:
+                chi[sl["lam_Tp"].start + i] = chi[sl["lam_Tm"].start + i] = 0.0
+                clo[sl["s_F"].start + i] = -np.inf
         Clo, Chi = np.tile(clo[:, None], (1, N)), np.tile(chi[:, None], (1, N))
         for i, k in self.pinned_gaps(Xlo, Xhi):
             Clo[sl["s_N"].start + i, k - 1] = -np.inf
