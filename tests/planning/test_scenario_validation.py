@@ -922,3 +922,20 @@ def test_two_end_points_at_one_point_are_not_both_paired_with_a_capsule():
     ]
     d["contacts"]["pairs"].pop()
     parse_scenario(d)
+
+
+def test_a_cost_naming_an_end_point_the_defaults_merged_is_told_the_kept_name():
+    """A polygon starting at the floor's end: the default contacts pair the capsule with that
+    point once, as 'O-floor.b'; a cost naming 'O-P0' is told so."""
+    d = scenario_dict("capsule_slide_small")
+    d["contacts"].pop("pairs")
+    d["environment"]["polygons"] = [{"points": [[0.5, 0.0], [0.5, 0.3]]}]
+    d["cost"] = [{"kind": "contact_force", "name": "cf", "weight": 1.0, "contacts": ["O-P0"]}]
+    with pytest.raises(ScenarioError) as exc:
+        parse_scenario(d)
+    assert [e["message"] for e in exc.value.errors] == [
+        "cost[0].contacts[0] names unknown contact 'O-P0' (the end point 'P0' coincides "
+        "with 'floor.b': the default contacts name that contact 'O-floor.b')"
+    ]
+    d["cost"][0]["contacts"] = ["O-floor.b"]
+    parse_scenario(d)

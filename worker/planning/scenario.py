@@ -1778,6 +1778,26 @@ def cross_check(s: Scenario, submitted: bool = True) -> list[str]:
     def unknown(n: str) -> bool:  # as resolve_contacts reads it (none known with problems)
         return bool(every_contact) and not _points_named(n, every_contact)
 
+    def kept_name(n: str) -> str:
+        """For a default capsule-end point contact left out as coincident with another end
+        point: which name the default contacts gave it."""
+        if s.contacts.pairs is not None or "-" not in n:
+            return ""
+        a, b = n.rsplit("-", 1)
+        try:
+            kept, every = s.environment.corner_points(), s.environment.vertices()
+        except ValidationError:
+            return ""
+        if b not in every or b in kept:
+            return ""
+        same = [k for k, pt in kept.items() if math.dist(pt, every[b]) < 1e-9]
+        return (
+            f" (the end point '{b}' coincides with '{same[0]}': the default contacts name "
+            f"that contact '{a}-{same[0]}')"
+            if same
+            else ""
+        )
+
     if s.contact_model.type == "penalty":
         for i, o in enumerate(s.objects):
             if o.type != "disk":
@@ -1857,7 +1877,9 @@ def cross_check(s: Scenario, submitted: bool = True) -> list[str]:
         if getattr(c, "contacts", None) is not None:  # terms that select contacts
             for j, n in enumerate(c.contacts):
                 if unknown(n):
-                    problems.append(f"{where}.contacts[{j}] names unknown contact '{n}'")
+                    problems.append(
+                        f"{where}.contacts[{j}] names unknown contact '{n}'{kept_name(n)}"
+                    )
         if c.kind == "acceleration" and c.manipulators is not None:
             for j, n in enumerate(c.manipulators):
                 if n not in fingers:
@@ -1916,7 +1938,9 @@ def cross_check(s: Scenario, submitted: bool = True) -> list[str]:
     for i, c in enumerate(s.constraints):
         for j, n in enumerate(c.contacts):
             if unknown(n):
-                problems.append(f"constraints[{i}].contacts[{j}] names unknown contact '{n}'")
+                problems.append(
+                    f"constraints[{i}].contacts[{j}] names unknown contact '{n}'{kept_name(n)}"
+                )
         if not any(unknown(n) for n in c.contacts):
             problems += _reachable_sum_problems(s, i, c)
     problems += _guess_problems(s)
