@@ -139,31 +139,29 @@ def settings_problems(*models: type[BaseSettings]) -> list[str]:
     return sorted(set(out), key=out.index)
 
 
+def _socket_url(url: str, scheme: str, db_key: str, to_scheme: str, to_db_key: str) -> str:
+    """A Redis socket URL ``scheme path?db_key=N`` as ``to_scheme path?to_db_key=N`` (the
+    database 0 if none is given; other URLs as they are)."""
+    if not url.startswith(scheme):
+        return url
+    path, _, query = url[len(scheme) :].partition("?")
+    db = "0"
+    for part in query.split("&"):
+        k, _, v = part.partition("=")
+        if k == db_key and v:
+            db = v
+    return f"{to_scheme}{path}?{to_db_key}={db}"
+
+
 def celery_to_redis_url(url: str) -> str:
     """kombu's ``redis+socket:///path?virtual_host=N`` -> redis-py's ``unix:///path?db=N``
     (other URLs as they are)."""
-    if url.startswith("redis+socket://"):
-        path, _, query = url[len("redis+socket://") :].partition("?")
-        db = "0"
-        for part in query.split("&"):
-            k, _, v = part.partition("=")
-            if k == "virtual_host" and v:
-                db = v
-        return f"unix://{path}?db={db}"
-    return url
+    return _socket_url(url, "redis+socket://", "virtual_host", "unix://", "db")
 
 
 def redis_to_celery_url(url: str) -> str:
     """redis-py's ``unix:///path?db=N`` -> kombu's ``redis+socket:///path?virtual_host=N``."""
-    if url.startswith("unix://"):
-        path, _, query = url[len("unix://") :].partition("?")
-        db = "0"
-        for part in query.split("&"):
-            k, _, v = part.partition("=")
-            if k == "db" and v:
-                db = v
-        return f"redis+socket://{path}?virtual_host={db}"
-    return url
+    return _socket_url(url, "unix://", "db", "redis+socket://", "virtual_host")
 
 
 @lru_cache

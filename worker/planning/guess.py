@@ -18,6 +18,7 @@ from worker.planning.scenario import (
     PenaltyParams,
     Scenario,
     ScenarioError,
+    Segment,
     TrackingCost,
     placed_overlap_problems,
 )
@@ -112,6 +113,7 @@ def equilibrium_height(
         )
     y_touch = _lowest_touching_y(sc, obj)
     y_normal = y_touch  # where the lone edge's contact normal is taken
+    lone = next(e for e in sc.edges() if e.name == obj.rest_on[0])
     for _ in range(MAX_NORMAL_PASSES):
         carry = weight
         share = _lone_edge_share(sc, obj, y_normal)
@@ -125,7 +127,7 @@ def equilibrium_height(
         y, deepest = _balance_height(sc, obj, p, y_touch, carry)
         # past an edge's end the normal from the end point turns as the object sinks: taken
         # at the touching height, it had given another rest height and μ bound
-        if share is None or _turned_by(sc, obj, y_normal, y) <= 1e-12:
+        if share is None or _turned_by(obj, lone, y_normal, y) <= 1e-12:
             break
         y_normal = y
     if share is not None:
@@ -138,11 +140,15 @@ def equilibrium_height(
                 f"{friction:.3g} (its contact's μ is {mu:g}): place it with pose.y instead"
             )
     by_name = {e.name: e for e in sc.edges()}
+
+    def gap_at_rest(e: Segment) -> float:  # the object's gap to edge e at its rest height
+        return float(ref.disk_segment(np.array([[obj.pose.x, y]]), obj.radius, e.a, e.b)[0][0])
+
     for j, name in enumerate(obj.rest_on):  # each listed edge must bear on the object there
         e = by_name[name]
         share = _support_force(sc, obj, obj.pose.x, y, p, [name])[1] / carry
         if share < 0.01 and len(obj.rest_on) > 1:  # (a light object rests at a positive gap)
-            gap = float(ref.disk_segment(np.array([[obj.pose.x, y]]), obj.radius, e.a, e.b)[0][0])
+            gap = gap_at_rest(e)
             others = [n for n in obj.rest_on if n != name]
             raise ValueError(
                 f"edge '{name}' (rest_on[{j}]) carries {share:.1%} of the object's weight, "
@@ -167,7 +173,7 @@ def equilibrium_height(
         e = by_name.get(name)
         if e is None:
             continue  # an end point (a capsule's corner contact), not an edge
-        gap = float(ref.disk_segment(np.array([[obj.pose.x, y]]), obj.radius, e.a, e.b)[0][0])
+        gap = gap_at_rest(e)
         if gap < -START_OVERLAP_SHARE * obj.radius:
             continue  # the object starts inside it: the start-overlap rule says so (settle)
         push = _support_force(sc, obj, obj.pose.x, y, p, [name])
@@ -196,7 +202,7 @@ def equilibrium_height(
     tol = PENALTY_PENETRATION_TOLERANCE * abs(p.g_hat)
     for name in obj.rest_on:
         e = by_name[name]
-        gap = float(ref.disk_segment(np.array([[obj.pose.x, y]]), obj.radius, e.a, e.b)[0][0])
+        gap = gap_at_rest(e)
         if -gap > tol:
             raise ValueError(
                 f"at its rest height the object is {-gap * 1e3:.2f} mm into edge '{name}' (the "
@@ -229,9 +235,9 @@ def _balance_height(
     return 0.5 * (lo + hi), deepest
 
 
-def _turned_by(sc: Scenario, obj: DiskObject, y0: float, y1: float) -> float:
-    """How far the lone rest_on edge's contact normal turns between heights y0 and y1."""
-    e = next(e for e in sc.edges() if e.name == obj.rest_on[0])
+def _turned_by(obj: DiskObject, e: Segment, y0: float, y1: float) -> float:
+    """How far the contact normal of the lone rest_on edge ``e`` turns between heights y0
+    and y1."""
     n0 = ref.disk_segment(np.array([obj.pose.x, y0]), obj.radius, e.a, e.b)[1]
     n1 = ref.disk_segment(np.array([obj.pose.x, y1]), obj.radius, e.a, e.b)[1]
     return float(np.max(np.abs(np.asarray(n1, float) - np.asarray(n0, float))))

@@ -15,7 +15,7 @@ import functools
 import json
 import math
 import re
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from typing import Annotated, Any, ClassVar, Literal, NamedTuple, get_args, get_origin
 
 from pydantic import (
@@ -253,6 +253,11 @@ class World(Model):
 # ----------------------------------------------------------------------------- environment
 
 
+def _coincide(p: Sequence[float], q: Sequence[float]) -> bool:
+    """Whether two points of the environment are one (a zero-length edge, a shared end)."""
+    return math.dist(p, q) < 1e-9
+
+
 class Segment(Model):
     """A fixed edge of the environment from end point ``a`` to end point ``b``."""
 
@@ -262,7 +267,7 @@ class Segment(Model):
 
     @model_validator(mode="after")
     def _non_degenerate(self) -> Segment:
-        if math.dist(self.a, self.b) < 1e-9:
+        if _coincide(self.a, self.b):
             raise ValueError(f"segment '{self.name}' has zero length")
         return self
 
@@ -277,7 +282,7 @@ class Polygon(Model):
     @model_validator(mode="after")
     def _no_zero_length_edge(self) -> Polygon:
         for i, j in self._pairs():
-            if math.dist(self.points[i], self.points[j]) < 1e-9:
+            if _coincide(self.points[i], self.points[j]):
                 p, q = f"{self.prefix}{i}", f"{self.prefix}{j}"
                 raise PydanticCustomError(
                     "zero_length",
@@ -350,9 +355,9 @@ class Environment(Model):
             ends += [(tuple(e.a), tuple(e.b)), (tuple(e.b), tuple(e.a))]
         out: dict[str, tuple[float, float]] = {}
         for name, pt in self.vertices().items():
-            if any(math.dist(pt, seen) < 1e-9 for seen in out.values()):
+            if any(_coincide(pt, seen) for seen in out.values()):
                 continue
-            away = [(o[0] - pt[0], o[1] - pt[1]) for p, o in ends if math.dist(p, pt) < 1e-9]
+            away = [(o[0] - pt[0], o[1] - pt[1]) for p, o in ends if _coincide(p, pt)]
             if len(away) == 2:
                 (ux, uy), (wx, wy) = away
                 scale = math.hypot(ux, uy) * math.hypot(wx, wy)
@@ -1719,7 +1724,7 @@ def cross_check(s: Scenario, submitted: bool = True) -> list[str]:
                     same_point = [
                         (name, k)
                         for obj, pt, name, k in corner_seen
-                        if obj == p.a and name != p.b and math.dist(pt, at) < 1e-9
+                        if obj == p.a and name != p.b and _coincide(pt, at)
                     ]
                     if same_point:
                         name, k = same_point[0]
@@ -1790,7 +1795,7 @@ def cross_check(s: Scenario, submitted: bool = True) -> list[str]:
             return ""
         if b not in every or b in kept:
             return ""
-        same = [k for k, pt in kept.items() if math.dist(pt, every[b]) < 1e-9]
+        same = [k for k, pt in kept.items() if _coincide(pt, every[b])]
         return (
             f" (the end point '{b}' coincides with '{same[0]}': the default contacts name "
             f"that contact '{a}-{same[0]}')"
@@ -2317,6 +2322,12 @@ def _replaces(old: Any, value: Any) -> bool:
     return any(tag in value and tag in old and value[tag] != old[tag] for tag in ("kind", "type"))
 
 
+def _dotted_key(given: str) -> str:
+    """An override key as a dotted path: "objects[0].mass", as the error messages write
+    paths, is "objects.0.mass"."""
+    return re.sub(r"\[(\d+)\]", r".\1", given) if "[" in given else given
+
+
 def _override_leaves(overrides: dict[str, Any]):  # noqa: ANN202 (a generator of pairs)
     """(the key as given, its normalised path) of each override: "objects[0].mass" and
     "objects.00.mass" are "objects.0.mass". (A nested object and a later dotted key into it
@@ -2324,11 +2335,8 @@ def _override_leaves(overrides: dict[str, Any]):  # noqa: ANN202 (a generator of
     for given in overrides:
         if not isinstance(given, str):
             continue
-        key = re.sub(r"\[(\d+)\]", r".\1", given) if "[" in given else given
-        yield (
-            given,
-            ".".join(str(int(p)) if p.isascii() and p.isdigit() else p for p in key.split(".")),
-        )
+        parts = _dotted_key(given).split(".")
+        yield given, ".".join(str(int(p)) if p.isascii() and p.isdigit() else p for p in parts)
 
 
 def _is_unicode(text: str) -> bool:
@@ -2357,8 +2365,7 @@ def merge_overrides(base: dict[str, Any], overrides: dict[str, Any]) -> dict[str
             raise ScenarioError([{"path": leaf, "message": msg}])
         same[leaf] = given
     for given, value in overrides.items():
-        # "objects[0].mass", as the error messages write paths, is "objects.0.mass"
-        key = re.sub(r"\[(\d+)\]", r".\1", given) if "[" in given else given
+        key = _dotted_key(given)
         *path, last = key.split(".")
         if not _is_unicode(key):  # JSON's "\ud800": no field's name, nor printable as one
             msg = f"override {ascii(key)}: the key holds a lone UTF-16 surrogate"

@@ -1032,8 +1032,7 @@ class Planner:
                     # the user's own budget stopped it
                     relaxed = i
                     v, lam_g, lam_x = fixed_start, None, None
-                    stages = [*stages[:i], stages[i - 1], *stages[i:]]
-                    keys = [*keys[:i], keys[i - 1], *keys[i:]]
+                    stages, keys = _insert(stages, i, stages[i - 1]), _insert(keys, i, keys[i - 1])
                 elif (
                     rescue is not None
                     and keys[i - 1][0] == "cold"
@@ -1051,8 +1050,8 @@ class Planner:
                     capped = i
                     v, lam_g, lam_x = start, None, None
                     prev = None  # nothing to transfer: the same stage's parameters
-                    stages = [*stages[:i], stages[i - 1], *stages[i:]]
-                    keys = [*keys[:i], ("capped", keys[i - 1][1]), *keys[i:]]
+                    stages = _insert(stages, i, stages[i - 1])
+                    keys = _insert(keys, i, ("capped", keys[i - 1][1]))
                 elif (
                     status == "Solved_To_Acceptable_Level"
                     and i == len(stages)
@@ -1081,8 +1080,8 @@ class Planner:
                     patient = i
                     patient_starts.append(last_good)
                     v, lam_g, lam_x = last_good
-                    stages = [*stages[:i], stages[i - 1], *stages[i:]]
-                    keys = [*keys[:i], ("patient", keys[i - 1][1]), *keys[i:]]
+                    stages = _insert(stages, i, stages[i - 1])
+                    keys = _insert(keys, i, ("patient", keys[i - 1][1]))
                 elif (
                     keys[i - 1][0] == "patient"
                     and status in PATIENT_STATUSES
@@ -1118,8 +1117,8 @@ class Planner:
                     v, lam_g, lam_x = last_good
                     sig = math.sqrt(float(good_sigma[0]) * float(params[0]))
                     mid = (f"sigma={sig:.2e}", np.array([sig, self.tr.smoothing(sig)]))
-                    stages = [*stages[:i], mid, stages[i - 1], *stages[i:]]
-                    keys = [*keys[:i], (keys[i - 1][0], False), keys[i - 1], *keys[i:]]
+                    stages = _insert(stages, i, mid, stages[i - 1])
+                    keys = _insert(keys, i, (keys[i - 1][0], False), keys[i - 1])
                 elif rescue is not None and stages[-1] is not rescue:
                     # e.g. a relaxation stage that failed (twice): the rescue stage (polishing)
                     # from the latest good point replaces the rest of the homotopy
@@ -1201,6 +1200,12 @@ class Planner:
             return {k: float(its[k][-1]) for k in ("inf_pr", "inf_du", "mu")}
         except (KeyError, IndexError, RuntimeError, AttributeError, TypeError):
             return {}
+
+
+def _insert(seq: list[Any], i: int, *items: Any) -> list[Any]:
+    """``seq`` with ``items`` before its index ``i``: a stage run again, or a σ midpoint and
+    the failed stage after it."""
+    return [*seq[:i], *items, *seq[i:]]
 
 
 def bound_note(sc: Scenario, traj: Trajectory) -> str | None:
