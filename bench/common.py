@@ -26,13 +26,38 @@ IPOPT_EXTRA = {"print_timing_statistics": "yes", "print_level": 3}
 
 
 def cpu_model() -> str:
+    """The CPU's model name, with its family and model numbers where /proc/cpuinfo has them
+    ("AMD EPYC (family 25, model 1)"): machines of one kind here carry one name over several
+    generations, whose speeds differ two to three times."""
     try:
+        info: dict[str, str] = {}
         for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
+            key, _, value = line.partition(":")
+            info.setdefault(key.strip(), value.strip())
+            if not key.strip():
+                break  # the first processor's block
+        if "model name" in info:
+            name = info["model name"]
+            if "cpu family" in info and "model" in info:
+                name += f" (family {info['cpu family']}, model {info['model']})"
+            return name
     except OSError:
         pass
     return platform.processor() or "unknown"
+
+
+def compilers() -> str:
+    """The C compilers the engine's ``compiled`` derivatives use (the optimising one, and the
+    quick one whose builds run the stages while the first still works: without it those
+    stages run in CasADi's VM: A.2's function evaluations took 8.0 s, 22 % of IPOPT's time,
+    against 3.8 s, 12 %, with tcc on the same machine)."""
+    from worker.planning.derivatives import c_compiler, quick_compiler
+
+    cc, quick = c_compiler(), quick_compiler()
+    return (
+        f"C compiler {Path(cc).name if cc else 'none (CasADi VM)'}, quick compiler "
+        f"{Path(quick).name if quick else 'none (interim stages in CasADi VM)'}"
+    )
 
 
 def at_least(lo: float, kind: type = int, strict: bool = False) -> Callable[[str], Any]:
@@ -124,6 +149,7 @@ def machine() -> dict[str, Any]:
         "python": platform.python_version(),
         "casadi": casadi.__version__,
         "blas": child_blas(),
+        "compilers": compilers(),
         "load": tuple(round(x, 2) for x in os.getloadavg()),
         "probe_s": cpu_probe(),
     }
@@ -155,8 +181,9 @@ def header(
     load = "/".join(f"{x:.2f}" for x in m["load"])
     out = (
         f"### {title}\n\n{m['date']}; {m['nproc']} cores, {m['cpu']}; Python {m['python']}, "
-        f"CasADi {m['casadi']}, MUMPS on {m.get('blas', '?')}; load average (1/5/15 min) "
-        f"before: {load}"
+        f"CasADi {m['casadi']}, MUMPS on {m.get('blas', '?')}"
+        + (f"; {m['compilers']}" if m.get("compilers") else "")
+        + f"; load average (1/5/15 min) before: {load}"
     )
     if load_after is not None:
         out += ", after: " + "/".join(f"{x:.2f}" for x in load_after)

@@ -836,10 +836,18 @@ def test_a_frictionless_pair_keeps_no_friction_variables_and_solves_every_stage(
     _, Chi = tr.layout.split(tr.ubx)
     assert np.all(Chi[tr.sl["lam_Tp"]] == 0) and np.all(Chi[tr.sl["lam_Tm"]] == 0)
     assert np.all(np.isneginf(Clo[tr.sl["s_F"]]))
+    # γ enters no other row: fixed at 0, s_T± = ±ġ_T unbounded
+    assert np.all(Chi[tr.sl["gamma"]] == 0)
+    assert np.all(np.isneginf(Clo[tr.sl["s_Tp"]])) and np.all(np.isneginf(Clo[tr.sl["s_Tm"]]))
     r = solve_scenario(sc)
     names = [s.name for s in r.report.stages]
     assert r.report.success and r.checks.passed, (names, r.report.message)
     assert names == [f"sigma=1e-0{k}" for k in range(2, 9)]
+    # the result's γ is the sliding speed |ġ_T| (the least (9b) admits; it had been left
+    # anywhere above it, 0.25 m/s for a capsule at rest)
+    c = r.trajectory.contacts[0]
+    assert max(c.sliding_velocity) > 0.5  # it slides
+    assert c.gamma == pytest.approx(np.abs(c.sliding_velocity), abs=1e-12)
     q = np.asarray(r.body("O").q)
     h, a = sc.horizon.h, math.radians(30.0)
     travelled = sum(h * k * h * 9.81 * math.sin(a) for k in range(1, sc.horizon.N + 1))

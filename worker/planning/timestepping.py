@@ -273,7 +273,8 @@ class TimeSteppingTranscription(TranscriptionBase):
         - sticking (γ <= s_F, or both λ_T± above their s_T±): s_N = 0 and γ = 0; (9b) with
           s_T± >= 0 then forces ġ_T = 0 and s_T± = 0, and λ_T± stay free inside the cone;
         - sliding: s_N = 0, s_F = 0 (on the cone) and, per direction, the smaller of λ_T± and
-          s_T± (never both s_T±: that would be sticking).
+          s_T± (never both s_T±: that would be sticking);
+        - a frictionless pair (μ = 0) touching: s_N = 0 only.
         """
         _, C = self.layout.split(np.asarray(v, dtype=float).ravel())
         sl = self.sl
@@ -293,11 +294,14 @@ class TimeSteppingTranscription(TranscriptionBase):
         sticking = touching & (((c["gamma"] <= c["s_F"]) & clear("gamma", "s_F")) | both)
         sliding = touching & ~sticking & clear("gamma", "s_F")
         fix["lam_N"], fix["s_N"] = apart, touching
+        # a frictionless pair has nothing tangential to fix (λ_T± and γ are 0 by bounds,
+        # s_T± = ±ġ_T unbounded): only its normal pair
+        rubbing = ~np.array([cb.mu == 0.0 for cb in self.system.contacts])[:, None]
         for lam, slack in (("lam_Tp", "s_Tp"), ("lam_Tm", "s_Tm")):
-            ok = sliding & clear(lam, slack)
+            ok = sliding & clear(lam, slack) & rubbing
             fix[lam] = apart | (ok & (c[lam] <= c[slack]))
             fix[slack] = ok & (c[lam] > c[slack])
-        fix["gamma"], fix["s_F"] = sticking, sliding
+        fix["gamma"], fix["s_F"] = sticking & rubbing, sliding & rubbing
         nx, nw = self.layout.nx, self.layout.nw
         ub = self.ubx.copy()
         for key, f in fix.items():
@@ -619,11 +623,16 @@ class TimeSteppingTranscription(TranscriptionBase):
         # a frictionless pair (μ = 0): (9c) holds λ_T at 0 and s_F = −‖λ_T‖ at its bound, a
         # point with no interior (every σ stage had crawled, the polish rescuing the plan);
         # λ_T± are fixed at 0 by bounds and s_F keeps no bound, (9c) itself (the polyhedral
-        # form: its one row s_F = 0) holding it at 0
+        # form: its one row s_F = 0) holding it at 0. γ then enters no other row: (9b) only
+        # bounded it below by |ġ_T|, leaving it anywhere above (a capsule at rest reported
+        # 3.7 m/s); it is fixed at 0 and s_T± = ±ġ_T keep no bound (the result reports
+        # γ = |ġ_T|, the least (9b) admits, as for a screened contact)
         for i, cb in enumerate(s.contacts):
             if cb.mu == 0.0:
                 chi[sl["lam_Tp"].start + i] = chi[sl["lam_Tm"].start + i] = 0.0
+                chi[sl["gamma"].start + i] = 0.0
                 clo[sl["s_F"].start + i] = -np.inf
+                clo[sl["s_Tp"].start + i] = clo[sl["s_Tm"].start + i] = -np.inf
         Clo, Chi = np.tile(clo[:, None], (1, N)), np.tile(chi[:, None], (1, N))
         for i, k in self.pinned_gaps(Xlo, Xhi):
             Clo[sl["s_N"].start + i, k - 1] = -np.inf
@@ -860,15 +869,17 @@ class TimeSteppingTranscription(TranscriptionBase):
     def _fill_lifted(
         self, Xs: np.ndarray, C: np.ndarray, eps: float, D: np.ndarray | None = None
     ) -> None:
-        """s_N = g_N, s_T± = ±ġ_T + γ with γ >= |ġ_T|, s_F = μ λ_N − |λ_T+ − λ_T−| >= 0 (by
-        shrinking the friction impulse into the cone): the equalities of (9a)-(9c) at Xs
-        (``D``: the contact diagnostics at Xs[:, 1:], when already evaluated)."""
+        """s_N = g_N, s_T± = ±ġ_T + γ with γ >= |ġ_T| (0 for a frictionless pair),
+        s_F = μ λ_N − |λ_T+ − λ_T−| >= 0 (by shrinking the friction impulse into the cone):
+        the equalities of (9a)-(9c) at Xs (``D``: the contact diagnostics at Xs[:, 1:], when
+        already evaluated)."""
         s, sl, nc = self.system, self.sl, self.nc
         if D is None:
             D = np.array(self.diagnostics_map(Xs[:, 1:]))
         vel = s.scaling.length / self.h
         gap, Dt = D[0::6][:nc], -D[1::6][:nc] / vel
-        gam = np.maximum(C[sl["gamma"]], np.abs(Dt))
+        frictionless = np.array([cb.mu == 0.0 for cb in s.contacts])[:, None]
+        gam = np.where(frictionless, 0.0, np.maximum(C[sl["gamma"]], np.abs(Dt)))  # (bounds)
         C[sl["gamma"]] = gam
         C[sl["s_N"]] = np.maximum(gap, 0.0) / s.scaling.length
         C[sl["s_Tp"]] = Dt + gam
@@ -928,6 +939,8 @@ class TimeSteppingTranscription(TranscriptionBase):
             if i < self.nc:
                 lp, lm = C[sl["lam_Tp"].start + i], C[sl["lam_Tm"].start + i]
                 lam_N, gamma = C[sl["lam_N"].start + i], C[sl["gamma"].start + i]
+                if cb.mu == 0.0:  # γ fixed at 0 (bounds): the least (9b) admits instead
+                    gamma = np.abs(d[1])
             else:  # screened: no impulse, and γ = |ġ_T|, the least (9b) admits
                 lp, lm, lam_N, gamma = zero, zero, zero, np.abs(d[1])
             contacts[cb.name] = ContactTrajectory(
