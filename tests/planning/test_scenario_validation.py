@@ -939,3 +939,28 @@ def test_a_cost_naming_an_end_point_the_defaults_merged_is_told_the_kept_name():
     ]
     d["cost"][0]["contacts"] = ["O-floor.b"]
     parse_scenario(d)
+
+
+def test_a_misspelt_field_is_told_the_field_it_is_close_to():
+    """'raduis' had been only "Extra inputs are not permitted" (IPOPT options had a "did
+    you mean"): the model at the field's path is found through lists and tagged unions."""
+
+    def mutate(d):
+        d["objects"][0]["raduis"] = 0.1
+        d["contact_model"]["f_hatt"] = 1.0
+        d["cost"][0]["weigth"] = 1.0
+        d["task"]["terminal"]["zero_velocty"] = True
+        d["horizonn"] = 1
+        d["manipulators"][0]["workspace"]["qq"] = 1  # nothing close: no hint
+
+    assert sorted(_errors(mutate)) == sorted(
+        [
+            "objects[0].raduis Extra inputs are not permitted (did you mean 'radius'?)",
+            "contact_model.f_hatt Extra inputs are not permitted (did you mean 'f_hat'?)",
+            "cost[0].weigth Extra inputs are not permitted (did you mean 'weight'?)",
+            "task.terminal.zero_velocty Extra inputs are not permitted "
+            "(did you mean 'zero_velocity'?)",
+            "horizonn Extra inputs are not permitted (did you mean 'horizon'?)",
+            "manipulators[0].workspace.qq Extra inputs are not permitted",
+        ]
+    )

@@ -31,7 +31,7 @@ def load_result(path: Path):  # noqa: ANN202 - PlanResult, imported lazily
     try:
         return PlanResult.model_validate_json(text)
     except ValidationError as exc:
-        problems = [e["message"] for e in format_errors(exc)]
+        problems = [e["message"] for e in format_errors(exc, PlanResult)]
         more = f"\n  ... and {len(problems) - 20} more" if len(problems) > 20 else ""
         typer.echo(
             f"{path} is not an ecplan result:\n  " + "\n  ".join(problems[:20]) + more, err=True

@@ -11,6 +11,7 @@ or ``"O-e1"`` (object O on environment edge e1).
 from __future__ import annotations
 
 import copy
+import difflib
 import functools
 import json
 import math
@@ -2219,11 +2220,69 @@ def merge_union_errors(errors: list[dict[str, Any]]) -> list[dict[str, Any]]:
     return out
 
 
-def format_errors(exc: ValidationError) -> list[dict[str, str]]:
+def _field_step(t: Any, part: Any) -> Any:
+    """The type one location part below type ``t`` (None where it cannot be told): a
+    model's field, a list's or a dict's item, or the member of a tagged union that the tag
+    ``part`` names (pydantic puts the tag into the location)."""
+    while get_origin(t) is Annotated:
+        t = get_args(t)[0]
+    members = [a for a in get_args(t) if a is not type(None)] if _is_union(t) else None
+    if members is not None:
+        for m in members:  # a tag: the member whose Literal field holds it
+            m = get_args(m)[0] if get_origin(m) is Annotated else m
+            if isinstance(m, type) and issubclass(m, BaseModel) and isinstance(part, str):
+                for f in m.model_fields.values():
+                    if get_origin(f.annotation) is Literal and part in get_args(f.annotation):
+                        return m
+        return _field_step(members[0], part) if len(members) == 1 else None
+    if isinstance(t, type) and issubclass(t, BaseModel) and isinstance(part, str):
+        for name, f in t.model_fields.items():
+            if part in (name, f.alias):
+                return f.annotation
+        return None
+    origin = get_origin(t)
+    if origin in (list, tuple, Sequence) and isinstance(part, int):
+        return get_args(t)[0] if get_args(t) else None
+    if origin is dict and isinstance(part, str):
+        return get_args(t)[1]
+    return None
+
+
+def _is_union(t: Any) -> bool:
+    import types
+    import typing
+
+    return get_origin(t) in (typing.Union, types.UnionType)
+
+
+def field_hint(loc: tuple[Any, ...], root: type[BaseModel] | None = None) -> str:
+    """ " (did you mean 'radius'?)" for a field name that pydantic refused as an extra input
+    at ``loc`` (with its tags) of a ``root`` (default: a Scenario) and that is close to a
+    field of the model there, else ""."""
+    t: Any = root or Scenario
+    for part in loc[:-1]:
+        t = _field_step(t, part)
+        if t is None:
+            return ""
+    while get_origin(t) is Annotated:
+        t = get_args(t)[0]
+    if not (isinstance(t, type) and issubclass(t, BaseModel)) or not isinstance(loc[-1], str):
+        return ""
+    names = [n for name, f in t.model_fields.items() for n in (name, f.alias) if n]
+    close = difflib.get_close_matches(loc[-1], names, n=1, cutoff=0.7)
+    return f" (did you mean '{close[0]}'?)" if close else ""
+
+
+def format_errors(
+    exc: ValidationError, root: type[BaseModel] | None = None
+) -> list[dict[str, str]]:
+    """pydantic's errors of a ``root`` model (default: a Scenario) by JSON path."""
     out: list[dict[str, str]] = []
     for err in merge_union_errors(exc.errors(include_url=False)):
         path = json_path(_clean_loc(tuple(err["loc"])))
         msg = err["msg"]
+        if err["type"] == "extra_forbidden":
+            msg += field_hint(tuple(err["loc"]), root)
         if err["type"] == "invalid_type":  # a union on "type" with an unknown tag
             path = f"{path}.type" if path else "type"
         if msg.startswith("Value error, "):
