@@ -791,3 +791,17 @@ def test_a_failed_plan_names_a_force_at_its_bound_and_only_then(small):
         f"contact {traj.contacts[0].name}'s normal force is at its bound at interval 3"
     )
     assert "the penalty model's safety limit, 100 m g" in note
+
+
+def test_a_failed_plan_names_the_hand_bounds_it_presses_on():
+    """A finger whose workspace ends before the disk it must push (x <= -0.07, the disk's
+    left side at -0.05) ends infeasible; the message had said only that (and the floor's
+    force at its bound), nothing pointing at the workspace."""
+    r = solve_scenario(
+        load_scenario("disk_push_small", {"manipulators.0.workspace.x": [-0.3, -0.07]})
+    )
+    assert not r.report.success
+    assert "H0's x is at its workspace bound -0.07 at " in r.report.message
+    assert "(manipulators[0].workspace.x)" in r.report.message
+    ok = solve_scenario(load_scenario("disk_push_small"))
+    assert ok.report.success and "workspace" not in ok.report.message

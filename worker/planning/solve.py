@@ -1140,8 +1140,9 @@ class Planner:
         message = "converged"
         if not success:
             message = f"IPOPT stopped with {status}" + (f" in {aborted}" if aborted else "")
-            if (held := bound_note(self.scenario, traj)) is not None:
-                message += f"; {held}"
+            for note in (bound_note(self.scenario, traj), hand_bound_note(self.scenario, traj)):
+                if note is not None:
+                    message += f"; {note}"
         report = SolveReport(
             success=success,
             status=status,
@@ -1233,6 +1234,71 @@ def bound_note(sc: Scenario, traj: Trajectory) -> str | None:
         "need more"
         + (" (contact_model.impulse_limit)" if cm.type != "penalty" else "")
         + ", or the task asks for what no force can do"
+    )
+
+
+MAX_HAND_BOUND_ITEMS = 4  # hand bounds a failed plan's message names at most
+
+
+def hand_bound_note(sc: Scenario, traj: Trajectory) -> str | None:
+    """Where a plan that did not converge holds a hand at the bounds its scenario gives it:
+    a workspace side (after the start) or the velocity bound, each with the knots and the
+    field. A task out of a hand's reach had ended Infeasible_Problem_Detected with nothing
+    pointing at the workspace (a finger rolling a disk up a wall travels twice the disk's
+    rise; a helper writing scenarios as a new user). None if no hand is at a bound."""
+    bodies = {b.name: b for b in traj.bodies}
+    t = np.asarray(traj.t)
+    items: list[tuple[int, str]] = []  # (first knot, what)
+
+    def knots(at: np.ndarray) -> tuple[int, str]:
+        k = np.flatnonzero(at)
+        span = f"t = {t[k[0]]:.3g} s" if len(k) == 1 else f"{len(k)} knots from t = {t[k[0]]:.3g} s"
+        return int(k[0]), span
+
+    for i, m in enumerate(sc.manipulators):
+        b = bodies.get(m.name)
+        if b is None or not b.q:
+            continue
+        q, v = np.asarray(b.q, dtype=float), np.asarray(b.v, dtype=float)
+        for j, comp in enumerate(("x", "y")):
+            lo, hi = getattr(m.workspace, comp)
+            width = hi - lo if math.isfinite(hi - lo) else 1.0
+            tol = 1e-6 + 1e-5 * width
+            for bound in (lo, hi):
+                if not math.isfinite(bound):
+                    continue
+                at = np.abs(q[:, j] - bound) <= tol
+                at[0] = False  # where it starts is given
+                if at.any():
+                    k, span = knots(at)
+                    items.append(
+                        (
+                            k,
+                            f"{m.name}'s {comp} is at its workspace bound {bound:g} at {span} "
+                            f"(manipulators[{i}].workspace.{comp})",
+                        )
+                    )
+            vmax = m.max_velocity
+            at = np.abs(v[:, j]) >= (1 - 1e-5) * vmax
+            if at.any():
+                k, span = knots(at)
+                items.append(
+                    (
+                        k,
+                        f"{m.name}'s v{comp} is at its bound {vmax:g} m/s at {span} "
+                        f"(manipulators[{i}].max_velocity)",
+                    )
+                )
+    if not items:
+        return None
+    items.sort()
+    shown = [what for _, what in items[:MAX_HAND_BOUND_ITEMS]]
+    more = len(items) - len(shown)
+    return (
+        "; ".join(shown)
+        + (f" (and {more} more)" if more else "")
+        + ": the plan may need more room or speed there, or the task asks for what the "
+        "hands cannot reach"
     )
 
 
