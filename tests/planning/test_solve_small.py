@@ -805,3 +805,84 @@ def test_a_failed_plan_names_the_hand_bounds_it_presses_on():
     assert "(manipulators[0].workspace.x)" in r.report.message
     ok = solve_scenario(load_scenario("disk_push_small"))
     assert ok.report.success and "workspace" not in ok.report.message
+
+
+def test_rest_for_holds_the_object_at_rest_over_the_last_intervals():
+    """task.terminal.rest_for 0.3 s at h = 0.1 s: the velocity is 0 at the last four knots
+    (zero_velocity alone fixes only v(T)), the guess arrives by then, the check covers them."""
+    sc = load_scenario("disk_push_small", {"task.terminal.rest_for": 0.3})
+    assert sc.task.terminal.rest_intervals(sc.horizon.T, sc.horizon.N) == 3
+    r = solve_scenario(sc)
+    assert r.report.success and r.checks.passed, r.report.message
+    v = np.asarray(r.body("O").v)
+    assert np.abs(v[-4:]).max() == 0.0 and np.abs(v[-5]).max() > 1e-3
+    item = next(c for c in r.checks.items if c.name == "terminal_velocity")
+    assert item.detail == "object velocity over the last 3 intervals"
+    # at least the last interval, below h too
+    assert sc.task.terminal.model_copy(update={"rest_for": 1e-3}).rest_intervals(2.0, 20) == 1
+
+
+@pytest.mark.parametrize(
+    ("over", "message"),
+    [
+        (
+            {"task.terminal.rest_for": 0.3, "task.terminal.zero_velocity": False},
+            "task.terminal.rest_for 0.3 needs task.terminal.zero_velocity true",
+        ),
+        (
+            {"task.terminal.rest_for": 1.9},
+            "task.terminal.rest_for 1.9 must be below horizon.T - h = 1.9 s (the initial "
+            "velocity is given)",
+        ),
+    ],
+)
+def test_rest_for_that_cannot_hold_is_refused(over, message):
+    from worker.planning.scenario import ScenarioError
+
+    with pytest.raises(ScenarioError) as exc:
+        load_scenario("disk_push_small", over)
+    assert [e["message"] for e in exc.value.errors] == [message]
+
+
+def _toss(rest_for: float) -> dict:
+    """A disk on the floor whose finger cannot reach above y = 0.06 must end at y = 0.12
+    with zero velocity: a toss's apex meets v(T) = 0 (time stepping), a rest cannot."""
+    return {
+        "schema_version": 1,
+        "name": "toss",
+        "environment": {"segments": [{"name": "floor", "a": [-0.5, 0.0], "b": [0.5, 0.0]}]},
+        "objects": [
+            {"type": "disk", "name": "O", "radius": 0.05, "mass": 0.2, "pose": {"y": 0.05}}
+        ],
+        "manipulators": [
+            {
+                "type": "point_finger",
+                "name": "H0",
+                "position": [-0.1, 0.02],
+                "workspace": {"x": [-0.3, 0.3], "y": [0.0, 0.06]},
+                "max_velocity": 3.0,
+                "max_acceleration": 30.0,
+            }
+        ],
+        "contacts": {"default_mu": 1.0},
+        "contact_model": {"type": "time_stepping"},
+        "horizon": {"T": 1.0, "N": 40},
+        "task": {"object": "O", "terminal": {"y": 0.12, "rest_for": rest_for}},
+        "cost": [
+            {"kind": "contact_force", "name": "impulses", "weight": 0.01},
+            {"kind": "acceleration", "name": "accelerations", "weight": 0.01},
+            {"kind": "friction_work", "name": "friction_work", "weight": 1.0},
+        ],
+    }
+
+
+def test_a_toss_s_apex_meets_zero_velocity_but_not_rest_for():
+    from worker.planning.scenario import parse_scenario
+
+    apex = solve_scenario(parse_scenario(_toss(0.0)))
+    assert apex.report.success and apex.checks.passed, apex.report.message
+    q = np.asarray(apex.body("O").q)
+    assert q[-1, 1] == pytest.approx(0.12) and np.asarray(apex.body("H0").q)[:, 1].max() <= 0.06
+    held = solve_scenario(parse_scenario(_toss(0.1)))
+    assert not held.report.success
+    assert "H0's y is at its workspace bound 0.06" in held.report.message

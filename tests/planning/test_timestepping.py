@@ -1045,3 +1045,17 @@ def test_a_failed_plan_says_when_an_impulse_sits_at_its_bound():
     assert not res.report.success
     assert "contact O-floor's normal impulse is at its bound at interval 2" in res.report.message
     assert "may need more (contact_model.impulse_limit)" in res.report.message
+
+
+def test_rest_for_pins_the_gaps_back_through_the_resting_knots():
+    """With the terminal pose given, (8a) fixes the pose at every knot of the rest before T
+    (q_{k-1} = q_k − h v_k, v_k = 0): their floor gaps are constants 0 and keep no bound."""
+    pose = {"task.terminal.x": 0.04, "task.terminal.y": 0.03, "task.terminal.theta": 1.570796326795}
+    for rest_for, knots in ((0.0, [40, 39]), (0.05, list(range(40, 33, -1)))):
+        sc = load_scenario("capsule_slide_small", {**pose, "task.terminal.rest_for": rest_for})
+        tr = TimeSteppingTranscription(System.of(sc))
+        tr.build()
+        Xlo, Xhi = tr.layout.split(tr.lbx)[0], tr.layout.split(tr.ubx)[0]
+        pinned = tr.pinned_gaps(Xlo, Xhi)
+        assert sorted({k for _, k in pinned}, reverse=True) == knots
+        assert {i for i, _ in pinned} == {0, 1}  # both end caps on the floor

@@ -79,8 +79,10 @@ def _terminal_items(sc: Scenario, q: np.ndarray, v: np.ndarray) -> list[CheckIte
             err = max(err, abs(q[-1][j] - want))
     out = [_item("terminal_error", err, TOL_TERMINAL, "object components, m / rad")]
     if term.zero_velocity:
-        vmax = float(np.abs(v[-1]).max())
-        out.append(_item("terminal_velocity", vmax, TOL_TERMINAL, "object velocity at T"))
+        k = term.rest_intervals(sc.horizon.T, sc.horizon.N)  # and over the rest before T
+        vmax = float(np.abs(np.asarray(v)[-1 - k :]).max())
+        at = "at T" if not k else f"over the last {k} intervals"
+        out.append(_item("terminal_velocity", vmax, TOL_TERMINAL, f"object velocity {at}"))
     return out
 
 

@@ -338,11 +338,17 @@ def reference_path(sc: Scenario, term: TrackingCost, t: np.ndarray) -> np.ndarra
     return start + (goal - start) * blend
 
 
+def arrival_time(sc: Scenario) -> float:
+    """When the task object's guess reaches its terminal values: T, or the start of the
+    intervals it rests over (``task.terminal.rest_for``)."""
+    k = sc.task.terminal.rest_intervals(sc.horizon.T, sc.horizon.N)
+    return sc.horizon.T - k * sc.horizon.h
+
+
 def object_path_guess(sc: Scenario, obj: DiskObject, t: np.ndarray) -> np.ndarray:
     """(x, y, theta) at times t: the suggested x (or a smooth blend to the goal), the disk
     resting on whatever edge lies below it, and theta rolling without slip."""
-    T = sc.horizon.T
-    s = np.clip(t / T, 0, 1)
+    s = np.clip(t / arrival_time(sc), 0, 1)
     blend = smootherstep(s)
     term = sc.task.terminal
     paths = {}

@@ -421,7 +421,8 @@ class PenaltyTranscription(TranscriptionBase):
             vel = np.gradient(path, t, axis=0)
             vel[0] = x0[b.q_offset + 3 : b.q_offset + 6]
             if self.sc.task.terminal.zero_velocity:
-                vel[-1] = 0.0
+                h = self.sc.horizon
+                vel[-1 - self.sc.task.terminal.rest_intervals(h.T, h.N) :] = 0.0
             X[b.q_offset + 3 : b.q_offset + 6, :] = vel.T
         obj = sys_.body(self.sc.task_object().name)
         obj_path = X[obj.q_offset : obj.q_offset + 3, :].T

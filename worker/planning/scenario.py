@@ -810,6 +810,21 @@ class Terminal(Model):
     y: float | None = None
     theta: float | None = None
     zero_velocity: bool = True
+    rest_for: float = Field(
+        0.0,
+        ge=0,
+        description="Seconds over which the object is also at rest before T (needs "
+        "zero_velocity): its velocity is 0 at every knot from T - rest_for on, at least the "
+        "last interval's two ends, so the forces on it balance there and it ends held or "
+        "resting, not merely at a turning point (zero_velocity alone holds v(T) = 0 only, "
+        "which a toss's apex meets). 0: v(T) only.",
+    )
+
+    def rest_intervals(self, T: float, N: int) -> int:
+        """K: the object's velocity is 0 at knots N - K ... N (0 without ``rest_for``)."""
+        if not self.zero_velocity or self.rest_for <= 0:
+            return 0
+        return min(N - 1, max(1, math.floor(self.rest_for / (T / N) + 1e-9)))
 
 
 class Task(Model):
@@ -1811,6 +1826,16 @@ def cross_check(s: Scenario, submitted: bool = True) -> list[str]:
         for i, m in enumerate(s.manipulators):
             if m.type != "point_finger":
                 problems.append(f"manipulators[{i}] the penalty model supports point fingers only")
+    term = s.task.terminal
+    if term.rest_for > 0 and not term.zero_velocity:
+        problems.append(
+            f"task.terminal.rest_for {term.rest_for:g} needs task.terminal.zero_velocity true"
+        )
+    elif term.rest_for > 0 and term.rest_for >= s.horizon.T - s.horizon.h:
+        problems.append(
+            f"task.terminal.rest_for {term.rest_for:g} must be below horizon.T - h = "
+            f"{s.horizon.T - s.horizon.h:g} s (the initial velocity is given)"
+        )
     if s.task.object is not None and s.task.object not in objects:
         problems.append(f"task.object names unknown object '{s.task.object}'")
     elif (box := s.task.position_box) is not None:

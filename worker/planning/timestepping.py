@@ -42,7 +42,13 @@ import numpy as np
 from worker.planning import reference as ref
 from worker.planning.derivatives import StageMap
 from worker.planning.geometry import wrench_on_object
-from worker.planning.guess import reference_path, smootherstep, smoothstep, waypoint_path
+from worker.planning.guess import (
+    arrival_time,
+    reference_path,
+    smootherstep,
+    smoothstep,
+    waypoint_path,
+)
 from worker.planning.result import BodyTrajectory, ContactTrajectory, Trajectory
 from worker.planning.scenario import Scenario, TrackingCost
 from worker.planning.system import HAND_KINDS, System
@@ -642,10 +648,11 @@ class TimeSteppingTranscription(TranscriptionBase):
         """(contact, knot) of the environment contacts whose gap the boundary conditions
         fix: the object's pose at the knot is fixed by bounds (x_N with every terminal
         coordinate given) or by (8a) from fixed ones (x_{N-1} = q_N - h v_N with a zero
-        terminal velocity too). There s_N = g_N is a constant >= 0, and its bound s_N >= 0
-        is left out where that constant is 0: an interior point method needs the bounds'
-        interior, and an equality holding s_N at its bound has none (the barrier drives the
-        bound's multiplier, and with it IPOPT's Hessian regularisation, without limit)."""
+        terminal velocity too, and further back over ``task.terminal.rest_for``). There
+        s_N = g_N is a constant >= 0, and its bound s_N >= 0 is left out where that constant
+        is 0: an interior point method needs the bounds' interior, and an equality holding
+        s_N at its bound has none (the barrier drives the bound's multiplier, and with it
+        IPOPT's Hessian regularisation, without limit)."""
         out: list[tuple[int, int]] = []
         gaps = None  # g_N of every contact at the fixed terminal pose, when first needed
         for i, cb in enumerate(self.system.contacts):
@@ -655,9 +662,11 @@ class TimeSteppingTranscription(TranscriptionBase):
             q, v = slice(o, o + nq), slice(o + nq, o + 2 * nq)
             if not np.array_equal(Xlo[q, -1], Xhi[q, -1]):
                 continue
-            knots = [self.N]
-            if np.array_equal(Xlo[v, -1], Xhi[v, -1]) and not np.any(Xlo[v, -1]):
-                knots.append(self.N - 1)
+            knots = [self.N]  # and back through (8a) while the velocity is fixed at 0
+            while knots[-1] > 1 and np.array_equal(Xlo[v, knots[-1]], Xhi[v, knots[-1]]):
+                if np.any(Xlo[v, knots[-1]]):
+                    break
+                knots.append(knots[-1] - 1)
             if gaps is None:
                 x = np.where(np.isfinite(Xlo[:, -1]), Xlo[:, -1], 0.0)  # scaled
                 gaps = np.array(self.diagnostics_function()(x)).ravel()[0::6]
@@ -719,7 +728,7 @@ class TimeSteppingTranscription(TranscriptionBase):
     def _default_object_path(self, b) -> np.ndarray:  # noqa: ANN001 - a BodyBlock
         """(N+1, 3): a smooth blend to the terminal values, tracking references where given."""
         sc, t = self.sc, self.t
-        blend = smootherstep(np.clip(t / sc.horizon.T, 0.0, 1.0))
+        blend = smootherstep(np.clip(t / arrival_time(sc), 0.0, 1.0))
         q = np.empty((self.N + 1, 3))
         for j, comp in enumerate(("x", "y", "theta")):
             start = getattr(b.spec.pose, comp)

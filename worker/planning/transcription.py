@@ -56,7 +56,8 @@ def fix_boundary_states(
             Xlo[i, -1] = Xhi[i, -1] = val / x_scale[i]
     if term.zero_velocity:
         vo = slice(obj.q_offset + obj.nq, obj.q_offset + 2 * obj.nq)
-        Xlo[vo, -1] = Xhi[vo, -1] = 0.0
+        k = term.rest_intervals(system.scenario.horizon.T, system.scenario.horizon.N)
+        Xlo[vo, -1 - k :] = Xhi[vo, -1 - k :] = 0.0  # at rest over the last k intervals too
 
 
 class Transcription(Protocol):
