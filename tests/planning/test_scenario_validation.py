@@ -964,3 +964,37 @@ def test_a_misspelt_field_is_told_the_field_it_is_close_to():
             "manipulators[0].workspace.qq Extra inputs are not permitted",
         ]
     )
+
+
+@pytest.mark.parametrize(
+    ("over", "message"),
+    [
+        (
+            {"task.terminal.x": None},
+            "task.terminal.rest_on needs task.terminal.x: the rest height is computed there",
+        ),
+        (
+            {"contact_model": {"type": "time_stepping"}},
+            "task.terminal.rest_on ends the object at the static equilibrium of the penalty "
+            "model's springs: with contact_model.type 'time_stepping' give task.terminal.y on "
+            "the edge instead",
+        ),
+        (
+            {"task.terminal.rest_on": ["floor", "floor"]},
+            "task.terminal.rest_on[1] names edge 'floor' again (its spring would count twice)",
+        ),
+        ({"task.terminal.rest_on": ["roof"]}, "task.terminal.rest_on[0] names unknown edge 'roof'"),
+        (
+            {"task.terminal.x": 0.9},
+            "task.terminal.rest_on[0] names edge 'floor', which is not under the object (x from "
+            "-0.4 to 0.4; the object spans x from 0.85 to 0.95 at the end)",
+        ),
+    ],
+)
+def test_terminal_rest_on_that_cannot_place_the_end_is_refused(over, message):
+    base = {"task.terminal.rest_on": ["floor"], **over}
+    if "contact_model" in over:
+        base["objects.0.rest_on"] = []
+    with pytest.raises(ScenarioError) as exc:
+        load_scenario("disk_push_small", base)
+    assert message in [e["message"] for e in exc.value.errors]

@@ -886,3 +886,20 @@ def test_a_toss_s_apex_meets_zero_velocity_but_not_rest_for():
     held = solve_scenario(parse_scenario(_toss(0.1)))
     assert not held.report.success
     assert "H0's y is at its workspace bound 0.06" in held.report.message
+
+
+def test_terminal_rest_on_ends_the_disk_at_the_springs_rest_height():
+    """The penalty spring's rest height (46.5 mm for a 5 cm disk here) had been known only
+    from a first run's result: task.terminal.rest_on computes it at task.terminal.x, as
+    objects[].rest_on does for the start, and the plan ends there at rest."""
+    from worker.planning.guess import settle
+
+    sc = load_scenario("disk_push_small", {"task.terminal.rest_on": ["floor"]})
+    settled = settle(sc)
+    assert settled.task.terminal.y == pytest.approx(settled.objects[0].pose.y, abs=1e-12)
+    assert 0.04 < settled.task.terminal.y < 0.05
+    r = solve_scenario(sc)
+    assert r.report.success and r.checks.passed, r.report.message
+    q = np.asarray(r.body("O").q)
+    assert q[-1, :2] == pytest.approx([0.05, settled.task.terminal.y], abs=1e-9)
+    assert r.scenario.task.terminal.y == settled.task.terminal.y  # the result says it

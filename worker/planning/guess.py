@@ -295,7 +295,8 @@ def _lowest_touching_ys(
 
 
 def settle(sc: Scenario) -> Scenario:
-    """Replace pose.y of objects with ``rest_on`` by their static equilibrium height."""
+    """Replace pose.y of objects with ``rest_on`` by their static equilibrium height, and
+    task.terminal.y by the task object's at task.terminal.x where the terminal has one."""
     cm = sc.contact_model
     p = PenaltyParams(**{k: getattr(cm, k) for k in ("f_N0", "f_hat", "g_hat", "c1", "c2", "c3")})
     objects = []
@@ -309,6 +310,19 @@ def settle(sc: Scenario) -> Scenario:
             o = o.model_copy(update={"pose": o.pose.model_copy(update={"y": y})})
         objects.append(o)
     settled = sc.model_copy(update={"objects": objects})
+    term = sc.task.terminal
+    if term.rest_on and term.x is not None:  # the end's height, as the start's
+        o = sc.task_object()
+        at_goal = o.model_copy(
+            update={"pose": o.pose.model_copy(update={"x": term.x}), "rest_on": term.rest_on}
+        )
+        try:
+            y = equilibrium_height(sc, at_goal, p)
+        except ValueError as exc:
+            path = "task.terminal.rest_on"
+            raise ScenarioError([{"path": path, "message": f"{path}: {exc}"}]) from None
+        task = sc.task.model_copy(update={"terminal": term.model_copy(update={"y": y})})
+        settled = settled.model_copy(update={"task": task})
     if problems := placed_overlap_problems(settled):  # the start-overlap rule, now placed
         raise ScenarioError([{"path": m.split(" ", 1)[0], "message": m} for m in problems])
     return settled

@@ -810,6 +810,12 @@ class Terminal(Model):
     y: float | None = None
     theta: float | None = None
     zero_velocity: bool = True
+    rest_on: list[str] = Field(
+        default_factory=list,
+        description="Edges the object rests on at T (penalty model, x given): the engine "
+        "sets y to the static equilibrium height of their springs at x, as objects[].rest_on "
+        "does for the start (a y given too is replaced).",
+    )
     rest_for: float = Field(
         0.0,
         ge=0,
@@ -1579,6 +1585,52 @@ def _initial_overlap_problems(s: Scenario, edges: list[Segment], placed: bool = 
     return out
 
 
+def _task_object_or_none(s: Scenario) -> DiskObject | CapsuleObject | None:
+    try:
+        return s.task_object()
+    except (ValueError, KeyError, StopIteration):
+        return None  # a task.object problem named elsewhere
+
+
+def _rest_on_problems(
+    s: Scenario,
+    o: DiskObject | CapsuleObject,
+    rest_on: list[str],
+    at: str,
+    by_edge: dict[str, Segment],
+    when: str,
+) -> list[str]:
+    """What is wrong with the edges ``rest_on`` (at JSON path ``at``) that object ``o``, at
+    the pose it is placed at, rests on at the ``when`` ('start' or 'end') of the plan."""
+    out = []
+    (ax, _), (bx, _) = object_axis(o)
+    shadow = (min(ax, bx) - o.radius, max(ax, bx) + o.radius)  # the object's x-span
+    for j, e in enumerate(rest_on):
+        where = f"{at}[{j}]"
+        if e not in by_edge:
+            out.append(f"{where} names unknown edge '{e}'")
+        elif e in rest_on[:j]:
+            out.append(f"{where} names edge '{e}' again (its spring would count twice)")
+        elif s.contacts.pairs is not None and not any(
+            {p.a, p.b} == {o.name, e} for p in s.contacts.pairs
+        ):
+            out.append(
+                f"{where} names edge '{e}', but contacts.pairs has no contact of "
+                f"'{o.name}' with it: nothing would carry the weight the {when} is "
+                f'computed for (add {{"a": "{o.name}", "b": "{e}"}})'
+            )
+        elif (seg := by_edge[e]).a[0] == seg.b[0]:
+            out.append(f"{where} names edge '{e}', which is vertical: it carries no weight")
+        elif max(seg.a[0], seg.b[0]) < shadow[0] or min(seg.a[0], seg.b[0]) > shadow[1]:
+            lo, hi = sorted((seg.a[0], seg.b[0]))
+            out.append(
+                f"{where} names edge '{e}', which is not under the object (x from {lo:g} "
+                f"to {hi:g}; the object spans x from {shadow[0]:g} to {shadow[1]:g}"
+                + (" at the end)" if when == "end" else ")")
+            )
+    return out
+
+
 def _terminal_overlap_problems(s: Scenario, edges: list[Segment]) -> list[str]:
     """A terminal pose (x and y given; a capsule's theta too) that puts the task object
     inside an edge by more than START_OVERLAP_SHARE of its radius: no plan can end there (a
@@ -1679,32 +1731,25 @@ def cross_check(s: Scenario, submitted: bool = True) -> list[str]:
                 "penalty model's springs: with contact_model.type "
                 f"'{s.contact_model.type}' put pose.y on the edge instead"
             )
-        (ax, _), (bx, _) = object_axis(o)
-        shadow = (min(ax, bx) - o.radius, max(ax, bx) + o.radius)  # the object's x-span
-        for j, e in enumerate(o.rest_on):
-            where = f"objects[{i}].rest_on[{j}]"
-            if e not in edges:
-                problems.append(f"{where} names unknown edge '{e}'")
-            elif e in o.rest_on[:j]:
-                problems.append(f"{where} names edge '{e}' again (its spring would count twice)")
-            elif s.contacts.pairs is not None and not any(
-                {p.a, p.b} == {o.name, e} for p in s.contacts.pairs
-            ):
-                problems.append(
-                    f"{where} names edge '{e}', but contacts.pairs has no contact of "
-                    f"'{o.name}' with it: nothing would carry the weight the start is "
-                    f'computed for (add {{"a": "{o.name}", "b": "{e}"}})'
-                )
-            elif (seg := by_edge[e]).a[0] == seg.b[0]:
-                problems.append(
-                    f"{where} names edge '{e}', which is vertical: it carries no weight"
-                )
-            elif max(seg.a[0], seg.b[0]) < shadow[0] or min(seg.a[0], seg.b[0]) > shadow[1]:
-                lo, hi = sorted((seg.a[0], seg.b[0]))
-                problems.append(
-                    f"{where} names edge '{e}', which is not under the object (x from {lo:g} "
-                    f"to {hi:g}; the object spans x from {shadow[0]:g} to {shadow[1]:g})"
-                )
+        problems += _rest_on_problems(s, o, o.rest_on, f"objects[{i}].rest_on", by_edge, "start")
+    term = s.task.terminal
+    if term.rest_on:
+        if s.contact_model.type != "penalty":
+            problems.append(
+                "task.terminal.rest_on ends the object at the static equilibrium of the "
+                "penalty model's springs: with contact_model.type "
+                f"'{s.contact_model.type}' give task.terminal.y on the edge instead"
+            )
+        elif term.x is None:
+            problems.append(
+                "task.terminal.rest_on needs task.terminal.x: the rest height is computed "
+                "there"
+            )
+        elif (o := _task_object_or_none(s)) is not None:
+            at_goal = o.model_copy(update={"pose": o.pose.model_copy(update={"x": term.x})})
+            problems += _rest_on_problems(
+                s, at_goal, term.rest_on, "task.terminal.rest_on", by_edge, "end"
+            )
 
     for i, m in enumerate(s.manipulators):
         if not m.workspace.contains(*m.position):
