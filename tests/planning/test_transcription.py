@@ -85,3 +85,24 @@ def test_equilibrium_initial_state_balances_gravity():
     assert total[1] == pytest.approx(o.mass * 9.81, rel=1e-9)
     assert abs(total[0]) < 1e-9  # symmetric groove
     assert 0.0 < (o.radius / np.cos(np.arctan(0.35 / 0.6))) - o.pose.y < 0.01
+
+
+def test_decoded_contact_values_are_the_knots_midpoints_not_the_lifted_ones():
+    """A plan that did not converge can hold its lifted midpoints x̄_k off (x_k + x_{k+1})/2:
+    the result's contact values had been those of x̄_k, so reported_contact_values (against
+    the result's q) failed beside the violated midpoint group, cluttering the report."""
+    from worker.planning.checks import check_result
+    from worker.planning.guess import settle
+
+    sc = settle(load_scenario("disk_push_small"))
+    tr = PenaltyTranscription(System.of(sc))
+    tr.build()
+    assert tr.layout.lift_mid
+    params = tr.stage_params()[-1][1]
+    v = tr.initial_guess(params)
+    X, U = tr.layout.split(v)[0], tr.layout.split(v)[2]
+    Xm = 0.5 * (X[:, :-1] + X[:, 1:])
+    Xm[:2] += 0.3  # the object's and a finger's lifted midpoints moved off
+    traj = tr.decode(tr.layout.join(X, U, Xm), params)
+    rep = next(c for c in check_result(sc, traj).items if c.name == "reported_contact_values")
+    assert rep.passed, rep

@@ -575,9 +575,13 @@ class PenaltyTranscription(TranscriptionBase):
     # -- decoding -------------------------------------------------------------------------
     def decode(self, v: np.ndarray, params: np.ndarray) -> Trajectory:
         tr, sys_ = self, self.system
-        Xs, Xms, Us = tr.layout.split(np.asarray(v, dtype=float).ravel())
+        Xs, _, Us = tr.layout.split(np.asarray(v, dtype=float).ravel())
         X = Xs * tr.x_scale[:, None]
         U = Us * tr.u_scale[:, None]
+        # the contact values at the knots' midpoints (6), as the result's q have them: a
+        # plan that did not converge can hold lifted midpoints x̄_k off them (its midpoint
+        # group violated), which had failed reported_contact_values besides that group
+        Xms = 0.5 * (Xs[:, :-1] + Xs[:, 1:])
         D = np.array(tr.diagnostics_map(Xms, np.tile(params[:, None], (1, tr.N))))
         na, nc = sys_.n_accel, sys_.nc
         bodies = []
