@@ -1742,8 +1742,7 @@ def cross_check(s: Scenario, submitted: bool = True) -> list[str]:
             )
         elif term.x is None:
             problems.append(
-                "task.terminal.rest_on needs task.terminal.x: the rest height is computed "
-                "there"
+                "task.terminal.rest_on needs task.terminal.x: the rest height is computed there"
             )
         elif (o := _task_object_or_none(s)) is not None:
             at_goal = o.model_copy(update={"pose": o.pose.model_copy(update={"x": term.x})})
