@@ -898,8 +898,21 @@ def test_terminal_rest_on_ends_the_disk_at_the_springs_rest_height():
     settled = settle(sc)
     assert settled.task.terminal.y == pytest.approx(settled.objects[0].pose.y, abs=1e-12)
     assert 0.04 < settled.task.terminal.y < 0.05
-    r = solve_scenario(sc)
-    assert r.report.success and r.checks.passed, r.report.message
-    q = np.asarray(r.body("O").q)
-    assert q[-1, :2] == pytest.approx([0.05, settled.task.terminal.y], abs=1e-9)
-    assert r.scenario.task.terminal.y == settled.task.terminal.y  # the result says it
+    band = 0.1 * abs(sc.contact_model.g_hat)  # penalty.REST_BAND: a finger's residual push
+    for rest_for in (0.0, 0.2):  # resting over the last intervals too (exact: max_iter)
+        r = solve_scenario(
+            sc.model_copy(
+                update={
+                    "task": sc.task.model_copy(
+                        update={
+                            "terminal": sc.task.terminal.model_copy(update={"rest_for": rest_for})
+                        }
+                    )
+                }
+            )
+        )
+        assert r.report.success and r.checks.passed, (rest_for, r.report.message)
+        q = np.asarray(r.body("O").q)
+        assert q[-1, 0] == pytest.approx(0.05, abs=1e-9)
+        assert abs(q[-1, 1] - settled.task.terminal.y) <= band + 1e-9
+        assert r.scenario.task.terminal.y == settled.task.terminal.y  # the result says it

@@ -65,6 +65,10 @@ PARAM_NAMES = ("f_N0", "f_hat", "g_hat", "c1", "c2", "c3")
 FORCE_LIMIT = PENALTY_FORCE_LIMIT  # bound on |f| in units of m g (sec. 4.1), m the heaviest's
 FUNNEL_CAP = 20.0  # exponent beyond which the funnel factor continues linearly
 GAP_FLOOR = 3.0  # lifted gaps stay above GAP_FLOOR times the softest calibration gap
+# task.terminal.rest_on: the end's y within this fraction of |g_hat| of the rest height (the
+# exponential spring (2) never lets go: a finger's residual push has to be carried by a
+# slightly deeper rest, and at the exact height resting ends had crawled to max_iter)
+REST_BAND = 0.1
 TRANSFER_RANGE = 0.01  # m: contacts nearer than this are remapped between homotopy stages
 SLIP_LIMIT = 10.0  # m/s, bound on the lifted sliding velocity
 
@@ -397,6 +401,13 @@ class PenaltyTranscription(TranscriptionBase):
         Xlo = np.tile(xlo[:, None], (1, N + 1))
         Xhi = np.tile(xhi[:, None], (1, N + 1))
         fix_boundary_states(Xlo, Xhi, s, obj, self.x_scale)
+        term = self.sc.task.terminal
+        if term.rest_on and term.y is not None:  # settled: a band about the rest height
+            i, band = obj.q_offset + 1, REST_BAND * abs(self.sc.contact_model.g_hat)
+            Xlo[i, -1], Xhi[i, -1] = (
+                (term.y - band) / self.x_scale[i],
+                (term.y + band) / self.x_scale[i],
+            )
         Xmlo, Xmhi = np.tile(xlo[:, None], (1, N)), np.tile(xhi[:, None], (1, N))
         Ulo, Uhi = np.tile(ulo[:, None], (1, N)), np.tile(uhi[:, None], (1, N))
         return lay.join(Xlo, Ulo, Xmlo), lay.join(Xhi, Uhi, Xmhi)
@@ -532,14 +543,21 @@ class PenaltyTranscription(TranscriptionBase):
         one, such an object oscillates undamped through the whole horizon, nothing driving
         it: beside a 0.2 kg task object a 4 kg one made the soft stage infeasible. The task
         object keeps the scenario's start (fingers act on it from the start; at its soft
-        rest A.1 took 484 against 445 iterations, A.1-lift 1260 against 550). The
-        calibrated stage is the scenario's own start for every object."""
+        rest A.1 took 484 against 445 iterations, A.1-lift 1260 against 550), but its end
+        with ``task.terminal.rest_on`` is that stage's rest height (at the calibrated one,
+        shallower, a finger that can only push could not hold it: the soft stage ended
+        infeasible). The calibrated stage is the scenario's own start for every object."""
         heights = self._rest_heights(tuple(float(x) for x in params))
         if not heights:
             return self.lbx, self.ubx
         lo, hi = self.lbx.copy(), self.ubx.copy()
+        y_scale = self.x_scale[self.system.body(self.sc.task_object().name).q_offset + 1]
+        band = REST_BAND * abs(float(params[PARAM_NAMES.index("g_hat")]))
         for i, y in heights.items():  # x_0 leads the stage-wise layout
-            lo[i] = hi[i] = y / self.x_scale[i]
+            if i < len(self.x_scale):
+                lo[i] = hi[i] = y / self.x_scale[i]
+            else:  # x_N's y (the end): the band about this spring's rest height
+                lo[i], hi[i] = (y - band) / y_scale, (y + band) / y_scale
         return lo, hi
 
     def _rest_heights(self, params: tuple[float, ...]) -> dict[int, float]:
@@ -564,6 +582,22 @@ class PenaltyTranscription(TranscriptionBase):
                     continue  # (the scenario's own spring was checked by guess.settle)
                 if y != x0[i]:
                     out[i] = y
+        term = self.sc.task.terminal
+        if term.rest_on and term.x is not None:  # the end, at rest under this spring too
+            obj = self.system.body(task)
+            at_goal = obj.spec.model_copy(
+                update={
+                    "pose": obj.spec.pose.model_copy(update={"x": term.x}),
+                    "rest_on": term.rest_on,
+                }
+            )
+            try:
+                y = equilibrium_height(self.sc, at_goal, p, submitted=False)
+            except ValueError:  # as settled
+                y = None
+            if y is not None:
+                iX = self.layout.split(np.arange(self.layout.n, dtype=float))[0]
+                out[int(iX[obj.q_offset + 1, -1])] = y
         self._rest_cache[params] = out
         return out
 
