@@ -998,3 +998,23 @@ def test_terminal_rest_on_that_cannot_place_the_end_is_refused(over, message):
     with pytest.raises(ScenarioError) as exc:
         load_scenario("disk_push_small", base)
     assert message in [e["message"] for e in exc.value.errors]
+
+
+def test_a_terminal_rest_on_end_is_held_to_the_overlap_rule_once_placed():
+    """With task.terminal.rest_on the given y is replaced: y = 0 (50 mm into the floor) had
+    been refused, while an end placed 20 mm into a wall was accepted (the rule needs y,
+    which only guess.settle computes)."""
+    from worker.planning.guess import settle
+
+    over = {"task.terminal.rest_on": ["floor"], "task.terminal.y": 0.0}
+    settle(load_scenario("disk_push_small", over))  # accepted: y is computed
+    wall = {
+        "environment.segments": [
+            {"name": "floor", "a": [-0.4, 0.0], "b": [0.4, 0.0]},
+            {"name": "wall", "a": [0.08, 0.0], "b": [0.08, 0.3]},
+        ],
+        "task.terminal.rest_on": ["floor"],
+    }
+    with pytest.raises(ScenarioError) as exc:
+        settle(load_scenario("disk_push_small", wall))
+    assert any("into edge 'wall'" in e["message"] for e in exc.value.errors), exc.value.errors

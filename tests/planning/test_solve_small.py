@@ -818,8 +818,13 @@ def test_rest_for_holds_the_object_at_rest_over_the_last_intervals():
     assert np.abs(v[-4:]).max() == 0.0 and np.abs(v[-5]).max() > 1e-3
     item = next(c for c in r.checks.items if c.name == "terminal_velocity")
     assert item.detail == "object velocity over the last 3 intervals"
-    # at least the last interval, below h too
-    assert sc.task.terminal.model_copy(update={"rest_for": 1e-3}).rest_intervals(2.0, 20) == 1
+    # a refinement's coarser grid rests over the whole intervals within rest_for (none at
+    # h = 0.4 s), where a rest over its last interval had frozen the object there
+    assert sc.task.terminal.rest_intervals(2.0, 5) == 0
+    res = solve_scenario(
+        load_scenario("disk_push_small", {"task.terminal.rest_for": 0.3, "solver.refine_from_N": 5})
+    )
+    assert res.report.success and res.checks.passed, res.report.message
 
 
 @pytest.mark.parametrize(
@@ -833,6 +838,11 @@ def test_rest_for_holds_the_object_at_rest_over_the_last_intervals():
             {"task.terminal.rest_for": 1.9},
             "task.terminal.rest_for 1.9 must be below horizon.T - h = 1.9 s (the initial "
             "velocity is given)",
+        ),
+        (
+            {"task.terminal.rest_for": 0.05},
+            "task.terminal.rest_for 0.05 is below one interval (h = 0.1 s): no knot but T's "
+            "would rest, v(T) = 0 as zero_velocity alone; give at least h",
         ),
     ],
 )

@@ -820,17 +820,18 @@ class Terminal(Model):
         0.0,
         ge=0,
         description="Seconds over which the object is also at rest before T (needs "
-        "zero_velocity): its velocity is 0 at every knot from T - rest_for on, at least the "
-        "last interval's two ends, so the forces on it balance there and it ends held or "
+        "zero_velocity; at least one interval h, below T - h): its velocity is 0 at every "
+        "knot from T - rest_for on, so the forces on it balance there and it ends held or "
         "resting, not merely at a turning point (zero_velocity alone holds v(T) = 0 only, "
         "which a toss's apex meets). 0: v(T) only.",
     )
 
     def rest_intervals(self, T: float, N: int) -> int:
-        """K: the object's velocity is 0 at knots N - K ... N (0 without ``rest_for``)."""
+        """K: the object's velocity is 0 at knots N - K ... N, those from T - rest_for on
+        (0 without ``rest_for``; a coarser grid of a refinement may have none)."""
         if not self.zero_velocity or self.rest_for <= 0:
             return 0
-        return min(N - 1, max(1, math.floor(self.rest_for / (T / N) + 1e-9)))
+        return min(N - 1, math.floor(self.rest_for / (T / N) + 1e-9))
 
 
 class Task(Model):
@@ -1631,7 +1632,9 @@ def _rest_on_problems(
     return out
 
 
-def _terminal_overlap_problems(s: Scenario, edges: list[Segment]) -> list[str]:
+def _terminal_overlap_problems(
+    s: Scenario, edges: list[Segment], placed: bool = False
+) -> list[str]:
     """A terminal pose (x and y given; a capsule's theta too) that puts the task object
     inside an edge by more than START_OVERLAP_SHARE of its radius: no plan can end there (a
     wall 2 cm into the disk had been queued and ended Infeasible_Problem_Detected)."""
@@ -1641,6 +1644,8 @@ def _terminal_overlap_problems(s: Scenario, edges: list[Segment]) -> list[str]:
     except (ValueError, KeyError, StopIteration):
         return []  # a task.object problem named elsewhere
     if term.x is None or term.y is None or (o.type == "capsule" and term.theta is None):
+        return []
+    if term.rest_on and not placed:  # y is replaced by the rest height (guess.settle)
         return []
     pose = o.pose.model_copy(update={"x": term.x, "y": term.y, "theta": term.theta or 0.0})
     axis = object_axis(o.model_copy(update={"pose": pose}))
@@ -1662,7 +1667,9 @@ def placed_overlap_problems(s: Scenario) -> list[str]:
         segments = s.edges()
     except ValidationError:
         return []
-    return _initial_overlap_problems(s, segments, placed=True)
+    return _initial_overlap_problems(s, segments, placed=True) + (
+        _terminal_overlap_problems(s, segments, placed=True) if s.task.terminal.rest_on else []
+    )
 
 
 def cross_check(s: Scenario, submitted: bool = True) -> list[str]:
@@ -1875,11 +1882,19 @@ def cross_check(s: Scenario, submitted: bool = True) -> list[str]:
         problems.append(
             f"task.terminal.rest_for {term.rest_for:g} needs task.terminal.zero_velocity true"
         )
-    elif term.rest_for > 0 and term.rest_for >= s.horizon.T - s.horizon.h:
-        problems.append(
-            f"task.terminal.rest_for {term.rest_for:g} must be below horizon.T - h = "
-            f"{s.horizon.T - s.horizon.h:g} s (the initial velocity is given)"
-        )
+    elif term.rest_for > 0 and submitted:  # (a refinement's coarser copies rest less)
+        h = s.horizon.h
+        if term.rest_for < h * (1 - 1e-9):
+            problems.append(
+                f"task.terminal.rest_for {term.rest_for:g} is below one interval (h = {h:g} "
+                "s): no knot but T's would rest, v(T) = 0 as zero_velocity alone; give at "
+                "least h"
+            )
+        elif term.rest_for >= s.horizon.T - h:
+            problems.append(
+                f"task.terminal.rest_for {term.rest_for:g} must be below horizon.T - h = "
+                f"{s.horizon.T - h:g} s (the initial velocity is given)"
+            )
     if s.task.object is not None and s.task.object not in objects:
         problems.append(f"task.object names unknown object '{s.task.object}'")
     elif (box := s.task.position_box) is not None:

@@ -1280,6 +1280,7 @@ def hand_bound_note(sc: Scenario, traj: Trajectory) -> str | None:
                     )
             vmax = m.max_velocity
             at = np.abs(v[:, j]) >= (1 - 1e-5) * vmax
+            at[0] = False  # the start's velocity is given too
             if at.any():
                 k, span = knots(at)
                 items.append(

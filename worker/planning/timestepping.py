@@ -631,7 +631,7 @@ class TimeSteppingTranscription(TranscriptionBase):
         # λ_T± are fixed at 0 by bounds and s_F keeps no bound, (9c) itself (the polyhedral
         # form: its one row s_F = 0) holding it at 0. γ then enters no other row: (9b) only
         # bounded it below by |ġ_T|, leaving it anywhere above (a capsule at rest reported
-        # 3.7 m/s); it is fixed at 0 and s_T± = ±ġ_T keep no bound (the result reports
+        # 0.25 m/s); it is fixed at 0 and s_T± = ±ġ_T keep no bound (the result reports
         # γ = |ġ_T|, the least (9b) admits, as for a screened contact)
         for i, cb in enumerate(s.contacts):
             if cb.mu == 0.0:
