@@ -926,3 +926,34 @@ def test_terminal_rest_on_ends_the_disk_at_the_springs_rest_height():
         assert q[-1, 0] == pytest.approx(0.05, abs=1e-9)
         assert abs(q[-1, 1] - settled.task.terminal.y) <= band + 1e-9
         assert r.scenario.task.terminal.y == settled.task.terminal.y  # the result says it
+
+
+def test_the_hand_bound_note_names_a_gripper_s_opening_and_turning_bounds():
+    """A gripper's w at its opening_range and ψ̇ at max_angular_velocity are named like a
+    finger's workspace; the start (given) is not."""
+    from worker.planning.library import scenario_dict
+    from worker.planning.result import BodyTrajectory, Trajectory
+    from worker.planning.scenario import parse_scenario
+    from worker.planning.solve import hand_bound_note
+
+    sc = parse_scenario(scenario_dict("capsule_gripper"))
+    m = sc.manipulators[0]
+    q = np.tile([0.0, 0.2, 0.0, 0.05], (6, 1))
+    v = np.zeros((6, 4))
+    q[3, 3] = m.opening_range[1]
+    v[4, 2] = m.max_angular_velocity
+    v[0, 0] = m.max_velocity  # at the start: given
+    body = BodyTrajectory(
+        name=m.name,
+        kind="parallel_gripper",
+        coordinates=["x", "y", "psi", "w"],
+        q=q.tolist(),
+        v=v.tolist(),
+    )
+    traj = Trajectory(t=list(np.linspace(0.0, 1.0, 6)), bodies=[body], contacts=[])
+    note = hand_bound_note(sc, traj)
+    assert note is not None
+    assert f"G's w is at its bound {m.opening_range[1]:g} at t = 0.6 s" in note
+    assert "(manipulators[0].opening_range)" in note
+    assert "G's vpsi is at its bound 3 rad/s at t = 0.8 s" in note
+    assert "vx" not in note

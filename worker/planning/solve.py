@@ -1260,8 +1260,33 @@ def hand_bound_note(sc: Scenario, traj: Trajectory) -> str | None:
         if b is None or not b.q:
             continue
         q, v = np.asarray(b.q, dtype=float), np.asarray(b.v, dtype=float)
-        for j, comp in enumerate(("x", "y")):
-            lo, hi = getattr(m.workspace, comp)
+        at_m = f"manipulators[{i}]"
+        # (coordinate, its name, range, field; velocity bound, field)
+        coords = [
+            (0, "x", m.workspace.x, f"{at_m}.workspace.x", m.max_velocity, "max_velocity"),
+            (1, "y", m.workspace.y, f"{at_m}.workspace.y", m.max_velocity, "max_velocity"),
+        ]
+        if m.type == "parallel_gripper":
+            psi = m.orientation_range or (-math.inf, math.inf)
+            coords += [
+                (
+                    2,
+                    "psi",
+                    psi,
+                    f"{at_m}.orientation_range",
+                    m.max_angular_velocity,
+                    "max_angular_velocity",
+                ),
+                (
+                    3,
+                    "w",
+                    m.opening_range,
+                    f"{at_m}.opening_range",
+                    m.max_opening_velocity,
+                    "max_opening_velocity",
+                ),
+            ]
+        for j, comp, (lo, hi), field, vmax, vfield in coords:
             width = hi - lo if math.isfinite(hi - lo) else 1.0
             tol = 1e-6 + 1e-5 * width
             for bound in (lo, hi):
@@ -1271,23 +1296,20 @@ def hand_bound_note(sc: Scenario, traj: Trajectory) -> str | None:
                 at[0] = False  # where it starts is given
                 if at.any():
                     k, span = knots(at)
+                    what = "workspace bound" if j < 2 else "bound"
                     items.append(
-                        (
-                            k,
-                            f"{m.name}'s {comp} is at its workspace bound {bound:g} at {span} "
-                            f"(manipulators[{i}].workspace.{comp})",
-                        )
+                        (k, f"{m.name}'s {comp} is at its {what} {bound:g} at {span} ({field})")
                     )
-            vmax = m.max_velocity
             at = np.abs(v[:, j]) >= (1 - 1e-5) * vmax
             at[0] = False  # the start's velocity is given too
+            unit = "rad/s" if comp == "psi" else "m/s"
             if at.any():
                 k, span = knots(at)
                 items.append(
                     (
                         k,
-                        f"{m.name}'s v{comp} is at its bound {vmax:g} m/s at {span} "
-                        f"(manipulators[{i}].max_velocity)",
+                        f"{m.name}'s v{comp} is at its bound {vmax:g} {unit} at {span} "
+                        f"({at_m}.{vfield})",
                     )
                 )
     if not items:
