@@ -805,6 +805,11 @@ def test_a_relaxation_stage_that_fails_runs_again_with_a_smaller_barrier(radius,
 
     data = _ramp_slide(radius)
     data["contact_model"]["friction_cone"] = "metric"
+    # from the disk held at its start (the default guess before a free object's rollout,
+    # from which the 0.5 m disk needs no restart of the relaxation)
+    pose = data["objects"][0]["pose"]
+    held = [{"t": t, "q": [pose["x"], pose["y"], 0.0]} for t in (0.0, 0.4)]
+    data["guess"] = {"waypoints": {"O": held}}
     r = solve_scenario(data)
     names = [s.name for s in r.report.stages]
     assert r.report.success and r.checks.passed, (names, r.report.message)
@@ -908,7 +913,7 @@ def test_a_capsule_tipping_off_a_ledge_converges_through_the_stage_reruns():
         return False
 
     res = solve_scenario(
-        load_scenario("capsule_slide_small", _ledge(-0.1, 1.0, 0.0)), on_iteration=progress
+        load_scenario("capsule_slide_small", _ledge(-0.05, 1.0, 0.05)), on_iteration=progress
     )
     assert res.report.success and res.checks.passed, res.report.status
     names = [s.name for s in res.report.stages]
@@ -917,7 +922,7 @@ def test_a_capsule_tipping_off_a_ledge_converges_through_the_stage_reruns():
     # a first stage stopped by the user's own budget is not run again (it would spend more)
     capped = solve_scenario(
         load_scenario(
-            "capsule_slide_small", {**_ledge(-0.1, 1.0, 0.0), "solver.stage_max_iter": 30}
+            "capsule_slide_small", {**_ledge(-0.05, 1.0, 0.05), "solver.stage_max_iter": 30}
         )
     )
     assert not any(s.name.endswith("/capped") for s in capped.report.stages)
@@ -1059,3 +1064,26 @@ def test_rest_for_pins_the_gaps_back_through_the_resting_knots():
         pinned = tr.pinned_gaps(Xlo, Xhi)
         assert sorted({k for _, k in pinned}, reverse=True) == knots
         assert {i for i, _ in pinned} == {0, 1}  # both end caps on the floor
+
+
+def test_a_capsule_falling_off_a_ledge_for_long_is_not_stopped_by_the_sanity_box():
+    """T = 0.5 s: the capsule falls for ~0.4 s past the ledge, below the sanity box's old
+    floor 5 sizes (0.45 m) under the lowest edge, where every such plan had ended
+    infeasible; the box now reaches past the free fall over T for an object the task does
+    not bring to rest, and such an object's guess is the model rolled out (not its start
+    pose held), which falls with the plan."""
+    over = {
+        **_ledge(-0.1, 1.0, 0.0),
+        "horizon.T": 0.5,
+        "horizon.N": 50,
+        "contact_model.friction_cone": "polyhedral",
+    }
+    sc = load_scenario("capsule_slide_small", over)
+    tr = TimeSteppingTranscription(System.of(sc))
+    tr.build()
+    guess = tr.object_guess()[1]  # y of the capsule at the knots (the first body's)
+    res = solve_scenario(sc)
+    assert res.report.success and res.checks.passed, res.report.message
+    q = np.asarray(res.trajectory.bodies[0].q)
+    assert q[-1, 1] < -0.45
+    assert abs(guess[-1] - q[-1, 1]) < 0.05  # the rollout fell as the plan does

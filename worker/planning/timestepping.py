@@ -68,6 +68,8 @@ GAMMA_LIMIT = 10.0  # m/s, bound on γ and on the lifted s_T
 NEAR_CONTACT = 1e-3  # m: contacts this close carry the weight in the initial guess
 APPROACH = 0.15  # fraction of the horizon over which a gripper's guess closes on the object
 PUSH_TOL = 1e-6  # m: guess poses deeper in an edge are pushed clear, shallower ones lifted
+ROLLOUT_PASSES = 3  # contact linearisations per step of a free object's rolled-out guess
+ROLLOUT_SWEEPS = 30  # projected Gauss-Seidel sweeps over its contacts per linearisation
 CARRY_BAND = 0.02  # m: a hand with waypoints this close to the object moves with it
 PINNED_GAP_TOL = 1e-9  # relative to L: a gap fixed by the boundary conditions this small is 0
 CV = 8  # contact variables per contact: λ_N, λ_T+, λ_T−, γ, s_N, s_T+, s_T−, s_F
@@ -726,8 +728,22 @@ class TimeSteppingTranscription(TranscriptionBase):
         return X
 
     def _default_object_path(self, b) -> np.ndarray:  # noqa: ANN001 - a BodyBlock
-        """(N+1, 3): a smooth blend to the terminal values, tracking references where given."""
+        """(N+1, 3): a smooth blend to the terminal values, tracking references where given;
+        a free object (no terminal pose or rest, no tracking term) is rolled out under
+        gravity and its environment contacts (``_rollout_path``): held at its start pose it
+        had been a guess far from a capsule sliding off a ledge and falling. (An object
+        brought to rest keeps its start pose: rolled out, the metric cone's slide to rest had
+        taken 278 iterations instead of 99.)"""
         sc, t = self.sc, self.t
+        posed = b.name == sc.task_object().name and any(
+            getattr(sc.task.terminal, k) is not None for k in ("x", "y", "theta")
+        )
+        free = not posed and not self.comes_to_rest(b.spec)
+        if free and not any(
+            isinstance(c, TrackingCost) and (c.object or sc.task_object().name) == b.name
+            for c in sc.cost
+        ):
+            return self._rollout_path(b)
         blend = smootherstep(np.clip(t / arrival_time(sc), 0.0, 1.0))
         q = np.empty((self.N + 1, 3))
         for j, comp in enumerate(("x", "y", "theta")):
@@ -738,6 +754,73 @@ class TimeSteppingTranscription(TranscriptionBase):
             if isinstance(c, TrackingCost) and (c.object or sc.task_object().name) == b.name:
                 q[:, ("x", "y", "theta").index(c.component)] = reference_path(sc, c, t)
         return q
+
+    def _rollout_path(self, b) -> np.ndarray:  # noqa: ANN001 - a BodyBlock
+        """(N+1, 3): the object's motion under gravity and its environment contacts alone,
+        (8a)-(9c) rolled out one step at a time from its initial state: each step's impulses
+        by projected Gauss-Seidel on the contacts' gaps at q_{k+1}, linearised (λ_N >= 0
+        keeps g_N(q_{k+1}) >= 0) and Coulomb's |λ_T| <= μ λ_N against the contact point's
+        sliding at v_{k+1}, relinearised ``ROLLOUT_PASSES`` times (first at q_k, where the
+        gaps are >= 0: from a predicted pose past an edge the normal had pointed through it,
+        and a fast disk tunnelled the floor); hands are ignored (they are not in the
+        object's contacts)."""
+        s, h, spec = self.system, self.h, b.spec
+        mine = [
+            (i, cb)
+            for i, cb in enumerate([*s.contacts, *s.screened])
+            if cb.obj is b and cb.kind == "environment"
+        ]
+        o = b.q_offset
+        x = s.x_initial().astype(float)
+        qk, vk = x[o : o + 3].copy(), x[o + 3 : o + 6].copy()
+        out = np.empty((self.N + 1, 3))
+        out[0] = qk
+        if not mine:
+            grav = np.r_[s.gravity(), 0.0]
+            for k in range(self.N):
+                vk = vk + h * grav
+                qk = qk + h * vk
+                out[k + 1] = qk
+            return out
+        diag = self.diagnostics_function()
+        minv = 1.0 / np.array([spec.mass, spec.mass, spec.inertia_value])
+        grav = np.r_[s.gravity(), 0.0]
+        lam = np.zeros((len(mine), 2))
+        for k in range(self.N):
+            vfree = vk + h * grav
+            v = vfree.copy()
+            for p in range(ROLLOUT_PASSES):
+                vlin = np.zeros(3) if p == 0 else v.copy()
+                x[o : o + 3], x[o + 3 : o + 6] = qk + h * vlin, v
+                D = np.array(diag(x / self.x_scale)).ravel()
+                rows = []
+                for i, cb in mine:
+                    gap, point, n = D[6 * i], D[6 * i + 2 : 6 * i + 4], D[6 * i + 4 : 6 * i + 6]
+                    r = point - (qk[:2] + h * vlin[:2])
+                    t = np.array([-n[1], n[0]])
+                    jn = np.array([n[0], n[1], r[0] * n[1] - r[1] * n[0]])
+                    jt = np.array([t[0], t[1], r[0] * t[1] - r[1] * t[0]])
+                    rows.append((gap, jn, jt, cb.mu))
+                # v anew from the impulses on these frames
+                v = vfree + sum(
+                    minv * (jn * lam[j, 0] + jt * lam[j, 1])
+                    for j, (_, jn, jt, _) in enumerate(rows)
+                )
+                for _ in range(ROLLOUT_SWEEPS):
+                    for j, (gap, jn, jt, mu) in enumerate(rows):
+                        w = gap + h * _dot(jn, v - vlin)
+                        new = max(0.0, lam[j, 0] - w / (h * _dot(jn, minv * jn)))
+                        v = v + minv * jn * (new - lam[j, 0])
+                        lam[j, 0] = new
+                        cap = mu * lam[j, 0]
+                        slip = _dot(jt, v) / _dot(jt, minv * jt)
+                        new = min(max(lam[j, 1] - slip, -cap), cap)
+                        v = v + minv * jt * (new - lam[j, 1])
+                        lam[j, 1] = new
+            vk = v
+            qk = qk + h * vk
+            out[k + 1] = qk
+        return out
 
     def initial_guess(self, params: np.ndarray) -> np.ndarray:
         s, sl, nc = self.system, self.sl, self.nc
@@ -975,6 +1058,12 @@ class TimeSteppingTranscription(TranscriptionBase):
             contacts=[contacts[cb.name] for cb in s.all_contacts],
             suggested=self.suggested_paths(),
         )
+
+
+def _dot(a: np.ndarray, b: np.ndarray) -> float:
+    """a · b of 3-vectors in scalar arithmetic (numpy's dot goes through its BLAS, whose
+    kernels round by the CPU: ``_pulled_fit``)."""
+    return float(a[0] * b[0] + a[1] * b[1] + a[2] * b[2])
 
 
 def _hand_limits(spec) -> tuple[list[float], list[float]]:

@@ -30,6 +30,7 @@ from worker.planning.scenario import (
 from worker.planning.system import BodyBlock, System
 
 OBJECT_SPEED_LIMIT = 5.0  # m/s (and per object size in rad/s): sanity bounds on objects
+FALL_SPEED_MARGIN = 1.25  # a free object's speed bound: this times its free fall's speed at T
 
 
 @dataclass
@@ -139,9 +140,10 @@ class TranscriptionBase:
     def object_region(self, size: float) -> tuple[np.ndarray, np.ndarray]:
         """A sanity box for object centres: everything the scenario mentions (edges, initial
         poses, finite hand workspaces), enlarged by 5 object sizes (a disk's radius, a
-        capsule's ``size``), and reaching past where the scenario sends an object. Meant
-        never to be active at a plan; an object thrown or falling for long can still meet it
-        (README, Engine)."""
+        capsule's ``size``), and reaching past where the scenario sends an object (gravity's
+        free fall over T among it, unless it comes to rest). Meant never to be active at a
+        plan; an object thrown, or pushed down by a hand, can still meet it (README,
+        Engine)."""
         pts = [p for e in self.sc.edges() for p in (e.a, e.b)]
         pts += [(o.pose.x, o.pose.y) for o in self.sc.objects]
         for m in self.sc.manipulators:
@@ -151,11 +153,20 @@ class TranscriptionBase:
         arr = np.array(pts, dtype=float)
         lo, hi = arr.min(axis=0) - 5 * size, arr.max(axis=0) + 5 * size
         # where the scenario sends an object beyond that box (its terminal values, a guess's
-        # waypoints, its initial velocity kept for T), the box reaches one size past it: a
-        # free disk drifting at 1 m/s for 1 s had been infeasible
+        # waypoints, its initial velocity kept for T and, for an object not brought to rest,
+        # gravity's fall over T), the box reaches one size past it: a free disk drifting at
+        # 1 m/s for 1 s had been infeasible, and so had a capsule sliding off a ledge and
+        # falling for 0.3 s or more (the box's floor 5 sizes, 0.45 m, under the ledge). An
+        # object at rest at T rests on an edge, inside the box.
         T, objects = self.sc.horizon.T, self.sc.objects
-        ext = [(o.pose.x + o.velocity.vx * T, o.pose.y + o.velocity.vy * T) for o in objects]
         obj, term = self.sc.task_object(), self.sc.task.terminal
+        gx, gy = (0.5 * g * T**2 for g in self.sc.world.gravity)
+        ext = [(o.pose.x + o.velocity.vx * T, o.pose.y + o.velocity.vy * T) for o in objects]
+        ext += [
+            (x + gx, y + gy)
+            for (x, y), o in zip(ext, objects, strict=True)
+            if not self.comes_to_rest(o)
+        ]
         ext.append(
             (obj.pose.x if term.x is None else term.x, obj.pose.y if term.y is None else term.y)
         )
@@ -169,12 +180,21 @@ class TranscriptionBase:
     ) -> tuple[float, float]:
         """Sanity bounds on an object's speed (m/s) and turning rate (rad/s):
         OBJECT_SPEED_LIMIT and OBJECT_SPEED_LIMIT / size, or twice its initial ones where
-        those are more (a disk thrown at 6 m/s had been infeasible from its first knot)."""
+        those are more (a disk thrown at 6 m/s had been infeasible from its first knot), or,
+        for an object not brought to rest, FALL_SPEED_MARGIN times the speed a free fall over
+        T reaches (a capsule falling off a ledge for 0.5 s had been infeasible at 5 m/s)."""
         v = o.velocity
-        return (
-            max(OBJECT_SPEED_LIMIT, 2 * float(np.hypot(v.vx, v.vy))),
-            max(OBJECT_SPEED_LIMIT / size, 2 * abs(v.omega)),
-        )
+        speed = float(np.hypot(v.vx, v.vy))
+        vmax = max(OBJECT_SPEED_LIMIT, 2 * speed)
+        if not self.comes_to_rest(o):
+            g = float(np.hypot(*self.sc.world.gravity))
+            vmax = max(vmax, FALL_SPEED_MARGIN * (speed + g * self.sc.horizon.T))
+        return vmax, max(OBJECT_SPEED_LIMIT / size, 2 * abs(v.omega))
+
+    def comes_to_rest(self, o: DiskObject | CapsuleObject) -> bool:
+        """Whether the task brings object ``o`` to rest at T (terminal.zero_velocity on the
+        task object): it then rests on an edge, inside the sanity box."""
+        return o.name == self.sc.task_object().name and self.sc.task.terminal.zero_velocity
 
     def suggested_paths(self) -> list[SuggestedPath]:
         """The tracking terms' suggested trajectories at this grid's knots, for decoding."""
