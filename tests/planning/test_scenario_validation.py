@@ -952,6 +952,7 @@ def test_a_misspelt_field_is_told_the_field_it_is_close_to():
         d["task"]["terminal"]["zero_velocty"] = True
         d["horizonn"] = 1
         d["manipulators"][0]["workspace"]["qq"] = 1  # nothing close: no hint
+        d["objects[x]"] = 1  # a path, not a misspelt name: no hint ('objects' had been one)
 
     assert sorted(_errors(mutate)) == sorted(
         [
@@ -962,6 +963,7 @@ def test_a_misspelt_field_is_told_the_field_it_is_close_to():
             "(did you mean 'zero_velocity'?)",
             "horizonn Extra inputs are not permitted (did you mean 'horizon'?)",
             "manipulators[0].workspace.qq Extra inputs are not permitted",
+            "objects[x] Extra inputs are not permitted",
         ]
     )
 
@@ -1018,3 +1020,25 @@ def test_a_terminal_rest_on_end_is_held_to_the_overlap_rule_once_placed():
     with pytest.raises(ScenarioError) as exc:
         settle(load_scenario("disk_push_small", wall))
     assert any("into edge 'wall'" in e["message"] for e in exc.value.errors), exc.value.errors
+
+
+def test_a_terminal_rest_that_cannot_hold_names_the_end_s_fields():
+    """equilibrium_height's reasons name the start's fields (pose.y): for the end they are
+    task.terminal's."""
+    from worker.planning.guess import settle
+
+    over = {
+        "environment.segments": [
+            {"name": "floor", "a": [-0.5, 0.0], "b": [0.5, 0.0]},
+            {"name": "ramp", "a": [0.2, 0.0], "b": [0.6, 0.2]},
+        ],
+        "contacts.pairs": None,
+        "contacts.default_mu": 0.05,
+        "task.terminal.rest_on": ["ramp"],
+        "task.terminal.x": 0.4,
+    }
+    with pytest.raises(ScenarioError) as exc:
+        settle(load_scenario("disk_push_small", over))
+    (msg,) = [e["message"] for e in exc.value.errors]
+    assert msg.startswith("task.terminal.rest_on: on edge 'ramp' gravity rolls the object")
+    assert msg.endswith("place it with task.terminal.y instead")

@@ -835,9 +835,9 @@ def test_rest_for_holds_the_object_at_rest_over_the_last_intervals():
             "task.terminal.rest_for 0.3 needs task.terminal.zero_velocity true",
         ),
         (
-            {"task.terminal.rest_for": 1.9},
-            "task.terminal.rest_for 1.9 must be below horizon.T - h = 1.9 s (the initial "
-            "velocity is given)",
+            {"task.terminal.rest_for": 1.95},
+            "task.terminal.rest_for 1.95 must be at most horizon.T - h = 1.9 s (the velocity at "
+            "t = 0 is the object's initial one)",
         ),
         (
             {"task.terminal.rest_for": 0.05},

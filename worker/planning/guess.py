@@ -318,9 +318,10 @@ def settle(sc: Scenario) -> Scenario:
         )
         try:
             y = equilibrium_height(sc, at_goal, p)
-        except ValueError as exc:
+        except ValueError as exc:  # said of the start's fields: the end's instead
             path = "task.terminal.rest_on"
-            raise ScenarioError([{"path": path, "message": f"{path}: {exc}"}]) from None
+            why = str(exc).replace("pose.y", "task.terminal.y").replace("pose.x", "task.terminal.x")
+            raise ScenarioError([{"path": path, "message": f"{path}: {why}"}]) from None
         task = sc.task.model_copy(update={"terminal": term.model_copy(update={"y": y})})
         settled = settled.model_copy(update={"task": task})
     if problems := placed_overlap_problems(settled):  # the start-overlap rule, now placed

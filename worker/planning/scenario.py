@@ -820,7 +820,7 @@ class Terminal(Model):
         0.0,
         ge=0,
         description="Seconds over which the object is also at rest before T (needs "
-        "zero_velocity; at least one interval h, below T - h): its velocity is 0 at every "
+        "zero_velocity; from one interval h to T - h): its velocity is 0 at every "
         "knot from T - rest_for on, so the forces on it balance there and it ends held or "
         "resting, not merely at a turning point (zero_velocity alone holds v(T) = 0 only, "
         "which a toss's apex meets). 0: v(T) only.",
@@ -1890,10 +1890,10 @@ def cross_check(s: Scenario, submitted: bool = True) -> list[str]:
                 "s): no knot but T's would rest, v(T) = 0 as zero_velocity alone; give at "
                 "least h"
             )
-        elif term.rest_for >= s.horizon.T - h:
+        elif term.rest_for > (s.horizon.T - h) * (1 + 1e-9):
             problems.append(
-                f"task.terminal.rest_for {term.rest_for:g} must be below horizon.T - h = "
-                f"{s.horizon.T - h:g} s (the initial velocity is given)"
+                f"task.terminal.rest_for {term.rest_for:g} must be at most horizon.T - h = "
+                f"{s.horizon.T - h:g} s (the velocity at t = 0 is the object's initial one)"
             )
     if s.task.object is not None and s.task.object not in objects:
         problems.append(f"task.object names unknown object '{s.task.object}'")
@@ -2351,6 +2351,8 @@ def field_hint(loc: tuple[Any, ...], root: type[BaseModel] | None = None) -> str
     while get_origin(t) is Annotated:
         t = get_args(t)[0]
     if not (isinstance(t, type) and issubclass(t, BaseModel)) or not isinstance(loc[-1], str):
+        return ""
+    if not loc[-1].isidentifier():  # an override path ("objects[x].mass"), not a field name
         return ""
     names = [n for name, f in t.model_fields.items() for n in (name, f.alias) if n]
     close = difflib.get_close_matches(loc[-1], names, n=1, cutoff=0.7)
