@@ -23,6 +23,12 @@ from service.methods import allowed_methods
 from worker.planning.scenario import json_path, merge_union_errors
 
 
+class NoMoreEvents(Exception):
+    """A finished job's event stream asked for after its last event: 204 No Content, which
+    tells a browser's EventSource to stop reconnecting (an empty 200 had it reconnect
+    forever, unless it closed itself on ``final``)."""
+
+
 class ServiceUnavailable(Exception):
     def __init__(self, detail: str) -> None:
         super().__init__(detail)
@@ -157,3 +163,7 @@ def install(app: FastAPI) -> None:
     @app.exception_handler(ServiceUnavailable)
     async def _unavailable(_: Request, exc: ServiceUnavailable) -> JSONResponse:
         return unavailable(exc.detail)
+
+    @app.exception_handler(NoMoreEvents)
+    async def _no_more_events(_: Request, exc: NoMoreEvents) -> Response:
+        return Response(status_code=204)

@@ -208,6 +208,8 @@ class ApiClient:
                 ) as r:
                     if r.status_code == 404:
                         raise ApiError(f"plan {plan_id} not found")
+                    if r.status_code == 204:  # finished, nothing after last_id: the end
+                        return
                     r.raise_for_status()
                     for ev in parse_sse(r.iter_lines()):
                         failures = 0

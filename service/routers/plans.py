@@ -20,7 +20,7 @@ from redis.exceptions import RedisError
 from service.config import ApiSettings
 from service.csvout import result_csv
 from service.deps import BrokerDep, CeleryDep, JobDep, OwnerDep, SettingsDep, StoreDep
-from service.errors import ServiceUnavailable, invalid
+from service.errors import NoMoreEvents, ServiceUnavailable, invalid
 from service.limits import estimate_variables
 from service.schemas import (
     ERROR_RESPONSES,
@@ -413,6 +413,16 @@ def resume_from(
     return cursor
 
 
+async def events_left(
+    job: JobDep, store: StoreDep, cursor: Annotated[str, Depends(resume_from)]
+) -> None:
+    """204 (``NoMoreEvents``) for a finished job's stream with no event after the cursor."""
+    if job["state"] in jobs.TERMINAL and not await store.read_events(
+        job["id"], cursor, block_ms=None, count=1
+    ):
+        raise NoMoreEvents
+
+
 async def stream_slot(request: Request, settings: SettingsDep) -> AsyncIterator[None]:
     """One of this process's ``max_event_streams`` slots, held until the stream has ended
     (FastAPI runs a dependency's exit after the response is sent); 503 when none is free."""
@@ -434,9 +444,11 @@ async def stream_slot(request: Request, settings: SettingsDep) -> AsyncIterator[
     response_class=EventSourceResponse,
     summary="Server-Sent Events: state, iteration, iterate, final (then the stream closes)",
     description="Every event of the job has an id; reconnecting with Last-Event-ID (or "
-    "?after=) resumes after it. A client that connects late gets the whole history, then the "
-    "live events. Should the job store fail mid-stream, an `error` event (no id: it is no "
-    "event of the job) gives the reason and the stream closes: reconnect from the last id.",
+    "?after=) resumes after it (204 No Content for a finished job with nothing after it: "
+    "an EventSource then stops reconnecting). A client that connects late gets the whole "
+    "history, then the live events. Should the job store fail mid-stream, an `error` event "
+    "(no id: it is no event of the job) gives the reason and the stream closes: reconnect "
+    "from the last id.",
     responses={
         # its errors are JSON, not the stream's media type
         **{
@@ -446,6 +458,7 @@ async def stream_slot(request: Request, settings: SettingsDep) -> AsyncIterator[
             }
             for code, spec in {**ERROR_RESPONSES, 404: error("Unknown job")}.items()
         },
+        204: {"description": "A finished job with no event after the cursor"},
     },
 )
 async def plan_events(
@@ -453,6 +466,7 @@ async def plan_events(
     store: StoreDep,
     settings: SettingsDep,
     cursor: Annotated[str, Depends(resume_from)],
+    _left: Annotated[None, Depends(events_left)],
     # last: a full pool had answered 503 before the key, the job and the cursor were judged
     _slot: Annotated[None, Depends(stream_slot)],
 ) -> AsyncIterable[ServerSentEvent]:

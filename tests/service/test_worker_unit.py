@@ -183,8 +183,13 @@ def test_sse_resume_from_worker_written_events(client, r, settings):
     with client.stream("GET", f"/v1/plans/{job_id}/events", headers={"Last-Event-ID": ids[3]}) as s:
         rest = [ln[4:] for ln in s.iter_lines() if ln.startswith("id: ")]
     assert rest == ids[4:]
-    with client.stream("GET", f"/v1/plans/{job_id}/events", params={"after": ids[-1]}) as s:
-        assert [ln for ln in s.iter_lines() if ln.startswith("id: ")] == []
+    # past the finished job's last event: 204, which stops an EventSource reconnecting (an
+    # empty 200 had it reconnect forever)
+    for params in ({"after": ids[-1]}, {"after": "9999999999999-0"}):
+        resp = client.get(f"/v1/plans/{job_id}/events", params=params)
+        assert resp.status_code == 204 and resp.content == b"", params
+    resp = client.get(f"/v1/plans/{job_id}/events", headers={"Last-Event-ID": ids[-1]})
+    assert resp.status_code == 204
 
 
 def test_terminal_job_is_not_run_again(client, r, settings):

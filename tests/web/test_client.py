@@ -51,3 +51,26 @@ def test_overrides_text_names_a_variant_on_one_line():
     )
     long = overrides_text({"cost": [{"kind": "acceleration", "weight": 1.0}] * 5}, limit=30)
     assert len(long) == 30 and long.endswith("…") and long.startswith('cost=[{"kind"')
+
+
+def test_a_stream_resumed_past_a_finished_job_s_end_ends_on_204():
+    """The viewer's client reconnects with Last-Event-ID when a stream ends without its final
+    event; a finished job with nothing after that id answers 204 (an empty 200 before), and
+    the client then ends instead of retrying 30 times."""
+    import httpx
+
+    calls: list[str | None] = []
+
+    def handler(request: httpx.Request) -> httpx.Response:
+        calls.append(request.headers.get("Last-Event-ID"))
+        if request.url.path.endswith("/events"):
+            if request.headers.get("Last-Event-ID") is None:  # cut before its final event
+                return httpx.Response(200, text="id: 1-0\nevent: state\ndata: {}\n\n")
+            return httpx.Response(204)
+        return httpx.Response(200, json={"state": "succeeded"})
+
+    api = ApiClient("http://api")
+    api._http = httpx.Client(base_url="http://api", transport=httpx.MockTransport(handler))
+    events = list(api.events("0" * 32, retry_s=0.01, max_retries=3))
+    assert [e.event for e in events] == ["state"]
+    assert calls == [None, None, "1-0"]  # the stream, the job's state, the resume: 204
