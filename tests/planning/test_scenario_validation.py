@@ -1042,3 +1042,14 @@ def test_a_terminal_rest_that_cannot_hold_names_the_end_s_fields():
     (msg,) = [e["message"] for e in exc.value.errors]
     assert msg.startswith("task.terminal.rest_on: on edge 'ramp' gravity rolls the object")
     assert msg.endswith("place it with task.terminal.y instead")
+
+
+def test_a_start_and_an_end_rest_that_cannot_hold_are_both_said():
+    """settle had stopped at the first rest it could not place (a helper's world without
+    gravity heard only of objects[0].rest_on)."""
+    from worker.planning.guess import settle
+
+    over = {"world.gravity": [0.0, 0.0], "task.terminal.rest_on": ["floor"]}
+    with pytest.raises(ScenarioError) as exc:
+        settle(load_scenario("disk_push_small", over))
+    assert [e["path"] for e in exc.value.errors] == ["objects[0].rest_on", "task.terminal.rest_on"]

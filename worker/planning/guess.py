@@ -299,15 +299,16 @@ def settle(sc: Scenario) -> Scenario:
     task.terminal.y by the task object's at task.terminal.x where the terminal has one."""
     cm = sc.contact_model
     p = PenaltyParams(**{k: getattr(cm, k) for k in ("f_N0", "f_hat", "g_hat", "c1", "c2", "c3")})
-    objects = []
+    objects, errors = [], []  # every rest that cannot hold, not only the first
     for i, o in enumerate(sc.objects):
         if o.rest_on:
             try:
                 y = equilibrium_height(sc, o, p)
             except ValueError as exc:
                 path = f"objects[{i}].rest_on"
-                raise ScenarioError([{"path": path, "message": f"{path}: {exc}"}]) from None
-            o = o.model_copy(update={"pose": o.pose.model_copy(update={"y": y})})
+                errors.append({"path": path, "message": f"{path}: {exc}"})
+            else:
+                o = o.model_copy(update={"pose": o.pose.model_copy(update={"y": y})})
         objects.append(o)
     settled = sc.model_copy(update={"objects": objects})
     term = sc.task.terminal
@@ -321,9 +322,12 @@ def settle(sc: Scenario) -> Scenario:
         except ValueError as exc:  # said of the start's fields: the end's instead
             path = "task.terminal.rest_on"
             why = str(exc).replace("pose.y", "task.terminal.y").replace("pose.x", "task.terminal.x")
-            raise ScenarioError([{"path": path, "message": f"{path}: {why}"}]) from None
-        task = sc.task.model_copy(update={"terminal": term.model_copy(update={"y": y})})
-        settled = settled.model_copy(update={"task": task})
+            errors.append({"path": path, "message": f"{path}: {why}"})
+        else:
+            task = sc.task.model_copy(update={"terminal": term.model_copy(update={"y": y})})
+            settled = settled.model_copy(update={"task": task})
+    if errors:
+        raise ScenarioError(errors)
     if problems := placed_overlap_problems(settled):  # the start-overlap rule, now placed
         raise ScenarioError([{"path": m.split(" ", 1)[0], "message": m} for m in problems])
     return settled
