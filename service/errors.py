@@ -20,7 +20,7 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from service.body import BodyTooLarge, too_large
 from service.methods import allowed_methods
-from worker.planning.scenario import json_path, merge_union_errors
+from worker.planning.scenario import field_hint, json_path, merge_union_errors
 
 
 class NoMoreEvents(Exception):
@@ -89,6 +89,10 @@ def _request_errors(exc: RequestValidationError, content_type: str) -> list[dict
         msg = err.get("msg", "is invalid")
         if err.get("type") == "string_unicode":  # pydantic: "unable to parse raw data as ..."
             msg = "holds a lone UTF-16 surrogate (in its text or a key)"
+        if err.get("type") == "extra_forbidden" and body:  # "overides": did you mean ...
+            from service.schemas import PlanRequest
+
+            msg += field_hint(loc, PlanRequest)
         out.append({"path": path, "message": f"{path} {msg}"})
     return out
 

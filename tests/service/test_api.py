@@ -98,6 +98,14 @@ def test_malformed_requests_422_with_paths(client, r):
     assert resp.status_code == 422
     resp = client.post("/v1/plans", json={"scenario": "disk_push_small", "extra": 1})
     assert resp.status_code == 422 and resp.json()["errors"][0]["path"] == "extra"
+    resp = client.post("/v1/plans", json={"scenario": "disk_push_small", "overides": {}})
+    assert resp.status_code == 422
+    assert resp.json()["errors"] == [
+        {
+            "path": "overides",
+            "message": "overides Extra inputs are not permitted (did you mean 'overrides'?)",
+        }
+    ]
     resp = client.post("/v1/plans", json={**SMALL, "overrides": {"horizon.N.x": 3}})
     assert resp.status_code == 422
     bad_option = {"solver.warm_ipopt": {"mu_strategy": "fast"}}  # not one of IPOPT's values
