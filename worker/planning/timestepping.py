@@ -807,6 +807,7 @@ class TimeSteppingTranscription(TranscriptionBase):
                     for j, (_, jn, jt, _) in enumerate(rows)
                 )
                 for _ in range(ROLLOUT_SWEEPS):
+                    before = lam.copy()
                     for j, (gap, jn, jt, mu) in enumerate(rows):
                         w = gap + h * _dot(jn, v - vlin)
                         new = max(0.0, lam[j, 0] - w / (h * _dot(jn, minv * jn)))
@@ -817,6 +818,8 @@ class TimeSteppingTranscription(TranscriptionBase):
                         new = min(max(lam[j, 1] - slip, -cap), cap)
                         v = v + minv * jt * (new - lam[j, 1])
                         lam[j, 1] = new
+                    if np.array_equal(lam, before):  # a sweep that changed nothing, bit for
+                        break  # bit, leaves v as it was: every later one would repeat it
             vk = v
             qk = qk + h * vk
             out[k + 1] = qk
