@@ -312,11 +312,7 @@ def settle(sc: Scenario) -> Scenario:
         objects.append(o)
     settled = sc.model_copy(update={"objects": objects})
     term = sc.task.terminal
-    if term.rest_on and term.x is not None:  # the end's height, as the start's
-        o = sc.task_object()
-        at_goal = o.model_copy(
-            update={"pose": o.pose.model_copy(update={"x": term.x}), "rest_on": term.rest_on}
-        )
+    if (at_goal := sc.terminal_rest_object()) is not None:  # the end's height, as the start's
         try:
             y = equilibrium_height(sc, at_goal, p)
         except ValueError as exc:  # said of the start's fields: the end's instead

@@ -582,15 +582,8 @@ class PenaltyTranscription(TranscriptionBase):
                     continue  # (the scenario's own spring was checked by guess.settle)
                 if y != x0[i]:
                     out[i] = y
-        term = self.sc.task.terminal
-        if term.rest_on and term.x is not None:  # the end, at rest under this spring too
+        if (at_goal := self.sc.terminal_rest_object()) is not None:  # the end, at rest too
             obj = self.system.body(task)
-            at_goal = obj.spec.model_copy(
-                update={
-                    "pose": obj.spec.pose.model_copy(update={"x": term.x}),
-                    "rest_on": term.rest_on,
-                }
-            )
             try:
                 y = equilibrium_height(self.sc, at_goal, p, submitted=False)
             except ValueError:  # as settled

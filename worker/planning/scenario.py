@@ -16,8 +16,9 @@ import functools
 import json
 import math
 import re
+import types
 from collections.abc import Callable, Sequence
-from typing import Annotated, Any, ClassVar, Literal, NamedTuple, get_args, get_origin
+from typing import Annotated, Any, ClassVar, Literal, NamedTuple, Union, get_args, get_origin
 
 from pydantic import (
     BaseModel,
@@ -1313,6 +1314,17 @@ class Scenario(Model):
         name = self.task.object or self.objects[0].name
         return next(o for o in self.objects if o.name == name)
 
+    def terminal_rest_object(self) -> DiskObject | CapsuleObject | None:
+        """The task object placed at task.terminal.x and resting on task.terminal.rest_on
+        (what the end's rest height is computed for), or None without such a terminal."""
+        term = self.task.terminal
+        if not term.rest_on or term.x is None:
+            return None
+        o = self.task_object()
+        return o.model_copy(
+            update={"pose": o.pose.model_copy(update={"x": term.x}), "rest_on": term.rest_on}
+        )
+
     def gravity_scale(self) -> float:
         """|g| in m/s^2, the scale of accelerations and (times the task object's mass) of
         forces; 9.81 in a world without gravity, which is a valid world."""
@@ -1751,8 +1763,7 @@ def cross_check(s: Scenario, submitted: bool = True) -> list[str]:
             problems.append(
                 "task.terminal.rest_on needs task.terminal.x: the rest height is computed there"
             )
-        elif (o := _task_object_or_none(s)) is not None:
-            at_goal = o.model_copy(update={"pose": o.pose.model_copy(update={"x": term.x})})
+        elif _task_object_or_none(s) is not None and (at_goal := s.terminal_rest_object()):
             problems += _rest_on_problems(
                 s, at_goal, term.rest_on, "task.terminal.rest_on", by_edge, "end"
             )
@@ -2333,10 +2344,7 @@ def _field_step(t: Any, part: Any) -> Any:
 
 
 def _is_union(t: Any) -> bool:
-    import types
-    import typing
-
-    return get_origin(t) in (typing.Union, types.UnionType)
+    return get_origin(t) in (Union, types.UnionType)
 
 
 def field_hint(loc: tuple[Any, ...], root: type[BaseModel] | None = None) -> str:

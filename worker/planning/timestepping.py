@@ -138,6 +138,8 @@ class TimeSteppingTranscription(TranscriptionBase):
         self.h = self.sc.horizon.h
         self.nc = s.nc
         self.layout = Layout(nx=s.nx, nc=self.nc, N=self.N)
+        # (nc, 1): the frictionless pairs (μ = 0), whose γ and λ_T± are fixed at 0 by bounds
+        self.frictionless = np.array([cb.mu == 0.0 for cb in s.contacts], dtype=bool)[:, None]
         L, h = s.scaling.length, self.h
         self.impulse = s.scaling.force * h  # Λ = m g h
         q_scale = []
@@ -304,7 +306,7 @@ class TimeSteppingTranscription(TranscriptionBase):
         fix["lam_N"], fix["s_N"] = apart, touching
         # a frictionless pair has nothing tangential to fix (λ_T± and γ are 0 by bounds,
         # s_T± = ±ġ_T unbounded): only its normal pair
-        rubbing = ~np.array([cb.mu == 0.0 for cb in self.system.contacts])[:, None]
+        rubbing = ~self.frictionless
         for lam, slack in (("lam_Tp", "s_Tp"), ("lam_Tm", "s_Tm")):
             ok = sliding & clear(lam, slack) & rubbing
             fix[lam] = apart | (ok & (c[lam] <= c[slack]))
@@ -775,8 +777,8 @@ class TimeSteppingTranscription(TranscriptionBase):
         qk, vk = x[o : o + 3].copy(), x[o + 3 : o + 6].copy()
         out = np.empty((self.N + 1, 3))
         out[0] = qk
+        grav = np.r_[s.gravity(), 0.0]
         if not mine:
-            grav = np.r_[s.gravity(), 0.0]
             for k in range(self.N):
                 vk = vk + h * grav
                 qk = qk + h * vk
@@ -784,7 +786,6 @@ class TimeSteppingTranscription(TranscriptionBase):
             return out
         diag = self.diagnostics_function()
         minv = 1.0 / np.array([spec.mass, spec.mass, spec.inertia_value])
-        grav = np.r_[s.gravity(), 0.0]
         lam = np.zeros((len(mine), 2))
         for k in range(self.N):
             vfree = vk + h * grav
@@ -973,8 +974,7 @@ class TimeSteppingTranscription(TranscriptionBase):
             D = np.array(self.diagnostics_map(Xs[:, 1:]))
         vel = s.scaling.length / self.h
         gap, Dt = D[0::6][:nc], -D[1::6][:nc] / vel
-        frictionless = np.array([cb.mu == 0.0 for cb in s.contacts])[:, None]
-        gam = np.where(frictionless, 0.0, np.maximum(C[sl["gamma"]], np.abs(Dt)))  # (bounds)
+        gam = np.where(self.frictionless, 0.0, np.maximum(C[sl["gamma"]], np.abs(Dt)))  # (bounds)
         C[sl["gamma"]] = gam
         C[sl["s_N"]] = np.maximum(gap, 0.0) / s.scaling.length
         C[sl["s_Tp"]] = Dt + gam
