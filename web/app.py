@@ -14,7 +14,7 @@ import viser
 import viser.uplot as uplot
 
 from web.client import FINAL_STATES, ApiClient, ApiError, overrides_text, trajectory_of
-from web.draw import SceneDrawer, set_camera
+from web.draw import SceneDrawer, prepare_server, set_camera
 from web.plots import Panel, paper_panels, series_styles, with_time_marker
 from web.report import live_markdown, report_markdown
 from web.scene import SceneModel
@@ -533,11 +533,7 @@ class ViewerApp:
         # y up, looking down +z, before any tab connects: a tab's camera then starts square
         # to the plane whatever it reports first (in API mode it had started viser's default,
         # and in one tab of four the aimed camera ended edge-on to the plane)
-        self.server.scene.set_up_direction("+y")
-        if result is not None:
-            set_camera(self.server.initial_camera, SceneModel.from_result(result))
-        else:
-            set_camera(self.server.initial_camera, None)
+        prepare_server(self.server, SceneModel.from_result(result) if result is not None else None)
         self.server.on_client_connect(self._connect)
         self.server.on_client_disconnect(self._disconnect)
 

@@ -48,9 +48,6 @@ class SceneDrawer:
 
     def build(self) -> None:
         s = self.scene
-        # The plane is vertical (gravity along -y): with +y as the scene's up direction a
-        # camera on +z looking at the plane is an ordinary, non-degenerate orbit view.
-        s.set_up_direction("+y")
         x0, x1, y0, y1 = self.model.bounds
         cx, cy = self.model.center
         size = 2 * math.ceil(max(x1 - x0, y1 - y0) * 0.75 * 10) / 10 + 0.2
@@ -148,6 +145,19 @@ class SceneDrawer:
             with contextlib.suppress(Exception):  # already gone with its parent
                 h.remove()
         self.handles.clear()
+
+
+def prepare_server(server: Any, model: SceneModel | None) -> None:
+    """The server-wide view, before anything is drawn: the plane is vertical (gravity along
+    -y), so with +y as the scene's up direction a camera on +z looking at the plane is an
+    ordinary, non-degenerate orbit view; new tabs and "Reset View" look at ``model``.
+
+    Set once per server, never again per drawing: the browser puts its camera back on
+    the initial camera whenever the scene's up direction is sent, and that went to the
+    origin when it came before the plan's initial camera (the two travel in separate
+    queues), seconds after the tab's camera had been aimed at a plan elsewhere."""
+    server.scene.set_up_direction("+y")
+    set_camera(server.initial_camera, model)
 
 
 def set_camera(camera: Any, model: SceneModel | None) -> None:

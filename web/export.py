@@ -12,7 +12,7 @@ import numpy as np
 import rich
 import viser
 
-from web.draw import SceneDrawer
+from web.draw import SceneDrawer, prepare_server
 from web.scene import SceneModel
 from worker.files import ensure_dir, replace_file
 from worker.planning.result import PlanResult
@@ -52,10 +52,7 @@ def record_plan(
 def _record(model: SceneModel, as_html: bool, fps: float, speed: float) -> str | bytes:
     server = viser.ViserServer(host="127.0.0.1", port=_free_port(), verbose=False)
     try:
-        cam = model.camera()
-        server.initial_camera.position = cam["position"]
-        server.initial_camera.look_at = cam["look_at"]
-        server.initial_camera.up = cam["up"]
+        prepare_server(server, model)
         drawer = SceneDrawer(server.scene, model)
         drawer.build()
         drawer.apply(model.frame_at(float(model.t[0])))
