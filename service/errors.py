@@ -58,6 +58,16 @@ def unavailable(detail: str) -> JSONResponse:
     return EchoSafeJSONResponse({"detail": detail}, status_code=503, headers={"Retry-After": "5"})
 
 
+def _json_media_type(content_type: str) -> bool:
+    """Whether FastAPI reads a body of this Content-Type as JSON (application/json or
+    application/*+json): 'text/json' holds "json" but is not read, and had been told
+    "$ Input should be a valid dictionary" instead of the Content-Type it sent."""
+    media = content_type.split(";", 1)[0].strip().lower()
+    return media == "application/json" or (
+        media.startswith("application/") and media.endswith("+json")
+    )
+
+
 def _request_errors(exc: RequestValidationError, content_type: str) -> list[dict[str, str]]:
     out = []
     for err in merge_union_errors(list(exc.errors())):
@@ -75,7 +85,7 @@ def _request_errors(exc: RequestValidationError, content_type: str) -> list[dict
             )
             out.append({"path": "$", "message": message})
             continue
-        if body and len(loc) == 1 and "json" not in content_type:
+        if body and len(loc) == 1 and not _json_media_type(content_type):
             sent = f"Content-Type {content_type!r}" if content_type else "no Content-Type"
             message = (
                 "the request body must be a JSON object sent with Content-Type "

@@ -54,6 +54,48 @@ def _layout(panel: Panel) -> tuple[str, tuple[str, ...]]:
     return panel.title, tuple(panel.series)
 
 
+class InfeasibilityCurve:
+    """The live chart's points, (IPOPT iterations so far, inf_pr, inf_du), from a job's events."""
+
+    def __init__(self) -> None:
+        self.restart()
+
+    def restart(self) -> None:
+        self.points: list[tuple[int, float, float]] = []
+        self._stage_key: tuple[Any, Any] | None = None  # (guess, stage) of the last iteration
+        self._stage_offset = self._stage_last = 0  # iterations of the stages before it, its own
+
+    def take(self, event: str, data: dict[str, Any]) -> None:
+        if event == "state" and data.get("state") == "running" and self.points:
+            # another delivery (its worker died): IPOPT starts over, and so does the curve,
+            # which had been drawn back over the earlier one to x = 0
+            self.restart()
+        elif event == "iteration":
+            self.points.append(
+                (
+                    self.ipopt_count(data),
+                    max(float(data.get("inf_pr", 1.0)), 1e-20),
+                    max(float(data.get("inf_du", 1.0)), 1e-20),
+                )
+            )
+
+    def ipopt_count(self, data: dict[str, Any]) -> int:
+        """IPOPT iterations so far over the job's stages and guesses: IPOPT counts from 0 in
+        each stage, and the events are throttled (not one per iteration)."""
+        key = (data.get("guess", 0), data.get("stage", 0))
+        it = int(data.get("iteration", 0) or 0)
+        if key != self._stage_key:
+            self._stage_offset += self._stage_last
+            self._stage_key, self._stage_last = key, 0
+        self._stage_last = max(self._stage_last, it)
+        return self._stage_offset + it
+
+    def data(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """x, log10 inf_pr, log10 inf_du (a linear axis: see the chart's comment)."""
+        arr = np.asarray(self.points, dtype=np.float64)
+        return arr[:, 0], np.log10(arr[:, 1]), np.log10(arr[:, 2])
+
+
 class Session:
     """The state of one browser tab."""
 
@@ -74,9 +116,7 @@ class Session:
         self.snapshots = 0
         self.first_snapshot_at: float | None = None  # wall time of the first live snapshot
         self.live_scenario: Scenario | None = None  # what live snapshots are drawn with
-        self.iterations: list[tuple[int, float, float]] = []
-        self._stage_key: tuple[Any, Any] | None = None  # (guess, stage) of the last iteration
-        self._stage_offset = self._stage_last = 0  # iterations of the stages before it, its own
+        self.curve = InfeasibilityCurve()
         self._job_options: list[str] = []  # the dropdown's jobs, "id | scenario | state"
         self.playing = False
         self._camera_done = False
@@ -101,9 +141,11 @@ class Session:
             self.show_button.on_click(lambda _: self._show_selected(self.job_text.value))
             self.job_dropdown.on_update(lambda _: self._show_selected(self.job_dropdown.value))
             with g.add_folder("Live"):
-                self.live_md = g.add_markdown("no job selected")
+                # the button above the progress text: below it, it jumped a line up and down
+                # as the text's lines wrapped, every iteration (a click could miss it)
                 self.cancel_button = g.add_button("Cancel job", disabled=True)
                 self.cancel_md = g.add_markdown("")
+                self.live_md = g.add_markdown("no job selected")
                 # log10 on a linear axis: uPlot's log axis labels its ticks with at most
                 # three decimals, so that every tick below 1e-3 read "0"
                 self.iter_plot = g.add_uplot(
@@ -355,8 +397,9 @@ class Session:
 
     def _clear_plan(self, title: str) -> None:
         """Forget the plan shown (scene, plots, report, result, infeasibility curve), before
-        another job's: a failed or cancelled job has no result to replace it, and the last
-        job's plan and report had stayed under the new job's name."""
+        another job's: a cancelled job, or a failed one whose solve never ended, has no result
+        to replace it, and the last job's plan and report had stayed under the new job's
+        name."""
         with self.lock:
             if self.drawer is not None:
                 self.drawer.remove()
@@ -382,8 +425,7 @@ class Session:
         self.snapshots = 0
         self.first_snapshot_at = None
         self.live_scenario = None
-        self.iterations = []
-        self._stage_key, self._stage_offset, self._stage_last = None, 0, 0
+        self.curve = InfeasibilityCurve()
         self.cancel_md.content = ""
         self.cancel_button.disabled = True  # until the job's state is known
         stop = self.live_stop
@@ -424,17 +466,11 @@ class Session:
                 if stop.is_set() or self.closed.is_set():
                     return
                 data = ev.data if isinstance(ev.data, dict) else {}
+                self.curve.take(ev.event, data)
                 if ev.event == "state":
                     state = str(data.get("state", state))
                 elif ev.event == "iteration":
                     progress = data
-                    self.iterations.append(
-                        (
-                            self._ipopt_count(data),
-                            max(float(data.get("inf_pr", 1.0)), 1e-20),
-                            max(float(data.get("inf_du", 1.0)), 1e-20),
-                        )
-                    )
                 elif ev.event == "iterate":
                     traj = trajectory_of(ev.data)
                     if traj is not None:
@@ -463,28 +499,19 @@ class Session:
             if stop.is_set():
                 return
             self._update_live(plan_id, state, progress, force=True, note=note)
-        if state in FINAL_STATES and state != "failed" and state != "cancelled":
+        if state in FINAL_STATES and state != "cancelled":
+            # a failed job keeps its report and, when the solve ran, its result (the time
+            # limit, IPOPT's Invalid_Option): shown for diagnosis as not_converged's is
             try:
                 result = api.get_result(plan_id)
             except (ApiError, ValueError) as exc:
                 with self.lock:
-                    if not stop.is_set():
+                    if not stop.is_set() and state != "failed":
                         self.live_md.content += f"\n\nresult unavailable: {exc}"
                 return
             with self.lock:
                 if not stop.is_set():
                     self.show_result(result)
-
-    def _ipopt_count(self, data: dict[str, Any]) -> int:
-        """IPOPT iterations so far over the job's stages and guesses: IPOPT counts from 0 in
-        each stage, and the events are throttled (not one per iteration)."""
-        key = (data.get("guess", 0), data.get("stage", 0))
-        it = int(data.get("iteration", 0) or 0)
-        if key != self._stage_key:
-            self._stage_offset += self._stage_last
-            self._stage_key, self._stage_last = key, 0
-        self._stage_last = max(self._stage_last, it)
-        return self._stage_offset + it
 
     def _update_live(
         self,
@@ -502,9 +529,8 @@ class Session:
         self.cancel_button.disabled = state in FINAL_STATES  # queued or running: cancellable
         if state in FINAL_STATES and self.cancel_md.content:
             self.cancel_md.content = f"job `{plan_id}`: {state}"  # no longer "stopping"
-        if self.iterations:
-            arr = np.asarray(self.iterations, dtype=np.float64)
-            self.iter_plot.data = (arr[:, 0], np.log10(arr[:, 1]), np.log10(arr[:, 2]))
+        if self.curve.points:
+            self.iter_plot.data = self.curve.data()
 
     def close(self) -> None:
         self.closed.set()

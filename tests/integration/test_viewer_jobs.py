@@ -134,7 +134,7 @@ def test_cancel_job_stops_the_job_shown_and_is_offered_only_while_it_can(stack, 
         wait_for(lambda: not session.cancel_button.disabled, 30, "cancel enabled")
         button = page.get_by_role("button", name="Cancel job")
         wait_for(button.is_enabled, 10, "the page's button enabled")  # the update's trip
-        button.click()
+        button.click(timeout=90000)  # under load, a frame of the page took seconds
         assert until(api, long_job, {"cancelled"}, 60)["state"] == "cancelled"
         wait_for(lambda: session.cancel_button.disabled, 30, "cancel disabled at the end")
         said = session.cancel_md.content.replace("`", "")  # running, or still queued:
@@ -190,6 +190,28 @@ def test_another_job_replaces_the_plan_shown_and_the_camera_faces_the_plane(stac
         assert session.title.content == f"### ecplan viewer: job {gone}"
         assert session.report_md.content == "no plan loaded"
         wait_for(lambda: "Checks: all passed" not in page.inner_text("body"), 10, "no old report")
+
+
+def test_a_failed_job_shows_the_report_it_kept(stack, api, until):
+    """A failed job keeps its report and result (README: "the report kept"): the tab's
+    Report panel had said "no plan loaded" for it."""
+    failed = _submit(
+        api,
+        {
+            "scenario": "disk_push_small",
+            "overrides": {**TINY["overrides"], "solver.linear_solver": "ma27"},
+        },
+    )
+    job = until(api, failed, {"failed"}, 90)
+    assert "Invalid_Option" in job["error"]
+    with viewer_tab(stack) as (page, session):
+        open_job(page, failed)
+        wait_for(lambda: "Invalid_Option" in session.report_md.content, 30, "the report")
+        assert (
+            "failed" in session.live_md.content
+            and "result unavailable" not in session.live_md.content
+        )
+        page.get_by_text("Invalid_Option").first.wait_for(timeout=30000)
 
 
 def test_the_camera_stays_on_a_plan_away_from_the_origin(stack, api, until):

@@ -75,7 +75,7 @@ def test_live_job_streams_snapshots_then_plays_back(stack, api):
             assert _snapshots(text) >= 1, "no snapshot reached the page"
             assert f"job {job}" in text.replace("`", "") and "iteration" in text
             session = next(iter(viewer.sessions.values()))
-            assert session.iterations, "no iteration events reached the live panel"
+            assert session.curve.points, "no iteration events reached the live panel"
             deadline = time.monotonic() + 30
             while not session.plot_handles and time.monotonic() < deadline:
                 time.sleep(0.05)  # the first snapshot's charts

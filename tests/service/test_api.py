@@ -545,6 +545,11 @@ def test_a_body_that_is_not_a_json_object_is_refused_saying_why(client, r):
             "application/json (Content-Type 'application/x-www-form-urlencoded' here)",
         ),
         ({"content": json.dumps(SMALL).encode()}, "(no Content-Type here)"),
+        # "json" in it, but not read as JSON (had been "$ Input should be a valid dictionary")
+        (
+            {"content": json.dumps(SMALL).encode(), "headers": {"content-type": "text/json"}},
+            "application/json (Content-Type 'text/json' here)",
+        ),
         ({}, 'the request body is missing: a JSON object, e.g. {"scenario":'),
     ]
     for kwargs, why in cases:

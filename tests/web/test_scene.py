@@ -398,16 +398,31 @@ def test_the_figure_draws_a_capsule_as_its_stadium():
 def test_the_live_chart_counts_ipopt_iterations_over_stages_not_events():
     """Iteration events are throttled and IPOPT counts from 0 in each stage: the x of the
     infeasibility chart had been the number of events (180 where IPOPT had run 489)."""
-    from types import SimpleNamespace
+    from web.app import InfeasibilityCurve
 
-    from web.app import Session
-
-    s = SimpleNamespace(_stage_key=None, _stage_offset=0, _stage_last=0)
+    curve = InfeasibilityCurve()
     events = [(0, 0, 0), (0, 0, 5), (0, 0, 9), (0, 1, 0), (0, 1, 3), (1, 0, 2), (1, 0, 7)]
-    xs = [
-        Session._ipopt_count(s, {"guess": g, "stage": st, "iteration": it}) for g, st, it in events
-    ]
-    assert xs == [0, 5, 9, 9, 12, 14, 19]
+    for g, st, it in events:
+        curve.take("iteration", {"guess": g, "stage": st, "iteration": it, "inf_pr": 10.0**-it})
+    assert [p[0] for p in curve.points] == [0, 5, 9, 9, 12, 14, 19]
+    x, log_pr, _ = curve.data()
+    assert list(x) == [0, 5, 9, 9, 12, 14, 19] and log_pr[2] == -9
+
+
+def test_the_live_chart_starts_over_with_another_delivery():
+    """A job whose worker died runs again from IPOPT's first iteration: the curve had been
+    drawn on from the earlier delivery's, back over it to x = 0."""
+    from web.app import InfeasibilityCurve
+
+    curve = InfeasibilityCurve()
+    curve.take("state", {"state": "running"})
+    for it in (0, 4, 8):
+        curve.take("iteration", {"stage": 0, "iteration": it})
+    curve.take("state", {"state": "running", "deliveries": 2})
+    assert curve.points == []
+    for it in (0, 3):
+        curve.take("iteration", {"stage": 0, "iteration": it})
+    assert [p[0] for p in curve.points] == [0, 3]
 
 
 def test_chart_series_are_told_apart_beyond_the_palette():
