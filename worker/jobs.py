@@ -106,6 +106,10 @@ redis.call('EXPIRE', KEYS[3], ARGV[5])
 return 1
 """
 
+#: why a job was given up after max_deliveries: no delivery ended (a pool process killed, a
+#: worker gone, or a worker that lost Redis for longer than the stale time)
+GAVE_UP_WHY = "none of them ended (each time its worker died or lost Redis, its heartbeat stale)"
+
 # KEYS: job, events, cancel. ARGV: now, worker, stale_after, max_deliveries, maxlen,
 # running-event data, cancelled-event data, final-cancelled data, failed-event data,
 # failed-final data, the pool process's pid (or ''). Returns {outcome, deliveries}.
@@ -130,7 +134,7 @@ if st == 'running' then
 end
 local n = tonumber(redis.call('HGET', KEYS[1], 'deliveries') or '0') + 1
 if n > tonumber(ARGV[4]) then
-  local msg = 'gave up after ' .. (n - 1) .. ' deliveries: the worker process died each time'
+  local msg = 'gave up after ' .. (n - 1) .. ' deliveries: {GAVE_UP_WHY}'
   redis.call('HSET', KEYS[1], 'state', 'failed', 'finished_at', ARGV[1], 'error', msg)
   redis.call('SREM', '{RUNNING_SET}', id)
   {_XADD % (5, "'state'", "ARGV[9]")}

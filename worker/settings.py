@@ -54,6 +54,9 @@ class CommonSettings(BaseSettings):
         30.0, gt=0, description="A running job without heartbeat this long is re-queued."
     )
     reaper_interval_s: float = Field(5.0, gt=0)
+    outage_wait_s: float = Field(
+        600.0, gt=0, description="How long a finished solve waits for Redis to store its outcome."
+    )
     heartbeat_s: float = Field(2.0, gt=0)
     event_min_interval_s: float = Field(
         0.05, ge=0, description="Throttle for iteration events and progress updates."

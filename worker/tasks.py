@@ -10,6 +10,7 @@ import math
 import os
 import signal
 import socket
+import sys
 import threading
 import time
 import traceback
@@ -56,16 +57,23 @@ def redis_client() -> redis.Redis:
     return _process_client(_clients, health_check_interval=30, retry_on_timeout=True)
 
 
+#: the finishing client's longest wait between two tries to reach Redis
+FINISHING_BACKOFF_CAP_S = 4.0
+
+
 def finishing_client() -> redis.Redis:
     """A client of this process for what a finished solve writes (its result and outcome),
-    which retries a lost connection for ~30 s: a solve that ended during a Redis restart
-    had been thrown away (the reaper ran the whole job again, a delivery used up)."""
+    which retries a lost connection for at least ``outage_wait_s``: a solve that ended during
+    a Redis restart had been thrown away (the reaper ran the whole job again, a delivery used
+    up), after ~30 s of retries. The worker has nothing else to do meanwhile: its broker is
+    out of reach too, or its next job's record."""
     from redis.backoff import ExponentialBackoff
     from redis.retry import Retry
 
+    tries = math.ceil(common_settings().outage_wait_s / FINISHING_BACKOFF_CAP_S) + 4
     return _process_client(
         _finishing,
-        retry=Retry(ExponentialBackoff(cap=4.0, base=0.25), 10),
+        retry=Retry(ExponentialBackoff(cap=FINISHING_BACKOFF_CAP_S, base=0.25), tries),
         retry_on_error=[redis.ConnectionError, redis.TimeoutError],
     )
 
@@ -136,7 +144,7 @@ class Reporter:
         except Exception:  # progress must never break a solve
             self.errors += 1
             if self.errors <= 3:
-                log.exception("job %s: progress callback failed", self.job_id)
+                _progress_failed(self.job_id, "progress callback failed")
             return self.cancelled or self.timed_out
 
     def flush(self) -> None:
@@ -147,7 +155,7 @@ class Reporter:
         try:
             self._write(*self._emit(*self.unsent))
         except Exception:  # as in the callback: progress never decides a job's outcome
-            log.exception("job %s: sending the last iteration failed", self.job_id)
+            _progress_failed(self.job_id, "sending the last iteration failed")
         self.unsent = None
 
     def _emit(self, info: Any, t: float) -> tuple[str, list[str]]:
@@ -199,6 +207,16 @@ class Reporter:
         if time.time() > self.deadline:
             self.timed_out = True
         return self.cancelled or self.timed_out
+
+
+def _progress_failed(job_id: str, what: str) -> None:
+    """Log the progress write that just failed: one line when Redis is out of reach (an
+    outage, whose tracebacks had filled the worker's log), else its traceback."""
+    exc = sys.exc_info()[1]
+    if isinstance(exc, redis.ConnectionError | redis.TimeoutError):
+        log.warning("job %s: %s: Redis out of reach (%s)", job_id, what, exc)
+    else:
+        log.exception("job %s: %s", job_id, what)
 
 
 class Heartbeat(threading.Thread):
@@ -302,7 +320,7 @@ def run_job(job_id: str, worker_name: str, settings: CommonSettings | None = Non
         wait_for_work_ahead()
     except SoftTimeLimitExceeded as exc:  # Celery's backstop struck during a long leftover
         raise NotStarted("the worker was still finishing an earlier job's compile") from exc
-    gave_up = f"gave up after {s.max_deliveries} deliveries: the worker process died each time"
+    gave_up = f"gave up after {s.max_deliveries} deliveries: {jobs.GAVE_UP_WHY}"
     try:
         if _held_by_a_sibling(r, job_id, worker_name, s):
             log.info(
@@ -362,6 +380,8 @@ def run_job(job_id: str, worker_name: str, settings: CommonSettings | None = Non
         )
         result = solve_scenario(solved, on_iteration=reporter)
         result.scenario.solver.max_wall_time_s = wall
+        rep = result.report
+        log.info("job %s: solve ended: %s, %d iterations", job_id, rep.status, rep.iterations)
         if SOFT_LIMIT.is_set() and result.report.status == "NonIpopt_Exception_Thrown":
             reporter.timed_out = True  # the limit, raised in IPOPT's call: not its failure
         if reporter.timed_out and result.report.status in TIME_LIMIT_STATUSES:
@@ -713,9 +733,24 @@ def sweep_results(settings: CommonSettings, now: float | None = None) -> int:
 
 
 def _reaper_loop(stop: threading.Event) -> None:
+    """Reap every ``reaper_interval_s``; after this process lost Redis, only once Redis has
+    been back for ``stale_after_s``: every running job's heartbeat went stale with the
+    outage, and the first pass back had re-queued the jobs of live workers that were storing
+    a result (the result thrown away, the job solved again)."""
     s = common_settings()
     last_sweep = -math.inf
+    lost, back_at = False, -math.inf
     while not stop.wait(s.reaper_interval_s):
+        try:
+            redis_client().ping()
+        except (redis.ConnectionError, redis.TimeoutError):
+            lost = True
+            continue
+        if lost:
+            lost, back_at = False, time.monotonic()
+            log.info("job store back: jobs go stale again in %g s, not before", s.stale_after_s)
+        if time.monotonic() - back_at < s.stale_after_s:
+            continue  # the live workers' heartbeats beat again first
         try:
             reap_once(s)
             if time.monotonic() - last_sweep >= 60.0:

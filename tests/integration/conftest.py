@@ -55,8 +55,10 @@ class Stack:
     def _spawn(self, name: str, argv: list[str], env: dict[str, str] | None = None):
         return spawn_logged(name, argv, env or self.env, self.logs, cwd=ROOT)
 
-    def start_redis(self) -> None:
-        argv = redis_argv("redis-server", self.redis_port, self.tmp, persist=False)
+    def start_redis(self, persist: bool = False) -> None:
+        """Redis on the stack's port; ``persist``: with an append-only file in the stack's
+        folder, so that a restart keeps the jobs."""
+        argv = redis_argv("redis-server", self.redis_port, self.tmp, persist=persist)
         self.redis_proc = self._spawn("redis", argv)
         _wait(lambda: self.redis().ping(), 10, "redis", self.redis_proc)
 

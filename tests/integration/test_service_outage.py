@@ -202,6 +202,41 @@ def _a_job_solving(api, worker, **extra: float) -> str:  # noqa: ANN001 - httpx 
     return job
 
 
+def test_a_solve_that_ends_while_redis_is_down_keeps_its_result(tmp_path: Path):
+    """Redis down from mid-solve until well past the solve's end and the stale time (4 s
+    here): the finished solve waits for Redis (finishing_client), and the reaper, Redis back,
+    waits for the live worker's heartbeat before it re-queues anything. The first pass back
+    had re-queued the job and its result was thrown away (solved again, delivery 2; three
+    such outages failed it as "the worker process died each time")."""
+    s = Stack(tmp_path)
+    # the reaper looks 15 times a heartbeat: back, it sees the outage's stale heartbeat first
+    s.env.update(ECPLAN_HEARTBEAT_S="3", ECPLAN_REAPER_INTERVAL_S="0.2")
+    try:
+        s.start_redis(persist=True)
+        s.start_api(s.api_port)
+        worker = s.start_worker("w1")
+        s.wait_worker("w1")
+        with s.client() as api:
+            job = _a_job_solving(api, worker)
+            s.stop_redis()
+            log = s.logs / "w1.log"
+            wait_until(
+                lambda: f"job {job}: solve ended" in log.read_text(),
+                120,
+                "the solve's end, Redis down",
+                [worker],
+            )
+            time.sleep(8)  # past the stale time
+            s.start_redis(persist=True)
+            rec = wait_state(api, job, ("succeeded",), 60)
+        assert rec["deliveries"] == 1, rec
+        text = log.read_text()
+        assert "heartbeat stale, re-queued" not in text and "Traceback" not in text, text[-3000:]
+        assert "Redis out of reach" in text  # one line of each failed progress write
+    finally:
+        s.close()
+
+
 def test_a_sigterm_to_the_solving_pool_process_gives_the_job_back(tmp_path: Path):
     """systemd, `tini -g` and killpg stop a worker's whole process group with SIGTERM: in
     the pool process it raised inside IPOPT, and the job ended failed for good
