@@ -37,6 +37,21 @@ def test_plan_prints_its_report_with_units(tmp_path):
     p = run("plan", "disk_push_small", "-o", str(tmp_path / "r.json"))
     assert p.returncode == 0, p.stderr
     assert "wall time [s]" in p.stderr and "function evaluations [s]" in p.stderr  # not tags
+    assert "valid: IPOPT converged and every check passed" in p.stderr
+
+
+def test_the_report_s_first_row_is_the_plan_s_verdict_not_ipopt_s(tmp_path, capsys):
+    """A plan whose checks fail had been headed "success True" (IPOPT's convergence)."""
+    from worker.cli import _print_report
+    from worker.planning.result import PlanResult
+
+    out = tmp_path / "r.json"
+    assert run("plan", "disk_push_small", "-o", str(out), "-q").returncode == 0
+    res = PlanResult.model_validate_json(out.read_text())
+    res.checks.passed = res.checks.items[1].passed = False  # as a failed check leaves them
+    _print_report(res)
+    first = capsys.readouterr().err.split("IPOPT converged │")[0]
+    assert "IPOPT converged, but independent checks failed: " in first.replace("│", "")
 
 
 def test_plan_not_converged_exits_3_and_still_writes(tmp_path):

@@ -84,8 +84,11 @@ def schema() -> None:
 def _print_report(result) -> None:  # noqa: ANN001 - PlanResult, imported lazily
     r = result.report
     t = Table(title=f"solve report: {result.scenario.name}", show_header=False)
+    # the plan's verdict first: the row had read "success True" above failed checks, and
+    # report.success is IPOPT's convergence alone
     for k, v in [
-        ("success", r.success),
+        ("plan", result.problem() or "valid: IPOPT converged and every check passed"),
+        ("IPOPT converged", r.success),
         ("status", r.status),
         ("message", r.message),
         ("iterations", r.iterations),
