@@ -186,6 +186,26 @@ def test_overrides_index_lists_and_name_a_missing_element():
         merge_overrides(BASE, {"horizon.N.x": 1})
 
 
+def test_a_type_set_alone_replaces_its_object_keeping_its_name():
+    """'contact_model.type' had merged into the penalty model's fields (seven "Extra inputs
+    are not permitted"); another type given alone replaces its object, as a whole object of
+    that type does, keeping only its name. The same type, or the default one where none is
+    given, merges as any field does."""
+    base = copy.deepcopy(BASE)
+    base["contact_model"] = {"type": "penalty", "f_N0": 5.0}
+    merged = merge_overrides(base, {"contact_model.type": "time_stepping"})
+    assert merged["contact_model"] == {"type": "time_stepping"}
+    assert merge_overrides(base, {"contact_model.type": "penalty"})["contact_model"]["f_N0"] == 5
+    base["contact_model"] = {"f_N0": 5.0}  # the union's default member, unnamed
+    assert merge_overrides(base, {"contact_model.type": "penalty"})["contact_model"]["f_N0"] == 5
+    merged = merge_overrides(base, {"objects.0.type": "capsule", "objects.0.length": 0.1})
+    assert merged["objects"][0] == {
+        "type": "capsule",
+        "name": BASE["objects"][0]["name"],
+        "length": 0.1,
+    }
+
+
 def test_default_contacts_are_every_finger_object_and_object_edge_pair():
     sc = load_scenario("disk_two_fingers")
     assert sc.contact_names() == ["H0-O", "H1-O", "O-e0", "O-e1"]

@@ -2503,7 +2503,8 @@ def _is_unicode(text: str) -> bool:
 def merge_overrides(base: dict[str, Any], overrides: dict[str, Any]) -> dict[str, Any]:
     """Deep-merge ``overrides`` into a copy of ``base``: objects merge, except an empty
     one or one of another ``kind`` or ``type`` (``_replaces``), and everything else
-    replaces.
+    replaces; a ``kind`` or ``type`` of another value given alone replaces its object too,
+    keeping only its ``name``.
 
     Keys may be dotted paths (``"horizon.N": 40``); a number indexes a list
     (``"manipulators.0.environment_clearance": 0.01``)."""
@@ -2542,6 +2543,13 @@ def merge_overrides(base: dict[str, Any], overrides: dict[str, Any]) -> dict[str
                 raise ScenarioError([{"path": key, "message": msg}])
             target = target.setdefault(k, {}) if isinstance(target, dict) else target[k]
         k = _child_key(target, last, key)
+        if isinstance(target, dict) and k in ("kind", "type") and _replaces(target, {k: value}):
+            # another type set on its own replaces its object as a whole object of that type
+            # would (its name kept): "contact_model.type" had kept the penalty model's fields,
+            # seven "Extra inputs are not permitted"
+            kept = {n: target[n] for n in ("name",) if n in target}
+            target.clear()
+            target.update(kept)
         old = target.get(k) if isinstance(target, dict) else target[k]
         target[k] = (
             merge_overrides(old, value)
