@@ -40,7 +40,10 @@ def _set(path, value):
     [
         (_set("horizon.N", 1), "horizon.N must be in [2, 2000]"),
         (_set("horizon.N", 5000), "horizon.N must be in [2, 2000]"),
-        (_set("manipulators.1.workspace", {"x": [0.7, 0.2]}), "manipulators[1].workspace is empty"),
+        (
+            _set("manipulators.1.workspace", {"x": [0.7, 0.2]}),
+            "manipulators[1].workspace.x (0.7, 0.2) is empty: its lower",
+        ),
         (
             _set(
                 "contacts",
@@ -971,7 +974,9 @@ def test_a_misspelt_field_is_told_the_field_it_is_close_to():
         d["cost"][0]["weigth"] = 1.0
         d["task"]["terminal"]["zero_velocty"] = True
         d["horizonn"] = 1
+        d["horizon"]["NN"] = 40  # a short name's slip (difflib's ratio 0.67)
         d["manipulators"][0]["workspace"]["qq"] = 1  # nothing close: no hint
+        d["manipulators"][0]["workspace"]["z"] = 1  # one letter from both x and y: no hint
         d["objects[x]"] = 1  # a path, not a misspelt name: no hint ('objects' had been one)
 
     assert sorted(_errors(mutate)) == sorted(
@@ -982,7 +987,9 @@ def test_a_misspelt_field_is_told_the_field_it_is_close_to():
             "task.terminal.zero_velocty Extra inputs are not permitted "
             "(did you mean 'zero_velocity'?)",
             "horizonn Extra inputs are not permitted (did you mean 'horizon'?)",
+            "horizon.NN Extra inputs are not permitted (did you mean 'N'?)",
             "manipulators[0].workspace.qq Extra inputs are not permitted",
+            "manipulators[0].workspace.z Extra inputs are not permitted",
             "objects[x] Extra inputs are not permitted",
         ]
     )

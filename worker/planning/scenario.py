@@ -408,13 +408,13 @@ class Box(Model):
                 f"({lo}, {hi}) holds no number: a lower bound below +Infinity and an upper "
                 "bound above -Infinity"
             )
+        if lo > hi:  # at the axis's own path: "workspace is empty" had not said which
+            raise PydanticCustomError(
+                "empty_box",
+                "({lo}, {hi}) is empty: its lower bound is above its upper bound",
+                {"lo": lo, "hi": hi},
+            )
         return v
-
-    @model_validator(mode="after")
-    def _not_empty(self) -> Box:
-        if self.x[0] > self.x[1] or self.y[0] > self.y[1]:
-            raise PydanticCustomError("empty_box", "is empty (lower bound above upper bound)")
-        return self
 
     def contains(self, x: float, y: float, tol: float = 1e-9) -> bool:
         return self.x[0] - tol <= x <= self.x[1] + tol and self.y[0] - tol <= y <= self.y[1] + tol
@@ -470,7 +470,9 @@ class CapsuleObject(Model):
     pose: Pose = Field(default_factory=Pose)
     velocity: Twist = Field(default_factory=Twist)
     rest_on: list[str] = Field(
-        default_factory=list, description="As for disks (penalty model only)."
+        default_factory=list,
+        description="As for disks, under the penalty model only, which plans disks only: "
+        "for a capsule it is refused (under time stepping, give pose.y on the edge).",
     )
 
     @property
@@ -2364,7 +2366,22 @@ def field_hint(loc: tuple[Any, ...], root: type[BaseModel] | None = None) -> str
         return ""
     names = [n for name, f in t.model_fields.items() for n in (name, f.alias) if n]
     close = difflib.get_close_matches(loc[-1], names, n=1, cutoff=0.7)
+    if not close:  # a short name's slip: "NN" for "N" is far by difflib's ratio (0.67)
+        near = [n for n in names if _one_edit_apart(loc[-1].lower(), n.lower())]
+        close = near if len(near) == 1 else []
     return f" (did you mean '{close[0]}'?)" if close else ""
+
+
+def _one_edit_apart(a: str, b: str) -> bool:
+    """Whether one letter inserted, deleted or replaced makes ``a`` of ``b`` (or case alone)."""
+    if a == b:
+        return True
+    if abs(len(a) - len(b)) > 1:
+        return False
+    if len(a) == len(b):
+        return sum(x != y for x, y in zip(a, b, strict=True)) == 1
+    short, long_ = sorted((a, b), key=len)
+    return any(long_[:i] + long_[i + 1 :] == short for i in range(len(long_)))
 
 
 def format_errors(
