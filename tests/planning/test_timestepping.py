@@ -864,6 +864,45 @@ def test_a_frictionless_pair_keeps_no_friction_variables_and_solves_every_stage(
     assert np.all(tr.layout.split(tr.ubx)[1][tr.sl["lam_Tp"]] > 0)
 
 
+def test_a_frictionless_finger_pushes_a_disk_over_a_frictionless_floor_and_brakes_it():
+    """Every pair μ = 0, a disk pushed 5 cm and stopped: the finger goes round to brake it.
+    A frictionless finger pair had its friction variables fixed as an edge's are, and this
+    ended Infeasible_Problem_Detected at the first stage (μ = 1e-9 solved); it keeps the
+    general rows, the floor's are fixed."""
+    data = {
+        "name": "frictionless_push",
+        "environment": {"segments": [{"name": "floor", "a": [-0.4, 0.0], "b": [0.4, 0.0]}]},
+        "objects": [{"name": "O", "radius": 0.05, "mass": 0.2, "pose": {"x": 0.0, "y": 0.05}}],
+        "manipulators": [
+            {
+                "name": "H0",
+                "position": [-0.1, 0.05],
+                "workspace": {"x": [-0.3, 0.3], "y": [0.0, 0.3]},
+                "max_velocity": 1.0,
+                "max_acceleration": 5.0,
+            }
+        ],
+        "contacts": {"default_mu": 0.0},
+        "contact_model": {"type": "time_stepping"},
+        "horizon": {"T": 2.0, "N": 40},
+        "task": {"object": "O", "terminal": {"x": 0.05, "zero_velocity": True}},
+        "cost": [
+            {"kind": "contact_force", "name": "cf", "weight": 0.01},
+            {"kind": "acceleration", "name": "acc", "weight": 0.001},
+        ],
+        "solver": {"tol": 1e-6, "max_iter": 1000},
+    }
+    sc = parse_scenario(data)
+    tr = TimeSteppingTranscription(System.of(sc))
+    assert tr.frictionless[:, 0].tolist() == [False, True]  # H0-O general, O-floor fixed
+    r = solve_scenario(sc)
+    assert r.report.success and r.checks.passed, r.problem()
+    finger = next(c for c in r.trajectory.contacts if c.kind == "finger")
+    assert max(finger.normal) > 0 and max(np.abs(finger.tangential)) < 1e-6  # no friction
+    q = np.asarray(r.body("O").q)
+    assert q[-1, 0] == pytest.approx(0.05, abs=1e-3) and abs(q[-1, 2]) < 1e-6  # not turned
+
+
 def test_a_failed_first_warm_stage_is_not_run_again_from_the_same_point():
     """An upright capsule launched sideways (its sigma = 1e-3 stage fails, also patiently):
     the restart from the first stage's point repeated the patient run just failed, to the

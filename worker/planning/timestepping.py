@@ -138,8 +138,14 @@ class TimeSteppingTranscription(TranscriptionBase):
         self.h = self.sc.horizon.h
         self.nc = s.nc
         self.layout = Layout(nx=s.nx, nc=self.nc, N=self.N)
-        # (nc, 1): the frictionless pairs (μ = 0), whose γ and λ_T± are fixed at 0 by bounds
-        self.frictionless = np.array([cb.mu == 0.0 for cb in s.contacts], dtype=bool)[:, None]
+        # (nc, 1): the frictionless environment pairs (μ = 0), whose γ and λ_T± are fixed at
+        # 0 by bounds. A frictionless finger pair keeps the general rows and bounds: fixed,
+        # a finger pushing a disk over a frictionless floor had ended infeasible (the
+        # general form: 281 iterations), and over a floor of μ = 0.5 its plan had failed
+        # the checks (666 iterations; 240, passing, in the general form)
+        self.frictionless = np.array(
+            [cb.mu == 0.0 and cb.kind == "environment" for cb in s.contacts], dtype=bool
+        )[:, None]
         L, h = s.scaling.length, self.h
         self.impulse = s.scaling.force * h  # Λ = m g h
         q_scale = []
@@ -370,7 +376,7 @@ class TimeSteppingTranscription(TranscriptionBase):
             slip_rows_p.append((sP[i] - (D + gam[i])) / vel)  # (9b), t_1 = +t
             slip_rows_m.append((sM[i] - (-D + gam[i])) / vel)  # (9b), t_2 = −t
             form = self.cm.friction_cone
-            if form == "polyhedral" and cb.mu == 0.0:
+            if form == "polyhedral" and self.frictionless[i, 0]:
                 # frictionless: s_F = 0 as the one row (λ_T± are fixed at 0 by bounds; the
                 # three rows would pin s_F between two inequalities, with no interior); the
                 # other two are free rows (row_bounds)
@@ -443,10 +449,9 @@ class TimeSteppingTranscription(TranscriptionBase):
         out = [(n, np.zeros(k), np.zeros(k)) for n, k in eq]
         if self.cm.friction_cone == "polyhedral":
             lo, hi = np.zeros(3 * nc), np.full(3 * nc, inf)
-            for i, cb in enumerate(s.contacts):
-                if cb.mu == 0.0:  # frictionless (stage rows): s_F = 0, then two free rows
-                    hi[3 * i] = 0.0
-                    lo[3 * i + 1 : 3 * i + 3] = -inf
+            for i in np.flatnonzero(self.frictionless):  # (stage rows): s_F = 0, two free
+                hi[3 * i] = 0.0
+                lo[3 * i + 1 : 3 * i + 3] = -inf
             out.append(("cone", lo, hi))
         else:
             out.append(("cone", np.zeros(nc), np.zeros(nc)))
@@ -637,12 +642,11 @@ class TimeSteppingTranscription(TranscriptionBase):
         # bounded it below by |ġ_T|, leaving it anywhere above (a capsule at rest reported
         # 0.25 m/s); it is fixed at 0 and s_T± = ±ġ_T keep no bound (the result reports
         # γ = |ġ_T|, the least (9b) admits, as for a screened contact)
-        for i, cb in enumerate(s.contacts):
-            if cb.mu == 0.0:
-                chi[sl["lam_Tp"].start + i] = chi[sl["lam_Tm"].start + i] = 0.0
-                chi[sl["gamma"].start + i] = 0.0
-                clo[sl["s_F"].start + i] = -np.inf
-                clo[sl["s_Tp"].start + i] = clo[sl["s_Tm"].start + i] = -np.inf
+        for i in np.flatnonzero(self.frictionless):  # environment pairs: see __post_init__
+            chi[sl["lam_Tp"].start + i] = chi[sl["lam_Tm"].start + i] = 0.0
+            chi[sl["gamma"].start + i] = 0.0
+            clo[sl["s_F"].start + i] = -np.inf
+            clo[sl["s_Tp"].start + i] = clo[sl["s_Tm"].start + i] = -np.inf
         Clo, Chi = np.tile(clo[:, None], (1, N)), np.tile(chi[:, None], (1, N))
         for i, k in self.pinned_gaps(Xlo, Xhi):
             Clo[sl["s_N"].start + i, k - 1] = -np.inf
@@ -1034,7 +1038,7 @@ class TimeSteppingTranscription(TranscriptionBase):
             if i < self.nc:
                 lp, lm = C[sl["lam_Tp"].start + i], C[sl["lam_Tm"].start + i]
                 lam_N, gamma = C[sl["lam_N"].start + i], C[sl["gamma"].start + i]
-                if cb.mu == 0.0:  # γ fixed at 0 (bounds): the least (9b) admits instead
+                if self.frictionless[i, 0]:  # γ fixed at 0 (bounds): the least (9b) admits
                     gamma = np.abs(d[1])
             else:  # screened: no impulse, and γ = |ġ_T|, the least (9b) admits
                 lp, lm, lam_N, gamma = zero, zero, zero, np.abs(d[1])
