@@ -9,6 +9,10 @@ from pydantic import Field, field_validator
 from worker.planning.scenario import N_MAX
 from worker.settings import CommonSettings
 
+#: the largest ``limit`` a listing's query takes (a larger one is a 422); ECPLAN_PAGE_SIZE_MAX
+#: above it had been accepted and meant nothing
+PAGE_LIMIT_MAX = 1000
+
 
 class ApiSettings(CommonSettings):
     api_keys: str = Field(
@@ -21,7 +25,9 @@ class ApiSettings(CommonSettings):
         200_000, ge=100, description="Largest estimated number of NLP variables accepted."
     )
     idempotency_ttl_s: int = Field(24 * 3600, gt=0)
-    page_size_max: int = Field(100, ge=1)
+    page_size_max: int = Field(
+        100, ge=1, le=PAGE_LIMIT_MAX, description="The largest limit of a listing's page."
+    )
     sse_block_ms: int = Field(5000, ge=100, description="Redis XREAD block per SSE poll.")
     sse_send_timeout_s: float = Field(
         120.0,

@@ -17,7 +17,7 @@ from fastapi.sse import EventSourceResponse, ServerSentEvent
 from pydantic import ValidationError
 from redis.exceptions import RedisError
 
-from service.config import ApiSettings
+from service.config import PAGE_LIMIT_MAX, ApiSettings
 from service.csvout import result_csv
 from service.deps import BrokerDep, CeleryDep, JobDep, OwnerDep, SettingsDep, StoreDep
 from service.errors import NoMoreEvents, ServiceUnavailable, invalid
@@ -241,7 +241,7 @@ async def list_plans(
     store: StoreDep,
     owner: OwnerDep,
     settings: SettingsDep,
-    limit: Annotated[int, Query(ge=1, le=1000)] = 20,
+    limit: Annotated[int, Query(ge=1, le=PAGE_LIMIT_MAX)] = 20,
     offset: Annotated[int, Query(ge=0, le=10_000_000)] = 0,
     state: Annotated[
         list[State] | None,

@@ -294,6 +294,8 @@ def test_invalid_configuration_is_refused_naming_each_variable(tmp_path, monkeyp
             "(kombu names a Redis socket redis+socket:///path)",
         ),
         ({"ECPLAN_MAX_BODY_BYTES": "1"}, "ECPLAN_MAX_BODY_BYTES: Input should be greater than or"),
+        # above the listing's largest limit it had been taken, and meant nothing
+        ({"ECPLAN_PAGE_SIZE_MAX": "5000"}, "ECPLAN_PAGE_SIZE_MAX: Input should be less than or"),
         # "${K1},${K2}" with both unset had turned authentication off, silently
         ({"ECPLAN_API_KEYS": " , "}, "ECPLAN_API_KEYS: Value error, holds separators and blanks"),
         (
@@ -307,7 +309,7 @@ def test_invalid_configuration_is_refused_naming_each_variable(tmp_path, monkeyp
     ]
     for env, why in cases:
         for cmd in (["api"], ["worker"], ["serve", "--data-dir", str(tmp_path / "d")]):
-            if ("MAX_BODY" in why or "API_KEYS" in why) and cmd == ["worker"]:
+            if ("MAX_BODY" in why or "API_KEYS" in why or "PAGE_SIZE" in why) and cmd == ["worker"]:
                 continue  # an API setting: the worker does not read it
             r = CliRunner().invoke(app, cmd, env=env)
             assert r.exit_code == 2 and why in r.output, (cmd, env, r.output)
