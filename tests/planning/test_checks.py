@@ -111,6 +111,25 @@ def test_a_finger_in_an_object_it_has_no_contact_with_fails_the_time_stepping_ch
     assert not r.checks.passed
 
 
+def test_a_capsule_through_a_corner_is_told_the_corner_contacts_its_pairs_left_out(slide):
+    """Explicit contacts.pairs drop the default pairs of a capsule's side with the edges' end
+    points: a capsule that sank into a shelf's corner was told only "penetration at
+    O-shelf", not that listing the pairs had left those contacts out."""
+    assert slide.scenario.left_out_corners() == ["O-floor.a", "O-floor.b"]
+    assert load_scenario("capsule_slide_small", {"contacts.pairs": None}).left_out_corners() == []
+    assert slide.problem() is None  # passing: nothing to say
+    failed = slide.model_copy(deep=True)
+    failed.checks.passed = _items(failed.checks)["penetration"].passed = False
+    assert failed.problem().endswith(
+        "; contacts.pairs leaves out O-floor.a, O-floor.b, which the default contacts add (a "
+        "capsule's side against an edge's end point: its end caps alone can pass through a "
+        "corner)"
+    )
+    other = slide.model_copy(deep=True)  # another check: no word of corners
+    other.checks.passed = _items(other.checks)["terminal_error"].passed = False
+    assert "contacts.pairs" not in other.problem()
+
+
 def test_a_start_faster_than_the_scenario_says_fails_initial_state(push, slide):
     for r, name in ((push, "O"), (slide, "O")):
         sc = r.scenario.model_copy(deep=True)

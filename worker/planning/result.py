@@ -453,7 +453,15 @@ class PlanResult(Model):
                 f"{c.name} {c.value:.3g} > {c.tolerance:.3g}" + (f" ({c.where})" if c.where else "")
                 for c in failed
             )
-            return f"IPOPT converged, but independent checks failed: {named or 'see checks'}"
+            why = f"IPOPT converged, but independent checks failed: {named or 'see checks'}"
+            corners = self.scenario.left_out_corners()
+            if corners and any(c.name.startswith("penetration") for c in failed):
+                why += (
+                    f"; contacts.pairs leaves out {', '.join(corners)}, which the default "
+                    "contacts add (a capsule's side against an edge's end point: its end caps "
+                    "alone can pass through a corner)"
+                )
+            return why
         return None
 
     def body(self, name: str) -> BodyTrajectory:

@@ -1371,6 +1371,21 @@ class Scenario(Model):
         ]
         return out
 
+    def left_out_corners(self) -> list[str]:
+        """The pairs of a capsule's flat side with an edge's corner or free end that the
+        default contacts have and an explicit ``contacts.pairs`` leaves out (``O-shelf.a``):
+        without them the capsule's end caps alone can pass through that corner."""
+        if self.contacts.pairs is None:
+            return []
+        given = {(p.a, p.b) for p in self.contact_pairs()}
+        caps = {o.name for o in self.objects if o.type == "capsule"}
+        return [
+            f"{o}-{v}"
+            for o in sorted(caps)
+            for v in self.environment.corner_points()
+            if (o, v) not in given
+        ]
+
     def contact_points(self) -> list[ContactPoint]:
         """The contact points, as a plan's trajectory reports them. A capsule on an edge is
         two contacts, one per end cap: ``O.0-P2P3`` and ``O.1-P2P3`` (feature 0 and 1); every
