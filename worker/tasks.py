@@ -384,7 +384,10 @@ def run_job(job_id: str, worker_name: str, settings: CommonSettings | None = Non
         log.info("job %s: solve ended: %s, %d iterations", job_id, rep.status, rep.iterations)
         if SOFT_LIMIT.is_set() and result.report.status == "NonIpopt_Exception_Thrown":
             reporter.timed_out = True  # the limit, raised in IPOPT's call: not its failure
-        if reporter.timed_out and result.report.status in TIME_LIMIT_STATUSES:
+        if reporter.cancelled and result.report.status == "User_Requested_Stop":
+            # said of the cancel, as of the time limit below (a user's stop, unexplained)
+            result.report.message = "cancelled on request (IPOPT's status: User_Requested_Stop)"
+        elif reporter.timed_out and result.report.status in TIME_LIMIT_STATUSES:
             # the result file says why the solve stopped, as the job record does (it had read
             # as a user's stop: someone with only the file took it for a cancel)
             result.report.message = (

@@ -210,6 +210,8 @@ def test_cancel_queued_and_running(api, sse, stack):
     final = sse(api, f"/v1/plans/{long_id}/events")[-1]
     assert final[1] == "final" and final[2]["state"] == "cancelled"
     assert final[2]["report"]["status"] == "User_Requested_Stop"
+    # said of the cancel (it had read as IPOPT's own "User_Requested_Stop", unexplained)
+    assert final[2]["report"]["message"].startswith("cancelled on request")
     assert api.delete(f"/v1/plans/{long_id}").status_code == 200  # idempotent
 
     # the worker takes the next job; the cancelled queued job never started
