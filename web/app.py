@@ -447,6 +447,7 @@ class Session:
         self.cancel_md.content = f"job `{plan_id}`: {what}"
 
     def _follow(self, plan_id: str, stop: threading.Event) -> None:
+        curve = self.curve  # this job's (watch made it): a job shown later has its own
         api = self.app.api
         assert api is not None
         try:
@@ -466,7 +467,7 @@ class Session:
                 if stop.is_set() or self.closed.is_set():
                     return
                 data = ev.data if isinstance(ev.data, dict) else {}
-                self.curve.take(ev.event, data)
+                curve.take(ev.event, data)
                 if ev.event == "state":
                     state = str(data.get("state", state))
                 elif ev.event == "iteration":

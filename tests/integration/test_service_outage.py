@@ -203,14 +203,16 @@ def _a_job_solving(api, worker, **extra: float) -> str:  # noqa: ANN001 - httpx 
 
 
 def test_a_solve_that_ends_while_redis_is_down_keeps_its_result(tmp_path: Path):
-    """Redis down from mid-solve until well past the solve's end and the stale time (4 s
+    """Redis down from mid-solve until well past the solve's end and the stale time (10 s
     here): the finished solve waits for Redis (finishing_client), and the reaper, Redis back,
     waits for the live worker's heartbeat before it re-queues anything. The first pass back
     had re-queued the job and its result was thrown away (solved again, delivery 2; three
     such outages failed it as "the worker process died each time")."""
     s = Stack(tmp_path)
-    # the reaper looks 15 times a heartbeat: back, it sees the outage's stale heartbeat first
-    s.env.update(ECPLAN_HEARTBEAT_S="3", ECPLAN_REAPER_INTERVAL_S="0.2")
+    # the reaper looks 5 times a heartbeat: back, it sees the outage's stale heartbeat first.
+    # The stale time well above the heartbeat (3 s against 4 s had left 1 s for a loaded
+    # machine's late beat) and above the finishing client's 4 s between tries
+    s.env.update(ECPLAN_HEARTBEAT_S="1", ECPLAN_STALE_AFTER_S="10", ECPLAN_REAPER_INTERVAL_S="0.2")
     try:
         s.start_redis(persist=True)
         s.start_api(s.api_port)
@@ -226,7 +228,7 @@ def test_a_solve_that_ends_while_redis_is_down_keeps_its_result(tmp_path: Path):
                 "the solve's end, Redis down",
                 [worker],
             )
-            time.sleep(8)  # past the stale time
+            time.sleep(12)  # past the stale time
             s.start_redis(persist=True)
             rec = wait_state(api, job, ("succeeded",), 60)
         assert rec["deliveries"] == 1, rec

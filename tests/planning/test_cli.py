@@ -50,8 +50,13 @@ def test_the_report_s_first_row_is_the_plan_s_verdict_not_ipopt_s(tmp_path, caps
     res = PlanResult.model_validate_json(out.read_text())
     res.checks.passed = res.checks.items[1].passed = False  # as a failed check leaves them
     _print_report(res)
-    first = capsys.readouterr().err.split("IPOPT converged │")[0]
-    assert "IPOPT converged, but independent checks failed: " in first.replace("│", "")
+    rows = [line.split("│") for line in capsys.readouterr().err.splitlines()]
+    rows = [r for r in rows if len(r) == 4]  # the report's: │ key │ value │
+    keys = [r[1].strip() for r in rows if r[1].strip()]  # a wrapped value's rows: no key
+    assert keys[:2] == ["plan", "IPOPT converged"], keys  # the key column is padded
+    end = next(i for i, r in enumerate(rows) if r[1].strip() == "IPOPT converged")
+    verdict = " ".join(r[2].strip() for r in rows[:end])  # the plan row and its wrapped rows
+    assert "IPOPT converged, but independent checks failed: " in verdict, verdict
 
 
 def test_plan_not_converged_exits_3_and_still_writes(tmp_path):

@@ -1080,3 +1080,27 @@ def test_a_start_and_an_end_rest_that_cannot_hold_are_both_said():
     with pytest.raises(ScenarioError) as exc:
         settle(load_scenario("disk_push_small", over))
     assert [e["path"] for e in exc.value.errors] == ["objects[0].rest_on", "task.terminal.rest_on"]
+
+
+def test_a_tag_set_alone_replaces_only_a_union_member_object():
+    """(review) Relaxation.kind is a field of one model, not a union's tag: setting it had
+    cleared the relaxation's other fields; a list as a type had raised TypeError (HTTP 500);
+    a typo'd type on a model without one had cleared it (spurious "Field required")."""
+    import typing
+
+    from worker.planning import scenario as sm
+
+    tags = {"type": set(), "kind": set()}
+    for m in vars(sm).values():
+        if isinstance(m, type) and issubclass(m, sm.BaseModel) and m is not sm.Relaxation:
+            for tag in tags:
+                f = m.model_fields.get(tag) if hasattr(m, "model_fields") else None
+                if f is not None and typing.get_origin(f.annotation) is typing.Literal:
+                    tags[tag] |= set(typing.get_args(f.annotation))
+    assert {k: set(v) for k, v in sm.UNION_TAGS.items()} == tags
+    base = {"solver": {"relaxation": {"kind": "scholtes", "rho_end": 1e6}}, "horizon": {"N": 3}}
+    merged = merge_overrides(base, {"solver.relaxation.kind": "penalty"})
+    assert merged["solver"]["relaxation"] == {"kind": "penalty", "rho_end": 1e6}
+    assert merge_overrides(base, {"horizon.type": "x"})["horizon"] == {"N": 3, "type": "x"}
+    assert merge_overrides(base, {"horizon.type": ["x"]})["horizon"]["N"] == 3
+    assert merge_overrides(base, {"horizon": {"type": ["x"]}})["horizon"]["N"] == 3

@@ -899,6 +899,9 @@ def test_a_frictionless_finger_pushes_a_disk_over_a_frictionless_floor_and_brake
     assert r.report.success and r.checks.passed, r.problem()
     finger = next(c for c in r.trajectory.contacts if c.kind == "finger")
     assert max(finger.normal) > 0 and max(np.abs(finger.tangential)) < 1e-6  # no friction
+    # γ of a frictionless pair is reported as |ġ_T|, the least (9b) admits (review: the free
+    # variable had been reported, 0.19 m/s above it; 1.6 m/s in the metric form)
+    assert np.allclose(finger.gamma, np.abs(finger.sliding_velocity))
     q = np.asarray(r.body("O").q)
     assert q[-1, 0] == pytest.approx(0.05, abs=1e-3) and abs(q[-1, 2]) < 1e-6  # not turned
 

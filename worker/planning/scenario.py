@@ -2382,7 +2382,8 @@ def field_hint(loc: tuple[Any, ...], root: type[BaseModel] | None = None) -> str
     names = [n for name, f in t.model_fields.items() for n in (name, f.alias) if n]
     close = difflib.get_close_matches(loc[-1], names, n=1, cutoff=0.7)
     if not close:  # a short name's slip: "NN" for "N" is far by difflib's ratio (0.67)
-        near = [n for n in names if _one_edit_apart(loc[-1].lower(), n.lower())]
+        same = [n for n in names if n.lower() == loc[-1].lower()]  # "n" for "N": case alone
+        near = same or [n for n in names if _one_edit_apart(loc[-1].lower(), n.lower())]
         close = near if len(near) == 1 else []
     return f" (did you mean '{close[0]}'?)" if close else ""
 
@@ -2494,6 +2495,25 @@ def _child_key(target: Any, part: str, key: str) -> str | int:
 
 #: what an object without "type" is read as: each union's first member
 DEFAULT_TYPES = frozenset({"disk", "point_finger", "penalty"})
+#: the tags of the discriminated unions' members, by tag field: only these name another kind
+#: of object (Relaxation.kind is a plain field of one model: "penalty" there keeps the rest)
+UNION_TAGS = {
+    "type": frozenset(
+        {"disk", "capsule", "point_finger", "parallel_gripper", "penalty", "time_stepping"}
+    ),
+    "kind": frozenset(
+        {
+            "polynomial",
+            "waypoints",
+            "contact_force",
+            "contact_force_rate",
+            "friction_work",
+            "acceleration",
+            "tracking",
+            "normal_force_sum",
+        }
+    ),
+}
 
 
 def _replaces(old: Any, value: Any) -> bool:
@@ -2503,7 +2523,8 @@ def _replaces(old: Any, value: Any) -> bool:
     if not value:
         return True
     if "type" in value and "type" not in old:  # old is its union's default member
-        return value["type"] not in DEFAULT_TYPES
+        tag = value["type"]  # any JSON value: a list or an object is no type (and unhashable)
+        return isinstance(tag, str) and tag in UNION_TAGS["type"] and tag not in DEFAULT_TYPES
     return any(tag in value and tag in old and value[tag] != old[tag] for tag in ("kind", "type"))
 
 
@@ -2575,7 +2596,13 @@ def merge_overrides(base: dict[str, Any], overrides: dict[str, Any]) -> dict[str
                 raise ScenarioError([{"path": key, "message": msg}])
             target = target.setdefault(k, {}) if isinstance(target, dict) else target[k]
         k = _child_key(target, last, key)
-        if isinstance(target, dict) and k in ("kind", "type") and _replaces(target, {k: value}):
+        if (
+            isinstance(target, dict)
+            and k in UNION_TAGS
+            and isinstance(value, str)
+            and value in UNION_TAGS[k]  # a union's member: not a typo, nor Relaxation.kind
+            and _replaces(target, {k: value})
+        ):
             # another type set on its own replaces its object as a whole object of that type
             # would (its name kept): "contact_model.type" had kept the penalty model's fields,
             # seven "Extra inputs are not permitted"

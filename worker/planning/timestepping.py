@@ -290,7 +290,8 @@ class TimeSteppingTranscription(TranscriptionBase):
           s_T± >= 0 then forces ġ_T = 0 and s_T± = 0, and λ_T± stay free inside the cone;
         - sliding: s_N = 0, s_F = 0 (on the cone) and, per direction, the smaller of λ_T± and
           s_T± (never both s_T±: that would be sticking);
-        - a frictionless pair (μ = 0) touching: s_N = 0 only.
+        - a frictionless object–edge pair (μ = 0) touching: s_N = 0 only (a frictionless
+          finger pair keeps the general rows and is fixed as any pair).
         """
         _, C = self.layout.split(np.asarray(v, dtype=float).ravel())
         sl = self.sl
@@ -969,7 +970,7 @@ class TimeSteppingTranscription(TranscriptionBase):
     def _fill_lifted(
         self, Xs: np.ndarray, C: np.ndarray, eps: float, D: np.ndarray | None = None
     ) -> None:
-        """s_N = g_N, s_T± = ±ġ_T + γ with γ >= |ġ_T| (0 for a frictionless pair),
+        """s_N = g_N, s_T± = ±ġ_T + γ with γ >= |ġ_T| (0 for a frictionless edge pair),
         s_F = μ λ_N − |λ_T+ − λ_T−| >= 0 (by shrinking the friction impulse into the cone):
         the equalities of (9a)-(9c) at Xs (``D``: the contact diagnostics at Xs[:, 1:], when
         already evaluated)."""
@@ -1038,8 +1039,8 @@ class TimeSteppingTranscription(TranscriptionBase):
             if i < self.nc:
                 lp, lm = C[sl["lam_Tp"].start + i], C[sl["lam_Tm"].start + i]
                 lam_N, gamma = C[sl["lam_N"].start + i], C[sl["gamma"].start + i]
-                if self.frictionless[i, 0]:  # γ fixed at 0 (bounds): the least (9b) admits
-                    gamma = np.abs(d[1])
+                if cb.mu == 0.0:  # γ fixed at 0 (an edge's), or free above |ġ_T| with s_F
+                    gamma = np.abs(d[1])  # pinned at 0 (a finger's): the least (9b) admits
             else:  # screened: no impulse, and γ = |ġ_T|, the least (9b) admits
                 lp, lm, lam_N, gamma = zero, zero, zero, np.abs(d[1])
             contacts[cb.name] = ContactTrajectory(
