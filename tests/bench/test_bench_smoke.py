@@ -540,6 +540,9 @@ def test_ecplan_bench_kind_help_is_the_tools_own():
     assert r.exit_code == 0 and "--perturb" in r.output and "--baseline-runs" in r.output
     r = CliRunner().invoke(app, ["bench", "--help"])
     assert r.exit_code == 0 and "Benchmarks:" in r.output
+    # bare, a question too: it had run the whole paper benchmark (a helper's ~10 minutes)
+    r = CliRunner().invoke(app, ["bench"])
+    assert r.exit_code == 0 and "Benchmarks:" in r.output
 
 
 def test_an_unknown_linear_solver_is_refused_before_any_run(capsys):

@@ -210,6 +210,12 @@ def test_compile_fills_the_cache_and_needs_one(tmp_path):
     assert "N = 20:" in p.stdout and "N = 120:" in p.stdout
     assert "3 compiled libraries (3 new)" in p.stdout  # the fine grid's three functions
     assert len(list((tmp_path / "cache").glob("*.so"))) == 3
+    assert "nothing new to keep" not in p.stdout
+    # a small grid keeps nothing: said so ("0 new" alone had read as a failure)
+    p = subprocess.run(
+        [*ECPLAN, "compile", "disk_push_small"], capture_output=True, text=True, env=env
+    )
+    assert p.returncode == 0 and "disk_push_small: nothing new to keep" in p.stdout, p.stdout
     env["ECPLAN_COMPILE_CACHE"] = "off"
     p = subprocess.run(
         [*ECPLAN, "compile", "disk_push_small"], capture_output=True, text=True, env=env
@@ -489,6 +495,21 @@ def test_a_malformed_set_item_does_not_hide_the_scenarios_other_problems(tmp_pat
     assert p.returncode == 2
     assert "--set 'foo': expected key=value" in p.stderr
     assert "objects[0].name Input should be a valid string" in p.stderr
+
+
+def test_a_result_is_not_planned_again_over_itself_by_default(tmp_path):
+    """`ecplan plan results/disk_push_small.json --set ...` had written its plan over the
+    result it was planning from (the default output is results/NAME.json)."""
+    assert (
+        run("plan", "disk_push_small", "-q", "--set", "horizon.N=10", cwd=tmp_path).returncode == 0
+    )
+    first = tmp_path / "results" / "disk_push_small.json"
+    before = first.read_bytes()
+    p = run("plan", "results/disk_push_small.json", "-q", "--set", "horizon.N=12", cwd=tmp_path)
+    assert p.returncode == 2 and "give --output" in p.stderr, p.stderr
+    assert first.read_bytes() == before
+    again = run("plan", "results/disk_push_small.json", "-q", "-o", "r2.json", cwd=tmp_path)
+    assert again.returncode == 0 and (tmp_path / "r2.json").exists()
 
 
 def test_a_result_file_is_planned_again_from_its_scenario(tmp_path):

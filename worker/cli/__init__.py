@@ -3,6 +3,7 @@ are registered by ``worker.cli.service_cmds`` and ``worker.cli.viewer_cmds``."""
 
 from __future__ import annotations
 
+import contextlib
 import importlib
 import json
 import os
@@ -219,13 +220,20 @@ def write_atomically(out: Path, text: str) -> None:
 
 @app.command()
 def plan(
-    scenario: Annotated[str, typer.Argument(help="Bundled scenario name or path to a JSON file.")],
+    scenario: Annotated[
+        str,
+        typer.Argument(
+            help="Bundled scenario name, or path to a scenario JSON file or to a result file "
+            "(its scenario is planned again)."
+        ),
+    ],
     output: Annotated[
         Path | None,
         typer.Option(
             "--output",
             "-o",
-            help="Result JSON (default: results/NAME.json, NAME the scenario's name).",
+            help="Result JSON (default: results/NAME.json, NAME the scenario's name; not the "
+            "input result file itself).",
         ),
     ] = None,
     quiet: Annotated[
@@ -247,7 +255,16 @@ def plan(
 ) -> None:
     """Solve a scenario, print the report and checks, write the result JSON."""
     sc = load_or_exit(scenario, set_)
-    out = writable_or_exit(output or Path("results") / f"{sc.name}.json")
+    default = Path("results") / f"{sc.name}.json"
+    if output is None and default.exists() and Path(scenario).exists():
+        with contextlib.suppress(OSError):
+            if default.samefile(scenario):  # a plan's result planned again, e.g. with --set
+                console.print(
+                    f"[red]{escape(scenario)} is the default output (results/NAME.json) itself: "
+                    "give --output to plan it again (it would have been overwritten)[/red]"
+                )
+                raise typer.Exit(EXIT_INVALID)
+    out = writable_or_exit(output or default)
 
     from worker.planning.scenario import ScenarioError
 
@@ -336,12 +353,22 @@ def compile_into_cache(scenarios: list[Scenario]) -> None:
     from worker.planning.solve import precompile
 
     cache = require_compile_cache()
-    before = {f.name for f in cache.glob("*.so")} if cache.is_dir() else set()
+
+    def kept() -> set[str]:
+        return {f.name for f in cache.glob("*.so")} if cache.is_dir() else set()
+
+    before = seen = kept()
     for sc in scenarios:
         for grid in precompile(sc):
             screened = f", {len(grid['screened'])} contacts screened" if grid["screened"] else ""
             echo(f"{sc.name}: N = {grid['N']}{screened}: {grid['seconds']:.1f} s")
-    after = {f.name for f in cache.glob("*.so")} if cache.is_dir() else set()
+        if not kept() - seen:  # "0 new" alone had read as a failure
+            echo(
+                f"{sc.name}: nothing new to keep (cached already, or grids small enough to be "
+                "built quickly at each solve, which the cache does not keep)"
+            )
+        seen = kept()
+    after = kept()
     # by name: the cache's pruning of the least recently used must not read as "-5 new"
     echo(f"{cache}: {len(after)} compiled libraries ({len(after - before)} new)")
 

@@ -44,7 +44,9 @@ def register(app: typer.Typer) -> None:
         ctx: typer.Context,
         kind: Annotated[str | None, typer.Argument(help=" | ".join(KINDS))] = None,
     ) -> None:
-        if kind in (None, "--help", "-h") and (kind or "--help" in ctx.args):
+        if kind in (None, "--help", "-h") and (kind or not ctx.args or "--help" in ctx.args):
+            # a bare `ecplan bench` is a question, not the whole paper benchmark (every paper
+            # task, R = 3 and the baseline: the better part of an hour on 2 cores)
             typer.echo(ctx.get_help())
             raise typer.Exit(0)
         kind = kind or "paper"
