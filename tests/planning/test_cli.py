@@ -141,6 +141,11 @@ def test_check_of_a_file_that_is_not_a_result_exits_2_and_says_what_is_missing(t
     scenario.write_text(run("show", "disk_push_small").stdout)  # a scenario, not a result
     p = run("check", str(scenario))
     said = " ".join(p.stderr.split())  # as the console wrapped it
+    assert p.returncode == 2 and "is a scenario, not a result: plan it" in said, said
+    other = tmp_path / "other.json"
+    other.write_text('{"schema_version": 1, "trajectory": {}}')
+    p = run("check", str(other))
+    said = " ".join(p.stderr.split())
     assert p.returncode == 2 and "is not an ecplan result" in said
     assert "report Field required" in said and "Traceback" not in said
     p = run("check", str(tmp_path / "missing.json"))

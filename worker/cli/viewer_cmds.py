@@ -31,12 +31,32 @@ def load_result(path: Path):  # noqa: ANN202 - PlanResult, imported lazily
     try:
         return PlanResult.model_validate_json(text)
     except ValidationError as exc:
+        if _is_scenario(text):  # its every field had been listed as a result's problem
+            typer.echo(
+                f"{path} is a scenario, not a result: plan it (ecplan plan {path}), then use "
+                "the result file",
+                err=True,
+            )
+            raise typer.Exit(2) from None
         problems = [e["message"] for e in format_errors(exc, PlanResult)]
         more = f"\n  ... and {len(problems) - 20} more" if len(problems) > 20 else ""
         typer.echo(
             f"{path} is not an ecplan result:\n  " + "\n  ".join(problems[:20]) + more, err=True
         )
         raise typer.Exit(2) from None
+
+
+def _is_scenario(text: str) -> bool:
+    """Whether ``text`` is a valid scenario's JSON."""
+    from pydantic import ValidationError
+
+    from worker.planning.scenario import Scenario
+
+    try:
+        Scenario.model_validate_json(text)
+    except (ValidationError, ValueError):
+        return False
+    return True
 
 
 def port_free_or_exit(host: str, port: int) -> None:
