@@ -180,6 +180,8 @@ def render_figure(result: PlanResult, output: Path, frames: int = 5, dpi: int = 
         ax.grid(alpha=0.3)
         if panel.series:
             ax.legend(fontsize=7)
+        else:  # a scene without fingers (a capsule sliding alone): said, not blank axes
+            ax.text(0.5, 0.5, "none in this plan", ha="center", va="center", transform=ax.transAxes)
     r = result.report
     fig.suptitle(
         f"{result.scenario.name}: {'converged' if r.success else 'not converged'}, "

@@ -204,3 +204,19 @@ def test_viewer_refuses_an_api_that_is_not_a_url():
     ):
         r = CliRunner().invoke(cli, ["viewer", "--api", bad])
         assert r.exit_code == 2 and "is not an http(s) URL" in r.output, (bad, r.output)
+
+
+def test_a_figure_panel_with_nothing_to_plot_says_so(monkeypatch, tmp_path):
+    """A plan without fingers (a capsule sliding alone) had drawn the finger panel as empty
+    axes from 0 to 1, with no word."""
+    import matplotlib.pyplot as plt
+
+    from web.figure import render_figure
+
+    result = make_result()
+    result.trajectory.contacts = [c for c in result.trajectory.contacts if c.kind != "finger"]
+    kept = []
+    monkeypatch.setattr(plt, "close", kept.append)
+    render_figure(result, tmp_path / "f.png", frames=2, dpi=60)
+    said = {ax.get_title(): [t.get_text() for t in ax.texts] for ax in kept[0].axes}
+    assert said["Finger normal forces [N]"] == ["none in this plan"], said
