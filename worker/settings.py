@@ -87,6 +87,12 @@ class CommonSettings(BaseSettings):
                 f"ECPLAN_BROKER_URL {self.broker_url!r} must start with "
                 f"{', '.join(BROKER_SCHEMES)}{hint}"
             )
+        if self.reaper_interval_s >= self.stale_after_s:
+            problems.append(
+                f"ECPLAN_REAPER_INTERVAL_S {self.reaper_interval_s:g} must be below "
+                f"ECPLAN_STALE_AFTER_S {self.stale_after_s:g}: an outage of Redis between two "
+                "of its passes would go unseen, and live workers' jobs be re-queued after it"
+            )
         if self.heartbeat_s >= self.stale_after_s:
             problems.append(
                 f"ECPLAN_HEARTBEAT_S {self.heartbeat_s:g} must be below ECPLAN_STALE_AFTER_S "

@@ -310,6 +310,10 @@ def test_invalid_configuration_is_refused_naming_each_variable(tmp_path, monkeyp
             "(kombu names a Redis socket redis+socket:///path)",
         ),
         ({"ECPLAN_MAX_BODY_BYTES": "1"}, "ECPLAN_MAX_BODY_BYTES: Input should be greater than or"),
+        (
+            {"ECPLAN_REAPER_INTERVAL_S": "30"},
+            "ECPLAN_REAPER_INTERVAL_S 30 must be below ECPLAN_STALE_AFTER_S 30",
+        ),
         # above the listing's largest limit it had been taken, and meant nothing
         ({"ECPLAN_PAGE_SIZE_MAX": "5000"}, "ECPLAN_PAGE_SIZE_MAX: Input should be less than or"),
         # "${K1},${K2}" with both unset had turned authentication off, silently

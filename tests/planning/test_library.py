@@ -60,3 +60,21 @@ def test_a_scenario_file_that_cannot_be_read_is_named_with_why(tmp_path):
     assert scenario_problems(str(tmp_path / "bin.json")) == [
         f"{tmp_path / 'bin.json'}: not UTF-8 text, so not JSON (invalid start byte)"
     ]
+
+
+def test_a_file_that_holds_no_object_is_told_what_it_holds(tmp_path):
+    """A JSON array had been "Input should be a valid dictionary or instance of Scenario",
+    naming neither the file nor what it held."""
+    for text, kind in (
+        ("[1, 2]", "an array"),
+        ('"x"', "a string"),
+        ("null", "null"),
+        ("3", "a number"),
+    ):
+        f = tmp_path / "bad.json"
+        f.write_text(text)
+        with pytest.raises(ScenarioError) as exc:
+            load_scenario(str(f))
+        assert exc.value.errors == [
+            {"path": "$", "message": f"{f} holds {kind}: a scenario (or a result) is a JSON object"}
+        ]

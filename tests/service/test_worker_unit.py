@@ -22,6 +22,7 @@ def settings(redis_url, monkeypatch):
         max_deliveries=2,
         stale_after_s=1.0,
         heartbeat_s=0.2,
+        reaper_interval_s=0.5,
         event_min_interval_s=0.0,
     )
     monkeypatch.setattr(tasks, "common_settings", lambda: s)

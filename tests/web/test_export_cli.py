@@ -220,3 +220,12 @@ def test_a_figure_panel_with_nothing_to_plot_says_so(monkeypatch, tmp_path):
     render_figure(result, tmp_path / "f.png", frames=2, dpi=60)
     said = {ax.get_title(): [t.get_text() for t in ax.texts] for ax in kept[0].axes}
     assert said["Finger normal forces [N]"] == ["none in this plan"], said
+
+
+def test_figure_help_gives_the_bounds_it_checks():
+    from web.figure import MAX_DPI, MAX_FRAMES, MIN_DPI
+
+    r = CliRunner(env={"COLUMNS": "200"}).invoke(cli, ["figure", "--help"])
+    assert r.exit_code == 0
+    said = " ".join(r.output.split())
+    assert f"Filmstrip snapshots, 1-{MAX_FRAMES}." in said and f"{MIN_DPI}-{MAX_DPI}." in said

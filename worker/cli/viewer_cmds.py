@@ -137,8 +137,9 @@ def view(
 def figure(
     result_file: Annotated[Path, typer.Argument(help="A result JSON written by `ecplan plan`.")],
     output: Annotated[Path, typer.Option("--output", "-o")] = Path("figure.png"),
-    frames: Annotated[int, typer.Option("--frames", help="Filmstrip snapshots.")] = 5,
-    dpi: Annotated[int, typer.Option("--dpi")] = 120,
+    # the bounds as web.figure checks them (not imported here: matplotlib is slow to load)
+    frames: Annotated[int, typer.Option("--frames", help="Filmstrip snapshots, 1-24.")] = 5,
+    dpi: Annotated[int, typer.Option("--dpi", help="Dots per inch, 20-600.")] = 120,
 ) -> None:
     """Paper-style static figure: force and coordinate panels plus a filmstrip."""
     result = load_result(result_file)

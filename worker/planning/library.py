@@ -88,6 +88,12 @@ def as_scenario(scenario: Scenario | Mapping[str, Any] | str) -> Scenario:
     raise TypeError(f"a Scenario, a dict of scenario JSON or a name, not {type(scenario).__name__}")
 
 
+def _json_kind(data: Any) -> str:
+    """JSON's name of what ``data`` is: an array, a string, ..."""
+    kinds = ((bool, "a boolean"), (list, "an array"), (str, "a string"), (int | float, "a number"))
+    return next((name for t, name in kinds if isinstance(data, t)), "null")
+
+
 def load_scenario(name_or_path: str, overrides: dict[str, Any] | None = None) -> Scenario:
     """A bundled scenario by name, or a scenario JSON file by path (or a result file's, whose
     scenario it plans again), with optional overrides."""
@@ -114,7 +120,11 @@ def load_scenario(name_or_path: str, overrides: dict[str, Any] | None = None) ->
             f"'{name_or_path}' is neither a bundled scenario ({', '.join(list_scenarios())}) "
             "nor an existing .json file"
         )
-    if isinstance(data, dict) and {"scenario", "report", "trajectory"} <= data.keys():
+    if not isinstance(data, dict):  # it had been "Input should be a valid dictionary or
+        # instance of Scenario", naming neither the file nor what it held
+        msg = f"{p} holds {_json_kind(data)}: a scenario (or a result) is a JSON object"
+        raise ScenarioError([{"path": "$", "message": msg}])
+    if {"scenario", "report", "trajectory"} <= data.keys():
         data = data["scenario"]  # a result file (a plan, a job's download): its scenario
     if overrides:
         data = merge_overrides(data, overrides)
