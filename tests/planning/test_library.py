@@ -78,3 +78,17 @@ def test_a_file_that_holds_no_object_is_told_what_it_holds(tmp_path):
         assert exc.value.errors == [
             {"path": "$", "message": f"{f} holds {kind}: a scenario (or a result) is a JSON object"}
         ]
+
+
+def test_a_result_of_another_schema_version_is_not_planned_again(tmp_path):
+    """`ecplan check` refused a result of schema_version 99 and `ecplan plan` planned it."""
+    f = tmp_path / "r.json"
+    f.write_text(json.dumps({"schema_version": 99, "scenario": {}, "report": {}, "trajectory": {}}))
+    with pytest.raises(ScenarioError) as exc:
+        load_scenario(str(f))
+    assert exc.value.errors == [
+        {
+            "path": "schema_version",
+            "message": f"{f} is a result of schema_version 99; this ecplan reads 1",
+        }
+    ]

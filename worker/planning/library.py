@@ -8,6 +8,7 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
+from worker.planning.result import RESULT_SCHEMA_VERSION
 from worker.planning.scenario import Scenario, ScenarioError, merge_overrides, parse_scenario
 
 _PACKAGE = "worker.planning"
@@ -125,6 +126,13 @@ def load_scenario(name_or_path: str, overrides: dict[str, Any] | None = None) ->
         msg = f"{p} holds {_json_kind(data)}: a scenario (or a result) is a JSON object"
         raise ScenarioError([{"path": "$", "message": msg}])
     if {"scenario", "report", "trajectory"} <= data.keys():
+        version = data.get("schema_version", RESULT_SCHEMA_VERSION)
+        if version != RESULT_SCHEMA_VERSION:  # `ecplan check` refuses it: planned, it had not been
+            msg = (
+                f"{p} is a result of schema_version {version!r}; this ecplan reads "
+                f"{RESULT_SCHEMA_VERSION}"
+            )
+            raise ScenarioError([{"path": "schema_version", "message": msg}])
         data = data["scenario"]  # a result file (a plan, a job's download): its scenario
     if overrides:
         data = merge_overrides(data, overrides)
