@@ -256,8 +256,8 @@ def plan(
     """Solve a scenario, print the report and checks, write the result JSON."""
     sc = load_or_exit(scenario, set_)
     default = Path("results") / f"{sc.name}.json"
-    if output is None and default.exists() and Path(scenario).exists():
-        with contextlib.suppress(OSError):
+    if output is None:
+        with contextlib.suppress(OSError):  # either missing: nothing to overwrite
             if default.samefile(scenario):  # a plan's result planned again, e.g. with --set
                 console.print(
                     f"[red]{escape(scenario)} is the default output (results/NAME.json) itself: "

@@ -1378,13 +1378,9 @@ class Scenario(Model):
         if self.contacts.pairs is None:
             return []
         given = {(p.a, p.b) for p in self.contact_pairs()}
-        caps = {o.name for o in self.objects if o.type == "capsule"}
-        return [
-            f"{o}-{v}"
-            for o in sorted(caps)
-            for v in self.environment.corner_points()
-            if (o, v) not in given
-        ]
+        caps = sorted(o.name for o in self.objects if o.type == "capsule")
+        corners = self.environment.corner_points()
+        return [f"{o}-{v}" for o in caps for v in corners if (o, v) not in given]
 
     def contact_points(self) -> list[ContactPoint]:
         """The contact points, as a plan's trajectory reports them. A capsule on an edge is
@@ -2225,16 +2221,26 @@ class ScenarioError(ValueError):
         super().__init__("invalid scenario:\n" + "\n".join(f"  {e['message']}" for e in errors))
 
 
-_DISCRIMINATED = {
-    "disk",
-    "capsule",
-    "point_finger",
-    "parallel_gripper",
-    "penalty",
-    "time_stepping",
-    "polynomial",
-    "waypoints",
+#: the tags of the discriminated unions' members, by tag field: only these name another kind
+#: of object (Relaxation.kind is a plain field of one model: "penalty" there keeps the rest)
+UNION_TAGS = {
+    "type": frozenset(
+        {"disk", "capsule", "point_finger", "parallel_gripper", "penalty", "time_stepping"}
+    ),
+    "kind": frozenset(
+        {
+            "polynomial",
+            "waypoints",
+            "contact_force",
+            "contact_force_rate",
+            "friction_work",
+            "acceleration",
+            "tracking",
+            "normal_force_sum",
+        }
+    ),
 }
+_TAG_WORDS = UNION_TAGS["type"] | UNION_TAGS["kind"]
 
 
 def _clean_loc(loc: tuple[Any, ...]) -> tuple[Any, ...]:
@@ -2242,20 +2248,11 @@ def _clean_loc(loc: tuple[Any, ...]) -> tuple[Any, ...]:
     'tracking'): a tag right after a list index (objects, manipulators, cost, constraints)
     or a union field (contact_model, reference). Elsewhere such a word is a name of the
     scenario's own (guess.waypoints, a body called 'disk') and stays."""
-    kinds = {
-        "contact_force",
-        "contact_force_rate",
-        "friction_work",
-        "acceleration",
-        "tracking",
-        "normal_force_sum",
-    }
-    tags = _DISCRIMINATED | kinds
     out: list[Any] = []
     for i, p in enumerate(loc):
         before = loc[i - 1] if i else None
         after_union = isinstance(before, int) or before in ("contact_model", "reference")
-        if isinstance(p, str) and p in tags and after_union:
+        if isinstance(p, str) and p in _TAG_WORDS and after_union:
             continue
         out.append(p)
     return tuple(out)
@@ -2389,9 +2386,7 @@ def field_hint(loc: tuple[Any, ...], root: type[BaseModel] | None = None) -> str
 
 
 def _one_edit_apart(a: str, b: str) -> bool:
-    """Whether one letter inserted, deleted or replaced makes ``a`` of ``b`` (or case alone)."""
-    if a == b:
-        return True
+    """Whether one letter inserted, deleted or replaced makes ``a`` of ``b``."""
     if abs(len(a) - len(b)) > 1:
         return False
     if len(a) == len(b):
@@ -2495,25 +2490,6 @@ def _child_key(target: Any, part: str, key: str) -> str | int:
 
 #: what an object without "type" is read as: each union's first member
 DEFAULT_TYPES = frozenset({"disk", "point_finger", "penalty"})
-#: the tags of the discriminated unions' members, by tag field: only these name another kind
-#: of object (Relaxation.kind is a plain field of one model: "penalty" there keeps the rest)
-UNION_TAGS = {
-    "type": frozenset(
-        {"disk", "capsule", "point_finger", "parallel_gripper", "penalty", "time_stepping"}
-    ),
-    "kind": frozenset(
-        {
-            "polynomial",
-            "waypoints",
-            "contact_force",
-            "contact_force_rate",
-            "friction_work",
-            "acceleration",
-            "tracking",
-            "normal_force_sum",
-        }
-    ),
-}
 
 
 def _replaces(old: Any, value: Any) -> bool:
